@@ -1,0 +1,243 @@
+"""The stringpose wire contract, v1: Zenoh key expressions, the pose sample, the status message.
+
+This module is the one definition of the wire format. The service imports it; it imports nothing of
+the service (only msgpack). Extend, don't break: new fields may be added to a message, existing ones
+keep their name, unit and meaning; a decoder ignores fields it does not know.
+
+Units: mm, rad, ns. Frames: a pose is helmet-in-ring (T_base_helmet), Euler angles intrinsic ZYX
+``[a_z, a_y, a_x]`` (the paper's roll, pitch, yaw), quaternions ``[w, x, y, z]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from enum import IntFlag
+from typing import Any
+
+import msgpack
+
+WIRE_VERSION = 1
+ENCODING = "application/msgpack"
+
+
+class Flags(IntFlag):
+    """Quality flags of a pose sample (bit values are part of the contract)."""
+
+    NONE = 0
+    NOT_HOMED = 1
+    UNCALIBRATED = 2
+    FK_NOT_CONVERGED = 4
+    LENGTH_OUT_OF_RANGE = 8
+    BOARD_TIMEOUT = 16
+    BOARD_ERROR = 32
+    LATE = 64
+    SEED_RESET = 128
+
+
+# Flags that make a sample invalid. LATE and SEED_RESET describe a sample; they do not by themselves
+# make a converged, fresh pose wrong. UNCALIBRATED means the designed geometry is in use: the pose is
+# a real measurement with the designed-geometry accuracy, so it is flagged but can still be valid.
+INVALIDATING_FLAGS = (
+    Flags.NOT_HOMED | Flags.FK_NOT_CONVERGED | Flags.LENGTH_OUT_OF_RANGE | Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR
+)
+
+
+class Keys:
+    """Zenoh key expressions for one rig id (e.g. ``rig1``)."""
+
+    def __init__(self, rig: str) -> None:
+        if not rig or any(c in rig for c in "/*$#?"):
+            raise ValueError(f"rig id {rig!r} must be a non-empty name without '/', '*', '$', '#' or '?'")
+        self.rig = rig
+        root = f"stringpose/{rig}"
+        self.root = root
+        self.pose = f"{root}/pose"
+        self.pose_latest = f"{root}/pose/latest"
+        self.status = f"{root}/status"
+        self.counts = f"{root}/counts"
+        self.alive = f"{root}/alive"
+        self.config = f"{root}/config"
+        # commands answered by the core (queryables; reply is a msgpack map {"ok": bool, ...})
+        self.cmd = f"{root}/cmd"
+        self.cmd_activate_calibration = f"{root}/cmd/activate_calibration"
+        self.cmd_homing = f"{root}/cmd/homing"
+        self.cmd_tare = f"{root}/cmd/tare"
+        self.cmd_counters = f"{root}/cmd/counters"
+        # the emulator's side channels
+        self.emulator = f"{root}/emulator"
+        self.emulator_truth = f"{root}/emulator/truth"
+        self.emulator_cmd = f"{root}/emulator/cmd"
+
+
+@dataclass(slots=True)
+class PoseSample:
+    """One tick of the core. ``valid`` is true only when the pose is fresh, homed, converged and in range."""
+
+    seq: int
+    t_ns: int
+    t_mono_ns: int
+    board_ticks: int
+    pos_mm: list[float]
+    quat_wxyz: list[float]
+    euler_zyx_rad: list[float]
+    lengths_mm: list[float]
+    residual_mm: float
+    iterations: int
+    valid: bool
+    flags: int
+    calibration: str
+    v: int = WIRE_VERSION
+
+    @property
+    def flag_set(self) -> Flags:
+        return Flags(self.flags)
+
+
+POSE_FIELDS = (
+    "v",
+    "seq",
+    "t_ns",
+    "t_mono_ns",
+    "board_ticks",
+    "pos_mm",
+    "quat_wxyz",
+    "euler_zyx_rad",
+    "lengths_mm",
+    "residual_mm",
+    "iterations",
+    "valid",
+    "flags",
+    "calibration",
+)
+
+
+class DecodeError(ValueError):
+    """A payload that is not a v1 message of the expected kind."""
+
+
+def encode_pose(sample: PoseSample) -> bytes:
+    return msgpack.packb({k: getattr(sample, k) for k in POSE_FIELDS}, use_bin_type=True)
+
+
+def encode_pose_fields(
+    seq: int,
+    t_ns: int,
+    t_mono_ns: int,
+    board_ticks: int,
+    pos_mm: list[float],
+    quat_wxyz: list[float],
+    euler_zyx_rad: list[float],
+    lengths_mm: list[float],
+    residual_mm: float,
+    iterations: int,
+    valid: bool,
+    flags: int,
+    calibration: str,
+) -> bytes:
+    """Encode a pose sample from its fields without building a PoseSample (the core's hot path)."""
+    return msgpack.packb(
+        {
+            "v": WIRE_VERSION,
+            "seq": seq,
+            "t_ns": t_ns,
+            "t_mono_ns": t_mono_ns,
+            "board_ticks": board_ticks,
+            "pos_mm": pos_mm,
+            "quat_wxyz": quat_wxyz,
+            "euler_zyx_rad": euler_zyx_rad,
+            "lengths_mm": lengths_mm,
+            "residual_mm": residual_mm,
+            "iterations": iterations,
+            "valid": valid,
+            "flags": flags,
+            "calibration": calibration,
+        },
+        use_bin_type=True,
+    )
+
+
+def _unpack_map(payload: bytes | bytearray | memoryview, kind: str) -> dict[str, Any]:
+    try:
+        m = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types
+        raise DecodeError(f"{kind}: payload is not valid msgpack ({exc})") from None
+    if not isinstance(m, dict):
+        raise DecodeError(f"{kind}: expected a msgpack map, got {type(m).__name__}")
+    v = m.get("v")
+    if v != WIRE_VERSION:
+        raise DecodeError(f"{kind}: wire version {v!r} is not supported (this client reads v{WIRE_VERSION})")
+    return m
+
+
+def decode_pose(payload: bytes | bytearray | memoryview) -> PoseSample:
+    """msgpack bytes -> PoseSample; raises DecodeError on anything that is not a v1 pose sample."""
+    m = _unpack_map(payload, "pose sample")
+    try:
+        s = PoseSample(
+            seq=int(m["seq"]),
+            t_ns=int(m["t_ns"]),
+            t_mono_ns=int(m["t_mono_ns"]),
+            board_ticks=int(m["board_ticks"]),
+            pos_mm=[float(a) for a in m["pos_mm"]],
+            quat_wxyz=[float(a) for a in m["quat_wxyz"]],
+            euler_zyx_rad=[float(a) for a in m["euler_zyx_rad"]],
+            lengths_mm=[float(a) for a in m["lengths_mm"]],
+            residual_mm=float(m["residual_mm"]),
+            iterations=int(m["iterations"]),
+            valid=bool(m["valid"]),
+            flags=int(m["flags"]),
+            calibration=str(m["calibration"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DecodeError(f"pose sample: missing or malformed field ({exc!r})") from None
+    if len(s.pos_mm) != 3 or len(s.quat_wxyz) != 4 or len(s.euler_zyx_rad) != 3 or len(s.lengths_mm) != 6:
+        raise DecodeError("pose sample: pos_mm needs 3, quat_wxyz 4, euler_zyx_rad 3 and lengths_mm 6 values")
+    return s
+
+
+@dataclass(slots=True)
+class Status:
+    """Published a few times a second on ``stringpose/<rig>/status``."""
+
+    t_ns: int
+    seq: int
+    rate_hz: float
+    target_rate_hz: float
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_max_us: float
+    missed_ticks: int
+    late_ticks: int
+    board_timeouts: int
+    board_errors: int
+    fk_failures: int
+    valid_fraction: float
+    homed: bool
+    homing_mode: bool
+    calibration: str
+    board_link: str  # "ok", "timeout", "error", "connecting"
+    board_info: dict[str, Any] = field(default_factory=dict)
+    counters: dict[str, int] = field(default_factory=dict)
+    v: int = WIRE_VERSION
+
+
+def encode_status(status: Status) -> bytes:
+    return msgpack.packb(asdict(status), use_bin_type=True)
+
+
+def decode_status(payload: bytes | bytearray | memoryview) -> Status:
+    m = _unpack_map(payload, "status")
+    known = set(Status.__dataclass_fields__)
+    try:
+        return Status(**{k: m[k] for k in known if k in m})
+    except TypeError as exc:
+        raise DecodeError(f"status: missing field ({exc})") from None
+
+
+def encode_map(m: dict[str, Any]) -> bytes:
+    """Generic msgpack map with the wire version (commands, replies, counts, emulator truth)."""
+    return msgpack.packb({"v": WIRE_VERSION, **m}, use_bin_type=True)
+
+
+def decode_map(payload: bytes | bytearray | memoryview, kind: str = "message") -> dict[str, Any]:
+    return _unpack_map(payload, kind)

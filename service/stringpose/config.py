@@ -1,0 +1,194 @@
+"""The one configuration tree (pydantic, ``extra="forbid"``) and loaders for the files in config/.
+
+Sections: ``rig`` (id, geometry files, encoder facts), ``board`` (where the FPGA board is, channel map),
+``zenoh``, ``core``, ``emulator``, ``api``. Every section has defaults that give the single-machine
+loopback setup of DESIGN.md, so an empty file is a valid configuration.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from .kinematics.geometry import N_LEGS, Geometry
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = REPO_ROOT / "config"
+DESIGNED_GEOMETRY_FILE = CONFIG_DIR / "geometry-designed.yaml"
+PUBLISHED_CALIBRATION_FILE = CONFIG_DIR / "geometry-published-calibration.yaml"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---------------------------------------------------------------- geometry files
+class LegFile(_Model):
+    B_mm: tuple[float, float, float]
+    H_mm: tuple[float, float, float]
+    dL_mm: float = 0.0
+
+
+class GeometryFile(_Model):
+    """A geometry file: paper Table 1 (designed) or Table 2 (a calibration)."""
+
+    name: str
+    source: str = ""
+    legs: list[LegFile] = Field(min_length=N_LEGS, max_length=N_LEGS)
+
+    def to_geometry(self) -> Geometry:
+        return Geometry(
+            [leg.B_mm for leg in self.legs], [leg.H_mm for leg in self.legs], [leg.dL_mm for leg in self.legs], self.name
+        )
+
+
+def load_yaml(path: str | Path) -> dict:
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"config file {p} does not exist") from None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"config file {p} is not valid YAML: {exc}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {p} must hold a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_geometry(path: str | Path) -> Geometry:
+    """Read and validate a geometry YAML file -> Geometry."""
+    return GeometryFile.model_validate(load_yaml(path)).to_geometry()
+
+
+def designed_geometry() -> Geometry:
+    """The paper's Table 1 (dL = 0)."""
+    return load_geometry(DESIGNED_GEOMETRY_FILE)
+
+
+def published_calibration() -> Geometry:
+    """The paper's Table 2, values as printed."""
+    return load_geometry(PUBLISHED_CALIBRATION_FILE)
+
+
+# ---------------------------------------------------------------- sections
+class EncoderConfig(_Model):
+    """Facts of the string encoders (MPS-XXXS-200MM-P): 60 counts/mm, 200 mm, 3 index pulses 4000 counts apart."""
+
+    counts_per_mm: float = 60.0
+    range_mm: float = 200.0
+    index_spacing_counts: int = 4000
+    # Absolute string length (mm) at each encoder's first index pulse, recorded before installation.
+    first_index_mm: tuple[float, float, float, float, float, float] = (12.0, 13.5, 11.25, 14.0, 12.75, 13.0)
+    # Usable length window for a valid pose (mm, raw reading); outside it LENGTH_OUT_OF_RANGE.
+    min_length_mm: float = 2.0
+    max_length_mm: float = 198.0
+
+
+class RigConfig(_Model):
+    id: str = "rig1"
+    designed_geometry: Path = DESIGNED_GEOMETRY_FILE
+    encoder: EncoderConfig = EncoderConfig()
+
+    @field_validator("id")
+    @classmethod
+    def _rig_id(cls, v: str) -> str:
+        if not v or any(c in v for c in "/*$#? "):
+            raise ValueError(f"rig id {v!r} must be a non-empty name without '/', '*', '$', '#', '?' or spaces")
+        return v
+
+
+class BoardConfig(_Model):
+    """Where the FPGA board is and how the six strings map onto its encoder channels."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(1394, ge=1, le=65535)
+    node: int = Field(0, ge=0, le=62)
+    timeout_ms: float = Field(20.0, gt=0)
+    retries: int = Field(1, ge=0, le=10)
+    # Board channel (1-based) of each string, in leg order 1..6. With two QLA boards, ``boards`` lists
+    # the node of the board of each string.
+    channels: tuple[int, int, int, int, int, int] = (1, 2, 3, 4, 5, 6)
+    nodes: tuple[int, int, int, int, int, int] | None = None
+    # Counting direction per string: +1 when a longer string counts up.
+    directions: tuple[int, int, int, int, int, int] = (1, 1, 1, 1, 1, 1)
+    # "auto": use the latch extension register if the board has it, else watch the live I bit.
+    index_mode: Literal["auto", "latch", "live"] = "auto"
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        try:
+            ip = ipaddress.ip_address(v)
+        except ValueError:
+            raise ValueError(f"board host must be an IP address (unicast), got {v!r}") from None
+        if ip.is_multicast or str(ip) == "255.255.255.255":
+            raise ValueError(f"board host {v} is a broadcast/multicast address; stringpose only talks unicast")
+        return v
+
+
+class ZenohConfig(_Model):
+    """Zenoh session settings. Multicast scouting is always off."""
+
+    mode: Literal["peer", "client"] = "peer"
+    # The core listens here in peer mode; other processes connect to it (or, with a router, all connect).
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    config_file: Path | None = None  # a zenoh JSON5 file for TLS / access control; merged under these keys
+
+
+class CoreConfig(_Model):
+    rate_hz: float = Field(1000.0, gt=0, le=20000)
+    publish_counts: bool = False
+    status_rate_hz: float = Field(5.0, gt=0, le=100)
+    realtime_priority: int | None = Field(None, ge=1, le=99)
+    cpu_affinity: list[int] | None = None
+    calibration_store: Path = Path("var/calibrations")
+
+
+class EmulatorConfig(_Model):
+    host: str = "127.0.0.1"
+    port: int = Field(1394, ge=1, le=65535)
+    board_id: int = Field(0, ge=0, le=15)
+    true_geometry: Path = PUBLISHED_CALIBRATION_FILE
+    seed: int = 1
+    noise_mm: float = Field(0.005, ge=0)
+    motion: Literal["hold", "walk", "replay"] = "hold"
+    replay_file: Path | None = None
+
+
+class ApiConfig(_Model):
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+    token_env: str = "STRINGPOSE_API_TOKEN"
+    token_file: Path | None = None
+    max_upload_bytes: int = Field(5_000_000, gt=0)
+
+
+class Settings(_Model):
+    rig: RigConfig = RigConfig()
+    board: BoardConfig = BoardConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    core: CoreConfig = CoreConfig()
+    emulator: EmulatorConfig = EmulatorConfig()
+    api: ApiConfig = ApiConfig()
+
+    @model_validator(mode="after")
+    def _channels_distinct(self) -> Settings:
+        nodes = self.board.nodes or (self.board.node,) * N_LEGS
+        pairs = list(zip(nodes, self.board.channels, strict=True))
+        if len(set(pairs)) != N_LEGS:
+            raise ValueError(f"board channel map assigns two strings to one (node, channel): {pairs}")
+        return self
+
+
+def load_settings(path: str | Path | None = None) -> Settings:
+    """Load the config tree from a YAML file (None: all defaults)."""
+    if path is None:
+        return Settings()
+    return Settings.model_validate(load_yaml(path))
