@@ -17,35 +17,36 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="stringpose",
-        description="6-DOF helmet pose from six string encoders, for robotic PET imaging.",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        p.set_defaults(_module=module)
-        importlib.import_module(module).configure(p)
-    return parser
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = [
+        "usage: stringpose COMMAND [options]",
+        "",
+        "6-DOF helmet pose from six string encoders, for robotic PET imaging.",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name.ljust(width)}  {help_text}" for name, (_, help_text) in COMMANDS.items()]
+    lines += ["", "Run 'stringpose COMMAND --help' for a command's options."]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Dispatch to a command module; only that module is imported."""
     argv = sys.argv[1:] if argv is None else argv
-    # Build only the parser of the command asked for, so one command's imports don't slow another.
-    if argv and argv[0] in COMMANDS:
-        module_name, help_text = COMMANDS[argv[0]]
-        module = importlib.import_module(module_name)
-        p = argparse.ArgumentParser(prog=f"stringpose {argv[0]}", description=help_text)
-        module.configure(p)
-        args = p.parse_args(argv[1:])
-        return int(module.main(args) or 0)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else 2
+    name = argv[0]
+    if name not in COMMANDS:
+        print(f"stringpose: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    return int(importlib.import_module(args._module).main(args) or 0)
+    module_name, help_text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"stringpose {name}", description=help_text)
+    module.configure(parser)
+    args = parser.parse_args(argv[1:])
+    return int(module.main(args) or 0)
 
 
 if __name__ == "__main__":
