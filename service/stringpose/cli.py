@@ -13,7 +13,7 @@ import sys
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "reproduce-paper": ("stringpose.calibration.reproduce", "simulate the paper's calibration and accuracy experiment"),
+    "reproduce-paper": ("stringpose.calibration.reproduce", "simulate the paper's experiment"),
 }
 
 
