@@ -41,9 +41,8 @@ class GeometryFile(_Model):
     legs: list[LegFile] = Field(min_length=N_LEGS, max_length=N_LEGS)
 
     def to_geometry(self) -> Geometry:
-        return Geometry(
-            [leg.B_mm for leg in self.legs], [leg.H_mm for leg in self.legs], [leg.dL_mm for leg in self.legs], self.name
-        )
+        legs = self.legs
+        return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name)
 
 
 def load_yaml(path: str | Path) -> dict:
@@ -77,6 +76,19 @@ def published_calibration() -> Geometry:
 
 
 # ---------------------------------------------------------------- sections
+def _unicast_host(v: str, what: str) -> str:
+    """An IP address or host name; broadcast and multicast addresses are refused (unicast only)."""
+    if not v or any(c.isspace() for c in v):
+        raise ValueError(f"{what} must be an IP address or host name, got {v!r}")
+    try:
+        ip = ipaddress.ip_address(v)
+    except ValueError:
+        return v  # a host name, resolved when used (e.g. a compose service name)
+    if ip.is_multicast or str(ip) == "255.255.255.255":
+        raise ValueError(f"{what} {v} is a broadcast or multicast address; stringpose only talks unicast")
+    return v
+
+
 class EncoderConfig(_Model):
     """Facts of the string encoders (MPS-XXXS-200MM-P): 60 counts/mm, 200 mm, 3 index pulses 4000 counts apart."""
 
@@ -88,6 +100,17 @@ class EncoderConfig(_Model):
     # Usable length window for a valid pose (mm, raw reading); outside it LENGTH_OUT_OF_RANGE.
     min_length_mm: float = 2.0
     max_length_mm: float = 198.0
+
+    def to_spec(self):
+        """The rig model's EncoderSpec with these values."""
+        from .rig.model import EncoderSpec
+
+        return EncoderSpec(
+            counts_per_mm=self.counts_per_mm,
+            range_mm=self.range_mm,
+            index_spacing_counts=self.index_spacing_counts,
+            first_index_mm=tuple(self.first_index_mm),
+        )
 
 
 class RigConfig(_Model):
@@ -123,13 +146,7 @@ class BoardConfig(_Model):
     @field_validator("host")
     @classmethod
     def _host(cls, v: str) -> str:
-        try:
-            ip = ipaddress.ip_address(v)
-        except ValueError:
-            raise ValueError(f"board host must be an IP address (unicast), got {v!r}") from None
-        if ip.is_multicast or str(ip) == "255.255.255.255":
-            raise ValueError(f"board host {v} is a broadcast/multicast address; stringpose only talks unicast")
-        return v
+        return _unicast_host(v, "board host")
 
 
 class ZenohConfig(_Model):
