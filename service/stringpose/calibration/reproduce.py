@@ -1,0 +1,383 @@
+"""``stringpose reproduce-paper``: the paper's calibration and accuracy experiment, simulated.
+
+The rig model (stringpose.rig.model) plays the real rig: its true geometry is the paper's Table 2
+(attachment points and string offsets dL), the nominal (designed) one is Table 1. Encoder readings are
+quantized at 60 counts/mm (optionally with Gaussian length noise); the robot that provides ground truth
+reports every pose with about 0.1 mm (and 0.02 deg) RMS error. Everything is seeded.
+
+1. Calibration: the helmet visits the plan (123 lattice points x 6 passes = 738 poses, where the paper
+   reports 732; see plans.py); raw lengths are measured at the true poses, the robot-reported poses are
+   the ground truth; per-leg Gauss-Newton from Table 1 with dL = 0 (gauss_newton.py).
+2. Accuracy: the 140 translational and 140 rotational test poses (plans.py), measured the same way.
+   * UNCALIBRATED columns: FK with Table 1 and dL = 0, and a TARE: every pose is taken relative to the
+     FK reading at the nominal position (the raw uncalibrated FK puts the helmet about 9 mm off there,
+     which would swamp the paper's magnitude-difference errors). These are the only tared columns.
+   * CALIBRATED columns: FK with the recovered geometry and dL, no tare.
+   FK is seeded, for every test pose, with its geometry's FK reading at the nominal position (the
+   tracking state a system homed there starts from). Poses where FK does not converge are counted and
+   left out of the RMS, never scored silently; with Table 1 some rotational test poses have no pose at
+   all that reproduces the lengths (least squares from many seeds also ends above 0.01 mm).
+3. Printed: Table 2 (recovered parameters +- standard error beside the truth), Tables 3 and 4 in the
+   paper's layout with the paper's printed values in brackets, and the full errors the paper's
+   magnitude differences hide. ``--json`` prints one JSON object instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import textwrap
+import time
+
+import numpy as np
+
+from ..config import designed_geometry, published_calibration
+from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
+from ..kinematics.geometry import N_LEGS, Geometry
+from ..kinematics.pose import NOMINAL_POSE
+from ..rig.model import RigModel
+from .gauss_newton import CalibrationResult, calibrate
+from .metrics import AccuracyTable, accuracy_table, poses_relative_to
+from .plans import (
+    PAPER_REPORTED_CALIBRATION_POSES,
+    AccuracyTestSet,
+    calibration_plan,
+    rotation_test_set,
+    translation_test_set,
+)
+
+# The paper's Tables 3 and 4 as printed: rows r = 1..10 then "Overall RMS";
+# columns dt, dtheta (deg), eps uncalibrated, then dt, dtheta, eps calibrated.
+PAPER_TABLE3 = np.array(
+    [
+        [0.12, 0.04, 0.18, 0.09, 0.01, 0.11],
+        [0.22, 0.05, 0.31, 0.12, 0.02, 0.17],
+        [0.30, 0.06, 0.41, 0.15, 0.03, 0.20],
+        [0.39, 0.08, 0.52, 0.15, 0.03, 0.20],
+        [0.49, 0.09, 0.65, 0.18, 0.04, 0.24],
+        [0.56, 0.11, 0.75, 0.25, 0.04, 0.32],
+        [0.65, 0.13, 0.87, 0.25, 0.05, 0.33],
+        [0.76, 0.14, 1.00, 0.28, 0.06, 0.38],
+        [0.84, 0.16, 1.11, 0.30, 0.06, 0.41],
+        [0.93, 0.18, 1.25, 0.34, 0.07, 0.47],
+        [0.59, 0.11, 0.78, 0.22, 0.05, 0.30],
+    ]
+)
+PAPER_TABLE4 = np.array(
+    [
+        [0.13, 0.05, 0.22, 0.08, 0.04, 0.14],
+        [0.17, 0.11, 0.36, 0.09, 0.05, 0.18],
+        [0.25, 0.16, 0.53, 0.11, 0.07, 0.22],
+        [0.37, 0.22, 0.75, 0.13, 0.07, 0.26],
+        [0.46, 0.28, 0.95, 0.15, 0.09, 0.30],
+        [0.59, 0.34, 1.18, 0.20, 0.11, 0.39],
+        [0.74, 0.41, 1.46, 0.23, 0.12, 0.44],
+        [0.94, 0.49, 1.79, 0.29, 0.15, 0.55],
+        [1.16, 0.58, 2.16, 0.33, 0.18, 0.65],
+        [1.49, 0.75, 2.80, 0.41, 0.21, 0.78],
+        [0.76, 0.40, 1.45, 0.23, 0.12, 0.44],
+    ]
+)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the plan's rotations and of all noise (0)")
+    parser.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian string-length noise, mm (0)")
+    parser.add_argument("--robot-error-mm", type=float, default=0.1, help="robot position error, mm RMS (0.1)")
+    parser.add_argument(
+        "--robot-error-deg", type=float, default=0.02, help="robot rotation error, deg RMS (0.02)"
+    )
+    parser.add_argument(
+        "--rotation-per",
+        choices=("pass", "pose"),
+        default="pass",
+        help="draw the calibration rotations once per pass (the paper's wording, default) or per pose",
+    )
+
+
+# ---------------------------------------------------------------- the experiment
+def _evaluate(
+    rig: RigModel, test: AccuracyTestSet, geometry: Geometry, tare: bool
+) -> tuple[AccuracyTable, dict]:
+    """Measure a test set on the rig, solve FK with ``geometry`` -> (table, facts about the FK run)."""
+    raw = rig.measured_raw_lengths_mm(test.poses)
+    truth_reported = rig.robot_measured_pose(test.poses)
+    nominal_reading = pose_from_lengths(rig.measured_raw_lengths_mm(NOMINAL_POSE) + geometry.dl_mm, geometry)
+    if not nominal_reading.converged:
+        raise RuntimeError(f"FK at the nominal position did not converge ({nominal_reading.status_name})")
+    seed = nominal_reading.pose
+    fk = poses_from_lengths(raw + geometry.dl_mm, geometry, seed=seed, chain=False)
+    poses = poses_relative_to(fk.poses, seed) if tare else fk.poses
+    ok = fk.converged
+    table = accuracy_table(poses, truth_reported, test.displacement, ok)
+    failed = np.flatnonzero(~ok)
+    facts = {
+        "tare": {
+            "applied": tare,
+            "nominal_reading_pose": nominal_reading.pose.tolist(),
+            "nominal_reading_translation_norm_mm": float(np.linalg.norm(nominal_reading.pose[:3])),
+        },
+        "fk_not_converged": int(failed.size),
+        "fk_failures": [
+            {
+                "index": int(k),
+                "displacement": float(test.displacement[k]),
+                "commanded": (
+                    test.poses[k, 0:3] if test.kind == "translation" else np.degrees(test.poses[k, 3:6])
+                ).tolist(),
+                "status": STATUS_NAMES[int(fk.status[k])],
+                "residual_mm": float(fk.residual_mm[k]),
+            }
+            for k in failed
+        ],
+        "fk_iterations_max": int(fk.iterations[ok].max()) if ok.any() else None,
+    }
+    return table, facts
+
+
+def run(
+    seed: int = 0,
+    noise_mm: float = 0.0,
+    robot_error_mm: float = 0.1,
+    robot_error_deg: float = 0.02,
+    rotation_per: str = "pass",
+) -> dict:
+    """The whole experiment -> a dict (also what ``--json`` prints; the tables are formatted from it)."""
+    t0 = time.perf_counter()
+    truth = published_calibration()
+    nominal = designed_geometry()
+    rig = RigModel(
+        truth,
+        noise_mm=noise_mm,
+        robot_error_mm=robot_error_mm,
+        robot_error_rad=math.radians(robot_error_deg),
+        seed=seed,
+    )
+    plan = calibration_plan(seed, rotation_per=rotation_per)
+    lengths = rig.measured_raw_lengths_mm(plan.poses)
+    reported = rig.robot_measured_pose(plan.poses)
+    result = calibrate(lengths, reported, nominal, name=f"reproduce-paper-seed{seed}")
+
+    out: dict = {
+        "seed": seed,
+        "simulation": {
+            "truth": "paper Table 2 (config/geometry-published-calibration.yaml)",
+            "nominal": "paper Table 1 (config/geometry-designed.yaml), dL = 0",
+            "counts_per_mm": rig.encoder.counts_per_mm,
+            "length_noise_mm": noise_mm,
+            "robot_error_mm_rms": robot_error_mm,
+            "robot_error_deg_rms": robot_error_deg,
+        },
+        "plan": {
+            "n_poses": plan.n_poses,
+            "lattice_points": int(plan.waypoints_mm.shape[0]),
+            "passes": int(plan.pass_index.max()) + 1,
+            "rotation_per": rotation_per,
+            "paper_reported_n_poses": PAPER_REPORTED_CALIBRATION_POSES,
+        },
+        "calibration": {
+            "converged": result.converged,
+            "elapsed_ms": result.elapsed_ms,
+            "rotation_spread_deg": result.rotation_spread_deg,
+        },
+    }
+    for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
+        section: dict = {"geometry": geometry.name}
+        for test in (translation_test_set(), rotation_test_set()):
+            table, facts = _evaluate(rig, test, geometry, tare)
+            o = table.overall
+            section[test.kind] = {
+                "dt_mm": o.dt_mm,
+                "dtheta_deg": o.dtheta_deg,
+                "epsilon_mm": o.epsilon_mm,
+                "n": o.n,
+                "fk_not_converged": facts["fk_not_converged"],
+                "full": {"et_mm": o.et_mm, "etheta_deg": o.etheta_deg, "epsilon_full_mm": o.epsilon_full_mm},
+                "rows": [r.to_dict() for r in table.rows],
+                "fk_failures": facts["fk_failures"],
+            }
+            section["tare"] = facts["tare"]
+        out[label] = section
+    out["parameters"] = _parameters(result, truth)
+    out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
+    out["elapsed_s"] = time.perf_counter() - t0
+    return out
+
+
+def _parameters(result: CalibrationResult, truth: Geometry) -> list[dict]:
+    rows = []
+    for i, leg in enumerate(result.legs):
+        d = leg.to_dict()
+        tp = truth.params[i]
+        z = (leg.params - tp) / np.where(leg.std_errors > 0, leg.std_errors, np.nan)
+        rows.append(
+            {
+                "leg": leg.leg,
+                "B_mm": d["B_mm"],
+                "H_mm": d["H_mm"],
+                "dL_mm": d["dL_mm"],
+                "std_errors": d["std_errors"],
+                "truth": {"B_mm": tp[0:3].tolist(), "H_mm": tp[3:6].tolist(), "dL_mm": float(tp[6])},
+                "error_over_se": z.tolist(),
+                "iterations": leg.iterations,
+                "stop_reason": leg.stop_reason,
+                "converged": leg.converged,
+                "residual_rms_mm": leg.residual_rms_mm,
+                "condition_number": leg.condition_number,
+            }
+        )
+    return rows
+
+
+# ---------------------------------------------------------------- text output
+def _fmt_table(title: str, unit: str, sym: str, unc: dict, cal: dict, paper: np.ndarray) -> list[str]:
+    """Rows in the paper's layout; each cell "reproduced [paper]"."""
+    w = 13 * 3 + 2 * 2  # three cells "xxx.xx [x.xx]" two spaces apart
+    lines = [
+        title,
+        "  each cell: reproduced [paper]. UNCALIBRATED = Table 1, dL = 0, TARED at the nominal reading; "
+        "CALIBRATED = recovered geometry, no tare.",
+    ]
+    names = (f"dt_{sym} (mm)", f"dth_{sym} (deg)", f"eps_{sym} (mm)")
+    lines.append(f"  {'Displ.':>11} | {'Uncalibrated':^{w}} | {'Calibrated':^{w}} |")
+    sub = "  ".join(f"{c:^13}" for c in names)
+    lines.append(f"  {'(' + unit + ')':>11} | {sub} | {sub} | FK not converged (unc / cal)")
+    rule = "  " + "-" * (11 + 2 * w + 8)
+    lines.append(rule)
+    rows_u = unc["rows"] + [{"label": "Overall RMS", **_overall(unc)}]
+    rows_c = cal["rows"] + [{"label": "Overall RMS", **_overall(cal)}]
+    for k, (ru, rc) in enumerate(zip(rows_u, rows_c, strict=True)):
+        if k == len(rows_u) - 1:
+            lines.append(rule)
+        cells = []
+        for r, off in ((ru, 0), (rc, 3)):
+            vals = (r["dt_mm"], r["dtheta_deg"], r["epsilon_mm"])
+            cells.append("  ".join(f"{v:6.2f} [{p:4.2f}]" for v, p in zip(vals, paper[k, off : off + 3], strict=True)))
+        excl = [r.get("n_excluded", 0) for r in (ru, rc)]
+        note = f" {excl[0]} / {excl[1]}" if any(excl) else ""
+        lines.append(f"  {ru['label']:>11} | {cells[0]} | {cells[1]} |{note}")
+    lines.append("")
+    lines.append("  Full errors (not in the paper): RMS ||t_e - t_r|| (mm), RMS angle(R_e^T R_r) (deg), eps from them")
+    hdr = "  ".join(f"{c:>8}" for c in ("et", "eth", "eps"))
+    lines.append(f"  {'':>11} | {hdr} | {hdr}")
+    for ru, rc in zip(rows_u, rows_c, strict=True):
+        a = (ru["et_mm"], ru["etheta_deg"], ru["epsilon_full_mm"])
+        b = (rc["et_mm"], rc["etheta_deg"], rc["epsilon_full_mm"])
+        lines.append(
+            f"  {ru['label']:>11} | " + "  ".join(f"{v:8.3f}" for v in a) + " | " + "  ".join(f"{v:8.3f}" for v in b)
+        )
+    for label, sec in (("uncalibrated", unc), ("calibrated", cal)):
+        n_bad = sec["fk_not_converged"]
+        if not n_bad:
+            lines.append(f"  FK not converged, {label}: none of {sec['n']} poses")
+            continue
+        items = "; ".join(
+            f"{f['displacement']:g} {unit} {np.round(f['commanded'], 2).tolist()} {f['status']} "
+            f"{f['residual_mm']:.2f} mm"
+            for f in sec["fk_failures"]
+        )
+        text = (
+            f"FK not converged, {label}: {n_bad} of {sec['n'] + n_bad} poses, left out of every RMS "
+            f"(commanded, status, length residual): {items}"
+        )
+        lines += textwrap.wrap(text, width=118, initial_indent="  ", subsequent_indent="    ")
+    return lines
+
+
+def _overall(sec: dict) -> dict:
+    return {
+        "dt_mm": sec["dt_mm"],
+        "dtheta_deg": sec["dtheta_deg"],
+        "epsilon_mm": sec["epsilon_mm"],
+        "et_mm": sec["full"]["et_mm"],
+        "etheta_deg": sec["full"]["etheta_deg"],
+        "epsilon_full_mm": sec["full"]["epsilon_full_mm"],
+        "n_excluded": sec["fk_not_converged"],
+    }
+
+
+def format_report(out: dict) -> str:
+    sim, plan = out["simulation"], out["plan"]
+    L: list[str] = []
+    L.append(f"stringpose reproduce-paper (seed {out['seed']})")
+    L.append(
+        f"Simulated rig: truth = {sim['truth']}; nominal = {sim['nominal']}; encoders quantized at "
+        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot error "
+        f"{sim['robot_error_mm_rms']:g} mm / {sim['robot_error_deg_rms']:g} deg RMS."
+    )
+    L.append(
+        f"Calibration plan: {plan['lattice_points']} lattice points x {plan['passes']} passes = {plan['n_poses']} "
+        f"poses (the paper reports {plan['paper_reported_n_poses']}: a 5 mm lattice in the closed 15 mm ball "
+        f"holds 123 points); rotations drawn per {plan['rotation_per']}."
+    )
+    L.append("")
+    L.append("Table 2 - calibrated parameters (mm): recovered +- standard error, truth = paper Table 2")
+    L.append(f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL")))
+    for p in out["parameters"]:
+        rec = p["B_mm"] + p["H_mm"] + [p["dL_mm"]]
+        se = p["std_errors"]["B_mm"] + p["std_errors"]["H_mm"] + [p["std_errors"]["dL_mm"]]
+        tr = p["truth"]["B_mm"] + p["truth"]["H_mm"] + [p["truth"]["dL_mm"]]
+        L.append(f"  {p['leg']:<4}{'recovered':<10}" + "".join(f"{v:10.2f}" for v in rec))
+        L.append(f"  {'':<4}{'+- SE':<10}" + "".join(f"{v:10.2f}" for v in se))
+        L.append(f"  {'':<4}{'truth':<10}" + "".join(f"{v:10.2f}" for v in tr))
+        L.append(
+            f"  {'':<4}{'':<10}  {p['iterations']} iterations ({p['stop_reason']}), residual RMS "
+            f"{p['residual_rms_mm']:.4f} mm, cond(J) {p['condition_number']:.0f}, "
+            f"max |error|/SE {np.nanmax(np.abs(p['error_over_se'])):.2f}"
+        )
+    cal = out["calibration"]
+    L.append(
+        f"  converged: {cal['converged']}; {cal['elapsed_ms']:.1f} ms for {plan['n_poses']} poses x 6 legs. "
+        "The weakest direction of every leg is B_i and H_i moving together (see gauss_newton.py)."
+    )
+    unc, calib = out["uncalibrated"], out["calibrated"]
+    t = unc["tare"]
+    t_mm = np.round(t["nominal_reading_pose"][:3], 2).tolist()
+    a_deg = np.round(np.degrees(t["nominal_reading_pose"][3:]), 3).tolist()
+    L.append("")
+    text = (
+        f"Tare (UNCALIBRATED columns only): uncalibrated FK at the nominal position reads t = {t_mm} mm "
+        f"(|t| = {t['nominal_reading_translation_norm_mm']:.2f} mm), ZYX angles {a_deg} deg; the uncalibrated "
+        "poses are reported relative to that reading. Calibrated FK at the nominal position reads |t| = "
+        f"{calib['tare']['nominal_reading_translation_norm_mm']:.3f} mm (no tare)."
+    )
+    L += textwrap.wrap(text, width=118)
+    L.append("")
+    L += _fmt_table(
+        "Table 3 - RMS errors, translational displacements", "mm", "T", unc["translation"], calib["translation"],
+        PAPER_TABLE3,
+    )
+    L.append("")
+    L += _fmt_table(
+        "Table 4 - RMS errors, rotational displacements", "deg", "R", unc["rotation"], calib["rotation"],
+        PAPER_TABLE4,
+    )
+    L.append("")
+    L.append(
+        "Notes: dt = ||t_e|| - ||t_r||, dth = ||log R_e|| - ||log R_r|| (the paper's magnitude differences); "
+        "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. The simulated rig has only quantization "
+        "and robot error, so the calibrated errors fall below the paper's measured ones."
+    )
+    L.append(f"Done in {out['elapsed_s']:.2f} s.")
+    return "\n".join(L)
+
+
+def main(args: argparse.Namespace) -> int:
+    out = run(
+        seed=args.seed,
+        noise_mm=args.noise_mm,
+        robot_error_mm=args.robot_error_mm,
+        robot_error_deg=args.robot_error_deg,
+        rotation_per=args.rotation_per,
+    )
+    if args.json:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        sys.stdout.write(format_report(out) + "\n")
+    return 0 if out["calibration"]["converged"] else 1
+
+
+__all__ = ["run", "format_report", "configure", "main", "PAPER_TABLE3", "PAPER_TABLE4", "N_LEGS"]
