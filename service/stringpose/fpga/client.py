@@ -1,0 +1,813 @@
+"""asyncio UDP client of the dVRK FPGA board (or of ``stringpose emulator``, which speaks the same protocol).
+
+One datagram endpoint serves every transaction; each transaction has a transaction label (tl, 6 bits) and
+a future, completed by the endpoint when the matching reply arrives or by a timer when it does not. Block
+read requests are encoded once per (board, tl) at identify time, so the 1 kHz path does no packet building.
+
+What the caller gets (``read_block``) never raises for transport trouble: timeouts, dropped requests and
+garbage come back as ``BlockRead(ok=False, error=...)`` and are counted in ``stats``. Only a fatal
+misconfiguration raises :class:`BoardConfigError` (calling before ``identify``, a channel map the board
+cannot serve, a board that is not a QLA/DQLA).
+
+Real-time block size
+    By default (``read_mode="full"``) the client reads the whole real-time block the host library reads,
+    4 + 2*NM + 5*NE quadlets for firmware rev 8+ (60 for a DQLA), so a real board sees exactly the request
+    the dVRK software sends. ``read_mode="short"`` reads only quadlets 0 .. ENC_DATA of the highest mapped
+    channel (18 quadlets for a DQLA with strings on channels 1-6): 70 % fewer bytes per read, which the
+    emulator serves; use it only with boards known to answer short block reads.
+
+Two QLA boards
+    Legs map to (node, channel) pairs (``nodes``/``channels``). Each node gets its own block read per tick;
+    both requests are sent back to back and awaited together. By default every node is reached at
+    ``host:port`` (a hub board forwarding to the others needs ``noforward=False``); ``addresses`` maps a
+    node to its own (host, port) when each board has its own IP (Ethernet-only, firmware rev 9+).
+
+Counts
+    ENC_DATA holds a 24-bit counter (position + 0x800000). The client unwraps it into continuous int64 counts
+    (a step is taken modulo 2^24 into [-2^23, 2^23)), multiplied by the leg's ``direction`` (+1: a longer
+    string counts up). A preload restarts the unwrapping of that leg at the preloaded value.
+
+Board reset detection (what signals it)
+    1. The counters of a board jump back to the power-up value (every mapped channel within
+       ``RESET_ZERO_TOL`` counts of 0) from a reading where some channel was more than ``max_step_counts`` away:
+       strings do not move that far in one read, a board that restarted does.
+    2. A reply after a silence longer than ``reset_silence_ms``: the board may have been power-cycled; the
+       client re-identifies in the background and flags a reset if hardware, firmware, board id or channel
+       count changed, or if (1) fires on the first reading.
+    On a reset the client restarts unwrapping from the board's values, bumps ``stats['resets']``, sets
+    ``BlockRead.reset`` on that reading and calls ``on_reset(node, reason)`` if given. Homing offsets are
+    void after a reset: the caller must re-home.
+
+Stale replies
+    A reply whose tl is not awaited is discarded and counted (``stale_tl``; also ``duplicates`` when that tl
+    already completed, ``late`` when it had timed out). A tl whose transaction timed out is not reused for
+    ``TL_QUARANTINE_S`` (or until its late reply arrives), so a late reply cannot be taken for a new one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import socket
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from . import codec
+from . import registers as reg
+from .index import IndexEdge, IndexEdgeDetector, IndexEdgeDetectors
+
+__all__ = [
+    "BlockRead", "BoardClient", "BoardConfigError", "BoardError", "BoardInfo", "IndexEdge", "IndexEdgeDetector",
+    "IndexEdgeDetectors", "LatchUnsupported", "N_LEGS",
+]
+
+N_LEGS = 6
+_HALF = 1 << 23
+_MASK24 = 0xFFFFFF
+TL_QUARANTINE_S = 0.5
+RESET_ZERO_TOL = 2
+
+# tl states
+_FREE, _PENDING, _DONE, _EXPIRED = 0, 1, 2, 3
+
+
+class BoardConfigError(ValueError):
+    """A fatal misconfiguration: the message says what, with the value, and what to change."""
+
+
+class LatchUnsupported(BoardConfigError):
+    """read_latches() on a board without the index-latch extension."""
+
+
+class BoardError(RuntimeError):
+    """A non-hot-path request (identify) failed after its retries."""
+
+
+@dataclass(frozen=True)
+class BoardInfo:
+    """What identify() learned from one board.
+
+    n_channels is STATUS bits 31:28; n_motors/n_encoders as the host library assigns them from the hardware;
+    block_quadlets the full real-time block for this firmware; has_index_latch whether LATCH_ID (0x1E) read
+    the extension's signature.
+    """
+
+    hardware: int
+    firmware: int
+    board_id: int
+    n_channels: int
+    has_index_latch: bool
+    node: int = 0
+    hardware_name: str = ""
+    n_motors: int = 0
+    n_encoders: int = 0
+    block_quadlets: int = 0
+    fpga_major: int = 0
+    status: int = 0
+
+
+@dataclass(slots=True)
+class BlockRead:
+    """One real-time read of the six strings (all arrays in leg order).
+
+    ok:            True when every board answered; otherwise the arrays hold the last good values
+    error:         None, or 'timeout' | 'malformed' | 'dropped' (the last failure seen)
+    counts:        (6,) int64 continuous counts, sign per configured direction
+    index_live:    (6,) bool live I levels
+    enc_overflow:  (6,) bool sticky overflow bits
+    board_ticks:   cumulative board clock (49.152 MHz ticks) of the first board: sum of (block timestamp + 1)
+                   over the replies received (a lost reply loses its interval)
+    timestamp_ticks: the block's raw timestamp quadlet (ticks since the board's previous block read)
+    t_ns / t_mono_ns: time.time_ns() / time.monotonic_ns() when the (last) reply arrived, or at failure
+    status:        STATUS quadlet of the first board
+    reset:         a board reset was detected at this reading (counts restarted from the board's values)
+    attempts:      requests sent for this read (1 + retries used)
+    """
+
+    ok: bool = False
+    error: str | None = None
+    counts: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, np.int64))
+    index_live: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, bool))
+    enc_overflow: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, bool))
+    board_ticks: int = 0
+    timestamp_ticks: int = 0
+    t_ns: int = 0
+    t_mono_ns: int = 0
+    status: int = 0
+    reset: bool = False
+    attempts: int = 0
+
+
+class _Slot:
+    """The state of one transaction label (reused; no allocation per transaction)."""
+
+    __slots__ = ("state", "fut", "kind", "node", "nbytes", "addr", "timer", "expired_at")
+
+    def __init__(self) -> None:
+        self.state = _FREE
+        self.fut: asyncio.Future | None = None
+        self.kind = 0  # codec.TCODE_QRESPONSE or TCODE_BRESPONSE
+        self.node = 0
+        self.nbytes = 0
+        self.addr: tuple[str, int] | None = None
+        self.timer: asyncio.TimerHandle | None = None
+        self.expired_at = 0.0
+
+
+class _Board:
+    """Per-node state: address, layout, pre-encoded block requests, unwrap state."""
+
+    def __init__(self, node: int, addr: tuple[str, int]) -> None:
+        self.node = node
+        self.addr = addr
+        self.info: BoardInfo | None = None
+        self.legs: list[int] = []  # leg indices on this board
+        self.nbytes = 0
+        self.block_requests: list[bytes] = []
+        self.enc_index: np.ndarray = np.zeros(0, np.intp)  # quadlet index of ENC_DATA per leg on this board
+        self.legs_arr: np.ndarray = np.zeros(0, np.intp)
+        self.last_reply_mono = 0.0
+        self.silence_flag = False
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, client: BoardClient) -> None:
+        self.client = client
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.client._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self.client._stats["socket_errors"] += 1
+
+
+StatsKeys = (
+    "sent", "received", "block_reads", "quadlet_reads", "quadlet_writes", "ok_reads", "failed_reads",
+    "timeouts", "retries", "malformed", "dropped", "stale_tl", "duplicates", "late", "foreign", "send_errors",
+    "socket_errors", "resets", "jumps", "identify",
+)
+
+
+class BoardClient:
+    """asyncio UDP client of one or two boards serving six string encoders.
+
+    host, port:    board address (default 127.0.0.1:1394); a name is resolved once, at open()
+    node:          board node when all strings are on one board
+    timeout_ms:    reply timeout per attempt (host library: 20 ms); retries: extra attempts (bounded)
+    channels:      board channel (1-based) of each leg; nodes: node of each leg (two QLA boards) or None
+    directions:    +1/-1 per leg; index_mode: 'auto' | 'latch' | 'live'
+    addresses:     node -> (host, port) for boards at their own addresses; noforward: the NOFORWARD bit
+    read_mode:     'full' (the host library's block) or 'short' (through the last mapped ENC_DATA)
+    max_step_counts: a per-read step larger than this counts as a jump (and feeds reset detection)
+    reset_silence_ms: re-identify after a reply follows this long a silence
+    on_reset:      callback(node, reason) on a detected board reset
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = reg.UDP_PORT,
+        node: int = 0,
+        timeout_ms: float = 20.0,
+        retries: int = 1,
+        channels: Sequence[int] = (1, 2, 3, 4, 5, 6),
+        nodes: Sequence[int] | None = None,
+        directions: Sequence[int] = (1, 1, 1, 1, 1, 1),
+        index_mode: Literal["auto", "latch", "live"] = "auto",
+        *,
+        addresses: Mapping[int, tuple[str, int]] | None = None,
+        noforward: bool = True,
+        read_mode: Literal["full", "short"] = "full",
+        max_step_counts: int = 2000,
+        reset_silence_ms: float = 1000.0,
+        on_reset: Callable[[int, str], None] | None = None,
+    ) -> None:
+        if len(channels) != N_LEGS or len(directions) != N_LEGS or (nodes is not None and len(nodes) != N_LEGS):
+            raise BoardConfigError(f"board channel map needs 6 channels, 6 directions and 6 nodes (or none); got "
+                                   f"channels={list(channels)}, directions={list(directions)}, nodes={nodes}")
+        if any(d not in (1, -1) for d in directions):
+            raise BoardConfigError(f"board directions must be +1 or -1 per leg, got {list(directions)}")
+        if any(not 1 <= c <= 15 for c in channels):
+            raise BoardConfigError(f"board channels are 1-based encoder channels 1..15, got {list(channels)}")
+        legs_nodes = tuple(nodes) if nodes is not None else (node,) * N_LEGS
+        if any(not 0 <= n <= 62 for n in legs_nodes):
+            raise BoardConfigError(f"board nodes must be 0..62 (63 is broadcast), got {list(legs_nodes)}")
+        pairs = list(zip(legs_nodes, channels, strict=True))
+        if len(set(pairs)) != N_LEGS:
+            raise BoardConfigError(f"board channel map assigns two strings to one (node, channel): {pairs}")
+        if timeout_ms <= 0 or not 0 <= retries <= 10:
+            raise BoardConfigError(f"timeout_ms must be > 0 and retries 0..10, got {timeout_ms}, {retries}")
+        if index_mode not in ("auto", "latch", "live") or read_mode not in ("full", "short"):
+            raise BoardConfigError(f"index_mode must be auto|latch|live and read_mode full|short, got "
+                                   f"{index_mode!r}, {read_mode!r}")
+        self.host, self.port = host, int(port)
+        self.timeout_s = timeout_ms / 1000.0
+        self.retries = int(retries)
+        self.channels = tuple(int(c) for c in channels)
+        self.leg_nodes = legs_nodes
+        self.directions = np.asarray(directions, np.int64)
+        self.index_mode = index_mode
+        self.noforward = noforward
+        self.read_mode = read_mode
+        self.max_step_counts = int(max_step_counts)
+        self.reset_silence_s = reset_silence_ms / 1000.0
+        self.on_reset = on_reset
+        self._addresses = dict(addresses or {})
+
+        order = list(dict.fromkeys(legs_nodes))  # nodes in order of first leg
+        self._boards: list[_Board] = []
+        self._board_by_node: dict[int, _Board] = {}
+        for n in order:
+            b = _Board(n, ("", 0))
+            b.legs = [i for i in range(N_LEGS) if legs_nodes[i] == n]
+            self._boards.append(b)
+            self._board_by_node[n] = b
+        self._known_addrs: set[tuple[str, int]] = set()
+
+        self._slots = [_Slot() for _ in range(64)]
+        self._next_tl = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._stats: dict[str, int] = dict.fromkeys(StatsKeys, 0)
+        self._identified = False
+        self._bg_tasks: set[asyncio.Task] = set()
+
+        # unwrap state, leg order
+        self._raw = np.zeros(N_LEGS, np.int64)  # last signed 24-bit positions (board sign)
+        self._cont = np.zeros(N_LEGS, np.int64)  # continuous counts (board sign)
+        self._have = np.zeros(N_LEGS, bool)  # unwrap initialized
+        self._board_ticks = 0
+        self._send_seq = 0
+        self._preload_seq = np.full(N_LEGS, -1, np.int64)  # send seq of the latest preload per leg
+        self._last = BlockRead()
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_config(cls, board: Any, **kwargs: Any) -> BoardClient:
+        """Build from a ``stringpose.config.BoardConfig`` (fields host, port, node, timeout_ms, retries, channels,
+        nodes, directions, index_mode; optional addresses, noforward, read_mode); kwargs override."""
+        params: dict[str, Any] = dict(host=board.host, port=board.port, node=board.node, timeout_ms=board.timeout_ms,
+                                      retries=board.retries, channels=board.channels, nodes=board.nodes,
+                                      directions=board.directions, index_mode=board.index_mode)
+        for opt in ("noforward", "read_mode"):
+            if getattr(board, opt, None) is not None:
+                params[opt] = getattr(board, opt)
+        addrs = getattr(board, "addresses", None)
+        if addrs:
+            params["addresses"] = {int(n): _split_host_port(a, board.port) for n, a in addrs.items()}
+        params.update(kwargs)
+        return cls(**params)
+
+    # ------------------------------------------------------------------ lifecycle
+    async def open(self) -> None:
+        """Resolve addresses and open the datagram endpoint (bound to 127.0.0.1 when every board is loopback)."""
+        if self._transport is not None:
+            return
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        loopback = True
+        for b in self._boards:
+            host, port = self._addresses.get(b.node, (self.host, self.port))
+            ip = await _resolve_ipv4(loop, host)
+            b.addr = (ip, int(port))
+            loopback = loopback and ipaddress.ip_address(ip).is_loopback
+        self._known_addrs = {b.addr for b in self._boards}
+        local = ("127.0.0.1", 0) if loopback else ("0.0.0.0", 0)
+        transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=local,
+                                                           family=socket.AF_INET)
+        self._transport = transport  # type: ignore[assignment]
+
+    async def close(self) -> None:
+        for t in list(self._bg_tasks):
+            t.cancel()
+        for t in list(self._bg_tasks):
+            with contextlib.suppress(BaseException):
+                await t
+        for s in self._slots:
+            if s.state == _PENDING and s.fut is not None and not s.fut.done():
+                s.fut.set_result(None)
+            if s.timer is not None:
+                s.timer.cancel()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    async def __aenter__(self) -> BoardClient:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def stats(self) -> dict[str, int]:
+        """A copy of the counters (sent, received, timeouts, retries, malformed, dropped, stale_tl, ...)."""
+        return dict(self._stats)
+
+    @property
+    def identified(self) -> bool:
+        return self._identified
+
+    @property
+    def board_infos(self) -> dict[int, BoardInfo]:
+        """node -> BoardInfo of every board (after identify)."""
+        return {b.node: b.info for b in self._boards if b.info is not None}
+
+    @property
+    def has_index_latch(self) -> bool:
+        """Every board has the index-latch extension (after identify)."""
+        return self._identified and all(b.info is not None and b.info.has_index_latch for b in self._boards)
+
+    @property
+    def index_source(self) -> Literal["latch", "live"]:
+        """Where index pulses come from: the latch extension, or the live I bit (IndexEdgeDetectors)."""
+        if self.index_mode == "live":
+            return "live"
+        return "latch" if self.has_index_latch else "live"
+
+    @property
+    def block_nbytes(self) -> dict[int, int]:
+        """node -> bytes requested by each real-time block read."""
+        return {b.node: b.nbytes for b in self._boards}
+
+    async def identify(self) -> BoardInfo:
+        """Identify every board (STATUS, hardware, firmware, ETH_STATUS, latch probe), check the channel map and
+        prepare the block reads. Returns the BoardInfo of the first leg's board (all: ``board_infos``).
+
+        Raises BoardError if a board does not answer, BoardConfigError if the map does not fit the board."""
+        self._require_open()
+        for b in self._boards:
+            b.info = await self._identify_board(b)
+            self._prepare_board(b)
+        self._identified = True
+        self._stats["identify"] += 1
+        return self._boards[0].info  # type: ignore[return-value]
+
+    async def read_block(self, out: BlockRead | None = None) -> BlockRead:
+        """One real-time read of the six strings. Never raises for timeouts or garbage (see BlockRead.ok/error).
+
+        ``out``: a BlockRead to fill in place (no allocation); by default a new one is returned."""
+        if not self._identified:
+            raise BoardConfigError("read_block() before identify(): call `await client.identify()` after open()")
+        if self._transport is None:
+            raise BoardConfigError("read_block() on a closed BoardClient: call `await client.open()` first")
+        res = out if out is not None else BlockRead(counts=self._last.counts.copy(),
+                                                    index_live=self._last.index_live.copy(),
+                                                    enc_overflow=self._last.enc_overflow.copy())
+        res.reset = False
+        self._stats["block_reads"] += 1
+        boards = self._boards
+        if len(boards) == 1:
+            b = boards[0]
+            seq = self._send_seq
+            reply, err, attempts = await self._block_with_retries(b)
+            res.attempts = attempts
+            if reply is None:
+                return self._fail(res, err)
+            ok = self._apply_block(b, reply, res, seq)
+        else:
+            seq = self._send_seq
+            results = await asyncio.gather(*(self._block_with_retries(b) for b in boards))
+            res.attempts = sum(r[2] for r in results)
+            for _reply, err, _ in results:
+                if _reply is None:
+                    return self._fail(res, err)
+            ok = True
+            for b, (reply, _, _) in zip(boards, results, strict=True):
+                ok = self._apply_block(b, reply, res, seq) and ok
+        if not ok:
+            return self._fail(res, "malformed")
+        self._stats["ok_reads"] += 1
+        res.ok = True
+        res.error = None
+        np.multiply(self._cont, self.directions, out=res.counts)
+        last = self._last
+        last.counts[:] = res.counts
+        last.index_live[:] = res.index_live
+        last.enc_overflow[:] = res.enc_overflow
+        return res
+
+    async def preload(self, leg_index: int, value_counts: int) -> None:
+        """Set leg ``leg_index``'s counter to ``value_counts`` (continuous leg counts, |value| < 2^23): a quadlet
+        write of (direction*value + 0x800000) to (channel << 4) | 4. The board does not answer writes; the next
+        block read whose request follows this write restarts that leg's unwrapping at the board's value."""
+        self._require_open()
+        if not 0 <= leg_index < N_LEGS:
+            raise BoardConfigError(f"leg index {leg_index} outside 0..5")
+        board_value = int(self.directions[leg_index]) * int(value_counts)
+        try:
+            payload = reg.preload_from_position(board_value)
+        except ValueError as exc:
+            raise BoardConfigError(f"preload of leg {leg_index}: {exc}") from None
+        node = self.leg_nodes[leg_index]
+        addr = reg.address(self.channels[leg_index], reg.OFF_ENC_LOAD)
+        self._preload_seq[leg_index] = self._send_seq
+        self._have[leg_index] = False
+        await self.write_quadlet(node, addr, payload)
+
+    async def read_latches(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Index latches of the six legs -> (latch_counter (6,) int64 edges seen mod 256, latched_counts (6,) int64).
+
+        latched_counts are continuous leg counts (sign per direction), unwrapped against the latest block read
+        (valid while the string stayed within 2^23 counts of the edge and no preload came between); where a
+        latch counter is 0 nothing was latched and the count is meaningless. None if a read failed (counted).
+        Raises LatchUnsupported on a board without the extension (use the live I bit: IndexEdgeDetectors)."""
+        self._require_open()
+        if not self._identified:
+            raise BoardConfigError("read_latches() before identify()")
+        if not self.has_index_latch:
+            raise LatchUnsupported("the board has no index-latch extension (LATCH_ID at 0x1E did not read "
+                                   f"0x{reg.LATCH_EXTENSION_ID:08X}); detect index pulses from the live I bit "
+                                   "with IndexEdgeDetectors, or set board.index_mode to 'live'")
+        results = await asyncio.gather(*(
+            self.read_quadlet(self.leg_nodes[i], reg.address(self.channels[i], reg.OFF_LATCH))
+            for i in range(N_LEGS)))
+        if any(v is None for v in results):
+            return None
+        counter = np.empty(N_LEGS, np.int64)
+        latched = np.empty(N_LEGS, np.int64)
+        for i, q in enumerate(results):
+            n, pos = reg.fields_from_latch(q)  # type: ignore[arg-type]
+            counter[i] = n
+            if self._have[i]:
+                step = ((pos - int(self._raw[i]) + _HALF) & _MASK24) - _HALF
+                latched[i] = int(self._cont[i]) + step
+            else:
+                latched[i] = pos
+        return counter, latched * self.directions
+
+    async def read_quadlet(self, node: int, address: int) -> int | None:
+        """Quadlet read with timeout and bounded retries -> value, or None (counted in stats)."""
+        self._require_open()
+        self._stats["quadlet_reads"] += 1
+        addr = self._addr_of(node)
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._stats["retries"] += 1
+            tl = self._alloc_tl()
+            pkt = codec.encode_quadlet_read(node, tl, address, noforward=self.noforward)
+            r = await self._transact(tl, pkt, codec.TCODE_QRESPONSE, node, 0, addr)
+            if isinstance(r, tuple):
+                return r[0]
+        return None
+
+    async def write_quadlet(self, node: int, address: int, value: int) -> None:
+        """Quadlet write (no reply). Send errors are counted, not raised."""
+        self._require_open()
+        tl = self._alloc_tl()
+        self._slots[tl].state = _DONE
+        pkt = codec.encode_quadlet_write(node, tl, address, value, noforward=self.noforward)
+        self._stats["quadlet_writes"] += 1
+        self._send(pkt, self._addr_of(node))
+
+    # ------------------------------------------------------------------ internals: transactions
+    def _require_open(self) -> None:
+        if self._transport is None:
+            raise BoardConfigError("BoardClient is not open: call `await client.open()` first")
+
+    def _addr_of(self, node: int) -> tuple[str, int]:
+        b = self._board_by_node.get(node)
+        if b is not None:
+            return b.addr
+        return self._boards[0].addr
+
+    def _alloc_tl(self) -> int:
+        slots = self._slots
+        now = time.monotonic()
+        tl = self._next_tl
+        for _ in range(64):
+            tl = (tl + 1) & 63
+            s = slots[tl]
+            if s.state == _PENDING:
+                continue
+            if s.state == _EXPIRED and now - s.expired_at < TL_QUARANTINE_S:
+                continue
+            break
+        else:  # everything pending or quarantined: take the oldest quarantined, never a pending one
+            cands = [i for i in range(64) if slots[i].state != _PENDING]
+            tl = min(cands, key=lambda i: slots[i].expired_at) if cands else (self._next_tl + 1) & 63
+        self._next_tl = tl
+        return tl
+
+    def _send(self, pkt: bytes, addr: tuple[str, int]) -> bool:
+        self._send_seq += 1
+        try:
+            self._transport.sendto(pkt, addr)  # type: ignore[union-attr]
+        except (OSError, AttributeError, RuntimeError):
+            self._stats["send_errors"] += 1
+            return False
+        self._stats["sent"] += 1
+        return True
+
+    async def _transact(self, tl: int, pkt: bytes, kind: int, node: int, nbytes: int,
+                        addr: tuple[str, int]) -> tuple | str:
+        """Send one request, await its reply -> (payload, t_ns, t_mono_ns) or an error string."""
+        s = self._slots[tl]
+        fut = self._loop.create_future()  # type: ignore[union-attr]
+        s.state = _PENDING
+        s.fut = fut
+        s.kind = kind
+        s.node = node
+        s.nbytes = nbytes
+        s.addr = addr
+        if not self._send(pkt, addr):
+            s.state = _DONE
+            s.fut = None
+            return "timeout"
+        s.timer = self._loop.call_later(self.timeout_s, self._expire, tl, fut)  # type: ignore[union-attr]
+        try:
+            r = await fut
+        finally:
+            if s.timer is not None:
+                s.timer.cancel()
+                s.timer = None
+            if s.fut is fut:
+                s.fut = None
+                if s.state == _PENDING:
+                    if fut.cancelled():  # the caller gave up: its reply may still come, so quarantine the tl
+                        s.state = _EXPIRED
+                        s.expired_at = time.monotonic()
+                    else:
+                        s.state = _DONE
+        return r if r is not None else "timeout"
+
+    def _expire(self, tl: int, fut: asyncio.Future) -> None:
+        s = self._slots[tl]
+        if fut.done():
+            return
+        self._stats["timeouts"] += 1
+        s.state = _EXPIRED
+        s.expired_at = time.monotonic()
+        s.timer = None
+        fut.set_result("timeout")
+
+    async def _block_with_retries(self, b: _Board) -> tuple[tuple | None, str | None, int]:
+        err = "timeout"
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._stats["retries"] += 1
+            tl = self._alloc_tl()
+            r = await self._transact(tl, b.block_requests[tl], codec.TCODE_BRESPONSE, b.node, b.nbytes, b.addr)
+            if isinstance(r, tuple):
+                return r, None, attempt + 1
+            err = r
+        return None, err, self.retries + 1
+
+    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        t_ns = time.time_ns()
+        t_mono_ns = time.monotonic_ns()
+        st = self._stats
+        st["received"] += 1
+        if addr not in self._known_addrs:
+            st["foreign"] += 1
+            return
+        slots = self._slots
+        if len(data) == codec.TRAILER_SIZE:  # "request dropped": no tl; the oldest pending request to addr
+            st["dropped"] += 1
+            for s in slots:
+                if s.state == _PENDING and s.addr == addr and s.fut is not None and not s.fut.done():
+                    s.state = _DONE
+                    s.fut.set_result("dropped")
+                    return
+            return
+        tl = codec.response_tl(data)
+        if tl is None:
+            st["malformed"] += 1
+            return
+        s = slots[tl]
+        if s.state != _PENDING or s.fut is None or s.fut.done() or s.addr != addr:
+            st["stale_tl"] += 1
+            if s.state == _DONE:
+                st["duplicates"] += 1
+            elif s.state == _EXPIRED:
+                st["late"] += 1
+                s.state = _DONE  # its late reply came: the tl is safe to reuse
+            return
+        try:
+            if s.kind == codec.TCODE_BRESPONSE:
+                codec.check_block_response(data, tl=tl, node=s.node, nbytes=s.nbytes)
+                payload: Any = data
+            else:
+                payload, _ = codec.decode_quadlet_response(data, tl=tl, node=s.node)
+        except codec.CodecError:
+            st["malformed"] += 1
+            s.state = _DONE
+            s.fut.set_result("malformed")
+            return
+        s.state = _DONE
+        s.fut.set_result((payload, t_ns, t_mono_ns))
+
+    # ------------------------------------------------------------------ internals: identify and blocks
+    async def _read_or_raise(self, b: _Board, address: int, what: str) -> int:
+        v = await self.read_quadlet(b.node, address)
+        if v is None:
+            raise BoardError(
+                f"no reply from board node {b.node} at {b.addr[0]}:{b.addr[1]} reading {what} (0x{address:X}) after "
+                f"{self.retries + 1} attempt(s) of {self.timeout_s * 1000:g} ms: is the board (or `stringpose "
+                f"emulator`) running there, and are board.host/port/node right?")
+        return v
+
+    async def _identify_board(self, b: _Board) -> BoardInfo:
+        status = await self._read_or_raise(b, reg.REG_STATUS, "STATUS")
+        hw = await self._read_or_raise(b, reg.REG_HARDWARE_VERSION, "HARDWARE_VERSION")
+        fw = await self._read_or_raise(b, reg.REG_FIRMWARE_VERSION, "FIRMWARE_VERSION")
+        eth = await self.read_quadlet(b.node, reg.REG_ETH_STATUS)
+        probe = await self.read_quadlet(b.node, reg.ADDR_LATCH_ID)
+        if hw not in reg.STRING_ENCODER_HARDWARE:
+            raise BoardConfigError(f"board node {b.node} at {b.addr[0]}:{b.addr[1]} reports hardware "
+                                   f"{reg.hardware_name(hw)} (0x{hw:08X}); stringpose reads encoders from a QLA1 or "
+                                   "DQLA board: check board.host/port/node")
+        if fw < reg.FIRMWARE_MIN_BLOCK_V8:
+            raise BoardConfigError(f"board node {b.node} runs firmware rev {fw}; stringpose needs rev 8+ (the "
+                                   "4 + 2*NM + 5*NE block with live A/B/I bits): update the board firmware")
+        nm, ne = reg.motors_encoders_from_hardware(hw)
+        n_ch = reg.channels_from_status(status) or ne
+        has_latch = probe == reg.LATCH_EXTENSION_ID
+        if self.index_mode == "latch" and not has_latch:
+            raise BoardConfigError(f"board.index_mode is 'latch' but board node {b.node} has no index-latch extension "
+                                   f"(0x1E read {probe!r}); use index_mode 'auto' or 'live' for a stock board")
+        return BoardInfo(hardware=hw, firmware=fw, board_id=reg.board_id_from_status(status), n_channels=n_ch,
+                         has_index_latch=has_latch, node=b.node, hardware_name=reg.hardware_name(hw), n_motors=nm,
+                         n_encoders=ne, block_quadlets=reg.block_quadlets(fw, nm, ne),
+                         fpga_major=reg.fpga_major_from_eth_status(eth) if eth is not None else 0, status=status)
+
+    def _prepare_board(self, b: _Board) -> None:
+        info = b.info
+        assert info is not None
+        usable = min(info.n_channels, info.n_encoders)
+        chans = [self.channels[i] for i in b.legs]
+        if max(chans) > usable:
+            raise BoardConfigError(f"board.channels maps legs {[i + 1 for i in b.legs]} to channels {chans} of board "
+                                   f"node {b.node}, a {info.hardware_name} with {usable} encoder channels: fix "
+                                   "board.channels (or board.nodes for two QLA boards)")
+        layout = reg.BlockLayout(info.n_motors, info.n_encoders)
+        quads = info.block_quadlets if self.read_mode == "full" else layout.quadlets_through_enc_data(max(chans))
+        b.nbytes = 4 * quads
+        b.block_requests = [codec.encode_block_read(b.node, tl, 0, b.nbytes, noforward=self.noforward)
+                            for tl in range(64)]
+        b.enc_index = np.array([layout.enc_data_index(c) for c in chans], np.intp)
+        b.legs_arr = np.array(b.legs, np.intp)
+        b.last_reply_mono = time.monotonic()
+
+    def _apply_block(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
+        data, t_ns, t_mono_ns = reply
+        try:
+            q = np.frombuffer(data, dtype=">u4", count=b.nbytes // 4, offset=codec.BRESPONSE_HEADER)
+        except ValueError:
+            self._stats["malformed"] += 1
+            return False
+        legs = b.legs_arr
+        enc = q[b.enc_index].astype(np.int64)
+        pos = (enc & _MASK24) - reg.ENC_MIDRANGE
+        res.index_live[legs] = (enc & reg.ENC_I_BIT) != 0
+        res.enc_overflow[legs] = (enc & reg.ENC_OVERFLOW_BIT) != 0
+        res.t_ns = t_ns
+        res.t_mono_ns = t_mono_ns
+        if b is self._boards[0]:
+            ts = int(q[0])
+            self._board_ticks += ts + 1
+            res.timestamp_ticks = ts
+            res.board_ticks = self._board_ticks
+            res.status = int(q[1])
+
+        # preloads sent after this read's request are not visible in it; before: restart unwrapping
+        have = self._have[legs]
+        restart = (~have) & (self._preload_seq[legs] < seq)
+        prev_raw = self._raw[legs]
+        step = ((pos - prev_raw + _HALF) & _MASK24) - _HALF
+        step[~have] = 0
+        now = time.monotonic()
+        silent = now - b.last_reply_mono > self.reset_silence_s
+        b.last_reply_mono = now
+        big = np.abs(step) > self.max_step_counts
+        reason = None
+        if big.any():
+            self._stats["jumps"] += int(big.sum())
+            if np.all(np.abs(pos) <= RESET_ZERO_TOL) and np.any(have):
+                reason = "counters jumped back to the power-up value"
+        if reason is None and silent:
+            self._spawn(self._recheck_identity(b))
+            b.silence_flag = True
+        cont = self._cont[legs] + step
+        cont[restart] = pos[restart]
+        if reason is not None:
+            cont = pos.copy()
+            self._mark_reset(b, reason, res)
+        self._cont[legs] = cont
+        self._raw[legs] = pos
+        self._have[legs] = have | restart | (reason is not None)
+        # legs whose preload is newer than this read keep their old unwrap until a later read shows the preload
+        return True
+
+    def _mark_reset(self, b: _Board, reason: str, res: BlockRead | None) -> None:
+        self._stats["resets"] += 1
+        if res is not None:
+            res.reset = True
+        if self.on_reset is not None:
+            with contextlib.suppress(Exception):
+                self.on_reset(b.node, reason)
+
+    def _spawn(self, coro: Any) -> None:
+        t = asyncio.ensure_future(coro)
+        self._bg_tasks.add(t)
+        t.add_done_callback(self._bg_tasks.discard)
+
+    async def _recheck_identity(self, b: _Board) -> None:
+        """After a long silence: re-identify; a changed identity is a reset."""
+        old = b.info
+        try:
+            new = await self._identify_board(b)
+        except (BoardError, BoardConfigError):
+            return
+        if old is not None and (new.hardware, new.firmware, new.board_id, new.n_channels) != (
+                old.hardware, old.firmware, old.board_id, old.n_channels):
+            b.info = new
+            self._have[b.legs] = False
+            self._mark_reset(b, f"board identity changed after a silence: {old} -> {new}", None)
+
+    def _fail(self, res: BlockRead, err: str | None) -> BlockRead:
+        self._stats["failed_reads"] += 1
+        res.ok = False
+        res.error = err or "timeout"
+        res.t_ns = time.time_ns()
+        res.t_mono_ns = time.monotonic_ns()
+        if res is not self._last:
+            res.counts[:] = self._last.counts
+            res.index_live[:] = self._last.index_live
+            res.enc_overflow[:] = self._last.enc_overflow
+        return res
+
+
+def _split_host_port(text: str, default_port: int) -> tuple[str, int]:
+    host, sep, port = str(text).rpartition(":")
+    if not sep:
+        return str(text), int(default_port)
+    try:
+        return host, int(port)
+    except ValueError:
+        raise BoardConfigError(f"board address {text!r} must be 'host' or 'host:port'") from None
+
+
+async def _resolve_ipv4(loop: asyncio.AbstractEventLoop, host: str) -> str:
+    try:
+        ipaddress.IPv4Address(host)
+        return host
+    except ValueError:
+        pass
+    try:
+        infos = await loop.getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
+    except OSError as exc:
+        raise BoardConfigError(
+            f"board host {host!r} does not resolve to an IPv4 address ({exc}): fix board.host") from None
+    ip = infos[0][4][0]
+    addr = ipaddress.IPv4Address(ip)
+    if addr.is_multicast or ip == "255.255.255.255":
+        raise BoardConfigError(f"board host {host!r} resolves to {ip}, a broadcast/multicast address; "
+                               "stringpose only talks unicast")
+    return ip
