@@ -179,12 +179,40 @@ class EmulatorConfig(_Model):
     replay_file: Path | None = None
 
 
+class UrPositionerConfig(_Model):
+    """A real UR robot (ur_rtde). nominal_tcp_pose: TCP pose [x, y, z m, rx, ry, rz rotvec] in the robot base frame
+    with the helmet at the nominal pose; tcp_offset: set with setTcp (None: as taught on the pendant)."""
+
+    host: str
+    nominal_tcp_pose: tuple[float, float, float, float, float, float]
+    tcp_offset: tuple[float, float, float, float, float, float] | None = None
+    speed_m_s: float = Field(0.02, gt=0, le=0.25)
+    acceleration_m_s2: float = Field(0.2, gt=0, le=1.5)
+    frequency_hz: float = Field(125.0, gt=0, le=500)
+    max_translation_mm: float = Field(15.0, gt=0, le=30)
+    max_rotation_deg: float = Field(15.0, gt=0, le=30)
+
+
 class ApiConfig(_Model):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     token_env: str = "STRINGPOSE_API_TOKEN"
     token_file: Path | None = None
     max_upload_bytes: int = Field(5_000_000, gt=0)
+    # Zenoh endpoints the API (a client) connects to; empty: zenoh.connect, else the core's zenoh.listen.
+    zenoh_connect: list[str] = []
+    # Ground-truth positioner for plan-driven jobs: the emulator's UR3, a real UR (ur_rtde), or none.
+    positioner: Literal["emulated", "ur", "none"] = "emulated"
+    ur: UrPositionerConfig | None = None
+    # Where the API keeps its own state (saved homing, robot registration, evaluation reports).
+    state_dir: Path = Path("var/api")
+    homing_timeout_s: float = Field(120.0, gt=0, le=3600)
+
+    @model_validator(mode="after")
+    def _ur_needs_settings(self) -> ApiConfig:
+        if self.positioner == "ur" and self.ur is None:
+            raise ValueError("api.positioner 'ur' needs an api.ur section (host, nominal_tcp_pose)")
+        return self
 
 
 class Settings(_Model):
