@@ -142,11 +142,26 @@ class BoardConfig(_Model):
     directions: tuple[int, int, int, int, int, int] = (1, 1, 1, 1, 1, 1)
     # "auto": use the latch extension register if the board has it, else watch the live I bit.
     index_mode: Literal["auto", "latch", "live"] = "auto"
+    # Boards at their own addresses (two QLA boards, Ethernet-only): node -> "host" or "host:port".
+    addresses: dict[int, str] | None = None
+    # NOFORWARD control bit; false only when a hub board must forward requests to other nodes over FireWire.
+    noforward: bool = True
+    # "full": the host library's whole real-time block; "short": only up to the last mapped ENC_DATA.
+    read_mode: Literal["full", "short"] = "full"
 
     @field_validator("host")
     @classmethod
     def _host(cls, v: str) -> str:
         return _unicast_host(v, "board host")
+
+    @field_validator("addresses")
+    @classmethod
+    def _addresses(cls, v: dict[int, str] | None) -> dict[int, str] | None:
+        for node, a in (v or {}).items():
+            if not 0 <= node <= 62:
+                raise ValueError(f"board.addresses node {node} must be 0..62")
+            _unicast_host(a.rsplit(":", 1)[0] if a.count(":") == 1 else a, f"board.addresses[{node}]")
+        return v
 
 
 class ZenohConfig(_Model):
@@ -177,6 +192,17 @@ class EmulatorConfig(_Model):
     noise_mm: float = Field(0.005, ge=0)
     motion: Literal["hold", "walk", "replay"] = "hold"
     replay_file: Path | None = None
+    # --- added by the emulator (see stringpose.emulator)
+    node: int | None = Field(None, ge=0, le=62)  # FireWire node the board answers as (None: = board_id)
+    replay_loop: bool = True
+    walk: dict[str, float] = {}  # WalkParams overrides (step_hz, bob_mm, sway_mm, ...)
+    index_halfwidth_counts: int = Field(2, ge=0, le=100)  # live I level high within this many counts
+    tick_hz: float = Field(1000.0, ge=10.0, le=10000.0)  # model knots + truth publishing rate
+    # pose of the ring (B) frame in the robot base (R) frame, [t_mm(3), euler_zyx_rad(3)]: the fixed T_R_B
+    robot_registration_pose: tuple[float, float, float, float, float, float] = (-300.0, 250.0, 150.0,
+                                                                                1.5707963267948966, 0.0, 0.0)
+    robot_error_mm: float = Field(0.1, ge=0)
+    robot_speed_mm_s: float = Field(50.0, gt=0, le=500)
 
 
 class UrPositionerConfig(_Model):
