@@ -29,7 +29,11 @@ small_rad = st.floats(-math.radians(0.1), math.radians(0.1))
 offsets = st.tuples(small_mm, small_mm, small_mm, small_rad, small_rad, small_rad).map(np.array)
 
 SETTINGS = settings(
-    max_examples=200, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.filter_too_much]
+    max_examples=200,
+    derandomize=True,
+    database=None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.filter_too_much],
 )
 
 
