@@ -50,6 +50,7 @@ import asyncio
 import contextlib
 import ipaddress
 import socket
+import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -69,6 +70,11 @@ __all__ = [
 N_LEGS = 6
 _HALF = 1 << 23
 _MASK24 = 0xFFFFFF
+_MID = reg.ENC_MIDRANGE
+_I_BIT = reg.ENC_I_BIT
+_OVER_BIT = reg.ENC_OVERFLOW_BIT
+_U32_FROM = struct.Struct(">I").unpack_from
+_TS_STATUS = struct.Struct(">II")
 TL_QUARANTINE_S = 0.5
 RESET_ZERO_TOL = 2
 
@@ -169,10 +175,8 @@ class _Board:
         self.legs: list[int] = []  # leg indices on this board
         self.nbytes = 0
         self.block_requests: list[bytes] = []
-        self.enc_index: np.ndarray = np.zeros(0, np.intp)  # quadlet index of ENC_DATA per leg on this board
-        self.legs_arr: np.ndarray = np.zeros(0, np.intp)
+        self.enc_offsets: list[tuple[int, int]] = []  # (leg, byte offset of its ENC_DATA in the reply)
         self.last_reply_mono = 0.0
-        self.silence_flag = False
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -278,12 +282,14 @@ class BoardClient:
         self._bg_tasks: set[asyncio.Task] = set()
 
         # unwrap state, leg order
-        self._raw = np.zeros(N_LEGS, np.int64)  # last signed 24-bit positions (board sign)
-        self._cont = np.zeros(N_LEGS, np.int64)  # continuous counts (board sign)
-        self._have = np.zeros(N_LEGS, bool)  # unwrap initialized
+        # (Python lists: six scalars per read are cheaper as ints than as numpy ops)
+        self._raw = [0] * N_LEGS  # last signed 24-bit positions (board sign)
+        self._cont = [0] * N_LEGS  # continuous counts (board sign)
+        self._have = [False] * N_LEGS  # unwrap initialized
+        self._dirs = [int(d) for d in directions]
         self._board_ticks = 0
         self._send_seq = 0
-        self._preload_seq = np.full(N_LEGS, -1, np.int64)  # send seq of the latest preload per leg
+        self._preload_seq = [-1] * N_LEGS  # send seq of the latest preload per leg
         self._last = BlockRead()
 
     # ------------------------------------------------------------------ construction helpers
@@ -426,7 +432,10 @@ class BoardClient:
         self._stats["ok_reads"] += 1
         res.ok = True
         res.error = None
-        np.multiply(self._cont, self.directions, out=res.counts)
+        counts = res.counts
+        cont, dirs = self._cont, self._dirs
+        for i in range(N_LEGS):
+            counts[i] = cont[i] * dirs[i]
         last = self._last
         last.counts[:] = res.counts
         last.index_live[:] = res.index_live
@@ -476,8 +485,8 @@ class BoardClient:
             n, pos = reg.fields_from_latch(q)  # type: ignore[arg-type]
             counter[i] = n
             if self._have[i]:
-                step = ((pos - int(self._raw[i]) + _HALF) & _MASK24) - _HALF
-                latched[i] = int(self._cont[i]) + step
+                step = ((pos - self._raw[i] + _HALF) & _MASK24) - _HALF
+                latched[i] = self._cont[i] + step
             else:
                 latched[i] = pos
         return counter, latched * self.directions
@@ -691,58 +700,63 @@ class BoardClient:
         b.nbytes = 4 * quads
         b.block_requests = [codec.encode_block_read(b.node, tl, 0, b.nbytes, noforward=self.noforward)
                             for tl in range(64)]
-        b.enc_index = np.array([layout.enc_data_index(c) for c in chans], np.intp)
-        b.legs_arr = np.array(b.legs, np.intp)
+        b.enc_offsets = [(leg, codec.BRESPONSE_HEADER + 4 * layout.enc_data_index(self.channels[leg]))
+                         for leg in b.legs]
         b.last_reply_mono = time.monotonic()
 
     def _apply_block(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
+        """Decode one validated block reply into ``res`` and advance the unwrap state of its legs."""
         data, t_ns, t_mono_ns = reply
-        try:
-            q = np.frombuffer(data, dtype=">u4", count=b.nbytes // 4, offset=codec.BRESPONSE_HEADER)
-        except ValueError:
-            self._stats["malformed"] += 1
-            return False
-        legs = b.legs_arr
-        enc = q[b.enc_index].astype(np.int64)
-        pos = (enc & _MASK24) - reg.ENC_MIDRANGE
-        res.index_live[legs] = (enc & reg.ENC_I_BIT) != 0
-        res.enc_overflow[legs] = (enc & reg.ENC_OVERFLOW_BIT) != 0
         res.t_ns = t_ns
         res.t_mono_ns = t_mono_ns
         if b is self._boards[0]:
-            ts = int(q[0])
+            ts, status = _TS_STATUS.unpack_from(data, codec.BRESPONSE_HEADER)
             self._board_ticks += ts + 1
             res.timestamp_ticks = ts
             res.board_ticks = self._board_ticks
-            res.status = int(q[1])
-
-        # preloads sent after this read's request are not visible in it; before: restart unwrapping
-        have = self._have[legs]
-        restart = (~have) & (self._preload_seq[legs] < seq)
-        prev_raw = self._raw[legs]
-        step = ((pos - prev_raw + _HALF) & _MASK24) - _HALF
-        step[~have] = 0
+            res.status = status
+        raw, cont, have, pseq = self._raw, self._cont, self._have, self._preload_seq
+        live, over = res.index_live, res.enc_overflow
+        unpack = _U32_FROM
+        max_step = self.max_step_counts
+        n_big = 0
+        all_zero = True
+        any_have = False
+        new: list[tuple[int, int, int, bool]] = []  # (leg, pos, step, restart)
+        for leg, off in b.enc_offsets:
+            (q,) = unpack(data, off)
+            pos = (q & _MASK24) - _MID
+            live[leg] = (q & _I_BIT) != 0
+            over[leg] = (q & _OVER_BIT) != 0
+            if have[leg]:
+                any_have = True
+                step = ((pos - raw[leg] + _HALF) & _MASK24) - _HALF
+                if step > max_step or step < -max_step:
+                    n_big += 1
+                new.append((leg, pos, step, False))
+            else:
+                # restart at the board's value, unless a preload was sent after this read's request
+                new.append((leg, pos, 0, pseq[leg] < seq))
+            if pos > RESET_ZERO_TOL or pos < -RESET_ZERO_TOL:
+                all_zero = False
         now = time.monotonic()
         silent = now - b.last_reply_mono > self.reset_silence_s
         b.last_reply_mono = now
-        big = np.abs(step) > self.max_step_counts
-        reason = None
-        if big.any():
-            self._stats["jumps"] += int(big.sum())
-            if np.all(np.abs(pos) <= RESET_ZERO_TOL) and np.any(have):
-                reason = "counters jumped back to the power-up value"
-        if reason is None and silent:
+        reset = False
+        if n_big:
+            self._stats["jumps"] += n_big
+            reset = all_zero and any_have
+        for leg, pos, step, restart in new:
+            if reset or restart:
+                cont[leg] = pos
+                have[leg] = True
+            else:
+                cont[leg] += step  # legs still waiting for their preload keep their old unwrap
+            raw[leg] = pos
+        if reset:
+            self._mark_reset(b, "counters jumped back to the power-up value", res)
+        elif silent:
             self._spawn(self._recheck_identity(b))
-            b.silence_flag = True
-        cont = self._cont[legs] + step
-        cont[restart] = pos[restart]
-        if reason is not None:
-            cont = pos.copy()
-            self._mark_reset(b, reason, res)
-        self._cont[legs] = cont
-        self._raw[legs] = pos
-        self._have[legs] = have | restart | (reason is not None)
-        # legs whose preload is newer than this read keep their old unwrap until a later read shows the preload
         return True
 
     def _mark_reset(self, b: _Board, reason: str, res: BlockRead | None) -> None:
@@ -768,7 +782,8 @@ class BoardClient:
         if old is not None and (new.hardware, new.firmware, new.board_id, new.n_channels) != (
                 old.hardware, old.firmware, old.board_id, old.n_channels):
             b.info = new
-            self._have[b.legs] = False
+            for leg in b.legs:
+                self._have[leg] = False
             self._mark_reset(b, f"board identity changed after a silence: {old} -> {new}", None)
 
     def _fail(self, res: BlockRead, err: str | None) -> BlockRead:
