@@ -41,6 +41,8 @@ def test_calibration_improves_accuracy(out):
         assert cal["fk_not_converged"] == 0
         # every excluded pose is listed, and the counts add up
         assert unc["n"] + unc["fk_not_converged"] == 140 == len(unc["fk_failures"]) + unc["n"]
+        for f in unc["fk_failures"]:  # genuinely unsolvable with Table 1, not an FK weakness
+            assert f["least_squares_residual_mm"] > 0.01
     for p in out["parameters"]:
         assert max(abs(e) for e in p["error_over_se"]) < 4.0
 

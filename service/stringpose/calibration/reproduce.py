@@ -84,9 +84,13 @@ PAPER_TABLE4 = np.array(
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the plan's rotations and of all noise (0)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the plan's rotations and of all noise (0)"
+    )
     parser.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian string-length noise, mm (0)")
-    parser.add_argument("--robot-error-mm", type=float, default=0.1, help="robot position error, mm RMS (0.1)")
+    parser.add_argument(
+        "--robot-error-mm", type=float, default=0.1, help="robot position error, mm RMS (0.1)"
+    )
     parser.add_argument(
         "--robot-error-deg", type=float, default=0.02, help="robot rotation error, deg RMS (0.02)"
     )
@@ -130,12 +134,36 @@ def _evaluate(
                 ).tolist(),
                 "status": STATUS_NAMES[int(fk.status[k])],
                 "residual_mm": float(fk.residual_mm[k]),
+                "least_squares_residual_mm": _least_squares_residual_mm(
+                    raw[k] + geometry.dl_mm, geometry, fk.poses[k], seed
+                ),
             }
             for k in failed
         ],
         "fk_iterations_max": int(fk.iterations[ok].max()) if ok.any() else None,
     }
     return table, facts
+
+
+def _least_squares_residual_mm(lengths_mm: np.ndarray, geometry: Geometry, *starts: np.ndarray) -> float:
+    """Smallest ||L - IK(x)|| scipy's least_squares finds from the given starts: evidence that a pose FK
+    did not converge on has no exact solution (a value well above the 0.01 mm tolerance)."""
+    from scipy.optimize import least_squares
+
+    from ..kinematics.ik import inverse_jacobian, lengths_from_pose
+
+    best = math.inf
+    for x0 in starts:
+        r = least_squares(
+            lambda x: lengths_from_pose(x, geometry) - lengths_mm,
+            x0,
+            jac=lambda x: inverse_jacobian(x, geometry),
+            method="lm",
+            xtol=1e-12,
+            ftol=1e-12,
+        )
+        best = min(best, float(np.linalg.norm(r.fun)))
+    return best
 
 
 def run(
@@ -255,19 +283,26 @@ def _fmt_table(title: str, unit: str, sym: str, unc: dict, cal: dict, paper: np.
         cells = []
         for r, off in ((ru, 0), (rc, 3)):
             vals = (r["dt_mm"], r["dtheta_deg"], r["epsilon_mm"])
-            cells.append("  ".join(f"{v:6.2f} [{p:4.2f}]" for v, p in zip(vals, paper[k, off : off + 3], strict=True)))
+            cells.append(
+                "  ".join(f"{v:6.2f} [{p:4.2f}]" for v, p in zip(vals, paper[k, off : off + 3], strict=True))
+            )
         excl = [r.get("n_excluded", 0) for r in (ru, rc)]
         note = f" {excl[0]} / {excl[1]}" if any(excl) else ""
         lines.append(f"  {ru['label']:>11} | {cells[0]} | {cells[1]} |{note}")
     lines.append("")
-    lines.append("  Full errors (not in the paper): RMS ||t_e - t_r|| (mm), RMS angle(R_e^T R_r) (deg), eps from them")
+    lines.append(
+        "  Full errors (not in the paper): RMS ||t_e - t_r|| (mm), RMS angle(R_e^T R_r) (deg), eps from them"
+    )
     hdr = "  ".join(f"{c:>8}" for c in ("et", "eth", "eps"))
     lines.append(f"  {'':>11} | {hdr} | {hdr}")
     for ru, rc in zip(rows_u, rows_c, strict=True):
         a = (ru["et_mm"], ru["etheta_deg"], ru["epsilon_full_mm"])
         b = (rc["et_mm"], rc["etheta_deg"], rc["epsilon_full_mm"])
         lines.append(
-            f"  {ru['label']:>11} | " + "  ".join(f"{v:8.3f}" for v in a) + " | " + "  ".join(f"{v:8.3f}" for v in b)
+            f"  {ru['label']:>11} | "
+            + "  ".join(f"{v:8.3f}" for v in a)
+            + " | "
+            + "  ".join(f"{v:8.3f}" for v in b)
         )
     for label, sec in (("uncalibrated", unc), ("calibrated", cal)):
         n_bad = sec["fk_not_converged"]
@@ -276,12 +311,13 @@ def _fmt_table(title: str, unit: str, sym: str, unc: dict, cal: dict, paper: np.
             continue
         items = "; ".join(
             f"{f['displacement']:g} {unit} {np.round(f['commanded'], 2).tolist()} {f['status']} "
-            f"{f['residual_mm']:.2f} mm"
+            f"{f['residual_mm']:.2f} ({f['least_squares_residual_mm']:.2f}) mm"
             for f in sec["fk_failures"]
         )
         text = (
             f"FK not converged, {label}: {n_bad} of {sec['n'] + n_bad} poses, left out of every RMS "
-            f"(commanded, status, length residual): {items}"
+            f"(commanded, status, FK length residual (least-squares minimum from the FK end point and the seed: "
+            f"no pose of that geometry has these lengths when it is above 0.01 mm)): {items}"
         )
         lines += textwrap.wrap(text, width=118, initial_indent="  ", subsequent_indent="    ")
     return lines
@@ -315,7 +351,9 @@ def format_report(out: dict) -> str:
     )
     L.append("")
     L.append("Table 2 - calibrated parameters (mm): recovered +- standard error, truth = paper Table 2")
-    L.append(f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL")))
+    L.append(
+        f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL"))
+    )
     for p in out["parameters"]:
         rec = p["B_mm"] + p["H_mm"] + [p["dL_mm"]]
         se = p["std_errors"]["B_mm"] + p["std_errors"]["H_mm"] + [p["std_errors"]["dL_mm"]]
@@ -347,12 +385,20 @@ def format_report(out: dict) -> str:
     L += textwrap.wrap(text, width=118)
     L.append("")
     L += _fmt_table(
-        "Table 3 - RMS errors, translational displacements", "mm", "T", unc["translation"], calib["translation"],
+        "Table 3 - RMS errors, translational displacements",
+        "mm",
+        "T",
+        unc["translation"],
+        calib["translation"],
         PAPER_TABLE3,
     )
     L.append("")
     L += _fmt_table(
-        "Table 4 - RMS errors, rotational displacements", "deg", "R", unc["rotation"], calib["rotation"],
+        "Table 4 - RMS errors, rotational displacements",
+        "deg",
+        "R",
+        unc["rotation"],
+        calib["rotation"],
         PAPER_TABLE4,
     )
     L.append("")
