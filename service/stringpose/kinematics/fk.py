@@ -278,6 +278,20 @@ def fk_solve(B, H, Lm, seed, opts, x_out):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def jacobian_min_singular_value(B, H, x):
+    """Smallest singular value of the inverse Jacobian at pose x (6,).
+
+    FK is unreliable near a singular configuration: the length-to-pose map amplifies length errors by
+    about 1 / sigma_min there, and a second exact solution can lie on the other side of the singular
+    surface (a seeded solve may converge to it). Callers gate validity on this value.
+    """
+    J = np.empty((6, 6))
+    _jacobian(B, H, x, J)
+    _u, sv, _vt = np.linalg.svd(J)
+    return sv[-1]
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def fk_solve_batch(B, H, Lm, seed, reseed, opts, poses, iterations, residuals, status):
     """Sequentially seeded FK over a stream: sample k starts from sample k-1's result.
 
@@ -320,6 +334,10 @@ class ForwardKinematics:
     def solve_into(self, lengths_mm: np.ndarray, seed: np.ndarray, out_pose: np.ndarray) -> tuple[int, int, float]:
         """Hot-path form: writes the pose into out_pose (6,), returns (status, iterations, residual_mm)."""
         return fk_solve(self._B, self._H, lengths_mm, seed, self._opts, out_pose)
+
+    def min_singular_value(self, pose: np.ndarray) -> float:
+        """sigma_min of the inverse Jacobian at pose (6,): small means near a singular configuration."""
+        return float(jacobian_min_singular_value(self._B, self._H, pose))
 
     def solve(self, lengths_mm: np.ndarray, seed: np.ndarray | None = None) -> FkResult:
         """(6,) geometric lengths (mm) and a (6,) seed pose (nominal by default) -> FkResult."""
