@@ -14,6 +14,8 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce-paper": ("stringpose.calibration.reproduce", "simulate the paper's experiment"),
+    "api": ("stringpose.api.cli", "run the control plane (FastAPI): homing, calibration, evaluation, health"),
+    "run": ("stringpose.api.run", "start emulator, core and API on loopback and supervise them"),
 }
 
 

@@ -1,0 +1,192 @@
+"""The accuracy evaluation's analysis: recorded lengths -> batch FK with two geometries -> the paper's tables.
+
+Inputs per motion kind (translation / rotation): the test poses' displacement (mm or deg), the averaged raw
+lengths recorded there (n, 6) and the robot's ground truth in the ring frame (n, 6); plus the raw lengths at
+the nominal pose. Both geometries are solved offline with batch FK from the same recordings, as the
+numerical core's reproduce-paper does:
+
+* calibrated: FK with the evaluated calibration (lengths + its dL), no tare;
+* designed (uncalibrated): FK with the designed geometry (dL = 0), tared at its own reading at the nominal
+  pose (the raw uncalibrated FK puts the helmet millimetres off at nominal, which would swamp the paper's
+  magnitude-difference errors).
+
+FK is seeded, for every pose, with its geometry's reading at nominal. Poses where FK does not converge are
+counted and left out of the RMS, never scored.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Any
+
+import numpy as np
+
+from ..calibration.metrics import accuracy_table, poses_relative_to
+from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
+from ..kinematics.geometry import Geometry
+
+KINDS = ("translation", "rotation")
+UNITS = {"translation": "mm", "rotation": "deg"}
+SYMBOL = {"translation": "T", "rotation": "R"}
+
+
+def _solve(geometry: Geometry, raw: np.ndarray, nominal_raw: np.ndarray, tare: bool) -> dict[str, Any]:
+    nominal = pose_from_lengths(nominal_raw + geometry.dl_mm, geometry)
+    if not nominal.converged:
+        raise ValueError(
+            f"FK with geometry {geometry.name!r} does not converge at the nominal reading ({nominal.status_name}); "
+            "the geometry does not fit this rig"
+        )
+    fk = poses_from_lengths(raw + geometry.dl_mm, geometry, seed=nominal.pose, chain=False)
+    poses = poses_relative_to(fk.poses, nominal.pose) if tare else fk.poses
+    return {"poses": poses, "fk": fk, "nominal_pose": nominal.pose}
+
+
+def _section(
+    geometry: Geometry, tare: bool, recordings: dict[str, dict[str, np.ndarray]], nominal_raw: np.ndarray
+) -> dict[str, Any]:
+    out: dict[str, Any] = {"geometry": geometry.name, "tared_at_nominal": tare}
+    for kind, rec in recordings.items():
+        s = _solve(geometry, rec["raw_lengths_mm"], nominal_raw, tare)
+        ok = s["fk"].converged
+        table = accuracy_table(s["poses"], rec["truth_ring"], rec["displacement"], ok)
+        failed = np.flatnonzero(~ok)
+        out[kind] = {
+            **table.to_dict(),
+            "fk_not_converged": int(failed.size),
+            "fk_failures": [
+                {
+                    "index": int(k),
+                    "displacement": float(rec["displacement"][k]),
+                    "status": STATUS_NAMES[int(s["fk"].status[k])],
+                    "residual_mm": float(s["fk"].residual_mm[k]),
+                }
+                for k in failed
+            ],
+            "poses": s["poses"].tolist(),
+            "converged": ok.tolist(),
+        }
+        out["nominal_reading_pose"] = s["nominal_pose"].tolist()
+    return out
+
+
+def evaluation_report(
+    recordings: dict[str, dict[str, np.ndarray]],
+    nominal_raw_mm: np.ndarray,
+    calibrated: Geometry,
+    designed: Geometry,
+) -> dict[str, Any]:
+    """recordings[kind] = {displacement (n,), raw_lengths_mm (n, 6), truth_ring (n, 6)} -> the report (JSON-able)."""
+    cal = _section(calibrated, False, recordings, nominal_raw_mm)
+    unc = _section(designed, True, recordings, nominal_raw_mm)
+    summary: dict[str, Any] = {}
+    for kind in recordings:
+        e_u, e_c = unc[kind]["overall"]["epsilon_mm"], cal[kind]["overall"]["epsilon_mm"]
+        summary[kind] = {
+            "epsilon_uncalibrated_mm": e_u,
+            "epsilon_calibrated_mm": e_c,
+            "epsilon_reduction": (1.0 - e_c / e_u) if e_u and math.isfinite(e_u) and math.isfinite(e_c) else None,
+            "dt_rms_mm": {"uncalibrated": unc[kind]["overall"]["dt_mm"], "calibrated": cal[kind]["overall"]["dt_mm"]},
+            "dtheta_rms_deg": {
+                "uncalibrated": unc[kind]["overall"]["dtheta_deg"],
+                "calibrated": cal[kind]["overall"]["dtheta_deg"],
+            },
+        }
+    return {
+        "summary": summary,
+        "calibrated": cal,
+        "uncalibrated": unc,
+        "recordings": {kind: {k: np.asarray(v).tolist() for k, v in rec.items()} for kind, rec in recordings.items()},
+        "nominal_raw_lengths_mm": np.asarray(nominal_raw_mm).tolist(),
+        "conventions": (
+            "dt = ||t_e|| - ||t_r|| (mm), dtheta = ||log R_e|| - ||log R_r|| (deg), "
+            "eps = RMS(dt) + 100 tan(RMS(dtheta)); uncalibrated = designed geometry (paper Table 1, dL = 0) "
+            "tared at its nominal reading; calibrated = no tare"
+        ),
+    }
+
+
+def _fmt(v: float) -> str:
+    return "   nan" if v is None or not math.isfinite(v) else f"{v:6.2f}"
+
+
+def table_text(report: dict[str, Any]) -> str:
+    """The paper's Tables 3 and 4 layout (RMS per displacement shell, uncalibrated | calibrated)."""
+    lines: list[str] = []
+    cal, unc = report["calibrated"], report["uncalibrated"]
+    titles = {
+        "translation": "RMS translation error dt (mm) and rotation error dtheta (deg), translational displacements",
+        "rotation": "RMS translation error dt (mm) and rotation error dtheta (deg), rotational displacements",
+    }
+    for kind in KINDS:
+        if kind not in cal:
+            continue
+        s = SYMBOL[kind]
+        lines.append(titles[kind])
+        lines.append(f"  uncalibrated = {unc['geometry']} (tared at nominal); calibrated = {cal['geometry']}")
+        lines.append(f"  {'Displ.':>12} | {'Uncalibrated':^26} | {'Calibrated':^26} |")
+        head = f"{'dt_' + s:>8}{'dth_' + s:>9}{'eps_' + s:>9}"
+        lines.append(f"  {'(' + UNITS[kind] + ')':>12} | {head} | {head} | FK not converged (unc / cal)")
+        rule = "  " + "-" * 74
+        lines.append(rule)
+        rows = list(zip(unc[kind]["rows"], cal[kind]["rows"], strict=True))
+        rows.append((unc[kind]["overall"], cal[kind]["overall"]))
+        for k, (ru, rc) in enumerate(rows):
+            if k == len(rows) - 1:
+                lines.append(rule)
+            cells = [f"{_fmt(r['dt_mm']):>8}{_fmt(r['dtheta_deg']):>9}{_fmt(r['epsilon_mm']):>9}" for r in (ru, rc)]
+            excl = (ru["n_excluded"], rc["n_excluded"])
+            note = f" {excl[0]} / {excl[1]}" if any(excl) else ""
+            lines.append(f"  {ru['label']:>12} | {cells[0]} | {cells[1]} |{note}")
+        red = report["summary"][kind]["epsilon_reduction"]
+        lines.append(f"  eps reduced by {100 * red:.1f} %" if red is not None else "  eps reduction: n/a")
+        lines.append("")
+    lines.append(report["conventions"])
+    return "\n".join(lines) + "\n"
+
+
+def plot_png(report: dict[str, Any]) -> bytes:
+    """A PNG like the paper's accuracy figure: errors against displacement, before and after calibration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    kinds = [k for k in KINDS if k in report["calibrated"]]
+    fig = Figure(figsize=(10, 3.6 * len(kinds)), dpi=100)
+    axes = fig.subplots(len(kinds), 2, squeeze=False)
+    for r, kind in enumerate(kinds):
+        rec = report["recordings"][kind]
+        disp = np.asarray(rec["displacement"], dtype=float)
+        truth = np.asarray(rec["truth_ring"], dtype=float)
+        for label, sec, color, marker in (
+            ("uncalibrated", report["uncalibrated"], "tab:red", "o"),
+            ("calibrated", report["calibrated"], "tab:blue", "s"),
+        ):
+            poses = np.asarray(sec[kind]["poses"], dtype=float)
+            ok = np.asarray(sec[kind]["converged"], dtype=bool)
+            from ..calibration.metrics import pose_errors
+
+            err = pose_errors(poses[ok], truth[ok])
+            rows = sec[kind]["rows"]
+            xs = [row["displacement"] for row in rows]
+            axes[r, 0].scatter(disp[ok], err.dt_mm, s=8, alpha=0.35, color=color, marker=marker)
+            axes[r, 0].plot(xs, [row["dt_mm"] for row in rows], color=color, marker=marker, label=f"{label} (RMS)")
+            axes[r, 1].scatter(disp[ok], np.degrees(err.dtheta_rad), s=8, alpha=0.35, color=color, marker=marker)
+            axes[r, 1].plot(xs, [row["dtheta_deg"] for row in rows], color=color, marker=marker, label=f"{label} (RMS)")
+        unit = UNITS[kind]
+        axes[r, 0].set_ylabel("translation error dt (mm)")
+        axes[r, 1].set_ylabel("rotation error dtheta (deg)")
+        for c in range(2):
+            axes[r, c].set_xlabel(f"{kind} displacement ({unit})")
+            axes[r, c].axhline(0.0, color="0.6", lw=0.8)
+            axes[r, c].grid(True, alpha=0.3)
+            axes[r, c].legend(fontsize=8)
+        axes[r, 0].set_title(f"{kind}al motion: dt" if kind == "translation" else "rotational motion: dt")
+        axes[r, 1].set_title(f"{kind}al motion: dtheta" if kind == "translation" else "rotational motion: dtheta")
+    fig.suptitle("Accuracy before and after calibration (points: each pose; lines: RMS per shell)")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()

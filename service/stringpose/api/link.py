@@ -1,0 +1,296 @@
+"""The control plane's Zenoh link to the core: a client session, status/pose subscriptions, liveliness, commands.
+
+Everything the API knows about the rig comes through here, so the API can run on another machine.
+Zenoh callbacks run on Zenoh's threads: they only decode and store (under a lock) and hand the rare events
+(liveliness changes, status) to the asyncio loop with ``call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from stringpose_client.messages import (
+    WIRE_VERSION,
+    DecodeError,
+    Keys,
+    PoseSample,
+    Status,
+    decode_pose,
+    decode_status,
+    encode_map,
+)
+
+from .errors import CoreRefused, CoreUnavailable
+
+log = logging.getLogger("stringpose.api.link")
+
+
+def decode_reply(payload: bytes, what: str) -> dict[str, Any]:
+    """A command reply (msgpack map, ``v`` optional) -> dict; DecodeError if it is not a map."""
+    try:
+        m = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as exc:
+        raise DecodeError(f"{what}: reply is not msgpack ({exc})") from None
+    if not isinstance(m, dict):
+        raise DecodeError(f"{what}: reply is a {type(m).__name__}, expected a map")
+    if m.get("v", WIRE_VERSION) != WIRE_VERSION:
+        raise DecodeError(f"{what}: reply has wire version {m.get('v')!r}, this API reads v{WIRE_VERSION}")
+    return m
+
+
+@dataclass
+class _Collector:
+    n: int
+    valid_only: bool
+    samples: list[PoseSample] = field(default_factory=list)
+    invalid: int = 0
+    last_flags: int = 0
+    future: asyncio.Future | None = None
+
+
+class CoreLink:
+    """One Zenoh client session to the core of rig ``rig_id``.
+
+    State (read from the loop thread): ``core_alive``, ``core_epoch`` (incremented every time the core's
+    liveliness token appears), ``status`` / ``status_rx_mono``, ``pose`` / ``pose_rx_mono``.
+    ``on_core_up`` callbacks (coroutines functions taking the epoch) run on the loop when the core appears;
+    ``on_core_down`` callbacks (plain functions) when its token disappears.
+    """
+
+    def __init__(
+        self,
+        rig_id: str,
+        connect: Sequence[str],
+        *,
+        mode: str = "client",
+        config_file: str | None = None,
+        command_timeout_s: float = 3.0,
+    ) -> None:
+        self.keys = Keys(rig_id)
+        self.rig_id = rig_id
+        self.connect = list(connect)
+        self.mode = mode
+        self.config_file = config_file
+        self.command_timeout_s = command_timeout_s
+        self.session = None
+        self._subs: list[Any] = []
+        self._lock = threading.Lock()
+        self._collectors: list[_Collector] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.core_alive = False
+        self.core_epoch = 0
+        self.core_changed = asyncio.Event()  # set (and replaced) on every liveliness change
+        self.status: Status | None = None
+        self.status_rx_mono: float | None = None
+        self.status_count = 0
+        self.pose: PoseSample | None = None
+        self.pose_rx_mono: float | None = None
+        self.pose_count = 0
+        self.decode_errors = 0
+        self.on_core_up: list[Callable[[int], Any]] = []
+        self.on_core_down: list[Callable[[int], None]] = []
+        self.commands_sent = 0
+        self.command_failures = 0
+
+    # ------------------------------------------------------------ lifecycle
+    async def open(self) -> None:
+        from stringpose_client.session import open_session
+
+        self._loop = asyncio.get_running_loop()
+        self.core_changed = asyncio.Event()
+        self.session = await asyncio.to_thread(open_session, self.mode, self.connect, (), self.config_file)
+        s = self.session
+        self._subs.append(s.declare_subscriber(self.keys.status, self._on_status))
+        self._subs.append(s.declare_subscriber(self.keys.pose, self._on_pose))
+        self._subs.append(s.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True))
+
+    async def close(self) -> None:
+        with self._lock:
+            for c in self._collectors:
+                if c.future is not None and not c.future.done():
+                    self._loop.call_soon_threadsafe(_cancel_future, c.future)
+            self._collectors.clear()
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()
+        if self.session is not None:
+            s, self.session = self.session, None
+            await asyncio.to_thread(s.close)
+
+    # ------------------------------------------------------------ zenoh callbacks (zenoh threads)
+    def _on_status(self, sample: Any) -> None:
+        try:
+            st = decode_status(sample.payload.to_bytes())
+        except DecodeError:
+            self.decode_errors += 1
+            return
+        now = time.monotonic()
+        with self._lock:
+            self.status, self.status_rx_mono = st, now
+            self.status_count += 1
+
+    def _on_pose(self, sample: Any) -> None:
+        try:
+            p = decode_pose(sample.payload.to_bytes())
+        except DecodeError:
+            self.decode_errors += 1
+            return
+        now = time.monotonic()
+        done: list[_Collector] = []
+        with self._lock:
+            self.pose, self.pose_rx_mono = p, now
+            self.pose_count += 1
+            for c in self._collectors:
+                if c.valid_only and not p.valid:
+                    c.invalid += 1
+                    c.last_flags = p.flags
+                    continue
+                c.samples.append(p)
+                if len(c.samples) >= c.n:
+                    done.append(c)
+            for c in done:
+                self._collectors.remove(c)
+        for c in done:
+            if c.future is not None and self._loop is not None:
+                self._loop.call_soon_threadsafe(_resolve_future, c.future, c.samples)
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._alive_changed, alive)
+
+    # ------------------------------------------------------------ loop thread
+    def _alive_changed(self, alive: bool) -> None:
+        if alive == self.core_alive:
+            return
+        self.core_alive = alive
+        if alive:
+            self.core_epoch += 1
+            log.info("core of rig %s is up (epoch %d)", self.rig_id, self.core_epoch)
+            for cb in list(self.on_core_up):
+                r = cb(self.core_epoch)
+                if asyncio.iscoroutine(r):
+                    asyncio.get_running_loop().create_task(r)
+        else:
+            log.warning("core of rig %s went away (liveliness token deleted)", self.rig_id)
+            with self._lock:
+                self.status = None
+            for cb in list(self.on_core_down):
+                with contextlib.suppress(Exception):
+                    cb(self.core_epoch)
+        ev, self.core_changed = self.core_changed, asyncio.Event()
+        ev.set()
+
+    # ------------------------------------------------------------ queries
+    def _get_blocking(self, key: str, payload: bytes, timeout_s: float) -> list[tuple[bool, bytes]]:
+        if self.session is None:
+            raise CoreUnavailable("the API has no Zenoh session (it is starting or shutting down)")
+        out = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((True, reply.ok.payload.to_bytes()))
+            else:
+                out.append((False, reply.err.payload.to_bytes()))
+        return out
+
+    async def query(self, key: str, payload: dict[str, Any] | None = None, timeout_s: float | None = None) -> dict:
+        """Send a command (msgpack map) to a queryable and return its reply map.
+
+        Raises CoreUnavailable when nobody answers in time, CoreRefused when the reply says ok = false
+        (or is an error reply / not a map).
+        """
+        timeout_s = self.command_timeout_s if timeout_s is None else timeout_s
+        self.commands_sent += 1
+        replies = await asyncio.to_thread(self._get_blocking, key, encode_map(payload or {}), timeout_s)
+        if not replies:
+            self.command_failures += 1
+            raise CoreUnavailable(
+                f"no answer from {key} within {timeout_s:g} s; is the process that serves it running and "
+                f"connected to Zenoh at {', '.join(self.connect)}?",
+                key=key,
+            )
+        ok, data = replies[0]
+        if not ok:
+            self.command_failures += 1
+            raise CoreRefused(f"{key} answered with an error: {data[:300].decode(errors='replace')}", key=key)
+        try:
+            m = decode_reply(data, key)
+        except DecodeError as exc:
+            self.command_failures += 1
+            raise CoreRefused(str(exc), key=key) from None
+        if not m.get("ok", False):
+            self.command_failures += 1
+            raise CoreRefused(f"{key} refused: {m.get('error') or 'no reason given'}", key=key, reply=_jsonable(m))
+        return m
+
+    async def core_command(self, verb: str, payload: dict[str, Any] | None = None, timeout_s: float | None = None):
+        return await self.query(f"{self.keys.cmd}/{verb}", payload, timeout_s)
+
+    # ------------------------------------------------------------ samples
+    async def collect(self, n: int, timeout_s: float, valid_only: bool = True) -> list[PoseSample]:
+        """The next ``n`` pose samples that arrive from now on (only valid ones unless told otherwise).
+
+        Raises TimeoutError (message says how many came, how many were invalid and their flags).
+        """
+        c = _Collector(n=n, valid_only=valid_only, future=asyncio.get_running_loop().create_future())
+        with self._lock:
+            self._collectors.append(c)
+        try:
+            return await asyncio.wait_for(c.future, timeout_s)
+        except TimeoutError:
+            from stringpose_client.messages import Flags
+
+            raise TimeoutError(
+                f"got {len(c.samples)} of {n} valid pose samples in {timeout_s:g} s ({c.invalid} invalid, "
+                f"last flags {Flags(c.last_flags)!r})"
+            ) from None
+        finally:
+            with self._lock:
+                if c in self._collectors:
+                    self._collectors.remove(c)
+
+    def snapshot(self) -> dict[str, Any]:
+        now = time.monotonic()
+        with self._lock:
+            return {
+                "core_alive": self.core_alive,
+                "core_epoch": self.core_epoch,
+                "status": self.status,
+                "status_age_s": None if self.status_rx_mono is None else now - self.status_rx_mono,
+                "pose": self.pose,
+                "pose_age_s": None if self.pose_rx_mono is None else now - self.pose_rx_mono,
+                "pose_count": self.pose_count,
+                "status_count": self.status_count,
+            }
+
+
+def _resolve_future(fut: asyncio.Future, value: Any) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+def _cancel_future(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.cancel()
+
+
+def _jsonable(m: Any) -> Any:
+    if isinstance(m, dict):
+        return {str(k): _jsonable(v) for k, v in m.items()}
+    if isinstance(m, (list, tuple)):
+        return [_jsonable(v) for v in m]
+    if isinstance(m, bytes):
+        return m.hex()
+    return m

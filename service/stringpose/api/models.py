@@ -1,0 +1,192 @@
+"""Request and response models of the REST API (pydantic; every bad input -> 422 saying what is wrong).
+
+Poses are 6-vectors ``[t_x, t_y, t_z (mm), a_z, a_y, a_x (rad, intrinsic ZYX)]``, helmet in ring frame.
+Raw lengths are what the encoders read after homing (mm), before the calibration's dL is added.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+N_LEGS = 6
+MIN_DATASET_POSES = 20  # 7 unknowns per leg; the paper used 732 poses
+MAX_DATASET_POSES = 100_000
+MAX_PLAN_WAYPOINTS = 5_000
+# Workspace the positioner may be sent to (ring frame, from nominal): the helmet's clearance is ~15 mm.
+MAX_TRANSLATION_MM = 15.0
+MAX_ROTATION_DEG = 15.0
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _finite_rows(rows: list[list[float]], name: str, width: int) -> np.ndarray:
+    a = np.asarray(rows, dtype=float) if rows else np.zeros((0, width))
+    if a.ndim != 2 or a.shape[1] != width:
+        raise ValueError(f"{name} must be a list of rows of {width} numbers, got shape {a.shape}")
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        r, c = bad[0]
+        raise ValueError(f"{name}[{r}][{c}] is {a[r, c]} (NaN or infinite); every value must be a finite number")
+    return a
+
+
+Row6 = Annotated[list[float], Field(min_length=6, max_length=6)]
+
+
+class Dataset(_Strict):
+    """A calibration dataset: N poses, each with the six raw lengths read there and the robot's ground truth."""
+
+    raw_lengths_mm: list[Row6] = Field(description="(N, 6) raw encoder lengths after homing, mm")
+    poses: list[Row6] = Field(description="(N, 6) ground-truth poses [t_mm, euler_zyx_rad], ring frame")
+    rig_id: str | None = Field(None, description="rig the data was recorded on (must match this API's rig if given)")
+    note: str = Field("", max_length=2000)
+
+    @model_validator(mode="after")
+    def _check(self) -> Dataset:
+        L = _finite_rows(self.raw_lengths_mm, "raw_lengths_mm", N_LEGS)
+        X = _finite_rows(self.poses, "poses", 6)
+        if L.shape[0] != X.shape[0]:
+            raise ValueError(
+                f"raw_lengths_mm has {L.shape[0]} rows but poses has {X.shape[0]}; give one pose per length row"
+            )
+        n = L.shape[0]
+        if n < MIN_DATASET_POSES:
+            raise ValueError(
+                f"a calibration needs at least {MIN_DATASET_POSES} poses (7 unknowns per leg plus held-out poses); "
+                f"got {n}"
+            )
+        if n > MAX_DATASET_POSES:
+            raise ValueError(f"at most {MAX_DATASET_POSES} poses per dataset, got {n}")
+        if np.any(L <= 0) or np.any(L > 1000):
+            i = int(np.argwhere((L <= 0) | (L > 1000))[0][0])
+            raise ValueError(f"raw_lengths_mm row {i} = {L[i].tolist()} is outside (0, 1000] mm; are these mm?")
+        if np.any(np.abs(X[:, 0:3]) > 200):
+            i = int(np.argwhere(np.abs(X[:, 0:3]) > 200)[0][0])
+            raise ValueError(f"poses row {i} translation {X[i, 0:3].tolist()} mm is implausibly far from nominal")
+        if np.any(np.abs(X[:, 3:6]) > math.pi / 2):
+            i = int(np.argwhere(np.abs(X[:, 3:6]) > math.pi / 2)[0][0])
+            raise ValueError(f"poses row {i} angles {X[i, 3:6].tolist()} exceed pi/2 rad; angles must be in radians")
+        return self
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.raw_lengths_mm, dtype=float), np.asarray(self.poses, dtype=float)
+
+    def canonical(self) -> dict[str, Any]:
+        return {"raw_lengths_mm": self.raw_lengths_mm, "poses": self.poses}
+
+
+def _check_workspace_rows(rows: list[list[float]], name: str) -> None:
+    X = _finite_rows(rows, name, 6)
+    t = np.linalg.norm(X[:, 0:3], axis=1)
+    a = np.degrees(np.max(np.abs(X[:, 3:6]), axis=1)) if len(X) else np.zeros(0)
+    for i in range(len(X)):
+        if t[i] > MAX_TRANSLATION_MM or a[i] > MAX_ROTATION_DEG:
+            raise ValueError(
+                f"{name}[{i}] = {X[i].tolist()} is {t[i]:.2f} mm / {a[i]:.2f} deg from nominal; the positioner may go "
+                f"at most {MAX_TRANSLATION_MM:g} mm / {MAX_ROTATION_DEG:g} deg (helmet clearance)"
+            )
+
+
+class Acquisition(_Strict):
+    """How each pose is measured through the positioner."""
+
+    samples: int = Field(20, ge=1, le=2000, description="pose samples averaged per waypoint (1 kHz stream)")
+    settle_s: float = Field(0.05, ge=0.0, le=30.0, description="wait after the robot reports settled, s")
+    speed_mm_s: float | None = Field(None, gt=0.0, le=250.0, description="robot speed (positioner default if unset)")
+    sample_timeout_s: float = Field(5.0, gt=0.0, le=120.0, description="give up a waypoint after this long")
+
+
+class PlanSpec(_Strict):
+    """A calibration plan: the paper's (a lattice in a sphere, repeated with random rotations) or explicit waypoints."""
+
+    kind: Literal["paper", "waypoints"] = "paper"
+    radius_mm: float = Field(15.0, gt=0.0, le=MAX_TRANSLATION_MM)
+    spacing_mm: float = Field(5.0, gt=0.5, le=MAX_TRANSLATION_MM)
+    rotation_sets: int = Field(5, ge=0, le=20, description="repeats of the lattice, each with random rotations")
+    rotation_sigma_deg: float = Field(3.0, ge=0.0, le=5.0)
+    rotation_per: Literal["pass", "pose"] = Field("pass", description="draw rotations once per pass or per pose")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    waypoints: list[Row6] | None = Field(None, description="(N, 6) ring-frame poses, for kind = 'waypoints'")
+    acquisition: Acquisition = Acquisition()
+
+    @model_validator(mode="after")
+    def _check(self) -> PlanSpec:
+        if self.kind == "waypoints":
+            if not self.waypoints:
+                raise ValueError("plan kind 'waypoints' needs a non-empty 'waypoints' list of 6-vectors")
+            if len(self.waypoints) < MIN_DATASET_POSES:
+                raise ValueError(f"a plan needs at least {MIN_DATASET_POSES} waypoints, got {len(self.waypoints)}")
+            if len(self.waypoints) > MAX_PLAN_WAYPOINTS:
+                raise ValueError(f"at most {MAX_PLAN_WAYPOINTS} waypoints, got {len(self.waypoints)}")
+            _check_workspace_rows(self.waypoints, "waypoints")
+        elif self.waypoints is not None:
+            raise ValueError("'waypoints' is only for plan kind 'waypoints'")
+        return self
+
+
+class CalibrationRequest(_Strict):
+    """Exactly one of ``plan`` (measure through the positioner) or ``dataset`` (solve offline)."""
+
+    plan: PlanSpec | None = None
+    dataset: Dataset | None = None
+    initial: str = Field("designed", description="calibration id whose geometry seeds the solve")
+    holdout_every: int = Field(5, ge=2, le=100, description="every k-th pose is held out for validation")
+    activate: bool = Field(False, description="activate the result when the job succeeds")
+    note: str = Field("", max_length=2000)
+
+    @model_validator(mode="after")
+    def _one(self) -> CalibrationRequest:
+        if (self.plan is None) == (self.dataset is None):
+            raise ValueError("give exactly one of 'plan' (measure through the positioner) or 'dataset' (solve offline)")
+        return self
+
+
+class HomingRequest(_Strict):
+    timeout_s: float = Field(120.0, gt=0.0, le=3600.0, description="give up after this long")
+    gesture: bool = Field(True, description="on the emulated rig, let the robot perform the homing gesture")
+
+
+class EvaluationRequest(_Strict):
+    """The paper's accuracy test: shells of radius 1..10 (mm, then deg), 14 points each, 140 + 140 poses."""
+
+    calibration_id: str | None = Field(None, description="calibration to evaluate (default: the active one)")
+    shells: list[Annotated[int, Field(ge=1, le=10)]] = Field(
+        default_factory=lambda: list(range(1, 11)), min_length=1, max_length=10
+    )
+    motions: list[Literal["translation", "rotation"]] = Field(
+        default_factory=lambda: ["translation", "rotation"], min_length=1, max_length=2
+    )
+    acquisition: Acquisition = Acquisition()
+
+    @field_validator("shells")
+    @classmethod
+    def _distinct(cls, v: list[int]) -> list[int]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"shells must be distinct, got {v}")
+        return sorted(v)
+
+
+class ErrorBody(BaseModel):
+    error: str
+    code: str
+    detail: dict[str, Any] = {}
+
+
+class JobRef(BaseModel):
+    id: str
+    kind: str
+    state: str
+    href: str
+
+
+class ActivateResponse(BaseModel):
+    id: str
+    previous: str | None
+    activated_at: str
+    core_reply: dict[str, Any] = {}

@@ -1,0 +1,205 @@
+"""Positioners as the jobs see them, the ring registration, and measuring at a waypoint.
+
+A positioner (Protocol ``JobPositioner``) moves the helmet to ring-frame poses and reports the robot's own
+reading of the TCP (= helmet centre) pose in the robot's base frame. The registration ``T_robot_ring`` is
+recorded once at the nominal pose, as the paper does: there ``T_ring_helmet = I`` so the robot's reading is
+``T_robot_ring``; afterwards every robot reading maps into the ring frame as ``inv(T_robot_ring) @ T_robot_tcp``.
+
+Implementations: ``EmulatorPositioner`` (the emulator's UR3, driven through its Zenoh command queryables),
+``stringpose.positioner.ur.URPositioner`` (a real UR through ur_rtde), and ``NoPositioner`` (none configured:
+plan-driven jobs are refused with 409, dataset uploads still work).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from ..kinematics.pose import invert_transform, pose_from_transform, transform_from_pose
+from .errors import CoreLost, JobFailed, PositionerUnavailable
+from .link import CoreLink
+
+
+class JobPositioner(Protocol):
+    name: str
+
+    async def move_to_ring(self, pose_ring: np.ndarray, speed_mm_s: float | None = None) -> None:
+        """Move the helmet to a ring-frame pose; return when the robot has settled there."""
+
+    async def robot_pose(self) -> np.ndarray:
+        """(6,) the robot's reported TCP pose, robot base frame, [t_mm, euler_zyx_rad]."""
+
+    async def homing_gesture(self) -> bool:
+        """Perform the homing gesture if this positioner can (the emulator); False: the operator must."""
+
+    async def go_nominal(self) -> None: ...
+
+
+def ring_pose_from_robot_reading(pose_robot: np.ndarray, T_robot_ring: np.ndarray) -> np.ndarray:
+    """(..., 6) robot readings (robot frame) + (4, 4) T_robot_ring -> (..., 6) helmet-in-ring poses."""
+    return pose_from_transform(invert_transform(T_robot_ring) @ transform_from_pose(pose_robot))
+
+
+@dataclass(frozen=True)
+class Registration:
+    """T_robot_ring as recorded at the nominal pose (pose_robot: (6,) the robot's reading there)."""
+
+    pose_robot: tuple[float, ...]
+    recorded_ns: int
+    positioner: str
+
+    @property
+    def T_robot_ring(self) -> np.ndarray:
+        return transform_from_pose(np.asarray(self.pose_robot, dtype=float))
+
+    def ring_pose(self, pose_robot: np.ndarray) -> np.ndarray:
+        return ring_pose_from_robot_reading(pose_robot, self.T_robot_ring)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"pose_robot": list(self.pose_robot), "recorded_ns": self.recorded_ns, "positioner": self.positioner}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Registration:
+        p = [float(v) for v in d["pose_robot"]]
+        if len(p) != 6 or not all(math.isfinite(v) for v in p):
+            raise ValueError(f"registration pose must be 6 finite numbers, got {p}")
+        return cls(tuple(p), int(d["recorded_ns"]), str(d.get("positioner", "")))
+
+
+class NoPositioner:
+    name = "none"
+
+    def _refuse(self):
+        raise PositionerUnavailable(
+            "no positioner is configured (api.positioner = 'none'); plan-driven jobs need one: set "
+            "api.positioner to 'emulated' or 'ur', or upload a recorded dataset instead"
+        )
+
+    async def move_to_ring(self, pose_ring, speed_mm_s=None):
+        self._refuse()
+
+    async def robot_pose(self):
+        self._refuse()
+
+    async def go_nominal(self):
+        self._refuse()
+
+    async def homing_gesture(self) -> bool:
+        return False
+
+
+class EmulatorPositioner:
+    """The emulator's UR3 through ``stringpose/<rig>/emulator/cmd/<verb>`` (move, robot_pose, gesture)."""
+
+    name = "emulated"
+
+    def __init__(self, link: CoreLink, settle_timeout_s: float = 30.0, poll_s: float = 0.01) -> None:
+        self.link = link
+        self.settle_timeout_s = settle_timeout_s
+        self.poll_s = poll_s
+
+    async def _cmd(self, verb: str, payload: dict[str, Any] | None = None) -> dict[str, Any]:
+        return await self.link.query(f"{self.link.keys.emulator_cmd}/{verb}", payload or {})
+
+    async def move_to_ring(self, pose_ring: np.ndarray, speed_mm_s: float | None = None) -> None:
+        payload: dict[str, Any] = {"pose": [float(v) for v in np.asarray(pose_ring, dtype=float)]}
+        if speed_mm_s is not None:
+            payload["speed_mm_s"] = float(speed_mm_s)
+        reply = await self._cmd("move", payload)
+        wait = reply.get("settle_s", reply.get("duration_s"))
+        if isinstance(wait, int | float) and 0 < wait < self.settle_timeout_s:
+            await asyncio.sleep(float(wait))
+        deadline = time.monotonic() + self.settle_timeout_s
+        while True:
+            r = await self._cmd("robot_pose")
+            if r.get("settled", True):
+                return
+            if time.monotonic() > deadline:
+                raise JobFailed(f"the emulated robot did not settle within {self.settle_timeout_s:g} s of a move")
+            await asyncio.sleep(self.poll_s)
+
+    async def go_nominal(self) -> None:
+        await self.move_to_ring(np.zeros(6))
+
+    async def robot_pose(self) -> np.ndarray:
+        r = await self._cmd("robot_pose")
+        p = np.asarray(r.get("pose_robot_frame"), dtype=float)
+        if p.shape != (6,) or not np.all(np.isfinite(p)):
+            raise JobFailed(f"the emulated robot reported an unusable pose {r.get('pose_robot_frame')!r}")
+        return p
+
+    async def homing_gesture(self) -> bool:
+        await self._cmd("gesture", {"kind": "homing"})
+        return True
+
+
+@dataclass
+class Measurement:
+    """One waypoint: mean raw lengths over the samples, their spread, the robot's reading and its ring pose."""
+
+    raw_lengths_mm: np.ndarray  # (6,)
+    raw_std_mm: np.ndarray  # (6,)
+    n_samples: int
+    pose_robot: np.ndarray  # (6,)
+    pose_ring: np.ndarray  # (6,)
+    seq_first: int
+    seq_last: int
+
+
+async def guarded(link: CoreLink, epoch: int, coro, what: str):
+    """Await ``coro`` but fail (CoreLost) as soon as the core's liveliness changes from ``epoch``."""
+    if not link.core_alive or link.core_epoch != epoch:
+        if asyncio.iscoroutine(coro):
+            coro.close()
+        raise CoreLost(f"the core went away or restarted before {what}; the job was stopped -- run it again")
+    task = asyncio.ensure_future(coro)
+    changed = asyncio.ensure_future(link.core_changed.wait())
+    try:
+        done, _ = await asyncio.wait({task, changed}, return_when=asyncio.FIRST_COMPLETED)
+        if task in done:
+            return task.result()
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        state = "restarted" if link.core_alive else "went away (its liveliness token was deleted)"
+        raise CoreLost(f"the core {state} during {what}; the job was stopped -- check the core and run it again")
+    finally:
+        changed.cancel()
+
+
+async def measure_waypoint(
+    link: CoreLink,
+    positioner: JobPositioner,
+    registration: Registration,
+    pose_ring: np.ndarray,
+    *,
+    samples: int,
+    settle_s: float,
+    speed_mm_s: float | None,
+    sample_timeout_s: float,
+    epoch: int,
+    what: str,
+) -> Measurement:
+    """Visit a waypoint, wait, average ``samples`` valid fresh samples' raw lengths, read the robot."""
+    await guarded(link, epoch, positioner.move_to_ring(pose_ring, speed_mm_s), f"the move to {what}")
+    if settle_s > 0:
+        await asyncio.sleep(settle_s)
+    try:
+        got = await guarded(link, epoch, link.collect(samples, sample_timeout_s), f"sampling at {what}")
+    except TimeoutError as exc:
+        raise JobFailed(f"at {what}: {exc}; is the rig homed and the board answering?") from None
+    L = np.array([s.lengths_mm for s in got], dtype=float)
+    pose_robot = await guarded(link, epoch, positioner.robot_pose(), f"reading the robot at {what}")
+    return Measurement(
+        raw_lengths_mm=L.mean(axis=0),
+        raw_std_mm=L.std(axis=0),
+        n_samples=len(got),
+        pose_robot=pose_robot,
+        pose_ring=registration.ring_pose(pose_robot),
+        seq_first=got[0].seq,
+        seq_last=got[-1].seq,
+    )

@@ -1,0 +1,1 @@
+"""One router per concern: health, status, homing, calibrations, evaluations, jobs, metrics."""

@@ -1,0 +1,86 @@
+"""``/api/v1/calibrations``: the versioned store, calibration jobs (plan or dataset), activation and rollback."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import PlainTextResponse
+
+from ..datasets import csv_from_dataset, dataset_from_upload
+from ..errors import NotFound
+from ..models import CalibrationRequest
+from .deps import AUTH, Svc, job_ref
+
+router = APIRouter(prefix="/api/v1/calibrations", tags=["calibrations"])
+
+
+@router.get("", summary="every stored calibration (oldest first) and which is active")
+async def list_calibrations(svc: Svc) -> dict:
+    records, problems = svc.store.list()
+    return {
+        "active": svc.store.active_id(),
+        "calibrations": [r.summary() for r in records],
+        "problems": problems,
+    }
+
+
+@router.get("/active", summary="the active calibration (pointer and record)")
+async def active_calibration(svc: Svc) -> dict:
+    pointer = svc.store.active()
+    if pointer is None:
+        raise NotFound("no calibration has been activated yet; POST /api/v1/calibrations/{id}/activate")
+    return {"pointer": pointer, "calibration": svc.store.get(pointer["id"]).to_dict()}
+
+
+@router.post("", status_code=202, dependencies=AUTH, summary="start a calibration job: a plan or a dataset")
+async def start_calibration(svc: Svc, req: CalibrationRequest) -> dict:
+    return job_ref(svc.start_calibration(req))
+
+
+@router.post(
+    "/upload",
+    status_code=202,
+    dependencies=AUTH,
+    summary="upload a dataset (application/json or text/csv body) and solve it offline",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/Dataset"}},
+                "text/csv": {"schema": {"type": "string"}},
+            },
+        }
+    },
+)
+async def upload_dataset(
+    svc: Svc,
+    request: Request,
+    holdout_every: int = Query(5, ge=2, le=100),
+    activate: bool = Query(False),
+    initial: str = Query("designed", max_length=96),
+    note: str = Query("", max_length=2000),
+) -> dict:
+    body = await request.body()
+    ds = dataset_from_upload(body, request.headers.get("content-type", ""))
+    req = CalibrationRequest(dataset=ds, holdout_every=holdout_every, activate=activate, initial=initial, note=note)
+    return job_ref(svc.start_calibration(req))
+
+
+@router.get("/{cal_id}", summary="one calibration: geometry, dataset hash, report")
+async def get_calibration(svc: Svc, cal_id: str) -> dict:
+    return svc.store.get(cal_id).to_dict()
+
+
+@router.get("/{cal_id}/dataset", summary="the dataset a calibration was solved from (JSON, or CSV with ?format=csv)")
+async def get_dataset(svc: Svc, cal_id: str, format: str = Query("json", pattern="^(json|csv)$")):
+    rec = svc.store.get(cal_id)
+    if rec.source == "import":
+        raise NotFound(f"calibration {cal_id!r} was imported from a file; it has no dataset")
+    ds = svc.store.get_dataset(rec.dataset_sha256)
+    if format == "csv":
+        return PlainTextResponse(csv_from_dataset(ds["raw_lengths_mm"], ds["poses"]), media_type="text/csv")
+    return ds
+
+
+@router.post("/{cal_id}/activate", dependencies=AUTH, summary="activate a stored calibration (or roll back to one)")
+async def activate(svc: Svc, cal_id: str) -> dict:
+    return await svc.activate(cal_id)

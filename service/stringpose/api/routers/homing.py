@@ -1,0 +1,26 @@
+"""``/api/v1/homing``: start a homing job; read the saved homing."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from ..models import HomingRequest
+from .deps import AUTH, Svc, job_ref
+
+router = APIRouter(prefix="/api/v1/homing", tags=["homing"])
+
+
+@router.post("", status_code=202, dependencies=AUTH, summary="start a homing job")
+async def start_homing(svc: Svc, req: HomingRequest | None = None) -> dict:
+    job = svc.start_homing(req or HomingRequest(timeout_s=svc.homing_timeout_s))
+    return job_ref(job)
+
+
+@router.get("", summary="saved homing and the core's homing state")
+async def get_homing(svc: Svc) -> dict:
+    saved = svc.homing_file.load()
+    st = svc.link.status
+    return {
+        "saved": None if saved is None else saved.to_dict(),
+        "core": None if st is None else {"homed": st.homed, "homing_mode": st.homing_mode},
+    }

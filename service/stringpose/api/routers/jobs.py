@@ -1,0 +1,37 @@
+"""``/api/v1/jobs``: progress, result, error and cancel of any job."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query
+
+from .deps import AUTH, Svc
+
+router = APIRouter(prefix="/api/v1/jobs", tags=["jobs"])
+
+
+@router.get("", summary="all jobs since the API started (newest last)")
+async def list_jobs(svc: Svc) -> dict:
+    return {"jobs": [j.to_dict(with_result=False) for j in svc.jobs.list()]}
+
+
+@router.get("/{job_id}", summary="a job: state, progress (k of n, time left), result or error")
+async def get_job(svc: Svc, job_id: str, wait_s: float = Query(0.0, ge=0.0, le=30.0)) -> dict:
+    job = svc.jobs.get(job_id)
+    if wait_s > 0 and not job.done:
+        await svc.jobs.wait(job_id, wait_s)
+    return job.to_dict()
+
+
+@router.delete("/{job_id}", dependencies=AUTH, summary="cancel a job")
+async def delete_job(svc: Svc, job_id: str) -> dict:
+    return _cancel(job_id, svc)
+
+
+@router.post("/{job_id}/cancel", dependencies=AUTH, summary="cancel a job")
+async def cancel_job(svc: Svc, job_id: str) -> dict:
+    return _cancel(job_id, svc)
+
+
+def _cancel(job_id: str, svc) -> dict:
+    job = svc.jobs.cancel(job_id)
+    return {"id": job.id, "state": job.state, "cancel_requested": True}

@@ -1,0 +1,84 @@
+"""``/api/v1/status``: core alive (liveliness), board link, loop rate and lateness, homed, calibration, sample age."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+
+from fastapi import APIRouter, Request
+
+from stringpose_client.messages import Flags
+
+from .deps import Svc
+
+router = APIRouter(prefix="/api/v1", tags=["status"])
+
+
+def flag_names(flags: int) -> list[str]:
+    return [f.name for f in Flags if f.value and flags & f.value and f.name]
+
+
+@router.get("/status", summary="health of the rig as this API sees it")
+async def get_status(svc: Svc, request: Request) -> dict:
+    snap = svc.link.snapshot()
+    st = snap["status"]
+    pose = snap["pose"]
+    running = svc.jobs.running(svc.rig_id)
+    saved_homing = svc.homing_file.load()
+    try:
+        active = svc.store.active_id()
+    except Exception as exc:  # a damaged pointer shows here rather than breaking /status
+        active = f"<unreadable: {exc}>"
+    out = {
+        "rig_id": svc.rig_id,
+        "t_ns": time.time_ns(),
+        "core": {
+            "alive": snap["core_alive"],
+            "epoch": snap["core_epoch"],
+            "liveliness_key": svc.link.keys.alive,
+            "status_age_s": snap["status_age_s"],
+            "endpoints": svc.link.connect,
+        },
+        "board_link": st.board_link if st else None,
+        "board_info": st.board_info if st else None,
+        "loop": None
+        if st is None
+        else {
+            "rate_hz": st.rate_hz,
+            "target_rate_hz": st.target_rate_hz,
+            "lateness_p50_us": st.lateness_p50_us,
+            "lateness_p99_us": st.lateness_p99_us,
+            "lateness_max_us": st.lateness_max_us,
+            "missed_ticks": st.missed_ticks,
+            "late_ticks": st.late_ticks,
+            "board_timeouts": st.board_timeouts,
+            "board_errors": st.board_errors,
+            "fk_failures": st.fk_failures,
+            "valid_fraction": st.valid_fraction,
+        },
+        "homed": st.homed if st else None,
+        "homing_mode": st.homing_mode if st else None,
+        "saved_homing": None if saved_homing is None else saved_homing.to_dict(),
+        "calibration": {"core": st.calibration if st else None, "store_active": active},
+        "last_sample": None
+        if pose is None
+        else {
+            "age_s": snap["pose_age_s"],
+            "seq": pose.seq,
+            "valid": pose.valid,
+            "flags": pose.flags,
+            "flag_names": flag_names(pose.flags),
+            "calibration": pose.calibration,
+            "wall_clock_age_s": (time.time_ns() - pose.t_ns) / 1e9,
+        },
+        "samples_received": snap["pose_count"],
+        "job": None if running is None else {"id": running.id, "kind": running.kind, "state": running.state},
+        "positioner": {
+            "kind": getattr(svc.positioner, "name", "?"),
+            "error": request.app.state.positioner_error,
+        },
+        "resync": svc.resync_log[-1] if svc.resync_log else None,
+    }
+    if st is not None:
+        out["core_status"] = {k: v for k, v in asdict(st).items() if k not in ("board_info",)}
+    return out
