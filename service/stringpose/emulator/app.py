@@ -1,0 +1,426 @@
+"""The emulator process's core: the rig twin, the DQLA board on UDP, the emulated UR3, faults, commands, truth.
+
+Everything runs on one asyncio loop (single-threaded state): the UDP endpoint answers each datagram as it
+arrives; a 1 kHz tick (timerfd) advances the twin's knots, checks index crossings and publishes the ground
+truth; Zenoh command queries (which arrive on Zenoh's threads) are handed to the loop and answered from there.
+
+The UDP path is kept short: decode (fpga codec), interpolate six lengths, build the reply, send. The tick's
+work (one pose evaluation, msgpack, one Zenoh put with congestion control DROP) takes tens of microseconds
+and runs between datagrams, so a reply waits at most that long behind it; bench/udp.py measures the effect.
+
+Commands (``handle_command(verb, payload) -> reply map``; on Zenoh: ``stringpose/<rig>/emulator/cmd/<verb>``):
+see ``COMMAND_HELP``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from ..config import Settings, load_geometry
+from ..rig.model import RigModel
+from .board import DqlaBoard
+from .faults import KINDS as REPLY_FAULTS
+from .faults import ReplyFaults
+from .motion import HoldMotion, ReplayMotion, WalkMotion, WalkParams, replay_from_file
+from .robot import EmulatedUR3
+from .ticker import PeriodicTicker
+from .twin import RigTwin
+
+WIRE_VERSION = 1
+
+COMMAND_HELP = {
+    "move": "{pose: [x,y,z mm, a_z,a_y,a_x rad] (ring frame), speed_mm_s?, speed_deg_s?} -> {duration_s}",
+    "motion": "{kind: hold|walk|replay, walk params (step_hz, bob_mm, ...)?, file?|table?, loop?} -> {motion}",
+    "gesture": "{kind: homing, speed_mm_s?=30, hold_s?=0.2, margin_mm?=3, sequential?=false, legs?} -> "
+               "{duration_s, low_mm}",
+    "fault": "{kind: drop|delay|corrupt|duplicate|silent|detach|glitch|clear, ...} -> {faults}",
+    "robot_pose": "{} -> {pose_robot_frame, settled}",
+    "state": "{} -> everything (truth, board, robot, faults, stats)",
+    "power_cycle": "{down_ms?=0} -> board reset: counters restart at 0 at the current lengths",
+}
+
+
+class CommandError(ValueError):
+    """A command with a bad payload; the message says what was wrong and what to do."""
+
+
+@dataclass
+class UdpStats:
+    datagrams: int = 0
+    replies: int = 0
+    sent: int = 0
+    internal_errors: int = 0
+    socket_errors: int = 0
+    down: int = 0
+    last_error: str = ""
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class BoardEndpoint(asyncio.DatagramProtocol):
+    """The board's UDP socket: one reply per read request, through the reply faults."""
+
+    def __init__(self, emu: Emulator) -> None:
+        self.emu = emu
+        self.transport: asyncio.DatagramTransport | None = None
+        self.stats = UdpStats()
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        t = time.monotonic_ns()
+        st = self.stats
+        st.datagrams += 1
+        emu = self.emu
+        try:
+            faults = emu.faults
+            if faults.any and faults.silent:
+                faults.counts["silenced"] += 1
+                return
+            if t < emu.down_until_ns:
+                st.down += 1
+                return
+            reply = emu.board.respond(data, t, t)
+            if reply is None:
+                return
+            st.replies += 1
+            if not faults.any:
+                self.transport.sendto(reply, addr)  # type: ignore[union-attr]
+                st.sent += 1
+                return
+            loop = emu.loop
+            for delay, d in faults.apply(reply):
+                if delay > 0:
+                    loop.call_later(delay, self._send_late, d, addr)  # type: ignore[union-attr]
+                else:
+                    self.transport.sendto(d, addr)  # type: ignore[union-attr]
+                    st.sent += 1
+        except Exception as exc:  # nothing a datagram does may stop the board
+            st.internal_errors += 1
+            st.last_error = f"{type(exc).__name__}: {exc}"
+
+    def _send_late(self, data: bytes, addr) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(data, addr)
+            self.stats.sent += 1
+
+    def error_received(self, exc: Exception) -> None:
+        # e.g. ICMP port unreachable after a client went away: count, carry on
+        self.stats.socket_errors += 1
+        self.stats.last_error = f"{type(exc).__name__}: {exc}"
+
+
+def _num(payload: dict, key: str, default: float | None, lo: float, hi: float, what: str) -> float | None:
+    v = payload.get(key, default)
+    if v is None:
+        return None
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise CommandError(f"{what}: {key} must be a number, got {v!r}") from None
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise CommandError(f"{what}: {key} must be in [{lo:g}, {hi:g}], got {v}")
+    return v
+
+
+def _legs(payload: dict, what: str, default_all: bool = True) -> list[int]:
+    if "leg" in payload and "legs" in payload:
+        raise CommandError(f"{what}: give either leg or legs, not both")
+    if "leg" in payload:
+        raw = [payload["leg"]]
+    elif "legs" in payload and payload["legs"] is not None:
+        raw = payload["legs"]
+        if not isinstance(raw, (list, tuple)):
+            raise CommandError(f"{what}: legs must be a list of leg indices 0..5, got {raw!r}")
+    elif default_all:
+        return list(range(6))
+    else:
+        raise CommandError(f"{what}: which string? give leg (0..5, leg order) or legs: [...]")
+    out = []
+    for v in raw:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 5:
+            raise CommandError(f"{what}: leg {v!r} is not a leg index 0..5 (leg order, 0-based)")
+        out.append(v)
+    return sorted(set(out))
+
+
+class Emulator:
+    """State and behaviour of one emulated rig (board + twin + robot + faults)."""
+
+    def __init__(self, settings: Settings, *, seed: int | None = None, clock_ns=time.monotonic_ns) -> None:
+        cfg = settings.emulator
+        self.settings = settings
+        self.rig_id = settings.rig.id
+        self.seed = cfg.seed if seed is None else seed
+        self.clock_ns = clock_ns
+        geometry = load_geometry(cfg.true_geometry)
+        enc = settings.rig.encoder.to_spec()
+        self.rig = RigModel(geometry, encoder=enc, noise_mm=cfg.noise_mm, robot_error_mm=cfg.robot_error_mm,
+                            seed=self.seed)
+        now = clock_ns()
+        self.robot = EmulatedUR3(cfg.robot_registration_pose, error_mm=cfg.robot_error_mm,
+                                 error_rad=self.rig.robot_error_rad, speed_mm_s=cfg.robot_speed_mm_s,
+                                 seed=self.seed + 11)
+        self.twin = RigTwin(self.rig, self.robot, epoch_ns=now)
+        self.board = DqlaBoard(self.twin, enc, channels=settings.board.channels, directions=settings.board.directions,
+                               board_id=cfg.board_id, node=cfg.node, noise_mm=cfg.noise_mm,
+                               index_halfwidth_counts=cfg.index_halfwidth_counts, ip_address=cfg.host
+                               if _is_ipv4(cfg.host) else "127.0.0.1", seed=self.seed + 3, clock_ns=clock_ns)
+        self.faults = ReplyFaults(seed=self.seed + 5)
+        self.glitch: dict[str, Any] = {}
+        self.down_until_ns = 0
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.endpoint: BoardEndpoint | None = None
+        self.ticker: PeriodicTicker | None = None
+        self.publish = None  # callable(bytes) set by the Zenoh link
+        self.truth_seq = 0
+        self.tick_cost_ns_max = 0
+        self.tick_cost_ns_sum = 0
+        if cfg.motion == "walk":
+            self.twin.set_motion(WalkMotion(WalkParams.from_dict(dict(cfg.walk))), now)
+        elif cfg.motion == "replay":
+            if cfg.replay_file is None:
+                raise ValueError("emulator motion 'replay' needs emulator.replay_file (a CSV or .npy of t_s + pose)")
+            self.twin.set_motion(replay_from_file(cfg.replay_file, loop=cfg.replay_loop), now)
+
+    # ---------------------------------------------------------------- lifecycle
+    async def start(self, host: str, port: int, tick_hz: float = 1000.0) -> tuple[str, int]:
+        self.loop = asyncio.get_running_loop()
+        transport, proto = await self.loop.create_datagram_endpoint(lambda: BoardEndpoint(self), local_addr=(host,
+                                                                                                            port))
+        self.endpoint = proto
+        self.ticker = PeriodicTicker(int(1e9 / tick_hz), self._on_tick)
+        self.ticker.start()
+        return transport.get_extra_info("sockname")[:2]
+
+    def stop(self) -> None:
+        if self.ticker is not None:
+            self.ticker.stop()
+        if self.endpoint is not None and self.endpoint.transport is not None:
+            self.endpoint.transport.close()
+
+    # ---------------------------------------------------------------- the tick
+    def _on_tick(self, t_mono_ns: int, expirations: int) -> None:
+        t0 = time.perf_counter_ns()
+        try:
+            t_k, pose_k, L_k = self.twin.tick(t_mono_ns)
+            if self.publish is not None:
+                self.publish(msgpack.packb(self.truth(t_k, pose_k, L_k), use_bin_type=True))
+            else:
+                self.board.update_latches(t_mono_ns)
+        except Exception as exc:  # the tick must go on
+            if self.endpoint is not None:
+                self.endpoint.stats.internal_errors += 1
+                self.endpoint.stats.last_error = f"tick: {type(exc).__name__}: {exc}"
+        dt = time.perf_counter_ns() - t0
+        self.tick_cost_ns_sum += dt
+        if dt > self.tick_cost_ns_max:
+            self.tick_cost_ns_max = dt
+
+    def truth(self, t_mono_ns: int, pose: tuple[float, ...] | None = None,
+              lengths: list[float] | None = None) -> dict[str, Any]:
+        """The ground truth now (the truth message's fields); also brings the index latches up to date.
+
+        pose: true helmet pose T_B_H [t_mm, euler_zyx_rad]; raw_lengths_mm: true string lengths as the encoders
+        measure them (geometric - dL, no noise); robot_pose: what the UR3 reports, expressed in the ring frame
+        (with its error); positions_exact: noiseless board counter positions (unwrapped counts)."""
+        twin = self.twin
+        board = self.board
+        t_s = twin.t_s(t_mono_ns)
+        L = twin.lengths_now(t_mono_ns) if lengths is None else lengths
+        if pose is None:
+            pose = twin.pose_at(t_s)
+        exact = [L[i] * k[0] for i, k in enumerate(board._leg_consts)]
+        board.update_latches(t_mono_ns, exact)
+        strings = twin.strings
+        self.truth_seq += 1
+        return {
+            "v": WIRE_VERSION,
+            "seq": self.truth_seq,
+            "t_ns": time.time_ns(),
+            "t_mono_ns": t_mono_ns,
+            "board_ticks": board.board_ticks(t_mono_ns),
+            "pose": list(pose),
+            "raw_lengths_mm": L,
+            "robot_pose": list(self.robot.reported_pose_ring_frame(t_s)),
+            "robot_settled": self.robot.settled_at(t_s),
+            "positions_exact": board.positions_exact(t_mono_ns, exact),
+            "motion": twin.motion.kind,
+            "gesture_active": strings.gesture_active(t_s),
+            "detached": strings.detached() if strings.any_override() else [],
+        }
+
+    def truth_bytes(self, t_mono_ns: int) -> bytes:
+        return msgpack.packb(self.truth(t_mono_ns), use_bin_type=True)
+
+    # ---------------------------------------------------------------- commands
+    def handle_command(self, verb: str, payload: dict) -> dict[str, Any]:
+        """One command -> reply map {"ok": bool, "error"?: str, ...}. Never raises."""
+        fn = getattr(self, f"cmd_{verb}", None)
+        if fn is None:
+            return {"ok": False, "error": f"unknown emulator command {verb!r}; commands: {sorted(COMMAND_HELP)}"}
+        if not isinstance(payload, dict):
+            return {"ok": False, "error": f"{verb}: payload must be a msgpack map, got {type(payload).__name__}"}
+        try:
+            out = fn(payload)
+        except (CommandError, ValueError) as exc:
+            return {"ok": False, "error": str(exc)}
+        except Exception as exc:  # a bug: report it, keep running
+            return {"ok": False, "error": f"{verb}: internal error {type(exc).__name__}: {exc}"}
+        return {"ok": True, **out}
+
+    def _now(self) -> tuple[int, float]:
+        t = self.clock_ns()
+        return t, self.twin.t_s(t)
+
+    def cmd_move(self, p: dict) -> dict:
+        if "pose" not in p:
+            raise CommandError("move: pose [x, y, z mm, a_z, a_y, a_x rad] (ring frame) is required")
+        t, ts = self._now()
+        self.board.update_latches(t)
+        speed = _num(p, "speed_mm_s", None, 1e-6, 500.0, "move")
+        wspeed = _num(p, "speed_deg_s", None, 1e-6, 180.0, "move")
+        duration = self.robot.move_to(p["pose"], ts, speed, wspeed)
+        self.twin.invalidate()
+        return {"duration_s": duration, "target": list(self.robot.target)}
+
+    def cmd_motion(self, p: dict) -> dict:
+        kind = p.get("kind")
+        t, _ = self._now()
+        self.board.update_latches(t)
+        params = {k: v for k, v in p.items() if k not in ("kind", "v")}
+        if kind == "hold":
+            m = HoldMotion()
+        elif kind == "walk":
+            m = WalkMotion(WalkParams.from_dict(params.get("params", params)))
+        elif kind == "replay":
+            loop = bool(params.get("loop", True))
+            if "file" in params:
+                m = replay_from_file(Path(str(params["file"])), loop=loop)
+            elif "table" in params:
+                m = ReplayMotion(np.asarray(params["table"], dtype=float), loop=loop, source="inline table")
+            else:
+                raise CommandError("motion replay: give file (CSV or .npy path) or table ([[t_s, x, y, z, a_z, a_y, "
+                                   "a_x], ...])")
+        else:
+            raise CommandError(f"motion: kind must be hold, walk or replay, got {kind!r}")
+        self.twin.set_motion(m, t)
+        return {"motion": m.describe()}
+
+    def cmd_gesture(self, p: dict) -> dict:
+        kind = p.get("kind", "homing")
+        if kind != "homing":
+            raise CommandError(f"gesture: kind must be 'homing', got {kind!r}")
+        t, ts = self._now()
+        self.board.update_latches(t)
+        speed = _num(p, "speed_mm_s", 30.0, 0.1, 1000.0, "gesture")
+        hold = _num(p, "hold_s", 0.2, 0.0, 10.0, "gesture")
+        margin = _num(p, "margin_mm", 3.0, 0.5, 10.0, "gesture")
+        legs = _legs(p, "gesture")
+        first = self.rig.encoder.first_index_mm
+        low = [max(self.twin.strings.min_len_mm + 0.5, first[i] - margin) for i in range(6)]
+        current = self.twin.pose_raw_lengths(self.twin.pose_at(ts))
+        duration = self.twin.strings.start_homing(ts, current, low, speed_mm_s=speed, hold_s=hold,
+                                                  sequential=bool(p.get("sequential", False)), legs=legs)
+        self.twin.invalidate()
+        return {"duration_s": duration, "low_mm": [low[i] for i in range(6)], "legs": legs}
+
+    def cmd_fault(self, p: dict) -> dict:
+        kind = p.get("kind")
+        params = {k: v for k, v in p.items() if k not in ("kind", "v")}
+        t, ts = self._now()
+        self.board.update_latches(t)
+        if kind in REPLY_FAULTS:
+            self.faults.set(kind, params)
+        elif kind == "detach":
+            legs = _legs(params, "fault detach", default_all=False)
+            speed = _num(params, "speed_mm_s", 500.0, 1.0, 5000.0, "fault detach")
+            now_len = self.twin.lengths_now(t)
+            for i in legs:
+                self.twin.strings.detach(ts, i, now_len[i], speed)
+            self.twin.invalidate()
+        elif kind == "glitch":
+            legs = _legs(params, "fault glitch")
+            jump = params.get("jump_counts", 400)
+            if isinstance(jump, bool) or not isinstance(jump, int) or not 1 <= abs(jump) <= 1 << 22:
+                raise CommandError(f"fault glitch: jump_counts must be a nonzero integer count, got {jump!r}")
+            if params.get("persistent", False):
+                self.board.slip(tuple(legs), jump)
+            else:
+                prob = _num(params, "probability", 0.01, 0.0, 1.0, "fault glitch")
+                self.board.spike_probability = prob or 0.0
+                self.board.spike_jump = abs(jump)
+                self.board.spike_legs = tuple(legs)
+                self.glitch = {"legs": legs, "jump_counts": abs(jump), "probability": prob}
+        elif kind == "clear":
+            what = params.get("what", params.get("fault"))
+            if what is not None and what not in (*REPLY_FAULTS, "detach", "glitch"):
+                raise CommandError(f"fault clear: what must be one of {[*REPLY_FAULTS, 'detach', 'glitch']} or "
+                                   f"absent (all), got {what!r}")
+            if what in (None, *REPLY_FAULTS):
+                self.faults.clear(what)
+            if what in (None, "detach"):
+                legs = _legs(params, "fault clear") if what == "detach" else list(range(6))
+                for i in legs:
+                    self.twin.strings.reattach(ts, i)
+                self.twin.invalidate()
+            if what in (None, "glitch"):
+                self.board.spike_probability = 0.0
+                self.glitch = {}
+        else:
+            raise CommandError(f"fault: kind must be one of {[*REPLY_FAULTS, 'detach', 'glitch', 'clear']}, "
+                               f"got {kind!r}")
+        return {"faults": self.faults_state()}
+
+    def faults_state(self) -> dict:
+        return {**self.faults.describe(), "detached": self.twin.strings.detached(), "glitch": dict(self.glitch)}
+
+    def cmd_robot_pose(self, p: dict) -> dict:
+        _, ts = self._now()
+        return {"pose_robot_frame": list(self.robot.reported_pose_robot_frame(ts)),
+                "settled": self.robot.settled_at(ts)}
+
+    def cmd_power_cycle(self, p: dict) -> dict:
+        down = _num(p, "down_ms", 0.0, 0.0, 60_000.0, "power_cycle") or 0.0
+        t, _ = self._now()
+        self.board.update_latches(t)
+        self.board.power_on(t)
+        self.down_until_ns = t + int(down * 1e6)
+        return {"power_cycles": self.board.power_cycles, "origin_abs_counts": list(self.board.origin)}
+
+    def cmd_state(self, p: dict) -> dict:
+        t, ts = self._now()
+        ep = self.endpoint
+        tk = self.ticker
+        return {
+            "rig": self.rig_id,
+            "truth": self.truth(t),
+            "board": self.board.describe(t),
+            "robot": self.robot.describe(ts),
+            "motion": self.twin.motion.describe(),
+            "faults": self.faults_state(),
+            "udp": {} if ep is None else {k: v for k, v in vars(ep.stats).items() if k != "extra"},
+            "tick": {} if tk is None else {"kind": tk.kind, "ticks": tk.ticks, "missed": tk.missed,
+                                           "cost_us_max": self.tick_cost_ns_max / 1e3,
+                                           "cost_us_mean": self.tick_cost_ns_sum / max(tk.ticks, 1) / 1e3},
+            # absolute_count = leg count (board count x direction) + offset  (the homing contract)
+            "true_homing_offsets_counts": [self.board.directions[i] * self.board.origin[i] for i in range(6)],
+            "commands": COMMAND_HELP,
+        }
+
+
+def _is_ipv4(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return isinstance(ipaddress.ip_address(host), ipaddress.IPv4Address)
+    except ValueError:
+        return False

@@ -1,0 +1,120 @@
+"""``stringpose emulator``: an emulated DQLA board on UDP, backed by the rig twin and an emulated UR3.
+
+    stringpose emulator [--config FILE] [--host 127.0.0.1] [--port 1394] [--rig rig1]
+                        [--zenoh-connect EP ...] [--zenoh-listen EP ...] [--motion hold|walk|replay]
+                        [--seed N] [--replay-file F] [--no-zenoh] [--loop auto|asyncio|uvloop]
+
+Zenoh: with ``--zenoh-connect`` it connects to those endpoints; with only ``--zenoh-listen`` it listens
+there; with neither it connects where the config says the core listens (default tcp/127.0.0.1:7447), in
+peer mode, so it starts whether or not the core is up yet. ``--no-zenoh``: UDP only (no truth, no commands).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML config file (default: built-in defaults)")
+    p.add_argument("--host", help="UDP address to bind (default: emulator.host, 127.0.0.1)")
+    p.add_argument("--port", type=int, help="UDP port (default: emulator.port, 1394)")
+    p.add_argument("--rig", help="rig id for the Zenoh keys (default: rig.id)")
+    p.add_argument("--zenoh-connect", nargs="*", metavar="EP", default=None, help="Zenoh endpoints to connect to")
+    p.add_argument("--zenoh-listen", nargs="*", metavar="EP", default=None, help="Zenoh endpoints to listen on")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), help="Zenoh mode (default: zenoh.mode)")
+    p.add_argument("--no-zenoh", action="store_true", help="UDP only: no truth publishing, no commands")
+    p.add_argument("--motion", choices=("hold", "walk", "replay"), help="initial motion (default: emulator.motion)")
+    p.add_argument("--replay-file", help="CSV or .npy of t_s, x, y, z (mm), a_z, a_y, a_x (rad) for --motion replay")
+    p.add_argument("--seed", type=int, help="random seed (noise, robot error, faults)")
+    p.add_argument("--board-id", type=int, help="board id (rotary switch) 0..15")
+    p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
+                   help="event loop (auto: uvloop when installed)")
+
+
+def _settings(args: argparse.Namespace):
+    from ..config import load_settings
+
+    s = load_settings(args.config)
+    emu = {}
+    for key, attr in (("host", "host"), ("port", "port"), ("motion", "motion"), ("replay_file", "replay_file"),
+                      ("seed", "seed"), ("board_id", "board_id")):
+        v = getattr(args, attr)
+        if v is not None:
+            emu[key] = v
+    updates = {}
+    if emu:
+        updates["emulator"] = s.emulator.model_validate({**s.emulator.model_dump(), **emu})
+    if args.rig:
+        updates["rig"] = s.rig.model_validate({**s.rig.model_dump(), "id": args.rig})
+    return s.model_copy(update=updates) if updates else s
+
+
+def _zenoh_endpoints(args: argparse.Namespace, settings) -> tuple[str, list[str], list[str]]:
+    z = settings.zenoh
+    mode = args.zenoh_mode or z.mode
+    if args.zenoh_connect:
+        return mode, list(args.zenoh_connect), list(args.zenoh_listen or [])
+    if args.zenoh_listen:
+        return mode, [], list(args.zenoh_listen)
+    # default: connect where the core listens (or where the config says to connect)
+    return mode, list(z.connect or z.listen), []
+
+
+async def _amain(args: argparse.Namespace) -> int:
+    from .app import Emulator
+
+    settings = _settings(args)
+    cfg = settings.emulator
+    emu = Emulator(settings)
+    host, port = await emu.start(cfg.host, cfg.port, cfg.tick_hz)
+    link = None
+    if not args.no_zenoh:
+        from .zenoh_link import ZenohLink
+
+        mode, connect, listen = _zenoh_endpoints(args, settings)
+        link = ZenohLink(emu, mode=mode, connect=connect, listen=listen, config_file=settings.zenoh.config_file)
+        zdesc = f"zenoh {mode} connect={connect} listen={listen} keys stringpose/{emu.rig_id}/emulator/..."
+    else:
+        zdesc = "zenoh off"
+    loop_name = type(asyncio.get_running_loop()).__module__.split(".")[0]
+    print(f"stringpose emulator: DQLA board id {cfg.board_id} on udp {host}:{port} ({loop_name} loop, "
+          f"tick {emu.ticker.kind} {cfg.tick_hz:g} Hz, motion {emu.twin.motion.kind}); {zdesc}", flush=True)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        await stop.wait()
+    finally:
+        st = emu.endpoint.stats if emu.endpoint else None
+        if link is not None:
+            link.close()
+        emu.stop()
+        if st is not None:
+            print(f"stringpose emulator: stopped; datagrams {st.datagrams}, replies {st.replies}, "
+                  f"board {emu.board.stats}", flush=True)
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    runner = asyncio.run
+    if args.loop in ("auto", "uvloop"):
+        try:
+            import uvloop
+        except ImportError:
+            if args.loop == "uvloop":
+                print("stringpose emulator: --loop uvloop but uvloop is not installed (pip install uvloop)",
+                      file=sys.stderr)
+                return 2
+        else:
+            runner = uvloop.run
+    try:
+        return runner(_amain(args))
+    except (ValueError, OSError) as exc:
+        print(f"stringpose emulator: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,168 @@
+"""String-level events that a helmet pose cannot express: the homing gesture and a detached string.
+
+A pose trajectory inside the ±15 mm clearance never brings a string near its first index pulse (about 12 mm
+from the encoder body, while the strings are ~40 mm long at the nominal pose), so the emulator models these at
+the level of each string's length:
+
+* Homing gesture (``start_homing``): the operator unhooks each string, lets it be drawn back towards the encoder
+  body until it is ``margin_mm`` below its first index pulse, holds ``hold_s`` and lets it out again to its
+  attachment point. The length follows ``pose_length(t) - r(t)`` where the retraction ``r(t)`` ramps up at
+  ``speed_mm_s``, holds, and ramps back to 0: every first index pulse is passed twice (down and up). All
+  strings move together (each with its own depth), or one after the other with ``sequential``.
+* Detach (``detach``): the string comes off the helmet and its spring reels it in: the length falls at
+  ``speed_mm_s`` (fast) to ``min_len_mm`` (the string stop, ~0) and stays there whatever the pose does.
+  ``reattach`` lets it out again at a finite speed until it meets its attachment point, then it follows the
+  pose.
+
+``lengths_at(t, pose_lengths)`` applies all of this to the six pose-driven lengths. Plain floats, no numpy.
+"""
+
+from __future__ import annotations
+
+import bisect
+
+N = 6
+
+
+class _Ramp:
+    """Piecewise-linear function of time from knots [(t, value), ...]; constant outside."""
+
+    __slots__ = ("t", "v")
+
+    def __init__(self, knots: list[tuple[float, float]]) -> None:
+        self.t = [k[0] for k in knots]
+        self.v = [k[1] for k in knots]
+
+    def at(self, t: float) -> float:
+        ts = self.t
+        if t <= ts[0]:
+            return self.v[0]
+        if t >= ts[-1]:
+            return self.v[-1]
+        i = bisect.bisect_right(ts, t) - 1
+        f = (t - ts[i]) / (ts[i + 1] - ts[i])
+        return self.v[i] + f * (self.v[i + 1] - self.v[i])
+
+    @property
+    def end(self) -> float:
+        return self.t[-1]
+
+
+class StringEvents:
+    """Per-string overrides of the pose-driven lengths (see module docstring)."""
+
+    def __init__(self, min_len_mm: float = 0.5, max_len_mm: float = 200.0) -> None:
+        self.min_len_mm = min_len_mm
+        self.max_len_mm = max_len_mm
+        self._retract: list[_Ramp | None] = [None] * N
+        self._detached: list[_Ramp | None] = [None] * N  # absolute length while detached
+        self._reattach: list[_Ramp | None] = [None] * N  # absolute length cap while being let out again
+        self.gesture_end_s = -1.0
+        self.gestures = 0
+        self._n_overrides = 0
+
+    # ---------------------------------------------------------------- evaluation
+    def lengths_at(self, t_s: float, pose_lengths: list[float]) -> list[float]:
+        """t (s), six pose-driven string lengths (mm) -> six actual string lengths (mm)."""
+        out = list(pose_lengths)
+        lo, hi = self.min_len_mm, self.max_len_mm
+        for i in range(N):
+            L = out[i]
+            r = self._retract[i]
+            if r is not None:
+                L -= r.at(t_s)
+            d = self._detached[i]
+            if d is not None:
+                L = d.at(t_s)
+            else:
+                c = self._reattach[i]
+                if c is not None:
+                    cap = c.at(t_s)
+                    if cap < L:
+                        L = cap
+            out[i] = lo if lo > L else (hi if hi < L else L)
+        return out
+
+    def active(self, t_s: float) -> bool:
+        return t_s < self.gesture_end_s or any(d is not None for d in self._detached) or any(
+            c is not None and t_s < c.end for c in self._reattach)
+
+    def any_override(self) -> bool:
+        """True while any string does not simply follow the pose (O(1): kept up to date by every change)."""
+        return self._n_overrides > 0
+
+    def _recount(self) -> None:
+        self._n_overrides = sum(x is not None for x in (*self._retract, *self._detached, *self._reattach))
+
+    def gesture_active(self, t_s: float) -> bool:
+        return t_s < self.gesture_end_s
+
+    def detached(self) -> list[int]:
+        return [i for i in range(N) if self._detached[i] is not None]
+
+    def prune(self, t_s: float) -> None:
+        """Forget ramps that have ended and returned to 'follow the pose'."""
+        for i in range(N):
+            r = self._retract[i]
+            if r is not None and t_s >= r.end and r.v[-1] == 0.0:
+                self._retract[i] = None
+            c = self._reattach[i]
+            if c is not None and t_s >= c.end:
+                self._reattach[i] = None
+        self._recount()
+
+    # ---------------------------------------------------------------- commands
+    def start_homing(self, t_s: float, current_lengths: list[float], low_mm: list[float], *,
+                     speed_mm_s: float = 30.0, hold_s: float = 0.2, sequential: bool = False,
+                     legs: list[int] | None = None) -> float:
+        """Start the homing gesture now; returns its duration (s). ``current_lengths`` are the pose-driven
+        lengths now; each string goes down to ``low_mm[i]`` and back."""
+        if not 0.0 < speed_mm_s <= 1000.0:
+            raise ValueError(f"homing gesture: speed_mm_s must be in (0, 1000], got {speed_mm_s}")
+        if not 0.0 <= hold_s <= 10.0:
+            raise ValueError(f"homing gesture: hold_s must be in [0, 10], got {hold_s}")
+        if self.gesture_active(t_s):
+            raise ValueError(f"homing gesture: one is already running (ends in {self.gesture_end_s - t_s:.2f} s)")
+        legs = list(range(N)) if legs is None else legs
+        busy = [i for i in legs if self._detached[i] is not None]
+        if busy:
+            raise ValueError(f"homing gesture: string(s) {busy} are detached; clear the detach fault first")
+        t = t_s
+        end = t_s
+        for i in legs:
+            depth = max(0.0, current_lengths[i] - low_mm[i])
+            ramp_s = depth / speed_mm_s
+            knots = [(t, 0.0), (t + ramp_s, depth), (t + ramp_s + hold_s, depth), (t + 2 * ramp_s + hold_s, 0.0)]
+            # strictly increasing knot times (a zero-depth string still gets a valid ramp)
+            knots = [(k[0] + 1e-9 * n, k[1]) for n, k in enumerate(knots)]
+            self._retract[i] = _Ramp(knots)
+            end = max(end, knots[-1][0])
+            if sequential:
+                t = knots[-1][0]
+        self.gesture_end_s = end
+        self.gestures += 1
+        self._recount()
+        return end - t_s
+
+    def detach(self, t_s: float, leg: int, current_length: float, speed_mm_s: float = 500.0) -> None:
+        if self._detached[leg] is not None:
+            return
+        fall_s = max(current_length - self.min_len_mm, 0.0) / speed_mm_s
+        self._retract[leg] = None
+        self._reattach[leg] = None
+        self._detached[leg] = _Ramp([(t_s, current_length), (t_s + fall_s + 1e-9, self.min_len_mm)])
+        self._recount()
+
+    def reattach(self, t_s: float, leg: int, speed_mm_s: float = 100.0) -> None:
+        d = self._detached[leg]
+        if d is None:
+            return
+        now = d.at(t_s)
+        self._detached[leg] = None
+        rise_s = (self.max_len_mm - now) / speed_mm_s
+        self._reattach[leg] = _Ramp([(t_s, now), (t_s + rise_s, self.max_len_mm)])
+        self._recount()
+
+    def clear_all(self, t_s: float) -> None:
+        for i in range(N):
+            self.reattach(t_s, i)
