@@ -61,9 +61,8 @@ class FakeRig:
     def sample(self) -> PoseSample:
         self.seq += 1
         valid = self.offsets is not None and not self.homing_mode
-        if self.offsets is None:
-            lengths = [0.0] * 6
-        else:
+        lengths = [0.0] * 6
+        if self.offsets is not None:
             lengths = ((self.board_counts() + self.offsets + 0.5) / 60.0).tolist()
         flags = 0 if valid else int(Flags.NOT_HOMED)
         return PoseSample(

@@ -17,6 +17,7 @@ from typing import Any
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from ..calibration.store import CalibrationStore, StoreError, seed_paper_calibrations
@@ -112,6 +113,32 @@ class BodySizeLimit:
         except _BodyTooLarge:
             if not started and too_big:
                 await _error(413, "payload_too_large", _too_large(seen, limit))(scope, receive, send)
+
+
+class RequestCounter:
+    """Pure ASGI middleware: counts requests by (method, route template, status) for /metrics."""
+
+    def __init__(self, app: ASGIApp, counts: dict) -> None:
+        self.app = app
+        self.counts = counts
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        status = 500
+
+        async def tracking_send(msg: Message) -> None:
+            nonlocal status
+            if msg["type"] == "http.response.start":
+                status = msg["status"]
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        finally:
+            key = (scope["method"], getattr(scope.get("route"), "path", "unmatched"), status)
+            self.counts[key] = self.counts.get(key, 0) + 1
 
 
 class _BodyTooLarge(HTTPException):
@@ -238,6 +265,16 @@ def create_app(
     async def _too_big(request: Request, exc: _BodyTooLarge):
         return _error(413, "payload_too_large", str(exc.detail))
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 404:
+            msg = f"no such resource {request.url.path!r}; the API is described at /docs"
+        elif exc.status_code == 405:
+            msg = f"{request.method} is not allowed on {request.url.path!r}"
+        else:
+            msg = str(exc.detail)
+        return _error(exc.status_code, "http_error", msg, headers=getattr(exc, "headers", None))
+
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
         errs = []
@@ -248,20 +285,14 @@ def create_app(
         text = "; ".join(f"{e['loc']}: {e['msg']}" for e in errs) or "invalid request"
         return _error(422, "invalid_input", f"invalid request: {text}", {"errors": errs})
 
-    @app.middleware("http")
-    async def _count(request: Request, call_next):
-        response = await call_next(request)
-        route = request.scope.get("route")
-        key = (request.method, getattr(route, "path", "unmatched"), response.status_code)
-        app.state.http_requests[key] = app.state.http_requests.get(key, 0) + 1
-        return response
 
     from .routers import calibrations, evaluations, health, homing, jobs, metrics, status
 
     for r in (health, status, homing, calibrations, evaluations, jobs, metrics):
         app.include_router(r.router)
 
-    # outermost first: the size limit, then the token gate, then the app
+    # added last = outermost: request counting, the size limit, the token gate, then the app
     app.add_middleware(TokenGate, get_token=lambda: app.state.token)
     app.add_middleware(BodySizeLimit, max_bytes=settings.api.max_upload_bytes)
+    app.add_middleware(RequestCounter, counts=app.state.http_requests)
     return app

@@ -55,7 +55,7 @@ def dataset_from_csv_bytes(data: bytes) -> Dataset:
         raise BadInput("the CSV upload is empty; it needs a header line and one row per pose")
     reader = csv.reader(lines)
     header = [h.strip() for h in next(reader)]
-    angles = ANGLE_RAD if set(ANGLE_RAD) <= set(header) else ANGLE_DEG
+    angles = ANGLE_DEG if any(h in ANGLE_DEG for h in header) else ANGLE_RAD
     need = LENGTH_COLUMNS + T_COLUMNS + angles
     missing = [c for c in need if c not in header]
     extra = [c for c in header if c not in need]
