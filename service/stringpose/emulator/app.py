@@ -411,8 +411,10 @@ class Emulator:
             "tick": {} if tk is None else {"kind": tk.kind, "ticks": tk.ticks, "missed": tk.missed,
                                            "cost_us_max": self.tick_cost_ns_max / 1e3,
                                            "cost_us_mean": self.tick_cost_ns_sum / max(tk.ticks, 1) / 1e3},
-            # absolute_count = leg count (board count x direction) + offset  (the homing contract)
-            "true_homing_offsets_counts": [self.board.directions[i] * self.board.origin[i] for i in range(6)],
+            # absolute_count = leg count (board count x direction) + offset  (the homing contract), where the
+            # absolute count is floor(length x counts_per_mm); a down-counting encoder's cells are one lower
+            "true_homing_offsets_counts": [self.board.origin[i] if self.board.directions[i] > 0
+                                           else -self.board.origin[i] - 1 for i in range(6)],
             "commands": COMMAND_HELP,
         }
 
