@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from typing import Any
 
 import numpy as np
 
-from stringpose.api.errors import CoreRefused, CoreUnavailable
+from stringpose.api.errors import CoreRefused, CoreUnavailable, JobFailed
 from stringpose.config import published_calibration
 from stringpose.emulator.robot import EmulatedUR3
 from stringpose.rig.model import RigModel
@@ -235,3 +236,48 @@ def offsets_truth(rig: FakeRig) -> list[int]:
 
 def approx_deg(x: float) -> float:
     return math.degrees(x)
+
+
+class LinkEmulatorPositioner:
+    """The emulator's UR3 commands sent through a (fake) link's query(), for the in-process tests."""
+
+    name = "emulated"
+
+    def __init__(self, link, settle_timeout_s: float = 30.0, poll_s: float = 0.01) -> None:
+        self.link = link
+        self.settle_timeout_s = settle_timeout_s
+        self.poll_s = poll_s
+
+    async def _cmd(self, verb: str, payload: dict[str, Any] | None = None) -> dict[str, Any]:
+        return await self.link.query(f"{self.link.keys.emulator_cmd}/{verb}", payload or {})
+
+    async def move_to_ring(self, pose_ring: np.ndarray, speed_mm_s: float | None = None) -> None:
+        payload: dict[str, Any] = {"pose": [float(v) for v in np.asarray(pose_ring, dtype=float)]}
+        if speed_mm_s is not None:
+            payload["speed_mm_s"] = float(speed_mm_s)
+        reply = await self._cmd("move", payload)
+        wait = reply.get("settle_s", reply.get("duration_s"))
+        if isinstance(wait, int | float) and 0 < wait < self.settle_timeout_s:
+            await asyncio.sleep(float(wait))
+        deadline = time.monotonic() + self.settle_timeout_s
+        while True:
+            r = await self._cmd("robot_pose")
+            if r.get("settled", True):
+                return
+            if time.monotonic() > deadline:
+                raise JobFailed(f"the emulated robot did not settle within {self.settle_timeout_s:g} s of a move")
+            await asyncio.sleep(self.poll_s)
+
+    async def go_nominal(self) -> None:
+        await self.move_to_ring(np.zeros(6))
+
+    async def robot_pose(self) -> np.ndarray:
+        r = await self._cmd("robot_pose")
+        p = np.asarray(r.get("pose_robot_frame"), dtype=float)
+        if p.shape != (6,) or not np.all(np.isfinite(p)):
+            raise JobFailed(f"the emulated robot reported an unusable pose {r.get('pose_robot_frame')!r}")
+        return p
+
+    async def homing_gesture(self) -> bool:
+        await self._cmd("gesture", {"kind": "homing"})
+        return True

@@ -12,12 +12,11 @@ from fastapi.testclient import TestClient
 
 from stringpose.api.app import create_app
 from stringpose.api.auth import Token, check_bind, load_token
-from stringpose.api.positioning import EmulatorPositioner
 from stringpose.calibration.plans import calibration_plan
 from stringpose.config import Settings, published_calibration
 from stringpose.rig.model import RigModel
 
-from .fake_rig import FakeLink, FakeRig
+from .fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
 from .test_api_jobs import AUTH, TOKEN, wait_job
 
 HERE = Path(__file__).resolve().parent
@@ -34,7 +33,7 @@ def make_client(tmp_path, token: Token | None = TEST_TOKEN, max_upload: int = 2_
         settings,
         token=token,
         link=link,
-        positioner=EmulatorPositioner(link, poll_s=0.0),
+        positioner=LinkEmulatorPositioner(link, poll_s=0.0),
         store_root=tmp_path / "store",
         state_dir=tmp_path / "state",
     )

@@ -10,10 +10,9 @@ from fastapi.testclient import TestClient
 
 from stringpose.api.app import create_app
 from stringpose.api.auth import Token
-from stringpose.api.positioning import EmulatorPositioner
 from stringpose.config import Settings, designed_geometry, published_calibration
 
-from .fake_rig import FakeLink, FakeRig, offsets_truth
+from .fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner, offsets_truth
 
 TOKEN = "unit-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -31,7 +30,7 @@ def client(tmp_path, rig):
         Settings(),
         token=Token(TOKEN, "test"),
         link=link,
-        positioner=EmulatorPositioner(link, poll_s=0.0),
+        positioner=LinkEmulatorPositioner(link, poll_s=0.0),
         store_root=tmp_path / "store",
         state_dir=tmp_path / "state",
     )

@@ -109,3 +109,20 @@ async def test_ur_positioner_without_ur_rtde_says_how_to_install():
     else:
         pytest.skip("ur_rtde is installed; a real robot would be contacted")
     await pos.close()
+
+
+async def test_ur_positioner_implements_the_positioner_protocol():
+    from stringpose.positioner.base import Positioner
+
+    nominal = (0.3, -0.2, 0.25, 0.0, 0.0, math.pi / 2)
+    fake = FakeUR(nominal)
+    pos = URPositioner(UrSettings(host="192.0.2.1", nominal_tcp_pose=nominal), robot=fake)
+    assert isinstance(pos, Positioner)
+    await pos.connect()
+    fake.tcp = [0.3005, -0.2, 0.25, 0.0, 0.0, math.pi / 2]  # the robot's reading at nominal is 0.5 mm off
+    fake.moveL = lambda pose, speed, acceleration: True  # arrives where it reports
+    T = await pos.register_at_nominal()
+    assert np.allclose(T[:3, 3], [300.5, -200.0, 250.0])
+    assert np.allclose(await pos.read_pose_ring_frame(), 0.0, atol=1e-9)
+    assert await pos.move_to(np.zeros(6)) == 0.0 and await pos.wait_settled() is True
+    await pos.close()

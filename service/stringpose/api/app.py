@@ -26,7 +26,7 @@ from .auth import Token
 from .errors import ApiError, status_of_store_error
 from .jobs import JobManager
 from .link import CoreLink
-from .positioning import EmulatorPositioner, NoPositioner
+from .positioning import NoPositioner
 
 log = logging.getLogger("stringpose.api")
 
@@ -40,9 +40,12 @@ def core_endpoints(settings: Settings) -> list[str]:
 
 
 def build_positioner(settings: Settings, link: CoreLink):
+    """The configured positioner; the emulated one shares the link's (open) Zenoh session."""
     kind = settings.api.positioner
     if kind == "emulated":
-        return EmulatorPositioner(link)
+        from ..positioner.emulated import EmulatedPositioner
+
+        return EmulatedPositioner(settings.rig.id, session=link.session, connect=link.connect, mode="client")
     if kind == "ur":
         from ..positioner.ur import URPositioner, UrSettings
 
@@ -60,6 +63,10 @@ def build_positioner(settings: Settings, link: CoreLink):
             )
         )
     return NoPositioner()
+
+
+class _LatePositioner(NoPositioner):
+    """Placeholder until the link is open."""
 
 
 def _error(status: int, code: str, message: str, detail: dict[str, Any] | None = None, headers=None) -> JSONResponse:
@@ -207,8 +214,9 @@ def create_app(
         if seeded:
             log.info("seeded calibrations %s into %s", seeded, store.dir)
         the_link = link if link is not None else CoreLink(settings.rig.id, core_endpoints(settings))
-        the_positioner = positioner if positioner is not None else build_positioner(settings, the_link)
         jobs = JobManager()
+        # the positioner is built once the link's session is open (the emulated one shares it)
+        the_positioner = positioner if positioner is not None else _LatePositioner()
         service = RigService(settings, the_link, store, jobs, the_positioner, Path(state_dir or settings.api.state_dir))
         service.homing_timeout_s = settings.api.homing_timeout_s
         the_link.on_core_up.append(service.on_core_up)
@@ -219,6 +227,9 @@ def create_app(
         app.state.service = service
         app.state.started_mono = time.monotonic()
         await the_link.open()
+        if isinstance(the_positioner, _LatePositioner):
+            the_positioner = build_positioner(settings, the_link)
+            service.positioner = app.state.positioner = the_positioner
         if hasattr(the_positioner, "connect"):
             try:
                 await the_positioner.connect()
@@ -284,7 +295,6 @@ def create_app(
             errs.append({"loc": loc, "msg": msg})
         text = "; ".join(f"{e['loc']}: {e['msg']}" for e in errs) or "invalid request"
         return _error(422, "invalid_input", f"invalid request: {text}", {"errors": errs})
-
 
     from .routers import calibrations, evaluations, health, homing, jobs, metrics, status
 

@@ -135,15 +135,9 @@ def main(args: argparse.Namespace) -> int:
 
     children: list[Child] = []
     if not real_board:
-        children.append(
-            Child("emulator", py + ["emulator", *cfg, "--zenoh-connect", core_ep], base_env, lambda: True)
-        )
-    children.append(
-        Child("core", py + ["core", *cfg], base_env, (lambda: _tcp_open(*hp)) if hp else (lambda: True))
-    )
-    children.append(
-        Child("api", py + ["api", *cfg], {**base_env, **token_env}, lambda: _http_ok(api_url + "/healthz"))
-    )
+        children.append(Child("emulator", py + ["emulator", *cfg, "--zenoh-connect", core_ep], base_env, lambda: True))
+    children.append(Child("core", py + ["core", *cfg], base_env, (lambda: _tcp_open(*hp)) if hp else (lambda: True)))
+    children.append(Child("api", py + ["api", *cfg], {**base_env, **token_env}, lambda: _http_ok(api_url + "/healthz")))
 
     stopping = threading.Event()
 

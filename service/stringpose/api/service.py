@@ -190,16 +190,16 @@ class RigService:
         lc0 = latches0[0]
         await guarded(link, epoch, link.core_command("homing", {"action": "enter"}), "entering homing mode")
         entered = True
+        gesture_task: asyncio.Task | None = None
         try:
-            gesture = False
+            # the gesture (emulator only) runs beside the latch polling, so progress shows each string latching
             if req.gesture:
-                try:
-                    gesture = await self.positioner.homing_gesture()
-                except Exception as exc:
-                    raise JobFailed(f"the positioner's homing gesture failed: {exc}") from None
+                gesture_task = asyncio.ensure_future(self.positioner.homing_gesture())
+                await asyncio.sleep(0)
+            gesture = False
             hint = (
                 "the emulated rig is performing the homing gesture"
-                if gesture
+                if req.gesture and getattr(self.positioner, "name", "") not in ("ur", "none")
                 else "draw each string back towards its encoder body past its first index pulse, then let it out"
             )
             deadline = time.monotonic() + req.timeout_s
@@ -212,6 +212,12 @@ class RigService:
                 if lat is None:
                     raise JobFailed("the core stopped reporting index latches during homing")
                 lc, lv = lat
+                gesture_running = gesture_task is not None and not gesture_task.done()
+                if gesture_task is not None and gesture_task.done():
+                    exc = gesture_task.exception()
+                    if exc is not None:
+                        raise JobFailed(f"the positioner's homing gesture failed: {exc}")
+                    gesture = bool(gesture_task.result())
                 if not np.array_equal(lc, prev_lc):
                     last_change, prev_lc = time.monotonic(), lc.copy()
                 latched = lc != lc0
@@ -230,7 +236,8 @@ class RigService:
                 job.progress(
                     n_done, 6, f"{n_done} of 6 strings passed their first index pulse; {hint}", strings=strings
                 )
-                if latched.all() and time.monotonic() - last_change >= quiet_s and not any(live):
+                quiet = time.monotonic() - last_change >= quiet_s
+                if latched.all() and quiet and not any(live) and not gesture_running:
                     break
                 if time.monotonic() > deadline:
                     missing = [i + 1 for i in range(6) if not latched[i]]
@@ -276,6 +283,9 @@ class RigService:
                 "board": state.board,
             }
         finally:
+            if gesture_task is not None and not gesture_task.done():
+                gesture_task.cancel()
+                await asyncio.gather(gesture_task, return_exceptions=True)
             if entered:
                 with contextlib.suppress(Exception):
                     await link.core_command("homing", {"action": "leave"}, timeout_s=1.0)

@@ -184,6 +184,29 @@ class URPositioner:
         v = await self._call(self._require().getActualTCPPose)
         return pose_from_ur_vector(np.asarray(v, dtype=float))
 
+    # ---- the Positioner protocol of stringpose.positioner.base
+    async def move_to(self, pose_ring_frame: np.ndarray, *, speed_mm_s: float | None = None) -> float:
+        """Move (moveL blocks until the robot arrives) -> 0.0 s left to settle. ValueError outside the workspace."""
+        await self.move_to_ring(pose_ring_frame, speed_mm_s)
+        return 0.0
+
+    async def wait_settled(self, timeout_s: float = 30.0) -> bool:
+        """moveL returned, so the robot has stopped."""
+        return True
+
+    async def read_pose_robot_frame(self) -> np.ndarray:
+        return await self.robot_pose()
+
+    async def read_pose_ring_frame(self) -> np.ndarray:
+        """(6,) the robot's reading in the ring frame with the current registration T_robot_ring."""
+        return ring_pose_from_robot_pose(await self.robot_pose(), self.T_robot_ring)
+
+    async def register_at_nominal(self) -> np.ndarray:
+        """Move to the configured nominal TCP pose, read the robot there and keep the reading as T_robot_ring."""
+        await self.go_nominal()
+        self.T_robot_ring = transform_from_pose(await self.robot_pose())
+        return self.T_robot_ring
+
     async def stop(self) -> None:
         if self._robot is not None:
             await self._call(self._robot.stopL, 0.5)
