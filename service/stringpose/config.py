@@ -203,6 +203,9 @@ class EmulatorConfig(_Model):
                                                                                 1.5707963267948966, 0.0, 0.0)
     robot_error_mm: float = Field(0.1, ge=0)
     robot_speed_mm_s: float = Field(50.0, gt=0, le=500)
+    # (added for the API's tests: a fast emulated UR3) default angular speed and settling time after a move
+    robot_speed_deg_s: float = Field(30.0, gt=0, le=180)
+    robot_settle_s: float = Field(0.2, ge=0, le=5)
 
 
 class UrPositionerConfig(_Model):
