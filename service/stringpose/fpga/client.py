@@ -617,7 +617,7 @@ class BoardClient:
             st["foreign"] += 1
             return
         slots = self._slots
-        if len(data) == codec.TRAILER_SIZE:  # "request dropped": no tl; the oldest pending request to addr
+        if len(data) == codec.TRAILER_SIZE:  # "request dropped": no tl; charge a pending request to that addr
             st["dropped"] += 1
             for s in slots:
                 if s.state == _PENDING and s.addr == addr and s.fut is not None and not s.fut.done():
