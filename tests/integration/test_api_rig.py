@@ -244,8 +244,8 @@ def test_calibration_from_plan_recovers_table2(rig):
     rig.param_errors = err
     (rig.tmp / "param_errors.json").write_text(json.dumps({"err": err.tolist(), "se": se.tolist()}))
     print("\nparameter errors vs Table 2 (mm), rows legs, [Bx By Bz Hx Hy Hz dL]:\n", np.round(err, 3))
-    print("max |error| %.3f mm, RMS %.3f mm, max |error|/SE %.2f" % (
-        np.abs(err).max(), np.sqrt(np.mean(err**2)), np.max(np.abs(err) / se)))  # fmt: skip
+    worst, rms_err, worst_z = np.abs(err).max(), np.sqrt(np.mean(err**2)), np.max(np.abs(err) / se)
+    print(f"max |error| {worst:.3f} mm, RMS {rms_err:.3f} mm, max |error|/SE {worst_z:.2f}")
     assert np.all(np.abs(err) <= 5 * se + 0.25), (err, se)
     designed = designed_geometry().params
     assert np.sqrt(np.mean(err**2)) < 0.3 * np.sqrt(np.mean((designed - truth) ** 2))
