@@ -133,13 +133,23 @@ class RigService:
         """Re-send the saved homing (if the board kept its counters) and the active calibration."""
         async with self._resync_lock:
             entry: dict[str, Any] = {"epoch": epoch, "t_ns": time.time_ns()}
-            try:
-                await asyncio.sleep(0.2)  # let the core's queryables come up with its token
-                entry["homing"] = await self._resync_homing()
-                entry["calibration"] = await self._resync_calibration()
-            except Exception as exc:  # never let a resync failure kill the API; report it in /status
-                entry["error"] = f"{type(exc).__name__}: {exc}"
-                log.warning("resync with the core (epoch %d) failed: %s", epoch, exc)
+            for attempt in range(5):
+                try:
+                    await asyncio.sleep(0.2 * (attempt + 1))  # let the core's queryables come up with its token
+                    if self.link.core_epoch != epoch or not self.link.core_alive:
+                        entry["error"] = "the core went away again before the resync"
+                        break
+                    entry["homing"] = await self._resync_homing()
+                    entry["calibration"] = await self._resync_calibration()
+                    entry.pop("error", None)
+                    break
+                except CoreUnavailable as exc:  # queryables not up yet: retry
+                    entry["error"] = f"{type(exc).__name__}: {exc}"
+                except Exception as exc:  # never let a resync failure kill the API; report it in /status
+                    entry["error"] = f"{type(exc).__name__}: {exc}"
+                    break
+            if "error" in entry:
+                log.warning("resync with the core (epoch %d) failed: %s", epoch, entry["error"])
             self.resync_log = (self.resync_log + [entry])[-20:]
 
     async def _resync_homing(self) -> str:
