@@ -74,6 +74,7 @@ _DIR_BIT = R.PERIOD_DIR_BIT
 _PER_STILL = R.PERIOD_OVERFLOW_BIT | R.PERIOD_TICKS_MASK
 _TRAILER = struct.Struct(">BBBBHH")  # flags, generation, state_invalid, error count, timeReceive, timeNow
 _U32 = struct.Struct(">I")
+_Q8 = struct.Struct(">8I")
 _ZERO4 = bytes(4)
 
 
@@ -158,6 +159,15 @@ class DqlaBoard:
         self.enc_load = [R.ENC_MIDRANGE] * (N_CHANNELS + 1)
         self._enc_idle = [R.ENC_MIDRANGE] * N_CHANNELS  # channels without a string: their preload value
         self._per_idle = [_PER_STILL] * N_CHANNELS
+        # the real-time block, kept as bytes: constant parts written once, the rest patched per read
+        blk = [0] * BLOCK_QUADLETS
+        blk[_LAYOUT.STATUS] = self._status
+        blk[_LAYOUT.TEMP] = TEMP_VALUE
+        for off in (_LAYOUT.period, _LAYOUT.qtr1, _LAYOUT.qtr5):
+            blk[off:off + N_CHANNELS] = self._per_idle
+        self._blk = bytearray(_BLOCK.pack(*blk))
+        self._per = self._per_idle[:]
+        self._per_version = -1
         self.ip_addr = self.ip_default
         self.prev_block_ticks = 0
         self.generation = (self.generation + 1) & 0xFF
@@ -203,31 +213,27 @@ class DqlaBoard:
             exact = self._exact_counts(t_ns)
         return [math.floor(e) - o for e, o in zip(exact, self.origin, strict=True)]
 
-    def _channel_words(self, t_ns: int) -> tuple[list[int], list[int]]:
-        """-> (ENC_DATA x8, PERIOD x8) of the board's channels 1..8 now (the hot path: plain Python, inlined)."""
+    def _enc_words(self, t_ns: int) -> list[int]:
+        """ENC_DATA of the board's channels 1..8 now (the hot path: plain Python, inlined)."""
         L = self.twin.lengths_now(t_ns)
-        slope = self.twin._slope
         j = self._noise_i
         self._noise_i = (j + N_LEGS) % _NOISE_LEN
         nz = self._noise
         enc = self._enc_idle[:]
-        per = self._per_idle[:]
         origin = self.origin
+        overflow = self.overflow
         w = self.index_halfwidth
         floor = math.floor
         spike = self.spike_probability
-        for i, (k_cpm, k_vel, ch0, first, sgn, sp, n_idx) in enumerate(self._leg_consts):
+        for i, (k_cpm, _, ch0, first, sgn, sp, n_idx) in enumerate(self._leg_consts):
             e = L[i] * k_cpm
             p = floor(e + nz[j + i]) - origin[i]
             if spike and i in self.spike_legs and self._rng.random() < spike:
                 p += self.spike_jump if self._rng.random() < 0.5 else -self.spike_jump
                 self.stats["glitch_spikes"] = self.stats.get("glitch_spikes", 0) + 1
             if p < -_HALF or p >= _HALF:
-                self.overflow[i] = True
-            q = (p + _HALF) & _MASK24
-            phase = (p + origin[i]) & 3
-            if phase:
-                q |= _AB[phase]
+                overflow[i] = True
+            q = ((p + _HALF) & _MASK24) | _AB[(p + origin[i]) & 3]
             # live I: the noiseless count within w of an index count
             u = (floor(e) - first) * sgn
             k = (u + (sp >> 1)) // sp
@@ -235,9 +241,19 @@ class DqlaBoard:
             d = u - k * sp
             if -w <= d <= w:
                 q |= _I_BIT
-            if self.overflow[i]:
+            if overflow[i]:
                 q |= _OVF_BIT
             enc[ch0] = q
+        return enc
+
+    def _period_words(self) -> list[int]:
+        """PERIOD of channels 1..8 from the twin's current velocities (they change only at a knot: cached, and
+        written into the block buffer at PERIOD, QTR1 and QTR5)."""
+        if self._per_version == self.twin.knot_version:
+            return self._per
+        slope = self.twin.slope_mm_per_ns()
+        per = self._per_idle[:]
+        for i, (_, k_vel, ch0, *_rest) in enumerate(self._leg_consts):
             v = slope[i] * k_vel  # counts/s, board sign
             if v >= 1.0:
                 t = int(_CLK / v)
@@ -245,16 +261,32 @@ class DqlaBoard:
             elif v <= -1.0:
                 t = int(_CLK / -v)
                 per[ch0] = t if t < _PER_MASK else _PER_MASK
-        return enc, per
+        for off in (_LAYOUT.period, _LAYOUT.qtr1, _LAYOUT.qtr5):
+            _Q8.pack_into(self._blk, 4 * off, *per)
+        self._per = per
+        self._per_version = self.twin.knot_version
+        return per
+
+    def _channel_words(self, t_ns: int) -> tuple[list[int], list[int]]:
+        """-> (ENC_DATA x8, PERIOD x8) of the board's channels 1..8 now."""
+        return self._enc_words(t_ns), self._period_words()
+
+    def block_bytes(self, t_ns: int, nbytes: int) -> bytes:
+        """The first ``nbytes`` of the real-time block now (zeros past its 60 quadlets); latches the timestamp."""
+        ticks = int((t_ns - self.boot_ns) * TICKS_PER_NS)
+        buf = self._blk
+        _U32.pack_into(buf, 0, (ticks - self.prev_block_ticks - 1) & 0xFFFFFFFF)
+        self.prev_block_ticks = ticks
+        _Q8.pack_into(buf, 4 * _LAYOUT.enc_data, *self._enc_words(t_ns))
+        if self._per_version != self.twin.knot_version:
+            self._period_words()
+        if nbytes <= 4 * BLOCK_QUADLETS:
+            return bytes(buf[:nbytes])
+        return bytes(buf) + bytes(nbytes - 4 * BLOCK_QUADLETS)
 
     def block_quadlets(self, t_ns: int) -> list[int]:
-        """The full 60-quadlet real-time block now; latches the timestamp (ticks since the previous block)."""
-        ticks = self.board_ticks(t_ns)
-        ts = (ticks - self.prev_block_ticks - 1) & 0xFFFFFFFF
-        self.prev_block_ticks = ticks
-        enc, per = self._channel_words(t_ns)
-        zeros = [0] * N_CHANNELS
-        return [ts, self.status(), 0, TEMP_VALUE, *zeros, *enc, *per, *per, *per, *zeros, *zeros]
+        """The full 60-quadlet real-time block now, as integers (latches the timestamp)."""
+        return list(_BLOCK.unpack(self.block_bytes(t_ns, 4 * BLOCK_QUADLETS)))
 
     def status(self) -> int:
         return self._status
@@ -392,11 +424,7 @@ class DqlaBoard:
             self._count("block_reads")
             a = req.address & 0xFFFF
             if a == 0:
-                data = _BLOCK.pack(*self.block_quadlets(t_ns))
-                if n < 4 * BLOCK_QUADLETS:
-                    data = data[:n]
-                elif n > 4 * BLOCK_QUADLETS:
-                    data += bytes(n - 4 * BLOCK_QUADLETS)
+                data = self.block_bytes(t_ns, n)
             else:
                 data = struct.pack(f">{n // 4}I", *(self.read_quadlet(a + k, t_ns) for k in range(n // 4)))
             return b"".join((self._head(codec.TCODE_BRESPONSE, req.tl, n), data, _ZERO4,

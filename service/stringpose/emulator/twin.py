@@ -54,6 +54,7 @@ class RigTwin:
         self._LB = [0.0] * 6
         self._poseA = self._poseB = (0.0,) * 6
         self._valid = False
+        self.knot_version = 0
         self.evaluations = 0
 
     # ---------------------------------------------------------------- the model, exactly
@@ -112,6 +113,7 @@ class RigTwin:
         inv = 1.0 / (tB - tA)
         self._slope = [(b - a) * inv for a, b in zip(LA, LB, strict=True)]
         self._valid = True
+        self.knot_version += 1
 
     def _eval(self, t_mono_ns: int) -> tuple[tuple[float, ...], list[float]]:
         """(pose, raw lengths) exactly at ``t_mono_ns``."""
