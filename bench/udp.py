@@ -14,6 +14,9 @@ Figures, each beside its baseline from the same run:
 - sustained block reads/s: the client keeps ``--window`` requests in flight for ``--seconds``; baseline: the
   echo server under the same load -> throughput_ratio_vs_echo.
 - rtt with truth publishing off (``--no-zenoh``) -> truth_publish_rtt_ratio: what publishing costs a reply.
+- rtt of an emulator ticking at 10 Hz instead of 1 kHz (diagnostic, ``tick10_rtt_*``): on this 2-vCPU VM a
+  process that wakes at 1 kHz answers datagrams measurably later even when its tick does nothing (a no-op
+  1 kHz timer thread shows the same), so this separates the cost of the wake cadence from the emulator's work.
 Targets (issue 3): rtt p50 <= 1.5x echo; >= 5,000 block reads/s.
 Usage: .venv/bin/python bench/udp.py [--n N] [--rounds R] [--window W] [--seconds S]
 """
@@ -27,6 +30,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -158,8 +162,8 @@ def pct(a: np.ndarray, q: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=4000, help="round trips per round per server")
-    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--n", type=int, default=200, help="round trips per round per server")
+    ap.add_argument("--rounds", type=int, default=100, help="rounds, alternating between the servers")
     ap.add_argument("--window", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=2.0)
     a = ap.parse_args()
@@ -167,6 +171,9 @@ def main() -> int:
     py = sys.executable
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     echo_port, emu_port, emu2_port, zport = free_udp_port(), free_udp_port(), free_udp_port(), free_tcp_port()
+    emu3_port = free_udp_port()
+    tick10 = Path(tempfile.mkdtemp()) / "tick10.yaml"
+    tick10.write_text("emulator:\n  tick_hz: 10\n")
     ep = f"tcp/127.0.0.1:{zport}"
     rig = "bench"
     procs = []
@@ -178,22 +185,27 @@ def main() -> int:
         procs.append(subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(emu2_port),
                                        "--no-zenoh", "--motion", "walk"], env=env, cwd=REPO,
                                       stdout=subprocess.DEVNULL))
+        procs.append(subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(emu3_port),
+                                       "--no-zenoh", "--motion", "walk", "--config", str(tick10)], env=env, cwd=REPO,
+                                      stdout=subprocess.DEVNULL))
         probe = codec.encode_block_read(0, 0, 0, NBYTES)
-        for p in (echo_port, emu_port, emu2_port):
+        ports = (echo_port, emu_port, emu2_port, emu3_port)
+        for p in ports:
             wait_udp(p, probe)
         banner = procs[1].stdout.readline().strip()
         print(banner)
-        for p in (echo_port, emu_port, emu2_port):
+        for p in ports:
             rtt_samples(p, 1000, check=False)  # warm up
 
-        echo, emu, emu_nz = [], [], []
+        runs: list[list[np.ndarray]] = [[], [], [], []]
         for r in range(a.rounds):
-            echo.append(rtt_samples(echo_port, a.n, check=False))
-            emu.append(rtt_samples(emu_port, a.n, check=True))
-            emu_nz.append(rtt_samples(emu2_port, a.n, check=True))
-            print(f"round {r + 1}/{a.rounds}: p50 echo {pct(echo[-1], 50):.1f} us, emulator {pct(emu[-1], 50):.1f} us,"
-                  f" emulator without zenoh {pct(emu_nz[-1], 50):.1f} us")
-        echo_a, emu_a, nz_a = np.concatenate(echo), np.concatenate(emu), np.concatenate(emu_nz)
+            for k, p in enumerate(ports):
+                runs[k].append(rtt_samples(p, a.n, check=k > 0 and r == 0))
+            if (r + 1) % max(1, a.rounds // 5) == 0:
+                p50 = [pct(np.concatenate(x), 50) for x in runs]
+                print(f"rounds {r + 1}/{a.rounds}: p50 so far echo {p50[0]:.1f} us, emulator {p50[1]:.1f} us, "
+                      f"without zenoh {p50[2]:.1f} us, 10 Hz tick {p50[3]:.1f} us")
+        echo_a, emu_a, nz_a, t10_a = (np.concatenate(x) for x in runs)
 
         cl = asyncio.run(client_rtts(emu_port, a.n))
         print(f"fpga BoardClient (asyncio) to the emulator: p50 {pct(cl, 50):.1f} us, p99 {pct(cl, 99):.1f} us")
@@ -226,6 +238,9 @@ def main() -> int:
         "no_zenoh_rtt_p99_us": round(pct(nz_a, 99), 2),
         "truth_publish_rtt_p50_ratio": round(pct(emu_a, 50) / pct(nz_a, 50), 3),
         "truth_publish_rtt_p99_ratio": round(pct(emu_a, 99) / pct(nz_a, 99), 3),
+        "tick10_rtt_p50_us": round(pct(t10_a, 50), 2),
+        "tick10_rtt_p99_us": round(pct(t10_a, 99), 2),
+        "tick10_rtt_ratio_vs_echo": round(pct(t10_a, 50) / pct(echo_a, 50), 3),
         "client_rtt_p50_us": round(pct(cl, 50), 2),
         "client_rtt_p99_us": round(pct(cl, 99), 2),
         "emulator_block_reads_per_s": round(thr_emu),
