@@ -13,10 +13,16 @@ Figures, each beside its baseline from the same run:
   client's own decode/unwrap work).
 - sustained block reads/s: the client keeps ``--window`` requests in flight for ``--seconds``; baseline: the
   echo server under the same load -> throughput_ratio_vs_echo.
-- rtt with truth publishing off (``--no-zenoh``) -> truth_publish_rtt_ratio: what publishing costs a reply.
-- rtt of an emulator ticking at 10 Hz instead of 1 kHz (diagnostic, ``tick10_rtt_*``): on this 2-vCPU VM a
-  process that wakes at 1 kHz answers datagrams measurably later even when its tick does nothing (a no-op
-  1 kHz timer thread shows the same), so this separates the cost of the wake cadence from the emulator's work.
+- rtt with truth publishing off (``--no-zenoh``) -> truth_publish_rtt_p50_ratio (ratio of the two
+  ratios vs echo): what publishing costs a reply.
+- Each emulator variant runs alone beside the echo server (one phase each), rounds alternating between the two.
+- rtt of an emulator ticking at 10 Hz instead of 1 kHz (diagnostic, ``tick10_rtt_*``): separates the cost of
+  the 1 kHz tick (its work and its wake-ups) from the reply path.
+- CPU placement: by default the bench and every server it starts are pinned to one CPU (``--no-pin`` to
+  not). On the 2-vCPU Firecracker VM this was written on, a reply whose server sleeps on the *other* vCPU
+  pays that vCPU's wake-up (tens of us), and the scheduler places the echo server and the emulator
+  differently, so unpinned ratios measure placement luck (seen: 1.3x to 4x for the same code). Pinned, both
+  servers pay the same wake-up and the ratio is the emulator's own work.
 Targets (issue 3): rtt p50 <= 1.5x echo; >= 5,000 block reads/s.
 Usage: .venv/bin/python bench/udp.py [--n N] [--rounds R] [--window W] [--seconds S]
 """
@@ -163,69 +169,85 @@ def pct(a: np.ndarray, q: float) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200, help="round trips per round per server")
-    ap.add_argument("--rounds", type=int, default=100, help="rounds, alternating between the servers")
+    ap.add_argument("--rounds", type=int, default=40, help="rounds, alternating between echo and emulator")
     ap.add_argument("--window", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--no-pin", action="store_true", help="do not pin the bench and its servers to one CPU")
     a = ap.parse_args()
+    pinned = None
+    if not a.no_pin and hasattr(os, "sched_setaffinity"):
+        pinned = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {pinned})  # children inherit it
 
     py = sys.executable
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    echo_port, emu_port, emu2_port, zport = free_udp_port(), free_udp_port(), free_udp_port(), free_tcp_port()
-    emu3_port = free_udp_port()
+    echo_port = free_udp_port()
     tick10 = Path(tempfile.mkdtemp()) / "tick10.yaml"
     tick10.write_text("emulator:\n  tick_hz: 10\n")
-    ep = f"tcp/127.0.0.1:{zport}"
     rig = "bench"
-    procs = []
+    probe = codec.encode_block_read(0, 0, 0, NBYTES)
+    echo_proc = subprocess.Popen([py, "-c", ECHO_SRC, str(echo_port)], env=env, stdout=subprocess.DEVNULL)
+
+    def emulator(extra: list[str]) -> tuple[subprocess.Popen, int]:
+        port = free_udp_port()
+        proc = subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(port), "--motion", "walk",
+                                 *extra], env=env, cwd=REPO, stdout=subprocess.PIPE, text=True)
+        wait_udp(port, probe)
+        return proc, port
+
+    def stop(proc: subprocess.Popen) -> None:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+    def pair(port: int, label: str) -> tuple[np.ndarray, np.ndarray]:
+        """Interleaved rounds: echo, emulator, echo, emulator, ... (only these two servers running)."""
+        rtt_samples(echo_port, 1000, check=False)
+        rtt_samples(port, 1000, check=True)
+        e, m = [], []
+        for _ in range(a.rounds):
+            e.append(rtt_samples(echo_port, a.n, check=False))
+            m.append(rtt_samples(port, a.n, check=False))
+        e_a, m_a = np.concatenate(e), np.concatenate(m)
+        print(f"{label}: p50 echo {pct(e_a, 50):.1f} us, emulator {pct(m_a, 50):.1f} us "
+              f"(x{pct(m_a, 50) / pct(e_a, 50):.2f}); p99 {pct(e_a, 99):.1f} / {pct(m_a, 99):.1f} us")
+        return e_a, m_a
+
     try:
-        procs.append(subprocess.Popen([py, "-c", ECHO_SRC, str(echo_port)], env=env, stdout=subprocess.DEVNULL))
-        procs.append(subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(emu_port), "--rig", rig,
-                                       "--zenoh-listen", ep, "--motion", "walk"], env=env, cwd=REPO,
-                                      stdout=subprocess.PIPE, text=True))
-        procs.append(subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(emu2_port),
-                                       "--no-zenoh", "--motion", "walk"], env=env, cwd=REPO,
-                                      stdout=subprocess.DEVNULL))
-        procs.append(subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(emu3_port),
-                                       "--no-zenoh", "--motion", "walk", "--config", str(tick10)], env=env, cwd=REPO,
-                                      stdout=subprocess.DEVNULL))
-        probe = codec.encode_block_read(0, 0, 0, NBYTES)
-        ports = (echo_port, emu_port, emu2_port, emu3_port)
-        for p in ports:
-            wait_udp(p, probe)
-        banner = procs[1].stdout.readline().strip()
+        wait_udp(echo_port, probe)
+        # phase 1: the emulator as it runs (1 kHz tick, truth on Zenoh)
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+        proc, port = emulator(["--rig", rig, "--zenoh-listen", ep])
+        banner = proc.stdout.readline().strip()
         print(banner)
-        for p in ports:
-            rtt_samples(p, 1000, check=False)  # warm up
-
-        runs: list[list[np.ndarray]] = [[], [], [], []]
-        for r in range(a.rounds):
-            for k, p in enumerate(ports):
-                runs[k].append(rtt_samples(p, a.n, check=k > 0 and r == 0))
-            if (r + 1) % max(1, a.rounds // 5) == 0:
-                p50 = [pct(np.concatenate(x), 50) for x in runs]
-                print(f"rounds {r + 1}/{a.rounds}: p50 so far echo {p50[0]:.1f} us, emulator {p50[1]:.1f} us, "
-                      f"without zenoh {p50[2]:.1f} us, 10 Hz tick {p50[3]:.1f} us")
-        echo_a, emu_a, nz_a, t10_a = (np.concatenate(x) for x in runs)
-
-        cl = asyncio.run(client_rtts(emu_port, a.n))
-        print(f"fpga BoardClient (asyncio) to the emulator: p50 {pct(cl, 50):.1f} us, p99 {pct(cl, 99):.1f} us")
-
-        thr_echo = throughput(echo_port, a.window, a.seconds)
-        thr_emu = throughput(emu_port, a.window, a.seconds)
-        print(f"sustained with {a.window} in flight: echo {thr_echo:,.0f}/s, emulator {thr_emu:,.0f} block reads/s")
-        st = state_over_zenoh(ep, rig)
+        try:
+            echo_a, emu_a = pair(port, "emulator (1 kHz tick, truth on Zenoh)")
+            cl = asyncio.run(client_rtts(port, 2000))
+            print(f"fpga BoardClient (asyncio) to the emulator: p50 {pct(cl, 50):.1f} us, p99 {pct(cl, 99):.1f} us")
+            thr_echo = throughput(echo_port, a.window, a.seconds)
+            thr_emu = throughput(port, a.window, a.seconds)
+            print(f"sustained with {a.window} in flight: echo {thr_echo:,.0f}/s, emulator {thr_emu:,.0f} block reads/s")
+            st = state_over_zenoh(ep, rig)
+        finally:
+            stop(proc)
         tick = st["tick"]
-        board_stats = st["board"]["stats"]
         print(f"emulator tick: {tick['kind']}, {tick['ticks']} ticks, {tick['missed']} missed, cost mean "
-              f"{tick['cost_us_mean']:.1f} us, max {tick['cost_us_max']:.1f} us; board {board_stats}")
+              f"{tick['cost_us_mean']:.1f} us, max {tick['cost_us_max']:.1f} us; board {st['board']['stats']}")
+        # phase 2: no truth publishing; phase 3: 10 Hz tick (diagnostic)
+        proc, port = emulator(["--no-zenoh"])
+        try:
+            echo_nz, nz_a = pair(port, "emulator without Zenoh")
+        finally:
+            stop(proc)
+        proc, port = emulator(["--no-zenoh", "--config", str(tick10)])
+        try:
+            echo_t10, t10_a = pair(port, "emulator with a 10 Hz tick")
+        finally:
+            stop(proc)
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop(echo_proc)
 
     res = {
         "rtt_p50_us": round(pct(emu_a, 50), 2),
@@ -236,11 +258,11 @@ def main() -> int:
         "rtt_p99_ratio_vs_echo": round(pct(emu_a, 99) / pct(echo_a, 99), 3),
         "no_zenoh_rtt_p50_us": round(pct(nz_a, 50), 2),
         "no_zenoh_rtt_p99_us": round(pct(nz_a, 99), 2),
-        "truth_publish_rtt_p50_ratio": round(pct(emu_a, 50) / pct(nz_a, 50), 3),
-        "truth_publish_rtt_p99_ratio": round(pct(emu_a, 99) / pct(nz_a, 99), 3),
+        "no_zenoh_rtt_ratio_vs_echo": round(pct(nz_a, 50) / pct(echo_nz, 50), 3),
+        "truth_publish_rtt_p50_ratio": round(pct(emu_a, 50) / pct(echo_a, 50) / (pct(nz_a, 50) / pct(echo_nz, 50)), 3),
         "tick10_rtt_p50_us": round(pct(t10_a, 50), 2),
         "tick10_rtt_p99_us": round(pct(t10_a, 99), 2),
-        "tick10_rtt_ratio_vs_echo": round(pct(t10_a, 50) / pct(echo_a, 50), 3),
+        "tick10_rtt_ratio_vs_echo": round(pct(t10_a, 50) / pct(echo_t10, 50), 3),
         "client_rtt_p50_us": round(pct(cl, 50), 2),
         "client_rtt_p99_us": round(pct(cl, 99), 2),
         "emulator_block_reads_per_s": round(thr_emu),
@@ -253,6 +275,7 @@ def main() -> int:
         "samples_per_server": int(len(emu_a)),
         "rtt_client": "minimal codec-based blocking-socket client (fpga BoardClient figures: client_rtt_*)",
         "event_loop": "uvloop" if "uvloop" in banner else "asyncio",
+        "cpu_pinned": pinned,
         "targets_met": bool(pct(emu_a, 50) <= 1.5 * pct(echo_a, 50) and thr_emu >= 5000),
     }
     print(json.dumps(res))
