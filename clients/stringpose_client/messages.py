@@ -32,13 +32,23 @@ class Flags(IntFlag):
     BOARD_ERROR = 32
     LATE = 64
     SEED_RESET = 128
+    # v1 extensions (added by the core; old decoders just see extra bits)
+    LENGTH_JUMP = 256  # a reading moved faster than a string can (glitch, detached string): invalid
+    TARED = 512  # the pose is the displacement since a tare (D = T_now @ inv(T_tare), ring frame), not absolute
+    OUT_OF_WORKSPACE = 1024  # FK converged to a pose the helmet cannot reach inside the ring: invalid
 
 
 # Flags that make a sample invalid. LATE and SEED_RESET describe a sample; they do not by themselves
 # make a converged, fresh pose wrong. UNCALIBRATED means the designed geometry is in use: the pose is
 # a real measurement with the designed-geometry accuracy, so it is flagged but can still be valid.
 INVALIDATING_FLAGS = (
-    Flags.NOT_HOMED | Flags.FK_NOT_CONVERGED | Flags.LENGTH_OUT_OF_RANGE | Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR
+    Flags.NOT_HOMED
+    | Flags.FK_NOT_CONVERGED
+    | Flags.LENGTH_OUT_OF_RANGE
+    | Flags.BOARD_TIMEOUT
+    | Flags.BOARD_ERROR
+    | Flags.LENGTH_JUMP
+    | Flags.OUT_OF_WORKSPACE
 )
 
 
@@ -219,6 +229,14 @@ class Status:
     board_info: dict[str, Any] = field(default_factory=dict)
     counters: dict[str, int] = field(default_factory=dict)
     v: int = WIRE_VERSION
+    # v1 extensions (the core fills them; older cores leave the defaults)
+    uncalibrated: bool = False  # the designed geometry is active
+    tared: bool = False  # poses are displacements since a tare (flag TARED)
+    length_jump_latched: bool = False  # a reading jumped and has not come back (samples flagged LENGTH_JUMP)
+    homing_lost_reason: str = ""  # why homing offsets were cleared (board silent/power-cycled), "" if never
+    fk_p50_us: float = 0.0  # FK solve time over the status window
+    fk_p99_us: float = 0.0
+    last_flags: int = 0  # flags of the latest sample
 
 
 def encode_status(status: Status) -> bytes:

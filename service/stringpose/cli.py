@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce-paper": ("stringpose.calibration.reproduce", "simulate the paper's experiment"),
+    "core": ("stringpose.core.main", "run the real-time core: 1 kHz board reads, FK, poses on Zenoh"),
     "emulator": ("stringpose.emulator.cli", "run an emulated DQLA board (UDP) with the rig twin and a UR3"),
     "api": ("stringpose.api.cli", "run the control plane (FastAPI): homing, calibration, evaluation, health"),
     "run": ("stringpose.api.run", "start emulator, core and API on loopback and supervise them"),

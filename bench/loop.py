@@ -1,0 +1,395 @@
+"""The real-time core's loop benchmark: emulator, core and a subscriber as separate processes on loopback.
+
+Prints a few lines, then ONE JSON object as the last line of stdout.
+
+Phases (each figure beside its baseline, measured in the same run):
+1. 1 kHz: ``stringpose emulator`` (walking motion) + ``stringpose core`` (homed with the emulator's power-up
+   offsets, the true geometry as calibration) + a subscriber process (PoseSubscriber), for ``--duration`` s.
+   Beside it, at the same time, the REFERENCE PACER: a bare thread in its own process that sleeps until shortly
+   before each deadline, then spins on perf_counter, doing no work -- this machine's pacing limit under the
+   same load. Core figures come from the core's --stats-file (whole-run histograms): achieved rate, tick
+   lateness (wake-up time minus the scheduled time) p50/p99/max, missed ticks, FK time per tick. End-to-end
+   latency: the board reply's arrival (the sample's t_mono_ns) to the subscriber's callback (monotonic clock of
+   the same host), p50/p99.
+2. Zenoh floor: a bare publisher (timerfd-paced, same publisher options, the same encoded pose payload with
+   t_mono_ns stamped just before the put) and the same subscriber process, with the emulator still running.
+3. 5 kHz: the same stack with the core at 5 kHz (``--duration-5khz`` s).
+Also a quiet reference pacer (nothing else running), for information.
+
+Targets (issue 4): ticks_ratio_vs_reference >= 0.99; lateness_p99 <= 2x the reference's; latency p50 <= 1.5x the
+Zenoh floor. These machines are noisy shared VMs: the ratios are the figures that count.
+
+Usage: .venv/bin/python bench/loop.py [--duration 60] [--duration-5khz 20] [--floor-duration 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+PY = sys.executable
+
+TARGETS = {"ticks_ratio_min": 0.99, "lateness_p99_ratio_max": 2.0, "latency_ratio_max": 1.5}
+
+
+# ---------------------------------------------------------------------------------------------- roles
+def role_reference(rate_hz: float, duration_s: float, out: Path) -> None:
+    """A bare thread: sleep until ~spin_ns before the deadline, spin on perf_counter; absolute schedule, skips."""
+    import numpy as np
+
+    period = 1.0 / rate_hz
+    spin = min(200e-6, period * 0.4)
+    lat: list[float] = []
+    ticks = 0
+    missed = 0
+
+    def run() -> None:
+        nonlocal ticks, missed
+        t0 = time.perf_counter() + 0.01
+        k = 0
+        end = t0 + duration_s
+        while True:
+            due = t0 + k * period
+            if due > end:
+                break
+            now = time.perf_counter()
+            if due - now > spin:
+                time.sleep(due - now - spin)
+            while time.perf_counter() < due:
+                pass
+            now = time.perf_counter()
+            lat.append(now - due)
+            ticks += 1
+            k_next = int((now - t0) / period) + 1  # skip deadlines already passed (no bursts)
+            missed += k_next - k - 1
+            k = k_next
+
+    th = threading.Thread(target=run)
+    t_start = time.perf_counter()
+    th.start()
+    th.join()
+    elapsed = time.perf_counter() - t_start
+    a = np.array(lat) * 1e6
+    out.write_text(
+        json.dumps(
+            {
+                "ticks": ticks,
+                "missed": missed,
+                "elapsed_s": elapsed,
+                "rate_hz": ticks / duration_s,
+                "lateness_p50_us": float(np.percentile(a, 50)),
+                "lateness_p99_us": float(np.percentile(a, 99)),
+                "lateness_max_us": float(a.max()),
+            }
+        )
+    )
+
+
+def role_subscriber(rig: str, endpoint: str, out: Path) -> None:
+    """PoseSubscriber; records receive - t_mono_ns of each sample until SIGTERM, then writes percentiles."""
+    import numpy as np
+
+    from stringpose_client.subscriber import PoseSubscriber
+
+    lat = np.zeros(2_000_000, dtype=np.int64)
+    n = [0]
+    valid = [0]
+
+    def cb(s) -> None:
+        i = n[0]
+        if i < lat.size:
+            lat[i] = time.monotonic_ns() - s.t_mono_ns
+            n[0] = i + 1
+        if s.valid:
+            valid[0] += 1
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    sub = PoseSubscriber(rig, [endpoint], on_sample=cb, stale_after_ms=50)
+    print("subscriber ready", flush=True)
+    stop.wait()
+    st = sub.stats
+    sub.close()
+    a = lat[: n[0]]
+    a = a[a > 0] / 1e3
+    res = {"n": int(n[0]), "valid": valid[0], "stats": st}
+    if a.size:
+        res.update(p50_us=float(np.percentile(a, 50)), p99_us=float(np.percentile(a, 99)), max_us=float(a.max()))
+    out.write_text(json.dumps(res))
+    os._exit(0)
+
+
+def role_floor_pub(rig: str, endpoint: str, rate_hz: float, duration_s: float) -> None:
+    """Bare Zenoh publisher with the core's publisher options and payload, paced by the core's timerfd pacer."""
+    import asyncio
+
+    import zenoh
+
+    from stringpose.core.pacer import Pacer
+    from stringpose_client.messages import ENCODING, Keys, encode_pose_fields
+    from stringpose_client.session import open_session
+
+    session = open_session("peer", [], [endpoint])
+    pub = session.declare_publisher(
+        Keys(rig).pose,
+        encoding=ENCODING,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+    time.sleep(1.5)  # let the subscriber connect
+    pose = [0.1, -0.2, 0.3]
+    euler = [0.001, 0.002, 0.003]
+    quat = [1.0, 0.0005, 0.001, 0.0015]
+    lengths = [40.1, 41.2, 39.3, 41.4, 38.5, 40.6]
+
+    async def run() -> None:
+        pacer = Pacer(int(1e9 / rate_hz))
+        pacer.start()
+        end = time.monotonic_ns() + int(duration_s * 1e9)
+        while True:
+            tick = await pacer.next_tick()
+            if tick.woke_ns > end:
+                break
+            t = time.monotonic_ns()
+            payload = encode_pose_fields(
+                tick.index, time.time_ns(), t, tick.index * 49152, pose, quat, euler, lengths, 5e-5, 1, True, 0, "x"
+            )
+            pub.put(payload)
+        pacer.stop()
+
+    asyncio.run(run())
+    session.close()
+    os._exit(0)
+
+
+# ---------------------------------------------------------------------------------------------- harness
+def free_port(kind: str) -> int:
+    from tests.support.processes import free_tcp_port, free_udp_port
+
+    return free_tcp_port() if kind == "tcp" else free_udp_port()
+
+
+class Procs:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115
+        p = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs.append((name, p))
+        return p
+
+    def stop(self, p: subprocess.Popen, timeout_s: float = 10.0) -> None:
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+
+    def stop_all(self) -> None:
+        for _, p in reversed(self.procs):
+            self.stop(p)
+
+    def log(self, name: str) -> str:
+        f = self.tmp / f"{name}.log"
+        return f.read_text(errors="replace") if f.exists() else ""
+
+
+def wait_file(path: Path, timeout_s: float, what: str) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and path.stat().st_size > 0:
+            with contextlib.suppress(ValueError):
+                return json.loads(path.read_text())
+        time.sleep(0.1)
+    raise RuntimeError(f"{what}: no result in {path} after {timeout_s} s")
+
+
+def emulator_offsets(rig: str, endpoint: str) -> list[int]:
+    import msgpack
+
+    from stringpose_client.messages import encode_map
+    from stringpose_client.session import open_session
+
+    s = open_session("client", [endpoint], [])
+    try:
+        for _ in range(50):
+            for r in s.get(f"stringpose/{rig}/emulator/cmd/state", payload=encode_map({}), timeout=2.0):
+                if r.ok is not None:
+                    return msgpack.unpackb(r.ok.payload.to_bytes())["true_homing_offsets_counts"]
+            time.sleep(0.2)
+    finally:
+        s.close()
+    raise RuntimeError("the emulator did not answer its state query")
+
+
+def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_reference: bool) -> dict:
+    """Emulator + core + subscriber (+ the reference pacer beside them) -> figures of one phase."""
+    rig = "bench"
+    udp = free_port("udp")
+    zport = free_port("tcp")
+    ep = f"tcp/127.0.0.1:{zport}"
+    tmp = procs.tmp
+    emu = procs.start(f"emulator-{tag}", [PY, "-m", "stringpose.cli", "emulator", "--port", str(udp), "--rig", rig,
+                                          "--zenoh-listen", ep, "--motion", "walk", "--seed", "3"])
+    time.sleep(2.0)
+    offsets = emulator_offsets(rig, ep)
+    stats_file = tmp / f"core-{tag}.json"
+    sub_out = tmp / f"sub-{tag}.json"
+    ref_out = tmp / f"ref-{tag}.json"
+    core_port = free_port("tcp")
+    core_ep = f"tcp/127.0.0.1:{core_port}"
+    core = procs.start(f"core-{tag}", [
+        PY, "-m", "stringpose.cli", "core", "--board-port", str(udp), "--rig", rig, "--zenoh-listen", core_ep,
+        "--zenoh-connect", ep, "--rate-hz", str(rate_hz), "--calibration",
+        str(REPO / "config/geometry-published-calibration.yaml"), "--homing-offsets", ",".join(map(str, offsets)),
+        "--stats-file", str(stats_file), "--duration", str(duration_s + 3.0)])
+    sub = procs.start(f"sub-{tag}", [PY, __file__, "--role", "subscriber", "--rig", rig, "--endpoint", core_ep,
+                                     "--out", str(sub_out)])
+    time.sleep(3.0)  # start-up (FK load, connections); the figures below cover the steady part too
+    ref = None
+    if with_reference:
+        ref = procs.start(f"ref-{tag}", [PY, __file__, "--role", "reference", "--rate-hz", str(rate_hz),
+                                         "--duration", str(duration_s), "--out", str(ref_out)])
+    time.sleep(duration_s)
+    core.wait(30)
+    procs.stop(sub)
+    procs.stop(emu)
+    core_stats = wait_file(stats_file, 10, f"core stats ({tag})\n{procs.log('core-' + tag)[-3000:]}")
+    sub_stats = wait_file(sub_out, 10, f"subscriber ({tag})\n{procs.log('sub-' + tag)[-3000:]}")
+    ref_stats = wait_file(ref_out, duration_s + 20, f"reference ({tag})") if ref is not None else None
+    return {"core": core_stats, "sub": sub_stats, "ref": ref_stats}
+
+
+def run_floor(procs: Procs, rate_hz: float, duration_s: float) -> dict:
+    rig = "floor"
+    udp = free_port("udp")
+    zport = free_port("tcp")
+    ep = f"tcp/127.0.0.1:{zport}"
+    emu_ep = f"tcp/127.0.0.1:{free_port('tcp')}"
+    emu = procs.start("emulator-floor", [PY, "-m", "stringpose.cli", "emulator", "--port", str(udp), "--rig", rig,
+                                         "--zenoh-listen", emu_ep, "--motion", "walk", "--seed", "3"])
+    out = procs.tmp / "sub-floor.json"
+    pub = procs.start("floor-pub", [PY, __file__, "--role", "floor-pub", "--rig", rig, "--endpoint", ep,
+                                    "--rate-hz", str(rate_hz), "--duration", str(duration_s)])
+    sub = procs.start("sub-floor", [PY, __file__, "--role", "subscriber", "--rig", rig, "--endpoint", ep,
+                                    "--out", str(out)])
+    pub.wait(duration_s + 30)
+    procs.stop(sub)
+    procs.stop(emu)
+    return wait_file(out, 10, f"floor subscriber\n{procs.log('sub-floor')[-3000:]}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--role", choices=("reference", "subscriber", "floor-pub"))
+    ap.add_argument("--rig", default="bench")
+    ap.add_argument("--endpoint")
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--duration-5khz", type=float, default=20.0)
+    ap.add_argument("--floor-duration", type=float, default=20.0)
+    ap.add_argument("--quiet-reference-duration", type=float, default=10.0)
+    ap.add_argument("--keep", action="store_true", help="keep the temporary directory with logs")
+    args = ap.parse_args()
+    if args.role == "reference":
+        role_reference(args.rate_hz, args.duration, args.out)
+        return 0
+    if args.role == "subscriber":
+        role_subscriber(args.rig, args.endpoint, args.out)
+        return 0
+    if args.role == "floor-pub":
+        role_floor_pub(args.rig, args.endpoint, args.rate_hz, args.duration)
+        return 0
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    procs = Procs(tmp)
+    try:
+        print(f"bench/loop.py: logs in {tmp}; {os.cpu_count()} CPUs", flush=True)
+        print(f"phase 1: 1 kHz for {args.duration} s with the reference pacer beside it", flush=True)
+        one = run_stack(procs, "1khz", 1000.0, args.duration, with_reference=True)
+        print(f"phase 2: Zenoh floor for {args.floor_duration} s", flush=True)
+        floor = run_floor(procs, 1000.0, args.floor_duration)
+        print(f"phase 3: 5 kHz for {args.duration_5khz} s", flush=True)
+        five = run_stack(procs, "5khz", 5000.0, args.duration_5khz, with_reference=False)
+        print(f"phase 4: quiet reference pacer for {args.quiet_reference_duration} s", flush=True)
+        qref_out = tmp / "ref-quiet.json"
+        role_reference(1000.0, args.quiet_reference_duration, qref_out)
+        qref = json.loads(qref_out.read_text())
+    finally:
+        procs.stop_all()
+
+    c, s, r = one["core"], one["sub"], one["ref"]
+    c5 = five["core"]
+    # the steady figures: achieved rate over the whole core run (ticks / elapsed, start-up included)
+    res = {
+        "rate_hz": round(c["rate_hz"], 2),
+        "reference_rate_hz": round(r["rate_hz"], 2),
+        "ticks_ratio_vs_reference": round(c["rate_hz"] / r["rate_hz"], 4),
+        "lateness_p50_us": c["lateness"]["p50_us"],
+        "lateness_p99_us": c["lateness"]["p99_us"],
+        "lateness_max_us": round(c["lateness"]["max_us"], 1),
+        "reference_lateness_p50_us": round(r["lateness_p50_us"], 1),
+        "reference_lateness_p99_us": round(r["lateness_p99_us"], 1),
+        "lateness_p99_ratio_vs_reference": round(c["lateness"]["p99_us"] / max(r["lateness_p99_us"], 1e-3), 3),
+        "missed_ticks": c["missed_ticks"],
+        "ticks": c["ticks"],
+        "fk_p50_us": c["fk"]["p50_us"],
+        "fk_p99_us": c["fk"]["p99_us"],
+        "reply_to_put_p50_us": c["reply_to_put"]["p50_us"],
+        "latency_p50_us": round(s["p50_us"], 1),
+        "latency_p99_us": round(s["p99_us"], 1),
+        "zenoh_floor_p50_us": round(floor["p50_us"], 1),
+        "zenoh_floor_p99_us": round(floor["p99_us"], 1),
+        "latency_ratio_vs_zenoh": round(s["p50_us"] / floor["p50_us"], 3),
+        "subscriber_seq_gaps": s["stats"]["seq_gaps"],
+        "valid_fraction": round(c["counters"]["valid"] / max(c["counters"]["samples"], 1), 5),
+        "board_timeouts": c["counters"]["board_timeouts"],
+        "rate_5khz_hz": round(c5["rate_hz"], 1),
+        "missed_ticks_5khz": c5["missed_ticks"],
+        "lateness_p99_us_5khz": c5["lateness"]["p99_us"],
+        "latency_p50_us_5khz": round(five["sub"].get("p50_us", float("nan")), 1),
+        "board_timeouts_5khz": c5["counters"]["board_timeouts"],
+        "quiet_reference_rate_hz": round(qref["rate_hz"], 2),
+        "quiet_reference_lateness_p99_us": round(qref["lateness_p99_us"], 1),
+        "duration_s": args.duration,
+        "cpus": os.cpu_count(),
+    }
+    res["meets_targets"] = {
+        "ticks": res["ticks_ratio_vs_reference"] >= TARGETS["ticks_ratio_min"],
+        "lateness": res["lateness_p99_ratio_vs_reference"] <= TARGETS["lateness_p99_ratio_max"],
+        "latency": res["latency_ratio_vs_zenoh"] <= TARGETS["latency_ratio_max"],
+    }
+    print(f"core 1 kHz: {res['rate_hz']} Hz (reference {res['reference_rate_hz']}), lateness p99 "
+          f"{res['lateness_p99_us']} us (reference {res['reference_lateness_p99_us']}), missed {res['missed_ticks']}")
+    print(f"latency p50 {res['latency_p50_us']} us vs Zenoh floor {res['zenoh_floor_p50_us']} us; "
+          f"5 kHz: {res['rate_5khz_hz']} Hz")
+    if not args.keep:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,370 @@
+"""Subscribing to a rig's poses: a callback, an async iterator, ``latest()``, and a staleness watchdog.
+
+    from stringpose_client.subscriber import PoseSubscriber
+
+    def on_stale(ev):                      # "no valid sample for 20 ms" (or the core went away)
+        robot.hold()
+
+    with PoseSubscriber("rig1", ["tcp/127.0.0.1:7447"], stale_after_ms=20, on_stale=on_stale) as sub:
+        sub.wait_valid(timeout_s=5)
+        while running:
+            s = sub.latest_valid()         # None when stale: never an old pose passed off as fresh
+            ...
+
+    async for s in PoseSubscriber("rig1").stream():   # every sample, in order (bounded queue)
+        ...
+
+Only zenoh and msgpack are needed (no numpy, nothing of the service).
+
+Freshness. A sample counts as fresh when it is ``valid`` and was *received* less than ``stale_after_ms`` ago
+(this host's monotonic clock). With ``max_latency_ms`` a valid sample also has to be younger than that when it
+arrives, by its own timestamp: ``t_mono_ns`` when ``same_host`` (publisher on this machine), else the wall
+clock ``t_ns`` (needs synchronized clocks) -- so a backlog delivered late is not taken for fresh poses.
+``stale`` is computed whenever it is read; the watchdog thread only delivers the transitions as callbacks:
+``on_stale(StaleEvent)`` once when the stream goes stale (also when no valid sample arrives within
+``stale_after_ms`` of starting, and at once when the core's liveliness token disappears), ``on_fresh(sample)``
+when valid samples come back.
+
+Threads. ``on_sample``, ``on_fresh`` run on Zenoh's receive thread, ``on_stale`` on the watchdog thread: keep them
+short (hand work to your own thread or loop). A callback that raises is counted (``stats['callback_errors']``)
+and does not stop the subscriber.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+import time
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from .messages import DecodeError, Keys, PoseSample, decode_pose
+from .session import DEFAULT_ENDPOINT, open_session
+
+
+@dataclass(frozen=True)
+class StaleEvent:
+    """Why the stream went stale.
+
+    reason:        'no valid sample' | 'core gone' | 'closed'
+    age_ms:        time since the last valid sample was received (None: none since start)
+    last:          the last sample received (valid or not), for its flags; None if none
+    """
+
+    reason: str
+    age_ms: float | None
+    last: PoseSample | None
+
+
+class PoseStream:
+    """An async iterator over samples (see ``PoseSubscriber.stream``). Bounded: when the consumer falls behind by
+    ``maxsize`` samples the oldest are dropped and counted in ``dropped`` (a seq gap shows where)."""
+
+    def __init__(self, sub: PoseSubscriber, loop: asyncio.AbstractEventLoop, maxsize: int, valid_only: bool) -> None:
+        self._sub = sub
+        self._loop = loop
+        self._q: asyncio.Queue[PoseSample | None] = asyncio.Queue()
+        self._maxsize = maxsize
+        self.valid_only = valid_only
+        self.dropped = 0
+        self._closed = False
+
+    def _push(self, s: PoseSample) -> None:  # loop thread
+        q = self._q
+        if q.qsize() >= self._maxsize:
+            with contextlib.suppress(asyncio.QueueEmpty):
+                q.get_nowait()
+                self.dropped += 1
+        q.put_nowait(s)
+
+    def _offer(self, s: PoseSample) -> None:  # zenoh thread
+        if self._closed or (self.valid_only and not s.valid):
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._push, s)
+        except RuntimeError:  # the loop is closed
+            self._closed = True
+
+    def __aiter__(self) -> PoseStream:
+        return self
+
+    async def __anext__(self) -> PoseSample:
+        if self._closed and self._q.empty():
+            raise StopAsyncIteration
+        s = await self._q.get()
+        if s is None:
+            self._closed = True
+            raise StopAsyncIteration
+        return s
+
+    def close(self) -> None:
+        """End the iteration (pending samples are still delivered first)."""
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._q.put_nowait, None)
+        self._sub._streams.discard(self)
+
+
+class PoseSubscriber:
+    """Poses of rig ``rig`` from Zenoh (key ``stringpose/<rig>/pose``), with a staleness watchdog.
+
+    rig, connect, mode, listen, config_file: where to find the core (see session.open_session); or ``session``,
+        an open zenoh.Session to use (not closed by this object)
+    on_sample(sample):   every decoded sample, valid or not (Zenoh thread)
+    stale_after_ms:      no valid sample received for this long -> stale
+    on_stale(StaleEvent), on_fresh(sample): transitions (see module docstring)
+    max_latency_ms, same_host: optional age limit on a sample's own timestamp at arrival
+    watch_liveliness:    treat the disappearance of the core's token (``/alive``) as stale at once
+    """
+
+    def __init__(
+        self,
+        rig: str = "rig1",
+        connect: Sequence[str] = (DEFAULT_ENDPOINT,),
+        *,
+        mode: str = "client",
+        listen: Sequence[str] = (),
+        config_file: str | None = None,
+        session: Any = None,
+        on_sample: Callable[[PoseSample], None] | None = None,
+        stale_after_ms: float = 20.0,
+        on_stale: Callable[[StaleEvent], None] | None = None,
+        on_fresh: Callable[[PoseSample], None] | None = None,
+        max_latency_ms: float | None = None,
+        same_host: bool = False,
+        watch_liveliness: bool = True,
+    ) -> None:
+        if not stale_after_ms > 0:
+            raise ValueError(f"stale_after_ms must be > 0, got {stale_after_ms!r}")
+        if max_latency_ms is not None and not max_latency_ms > 0:
+            raise ValueError(f"max_latency_ms must be > 0 or None, got {max_latency_ms!r}")
+        self.keys = Keys(rig)
+        self.stale_after_ns = int(stale_after_ms * 1e6)
+        self.max_latency_ns = None if max_latency_ms is None else int(max_latency_ms * 1e6)
+        self.same_host = same_host
+        self.on_sample = on_sample
+        self.on_stale = on_stale
+        self.on_fresh = on_fresh
+        self._lock = threading.Lock()
+        self._latest: PoseSample | None = None
+        self._latest_valid: PoseSample | None = None
+        self._latest_rx_ns = 0
+        self._valid_rx_ns = 0
+        self._started_ns = time.monotonic_ns()
+        self._stale_reported = False
+        self._core_alive: bool | None = None
+        self._streams: set[PoseStream] = set()
+        self._valid_event = threading.Event()
+        self._closed = False
+        self._stats = {
+            "received": 0,
+            "valid": 0,
+            "decode_errors": 0,
+            "seq_gaps": 0,
+            "missed": 0,
+            "too_old": 0,
+            "stale_events": 0,
+            "callback_errors": 0,
+        }
+        self._last_seq: int | None = None
+        self._own_session = session is None
+        self.session = session if session is not None else open_session(mode, connect, listen, config_file)
+        self._declared: list[Any] = []
+        try:
+            self._declared.append(self.session.declare_subscriber(self.keys.pose, self._on_pose))
+            if watch_liveliness:
+                self._declared.append(
+                    self.session.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True)
+                )
+        except Exception:
+            self.close()
+            raise
+        self._wake = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch, name="pose-watchdog", daemon=True)
+        self._watchdog.start()
+
+    # ------------------------------------------------------------------ zenoh threads
+    def _on_pose(self, zsample: Any) -> None:
+        rx = time.monotonic_ns()
+        try:
+            s = decode_pose(zsample.payload.to_bytes())
+        except DecodeError:
+            self._stats["decode_errors"] += 1
+            return
+        st = self._stats
+        fresh_valid = s.valid
+        if fresh_valid and self.max_latency_ns is not None:
+            age = (rx - s.t_mono_ns) if self.same_host else (time.time_ns() - s.t_ns)
+            if age > self.max_latency_ns:
+                fresh_valid = False
+                st["too_old"] += 1
+        came_back = False
+        with self._lock:
+            st["received"] += 1
+            last_seq = self._last_seq
+            if last_seq is not None and s.seq > last_seq + 1:
+                st["seq_gaps"] += 1
+                st["missed"] += s.seq - last_seq - 1
+            self._last_seq = s.seq
+            self._latest = s
+            self._latest_rx_ns = rx
+            if fresh_valid:
+                st["valid"] += 1
+                self._latest_valid = s
+                self._valid_rx_ns = rx
+                if self._stale_reported:
+                    self._stale_reported = False
+                    came_back = True
+        if fresh_valid:
+            self._valid_event.set()
+        self._call(self.on_sample, s)
+        for stream in tuple(self._streams):
+            stream._offer(s)
+        if came_back:
+            self._call(self.on_fresh, s)
+
+    def _on_alive(self, zsample: Any) -> None:
+        import zenoh
+
+        alive = zsample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            self._core_alive = alive
+        if not alive:
+            self._wake.set()
+
+    def _call(self, fn: Callable | None, arg: Any) -> None:
+        if fn is None:
+            return
+        try:
+            fn(arg)
+        except Exception:
+            self._stats["callback_errors"] += 1
+
+    # ------------------------------------------------------------------ the watchdog thread
+    def _watch(self) -> None:
+        period_s = max(self.stale_after_ns / 4e9, 0.001)
+        while not self._closed:
+            self._wake.wait(period_s)
+            self._wake.clear()
+            if self._closed:
+                return
+            ev = None
+            with self._lock:
+                if not self._stale_reported and self._stale_locked(time.monotonic_ns(), report=True):
+                    self._stale_reported = True
+                    self._stats["stale_events"] += 1
+                    ev = self._event_locked()
+            if ev is not None:
+                self._call(self.on_stale, ev)
+
+    def _stale_locked(self, now_ns: int, report: bool = False) -> bool:
+        """Stale now? With ``report``: the watchdog's view, which gives a new subscriber stale_after_ms to
+        receive its first valid sample before it reports (the property is stale until then)."""
+        if self._core_alive is False:
+            return True
+        if self._latest_valid is None:
+            return now_ns - self._started_ns > self.stale_after_ns if report else True
+        return now_ns - self._valid_rx_ns > self.stale_after_ns
+
+    def _event_locked(self) -> StaleEvent:
+        now = time.monotonic_ns()
+        age = None if self._latest_valid is None else (now - self._valid_rx_ns) / 1e6
+        reason = "core gone" if self._core_alive is False else "no valid sample"
+        return StaleEvent(reason, age, self._latest)
+
+    # ------------------------------------------------------------------ API
+    @property
+    def stale(self) -> bool:
+        """True when no valid sample was received within ``stale_after_ms`` (or the core's token is gone)."""
+        with self._lock:
+            return self._stale_locked(time.monotonic_ns())
+
+    @property
+    def core_alive(self) -> bool | None:
+        """The core's liveliness token: True present, False gone, None not seen yet."""
+        return self._core_alive
+
+    def latest(self) -> PoseSample | None:
+        """The most recent sample received, valid or not (check ``.valid`` and ``.flags``)."""
+        return self._latest
+
+    def latest_valid(self) -> PoseSample | None:
+        """The most recent valid sample if the stream is fresh, else None (never a stale pose)."""
+        with self._lock:
+            if self._stale_locked(time.monotonic_ns()):
+                return None
+            return self._latest_valid
+
+    def age_ms(self) -> float | None:
+        """Milliseconds since the last valid sample was received (None: none yet)."""
+        with self._lock:
+            if self._latest_valid is None:
+                return None
+            return (time.monotonic_ns() - self._valid_rx_ns) / 1e6
+
+    def wait_valid(self, timeout_s: float = 5.0) -> PoseSample:
+        """Block until a fresh valid sample is there; TimeoutError says what was last seen."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            s = self.latest_valid()
+            if s is not None:
+                return s
+            left = deadline - time.monotonic()
+            if left <= 0:
+                last = self._latest
+                what = "no sample at all" if last is None else f"last sample seq {last.seq} flags {last.flags}"
+                raise TimeoutError(
+                    f"no valid pose from rig {self.keys.rig!r} within {timeout_s} s ({what}); is the core running, "
+                    "homed, and is the board answering?"
+                )
+            self._valid_event.clear()
+            self._valid_event.wait(min(left, 0.05))
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """received, valid, decode_errors, seq_gaps, missed (samples between gaps), too_old, stale_events, ..."""
+        with self._lock:
+            return dict(self._stats)
+
+    def stream(self, maxsize: int = 1024, valid_only: bool = False) -> PoseStream:
+        """An async iterator of samples for the running event loop (call from a coroutine)."""
+        s = PoseStream(self, asyncio.get_running_loop(), maxsize, valid_only)
+        self._streams.add(s)
+        return s
+
+    def __aiter__(self) -> AsyncIterator[PoseSample]:
+        return self.stream()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        wake = getattr(self, "_wake", None)
+        if wake is not None:
+            wake.set()
+        for st in tuple(self._streams):
+            st.close()
+        for d in reversed(getattr(self, "_declared", [])):
+            with contextlib.suppress(Exception):
+                d.undeclare()
+        if self._own_session:
+            with contextlib.suppress(Exception):
+                self.session.close()
+        wd = getattr(self, "_watchdog", None)
+        if wd is not None and wd is not threading.current_thread():
+            wd.join(1.0)
+
+    def __enter__(self) -> PoseSubscriber:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    async def __aenter__(self) -> PoseSubscriber:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await asyncio.to_thread(self.close)

@@ -1,0 +1,670 @@
+"""The core process's event loop: pacing, the board link, publishing, commands, status.
+
+One asyncio loop thread owns everything that changes per tick. Per tick, in order:
+
+1. ``tick = await pacer.next_tick()``     (timerfd, absolute schedule; overruns skip, counted as missed)
+2. ``block = await board.read_block()``   (awaited within the tick; a late reply is discarded by the client's
+   tl check and never attributed to a later tick). While the board is not identified no read is made and the
+   sample is flagged BOARD_TIMEOUT (or BOARD_ERROR for an incompatible board).
+3. ``payload = acquisition.sample_from_block(tick, block)`` and ``publisher.put(payload)`` -- nothing else runs
+   between the board's reply and the put.
+4. Slack work: raw counts on ``/counts`` (when enabled or in homing mode), commands waiting to be applied (so a
+   command always takes effect between two ticks), status when due, garbage collection when there is room.
+
+The board link: the loop starts publishing at once; identification runs as a task beside the ticks (no reads
+are made meanwhile, so the client is never used concurrently) and is retried until the board answers. A run of
+failed reads longer than ``reconnect_after_ms`` drops the link back to "connecting" and re-identifies. When the
+board was silent for longer than ``outage_unhome_ms``, or identifies differently, the homing offsets are cleared
+(the board may have been power-cycled: its counters restarted) -- samples are NOT_HOMED until homed again.
+
+Commands arrive on Zenoh threads; a worker thread decodes and validates them (including building the new
+calibration's FK), then hands a closure to the loop, which applies it between two ticks and replies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import gc
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stringpose_client.messages import ENCODING, Keys, Status, encode_map, encode_status
+
+from ..kinematics.geometry import Geometry
+from .acquisition import Acquisition, ActiveCalibration
+from .board import Board, board_info_dict
+from .commands import (
+    CommandError,
+    apply_calibration,
+    apply_homing,
+    apply_tare,
+    counts_state,
+    decode_command,
+    homing_state,
+    parse_activate_calibration,
+    parse_counters,
+    parse_homing,
+    parse_tare,
+)
+from .pacer import Pacer, Tick
+from .stats import Histogram, Window
+
+log = logging.getLogger("stringpose.core")
+
+
+@dataclass
+class CoreOptions:
+    """Runtime options of the core (from the config tree and the command line)."""
+
+    rig: str = "rig1"
+    rate_hz: float = 1000.0
+    status_rate_hz: float = 5.0
+    publish_counts: bool = False
+    range_mm: float = 200.0
+    reconnect_after_ms: float = 100.0
+    outage_unhome_ms: float = 1000.0
+    identify_retry_ms: float = 200.0
+    identify_timeout_ms: float = 20.0
+    identify_retries: int = 1
+    realtime_priority: int | None = None
+    cpu_affinity: list[int] | None = None
+    gc_slack_fraction: float = 0.4
+    stats_file: Path | None = None
+    duration_s: float | None = None
+    config_snapshot: dict[str, Any] = field(default_factory=dict)
+
+
+class Core:
+    """The real-time core. ``await core.run()`` until ``core.stop()`` (or the duration) ends it."""
+
+    def __init__(
+        self,
+        acquisition: Acquisition,
+        board: Board,
+        session: Any,
+        options: CoreOptions,
+        designed: Geometry,
+        *,
+        pacer_factory: Callable[[int], Pacer] | None = None,
+    ) -> None:
+        self.acq = acquisition
+        self.board = board
+        self.session = session
+        self.opt = options
+        self.designed = designed
+        self.keys = Keys(options.rig)
+        self.period_ns = int(round(1e9 / options.rate_hz))
+        self._pacer_factory = pacer_factory or (lambda p: Pacer(p))
+        self.pacer: Pacer | None = None
+        self._stop = asyncio.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._jobs: deque = deque()
+        self._cmd_queue: queue.Queue = queue.Queue()
+        self._declared: list[Any] = []
+        # board link
+        self.link = "connecting"
+        self.board_info: dict[str, Any] = {}
+        self._identify_task: asyncio.Task | None = None
+        self._next_identify_ns = 0
+        self._fail_streak = 0
+        self._last_ok_mono_ns = 0
+        self.homing_lost_reason = ""
+        self._identify_error = ""
+        # stats
+        self.lateness_win = Window()
+        self.fk_win = Window()
+        self.lateness_hist = Histogram()
+        self.fk_hist = Histogram()
+        self.work_hist = Histogram()  # board reply -> put returned
+        self.tick_hist = Histogram()  # wake -> end of tick work
+        self.ticks = 0
+        self.commands_ok = 0
+        self.commands_refused = 0
+        self.gc_collections = 0
+        self.gc_time_ns = 0
+        self._status_seq_mark = 0
+        self._status_time_mark = 0
+        self._status_valid_mark = 0
+        self._next_status_ns = 0
+        self._next_gc1_ns = 0
+        self._t_start_ns = 0
+        self._first_tick_index = 0
+        self._last_tick_index = -1
+        self._block = _new_block_read()
+        if hasattr(board, "on_reset"):
+            board.on_reset = self._on_board_reset
+
+    # ------------------------------------------------------------------ zenoh declarations
+    def _declare(self) -> None:
+        import zenoh
+
+        s = self.session
+        k = self.keys
+        self.pose_pub = s.declare_publisher(
+            k.pose,
+            encoding=ENCODING,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        self.status_pub = s.declare_publisher(k.status, encoding=ENCODING)
+        self.counts_pub = s.declare_publisher(
+            k.counts, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+        self._declared += [self.pose_pub, self.status_pub, self.counts_pub]
+        self._declared.append(s.declare_queryable(k.pose_latest, self._on_pose_latest))
+        self._declared.append(s.declare_queryable(k.config, self._on_config))
+        for verb in ("activate_calibration", "homing", "tare", "counters"):
+            key = f"{k.cmd}/{verb}"
+            self._declared.append(s.declare_queryable(key, self._make_cmd_callback(verb, key)))
+        self.token = s.liveliness().declare_token(k.alive)
+
+    def _undeclare(self) -> None:
+        with contextlib.suppress(Exception):
+            self.token.undeclare()
+        for d in reversed(self._declared):
+            with contextlib.suppress(Exception):
+                d.undeclare()
+        self._declared.clear()
+
+    # ------------------------------------------------------------------ queryables (zenoh threads)
+    def _on_pose_latest(self, query: Any) -> None:
+        payload = self.acq.last.payload
+        try:
+            if payload:
+                query.reply(self.keys.pose_latest, payload, encoding=ENCODING)
+            else:
+                query.reply_err(encode_map({"ok": False, "error": "no sample published yet; the core is starting"}))
+        except Exception:
+            log.exception("pose/latest query failed")
+
+    def config_dict(self) -> dict[str, Any]:
+        acq = self.acq
+        cal = acq.calibration
+        return {
+            "ok": True,
+            "rig": self.opt.rig,
+            "rate_hz": self.opt.rate_hz,
+            "calibration": cal.id,
+            "uncalibrated": cal.uncalibrated,
+            "geometry": cal.geometry.to_dict(),
+            "limits": {
+                "counts_per_mm": acq.limits.counts_per_mm,
+                "min_length_mm": acq.limits.min_length_mm,
+                "max_length_mm": acq.limits.max_length_mm,
+                "max_length_rate_mm_s": acq.limits.max_length_rate_mm_s,
+                "range_mm": self.opt.range_mm,
+            },
+            **homing_state(acq),
+            "tared": acq.tare is not None,
+            "tare_pose": None if acq.tare is None else list(acq.tare.pose),
+            "board_link": self.link,
+            "board_info": self.board_info,
+            "publish_counts": self.opt.publish_counts,
+            "settings": self.opt.config_snapshot,
+            "pid": os.getpid(),
+        }
+
+    def _on_config(self, query: Any) -> None:
+        try:
+            query.reply(self.keys.config, encode_map(self.config_dict()), encoding=ENCODING)
+        except Exception as exc:  # never let a query take a zenoh thread down
+            log.exception("config query failed")
+            with contextlib.suppress(Exception):
+                query.reply_err(encode_map({"ok": False, "error": f"config: {exc}"}))
+
+    def _make_cmd_callback(self, verb: str, key: str) -> Callable[[Any], None]:
+        def cb(query: Any) -> None:
+            payload = query.payload
+            self._cmd_queue.put((verb, key, query, None if payload is None else payload.to_bytes()))
+
+        return cb
+
+    # ------------------------------------------------------------------ command worker (its own thread)
+    def _command_worker(self) -> None:
+        while True:
+            item = self._cmd_queue.get()
+            if item is None:
+                return
+            verb, key, query, payload = item
+            try:
+                reply = self._handle_command(verb, payload)
+            except CommandError as exc:
+                reply = {"ok": False, "error": str(exc)}
+            except Exception as exc:
+                log.exception("command %s failed", verb)
+                reply = {"ok": False, "error": f"{verb}: internal error {type(exc).__name__}: {exc}"}
+            if reply.get("ok"):
+                self.commands_ok += 1
+                log.info("command %s: ok %s", verb, {k: v for k, v in reply.items() if k != "ok"})
+            else:
+                self.commands_refused += 1
+                log.warning("command %s refused: %s", verb, reply.get("error"))
+            try:
+                query.reply(key, encode_map(reply), encoding=ENCODING)
+            except Exception:
+                log.exception("could not reply to %s", verb)
+            finally:
+                with contextlib.suppress(Exception):
+                    query.drop()  # finalize now: the querier's get() completes without waiting for its timeout
+            del query, item
+
+    def _on_loop(self, fn: Callable[[], Any], timeout_s: float = 3.0, board: bool = False) -> Any:
+        """Run ``fn`` on the loop between two ticks; return its result (or raise what it raised)."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            raise CommandError("the core is not running its loop (starting or stopping); retry in a second")
+        loop.call_soon_threadsafe(self._jobs.append, (fn, fut, board))
+        try:
+            return fut.result(timeout_s)
+        except concurrent.futures.TimeoutError:
+            raise CommandError(f"the core's loop did not apply the command within {timeout_s} s; retry") from None
+
+    def _handle_command(self, verb: str, payload: bytes | None) -> dict[str, Any]:
+        m = decode_command(payload, verb)
+        acq = self.acq
+        lim = acq.limits
+        if verb == "activate_calibration":
+            req = parse_activate_calibration(m, self.designed, lim.min_length_mm, lim.max_length_mm)
+            prepared = ActiveCalibration.from_geometry(req.id, req.geometry, req.uncalibrated)
+            return self._on_loop(lambda: apply_calibration(acq, req, prepared))
+        if verb == "homing":
+            req = parse_homing(m)
+            return self._on_loop(lambda: apply_homing(acq, req, self.opt.range_mm))
+        if verb == "tare":
+            action = parse_tare(m)
+            return self._on_loop(lambda: apply_tare(acq, action))
+        if verb == "counters":
+            latches = parse_counters(m)
+            return self._on_loop(lambda: self._counters_reply(latches), board=latches)
+        raise CommandError(f"unknown command {verb!r}")
+
+    async def _read_latches(self) -> dict[str, Any]:
+        if self.link != "ok":
+            return {"latches_error": f"board link is {self.link}; no latches read"}
+        try:
+            latch_counter, latched = await self.board.read_latches()
+        except Exception as exc:
+            return {"latches_error": f"{type(exc).__name__}: {exc}"}
+        return {"latch_counter": [int(v) for v in latch_counter], "latched_counts": [int(v) for v in latched]}
+
+    def _counters_reply(self, latches: bool) -> Any:
+        base = {
+            "ok": True,
+            "counters": self.acq.counters.as_dict(),
+            "loop": self.loop_counters(),
+            "board": self.board_counters(),
+            "board_link": self.link,
+            "board_info": self.board_info,
+            "calibration": self.acq.calibration.id,
+            "tared": self.acq.tare is not None,
+            "length_jump_latched": self.acq.jump_latched,
+            "homing_lost_reason": self.homing_lost_reason,
+            **counts_state(self.acq),
+        }
+        if not latches:
+            return base
+
+        async def with_latches() -> dict[str, Any]:
+            return {**base, **(await self._read_latches())}
+
+        return with_latches
+
+    # ------------------------------------------------------------------ counters
+    def board_counters(self) -> dict[str, int]:
+        stats = getattr(self.board, "stats", None)
+        if callable(stats):
+            with contextlib.suppress(Exception):
+                stats = stats()
+        if isinstance(stats, dict):
+            return {str(k): int(v) for k, v in stats.items() if isinstance(v, int | float)}
+        return {}
+
+    def loop_counters(self) -> dict[str, int]:
+        sched = self.pacer.schedule if self.pacer else None
+        return {
+            "ticks": self.ticks,
+            "missed_ticks": sched.missed if sched else 0,
+            "commands_ok": self.commands_ok,
+            "commands_refused": self.commands_refused,
+            "gc_collections": self.gc_collections,
+            "gc_time_us": self.gc_time_ns // 1000,
+        }
+
+    # ------------------------------------------------------------------ board link
+    def _on_board_reset(self, node: int, reason: str) -> None:
+        """The client saw the board restart (loop thread): its counters restarted, the homing offsets are void."""
+        if self.acq.homed:
+            self.acq.clear_offsets()
+            self.homing_lost_reason = f"board node {node} was reset ({reason}) -- home the encoders again"
+            log.warning("homing cleared: %s", self.homing_lost_reason)
+        else:
+            self.acq.reset_references()
+
+    async def _identify(self) -> None:
+        b = self.board
+        saved = (getattr(b, "timeout_s", None), getattr(b, "retries", None))
+        try:
+            if saved[0] is not None:  # identify is not in the tick: it may wait as long as the config says
+                b.timeout_s = self.opt.identify_timeout_ms / 1000.0
+                b.retries = self.opt.identify_retries
+            info = await b.identify()
+        except Exception as exc:  # the board did not answer (-> BOARD_TIMEOUT), or is not usable (-> BOARD_ERROR)
+            unusable = isinstance(exc, ValueError)
+            self.link = "error" if unusable else "connecting"
+            self.acq.board_identified = False
+            self._next_identify_ns = time.monotonic_ns() + int(
+                self.opt.identify_retry_ms * 1e6 * (10 if unusable else 1)
+            )
+            msg = f"{type(exc).__name__}: {exc}"
+            if msg != self._identify_error:
+                self._identify_error = msg
+                (log.error if unusable else log.warning)("board identify failed (will retry): %s", msg)
+            return
+        finally:
+            if saved[0] is not None:
+                b.timeout_s, b.retries = saved
+        new_info = board_info_dict(info)
+        now = time.monotonic_ns()
+        reasons = []
+        if self.board_info and new_info != self.board_info:
+            reasons.append(f"the board identifies differently now ({new_info} vs {self.board_info})")
+        if self._last_ok_mono_ns and now - self._last_ok_mono_ns > self.opt.outage_unhome_ms * 1e6:
+            reasons.append(
+                f"the board was silent for {(now - self._last_ok_mono_ns) / 1e9:.1f} s "
+                f"(> {self.opt.outage_unhome_ms:.0f} ms): it may have been power-cycled"
+            )
+        if reasons and self.acq.homed:
+            self.acq.clear_offsets()
+            self.homing_lost_reason = "; ".join(reasons) + " -- home the encoders again"
+            log.warning("homing cleared: %s", self.homing_lost_reason)
+        n_ch = new_info.get("n_channels")
+        if isinstance(n_ch, int) and n_ch < 6:
+            self.link = "error"
+            self.acq.board_identified = False
+            self._next_identify_ns = now + int(2e9)
+            log.error("board has %d encoder channels; six strings need a DQLA (8) or two QLA boards", n_ch)
+            return
+        self.board_info = new_info
+        self.acq.board_identified = True
+        self.acq.reset_references()
+        self._fail_streak = 0
+        self._identify_error = ""
+        self.link = "ok"
+        log.info("board identified: %s", new_info)
+
+    def _start_identify(self, now_ns: int) -> None:
+        if (self._identify_task is None or self._identify_task.done()) and now_ns >= self._next_identify_ns:
+            self._identify_task = asyncio.get_running_loop().create_task(self._identify())
+
+    # ------------------------------------------------------------------ the loop
+    async def run(self) -> int:
+        self._loop = asyncio.get_running_loop()
+        self._declare()
+        worker = threading.Thread(target=self._command_worker, name="core-commands", daemon=True)
+        worker.start()
+        try:
+            await self.board.open()
+            self._tune_process()
+            self.pacer = self._pacer_factory(self.period_ns)
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            self.pacer.start()
+            self._t_start_ns = time.monotonic_ns()
+            self._next_status_ns = self._t_start_ns
+            self._status_time_mark = self._t_start_ns
+            self._next_gc1_ns = self._t_start_ns + 1_000_000_000
+            end_ns = None if self.opt.duration_s is None else self._t_start_ns + int(self.opt.duration_s * 1e9)
+            log.info(
+                "core running: rig %s, %.0f Hz, calibration %s", self.opt.rig, self.opt.rate_hz, self.acq.calibration.id
+            )
+            while not self._stop.is_set():
+                tick = await self.pacer.next_tick()
+                await self._tick(tick)
+                if end_ns is not None and tick.woke_ns >= end_ns:
+                    break
+        finally:
+            gc.enable()
+            if self.pacer is not None:
+                self.pacer.stop()
+            self._cmd_queue.put(None)
+            if self._identify_task is not None:
+                self._identify_task.cancel()
+                with contextlib.suppress(BaseException):
+                    await self._identify_task
+            self._write_stats()
+            self._undeclare()
+            with contextlib.suppress(Exception):
+                await self.board.close()
+        return 0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def _tick(self, tick: Tick) -> None:
+        acq = self.acq
+        if self.ticks == 0:
+            self._first_tick_index = tick.index
+        self.ticks += 1
+        self._last_tick_index = tick.index
+        lateness = tick.woke_ns - tick.scheduled_ns
+        if self.link == "ok":
+            try:
+                block = await self.board.read_block(self._block)
+            except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
+                log.error("board read failed: %s: %s; re-identifying", type(exc).__name__, exc)
+                self.link = "error"
+                self.acq.board_identified = False
+                block = _FailedRead(time.time_ns(), time.monotonic_ns())
+            payload = acq.sample_from_block(tick, block)
+            self.pose_pub.put(payload)
+            t_put = time.monotonic_ns()
+            self.work_hist.add(t_put - block.t_mono_ns)
+            if block.ok:
+                self._fail_streak = 0
+                self._last_ok_mono_ns = block.t_mono_ns
+            else:
+                self._fail_streak += 1
+                if self._fail_streak * self.period_ns > self.opt.reconnect_after_ms * 1e6:
+                    self.link = "connecting"
+                    self.acq.board_identified = False
+                    log.warning(
+                        "board link lost after %d failed reads (%s); re-identifying", self._fail_streak, block.error
+                    )
+        else:
+            now = time.monotonic_ns()
+            payload = acq.sample_from_failure(
+                tick, "timeout" if self.link == "connecting" else "error", time.time_ns(), now
+            )
+            self.pose_pub.put(payload)
+            t_put = time.monotonic_ns()
+            self._start_identify(now)
+        # ---- slack work
+        self.lateness_win.add(lateness)
+        self.lateness_hist.add(lateness)
+        fk_ns = acq.last.fk_ns
+        if fk_ns:
+            self.fk_win.add(fk_ns)
+            self.fk_hist.add(fk_ns)
+        if self.opt.publish_counts or acq.homing_mode:
+            self._publish_counts()
+        while self._jobs:
+            await self._run_job(self._jobs.popleft())
+        if t_put >= self._next_status_ns:
+            self._publish_status(t_put)
+            self._next_status_ns = t_put + int(1e9 / self.opt.status_rate_hz)
+        self._collect_garbage()
+        self.tick_hist.add(time.monotonic_ns() - tick.woke_ns)
+
+    async def _run_job(self, job) -> None:
+        fn, fut, _board = job
+        try:
+            result = fn()
+            if callable(result):
+                result = result()
+            if asyncio.iscoroutine(result):
+                result = await result
+            fut.set_result(result)
+        except BaseException as exc:
+            fut.set_exception(exc)
+
+    def _publish_counts(self) -> None:
+        last = self.acq.last
+        st = counts_state(self.acq)
+        st["flags"] = last.flags
+        with contextlib.suppress(Exception):
+            self.counts_pub.put(encode_map(st))
+
+    def status(self, now_ns: int | None = None) -> Status:
+        now_ns = time.monotonic_ns() if now_ns is None else now_ns
+        acq = self.acq
+        c = acq.counters
+        dt = (now_ns - self._status_time_mark) / 1e9
+        dseq = c.samples - self._status_seq_mark
+        dvalid = c.valid - self._status_valid_mark
+        p50, p99 = self.lateness_win.percentiles_us()
+        fk50, fk99 = self.fk_win.percentiles_us()
+        st = Status(
+            t_ns=time.time_ns(),
+            seq=acq.last.seq,
+            rate_hz=dseq / dt if dt > 0 else 0.0,
+            target_rate_hz=self.opt.rate_hz,
+            lateness_p50_us=p50,
+            lateness_p99_us=p99,
+            lateness_max_us=self.lateness_win.max_us(),
+            missed_ticks=self.pacer.schedule.missed if self.pacer and self.pacer.schedule else 0,
+            late_ticks=c.late,
+            board_timeouts=c.board_timeouts,
+            board_errors=c.board_errors,
+            fk_failures=c.fk_failures,
+            valid_fraction=dvalid / dseq if dseq > 0 else 0.0,
+            homed=acq.homed,
+            homing_mode=acq.homing_mode,
+            calibration=acq.calibration.id,
+            board_link=self.link,
+            board_info=self.board_info,
+            counters={
+                **c.as_dict(),
+                **self.loop_counters(),
+                **{f"board_{k}": v for k, v in self.board_counters().items()},
+            },
+            uncalibrated=acq.calibration.uncalibrated,
+            tared=acq.tare is not None,
+            length_jump_latched=acq.jump_latched,
+            homing_lost_reason=self.homing_lost_reason,
+            fk_p50_us=fk50,
+            fk_p99_us=fk99,
+            last_flags=acq.last.flags,
+        )
+        self._status_time_mark = now_ns
+        self._status_seq_mark = c.samples
+        self._status_valid_mark = c.valid
+        self.lateness_win.reset()
+        self.fk_win.reset()
+        return st
+
+    def _publish_status(self, now_ns: int) -> None:
+        try:
+            self.status_pub.put(encode_status(self.status(now_ns)))
+        except Exception:
+            log.exception("status publish failed")
+
+    def _collect_garbage(self) -> None:
+        """Young-generation collections in slack time only; a fuller one about once a second when there is room."""
+        pacer = self.pacer
+        slack = pacer.slack_ns()
+        if slack < self.opt.gc_slack_fraction * self.period_ns:
+            return
+        now = time.monotonic_ns()
+        if now >= self._next_gc1_ns:
+            gen = 1
+            self._next_gc1_ns = now + 1_000_000_000
+        elif gc.get_count()[0] > 500:
+            gen = 0
+        else:
+            return
+        t0 = time.perf_counter_ns()
+        gc.collect(gen)
+        self.gc_time_ns += time.perf_counter_ns() - t0
+        self.gc_collections += 1
+
+    # ------------------------------------------------------------------ process tuning and the stats file
+    def _tune_process(self) -> None:
+        if self.opt.cpu_affinity:
+            try:
+                os.sched_setaffinity(0, set(self.opt.cpu_affinity))
+                log.info("loop thread pinned to CPUs %s", sorted(self.opt.cpu_affinity))
+            except (OSError, ValueError) as exc:
+                log.warning("CPU affinity %s not applied (%s); running unpinned", self.opt.cpu_affinity, exc)
+        if self.opt.realtime_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.opt.realtime_priority))
+                log.info("loop thread runs SCHED_FIFO priority %d", self.opt.realtime_priority)
+            except (OSError, AttributeError) as exc:
+                log.warning(
+                    "SCHED_FIFO priority %d not granted (%s); running at normal priority "
+                    "(grant CAP_SYS_NICE or an rtprio limit to use it)",
+                    self.opt.realtime_priority,
+                    exc,
+                )
+
+    def run_stats(self) -> dict[str, Any]:
+        now = time.monotonic_ns()
+        elapsed = (now - self._t_start_ns) / 1e9 if self._t_start_ns else 0.0
+        scheduled = self._last_tick_index - self._first_tick_index + 1 if self.ticks else 0
+        return {
+            "rate_hz_target": self.opt.rate_hz,
+            "elapsed_s": elapsed,
+            "ticks": self.ticks,
+            "scheduled_ticks": scheduled,
+            "missed_ticks": self.pacer.schedule.missed if self.pacer and self.pacer.schedule else 0,
+            "rate_hz": self.ticks / elapsed if elapsed > 0 else 0.0,
+            "lateness": self.lateness_hist.summary(),
+            "fk": self.fk_hist.summary(),
+            "reply_to_put": self.work_hist.summary(),
+            "tick_work": self.tick_hist.summary(),
+            "counters": self.acq.counters.as_dict(),
+            "loop": self.loop_counters(),
+            "board": self.board_counters(),
+        }
+
+    def _write_stats(self) -> None:
+        if self.opt.stats_file is None:
+            return
+        try:
+            Path(self.opt.stats_file).write_text(json.dumps(self.run_stats(), indent=1))
+        except OSError as exc:
+            log.error("could not write stats file %s: %s", self.opt.stats_file, exc)
+
+
+@dataclass
+class _FailedRead:
+    """A BlockRead-shaped failure for a read that raised."""
+
+    t_ns: int
+    t_mono_ns: int
+    ok: bool = False
+    error: str = "error"
+    board_ticks: int = 0
+
+
+def _new_block_read():
+    """A reusable BlockRead for ``read_block(out=...)`` (no allocation per tick), or None with another board."""
+    try:
+        from ..fpga.client import BlockRead
+    except ImportError:  # pragma: no cover - the fpga package is part of the distribution
+        return None
+    return BlockRead()

@@ -1,0 +1,77 @@
+"""Loop statistics without allocation in the hot path: fixed-size ring buffers and histograms (numpy).
+
+``Window`` keeps the last N values (for the status message's rolling percentiles); ``Histogram`` counts
+values in 1 us bins up to a cap (for the whole-run figures written at exit and used by bench/loop.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Window:
+    """The last ``size`` values (ns); percentiles in us."""
+
+    def __init__(self, size: int = 8192) -> None:
+        self.buf = np.zeros(size, dtype=np.int64)
+        self.n = 0
+        self.size = size
+
+    def add(self, v_ns: int) -> None:
+        self.buf[self.n % self.size] = v_ns
+        self.n += 1
+
+    def values(self) -> np.ndarray:
+        return self.buf[: min(self.n, self.size)]
+
+    def percentiles_us(self, qs=(50, 99)) -> list[float]:
+        v = self.values()
+        if v.size == 0:
+            return [0.0 for _ in qs]
+        return [float(x) / 1e3 for x in np.percentile(v, qs)]
+
+    def max_us(self) -> float:
+        v = self.values()
+        return float(v.max()) / 1e3 if v.size else 0.0
+
+    def reset(self) -> None:
+        self.n = 0
+
+
+class Histogram:
+    """Counts of values in 1 us bins, [0, cap_us); larger values land in the last bin; the max is kept exactly."""
+
+    def __init__(self, cap_us: int = 100_000) -> None:
+        self.counts = np.zeros(cap_us, dtype=np.int64)
+        self.cap = cap_us
+        self.max_ns = 0
+        self.n = 0
+
+    def add(self, v_ns: int) -> None:
+        b = v_ns // 1000
+        if b < 0:
+            b = 0
+        elif b >= self.cap:
+            b = self.cap - 1
+        self.counts[b] += 1
+        self.n += 1
+        if v_ns > self.max_ns:
+            self.max_ns = v_ns
+
+    def percentile_us(self, q: float) -> float:
+        """Upper edge of the bin holding the q-th percentile (us, resolution 1 us)."""
+        if self.n == 0:
+            return 0.0
+        c = np.cumsum(self.counts)
+        k = int(np.searchsorted(c, q / 100.0 * self.n, side="left"))
+        return float(min(k, self.cap - 1)) + 0.5
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "n": int(self.n),
+            "p50_us": self.percentile_us(50),
+            "p90_us": self.percentile_us(90),
+            "p99_us": self.percentile_us(99),
+            "p999_us": self.percentile_us(99.9),
+            "max_us": self.max_ns / 1e3,
+        }
