@@ -3,7 +3,8 @@
 The emulator's truth is the paper's Table 2; its UR3 runs fast (250 mm/s, 180 deg/s, 20 ms settling) so the
 plan-driven jobs stay short. The calibration uses a REDUCED plan: the paper's lattice (5 mm spacing) inside a
 10 mm ball (33 points) in 4 passes with a fresh random rotation per pose, 132 poses instead of 738, because the
-full plan through the positioner would take minutes; the evaluation uses 5 of the 10 shells (70 + 70 poses).
+full plan through the positioner would take minutes (bench/api_full_plan.py runs it); the evaluation uses 3 of the
+10 shells (r = 2, 6, 10: 42 + 42 poses).
 The tests run in file order and share the processes (module scope): homing -> calibration -> evaluation ->
 upload -> rollback -> core restart mid-job -> board reset.
 """
@@ -41,7 +42,7 @@ PLAN = {
     "seed": 2,
     "acquisition": {"samples": 20, "settle_s": 0.0, "speed_mm_s": 250.0},
 }
-EVAL = {"shells": [2, 4, 6, 8, 10], "acquisition": {"samples": 20, "settle_s": 0.0, "speed_mm_s": 250.0}}
+EVAL = {"shells": [2, 6, 10], "acquisition": {"samples": 20, "settle_s": 0.0, "speed_mm_s": 250.0}}
 
 
 class Rig:
@@ -53,6 +54,8 @@ class Rig:
         self.zport = free_tcp_port()
         self.http = free_tcp_port()
         self.endpoint = f"tcp/127.0.0.1:{self.zport}"
+        # the emulator also listens on its own endpoint, so the tests reach it while the core is down
+        self.emu_endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.config = tmp / "rig.yaml"
         self.config.write_text(
             yaml.safe_dump(
@@ -90,7 +93,7 @@ class Rig:
     def emulator_cmd(self, verb: str, payload: dict | None = None) -> dict:
         from stringpose.positioner.emulated import EmulatorCommands
 
-        c = EmulatorCommands("rig1", connect=[self.endpoint], mode="client")
+        c = EmulatorCommands("rig1", connect=[self.emu_endpoint], mode="client")
         try:
             return c.call(verb, payload or {})
         finally:
@@ -105,7 +108,19 @@ def rig(tmp_path_factory):
     r = Rig(tmp)
     with contextlib.ExitStack() as stack:
         r.emulator = stack.enter_context(
-            spawn(stringpose_cmd("emulator", "--config", str(r.config), "--zenoh-connect", r.endpoint), tmp, "emulator")
+            spawn(
+                stringpose_cmd(
+                    "emulator",
+                    "--config",
+                    str(r.config),
+                    "--zenoh-connect",
+                    r.endpoint,
+                    "--zenoh-listen",
+                    r.emu_endpoint,
+                ),
+                tmp,
+                "emulator",
+            )
         )
         r.start_core(stack)
         wait_until(lambda: _tcp_open(r.zport), 30, "core's Zenoh endpoint", r.core)

@@ -187,7 +187,7 @@ class FakeLink:
             out = {
                 "ok": True, "counts": counts.tolist(), "index_live": [False] * 6, "homed": r.offsets is not None,
                 "homing_mode": r.homing_mode, "offsets_counts": None if r.offsets is None else r.offsets.tolist(),
-                "board": {"hardware": 0x44514C41, "firmware": 9, "board_id": r.board_id},
+                "board_info": {"hardware": 0x44514C41, "firmware": 9, "board_id": r.board_id},
             }  # fmt: skip
             if r.latches:
                 out["latch_counter"] = r.latch_counter.tolist()
@@ -214,7 +214,7 @@ class FakeLink:
         raise ValueError(verb)
 
     # ---- samples
-    async def collect(self, n: int, timeout_s: float, valid_only: bool = True) -> list[PoseSample]:
+    async def collect(self, n: int, timeout_s: float, reject_flags: int | None = None) -> list[PoseSample]:
         self.collects += 1
         if self.fail_after_collects is not None and self.collects > self.fail_after_collects:
             self.fail_after_collects = None
@@ -223,7 +223,7 @@ class FakeLink:
         out = []
         while len(out) < n:
             s = self.rig.sample()
-            if valid_only and not s.valid:
+            if (not s.valid) if reject_flags is None else (s.flags & reject_flags):
                 raise TimeoutError(f"got 0 of {n} valid pose samples (flags {s.flags})")
             out.append(s)
         await asyncio.sleep(0)

@@ -34,7 +34,7 @@ from ..calibration.store import replace_file_atomic
 from ..config import EncoderConfig
 
 N_LEGS = 6
-IDENTITY_KEYS = ("hardware", "firmware", "board_id", "node", "n_channels", "host", "port")
+IDENTITY_KEYS = ("hardware", "firmware", "board_id", "node", "n_channels", "has_index_latch")
 
 
 def first_index_abs_counts(encoder: EncoderConfig) -> np.ndarray:
@@ -48,11 +48,8 @@ def offsets_from_latches(latched_counts: np.ndarray, encoder: EncoderConfig) -> 
 
 
 def board_identity(reply: dict[str, Any]) -> dict[str, Any]:
-    """The identifying facts of the board from a counters reply's ``board`` map (missing keys left out)."""
-    board = reply.get("board") or {}
-    if not isinstance(board, dict):
-        return {}
-    info = board.get("info", board)
+    """The identifying facts of the board from a counters reply's ``board_info`` map (missing keys left out)."""
+    info = reply.get("board_info") or {}
     if not isinstance(info, dict):
         return {}
     return {k: info[k] for k in IDENTITY_KEYS if k in info and isinstance(info[k], int | str | bool | float)}

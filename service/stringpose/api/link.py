@@ -21,6 +21,7 @@ import msgpack
 from stringpose_client.messages import (
     WIRE_VERSION,
     DecodeError,
+    Flags,
     Keys,
     PoseSample,
     Status,
@@ -47,10 +48,18 @@ def decode_reply(payload: bytes, what: str) -> dict[str, Any]:
     return m
 
 
+# Flags that make a sample's raw lengths untrustworthy. FK_NOT_CONVERGED / OUT_OF_WORKSPACE / UNCALIBRATED do
+# not: the designed geometry's FK may fail at a pose where the lengths are perfectly good (what calibration
+# is for), so measurements for calibration and evaluation reject only these.
+LENGTH_REJECT_FLAGS = int(
+    Flags.NOT_HOMED | Flags.LENGTH_OUT_OF_RANGE | Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR | Flags.LENGTH_JUMP
+)
+
+
 @dataclass
 class _Collector:
     n: int
-    valid_only: bool
+    reject: int | None  # None: accept only valid samples; else: accept samples with none of these flags
     samples: list[PoseSample] = field(default_factory=list)
     invalid: int = 0
     last_flags: int = 0
@@ -151,7 +160,7 @@ class CoreLink:
             self.pose, self.pose_rx_mono = p, now
             self.pose_count += 1
             for c in self._collectors:
-                if c.valid_only and not p.valid:
+                if (not p.valid) if c.reject is None else (p.flags & c.reject):
                     c.invalid += 1
                     c.last_flags = p.flags
                     continue
@@ -239,21 +248,21 @@ class CoreLink:
         return await self.query(f"{self.keys.cmd}/{verb}", payload, timeout_s)
 
     # ------------------------------------------------------------ samples
-    async def collect(self, n: int, timeout_s: float, valid_only: bool = True) -> list[PoseSample]:
-        """The next ``n`` pose samples that arrive from now on (only valid ones unless told otherwise).
+    async def collect(self, n: int, timeout_s: float, reject_flags: int | None = None) -> list[PoseSample]:
+        """The next ``n`` pose samples that arrive from now on: valid ones, or (``reject_flags`` given) those
+        with none of those flags (e.g. LENGTH_REJECT_FLAGS for raw lengths).
 
-        Raises TimeoutError (message says how many came, how many were invalid and their flags).
+        Raises TimeoutError (message says how many came, how many were rejected and their flags).
         """
-        c = _Collector(n=n, valid_only=valid_only, future=asyncio.get_running_loop().create_future())
+        c = _Collector(n=n, reject=reject_flags, future=asyncio.get_running_loop().create_future())
         with self._lock:
             self._collectors.append(c)
         try:
             return await asyncio.wait_for(c.future, timeout_s)
         except TimeoutError:
-            from stringpose_client.messages import Flags
-
+            what = "valid pose samples" if reject_flags is None else "samples with trustworthy lengths"
             raise TimeoutError(
-                f"got {len(c.samples)} of {n} valid pose samples in {timeout_s:g} s ({c.invalid} invalid, "
+                f"got {len(c.samples)} of {n} {what} in {timeout_s:g} s ({c.invalid} rejected, "
                 f"last flags {Flags(c.last_flags)!r})"
             ) from None
         finally:

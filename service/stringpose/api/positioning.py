@@ -21,7 +21,7 @@ import numpy as np
 
 from ..kinematics.pose import invert_transform, pose_from_transform, transform_from_pose
 from .errors import CoreLost, JobFailed, PositionerUnavailable
-from .link import CoreLink
+from .link import LENGTH_REJECT_FLAGS, CoreLink
 
 
 class JobPositioner(Protocol):
@@ -143,7 +143,9 @@ async def measure_waypoint(
     if settle_s > 0:
         await asyncio.sleep(settle_s)
     try:
-        got = await guarded(link, epoch, link.collect(samples, sample_timeout_s), f"sampling at {what}")
+        got = await guarded(
+            link, epoch, link.collect(samples, sample_timeout_s, LENGTH_REJECT_FLAGS), f"sampling at {what}"
+        )
     except TimeoutError as exc:
         raise JobFailed(f"at {what}: {exc}; is the rig homed and the board answering?") from None
     L = np.array([s.lengths_mm for s in got], dtype=float)

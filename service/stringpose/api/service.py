@@ -187,16 +187,23 @@ class RigService:
             raise CoreUnavailable("no status from the core yet; wait a moment and retry")
         return self.jobs.submit("homing", self.rig_id, lambda job: self._homing_job(job, req), req.model_dump())
 
+    async def _latches_retry(self, epoch: int, what: str, attempts: int = 10):
+        """(counters reply, latches or None): a latch read that failed once is retried a few times."""
+        for _ in range(attempts):
+            reply = await guarded(self.link, epoch, self.counters(), what)
+            lat = latches_of(reply)
+            if lat is not None:
+                return reply, lat
+            await asyncio.sleep(self.poll_s)
+        return reply, None
+
     async def _homing_job(self, job: Job, req: HomingRequest) -> dict[str, Any]:
         link, enc = self.link, self.settings.rig.encoder
         epoch = self._require_core()
-        before = await guarded(link, epoch, self.counters(), "reading the latches before homing")
-        latches0 = latches_of(before)
+        before, latches0 = await self._latches_retry(epoch, "reading the latches before homing")
         if latches0 is None:
-            raise JobFailed(
-                "the core reports no index latches (counters reply without latch_counter/latched_counts); "
-                "this board cannot be homed by the API"
-            )
+            why = before.get("latches_error") or "the counters reply has no latch_counter/latched_counts"
+            raise JobFailed(f"the core cannot read the index latches ({why}); homing needs them")
         lc0 = latches0[0]
         await guarded(link, epoch, link.core_command("homing", {"action": "enter"}), "entering homing mode")
         entered = True
@@ -216,11 +223,18 @@ class RigService:
             quiet_s = 0.5
             last_change = time.monotonic()
             prev_lc = lc0.copy()
+            misses = 0
             while True:
                 reply = await guarded(link, epoch, self.counters(), "homing")
                 lat = latches_of(reply)
-                if lat is None:
-                    raise JobFailed("the core stopped reporting index latches during homing")
+                if lat is None:  # a latch read can fail now and then (a lost datagram): tolerate a few in a row
+                    misses += 1
+                    if misses > 20:
+                        why = reply.get("latches_error") or "no latch fields in the counters reply"
+                        raise JobFailed(f"the core stopped reporting index latches during homing ({why})")
+                    await asyncio.sleep(self.poll_s)
+                    continue
+                misses = 0
                 lc, lv = lat
                 gesture_running = gesture_task is not None and not gesture_task.done()
                 if gesture_task is not None and gesture_task.done():
@@ -270,8 +284,7 @@ class RigService:
             )
             await guarded(link, epoch, link.core_command("homing", {"action": "leave"}), "leaving homing mode")
             entered = False
-            after = await guarded(link, epoch, self.counters(), "reading the latches after homing")
-            lat_after = latches_of(after)
+            after, lat_after = await self._latches_retry(epoch, "reading the latches after homing")
             state = HomingState(
                 offsets_counts=tuple(int(v) for v in offsets),
                 homed_ns=time.time_ns(),
