@@ -75,6 +75,7 @@ class Child:
             start_new_session=True,
         )
         threading.Thread(target=self._pump, daemon=True, name=f"out-{self.name}").start()
+        print(f"stringpose run: started {self.name} (pid {self.popen.pid})", flush=True)
 
     def _pump(self) -> None:
         p = self.popen
