@@ -7,6 +7,7 @@ lifespan opens a Zenoh client session to the core (``api.zenoh_connect`` or the 
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from collections.abc import Callable
@@ -226,23 +227,39 @@ def create_app(
         app.state.jobs = jobs
         app.state.service = service
         app.state.started_mono = time.monotonic()
-        await the_link.open()
-        if isinstance(the_positioner, _LatePositioner):
-            the_positioner = build_positioner(settings, the_link)
-            service.positioner = app.state.positioner = the_positioner
-        if hasattr(the_positioner, "connect"):
-            try:
-                await the_positioner.connect()
-            except Exception as exc:  # the API stays up (status shows it); plan-driven jobs will fail clearly
-                app.state.positioner_error = f"{type(exc).__name__}: {exc}"
-                log.error("positioner %s did not connect: %s", getattr(the_positioner, "name", "?"), exc)
+        async def install_positioner(p) -> None:
+            if isinstance(p, _LatePositioner):
+                p = build_positioner(settings, the_link)
+                service.positioner = app.state.positioner = p
+            if hasattr(p, "connect"):
+                try:
+                    await p.connect()
+                    app.state.positioner_error = None
+                except Exception as exc:  # the API stays up (status shows it); plan-driven jobs fail clearly
+                    app.state.positioner_error = f"{type(exc).__name__}: {exc}"
+                    log.error("positioner %s did not connect: %s", getattr(p, "name", "?"), exc)
+
+        pending: list[asyncio.Task] = []
+        if isinstance(the_positioner, _LatePositioner) and settings.api.positioner == "emulated" and link is None:
+            # the emulated positioner shares the link's session: build it when the session opens
+            app.state.positioner_error = "waiting for the Zenoh session"
+            the_link.on_session.append(
+                lambda _s: pending.append(asyncio.get_running_loop().create_task(install_positioner(the_positioner)))
+            )
+            await the_link.open()
+        else:
+            await the_link.open()
+            await install_positioner(the_positioner)
         try:
             yield
         finally:
             await jobs.shutdown()
-            if hasattr(the_positioner, "close"):
+            for t in pending:
+                t.cancel()
+            p = app.state.positioner
+            if hasattr(p, "close"):
                 try:
-                    await the_positioner.close()
+                    await p.close()
                 except Exception as exc:
                     log.warning("closing the positioner: %s", exc)
             await the_link.close()

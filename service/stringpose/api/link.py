@@ -109,20 +109,51 @@ class CoreLink:
         self.on_core_down: list[Callable[[int], None]] = []
         self.commands_sent = 0
         self.command_failures = 0
+        self.open_error: str | None = None
+        self.on_session: list[Callable[[Any], None]] = []  # called with the session once it is open
+        self._retry_task: asyncio.Task | None = None
+        self.connected = asyncio.Event()
 
     # ------------------------------------------------------------ lifecycle
     async def open(self) -> None:
-        from stringpose_client.session import open_session
-
+        """Open the session; if the core's endpoint does not answer yet (a client needs a peer to connect to),
+        keep retrying in the background, so the API starts whether or not the core is up."""
         self._loop = asyncio.get_running_loop()
         self.core_changed = asyncio.Event()
-        self.session = await asyncio.to_thread(open_session, self.mode, self.connect, (), self.config_file)
-        s = self.session
-        self._subs.append(s.declare_subscriber(self.keys.status, self._on_status))
-        self._subs.append(s.declare_subscriber(self.keys.pose, self._on_pose))
-        self._subs.append(s.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True))
+        self.connected = asyncio.Event()
+        if not await self._try_open():
+            self._retry_task = asyncio.get_running_loop().create_task(self._retry_open())
+
+    async def _try_open(self) -> bool:
+        from stringpose_client.session import open_session
+
+        try:
+            session = await asyncio.to_thread(open_session, self.mode, self.connect, (), self.config_file)
+        except Exception as exc:  # zenoh.ZError: nothing listens there yet
+            self.open_error = f"{type(exc).__name__}: {exc}"
+            return False
+        self.session, self.open_error = session, None
+        self._subs.append(session.declare_subscriber(self.keys.status, self._on_status))
+        self._subs.append(session.declare_subscriber(self.keys.pose, self._on_pose))
+        self._subs.append(session.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True))
+        self.connected.set()
+        for cb in list(self.on_session):
+            cb(session)
+        return True
+
+    async def _retry_open(self) -> None:
+        delay = 0.2
+        while self.session is None:
+            await asyncio.sleep(delay)
+            if await self._try_open():
+                log.info("connected to Zenoh at %s", ", ".join(self.connect))
+                return
+            delay = min(2.0, delay * 1.5)
 
     async def close(self) -> None:
+        if self._retry_task is not None:
+            self._retry_task.cancel()
+            await asyncio.gather(self._retry_task, return_exceptions=True)
         with self._lock:
             for c in self._collectors:
                 if c.future is not None and not c.future.done():
@@ -205,7 +236,10 @@ class CoreLink:
     # ------------------------------------------------------------ queries
     def _get_blocking(self, key: str, payload: bytes, timeout_s: float) -> list[tuple[bool, bytes]]:
         if self.session is None:
-            raise CoreUnavailable("the API has no Zenoh session (it is starting or shutting down)")
+            raise CoreUnavailable(
+                f"the API is not connected to Zenoh at {', '.join(self.connect)} ({self.open_error or 'starting'}); "
+                "is the core running there?"
+            )
         out = []
         for reply in self.session.get(key, payload=payload, timeout=timeout_s):
             if reply.ok is not None:
@@ -282,6 +316,8 @@ class CoreLink:
                 "pose_age_s": None if self.pose_rx_mono is None else now - self.pose_rx_mono,
                 "pose_count": self.pose_count,
                 "status_count": self.status_count,
+                "zenoh_connected": self.session is not None,
+                "zenoh_error": self.open_error,
             }
 
 

@@ -38,6 +38,8 @@ async def get_status(svc: Svc, request: Request) -> dict:
             "liveliness_key": svc.link.keys.alive,
             "status_age_s": snap["status_age_s"],
             "endpoints": svc.link.connect,
+            "zenoh_connected": snap.get("zenoh_connected", True),
+            "zenoh_error": snap.get("zenoh_error"),
         },
         "board_link": st.board_link if st else None,
         "board_info": st.board_info if st else None,
