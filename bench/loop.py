@@ -223,6 +223,17 @@ def wait_file(path: Path, timeout_s: float, what: str) -> dict:
     raise RuntimeError(f"{what}: no result in {path} after {timeout_s} s")
 
 
+def wait_tcp(port: int, timeout_s: float, what: str) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return
+        time.sleep(0.1)
+    raise RuntimeError(f"{what}: port {port} not open after {timeout_s} s")
+
+
 def emulator_offsets(rig: str, endpoint: str) -> list[int]:
     import msgpack
 
@@ -262,6 +273,7 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
         "--zenoh-connect", ep, "--rate-hz", str(rate_hz), "--calibration",
         str(REPO / "config/geometry-published-calibration.yaml"), "--homing-offsets", ",".join(map(str, offsets)),
         "--stats-file", str(stats_file), "--duration", str(duration_s + 3.0)])
+    wait_tcp(core_port, 30, f"core ({tag})\n{procs.log('core-' + tag)[-3000:]}")
     sub = procs.start(f"sub-{tag}", [PY, __file__, "--role", "subscriber", "--rig", rig, "--endpoint", core_ep,
                                      "--out", str(sub_out)])
     time.sleep(3.0)  # start-up (FK load, connections); the figures below cover the steady part too

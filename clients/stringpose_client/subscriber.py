@@ -118,6 +118,7 @@ class PoseSubscriber:
     on_stale(StaleEvent), on_fresh(sample): transitions (see module docstring)
     max_latency_ms, same_host: optional age limit on a sample's own timestamp at arrival
     watch_liveliness:    treat the disappearance of the core's token (``/alive``) as stale at once
+    open_timeout_s:      keep trying to reach ``connect`` this long (a client session needs its peer up)
     """
 
     def __init__(
@@ -136,6 +137,7 @@ class PoseSubscriber:
         max_latency_ms: float | None = None,
         same_host: bool = False,
         watch_liveliness: bool = True,
+        open_timeout_s: float = 10.0,
     ) -> None:
         if not stale_after_ms > 0:
             raise ValueError(f"stale_after_ms must be > 0, got {stale_after_ms!r}")
@@ -171,7 +173,7 @@ class PoseSubscriber:
         }
         self._last_seq: int | None = None
         self._own_session = session is None
-        self.session = session if session is not None else open_session(mode, connect, listen, config_file)
+        self.session = session if session is not None else _open(mode, connect, listen, config_file, open_timeout_s)
         self._declared: list[Any] = []
         try:
             self._declared.append(self.session.declare_subscriber(self.keys.pose, self._on_pose))
@@ -368,3 +370,18 @@ class PoseSubscriber:
 
     async def __aexit__(self, *exc: object) -> None:
         await asyncio.to_thread(self.close)
+
+
+def _open(mode: str, connect: Sequence[str], listen: Sequence[str], config_file: str | None, timeout_s: float):
+    """open_session, retried until ``timeout_s``: a Zenoh client fails at once when its endpoint is not up yet."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_session(mode, connect, listen, config_file)
+        except Exception as exc:  # zenoh.ZError
+            if time.monotonic() >= deadline:
+                raise ConnectionError(
+                    f"could not open a Zenoh {mode} session to {list(connect)} within {timeout_s} s ({exc}); "
+                    "is `stringpose core` (or the router) running and listening there?"
+                ) from None
+            time.sleep(0.2)

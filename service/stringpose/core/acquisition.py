@@ -26,14 +26,18 @@ Validity: ``valid`` is true exactly when no flag of ``INVALIDATING_FLAGS`` is se
 board answered this tick), homed (offsets set, not in homing mode), FK converged and every reading is inside
 the encoder's window and moved no faster than a string can (LENGTH_JUMP).
 
-Length-jump check (a glitch, a slip, a detached string), on the board counts, see :class:`JumpDetector`:
-a reading that moved further from the previous one than ``max_length_rate_mm_s * dt + jump_margin_mm``, or
-whose second difference over ``accel_window_ms`` exceeds ``max_length_accel_m_s2`` (a string that starts
-reeling in at once), is flagged LENGTH_JUMP. The detector then *latches*: every sample stays flagged until the
-readings come back within the rate bound of the last reading accepted before the event (a spike), or the
-encoders are homed again (a slip or a detached string leaves the latch set; status ``length_jump_latched``).
-A detach slower than these bounds is caught only when a reading leaves the encoder window or the pose leaves the
-workspace (OUT_OF_WORKSPACE: ``|t| > max_translation_mm`` or an Euler angle beyond ``max_rotation_rad``).
+The numeric work of a tick is one compiled call (``kernel.tick_kernel``) over workspaces held here.
+
+Length-jump check (a glitch, a slip, a detached string), on the board counts: a reading that moved further from
+the previous one than ``max_length_rate_mm_s * dt + jump_margin_mm``, or whose second difference over
+``accel_window_ms`` exceeds ``max_length_accel_m_s2`` (a step, or a string that starts reeling in at once), is
+flagged LENGTH_JUMP. The detector then *latches*: samples stay flagged unless, within ``jump_window_ms`` of the
+event, the readings come back onto the trajectory they were on before it (within the margin plus the acceleration
+allowance): a one-sample spike is released, while a slip (lost counts) or a detached string stays latched until
+the encoders are homed again (``homing`` set_offsets or clear; status ``length_jump_latched``). A step smaller
+than about the allowance (~0.35 mm at 1 kHz) can be taken back as motion; a detach slower than the bounds is
+caught when a reading leaves the encoder window or the pose leaves the workspace (OUT_OF_WORKSPACE:
+``|t| > max_translation_mm`` or an Euler angle beyond ``max_rotation_rad``).
 """
 
 from __future__ import annotations
@@ -44,29 +48,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stringpose_client.messages import INVALIDATING_FLAGS, Flags, encode_pose_fields
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags
 
-from ..kinematics.fk import CONVERGED, ForwardKinematics
+from ..kinematics.fk import ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
+from . import kernel
 from .pacer import Tick
 
-F_NOT_HOMED = int(Flags.NOT_HOMED)
 F_UNCALIBRATED = int(Flags.UNCALIBRATED)
-F_FK_NOT_CONVERGED = int(Flags.FK_NOT_CONVERGED)
-F_LENGTH_OUT_OF_RANGE = int(Flags.LENGTH_OUT_OF_RANGE)
-F_BOARD_TIMEOUT = int(Flags.BOARD_TIMEOUT)
 F_BOARD_ERROR = int(Flags.BOARD_ERROR)
 F_LATE = int(Flags.LATE)
-F_SEED_RESET = int(Flags.SEED_RESET)
-F_LENGTH_JUMP = int(Flags.LENGTH_JUMP)
-F_TARED = int(Flags.TARED)
-F_OUT_OF_WORKSPACE = int(Flags.OUT_OF_WORKSPACE)
 INVALIDATING = int(INVALIDATING_FLAGS)
-
-ZERO3 = [0.0, 0.0, 0.0]
-IDENTITY_QUAT = [1.0, 0.0, 0.0, 0.0]
-ZERO6 = [0.0] * N_LEGS
 
 
 @dataclass(frozen=True)
@@ -78,8 +71,9 @@ class Limits:
     max_length_rate_mm_s:  fastest a string really moves (the emulated UR3 at full speed: about 500 mm/s)
     max_length_accel_m_s2: largest real string acceleration (robot moves: < 20 m/s^2; a released spring: far more)
     accel_window_ms:       spacing of the second difference that estimates the acceleration
-    jump_margin_mm:        slack added to the rate bound (quantization, noise)
-    jump_window_ms:        cap on the time the rate bound may grow over since the last accepted reading
+    jump_margin_mm:        slack added to the bounds (quantization, noise)
+    jump_window_ms:        a latched jump is released only within this time of the event (and caps the rate bound)
+    jump_release_cap_ms:   the release allowance grows as accel * dt^2 / 2 for dt up to this
     max_translation_mm/max_rotation_rad: the workspace (ring clearance ~15 mm); a pose outside is OUT_OF_WORKSPACE
     late_threshold_ns:     a tick that woke later than this after its due time is flagged LATE
     """
@@ -91,84 +85,11 @@ class Limits:
     max_length_accel_m_s2: float = 150.0
     accel_window_ms: float = 1.0
     jump_margin_mm: float = 0.05
-    jump_window_ms: float = 10.0
+    jump_window_ms: float = 5.0
+    jump_release_cap_ms: float = 2.0
     max_translation_mm: float = 30.0
     max_rotation_rad: float = math.radians(25.0)
     late_threshold_ns: int = 500_000
-
-
-class JumpDetector:
-    """Flags readings no attached string can produce, and latches until they come back (see module docstring).
-
-    ``check(index, counts, t_ns)`` -> True when the reading is flagged. ``index`` is the tick index: the
-    acceleration test needs the readings exactly W and 2W ticks back (W = accel_window / period).
-    """
-
-    def __init__(self, limits: Limits, period_ns: int) -> None:
-        cpm = limits.counts_per_mm
-        self.w = max(1, int(round(limits.accel_window_ms * 1e6 / period_ns)))
-        span_s = self.w * period_ns * 1e-9
-        self.accel_counts = limits.max_length_accel_m_s2 * 1e3 * span_s * span_s * cpm
-        self.rate_counts_per_ns = limits.max_length_rate_mm_s * cpm * 1e-9
-        self.margin_counts = limits.jump_margin_mm * cpm
-        self.window_ns = int(limits.jump_window_ms * 1e6)
-        self.size = 2 * self.w + 1
-        self._idx = np.full(self.size, -1, dtype=np.int64)
-        self._hist = np.zeros((self.size, N_LEGS), dtype=np.int64)
-        self.latched = False
-        self.events = 0
-        self._ref: np.ndarray | None = None
-        self._ref_t = 0
-        self._last: np.ndarray | None = None
-        self._last_t = 0
-
-    def reset(self) -> None:
-        """Forget everything, the latch too (after homing: the counts are re-referenced)."""
-        self.latched = False
-        self._ref = None
-        self.forget_history()
-
-    def forget_history(self) -> None:
-        """Forget the recent readings (after a gap in the reads) but keep a latch: a slip stays a slip."""
-        self._idx[:] = -1
-        self._last = None
-
-    def _accept(self, index: int, counts: np.ndarray, t_ns: int) -> None:
-        k = index % self.size
-        self._idx[k] = index
-        self._hist[k] = counts
-        self._last = self._hist[k]
-        self._last_t = t_ns
-
-    def check(self, index: int, counts: np.ndarray, t_ns: int) -> bool:
-        if self.latched:
-            dt = min(max(t_ns - self._ref_t, 0), self.window_ns)
-            if int(np.max(np.abs(counts - self._ref))) <= self.rate_counts_per_ns * dt + self.margin_counts:
-                self.latched = False
-                self.forget_history()
-                self._accept(index, counts, t_ns)
-                return False
-            return True
-        last = self._last
-        if last is None:
-            self._accept(index, counts, t_ns)
-            return False
-        dt = min(max(t_ns - self._last_t, 0), self.window_ns)
-        jumped = int(np.max(np.abs(counts - last))) > self.rate_counts_per_ns * dt + self.margin_counts
-        if not jumped:
-            w = self.w
-            k1, k2 = (index - w) % self.size, (index - 2 * w) % self.size
-            if self._idx[k1] == index - w and self._idx[k2] == index - 2 * w:
-                acc = counts - 2 * self._hist[k1] + self._hist[k2]
-                jumped = int(np.max(np.abs(acc))) > self.accel_counts
-        if jumped:
-            self.latched = True
-            self.events += 1
-            self._ref = last.copy()
-            self._ref_t = self._last_t
-            return True
-        self._accept(index, counts, t_ns)
-        return False
 
 
 @dataclass(frozen=True)
@@ -180,11 +101,15 @@ class ActiveCalibration:
     fk: ForwardKinematics
     dl_mm: np.ndarray
     uncalibrated: bool
+    pack: np.ndarray  # (49,) the kernel's calibration pack (B, H, dL, FK options)
+    suffix: bytes  # the msgpack encoding of the id (the sample's last value)
 
     @classmethod
     def from_geometry(cls, cal_id: str, geometry: Geometry, uncalibrated: bool = False) -> ActiveCalibration:
         dl = np.ascontiguousarray(geometry.dl_mm, dtype=np.float64)
-        return cls(cal_id, geometry, ForwardKinematics(geometry), dl, uncalibrated)
+        fk = ForwardKinematics(geometry)
+        pack = kernel.calibration_pack(geometry.base_mm, geometry.helmet_mm, dl, fk.options.as_array())
+        return cls(cal_id, geometry, fk, dl, uncalibrated, pack, kernel.calibration_suffix(cal_id))
 
 
 @dataclass(frozen=True)
@@ -254,36 +179,34 @@ def flags_valid(flags: int) -> bool:
     return (flags & INVALIDATING) == 0
 
 
-@dataclass
 class Counters:
-    """Cumulative event counts of the acquisition (reported in status and by the counters command)."""
+    """Cumulative event counts (a view of the kernel's counters): samples, valid, board_timeouts, ..."""
 
-    samples: int = 0
-    valid: int = 0
-    board_timeouts: int = 0
-    board_errors: int = 0
-    fk_failures: int = 0
-    seed_resets: int = 0
-    out_of_range: int = 0
-    length_jumps: int = 0
-    out_of_workspace: int = 0
-    not_homed: int = 0
-    late: int = 0
-    missed_ticks: int = 0
+    def __init__(self, arr: np.ndarray) -> None:
+        self._a = arr
+
+    def __getattr__(self, name: str) -> int:
+        try:
+            return int(self._a[kernel.COUNTER_NAMES.index(name)])
+        except ValueError:
+            raise AttributeError(name) from None
 
     def as_dict(self) -> dict[str, int]:
-        return {k: int(getattr(self, k)) for k in self.__dataclass_fields__}
+        return {k: int(self._a[i]) for i, k in enumerate(kernel.COUNTER_NAMES)}
 
 
 @dataclass
 class LastSample:
-    """The fields of the most recent sample (for /pose/latest, tare and the counters command)."""
+    """The most recent sample (for /pose/latest, tare and the counters command).
+
+    pose_untared: (6,) the FK pose of that tick when FK converged, else []; counts/index_live: the board's.
+    """
 
     seq: int = -1
     payload: bytes = b""
     valid: bool = False
     flags: int = 0
-    pose_untared: list[float] = field(default_factory=list)  # (6,) when FK converged this tick, else []
+    pose_untared: list[float] = field(default_factory=list)
     counts: list[int] = field(default_factory=list)
     index_live: list[bool] = field(default_factory=list)
     board_ticks: int = 0
@@ -295,222 +218,197 @@ class LastSample:
 class Acquisition:
     """Per-tick state and the sample builder. Not thread-safe: the core's loop thread owns it.
 
-    Commands swap ``calibration``, ``offsets_counts``, ``homing_mode`` and ``tare`` between two ticks (each is
-    one attribute assignment; ``sample_from_block`` reads each once per tick).
+    Commands change ``calibration``, the homing offsets, ``homing_mode`` and ``tare`` between two ticks;
+    ``sample_from_block`` reads each once per tick.
     """
 
     def __init__(
         self,
         calibration: ActiveCalibration,
         limits: Limits | None = None,
-        offsets_counts: np.ndarray | None = None,
+        offsets_counts=None,
         period_ns: int = 1_000_000,
     ) -> None:
-        self.limits = limits or Limits()
-        self.calibration = calibration
-        self.jumps = JumpDetector(self.limits, period_ns)
-        self.offsets_counts: np.ndarray | None = None
-        if offsets_counts is not None:
-            self.set_offsets(offsets_counts)
-        self.homing_mode = False
-        self.tare: Tare | None = None
-        self.counters = Counters()
+        lim = self.limits = limits or Limits()
+        cpm = lim.counts_per_mm
+        # jump-detector constants (see the module docstring)
+        self.jump_w = max(1, int(round(lim.accel_window_ms * 1e6 / period_ns)))
+        span_s = self.jump_w * period_ns * 1e-9
+        size = 2 * self.jump_w + 1
+        self.wi = np.zeros(kernel.int_workspace_size(size), dtype=np.int64)
+        self.wf = np.zeros(kernel.F_SIZE, dtype=np.float64)
+        wf = self.wf
+        accel_counts_ns2 = lim.max_length_accel_m_s2 * 1e3 * cpm * 1e-18
+        wf[kernel.F_PARAMS : kernel.F_PARAMS + 9] = [
+            lim.max_length_rate_mm_s * cpm * 1e-9,
+            lim.jump_margin_mm * cpm,
+            lim.jump_window_ms * 1e6,
+            lim.max_length_accel_m_s2 * 1e3 * span_s * span_s * cpm,
+            self.jump_w,
+            size,
+            accel_counts_ns2,
+            lim.jump_release_cap_ms * 1e6,
+            period_ns,
+        ]
+        wf[kernel.F_LIMITS : kernel.F_LIMITS + 5] = [
+            1.0 / cpm,
+            lim.min_length_mm,
+            lim.max_length_mm,
+            lim.max_translation_mm**2,
+            lim.max_rotation_rad,
+        ]
+        wf[kernel.F_NOMINAL : kernel.F_NOMINAL + 6] = NOMINAL_POSE
+        self.wi[kernel.I_RESEED] = 1
+        self.wi[kernel.I_J_IDX : kernel.I_J_IDX + size] = -1
+        template, slots = kernel.build_template()
+        self.wi[kernel.I_SLOTS : kernel.I_SLOTS + kernel.N_SLOTS] = slots
+        self._template_len = len(template)
+        self.buf = np.zeros(len(template) + 4 + 3 * 512, dtype=np.uint8)
+        self.buf[: len(template)] = np.frombuffer(template, dtype=np.uint8)
+        self._scratch = np.zeros(1)
+        self._n = 0
+        self._cal_in_buf: ActiveCalibration | None = None
+        self.counters = Counters(self.wi[kernel.I_COUNTERS : kernel.I_COUNTERS + kernel.N_COUNTERS])
         self.last = LastSample()
         self.board_identified = False
-        self._inv_cpm = 1.0 / self.limits.counts_per_mm
-        self._seed = np.array(NOMINAL_POSE, dtype=np.float64)
-        self._reseed = True
-        self._x = np.empty(6)
-        self._min_mm = self.limits.min_length_mm
-        self._max_mm = self.limits.max_length_mm
-        self._max_t2 = self.limits.max_translation_mm**2
-        self._max_rot = self.limits.max_rotation_rad
+        self._late_ns = lim.late_threshold_ns
+        self.calibration = calibration
+        self.offsets_counts: np.ndarray | None = None
+        self.homing_mode = False
+        self._tare: Tare | None = None
+        self._mode = 0
+        if offsets_counts is not None:
+            self.set_offsets(offsets_counts)
 
     # ------------------------------------------------------------------ state changes (between ticks)
     @property
     def homed(self) -> bool:
         return self.offsets_counts is not None
 
+    @property
+    def tare(self) -> Tare | None:
+        return self._tare
+
+    @tare.setter
+    def tare(self, t: Tare | None) -> None:
+        if t is not None:
+            self.wf[kernel.F_TARE : kernel.F_TARE + 9] = np.asarray(t.R, dtype=float).ravel()
+            self.wf[kernel.F_TARE + 9 : kernel.F_TARE + 12] = t.t
+        self._tare = t
+        self._update_mode()
+
+    @property
+    def homing_mode(self) -> bool:
+        return self._homing_mode
+
+    @homing_mode.setter
+    def homing_mode(self, on: bool) -> None:
+        self._homing_mode = bool(on)
+        self._update_mode()
+
+    def _update_mode(self) -> None:
+        m = 0
+        if self.offsets_counts is not None:
+            m |= kernel.M_HOMED
+        if getattr(self, "_homing_mode", False):
+            m |= kernel.M_HOMING_MODE
+        if getattr(self, "_tare", None) is not None:
+            m |= kernel.M_TARED
+        self._mode = m
+
     def set_offsets(self, offsets_counts) -> None:
         off = np.asarray(offsets_counts, dtype=np.int64).reshape(N_LEGS).copy()
         off.setflags(write=False)
+        self.wi[kernel.I_OFFSETS : kernel.I_OFFSETS + N_LEGS] = off
         self.offsets_counts = off
         self.reset_references()
+        self._update_mode()
 
     def clear_offsets(self) -> None:
         self.offsets_counts = None
         self.tare = None
         self.reset_references()
+        self._update_mode()
 
     @property
     def jump_latched(self) -> bool:
-        return self.jumps.latched
+        return bool(self.wi[kernel.I_J_LATCHED])
 
-    def reset_references(self) -> None:
-        """Forget the FK seed and the length-jump state (after a board reset, homing, identification)."""
-        self._reseed = True
-        self.jumps.reset()
+    @property
+    def jump_events(self) -> int:
+        return int(self.wi[kernel.I_J_EVENTS])
+
+    def reset_references(self, keep_latch: bool = False) -> None:
+        """Forget the FK seed and the length-jump history; the latch too unless ``keep_latch`` (re-homing clears
+        it; a re-identified link keeps it: a slip stays a slip)."""
+        wi = self.wi
+        wi[kernel.I_RESEED] = 1
+        if not keep_latch:
+            wi[kernel.I_J_LATCHED] = 0
+        wi[kernel.I_J_HAVE_LAST] = 0
+        size = self.jump_w * 2 + 1
+        wi[kernel.I_J_IDX : kernel.I_J_IDX + size] = -1
+
+    def _load_calibration(self, cal: ActiveCalibration) -> None:
+        t = self._template_len
+        n = len(cal.suffix)
+        self.buf[t : t + n] = np.frombuffer(cal.suffix, dtype=np.uint8)
+        self._n = t + n
+        self._cal_in_buf = cal
 
     # ------------------------------------------------------------------ the hot path
     def sample_from_failure(
         self, tick: Tick, error: str | None, t_ns: int, t_mono_ns: int, board_ticks: int = 0
     ) -> bytes:
         """A sample for a tick whose board read failed (timeout, malformed, dropped, not connected)."""
-        flags = F_BOARD_TIMEOUT if error in (None, "timeout") else F_BOARD_ERROR
-        c = self.counters
-        if flags == F_BOARD_TIMEOUT:
-            c.board_timeouts += 1
-        else:
-            c.board_errors += 1
-        self._reseed = True
-        self.last.fk_ns = 0
-        self.jumps.forget_history()  # the helmet may have moved meanwhile; a latch stays
-        return self._finish(tick, flags, t_ns, t_mono_ns, board_ticks, None, ZERO6, -1.0, 0, [], [])
+        mode = self._mode | (kernel.M_TIMEOUT if error in (None, "timeout") else 0)
+        return self._run(tick, None, t_ns, t_mono_ns, board_ticks, mode, (), ())
 
     def sample_from_block(self, tick: Tick, block) -> bytes:
         """One board read (see board.BlockReadLike) -> the encoded sample of this tick."""
         if not block.ok:
             return self.sample_from_failure(tick, block.error, block.t_ns, block.t_mono_ns, block.board_ticks)
+        return self._run(
+            tick, block.counts, block.t_ns, block.t_mono_ns, block.board_ticks, self._mode | kernel.M_OK,
+            block.counts, block.index_live,
+        )  # fmt: skip
+
+    def _run(self, tick: Tick, counts, t_ns: int, t_mono_ns: int, board_ticks: int, mode: int, c, il) -> bytes:
         cal = self.calibration
-        offsets = self.offsets_counts
-        c = self.counters
-        self.last.fk_ns = 0
-        counts = block.counts
-        t_mono = block.t_mono_ns
-        flags = 0
-        if not self.board_identified:
-            flags |= F_BOARD_ERROR
-            c.board_errors += 1
-
-        # length-jump check on the board counts (independent of homing)
-        if self.jumps.check(tick.index, counts, t_mono):
-            flags |= F_LENGTH_JUMP
-            c.length_jumps += 1
-
-        if offsets is None:
-            flags |= F_NOT_HOMED
-            return self._finish(
-                tick, flags, block.t_ns, t_mono, block.board_ticks, None, ZERO6, -1.0, 0, counts, block.index_live
-            )
-        reading = (counts + offsets + 0.5) * self._inv_cpm
-        readings = reading.tolist()
-        if min(readings) < self._min_mm or max(readings) > self._max_mm:
-            flags |= F_LENGTH_OUT_OF_RANGE
-            c.out_of_range += 1
-        if self.homing_mode:
-            flags |= F_NOT_HOMED
-            return self._finish(
-                tick, flags, block.t_ns, t_mono, block.board_ticks, None, readings, -1.0, 0, counts, block.index_live
-            )
-
-        lengths = reading + cal.dl_mm
-        x = self._x
-        t0 = time.perf_counter_ns()
-        if self._reseed:
-            flags |= F_SEED_RESET
-            st, it, res = cal.fk.solve_into(lengths, NOMINAL_POSE, x)
-        else:
-            st, it, res = cal.fk.solve_into(lengths, self._seed, x)
-            if st != CONVERGED:
-                flags |= F_SEED_RESET
-                st, it2, res = cal.fk.solve_into(lengths, NOMINAL_POSE, x)
-                it += it2
-        self.last.fk_ns = time.perf_counter_ns() - t0
-        if flags & F_SEED_RESET:
-            c.seed_resets += 1
-        if st == CONVERGED:
-            pose = x.tolist()
-            if (
-                pose[0] * pose[0] + pose[1] * pose[1] + pose[2] * pose[2] > self._max_t2
-                or max(abs(pose[3]), abs(pose[4]), abs(pose[5])) > self._max_rot
-            ):
-                flags |= F_OUT_OF_WORKSPACE
-                c.out_of_workspace += 1
-            elif not flags & F_LENGTH_JUMP:
-                self._seed[:] = x
-                self._reseed = False
-        else:
-            flags |= F_FK_NOT_CONVERGED
-            c.fk_failures += 1
-            self._reseed = True
-            pose = None
-        return self._finish(
-            tick,
-            flags,
-            block.t_ns,
-            t_mono,
-            block.board_ticks,
-            pose,
-            readings,
-            float(res),
-            int(it),
-            counts,
-            block.index_live,
-        )
-
-    def _finish(
-        self,
-        tick: Tick,
-        flags: int,
-        t_ns: int,
-        t_mono_ns: int,
-        board_ticks: int,
-        pose: list[float] | None,
-        readings: list[float],
-        residual_mm: float,
-        iterations: int,
-        counts,
-        index_live,
-    ) -> bytes:
-        c = self.counters
-        cal = self.calibration
-        if cal.uncalibrated:
-            flags |= F_UNCALIBRATED
-        if tick.missed or tick.woke_ns - tick.scheduled_ns > self.limits.late_threshold_ns:
+        if cal is not self._cal_in_buf:
+            self._load_calibration(cal)
+        flags = F_UNCALIBRATED if cal.uncalibrated else 0
+        if tick.missed or tick.woke_ns - tick.scheduled_ns > self._late_ns:
             flags |= F_LATE
-            c.late += 1
-        c.missed_ticks += tick.missed
-        if flags & F_NOT_HOMED:
-            c.not_homed += 1
-        if pose is None:
-            pos, quat, euler = ZERO3, IDENTITY_QUAT, ZERO3
-        else:
-            p = pose
-            tare = self.tare
-            if tare is not None:
-                flags |= F_TARED
-                p = tared_pose(pose, tare)
-            pos = p[0:3]
-            euler = p[3:6]
-            quat = quat_wxyz_from_euler_zyx_scalar(p[3], p[4], p[5])
-        valid = (flags & INVALIDATING) == 0
-        c.samples += 1
-        if valid:
-            c.valid += 1
-        payload = encode_pose_fields(
-            tick.index,
-            t_ns,
-            t_mono_ns,
-            int(board_ticks),
-            pos,
-            quat,
-            euler,
-            readings,
-            residual_mm,
-            iterations,
-            valid,
-            flags,
-            cal.id,
-        )
+        if not self.board_identified and mode & kernel.M_OK:
+            flags |= F_BOARD_ERROR
+            self.wi[kernel.I_COUNTERS + kernel.C_ERRORS] += 1
+        t0 = time.perf_counter_ns()
+        flags = kernel.tick_kernel(
+            self._zero_counts if counts is None else counts, tick.index, tick.missed, t_ns, t_mono_ns,
+            int(board_ticks), flags, mode, self.wi, self.wf, cal.pack, self.buf, self._scratch,
+        )  # fmt: skip
+        t1 = time.perf_counter_ns()
+        payload = self.buf[: self._n].tobytes()
         last = self.last
         last.seq = tick.index
         last.payload = payload
-        last.valid = valid
         last.flags = flags
-        last.pose_untared = pose if pose is not None else []
-        last.counts = counts
-        last.index_live = index_live
+        last.valid = (flags & INVALIDATING) == 0
+        last.counts = c
+        last.index_live = il
         last.board_ticks = int(board_ticks)
         last.t_ns = t_ns
         last.t_mono_ns = t_mono_ns
+        has_pose = self.wi[kernel.I_HAS_POSE]
+        last.fk_ns = t1 - t0 if has_pose else 0
         return payload
+
+    _zero_counts = np.zeros(N_LEGS, dtype=np.int64)
+
+    @property
+    def pose_untared(self) -> list[float]:
+        """(6,) this tick's FK pose (before any tare) when FK converged in the last sample, else []."""
+        if self.wi[kernel.I_HAS_POSE]:
+            return self.wf[kernel.F_X : kernel.F_X + 6].tolist()
+        return []

@@ -244,12 +244,13 @@ def apply_tare(acq: Acquisition, action: str) -> dict:
         acq.tare = None
         return {"ok": True, "tared": False, "tare_pose": None}
     last = acq.last
-    if not last.valid or len(last.pose_untared) != 6:
+    pose = acq.pose_untared
+    if not last.valid or len(pose) != 6:
         raise CommandError(
             f"tare: the latest sample (seq {last.seq}, flags {last.flags}) is not a valid pose; "
             "home the encoders and wait for valid samples, then tare"
         )
-    acq.tare = tare_from_pose(last.pose_untared)
+    acq.tare = tare_from_pose(pose)
     return {"ok": True, "tared": True, "tare_pose": list(acq.tare.pose), "seq": last.seq}
 
 

@@ -43,6 +43,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu-affinity", help="CPUs for the loop thread, comma-separated, if permitted")
     p.add_argument("--stats-file", type=Path, help="write whole-run loop statistics (JSON) here at exit")
     p.add_argument("--duration", type=float, help="stop after this many seconds (benchmarks)")
+    p.add_argument(
+        "--loop",
+        choices=("auto", "asyncio", "uvloop"),
+        default="auto",
+        help="event loop (auto: uvloop when installed; the tick comes from a timerfd either way)",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
 
 
@@ -109,6 +115,7 @@ def build(settings, args: argparse.Namespace):
     from ..fpga.client import BoardClient
     from ..kinematics.ik import lengths_from_pose
     from ..kinematics.pose import NOMINAL_POSE
+    from . import kernel
     from .acquisition import Acquisition, ActiveCalibration, Limits
     from .commands import CommandError, check_geometry
     from .runtime import CoreOptions
@@ -138,6 +145,7 @@ def build(settings, args: argparse.Namespace):
     else:
         cal = ActiveCalibration.from_geometry("designed", designed, uncalibrated=True)
     cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
+    kernel.warm_up()
     offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
@@ -195,8 +203,20 @@ def main(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, core.stop)
         return await core.run()
 
+    runner = asyncio.run
+    if args.loop in ("auto", "uvloop"):
+        try:
+            import uvloop
+
+            runner = uvloop.run
+        except ImportError:
+            if args.loop == "uvloop":
+                raise SystemExit(
+                    "stringpose core: --loop uvloop but uvloop is not installed (pip install uvloop)"
+                ) from None
+    log.info("event loop: %s", "uvloop" if runner is not asyncio.run else "asyncio")
     try:
-        rc = asyncio.run(run())
+        rc = runner(run())
     finally:
         try:
             session.close()

@@ -128,6 +128,10 @@ class Core:
         self.fk_hist = Histogram()
         self.work_hist = Histogram()  # board reply -> put returned
         self.tick_hist = Histogram()  # wake -> end of tick work
+        self.resume_hist = Histogram()  # board reply -> the tick resumes after its await
+        self.build_hist = Histogram()  # sample_from_block
+        self.put_hist = Histogram()  # publisher.put
+        self.rtt_hist = Histogram()  # read_block called -> reply arrived
         self.ticks = 0
         self.commands_ok = 0
         self.commands_refused = 0
@@ -399,7 +403,7 @@ class Core:
             return
         self.board_info = new_info
         self.acq.board_identified = True
-        self.acq.reset_references()
+        self.acq.reset_references(keep_latch=True)
         self._fail_streak = 0
         self._identify_error = ""
         self.link = "ok"
@@ -462,6 +466,7 @@ class Core:
         self._last_tick_index = tick.index
         lateness = tick.woke_ns - tick.scheduled_ns
         if self.link == "ok":
+            t_sent = time.monotonic_ns()
             try:
                 block = await self.board.read_block(self._block)
             except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
@@ -469,10 +474,17 @@ class Core:
                 self.link = "error"
                 self.acq.board_identified = False
                 block = _FailedRead(time.time_ns(), time.monotonic_ns())
+            t_resume = time.monotonic_ns()
             payload = acq.sample_from_block(tick, block)
+            t_built = time.monotonic_ns()
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
-            self.work_hist.add(t_put - block.t_mono_ns)
+            if block.ok:
+                self.work_hist.add(t_put - block.t_mono_ns)
+                self.resume_hist.add(t_resume - block.t_mono_ns)
+                self.build_hist.add(t_built - t_resume)
+                self.put_hist.add(t_put - t_built)
+                self.rtt_hist.add(block.t_mono_ns - t_sent)
             if block.ok:
                 self._fail_streak = 0
                 self._last_ok_mono_ns = block.t_mono_ns
@@ -636,6 +648,10 @@ class Core:
             "fk": self.fk_hist.summary(),
             "reply_to_put": self.work_hist.summary(),
             "tick_work": self.tick_hist.summary(),
+            "reply_to_resume": self.resume_hist.summary(),
+            "build": self.build_hist.summary(),
+            "put": self.put_hist.summary(),
+            "board_rtt": self.rtt_hist.summary(),
             "counters": self.acq.counters.as_dict(),
             "loop": self.loop_counters(),
             "board": self.board_counters(),

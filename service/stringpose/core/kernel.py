@@ -1,0 +1,489 @@
+"""One tick of the core, compiled (numba): counts -> checks -> readings -> lengths -> FK -> the encoded sample.
+
+Interpreted Python around the hot path costs more than the arithmetic (caches are cold between ticks, so every
+line is slow), and each array handed to a numba function costs its own dispatch. So a tick is ONE call,
+:func:`tick_kernel`, over four preallocated arrays (an int64 and a float64 workspace, the calibration pack and
+the output buffer) that the Python side (``acquisition.Acquisition``) owns and reads through named views.
+The semantics of every step are documented in ``acquisition.py``; this module only does them, never raises and
+never allocates.
+
+The sample is written straight into msgpack bytes: a template built once (:func:`build_template`) holds the
+map header, the keys and the type markers; the kernel fills the value slots at fixed offsets (unsigned ints as
+uint64 ``0xcf``, floats as float64 ``0xcb``; valid msgpack that ``messages.decode_pose`` reads exactly like
+``messages.encode_pose_fields``' output). The calibration id is the last entry and is rewritten only when the
+calibration changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+from numba import njit
+
+from stringpose_client.messages import INVALIDATING_FLAGS, POSE_FIELDS, WIRE_VERSION, Flags
+
+from ..kinematics.fk import CONVERGED, fk_solve
+
+N = 6
+
+# ---------------------------------------------------------------- flags (ints for numba)
+F_NOT_HOMED = int(Flags.NOT_HOMED)
+F_FK_NOT_CONVERGED = int(Flags.FK_NOT_CONVERGED)
+F_LENGTH_OUT_OF_RANGE = int(Flags.LENGTH_OUT_OF_RANGE)
+F_BOARD_TIMEOUT = int(Flags.BOARD_TIMEOUT)
+F_BOARD_ERROR = int(Flags.BOARD_ERROR)
+F_LATE = int(Flags.LATE)
+F_SEED_RESET = int(Flags.SEED_RESET)
+F_LENGTH_JUMP = int(Flags.LENGTH_JUMP)
+F_TARED = int(Flags.TARED)
+F_OUT_OF_WORKSPACE = int(Flags.OUT_OF_WORKSPACE)
+INVALIDATING = int(INVALIDATING_FLAGS)
+
+# ---------------------------------------------------------------- mode bits (inputs of a tick)
+M_OK = 1  # the board answered this tick
+M_TIMEOUT = 2  # (not ok) the failure was a timeout; else an error
+M_HOMED = 4  # homing offsets are set
+M_HOMING_MODE = 8
+M_TARED = 16
+
+# ---------------------------------------------------------------- counters (int64 workspace)
+C_SAMPLES, C_VALID, C_TIMEOUTS, C_ERRORS, C_FK_FAILURES, C_SEED_RESETS = 0, 1, 2, 3, 4, 5
+C_OUT_OF_RANGE, C_JUMPS, C_OUT_OF_WORKSPACE, C_NOT_HOMED, C_LATE, C_MISSED = 6, 7, 8, 9, 10, 11
+COUNTER_NAMES = (
+    "samples", "valid", "board_timeouts", "board_errors", "fk_failures", "seed_resets",
+    "out_of_range", "length_jumps", "out_of_workspace", "not_homed", "late", "missed_ticks",
+)  # fmt: skip
+N_COUNTERS = 16
+
+# ---------------------------------------------------------------- int64 workspace layout
+I_COUNTERS = 0
+I_OFFSETS = I_COUNTERS + N_COUNTERS  # (6,) homing offsets
+I_J_LATCHED = I_OFFSETS + N
+I_J_HAVE_LAST = I_J_LATCHED + 1
+I_J_LAST_T = I_J_LATCHED + 2
+I_J_REF_T = I_J_LATCHED + 3
+I_J_EVENTS = I_J_LATCHED + 4
+I_RESEED = I_J_LATCHED + 5
+I_HAS_POSE = I_J_LATCHED + 6  # FK converged this tick (the untared pose is in F_X)
+I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
+I_J_REF = I_J_LAST + N  # (6,) reference counts of a latch
+I_SLOTS = I_J_REF + N  # (24,) byte offsets of the value slots in the output buffer
+N_SLOTS = 24
+I_J_IDX = I_SLOTS + N_SLOTS  # (size,) tick index of each history row; then (size, 6) history rows
+
+
+def int_workspace_size(hist_size: int) -> int:
+    return I_J_IDX + hist_size + hist_size * N
+
+
+# ---------------------------------------------------------------- float64 workspace layout
+# jump parameters: rate (counts/ns), margin (counts), release window (ns), accel limit over the 2W second
+# difference (counts), W (ticks), history size, accel (counts/ns^2), cap of the release allowance (ns),
+# the tick period (ns)
+F_PARAMS = 0
+F_LIMITS = 9  # inv_cpm, lo_mm, hi_mm, max_t2, max_rot
+F_SEED = 15
+F_NOMINAL = F_SEED + N
+F_READINGS = F_NOMINAL + N
+F_LENGTHS = F_READINGS + N
+F_X = F_LENGTHS + N  # untared pose of this tick
+F_OUT = F_X + N  # pose as published (tared or not)
+F_QUAT = F_OUT + N
+F_FK = F_QUAT + 4  # iterations, residual
+F_TARE = F_FK + 2  # R (9, row-major) then t (3)
+F_VREF = F_TARE + 12  # (6,) per-leg velocity (counts/ns) before a latched event
+F_SIZE = F_VREF + N
+
+# ---------------------------------------------------------------- calibration pack (float64)
+CAL_B = 0
+CAL_H = 18
+CAL_DL = 36
+CAL_OPTS = 42
+CAL_SIZE = 49
+
+
+def calibration_pack(base_mm: np.ndarray, helmet_mm: np.ndarray, dl_mm: np.ndarray, fk_opts: np.ndarray) -> np.ndarray:
+    """(6, 3), (6, 3), (6,), (7,) -> the (49,) float64 pack the kernel reads."""
+    p = np.empty(CAL_SIZE)
+    p[CAL_B:CAL_H] = np.asarray(base_mm, float).ravel()
+    p[CAL_H:CAL_DL] = np.asarray(helmet_mm, float).ravel()
+    p[CAL_DL:CAL_OPTS] = np.asarray(dl_mm, float)
+    p[CAL_OPTS:CAL_SIZE] = np.asarray(fk_opts, float)
+    return p
+
+
+# ---------------------------------------------------------------- the msgpack template
+def build_template() -> tuple[bytes, np.ndarray]:
+    """The pose map up to (not including) the calibration value -> (template bytes, (24,) slot offsets).
+
+    Slots: seq, t_ns, t_mono_ns, board_ticks (uint64), pos (3), quat (4), euler (3), lengths (6), residual
+    (float64), iterations (uint64), valid (one byte), flags (uint64).
+    """
+    out = bytearray()
+    slots: list[int] = []
+    fields = list(POSE_FIELDS)
+    assert fields[-1] == "calibration"
+    out += bytes([0x80 | len(fields)])
+
+    def key(k: str) -> None:
+        out.extend(msgpack.packb(k))
+
+    def u64() -> None:
+        out.append(0xCF)
+        slots.append(len(out))
+        out.extend(bytes(8))
+
+    def f64() -> None:
+        out.append(0xCB)
+        slots.append(len(out))
+        out.extend(bytes(8))
+
+    for k in fields[:-1]:
+        key(k)
+        if k == "v":
+            out.extend(msgpack.packb(WIRE_VERSION))
+        elif k in ("seq", "t_ns", "t_mono_ns", "board_ticks", "iterations", "flags"):
+            u64()
+        elif k in ("pos_mm", "euler_zyx_rad"):
+            out.append(0x93)
+            for _ in range(3):
+                f64()
+        elif k == "quat_wxyz":
+            out.append(0x94)
+            for _ in range(4):
+                f64()
+        elif k == "lengths_mm":
+            out.append(0x96)
+            for _ in range(6):
+                f64()
+        elif k == "residual_mm":
+            f64()
+        elif k == "valid":
+            slots.append(len(out))
+            out.append(0xC2)
+        else:  # pragma: no cover - a new field in POSE_FIELDS needs a slot here
+            raise AssertionError(f"pose field {k!r} has no slot in the kernel template")
+    key("calibration")
+    # slot order as documented: seq, t_ns, t_mono, board_ticks, pos3, quat4, euler3, lengths6, residual,
+    # iterations, valid, flags -- the template's key order puts them in exactly that order
+    assert len(slots) == N_SLOTS
+    return bytes(out), np.array(slots, dtype=np.int64)
+
+
+def calibration_suffix(cal_id: str) -> bytes:
+    """The msgpack string value of the calibration id (the map's last value)."""
+    return msgpack.packb(cal_id, use_bin_type=True)
+
+
+# ---------------------------------------------------------------- byte writers
+@njit(cache=True, nogil=True, inline="always")
+def _u64(buf, off, v):
+    for k in range(8):
+        buf[off + 7 - k] = (v >> (8 * k)) & 0xFF
+
+
+@njit(cache=True, nogil=True)
+def _f64(buf, off, x, scratch):
+    scratch[0] = x
+    u = scratch.view(np.uint64)[0]
+    for k in range(8):
+        buf[off + 7 - k] = (u >> np.uint64(8 * k)) & np.uint64(0xFF)
+
+
+@njit(cache=True, nogil=True)
+def _maxabs_diff(a, b):
+    m = 0
+    for i in range(a.shape[0]):
+        d = a[i] - b[i]
+        if d < 0:
+            d = -d
+        if d > m:
+            m = d
+    return m
+
+
+# ---------------------------------------------------------------- the pieces
+@njit(cache=True, nogil=True)
+def _jump_check(counts, index, t_ns, wi, wf):
+    """The length-jump detector (see acquisition.py): True when this reading is flagged.
+
+    Not latched: flag when a reading moved further from the last accepted one than the rate bound, or when the
+    second difference over W ticks exceeds the acceleration bound; then latch, remembering the last accepted
+    reading and the velocity before it. Latched: release only within the release window, and only when the
+    reading is back on the pre-event trajectory (within the margin plus what the acceleration bound allows over
+    at most the cap); after the window the latch stays until reset (re-homing).
+    """
+    size = int(wf[F_PARAMS + 5])
+    w = int(wf[F_PARAMS + 4])
+    idx = wi[I_J_IDX : I_J_IDX + size]
+    hist = wi[I_J_IDX + size : I_J_IDX + size + size * N].reshape((size, N))
+    last = wi[I_J_LAST : I_J_LAST + N]
+    ref = wi[I_J_REF : I_J_REF + N]
+    vref = wf[F_VREF : F_VREF + N]
+    rate = wf[F_PARAMS + 0]
+    margin = wf[F_PARAMS + 1]
+    if wi[I_J_LATCHED] != 0:
+        dt = t_ns - wi[I_J_REF_T]
+        if dt < 0 or dt > wf[F_PARAMS + 2]:
+            return True
+        dc = dt if dt < wf[F_PARAMS + 7] else wf[F_PARAMS + 7]
+        allow = margin + 0.5 * wf[F_PARAMS + 6] * dc * dc
+        for i in range(N):
+            e = counts[i] - (ref[i] + vref[i] * dt)
+            if e > allow or -e > allow:
+                return True
+        wi[I_J_LATCHED] = 0  # back on the pre-event trajectory: release, start a fresh history
+        for k in range(size):
+            idx[k] = -1
+    elif wi[I_J_HAVE_LAST] != 0:
+        dt = t_ns - wi[I_J_LAST_T]
+        cap = wf[F_PARAMS + 2]
+        dt = 0 if dt < 0 else (cap if dt > cap else dt)
+        jumped = _maxabs_diff(counts, last) > rate * dt + margin
+        if not jumped:
+            k1 = (index - w) % size
+            k2 = (index - 2 * w) % size
+            if index >= 2 * w and idx[k1] == index - w and idx[k2] == index - 2 * w:
+                lim = wf[F_PARAMS + 3]
+                for i in range(N):
+                    a = counts[i] - 2 * hist[k1, i] + hist[k2, i]
+                    if a > lim or -a > lim:
+                        jumped = True
+                        break
+        if jumped:
+            wi[I_J_LATCHED] = 1
+            wi[I_J_EVENTS] += 1
+            # velocity before the event: last accepted vs the accepted reading W ticks before it
+            kl = -1
+            for k in range(size):
+                if idx[k] >= 0 and (kl < 0 or idx[k] > idx[kl]):
+                    kl = k
+            kb = -1
+            if kl >= 0:
+                kb = (idx[kl] - w) % size
+                if idx[kl] < w or idx[kb] != idx[kl] - w:
+                    kb = -1
+            for i in range(N):
+                ref[i] = last[i]
+                vref[i] = 0.0
+            if kb >= 0:
+                span = w * wf[F_PARAMS + 8]
+                for i in range(N):
+                    vref[i] = (hist[kl, i] - hist[kb, i]) / span
+            wi[I_J_REF_T] = wi[I_J_LAST_T]
+            return True
+    k = index % size
+    idx[k] = index
+    for i in range(N):
+        hist[k, i] = counts[i]
+        last[i] = counts[i]
+    wi[I_J_LAST_T] = t_ns
+    wi[I_J_HAVE_LAST] = 1
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _tare(x, R, t, out):
+    """out = the pose of D = T(x) @ inv(T_tare), T_tare = (R (3, 3), t (3,))."""
+    cz, sz = math.cos(x[3]), math.sin(x[3])
+    cy, sy = math.cos(x[4]), math.sin(x[4])
+    cx, sx = math.cos(x[5]), math.sin(x[5])
+    Rc = np.empty((3, 3))
+    Rc[0, 0] = cz * cy
+    Rc[0, 1] = cz * sy * sx - sz * cx
+    Rc[0, 2] = cz * sy * cx + sz * sx
+    Rc[1, 0] = sz * cy
+    Rc[1, 1] = sz * sy * sx + cz * cx
+    Rc[1, 2] = sz * sy * cx - cz * sx
+    Rc[2, 0] = -sy
+    Rc[2, 1] = cy * sx
+    Rc[2, 2] = cy * cx
+    Rd = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Rd[i, j] = Rc[i, 0] * R[j, 0] + Rc[i, 1] * R[j, 1] + Rc[i, 2] * R[j, 2]
+    for i in range(3):
+        out[i] = x[i] - (Rd[i, 0] * t[0] + Rd[i, 1] * t[1] + Rd[i, 2] * t[2])
+    s = -Rd[2, 0]
+    s = -1.0 if s < -1.0 else (1.0 if s > 1.0 else s)
+    out[4] = math.asin(s)
+    if math.hypot(Rd[0, 0], Rd[1, 0]) > 1e-9:
+        out[3] = math.atan2(Rd[1, 0], Rd[0, 0])
+        out[5] = math.atan2(Rd[2, 1], Rd[2, 2])
+    else:
+        out[3] = math.atan2(-Rd[0, 1], Rd[1, 1])
+        out[5] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def _quat(p, q):
+    cz, sz = math.cos(0.5 * p[3]), math.sin(0.5 * p[3])
+    cy, sy = math.cos(0.5 * p[4]), math.sin(0.5 * p[4])
+    cx, sx = math.cos(0.5 * p[5]), math.sin(0.5 * p[5])
+    w = cz * cy * cx + sz * sy * sx
+    a = cz * cy * sx - sz * sy * cx
+    b = cz * sy * cx + sz * cy * sx
+    c = sz * cy * cx - cz * sy * sx
+    s = -1.0 if w < 0.0 else 1.0
+    q[0] = s * w
+    q[1] = s * a
+    q[2] = s * b
+    q[3] = s * c
+
+
+# ---------------------------------------------------------------- one tick
+@njit(cache=True, nogil=True)
+def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, wi, wf, cal, buf, scratch):
+    """One tick -> its flags; the encoded sample is in ``buf`` (template + calibration suffix, filled in).
+
+    counts (6,) int64 board counts; seq: tick index; missed: ticks skipped before it; t_ns/t_mono_ns: reply
+    (or failure) times; board_ticks; flags: the flags known before (UNCALIBRATED, LATE, BOARD_ERROR for an
+    unidentified board); mode: M_* bits; wi/wf: workspaces; cal: calibration pack; scratch: (1,) float64.
+    """
+    c = wi[I_COUNTERS : I_COUNTERS + N_COUNTERS]
+    readings = wf[F_READINGS : F_READINGS + N]
+    out = wf[F_OUT : F_OUT + N]
+    quat = wf[F_QUAT : F_QUAT + 4]
+    x = wf[F_X : F_X + N]
+    iterations = 0
+    residual = -1.0
+    has_pose = False
+    for i in range(N):
+        out[i] = 0.0
+    quat[0] = 1.0
+    quat[1] = 0.0
+    quat[2] = 0.0
+    quat[3] = 0.0
+    if mode & M_OK == 0:
+        flags |= F_BOARD_TIMEOUT if mode & M_TIMEOUT else F_BOARD_ERROR
+        c[C_TIMEOUTS if mode & M_TIMEOUT else C_ERRORS] += 1
+        wi[I_RESEED] = 1
+        wi[I_J_HAVE_LAST] = 0  # the helmet may move during a gap: a fresh history after it (a latch stays)
+        size = int(wf[F_PARAMS + 5])
+        for k in range(size):
+            wi[I_J_IDX + k] = -1
+        for i in range(N):
+            readings[i] = 0.0
+    else:
+        if _jump_check(counts, seq, t_mono_ns, wi, wf):
+            flags |= F_LENGTH_JUMP
+            c[C_JUMPS] += 1
+        if mode & M_HOMED == 0:
+            flags |= F_NOT_HOMED
+            for i in range(N):
+                readings[i] = 0.0
+        else:
+            inv_cpm = wf[F_LIMITS + 0]
+            lo = wf[F_LIMITS + 1]
+            hi = wf[F_LIMITS + 2]
+            lengths = wf[F_LENGTHS : F_LENGTHS + N]
+            dl = cal[CAL_DL : CAL_DL + N]
+            out_of_range = False
+            for i in range(N):
+                r = (counts[i] + wi[I_OFFSETS + i] + 0.5) * inv_cpm
+                readings[i] = r
+                lengths[i] = r + dl[i]
+                if r < lo or r > hi:
+                    out_of_range = True
+            if out_of_range:
+                flags |= F_LENGTH_OUT_OF_RANGE
+                c[C_OUT_OF_RANGE] += 1
+            if mode & M_HOMING_MODE:
+                flags |= F_NOT_HOMED
+            else:
+                B = cal[CAL_B:CAL_H].reshape((N, 3))
+                H = cal[CAL_H:CAL_DL].reshape((N, 3))
+                opts = cal[CAL_OPTS:CAL_SIZE]
+                seed = wf[F_SEED : F_SEED + N]
+                nominal = wf[F_NOMINAL : F_NOMINAL + N]
+                if wi[I_RESEED] != 0:
+                    flags |= F_SEED_RESET
+                    st, iterations, residual = fk_solve(B, H, lengths, nominal, opts, x)
+                else:
+                    st, iterations, residual = fk_solve(B, H, lengths, seed, opts, x)
+                    if st != CONVERGED:
+                        flags |= F_SEED_RESET
+                        st, it2, residual = fk_solve(B, H, lengths, nominal, opts, x)
+                        iterations += it2
+                if flags & F_SEED_RESET:
+                    c[C_SEED_RESETS] += 1
+                if st != CONVERGED:
+                    flags |= F_FK_NOT_CONVERGED
+                    c[C_FK_FAILURES] += 1
+                    wi[I_RESEED] = 1
+                else:
+                    has_pose = True
+                    max_rot = wf[F_LIMITS + 4]
+                    if (
+                        x[0] * x[0] + x[1] * x[1] + x[2] * x[2] > wf[F_LIMITS + 3]
+                        or abs(x[3]) > max_rot
+                        or abs(x[4]) > max_rot
+                        or abs(x[5]) > max_rot
+                    ):
+                        flags |= F_OUT_OF_WORKSPACE
+                        c[C_OUT_OF_WORKSPACE] += 1
+                    elif flags & F_LENGTH_JUMP == 0:
+                        for i in range(N):
+                            seed[i] = x[i]
+                        wi[I_RESEED] = 0
+                    if mode & M_TARED:
+                        flags |= F_TARED
+                        _tare(x, wf[F_TARE : F_TARE + 9].reshape((3, 3)), wf[F_TARE + 9 : F_TARE + 12], out)
+                    else:
+                        for i in range(N):
+                            out[i] = x[i]
+                    _quat(out, quat)
+    wi[I_HAS_POSE] = 1 if has_pose else 0
+    if flags & F_NOT_HOMED:
+        c[C_NOT_HOMED] += 1
+    if flags & F_LATE:
+        c[C_LATE] += 1
+    c[C_MISSED] += missed
+    c[C_SAMPLES] += 1
+    valid = (flags & INVALIDATING) == 0
+    if valid:
+        c[C_VALID] += 1
+    # ---- encode
+    s = wi[I_SLOTS : I_SLOTS + N_SLOTS]
+    _u64(buf, s[0], seq)
+    _u64(buf, s[1], t_ns)
+    _u64(buf, s[2], t_mono_ns)
+    _u64(buf, s[3], board_ticks)
+    for i in range(3):
+        _f64(buf, s[4 + i], out[i], scratch)
+    for i in range(4):
+        _f64(buf, s[7 + i], quat[i], scratch)
+    for i in range(3):
+        _f64(buf, s[11 + i], out[3 + i], scratch)
+    for i in range(N):
+        _f64(buf, s[14 + i], readings[i], scratch)
+    _f64(buf, s[20], residual, scratch)
+    _u64(buf, s[21], iterations)
+    buf[s[22]] = 0xC3 if valid else 0xC2
+    _u64(buf, s[23], flags)
+    return flags
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernel before the loop starts: run one failed and one homed tick."""
+    from ..config import designed_geometry
+    from .acquisition import Acquisition, ActiveCalibration, Limits
+    from .pacer import Tick
+
+    acq = Acquisition(ActiveCalibration.from_geometry("warm-up", designed_geometry()), Limits(), [2400] * 6)
+    acq.board_identified = True
+    t = Tick(0, 0, 0, 0)
+    acq.sample_from_failure(t, "timeout", 1, 1)
+
+    class _Block:
+        ok = True
+        error = None
+        counts = np.zeros(6, np.int64)
+        index_live = np.zeros(6, bool)
+        board_ticks = 1
+        t_ns = 1
+        t_mono_ns = 2
+
+    acq.sample_from_block(Tick(1, 1, 1, 0), _Block())
