@@ -289,3 +289,14 @@ def test_openapi_snapshot_matches():
     assert openapi_text() == snapshot, "OpenAPI changed; regenerate with: python -m stringpose.api.openapi " + str(
         HERE / "openapi_snapshot.json"
     )
+
+
+def test_api_command_refuses_a_public_bind_without_token(monkeypatch, capsys):
+    from stringpose.api import cli
+
+    monkeypatch.delenv("STRINGPOSE_API_TOKEN", raising=False)
+    p = __import__("argparse").ArgumentParser()
+    cli.configure(p)
+    rc = cli.main(p.parse_args(["--host", "0.0.0.0", "--port", "1"]))
+    assert rc == 2
+    assert "refusing to bind 0.0.0.0" in capsys.readouterr().err

@@ -125,6 +125,19 @@ async def guarded(link: CoreLink, epoch: int, coro, what: str):
         changed.cancel()
 
 
+async def move_and_settle(positioner, pose_ring: np.ndarray, speed_mm_s: float | None, timeout_s: float = 30.0):
+    """Move and return once settled. With the Positioner protocol (move_to -> expected settle time, wait_settled)
+    the move's expected duration is slept through before polling; otherwise ``move_to_ring`` (blocking)."""
+    if hasattr(positioner, "move_to") and hasattr(positioner, "wait_settled"):
+        expected_s = await positioner.move_to(pose_ring, speed_mm_s=speed_mm_s)
+        if isinstance(expected_s, int | float) and 0.0 < expected_s < timeout_s:
+            await asyncio.sleep(max(0.0, float(expected_s) - 0.005))
+        if not await positioner.wait_settled(timeout_s):
+            raise JobFailed(f"the robot did not settle within {timeout_s:g} s at {np.round(pose_ring, 4).tolist()}")
+        return
+    await positioner.move_to_ring(pose_ring, speed_mm_s)
+
+
 async def measure_waypoint(
     link: CoreLink,
     positioner: JobPositioner,
@@ -139,7 +152,7 @@ async def measure_waypoint(
     what: str,
 ) -> Measurement:
     """Visit a waypoint, wait, average ``samples`` valid fresh samples' raw lengths, read the robot."""
-    await guarded(link, epoch, positioner.move_to_ring(pose_ring, speed_mm_s), f"the move to {what}")
+    await guarded(link, epoch, move_and_settle(positioner, pose_ring, speed_mm_s), f"the move to {what}")
     if settle_s > 0:
         await asyncio.sleep(settle_s)
     try:

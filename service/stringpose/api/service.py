@@ -33,7 +33,7 @@ from .homing import (
 from .jobs import Job, JobManager
 from .link import CoreLink
 from .models import Acquisition, CalibrationRequest, Dataset, EvaluationRequest, HomingRequest, PlanSpec
-from .positioning import JobPositioner, Measurement, Registration, guarded, measure_waypoint
+from .positioning import JobPositioner, Measurement, Registration, guarded, measure_waypoint, move_and_settle
 
 log = logging.getLogger("stringpose.api")
 
@@ -322,7 +322,7 @@ class RigService:
 
     async def _register_at_nominal(self, epoch: int, acq: Acquisition) -> Registration:
         link, pos = self.link, self.positioner
-        await guarded(link, epoch, pos.move_to_ring(np.zeros(6), acq.speed_mm_s), "the move to the nominal pose")
+        await guarded(link, epoch, move_and_settle(pos, np.zeros(6), acq.speed_mm_s), "the move to the nominal pose")
         if acq.settle_s:
             await asyncio.sleep(acq.settle_s)
         reading = await guarded(link, epoch, pos.robot_pose(), "reading the robot at nominal")
@@ -400,7 +400,7 @@ class RigService:
         finally:
             if self.link.core_alive:
                 with contextlib.suppress(Exception):
-                    await self.positioner.move_to_ring(np.zeros(6), acq.speed_mm_s)
+                    await move_and_settle(self.positioner, np.zeros(6), acq.speed_mm_s)
         L = np.array([m.raw_lengths_mm for m in meas])
         X = np.array([m.pose_ring for m in meas])
         dataset = {
@@ -498,7 +498,7 @@ class RigService:
         finally:
             if self.link.core_alive:
                 with contextlib.suppress(Exception):
-                    await self.positioner.move_to_ring(np.zeros(6), acq.speed_mm_s)
+                    await move_and_settle(self.positioner, np.zeros(6), acq.speed_mm_s)
         calibrated = self.geometry_of(cal_id)
         designed = self.geometry_of(DESIGNED_ID) if self.store.exists(DESIGNED_ID) else _designed(self.settings)
         loop = asyncio.get_running_loop()
