@@ -227,6 +227,7 @@ def create_app(
         app.state.jobs = jobs
         app.state.service = service
         app.state.started_mono = time.monotonic()
+
         async def install_positioner(p) -> None:
             if isinstance(p, _LatePositioner):
                 p = build_positioner(settings, the_link)
