@@ -135,6 +135,10 @@ class FakeLink:
             board_link="ok", board_info={"board_id": r.board_id},
         )  # fmt: skip
 
+    @property
+    def pose(self) -> PoseSample | None:
+        return self.rig.sample() if self.core_alive else None
+
     def snapshot(self) -> dict[str, Any]:
         return {
             "core_alive": self.core_alive, "core_epoch": self.core_epoch, "status": self.status,

@@ -211,3 +211,21 @@ def test_calibration_refused_while_homing(client, rig):
     rig.offsets = np.zeros(6, dtype=np.int64) + 2000
     r = client.post("/api/v1/calibrations", json={"plan": SMALL_PLAN}, headers=AUTH)
     assert r.status_code == 409 and "homing" in r.json()["error"]
+
+
+def test_a_latched_length_jump_fails_the_job_saying_to_rehome(client, rig):
+    from stringpose_client.messages import Flags
+
+    assert home(client)["state"] == "succeeded"
+    original = rig.sample
+
+    def jumped():
+        s = original()
+        s.valid, s.flags = False, int(Flags.LENGTH_JUMP)
+        return s
+
+    rig.sample = jumped
+    plan = {**SMALL_PLAN, "acquisition": {"samples": 5, "settle_s": 0.0, "sample_timeout_s": 0.2}}
+    r = client.post("/api/v1/calibrations", json={"plan": plan}, headers=AUTH)
+    j = wait_job(client, r.json()["id"])
+    assert j["state"] == "failed" and "length jump" in j["error"] and "homing" in j["error"], j["error"]

@@ -19,6 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from stringpose_client.messages import Flags
+
 from ..kinematics.pose import invert_transform, pose_from_transform, transform_from_pose
 from .errors import CoreLost, JobFailed, PositionerUnavailable
 from .link import LENGTH_REJECT_FLAGS, CoreLink
@@ -160,7 +162,19 @@ async def measure_waypoint(
             link, epoch, link.collect(samples, sample_timeout_s, LENGTH_REJECT_FLAGS), f"sampling at {what}"
         )
     except TimeoutError as exc:
-        raise JobFailed(f"at {what}: {exc}; is the rig homed and the board answering?") from None
+        last = link.pose.flags if link.pose is not None else 0
+        if last & Flags.LENGTH_JUMP:
+            hint = (
+                "the core latched a length jump (a string slipped, detached or glitched) and trusts no reading "
+                "until the encoders are homed again: check the strings, run POST /api/v1/homing, then this job again"
+            )
+        elif last & Flags.NOT_HOMED:
+            hint = "the rig is not homed (or in homing mode): run POST /api/v1/homing"
+        elif last & (Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR):
+            hint = "the board is not answering: check its link (GET /api/v1/status)"
+        else:
+            hint = "is the rig homed and the board answering?"
+        raise JobFailed(f"at {what}: {exc}; {hint}") from None
     L = np.array([s.lengths_mm for s in got], dtype=float)
     pose_robot = await guarded(link, epoch, positioner.robot_pose(), f"reading the robot at {what}")
     return Measurement(
