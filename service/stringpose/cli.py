@@ -18,6 +18,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "emulator": ("stringpose.emulator.cli", "run an emulated DQLA board (UDP) with the rig twin and a UR3"),
     "api": ("stringpose.api.cli", "run the control plane (FastAPI): homing, calibration, evaluation, health"),
     "run": ("stringpose.api.run", "start emulator, core and API on loopback and supervise them"),
+    "demo": ("stringpose.tools.demo", "the emulated rig, homed and calibrated, live in this terminal (./scripts/demo)"),
+    "home": ("stringpose.tools.home", "home the encoders through the API, with progress per string"),
+    "calibrate": ("stringpose.tools.calibrate", "calibration jobs (plan or dataset), list/show/activate calibrations"),
+    "evaluate": ("stringpose.tools.evaluate", "the paper's accuracy test through the API; prints its tables"),
+    "watch": ("stringpose.tools.watch", "live view of a rig's poses, rate, lateness and flags (--plain for logs)"),
+    "record": ("stringpose.tools.record", "record every pose sample with its timestamps to a file"),
+    "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
 }
 
 
