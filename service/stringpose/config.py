@@ -23,7 +23,8 @@ PUBLISHED_CALIBRATION_FILE = CONFIG_DIR / "geometry-published-calibration.yaml"
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: a NaN or infinite number anywhere (geometry, timeouts, limits) is refused by name
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 # ---------------------------------------------------------------- geometry files
@@ -51,13 +52,32 @@ def load_yaml(path: str | Path) -> dict:
         data = yaml.safe_load(p.read_text())
     except FileNotFoundError:
         raise ValueError(f"config file {p} does not exist") from None
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, ValueError, RecursionError) as exc:  # ValueError: not UTF-8, an int of > 4300 digits
         raise ValueError(f"config file {p} is not valid YAML: {exc}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise ValueError(f"config file {p} must hold a mapping at the top level, got {type(data).__name__}")
+    if _n_values(data, MAX_YAML_VALUES) > MAX_YAML_VALUES:  # YAML aliases can expand a 1 kB file to 10^9 values
+        raise ValueError(f"config file {p} holds more than {MAX_YAML_VALUES} values once its YAML aliases are "
+                         "expanded; a config file needs far fewer: remove the repeated aliases")
     return data
+
+
+MAX_YAML_VALUES = 100_000
+
+
+def _n_values(data: object, limit: int) -> int:
+    """Values in a loaded YAML tree, aliases counted each time they are used; stops counting past ``limit``."""
+    n, stack = 0, [data]
+    while stack and n <= limit:
+        x = stack.pop()
+        n += 1
+        if isinstance(x, dict):
+            stack.extend(x.values())
+        elif isinstance(x, list):
+            stack.extend(x)
+    return n
 
 
 def load_geometry(path: str | Path) -> Geometry:
@@ -84,6 +104,8 @@ def _unicast_host(v: str, what: str) -> str:
         ip = ipaddress.ip_address(v)
     except ValueError:
         return v  # a host name, resolved when used (e.g. a compose service name)
+    if getattr(ip, "ipv4_mapped", None) is not None:
+        ip = ip.ipv4_mapped  # ::ffff:a.b.c.d is the IPv4 address a.b.c.d
     if ip.is_multicast or str(ip) == "255.255.255.255":
         raise ValueError(f"{what} {v} is a broadcast or multicast address; stringpose only talks unicast")
     return v
@@ -132,7 +154,7 @@ class BoardConfig(_Model):
     host: str = "127.0.0.1"
     port: int = Field(1394, ge=1, le=65535)
     node: int = Field(0, ge=0, le=62)
-    timeout_ms: float = Field(20.0, gt=0)
+    timeout_ms: float = Field(20.0, gt=0, le=10_000)
     retries: int = Field(1, ge=0, le=10)
     # Board channel (1-based) of each string, in leg order 1..6. With two QLA boards, ``boards`` lists
     # the node of the board of each string.
@@ -213,6 +235,11 @@ class EmulatorConfig(_Model):
     robot_speed_deg_s: float = Field(30.0, gt=0, le=180)
     robot_settle_s: float = Field(0.2, ge=0, le=5)
 
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        return _unicast_host(v, "emulator host")
+
 
 class UrPositionerConfig(_Model):
     """A real UR robot (ur_rtde). nominal_tcp_pose: TCP pose [x, y, z m, rx, ry, rz rotvec] in the robot base frame
@@ -242,6 +269,11 @@ class ApiConfig(_Model):
     # Where the API keeps its own state (saved homing, robot registration, evaluation reports).
     state_dir: Path = Path("var/api")
     homing_timeout_s: float = Field(120.0, gt=0, le=3600)
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        return _unicast_host(v, "api host")
 
     @model_validator(mode="after")
     def _ur_needs_settings(self) -> ApiConfig:
