@@ -49,13 +49,15 @@ class Rig:
         self.acq.board_identified = identified
         self.k = 0
 
-    def tick(self, counts=None, pose=None, ok=True, error=None, missed=0, late_ns=0):
+    def tick(self, counts=None, pose=None, ok=True, error=None, missed=0, late_ns=0, sampled_ns=None):
+        """One tick; ``sampled_ns``: when the board sampled (its clock), default the tick's due time."""
         if counts is None:
             counts = abs_counts(np.zeros(6) if pose is None else pose)
         self.k += 1 + missed
         t = self.k * PERIOD_NS
         tick = Tick(self.k, t, t + late_ns, missed)
-        return decode_pose(self.acq.sample_from_block(tick, Block(counts, t + 100_000, ok, error, self.k * 49152)))
+        ticks = round((t if sampled_ns is None else sampled_ns) * 49.152e-3)
+        return decode_pose(self.acq.sample_from_block(tick, Block(counts, t + 100_000, ok, error, ticks)))
 
 
 def pose_of(s):
@@ -218,8 +220,10 @@ def test_a_detached_string_reeling_in_is_never_valid():
     assert not any(valid) and flags & Flags.LENGTH_JUMP
 
 
-def test_fast_smooth_robot_moves_are_not_taken_for_jumps():
-    """Minimum-jerk moves at the emulated UR3's top speeds (500 mm/s, 180 deg/s) with 1-count noise."""
+@pytest.mark.parametrize("jitter_ms", [0.0, 0.45])
+def test_fast_smooth_robot_moves_are_not_taken_for_jumps(jitter_ms):
+    """Minimum-jerk moves at the emulated UR3's top speeds (500 mm/s, 180 deg/s) with 5 um noise, sampled on
+    time or with the reads jittered by up to +-0.45 ms (a loaded host): the board's clock dates each reading."""
     rng = np.random.default_rng(3)
     r = Rig()
     a = np.zeros(6)
@@ -228,12 +232,13 @@ def test_fast_smooth_robot_moves_are_not_taken_for_jumps():
     duration = max(1.875 * dist / 500.0, 1.875 * math.degrees(np.linalg.norm(b[3:])) / 180.0, 0.05)
     n = int(duration * 1000) + 20
     flagged = 0
-    for k in range(n):
-        tau = min(k / 1000.0 / duration, 1.0)
+    for _ in range(n):
+        t_s = (r.k + 1) / 1000.0 + rng.uniform(-jitter_ms, jitter_ms) / 1000.0
+        tau = min(max(t_s - 0.001, 0.0) / duration, 1.0)
         s_ = tau**3 * (10 - 15 * tau + 6 * tau * tau)
         pose = a + s_ * (b - a)
         raw = raw_lengths_from_pose(pose, TRUE) + rng.normal(0, 0.005, 6)
-        s = r.tick(counts=np.floor(raw * CPM).astype(np.int64))
+        s = r.tick(counts=np.floor(raw * CPM).astype(np.int64), sampled_ns=round(t_s * 1e9))
         flagged += bool(s.flags & Flags.LENGTH_JUMP)
     assert flagged == 0
 

@@ -233,17 +233,16 @@ class Acquisition:
         cpm = lim.counts_per_mm
         # jump-detector constants (see the module docstring)
         self.jump_w = max(1, int(round(lim.accel_window_ms * 1e6 / period_ns)))
-        span_s = self.jump_w * period_ns * 1e-9
         size = 2 * self.jump_w + 1
         self.wi = np.zeros(kernel.int_workspace_size(size), dtype=np.int64)
-        self.wf = np.zeros(kernel.F_SIZE, dtype=np.float64)
+        self.wf = np.zeros(kernel.float_workspace_size(size), dtype=np.float64)
         wf = self.wf
         accel_counts_ns2 = lim.max_length_accel_m_s2 * 1e3 * cpm * 1e-18
         wf[kernel.F_PARAMS : kernel.F_PARAMS + 9] = [
             lim.max_length_rate_mm_s * cpm * 1e-9,
             lim.jump_margin_mm * cpm,
             lim.jump_window_ms * 1e6,
-            lim.max_length_accel_m_s2 * 1e3 * span_s * span_s * cpm,
+            0.0,
             self.jump_w,
             size,
             accel_counts_ns2,

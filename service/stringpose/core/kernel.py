@@ -62,11 +62,9 @@ I_COUNTERS = 0
 I_OFFSETS = I_COUNTERS + N_COUNTERS  # (6,) homing offsets
 I_J_LATCHED = I_OFFSETS + N
 I_J_HAVE_LAST = I_J_LATCHED + 1
-I_J_LAST_T = I_J_LATCHED + 2
-I_J_REF_T = I_J_LATCHED + 3
-I_J_EVENTS = I_J_LATCHED + 4
-I_RESEED = I_J_LATCHED + 5
-I_HAS_POSE = I_J_LATCHED + 6  # FK converged this tick (the untared pose is in F_X)
+I_J_EVENTS = I_J_LATCHED + 2
+I_RESEED = I_J_LATCHED + 3
+I_HAS_POSE = I_J_LATCHED + 4  # FK converged this tick (the untared pose is in F_X)
 I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
 I_J_REF = I_J_LAST + N  # (6,) reference counts of a latch
 I_SLOTS = I_J_REF + N  # (24,) byte offsets of the value slots in the output buffer
@@ -79,9 +77,8 @@ def int_workspace_size(hist_size: int) -> int:
 
 
 # ---------------------------------------------------------------- float64 workspace layout
-# jump parameters: rate (counts/ns), margin (counts), release window (ns), accel limit over the 2W second
-# difference (counts), W (ticks), history size, accel (counts/ns^2), cap of the release allowance (ns),
-# the tick period (ns)
+# jump parameters: rate (counts/ns), margin (counts), release window (ns), (unused), W (ticks), history size,
+# accel (counts/ns^2), cap of the release allowance (ns), the tick period (ns)
 F_PARAMS = 0
 F_LIMITS = 9  # inv_cpm, lo_mm, hi_mm, max_t2, max_rot
 F_SEED = 15
@@ -94,7 +91,16 @@ F_QUAT = F_OUT + N
 F_FK = F_QUAT + 4  # iterations, residual
 F_TARE = F_FK + 2  # R (9, row-major) then t (3)
 F_VREF = F_TARE + 12  # (6,) per-leg velocity (counts/ns) before a latched event
-F_SIZE = F_VREF + N
+F_J_LAST_T = F_VREF + N  # time of the last accepted reading (board clock, ns)
+F_J_REF_T = F_J_LAST_T + 1  # time of the reference reading of a latch
+F_SIZE = F_J_REF_T + 1
+F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
+BOARD_NS_PER_TICK = 1e9 / 49.152e6
+
+
+def float_workspace_size(hist_size: int) -> int:
+    return F_SIZE + hist_size
+
 
 # ---------------------------------------------------------------- calibration pack (float64)
 CAL_B = 0
@@ -206,30 +212,35 @@ def _maxabs_diff(a, b):
 
 # ---------------------------------------------------------------- the pieces
 @njit(cache=True, nogil=True)
-def _jump_check(counts, index, t_ns, wi, wf):
+def _jump_check(counts, index, t, wi, wf):
     """The length-jump detector (see acquisition.py): True when this reading is flagged.
 
+    ``t`` is the reading's time (ns) on the board's clock (the host's when the board gives none): the interval
+    between two reads is then the board's, free of the host's scheduling jitter.
     Not latched: flag when a reading moved further from the last accepted one than the rate bound, or when the
-    second difference over W ticks exceeds the acceleration bound; then latch, remembering the last accepted
-    reading and the velocity before it. Latched: release only within the release window, and only when the
-    reading is back on the pre-event trajectory (within the margin plus what the acceleration bound allows over
-    at most the cap); after the window the latch stays until reset (re-homing).
+    second difference over the readings W and 2W ticks back (non-uniform in time) exceeds the acceleration
+    bound; then latch, remembering the last accepted reading and the velocity before it. Latched: release only
+    within the release window, and only when the reading is back on the pre-event trajectory (within the margin
+    plus what the acceleration bound allows over at most the cap); after the window the latch stays until reset.
     """
     size = int(wf[F_PARAMS + 5])
     w = int(wf[F_PARAMS + 4])
     idx = wi[I_J_IDX : I_J_IDX + size]
     hist = wi[I_J_IDX + size : I_J_IDX + size + size * N].reshape((size, N))
+    ht = wf[F_J_T : F_J_T + size]
     last = wi[I_J_LAST : I_J_LAST + N]
     ref = wi[I_J_REF : I_J_REF + N]
     vref = wf[F_VREF : F_VREF + N]
     rate = wf[F_PARAMS + 0]
     margin = wf[F_PARAMS + 1]
+    window = wf[F_PARAMS + 2]
+    amax = wf[F_PARAMS + 6]
     if wi[I_J_LATCHED] != 0:
-        dt = t_ns - wi[I_J_REF_T]
-        if dt < 0 or dt > wf[F_PARAMS + 2]:
+        dt = t - wf[F_J_REF_T]
+        if dt < 0.0 or dt > window:
             return True
         dc = dt if dt < wf[F_PARAMS + 7] else wf[F_PARAMS + 7]
-        allow = margin + 0.5 * wf[F_PARAMS + 6] * dc * dc
+        allow = margin + 0.5 * amax * dc * dc
         for i in range(N):
             e = counts[i] - (ref[i] + vref[i] * dt)
             if e > allow or -e > allow:
@@ -238,20 +249,23 @@ def _jump_check(counts, index, t_ns, wi, wf):
         for k in range(size):
             idx[k] = -1
     elif wi[I_J_HAVE_LAST] != 0:
-        dt = t_ns - wi[I_J_LAST_T]
-        cap = wf[F_PARAMS + 2]
-        dt = 0 if dt < 0 else (cap if dt > cap else dt)
+        dt = t - wf[F_J_LAST_T]
+        dt = 0.0 if dt < 0.0 else (window if dt > window else dt)
         jumped = _maxabs_diff(counts, last) > rate * dt + margin
-        if not jumped:
+        if not jumped and index >= 2 * w:
             k1 = (index - w) % size
             k2 = (index - 2 * w) % size
-            if index >= 2 * w and idx[k1] == index - w and idx[k2] == index - 2 * w:
-                lim = wf[F_PARAMS + 3]
-                for i in range(N):
-                    a = counts[i] - 2 * hist[k1, i] + hist[k2, i]
-                    if a > lim or -a > lim:
-                        jumped = True
-                        break
+            if idx[k1] == index - w and idx[k2] == index - 2 * w:
+                d1 = t - ht[k1]
+                d2 = ht[k1] - ht[k2]
+                if d1 > 0.0 and d2 > 0.0:
+                    lim = amax * 0.5 * (d1 + d2)
+                    for i in range(N):
+                        # 2 (v1 - v2) / (d1 + d2) > amax, written without divisions by the sum
+                        dv = (counts[i] - hist[k1, i]) / d1 - (hist[k1, i] - hist[k2, i]) / d2
+                        if dv > lim or -dv > lim:
+                            jumped = True
+                            break
         if jumped:
             wi[I_J_LATCHED] = 1
             wi[I_J_EVENTS] += 1
@@ -263,23 +277,23 @@ def _jump_check(counts, index, t_ns, wi, wf):
             kb = -1
             if kl >= 0:
                 kb = (idx[kl] - w) % size
-                if idx[kl] < w or idx[kb] != idx[kl] - w:
+                if idx[kl] < w or idx[kb] != idx[kl] - w or ht[kl] <= ht[kb]:
                     kb = -1
             for i in range(N):
                 ref[i] = last[i]
                 vref[i] = 0.0
             if kb >= 0:
-                span = w * wf[F_PARAMS + 8]
                 for i in range(N):
-                    vref[i] = (hist[kl, i] - hist[kb, i]) / span
-            wi[I_J_REF_T] = wi[I_J_LAST_T]
+                    vref[i] = (hist[kl, i] - hist[kb, i]) / (ht[kl] - ht[kb])
+            wf[F_J_REF_T] = wf[F_J_LAST_T]
             return True
     k = index % size
     idx[k] = index
+    ht[k] = t
     for i in range(N):
         hist[k, i] = counts[i]
         last[i] = counts[i]
-    wi[I_J_LAST_T] = t_ns
+    wf[F_J_LAST_T] = t
     wi[I_J_HAVE_LAST] = 1
     return False
 
@@ -356,6 +370,8 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
     quat[1] = 0.0
     quat[2] = 0.0
     quat[3] = 0.0
+    if mode & M_HOMED == 0 or mode & M_HOMING_MODE:
+        flags |= F_NOT_HOMED
     if mode & M_OK == 0:
         flags |= F_BOARD_TIMEOUT if mode & M_TIMEOUT else F_BOARD_ERROR
         c[C_TIMEOUTS if mode & M_TIMEOUT else C_ERRORS] += 1
@@ -367,11 +383,11 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
         for i in range(N):
             readings[i] = 0.0
     else:
-        if _jump_check(counts, seq, t_mono_ns, wi, wf):
+        tj = board_ticks * BOARD_NS_PER_TICK if board_ticks > 0 else float(t_mono_ns)
+        if _jump_check(counts, seq, tj, wi, wf):
             flags |= F_LENGTH_JUMP
             c[C_JUMPS] += 1
         if mode & M_HOMED == 0:
-            flags |= F_NOT_HOMED
             for i in range(N):
                 readings[i] = 0.0
         else:
@@ -390,9 +406,7 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
             if out_of_range:
                 flags |= F_LENGTH_OUT_OF_RANGE
                 c[C_OUT_OF_RANGE] += 1
-            if mode & M_HOMING_MODE:
-                flags |= F_NOT_HOMED
-            else:
+            if mode & M_HOMING_MODE == 0:
                 B = cal[CAL_B:CAL_H].reshape((N, 3))
                 H = cal[CAL_H:CAL_DL].reshape((N, 3))
                 opts = cal[CAL_OPTS:CAL_SIZE]

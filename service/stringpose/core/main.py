@@ -107,6 +107,26 @@ def zenoh_endpoints(settings) -> tuple[str, list[str], list[str]]:
     return "peer", list(z.connect), list(z.listen)
 
 
+# Poses go out with priority REAL_TIME, express (no batching) and congestion control DROP: a stalled subscriber
+# must never stall the loop. Zenoh drops a sample only when its priority's transmit queue stays full for
+# wait_before_drop (1 ms); with express every sample is one batch and the default queue holds 2, so a 2 ms
+# stall of the transmit thread on a busy host already drops samples. 16 batches (the most zenoh allows) ride
+# out such stalls.
+REAL_TIME_TX_QUEUE_BATCHES = 16  # zenoh allows at most 16
+
+
+def open_core_session(mode: str, connect: list[str], listen: list[str], config_file=None):
+    """The core's Zenoh session: stringpose_client.session's config (multicast scouting off) + a deeper
+    REAL_TIME transmit queue."""
+    import zenoh
+
+    from stringpose_client.session import zenoh_config
+
+    conf = zenoh_config(mode, connect, listen, config_file)
+    conf.insert_json5("transport/link/tx/queue/size/real_time", str(REAL_TIME_TX_QUEUE_BATCHES))
+    return zenoh.open(conf)
+
+
 def build(settings, args: argparse.Namespace):
     """(acquisition, board, options, designed geometry) from the settings (no I/O besides reading files)."""
     import numpy as np
@@ -181,11 +201,9 @@ def main(args: argparse.Namespace) -> int:
     acq, board, opts, designed = build(settings, args)
     sys.setswitchinterval(0.0002)  # other threads (Zenoh callbacks, commands) hand the GIL back quickly
 
-    from stringpose_client.session import open_session
-
     from .runtime import Core
 
-    session = open_session(mode, connect, listen, settings.zenoh.config_file)
+    session = open_core_session(mode, connect, listen, settings.zenoh.config_file)
     log.info(
         "zenoh %s connect=%s listen=%s; board %s:%d; calibration %s",
         mode,

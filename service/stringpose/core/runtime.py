@@ -110,6 +110,7 @@ class Core:
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._jobs: deque = deque()
+        self._board_tasks: set[asyncio.Task] = set()
         self._cmd_queue: queue.Queue = queue.Queue()
         self._declared: list[Any] = []
         # board link
@@ -295,14 +296,21 @@ class Core:
             return self._on_loop(lambda: self._counters_reply(latches), board=latches)
         raise CommandError(f"unknown command {verb!r}")
 
-    async def _read_latches(self) -> dict[str, Any]:
-        if self.link != "ok":
-            return {"latches_error": f"board link is {self.link}; no latches read"}
-        try:
-            latch_counter, latched = await self.board.read_latches()
-        except Exception as exc:
-            return {"latches_error": f"{type(exc).__name__}: {exc}"}
-        return {"latch_counter": [int(v) for v in latch_counter], "latched_counts": [int(v) for v in latched]}
+    async def _read_latches(self, attempts: int = 5) -> dict[str, Any]:
+        """The board's index latches, read beside the ticks (the client multiplexes transactions by tl)."""
+        err = ""
+        for _ in range(attempts):
+            if self.link != "ok":
+                return {"latches_error": f"board link is {self.link}; no latches read"}
+            try:
+                r = await self.board.read_latches()
+            except Exception as exc:  # LatchUnsupported on a stock board, ...
+                return {"latches_error": f"{type(exc).__name__}: {exc}"}
+            if r is not None:
+                latch_counter, latched = r
+                return {"latch_counter": [int(v) for v in latch_counter], "latched_counts": [int(v) for v in latched]}
+            err = "a latch read got no reply in time"
+        return {"latches_error": f"{err} ({attempts} attempts); retry"}
 
     def _counters_reply(self, latches: bool) -> Any:
         base = {
@@ -445,6 +453,8 @@ class Core:
             if self.pacer is not None:
                 self.pacer.stop()
             self._cmd_queue.put(None)
+            for t in list(self._board_tasks):
+                t.cancel()
             if self._identify_task is not None:
                 self._identify_task.cancel()
                 with contextlib.suppress(BaseException):
@@ -522,16 +532,29 @@ class Core:
         self.tick_hist.add(time.monotonic_ns() - tick.woke_ns)
 
     async def _run_job(self, job) -> None:
+        """Apply a command between two ticks; a part that needs the board runs as a task beside the ticks."""
         fn, fut, _board = job
         try:
             result = fn()
             if callable(result):
                 result = result()
             if asyncio.iscoroutine(result):
-                result = await result
+                task = asyncio.get_running_loop().create_task(result)
+                self._board_tasks.add(task)
+                task.add_done_callback(lambda t: self._finish_board_job(t, fut))
+                return
             fut.set_result(result)
         except BaseException as exc:
             fut.set_exception(exc)
+
+    def _finish_board_job(self, task: asyncio.Task, fut: concurrent.futures.Future) -> None:
+        self._board_tasks.discard(task)
+        if task.cancelled():
+            fut.set_exception(CommandError("the core stopped before the board answered"))
+        elif task.exception() is not None:
+            fut.set_exception(task.exception())
+        else:
+            fut.set_result(task.result())
 
     def _publish_counts(self) -> None:
         last = self.acq.last

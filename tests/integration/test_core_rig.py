@@ -1,0 +1,275 @@
+"""The real-time core end to end: `stringpose emulator` + `stringpose core` processes on free loopback ports and a
+PoseSubscriber in the test. The emulator's truth is paper Table 2 and the core is given that geometry as its
+calibration, so the poses must track the emulator's ground truth to within what quantization allows.
+
+The tests share the processes (module scope) and run in file order: homing and tracking -> calm seq ->
+commands -> calibration swap -> detach -> emulator stop/restart -> core killed.
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import math
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from stringpose.config import PUBLISHED_CALIBRATION_FILE, published_calibration
+from stringpose_client.messages import Flags, Keys, decode_status, encode_map
+from stringpose_client.subscriber import PoseSubscriber
+from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+
+pytestmark = pytest.mark.integration
+
+RIG = "coretest"
+KEYS = Keys(RIG)
+
+
+class Rig:
+    def __init__(self, tmp, stack: contextlib.ExitStack) -> None:
+        self.tmp = tmp
+        self.stack = stack
+        self.udp = free_udp_port()
+        self.zport = free_tcp_port()
+        self.ep = f"tcp/127.0.0.1:{self.zport}"
+        self.emulator = None
+        self.n_emulators = 0
+        self.core = stack.enter_context(
+            spawn(
+                stringpose_cmd(
+                    "core", "--rig", RIG, "--board-port", str(self.udp), "--zenoh-listen", self.ep,
+                    "--calibration", str(PUBLISHED_CALIBRATION_FILE), "--calibration-id", "table2",
+                ),
+                tmp,
+                "core",
+            )
+        )  # fmt: skip
+        self.start_emulator()
+        self.sub = PoseSubscriber(RIG, [self.ep], stale_after_ms=100, open_timeout_s=30)
+        stack.callback(self.sub.close)
+        self.status = None
+        self.truth: list[dict] = []
+        self.collect_truth = False
+        self.truth_count = 0
+        s = self.sub.session
+        stack.callback(s.declare_subscriber(KEYS.status, self._on_status).undeclare)
+        stack.callback(s.declare_subscriber(KEYS.emulator_truth, self._on_truth).undeclare)
+
+    def start_emulator(self) -> None:
+        self.n_emulators += 1
+        cm = spawn(
+            stringpose_cmd(
+                "emulator", "--port", str(self.udp), "--rig", RIG, "--zenoh-connect", self.ep, "--motion", "walk",
+                "--seed", "11",
+            ),
+            self.tmp,
+            f"emulator-{self.n_emulators}",
+        )  # fmt: skip
+        self.emulator = cm.__enter__()
+        self._emulator_cm = cm
+        self.stack.callback(cm.__exit__, None, None, None)
+
+    def stop_emulator(self) -> None:
+        self.emulator.stop()
+
+    def _on_status(self, sample) -> None:
+        with contextlib.suppress(Exception):
+            self.status = decode_status(sample.payload.to_bytes())
+
+    def _on_truth(self, sample) -> None:
+        self.truth_count += 1
+        if self.collect_truth:
+            self.truth.append(msgpack.unpackb(sample.payload.to_bytes()))
+
+    def call(self, key: str, payload: dict | None = None, timeout_s: float = 5.0) -> dict:
+        replies = list(self.sub.session.get(key, payload=encode_map(payload or {}), timeout=timeout_s))
+        oks = [r.ok for r in replies if r.ok is not None]
+        assert oks, f"no reply from {key}: {[r.err.payload.to_bytes() for r in replies if r.err is not None]}"
+        return msgpack.unpackb(oks[0].payload.to_bytes())
+
+    def collect(self, seconds: float) -> list:
+        out = []
+        lock = threading.Lock()
+        stream_stop = threading.Event()
+
+        def on(s):
+            with lock:
+                out.append(s)
+
+        self.sub.on_sample = on
+        try:
+            stream_stop.wait(seconds)
+        finally:
+            self.sub.on_sample = None
+        return out
+
+    def home(self) -> list[int]:
+        offsets = self.call(f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
+        r = self.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})
+        assert r["ok"] and r["homed"], r
+        return offsets
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("core-rig")
+    with contextlib.ExitStack() as stack:
+        r = Rig(tmp, stack)
+        wait_until(lambda: r.sub.latest() is not None, 60, "first pose sample", r.core)
+        wait_until(lambda: r.status is not None and r.status.board_link == "ok", 30, "board identified", r.core)
+        wait_until(lambda: r.truth_count > 0, 30, "the emulator on Zenoh (truth)", r.emulator)
+        yield r
+
+
+def euler_error_deg(a, b) -> float:
+    return math.degrees(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))))
+
+
+# ---------------------------------------------------------------- tests, in order
+def test_before_homing_samples_are_not_homed_and_never_valid(rig):
+    got = rig.collect(0.3)
+    assert got and all(not s.valid and s.flags & Flags.NOT_HOMED for s in got)
+    assert all(s.pos_mm == [0.0, 0.0, 0.0] and s.lengths_mm == [0.0] * 6 for s in got)
+    assert rig.status.homed is False and rig.status.calibration == "table2" and not rig.status.uncalibrated
+
+
+def test_homed_poses_track_the_emulator_truth(rig):
+    rig.home()
+    wait_until(lambda: rig.sub.latest().valid, 10, "valid samples after homing", rig.core)
+    rig.truth.clear()
+    rig.collect_truth = True
+    poses = rig.collect(1.5)
+    rig.collect_truth = False
+    truth = sorted(rig.truth, key=lambda m: m["t_mono_ns"])
+    tt = [m["t_mono_ns"] for m in truth]
+    valid = [s for s in poses if s.valid]
+    assert len(valid) > 0.9 * len(poses), f"{len(poses) - len(valid)} of {len(poses)} invalid"
+    errs_mm, errs_deg = [], []
+    for s in valid:
+        i = bisect.bisect_left(tt, s.t_mono_ns)
+        if i == 0 or i >= len(tt):
+            continue
+        a, b = truth[i - 1], truth[i]
+        f = (s.t_mono_ns - a["t_mono_ns"]) / max(b["t_mono_ns"] - a["t_mono_ns"], 1)
+        true_pose = np.asarray(a["pose"]) + f * (np.asarray(b["pose"]) - np.asarray(a["pose"]))
+        errs_mm.append(float(np.linalg.norm(np.asarray(s.pos_mm) - true_pose[:3])))
+        errs_deg.append(euler_error_deg(s.euler_zyx_rad, true_pose[3:]))
+    assert len(errs_mm) > 500
+    travel = np.ptp([m["pose"][:3] for m in truth], axis=0)
+    assert travel.max() > 2.0, f"the helmet hardly moved ({travel} mm): the test would prove nothing"
+    print(f"\ntracking: {len(errs_mm)} poses, max error {max(errs_mm):.4f} mm, {max(errs_deg):.4f} deg; "
+          f"median {np.median(errs_mm):.4f} mm")  # fmt: skip
+    # true geometry as calibration: quantization (1/60 mm) and 5 um noise are all that is left
+    assert max(errs_mm) < 0.1 and max(errs_deg) < 0.05
+
+
+def test_seq_is_contiguous_in_a_calm_run_and_every_gap_is_a_counted_missed_tick(rig):
+    before = rig.sub.stats
+    got = rig.collect(2.0)
+    seqs = [s.seq for s in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    gaps = [(a, b) for a, b in zip(got, got[1:], strict=False) if b.seq != a.seq + 1]
+    for _, b in gaps:  # the core skipped those ticks and says so on the next sample
+        assert b.flags & Flags.LATE, (b.seq, b.flags)
+    # contiguous but for ticks the core itself reports as skipped (a loaded CI host preempts it now and then)
+    assert len(gaps) <= 0.1 * len(got), f"{len(gaps)} gaps in {len(got)} samples"
+    assert sum(s.valid for s in got) >= 0.9 * len(got)
+    assert rig.sub.stats["decode_errors"] == before["decode_errors"]
+
+
+def test_commands_refuse_bad_input_and_change_nothing(rig):
+    cfg = rig.call(KEYS.config)
+    r = rig.call(KEYS.cmd_homing, {"action": "sideways"})
+    assert r["ok"] is False and "action must be one of" in r["error"]
+    r = rig.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": [1, 2, 3]})
+    assert r["ok"] is False and "6 integers" in r["error"]
+    bad = published_calibration().to_dict()
+    bad["legs"] = bad["legs"][:5]
+    r = rig.call(KEYS.cmd_activate_calibration, {"id": "five-legs", "geometry": bad})
+    assert r["ok"] is False and "malformed" in r["error"]
+    r = rig.call(KEYS.cmd_tare, {"action": "tilt"})
+    assert r["ok"] is False
+    after = rig.call(KEYS.config)
+    assert after["calibration"] == cfg["calibration"] == "table2"
+    assert after["offsets_counts"] == cfg["offsets_counts"] and after["tared"] is False
+    latest = rig.sub.session.get(KEYS.pose_latest, timeout=5.0)
+    assert any(rep.ok is not None for rep in latest)
+    c = rig.call(KEYS.cmd_counters)
+    assert c["ok"] and c["counters"]["samples"] > 0 and len(c["counts"]) == 6 and len(c["latch_counter"]) == 6
+
+
+def test_activating_a_calibration_mid_stream_leaves_no_gap(rig):
+    out = []
+    rig.sub.on_sample = out.append
+    try:
+        time.sleep(0.2)
+        r1 = rig.call(KEYS.cmd_activate_calibration, {"id": "designed"})
+        time.sleep(0.2)
+        geometry = published_calibration().to_dict()
+        r2 = rig.call(KEYS.cmd_activate_calibration, {"id": "table2-again", "geometry": geometry})
+        time.sleep(0.2)
+    finally:
+        rig.sub.on_sample = None
+    assert r1["ok"] and r1["previous"] == "table2" and r1["uncalibrated"]
+    assert r2["ok"] and r2["previous"] == "designed"
+    switches = [(a, b) for a, b in zip(out, out[1:], strict=False) if a.calibration != b.calibration]
+    names = [(a.calibration, b.calibration) for a, b in switches]
+    assert names == [("table2", "designed"), ("designed", "table2-again")]
+    for a, b in switches:
+        assert b.seq == a.seq + 1, f"gap at the switch {a.calibration} -> {b.calibration}: {a.seq} -> {b.seq}"
+        assert b.valid
+    assert all(s.flags & Flags.UNCALIBRATED for s in out if s.calibration == "designed")
+
+
+def test_a_detached_string_gives_flagged_samples_that_are_never_valid(rig):
+    wait_until(lambda: rig.sub.latest().valid, 10, "valid before the fault")
+    r = rig.call(f"{KEYS.emulator_cmd}/fault", {"kind": "detach", "leg": 2})
+    assert r["ok"], r
+    t_fault = time.monotonic_ns()
+    got = [s for s in rig.collect(0.6) if s.t_mono_ns > t_fault]
+    assert len(got) > 100
+    flags = 0
+    for s in got:
+        flags |= s.flags
+    assert not any(s.valid for s in got), [(s.seq, s.flags) for s in got if s.valid][:5]
+    assert flags & (Flags.LENGTH_JUMP | Flags.LENGTH_OUT_OF_RANGE)
+    # reattached, the latch stays until the strings are homed again
+    assert rig.call(f"{KEYS.emulator_cmd}/fault", {"kind": "clear"})["ok"]
+    time.sleep(1.0)
+    assert not rig.sub.latest().valid and rig.sub.latest().flags & Flags.LENGTH_JUMP
+    rig.home()
+    wait_until(lambda: rig.sub.latest().valid, 10, "valid again after re-homing", rig.core)
+
+
+def test_stopping_the_board_gives_timeouts_and_a_restart_recovers_without_restarting_the_core(rig):
+    core_pid = rig.core.pid
+    rig.stop_emulator()
+    wait_until(lambda: rig.sub.latest().flags & Flags.BOARD_TIMEOUT, 10, "BOARD_TIMEOUT samples", rig.core)
+    got = rig.collect(0.5)
+    assert len(got) > 100 and all(not s.valid and s.flags & Flags.BOARD_TIMEOUT for s in got)
+    assert all(s.pos_mm == [0.0, 0.0, 0.0] and s.quat_wxyz == [1.0, 0.0, 0.0, 0.0] for s in got)
+    assert [s.seq for s in got] == sorted(s.seq for s in got)  # the loop keeps ticking
+    wait_until(lambda: rig.status.board_link == "connecting", 10, "link seen lost")
+    time.sleep(0.8)  # silent for > outage_unhome_ms (1 s): the board may have been power-cycled
+    n_truth = rig.truth_count
+    rig.start_emulator()
+    wait_until(lambda: rig.status.board_link == "ok", 30, "board identified again", rig.core)
+    wait_until(lambda: rig.truth_count > n_truth, 30, "the new emulator on Zenoh", rig.emulator)
+    wait_until(lambda: not rig.sub.latest().flags & Flags.BOARD_TIMEOUT, 10, "no more timeouts", rig.core)
+    s = rig.sub.latest()
+    assert s.flags & Flags.NOT_HOMED and not s.valid  # homing was cleared: the counters restarted
+    assert "silent" in rig.status.homing_lost_reason
+    rig.home()
+    wait_until(lambda: rig.sub.latest().valid, 10, "valid after re-homing", rig.core)
+    assert rig.core.alive() and rig.core.pid == core_pid
+
+
+def test_killing_the_core_removes_its_liveliness_token(rig):
+    assert rig.sub.core_alive is True
+    rig.core.kill()
+    wait_until(lambda: rig.sub.core_alive is False, 15, "liveliness token gone")
+    assert rig.sub.stale and rig.sub.latest_valid() is None
