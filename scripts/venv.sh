@@ -13,5 +13,8 @@ want="$(sha256sum "$root/pyproject.toml" | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$venv/bin/python" -m pip install --quiet --upgrade pip
   "$venv/bin/python" -m pip install --quiet -e "$root[dev]"
+  # Optional: the coverage-guided fuzzer. Where it has no wheel and cannot build, its test is skipped.
+  "$venv/bin/python" -m pip install --quiet -e "$root[dev,fuzz]" \
+    || echo "scripts/venv.sh: atheris did not install; tests/property/test_fuzz_atheris.py will be skipped" >&2
   echo "$want" > "$stamp"
 fi
