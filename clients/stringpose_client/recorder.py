@@ -420,6 +420,8 @@ class Recording:
         """Every sample (``valid_only``: only those the core marked valid), reading the file once."""
         self.drops = []
         self.decode_errors = 0
+        self.truncated_bytes = 0
+        self.trailer = None
         with open(self.path, "rb") as f:
             f.seek(len(MAGIC))
             for kind, body in self._frames(f):

@@ -137,12 +137,29 @@ def plain_line(snap: dict[str, Any], rig: str) -> str:
         f" missed {st.missed_ticks} board {st.board_link}"
     )
     age = "" if word == "VALID" or snap["age_ms"] is None else f" (no valid sample for {snap['age_ms']:.0f} ms)"
+    hint = "" if st is None else "".join(f" [{h}]" for h in status_hints(st))
     return (
         f"{ts} {rig} seq {s.seq} {word}{age} x {x:+8.3f} y {y:+8.3f} z {z:+8.3f} mm"
         f" az {az:+7.3f} ay {ay:+7.3f} ax {ax:+7.3f} deg"
         f" rx {_f(snap['rate_hz'], '7.1f')} Hz lat {_f(snap['latency_p50_us'], '.0f')} us{loop}"
-        f" flags {fmt_flags(s.flags)} cal {s.calibration}"
+        f" flags {fmt_flags(s.flags)} cal {s.calibration}{hint}"
     )
+
+
+def status_hints(st: Status) -> list[str]:
+    """What the operator should know (and do) from the core's status."""
+    out = []
+    if st.homing_mode:
+        out.append("homing mode: the core waits for the index pulses")
+    elif not st.homed:
+        reason = f" ({st.homing_lost_reason})" if st.homing_lost_reason else ""
+        out.append(f"not homed{reason}: run `stringpose home`")
+    if st.length_jump_latched:
+        out.append("LENGTH_JUMP latched (a reading moved faster than a string can): samples stay invalid until "
+                   "re-homed with `stringpose home`")
+    if st.board_link != "ok":
+        out.append(f"board link {st.board_link}: is the board (or emulator) up and reachable?")
+    return out
 
 
 def rich_view(snap: dict[str, Any], rig: str, endpoint: str):
@@ -189,6 +206,8 @@ def rich_view(snap: dict[str, Any], rig: str, endpoint: str):
         homed = "homing mode" if st.homing_mode else ("homed" if st.homed else "NOT HOMED")
         t.add_row("rig", f"board {st.board_link}   {homed}   calibration {st.calibration}"
                          f"{' (designed geometry)' if st.uncalibrated else ''}   valid {100 * st.valid_fraction:.1f} %")
+        for h in status_hints(st):
+            t.add_row("note", Text(h, style="yellow"))
     t.caption = "Ctrl-C to stop"
     return t
 
