@@ -31,7 +31,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     e.add_argument("--board", default="127.0.0.1:1394", help="HOST:PORT of the board (127.0.0.1:1394)")
     e.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
     c = sub.add_parser("core", help="the core's liveliness token is present on Zenoh",
-                       description="Open a Zenoh client session and look for the token stringpose/<rig>/alive.")
+                       description="Open a Zenoh client session and look for the core's liveliness token "
+                       "stringpose/<rig>/alive.")
     c.add_argument("--rig", default="rig1", help="rig id (rig1)")
     c.add_argument("--zenoh-connect", action="append", metavar="EP",
                    help="endpoint of the core or the router (tcp/127.0.0.1:7447), repeatable")
