@@ -313,6 +313,11 @@ class RigService:
                 with contextlib.suppress(Exception):
                     await link.core_command("homing", {"action": "leave"}, timeout_s=1.0)
 
+    async def _back_to_nominal(self, acq: Acquisition) -> None:
+        """After a plan (finished, failed or cancelled) the helmet goes back to the nominal pose (best effort)."""
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(move_and_settle(self.positioner, np.zeros(6), acq.speed_mm_s), 15.0)
+
     # ------------------------------------------------------------------ registration
     def load_registration(self) -> Registration | None:
         try:
@@ -398,9 +403,7 @@ class RigService:
         try:
             meas = await self._measure_all(job, epoch, reg, poses, acq, "waypoint")
         finally:
-            if self.link.core_alive:
-                with contextlib.suppress(Exception):
-                    await move_and_settle(self.positioner, np.zeros(6), acq.speed_mm_s)
+            await self._back_to_nominal(acq)
         L = np.array([m.raw_lengths_mm for m in meas])
         X = np.array([m.pose_ring for m in meas])
         dataset = {
@@ -496,9 +499,7 @@ class RigService:
                     "truth_ring": np.array([m.pose_ring for m in meas]),
                 }
         finally:
-            if self.link.core_alive:
-                with contextlib.suppress(Exception):
-                    await move_and_settle(self.positioner, np.zeros(6), acq.speed_mm_s)
+            await self._back_to_nominal(acq)
         calibrated = self.geometry_of(cal_id)
         designed = self.geometry_of(DESIGNED_ID) if self.store.exists(DESIGNED_ID) else _designed(self.settings)
         loop = asyncio.get_running_loop()
