@@ -5,16 +5,18 @@ Prints a few lines, then ONE JSON object as the last line of stdout.
 Phases (each figure beside its baseline, measured in the same run):
 1. 1 kHz: ``stringpose emulator`` (walking motion) + ``stringpose core`` (homed with the emulator's power-up
    offsets, the true geometry as calibration) + a subscriber process (PoseSubscriber), for ``--duration`` s.
-   Beside it, at the same time, the REFERENCE PACER: a bare thread in its own process that sleeps until shortly
-   before each deadline, then spins on perf_counter, doing no work -- this machine's pacing limit under the
-   same load. Core figures come from the core's --stats-file (whole-run histograms): achieved rate, tick
-   lateness (wake-up time minus the scheduled time) p50/p99/max, missed ticks, FK time per tick. End-to-end
-   latency: the board reply's arrival (the sample's t_mono_ns) to the subscriber's callback (monotonic clock of
-   the same host), p50/p99.
+   The core's loop thread runs SCHED_FIFO when the system permits (``core.realtime_priority``; override with
+   --realtime-priority, 0 = never). Beside it, at the same time, the REFERENCE PACER: a plain thread in its own
+   process (normal scheduling) that sleeps until shortly before each deadline, then spins on perf_counter, doing
+   no work -- this machine's pacing limit under the same load. Core figures come from the core's --stats-file
+   (whole-run histograms): achieved rate, tick lateness (wake-up time minus the scheduled time) p50/p99/max,
+   missed ticks, FK (the compiled tick kernel) time per tick. End-to-end latency: the board reply's arrival (the
+   sample's t_mono_ns) to the subscriber's callback (monotonic clock of the same host), p50/p99.
+1b. The same at normal priority for ``--plain-duration`` s (``no_rt_*`` figures), when phase 1 used SCHED_FIFO.
 2. Zenoh floor: a bare publisher (timerfd-paced, same publisher options, the same encoded pose payload with
    t_mono_ns stamped just before the put) and the same subscriber process, with the emulator still running.
 3. 5 kHz: the same stack with the core at 5 kHz (``--duration-5khz`` s).
-Also a quiet reference pacer (nothing else running), for information.
+4. A quiet reference pacer (nothing else running), for information.
 
 Targets (issue 4): ticks_ratio_vs_reference >= 0.99; lateness_p99 <= 2x the reference's; latency p50 <= 1.5x the
 Zenoh floor. These machines are noisy shared VMs: the ratios are the figures that count.
@@ -44,8 +46,9 @@ TARGETS = {"ticks_ratio_min": 0.99, "lateness_p99_ratio_max": 2.0, "latency_rati
 
 
 # ---------------------------------------------------------------------------------------------- roles
-def role_reference(rate_hz: float, duration_s: float, out: Path) -> None:
-    """A bare thread: sleep until ~spin_ns before the deadline, spin on perf_counter; absolute schedule, skips."""
+def role_reference(rate_hz: float, duration_s: float, out: Path, rt_priority: int | None = None) -> None:
+    """A bare thread: sleep until ~spin_ns before the deadline, spin on perf_counter; absolute schedule, skips.
+    With ``rt_priority`` the thread runs SCHED_FIFO like the core's loop (when the system permits)."""
     import numpy as np
 
     period = 1.0 / rate_hz
@@ -56,6 +59,9 @@ def role_reference(rate_hz: float, duration_s: float, out: Path) -> None:
 
     def run() -> None:
         nonlocal ticks, missed
+        if rt_priority:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
         t0 = time.perf_counter() + 0.01
         k = 0
         end = t0 + duration_s
@@ -175,6 +181,16 @@ def role_floor_pub(rig: str, endpoint: str, rate_hz: float, duration_s: float) -
 
 
 # ---------------------------------------------------------------------------------------------- harness
+def fifo_permitted() -> bool:
+    """Whether this process may use SCHED_FIFO (probe, then back to normal scheduling)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (OSError, AttributeError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
 def free_port(kind: str) -> int:
     from tests.support.processes import free_tcp_port, free_udp_port
 
@@ -252,7 +268,8 @@ def emulator_offsets(rig: str, endpoint: str) -> list[int]:
     raise RuntimeError("the emulator did not answer its state query")
 
 
-def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_reference: bool) -> dict:
+def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_reference: bool,
+              rt: int | None = None, loop: str = "auto") -> dict:
     """Emulator + core + subscriber (+ the reference pacer beside them) -> figures of one phase."""
     rig = "bench"
     udp = free_port("udp")
@@ -272,7 +289,8 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
         PY, "-m", "stringpose.cli", "core", "--board-port", str(udp), "--rig", rig, "--zenoh-listen", core_ep,
         "--zenoh-connect", ep, "--rate-hz", str(rate_hz), "--calibration",
         str(REPO / "config/geometry-published-calibration.yaml"), "--homing-offsets", ",".join(map(str, offsets)),
-        "--stats-file", str(stats_file), "--duration", str(duration_s + 3.0)])
+        "--stats-file", str(stats_file), "--duration", str(duration_s + 3.0), "--loop", loop,
+        *(["--realtime-priority", str(rt)] if rt else [])])
     wait_tcp(core_port, 30, f"core ({tag})\n{procs.log('core-' + tag)[-3000:]}")
     sub = procs.start(f"sub-{tag}", [PY, __file__, "--role", "subscriber", "--rig", rig, "--endpoint", core_ep,
                                      "--out", str(sub_out)])
@@ -280,7 +298,8 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
     ref = None
     if with_reference:
         ref = procs.start(f"ref-{tag}", [PY, __file__, "--role", "reference", "--rate-hz", str(rate_hz),
-                                         "--duration", str(duration_s), "--out", str(ref_out)])
+                                         "--duration", str(duration_s), "--out", str(ref_out),
+                                         *(["--realtime-priority", str(rt)] if rt else [])])
     time.sleep(duration_s)
     core.wait(30)
     procs.stop(sub)
@@ -321,10 +340,16 @@ def main() -> int:
     ap.add_argument("--duration-5khz", type=float, default=20.0)
     ap.add_argument("--floor-duration", type=float, default=20.0)
     ap.add_argument("--quiet-reference-duration", type=float, default=10.0)
+    ap.add_argument("--realtime-priority", type=int, default=-1,
+                    help="SCHED_FIFO priority of the core's loop thread (default: 50 when the system permits, "
+                         "0: never); the reference pacer stays a plain thread")
+    ap.add_argument("--plain-duration", type=float, default=20.0,
+                    help="a second 1 kHz run with the core at normal priority (no_rt_* figures); 0 skips it")
+    ap.add_argument("--loop", default="asyncio", choices=("auto", "asyncio", "uvloop"), help="the core's event loop")
     ap.add_argument("--keep", action="store_true", help="keep the temporary directory with logs")
     args = ap.parse_args()
     if args.role == "reference":
-        role_reference(args.rate_hz, args.duration, args.out)
+        role_reference(args.rate_hz, args.duration, args.out, None)
         return 0
     if args.role == "subscriber":
         role_subscriber(args.rig, args.endpoint, args.out)
@@ -338,14 +363,22 @@ def main() -> int:
     try:
         print(f"bench/loop.py: logs in {tmp}; {os.cpu_count()} CPUs", flush=True)
         print(f"phase 1: 1 kHz for {args.duration} s with the reference pacer beside it", flush=True)
-        one = run_stack(procs, "1khz", 1000.0, args.duration, with_reference=True)
+        rt = args.realtime_priority if args.realtime_priority >= 0 else (50 if fifo_permitted() else 0)
+        rt = rt or None
+        print(f"core loop thread: {'SCHED_FIFO ' + str(rt) if rt else 'normal priority'}", flush=True)
+        one = run_stack(procs, "1khz", 1000.0, args.duration, with_reference=True, rt=rt, loop=args.loop)
+        plain = None
+        if rt and args.plain_duration > 0:
+            print(f"phase 1b: 1 kHz at normal priority for {args.plain_duration} s, reference beside it", flush=True)
+            plain = run_stack(procs, "plain", 1000.0, args.plain_duration, with_reference=True, rt=None,
+                              loop=args.loop)
         print(f"phase 2: Zenoh floor for {args.floor_duration} s", flush=True)
         floor = run_floor(procs, 1000.0, args.floor_duration)
         print(f"phase 3: 5 kHz for {args.duration_5khz} s", flush=True)
-        five = run_stack(procs, "5khz", 5000.0, args.duration_5khz, with_reference=False)
+        five = run_stack(procs, "5khz", 5000.0, args.duration_5khz, with_reference=False, rt=rt, loop=args.loop)
         print(f"phase 4: quiet reference pacer for {args.quiet_reference_duration} s", flush=True)
         qref_out = tmp / "ref-quiet.json"
-        role_reference(1000.0, args.quiet_reference_duration, qref_out)
+        role_reference(1000.0, args.quiet_reference_duration, qref_out, None)
         qref = json.loads(qref_out.read_text())
     finally:
         procs.stop_all()
@@ -368,6 +401,13 @@ def main() -> int:
         "fk_p50_us": c["fk"]["p50_us"],
         "fk_p99_us": c["fk"]["p99_us"],
         "reply_to_put_p50_us": c["reply_to_put"]["p50_us"],
+        "reply_to_resume_p50_us": c["reply_to_resume"]["p50_us"],
+        "build_p50_us": c["build"]["p50_us"],
+        "put_p50_us": c["put"]["p50_us"],
+        "board_rtt_p50_us": c["board_rtt"]["p50_us"],
+        "timer_wake_p50_us": c["timer_wake"]["p50_us"],
+        "timer_wake_p99_us": c["timer_wake"]["p99_us"],
+        "timer_to_tick_p50_us": c["timer_to_tick"]["p50_us"],
         "latency_p50_us": round(s["p50_us"], 1),
         "latency_p99_us": round(s["p99_us"], 1),
         "zenoh_floor_p50_us": round(floor["p50_us"], 1),
@@ -384,8 +424,24 @@ def main() -> int:
         "quiet_reference_rate_hz": round(qref["rate_hz"], 2),
         "quiet_reference_lateness_p99_us": round(qref["lateness_p99_us"], 1),
         "duration_s": args.duration,
+        "realtime_priority": rt,
+        "reference": "plain thread (SCHED_OTHER): sleep, then spin on perf_counter",
+        "loop": args.loop,
         "cpus": os.cpu_count(),
     }
+    if plain is not None:
+        pc, pr, ps = plain["core"], plain["ref"], plain["sub"]
+        res.update({
+            "no_rt_rate_hz": round(pc["rate_hz"], 2),
+            "no_rt_ticks_ratio_vs_reference": round(pc["rate_hz"] / pr["rate_hz"], 4),
+            "no_rt_lateness_p99_us": pc["lateness"]["p99_us"],
+            "no_rt_reference_lateness_p99_us": round(pr["lateness_p99_us"], 1),
+            "no_rt_lateness_p99_ratio_vs_reference": round(pc["lateness"]["p99_us"] / max(pr["lateness_p99_us"], 1e-3),
+                                                           3),
+            "no_rt_missed_ticks": pc["missed_ticks"],
+            "no_rt_latency_p50_us": round(ps["p50_us"], 1),
+            "no_rt_latency_ratio_vs_zenoh": round(ps["p50_us"] / floor["p50_us"], 3),
+        })
     res["meets_targets"] = {
         "ticks": res["ticks_ratio_vs_reference"] >= TARGETS["ticks_ratio_min"],
         "lateness": res["lateness_p99_ratio_vs_reference"] <= TARGETS["lateness_p99_ratio_max"],

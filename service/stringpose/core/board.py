@@ -1,47 +1,20 @@
-"""The board as the core sees it: a small Protocol (the FPGA client and test fakes implement it).
+"""The board as the core sees it.
 
-The shape is the one agreed in the interface contract between the work streams; the real implementation is
-``stringpose.fpga.client.BoardClient``. The core never touches bytes: it awaits ``read_block()`` once per tick
-and gets unwrapped counts in leg order, or ``ok=False`` with the reason.
+The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close, identify, read_block(out=None),
+preload, read_latches, stats, has_index_latch, index_source); ``stringpose.fpga.client.BoardClient`` implements
+it over UDP, and a test may pass any object with those members. The core never touches bytes: it awaits
+``read_block()`` once per tick and gets unwrapped counts in leg order, or ``ok=False`` with the reason.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
+from ..fpga.board import Board
 
-class BlockReadLike(Protocol):
-    """One real-time block read.
-
-    ok:          True when a well-formed reply arrived for this request
-    error:       'timeout' | 'malformed' | 'dropped' | None
-    counts:      (6,) int64 unwrapped continuous board counts, leg order, sign per configured direction
-    index_live:  (6,) bool live index (I) level
-    board_ticks: board timestamp (49.152 MHz ticks since the previous block read)
-    t_ns:        host wall clock (time.time_ns) when the reply arrived (or when the read gave up)
-    t_mono_ns:   host monotonic clock (time.monotonic_ns), same instant
-    """
-
-    ok: bool
-    error: str | None
-    counts: np.ndarray
-    index_live: np.ndarray
-    board_ticks: int
-    t_ns: int
-    t_mono_ns: int
-
-
-@runtime_checkable
-class Board(Protocol):
-    """What the core needs from a board (real client or fake)."""
-
-    async def open(self) -> None: ...
-    async def close(self) -> None: ...
-    async def identify(self) -> Any: ...
-    async def read_block(self) -> BlockReadLike: ...
-    async def read_latches(self) -> tuple[np.ndarray, np.ndarray]: ...
+__all__ = ["Board", "board_info_dict"]
 
 
 def board_info_dict(info: Any) -> dict[str, Any]:

@@ -47,7 +47,8 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--loop",
         choices=("auto", "asyncio", "uvloop"),
         default="auto",
-        help="event loop (auto: uvloop when installed; the tick comes from a timerfd either way)",
+        help="event loop (auto: asyncio; uvloop rounds timers to whole ms, so a board read timeout inside a "
+        "sub-ms tick would fire at once or a whole ms late)",
     )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
 
@@ -222,16 +223,15 @@ def main(args: argparse.Namespace) -> int:
         return await core.run()
 
     runner = asyncio.run
-    if args.loop in ("auto", "uvloop"):
+    if args.loop == "uvloop":
         try:
             import uvloop
 
             runner = uvloop.run
         except ImportError:
-            if args.loop == "uvloop":
-                raise SystemExit(
-                    "stringpose core: --loop uvloop but uvloop is not installed (pip install uvloop)"
-                ) from None
+            raise SystemExit(
+                "stringpose core: --loop uvloop but uvloop is not installed (pip install uvloop)"
+            ) from None
     log.info("event loop: %s", "uvloop" if runner is not asyncio.run else "asyncio")
     try:
         rc = runner(run())

@@ -192,6 +192,7 @@ class Pacer:
         self._pending = 0
         self._waiter: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.fired_ns = 0  # when the reader callback last ran (monotonic ns): wake-up vs resume diagnostics
 
     def start(self, start_ns: int | None = None) -> TickSchedule:
         """Arm the timer (first tick at ``start_ns``, default now + 2 ms) and register it with the loop."""
@@ -203,6 +204,7 @@ class Pacer:
         return self.schedule
 
     def _on_readable(self) -> None:
+        self.fired_ns = self._clock_ns()
         n = self._source.read_expirations()
         if n <= 0:
             return

@@ -133,6 +133,8 @@ class Core:
         self.build_hist = Histogram()  # sample_from_block
         self.put_hist = Histogram()  # publisher.put
         self.rtt_hist = Histogram()  # read_block called -> reply arrived
+        self.wake_hist = Histogram()  # scheduled -> the timerfd's reader callback ran (OS wake-up)
+        self.hop_hist = Histogram()  # reader callback -> the tick resumed (event-loop hop)
         self.ticks = 0
         self.commands_ok = 0
         self.commands_refused = 0
@@ -475,6 +477,10 @@ class Core:
         self.ticks += 1
         self._last_tick_index = tick.index
         lateness = tick.woke_ns - tick.scheduled_ns
+        fired = self.pacer.fired_ns
+        if fired >= tick.scheduled_ns:
+            self.wake_hist.add(fired - tick.scheduled_ns)
+            self.hop_hist.add(tick.woke_ns - fired)
         if self.link == "ok":
             t_sent = time.monotonic_ns()
             try:
@@ -675,6 +681,8 @@ class Core:
             "build": self.build_hist.summary(),
             "put": self.put_hist.summary(),
             "board_rtt": self.rtt_hist.summary(),
+            "timer_wake": self.wake_hist.summary(),
+            "timer_to_tick": self.hop_hist.summary(),
             "counters": self.acq.counters.as_dict(),
             "loop": self.loop_counters(),
             "board": self.board_counters(),
