@@ -6,15 +6,22 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
 py="${PYTHON:-python3}"
 if [ ! -x "$venv/bin/python" ]; then
+  echo "scripts/venv.sh: creating $venv" >&2
   "$py" -m venv "$venv"
 fi
 stamp="$venv/.stringpose-installed"
 want="$(sha256sum "$root/pyproject.toml" | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  "$venv/bin/python" -m pip install --quiet --upgrade pip
-  "$venv/bin/python" -m pip install --quiet -e "$root[dev]"
+  log="$venv/install.log"
+  echo "scripts/venv.sh: installing stringpose and its dependencies into .venv (log: $log)" >&2
+  if ! { "$venv/bin/python" -m pip install --upgrade pip \
+         && "$venv/bin/python" -m pip install -e "$root[dev]"; } >"$log" 2>&1; then
+    tail -n 40 "$log" >&2
+    echo "scripts/venv.sh: installing failed; the whole log is $log" >&2
+    exit 1
+  fi
   # Optional: the coverage-guided fuzzer. Where it has no wheel and cannot build, its test is skipped.
-  "$venv/bin/python" -m pip install --quiet -e "$root[dev,fuzz]" \
+  "$venv/bin/python" -m pip install -e "$root[dev,fuzz]" >>"$log" 2>&1 \
     || echo "scripts/venv.sh: atheris did not install; tests/property/test_fuzz_atheris.py will be skipped" >&2
   echo "$want" > "$stamp"
 fi
