@@ -285,6 +285,8 @@ class BoardClient:
         # (Python lists: six scalars per read are cheaper as ints than as numpy ops)
         self._raw = [0] * N_LEGS  # last signed 24-bit positions (board sign)
         self._cont = [0] * N_LEGS  # continuous counts (board sign)
+        self._out = [0] * N_LEGS  # the counts of the latest reading (= _cont unless it was an unconfirmed jump)
+        self._pend: list[tuple[int, int] | None] = [None] * N_LEGS  # (position, counts) of an unconfirmed jump
         self._have = [False] * N_LEGS  # unwrap initialized
         self._dirs = [int(d) for d in directions]
         self._board_ticks = 0
@@ -433,7 +435,7 @@ class BoardClient:
         res.ok = True
         res.error = None
         counts = res.counts
-        cont, dirs = self._cont, self._dirs
+        cont, dirs = self._out, self._dirs
         for i in range(N_LEGS):
             counts[i] = cont[i] * dirs[i]
         last = self._last
@@ -746,13 +748,28 @@ class BoardClient:
         if n_big:
             self._stats["jumps"] += n_big
             reset = all_zero and any_have
+        out, pend = self._out, self._pend
         for leg, pos, step, restart in new:
             if reset or restart:
                 cont[leg] = pos
                 have[leg] = True
-            else:
+                pend[leg] = None
+            elif -max_step <= step <= max_step:
                 cont[leg] += step  # legs still waiting for their preload keep their old unwrap
+                pend[leg] = None
+            else:
+                # A jump. Report it as read (the core flags it), but make it the unwrap reference only once the
+                # next reading confirms it: a one-read glitch of exactly 2^23 (a flipped bit 23) would otherwise
+                # unwrap as -2^23 twice and leave the counts 2^24 off for good.
+                p = pend[leg]
+                if p is None or not -max_step <= ((pos - p[0] + _HALF) & _MASK24) - _HALF <= max_step:
+                    pend[leg] = (pos, cont[leg] + step)
+                    out[leg] = cont[leg] + step
+                    continue
+                cont[leg] = p[1] + ((pos - p[0] + _HALF) & _MASK24) - _HALF
+                pend[leg] = None
             raw[leg] = pos
+            out[leg] = cont[leg]
         if reset:
             self._mark_reset(b, "counters jumped back to the power-up value", res)
         elif silent:
