@@ -205,7 +205,7 @@ class CoreConfig(_Model):
     calibration_store: Path = Path("var/calibrations")
     # per-tick plausibility checks (stringpose.core.acquisition.Limits) and the board link policy
     max_length_rate_mm_s: float = Field(1000.0, gt=0)
-    max_length_accel_m_s2: float = Field(150.0, gt=0)
+    max_length_accel_m_s2: float = Field(60.0, gt=0)
     max_translation_mm: float = Field(30.0, gt=0)
     max_rotation_deg: float = Field(25.0, gt=0, le=90)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled

@@ -331,7 +331,38 @@ def test_counters_add_up():
 
 
 @pytest.mark.parametrize("rate_hz", [1000.0, 5000.0])
-def test_jump_window_is_in_time_not_ticks(rate_hz):
+def test_the_jump_checks_work_in_time_at_any_rate(rate_hz):
+    """At 5 kHz as at 1 kHz: a robot move at 500 mm/s is never a jump; a string reeling in at 500 mm/s is caught
+    within 1 ms (before it is 0.25 mm short: inside the system's accuracy) and never valid after that."""
     period = int(1e9 / rate_hz)
     acq = Acquisition(ActiveCalibration.from_geometry("c", TRUE), Limits(), [0] * 6, period_ns=period)
-    assert acq.jump_w * period == pytest.approx(1_000_000, rel=0.01)
+    acq.board_identified = True
+    rng = np.random.default_rng(5)
+
+    def tick(k, raw):
+        t = k * period
+        counts = np.floor((raw + rng.normal(0, 0.005, 6)) * CPM).astype(np.int64)
+        block = Block(counts, t + period // 10, board_ticks=round(t * 49.152e-3))
+        return decode_pose(acq.sample_from_block(Tick(k, t, t, 0), block))
+
+    n_move = int(0.08 * rate_hz)
+    k = 0
+    for k in range(1, n_move):  # 0 -> 20 mm in x, minimum jerk, peak 500 mm/s
+        tau = k / n_move
+        x = 20.0 * tau**3 * (10 - 15 * tau + 6 * tau * tau)
+        s = tick(k, raw_lengths_from_pose(np.array([x, 0, 0, 0, 0, 0]), TRUE))
+        assert not s.flags & Flags.LENGTH_JUMP, (k, s.flags)
+    start = raw_lengths_from_pose(np.array([20.0, 0, 0, 0, 0, 0]), TRUE)
+    for j in range(1, int(0.01 * rate_hz)):
+        tick(k + j, start)
+    k += j
+    flagged_from = None
+    for j in range(1, int(0.05 * rate_hz)):
+        raw = start.copy()
+        raw[0] = max(0.5, raw[0] - 500.0 * j / rate_hz)
+        s = tick(k + j, raw)
+        if flagged_from is None and s.flags & Flags.LENGTH_JUMP:
+            flagged_from = j
+        if s.valid:
+            assert flagged_from is None and start[0] - raw[0] < 0.25, f"tick {j} of the detach came out valid"
+    assert flagged_from is not None and flagged_from / rate_hz <= 0.001

@@ -28,15 +28,16 @@ the encoder's window and moved no faster than a string can (LENGTH_JUMP).
 
 The numeric work of a tick is one compiled call (``kernel.tick_kernel``) over workspaces held here.
 
-Length-jump check (a glitch, a slip, a detached string), on the board counts: a reading that moved further from
-the previous one than ``max_length_rate_mm_s * dt + jump_margin_mm``, or whose second difference over
-``accel_window_ms`` exceeds ``max_length_accel_m_s2`` (a step, or a string that starts reeling in at once), is
-flagged LENGTH_JUMP. The detector then *latches*: samples stay flagged unless, within ``jump_window_ms`` of the
-event, the readings come back onto the trajectory they were on before it (within the margin plus the acceleration
-allowance): a one-sample spike is released, while a slip (lost counts) or a detached string stays latched until
-the encoders are homed again (``homing`` set_offsets or clear; status ``length_jump_latched``). A step smaller
-than about the allowance (~0.35 mm at 1 kHz) can be taken back as motion; a detach slower than the bounds is
-caught when a reading leaves the encoder window or the pose leaves the workspace (OUT_OF_WORKSPACE:
+Length-jump check (a glitch, a slip, a detached string), on the board counts, dated by the board's clock: a
+reading that moved further from the previous one than ``max_length_rate_mm_s * dt + jump_margin_mm``, or whose
+second difference over readings at least ``accel_window_ms`` apart exceeds ``max_length_accel_m_s2`` (a step, or
+a string that starts reeling in at once), is flagged LENGTH_JUMP. The detector then *latches*: samples stay
+flagged unless, within ``jump_window_ms`` of the event, the readings come back onto the trajectory they were on
+before it (within ``jump_release_mm`` plus the acceleration allowance): a one-sample spike is released; a slip
+that was caught (a step of ~15 counts, 0.25 mm, or more) or a detached string stays latched until the encoders
+are homed again
+(``homing`` set_offsets or clear; status ``length_jump_latched``). A detach slower than the bounds is caught
+when a reading leaves the encoder window or the pose leaves the workspace (OUT_OF_WORKSPACE:
 ``|t| > max_translation_mm`` or an Euler angle beyond ``max_rotation_rad``).
 """
 
@@ -70,10 +71,13 @@ class Limits:
     min_length_mm/max_length_mm: usable window of a raw reading; outside it LENGTH_OUT_OF_RANGE
     max_length_rate_mm_s:  fastest a string really moves (the emulated UR3 at full speed: about 500 mm/s)
     max_length_accel_m_s2: largest real string acceleration (robot moves: < 20 m/s^2; a released spring: far more)
-    accel_window_ms:       spacing of the second difference that estimates the acceleration
+    accel_window_ms:       least spacing (board time) of the readings of the second difference
     jump_margin_mm:        slack added to the bounds (quantization, noise)
     jump_window_ms:        a latched jump is released only within this time of the event (and caps the rate bound)
     jump_release_cap_ms:   the release allowance grows as accel * dt^2 / 2 for dt up to this
+    jump_release_mm:       a latched reading back within this (plus the acceleration allowance) of the pre-event
+                           trajectory is released; kept small: a string that started reeling in before it was
+                           caught must not be released on a trajectory its first readings already bent
     max_translation_mm/max_rotation_rad: the workspace (ring clearance ~15 mm); a pose outside is OUT_OF_WORKSPACE
     late_threshold_ns:     a tick that woke later than this after its due time is flagged LATE
     """
@@ -82,11 +86,12 @@ class Limits:
     min_length_mm: float = 2.0
     max_length_mm: float = 198.0
     max_length_rate_mm_s: float = 1000.0
-    max_length_accel_m_s2: float = 150.0
-    accel_window_ms: float = 1.0
+    max_length_accel_m_s2: float = 60.0
+    accel_window_ms: float = 2.0
     jump_margin_mm: float = 0.05
     jump_window_ms: float = 5.0
     jump_release_cap_ms: float = 2.0
+    jump_release_mm: float = 0.05
     max_translation_mm: float = 30.0
     max_rotation_rad: float = math.radians(25.0)
     late_threshold_ns: int = 500_000
@@ -232,8 +237,8 @@ class Acquisition:
         lim = self.limits = limits or Limits()
         cpm = lim.counts_per_mm
         # jump-detector constants (see the module docstring)
-        self.jump_w = max(1, int(round(lim.accel_window_ms * 1e6 / period_ns)))
-        size = 2 * self.jump_w + 1
+        self.jump_w = max(1, int(math.ceil(lim.accel_window_ms * 1e6 / period_ns)))  # ticks in one span
+        size = 2 * self.jump_w + 4  # history rows: two spans plus slack for irregular read times
         self.wi = np.zeros(kernel.int_workspace_size(size), dtype=np.int64)
         self.wf = np.zeros(kernel.float_workspace_size(size), dtype=np.float64)
         wf = self.wf
@@ -242,8 +247,8 @@ class Acquisition:
             lim.max_length_rate_mm_s * cpm * 1e-9,
             lim.jump_margin_mm * cpm,
             lim.jump_window_ms * 1e6,
-            0.0,
-            self.jump_w,
+            lim.accel_window_ms * 1e6,
+            lim.jump_release_mm * cpm,
             size,
             accel_counts_ns2,
             lim.jump_release_cap_ms * 1e6,
@@ -345,7 +350,7 @@ class Acquisition:
         if not keep_latch:
             wi[kernel.I_J_LATCHED] = 0
         wi[kernel.I_J_HAVE_LAST] = 0
-        size = self.jump_w * 2 + 1
+        size = self.jump_w * 2 + 4
         wi[kernel.I_J_IDX : kernel.I_J_IDX + size] = -1
 
     def _load_calibration(self, cal: ActiveCalibration) -> None:

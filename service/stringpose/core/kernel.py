@@ -77,8 +77,8 @@ def int_workspace_size(hist_size: int) -> int:
 
 
 # ---------------------------------------------------------------- float64 workspace layout
-# jump parameters: rate (counts/ns), margin (counts), release window (ns), (unused), W (ticks), history size,
-# accel (counts/ns^2), cap of the release allowance (ns), the tick period (ns)
+# jump parameters: rate (counts/ns), margin (counts), release window (ns), W: the acceleration span (ns),
+# release margin (counts), history size, accel (counts/ns^2), cap of the release allowance (ns), period (ns)
 F_PARAMS = 0
 F_LIMITS = 9  # inv_cpm, lo_mm, hi_mm, max_t2, max_rot
 F_SEED = 15
@@ -92,8 +92,12 @@ F_FK = F_QUAT + 4  # iterations, residual
 F_TARE = F_FK + 2  # R (9, row-major) then t (3)
 F_VREF = F_TARE + 12  # (6,) per-leg velocity (counts/ns) before a latched event
 F_J_LAST_T = F_VREF + N  # time of the last accepted reading (board clock, ns)
-F_J_REF_T = F_J_LAST_T + 1  # time of the reference reading of a latch
-F_SIZE = F_J_REF_T + 1
+F_J_REF_T = F_J_LAST_T + 1  # time of the reference reading of a latch (board clock)
+F_J_EVENT_T = F_J_REF_T + 1  # time of the reading that latched (board clock)
+F_J_LAST_TH = F_J_EVENT_T + 1  # the same three on the host's monotonic clock
+F_J_REF_TH = F_J_LAST_TH + 1
+F_J_EVENT_TH = F_J_REF_TH + 1
+F_SIZE = F_J_EVENT_TH + 1
 F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
 BOARD_NS_PER_TICK = 1e9 / 49.152e6
 
@@ -212,19 +216,32 @@ def _maxabs_diff(a, b):
 
 # ---------------------------------------------------------------- the pieces
 @njit(cache=True, nogil=True)
-def _jump_check(counts, index, t, wi, wf):
+def _elapsed(tb0, th0, tb, th):
+    """Time between two readings (ns): the larger of the board's and the host's clock. The board's is exact
+    between consecutive reads; across lost replies it skips their intervals (the client sums the timestamps of
+    the replies it saw), the host's does not."""
+    db = tb - tb0
+    dh = th - th0
+    d = db if db > dh else dh
+    return 0.0 if d < 0.0 else d
+
+
+@njit(cache=True, nogil=True)
+def _jump_check(counts, tb, th, wi, wf):
     """The length-jump detector (see acquisition.py): True when this reading is flagged.
 
-    ``t`` is the reading's time (ns) on the board's clock (the host's when the board gives none): the interval
-    between two reads is then the board's, free of the host's scheduling jitter.
-    Not latched: flag when a reading moved further from the last accepted one than the rate bound, or when the
-    second difference over the readings W and 2W ticks back (non-uniform in time) exceeds the acceleration
-    bound; then latch, remembering the last accepted reading and the velocity before it. Latched: release only
-    within the release window, and only when the reading is back on the pre-event trajectory (within the margin
-    plus what the acceleration bound allows over at most the cap); after the window the latch stays until reset.
+    ``tb`` is the reading's time (ns) on the board's clock (the host's when the board gives none), ``th`` on the
+    host's monotonic clock. Every reading is judged against the last accepted one, also across failed reads
+    (only the acceleration history restarts after a gap).
+    Not latched: flag when a reading moved further from the last accepted one than the rate bound over the time
+    that passed, or when the second difference over accepted readings at least W apart on the board's clock
+    exceeds the acceleration bound (spans of at least W keep one count of quantization from looking like an
+    acceleration); then latch, remembering the last accepted reading and the velocity before it. Latched:
+    release only within the release window after the event, and only when the reading is back on the pre-event
+    trajectory (within the release margin plus what the acceleration bound allows over at most the cap); after
+    the window the latch stays until reset.
     """
     size = int(wf[F_PARAMS + 5])
-    w = int(wf[F_PARAMS + 4])
     idx = wi[I_J_IDX : I_J_IDX + size]
     hist = wi[I_J_IDX + size : I_J_IDX + size + size * N].reshape((size, N))
     ht = wf[F_J_T : F_J_T + size]
@@ -236,11 +253,11 @@ def _jump_check(counts, index, t, wi, wf):
     window = wf[F_PARAMS + 2]
     amax = wf[F_PARAMS + 6]
     if wi[I_J_LATCHED] != 0:
-        dt = t - wf[F_J_REF_T]
-        if dt < 0.0 or dt > window:
+        if _elapsed(wf[F_J_EVENT_T], wf[F_J_EVENT_TH], tb, th) > window:
             return True
+        dt = _elapsed(wf[F_J_REF_T], wf[F_J_REF_TH], tb, th)
         dc = dt if dt < wf[F_PARAMS + 7] else wf[F_PARAMS + 7]
-        allow = margin + 0.5 * amax * dc * dc
+        allow = wf[F_PARAMS + 4] + 0.5 * amax * dc * dc
         for i in range(N):
             e = counts[i] - (ref[i] + vref[i] * dt)
             if e > allow or -e > allow:
@@ -249,36 +266,44 @@ def _jump_check(counts, index, t, wi, wf):
         for k in range(size):
             idx[k] = -1
     elif wi[I_J_HAVE_LAST] != 0:
-        dt = t - wf[F_J_LAST_T]
-        dt = 0.0 if dt < 0.0 else (window if dt > window else dt)
+        dt = _elapsed(wf[F_J_LAST_T], wf[F_J_LAST_TH], tb, th)
         jumped = _maxabs_diff(counts, last) > rate * dt + margin
-        if not jumped and index >= 2 * w:
-            k1 = (index - w) % size
-            k2 = (index - 2 * w) % size
-            if idx[k1] == index - w and idx[k2] == index - 2 * w:
-                d1 = t - ht[k1]
+        if not jumped:
+            # the two accepted readings at least W (board time) apart: k1 >= W before now, k2 >= W before k1
+            span = wf[F_PARAMS + 3]
+            k1 = -1
+            for k in range(size):
+                if idx[k] >= 0 and tb - ht[k] >= span and (k1 < 0 or ht[k] > ht[k1]):
+                    k1 = k
+            k2 = -1
+            if k1 >= 0:
+                for k in range(size):
+                    if idx[k] >= 0 and ht[k1] - ht[k] >= span and (k2 < 0 or ht[k] > ht[k2]):
+                        k2 = k
+            if k2 >= 0:
+                d1 = tb - ht[k1]
                 d2 = ht[k1] - ht[k2]
-                if d1 > 0.0 and d2 > 0.0:
-                    lim = amax * 0.5 * (d1 + d2)
-                    for i in range(N):
-                        # 2 (v1 - v2) / (d1 + d2) > amax, written without divisions by the sum
-                        dv = (counts[i] - hist[k1, i]) / d1 - (hist[k1, i] - hist[k2, i]) / d2
-                        if dv > lim or -dv > lim:
-                            jumped = True
-                            break
+                lim = amax * 0.5 * (d1 + d2)
+                for i in range(N):
+                    # 2 (v1 - v2) / (d1 + d2) > amax, written without dividing by the sum
+                    dv = (counts[i] - hist[k1, i]) / d1 - (hist[k1, i] - hist[k2, i]) / d2
+                    if dv > lim or -dv > lim:
+                        jumped = True
+                        break
         if jumped:
             wi[I_J_LATCHED] = 1
             wi[I_J_EVENTS] += 1
-            # velocity before the event: last accepted vs the accepted reading W ticks before it
+            # velocity before the event: the last accepted reading vs the accepted one >= W before it
             kl = -1
             for k in range(size):
-                if idx[k] >= 0 and (kl < 0 or idx[k] > idx[kl]):
+                if idx[k] >= 0 and (kl < 0 or ht[k] > ht[kl]):
                     kl = k
             kb = -1
             if kl >= 0:
-                kb = (idx[kl] - w) % size
-                if idx[kl] < w or idx[kb] != idx[kl] - w or ht[kl] <= ht[kb]:
-                    kb = -1
+                span = wf[F_PARAMS + 3]
+                for k in range(size):
+                    if idx[k] >= 0 and ht[kl] - ht[k] >= span and (kb < 0 or ht[k] > ht[kb]):
+                        kb = k
             for i in range(N):
                 ref[i] = last[i]
                 vref[i] = 0.0
@@ -286,14 +311,25 @@ def _jump_check(counts, index, t, wi, wf):
                 for i in range(N):
                     vref[i] = (hist[kl, i] - hist[kb, i]) / (ht[kl] - ht[kb])
             wf[F_J_REF_T] = wf[F_J_LAST_T]
+            wf[F_J_REF_TH] = wf[F_J_LAST_TH]
+            wf[F_J_EVENT_T] = tb
+            wf[F_J_EVENT_TH] = th
             return True
-    k = index % size
-    idx[k] = index
-    ht[k] = t
+    # accept: into the history (a ring: overwrite the oldest row)
+    k = 0
+    for j in range(size):
+        if idx[j] < 0:
+            k = j
+            break
+        if ht[j] < ht[k]:
+            k = j
+    idx[k] = 1
+    ht[k] = tb
     for i in range(N):
         hist[k, i] = counts[i]
         last[i] = counts[i]
-    wf[F_J_LAST_T] = t
+    wf[F_J_LAST_T] = tb
+    wf[F_J_LAST_TH] = th
     wi[I_J_HAVE_LAST] = 1
     return False
 
@@ -376,15 +412,16 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
         flags |= F_BOARD_TIMEOUT if mode & M_TIMEOUT else F_BOARD_ERROR
         c[C_TIMEOUTS if mode & M_TIMEOUT else C_ERRORS] += 1
         wi[I_RESEED] = 1
-        wi[I_J_HAVE_LAST] = 0  # the helmet may move during a gap: a fresh history after it (a latch stays)
+        # the next reading is still judged against the last accepted one (over the time that really passed);
+        # only the acceleration history restarts after the gap, and a latch stays
         size = int(wf[F_PARAMS + 5])
         for k in range(size):
             wi[I_J_IDX + k] = -1
         for i in range(N):
             readings[i] = 0.0
     else:
-        tj = board_ticks * BOARD_NS_PER_TICK if board_ticks > 0 else float(t_mono_ns)
-        if _jump_check(counts, seq, tj, wi, wf):
+        tb = board_ticks * BOARD_NS_PER_TICK if board_ticks > 0 else float(t_mono_ns)
+        if _jump_check(counts, tb, float(t_mono_ns), wi, wf):
             flags |= F_LENGTH_JUMP
             c[C_JUMPS] += 1
         if mode & M_HOMED == 0:
