@@ -229,3 +229,18 @@ def test_a_latched_length_jump_fails_the_job_saying_to_rehome(client, rig):
     r = client.post("/api/v1/calibrations", json={"plan": plan}, headers=AUTH)
     j = wait_job(client, r.json()["id"])
     assert j["state"] == "failed" and "length jump" in j["error"] and "homing" in j["error"], j["error"]
+
+
+def test_unreadable_latches_after_a_core_restart_keep_the_saved_homing(client, rig):
+    link = client.app.state.fake_link
+    svc = client.app.state.service
+    assert home(client)["state"] == "succeeded"
+    rig.latches = False  # the restarted core cannot read the latches just now
+    client.portal.call(_restart, link)
+    _wait(lambda: svc.resync_log and svc.resync_log[-1]["epoch"] == 2)
+    assert "kept but NOT re-sent" in svc.resync_log[-1]["homing"]
+    assert rig.offsets is None and svc.homing_file.load() is not None
+    rig.latches = True
+    client.portal.call(_restart, link)
+    _wait(lambda: rig.offsets is not None)
+    assert rig.offsets.tolist() == offsets_truth(rig)

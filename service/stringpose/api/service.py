@@ -156,11 +156,27 @@ class RigService:
         saved = self.homing_file.load()
         if saved is None:
             return "no saved homing"
-        reply = await self.counters()
+        epoch = self.link.core_epoch
+        deadline = time.monotonic() + 15.0
+        while True:  # a freshly started core identifies the board first; latches read only on a live link
+            reply = await guarded(self.link, epoch, self.counters(), "waiting for the core's board link")
+            if reply.get("board_link", "ok") == "ok" or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.1)
+        reply, lat = await self._latches_retry(epoch, "reading the latches after a core start")
         if reply.get("homed"):
             if list(reply.get("offsets_counts") or []) == list(saved.offsets_counts):
                 return "core already homed with the saved offsets"
             return "core already homed (with other offsets); saved homing left alone"
+        info = reply.get("board_info") or {}
+        if lat is None and info.get("has_index_latch", True) and saved.latch_counter is not None:
+            # a latch board whose latches did not read just now: nothing is proven either way; keep the saved
+            # homing (not sent) rather than lose it to a transient failure
+            why = reply.get("latches_error") or "no latch fields in the counters reply"
+            return (
+                f"saved homing kept but NOT re-sent: the index latches could not be read to verify the board ({why}); "
+                "restart the core to retry, or home again"
+            )
         reason = board_reset_reason(saved, reply, self.settings.rig.encoder)
         if reason is not None:
             self.homing_file.drop()
