@@ -162,9 +162,11 @@ def test_homed_poses_track_the_emulator_truth(rig):
     travel = np.ptp([m["pose"][:3] for m in truth], axis=0)
     assert travel.max() > 2.0, f"the helmet hardly moved ({travel} mm): the test would prove nothing"
     print(f"\ntracking: {len(errs_mm)} poses, max error {max(errs_mm):.4f} mm, {max(errs_deg):.4f} deg; "
-          f"median {np.median(errs_mm):.4f} mm")  # fmt: skip
-    # true geometry as calibration: quantization (1/60 mm) and 5 um noise are all that is left
-    assert max(errs_mm) < 0.1 and max(errs_deg) < 0.05
+          f"median {np.median(errs_mm):.4f} mm, {np.median(errs_deg):.4f} deg")  # fmt: skip
+    # true geometry as calibration: quantization (1/60 mm) and 5 um noise are all that is left; up to ~0.04 mm per
+    # string, amplified by the FK (the Jacobian's conditioning) to at most ~0.1 mm / 0.1 deg, typically far less
+    assert max(errs_mm) < 0.15 and max(errs_deg) < 0.1
+    assert np.median(errs_mm) < 0.03 and np.median(errs_deg) < 0.015
 
 
 def test_seq_is_contiguous_in_a_calm_run_and_every_gap_is_a_counted_missed_tick(rig):

@@ -204,6 +204,17 @@ def test_a_slip_stays_flagged_until_homed_again():
     assert r.tick(counts=slipped).valid
 
 
+def test_a_step_small_enough_to_be_motion_is_not_latched_for_good():
+    """18 lost counts (0.3 mm): inside what the helmet could have done within the release window; taken back."""
+    r = Rig()
+    for _ in range(5):
+        r.tick(pose=POSE)
+    stepped = abs_counts(POSE)
+    stepped[1] += 18
+    flags = [r.tick(counts=stepped).flags for _ in range(20)]
+    assert not r.acq.jump_latched and not flags[-1] & Flags.LENGTH_JUMP
+
+
 def test_a_detached_string_reeling_in_is_never_valid():
     r = Rig()
     for _ in range(5):

@@ -29,16 +29,16 @@ the encoder's window and moved no faster than a string can (LENGTH_JUMP).
 The numeric work of a tick is one compiled call (``kernel.tick_kernel``) over workspaces held here.
 
 Length-jump check (a glitch, a slip, a detached string), on the board counts, dated by the board's clock: a
-reading that moved further from the previous one than ``max_length_rate_mm_s * dt + jump_margin_mm``, or whose
-second difference over readings at least ``accel_window_ms`` apart exceeds ``max_length_accel_m_s2`` (a step, or
-a string that starts reeling in at once), is flagged LENGTH_JUMP. The detector then *latches*: samples stay
-flagged unless, within ``jump_window_ms`` of the event, the readings come back onto the trajectory they were on
-before it (within ``jump_release_mm`` plus the acceleration allowance): a one-sample spike is released; a slip
-that was caught (a step of ~15 counts, 0.25 mm, or more) or a detached string stays latched until the encoders
-are homed again
-(``homing`` set_offsets or clear; status ``length_jump_latched``). A detach slower than the bounds is caught
-when a reading leaves the encoder window or the pose leaves the workspace (OUT_OF_WORKSPACE:
-``|t| > max_translation_mm`` or an Euler angle beyond ``max_rotation_rad``).
+reading is flagged LENGTH_JUMP when no attached string could have produced it -- it moved further from the last
+accepted one than ``max_length_rate_mm_s * elapsed + jump_margin_mm``, or it leaves the trajectory extrapolated
+from two accepted readings ``accel_window_ms`` apart by more than ``jump_noise_mm`` plus what
+``max_length_accel_m_s2`` allows (a step, or a string that starts reeling in). The detector then *latches*: the
+accepted history is frozen and each reading is judged against it as if the flagged ones had never been; the
+first that fits releases the latch (a one-sample spike; a step small enough to have been motion). A latch that
+is not released within ``jump_window_ms`` (a slip of more than ~0.4 mm, a detached string) stays until the
+encoders are homed again (``homing`` set_offsets or clear; status ``length_jump_latched``). A detach slower than
+the bounds is caught when a reading leaves the encoder window or the pose leaves the workspace
+(OUT_OF_WORKSPACE: ``|t| > max_translation_mm`` or an Euler angle beyond ``max_rotation_rad``).
 """
 
 from __future__ import annotations
@@ -71,13 +71,10 @@ class Limits:
     min_length_mm/max_length_mm: usable window of a raw reading; outside it LENGTH_OUT_OF_RANGE
     max_length_rate_mm_s:  fastest a string really moves (the emulated UR3 at full speed: about 500 mm/s)
     max_length_accel_m_s2: largest real string acceleration (robot moves: < 20 m/s^2; a released spring: far more)
-    accel_window_ms:       least spacing (board time) of the readings of the second difference
-    jump_margin_mm:        slack added to the bounds (quantization, noise)
-    jump_window_ms:        a latched jump is released only within this time of the event (and caps the rate bound)
-    jump_release_cap_ms:   the release allowance grows as accel * dt^2 / 2 for dt up to this
-    jump_release_mm:       a latched reading back within this (plus the acceleration allowance) of the pre-event
-                           trajectory is released; kept small: a string that started reeling in before it was
-                           caught must not be released on a trajectory its first readings already bent
+    accel_window_ms:       least spacing (board time) of the readings the trajectory check extrapolates from
+    jump_margin_mm:        slack added to the rate bound (quantization, noise)
+    jump_window_ms:        a latched jump is released only within this time of the event
+    jump_noise_mm:         noise margin of the trajectory check (quantization and noise of three readings)
     max_translation_mm/max_rotation_rad: the workspace (ring clearance ~15 mm); a pose outside is OUT_OF_WORKSPACE
     late_threshold_ns:     a tick that woke later than this after its due time is flagged LATE
     """
@@ -87,11 +84,10 @@ class Limits:
     max_length_mm: float = 198.0
     max_length_rate_mm_s: float = 1000.0
     max_length_accel_m_s2: float = 60.0
-    accel_window_ms: float = 2.0
+    accel_window_ms: float = 1.0
     jump_margin_mm: float = 0.05
     jump_window_ms: float = 5.0
-    jump_release_cap_ms: float = 2.0
-    jump_release_mm: float = 0.05
+    jump_noise_mm: float = 0.1
     max_translation_mm: float = 30.0
     max_rotation_rad: float = math.radians(25.0)
     late_threshold_ns: int = 500_000
@@ -248,10 +244,10 @@ class Acquisition:
             lim.jump_margin_mm * cpm,
             lim.jump_window_ms * 1e6,
             lim.accel_window_ms * 1e6,
-            lim.jump_release_mm * cpm,
+            lim.jump_noise_mm * cpm,
             size,
             accel_counts_ns2,
-            lim.jump_release_cap_ms * 1e6,
+            0.0,
             period_ns,
         ]
         wf[kernel.F_LIMITS : kernel.F_LIMITS + 5] = [

@@ -66,8 +66,7 @@ I_J_EVENTS = I_J_LATCHED + 2
 I_RESEED = I_J_LATCHED + 3
 I_HAS_POSE = I_J_LATCHED + 4  # FK converged this tick (the untared pose is in F_X)
 I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
-I_J_REF = I_J_LAST + N  # (6,) reference counts of a latch
-I_SLOTS = I_J_REF + N  # (24,) byte offsets of the value slots in the output buffer
+I_SLOTS = I_J_LAST + N  # (24,) byte offsets of the value slots in the output buffer
 N_SLOTS = 24
 I_J_IDX = I_SLOTS + N_SLOTS  # (size,) tick index of each history row; then (size, 6) history rows
 
@@ -77,8 +76,8 @@ def int_workspace_size(hist_size: int) -> int:
 
 
 # ---------------------------------------------------------------- float64 workspace layout
-# jump parameters: rate (counts/ns), margin (counts), release window (ns), W: the acceleration span (ns),
-# release margin (counts), history size, accel (counts/ns^2), cap of the release allowance (ns), period (ns)
+# jump parameters: rate (counts/ns), rate margin (counts), release window (ns), W: the trajectory span (ns),
+# trajectory noise margin (counts), history size, accel (counts/ns^2), (unused), period (ns)
 F_PARAMS = 0
 F_LIMITS = 9  # inv_cpm, lo_mm, hi_mm, max_t2, max_rot
 F_SEED = 15
@@ -90,13 +89,10 @@ F_OUT = F_X + N  # pose as published (tared or not)
 F_QUAT = F_OUT + N
 F_FK = F_QUAT + 4  # iterations, residual
 F_TARE = F_FK + 2  # R (9, row-major) then t (3)
-F_VREF = F_TARE + 12  # (6,) per-leg velocity (counts/ns) before a latched event
-F_J_LAST_T = F_VREF + N  # time of the last accepted reading (board clock, ns)
-F_J_REF_T = F_J_LAST_T + 1  # time of the reference reading of a latch (board clock)
-F_J_EVENT_T = F_J_REF_T + 1  # time of the reading that latched (board clock)
-F_J_LAST_TH = F_J_EVENT_T + 1  # the same three on the host's monotonic clock
-F_J_REF_TH = F_J_LAST_TH + 1
-F_J_EVENT_TH = F_J_REF_TH + 1
+F_J_LAST_T = F_TARE + 12  # time of the last accepted reading (board clock, ns)
+F_J_EVENT_T = F_J_LAST_T + 1  # time of the reading that latched (board clock)
+F_J_LAST_TH = F_J_EVENT_T + 1  # the same two on the host's monotonic clock
+F_J_EVENT_TH = F_J_LAST_TH + 1
 F_SIZE = F_J_EVENT_TH + 1
 F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
 BOARD_NS_PER_TICK = 1e9 / 49.152e6
@@ -227,95 +223,87 @@ def _elapsed(tb0, th0, tb, th):
 
 
 @njit(cache=True, nogil=True)
-def _jump_check(counts, tb, th, wi, wf):
-    """The length-jump detector (see acquisition.py): True when this reading is flagged.
+def _on_trajectory(counts, tb, th, wi, wf):
+    """Could an attached string have produced this reading, given the accepted ones before it?
 
-    ``tb`` is the reading's time (ns) on the board's clock (the host's when the board gives none), ``th`` on the
-    host's monotonic clock. Every reading is judged against the last accepted one, also across failed reads
-    (only the acceleration history restarts after a gap).
-    Not latched: flag when a reading moved further from the last accepted one than the rate bound over the time
-    that passed, or when the second difference over accepted readings at least W apart on the board's clock
-    exceeds the acceleration bound (spans of at least W keep one count of quantization from looking like an
-    acceleration); then latch, remembering the last accepted reading and the velocity before it. Latched:
-    release only within the release window after the event, and only when the reading is back on the pre-event
-    trajectory (within the release margin plus what the acceleration bound allows over at most the cap); after
-    the window the latch stays until reset.
+    1. rate: no string moved further from the last accepted reading than ``rate * elapsed + margin``;
+    2. trajectory: extrapolating the two accepted readings at least W apart (board clock) before it, the reading
+       deviates by no more than the noise margin plus what ``amax`` allows: ``|dev| <= noise + amax d1 (d1 + d2) / 2``
+       with ``dev = (x - x1) - (x1 - x2) d1 / d2`` (a constant-acceleration bound on the second difference).
     """
     size = int(wf[F_PARAMS + 5])
     idx = wi[I_J_IDX : I_J_IDX + size]
     hist = wi[I_J_IDX + size : I_J_IDX + size + size * N].reshape((size, N))
     ht = wf[F_J_T : F_J_T + size]
     last = wi[I_J_LAST : I_J_LAST + N]
-    ref = wi[I_J_REF : I_J_REF + N]
-    vref = wf[F_VREF : F_VREF + N]
-    rate = wf[F_PARAMS + 0]
-    margin = wf[F_PARAMS + 1]
-    window = wf[F_PARAMS + 2]
-    amax = wf[F_PARAMS + 6]
+    dt = _elapsed(wf[F_J_LAST_T], wf[F_J_LAST_TH], tb, th)
+    if _maxabs_diff(counts, last) > wf[F_PARAMS + 0] * dt + wf[F_PARAMS + 1]:
+        return False
+    span = wf[F_PARAMS + 3]
+    k1 = -1
+    for k in range(size):
+        if idx[k] >= 0 and tb - ht[k] >= span and (k1 < 0 or ht[k] > ht[k1]):
+            k1 = k
+    if k1 < 0:
+        return True
+    k2 = -1
+    for k in range(size):
+        if idx[k] >= 0 and ht[k1] - ht[k] >= span and (k2 < 0 or ht[k] > ht[k2]):
+            k2 = k
+    if k2 < 0:
+        return True
+    d1 = tb - ht[k1]
+    d2 = ht[k1] - ht[k2]
+    lim = wf[F_PARAMS + 4] + 0.5 * wf[F_PARAMS + 6] * d1 * (d1 + d2)
+    r = d1 / d2
+    for i in range(N):
+        dev = (counts[i] - hist[k1, i]) - (hist[k1, i] - hist[k2, i]) * r
+        if dev > lim or -dev > lim:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _jump_check(counts, tb, th, wi, wf):
+    """The length-jump detector (see acquisition.py): True when this reading is flagged.
+
+    ``tb`` is the reading's time (ns) on the board's clock (the host's when the board gives none), ``th`` on the
+    host's monotonic clock. A reading off the trajectory (``_on_trajectory``) is flagged and latches; while
+    latched the accepted history is frozen and each reading is judged against it as if the flagged ones had never
+    been: the first that fits releases the latch (a spike; a step small enough to be motion). A latch not released
+    within the window (``jump_window_ms`` from the event) stays until reset (re-homing). After failed reads the
+    reading is still judged against the last accepted one (the history restarts, so only the rate bound applies
+    until it has two spans again).
+    """
+    if wi[I_J_HAVE_LAST] == 0:
+        _accept(counts, tb, th, wi, wf)
+        return False
     if wi[I_J_LATCHED] != 0:
-        if _elapsed(wf[F_J_EVENT_T], wf[F_J_EVENT_TH], tb, th) > window:
+        if _elapsed(wf[F_J_EVENT_T], wf[F_J_EVENT_TH], tb, th) > wf[F_PARAMS + 2]:
             return True
-        dt = _elapsed(wf[F_J_REF_T], wf[F_J_REF_TH], tb, th)
-        dc = dt if dt < wf[F_PARAMS + 7] else wf[F_PARAMS + 7]
-        allow = wf[F_PARAMS + 4] + 0.5 * amax * dc * dc
-        for i in range(N):
-            e = counts[i] - (ref[i] + vref[i] * dt)
-            if e > allow or -e > allow:
-                return True
-        wi[I_J_LATCHED] = 0  # back on the pre-event trajectory: release, start a fresh history
-        for k in range(size):
-            idx[k] = -1
-    elif wi[I_J_HAVE_LAST] != 0:
-        dt = _elapsed(wf[F_J_LAST_T], wf[F_J_LAST_TH], tb, th)
-        jumped = _maxabs_diff(counts, last) > rate * dt + margin
-        if not jumped:
-            # the two accepted readings at least W (board time) apart: k1 >= W before now, k2 >= W before k1
-            span = wf[F_PARAMS + 3]
-            k1 = -1
-            for k in range(size):
-                if idx[k] >= 0 and tb - ht[k] >= span and (k1 < 0 or ht[k] > ht[k1]):
-                    k1 = k
-            k2 = -1
-            if k1 >= 0:
-                for k in range(size):
-                    if idx[k] >= 0 and ht[k1] - ht[k] >= span and (k2 < 0 or ht[k] > ht[k2]):
-                        k2 = k
-            if k2 >= 0:
-                d1 = tb - ht[k1]
-                d2 = ht[k1] - ht[k2]
-                lim = amax * 0.5 * (d1 + d2)
-                for i in range(N):
-                    # 2 (v1 - v2) / (d1 + d2) > amax, written without dividing by the sum
-                    dv = (counts[i] - hist[k1, i]) / d1 - (hist[k1, i] - hist[k2, i]) / d2
-                    if dv > lim or -dv > lim:
-                        jumped = True
-                        break
-        if jumped:
-            wi[I_J_LATCHED] = 1
-            wi[I_J_EVENTS] += 1
-            # velocity before the event: the last accepted reading vs the accepted one >= W before it
-            kl = -1
-            for k in range(size):
-                if idx[k] >= 0 and (kl < 0 or ht[k] > ht[kl]):
-                    kl = k
-            kb = -1
-            if kl >= 0:
-                span = wf[F_PARAMS + 3]
-                for k in range(size):
-                    if idx[k] >= 0 and ht[kl] - ht[k] >= span and (kb < 0 or ht[k] > ht[kb]):
-                        kb = k
-            for i in range(N):
-                ref[i] = last[i]
-                vref[i] = 0.0
-            if kb >= 0:
-                for i in range(N):
-                    vref[i] = (hist[kl, i] - hist[kb, i]) / (ht[kl] - ht[kb])
-            wf[F_J_REF_T] = wf[F_J_LAST_T]
-            wf[F_J_REF_TH] = wf[F_J_LAST_TH]
-            wf[F_J_EVENT_T] = tb
-            wf[F_J_EVENT_TH] = th
+        if not _on_trajectory(counts, tb, th, wi, wf):
             return True
-    # accept: into the history (a ring: overwrite the oldest row)
+        wi[I_J_LATCHED] = 0
+        _accept(counts, tb, th, wi, wf)
+        return False
+    if _on_trajectory(counts, tb, th, wi, wf):
+        _accept(counts, tb, th, wi, wf)
+        return False
+    wi[I_J_LATCHED] = 1
+    wi[I_J_EVENTS] += 1
+    wf[F_J_EVENT_T] = tb
+    wf[F_J_EVENT_TH] = th
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _accept(counts, tb, th, wi, wf):
+    """Take the reading into the history (a ring: a free row, else the oldest) as the last accepted one."""
+    size = int(wf[F_PARAMS + 5])
+    idx = wi[I_J_IDX : I_J_IDX + size]
+    hist = wi[I_J_IDX + size : I_J_IDX + size + size * N].reshape((size, N))
+    ht = wf[F_J_T : F_J_T + size]
+    last = wi[I_J_LAST : I_J_LAST + N]
     k = 0
     for j in range(size):
         if idx[j] < 0:
@@ -331,7 +319,6 @@ def _jump_check(counts, tb, th, wi, wf):
     wf[F_J_LAST_T] = tb
     wf[F_J_LAST_TH] = th
     wi[I_J_HAVE_LAST] = 1
-    return False
 
 
 @njit(cache=True, nogil=True)
