@@ -137,12 +137,36 @@ def test_before_homing_samples_are_not_homed_and_never_valid(rig):
     assert rig.status.homed is False and rig.status.calibration == "table2" and not rig.status.uncalibrated
 
 
+def truth_at_sampling(s, truth, tt):
+    """The emulator's true pose when the board sampled ``s``: the sample's t_mono_ns is the reply's arrival, a
+    loaded host may deliver it milliseconds after the sampling, so the instant is located by the strings
+    themselves -- the truth (1 kHz, interpolated) within [t - 8 ms, t] whose exact raw lengths are closest to the
+    measured ones. The pose is then compared at that instant: FK and calibration error, not host delay."""
+    lo = bisect.bisect_left(tt, s.t_mono_ns - 8_000_000)
+    hi = min(bisect.bisect_right(tt, s.t_mono_ns + 500_000), len(tt) - 1)
+    L = np.asarray(s.lengths_mm)
+    best = None
+    for i in range(max(lo, 0), hi):
+        a = np.asarray(truth[i]["raw_lengths_mm"])
+        d = np.asarray(truth[i + 1]["raw_lengths_mm"]) - a
+        f = float(np.clip(np.dot(L - a, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
+        r = float(np.max(np.abs(L - (a + f * d))))
+        if best is None or r < best[0]:
+            best = (r, i, f)
+    if best is None:
+        return None
+    _, i, f = best
+    pa, pb = np.asarray(truth[i]["pose"]), np.asarray(truth[i + 1]["pose"])
+    return pa + f * (pb - pa)
+
+
 def test_homed_poses_track_the_emulator_truth(rig):
     rig.home()
     wait_until(lambda: rig.sub.latest().valid, 10, "valid samples after homing", rig.core)
     rig.truth.clear()
     rig.collect_truth = True
     poses = rig.collect(1.5)
+    time.sleep(0.05)
     rig.collect_truth = False
     truth = sorted(rig.truth, key=lambda m: m["t_mono_ns"])
     tt = [m["t_mono_ns"] for m in truth]
@@ -150,12 +174,9 @@ def test_homed_poses_track_the_emulator_truth(rig):
     assert len(valid) > 0.9 * len(poses), f"{len(poses) - len(valid)} of {len(poses)} invalid"
     errs_mm, errs_deg = [], []
     for s in valid:
-        i = bisect.bisect_left(tt, s.t_mono_ns)
-        if i == 0 or i >= len(tt):
+        true_pose = truth_at_sampling(s, truth, tt)
+        if true_pose is None:
             continue
-        a, b = truth[i - 1], truth[i]
-        f = (s.t_mono_ns - a["t_mono_ns"]) / max(b["t_mono_ns"] - a["t_mono_ns"], 1)
-        true_pose = np.asarray(a["pose"]) + f * (np.asarray(b["pose"]) - np.asarray(a["pose"]))
         errs_mm.append(float(np.linalg.norm(np.asarray(s.pos_mm) - true_pose[:3])))
         errs_deg.append(euler_error_deg(s.euler_zyx_rad, true_pose[3:]))
     assert len(errs_mm) > 500
@@ -163,10 +184,10 @@ def test_homed_poses_track_the_emulator_truth(rig):
     assert travel.max() > 2.0, f"the helmet hardly moved ({travel} mm): the test would prove nothing"
     print(f"\ntracking: {len(errs_mm)} poses, max error {max(errs_mm):.4f} mm, {max(errs_deg):.4f} deg; "
           f"median {np.median(errs_mm):.4f} mm, {np.median(errs_deg):.4f} deg")  # fmt: skip
-    # true geometry as calibration: quantization (1/60 mm) and 5 um noise are all that is left; up to ~0.04 mm per
-    # string, amplified by the FK (the Jacobian's conditioning) to at most ~0.1 mm / 0.1 deg, typically far less
-    assert max(errs_mm) < 0.15 and max(errs_deg) < 0.1
-    assert np.median(errs_mm) < 0.03 and np.median(errs_deg) < 0.015
+    # true geometry as calibration: quantization (1/60 mm) and 5 um noise are all that is left (measured here:
+    # max ~0.02 mm / 0.013 deg); the bounds leave room for the FK's amplification of a worst-case reading
+    assert max(errs_mm) < 0.08 and max(errs_deg) < 0.04
+    assert np.median(errs_mm) < 0.02 and np.median(errs_deg) < 0.01
 
 
 def test_seq_is_contiguous_in_a_calm_run_and_every_gap_is_a_counted_missed_tick(rig):
