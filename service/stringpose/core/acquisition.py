@@ -208,8 +208,9 @@ class LastSample:
     valid: bool = False
     flags: int = 0
     pose_untared: list[float] = field(default_factory=list)
-    counts: list[int] = field(default_factory=list)
+    counts: list[int] = field(default_factory=list)  # of the last good read (seq counts_seq)
     index_live: list[bool] = field(default_factory=list)
+    counts_seq: int = -1
     board_ticks: int = 0
     t_ns: int = 0
     t_mono_ns: int = 0
@@ -395,8 +396,10 @@ class Acquisition:
         last.payload = payload
         last.flags = flags
         last.valid = (flags & INVALIDATING) == 0
-        last.counts = c
-        last.index_live = il
+        if counts is not None:  # the last good read's counts stay until the next good read
+            last.counts = c
+            last.index_live = il
+            last.counts_seq = tick.index
         last.board_ticks = int(board_ticks)
         last.t_ns = t_ns
         last.t_mono_ns = t_mono_ns

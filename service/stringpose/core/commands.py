@@ -273,6 +273,7 @@ def counts_state(acq: Acquisition) -> dict[str, Any]:
         "t_mono_ns": last.t_mono_ns,
         "board_ticks": last.board_ticks,
         "counts": counts,
+        "counts_seq": last.counts_seq,
         "index_live": [bool(v) for v in last.index_live] if len(last.index_live) else None,
         "abs_counts": None if counts is None or off is None else [c + int(o) for c, o in zip(counts, off, strict=True)],
         **homing_state(acq),

@@ -114,6 +114,7 @@ def zenoh_endpoints(settings) -> tuple[str, list[str], list[str]]:
 # stall of the transmit thread on a busy host already drops samples. 16 batches (the most zenoh allows) ride
 # out such stalls.
 REAL_TIME_TX_QUEUE_BATCHES = 16  # zenoh allows at most 16
+SWITCH_INTERVAL_S = 5e-5
 
 
 def open_core_session(mode: str, connect: list[str], listen: list[str], config_file=None):
@@ -171,7 +172,7 @@ def build(settings, args: argparse.Namespace):
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
     b = settings.board
-    read_timeout_ms = min(b.timeout_ms, max(0.6 * period_ns / 1e6, 0.3))
+    read_timeout_ms = min(b.timeout_ms, max(0.85 * period_ns / 1e6, 0.3))
     board = BoardClient.from_config(b, timeout_ms=read_timeout_ms, retries=0, reset_silence_ms=core.outage_unhome_ms)
     opts = CoreOptions(
         rig=settings.rig.id,
@@ -200,7 +201,9 @@ def main(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     mode, connect, listen = zenoh_endpoints(settings)
     acq, board, opts, designed = build(settings, args)
-    sys.setswitchinterval(0.0002)  # other threads (Zenoh callbacks, commands) hand the GIL back quickly
+    # Other threads (Zenoh callbacks, the command worker validating a calibration) must hand the GIL back fast:
+    # the loop thread releases it at every syscall of a tick and would otherwise wait a whole interval each time.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
     from .runtime import Core
 
