@@ -1,0 +1,132 @@
+"""Regression (fault campaign): the length-jump check must judge the first reading after a failed read too.
+
+The kernel used to forget its last accepted reading on every failed read ("the helmet may move during a gap"), so
+the first reading after a timeout was not checked at all: an encoder glitch there (a 400-count spike: 6.7 mm on
+one string, 3.6 mm of pose) came out VALID, and became the reference the next, correct reading was then judged
+against -- flagged as a jump and latched until re-homing. Found by tests/integration/test_fault_campaign.py
+(glitch spikes with a loaded host's background timeouts).
+
+After a gap the reading is now judged against the last accepted one with the rate bound over the time that really
+passed: the host's clock as well as the board's, because a lost reply makes the board's clock (the sum of the
+block timestamps the client saw) skip that interval, and the bound must not shrink with it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stringpose.config import published_calibration
+from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
+from stringpose.core.pacer import Tick
+from stringpose.kinematics.ik import raw_lengths_from_pose
+from stringpose_client.messages import Flags, decode_pose
+
+TRUE = published_calibration()
+CPM = 60.0
+PERIOD_NS = 1_000_000
+POSE = np.array([1.5, -2.0, 0.8, math.radians(1.0), math.radians(-0.8), math.radians(0.6)])
+
+
+class Block:
+    def __init__(self, counts, t_mono_ns, board_ticks, ok=True, error=None):
+        self.ok = ok
+        self.error = error
+        self.counts = np.asarray(counts, dtype=np.int64)
+        self.index_live = np.zeros(6, bool)
+        self.board_ticks = board_ticks
+        self.t_ns = 1_700_000_000_000_000_000 + t_mono_ns
+        self.t_mono_ns = t_mono_ns
+
+
+def counts_of(pose) -> np.ndarray:
+    return np.floor(raw_lengths_from_pose(np.asarray(pose, float), TRUE) * CPM).astype(np.int64)
+
+
+class Rig:
+    """One tick per call; ``board_ns`` is the board's clock of the reading (default: the true time)."""
+
+    def __init__(self) -> None:
+        cal = ActiveCalibration.from_geometry("cal", TRUE)
+        self.acq = Acquisition(cal, Limits(), offsets_counts=[0] * 6, period_ns=PERIOD_NS)
+        self.acq.board_identified = True
+        self.k = 0
+
+    def tick(self, counts=None, ok=True, board_ns=None):
+        self.k += 1
+        t = self.k * PERIOD_NS
+        tick = Tick(self.k, t, t, 0)
+        ticks = round((t if board_ns is None else board_ns) * 49.152e-3)
+        c = counts_of(POSE) if counts is None else counts
+        block = Block(c, t + 100_000, ticks, ok, None if ok else "timeout")
+        return decode_pose(self.acq.sample_from_block(tick, block))
+
+
+@pytest.mark.parametrize("failed_reads", [1, 2, 3])
+def test_a_spike_right_after_failed_reads_is_flagged_and_released(failed_reads):
+    r = Rig()
+    for _ in range(10):
+        assert r.tick().valid
+    for _ in range(failed_reads):
+        s = r.tick(ok=False)
+        assert s.flags & Flags.BOARD_TIMEOUT and not s.valid
+    spike = counts_of(POSE)
+    spike[1] += 400
+    s = r.tick(counts=spike)
+    assert s.flags & Flags.LENGTH_JUMP and not s.valid, f"a 6.7 mm glitch after a gap came out {s}"
+    after = [r.tick() for _ in range(3)]
+    assert all(a.valid for a in after), [a.flags for a in after]  # released: back on the trajectory
+    assert not r.acq.jump_latched
+
+
+def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_them():
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    last_board_ns = r.k * PERIOD_NS
+    for _ in range(2):
+        r.tick(ok=False)
+    spike = counts_of(POSE)
+    spike[4] -= 400
+    s = r.tick(counts=spike, board_ns=last_board_ns + PERIOD_NS)  # the board clock missed the two lost replies
+    assert s.flags & Flags.LENGTH_JUMP and not s.valid
+    assert r.tick(board_ns=last_board_ns + 2 * PERIOD_NS).valid
+
+
+def test_a_fast_move_across_lost_replies_is_not_a_jump():
+    """500 mm/s (the emulated UR3's top speed) along x while 4 replies are lost and the board clock skips them:
+    the readings are judged with the host's elapsed time, so real motion is not taken for a jump."""
+    r = Rig()
+    v_mm_per_ms = 0.5
+    x = 0.0
+    board_ns = 0
+    for _ in range(20):
+        x += v_mm_per_ms
+        board_ns = r.k * PERIOD_NS + PERIOD_NS
+        assert r.tick(counts=counts_of(POSE + [x, 0, 0, 0, 0, 0]), board_ns=board_ns).valid
+    for _ in range(4):
+        x += v_mm_per_ms
+        r.tick(ok=False)
+    flags = []
+    for k in range(5):
+        x += v_mm_per_ms
+        board_ns += PERIOD_NS  # the board's timestamps never saw the 4 lost reads
+        s = r.tick(counts=counts_of(POSE + [x, 0, 0, 0, 0, 0]), board_ns=board_ns)
+        flags.append(s.flags)
+        if k == 0:
+            assert not s.flags & Flags.LENGTH_JUMP, f"5 ms of real motion (2.5 mm) taken for a jump: {s.flags}"
+    assert all(f & Flags.LENGTH_JUMP == 0 for f in flags)
+    assert not r.acq.jump_latched
+
+
+def test_after_a_long_outage_real_motion_is_not_a_jump():
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    for _ in range(200):  # 200 ms without a reply while the helmet moved 8 mm and 3 deg
+        r.tick(ok=False)
+    moved = POSE + [8.0, 0, 0, math.radians(3), 0, 0]
+    s = r.tick(counts=counts_of(moved))
+    assert not s.flags & Flags.LENGTH_JUMP and s.valid
