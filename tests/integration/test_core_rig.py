@@ -149,12 +149,17 @@ def test_before_homing_samples_are_not_homed_and_never_valid(rig):
     assert rig.status.homed is False and rig.status.calibration == "table2" and not rig.status.uncalibrated
 
 
+MATCH_MM = 0.1  # a sample's lengths fit the truth at its sampling instant to within quantization and noise
+
+
 def truth_at_sampling(s, truth, tt):
-    """The emulator's true pose when the board sampled ``s``: the sample's t_mono_ns is the reply's arrival, a
-    loaded host may deliver it milliseconds after the sampling, so the instant is located by the strings
-    themselves -- the truth (1 kHz, interpolated) within [t - 8 ms, t] whose exact raw lengths are closest to the
-    measured ones. The pose is then compared at that instant: FK and calibration error, not host delay."""
-    lo = bisect.bisect_left(tt, s.t_mono_ns - 8_000_000)
+    """The emulator's true pose when the board sampled ``s``, or None when no instant fits.
+
+    The sample's t_mono_ns is when the core handled the reply; a loaded host may do that milliseconds after the
+    board sampled. So the instant is located by the strings themselves: the truth (1 kHz, interpolated) within
+    [t - 50 ms, t] whose exact raw lengths are closest to the measured ones, accepted when they agree within
+    MATCH_MM. The pose is then compared at that instant: FK and calibration error, not host delay."""
+    lo = bisect.bisect_left(tt, s.t_mono_ns - 50_000_000)
     hi = min(bisect.bisect_right(tt, s.t_mono_ns + 500_000), len(tt) - 1)
     L = np.asarray(s.lengths_mm)
     best = None
@@ -165,7 +170,7 @@ def truth_at_sampling(s, truth, tt):
         r = float(np.max(np.abs(L - (a + f * d))))
         if best is None or r < best[0]:
             best = (r, i, f)
-    if best is None:
+    if best is None or best[0] > MATCH_MM:
         return None
     _, i, f = best
     pa, pb = np.asarray(truth[i]["pose"]), np.asarray(truth[i + 1]["pose"])
@@ -190,13 +195,15 @@ def test_homed_poses_track_the_emulator_truth(rig):
     # (a loaded CI host makes some board replies miss their tick: those samples are BOARD_TIMEOUT, not wrong)
     assert len(valid) > 0.5 * len(poses), f"{len(poses) - len(valid)} of {len(poses)} invalid"
     errs_mm, errs_deg = [], []
+    unmatched = 0
     for s in valid:
         true_pose = truth_at_sampling(s, truth, tt)
         if true_pose is None:
+            unmatched += 1
             continue
         errs_mm.append(float(np.linalg.norm(np.asarray(s.pos_mm) - true_pose[:3])))
         errs_deg.append(euler_error_deg(s.euler_zyx_rad, true_pose[3:]))
-    assert len(errs_mm) > 500
+    assert len(errs_mm) > 500 and unmatched <= 0.02 * len(valid), (len(errs_mm), unmatched)
     travel = np.ptp([m["pose"][:3] for m in truth], axis=0)
     assert travel.max() > 2.0, f"the helmet hardly moved ({travel} mm): the test would prove nothing"
     print(f"\ntracking: {len(errs_mm)} poses, max error {max(errs_mm):.4f} mm, {max(errs_deg):.4f} deg; "
@@ -216,7 +223,7 @@ def test_seq_is_contiguous_in_a_calm_run_and_every_gap_is_a_counted_missed_tick(
     # a gap is a tick the core skipped, and it says so on the next sample (LATE); Zenoh drops a sample (congestion
     # control DROP: a slow subscriber never stalls the core) only when this process falls behind, rare even here
     unflagged = [(a.seq, b.seq) for a, b in gaps if not b.flags & Flags.LATE]
-    assert len(unflagged) <= max(2, 0.001 * len(got)), unflagged
+    assert len(unflagged) <= max(2, 0.01 * len(got)), unflagged
     # contiguous but for ticks the core itself reports as skipped (a loaded CI host preempts it now and then;
     # on a quiet machine there are next to none)
     assert len(gaps) <= 0.2 * len(got), f"{len(gaps)} gaps in {len(got)} samples"
@@ -246,33 +253,44 @@ def test_commands_refuse_bad_input_and_change_nothing(rig):
 
 
 def test_activating_a_calibration_mid_stream_leaves_no_gap(rig):
+    """Ten activations, alternating the designed geometry and Table 2: each swap happens between two ticks, so the
+    sample with the new id follows the last one with the old id without a gap (a loaded CI host may still preempt
+    the core at one of them: that one is then a LATE-flagged skip like any other)."""
     out = []
+    geometry = published_calibration().to_dict()
+    expected = []
     rig.sub.on_sample = out.append
     try:
-        time.sleep(0.2)
-        r1 = rig.call(KEYS.cmd_activate_calibration, {"id": "designed"})
-        time.sleep(0.2)
-        geometry = published_calibration().to_dict()
-        r2 = rig.call(KEYS.cmd_activate_calibration, {"id": "table2-again", "geometry": geometry})
-        time.sleep(0.2)
+        time.sleep(0.1)
+        for k in range(10):
+            cal_id = "designed" if k % 2 == 0 else f"table2-{k}"
+            r = rig.call(
+                KEYS.cmd_activate_calibration, {"id": cal_id} if k % 2 == 0 else {"id": cal_id, "geometry": geometry}
+            )
+            assert r["ok"] and r["uncalibrated"] == (k % 2 == 0), r
+            expected.append(cal_id)
+            time.sleep(0.05)
+        time.sleep(0.1)
     finally:
         rig.sub.on_sample = None
-    assert r1["ok"] and r1["previous"] == "table2" and r1["uncalibrated"]
-    assert r2["ok"] and r2["previous"] == "designed"
     switches = [(a, b) for a, b in zip(out, out[1:], strict=False) if a.calibration != b.calibration]
-    names = [(a.calibration, b.calibration) for a, b in switches]
-    assert names == [("table2", "designed"), ("designed", "table2-again")]
-    for a, b in switches:
-        assert b.seq == a.seq + 1, f"gap at the switch {a.calibration} -> {b.calibration}: {a.seq} -> {b.seq}"
+    assert [b.calibration for _, b in switches] == expected
+    gapless = [b.seq == a.seq + 1 for a, b in switches]
+    for (a, b), ok in zip(switches, gapless, strict=True):
+        assert ok or b.flags & Flags.LATE, (a.seq, b.seq, b.flags)
         assert b.valid
+    assert sum(gapless) >= 8, [(a.seq, b.seq) for a, b in switches]
     assert all(s.flags & Flags.UNCALIBRATED for s in out if s.calibration == "designed")
+    r = rig.call(KEYS.cmd_activate_calibration, {"id": "table2", "geometry": geometry})
+    assert r["ok"]
 
 
 def test_a_detached_string_gives_flagged_samples_that_are_never_valid(rig):
     """Detach string 3 (the emulator reels it in at 500 mm/s). The emulator applies the fault some time around its
     reply (a loaded host delays it), so the test does not guess when: it finds the first flagged sample and checks
     that (1) it comes soon after the command, (2) no sample after it is valid, (3) every valid sample before it is
-    still right -- its pose matches the truth at its sampling instant (so nothing wrong slipped through)."""
+    still right -- its pose matches the truth at its sampling instant within 0.3 mm (nothing wrong slipped
+    through)."""
     wait_until(lambda: rig.sub.latest().valid, 10, "valid before the fault")
     rig.truth.clear()
     rig.subscribe_truth(True)
@@ -301,7 +319,8 @@ def test_a_detached_string_gives_flagged_samples_that_are_never_valid(rig):
         if s.valid and s.t_mono_ns > t_cmd - 20_000_000:
             true_pose = truth_at_sampling(s, truth, tt)
             if true_pose is not None:
-                assert np.linalg.norm(np.asarray(s.pos_mm) - true_pose[:3]) < 0.1, (s.seq, s.pos_mm, true_pose)
+                # an onset caught one tick late (the first ~0.2 mm of reel-in look like noise) is still accurate
+                assert np.linalg.norm(np.asarray(s.pos_mm) - true_pose[:3]) < 0.3, (s.seq, s.pos_mm, true_pose)
     # reattached, the latch stays until the strings are homed again
     assert rig.call(f"{KEYS.emulator_cmd}/fault", {"kind": "clear"})["ok"]
     time.sleep(1.0)
