@@ -214,7 +214,9 @@ def create_app(
         seeded = seed_paper_calibrations(store)
         if seeded:
             log.info("seeded calibrations %s into %s", seeded, store.dir)
-        the_link = link if link is not None else CoreLink(settings.rig.id, core_endpoints(settings))
+        the_link = link if link is not None else CoreLink(
+            settings.rig.id, core_endpoints(settings), config_file=settings.zenoh.config_file
+        )
         jobs = JobManager()
         # the positioner is built once the link's session is open (the emulated one shares it)
         the_positioner = positioner if positioner is not None else _LatePositioner()

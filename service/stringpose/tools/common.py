@@ -182,14 +182,17 @@ def describe_api_error(exc) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------- zenoh
-def open_zenoh(endpoints: Sequence[str], mode: str = "client", timeout_s: float = 3.0, what: str = "core"):
-    """A Zenoh session to ``endpoints`` (multicast scouting off), retried until ``timeout_s``; CliError if none."""
+def open_zenoh(endpoints: Sequence[str], mode: str = "client", timeout_s: float = 3.0, what: str = "core",
+               config_file=None):
+    """A Zenoh session to ``endpoints`` (multicast scouting off), retried until ``timeout_s``; CliError if none.
+
+    ``config_file``: the zenoh JSON5 file of ``zenoh.config_file`` (TLS, access control), if any."""
     from stringpose_client.session import open_session
 
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            return open_session(mode, list(endpoints), [])
+            return open_session(mode, list(endpoints), [], config_file)
         except Exception as exc:  # zenoh.ZError: nothing listens there
             if time.monotonic() >= deadline:
                 hint = (

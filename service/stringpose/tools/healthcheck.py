@@ -78,7 +78,7 @@ def check_emulator(board: str, timeout_s: float) -> tuple[bool, str]:
     return asyncio.run(probe())
 
 
-def check_core(rig: str, endpoints: list[str], timeout_s: float) -> tuple[bool, str]:
+def check_core(rig: str, endpoints: list[str], timeout_s: float, config_file=None) -> tuple[bool, str]:
     from stringpose_client.messages import Keys
     from stringpose_client.session import open_session
 
@@ -88,7 +88,7 @@ def check_core(rig: str, endpoints: list[str], timeout_s: float) -> tuple[bool, 
     last = ""
     while session is None:
         try:
-            session = open_session("client", endpoints, [])
+            session = open_session("client", endpoints, [], config_file)
         except Exception as exc:
             last = str(exc)
             if time.monotonic() >= deadline:
@@ -173,7 +173,7 @@ def check_from_cmdline(argv: list[str], timeout_s: float) -> tuple[bool, str]:
         listen = settings.zenoh.listen if args.zenoh_listen is None else args.zenoh_listen
         connect = settings.zenoh.connect if args.zenoh_connect is None else args.zenoh_connect
         eps = list(connect) if mode == "client" else (list(listen) or list(connect))
-        return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s)
+        return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s, settings.zenoh.config_file)
     host = args.host or settings.api.host
     port = args.port or settings.api.port
     if host in ("0.0.0.0", "::"):

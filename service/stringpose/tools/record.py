@@ -83,7 +83,7 @@ def _main(args: argparse.Namespace) -> int:
     settings = load_settings(args)
     rig = rig_of(args, settings)
     endpoints = zenoh_endpoints(args, settings)
-    session = open_zenoh(endpoints, args.zenoh_mode, timeout_s=3.0)
+    session = open_zenoh(endpoints, args.zenoh_mode, timeout_s=3.0, config_file=settings.zenoh.config_file)
     try:
         if not core_alive(session, rig, 2.0):
             print(f"stringpose record: warning: no core of rig {rig!r} is alive behind {', '.join(endpoints)} yet "
