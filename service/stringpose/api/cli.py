@@ -46,6 +46,17 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings.model_validate(data)
 
 
+class _NoQueryStrings(logging.Filter):
+    """uvicorn's access log without query strings: a secret a careless client put in a URL stays out of the log
+    (the API reads its token from the Authorization header only, which is never logged)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        a = record.args
+        if isinstance(a, tuple) and len(a) == 5 and isinstance(a[2], str) and "?" in a[2]:
+            record.args = (a[0], a[1], a[2].split("?", 1)[0] + "?<query redacted>", a[3], a[4])
+        return True
+
+
 def main(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -70,6 +81,7 @@ def main(args: argparse.Namespace) -> int:
     config = uvicorn.Config(
         app, host=settings.api.host, port=settings.api.port, workers=1, log_level=args.log_level, lifespan="on"
     )
+    logging.getLogger("uvicorn.access").addFilter(_NoQueryStrings())  # after uvicorn.Config set up its logging
     server = uvicorn.Server(config)
     server.run()
     return 0 if server.started else 1
