@@ -31,7 +31,7 @@ The numeric work of a tick is one compiled call (``kernel.tick_kernel``) over wo
 Length-jump check (a glitch, a slip, a detached string), on the board counts, dated by the board's clock: a
 reading is flagged LENGTH_JUMP when no attached string could have produced it -- it moved further from the last
 accepted one than ``max_length_rate_mm_s * elapsed + jump_margin_mm``, or it leaves the trajectory extrapolated
-from two accepted readings ``accel_window_ms`` apart by more than ``jump_noise_mm`` plus what
+from two accepted readings at least ``accel_window_ms`` apart by more than the noise margin plus what
 ``max_length_accel_m_s2`` allows (a step, or a string that starts reeling in). The detector then *latches*: the
 accepted history is frozen and each reading is judged against it as if the flagged ones had never been; the
 first that fits releases the latch (a one-sample spike; a step small enough to have been motion). A latch that
@@ -74,7 +74,8 @@ class Limits:
     accel_window_ms:       least spacing (board time) of the readings the trajectory check extrapolates from
     jump_margin_mm:        slack added to the rate bound (quantization, noise)
     jump_window_ms:        a latched jump is released only within this time of the event
-    jump_noise_mm:         noise margin of the trajectory check (quantization and noise of three readings)
+    jump_noise_mm:         noise margin per reading of the trajectory check (quantization and noise; it enters
+                           scaled by 1 + d1/d2, the extrapolation's gain)
     max_translation_mm/max_rotation_rad: the workspace (ring clearance ~15 mm); a pose outside is OUT_OF_WORKSPACE
     late_threshold_ns:     a tick that woke later than this after its due time is flagged LATE
     """
@@ -84,10 +85,10 @@ class Limits:
     max_length_mm: float = 198.0
     max_length_rate_mm_s: float = 1000.0
     max_length_accel_m_s2: float = 60.0
-    accel_window_ms: float = 1.0
+    accel_window_ms: float = 0.5
     jump_margin_mm: float = 0.05
     jump_window_ms: float = 5.0
-    jump_noise_mm: float = 0.1
+    jump_noise_mm: float = 0.05
     max_translation_mm: float = 30.0
     max_rotation_rad: float = math.radians(25.0)
     late_threshold_ns: int = 500_000

@@ -24,6 +24,7 @@ Payloads and replies:
 from __future__ import annotations
 
 import math
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,6 +85,13 @@ class CalibrationRequest:
 
 def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: float) -> None:
     """Plausibility of a geometry for this rig; raises CommandError saying what is wrong."""
+    for _ in check_geometry_steps(geometry, min_length_mm, max_length_mm):
+        pass
+
+
+def check_geometry_steps(geometry: Geometry, min_length_mm: float, max_length_mm: float) -> Iterator[None]:
+    """check_geometry as a generator: it yields between its steps (each well under 0.2 ms), so the core can run
+    it between ticks, one step per tick, in its loop thread."""
     coords = np.concatenate([geometry.base_mm.ravel(), geometry.helmet_mm.ravel()])
     worst = float(np.max(np.abs(coords)))
     if worst > MAX_COORD_MM:
@@ -98,6 +106,7 @@ def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: floa
             f"activate_calibration: dL of leg {leg} is {geometry.dl_mm[leg - 1]:.2f} mm (limit +-{MAX_DL_MM:.0f} mm); "
             "dL is the string length offset in mm"
         )
+    yield
     raw = lengths_from_pose(NOMINAL_POSE, geometry) - geometry.dl_mm
     for i, r in enumerate(raw.tolist()):
         if not (min_length_mm <= r <= max_length_mm):
@@ -105,13 +114,16 @@ def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: floa
                 f"activate_calibration: at the nominal pose leg {i + 1} would read {r:.2f} mm, outside the encoder "
                 f"window [{min_length_mm}, {max_length_mm}] mm; check the leg order and units of the geometry"
             )
+    yield
     J = inverse_jacobian(NOMINAL_POSE, geometry)
+    yield
     cond = float(np.linalg.cond(J))
     if not math.isfinite(cond) or cond > MAX_JACOBIAN_CONDITION:
         raise CommandError(
             f"activate_calibration: the geometry is (nearly) singular at the nominal pose (Jacobian condition "
             f"number {cond:.3g} > {MAX_JACOBIAN_CONDITION:.0g}); FK would be meaningless -- check the points"
         )
+    yield
     probe = np.array([2.0, -1.5, 1.0, 0.02, -0.015, 0.01])
     res = ForwardKinematics(geometry).solve(lengths_from_pose(probe, geometry), None)
     if not res.converged or float(np.max(np.abs(res.pose - probe))) > 1e-3:
@@ -124,6 +136,20 @@ def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: floa
 def parse_activate_calibration(
     m: dict[str, Any], designed: Geometry, min_length_mm: float = 2.0, max_length_mm: float = 198.0
 ) -> CalibrationRequest:
+    """The whole validation at once (tests, tools); the core runs ``activate_calibration_steps`` instead."""
+    steps = activate_calibration_steps(m, designed, min_length_mm, max_length_mm)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as stop:
+            return stop.value
+
+
+def activate_calibration_steps(
+    m: dict[str, Any], designed: Geometry, min_length_mm: float = 2.0, max_length_mm: float = 198.0
+) -> Generator[None, None, CalibrationRequest]:
+    """Validate an activate_calibration payload step by step (yields between steps); returns the request or
+    raises CommandError."""
     verb = "activate_calibration"
     _only_keys(m, {"id", "geometry"}, verb)
     cal_id = m.get("id")
@@ -151,7 +177,8 @@ def parse_activate_calibration(
         ) from None
     except ValueError as exc:
         raise CommandError(f"{verb}: geometry is malformed ({exc})") from None
-    check_geometry(geometry, min_length_mm, max_length_mm)
+    yield
+    yield from check_geometry_steps(geometry, min_length_mm, max_length_mm)
     return CalibrationRequest(cal_id, geometry.with_name(cal_id), False)
 
 

@@ -228,8 +228,9 @@ def _on_trajectory(counts, tb, th, wi, wf):
 
     1. rate: no string moved further from the last accepted reading than ``rate * elapsed + margin``;
     2. trajectory: extrapolating the two accepted readings at least W apart (board clock) before it, the reading
-       deviates by no more than the noise margin plus what ``amax`` allows: ``|dev| <= noise + amax d1 (d1 + d2) / 2``
-       with ``dev = (x - x1) - (x1 - x2) d1 / d2`` (a constant-acceleration bound on the second difference).
+       deviates by no more than the noise margin plus what ``amax`` allows:
+       ``|dev| <= noise (1 + d1/d2) + amax d1 (d1 + d2) / 2`` with ``dev = (x - x1) - (x1 - x2) d1 / d2``
+       (a constant-acceleration bound on the second difference).
     """
     size = int(wf[F_PARAMS + 5])
     idx = wi[I_J_IDX : I_J_IDX + size]
@@ -254,8 +255,9 @@ def _on_trajectory(counts, tb, th, wi, wf):
         return True
     d1 = tb - ht[k1]
     d2 = ht[k1] - ht[k2]
-    lim = wf[F_PARAMS + 4] + 0.5 * wf[F_PARAMS + 6] * d1 * (d1 + d2)
     r = d1 / d2
+    # the noise of the three readings enters dev as e0 - (1 + r) e1 + r e2: the margin scales with (1 + r)
+    lim = wf[F_PARAMS + 4] * (1.0 + r) + 0.5 * wf[F_PARAMS + 6] * d1 * (d1 + d2)
     for i in range(N):
         dev = (counts[i] - hist[k1, i]) - (hist[k1, i] - hist[k2, i]) * r
         if dev > lim or -dev > lim:

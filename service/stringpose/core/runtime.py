@@ -27,6 +27,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import gc
+import inspect
 import json
 import logging
 import os
@@ -46,13 +47,13 @@ from .acquisition import Acquisition, ActiveCalibration
 from .board import Board, board_info_dict
 from .commands import (
     CommandError,
+    activate_calibration_steps,
     apply_calibration,
     apply_homing,
     apply_tare,
     counts_state,
     decode_command,
     homing_state,
-    parse_activate_calibration,
     parse_counters,
     parse_homing,
     parse_tare,
@@ -111,6 +112,8 @@ class Core:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._jobs: deque = deque()
         self._board_tasks: set[asyncio.Task] = set()
+        self._stepped: list = []
+        self._step_wait = 0
         self._cmd_queue: queue.Queue = queue.Queue()
         self._declared: list[Any] = []
         # board link
@@ -254,7 +257,10 @@ class Core:
                 reply = {"ok": False, "error": f"{verb}: internal error {type(exc).__name__}: {exc}"}
             if reply.get("ok"):
                 self.commands_ok += 1
-                log.info("command %s: ok %s", verb, {k: v for k, v in reply.items() if k != "ok"})
+                if verb == "counters":
+                    log.debug("command counters: ok")
+                else:
+                    log.info("command %s: ok %s", verb, {k: v for k, v in reply.items() if k != "ok"})
             else:
                 self.commands_refused += 1
                 log.warning("command %s refused: %s", verb, reply.get("error"))
@@ -284,9 +290,15 @@ class Core:
         acq = self.acq
         lim = acq.limits
         if verb == "activate_calibration":
-            req = parse_activate_calibration(m, self.designed, lim.min_length_mm, lim.max_length_mm)
-            prepared = ActiveCalibration.from_geometry(req.id, req.geometry, req.uncalibrated)
-            return self._on_loop(lambda: apply_calibration(acq, req, prepared))
+            designed = self.designed
+
+            def steps():  # runs in the loop thread, one step per tick (no GIL contention with the ticks)
+                req = yield from activate_calibration_steps(m, designed, lim.min_length_mm, lim.max_length_mm)
+                prepared = ActiveCalibration.from_geometry(req.id, req.geometry, req.uncalibrated)
+                yield
+                return apply_calibration(acq, req, prepared)
+
+            return self._on_loop(steps)
         if verb == "homing":
             req = parse_homing(m)
             return self._on_loop(lambda: apply_homing(acq, req, self.opt.range_mm))
@@ -545,6 +557,12 @@ class Core:
             self._publish_counts()
         while self._jobs:
             await self._run_job(self._jobs.popleft())
+        if self._stepped:
+            # a step when half a period is left, or anyway after 20 ticks without room (e.g. at 5 kHz)
+            self._step_wait += 1
+            if self._step_wait >= 20 or self.pacer.slack_ns() > self.period_ns // 2:
+                self._step_wait = 0
+                self._step_jobs()
         if t_put >= self._next_status_ns:
             self._publish_status(t_put)
             self._next_status_ns = t_put + int(1e9 / self.opt.status_rate_hz)
@@ -558,6 +576,9 @@ class Core:
             result = fn()
             if callable(result):
                 result = result()
+            if inspect.isgenerator(result):  # stepped: one step per tick, in slack time (see _step_jobs)
+                self._stepped.append((result, fut))
+                return
             if asyncio.iscoroutine(result):
                 task = asyncio.get_running_loop().create_task(result)
                 self._board_tasks.add(task)
@@ -566,6 +587,19 @@ class Core:
             fut.set_result(result)
         except BaseException as exc:
             fut.set_exception(exc)
+
+    def _step_jobs(self) -> None:
+        """Advance each stepped command by one step (each step is well under 0.2 ms)."""
+        for item in list(self._stepped):
+            gen, fut = item
+            try:
+                next(gen)
+            except StopIteration as stop:
+                self._stepped.remove(item)
+                fut.set_result(stop.value)
+            except BaseException as exc:
+                self._stepped.remove(item)
+                fut.set_exception(exc)
 
     def _finish_board_job(self, task: asyncio.Task, fut: concurrent.futures.Future) -> None:
         self._board_tasks.discard(task)
