@@ -501,6 +501,8 @@ class Recording:
             "valid": valid,
             "valid_fraction": valid / n if n else 0.0,
             "dropped_by_recorder": self.dropped,
+            # samples received but not written (a full or failing disk); from the trailer, None without one
+            "write_errors": None if self.trailer is None else int(self.trailer.get("write_errors", 0)),
             "seq_gaps": gaps,
             "missed_upstream": missed,
             "first_seq": None if first is None else first.sample.seq,

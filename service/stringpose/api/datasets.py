@@ -35,8 +35,8 @@ def validation_message(exc: ValidationError) -> str:
 def dataset_from_json_bytes(data: bytes) -> Dataset:
     try:
         obj = json.loads(data)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise BadInput(f"the upload is not valid JSON ({exc})") from None
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: absurdly deep nesting
+        raise BadInput(f"the upload is not valid JSON ({type(exc).__name__}: {str(exc)[:200]})") from None
     if isinstance(obj, dict) and "dataset" in obj and len(obj) == 1:
         obj = obj["dataset"]
     try:
