@@ -182,6 +182,7 @@ def build(settings, args: argparse.Namespace):
         range_mm=enc.range_mm,
         outage_unhome_ms=core.outage_unhome_ms,
         identify_timeout_ms=b.timeout_ms,
+        read_timeout_ms=read_timeout_ms,
         identify_retries=b.retries,
         realtime_priority=core.realtime_priority,
         cpu_affinity=core.cpu_affinity,

@@ -77,6 +77,7 @@ class CoreOptions:
     outage_unhome_ms: float = 1000.0
     identify_retry_ms: float = 200.0
     identify_timeout_ms: float = 20.0
+    read_timeout_ms: float = 0.85  # the tick's read timeout: a reply handled later than this is stale
     identify_retries: int = 1
     realtime_priority: int | None = None
     cpu_affinity: list[int] | None = None
@@ -140,6 +141,8 @@ class Core:
         self.hop_hist = Histogram()  # reader callback -> the tick resumed (event-loop hop)
         self.ticks = 0
         self.commands_ok = 0
+        self.stale_replies = 0
+        self.stale_reply_ns = int(options.read_timeout_ms * 1e6)
         self.commands_refused = 0
         self.gc_collections = 0
         self.gc_time_ns = 0
@@ -381,6 +384,7 @@ class Core:
             "commands_refused": self.commands_refused,
             "gc_collections": self.gc_collections,
             "gc_time_us": self.gc_time_ns // 1000,
+            "stale_replies": self.stale_replies,
         }
 
     # ------------------------------------------------------------------ board link
@@ -517,7 +521,14 @@ class Core:
                 self.acq.board_identified = False
                 block = _FailedRead(time.time_ns(), time.monotonic_ns())
             t_resume = time.monotonic_ns()
-            payload = acq.sample_from_block(tick, block)
+            if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
+                # The reply was taken after the read's timeout had passed: the loop stalled (a loaded host) and
+                # handled it late, so its arrival time is not when the board sampled -- the sample's age is
+                # unknown by up to that stall. It is a timed-out read: BOARD_TIMEOUT, never a fresh pose.
+                self.stale_replies += 1
+                payload = acq.sample_from_failure(tick, "timeout", block.t_ns, block.t_mono_ns, block.board_ticks)
+            else:
+                payload = acq.sample_from_block(tick, block)
             t_built = time.monotonic_ns()
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
