@@ -36,6 +36,9 @@ class Flags(IntFlag):
     LENGTH_JUMP = 256  # a reading moved faster than a string can (glitch, detached string): invalid
     TARED = 512  # the pose is the displacement since a tare (D = T_now @ inv(T_tare), ring frame), not absolute
     OUT_OF_WORKSPACE = 1024  # FK converged to a pose the helmet cannot reach inside the ring: invalid
+    # FK converged next to a singular configuration (sigma_min of the inverse Jacobian below the core's
+    # min_jacobian_sigma): length errors are amplified and a second solution may lie close by: invalid
+    NEAR_SINGULAR = 2048
 
 
 # Flags that make a sample invalid. LATE and SEED_RESET describe a sample; they do not by themselves
@@ -49,6 +52,7 @@ INVALIDATING_FLAGS = (
     | Flags.BOARD_ERROR
     | Flags.LENGTH_JUMP
     | Flags.OUT_OF_WORKSPACE
+    | Flags.NEAR_SINGULAR
 )
 
 

@@ -208,6 +208,7 @@ class CoreConfig(_Model):
     max_length_accel_m_s2: float = Field(60.0, gt=0)
     max_translation_mm: float = Field(30.0, gt=0)
     max_rotation_deg: float = Field(25.0, gt=0, le=90)
+    min_jacobian_sigma: float = Field(0.15, ge=0)  # NEAR_SINGULAR below this (see core.acquisition.Limits)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
 
 

@@ -77,6 +77,9 @@ class Limits:
     jump_noise_mm:         noise margin per reading of the trajectory check (quantization and noise; it enters
                            scaled by 1 + d1/d2, the extrapolation's gain)
     max_translation_mm/max_rotation_rad: the workspace (ring clearance ~15 mm); a pose outside is OUT_OF_WORKSPACE
+    min_jacobian_sigma:    a converged pose where sigma_min of the inverse Jacobian is below this is NEAR_SINGULAR.
+                           0.15 flags 0.05 % of the +-10 mm / +-7 deg region and every seeded solve that landed
+                           > 0.055 mm from the truth in a 200,000-pose study over +-15 mm / +-10 deg
     late_threshold_ns:     a tick that woke later than this after its due time is flagged LATE
     """
 
@@ -91,6 +94,7 @@ class Limits:
     jump_noise_mm: float = 0.05
     max_translation_mm: float = 30.0
     max_rotation_rad: float = math.radians(25.0)
+    min_jacobian_sigma: float = 0.15
     late_threshold_ns: int = 500_000
 
 
@@ -252,12 +256,13 @@ class Acquisition:
             0.0,
             period_ns,
         ]
-        wf[kernel.F_LIMITS : kernel.F_LIMITS + 5] = [
+        wf[kernel.F_LIMITS : kernel.F_LIMITS + 6] = [
             1.0 / cpm,
             lim.min_length_mm,
             lim.max_length_mm,
             lim.max_translation_mm**2,
             lim.max_rotation_rad,
+            lim.min_jacobian_sigma,
         ]
         wf[kernel.F_NOMINAL : kernel.F_NOMINAL + 6] = NOMINAL_POSE
         self.wi[kernel.I_RESEED] = 1

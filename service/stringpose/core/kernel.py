@@ -24,7 +24,7 @@ from numba import njit
 
 from stringpose_client.messages import INVALIDATING_FLAGS, POSE_FIELDS, WIRE_VERSION, Flags
 
-from ..kinematics.fk import CONVERGED, fk_solve
+from ..kinematics.fk import CONVERGED, fk_solve, jacobian_min_singular_value
 
 N = 6
 
@@ -39,6 +39,7 @@ F_SEED_RESET = int(Flags.SEED_RESET)
 F_LENGTH_JUMP = int(Flags.LENGTH_JUMP)
 F_TARED = int(Flags.TARED)
 F_OUT_OF_WORKSPACE = int(Flags.OUT_OF_WORKSPACE)
+F_NEAR_SINGULAR = int(Flags.NEAR_SINGULAR)
 INVALIDATING = int(INVALIDATING_FLAGS)
 
 # ---------------------------------------------------------------- mode bits (inputs of a tick)
@@ -51,9 +52,10 @@ M_TARED = 16
 # ---------------------------------------------------------------- counters (int64 workspace)
 C_SAMPLES, C_VALID, C_TIMEOUTS, C_ERRORS, C_FK_FAILURES, C_SEED_RESETS = 0, 1, 2, 3, 4, 5
 C_OUT_OF_RANGE, C_JUMPS, C_OUT_OF_WORKSPACE, C_NOT_HOMED, C_LATE, C_MISSED = 6, 7, 8, 9, 10, 11
+C_NEAR_SINGULAR = 12
 COUNTER_NAMES = (
     "samples", "valid", "board_timeouts", "board_errors", "fk_failures", "seed_resets",
-    "out_of_range", "length_jumps", "out_of_workspace", "not_homed", "late", "missed_ticks",
+    "out_of_range", "length_jumps", "out_of_workspace", "not_homed", "late", "missed_ticks", "near_singular",
 )  # fmt: skip
 N_COUNTERS = 16
 
@@ -79,7 +81,7 @@ def int_workspace_size(hist_size: int) -> int:
 # jump parameters: rate (counts/ns), rate margin (counts), release window (ns), W: the trajectory span (ns),
 # trajectory noise margin (counts), history size, accel (counts/ns^2), (unused), period (ns)
 F_PARAMS = 0
-F_LIMITS = 9  # inv_cpm, lo_mm, hi_mm, max_t2, max_rot
+F_LIMITS = 9  # inv_cpm, lo_mm, hi_mm, max_t2, max_rot, min_sigma
 F_SEED = 15
 F_NOMINAL = F_SEED + N
 F_READINGS = F_NOMINAL + N
@@ -464,6 +466,12 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
                     ):
                         flags |= F_OUT_OF_WORKSPACE
                         c[C_OUT_OF_WORKSPACE] += 1
+                    elif jacobian_min_singular_value(B, H, x) < wf[F_LIMITS + 5]:
+                        # next to a singular configuration: the pose may be the wrong one of two nearby
+                        # solutions, or carry amplified length errors; not a seed either
+                        flags |= F_NEAR_SINGULAR
+                        c[C_NEAR_SINGULAR] += 1
+                        wi[I_RESEED] = 1
                     elif flags & F_LENGTH_JUMP == 0:
                         for i in range(N):
                             seed[i] = x[i]

@@ -154,6 +154,7 @@ def build(settings, args: argparse.Namespace):
         max_length_accel_m_s2=core.max_length_accel_m_s2,
         max_translation_mm=core.max_translation_mm,
         max_rotation_rad=float(np.radians(core.max_rotation_deg)),
+        min_jacobian_sigma=core.min_jacobian_sigma,
         late_threshold_ns=period_ns // 2,
     )
     if args.calibration:
