@@ -24,7 +24,7 @@ from numba import njit
 
 from stringpose_client.messages import INVALIDATING_FLAGS, POSE_FIELDS, WIRE_VERSION, Flags
 
-from ..kinematics.fk import CONVERGED, fk_solve, jacobian_min_singular_value
+from ..kinematics.fk import CONVERGED, _jacobian, _solve6, fk_solve, jacobian_min_singular_value
 
 N = 6
 
@@ -95,7 +95,10 @@ F_J_LAST_T = F_TARE + 12  # time of the last accepted reading (board clock, ns)
 F_J_EVENT_T = F_J_LAST_T + 1  # time of the reading that latched (board clock)
 F_J_LAST_TH = F_J_EVENT_T + 1  # the same two on the host's monotonic clock
 F_J_EVENT_TH = F_J_LAST_TH + 1
-F_SIZE = F_J_EVENT_TH + 1
+F_JAC = F_J_EVENT_TH + 1  # (36,) the inverse Jacobian at this tick's pose (near-singularity gate)
+F_UNIT = F_JAC + 36  # (6,) scratch: a unit vector
+F_COL = F_UNIT + N  # (6,) scratch: a column of the inverse of J
+F_SIZE = F_COL + N
 F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
 BOARD_NS_PER_TICK = 1e9 / 49.152e6
 
@@ -374,6 +377,34 @@ def _quat(p, q):
     q[3] = s * c
 
 
+@njit(cache=True, nogil=True)
+def _near_singular(B, H, x, min_sigma, wf):
+    """sigma_min of the inverse Jacobian at x below ``min_sigma``?
+
+    The SVD costs ~20 us per tick, so it is only done when a cheap lower bound cannot settle it:
+    sigma_min >= 1 / ||J^-1||_F (six 6x6 solves, ~1 us); at the rig's poses the bound is within a factor of about
+    sqrt(3) of sigma_min (three small singular values), so the SVD runs only within reach of the threshold.
+    """
+    if min_sigma <= 0.0:
+        return False
+    J = wf[F_JAC : F_JAC + 36].reshape((N, N))
+    _jacobian(B, H, x, J)
+    e = wf[F_UNIT : F_UNIT + N]
+    col = wf[F_COL : F_COL + N]
+    acc = 0.0
+    for j in range(N):
+        for i in range(N):
+            e[i] = 0.0
+        e[j] = 1.0
+        if not _solve6(J, e, col):
+            return True  # numerically singular
+        for i in range(N):
+            acc += col[i] * col[i]
+    if 1.0 / math.sqrt(acc) >= min_sigma:
+        return False
+    return jacobian_min_singular_value(B, H, x) < min_sigma
+
+
 # ---------------------------------------------------------------- one tick
 @njit(cache=True, nogil=True)
 def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, wi, wf, cal, buf, scratch):
@@ -466,7 +497,7 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
                     ):
                         flags |= F_OUT_OF_WORKSPACE
                         c[C_OUT_OF_WORKSPACE] += 1
-                    elif jacobian_min_singular_value(B, H, x) < wf[F_LIMITS + 5]:
+                    elif _near_singular(B, H, x, wf[F_LIMITS + 5], wf):
                         # next to a singular configuration: the pose may be the wrong one of two nearby
                         # solutions, or carry amplified length errors; not a seed either
                         flags |= F_NEAR_SINGULAR
