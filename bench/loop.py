@@ -360,6 +360,7 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     procs = Procs(tmp)
+    load_start = os.getloadavg()[0]
     try:
         print(f"bench/loop.py: logs in {tmp}; {os.cpu_count()} CPUs", flush=True)
         print(f"phase 1: 1 kHz for {args.duration} s with the reference pacer beside it", flush=True)
@@ -428,6 +429,8 @@ def main() -> int:
         "reference": "plain thread (SCHED_OTHER): sleep, then spin on perf_counter",
         "loop": args.loop,
         "cpus": os.cpu_count(),
+        "loadavg_1min_start": round(load_start, 2),
+        "loadavg_1min_end": round(os.getloadavg()[0], 2),
     }
     if plain is not None:
         pc, pr, ps = plain["core"], plain["ref"], plain["sub"]
