@@ -273,8 +273,10 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     flags_seen = 0
     for s in affected:
         flags_seen |= s.flags
-    counts_b = {**emu_before["faults"]["counts"], **emu_before["board"]["stats"]}
-    counts_a = {**emu_after["faults"]["counts"], **emu_after["board"]["stats"]}
+    def fault_counts(state: dict) -> dict:  # the emulator's fault counters and its glitch counters
+        return {**state["faults"]["counts"], **{k: v for k, v in state["board"]["stats"].items() if "glitch" in k}}
+
+    counts_b, counts_a = fault_counts(emu_before), fault_counts(emu_after)
     injected = {k: counts_a[k] - counts_b.get(k, 0) for k in counts_a
                 if isinstance(counts_a[k], int) and counts_a[k] != counts_b.get(k, 0)}
     board_delta = {k: board_after.get(k, 0) - board_before.get(k, 0) for k in

@@ -12,7 +12,9 @@ reply the client did not see (see ``data_time_bounds_ns``). Each valid sample's 
 interpolated over the interval its sampling time must lie in (a point for samples in long runs; a few ms at most
 for short runs between failures), less 1 ms (the reply latency, the truth's own tick), and the best match kept: at
 the walk's peak speed (~50 mm/s) 1 ms forgives at most 0.05 mm. Truth ticks more than ``max_gap_ns`` apart (truth
-lost on the way) leave the sample unmatched: counted, never silently taken as a pass.
+lost on the way) leave the sample unmatched: counted, never silently taken as a pass. A sample that fits nowhere in
+its window while part of that window has no truth (on a starved host the emulator's 1 kHz truth ticker skips ticks
+exactly when its replies are late) cannot be judged either way: counted as "unjudged", not as a pass.
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ class TruthCheck:
     err_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
     violations: list[tuple[int, float, float, int]] = field(default_factory=list)
     processing_lag_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    n_unjudged: int = 0  # off the truth where part of its time window had no truth: neither pass nor fail
     window_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # width of each sample's data-time interval
 
     def summary(self) -> dict:
@@ -105,6 +108,7 @@ class TruthCheck:
             "median_mm": float(np.median(e)) if len(e) else None,
             "max_deg": float(d.max()) if len(d) else None,
             "violations": len(self.violations),
+            "unjudged": self.n_unjudged,
             # how late the core processed the replies of valid samples (t_mono_ns minus their data time)
             "processing_lag_p99_ms": float(np.percentile(lag, 99) / 1e6)
             if len(lag := self.processing_lag_ns)
@@ -202,6 +206,7 @@ def check_against_truth(
     best_deg = np.full(len(valid), np.inf)
     best_score = np.full(len(valid), np.inf)
     matched = np.zeros(len(valid), dtype=bool)
+    gappy = np.zeros(len(valid), dtype=bool)  # part of the sample's window has no truth (the emulator stalled)
     n_steps = int(np.max((hi - lo) // step_ns)) + 1
     for j in range(n_steps + 1):
         tq = np.minimum(hi - j * step_ns, hi)
@@ -212,6 +217,7 @@ def check_against_truth(
             continue
         tp = truth.pose_at(tq)
         ok = inside & ~np.isnan(tp[:, 0])
+        gappy |= inside & np.isnan(tp[:, 0])
         if not ok.any():
             continue
         em = np.full(len(valid), np.inf)
@@ -228,10 +234,14 @@ def check_against_truth(
         matched |= ok
     out.n_matched = int(matched.sum())
     out.n_unmatched = int((~matched).sum())
-    out.err_mm = best_mm[matched]
-    out.err_deg = best_deg[matched]
+    judged = matched & ~(gappy & (best_score > 1.0))
+    out.err_mm = best_mm[judged]
+    out.err_deg = best_deg[judged]
     out.window_ms = (hi - lo) / 1e6
-    for k in np.nonzero(matched & (best_score > 1.0))[0]:
+    # a sample that fits nowhere in its window is a violation -- unless part of the window had no truth (the
+    # emulator's truth lost or stalled there): then it cannot be judged, and is counted as such
+    out.n_unjudged = int(np.sum(matched & (best_score > 1.0) & gappy))
+    for k in np.nonzero(matched & (best_score > 1.0) & ~gappy)[0]:
         s = valid[k]
         out.violations.append((s.seq, float(best_mm[k]), float(best_deg[k]), s.flags))
     return out

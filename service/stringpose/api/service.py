@@ -139,8 +139,10 @@ class RigService:
                     if self.link.core_epoch != epoch or not self.link.core_alive:
                         entry["error"] = "the core went away again before the resync"
                         break
-                    entry["homing"] = await self._resync_homing()
+                    # the calibration first: once homed, a restarted core (which starts with the designed
+                    # geometry) must not publish valid poses of the wrong geometry, not even for a moment
                     entry["calibration"] = await self._resync_calibration()
+                    entry["homing"] = await self._resync_homing()
                     entry.pop("error", None)
                     break
                 except CoreUnavailable as exc:  # queryables not up yet: retry
