@@ -65,7 +65,9 @@ class Rig:
 
 
 @pytest.mark.parametrize("failed_reads", [1, 2, 3])
-def test_a_spike_right_after_failed_reads_is_flagged_and_released(failed_reads):
+def test_a_spike_right_after_failed_reads_is_flagged_and_never_valid(failed_reads):
+    """Flagged; and since the history restarted at the gap there is no trajectory to release the latch against:
+    it stays until the encoders are homed again (safe: a slip there looks the same)."""
     r = Rig()
     for _ in range(10):
         assert r.tick().valid
@@ -76,9 +78,10 @@ def test_a_spike_right_after_failed_reads_is_flagged_and_released(failed_reads):
     spike[1] += 400
     s = r.tick(counts=spike)
     assert s.flags & Flags.LENGTH_JUMP and not s.valid, f"a 6.7 mm glitch after a gap came out {s}"
-    after = [r.tick() for _ in range(3)]
-    assert all(a.valid for a in after), [a.flags for a in after]  # released: back on the trajectory
-    assert not r.acq.jump_latched
+    assert not any(r.tick().valid for _ in range(50))
+    r.acq.set_offsets(np.zeros(6, np.int64))  # homed again
+    r.tick()
+    assert r.tick().valid
 
 
 def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_them():
@@ -92,7 +95,7 @@ def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_
     spike[4] -= 400
     s = r.tick(counts=spike, board_ns=last_board_ns + PERIOD_NS)  # the board clock missed the two lost replies
     assert s.flags & Flags.LENGTH_JUMP and not s.valid
-    assert r.tick(board_ns=last_board_ns + 2 * PERIOD_NS).valid
+    assert not r.tick(board_ns=last_board_ns + 2 * PERIOD_NS).valid
 
 
 def test_a_fast_move_across_lost_replies_is_not_a_jump():
@@ -130,3 +133,33 @@ def test_after_a_long_outage_real_motion_is_not_a_jump():
     moved = POSE + [8.0, 0, 0, math.radians(3), 0, 0]
     s = r.tick(counts=counts_of(moved))
     assert not s.flags & Flags.LENGTH_JUMP and s.valid
+
+
+@pytest.mark.parametrize("failed_reads", [1, 3])
+def test_a_slip_right_after_failed_reads_stays_latched(failed_reads):
+    """Regression (fault campaign, encoder slip 400 counts with a background timeout): after a failed read the
+    history restarts; the latched slip was then judged by the rate bound alone, which grows with the time since the
+    event, and after ~7 ms 'fitted': the latch released and every later sample was VALID with the slip (3.7 mm)."""
+    r = Rig()
+    for _ in range(20):
+        assert r.tick().valid
+    for _ in range(failed_reads):
+        r.tick(ok=False)
+    slipped = counts_of(POSE)
+    slipped[1] += 400
+    flags = [r.tick(counts=slipped).flags for _ in range(300)]
+    assert all(f & Flags.LENGTH_JUMP for f in flags), [i for i, f in enumerate(flags) if not f & Flags.LENGTH_JUMP][:5]
+    assert r.acq.jump_latched
+
+
+def test_a_latch_kept_over_a_re_identified_link_flags_the_first_reading_too():
+    r = Rig()
+    for _ in range(20):
+        r.tick()
+    slipped = counts_of(POSE)
+    slipped[3] -= 400
+    assert r.tick(counts=slipped).flags & Flags.LENGTH_JUMP
+    r.acq.reset_references(keep_latch=True)  # what the core does when the board link is identified again
+    s = r.tick(counts=slipped)
+    assert s.flags & Flags.LENGTH_JUMP and not s.valid
+    assert all(r.tick(counts=slipped).flags & Flags.LENGTH_JUMP for _ in range(50))

@@ -228,8 +228,12 @@ def _elapsed(tb0, th0, tb, th):
 
 
 @njit(cache=True, nogil=True)
-def _on_trajectory(counts, tb, th, wi, wf):
+def _on_trajectory(counts, tb, th, wi, wf, strict=False):
     """Could an attached string have produced this reading, given the accepted ones before it?
+
+    ``strict``: without two accepted readings to extrapolate (the history restarted after failed reads), say no
+    -- a latch must not be released by the rate bound alone, which grows with the time since the event until it
+    takes in any slip.
 
     1. rate: no string moved further from the last accepted reading than ``rate * elapsed + margin``;
     2. trajectory: extrapolating the two accepted readings at least W apart (board clock) before it, the reading
@@ -251,13 +255,13 @@ def _on_trajectory(counts, tb, th, wi, wf):
         if idx[k] >= 0 and tb - ht[k] >= span and (k1 < 0 or ht[k] > ht[k1]):
             k1 = k
     if k1 < 0:
-        return True
+        return not strict
     k2 = -1
     for k in range(size):
         if idx[k] >= 0 and ht[k1] - ht[k] >= span and (k2 < 0 or ht[k] > ht[k2]):
             k2 = k
     if k2 < 0:
-        return True
+        return not strict
     d1 = tb - ht[k1]
     d2 = ht[k1] - ht[k2]
     r = d1 / d2
@@ -278,19 +282,21 @@ def _jump_check(counts, tb, th, wi, wf):
     host's monotonic clock. A reading off the trajectory (``_on_trajectory``) is flagged and latches; while
     latched the accepted history is frozen and each reading is judged against it as if the flagged ones had never
     been: the first that fits releases the latch (a spike; a step small enough to be motion). A latch not released
-    within the window (``jump_window_ms`` from the event) stays until reset (re-homing). After failed reads the
-    reading is still judged against the last accepted one (the history restarts, so only the rate bound applies
-    until it has two spans again).
+    within the window (``jump_window_ms`` from the event) stays until reset (re-homing), and so does one with no
+    trajectory to be released against. After failed reads the reading is still judged against the last accepted
+    one (the history restarts, so only the rate bound applies until it has two spans again).
     """
-    if wi[I_J_HAVE_LAST] == 0:
-        _accept(counts, tb, th, wi, wf)
-        return False
     if wi[I_J_LATCHED] != 0:
+        if wi[I_J_HAVE_LAST] == 0:  # re-identified link, latch kept: nothing to judge the reading against
+            return True
         if _elapsed(wf[F_J_EVENT_T], wf[F_J_EVENT_TH], tb, th) > wf[F_PARAMS + 2]:
             return True
-        if not _on_trajectory(counts, tb, th, wi, wf):
+        if not _on_trajectory(counts, tb, th, wi, wf, True):
             return True
         wi[I_J_LATCHED] = 0
+        _accept(counts, tb, th, wi, wf)
+        return False
+    if wi[I_J_HAVE_LAST] == 0:
         _accept(counts, tb, th, wi, wf)
         return False
     if _on_trajectory(counts, tb, th, wi, wf):
