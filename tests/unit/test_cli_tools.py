@@ -106,7 +106,9 @@ def test_healthchecks_fail_with_exit_1_and_a_reason(capsys, argv, needle):
 
 def test_healthcheck_auto_derives_the_check_from_the_command(monkeypatch):
     calls = []
-    monkeypatch.setattr(healthcheck, "check_core", lambda rig, eps, t: calls.append(("core", rig, eps)) or (True, ""))
+    monkeypatch.setattr(
+        healthcheck, "check_core", lambda rig, eps, t, config_file=None: calls.append(("core", rig, eps)) or (True, "")
+    )
     monkeypatch.setattr(healthcheck, "check_api", lambda url, t: calls.append(("api", url)) or (True, ""))
     monkeypatch.setattr(healthcheck, "check_emulator", lambda b, t: calls.append(("emulator", b)) or (True, ""))
     hc = healthcheck.check_from_cmdline
