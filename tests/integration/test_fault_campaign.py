@@ -293,6 +293,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         "background_timeouts": len(background),
         "unexplained": len(unexplained),
         "injected": injected,
+        "injected_n": injected.get(case.counter, 0) if case.counter else sum(injected.values()),
         "client_counters": {k: v for k, v in board_delta.items() if v},
         "detect_ms": ms(first.t_mono_ns, t_ack) if first is not None else None,
         "recover_ms": ms(t_rec, t_ref),
@@ -397,7 +398,7 @@ def format_table(results: list[dict]) -> str:
            f"{'max err mm':>10s}  flags"
     lines = [head, "-" * len(head)]
     for r in results:
-        inj = sum(r["injected"].values()) if r["injected"] else 0
+        inj = r["injected_n"]
         det = "-" if r["detect_ms"] is None else f"{r['detect_ms']:.1f}"
         rec = "-" if r["recover_ms"] is None else f"{r['recover_ms']:.1f}" + (" (R)" if r["recovery"] != "by itself"
                                                                             else "")
