@@ -79,6 +79,8 @@ class Case:
     every_share: float = 1.0  # with every_sample: share of the samples under the fault that must be flagged
     counter_share: float = 1.0  # share of ``counter`` that must show as flagged samples (two spikes in one read: one)
     latches: bool = True  # with rehome: every sample between clear and re-homing must be invalid
+    verb: str = "fault"  # the emulator command that injects it ("power_cycle": nothing to clear afterwards)
+    known_bug: str = ""  # a case that fails because of a known, reported bug: xfail(strict) until it is fixed
     note: str = ""
 
 
@@ -120,6 +122,11 @@ CASES = [
               "if it is caught, it stays latched until re-homed"),
     Case("encoder slip 400 counts on string 2", {"kind": "glitch", "persistent": True, "legs": [1],
          "jump_counts": 400}, 0.5, F.LENGTH_JUMP, rehome=True, note="lost counts: latched until re-homed"),
+    Case("board power-cycled, down 300 ms (< outage_unhome_ms)", {"down_ms": 300}, 0.5,
+         F.NOT_HOMED, verb="power_cycle", rehome=True, latches=False, allowed=F.BOARD_TIMEOUT | F.LENGTH_JUMP,
+         known_bug="the core keeps its homing offsets over a board reset when the board is silent for less than "
+                   "outage_unhome_ms and its counters were within max_step of zero before (the board powered up "
+                   "near the current pose): valid samples up to ~1 mm off the truth follow. See docs/reliability.md"),
     Case("string 3 detached", {"kind": "detach", "leg": 2}, 0.5, STRING_FAULT, rehome=True, settle_s=1.2,
          note="re-homed once the string is let out to the helmet again (100 mm/s): a string moving on its own is "
               "indistinguishable from helmet motion with six strings"),
@@ -229,11 +236,11 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     time.sleep(0.3)
     t_fault = now_ns()
     if case.fault is not None:
-        rig.emu("fault", case.fault)
+        rig.emu(case.verb, case.fault)
     t_ack = now_ns()  # the emulator applied the fault between t_fault and t_ack
     time.sleep(case.duration_s)
     t_clear = now_ns()
-    if case.fault is not None:
+    if case.fault is not None and case.verb == "fault":
         rig.emu("fault", {"kind": "clear"})
     t_ref = t_clear
     rehomed = case.rehome
@@ -303,6 +310,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         "stale_events": rig.sub.stats["stale_events"] - stale_before,
         "truth": check.summary(),
         "note": case.note,
+        "known_bug": case.known_bug,
     }
     rig.results.append(result)
     if check.violations:  # keep the evidence: every sample of the case, for analysis
@@ -354,9 +362,14 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     return result
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=c.known_bug))
+                                  if c.known_bug else c for c in CASES], ids=[c.name for c in CASES])  # fmt: skip
 def test_fault(rig, case):
-    run_case(rig, case)
+    try:
+        run_case(rig, case)
+    finally:
+        if case.known_bug:
+            rig.home()  # whatever the bug left behind, the next case starts homed with the true offsets
 
 
 def test_report(rig, tmp_path_factory):
@@ -375,7 +388,8 @@ def test_report(rig, tmp_path_factory):
     path.write_text(json.dumps(report, indent=1))
     print(f"\nfault report: {path}")
     print(format_table(rig.results))
-    assert all(r["truth"]["violations"] == 0 for r in rig.results)
+    known = {c.name for c in CASES if c.known_bug}
+    assert all(r["truth"]["violations"] == 0 for r in rig.results if r["fault"] not in known)
 
 
 def timeline(samples, t_fault: int, t_clear: int, t_ref: int, limit: int = 60) -> str:

@@ -44,6 +44,7 @@ RIG = "restarts"
 KEYS = Keys(RIG)
 TOKEN = "restart-test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+OUTAGE_S = 1.0  # core.outage_unhome_ms (default)
 
 
 class Rig:
@@ -188,12 +189,19 @@ def run_scenario(rig: Rig, name: str, kills: list[str], restarts: list[str], exp
     rig.samples.active = rig.truth.active = True
     time.sleep(0.3)
     t_kill = now_ns()
+    killed_at = {}
     for k in kills:
         rig.kill(k)
+        killed_at[k] = time.monotonic()
         time.sleep(between_s)
     if "core" in kills:
         wait_until(lambda: rig.sub.core_alive is False, 15, "the core's liveliness token gone")
     for p in restarts:
+        if p == "emulator":
+            # a power-cycled board is silent for longer than the core's outage_unhome_ms (1 s): a real board takes
+            # longer than that to boot. A faster reset is a known bug (tests/integration/test_fault_campaign.py,
+            # "board power-cycled, down 300 ms": xfail), not what this scenario is about.
+            time.sleep(max(0.0, killed_at[p] + OUTAGE_S + 0.3 - time.monotonic()))
         rig.start(p)
         if p == "api":
             rig.wait_api()
