@@ -55,9 +55,12 @@ def role_subscriber(endpoint: str, out: Path, max_seq: int) -> None:
     seen = np.zeros(max_seq, dtype=np.uint8)
     counts = {"received": 0, "valid": 0, "dup": 0, "out_of_order": 0, "beyond": 0}
     last = [-1]
+    lost_at: list[tuple[float, int]] = []  # (monotonic s, missing) of gaps the core did not flag as skipped ticks
 
     def cb(s) -> None:
         counts["received"] += 1
+        if last[0] >= 0 and s.seq > last[0] + 1 and not s.flags & 64 and len(lost_at) < 100_000:  # 64: LATE
+            lost_at.append((time.monotonic(), s.seq - last[0] - 1))
         if s.valid:
             counts["valid"] += 1
         q = s.seq
@@ -79,7 +82,7 @@ def role_subscriber(endpoint: str, out: Path, max_seq: int) -> None:
     st = sub.stats
     sub.close()
     np.save(out.with_suffix(".npy"), seen)
-    out.write_text(json.dumps({**counts, "stats": st}))
+    out.write_text(json.dumps({**counts, "stats": st, "lost_at": lost_at}))
     os._exit(0)
 
 
@@ -344,6 +347,12 @@ def main() -> int:
         if w:
             per_min.append(round(float(np.median(w)), 1))
     lat = core_stats["lateness"]
+    # when samples went missing without the core saying it skipped those ticks (no LATE on the next sample)
+    lost_per_min = [0] * max(1, int(np.ceil(args.duration / 60)))
+    for t, k in sub.get("lost_at", []):
+        m = int((t - t_w0) // 60)
+        if 0 <= m < len(lost_per_min):
+            lost_per_min[m] += k
     result = {
         "duration_s": round(t_w1 - t_w0, 1),
         "rate_hz_target": args.rate_hz,
@@ -366,6 +375,7 @@ def main() -> int:
         "reference_lateness_p99_us": ref["lateness_p99_us"],
         "lateness_p99_ratio_vs_reference": lat["p99_us"] / ref["lateness_p99_us"] if ref["lateness_p99_us"] else None,
         "lateness_p99_per_minute_us": per_min,
+        "unflagged_missing_per_minute": lost_per_min,
         "status_messages": len(in_window),
         "board_timeouts": int(c1["counters"]["board_timeouts"] - c0["counters"]["board_timeouts"]),
         "api_polls": api_polls,
