@@ -53,6 +53,34 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
 
 
+def _active_calibration_from_store(settings, limits):
+    """The calibration store's active calibration for this rig (``core.calibration_store``), or None.
+
+    A restarted core thus resumes with the calibration the control plane activated last, instead of publishing
+    designed-geometry poses until the control plane re-sends it. A damaged store is reported and the designed
+    geometry used (every sample then says UNCALIBRATED).
+    """
+    from ..calibration.store import load_active_geometry
+    from .acquisition import ActiveCalibration
+    from .commands import check_geometry
+
+    try:
+        found = load_active_geometry(settings.core.calibration_store, settings.rig.id)
+        if found is None:
+            return None
+        cal_id, geometry = found
+        check_geometry(geometry, limits.min_length_mm, limits.max_length_mm)
+    except Exception as exc:  # noqa: BLE001 - any damage: say so, fall back to the designed geometry
+        log.error(
+            "calibration store %s: the active calibration is not usable (%s); starting with the designed geometry",
+            settings.core.calibration_store,
+            exc,
+        )
+        return None
+    log.info("active calibration %s from the store %s", cal_id, settings.core.calibration_store)
+    return ActiveCalibration.from_geometry(cal_id, geometry.with_name(cal_id), uncalibrated=cal_id == "designed")
+
+
 def _int_list(text: str, n: int | None, what: str) -> list[int]:
     try:
         vals = [int(v) for v in text.replace(" ", "").split(",") if v != ""]
@@ -166,7 +194,9 @@ def build(settings, args: argparse.Namespace):
         cal_id = args.calibration_id or geometry.name
         cal = ActiveCalibration.from_geometry(cal_id, geometry.with_name(cal_id), uncalibrated=False)
     else:
-        cal = ActiveCalibration.from_geometry("designed", designed, uncalibrated=True)
+        cal = _active_calibration_from_store(settings, limits) or ActiveCalibration.from_geometry(
+            "designed", designed, uncalibrated=True
+        )
     cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
     kernel.warm_up()
     offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
