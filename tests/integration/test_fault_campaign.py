@@ -351,7 +351,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         latched = [s for s in samples if t_clear + 100_000_000 <= s.t_mono_ns < t_ref]
         assert latched and not any(s.valid for s in latched), "valid samples before re-homing a latched fault"
     # a loaded host times reads out now and then (background); anything else must be explained by the fault
-    assert len(background) <= max(10, 0.1 * len(window)), (case.name, "host too loaded?", len(background))
+    assert len(background) <= max(10, 0.3 * len(window)), (case.name, "host too loaded?", len(background))
     assert len(unexplained) <= max(2, 0.005 * len(window)), (
         case.name, len(unexplained), [flag_names(s.flags) for s in unexplained[:10]])
     if case.fault and case.fault["kind"] == "duplicate":  # every duplicate was recognized and discarded

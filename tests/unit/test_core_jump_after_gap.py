@@ -65,9 +65,8 @@ class Rig:
 
 
 @pytest.mark.parametrize("failed_reads", [1, 2, 3])
-def test_a_spike_right_after_failed_reads_is_flagged_and_never_valid(failed_reads):
-    """Flagged; and since the history restarted at the gap there is no trajectory to release the latch against:
-    it stays until the encoders are homed again (safe: a slip there looks the same)."""
+def test_a_spike_right_after_failed_reads_is_flagged_and_released(failed_reads):
+    """Flagged; and released by the next reading, which is back on the trajectory from before the gap."""
     r = Rig()
     for _ in range(10):
         assert r.tick().valid
@@ -78,10 +77,9 @@ def test_a_spike_right_after_failed_reads_is_flagged_and_never_valid(failed_read
     spike[1] += 400
     s = r.tick(counts=spike)
     assert s.flags & Flags.LENGTH_JUMP and not s.valid, f"a 6.7 mm glitch after a gap came out {s}"
-    assert not any(r.tick().valid for _ in range(50))
-    r.acq.set_offsets(np.zeros(6, np.int64))  # homed again
-    r.tick()
-    assert r.tick().valid
+    after = [r.tick() for _ in range(3)]
+    assert all(a.valid for a in after), [a.flags for a in after]
+    assert not r.acq.jump_latched
 
 
 def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_them():
@@ -95,7 +93,7 @@ def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_
     spike[4] -= 400
     s = r.tick(counts=spike, board_ns=last_board_ns + PERIOD_NS)  # the board clock missed the two lost replies
     assert s.flags & Flags.LENGTH_JUMP and not s.valid
-    assert not r.tick(board_ns=last_board_ns + 2 * PERIOD_NS).valid
+    assert r.tick(board_ns=last_board_ns + 2 * PERIOD_NS).valid
 
 
 def test_a_fast_move_across_lost_replies_is_not_a_jump():
@@ -163,3 +161,57 @@ def test_a_latch_kept_over_a_re_identified_link_flags_the_first_reading_too():
     s = r.tick(counts=slipped)
     assert s.flags & Flags.LENGTH_JUMP and not s.valid
     assert all(r.tick(counts=slipped).flags & Flags.LENGTH_JUMP for _ in range(50))
+
+
+@pytest.mark.parametrize("failed_reads", [2, 5, 8])
+def test_a_slip_inside_a_gap_is_caught(failed_reads):
+    """Regression (fault campaign on a loaded host, where stalled reads are BOARD_TIMEOUT): with the history restarted
+    at every failed read, only the rate bound judged the first reading after a gap -- 60 counts per ms of gap --
+    so a 400-count slip after 7 failed reads passed for motion and every later sample was VALID 3.6 mm off.
+    Now the trajectory from before the gap judges it. (A limit remains, by physics: over a gap of g the largest
+    acceleration, 60 m/s^2, allows a deviation of amax g^2 / 2 -- 3 mm after 10 ms, 12 mm after 20 ms.)"""
+    r = Rig()
+    for _ in range(20):
+        assert r.tick().valid
+    for _ in range(failed_reads):
+        r.tick(ok=False)
+    slipped = counts_of(POSE)
+    slipped[1] += 400
+    flags = [r.tick(counts=slipped).flags for _ in range(100)]
+    assert all(f & Flags.LENGTH_JUMP for f in flags[:50]), flags[:10]
+    assert not any(f & 0x7FD == 0 for f in flags)  # never valid (no invalidating flag would be 0)
+
+
+def test_a_string_detaching_inside_a_gap_is_never_valid():
+    """The string is released during 5 failed reads and reels in at 500 mm/s: smooth after its start, so only the
+    jump at its onset (seen across the gap) gives it away."""
+    r = Rig()
+    for _ in range(20):
+        r.tick()
+    start = raw_lengths_from_pose(POSE, TRUE)
+    for _ in range(5):
+        r.tick(ok=False)
+    valid = []
+    for k in range(6, 150):
+        raw = start.copy()
+        raw[2] = max(0.5, raw[2] - 0.5 * k)
+        valid.append(r.tick(counts=np.floor(raw * CPM).astype(np.int64)).valid)
+    assert not any(valid), valid.index(True)
+
+
+def test_walking_across_gaps_is_not_a_jump():
+    """Walking motion (3 mm bob at 1.9 Hz) with 1-10 failed reads every 50 ms: no false jump, valid throughout."""
+    r = Rig()
+    flagged = 0
+    k = 0
+    for cycle in range(40):
+        for _ in range(50):
+            k += 1
+            t = k / 1000.0
+            pose = POSE + [0.0, 4.0 * math.sin(math.pi * 1.9 * t), 3.0 * math.sin(2 * math.pi * 1.9 * t), 0, 0, 0]
+            s = r.tick(counts=counts_of(pose))
+            flagged += bool(s.flags & Flags.LENGTH_JUMP)
+        for _ in range(1 + cycle % 10):
+            k += 1
+            r.tick(ok=False)
+    assert flagged == 0

@@ -67,6 +67,7 @@ I_J_HAVE_LAST = I_J_LATCHED + 1
 I_J_EVENTS = I_J_LATCHED + 2
 I_RESEED = I_J_LATCHED + 3
 I_HAS_POSE = I_J_LATCHED + 4  # FK converged this tick (the untared pose is in F_X)
+I_J_GAP = I_J_LATCHED + 5  # failed reads since the last accepted reading (the board clock may have skipped them)
 I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
 I_SLOTS = I_J_LAST + N  # (24,) byte offsets of the value slots in the output buffer
 N_SLOTS = 24
@@ -263,10 +264,21 @@ def _on_trajectory(counts, tb, th, wi, wf, strict=False):
     if k2 < 0:
         return not strict
     d1 = tb - ht[k1]
+    if wi[I_J_GAP] != 0:
+        # failed reads since the last accepted reading: lost replies make the board clock skip their intervals,
+        # so the extrapolation runs over the longer of the board's and the host's elapsed time since then
+        d1h = (th - wf[F_J_LAST_TH]) + (wf[F_J_LAST_T] - ht[k1])
+        d1 = d1h if d1h > d1 else d1
     d2 = ht[k1] - ht[k2]
     r = d1 / d2
     # the noise of the three readings enters dev as e0 - (1 + r) e1 + r e2: the margin scales with (1 + r)
-    lim = wf[F_PARAMS + 4] * (1.0 + r) + 0.5 * wf[F_PARAMS + 6] * d1 * (d1 + d2)
+    da = d1
+    if strict:
+        # releasing a latch: the acceleration allowance stays what it was at the event -- growing with the time
+        # since, it would take in any slip after a few ms
+        since = _elapsed(wf[F_J_EVENT_T], wf[F_J_EVENT_TH], tb, th)
+        da = d1 - since if d1 > since else 0.0
+    lim = wf[F_PARAMS + 4] * (1.0 + r) + 0.5 * wf[F_PARAMS + 6] * da * (da + d2)
     for i in range(N):
         dev = (counts[i] - hist[k1, i]) - (hist[k1, i] - hist[k2, i]) * r
         if dev > lim or -dev > lim:
@@ -283,8 +295,8 @@ def _jump_check(counts, tb, th, wi, wf):
     latched the accepted history is frozen and each reading is judged against it as if the flagged ones had never
     been: the first that fits releases the latch (a spike; a step small enough to be motion). A latch not released
     within the window (``jump_window_ms`` from the event) stays until reset (re-homing), and so does one with no
-    trajectory to be released against. After failed reads the reading is still judged against the last accepted
-    one (the history restarts, so only the rate bound applies until it has two spans again).
+    trajectory to be released against. After failed reads the reading is still judged against the accepted ones
+    before the gap, extrapolated over the real elapsed time (``I_J_GAP``).
     """
     if wi[I_J_LATCHED] != 0:
         if wi[I_J_HAVE_LAST] == 0:  # re-identified link, latch kept: nothing to judge the reading against
@@ -317,6 +329,14 @@ def _accept(counts, tb, th, wi, wf):
     hist = wi[I_J_IDX + size : I_J_IDX + size + size * N].reshape((size, N))
     ht = wf[F_J_T : F_J_T + size]
     last = wi[I_J_LAST : I_J_LAST + N]
+    if wi[I_J_GAP] != 0 and wi[I_J_HAVE_LAST] != 0:
+        # first reading after failed reads: the board clock skipped what the lost replies would have counted --
+        # move the older rows back by that much (host elapsed - board elapsed), so the history stays one timeline
+        skip = (th - wf[F_J_LAST_TH]) - (tb - wf[F_J_LAST_T])
+        if skip > 0.0:
+            for j in range(size):
+                if idx[j] >= 0:
+                    ht[j] -= skip
     k = 0
     for j in range(size):
         if idx[j] < 0:
@@ -332,6 +352,7 @@ def _accept(counts, tb, th, wi, wf):
     wf[F_J_LAST_T] = tb
     wf[F_J_LAST_TH] = th
     wi[I_J_HAVE_LAST] = 1
+    wi[I_J_GAP] = 0
 
 
 @njit(cache=True, nogil=True)
@@ -440,11 +461,10 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
         flags |= F_BOARD_TIMEOUT if mode & M_TIMEOUT else F_BOARD_ERROR
         c[C_TIMEOUTS if mode & M_TIMEOUT else C_ERRORS] += 1
         wi[I_RESEED] = 1
-        # the next reading is still judged against the last accepted one (over the time that really passed);
-        # only the acceleration history restarts after the gap, and a latch stays
-        size = int(wf[F_PARAMS + 5])
-        for k in range(size):
-            wi[I_J_IDX + k] = -1
+        # the next reading is judged against the trajectory of the accepted readings before the gap, over the time
+        # that really passed (a slip or a detaching string that starts in a gap must not pass for motion); a
+        # latch stays
+        wi[I_J_GAP] = 1
         for i in range(N):
             readings[i] = 0.0
     else:
