@@ -32,7 +32,7 @@ import msgpack
 import pytest
 import yaml
 
-from stringpose_client.messages import Flags, Keys, encode_map
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, Keys, encode_map
 from stringpose_client.recorder import Recording
 from stringpose_client.subscriber import PoseSubscriber
 from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, flag_names, now_ns
@@ -45,6 +45,7 @@ KEYS = Keys(RIG)
 TOKEN = "restart-test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 OUTAGE_S = 1.0  # core.outage_unhome_ms (default)
+INVALIDATING = int(INVALIDATING_FLAGS)
 
 
 class Rig:
@@ -246,6 +247,8 @@ def run_scenario(rig: Rig, name: str, kills: list[str], restarts: list[str], exp
         "restarted": restarts,
         "samples": len(samples),
         "invalid": sum(not s.valid for s in samples),
+        # invalid for another reason than a read timeout (which a loaded host produces in the background)
+        "invalid_not_background": sum(bool(s.flags & INVALIDATING & ~int(Flags.BOARD_TIMEOUT)) for s in samples),
         "no_samples_s": round(max(gaps), 3) if gaps else None,
         "to_valid_s": 0.0 if last_bad is None else (round((back.t_mono_ns - t_kill) / 1e9, 3) if back else None),
         "recovery": "after homing again (board restarted)" if rehomed else "by itself",
@@ -275,7 +278,7 @@ def test_subscriber_killed_and_restarted(rig):
     old = rig.recording
     r = run_scenario(rig, "subscriber (stringpose record) killed, restarted", ["subscriber"], ["subscriber"],
                      expect_rehome=False)  # fmt: skip
-    assert not r["core_restarted"] and r["invalid"] <= max(10, 0.1 * r["samples"])
+    assert not r["core_restarted"] and r["invalid_not_background"] == 0, r  # the core never noticed
     rec = Recording(old)  # the killed recorder's file: complete frames readable, a torn last one ignored
     n_old = sum(1 for _ in rec)
     assert n_old > 100
@@ -285,7 +288,7 @@ def test_subscriber_killed_and_restarted(rig):
 def test_api_killed_and_restarted(rig):
     before = {str(p): p.read_bytes() for p in (rig.tmp / "store").rglob("*") if p.is_file()}
     r = run_scenario(rig, "API killed, restarted", ["api"], ["api"], expect_rehome=False)
-    assert not r["core_restarted"] and r["invalid"] <= max(10, 0.1 * r["samples"])  # the core never noticed
+    assert not r["core_restarted"] and r["invalid_not_background"] == 0, r  # the core never noticed
     wait_until(lambda: rig.status().get("homed") is True, 30, "API status homed")
     st = rig.status()
     assert st["calibration"]["core"] == "paper-table2" and st["saved_homing"] is not None
