@@ -119,7 +119,7 @@ class Rig:
             while (j := c.get(f"/api/v1/jobs/{jid}", params={"wait_s": 2.0}).json())["state"] not in (
                     "succeeded", "failed", "cancelled"):  # fmt: skip
                 assert time.monotonic() < deadline, j
-            assert j["state"] == "succeeded", j
+            assert j["state"] == "succeeded", (j.get("error"), j.get("progress"))
         wait_until(lambda: (s := self.sub.latest()) is not None and s.valid, 20, "valid after homing")
 
     def home_with_true_offsets(self) -> None:
