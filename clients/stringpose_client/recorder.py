@@ -54,7 +54,7 @@ from typing import Any, BinaryIO
 import msgpack
 
 from .messages import POSE_FIELDS, WIRE_VERSION, DecodeError, Keys, PoseSample, decode_pose
-from .session import DEFAULT_ENDPOINT, open_session
+from .session import DEFAULT_ENDPOINT, open_session_retrying
 
 MAGIC = b"SPREC\x00\x01\n"
 FORMAT = "stringpose-recording"
@@ -184,7 +184,7 @@ class Recorder:
         if subscribe:
             try:
                 if session is None:
-                    session = _open_retrying(mode, connect, listen, config_file, open_timeout_s)
+                    session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
                     self._own_session = True
                 self.session = session
                 self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
@@ -319,22 +319,6 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _open_retrying(mode: str, connect: Sequence[str], listen: Sequence[str], config_file: str | None,
-                   timeout_s: float) -> Any:
-    """open_session, retried until ``timeout_s`` (a Zenoh client fails at once while its peer is not up)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return open_session(mode, connect, listen, config_file)
-        except Exception as exc:  # zenoh.ZError
-            if time.monotonic() >= deadline:
-                raise ConnectionError(
-                    f"no core answered on {', '.join(connect) or '(no endpoint)'} within {timeout_s:g} s ({exc}); "
-                    "is `stringpose core` (or the Zenoh router) running and listening there?"
-                ) from None
-            time.sleep(0.2)
 
 
 # ---------------------------------------------------------------------------------------------------- reading

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -39,3 +40,27 @@ def open_session(
 ) -> zenoh.Session:
     """Open a session (see zenoh_config)."""
     return zenoh.open(zenoh_config(mode, connect, listen, config_file))
+
+
+def open_session_retrying(
+    mode: str,
+    connect: Sequence[str],
+    listen: Sequence[str],
+    config_file: str | Path | None,
+    timeout_s: float,
+) -> zenoh.Session:
+    """open_session, retried until ``timeout_s`` (a Zenoh client fails at once while its endpoint is not up yet).
+
+    Raises ConnectionError with a message that names the endpoints and says what to check.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_session(mode, connect, listen, config_file)
+        except Exception as exc:  # zenoh.ZError
+            if time.monotonic() >= deadline:
+                raise ConnectionError(
+                    f"no core answered on {', '.join(connect) or '(no endpoint)'} within {timeout_s:g} s ({exc}); "
+                    "is `stringpose core` (or the Zenoh router) running and listening there?"
+                ) from None
+            time.sleep(0.2)

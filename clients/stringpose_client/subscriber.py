@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .messages import DecodeError, Keys, PoseSample, decode_pose
-from .session import DEFAULT_ENDPOINT, open_session
+from .session import DEFAULT_ENDPOINT, open_session_retrying
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,9 @@ class PoseSubscriber:
         }
         self._last_seq: int | None = None
         self._own_session = session is None
-        self.session = session if session is not None else _open(mode, connect, listen, config_file, open_timeout_s)
+        if session is None:
+            session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
+        self.session = session
         self._declared: list[Any] = []
         try:
             self._declared.append(self.session.declare_subscriber(self.keys.pose, self._on_pose))
@@ -372,16 +374,3 @@ class PoseSubscriber:
         await asyncio.to_thread(self.close)
 
 
-def _open(mode: str, connect: Sequence[str], listen: Sequence[str], config_file: str | None, timeout_s: float):
-    """open_session, retried until ``timeout_s``: a Zenoh client fails at once when its endpoint is not up yet."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return open_session(mode, connect, listen, config_file)
-        except Exception as exc:  # zenoh.ZError
-            if time.monotonic() >= deadline:
-                raise ConnectionError(
-                    f"could not open a Zenoh {mode} session to {list(connect)} within {timeout_s} s ({exc}); "
-                    "is `stringpose core` (or the router) running and listening there?"
-                ) from None
-            time.sleep(0.2)
