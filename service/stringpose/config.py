@@ -170,6 +170,10 @@ class BoardConfig(_Model):
     noforward: bool = True
     # "full": the host library's whole real-time block; "short": only up to the last mapped ENC_DATA.
     read_mode: Literal["full", "short"] = "full"
+    # Reset sentinel: a spare encoder channel of each board (no string on it) holds a random marker written at
+    # homing; a board reset clears it, so every real-time block proves the board kept its counters. Turn it off
+    # only if every channel is wired (then a read outage longer than core.unverified_outage_unhome_ms unhomes).
+    reset_sentinel: bool = True
 
     @field_validator("host")
     @classmethod
@@ -210,6 +214,9 @@ class CoreConfig(_Model):
     max_rotation_deg: float = Field(25.0, gt=0, le=90)
     min_jacobian_sigma: float = Field(0.15, ge=0)  # NEAR_SINGULAR below this (see core.acquisition.Limits)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
+    # Homed without an armed reset sentinel (board.reset_sentinel off, or no spare channel): a read outage this
+    # long unhomes, because a board power-cycled within it cannot be told from one that kept its counters.
+    unverified_outage_unhome_ms: float = Field(20.0, gt=0)
 
 
 class EmulatorConfig(_Model):

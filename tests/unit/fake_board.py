@@ -30,6 +30,7 @@ class FakeBoardState:
     mode_count: int | None = None  # apply the mode to this many replies, then behave (None: forever)
     delay_s: float = 0.0
     nodes: tuple[int, ...] = (0,)  # nodes this endpoint answers for (a hub forwards to several)
+    preload_applies: bool = False  # an ENC_LOAD write sets that channel's position (else tests set it by hand)
 
 
 class FakeBoard(asyncio.DatagramProtocol):
@@ -93,6 +94,9 @@ class FakeBoard(asyncio.DatagramProtocol):
             return
         if req.tcode == codec.TCODE_QWRITE:
             self.writes.append((req.node, req.address, req.value))
+            ch, off = (req.address >> 4) & 0xF, req.address & 0xF
+            if self.s.preload_applies and ch and off == reg.OFF_ENC_LOAD:
+                self.s.positions[ch] = reg.position_from_enc_data(req.value)
             return
         if req.tcode == codec.TCODE_BWRITE:
             return

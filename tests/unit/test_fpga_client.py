@@ -51,8 +51,9 @@ async def test_block_read_full_and_short(board):
     board.s.positions[1:7] = [10, -20, 30, -40, 50, 60]
     board.s.index[3] = True
     board.s.overflow[6] = True
-    for mode, nbytes in (("full", 240), ("short", 72)):
-        c = await _client(board, read_mode=mode)
+    # short: through the last mapped ENC_DATA, or through channel 8 when it holds the reset sentinel
+    for mode, sentinel, nbytes in (("full", True, 240), ("short", True, 80), ("short", False, 72)):
+        c = await _client(board, read_mode=mode, reset_sentinel=sentinel)
         try:
             await c.identify()
             r = await c.read_block()

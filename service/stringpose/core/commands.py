@@ -194,6 +194,7 @@ def apply_calibration(acq: Acquisition, req: CalibrationRequest, prepared: Activ
 class HomingRequest:
     action: str
     offsets_counts: tuple[int, ...] | None = None
+    reset_sentinel: int | None = None  # set_offsets: the marker armed when homing began (see core.runtime)
 
 
 HOMING_ACTIONS = ("enter", "leave", "set_offsets", "clear")
@@ -201,15 +202,23 @@ HOMING_ACTIONS = ("enter", "leave", "set_offsets", "clear")
 
 def parse_homing(m: dict[str, Any]) -> HomingRequest:
     verb = "homing"
-    _only_keys(m, {"action", "offsets_counts"}, verb)
+    _only_keys(m, {"action", "offsets_counts", "reset_sentinel"}, verb)
     action = m.get("action")
     if action not in HOMING_ACTIONS:
         raise CommandError(f"{verb}: action must be one of {list(HOMING_ACTIONS)}, got {action!r}")
     off = m.get("offsets_counts")
+    marker = m.get("reset_sentinel")
     if action != "set_offsets":
-        if off is not None:
-            raise CommandError(f"{verb}: offsets_counts is only for action 'set_offsets', not {action!r}")
+        if off is not None or marker is not None:
+            raise CommandError(
+                f"{verb}: offsets_counts and reset_sentinel are only for action 'set_offsets', not {action!r}"
+            )
         return HomingRequest(action)
+    if marker is not None and (isinstance(marker, bool) or not isinstance(marker, int) or abs(marker) >= 1 << 23):
+        raise CommandError(
+            f"{verb}: reset_sentinel = {marker!r} is not a 24-bit signed position; pass the marker the core gave "
+            "in its reply to action 'enter' (or leave it out)"
+        )
     if not isinstance(off, list | tuple) or len(off) != N_LEGS:
         raise CommandError(f"{verb}: set_offsets needs offsets_counts, a list of 6 integers (counts), got {off!r}")
     for i, v in enumerate(off):
@@ -218,7 +227,7 @@ def parse_homing(m: dict[str, Any]) -> HomingRequest:
                 f"{verb}: offsets_counts[{i}] = {v!r} is not an integer count (|value| <= 2**40); "
                 "offsets are whole encoder counts: absolute_count = board_count + offset"
             )
-    return HomingRequest(action, tuple(int(v) for v in off))
+    return HomingRequest(action, tuple(int(v) for v in off), marker)
 
 
 def homing_state(acq: Acquisition) -> dict[str, Any]:

@@ -212,6 +212,7 @@ def build(settings, args: argparse.Namespace):
         publish_counts=core.publish_counts,
         range_mm=enc.range_mm,
         outage_unhome_ms=core.outage_unhome_ms,
+        unverified_outage_unhome_ms=core.unverified_outage_unhome_ms,
         identify_timeout_ms=b.timeout_ms,
         read_timeout_ms=read_timeout_ms,
         identify_retries=b.retries,

@@ -17,6 +17,17 @@ failed reads longer than ``reconnect_after_ms`` drops the link back to "connecti
 board was silent for longer than ``outage_unhome_ms``, or identifies differently, the homing offsets are cleared
 (the board may have been power-cycled: its counters restarted) -- samples are NOT_HOMED until homed again.
 
+Board resets and homing (the reset sentinel): a board power-cycled within a short outage comes back with every
+counter restarted at 0 wherever the strings were. Near the power-up pose nothing in the counts tells, and the
+old offsets would give valid poses millimetres off. So homing arms a reset sentinel: the client writes a random
+marker into a spare encoder channel (no string on it) and checks it in every real-time block, which carries
+every channel's ENC_DATA; a reset puts it back to the power-up value, and the client's ``on_reset`` clears the
+offsets before that very reading becomes a sample. ``homing enter`` arms a fresh marker and returns it; the
+control plane passes it back with ``set_offsets`` (refused if the board no longer reads it: it was reset during
+homing), and saves it with the offsets so a restarted core verifies the board before trusting them.
+``set_offsets`` without a marker arms a fresh one. Without an armed sentinel (``board.reset_sentinel`` off, or no
+spare channel) a read outage longer than ``unverified_outage_unhome_ms`` clears the homing instead.
+
 Commands arrive on Zenoh threads; a worker thread decodes and validates them (including building the new
 calibration's FK), then hands a closure to the loop, which applies it between two ticks and replies.
 """
@@ -42,11 +53,13 @@ from typing import Any
 
 from stringpose_client.messages import ENCODING, Keys, Status, encode_map, encode_status
 
+from ..fpga.client import BoardError
 from ..kinematics.geometry import Geometry
 from .acquisition import Acquisition, ActiveCalibration
 from .board import Board, board_info_dict
 from .commands import (
     CommandError,
+    HomingRequest,
     activate_calibration_steps,
     apply_calibration,
     apply_homing,
@@ -75,6 +88,7 @@ class CoreOptions:
     range_mm: float = 200.0
     reconnect_after_ms: float = 100.0
     outage_unhome_ms: float = 1000.0
+    unverified_outage_unhome_ms: float = 20.0
     identify_retry_ms: float = 200.0
     identify_timeout_ms: float = 20.0
     read_timeout_ms: float = 0.85  # the tick's read timeout: a reply handled later than this is stale
@@ -304,7 +318,7 @@ class Core:
             return self._on_loop(steps)
         if verb == "homing":
             req = parse_homing(m)
-            return self._on_loop(lambda: apply_homing(acq, req, self.opt.range_mm))
+            return self._on_loop(lambda: self._homing(req), board=req.action in ("enter", "set_offsets"))
         if verb == "tare":
             action = parse_tare(m)
             return self._on_loop(lambda: apply_tare(acq, action))
@@ -312,6 +326,87 @@ class Core:
             latches = parse_counters(m)
             return self._on_loop(lambda: self._counters_reply(latches), board=latches)
         raise CommandError(f"unknown command {verb!r}")
+
+    # ------------------------------------------------------------------ homing and the reset sentinel
+    def _sentinel_marker(self) -> int | None:
+        return getattr(self.board, "reset_sentinel_marker", None)
+
+    def _sentinel_capable(self) -> bool:
+        return bool(getattr(self.board, "reset_sentinel_capable", False))
+
+    def _homing(self, req: HomingRequest) -> Any:
+        """Apply a homing command, arming or verifying the board's reset sentinel first (see the module docs).
+
+        ``enter`` arms a fresh marker (the reply carries it as ``reset_sentinel``): a control plane that passes it
+        back with ``set_offsets`` proves the board was not reset between entering homing and the offsets. A
+        ``set_offsets`` with ``reset_sentinel`` is refused (nothing changed) when the board no longer reads that
+        marker; without one a fresh marker is armed first (the caller vouches for the offsets as of now)."""
+        acq = self.acq
+        if req.action not in ("enter", "set_offsets") or not self._sentinel_capable():
+            if req.reset_sentinel is not None and not self._sentinel_capable():
+                raise CommandError(
+                    "homing: reset_sentinel given, but this board has no reset sentinel "
+                    f"(link {self.link}, board.reset_sentinel off or no spare channel); send set_offsets without it"
+                )
+            r = apply_homing(acq, req, self.opt.range_mm)
+            if req.action == "set_offsets":
+                self.homing_lost_reason = ""
+            return {**r, "reset_sentinel": self._sentinel_marker()}
+        if self.link != "ok":
+            raise CommandError(f"homing: the board link is {self.link}; the reset sentinel needs the board -- retry")
+
+        async def run() -> dict[str, Any]:
+            b = self.board
+            try:
+                if req.action == "set_offsets" and req.reset_sentinel is not None:
+                    why = await b.verify_reset_sentinel(req.reset_sentinel)
+                    if why is not None:
+                        raise CommandError(f"homing: {why}; these offsets are void -- home the encoders again")
+                    marker = req.reset_sentinel
+                else:
+                    marker = await b.arm_reset_sentinel()
+            except BoardError as exc:
+                raise CommandError(f"homing: {exc}; nothing changed -- retry") from None
+            r = apply_homing(acq, req, self.opt.range_mm)
+            if req.action == "set_offsets":
+                if marker is not None and self._sentinel_marker() != marker:
+                    # the board reset while the command ran (a tick saw the sentinel change after it was checked)
+                    acq.clear_offsets()
+                    raise CommandError("homing: the board restarted while the offsets were applied; home again")
+                self.homing_lost_reason = ""
+            return {**r, "reset_sentinel": marker}
+
+        return run
+
+    def _unhome_if_unverified_outage(self, now_mono_ns: int) -> None:
+        """Homed with no armed reset sentinel: a read outage long enough to hide a power cycle voids the homing."""
+        last = self._last_ok_mono_ns
+        if not self.acq.homed or not last or self._sentinel_marker() is not None:
+            return
+        gap_ms = (now_mono_ns - last) / 1e6
+        if gap_ms > self.opt.unverified_outage_unhome_ms:
+            self.acq.clear_offsets()
+            self.homing_lost_reason = (
+                f"the board did not answer for {gap_ms:.0f} ms (> unverified_outage_unhome_ms "
+                f"{self.opt.unverified_outage_unhome_ms:g}) and has no armed reset sentinel, so a power cycle "
+                "cannot be ruled out -- home the encoders again"
+            )
+            log.warning("homing cleared: %s", self.homing_lost_reason)
+
+    def _spawn_board_task(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._board_tasks.add(task)
+        task.add_done_callback(self._board_tasks.discard)
+
+    async def _arm_sentinel_at_start(self) -> None:
+        """Started homed (--homing-offsets): arm the reset sentinel at the first identification."""
+        try:
+            marker = await self.board.arm_reset_sentinel()
+        except Exception as exc:  # noqa: BLE001 -- reported; the outage rule covers an unarmed homing
+            log.warning("could not arm the reset sentinel (%s); outages > %g ms will unhome", exc,
+                        self.opt.unverified_outage_unhome_ms)
+            return
+        log.info("reset sentinel armed (marker %s)", marker)
 
     async def _read_latches(self, attempts: int = 5, timeout_s: float = 0.003) -> dict[str, Any]:
         """The board's index latches, read beside the ticks (the client multiplexes transactions by tl).
@@ -355,6 +450,7 @@ class Core:
             "tared": self.acq.tare is not None,
             "length_jump_latched": self.acq.jump_latched,
             "homing_lost_reason": self.homing_lost_reason,
+            "reset_sentinel": self._sentinel_marker(),
             **counts_state(self.acq),
         }
         if not latches:
@@ -441,7 +537,10 @@ class Core:
             self._next_identify_ns = now + int(2e9)
             log.error("board has %d encoder channels; six strings need a DQLA (8) or two QLA boards", n_ch)
             return
+        first = not self.board_info
         self.board_info = new_info
+        if first and self.acq.homed and self._sentinel_capable() and self._sentinel_marker() is None:
+            self._spawn_board_task(self._arm_sentinel_at_start())
         self.acq.board_identified = True
         self.acq.reset_references(keep_latch=True)
         self._fail_streak = 0
@@ -543,6 +642,7 @@ class Core:
                 self._last_ok_mono_ns = block.t_mono_ns
             else:
                 self._fail_streak += 1
+                self._unhome_if_unverified_outage(block.t_mono_ns)
                 if self._fail_streak * self.period_ns > self.opt.reconnect_after_ms * 1e6:
                     self.link = "connecting"
                     self.acq.board_identified = False
@@ -556,6 +656,7 @@ class Core:
             )
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
+            self._unhome_if_unverified_outage(now)
             self._start_identify(now)
         # ---- slack work
         self.lateness_win.add(lateness)

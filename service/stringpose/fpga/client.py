@@ -34,6 +34,13 @@ Board reset detection (what signals it)
     2. A reply after a silence longer than ``reset_silence_ms``: the board may have been power-cycled; the
        client re-identifies in the background and flags a reset if hardware, firmware, board id or channel
        count changed, or if (1) fires on the first reading.
+    3. The reset sentinel (``arm_reset_sentinel``): a spare encoder channel of each board (one with no string
+       on it; the highest free channel, 7-8 on a DQLA) is preloaded with a random marker far from the power-up
+       value. Nothing moves that counter, and a board reset puts it back to the power-up value, so once armed,
+       every real-time block (which carries every channel's ENC_DATA) proves the board was not reset since
+       the marker was written -- on the very reading after a power cycle, however short the outage was and
+       wherever the strings were. Checks (1) and (2) cannot see a fast power cycle near the power-up pose.
+       A board with no spare channel (two QLAs with 4+2 legs on one) has no sentinel (``reset_sentinels``).
     On a reset the client restarts unwrapping from the board's values, bumps ``stats['resets']``, sets
     ``BlockRead.reset`` on that reading and calls ``on_reset(node, reason)`` if given. Homing offsets are
     void after a reset: the caller must re-home.
@@ -49,6 +56,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ipaddress
+import secrets
 import socket
 import struct
 import time
@@ -77,6 +85,9 @@ _U32_FROM = struct.Struct(">I").unpack_from
 _TS_STATUS = struct.Struct(">II")
 TL_QUARANTINE_S = 0.5
 RESET_ZERO_TOL = 2
+# reset-sentinel markers: |marker| in [2^21, 2^21 + 2^22), far from the power-up value 0 and from the 24-bit wrap
+SENTINEL_MIN_ABS = 1 << 21
+SENTINEL_SPAN = 1 << 22
 
 # tl states
 _FREE, _PENDING, _DONE, _EXPIRED = 0, 1, 2, 3
@@ -132,6 +143,7 @@ class BlockRead:
     t_ns / t_mono_ns: time.time_ns() / time.monotonic_ns() when the (last) reply arrived, or at failure
     status:        STATUS quadlet of the first board
     reset:         a board reset was detected at this reading (counts restarted from the board's values)
+    sentinel_lost: that reset was detected by the reset sentinel (its channel no longer reads the marker)
     attempts:      requests sent for this read (1 + retries used)
     """
 
@@ -146,6 +158,7 @@ class BlockRead:
     t_mono_ns: int = 0
     status: int = 0
     reset: bool = False
+    sentinel_lost: bool = False
     attempts: int = 0
 
 
@@ -177,6 +190,9 @@ class _Board:
         self.block_requests: list[bytes] = []
         self.enc_offsets: list[tuple[int, int]] = []  # (leg, byte offset of its ENC_DATA in the reply)
         self.last_reply_mono = 0.0
+        self.sentinel_channel: int | None = None  # spare channel holding the reset-sentinel marker
+        self.sentinel_offset = 0  # byte offset of its ENC_DATA in the reply
+        self.sentinel_marker: int | None = None  # armed marker (signed position), None when not armed
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -210,6 +226,7 @@ class BoardClient:
     max_step_counts: a per-read step larger than this counts as a jump (and feeds reset detection)
     reset_silence_ms: re-identify after a reply follows this long a silence
     on_reset:      callback(node, reason) on a detected board reset
+    reset_sentinel: use a spare channel per board as a reset sentinel (see "Board reset detection")
     """
 
     def __init__(
@@ -230,6 +247,7 @@ class BoardClient:
         max_step_counts: int = 2000,
         reset_silence_ms: float = 1000.0,
         on_reset: Callable[[int, str], None] | None = None,
+        reset_sentinel: bool = True,
     ) -> None:
         if len(channels) != N_LEGS or len(directions) != N_LEGS or (nodes is not None and len(nodes) != N_LEGS):
             raise BoardConfigError(f"board channel map needs 6 channels, 6 directions and 6 nodes (or none); got "
@@ -261,6 +279,7 @@ class BoardClient:
         self.max_step_counts = int(max_step_counts)
         self.reset_silence_s = reset_silence_ms / 1000.0
         self.on_reset = on_reset
+        self.reset_sentinel = bool(reset_sentinel)
         self._addresses = dict(addresses or {})
 
         order = list(dict.fromkeys(legs_nodes))  # nodes in order of first leg
@@ -302,7 +321,7 @@ class BoardClient:
         params: dict[str, Any] = dict(host=board.host, port=board.port, node=board.node, timeout_ms=board.timeout_ms,
                                       retries=board.retries, channels=board.channels, nodes=board.nodes,
                                       directions=board.directions, index_mode=board.index_mode)
-        for opt in ("noforward", "read_mode"):
+        for opt in ("noforward", "read_mode", "reset_sentinel"):
             if getattr(board, opt, None) is not None:
                 params[opt] = getattr(board, opt)
         addrs = getattr(board, "addresses", None)
@@ -409,6 +428,7 @@ class BoardClient:
                                                     index_live=self._last.index_live.copy(),
                                                     enc_overflow=self._last.enc_overflow.copy())
         res.reset = False
+        res.sentinel_lost = False
         self._stats["block_reads"] += 1
         boards = self._boards
         if len(boards) == 1:
@@ -492,6 +512,85 @@ class BoardClient:
             else:
                 latched[i] = pos
         return counter, latched * self.directions
+
+    @property
+    def reset_sentinels(self) -> dict[int, dict[str, int | None]]:
+        """node -> {"channel": spare channel or None, "marker": armed marker or None} (after identify)."""
+        return {b.node: {"channel": b.sentinel_channel, "marker": b.sentinel_marker} for b in self._boards}
+
+    @property
+    def reset_sentinel_marker(self) -> int | None:
+        """The marker armed on every board, or None when some board has no armed sentinel."""
+        markers = {b.sentinel_marker for b in self._boards}
+        if len(markers) != 1:
+            return None
+        return next(iter(markers))
+
+    @property
+    def reset_sentinel_capable(self) -> bool:
+        """Every board has a spare channel for a reset sentinel (after identify)."""
+        return self._identified and all(b.sentinel_channel is not None for b in self._boards)
+
+    async def _sentinel_positions(self) -> list[int]:
+        """The position each board's sentinel channel reads now (quadlet reads); BoardError if one fails."""
+        out = []
+        for b in self._boards:
+            assert b.sentinel_channel is not None
+            q = await self.read_quadlet(b.node, reg.address(b.sentinel_channel, reg.OFF_ENC_DATA))
+            if q is None:
+                raise BoardError(f"no reply from board node {b.node} reading its reset-sentinel channel "
+                                 f"{b.sentinel_channel}")
+            out.append((q & _MASK24) - _MID)
+        return out
+
+    async def arm_reset_sentinel(self, attempts: int = 3) -> int | None:
+        """Write a fresh random marker to every board's sentinel channel, confirm it reads back, and check every
+        later block against it -> the marker; None when some board has no spare channel (nothing armed).
+
+        From then on a reading whose sentinel is not the marker is a board reset (``on_reset``). Raises
+        BoardError when the marker cannot be confirmed (the write is unacknowledged, so it is read back)."""
+        self._require_open()
+        if not self.reset_sentinel_capable:
+            return None
+        marker = SENTINEL_MIN_ABS + secrets.randbelow(SENTINEL_SPAN)
+        if secrets.randbelow(2):
+            marker = -marker
+        for b in self._boards:
+            b.sentinel_marker = None
+        seen: list[int] = []
+        for _ in range(attempts):
+            for b in self._boards:
+                assert b.sentinel_channel is not None
+                await self.write_quadlet(b.node, reg.address(b.sentinel_channel, reg.OFF_ENC_LOAD),
+                                         reg.preload_from_position(marker))
+            try:
+                seen = await self._sentinel_positions()
+            except BoardError:
+                continue
+            if all(v == marker for v in seen):
+                for b in self._boards:
+                    b.sentinel_marker = marker
+                return marker
+        raise BoardError(f"the reset-sentinel marker {marker} did not read back from the spare channel(s) "
+                         f"{[b.sentinel_channel for b in self._boards]} after {attempts} attempts (read {seen}): "
+                         "is something connected there? set board.reset_sentinel false if so")
+
+    async def verify_reset_sentinel(self, marker: int) -> str | None:
+        """Check that every board's sentinel channel still reads ``marker`` (written before, perhaps by an earlier
+        client) -> None, and arm it; else the reason the board must be taken as reset (nothing armed).
+        Raises BoardError when a board does not answer."""
+        self._require_open()
+        if not self.reset_sentinel_capable:
+            return "the board has no spare encoder channel for a reset sentinel"
+        seen = await self._sentinel_positions()
+        bad = [(b, v) for b, v in zip(self._boards, seen, strict=True) if v != marker]
+        if bad:
+            b, v = bad[0]
+            return (f"board node {b.node}'s reset sentinel (channel {b.sentinel_channel}) reads {v}, not the marker "
+                    f"{marker}: the board restarted since the marker was written")
+        for b in self._boards:
+            b.sentinel_marker = marker
+        return None
 
     async def read_quadlet(self, node: int, address: int) -> int | None:
         """Quadlet read with timeout and bounded retries -> value, or None (counted in stats)."""
@@ -698,12 +797,19 @@ class BoardClient:
                                    f"node {b.node}, a {info.hardware_name} with {usable} encoder channels: fix "
                                    "board.channels (or board.nodes for two QLA boards)")
         layout = reg.BlockLayout(info.n_motors, info.n_encoders)
-        quads = info.block_quadlets if self.read_mode == "full" else layout.quadlets_through_enc_data(max(chans))
+        spare = [c for c in range(1, usable + 1) if c not in chans] if self.reset_sentinel else []
+        if b.sentinel_channel not in spare:  # keep the channel over a re-identify (an armed marker lives there)
+            b.sentinel_channel = spare[-1] if spare else None
+            b.sentinel_marker = None
+        last = max(chans + ([b.sentinel_channel] if b.sentinel_channel else []))
+        quads = info.block_quadlets if self.read_mode == "full" else layout.quadlets_through_enc_data(last)
         b.nbytes = 4 * quads
         b.block_requests = [codec.encode_block_read(b.node, tl, 0, b.nbytes, noforward=self.noforward)
                             for tl in range(64)]
         b.enc_offsets = [(leg, codec.BRESPONSE_HEADER + 4 * layout.enc_data_index(self.channels[leg]))
                          for leg in b.legs]
+        if b.sentinel_channel is not None:
+            b.sentinel_offset = codec.BRESPONSE_HEADER + 4 * layout.enc_data_index(b.sentinel_channel)
         b.last_reply_mono = time.monotonic()
 
     def _apply_block(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
@@ -724,6 +830,16 @@ class BoardClient:
         n_big = 0
         all_zero = True
         any_have = False
+        lost = ""
+        marker = b.sentinel_marker
+        if marker is not None:
+            (q,) = unpack(data, b.sentinel_offset)
+            if (q & _MASK24) - _MID != marker:
+                lost = (f"its reset sentinel (channel {b.sentinel_channel}) reads {(q & _MASK24) - _MID}, not the "
+                        f"marker {marker} written to it: the board restarted")
+                b.sentinel_marker = None
+                for leg in b.legs:  # restart the unwrapping at the board's values
+                    have[leg] = False
         new: list[tuple[int, int, int, bool]] = []  # (leg, pos, step, restart)
         for leg, off in b.enc_offsets:
             (q,) = unpack(data, off)
@@ -770,7 +886,10 @@ class BoardClient:
                 pend[leg] = None
             raw[leg] = pos
             out[leg] = cont[leg]
-        if reset:
+        if lost:
+            res.sentinel_lost = True
+            self._mark_reset(b, lost, res)
+        elif reset:
             self._mark_reset(b, "counters jumped back to the power-up value", res)
         elif silent:
             self._spawn(self._recheck_identity(b))
