@@ -123,10 +123,12 @@ CASES = [
     Case("encoder slip 400 counts on string 2", {"kind": "glitch", "persistent": True, "legs": [1],
          "jump_counts": 400}, 0.5, F.LENGTH_JUMP, rehome=True, note="lost counts: latched until re-homed"),
     Case("board power-cycled, down 300 ms (< outage_unhome_ms)", {"down_ms": 300}, 0.5,
-         F.NOT_HOMED, verb="power_cycle", rehome=True, latches=False, allowed=F.BOARD_TIMEOUT | F.LENGTH_JUMP,
-         known_bug="the core keeps its homing offsets over a board reset when the board is silent for less than "
-                   "outage_unhome_ms and its counters were within max_step of zero before (the board powered up "
-                   "near the current pose): valid samples up to ~1 mm off the truth follow. See docs/reliability.md"),
+         F.NOT_HOMED, verb="power_cycle", rehome=True, latches=True, allowed=F.BOARD_TIMEOUT | F.LENGTH_JUMP,
+         note="caught by the reset sentinel on the first reading after the outage (was a known bug: valid poses "
+              "up to 5 mm off, because the counts alone cannot tell a reset near the power-up pose)"),
+    Case("board power-cycled, back at once (down 0 ms)", {"down_ms": 0}, 0.3,
+         F.NOT_HOMED, verb="power_cycle", rehome=True, latches=True, allowed=F.BOARD_TIMEOUT | F.LENGTH_JUMP,
+         note="no outage at all: no read fails, only the reset sentinel can tell"),
     Case("string 3 detached", {"kind": "detach", "leg": 2}, 0.5, STRING_FAULT, rehome=True, settle_s=1.2,
          note="re-homed once the string is let out to the helmet again (100 mm/s): a string moving on its own is "
               "indistinguishable from helmet motion with six strings"),
@@ -354,10 +356,10 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     assert len(background) <= max(10, 0.3 * len(window)), (case.name, "host too loaded?", len(background))
     assert len(unexplained) <= max(2, 0.005 * len(window)), (
         case.name, len(unexplained), [flag_names(s.flags) for s in unexplained[:10]])
-    if case.fault and case.fault["kind"] == "duplicate":  # every duplicate was recognized and discarded
+    if case.fault and case.fault.get("kind") == "duplicate":  # every duplicate was recognized and discarded
         assert injected.get("duplicated", 0) > 0, injected
         assert board_delta["duplicates"] >= 0.95 * injected["duplicated"], (injected, board_delta)
-    if case.fault and case.fault["kind"] == "delay":
+    if case.fault and case.fault.get("kind") == "delay":
         assert board_delta["late"] + board_delta["stale_tl"] > 0, board_delta  # the late replies were discarded
     return result
 

@@ -119,3 +119,14 @@ def test_state_file_round_trip(tmp_path):
     assert f.load() is None
     f.drop()
     assert f.load() is None
+
+
+def test_saved_homing_keeps_its_reset_sentinel_through_the_file(tmp_path):
+    f = HomingStateFile(tmp_path, "rig1")
+    f.save(_saved(reset_sentinel=-3141592))
+    assert f.load().reset_sentinel == -3141592
+    f.save(_saved())
+    assert f.load().reset_sentinel is None
+    old = _saved().to_dict()
+    del old["reset_sentinel"]  # a file written before the sentinel existed still loads
+    assert HomingState.from_dict(old).reset_sentinel is None

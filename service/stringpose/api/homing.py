@@ -19,6 +19,11 @@ wrong. ``board_reset_reason`` compares a fresh counters reply with the fingerpri
 
 Without latch data (a stock board whose core does not report latches) nothing can prove the board kept its
 counters, so the saved homing is not trusted: a wrong pose must never be valid.
+
+The reset sentinel (see ``stringpose.core.runtime``) is the stronger proof and works on stock boards too: the
+core arms a random marker in a spare channel when homing begins and returns it; it is saved here
+(``reset_sentinel``) and sent back with the offsets after a core restart, and the core refuses them when the
+board no longer reads it. A saved homing with a marker therefore needs no latch fingerprint.
 """
 
 from __future__ import annotations
@@ -75,6 +80,7 @@ class HomingState:
     latch_counter: tuple[int, ...] | None
     latched_counts: tuple[int, ...] | None
     job_id: str = ""
+    reset_sentinel: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -84,6 +90,7 @@ class HomingState:
             "latch_counter": None if self.latch_counter is None else list(self.latch_counter),
             "latched_counts": None if self.latched_counts is None else list(self.latched_counts),
             "job_id": self.job_id,
+            "reset_sentinel": self.reset_sentinel,
         }
 
     @classmethod
@@ -99,6 +106,7 @@ class HomingState:
             latch_counter=None if lc is None else tuple(int(v) for v in lc),
             latched_counts=None if lv is None else tuple(int(v) for v in lv),
             job_id=str(d.get("job_id", "")),
+            reset_sentinel=None if d.get("reset_sentinel") is None else int(d["reset_sentinel"]),
         )
 
 

@@ -170,6 +170,18 @@ class RigService:
             if list(reply.get("offsets_counts") or []) == list(saved.offsets_counts):
                 return "core already homed with the saved offsets"
             return "core already homed (with other offsets); saved homing left alone"
+        if saved.reset_sentinel is not None:
+            # the core checks the board still holds the marker armed when homing began, before it takes the offsets
+            try:
+                await self.link.core_command("homing", {"action": "set_offsets", "offsets_counts": list(
+                    saved.offsets_counts), "reset_sentinel": saved.reset_sentinel})
+            except CoreRefused as exc:
+                if str(exc).rstrip().endswith("-- retry"):  # the board did not answer: nothing proven either way
+                    return f"saved homing kept but NOT re-sent: {exc}; restart the core to retry, or home again"
+                self.homing_file.drop()
+                log.warning("saved homing dropped: %s", exc)
+                return f"saved homing dropped: {exc}; home again (POST /api/v1/homing)"
+            return "saved homing offsets re-sent (the board still holds its reset sentinel)"
         info = reply.get("board_info") or {}
         if lat is None and info.get("has_index_latch", True) and saved.latch_counter is not None:
             # a latch board whose latches did not read just now: nothing is proven either way; keep the saved
@@ -223,7 +235,9 @@ class RigService:
             why = before.get("latches_error") or "the counters reply has no latch_counter/latched_counts"
             raise JobFailed(f"the core cannot read the index latches ({why}); homing needs them")
         lc0 = latches0[0]
-        await guarded(link, epoch, link.core_command("homing", {"action": "enter"}), "entering homing mode")
+        entered_reply = await guarded(link, epoch, link.core_command("homing", {"action": "enter"}),
+                                      "entering homing mode")
+        marker = entered_reply.get("reset_sentinel") if isinstance(entered_reply, dict) else None
         entered = True
         gesture_task: asyncio.Task | None = None
         try:
@@ -297,7 +311,8 @@ class RigService:
             await guarded(
                 link,
                 epoch,
-                link.core_command("homing", {"action": "set_offsets", "offsets_counts": [int(v) for v in offsets]}),
+                link.core_command("homing", {"action": "set_offsets", "offsets_counts": [int(v) for v in offsets],
+                                             **({} if marker is None else {"reset_sentinel": int(marker)})}),
                 "sending the offsets",
             )
             await guarded(link, epoch, link.core_command("homing", {"action": "leave"}), "leaving homing mode")
@@ -310,6 +325,7 @@ class RigService:
                 latch_counter=None if lat_after is None else tuple(int(v) for v in lat_after[0]),
                 latched_counts=None if lat_after is None else tuple(int(v) for v in lat_after[1]),
                 job_id=job.id,
+                reset_sentinel=None if marker is None else int(marker),
             )
             self.homing_file.save(state)
             counts = after.get("counts") or [0] * 6
