@@ -314,6 +314,10 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         "note": case.note,
         "known_bug": case.known_bug,
     }
+    earlier = [r for r in rig.results if r["fault"] == case.name]
+    for r in earlier:  # a rerun replaces the failed attempt (kept, for the report, under "earlier_attempts")
+        rig.results.remove(r)
+    result["earlier_attempts"] = [{k: r[k] for k in ("truth", "flags_seen", "recover_ms")} for r in earlier]
     rig.results.append(result)
     if check.violations:  # keep the evidence: every sample of the case, for analysis
         dump = rig.tmp / f"violations-{len(rig.results):02d}.jsonl"
@@ -421,5 +425,8 @@ def format_table(results: list[dict]) -> str:
         mx = r["truth"]["max_mm"]
         lines.append(f"{r['fault'][:54]:54s} {r['samples']:7d} {r['affected']:8d} {inj:9d} {det:>9s} {rec:>10s} "
                      f"{'-' if mx is None else f'{mx:.3f}':>10s}  {r['flags_seen']}")
+        for e in r.get("earlier_attempts", []):
+            lines.append(f"{'  (failed attempt, rerun)':54s} violations {e['truth']['violations']}, max err "
+                         f"{e['truth']['max_mm']} mm, flags {e['flags_seen']}")
     lines.append("(R): recovered after re-homing, as designed for faults that make the readings untrustworthy")
     return "\n".join(lines)

@@ -65,6 +65,8 @@ async def test_a_power_cycle_near_the_power_up_pose_is_caught_by_the_sentinel(bo
         # power cycle: every counter, the spare channel's too, restarts at 0; the strings moved a little since
         board.s.positions[1:9] = [3, -2, 1, 0, 4, -1, 0, 0]
         r = await c.read_block()
+        assert not r.ok and r.error == "malformed" and not resets  # first mismatch: discarded, to be confirmed
+        r = await c.read_block()
         assert r.ok and r.reset and r.sentinel_lost
         assert r.counts.tolist() == [3, -2, 1, 0, 4, -1]  # unwrapping restarted at the board's values
         assert resets and resets[0][0] == 0 and "reset sentinel" in resets[0][1] and "restarted" in resets[0][1]
@@ -145,7 +147,28 @@ async def test_the_armed_marker_survives_a_re_identify(board):
         await c.identify()  # the core re-identifies after an outage
         assert c.reset_sentinel_marker == marker
         board.s.positions[8] = 0
+        await c.read_block()
         r = await c.read_block()
         assert r.reset and r.sentinel_lost
+    finally:
+        await c.close()
+
+
+async def test_a_one_reading_sentinel_glitch_is_discarded_not_a_reset(board):
+    """Replies carry no CRC: a flipped bit in the sentinel's quadlet must not unhome the rig."""
+    resets = []
+    c = await _client(board, on_reset=lambda node, why: resets.append(why))
+    try:
+        marker = await c.arm_reset_sentinel()
+        board.s.positions[1:7] = [10, 20, 30, 40, 50, 60]
+        assert (await c.read_block()).ok
+        board.s.positions[8] = marker ^ (1 << 5)
+        board.s.positions[1:7] = [11, 21, 31, 41, 51, 61]
+        r = await c.read_block()
+        assert not r.ok and r.error == "malformed" and r.counts.tolist() == [10, 20, 30, 40, 50, 60]
+        board.s.positions[8] = marker
+        r = await c.read_block()
+        assert r.ok and not r.reset and r.counts.tolist() == [11, 21, 31, 41, 51, 61]
+        assert not resets and c.stats["sentinel_glitches"] == 1 and c.reset_sentinel_marker == marker
     finally:
         await c.close()

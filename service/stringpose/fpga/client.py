@@ -41,6 +41,8 @@ Board reset detection (what signals it)
        the marker was written -- on the very reading after a power cycle, however short the outage was and
        wherever the strings were. Checks (1) and (2) cannot see a fast power cycle near the power-up pose.
        A board with no spare channel (two QLAs with 4+2 legs on one) has no sentinel (``reset_sentinels``).
+       A mismatch must be confirmed by the next reading: a reply with a flipped bit there (replies carry no
+       CRC) is discarded as malformed (``sentinel_glitches``) instead of unhoming the rig for nothing.
     On a reset the client restarts unwrapping from the board's values, bumps ``stats['resets']``, sets
     ``BlockRead.reset`` on that reading and calls ``on_reset(node, reason)`` if given. Homing offsets are
     void after a reset: the caller must re-home.
@@ -193,6 +195,7 @@ class _Board:
         self.sentinel_channel: int | None = None  # spare channel holding the reset-sentinel marker
         self.sentinel_offset = 0  # byte offset of its ENC_DATA in the reply
         self.sentinel_marker: int | None = None  # armed marker (signed position), None when not armed
+        self.sentinel_suspect = False  # the previous reading's sentinel did not match (confirm or forget)
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -209,7 +212,7 @@ class _Endpoint(asyncio.DatagramProtocol):
 StatsKeys = (
     "sent", "received", "block_reads", "quadlet_reads", "quadlet_writes", "ok_reads", "failed_reads",
     "timeouts", "retries", "malformed", "dropped", "stale_tl", "duplicates", "late", "foreign", "send_errors",
-    "socket_errors", "resets", "jumps", "identify",
+    "socket_errors", "resets", "jumps", "identify", "sentinel_glitches",
 )
 
 
@@ -570,6 +573,7 @@ class BoardClient:
             if all(v == marker for v in seen):
                 for b in self._boards:
                     b.sentinel_marker = marker
+                    b.sentinel_suspect = False
                 return marker
         raise BoardError(f"the reset-sentinel marker {marker} did not read back from the spare channel(s) "
                          f"{[b.sentinel_channel for b in self._boards]} after {attempts} attempts (read {seen}): "
@@ -590,6 +594,7 @@ class BoardClient:
                     f"{marker}: the board restarted since the marker was written")
         for b in self._boards:
             b.sentinel_marker = marker
+            b.sentinel_suspect = False
         return None
 
     async def read_quadlet(self, node: int, address: int) -> int | None:
@@ -835,11 +840,17 @@ class BoardClient:
         if marker is not None:
             (q,) = unpack(data, b.sentinel_offset)
             if (q & _MASK24) - _MID != marker:
+                if not b.sentinel_suspect:  # maybe a corrupted reply: discard it, the next reading decides
+                    b.sentinel_suspect = True
+                    return False
                 lost = (f"its reset sentinel (channel {b.sentinel_channel}) reads {(q & _MASK24) - _MID}, not the "
-                        f"marker {marker} written to it: the board restarted")
+                        f"marker {marker} written to it, twice: the board restarted")
                 b.sentinel_marker = None
                 for leg in b.legs:  # restart the unwrapping at the board's values
                     have[leg] = False
+            elif b.sentinel_suspect:
+                self._stats["sentinel_glitches"] += 1
+            b.sentinel_suspect = False
         new: list[tuple[int, int, int, bool]] = []  # (leg, pos, step, restart)
         for leg, off in b.enc_offsets:
             (q,) = unpack(data, off)
