@@ -104,7 +104,12 @@ async def test_identify_and_block_read(emu):
 async def test_short_read_mode(emu):
     async with emu.client(read_mode="short") as c:
         await c.identify()
-        assert c.block_nbytes == {BOARD_ID: 4 * 18}
+        assert c.block_nbytes == {BOARD_ID: 4 * 20}  # through channel 8's ENC_DATA: the reset sentinel
+        r = await c.read_block()
+        assert r.ok
+    async with emu.client(read_mode="short", reset_sentinel=False) as c:
+        await c.identify()
+        assert c.block_nbytes == {BOARD_ID: 4 * 18}  # through channel 6's ENC_DATA, the last string
         r = await c.read_block()
         assert r.ok
 
