@@ -6,9 +6,17 @@ the level of each string's length:
 
 * Homing gesture (``start_homing``): the operator unhooks each string, lets it be drawn back towards the encoder
   body until it is ``margin_mm`` below its first index pulse, holds ``hold_s`` and lets it out again to its
-  attachment point. The length follows ``pose_length(t) - r(t)`` where the retraction ``r(t)`` ramps up at
-  ``speed_mm_s``, holds, and ramps back to 0: every first index pulse is passed twice (down and up). All
-  strings move together (each with its own depth), or one after the other with ``sequential``.
+  attachment point. Once unhooked, the string no longer follows the helmet: its length is the operator's hand,
+  an absolute cap ``c(t)`` that ramps from the length at the start down to the low point at ``speed_mm_s``,
+  holds, and ramps up again; the length is ``min(pose_length(t), c(t))``, so the string is hooked on again
+  where the rising cap meets the (moving) attachment point. Every first index pulse is passed twice (down and
+  up) whatever the helmet does meanwhile (a walking subject moves a string's attachment by up to ~15 mm). The
+  gesture counts as finished when every cap is ``rehook_mm`` above the string's length at the start (more than
+  any head motion moves it); the cap keeps rising to the end of travel and is then dropped. All strings move
+  together (each with its own depth), or one after the other with ``sequential``.
+  (Until 2026-12 the retraction was relative, ``pose_length(t) - r(t)``: with the walking motion the low point
+  moved with the head by up to ~±10 mm, more than the 3 mm margin, and strings 4 and 5 missed their index in
+  about one gesture in ten -- the compose test's homing time-outs.)
 * Detach (``detach``): the string comes off the helmet and its spring reels it in: the length falls at
   ``speed_mm_s`` (fast) to ``min_len_mm`` (the string stop, ~0) and stays there whatever the pose does.
   ``reattach`` lets it out again at a finite speed until it meets its attachment point, then it follows the
@@ -70,7 +78,9 @@ class StringEvents:
             L = out[i]
             r = self._retract[i]
             if r is not None:
-                L -= r.at(t_s)
+                cap = r.at(t_s)
+                if cap < L:
+                    L = cap
             d = self._detached[i]
             if d is not None:
                 L = d.at(t_s)
@@ -104,7 +114,7 @@ class StringEvents:
         """Forget ramps that have ended and returned to 'follow the pose'."""
         for i in range(N):
             r = self._retract[i]
-            if r is not None and t_s >= r.end and r.v[-1] == 0.0:
+            if r is not None and t_s >= r.end:  # the gesture's cap has risen to the end of travel
                 self._retract[i] = None
             c = self._reattach[i]
             if c is not None and t_s >= c.end:
@@ -114,9 +124,10 @@ class StringEvents:
     # ---------------------------------------------------------------- commands
     def start_homing(self, t_s: float, current_lengths: list[float], low_mm: list[float], *,
                      speed_mm_s: float = 30.0, hold_s: float = 0.2, sequential: bool = False,
-                     legs: list[int] | None = None) -> float:
+                     legs: list[int] | None = None, rehook_mm: float = 25.0) -> float:
         """Start the homing gesture now; returns its duration (s). ``current_lengths`` are the pose-driven
-        lengths now; each string goes down to ``low_mm[i]`` and back."""
+        lengths now; each string's cap goes down from there to ``low_mm[i]`` (absolute), holds and rises again;
+        the gesture ends when every cap is ``rehook_mm`` above its start (see the module docstring)."""
         if not 0.0 < speed_mm_s <= 1000.0:
             raise ValueError(f"homing gesture: speed_mm_s must be in (0, 1000], got {speed_mm_s}")
         if not 0.0 <= hold_s <= 10.0:
@@ -129,16 +140,22 @@ class StringEvents:
             raise ValueError(f"homing gesture: string(s) {busy} are detached; clear the detach fault first")
         t = t_s
         end = t_s
+        top = self.max_len_mm
         for i in legs:
-            depth = max(0.0, current_lengths[i] - low_mm[i])
-            ramp_s = depth / speed_mm_s
-            knots = [(t, 0.0), (t + ramp_s, depth), (t + ramp_s + hold_s, depth), (t + 2 * ramp_s + hold_s, 0.0)]
+            start = current_lengths[i]
+            low = min(low_mm[i], start)
+            down_s = (start - low) / speed_mm_s
+            rehook_s = (start + rehook_mm - low) / speed_mm_s
+            up_s = max(top - low, start + rehook_mm - low) / speed_mm_s
+            t_up = t + down_s + hold_s
+            knots = [(t, start), (t + down_s, low), (t_up, low), (t_up + up_s, max(top, start + rehook_mm))]
             # strictly increasing knot times (a zero-depth string still gets a valid ramp)
             knots = [(k[0] + 1e-9 * n, k[1]) for n, k in enumerate(knots)]
             self._retract[i] = _Ramp(knots)
-            end = max(end, knots[-1][0])
+            leg_end = t_up + rehook_s + 3e-9
+            end = max(end, leg_end)
             if sequential:
-                t = knots[-1][0]
+                t = leg_end
         self.gesture_end_s = end
         self.gestures += 1
         self._recount()
