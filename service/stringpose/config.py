@@ -226,6 +226,8 @@ class EmulatorConfig(_Model):
     replay_loop: bool = True
     walk: dict[str, float] = {}  # WalkParams overrides (step_hz, bob_mm, sway_mm, ...)
     index_halfwidth_counts: int = Field(2, ge=0, le=100)  # live I level high within this many counts
+    # true: the stringpose index-latch extension (0xD latch, 0xE id); false: a stock board (live I bit only)
+    index_latch: bool = True
     tick_hz: float = Field(1000.0, ge=10.0, le=10000.0)  # model knots + truth publishing rate
     # pose of the ring (B) frame in the robot base (R) frame, [t_mm(3), euler_zyx_rad(3)]: the fixed T_R_B
     robot_registration_pose: tuple[float, float, float, float, float, float] = (-300.0, 250.0, 150.0,

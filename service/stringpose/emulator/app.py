@@ -15,6 +15,7 @@ see ``COMMAND_HELP``.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -162,7 +163,7 @@ class Emulator:
         self.seed = cfg.seed if seed is None else seed
         self.clock_ns = clock_ns
         geometry = load_geometry(cfg.true_geometry)
-        enc = settings.rig.encoder.to_spec()
+        enc = dataclasses.replace(settings.rig.encoder.to_spec(), index_halfwidth_counts=cfg.index_halfwidth_counts)
         self.rig = RigModel(geometry, encoder=enc, noise_mm=cfg.noise_mm, robot_error_mm=cfg.robot_error_mm,
                             seed=self.seed)
         now = clock_ns()
@@ -173,7 +174,7 @@ class Emulator:
         self.twin = RigTwin(self.rig, self.robot, epoch_ns=now)
         self.board = DqlaBoard(self.twin, enc, channels=settings.board.channels, directions=settings.board.directions,
                                board_id=cfg.board_id, node=cfg.node, noise_mm=cfg.noise_mm,
-                               index_halfwidth_counts=cfg.index_halfwidth_counts, ip_address=cfg.host
+                               has_index_latch=cfg.index_latch, ip_address=cfg.host
                                if _is_ipv4(cfg.host) else "127.0.0.1", seed=self.seed + 3, clock_ns=clock_ns)
         self.faults = ReplyFaults(seed=self.seed + 5)
         self.glitch: dict[str, Any] = {}

@@ -29,12 +29,20 @@ live levels A/B (from the count's quadrature phase) and I, and the sticky overfl
 24-bit range since the last preload).
 
 Index pulses (rig model: 3 per encoder, 4000 counts apart, first at ``first_index_mm``): the live I level is
-high while the noiseless count is within ``index_halfwidth_counts`` of an index count, so a stock-mode poller
-at 1 kHz can see it at homing speeds. The latch captures the board position *at the index count itself* each
+high while the count the reading reports (the shaft position, noise included -- A, B and I come from the same
+disc) is within ``index_halfwidth_counts`` of an index count (``EncoderSpec.index_live_from_abs_counts``): a
+pulse 2 w + 1 counts wide, centred on the index count, high or low for a given count and never both, so a
+stock-mode poller sees it at homing speeds (a read lands in every pulse up to (2 w + 1) counts per read: 83 mm/s
+at 1 kHz with w = 2).
+(Until 2026-12 I followed the noiseless count, so a reading could show I high at a count outside the pulse.)
+The latch captures the board position *at the index count itself* each
 time the noiseless position crosses it (either direction) — what firmware with a one-count-wide gated index
 pulse latches on its rising edge — so the latched value does not depend on the direction of travel.
 Crossings are checked over every interval between evaluations (each 1 kHz tick, each latch read, before each
 preload), so none is missed however fast the string moves.
+``has_index_latch=False`` (config ``emulator.index_latch: false``, ``stringpose emulator --stock-board``) makes
+a stock board: LATCH_ID and LATCH read 0, as stock firmware's unmapped channel offsets do; only the live I bit
+shows the index pulses.
 
 Faults that act on the counts live here: glitch spikes (a read shows a count jump on a string) and slips
 (a persistent jump). Faults on the replies (drop, delay, ...) are applied by the server.
@@ -99,7 +107,8 @@ class DqlaBoard:
         board_id: int = 0,
         node: int | None = None,
         noise_mm: float = 0.0,
-        index_halfwidth_counts: int = 2,
+        index_halfwidth_counts: int | None = None,
+        has_index_latch: bool = True,
         ip_address: str = "127.0.0.1",
         seed: int = 0,
         clock_ns=time.monotonic_ns,
@@ -122,7 +131,9 @@ class DqlaBoard:
         for leg, ch in enumerate(channels):
             self._leg_of_channel[ch] = leg
         self.index_abs = [list(map(int, row)) for row in encoder.index_counts_abs()]
-        self.index_halfwidth = int(index_halfwidth_counts)
+        self.index_halfwidth = int(encoder.index_halfwidth_counts if index_halfwidth_counts is None
+                                   else index_halfwidth_counts)
+        self.has_index_latch = bool(has_index_latch)
         sp = int(encoder.index_spacing_counts)
         # per leg: (counts per mm x direction, counts/s per mm/ns x direction, channel-1, first index count in
         # board direction, direction, index spacing (counts), number of index pulses)
@@ -227,15 +238,16 @@ class DqlaBoard:
         spike = self.spike_probability
         for i, (k_cpm, _, ch0, first, sgn, sp, n_idx) in enumerate(self._leg_consts):
             e = L[i] * k_cpm
-            p = floor(e + nz[j + i]) - origin[i]
+            f = floor(e + nz[j + i])  # the shaft position this reading reports (absolute, board sign)
+            p = f - origin[i]
             if spike and i in self.spike_legs and self._rng.random() < spike:
                 p += self.spike_jump if self._rng.random() < 0.5 else -self.spike_jump
                 self.stats["glitch_spikes"] = self.stats.get("glitch_spikes", 0) + 1
             if p < -_HALF or p >= _HALF:
                 overflow[i] = True
             q = ((p + _HALF) & _MASK24) | _AB[(p + origin[i]) & 3]
-            # live I: the noiseless count within w of an index count
-            u = (floor(e) - first) * sgn
+            # live I: the count read (before any glitch: that is on the wire, not the shaft) within w of an index
+            u = (f - first) * sgn
             k = (u + (sp >> 1)) // sp
             k = 0 if k < 0 else (n_idx - 1 if k >= n_idx else k)
             d = u - k * sp
@@ -318,14 +330,14 @@ class DqlaBoard:
             return enc[ch - 1] if off == R.OFF_ENC_DATA else per[ch - 1]
         if off == R.OFF_LATCH:
             leg = self._leg_of_channel[ch]
-            if leg is None:
+            if leg is None or not self.has_index_latch:
                 return 0
             self.update_latches(t_ns)
             if self.latch_n[leg] == 0:
                 return 0
             return R.latch_from_fields(self.latch_n[leg], self.latch_pos[leg])
         if off == R.OFF_LATCH_ID:
-            return R.LATCH_EXTENSION_ID if ch == 1 else 0
+            return R.LATCH_EXTENSION_ID if ch == 1 and self.has_index_latch else 0
         return 0
 
     def write_quadlet(self, address: int, value: int, t_ns: int) -> None:
@@ -460,6 +472,8 @@ class DqlaBoard:
             "latch_counter": list(self.latch_n),
             "latched_positions": list(self.latch_pos),
             "index_abs_counts": self.index_abs,
+            "has_index_latch": self.has_index_latch,
+            "index_halfwidth_counts": self.index_halfwidth,
             "overflow": list(self.overflow),
             "stats": dict(self.stats),
         }

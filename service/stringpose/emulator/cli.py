@@ -2,11 +2,12 @@
 
     stringpose emulator [--config FILE] [--host 127.0.0.1] [--port 1394] [--rig rig1]
                         [--zenoh-connect EP ...] [--zenoh-listen EP ...] [--motion hold|walk|replay]
-                        [--seed N] [--replay-file F] [--no-zenoh] [--loop auto|asyncio|uvloop]
+                        [--seed N] [--replay-file F] [--no-zenoh] [--loop auto|asyncio|uvloop] [--stock-board]
 
 Zenoh: with ``--zenoh-connect`` it connects to those endpoints; with only ``--zenoh-listen`` it listens
 there; with neither it connects where the config says the core listens (default tcp/127.0.0.1:7447), in
 peer mode, so it starts whether or not the core is up yet. ``--no-zenoh``: UDP only (no truth, no commands).
+``--stock-board``: no index-latch extension (a stock board; the core homes from the live I bit).
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay-file", help="CSV or .npy of t_s, x, y, z (mm), a_z, a_y, a_x (rad) for --motion replay")
     p.add_argument("--seed", type=int, help="random seed (noise, robot error, faults)")
     p.add_argument("--board-id", type=int, help="board id (rotary switch) 0..15")
+    p.add_argument("--stock-board", action="store_true",
+                   help="a stock board: no index-latch extension, index pulses only as the live I bit "
+                        "(emulator.index_latch: false)")
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
                    help="event loop (auto: uvloop when installed)")
 
@@ -45,6 +49,8 @@ def _settings(args: argparse.Namespace):
         v = getattr(args, attr)
         if v is not None:
             emu[key] = v
+    if getattr(args, "stock_board", False):
+        emu["index_latch"] = False
     updates = {}
     if emu:
         updates["emulator"] = s.emulator.model_validate({**s.emulator.model_dump(), **emu})

@@ -25,18 +25,32 @@ from ..kinematics.ik import lengths_from_pose
 
 @dataclass(frozen=True)
 class EncoderSpec:
-    """String encoder facts (MPS-XXXS-200MM-P): resolution, travel, index pulses."""
+    """String encoder facts (MPS-XXXS-200MM-P): resolution, travel, index pulses.
+
+    The index pulse as the encoder's I line gives it (what a stock board shows as the live I bit): high while
+    the absolute count is within ``index_halfwidth_counts`` of an index count, i.e. ``2 w + 1`` counts wide
+    (5 counts = 0.083 mm by default), symmetric about the index count. Like A and B it is a function of the
+    shaft position, so it is high or low for a given count, never both; the index count itself is the pulse's
+    centre. (A latching firmware captures the index count, see the emulator's latch extension.)
+    """
 
     counts_per_mm: float = 60.0
     range_mm: float = 200.0
     index_spacing_counts: int = 4000
     n_index: int = 3
     first_index_mm: tuple[float, ...] = (12.0, 13.5, 11.25, 14.0, 12.75, 13.0)
+    index_halfwidth_counts: int = 2
 
     def index_counts_abs(self) -> np.ndarray:
         """(6, n_index) absolute counts of every index pulse of every encoder."""
         first = np.round(np.asarray(self.first_index_mm, dtype=float) * self.counts_per_mm).astype(np.int64)
         return first[:, None] + self.index_spacing_counts * np.arange(self.n_index, dtype=np.int64)[None, :]
+
+    def index_live_from_abs_counts(self, abs_counts: np.ndarray) -> np.ndarray:
+        """(..., 6) absolute counts -> (..., 6) bool: the I line is high (within the half-width of an index)."""
+        c = np.asarray(abs_counts, dtype=np.int64)
+        d = np.abs(c[..., None] - self.index_counts_abs())  # (..., 6, n_index)
+        return (d <= self.index_halfwidth_counts).any(axis=-1)
 
 
 @dataclass
