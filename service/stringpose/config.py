@@ -210,6 +210,9 @@ class CoreConfig(_Model):
     max_rotation_deg: float = Field(25.0, gt=0, le=90)
     min_jacobian_sigma: float = Field(0.15, ge=0)  # NEAR_SINGULAR below this (see core.acquisition.Limits)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
+    # stock board (no index latch), homing mode: extra block reads per tick in its slack time, so the live I bit
+    # is sampled faster than the tick rate (stringpose.fpga.index_watch); 0: the ticks' reads only
+    homing_extra_reads: int = Field(3, ge=0, le=10)
 
 
 class EmulatorConfig(_Model):

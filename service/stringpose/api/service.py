@@ -206,28 +206,36 @@ class RigService:
         return self.jobs.submit("homing", self.rig_id, lambda job: self._homing_job(job, req), req.model_dump())
 
     async def _latches_retry(self, epoch: int, what: str, attempts: int = 10):
-        """(counters reply, latches or None): a latch read that failed once is retried a few times."""
+        """(counters reply, latches or None): a latch read that failed once is retried a few times (not on a
+        stock board, which has none)."""
         for _ in range(attempts):
             reply = await guarded(self.link, epoch, self.counters(), what)
             lat = latches_of(reply)
-            if lat is not None:
+            if lat is not None or reply.get("index_source") == "live":
                 return reply, lat
             await asyncio.sleep(self.poll_s)
         return reply, None
 
     async def _homing_job(self, job: Job, req: HomingRequest) -> dict[str, Any]:
+        """Wait for every string's first index pulse, then offsets -> core, saved with the board's fingerprint.
+
+        The index pulses come from the board's index latches (the latch extension), or on a stock board from the
+        core's watch of the live I bit (``index_watch`` in the counters reply: each first pulse's centre, the
+        index count, with its uncertainty); either way ``offset = first index (absolute) - count at the index``.
+        """
         link, enc = self.link, self.settings.rig.encoder
         epoch = self._require_core()
         before, latches0 = await self._latches_retry(epoch, "reading the latches before homing")
-        if latches0 is None:
+        live = latches0 is None and before.get("index_source") == "live"
+        if latches0 is None and not live:
             why = before.get("latches_error") or "the counters reply has no latch_counter/latched_counts"
             raise JobFailed(f"the core cannot read the index latches ({why}); homing needs them")
-        lc0 = latches0[0]
+        observe = _LiveIndexObserver() if live else _LatchObserver(latches0[0])
         await guarded(link, epoch, link.core_command("homing", {"action": "enter"}), "entering homing mode")
         entered = True
         gesture_task: asyncio.Task | None = None
         try:
-            # the gesture (emulator only) runs beside the latch polling, so progress shows each string latching
+            # the gesture (emulator only) runs beside the polling, so progress shows each string passing its index
             if req.gesture:
                 gesture_task = asyncio.ensure_future(self.positioner.homing_gesture())
                 await asyncio.sleep(0)
@@ -240,49 +248,32 @@ class RigService:
             deadline = time.monotonic() + req.timeout_s
             quiet_s = 0.5
             last_change = time.monotonic()
-            prev_lc = lc0.copy()
-            misses = 0
+            prev_key = None
             while True:
                 reply = await guarded(link, epoch, self.counters(), "homing")
-                lat = latches_of(reply)
-                if lat is None:  # a latch read can fail now and then (a lost datagram): tolerate a few in a row
-                    misses += 1
-                    if misses > 20:
-                        why = reply.get("latches_error") or "no latch fields in the counters reply"
-                        raise JobFailed(f"the core stopped reporting index latches during homing ({why})")
+                obs = observe(reply)
+                if obs is None:
                     await asyncio.sleep(self.poll_s)
                     continue
-                misses = 0
-                lc, lv = lat
+                done, key, strings = obs
                 gesture_running = gesture_task is not None and not gesture_task.done()
                 if gesture_task is not None and gesture_task.done():
                     exc = gesture_task.exception()
                     if exc is not None:
                         raise JobFailed(f"the positioner's homing gesture failed: {exc}")
                     gesture = bool(gesture_task.result())
-                if not np.array_equal(lc, prev_lc):
-                    last_change, prev_lc = time.monotonic(), lc.copy()
-                latched = lc != lc0
-                live = reply.get("index_live") or [False] * 6
-                strings = [
-                    {
-                        "leg": i + 1,
-                        "latched": bool(latched[i]),
-                        "index_edges": int((lc[i] - lc0[i]) % 256),
-                        "latched_count": int(lv[i]) if latched[i] else None,
-                        "index_live": bool(live[i]),
-                    }
-                    for i in range(6)
-                ]
-                n_done = int(latched.sum())
+                if key != prev_key:
+                    last_change, prev_key = time.monotonic(), key
+                live_i = reply.get("index_live") or [False] * 6
+                n_done = int(sum(done))
                 job.progress(
                     n_done, 6, f"{n_done} of 6 strings passed their first index pulse; {hint}", strings=strings
                 )
                 quiet = time.monotonic() - last_change >= quiet_s
-                if latched.all() and quiet and not any(live) and not gesture_running:
+                if all(done) and quiet and not any(live_i) and not gesture_running:
                     break
                 if time.monotonic() > deadline:
-                    missing = [i + 1 for i in range(6) if not latched[i]]
+                    missing = [i + 1 for i in range(6) if not done[i]]
                     if missing:
                         raise JobFailed(
                             f"homing timed out after {req.timeout_s:g} s: string(s) {missing} never passed their "
@@ -293,7 +284,8 @@ class RigService:
                         "changing (strings still moving?); hold the helmet still and run homing again"
                     )
                 await asyncio.sleep(self.poll_s)
-            offsets = offsets_from_latches(lv, enc)
+            index_counts = observe.index_counts(reply)  # (6,) int64 board (leg) counts at the first index pulses
+            offsets = offsets_from_latches(index_counts, enc)
             await guarded(
                 link,
                 epoch,
@@ -302,6 +294,7 @@ class RigService:
             )
             await guarded(link, epoch, link.core_command("homing", {"action": "leave"}), "leaving homing mode")
             entered = False
+            # a stock board has no latches to fingerprint it with: a core restart will not trust this homing
             after, lat_after = await self._latches_retry(epoch, "reading the latches after homing")
             state = HomingState(
                 offsets_counts=tuple(int(v) for v in offsets),
@@ -317,11 +310,13 @@ class RigService:
             job.progress(6, 6, "homed", strings=strings)
             return {
                 "offsets_counts": [int(v) for v in offsets],
-                "latched_counts": [int(v) for v in lv],
+                "latched_counts": [int(v) for v in index_counts],
                 "first_index_mm": list(enc.first_index_mm),
                 "readings_mm": readings,
                 "gesture": gesture,
                 "board": state.board,
+                "index_source": "live" if live else "latch",
+                **observe.result_extra(reply),
             }
         finally:
             if gesture_task is not None and not gesture_task.done():
@@ -638,3 +633,111 @@ def _finite(obj: Any) -> Any:
 
 def dataset_model_from_arrays(L: np.ndarray, X: np.ndarray) -> Dataset:
     return Dataset(raw_lengths_mm=np.asarray(L).tolist(), poses=np.asarray(X).tolist())
+
+
+# ---------------------------------------------------------------------- homing observers (one counters reply each)
+class _LatchObserver:
+    """Index pulses from the latch extension: a string is done once its latch counter moved since the start."""
+
+    def __init__(self, lc0: np.ndarray) -> None:
+        self.lc0 = np.asarray(lc0, dtype=np.int64)
+        self.misses = 0
+        self.lv: np.ndarray | None = None
+
+    def __call__(self, reply: dict[str, Any]) -> tuple[list[bool], Any, list[dict]] | None:
+        lat = latches_of(reply)
+        if lat is None:  # a latch read can fail now and then (a lost datagram): tolerate a few in a row
+            self.misses += 1
+            if self.misses > 20:
+                why = reply.get("latches_error") or "no latch fields in the counters reply"
+                raise JobFailed(f"the core stopped reporting index latches during homing ({why})")
+            return None
+        self.misses = 0
+        lc, lv = lat
+        self.lv = lv
+        latched = lc != self.lc0
+        live = reply.get("index_live") or [False] * 6
+        strings = [
+            {
+                "leg": i + 1,
+                "latched": bool(latched[i]),
+                "index_edges": int((lc[i] - self.lc0[i]) % 256),
+                "latched_count": int(lv[i]) if latched[i] else None,
+                "index_live": bool(live[i]),
+            }
+            for i in range(6)
+        ]
+        return [bool(v) for v in latched], tuple(int(v) for v in lc), strings
+
+    def index_counts(self, reply: dict[str, Any]) -> np.ndarray:
+        assert self.lv is not None
+        return np.asarray(self.lv, dtype=np.int64)
+
+    def result_extra(self, reply: dict[str, Any]) -> dict[str, Any]:
+        return {}
+
+
+class _LiveIndexObserver:
+    """Index pulses from the core's watch of the live I bit (a stock board): a string is done once its first pulse
+    was passed through (both edges bracketed, ``fpga.index_watch``); the index count is the pulse's centre."""
+
+    max_uncertainty_counts = 2.0  # 1/30 mm: coarser means the string moved faster than a pulse width per read
+
+    def __init__(self) -> None:
+        self.legs: list[dict | None] = [None] * 6
+
+    @staticmethod
+    def _legs(reply: dict[str, Any]) -> list[dict | None] | None:
+        w = reply.get("index_watch")
+        legs = w.get("legs") if isinstance(w, dict) else None
+        if not isinstance(legs, list) or len(legs) != 6:
+            return None
+        return [e if isinstance(e, dict) else None for e in legs]
+
+    def __call__(self, reply: dict[str, Any]) -> tuple[list[bool], Any, list[dict]] | None:
+        legs = self._legs(reply)
+        if legs is None:
+            raise JobFailed("the core reports no index_watch (live I bit) in its counters reply: a core too old "
+                            "for stock-board homing; update the core")
+        self.legs = legs
+        done = [bool(e is not None and e.get("complete")) for e in legs]
+        live = reply.get("index_live") or [False] * 6
+        strings = []
+        for i, e in enumerate(legs):
+            e = e or {}
+            strings.append({
+                "leg": i + 1,
+                "latched": done[i],
+                "index_count": e.get("index_count"),
+                "uncertainty_counts": e.get("uncertainty_counts"),
+                "rise_count": e.get("rise_count"),
+                "rise_direction": e.get("rise_direction"),
+                "readings_high": e.get("readings_high", 0),
+                "index_live": bool(live[i]),
+            })
+        key = tuple((e or {}).get(k) for e in legs for k in ("index_count", "high_lo", "high_hi", "low_below",
+                                                             "low_above"))
+        return done, key, strings
+
+    def index_counts(self, reply: dict[str, Any]) -> np.ndarray:
+        coarse = [
+            f"{i + 1} (±{e['uncertainty_counts']:g} counts)"
+            for i, e in enumerate(self.legs)
+            if e is not None and e["uncertainty_counts"] > self.max_uncertainty_counts
+        ]
+        if coarse:
+            raise JobFailed(
+                f"the first index pulse of string(s) {', '.join(coarse)} was seen too coarsely (more than "
+                f"±{self.max_uncertainty_counts:g} counts): the string moved past it too fast for the live I bit; "
+                "draw the strings back more slowly (a few cm/s) and run homing again"
+            )
+        return np.floor(np.asarray([e["index_count"] for e in self.legs], dtype=float) + 0.5).astype(np.int64)
+
+    def result_extra(self, reply: dict[str, Any]) -> dict[str, Any]:
+        w = reply.get("index_watch") or {}
+        return {
+            "index_counts": [e["index_count"] for e in self.legs],
+            # the pulse centre's uncertainty plus the rounding to a whole count
+            "offset_uncertainty_counts": [e["uncertainty_counts"] + 0.5 for e in self.legs],
+            "index_watch": {k: w.get(k) for k in ("readings", "extra_reads", "extra_failed", "inconsistent")},
+        }

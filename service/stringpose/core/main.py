@@ -220,6 +220,8 @@ def build(settings, args: argparse.Namespace):
         stats_file=args.stats_file,
         duration_s=args.duration,
         config_snapshot=settings.model_dump(mode="json"),
+        homing_extra_reads=core.homing_extra_reads,
+        index_spacing_counts=enc.index_spacing_counts,
     )
     return acq, board, opts, designed
 

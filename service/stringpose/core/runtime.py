@@ -42,6 +42,7 @@ from typing import Any
 
 from stringpose_client.messages import ENCODING, Keys, Status, encode_map, encode_status
 
+from ..fpga.index_watch import FirstIndexWatch
 from ..kinematics.geometry import Geometry
 from .acquisition import Acquisition, ActiveCalibration
 from .board import Board, board_info_dict
@@ -85,6 +86,8 @@ class CoreOptions:
     stats_file: Path | None = None
     duration_s: float | None = None
     config_snapshot: dict[str, Any] = field(default_factory=dict)
+    homing_extra_reads: int = 3  # stock board, homing mode: extra block reads per tick (slack) for the live I bit
+    index_spacing_counts: int = 4000
 
 
 class Core:
@@ -155,6 +158,13 @@ class Core:
         self._first_tick_index = 0
         self._last_tick_index = -1
         self._block = _new_block_read()
+        # homing mode: each leg's first index pulse from the live I bit (fpga.index_watch; what the API homes from
+        # on a stock board, whose reads it also multiplies: see _watch_index)
+        self.index_watch = FirstIndexWatch(options.index_spacing_counts)
+        self._index_watching = False
+        self._index_block = _new_block_read()
+        self.index_extra_reads = 0
+        self.index_extra_failed = 0
         if hasattr(board, "on_reset"):
             board.on_reset = self._on_board_reset
 
@@ -357,6 +367,20 @@ class Core:
             "homing_lost_reason": self.homing_lost_reason,
             **counts_state(self.acq),
         }
+        src = self.index_source()
+        base["index_source"] = src
+        base["index_watch"] = {
+            **self.index_watch.as_dict(),
+            "active": self._index_watching,
+            "extra_reads": self.index_extra_reads,
+            "extra_failed": self.index_extra_failed,
+        }
+        if latches and src == "live":
+            base["latches_error"] = (
+                "the board has no index-latch extension (a stock board): index pulses come from the live I bit, "
+                "see index_watch"
+            )
+            return base
         if not latches:
             return base
 
@@ -364,6 +388,62 @@ class Core:
             return {**base, **(await self._read_latches())}
 
         return with_latches
+
+    # ------------------------------------------------------------------ index pulses (homing)
+    def index_source(self) -> str | None:
+        """'latch' (the latch extension), 'live' (a stock board: the live I bit), None (not known: no board link)."""
+        src = getattr(self.board, "index_source", None) if self.link == "ok" else None
+        return src if src in ("latch", "live") else None
+
+    async def _watch_index(self, block: Any) -> None:
+        """Homing mode (slack work of each tick): feed the first-index watch with the tick's reading, and on a stock
+        board sample the I bit faster with up to ``homing_extra_reads`` more block reads while the tick's slack
+        allows. Samples are NOT_HOMED in homing mode, so these reads cost no valid pose; outside homing mode the
+        watch keeps its last estimates for the counters reply."""
+        if not self.acq.homing_mode:
+            self._index_watching = False
+            return
+        if not self._index_watching:  # homing mode just began: start afresh
+            self._index_watching = True
+            self.index_watch.reset()
+            self.index_extra_reads = self.index_extra_failed = 0
+        if block is None or not block.ok:
+            return
+        if getattr(block, "reset", False):
+            self.index_watch.reset()
+        self.index_watch.update(block.counts, block.index_live)
+        if self.opt.homing_extra_reads > 0 and self.index_source() == "live" and self._index_block is not None:
+            await self._extra_index_reads(self.opt.homing_extra_reads)
+
+    async def _extra_index_reads(self, n: int, timeout_s: float = 0.0003) -> None:
+        b = self.board
+        blk = self._index_block
+        saved = (getattr(b, "timeout_s", None), getattr(b, "retries", None))
+        guard_ns = int(timeout_s * 1e9) + 150_000  # a read (or its timeout) must end well before the next tick
+        try:
+            if saved[0] is not None:
+                b.timeout_s = min(saved[0], timeout_s)
+            if saved[1] is not None:
+                b.retries = 0
+            for _ in range(n):
+                if self.link != "ok" or self.pacer is None or self.pacer.slack_ns() < guard_ns:
+                    break
+                r = await b.read_block(blk)
+                self.index_extra_reads += 1
+                if not r.ok:
+                    self.index_extra_failed += 1
+                    break
+                if r.reset:
+                    self.index_watch.reset()
+                self.index_watch.update(r.counts, r.index_live)
+        except Exception as exc:  # never let a diagnosis read stop the loop
+            self.index_extra_failed += 1
+            log.warning("extra index read failed: %s: %s", type(exc).__name__, exc)
+        finally:
+            if saved[0] is not None:
+                b.timeout_s = saved[0]
+            if saved[1] is not None:
+                b.retries = saved[1]
 
     # ------------------------------------------------------------------ counters
     def board_counters(self) -> dict[str, int]:
@@ -511,6 +591,7 @@ class Core:
         if fired >= tick.scheduled_ns:
             self.wake_hist.add(fired - tick.scheduled_ns)
             self.hop_hist.add(tick.woke_ns - fired)
+        block = None
         if self.link == "ok":
             t_sent = time.monotonic_ns()
             try:
@@ -560,6 +641,8 @@ class Core:
         # ---- slack work
         self.lateness_win.add(lateness)
         self.lateness_hist.add(lateness)
+        if acq.homing_mode or self._index_watching:
+            await self._watch_index(block)
         fk_ns = acq.last.fk_ns
         if fk_ns:
             self.fk_win.add(fk_ns)
