@@ -18,7 +18,9 @@ Payloads and replies:
 ``tare``  ``{action: "set" | "clear"}`` -> ``{ok, tared, tare_pose}``. ``set`` needs the latest sample valid;
     from then on poses are the displacement ``D = T_now @ inv(T_tare)`` (ring frame) and flagged TARED.
 ``counters``  ``{latches?: bool (default true)}`` -> ``{ok, counters, loop, board, counts, index_live,
-    abs_counts, latch_counter, latched_counts, homed, homing_mode, ...}``.
+    abs_counts, latch_counter, latched_counts, homed, homing_mode, ...}``; also ``index_source`` ("latch" |
+    "live") and ``index_watch`` (the first index pulses seen on the live I bit in homing mode; a stock board's
+    only source: ``stringpose.fpga.index_watch``).
 """
 
 from __future__ import annotations

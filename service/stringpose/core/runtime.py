@@ -367,15 +367,8 @@ class Core:
             "homing_lost_reason": self.homing_lost_reason,
             **counts_state(self.acq),
         }
-        src = self.index_source()
-        base["index_source"] = src
-        base["index_watch"] = {
-            **self.index_watch.as_dict(),
-            "active": self._index_watching,
-            "extra_reads": self.index_extra_reads,
-            "extra_failed": self.index_extra_failed,
-        }
-        if latches and src == "live":
+        base.update(self.index_state())
+        if latches and base["index_source"] == "live":
             base["latches_error"] = (
                 "the board has no index-latch extension (a stock board): index pulses come from the live I bit, "
                 "see index_watch"
@@ -394,6 +387,18 @@ class Core:
         """'latch' (the latch extension), 'live' (a stock board: the live I bit), None (not known: no board link)."""
         src = getattr(self.board, "index_source", None) if self.link == "ok" else None
         return src if src in ("latch", "live") else None
+
+    def index_state(self) -> dict[str, Any]:
+        """``index_source`` and ``index_watch`` of the counters reply (see core/README.md)."""
+        return {
+            "index_source": self.index_source(),
+            "index_watch": {
+                **self.index_watch.as_dict(),
+                "active": self._index_watching,
+                "extra_reads": self.index_extra_reads,
+                "extra_failed": self.index_extra_failed,
+            },
+        }
 
     async def _watch_index(self, block: Any) -> None:
         """Homing mode (slack work of each tick): feed the first-index watch with the tick's reading, and on a stock
