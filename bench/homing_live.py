@@ -11,8 +11,10 @@ mode with the emulated homing gesture (30 mm/s, every first index passed down an
 
 Figures: per mode the offset error |homed offset - true offset| (counts, all 6 strings x runs: median, max),
 the uncertainty the job reported (stock modes), the I-bit readings per second during homing (the effective
-sampling rate), and the ratio of each stock mode's median error to the latch mode's (+1 count in both, so a
-zero baseline still gives a ratio).
+sampling rate), the error of the rising edge alone (the first reading with I high against the true edge: the
+index count -/+ the pulse half-width by the direction of travel; what a single edge would give), and the
+ratio of each stock mode's median error to the latch mode's (+1 count in both, so a zero baseline still gives a
+ratio).
 
 Prints a line per run, then ONE JSON object as the last line of stdout.
 Usage: python bench/homing_live.py [--runs 5] [--motion hold|walk] [--modes latch,stock,stock_no_extra]
@@ -89,12 +91,15 @@ def run_mode(mode: str, runs: int, motion: str, seed: int) -> dict:
         from stringpose.positioner.emulated import EmulatorCommands
 
         emu = EmulatorCommands("rig1", connect=[emu_ep], mode="client")
-        errs, uncs, rates, failures = [], [], [], []
+        errs, uncs, rates, failures, rise_errs = [], [], [], [], []
         try:
             with httpx.Client(base_url=url, timeout=30.0) as c:
                 wait_until(lambda: _status(c).get("board_link") == "ok", 60, "board link", api)
                 for k in range(runs):
-                    truth = np.array(emu.call("state", {})["true_homing_offsets_counts"])
+                    st = emu.call("state", {})
+                    truth = np.array(st["true_homing_offsets_counts"])
+                    w = int(st["board"].get("index_halfwidth_counts", 2))
+                    first_abs = np.array([row[0] for row in st["board"]["index_abs_counts"]])
                     t0 = time.monotonic()
                     j = _wait_job(c, c.post("/api/v1/homing", json={"timeout_s": 40}, headers=AUTH).json()["id"], 80)
                     dt = time.monotonic() - t0
@@ -108,10 +113,16 @@ def run_mode(mode: str, runs: int, motion: str, seed: int) -> dict:
                     line = f"  {mode} run {k}: |error| {err.tolist()} counts, job {dt:.1f} s"
                     if "offset_uncertainty_counts" in res:
                         uncs.extend(res["offset_uncertainty_counts"])
-                        w = res["index_watch"]
-                        rates.append(w["readings"] / dt)
-                        line += f", ± {res['offset_uncertainty_counts']}, readings {w['readings']} " \
-                                f"(extra {w['extra_reads']}, failed {w['extra_failed']})"
+                        iw = res["index_watch"]
+                        rates.append(iw["readings"] / dt)
+                        # the rising edge (the first reading with I high) against the true edge: the index count
+                        # in leg counts, minus the half-width in the direction of travel
+                        for i, sd in enumerate(j["progress"]["detail"]["strings"]):
+                            idx_leg = first_abs[i] - truth[i]
+                            edge = idx_leg - sd["rise_direction"] * w
+                            rise_errs.append(abs(sd["rise_count"] - edge))
+                        line += f", ± {res['offset_uncertainty_counts']}, readings {iw['readings']} " \
+                                f"(extra {iw['extra_reads']}, failed {iw['extra_failed']})"
                     print(line, flush=True)
         finally:
             emu.close()
@@ -131,6 +142,9 @@ def run_mode(mode: str, runs: int, motion: str, seed: int) -> dict:
             "error_within_uncertainty": bool(np.all(e <= u + 1e-9)) if e.size == u.size else None,
             "i_readings_per_s_median": float(np.median(rates)),
         })
+    if rise_errs:
+        out["rise_edge_error_counts_median"] = float(np.median(rise_errs))
+        out["rise_edge_error_counts_max"] = float(np.max(rise_errs))
     return out
 
 

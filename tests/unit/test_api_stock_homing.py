@@ -32,6 +32,16 @@ class StockFakeRig(FakeRig):
         self.watch = FirstIndexWatch(self.model.encoder.index_spacing_counts)
 
     def gesture(self) -> None:
+        self.gestures = getattr(self, "gestures", 0) + 1
+        legs = self.gesture_legs
+        if self.gestures == 1 and getattr(self, "miss_first", None):
+            self.gesture_legs = [i for i in legs if i not in self.miss_first]  # a stalled host missed their pulse
+        try:
+            self._sweep()
+        finally:
+            self.gesture_legs = legs
+
+    def _sweep(self) -> None:
         spec = self.model.encoder
         first = spec.index_counts_abs()[:, 0]
         origin = self.model.power_on_abs_counts
@@ -147,3 +157,24 @@ def test_a_saved_stock_homing_is_dropped_when_the_core_restarts(tmp_path):
 async def _restart(link):
     link.core_down()
     link.core_up()
+
+
+def test_a_pulse_missed_in_the_first_gesture_is_found_by_a_repeated_one(tmp_path):
+    rig = StockFakeRig()
+    rig.miss_first = [1, 4]
+    with _client(tmp_path, rig) as c:
+        c.app.state.service.poll_s = 0.001
+        j = _home(c)
+        assert j["state"] == "succeeded", j
+        assert j["result"]["gestures"] == 2 and rig.gestures == 2
+        assert j["result"]["offsets_counts"] == offsets_truth(rig)
+
+
+def test_gestures_are_repeated_only_a_few_times(tmp_path):
+    rig = StockFakeRig()
+    rig.gesture_legs = [0, 1, 2, 3, 4]  # string 6 never reaches its index
+    with _client(tmp_path, rig) as c:
+        c.app.state.service.poll_s = 0.001
+        j = _home(c, timeout_s=3.0)
+        assert j["state"] == "failed" and "[6]" in j["error"]
+        assert rig.gestures == c.app.state.service.live_gesture_attempts == 3

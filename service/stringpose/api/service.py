@@ -65,6 +65,7 @@ class RigService:
         self._resync_lock = asyncio.Lock()
         self.homing_timeout_s = 120.0
         self.poll_s = 0.05
+        self.live_gesture_attempts = 3  # stock board: emulated gestures per homing job at most (see _homing_job)
 
     # ------------------------------------------------------------------ helpers
     def _require_core(self) -> int:
@@ -236,8 +237,10 @@ class RigService:
         gesture_task: asyncio.Task | None = None
         try:
             # the gesture (emulator only) runs beside the polling, so progress shows each string passing its index
+            gestures = 0
             if req.gesture:
                 gesture_task = asyncio.ensure_future(self.positioner.homing_gesture())
+                gestures = 1
                 await asyncio.sleep(0)
             gesture = False
             hint = (
@@ -272,6 +275,18 @@ class RigService:
                 quiet = time.monotonic() - last_change >= quiet_s
                 if all(done) and quiet and not any(live_i) and not gesture_running:
                     break
+                if live and gesture and not gesture_running and quiet and gestures < self.live_gesture_attempts:
+                    # A stock board sees a pulse only if a reading falls inside it (5 counts, ~3 ms at 30 mm/s): a
+                    # host that stalls the core that long can miss it on both passes. Latches never miss one; here
+                    # the emulated gesture is simply repeated (the watch keeps what it has seen).
+                    missing = [i + 1 for i in range(6) if not done[i]]
+                    log.warning("homing (live I bit): string(s) %s not seen after gesture %d; repeating it",
+                                missing, gestures)
+                    gesture_task = asyncio.ensure_future(self.positioner.homing_gesture())
+                    gestures += 1
+                    gesture = False
+                    await asyncio.sleep(self.poll_s)
+                    continue
                 if time.monotonic() > deadline:
                     missing = [i + 1 for i in range(6) if not done[i]]
                     if missing:
@@ -316,6 +331,7 @@ class RigService:
                 "gesture": gesture,
                 "board": state.board,
                 "index_source": "live" if live else "latch",
+                "gestures": gestures,
                 **observe.result_extra(reply),
             }
         finally:
