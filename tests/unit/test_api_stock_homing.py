@@ -118,7 +118,7 @@ def test_a_pulse_seen_too_coarsely_fails_the_job_and_sets_nothing(tmp_path):
         old = service_mod._LiveIndexObserver.max_uncertainty_counts
         service_mod._LiveIndexObserver.max_uncertainty_counts = 0.25
         try:
-            j = _home(c)
+            j = _home(c, timeout_s=2.0)
         finally:
             service_mod._LiveIndexObserver.max_uncertainty_counts = old
         assert j["state"] == "failed", j

@@ -289,6 +289,9 @@ class RigService:
                     continue
                 if time.monotonic() > deadline:
                     missing = [i + 1 for i in range(6) if not done[i]]
+                    coarse = observe.coarse_text() if live else ""
+                    if coarse:
+                        raise JobFailed(coarse)
                     if missing:
                         raise JobFailed(
                             f"homing timed out after {req.timeout_s:g} s: string(s) {missing} never passed their "
@@ -716,7 +719,10 @@ class _LiveIndexObserver:
             raise JobFailed("the core reports no index_watch (live I bit) in its counters reply: a core too old "
                             "for stock-board homing; update the core")
         self.legs = legs
-        done = [bool(e is not None and e.get("complete")) for e in legs]
+        # done: passed through the pulse, its centre known well enough (a coarse one waits for more readings:
+        # the way back up, a repeated gesture)
+        done = [bool(e is not None and e.get("complete") and e["uncertainty_counts"] <= self.max_uncertainty_counts)
+                for e in legs]
         live = reply.get("index_live") or [False] * 6
         strings = []
         for i, e in enumerate(legs):
@@ -735,18 +741,25 @@ class _LiveIndexObserver:
                                                              "low_above"))
         return done, key, strings
 
-    def index_counts(self, reply: dict[str, Any]) -> np.ndarray:
+    def coarse_text(self) -> str:
+        """Why the job cannot use the pulses seen ("" when none is too coarse)."""
         coarse = [
             f"{i + 1} (±{e['uncertainty_counts']:g} counts)"
             for i, e in enumerate(self.legs)
-            if e is not None and e["uncertainty_counts"] > self.max_uncertainty_counts
+            if e is not None and e.get("complete") and e["uncertainty_counts"] > self.max_uncertainty_counts
         ]
-        if coarse:
-            raise JobFailed(
-                f"the first index pulse of string(s) {', '.join(coarse)} was seen too coarsely (more than "
-                f"±{self.max_uncertainty_counts:g} counts): the string moved past it too fast for the live I bit; "
-                "draw the strings back more slowly (a few cm/s) and run homing again"
-            )
+        if not coarse:
+            return ""
+        return (
+            f"the first index pulse of string(s) {', '.join(coarse)} was seen too coarsely (more than "
+            f"±{self.max_uncertainty_counts:g} counts): the string moved past it too fast for the live I bit; "
+            "draw the strings back more slowly (a few cm/s) and run homing again"
+        )
+
+    def index_counts(self, reply: dict[str, Any]) -> np.ndarray:
+        coarse = self.coarse_text()
+        if coarse:  # never reached through the job's loop (a coarse pulse is not done); kept as the last guard
+            raise JobFailed(coarse)
         return np.floor(np.asarray([e["index_count"] for e in self.legs], dtype=float) + 0.5).astype(np.int64)
 
     def result_extra(self, reply: dict[str, Any]) -> dict[str, Any]:
