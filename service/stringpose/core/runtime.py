@@ -414,9 +414,15 @@ class Core:
             self.index_extra_reads = self.index_extra_failed = 0
         if block is None or not block.ok:
             return
-        if getattr(block, "reset", False):
+        try:
+            if getattr(block, "reset", False):
+                self.index_watch.reset()
+            self.index_watch.update(block.counts, block.index_live)
+        except Exception as exc:  # nothing in the tick may raise: count it, forget what was seen
+            self.index_extra_failed += 1
             self.index_watch.reset()
-        self.index_watch.update(block.counts, block.index_live)
+            log.warning("index watch: %s: %s", type(exc).__name__, exc)
+            return
         if self.opt.homing_extra_reads > 0 and self.index_source() == "live" and self._index_block is not None:
             await self._extra_index_reads(self.opt.homing_extra_reads)
 
