@@ -147,7 +147,9 @@ class FaultRig:
         cfg = self.tmp / "core.yaml"
         cfg.write_text(yaml.safe_dump({
             "rig": {"id": RIG}, "board": {"port": self.udp}, "zenoh": {"listen": [self.ep]},
-            "core": {"outage_unhome_ms": OUTAGE_UNHOME_MS},
+            # as deployed (README, docs/reliability.md): the loop thread SCHED_FIFO where permitted (else a warning
+            # and normal priority) -- a host stall of >~17 ms at a detach's onset hides it from the jump check
+            "core": {"outage_unhome_ms": OUTAGE_UNHOME_MS, "realtime_priority": 20},
         }))  # fmt: skip
         self.core = self.stack.enter_context(spawn(stringpose_cmd(
             "core", "--config", str(cfg), "--calibration", str(PUBLISHED_CALIBRATION_FILE),
@@ -337,7 +339,13 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         f"{BOUND_DEG} deg, e.g. (seq, mm, deg, flags) {check.violations[:5]}; timeline (ms from the fault): "
         f"{timeline(samples, t_fault, t_clear, t_ref)}"
     )
-    assert rec is not None, f"{case.name}: no run of 50 valid samples after {'re-homing' if case.rehome else 'clear'}"
+    if rec is None:
+        c = rig.call(KEYS.cmd_counters, {"latches": False})
+        raise AssertionError(
+            f"{case.name}: no run of 50 valid samples after {'re-homing' if case.rehome else 'clear'}; core: homed "
+            f"{c.get('homed')}, jump latched {c.get('length_jump_latched')}, homing lost: "
+            f"{c.get('homing_lost_reason')!r}; timeline (ms from the fault): {timeline(samples, t_fault, t_clear, t_ref)}"
+        )
     if expect:
         assert first is not None, f"{case.name}: nothing flagged {flag_names(expect)}; seen {flag_names(flags_seen)}"
     if case.counter:
