@@ -183,7 +183,16 @@ def report(rig: Rig) -> None:
 def run_scenario(rig: Rig, name: str, kills: list[str], restarts: list[str], expect_rehome: bool,
                  between_s: float = 0.3) -> dict:
     """Kill ``kills`` in order, restart ``restarts`` in order; valid again by itself, or after homing again."""
-    wait_until(rig.valid_now, 30, f"valid before {name!r}")
+    try:
+        wait_until(rig.valid_now, 30, f"valid before {name!r}")
+    except AssertionError as exc:
+        s, c = rig.sub.latest(), rig.call(KEYS.cmd_counters, {"latches": False}) or {}
+        st = rig.status()
+        raise AssertionError(
+            f"{exc}; latest sample flags {None if s is None else Flags(s.flags)!r}; core: homed {c.get('homed')}, "
+            f"homing lost {c.get('homing_lost_reason')!r}, jump latched {c.get('length_jump_latched')}, link "
+            f"{c.get('board_link')}, sentinel {c.get('reset_sentinel')}; API resync {st.get('resync')!r}"
+        ) from None
     core_pid = rig.procs["core"].pid
     rig.samples.take()
     rig.truth.take()
