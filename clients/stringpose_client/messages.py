@@ -67,6 +67,7 @@ class Keys:
         self.root = root
         self.pose = f"{root}/pose"
         self.pose_latest = f"{root}/pose/latest"
+        self.pose_history = f"{root}/pose/history"  # queryable: recent samples by seq range (recovery)
         self.status = f"{root}/status"
         self.counts = f"{root}/counts"
         self.alive = f"{root}/alive"

@@ -22,14 +22,23 @@ File format (version 1), big-endian, append-only so that a crash loses at most t
     type H  header (first frame): format, version, wire_version, rig, key, created_t_ns, host, pid, meta
     type S  a sample: [rx_t_ns, rx_mono_ns, payload] -- payload is the pose sample exactly as it came off the
             wire (msgpack map, see messages.py), rx_* the receiving host's wall/monotonic clocks at arrival
+    type R  a recovered sample, same body as S: one that was lost on the way and fetched afterwards from the
+            core's pose history (late: written after newer samples; its rx_* are when it was recovered)
     type D  drops so far: {dropped, received, written, t_ns} -- written whenever the count grows, so a recording
             cut short by a crash still says how many samples it lost
-    type T  trailer (last frame, on a clean close): {received, written, dropped, queue_size, closed_t_ns, reason}
+    type L  samples lost upstream that could not be recovered: {first_seq, last_seq, count, reason, t_ns}
+    type T  trailer (last frame, on a clean close): {received, written, dropped, queue_size, closed_t_ns, reason,
+            recovered, lost, skipped, duplicates}
 
 Drops. The Zenoh callback only puts (payload, rx times) into a bounded queue; a writer thread does the I/O.
 When the writer falls behind by ``queue_size`` samples, new samples are dropped and counted -- never silently:
-the count is in :attr:`Recorder.stats`, in D frames as it grows and in the trailer. Samples missing upstream
-(before they reached this host) show as gaps in ``seq``; :meth:`Recording.summary` counts both.
+the count is in :attr:`Recorder.stats`, in D frames as it grows and in the trailer.
+
+Samples missing upstream (the core publishes with congestion control DROP, so Zenoh drops samples at the core
+when this process or its link stalls) show as gaps in ``seq``. With ``recover`` (the default) each gap is fetched
+from the core's pose history (see ``recovery.py``) and written as an R frame, so the file holds every published
+seq once (S or R); ticks the core never published are counted as ``skipped``; what could not be recovered is
+``lost``, in L frames and the trailer. :meth:`Recording.summary` counts gaps over the seqs of S and R frames.
 
 Reading. A torn last frame (short, or failing its CRC at the very end of the file) is ignored and reported as
 ``truncated_bytes``; a bad frame anywhere else raises :class:`RecordingError` with its byte offset.
@@ -54,6 +63,7 @@ from typing import Any, BinaryIO
 import msgpack
 
 from .messages import POSE_FIELDS, WIRE_VERSION, DecodeError, Keys, PoseSample, decode_pose
+from .recovery import OLD, RESTART, Lost, Recovery, SeqJudge
 from .session import DEFAULT_ENDPOINT, open_session_retrying
 
 MAGIC = b"SPREC\x00\x01\n"
@@ -62,6 +72,7 @@ FORMAT_VERSION = 1
 _FRAME_HEAD = struct.Struct(">II")  # length of (type + body), crc32 of (type + body)
 MAX_FRAME_BYTES = 16 * 1024 * 1024
 T_HEADER, T_SAMPLE, T_DROPS, T_TRAILER = b"H", b"S", b"D", b"T"
+T_RECOVERED, T_LOST = b"R", b"L"
 _STOP = object()
 
 
@@ -98,8 +109,9 @@ class RecordingWriter:
         data = kind + body
         self._write_raw(_FRAME_HEAD.pack(len(data), zlib.crc32(data)) + data)
 
-    def write_sample(self, rx_t_ns: int, rx_mono_ns: int, payload: bytes) -> None:
-        self.write_frame(T_SAMPLE, msgpack.packb([rx_t_ns, rx_mono_ns, payload], use_bin_type=True))
+    def write_sample(self, rx_t_ns: int, rx_mono_ns: int, payload: bytes, recovered: bool = False) -> None:
+        body = msgpack.packb([rx_t_ns, rx_mono_ns, payload], use_bin_type=True)
+        self.write_frame(T_RECOVERED if recovered else T_SAMPLE, body)
 
     def write_map(self, kind: bytes, m: dict[str, Any]) -> None:
         self.write_frame(kind, msgpack.packb(m, use_bin_type=True))
@@ -123,6 +135,7 @@ class Recorder:
     queue_size:        samples the writer may fall behind before new ones are dropped (and counted)
     flush_interval_s:  buffered data goes to the OS at least this often; fsync_interval_s: to the disk
     meta:              your own map, stored in the header (subject id, scan id, ...)
+    recover:           fetch samples lost upstream from the core's pose history (R frames; see the module doc)
     """
 
     def __init__(
@@ -142,6 +155,8 @@ class Recorder:
         meta: dict[str, Any] | None = None,
         overwrite: bool = False,
         open_timeout_s: float = 10.0,
+        recover: bool = True,
+        recovery_timeout_s: float = 3.0,
     ) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size!r}")
@@ -160,6 +175,11 @@ class Recorder:
         self._closing = False
         self._closed = False
         self._summary: dict[str, Any] | None = None
+        self._judge = SeqJudge()
+        self._judge_lock = threading.Lock()
+        self._recovery: Recovery | None = None
+        self._lost_events: list[Lost] = []
+        self._duplicates = 0
         header = {
             "format": FORMAT,
             "version": FORMAT_VERSION,
@@ -187,6 +207,9 @@ class Recorder:
                     session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
                     self._own_session = True
                 self.session = session
+                if recover:
+                    self._recovery = Recovery(session, self.keys.pose_history, self._on_recovered, self._on_lost,
+                                              timeout_s=recovery_timeout_s)  # fmt: skip
                 self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
             except Exception:
                 self.close(reason="could not subscribe")
@@ -194,10 +217,46 @@ class Recorder:
 
     # ------------------------------------------------------------------ producer side (Zenoh thread)
     def _on_zenoh(self, zsample: Any) -> None:
-        self.feed(zsample.payload.to_bytes())
+        payload = zsample.payload.to_bytes()
+        rec = self._recovery
+        if rec is None:
+            self.feed(payload)
+            return
+        try:
+            s = decode_pose(payload)
+        except DecodeError:
+            self.feed(payload)  # written as received; the reader counts it as a decode error
+            return
+        with self._judge_lock:
+            last = self._judge.last_seq
+            verdict = self._judge.judge(s.seq, s.t_ns, s.t_mono_ns)
+        if verdict == OLD:  # older than what is written already: a sample recovery waits for, or a duplicate
+            if not rec.late(payload, s):
+                with self._lock:
+                    self._duplicates += 1
+            return
+        if verdict == RESTART:
+            rec.reset("core restarted")
+        elif last is not None and s.seq > last + 1:
+            rec.missing(last + 1, s.seq - 1)
+        self.feed(payload)
 
-    def feed(self, payload: bytes, rx_t_ns: int | None = None, rx_mono_ns: int | None = None) -> bool:
-        """Queue one sample payload (as received); never blocks. False when it was dropped (queue full/closed)."""
+    def _on_recovered(self, payload: bytes, sample: PoseSample) -> None:  # recovery thread
+        self.feed(payload, recovered=True)
+
+    def _on_lost(self, ev: Lost) -> None:  # recovery thread
+        with self._lock:
+            self._lost_events.append(ev)
+
+    def wait_recovered(self, timeout_s: float = 5.0) -> bool:
+        """Block until every gap seen so far is resolved (recovered, skipped or lost); False on timeout/no recovery."""
+        return self._recovery.wait_idle(timeout_s) if self._recovery is not None else False
+
+    def feed(
+        self, payload: bytes, rx_t_ns: int | None = None, rx_mono_ns: int | None = None, recovered: bool = False
+    ) -> bool:
+        """Queue one sample payload (as received; ``recovered``: fetched after it was lost upstream, an R frame);
+        never blocks. False when it was dropped (queue full/closed)."""
         if rx_t_ns is None:
             rx_t_ns = time.time_ns()
         if rx_mono_ns is None:
@@ -207,7 +266,7 @@ class Recorder:
                 return False
             self._received += 1
             try:
-                self._q.put_nowait((rx_t_ns, rx_mono_ns, bytes(payload)))
+                self._q.put_nowait((rx_t_ns, rx_mono_ns, bytes(payload), recovered))
             except queue.Full:
                 self._dropped += 1
                 return False
@@ -222,6 +281,7 @@ class Recorder:
         w = self._writer
         last_flush = last_fsync = time.monotonic()
         reported_drops = 0
+        reported_lost = 0
         stop = False
         while not stop:
             try:
@@ -252,6 +312,11 @@ class Recorder:
                     w.write_map(T_DROPS, {"dropped": dropped, "received": self._received, "written": self._written,
                                           "t_ns": time.time_ns()})
                     reported_drops = dropped
+                while reported_lost < len(self._lost_events):
+                    ev = self._lost_events[reported_lost]
+                    w.write_map(T_LOST, {"first_seq": ev.first_seq, "last_seq": ev.last_seq, "count": ev.count,
+                                         "reason": ev.reason, "t_ns": time.time_ns()})  # fmt: skip
+                    reported_lost += 1
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:
                     do_sync = now - last_fsync >= self.fsync_interval_s
@@ -266,9 +331,16 @@ class Recorder:
     # ------------------------------------------------------------------ API
     @property
     def stats(self) -> dict[str, Any]:
-        """received (by the callback), written, dropped (queue full), queued, write_errors, error, bytes."""
+        """received (by the callback, recovered ones included), written, dropped (queue full), queued, write_errors,
+        error, bytes; recovered, skipped (ticks the core never published), lost (upstream, not recovered),
+        duplicates."""
+        r = self._recovery.stats if self._recovery is not None else {}
         with self._lock:
             return {
+                "recovered": r.get("recovered", 0),
+                "skipped": r.get("skipped", 0),
+                "lost": r.get("lost", 0),
+                "duplicates": self._duplicates + r.get("duplicates", 0),
                 "received": self._received,
                 "written": self._written,
                 "dropped": self._dropped,
@@ -286,6 +358,9 @@ class Recorder:
         if self._sub is not None:
             with contextlib.suppress(Exception):
                 self._sub.undeclare()
+        if self._recovery is not None:
+            self._recovery.wait_idle(self._recovery.timeout_s + 1.0)  # gaps seen so far: recovered or counted lost
+            self._recovery.close()
         with self._lock:
             self._closing = True
         self._q.put(_STOP)  # blocks only while the writer drains a full queue
@@ -300,6 +375,10 @@ class Recorder:
             "queue_size": self.queue_size,
             "closed_t_ns": time.time_ns(),
             "reason": reason,
+            "recovered": st["recovered"],
+            "lost": st["lost"],
+            "skipped": st["skipped"],
+            "duplicates": st["duplicates"],
         }
         try:
             self._writer.write_map(T_TRAILER, trailer)
@@ -327,20 +406,22 @@ class RecordedSample:
     rx_t_ns: int  # receiving host's wall clock at arrival, ns
     rx_mono_ns: int  # receiving host's monotonic clock at arrival, ns
     sample: PoseSample
+    recovered: bool = False  # lost upstream and fetched later from the core's history (an R frame): late
 
 
 COLUMNS = (
     "rx_t_ns", "rx_mono_ns", "seq", "t_ns", "t_mono_ns", "board_ticks",
     "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "a_z_rad", "a_y_rad", "a_x_rad",
     "L1_mm", "L2_mm", "L3_mm", "L4_mm", "L5_mm", "L6_mm",
-    "residual_mm", "iterations", "valid", "flags", "calibration",
+    "residual_mm", "iterations", "valid", "flags", "calibration", "recovered",
 )  # fmt: skip
 
 
 def _row(r: RecordedSample) -> tuple:
     s = r.sample
     return (r.rx_t_ns, r.rx_mono_ns, s.seq, s.t_ns, s.t_mono_ns, s.board_ticks, *s.pos_mm, *s.quat_wxyz,
-            *s.euler_zyx_rad, *s.lengths_mm, s.residual_mm, s.iterations, s.valid, s.flags, s.calibration)
+            *s.euler_zyx_rad, *s.lengths_mm, s.residual_mm, s.iterations, s.valid, s.flags, s.calibration,
+            r.recovered)
 
 
 class Recording:
@@ -351,6 +432,7 @@ class Recording:
         self.header: dict[str, Any] = {}
         self.trailer: dict[str, Any] | None = None
         self.drops: list[dict[str, Any]] = []  # the D frames
+        self.lost: list[dict[str, Any]] = []  # the L frames (samples lost upstream, not recovered)
         self.truncated_bytes = 0
         self.decode_errors = 0
         with open(self.path, "rb") as f:
@@ -403,13 +485,14 @@ class Recording:
     def samples(self, valid_only: bool = False) -> Iterator[RecordedSample]:
         """Every sample (``valid_only``: only those the core marked valid), reading the file once."""
         self.drops = []
+        self.lost = []
         self.decode_errors = 0
         self.truncated_bytes = 0
         self.trailer = None
         with open(self.path, "rb") as f:
             f.seek(len(MAGIC))
             for kind, body in self._frames(f):
-                if kind == T_SAMPLE:
+                if kind in (T_SAMPLE, T_RECOVERED):
                     try:
                         rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
                         s = decode_pose(payload)
@@ -418,7 +501,9 @@ class Recording:
                         continue
                     if valid_only and not s.valid:
                         continue
-                    yield RecordedSample(int(rx_t), int(rx_mono), s)
+                    yield RecordedSample(int(rx_t), int(rx_mono), s, kind == T_RECOVERED)
+                elif kind == T_LOST:
+                    self.lost.append(msgpack.unpackb(body, raw=False))
                 elif kind == T_DROPS:
                     self.drops.append(msgpack.unpackb(body, raw=False))
                 elif kind == T_TRAILER:
@@ -453,25 +538,34 @@ class Recording:
         return n
 
     def summary(self) -> dict[str, Any]:
-        """One pass over the file: counts, drops, seq gaps, rate, time span and transport latency."""
-        n = valid = gaps = missed = 0
+        """One pass over the file: counts, drops, seq gaps (over the seqs of live and recovered samples, in seq
+        order), recovered and lost samples, rate, time span and transport latency (of live samples)."""
+        n = valid = gaps = missed = recovered = 0
         first = last = None
-        prev_seq = None
         lat_ns: list[int] = []
+        seqs: list[int] = []
         flags_seen = 0
         for r in self.samples():
             s = r.sample
             n += 1
             valid += s.valid
             flags_seen |= s.flags
-            if prev_seq is not None and s.seq > prev_seq + 1:
-                gaps += 1
-                missed += s.seq - prev_seq - 1
-            prev_seq = s.seq
+            seqs.append(s.seq)
+            if r.recovered:
+                recovered += 1
+                continue
             if first is None:
                 first = r
             last = r
             lat_ns.append(r.rx_t_ns - s.t_ns)
+        seqs.sort()
+        duplicates = 0
+        for a, b in zip(seqs, seqs[1:], strict=False):
+            if b == a:
+                duplicates += 1
+            elif b > a + 1:
+                gaps += 1
+                missed += b - a - 1
         span_s = 0.0 if first is None or last is None else (last.sample.t_mono_ns - first.sample.t_mono_ns) / 1e9
         lat_ns.sort()
 
@@ -487,8 +581,12 @@ class Recording:
             "dropped_by_recorder": self.dropped,
             # samples received but not written (a full or failing disk); from the trailer, None without one
             "write_errors": None if self.trailer is None else int(self.trailer.get("write_errors", 0)),
-            "seq_gaps": gaps,
+            "seq_gaps": gaps,  # seqs missing from the file: ticks the core skipped, or lost (see lost_upstream)
             "missed_upstream": missed,
+            "recovered": recovered,  # R frames: lost on the way, fetched afterwards from the core's history
+            "lost_upstream": (int(self.trailer.get("lost", 0)) if self.trailer is not None
+                              else sum(int(e.get("count", 0)) for e in self.lost)),  # fmt: skip
+            "duplicate_seqs": duplicates,
             "first_seq": None if first is None else first.sample.seq,
             "last_seq": None if last is None else last.sample.seq,
             "duration_s": span_s,

@@ -25,9 +25,25 @@ clock ``t_ns`` (needs synchronized clocks) -- so a backlog delivered late is not
 ``stale_after_ms`` of starting, and at once when the core's liveliness token disappears), ``on_fresh(sample)``
 when valid samples come back.
 
-Threads. ``on_sample``, ``on_fresh`` run on Zenoh's receive thread, ``on_stale`` on the watchdog thread: keep them
-short (hand work to your own thread or loop). A callback that raises is counted (``stats['callback_errors']``)
-and does not stop the subscriber.
+Order and freshness (the safety contract). Only samples newer than the last one accepted -- higher ``seq`` and
+later ``t_mono_ns`` from the same core, or a restarted core's (lower seq, later wall clock) -- reach ``latest()``,
+``latest_valid()``, the watchdog, ``on_sample`` and ``stream()``: that path never goes back in seq or in time. A
+sample that arrives older than that (a duplicate, out of order) is counted in ``stats['out_of_order']`` and is
+never "latest".
+
+Every sample (recovery). Samples can go missing between the core and this process: the core publishes with
+congestion control DROP (a slow subscriber never stalls it), so when this process or its link stalls Zenoh drops
+them at the core. With ``on_recovered`` (or ``recover=True``) each gap in ``seq`` is fetched from the core's pose
+history (``stringpose/<rig>/pose/history``, the last 10 s by default) on a recovery thread, and every sample got
+back is given -- once, late, never as fresh -- to ``on_recovered(sample)``; it never touches ``latest()`` or the
+watchdog. ``on_sample`` + ``on_recovered`` together see each published seq exactly once. Seqs the core never
+published (ticks it skipped) count as ``stats['skipped']``; seqs it could not give back (too old, no history
+reply) as ``stats['lost']`` and go to ``on_lost(Lost)`` -- never silently.
+
+Threads. ``on_sample``, ``on_fresh`` run on Zenoh's receive thread, ``on_stale`` on the watchdog thread,
+``on_recovered``/``on_lost`` on the recovery thread (so ``on_sample`` and ``on_recovered`` may run at the same
+time): keep them short (hand work to your own thread or loop). A callback that raises is counted
+(``stats['callback_errors']``) and does not stop the subscriber.
 """
 
 from __future__ import annotations
@@ -41,6 +57,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .messages import DecodeError, Keys, PoseSample, decode_pose
+from .recovery import GAP, OLD, RESTART, Lost, Recovery, SeqJudge
 from .session import DEFAULT_ENDPOINT, open_session_retrying
 
 
@@ -119,6 +136,10 @@ class PoseSubscriber:
     max_latency_ms, same_host: optional age limit on a sample's own timestamp at arrival
     watch_liveliness:    treat the disappearance of the core's token (``/alive``) as stale at once
     open_timeout_s:      keep trying to reach ``connect`` this long (a client session needs its peer up)
+    on_recovered(sample): samples that were missing, recovered from the core's history (late: never fresh;
+                         recovery thread); on_lost(Lost): runs of seqs that could not be recovered
+    recover:             fetch gaps from the core's history (default: when on_recovered or on_lost is given)
+    recovery_timeout_s:  of each history query
     """
 
     def __init__(
@@ -138,6 +159,10 @@ class PoseSubscriber:
         same_host: bool = False,
         watch_liveliness: bool = True,
         open_timeout_s: float = 10.0,
+        on_recovered: Callable[[PoseSample], None] | None = None,
+        on_lost: Callable[[Lost], None] | None = None,
+        recover: bool | None = None,
+        recovery_timeout_s: float = 3.0,
     ) -> None:
         if not stale_after_ms > 0:
             raise ValueError(f"stale_after_ms must be > 0, got {stale_after_ms!r}")
@@ -170,14 +195,24 @@ class PoseSubscriber:
             "too_old": 0,
             "stale_events": 0,
             "callback_errors": 0,
+            "out_of_order": 0,
+            "restarts": 0,
         }
-        self._last_seq: int | None = None
+        self._judge = SeqJudge()
+        self.on_recovered = on_recovered
+        self.on_lost = on_lost
+        self._recovery: Recovery | None = None
         self._own_session = session is None
         if session is None:
             session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
         self.session = session
         self._declared: list[Any] = []
+        if recover is None:
+            recover = on_recovered is not None or on_lost is not None
         try:
+            if recover:
+                self._recovery = Recovery(session, self.keys.pose_history, self._deliver_recovered, self._lost,
+                                          timeout_s=recovery_timeout_s)  # fmt: skip
             self._declared.append(self.session.declare_subscriber(self.keys.pose, self._on_pose))
             if watch_liveliness:
                 self._declared.append(
@@ -206,22 +241,37 @@ class PoseSubscriber:
                 fresh_valid = False
                 st["too_old"] += 1
         came_back = False
+        rec = self._recovery
         with self._lock:
             st["received"] += 1
-            last_seq = self._last_seq
-            if last_seq is not None and s.seq > last_seq + 1:
-                st["seq_gaps"] += 1
-                st["missed"] += s.seq - last_seq - 1
-            self._last_seq = s.seq
-            self._latest = s
-            self._latest_rx_ns = rx
-            if fresh_valid:
-                st["valid"] += 1
-                self._latest_valid = s
-                self._valid_rx_ns = rx
-                if self._stale_reported:
-                    self._stale_reported = False
-                    came_back = True
+            last_seq = self._judge.last_seq
+            verdict = self._judge.judge(s.seq, s.t_ns, s.t_mono_ns)
+            if verdict == OLD:
+                st["out_of_order"] += 1
+            else:
+                if verdict == GAP:
+                    st["seq_gaps"] += 1
+                    st["missed"] += s.seq - last_seq - 1
+                elif verdict == RESTART:
+                    st["restarts"] += 1
+                self._latest = s
+                self._latest_rx_ns = rx
+                if fresh_valid:
+                    st["valid"] += 1
+                    self._latest_valid = s
+                    self._valid_rx_ns = rx
+                    if self._stale_reported:
+                        self._stale_reported = False
+                        came_back = True
+        if verdict == OLD:  # never "latest", never fresh; may be one that recovery is waiting for
+            if rec is not None:
+                rec.late(zsample.payload.to_bytes(), s)
+            return
+        if rec is not None:
+            if verdict == GAP:
+                rec.missing(last_seq + 1, s.seq - 1)
+            elif verdict == RESTART:
+                rec.reset("core restarted")
         if fresh_valid:
             self._valid_event.set()
         self._call(self.on_sample, s)
@@ -229,6 +279,12 @@ class PoseSubscriber:
             stream._offer(s)
         if came_back:
             self._call(self.on_fresh, s)
+
+    def _deliver_recovered(self, payload: bytes, s: PoseSample) -> None:  # recovery thread
+        self._call(self.on_recovered, s)
+
+    def _lost(self, ev: Lost) -> None:  # recovery thread
+        self._call(self.on_lost, ev)
 
     def _on_alive(self, zsample: Any) -> None:
         import zenoh
@@ -329,9 +385,23 @@ class PoseSubscriber:
 
     @property
     def stats(self) -> dict[str, int]:
-        """received, valid, decode_errors, seq_gaps, missed (samples between gaps), too_old, stale_events, ..."""
+        """received, valid, decode_errors, seq_gaps, missed (seqs between gaps), too_old, stale_events,
+        out_of_order, restarts; with recovery also recovered, skipped (ticks the core never published), lost
+        (published, not recovered), pending (gaps not resolved yet), history_queries, history_failed."""
         with self._lock:
-            return dict(self._stats)
+            st = dict(self._stats)
+        rec = self._recovery
+        if rec is not None:
+            r = rec.stats
+            st.update(recovered=r["recovered"], skipped=r["skipped"], lost=r["lost"], pending=rec.pending,
+                      history_queries=r["queries"], history_failed=r["failed_queries"])  # fmt: skip
+            st["callback_errors"] += r["callback_errors"]
+        return st
+
+    def wait_recovered(self, timeout_s: float = 5.0) -> bool:
+        """Block until every gap seen so far is resolved (recovered, skipped or lost); False on timeout or when
+        recovery is off."""
+        return self._recovery.wait_idle(timeout_s) if self._recovery is not None else False
 
     def stream(self, maxsize: int = 1024, valid_only: bool = False) -> PoseStream:
         """An async iterator of samples for the running event loop (call from a coroutine)."""
@@ -354,6 +424,8 @@ class PoseSubscriber:
         for d in reversed(getattr(self, "_declared", [])):
             with contextlib.suppress(Exception):
                 d.undeclare()
+        if getattr(self, "_recovery", None) is not None:
+            self._recovery.close()
         if self._own_session:
             with contextlib.suppress(Exception):
                 self.session.close()

@@ -210,6 +210,8 @@ class CoreConfig(_Model):
     max_rotation_deg: float = Field(25.0, gt=0, le=90)
     min_jacobian_sigma: float = Field(0.15, ge=0)  # NEAR_SINGULAR below this (see core.acquisition.Limits)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
+    # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
+    pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
 
 
 class EmulatorConfig(_Model):

@@ -220,6 +220,7 @@ def build(settings, args: argparse.Namespace):
         stats_file=args.stats_file,
         duration_s=args.duration,
         config_snapshot=settings.model_dump(mode="json"),
+        history_samples=core.pose_history_samples,
     )
     return acq, board, opts, designed
 

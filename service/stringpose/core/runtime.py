@@ -58,6 +58,7 @@ from .commands import (
     parse_homing,
     parse_tare,
 )
+from .history import HistoryServer, PoseHistory
 from .pacer import Pacer, Tick
 from .stats import Histogram, Window
 
@@ -85,6 +86,7 @@ class CoreOptions:
     stats_file: Path | None = None
     duration_s: float | None = None
     config_snapshot: dict[str, Any] = field(default_factory=dict)
+    history_samples: int = 10_000  # published samples kept for recovery (pose/history queryable); 0: none
 
 
 class Core:
@@ -155,6 +157,9 @@ class Core:
         self._first_tick_index = 0
         self._last_tick_index = -1
         self._block = _new_block_read()
+        # recent samples for subscribers that lost some on the way (core/history.py); None: no history
+        self.history = PoseHistory(options.history_samples) if options.history_samples > 0 else None
+        self._history_server = None if self.history is None else HistoryServer(self.history, self.keys.pose_history)
         if hasattr(board, "on_reset"):
             board.on_reset = self._on_board_reset
 
@@ -177,6 +182,8 @@ class Core:
         )
         self._declared += [self.pose_pub, self.status_pub, self.counts_pub]
         self._declared.append(s.declare_queryable(k.pose_latest, self._on_pose_latest))
+        if self._history_server is not None:
+            self._history_server.declare(s)
         self._declared.append(s.declare_queryable(k.config, self._on_config))
         for verb in ("activate_calibration", "homing", "tare", "counters"):
             key = f"{k.cmd}/{verb}"
@@ -186,6 +193,8 @@ class Core:
     def _undeclare(self) -> None:
         with contextlib.suppress(Exception):
             self.token.undeclare()
+        if self._history_server is not None:
+            self._history_server.close()
         for d in reversed(self._declared):
             with contextlib.suppress(Exception):
                 d.undeclare()
@@ -385,6 +394,7 @@ class Core:
             "gc_collections": self.gc_collections,
             "gc_time_us": self.gc_time_ns // 1000,
             "stale_replies": self.stale_replies,
+            **(self._history_server.counters() if self._history_server is not None else {}),
         }
 
     # ------------------------------------------------------------------ board link
@@ -532,6 +542,8 @@ class Core:
             t_built = time.monotonic_ns()
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
+            if self.history is not None:
+                self.history.record(acq.last.seq, payload)
             if block.ok:
                 self.work_hist.add(t_put - block.t_mono_ns)
                 self.resume_hist.add(t_resume - block.t_mono_ns)
@@ -556,6 +568,8 @@ class Core:
             )
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
+            if self.history is not None:
+                self.history.record(acq.last.seq, payload)
             self._start_identify(now)
         # ---- slack work
         self.lateness_win.add(lateness)
