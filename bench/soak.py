@@ -12,16 +12,19 @@ pacing limit under the same load, the baseline of the lateness figures.
 Figures (measured over the run after a warm-up of ``--warmup`` s):
 
 * published: samples the core published in the window (its own ``samples`` counter, from ``cmd/counters`` at the
-  window's ends); received: those of them (by seq) the subscriber got; gaps = published - received (lost on the
-  way); missed_ticks: ticks the core itself skipped (overruns, flagged LATE on the next sample; not samples);
+  window's ends); received: those of them (by seq) the subscriber got live; gaps = published - received (lost on
+  the way, before recovery); recovered: those of the gaps the subscriber fetched from the core's pose history
+  (``on_recovered``); lost = published - received - recovered (after recovery; the subscriber's own count of
+  unrecoverable samples is ``lost_reported``); missed_ticks: ticks the core itself skipped (overruns, flagged
+  LATE on the next sample; not samples);
 * rss_growth_mb: per process, RSS (psutil) at the end minus after the warm-up (medians of three readings); the
   JSON's figure is the largest over the processes; rss_growth_ratio: that over the process's own RSS then;
 * lateness: the core's whole-run tick lateness (its --stats-file) p50/p99/max beside the reference pacer's, and
   over time (the p99 of each status window, summarized per minute);
 * valid_fraction and the API's status polls (errors).
 
-The LAST line of stdout is one JSON object with at least: duration_s, published, received, gaps, rss_growth_mb,
-lateness_p99_us (plus ratios against the baselines).
+The LAST line of stdout is one JSON object with at least: duration_s, published, received, gaps, recovered,
+lost, rss_growth_mb, lateness_p99_us (plus ratios against the baselines).
 """
 
 from __future__ import annotations
@@ -52,8 +55,8 @@ def role_subscriber(endpoint: str, out: Path, max_seq: int) -> None:
 
     from stringpose_client.subscriber import PoseSubscriber
 
-    seen = np.zeros(max_seq, dtype=np.uint8)
-    counts = {"received": 0, "valid": 0, "dup": 0, "out_of_order": 0, "beyond": 0}
+    seen = np.zeros(max_seq, dtype=np.uint8)  # 1: received live, 2: recovered
+    counts = {"received": 0, "valid": 0, "dup": 0, "out_of_order": 0, "beyond": 0, "recovered": 0}
     last = [-1]
     lost_at: list[tuple[float, int]] = []  # (monotonic s, missing) of gaps the core did not flag as skipped ticks
 
@@ -74,11 +77,23 @@ def role_subscriber(endpoint: str, out: Path, max_seq: int) -> None:
         else:
             seen[q] = 1
 
+    def on_recovered(s) -> None:  # recovery thread: late samples, never fresh
+        counts["recovered"] += 1
+        q = s.seq
+        if q >= max_seq:
+            counts["beyond"] += 1
+        elif seen[q]:
+            counts["dup"] += 1
+        else:
+            seen[q] = 2
+
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    sub = PoseSubscriber(RIG, [endpoint], on_sample=cb, stale_after_ms=50, open_timeout_s=30)
+    sub = PoseSubscriber(RIG, [endpoint], on_sample=cb, on_recovered=on_recovered, stale_after_ms=50,
+                         open_timeout_s=30)  # fmt: skip
     print("subscriber ready", flush=True)
     stop.wait()
+    sub.wait_recovered(10.0)
     st = sub.stats
     sub.close()
     np.save(out.with_suffix(".npy"), seen)
@@ -326,8 +341,10 @@ def main() -> int:
     q0, q1 = int(c0["seq"]), int(c1["seq"])
     published = int(c1["counters"]["samples"] - c0["counters"]["samples"])
     missed = int(c1["loop"]["missed_ticks"] - c0["loop"]["missed_ticks"])
-    window = seen[q0 + 1 : q1 + 1].astype(bool)
-    received = int(window.sum())
+    window_codes = seen[q0 + 1 : q1 + 1]
+    window = window_codes > 0
+    received = int((window_codes == 1).sum())
+    recovered = int((window_codes == 2).sum())
     # gap events: runs of missing seqs in the window (a core-skipped tick is one too; see missed_ticks)
     miss = ~window
     gap_events = int(np.sum(miss[1:] & ~miss[:-1]) + (1 if miss.size and miss[0] else 0))
@@ -359,7 +376,12 @@ def main() -> int:
         "published": published,
         "received": received,
         "gaps": published - received,
+        "recovered": recovered,
+        "lost": published - received - recovered,
+        "lost_reported": sub["stats"].get("lost"),
+        "skipped_reported": sub["stats"].get("skipped"),
         "received_ratio": received / published if published else None,
+        "delivered_ratio": (received + recovered) / published if published else None,
         "seq_gap_events": gap_events,
         "missed_ticks": missed,
         "duplicates": sub["dup"],
@@ -382,7 +404,8 @@ def main() -> int:
         "rate_hz": core_stats["rate_hz"],
         "logs": str(tmp),
     }
-    print(f"published {published}, received {received} (gaps {published - received}), core skipped {missed} ticks; "
+    print(f"published {published}, received {received} (gaps {published - received}), recovered {recovered}, "
+          f"lost {published - received - recovered}; core skipped {missed} ticks; "
           f"valid {result['valid_fraction']:.4f}; RSS growth {result['rss_growth_mb']} MB ({worst[0]}); lateness "
           f"p99 {lat['p99_us']:.0f} us vs reference {ref['lateness_p99_us']:.0f} us")
     print(json.dumps(result))
