@@ -97,6 +97,7 @@ class Recovery:
     delay_s:        wait this long after a gap before asking (gaps close together share one query)
     timeout_s:      of each history query; max_gap: a gap longer than this is asked only for its last max_gap
     attempts:       queries per gap while replies leave some of it uncovered (then those seqs are lost)
+    backoff_s:      after a query nothing answered, gaps are reported lost without asking for this long
     """
 
     def __init__(
@@ -110,6 +111,7 @@ class Recovery:
         timeout_s: float = 3.0,
         max_gap: int = 20_000,
         attempts: int = 3,
+        backoff_s: float = 10.0,
     ) -> None:
         self.session = session
         self.key = key
@@ -119,6 +121,9 @@ class Recovery:
         self.timeout_s = float(timeout_s)
         self.max_gap = int(max_gap)
         self.attempts = max(1, int(attempts))
+        self.backoff_s = float(backoff_s)
+        self._down_until = 0.0
+        self._down_error = ""
         self._lock = threading.Lock()
         self._wanted: set[int] = set()
         self._ranges: deque[tuple[int, int, int]] = deque()
@@ -230,15 +235,26 @@ class Recovery:
         kept); seqs no reply covered are asked again (``attempts``), then lost."""
         error = ""
         todo = [(first, last)]
-        for _attempt in range(self.attempts):
-            uncovered: list[tuple[int, int]] = []
-            for a, b in todo:
-                covered, err = self._ask(a, b, gen)
-                error = err or error
-                uncovered += _holes(a, b, covered)
-            todo = [(a, b) for a, b in uncovered if self._any_wanted(a, b)]
-            if not todo or gen != self._gen or self._closed:
-                break
+        if time.monotonic() < self._down_until:
+            error = self._down_error
+        else:
+            for attempt in range(self.attempts):
+                uncovered: list[tuple[int, int]] = []
+                any_covered = False
+                for a, b in todo:
+                    covered, err = self._ask(a, b, gen)
+                    error = err or error
+                    any_covered = any_covered or bool(covered)
+                    uncovered += _holes(a, b, covered)
+                todo = [(a, b) for a, b in uncovered if self._any_wanted(a, b)]
+                if not todo or gen != self._gen or self._closed:
+                    break
+                if attempt == 0 and not any_covered:
+                    # no history answers at all (an older core, an ACL denying pose/history, a timeout): do not
+                    # wait for it again and again; gaps within the next backoff_s are reported lost at once
+                    self._down_until = time.monotonic() + self.backoff_s
+                    self._down_error = (error or f"none within {self.timeout_s:g} s") + "; not asked again for a while"
+                    break
         lost: list[int] = []
         with self._lock:
             if gen != self._gen:

@@ -184,6 +184,20 @@ def test_recovery_without_any_history_reply_reports_everything_lost_never_skippe
         rec.close()
 
 
+def test_a_silent_history_is_not_asked_again_during_the_backoff():
+    sess = FakeHistorySession(None)
+    rec, got, lost = make_recovery(sess, backoff_s=60.0)
+    try:
+        rec.missing(10, 19)
+        assert rec.wait_idle(5)
+        rec.missing(30, 31)
+        assert rec.wait_idle(5)
+        assert len(sess.queries) == 1  # the second gap was not asked for: reported lost at once
+        assert rec.stats["lost"] == 12 and "not asked again" in lost[-1].reason
+    finally:
+        rec.close()
+
+
 def test_recovery_asks_again_for_chunks_lost_on_the_way():
     h = filled_history(2000)
     sess = FakeHistorySession(h, drop_chunks=1)
