@@ -254,9 +254,9 @@ def emulator_offsets(rig: str, endpoint: str) -> list[int]:
     import msgpack
 
     from stringpose_client.messages import encode_map
-    from stringpose_client.session import open_session
+    from stringpose_client.session import open_session_retrying
 
-    s = open_session("client", [endpoint], [])
+    s = open_session_retrying("client", [endpoint], [], None, 30.0)  # a loaded host starts the emulator slowly
     try:
         for _ in range(50):
             for r in s.get(f"stringpose/{rig}/emulator/cmd/state", payload=encode_map({}), timeout=2.0):

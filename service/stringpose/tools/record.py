@@ -56,7 +56,8 @@ def summary_text(summary: dict) -> str:
     return (
         f"{s['path']}: {s['samples']} samples ({s['valid']} valid, {100 * s['valid_fraction']:.1f} %) over "
         f"{s['duration_s']:.2f} s = {s['rate_hz']:.1f} Hz; dropped by the recorder {s['dropped_by_recorder']}; "
-        f"missed upstream {s['missed_upstream']} in {s['seq_gaps']} gaps{lat}; {state}{trunc}"
+        f"missed upstream {s['missed_upstream']} in {s['seq_gaps']} gaps (recovered from the core: "
+        f"{s.get('recovered', 0)}, lost: {s.get('lost_upstream', 0)}){lat}; {state}{trunc}"
     )
 
 
