@@ -11,8 +11,11 @@
             s = sub.latest_valid()         # None when stale: never an old pose passed off as fresh
             ...
 
-    async for s in PoseSubscriber("rig1").stream():   # every sample, in order (bounded queue)
+    async for s in PoseSubscriber("rig1").stream():   # every live sample, in order (bounded queue)
         ...
+
+    PoseSubscriber("rig1", on_sample=keep, on_recovered=keep_late,   # every published sample, exactly once:
+                   on_lost=report)                                     # live, or recovered later (never fresh)
 
 Only zenoh and msgpack are needed (no numpy, nothing of the service).
 
