@@ -220,6 +220,8 @@ class CoreConfig(_Model):
     # stock board (no index latch), homing mode: extra block reads per tick in its slack time, so the live I bit
     # is sampled faster than the tick rate (stringpose.fpga.index_watch); 0: the ticks' reads only
     homing_extra_reads: int = Field(3, ge=0, le=10)
+    # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
+    pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
 
 
 class EmulatorConfig(_Model):

@@ -344,7 +344,8 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         raise AssertionError(
             f"{case.name}: no run of 50 valid samples after {'re-homing' if case.rehome else 'clear'}; core: homed "
             f"{c.get('homed')}, jump latched {c.get('length_jump_latched')}, homing lost: "
-            f"{c.get('homing_lost_reason')!r}; timeline (ms from the fault): {timeline(samples, t_fault, t_clear, t_ref)}"
+            f"{c.get('homing_lost_reason')!r}; timeline (ms from the fault): "
+            f"{timeline(samples, t_fault, t_clear, t_ref)}"
         )
     if expect:
         assert first is not None, f"{case.name}: nothing flagged {flag_names(expect)}; seen {flag_names(flags_seen)}"

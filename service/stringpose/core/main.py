@@ -223,6 +223,7 @@ def build(settings, args: argparse.Namespace):
         config_snapshot=settings.model_dump(mode="json"),
         homing_extra_reads=core.homing_extra_reads,
         index_spacing_counts=enc.index_spacing_counts,
+        history_samples=core.pose_history_samples,
     )
     return acq, board, opts, designed
 

@@ -72,6 +72,7 @@ from .commands import (
     parse_homing,
     parse_tare,
 )
+from .history import HistoryServer, PoseHistory
 from .pacer import Pacer, Tick
 from .stats import Histogram, Window
 
@@ -102,6 +103,7 @@ class CoreOptions:
     config_snapshot: dict[str, Any] = field(default_factory=dict)
     homing_extra_reads: int = 3  # stock board, homing mode: extra block reads per tick (slack) for the live I bit
     index_spacing_counts: int = 4000
+    history_samples: int = 10_000  # published samples kept for recovery (pose/history queryable); 0: none
 
 
 class Core:
@@ -179,6 +181,9 @@ class Core:
         self._index_block = _new_block_read()
         self.index_extra_reads = 0
         self.index_extra_failed = 0
+        # recent samples for subscribers that lost some on the way (core/history.py); None: no history
+        self.history = PoseHistory(options.history_samples) if options.history_samples > 0 else None
+        self._history_server = None if self.history is None else HistoryServer(self.history, self.keys.pose_history)
         if hasattr(board, "on_reset"):
             board.on_reset = self._on_board_reset
 
@@ -201,6 +206,8 @@ class Core:
         )
         self._declared += [self.pose_pub, self.status_pub, self.counts_pub]
         self._declared.append(s.declare_queryable(k.pose_latest, self._on_pose_latest))
+        if self._history_server is not None:
+            self._history_server.declare(s)
         self._declared.append(s.declare_queryable(k.config, self._on_config))
         for verb in ("activate_calibration", "homing", "tare", "counters"):
             key = f"{k.cmd}/{verb}"
@@ -210,6 +217,8 @@ class Core:
     def _undeclare(self) -> None:
         with contextlib.suppress(Exception):
             self.token.undeclare()
+        if self._history_server is not None:
+            self._history_server.close()
         for d in reversed(self._declared):
             with contextlib.suppress(Exception):
                 d.undeclare()
@@ -572,6 +581,7 @@ class Core:
             "gc_collections": self.gc_collections,
             "gc_time_us": self.gc_time_ns // 1000,
             "stale_replies": self.stale_replies,
+            **(self._history_server.counters() if self._history_server is not None else {}),
         }
 
     # ------------------------------------------------------------------ board link
@@ -723,6 +733,8 @@ class Core:
             t_built = time.monotonic_ns()
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
+            if self.history is not None:
+                self.history.record(acq.last.seq, payload)
             if block.ok:
                 self.work_hist.add(t_put - block.t_mono_ns)
                 self.resume_hist.add(t_resume - block.t_mono_ns)
@@ -749,6 +761,8 @@ class Core:
             self.pose_pub.put(payload)
             t_put = time.monotonic_ns()
             self._unhome_if_unverified_outage(now)
+            if self.history is not None:
+                self.history.record(acq.last.seq, payload)
             self._start_identify(now)
         # ---- slack work
         self.lateness_win.add(lateness)
