@@ -22,6 +22,7 @@ import pytest
 import yaml
 
 from stringpose.config import designed_geometry, published_calibration
+from tests.support.api_http import api_status, http_ok, wait_job
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
 pytestmark = pytest.mark.integration
@@ -132,10 +133,10 @@ def rig(tmp_path_factory):
                 env={"STRINGPOSE_API_TOKEN": TOKEN},
             )
         )
-        wait_until(lambda: _http_ok(r.url + "/healthz"), 30, "API /healthz", r.api)
+        wait_until(lambda: http_ok(r.url + "/healthz"), 30, "API /healthz", r.api)
         r.stack = stack
         with r.client() as c:
-            wait_until(lambda: _status(c).get("homed") is not None, 30, "core status through the API", r.api)
+            wait_until(lambda: api_status(c).get("homed") is not None, 30, "core status through the API", r.api)
         yield r
 
 
@@ -149,30 +150,7 @@ def _tcp_open(port: int) -> bool:
         return False
 
 
-def _http_ok(url: str) -> bool:
-    try:
-        return httpx.get(url, timeout=0.5).status_code == 200
-    except httpx.HTTPError:
-        return False
 
-
-def _status(c: httpx.Client) -> dict:
-    try:
-        return c.get("/api/v1/status").json()
-    except (httpx.HTTPError, ValueError):
-        return {}
-
-
-def wait_job(c: httpx.Client, job_id: str, timeout_s: float, proc=None) -> dict:
-    deadline = time.monotonic() + timeout_s
-    j = {}
-    while time.monotonic() < deadline:
-        j = c.get(f"/api/v1/jobs/{job_id}", params={"wait_s": 2.0}).json()
-        if j["state"] in ("succeeded", "failed", "cancelled"):
-            return j
-        if proc is not None and not proc.alive():
-            raise AssertionError(f"API died: {proc.log()[-3000:]}")
-    raise AssertionError(f"job {job_id} not done after {timeout_s} s: {json.dumps(j)[:2000]}")
 
 
 def store_files(rig: Rig) -> dict[str, bytes]:
@@ -208,8 +186,8 @@ def test_whole_homing(rig):
         assert j["result"]["gesture"] is True
         assert j["result"]["offsets_counts"] == truth
         assert all(s["latched"] for s in j["progress"]["detail"]["strings"])
-        wait_until(lambda: _status(c).get("homed") is True, 10, "homed in status")
-        wait_until(lambda: (_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples")
+        wait_until(lambda: api_status(c).get("homed") is True, 10, "homed in status")
+        wait_until(lambda: (api_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples")
 
 
 def test_bad_inputs_give_4xx_and_store_nothing(rig):
@@ -271,7 +249,7 @@ def test_activate_and_evaluate_shows_eps_reduced(rig):
     with rig.client() as c:
         a = c.post(f"/api/v1/calibrations/{rig.calibration_id}/activate", headers=AUTH)
         assert a.status_code == 200, a.text
-        wait_until(lambda: _status(c)["calibration"]["core"] == rig.calibration_id, 10, "core runs the calibration")
+        wait_until(lambda: api_status(c)["calibration"]["core"] == rig.calibration_id, 10, "core runs the calibration")
         r = c.post("/api/v1/evaluations", json=EVAL, headers=AUTH)
         assert r.status_code == 202, r.text
         j = wait_job(c, r.json()["id"], 240, rig.api)
@@ -307,7 +285,7 @@ def test_rollback(rig):
         for cal_id in ("paper-table2", "designed", rig.calibration_id):
             r = c.post(f"/api/v1/calibrations/{cal_id}/activate", headers=AUTH)
             assert r.status_code == 200, r.text
-            wait_until(lambda cid=cal_id: _status(c)["calibration"]["core"] == cid, 10, f"core switched to {cal_id}")
+            wait_until(lambda cid=cal_id: api_status(c)["calibration"]["core"] == cid, 10, f"core switched to {cal_id}")
         listing = c.get("/api/v1/calibrations").json()
         assert listing["active"] == rig.calibration_id
         pointer = c.get("/api/v1/calibrations/active").json()["pointer"]
@@ -323,23 +301,23 @@ def test_core_restart_mid_job_fails_the_job_and_homing_survives(rig):
         j = wait_job(c, jid, 30, rig.api)
         assert j["state"] == "failed" and "core" in j["error"], j
         assert c.get("/api/v1/evaluations").json()["evaluations"].count(jid) == 0
-        wait_until(lambda: _status(c)["core"]["alive"] is False, 15, "core seen gone")
+        wait_until(lambda: api_status(c)["core"]["alive"] is False, 15, "core seen gone")
         rig.start_core(rig.stack)
         # the board stayed powered: the API re-sends the saved offsets and the active calibration
-        wait_until(lambda: _status(c).get("homed") is True, 30, "homed again without re-homing", rig.api)
-        st = _status(c)
+        wait_until(lambda: api_status(c).get("homed") is True, 30, "homed again without re-homing", rig.api)
+        st = api_status(c)
         assert "re-sent" in st["resync"]["homing"], st["resync"]
-        wait_until(lambda: _status(c)["calibration"]["core"] == rig.calibration_id, 10, "calibration re-sent")
-        wait_until(lambda: (_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples again")
+        wait_until(lambda: api_status(c)["calibration"]["core"] == rig.calibration_id, 10, "calibration re-sent")
+        wait_until(lambda: (api_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples again")
 
 
 def test_board_reset_drops_the_saved_homing(rig):
     with rig.client() as c:
         rig.core.stop()
-        wait_until(lambda: _status(c)["core"]["alive"] is False, 15, "core seen gone")
+        wait_until(lambda: api_status(c)["core"]["alive"] is False, 15, "core seen gone")
         rig.emulator_cmd("power_cycle")
         rig.start_core(rig.stack)
-        wait_until(lambda: (_status(c).get("resync") or {}).get("homing", "").startswith("saved homing dropped"), 30,
+        wait_until(lambda: (api_status(c).get("resync") or {}).get("homing", "").startswith("saved homing dropped"), 30,
                    "saved homing dropped", rig.api)  # fmt: skip
-        st = _status(c)
+        st = api_status(c)
         assert st["homed"] is False and st["saved_homing"] is None

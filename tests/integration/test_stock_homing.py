@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from stringpose_client.messages import Flags, Keys, decode_pose
+from tests.support.api_http import api_status, http_ok, wait_job
 from tests.support.faultkit import BOUND_DEG, BOUND_MM
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
@@ -28,28 +29,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 KEYS = Keys("rig1")
 
 
-def _http_ok(url: str) -> bool:
-    try:
-        return httpx.get(url, timeout=0.5).status_code == 200
-    except httpx.HTTPError:
-        return False
 
-
-def _status(c: httpx.Client) -> dict:
-    try:
-        return c.get("/api/v1/status").json()
-    except (httpx.HTTPError, ValueError):
-        return {}
-
-
-def _wait_job(c: httpx.Client, job_id: str, timeout_s: float) -> dict:
-    deadline = time.monotonic() + timeout_s
-    j: dict = {}
-    while time.monotonic() < deadline:
-        j = c.get(f"/api/v1/jobs/{job_id}", params={"wait_s": 2.0}).json()
-        if j["state"] in ("succeeded", "failed", "cancelled"):
-            return j
-    raise AssertionError(f"job {job_id} not done after {timeout_s} s: {j}")
 
 
 class StockRig:
@@ -97,10 +77,10 @@ def rig(tmp_path_factory):
         r.start_core(stack)
         r.api = stack.enter_context(spawn(stringpose_cmd("api", "--config", str(r.config)), tmp, "api",
                                           env={"STRINGPOSE_API_TOKEN": TOKEN}))
-        wait_until(lambda: _http_ok(r.url + "/healthz"), 30, "API /healthz", r.api)
+        wait_until(lambda: http_ok(r.url + "/healthz"), 30, "API /healthz", r.api)
         r.stack = stack
         with httpx.Client(base_url=r.url, timeout=30.0) as c:
-            wait_until(lambda: _status(c).get("board_link") == "ok", 30, "board link through the API", r.api)
+            wait_until(lambda: api_status(c).get("board_link") == "ok", 30, "board link through the API", r.api)
         yield r
 
 
@@ -131,7 +111,7 @@ def test_stock_board_homes_from_the_live_index_bit_and_poses_match_the_truth(rig
     with httpx.Client(base_url=rig.url, timeout=30.0) as c:
         r = c.post("/api/v1/homing", json={"timeout_s": 40}, headers=AUTH)
         assert r.status_code == 202, r.text
-        j = _wait_job(c, r.json()["id"], 70)
+        j = wait_job(c, r.json()["id"], 70)
         assert j["state"] == "succeeded", j["error"]
         res = j["result"]
         assert res["index_source"] == "live" and res["gesture"] is True
@@ -144,10 +124,10 @@ def test_stock_board_homes_from_the_live_index_bit_and_poses_match_the_truth(rig
         # the saved homing has no latch fingerprint: nothing can prove a board reset absent later
         saved = (rig.tmp / "state" / "rig1" / "homing.json").read_text()
         assert '"latch_counter": null' in saved
-        wait_until(lambda: _status(c).get("homed") is True, 10, "homed in status")
+        wait_until(lambda: api_status(c).get("homed") is True, 10, "homed in status")
         assert c.post("/api/v1/calibrations/paper-table2/activate", headers=AUTH).status_code == 200
-        wait_until(lambda: (_status(c).get("last_sample") or {}).get("calibration") == "paper-table2", 10, "table2")
-        wait_until(lambda: (_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples")
+        wait_until(lambda: (api_status(c).get("last_sample") or {}).get("calibration") == "paper-table2", 10, "table2")
+        wait_until(lambda: (api_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples")
     poses = _latest_poses(rig.endpoint)
     # a loaded host can time a read out now and then (BOARD_TIMEOUT); nothing else may make a sample invalid
     assert poses and all(p.valid or p.flags & ~int(Flags.LATE) == int(Flags.BOARD_TIMEOUT) for p in poses), [
@@ -170,11 +150,11 @@ def test_a_restarted_core_keeps_a_stock_homing_its_reset_sentinel_proves(rig):
     rig.start_core(rig.stack)
     with httpx.Client(base_url=rig.url, timeout=30.0) as c:
         def resynced(what: str) -> bool:
-            return what in str((_status(c).get("resync") or {}).get("homing", ""))
+            return what in str((api_status(c).get("resync") or {}).get("homing", ""))
 
         wait_until(lambda: resynced("re-sent"), 40, "the API's resync after the core restart", rig.api)
-        assert "reset sentinel" in str(_status(c).get("resync"))
-        wait_until(lambda: _status(c).get("homed") is True, 10, "homed again without homing")
+        assert "reset sentinel" in str(api_status(c).get("resync"))
+        wait_until(lambda: api_status(c).get("homed") is True, 10, "homed again without homing")
 
 
 def test_a_stock_board_reset_while_the_core_is_down_drops_the_saved_homing(rig):
@@ -183,10 +163,10 @@ def test_a_stock_board_reset_while_the_core_is_down_drops_the_saved_homing(rig):
     rig.start_core(rig.stack)
     with httpx.Client(base_url=rig.url, timeout=30.0) as c:
         def dropped() -> bool:
-            return "saved homing dropped" in str((_status(c).get("resync") or {}).get("homing", ""))
+            return "saved homing dropped" in str((api_status(c).get("resync") or {}).get("homing", ""))
 
         wait_until(dropped, 40, "the API's resync after the core restart", rig.api)
-        st = _status(c)
+        st = api_status(c)
         assert st.get("homed") is False, st
         assert "reset sentinel" in str(st.get("resync")) and "restarted" in str(st.get("resync"))
         assert not (rig.tmp / "state" / "rig1" / "homing.json").exists()
