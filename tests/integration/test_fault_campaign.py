@@ -103,11 +103,9 @@ CASES = [
     Case("replies truncated 10 %", {"kind": "corrupt", "mode": "truncate", "fraction": 0.1}, 1.0, READ_FAILURE,
          "corrupted"),
     Case("one data bit flipped in 10 % of replies", {"kind": "corrupt", "mode": "payload", "fraction": 0.1}, 1.5,
-         allowed=STRING_FAULT, rehome_if_latched=True, settle_s=0.3,
+         allowed=STRING_FAULT,
          note="invisible to the protocol (no reply CRC): only the length-jump check can catch a count bit; the "
-              "truth check shows whether any wrong pose got through. A flipped high count bit is a one-reading "
-              "spike: as with the glitch case, a host stall over the release window right after it keeps the "
-              "latch until re-homing (seen once in CI as a rerun)"),
+              "truth check shows whether any wrong pose got through"),
     Case("replies duplicated 50 %", {"kind": "duplicate", "fraction": 0.5}, 1.0,
          note="duplicates must be discarded (stale tl), no sample affected"),
     Case("board silent for 1 s", {"kind": "silent"}, 1.0, F.BOARD_TIMEOUT, every_sample=True),
