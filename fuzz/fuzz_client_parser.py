@@ -41,7 +41,8 @@ class Session:
         self.foreign = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.foreign.bind(("127.0.0.1", 0))
         self.client = BoardClient("127.0.0.1", self.sock.getsockname()[1], timeout_ms=10_000.0, retries=1,
-                                  read_mode="short", reset_silence_ms=1e12)
+                                  read_mode="short", reset_silence_ms=1e12,
+                                  timestamp_check=False)  # codec-level path; timestamps: their own unit test
         self.client_addr: tuple[str, int] | None = None
         self.accepted = 0
         self.positions = [0] * 8

@@ -103,9 +103,12 @@ CASES = [
     Case("replies truncated 10 %", {"kind": "corrupt", "mode": "truncate", "fraction": 0.1}, 1.0, READ_FAILURE,
          "corrupted"),
     Case("one data bit flipped in 10 % of replies", {"kind": "corrupt", "mode": "payload", "fraction": 0.1}, 1.5,
-         allowed=STRING_FAULT,
-         note="invisible to the protocol (no reply CRC): only the length-jump check can catch a count bit; the "
-              "truth check shows whether any wrong pose got through"),
+         allowed=STRING_FAULT | F.BOARD_ERROR, rehome_if_latched=True, settle_s=0.3,
+         note="invisible to the protocol (no reply CRC): the length-jump check catches a count bit, the host clock "
+              "a timestamp bit (a discarded reply: BOARD_ERROR; it used to shift board_ticks for good); the truth "
+              "check shows whether any wrong pose got through. A flipped high count bit is a one-reading spike: as "
+              "in the glitch case, a host stall over the release window right after it keeps the latch until "
+              "re-homing"),
     Case("replies duplicated 50 %", {"kind": "duplicate", "fraction": 0.5}, 1.0,
          note="duplicates must be discarded (stale tl), no sample affected"),
     Case("board silent for 1 s", {"kind": "silent"}, 1.0, F.BOARD_TIMEOUT, every_sample=True),
@@ -291,7 +294,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     injected = {k: counts_a[k] - counts_b.get(k, 0) for k in counts_a
                 if isinstance(counts_a[k], int) and counts_a[k] != counts_b.get(k, 0)}
     board_delta = {k: board_after.get(k, 0) - board_before.get(k, 0) for k in
-                   ("timeouts", "malformed", "dropped", "stale_tl", "duplicates", "late")}  # fmt: skip
+                   ("timeouts", "malformed", "dropped", "stale_tl", "duplicates", "late", "bad_timestamps")}  # fmt: skip
     result = {
         "fault": case.name,
         "params": case.fault,

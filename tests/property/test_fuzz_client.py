@@ -128,6 +128,9 @@ def relabel(d: bytes, tl: int) -> bytes:
 async def open_client(board: WireBoard, **kw) -> BoardClient:
     kw.setdefault("timeout_ms", 10_000.0)  # attempts end by the datagrams the test sends, never by a timer
     kw.setdefault("reset_silence_ms", 1e9)
+    # the receive path under test is the codec-level one; the semantic check of block timestamps against the
+    # host clock (tests/unit/test_fpga_timestamp_check.py) would refuse bit-rotted timestamps the reference accepts
+    kw.setdefault("timestamp_check", False)
     client = BoardClient("127.0.0.1", board.port, node=board.node, **kw)
     await client.open()
     task = asyncio.ensure_future(client.identify())

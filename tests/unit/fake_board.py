@@ -6,6 +6,7 @@ Not the emulator: it has no rig behind it; tests set encoder positions and misbe
 from __future__ import annotations
 
 import asyncio
+import time
 from dataclasses import dataclass, field
 
 from stringpose.fpga import codec
@@ -24,7 +25,10 @@ class FakeBoardState:
     overflow: list[bool] = field(default_factory=lambda: [False] * 16)
     latch_counter: list[int] = field(default_factory=lambda: [0] * 16)
     latched: list[int] = field(default_factory=lambda: [0] * 16)
-    timestamp: int = 49152  # ticks since previous block read (1 ms)
+    # block timestamp: ticks since the previous block read, minus one, from the host's clock as a board would
+    # count (None); an int: that value in every block (a corrupted or foreign-read timestamp)
+    timestamp: int | None = None
+    timestamp_xor: int = 0  # flip these bits of the next block's timestamp only (a corrupted reply)
     # misbehaviour: None | silent | dropped | wrong_tl | stale_then_ok | malformed | duplicate | corrupt_node
     mode: str | None = None
     mode_count: int | None = None  # apply the mode to this many replies, then behave (None: forever)
@@ -41,6 +45,7 @@ class FakeBoard(asyncio.DatagramProtocol):
         self.block_reads: list[tuple[int, int]] = []  # (node, nbytes)
         self.transport: asyncio.DatagramTransport | None = None
         self.port = 0
+        self._prev_block_ticks: int | None = None
 
     @classmethod
     async def start(cls, state: FakeBoardState | None = None) -> FakeBoard:
@@ -76,7 +81,14 @@ class FakeBoard(asyncio.DatagramProtocol):
         nm, ne = reg.motors_encoders_from_hardware(s.hardware)
         lay = reg.BlockLayout(nm, ne)
         q = [0] * lay.n_quadlets
-        q[0] = s.timestamp
+        now_ticks = int(time.monotonic_ns() * reg.FPGA_CLOCK_HZ / 1e9)
+        prev, self._prev_block_ticks = self._prev_block_ticks, now_ticks
+        if s.timestamp is not None:
+            q[0] = s.timestamp
+        else:  # since the previous block read (a board just up counts from power-up: here, 1 s)
+            q[0] = max(0, now_ticks - (prev if prev is not None else now_ticks - 49_152_000) - 1)
+        q[0] ^= s.timestamp_xor
+        s.timestamp_xor = 0
         q[1] = reg.status_from_fields(s.n_channels, s.board_id + node)
         for ch in range(1, ne + 1):
             q[lay.enc_data_index(ch)] = reg.enc_data_from_position(s.positions[ch], index=s.index[ch],

@@ -51,6 +51,7 @@ async def test_block_read_full_and_short(board):
     board.s.positions[1:7] = [10, -20, 30, -40, 50, 60]
     board.s.index[3] = True
     board.s.overflow[6] = True
+    board.s.timestamp = 49152  # a fresh client takes its first block's timestamp as it is
     # short: through the last mapped ENC_DATA, or through channel 8 when it holds the reset sentinel
     for mode, sentinel, nbytes in (("full", True, 240), ("short", True, 80), ("short", False, 72)):
         c = await _client(board, read_mode=mode, reset_sentinel=sentinel)

@@ -47,6 +47,21 @@ Board reset detection (what signals it)
     ``BlockRead.reset`` on that reading and calls ``on_reset(node, reason)`` if given. Homing offsets are
     void after a reset: the caller must re-home.
 
+Block timestamps (``timestamp_check``)
+    The first quadlet of a real-time block is the board's clock since its previous block read. Summed, it is
+    ``board_ticks``, the board's own dating of every sample -- so a flipped bit there (replies carry no CRC) would
+    shift every later sample's board time for good (seen in the fault campaign: 21 ms, 1.4 s and 11 s shifts in
+    one run of 10 % flipped replies). The host brackets that interval with hard bounds, no tuning: the board
+    executed the previous read it counts from no earlier than the host sent the last request whose reply was
+    accepted (``a``), and this one no later than its reply came back, so ``ts <= recv(k) - send(a)``; when no
+    other block request went to the board in between, it executed ``a`` no later than its reply came back and this
+    one no earlier than it was sent, so ``ts >= send(k) - recv(a)``. At 1 kHz that is a window of about 1 ms +-
+    the round trip. A timestamp outside it (less ``TS_SLACK_NS`` and ``TS_RATE_TOL``) is a corrupted reply: it is
+    discarded as malformed (``bad_timestamps``), like a reply that fails the codec, and changes nothing -- its
+    interval is missing from ``board_ticks`` as a lost reply's is. Only flips below ~0.1 ms (bits 0-12) pass.
+    Another host reading the same board resets its timestamp counter too, which shows as bad timestamps: turn
+    the check off (``timestamp_check=False``) only for such a setup.
+
 Stale replies
     A reply whose tl is not awaited is discarded and counted (``stale_tl``; also ``duplicates`` when that tl
     already completed, ``late`` when it had timed out). A tl whose transaction timed out is not reused for
@@ -90,6 +105,11 @@ RESET_ZERO_TOL = 2
 # reset-sentinel markers: |marker| in [2^21, 2^21 + 2^22), far from the power-up value 0 and from the 24-bit wrap
 SENTINEL_MIN_ABS = 1 << 21
 SENTINEL_SPAN = 1 << 22
+# block timestamp check (see "Block timestamps"): board clock vs host clock rate tolerance (a crystal is good to
+# 50 ppm) and slack for the tick rounding and the host clock's granularity
+TS_RATE_TOL = 1e-3
+TS_SLACK_NS = 50_000
+_NS_PER_TICK = 1e9 / reg.FPGA_CLOCK_HZ
 
 # tl states
 _FREE, _PENDING, _DONE, _EXPIRED = 0, 1, 2, 3
@@ -196,6 +216,11 @@ class _Board:
         self.sentinel_offset = 0  # byte offset of its ENC_DATA in the reply
         self.sentinel_marker: int | None = None  # armed marker (signed position), None when not armed
         self.sentinel_suspect = False  # the previous reading's sentinel did not match (confirm or forget)
+        # block timestamp check: the block requests sent to this board, and the last one whose reply was accepted
+        self.block_sends = 0
+        self.ts_ref_index = -1  # block_sends number of that request (-1: none yet)
+        self.ts_ref_send_ns = 0  # host monotonic time it was sent
+        self.ts_ref_recv_ns = 0  # host monotonic time its reply arrived
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -212,7 +237,7 @@ class _Endpoint(asyncio.DatagramProtocol):
 StatsKeys = (
     "sent", "received", "block_reads", "quadlet_reads", "quadlet_writes", "ok_reads", "failed_reads",
     "timeouts", "retries", "malformed", "dropped", "stale_tl", "duplicates", "late", "foreign", "send_errors",
-    "socket_errors", "resets", "jumps", "identify", "sentinel_glitches",
+    "socket_errors", "resets", "jumps", "identify", "sentinel_glitches", "bad_timestamps",
 )
 
 
@@ -230,6 +255,7 @@ class BoardClient:
     reset_silence_ms: re-identify after a reply follows this long a silence
     on_reset:      callback(node, reason) on a detected board reset
     reset_sentinel: use a spare channel per board as a reset sentinel (see "Board reset detection")
+    timestamp_check: discard replies whose block timestamp the host's own clock rules out (see "Block timestamps")
     """
 
     def __init__(
@@ -251,6 +277,7 @@ class BoardClient:
         reset_silence_ms: float = 1000.0,
         on_reset: Callable[[int, str], None] | None = None,
         reset_sentinel: bool = True,
+        timestamp_check: bool = True,
     ) -> None:
         if len(channels) != N_LEGS or len(directions) != N_LEGS or (nodes is not None and len(nodes) != N_LEGS):
             raise BoardConfigError(f"board channel map needs 6 channels, 6 directions and 6 nodes (or none); got "
@@ -283,6 +310,7 @@ class BoardClient:
         self.reset_silence_s = reset_silence_ms / 1000.0
         self.on_reset = on_reset
         self.reset_sentinel = bool(reset_sentinel)
+        self.timestamp_check = bool(timestamp_check)
         self._addresses = dict(addresses or {})
 
         order = list(dict.fromkeys(legs_nodes))  # nodes in order of first leg
@@ -324,7 +352,7 @@ class BoardClient:
         params: dict[str, Any] = dict(host=board.host, port=board.port, node=board.node, timeout_ms=board.timeout_ms,
                                       retries=board.retries, channels=board.channels, nodes=board.nodes,
                                       directions=board.directions, index_mode=board.index_mode)
-        for opt in ("noforward", "read_mode", "reset_sentinel"):
+        for opt in ("noforward", "read_mode", "reset_sentinel", "timestamp_check"):
             if getattr(board, opt, None) is not None:
                 params[opt] = getattr(board, opt)
         addrs = getattr(board, "addresses", None)
@@ -703,14 +731,18 @@ class BoardClient:
         fut.set_result("timeout")
 
     async def _block_with_retries(self, b: _Board) -> tuple[tuple | None, str | None, int]:
+        """-> ((payload, t_ns, t_mono_ns, sent_mono_ns, send_index) or None, error, attempts)."""
         err = "timeout"
         for attempt in range(self.retries + 1):
             if attempt:
                 self._stats["retries"] += 1
             tl = self._alloc_tl()
+            b.block_sends += 1
+            index = b.block_sends
+            sent_ns = time.monotonic_ns()
             r = await self._transact(tl, b.block_requests[tl], codec.TCODE_BRESPONSE, b.node, b.nbytes, b.addr)
             if isinstance(r, tuple):
-                return r, None, attempt + 1
+                return (*r, sent_ns, index), None, attempt + 1
             err = r
         return None, err, self.retries + 1
 
@@ -818,12 +850,27 @@ class BoardClient:
         b.last_reply_mono = time.monotonic()
 
     def _apply_block(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
-        """Decode one validated block reply into ``res`` and advance the unwrap state of its legs."""
-        data, t_ns, t_mono_ns = reply
+        """Decode one validated block reply into ``res`` and advance the unwrap state of its legs.
+
+        False (nothing changed) for a reply whose contents are implausible: a timestamp the host clock rules out, or
+        a first reset-sentinel mismatch."""
+        data, t_ns, t_mono_ns, sent_ns, index = reply
+        ts, status = _TS_STATUS.unpack_from(data, codec.BRESPONSE_HEADER)
+        bad_ts = False
+        if self.timestamp_check and b.ts_ref_index >= 0:
+            ts_ns = (ts + 1) * _NS_PER_TICK
+            hi = (t_mono_ns - b.ts_ref_send_ns) * (1.0 + TS_RATE_TOL) + TS_SLACK_NS
+            lo = ((sent_ns - b.ts_ref_recv_ns) * (1.0 - TS_RATE_TOL) - TS_SLACK_NS
+                  if index == b.ts_ref_index + 1 else 0.0)
+            bad_ts = not lo <= ts_ns <= hi
+        # whatever its contents, this reply proves the board executed this request between its send and now
+        b.ts_ref_index, b.ts_ref_send_ns, b.ts_ref_recv_ns = index, sent_ns, t_mono_ns
+        if bad_ts:
+            self._stats["bad_timestamps"] += 1
+            return False
         res.t_ns = t_ns
         res.t_mono_ns = t_mono_ns
         if b is self._boards[0]:
-            ts, status = _TS_STATUS.unpack_from(data, codec.BRESPONSE_HEADER)
             self._board_ticks += ts + 1
             res.timestamp_ticks = ts
             res.board_ticks = self._board_ticks
