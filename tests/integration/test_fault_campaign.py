@@ -109,6 +109,11 @@ CASES = [
               "check shows whether any wrong pose got through. A flipped high count bit is a one-reading spike: as "
               "in the glitch case, a host stall over the release window right after it keeps the latch until "
               "re-homing"),
+    Case("one data bit flipped in every reply for 1 s, re-homed", {"kind": "corrupt", "mode": "payload",
+         "fraction": 1.0}, 1.0, allowed=STRING_FAULT | F.BOARD_ERROR, rehome=True, latches=False, settle_s=0.3,
+         note="regression: ~1 in 60 flips hits the block timestamp; before the client checked timestamps against "
+              "the host clock, they shifted board_ticks for good and 117-316 valid samples after re-homing were "
+              "misdated by up to tens of ms (0.5 mm of walk)"),
     Case("replies duplicated 50 %", {"kind": "duplicate", "fraction": 0.5}, 1.0,
          note="duplicates must be discarded (stale tl), no sample affected"),
     Case("board silent for 1 s", {"kind": "silent"}, 1.0, F.BOARD_TIMEOUT, every_sample=True),
