@@ -298,8 +298,8 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     counts_b, counts_a = fault_counts(emu_before), fault_counts(emu_after)
     injected = {k: counts_a[k] - counts_b.get(k, 0) for k in counts_a
                 if isinstance(counts_a[k], int) and counts_a[k] != counts_b.get(k, 0)}
-    board_delta = {k: board_after.get(k, 0) - board_before.get(k, 0) for k in
-                   ("timeouts", "malformed", "dropped", "stale_tl", "duplicates", "late", "bad_timestamps")}  # fmt: skip
+    client_keys = ("timeouts", "malformed", "dropped", "stale_tl", "duplicates", "late", "bad_timestamps")
+    board_delta = {k: board_after.get(k, 0) - board_before.get(k, 0) for k in client_keys}
     result = {
         "fault": case.name,
         "params": case.fault,
