@@ -197,7 +197,11 @@ class FaultRig:
 
     def home(self) -> None:
         offsets = self.emu("state")["true_homing_offsets_counts"]
-        r = self.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})
+        for _ in range(5):  # a refusal ending "-- retry" is transient (the board did not answer in time): retry
+            r = self.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})
+            if r["ok"] or not str(r.get("error", "")).endswith("-- retry"):
+                break
+            time.sleep(0.2)
         assert r["ok"] and r["homed"], r
 
     def latched(self) -> bool:

@@ -130,7 +130,12 @@ class Rig:
         while state is None:
             state = self.call(f"{KEYS.emulator_cmd}/state")
             assert state is not None or time.monotonic() < deadline, "the emulator does not answer"
-        r = self.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": state["true_homing_offsets_counts"]})
+        for _ in range(5):  # a refusal ending "-- retry" is transient (the board did not answer in time): retry
+            r = self.call(KEYS.cmd_homing, {"action": "set_offsets",
+                                            "offsets_counts": state["true_homing_offsets_counts"]})
+            if not (r and not r["ok"] and str(r.get("error", "")).endswith("-- retry")):
+                break
+            time.sleep(0.2)
         assert r and r["ok"], r
         wait_until(lambda: (s := self.sub.latest()) is not None and s.valid, 20, "valid after homing")
 

@@ -172,3 +172,18 @@ async def test_a_one_reading_sentinel_glitch_is_discarded_not_a_reset(board):
         assert not resets and c.stats["sentinel_glitches"] == 1 and c.reset_sentinel_marker == marker
     finally:
         await c.close()
+
+
+async def test_arming_waits_longer_than_a_ticks_read(board):
+    """A loaded host answers later than the tick's read timeout: arming (a control path, beside the ticks) must
+    still succeed -- under a CPU hog it failed three times in a row with the core's 0.6 ms and the homing with it."""
+    c = await _client(board)
+    try:
+        c.timeout_s = 0.0006
+        board.s.delay_s = 0.002
+        marker = await c.arm_reset_sentinel()
+        assert marker is not None and board.s.positions[8] == marker
+        assert (await c.read_latches(timeout_s=0.005)) is not None  # the latches' control path too
+        assert not (await c.read_block()).ok  # the tick's own reads keep their timeout
+    finally:
+        await c.close()

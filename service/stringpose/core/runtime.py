@@ -430,31 +430,24 @@ class Core:
     async def _read_latches(self, attempts: int = 5, timeout_s: float = 0.003) -> dict[str, Any]:
         """The board's index latches, read beside the ticks (the client multiplexes transactions by tl).
 
-        Six quadlet reads: they get a 3 ms timeout (a loaded host answers later than the tick's 0.6 ms), so a
-        block read issued meanwhile may wait that long too -- a counters command can cost a tick or two."""
+        Six quadlet reads, each with a 3 ms timeout of its own (a loaded host answers later than the tick's read
+        timeout); the block reads of the ticks keep theirs."""
         err = ""
         b = self.board
-        saved = getattr(b, "timeout_s", None)
-        try:
-            if saved is not None:
-                b.timeout_s = max(saved, timeout_s)
-            for _ in range(attempts):
-                if self.link != "ok":
-                    return {"latches_error": f"board link is {self.link}; no latches read"}
-                try:
-                    r = await b.read_latches()
-                except Exception as exc:  # LatchUnsupported on a stock board, ...
-                    return {"latches_error": f"{type(exc).__name__}: {exc}"}
-                if r is not None:
-                    latch_counter, latched = r
-                    return {
-                        "latch_counter": [int(v) for v in latch_counter],
-                        "latched_counts": [int(v) for v in latched],
-                    }
-                err = "a latch read got no reply in time"
-        finally:
-            if saved is not None:
-                b.timeout_s = saved
+        for _ in range(attempts):
+            if self.link != "ok":
+                return {"latches_error": f"board link is {self.link}; no latches read"}
+            try:
+                r = await b.read_latches(timeout_s=max(getattr(b, "timeout_s", 0.0), timeout_s))
+            except Exception as exc:  # LatchUnsupported on a stock board, ...
+                return {"latches_error": f"{type(exc).__name__}: {exc}"}
+            if r is not None:
+                latch_counter, latched = r
+                return {
+                    "latch_counter": [int(v) for v in latch_counter],
+                    "latched_counts": [int(v) for v in latched],
+                }
+            err = "a latch read got no reply in time"
         return {"latches_error": f"{err} ({attempts} attempts); retry"}
 
     def _counters_reply(self, latches: bool) -> Any:

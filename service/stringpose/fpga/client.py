@@ -110,6 +110,10 @@ SENTINEL_SPAN = 1 << 22
 TS_RATE_TOL = 1e-3
 TS_SLACK_NS = 50_000
 _NS_PER_TICK = 1e9 / reg.FPGA_CLOCK_HZ
+# control-path transactions (arming and verifying the reset sentinel) wait at least this long for a reply: nothing
+# waits on them at 1 kHz, and a loaded host answers later than the tick's read timeout (under a CPU hog the 0.6 ms
+# of the core's ticks made arming fail three times in a row, and a homing with it)
+CONTROL_TIMEOUT_S = 0.005
 
 # tl states
 _FREE, _PENDING, _DONE, _EXPIRED = 0, 1, 2, 3
@@ -513,8 +517,11 @@ class BoardClient:
         self._have[leg_index] = False
         await self.write_quadlet(node, addr, payload)
 
-    async def read_latches(self) -> tuple[np.ndarray, np.ndarray] | None:
+    async def read_latches(self, timeout_s: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """Index latches of the six legs -> (latch_counter (6,) int64 edges seen mod 256, latched_counts (6,) int64).
+
+        ``timeout_s``: per quadlet read (default the client's); a control path beside 1 kHz block reads can wait
+        longer than a tick's read without touching the block reads' timeout.
 
         latched_counts are continuous leg counts (sign per direction), unwrapped against the latest block read
         (valid while the string stayed within 2^23 counts of the edge and no preload came between); where a
@@ -528,7 +535,7 @@ class BoardClient:
                                    f"0x{reg.LATCH_EXTENSION_ID:08X}); detect index pulses from the live I bit "
                                    "with IndexEdgeDetectors, or set board.index_mode to 'live'")
         results = await asyncio.gather(*(
-            self.read_quadlet(self.leg_nodes[i], reg.address(self.channels[i], reg.OFF_LATCH))
+            self.read_quadlet(self.leg_nodes[i], reg.address(self.channels[i], reg.OFF_LATCH), timeout_s)
             for i in range(N_LEGS)))
         if any(v is None for v in results):
             return None
@@ -567,7 +574,8 @@ class BoardClient:
         out = []
         for b in self._boards:
             assert b.sentinel_channel is not None
-            q = await self.read_quadlet(b.node, reg.address(b.sentinel_channel, reg.OFF_ENC_DATA))
+            q = await self.read_quadlet(b.node, reg.address(b.sentinel_channel, reg.OFF_ENC_DATA),
+                                        timeout_s=max(self.timeout_s, CONTROL_TIMEOUT_S))
             if q is None:
                 raise BoardError(f"no reply from board node {b.node} reading its reset-sentinel channel "
                                  f"{b.sentinel_channel}")
@@ -625,8 +633,9 @@ class BoardClient:
             b.sentinel_suspect = False
         return None
 
-    async def read_quadlet(self, node: int, address: int) -> int | None:
-        """Quadlet read with timeout and bounded retries -> value, or None (counted in stats)."""
+    async def read_quadlet(self, node: int, address: int, timeout_s: float | None = None) -> int | None:
+        """Quadlet read with timeout (``timeout_s``, default the client's) and bounded retries -> value, or None
+        (counted in stats)."""
         self._require_open()
         self._stats["quadlet_reads"] += 1
         addr = self._addr_of(node)
@@ -635,7 +644,7 @@ class BoardClient:
                 self._stats["retries"] += 1
             tl = self._alloc_tl()
             pkt = codec.encode_quadlet_read(node, tl, address, noforward=self.noforward)
-            r = await self._transact(tl, pkt, codec.TCODE_QRESPONSE, node, 0, addr)
+            r = await self._transact(tl, pkt, codec.TCODE_QRESPONSE, node, 0, addr, timeout_s)
             if isinstance(r, tuple):
                 return r[0]
         return None
@@ -689,7 +698,7 @@ class BoardClient:
         return True
 
     async def _transact(self, tl: int, pkt: bytes, kind: int, node: int, nbytes: int,
-                        addr: tuple[str, int]) -> tuple | str:
+                        addr: tuple[str, int], timeout_s: float | None = None) -> tuple | str:
         """Send one request, await its reply -> (payload, t_ns, t_mono_ns) or an error string."""
         s = self._slots[tl]
         fut = self._loop.create_future()  # type: ignore[union-attr]
@@ -703,7 +712,8 @@ class BoardClient:
             s.state = _DONE
             s.fut = None
             return "timeout"
-        s.timer = self._loop.call_later(self.timeout_s, self._expire, tl, fut)  # type: ignore[union-attr]
+        s.timer = self._loop.call_later(  # type: ignore[union-attr]
+            self.timeout_s if timeout_s is None else timeout_s, self._expire, tl, fut)
         try:
             r = await fut
         finally:
