@@ -58,7 +58,8 @@ Block timestamps (``timestamp_check``)
     one no earlier than it was sent, so ``ts >= send(k) - recv(a)``. At 1 kHz that is a window of about 1 ms +-
     the round trip. A timestamp outside it (less ``TS_SLACK_NS`` and ``TS_RATE_TOL``) is a corrupted reply: it is
     discarded as malformed (``bad_timestamps``), like a reply that fails the codec, and changes nothing -- its
-    interval is missing from ``board_ticks`` as a lost reply's is. Only flips below ~0.1 ms (bits 0-12) pass.
+    interval is missing from ``board_ticks`` as a lost reply's is. A flip smaller than the window's width (the two
+    round trips: ~0.1 ms on a quiet loopback, bits 0-12; more while the host stalls) passes.
     Another host reading the same board resets its timestamp counter too, which shows as bad timestamps: turn
     the check off (``timestamp_check=False``) only for such a setup.
 
@@ -220,8 +221,10 @@ class _Board:
         self.sentinel_offset = 0  # byte offset of its ENC_DATA in the reply
         self.sentinel_marker: int | None = None  # armed marker (signed position), None when not armed
         self.sentinel_suspect = False  # the previous reading's sentinel did not match (confirm or forget)
-        # block timestamp check: the block requests sent to this board, and the last one whose reply was accepted
+        # block timestamp check: the block requests sent to this board (one at a time: a reply being applied is
+        # always the latest one's), when the latest was sent, and the latest one whose reply came back
         self.block_sends = 0
+        self.last_send_ns = 0
         self.ts_ref_index = -1  # block_sends number of that request (-1: none yet)
         self.ts_ref_send_ns = 0  # host monotonic time it was sent
         self.ts_ref_recv_ns = 0  # host monotonic time its reply arrived
@@ -741,18 +744,16 @@ class BoardClient:
         fut.set_result("timeout")
 
     async def _block_with_retries(self, b: _Board) -> tuple[tuple | None, str | None, int]:
-        """-> ((payload, t_ns, t_mono_ns, sent_mono_ns, send_index) or None, error, attempts)."""
         err = "timeout"
         for attempt in range(self.retries + 1):
             if attempt:
                 self._stats["retries"] += 1
             tl = self._alloc_tl()
             b.block_sends += 1
-            index = b.block_sends
-            sent_ns = time.monotonic_ns()
+            b.last_send_ns = time.monotonic_ns()
             r = await self._transact(tl, b.block_requests[tl], codec.TCODE_BRESPONSE, b.node, b.nbytes, b.addr)
             if isinstance(r, tuple):
-                return (*r, sent_ns, index), None, attempt + 1
+                return r, None, attempt + 1
             err = r
         return None, err, self.retries + 1
 
@@ -862,9 +863,11 @@ class BoardClient:
     def _apply_block(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
         """Decode one validated block reply into ``res`` and advance the unwrap state of its legs.
 
-        False (nothing changed) for a reply whose contents are implausible: a timestamp the host clock rules out, or
-        a first reset-sentinel mismatch."""
-        data, t_ns, t_mono_ns, sent_ns, index = reply
+        False for a reply whose contents are implausible: a timestamp the host clock rules out (nothing changed),
+        or a first reset-sentinel mismatch (its timestamp, plausible, still counts in ``board_ticks``; no counts
+        changed). The reply is the one to the latest block request sent to ``b``."""
+        data, t_ns, t_mono_ns = reply
+        sent_ns, index = b.last_send_ns, b.block_sends
         ts, status = _TS_STATUS.unpack_from(data, codec.BRESPONSE_HEADER)
         bad_ts = False
         if self.timestamp_check and b.ts_ref_index >= 0:
