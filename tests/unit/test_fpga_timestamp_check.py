@@ -63,7 +63,10 @@ async def test_truthful_timestamps_pass_at_any_pace(board):
         await c.close()
 
 
-@pytest.mark.parametrize("bit", [14, 16, 20, 26, 31])
+# 21 ms and up: caught unless the host stalls that long within one read (smaller flips are caught only while the
+# window -- two round trips -- is narrower than the flip, which a loaded test host does not promise; the
+# "too short" case below pins a small one with a 5 ms margin)
+@pytest.mark.parametrize("bit", [20, 22, 26, 31])
 async def test_a_flipped_timestamp_bit_is_discarded_and_does_not_shift_board_time(board, bit):
     c = await _client(board)
     try:
