@@ -36,34 +36,12 @@ sys.path.insert(0, str(REPO))
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
+from tests.support.api_http import api_status, http_ok, wait_job  # noqa: E402
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until  # noqa: E402
 
 TOKEN = "bench-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 MODES = {"latch": (True, 3), "stock": (False, 3), "stock_no_extra": (False, 0)}
-
-
-def _ok(url: str) -> bool:
-    try:
-        return httpx.get(url, timeout=0.5).status_code == 200
-    except httpx.HTTPError:
-        return False
-
-
-def _status(c: httpx.Client) -> dict:
-    try:
-        return c.get("/api/v1/status").json()
-    except (httpx.HTTPError, ValueError):
-        return {}
-
-
-def _wait_job(c: httpx.Client, jid: str, timeout_s: float) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        j = c.get(f"/api/v1/jobs/{jid}", params={"wait_s": 5.0}).json()
-        if j["state"] in ("succeeded", "failed", "cancelled"):
-            return j
-    raise RuntimeError(f"job {jid} not done in {timeout_s} s")
 
 
 def run_mode(mode: str, runs: int, motion: str, seed: int) -> dict:
@@ -87,21 +65,22 @@ def run_mode(mode: str, runs: int, motion: str, seed: int) -> dict:
         api = stack.enter_context(spawn(stringpose_cmd("api", "--config", str(cfg)), tmp, "api",
                                         env={"STRINGPOSE_API_TOKEN": TOKEN}))
         url = f"http://127.0.0.1:{http}"
-        wait_until(lambda: _ok(url + "/healthz"), 60, "API /healthz", api)
+        wait_until(lambda: http_ok(url + "/healthz"), 60, "API /healthz", api)
         from stringpose.positioner.emulated import EmulatorCommands
 
         emu = EmulatorCommands("rig1", connect=[emu_ep], mode="client")
         errs, uncs, rates, failures, rise_errs = [], [], [], [], []
         try:
             with httpx.Client(base_url=url, timeout=30.0) as c:
-                wait_until(lambda: _status(c).get("board_link") == "ok", 60, "board link", api)
+                wait_until(lambda: api_status(c).get("board_link") == "ok", 60, "board link", api)
                 for k in range(runs):
                     st = emu.call("state", {})
                     truth = np.array(st["true_homing_offsets_counts"])
                     w = int(st["board"].get("index_halfwidth_counts", 2))
                     first_abs = np.array([row[0] for row in st["board"]["index_abs_counts"]])
                     t0 = time.monotonic()
-                    j = _wait_job(c, c.post("/api/v1/homing", json={"timeout_s": 40}, headers=AUTH).json()["id"], 80)
+                    jid = c.post("/api/v1/homing", json={"timeout_s": 40}, headers=AUTH).json()["id"]
+                    j = wait_job(c, jid, 80, api)
                     dt = time.monotonic() - t0
                     if j["state"] != "succeeded":
                         failures.append(j.get("error"))

@@ -23,7 +23,7 @@ import yaml
 
 from stringpose.config import designed_geometry, published_calibration
 from tests.support.api_http import api_status, http_ok, wait_job
-from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -92,13 +92,7 @@ class Rig:
         return httpx.Client(base_url=self.url, timeout=30.0)
 
     def emulator_cmd(self, verb: str, payload: dict | None = None) -> dict:
-        from stringpose.positioner.emulated import EmulatorCommands
-
-        c = EmulatorCommands("rig1", connect=[self.emu_endpoint], mode="client")
-        try:
-            return c.call(verb, payload or {})
-        finally:
-            c.close()
+        return emulator_command("rig1", self.emu_endpoint, verb, payload)
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ import yaml
 from stringpose_client.messages import Flags, Keys, decode_pose
 from tests.support.api_http import api_status, http_ok, wait_job
 from tests.support.faultkit import BOUND_DEG, BOUND_MM
-from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -52,13 +52,7 @@ class StockRig:
         }))
 
     def emulator_cmd(self, verb: str, payload: dict | None = None) -> dict:
-        from stringpose.positioner.emulated import EmulatorCommands
-
-        c = EmulatorCommands("rig1", connect=[self.emu_endpoint], mode="client")
-        try:
-            return c.call(verb, payload or {})
-        finally:
-            c.close()
+        return emulator_command("rig1", self.emu_endpoint, verb, payload)
 
     def start_core(self, stack: contextlib.ExitStack):
         self.core = stack.enter_context(

@@ -102,3 +102,14 @@ def spawn(args: list[str], log_dir: Path, name: str, env: dict[str, str] | None 
 
 def stringpose_cmd(*args: str) -> list[str]:
     return [PYTHON, "-m", "stringpose.cli", *args]
+
+
+def emulator_command(rig: str, endpoint: str, verb: str, payload: dict | None = None) -> dict:
+    """One command to a running ``stringpose emulator`` over Zenoh (a client session to ``endpoint``) -> its reply."""
+    from stringpose.positioner.emulated import EmulatorCommands
+
+    c = EmulatorCommands(rig, connect=[endpoint], mode="client")
+    try:
+        return c.call(verb, payload or {})
+    finally:
+        c.close()

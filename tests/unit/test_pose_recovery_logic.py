@@ -104,14 +104,19 @@ class _Payload:
 
 
 class FakeHistorySession:
-    """Answers ``get`` the way the core's HistoryServer does, from a PoseHistory; can drop chunks or be silent."""
+    """Answers ``get`` the way the core's HistoryServer does, from a PoseHistory; can drop chunks, be silent, or
+    hold every answer until ``gate`` is set (a slow core)."""
 
-    def __init__(self, history: PoseHistory | None, drop_chunks: int = 0) -> None:
+    def __init__(self, history: PoseHistory | None, drop_chunks: int = 0,
+                 gate: threading.Event | None = None) -> None:
         self.history = history
         self.drop_chunks = drop_chunks  # the first N chunk replies are "lost on the way"
+        self.gate = gate
         self.queries: list[tuple[int, int]] = []
 
     def get(self, key, payload=None, consolidation=None, timeout=None):
+        if self.gate is not None:
+            self.gate.wait(5)
         m = msgpack.unpackb(payload)
         first, last = m["from"], m["to"]
         self.queries.append((first, last))
@@ -213,13 +218,7 @@ def test_recovery_asks_again_for_chunks_lost_on_the_way():
 
 def test_a_late_live_arrival_fills_its_gap_once_and_a_duplicate_is_only_counted():
     gate = threading.Event()
-
-    class SlowSession(FakeHistorySession):
-        def get(self, *a, **kw):
-            gate.wait(5)
-            return super().get(*a, **kw)
-
-    rec, got, lost = make_recovery(SlowSession(filled_history(100)))
+    rec, got, lost = make_recovery(FakeHistorySession(filled_history(100), gate=gate))
     try:
         rec.missing(40, 44)
         s42 = decode_pose(payload(42))
@@ -236,13 +235,7 @@ def test_a_late_live_arrival_fills_its_gap_once_and_a_duplicate_is_only_counted(
 
 def test_reset_on_a_core_restart_reports_pending_gaps_lost():
     gate = threading.Event()
-
-    class SlowSession(FakeHistorySession):
-        def get(self, *a, **kw):
-            gate.wait(5)
-            return super().get(*a, **kw)
-
-    rec, got, lost = make_recovery(SlowSession(filled_history(100)))
+    rec, got, lost = make_recovery(FakeHistorySession(filled_history(100), gate=gate))
     try:
         rec.missing(10, 12)
         time.sleep(0.05)
