@@ -142,7 +142,45 @@ def test_robot_refuses_targets_outside_the_workspace():
         r.move_to([1, 0, 0, 0, 0, 0], 0.0, speed_mm_s=-1)
 
 
+def test_robot_before_its_move_was_commanded_is_at_the_moves_start():
+    """The robot keeps no history of earlier moves: a time before the current move is that move's start pose --
+    also for a zero-length move, whose duration is 0 (a time before one was a ZeroDivisionError: issue 12, the
+    twin asked the robot at its power-up move for a time before the twin's start)."""
+    r = EmulatedUR3(seed=1)
+    assert r.actual_pose_at(-940.0) == (0.0,) * 6  # before the power-up "move" (zero length, at t = 0)
+    target = (3.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    r.move_to(list(target), 10.0)
+    assert r.actual_pose_at(9.0) == (0.0,) * 6
+    r.move_to(list(target), 20.0)  # already there: duration 0
+    assert r.actual_pose_at(19.0) == r.actual_pose_at(20.0) == target
+
+
 # ---------------------------------------------------------------- twin
+def test_twin_before_its_start_answers_with_its_start_state():
+    """Documented choice (twin module docstring): a time before ``epoch_ns`` is answered with the state at the
+    start -- lengths, knot and model time of ``epoch_ns`` -- and counted in ``before_start``; never an exception.
+    Issue 12: a test's fake clock started at 1000 s while the UDP endpoint stamped datagrams with the real
+    monotonic clock of a machine up for 60 s, and the twin raised ZeroDivisionError."""
+    g = published_calibration()
+    epoch = 10**12
+
+    def walking_twin() -> RigTwin:
+        twin = RigTwin(RigModel(g), EmulatedUR3(), epoch_ns=epoch)
+        twin.set_motion(WalkMotion(), epoch)  # lengths change with time: an unclamped answer would differ
+        return twin
+
+    at_start = walking_twin().lengths_now(epoch)
+    twin = walking_twin()
+    for t in (epoch - 1, epoch - 940 * 10**9, 0):
+        assert twin.lengths_now(t) == at_start
+    assert twin.t_s(epoch - 10**9) == 0.0
+    t_k, pose, lengths = twin.tick(epoch - 5_000_000)
+    assert (t_k, lengths) == (epoch, at_start) and pose == twin.pose_at(0.0)
+    assert twin.before_start == 4
+    later = twin.lengths_now(epoch + 300_000_000)  # and on from there as if nothing happened
+    assert later == walking_twin().lengths_now(epoch + 300_000_000) and later != at_start
+
+
 def test_twin_pure_python_ik_matches_the_kinematics_package():
     g = published_calibration()
     twin = RigTwin(RigModel(g), EmulatedUR3(), epoch_ns=0)

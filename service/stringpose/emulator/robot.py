@@ -154,8 +154,13 @@ class EmulatedUR3:
         return duration + self.settle_s
 
     def actual_pose_at(self, t_s: float) -> tuple[float, ...]:
-        """The TCP's (= helmet's, when it holds it) true pose in the ring frame at ``t_s``."""
+        """The TCP's (= helmet's, when it holds it) true pose in the ring frame at ``t_s``.
+
+        A time before the current move was commanded gives that move's start pose: the robot keeps no history
+        of earlier moves. (A zero-length move has duration 0; a time before it used to divide by that.)"""
         dt = t_s - self._t0
+        if dt < 0.0:
+            return self._start
         if dt >= self._duration:
             tgt = self._target
             if self._amp_mm == 0.0 or dt >= self._duration + self.settle_s:

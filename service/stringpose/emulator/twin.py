@@ -1,7 +1,8 @@
 """The rig's digital twin: true helmet pose over time -> true string lengths, sampled at any instant.
 
-Time base: the host's monotonic clock (``time.monotonic_ns``); model time ``t_s`` is seconds since the twin
-started. What sets the helmet pose:
+Time base: the emulator's clock (``Emulator.clock_ns``: ``time.monotonic_ns`` in the process, a fake clock in
+tests -- the board, its UDP endpoint and the tick all take their times from that one clock); model time ``t_s`` is
+seconds since the twin started (``epoch_ns``). What sets the helmet pose:
 
 * ``hold`` / ``walk``: the emulated UR3's actual TCP pose (it holds the helmet where it was last moved) plus
   the walking head-motion offset (zero for hold);
@@ -17,6 +18,12 @@ never a staircase of repeated samples), and a read costs a few multiplications i
 The interpolation error is below 1e-4 mm for walking motion (a 1/60 mm count is 0.0167 mm). A read more than
 ``stale_ns`` past the last knot (the tick stalled) evaluates the model on the spot. Any command that changes
 the motion calls ``invalidate`` so the next read re-evaluates.
+
+Before the start (documented choice): a time before ``epoch_ns`` is answered with the rig's state at its start
+-- model time 0, the lengths and pose at ``epoch_ns`` -- and counted in ``before_start``. The twin has no history
+before it, and a caller must get an answer, not an exception: a board read must never fail. With one clock it
+does not happen; it did when a test's fake clock started at 1000 s and the UDP endpoint stamped datagrams with
+the real monotonic clock of a machine up for less than that (the robot then divided by a zero move duration).
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ KNOT_NS = 1_000_000
 
 
 class RigTwin:
-    """Helmet pose and string lengths of the emulated rig as functions of monotonic time."""
+    """Helmet pose and string lengths of the emulated rig as functions of the emulator's clock (ns)."""
 
     def __init__(self, rig: RigModel, robot: EmulatedUR3, *, epoch_ns: int, stale_ns: int = 3_000_000) -> None:
         self.rig = rig
@@ -56,10 +63,13 @@ class RigTwin:
         self._valid = False
         self.knot_version = 0
         self.evaluations = 0
+        self.before_start = 0  # times asked for before epoch_ns, answered with the start state
 
     # ---------------------------------------------------------------- the model, exactly
     def t_s(self, t_mono_ns: int) -> float:
-        return (t_mono_ns - self.epoch_ns) * 1e-9
+        """Model time (s since the start) of ``t_mono_ns``; 0 for a time before the start (module docstring)."""
+        dt = t_mono_ns - self.epoch_ns
+        return dt * 1e-9 if dt > 0 else 0.0
 
     def pose_at(self, t_s: float) -> tuple[float, ...]:
         """True helmet pose (T_B_H 6-vector) at model time ``t_s``."""
@@ -125,7 +135,11 @@ class RigTwin:
         """Advance the knots: keep the previous look-ahead knot if it is still current, evaluate one 1 ms ahead.
 
         Returns the current knot ``(t_mono_ns, pose, raw lengths)``: an exact sample of the model at a time
-        within half a millisecond of ``t_mono_ns`` (the truth publisher uses it)."""
+        within half a millisecond of ``t_mono_ns`` (the truth publisher uses it); for a time before the start,
+        the knot at the start."""
+        if t_mono_ns < self.epoch_ns:
+            self.before_start += 1
+            t_mono_ns = self.epoch_ns
         tB = t_mono_ns + KNOT_NS
         if self._valid and abs(t_mono_ns - self._tB) < KNOT_NS // 2:
             tA, poseA, LA = self._tB, self._poseB, self._LB
@@ -140,7 +154,11 @@ class RigTwin:
         return tA, poseA, LA
 
     def lengths_now(self, t_mono_ns: int) -> list[float]:
-        """True raw lengths (mm) at ``t_mono_ns`` by interpolation between knots (see module docstring)."""
+        """True raw lengths (mm) at ``t_mono_ns`` by interpolation between knots (see module docstring); for a
+        time before the start, the lengths at the start."""
+        if t_mono_ns < self.epoch_ns:
+            self.before_start += 1
+            t_mono_ns = self.epoch_ns
         if not self._valid or t_mono_ns - self._tB > self.stale_ns or t_mono_ns < self._tA - self.stale_ns:
             self.tick(t_mono_ns)
         dt = t_mono_ns - self._tA
