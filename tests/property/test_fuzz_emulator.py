@@ -5,7 +5,7 @@ Properties: DqlaBoard.respond never raises; every datagram lands in exactly one 
 fpga codec's request decoder implies (malformed, not_for_us, oversize_reads, block_reads, quadlet_reads,
 quadlet_writes, block_writes); every reply it sends is a well-formed response to that request (label, node,
 length, NOFORWARD echo, generation, error count = malformed datagrams seen); and garbage changes nothing: a twin
-board that received only the datagrams that decode gives byte-identical replies (trailer clock aside). The UDP
+board that received only the datagrams that decode gives byte-identical replies (packet error count aside). The UDP
 endpoint (BoardEndpoint) in front of it never records an internal error.
 """
 
@@ -96,12 +96,13 @@ def _check_reply(reply: bytes | None, req: codec.Request | None, cls: str, board
 
 
 def _same_reply(a: bytes | None, b: bytes | None) -> None:
-    """Identical but for the trailer's packet error count (byte -5) and timeNow (bytes -2, -1: a wall clock)."""
+    """Identical but for the trailer's packet error count (byte -5). (timeNow counts on the boards' clock, the same
+    fake clock for both.)"""
     if a is None or b is None:
         assert a is b
         return
     assert len(a) == len(b)
-    assert a[:-5] == b[:-5] and a[-4:-2] == b[-4:-2]
+    assert a[:-5] == b[:-5] and a[-4:] == b[-4:]
 
 
 request_plan = st.tuples(

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from stringpose.config import Settings
 from stringpose.emulator.app import Emulator
+from stringpose.emulator.board import TICKS_PER_NS
 from stringpose.emulator.faults import ReplyFaults
 from stringpose.fpga import codec
 from stringpose.fpga import registers as R
@@ -127,6 +128,52 @@ def test_block_timestamp_counts_ticks_since_previous_block_read(emu):
     q = block(e, c)
     assert q[0] == int(2e-3 * R.FPGA_CLOCK_HZ) - 1  # the firmware latches (now - prev) - 1
     assert q[1] == qread(e, c, 0)  # STATUS in the block
+
+
+def test_trailer_time_now_counts_on_the_boards_clock(emu):
+    """timeNow - timeReceive: the ticks from the request's arrival to the reply, on the board's clock (the
+    emulator's). It used to read time.monotonic_ns() against the arrival time of the caller's (fake) clock: the
+    u16 of the difference of two clocks."""
+    e, c = emu
+    for wait_ns, ticks in ((0, 0), (10_000, int(10_000 * TICKS_PER_NS)), (MS, int(MS * TICKS_PER_NS)), (-5_000, 0)):
+        t = codec.Trailer.decode(e.board.respond(codec.encode_quadlet_read(0, 1, 0), c(), c() - wait_ns), 20)
+        assert (t.time_now - t.time_receive) & 0xFFFF == ticks, wait_ns
+
+
+def test_block_timestamp_never_goes_back(emu):
+    """A block read stamped at or before the previous one (only another clock, or a test's, can do that): timestamp
+    0, and the next read counts from the later of the two."""
+    e, c = emu
+    block(e, c)
+    c.advance(2 * MS)
+    assert block(e, c)[0] == int(2e-3 * R.FPGA_CLOCK_HZ) - 1
+    assert block(e, c)[0] == 0  # no time since the previous read
+    c.advance(-MS)
+    assert block(e, c)[0] == 0  # earlier than it
+    c.advance(2 * MS)
+    assert block(e, c)[0] == int(1e-3 * R.FPGA_CLOCK_HZ) - 1
+
+
+def test_board_asked_before_the_twins_start_answers_as_at_power_up(emu):
+    """Issue 12: a request stamped before the twin's start (the UDP endpoint used the real monotonic clock, a test's
+    fake clock started at 1000 s, the machine had been up 60 s) made respond raise ZeroDivisionError. It is answered
+    as at the board's power-up (counts 0, board clock 0) and counted as what it is."""
+    c = FakeClock()
+    e = Emulator(Settings.model_validate({"emulator": {"noise_mm": 0.0, "motion": "walk"}}), clock_ns=c)
+    early = e.twin.epoch_ns - 940 * 10**9  # walking: an answer for any other instant would show
+    reply = e.board.respond(codec.encode_block_read(0, 2, 0, 240), early, early)
+    data, trailer = codec.decode_block_response(reply, tl=2, node=0, nbytes=240)
+    q = codec.quadlets_from_bytes(data)
+    lay = R.BlockLayout(8, 8)
+    assert [R.position_from_enc_data(q[lay.enc_data_index(ch)]) for ch in range(1, 7)] == [0] * 6
+    assert q[0] == 0 and trailer.time_now == trailer.time_receive
+    reply = e.board.respond(codec.encode_quadlet_read(0, 3, R.address(1, R.OFF_ENC_DATA)), early, early)
+    value, _ = codec.decode_quadlet_response(reply, tl=3, node=0)
+    assert R.position_from_enc_data(value) == 0
+    assert e.board.stats["before_power_up"] == 2
+    c.advance(300 * MS)
+    assert max(abs(p) for p in positions(e, c)) > 2  # the walk moves the strings from there on
+    assert e.board.board_ticks(early) == 0 and e.board.describe(early)["board_ticks"] == 0
 
 
 # ---------------------------------------------------------------- counters

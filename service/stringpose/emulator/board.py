@@ -44,6 +44,14 @@ preload), so none is missed however fast the string moves.
 a stock board: LATCH_ID and LATCH read 0, as stock firmware's unmapped channel offsets do; only the live I bit
 shows the index pulses.
 
+Time: every ``t_ns`` is the board's clock ``clock_ns`` -- the emulator's clock, which also stamps the datagrams
+(``BoardEndpoint``) and the ticks, so a test with a fake clock has one clock everywhere (the trailer's timeNow
+counts on it too). A request stamped before the board's power-up is answered as at the power-up (counted in
+``stats['before_power_up']``; the twin likewise answers a time before its start with its start state), and the
+board clock never goes back: a block read at or before the previous one has timestamp 0 (one tick, the least a
+firmware latches). With one clock neither happens; a time from another clock once made the endpoint record
+internal errors (docs/reliability.md, bug 16).
+
 Faults that act on the counts live here: glitch spikes (a read shows a count jump on a string) and slips
 (a persistent jump). Faults on the replies (drop, delay, ...) are applied by the server.
 """
@@ -185,8 +193,9 @@ class DqlaBoard:
         self.power_cycles += 1
 
     def board_ticks(self, t_ns: int) -> int:
-        """Board clock (49.152 MHz ticks) since power-up."""
-        return int((t_ns - self.boot_ns) * TICKS_PER_NS)
+        """Board clock (49.152 MHz ticks) since power-up; 0 for a time before it."""
+        dt = t_ns - self.boot_ns
+        return int(dt * TICKS_PER_NS) if dt > 0 else 0
 
     # ---------------------------------------------------------------- counts
     def _exact_counts(self, t_ns: int) -> list[float]:
@@ -284,11 +293,17 @@ class DqlaBoard:
         return self._enc_words(t_ns), self._period_words()
 
     def block_bytes(self, t_ns: int, nbytes: int) -> bytes:
-        """The first ``nbytes`` of the real-time block now (zeros past its 60 quadlets); latches the timestamp."""
-        ticks = int((t_ns - self.boot_ns) * TICKS_PER_NS)
+        """The first ``nbytes`` of the real-time block now (zeros past its 60 quadlets); latches the timestamp
+        (0 if no tick has passed since the previous block read: the board clock never goes back)."""
+        dt = t_ns - self.boot_ns
+        ticks = int(dt * TICKS_PER_NS) if dt > 0 else 0
+        prev = self.prev_block_ticks
         buf = self._blk
-        _U32.pack_into(buf, 0, (ticks - self.prev_block_ticks - 1) & 0xFFFFFFFF)
-        self.prev_block_ticks = ticks
+        if ticks > prev:
+            _U32.pack_into(buf, 0, (ticks - prev - 1) & 0xFFFFFFFF)
+            self.prev_block_ticks = ticks
+        else:
+            _U32.pack_into(buf, 0, 0)
         _Q8.pack_into(buf, 4 * _LAYOUT.enc_data, *self._enc_words(t_ns))
         if self._per_version != self.twin.knot_version:
             self._period_words()
@@ -380,7 +395,8 @@ class DqlaBoard:
     def _trailer_bytes(self, req: codec.Request, nbytes_in: int, t_arrival_ns: int) -> bytes:
         """The 8-byte trailer (layout of ``codec.Trailer``; a test checks they are identical)."""
         rx = _WIRE_TICKS[nbytes_in] if nbytes_in < len(_WIRE_TICKS) else wire_ticks(nbytes_in)
-        elapsed = int((time.monotonic_ns() - t_arrival_ns) * TICKS_PER_NS)
+        dt = self.clock_ns() - t_arrival_ns  # the board's clock, the one that stamped the arrival
+        elapsed = int(dt * TICKS_PER_NS) if dt > 0 else 0
         return _TRAILER.pack(codec.FLAG_NOFORWARD if req.noforward else 0, self.generation, 0,
                              self.stats.get("malformed", 0) & 0xFF, rx & 0xFFFF, (rx + elapsed) & 0xFFFF)
 
@@ -416,7 +432,11 @@ class DqlaBoard:
 
         The reply bytes are what ``codec.encode_block_response`` / ``encode_quadlet_response`` produce (headers
         come from them, cached; a unit test checks byte equality). Never raises for any input: malformed
-        datagrams are counted in ``stats['malformed']``."""
+        datagrams are counted in ``stats['malformed']``, a time before the power-up is answered as at the power-up
+        (``stats['before_power_up']``, see the module docstring)."""
+        if t_ns < self.boot_ns:
+            self._count("before_power_up")
+            t_ns = self.boot_ns
         try:
             req = self._decode(datagram)
         except codec.CodecError:
