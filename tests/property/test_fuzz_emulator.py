@@ -7,6 +7,11 @@ quadlet_writes, block_writes); every reply it sends is a well-formed response to
 length, NOFORWARD echo, generation, error count = malformed datagrams seen); and garbage changes nothing: a twin
 board that received only the datagrams that decode gives byte-identical replies (packet error count aside). The UDP
 endpoint (BoardEndpoint) in front of it never records an internal error.
+
+One clock: the boards, the twin and the endpoint all run on the emulator's fake clock (the endpoint takes the
+emulator's clock by default), so nothing here depends on the machine's monotonic clock. (The endpoint used to
+stamp datagrams with time.monotonic_ns(): on a machine up for less than T0 = 1000 s the twin was asked for times
+before its start and the endpoint test failed -- issue 12.)
 """
 
 from __future__ import annotations

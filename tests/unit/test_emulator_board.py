@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
+import socket
 import struct
 
 import numpy as np
@@ -11,9 +13,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from stringpose.config import Settings
-from stringpose.emulator.app import Emulator
+from stringpose.emulator.app import BoardEndpoint, Emulator
 from stringpose.emulator.board import TICKS_PER_NS
 from stringpose.emulator.faults import ReplyFaults
+from stringpose.emulator.ticker import PeriodicTicker
 from stringpose.fpga import codec
 from stringpose.fpga import registers as R
 
@@ -174,6 +177,80 @@ def test_board_asked_before_the_twins_start_answers_as_at_power_up(emu):
     c.advance(300 * MS)
     assert max(abs(p) for p in positions(e, c)) > 2  # the walk moves the strings from there on
     assert e.board.board_ticks(early) == 0 and e.board.describe(early)["board_ticks"] == 0
+
+
+class _Transport:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def sendto(self, data: bytes, addr) -> None:
+        self.sent.append(data)
+
+    def is_closing(self) -> bool:
+        return False
+
+
+def test_board_endpoint_stamps_datagrams_with_the_emulators_clock(emu):
+    """The UDP endpoint's arrival times come from the emulator's clock, the one the twin and the board run on
+    (issue 12: it read time.monotonic_ns(), and with a fake clock ahead of it the twin was asked for times before
+    its start -- internal errors on a machine up for less than 1000 s)."""
+    e, c = emu
+    ep = BoardEndpoint(e)
+    tr = _Transport()
+    ep.connection_made(tr)
+    req = codec.encode_block_read(0, 2, 0, 240)
+    ep.datagram_received(req, ("127.0.0.1", 40000))
+    c.advance(2 * MS)
+    ep.datagram_received(req, ("127.0.0.1", 40000))
+    ts = [codec.quadlets_from_bytes(codec.decode_block_response(r, tl=2, node=0, nbytes=240)[0])[0] for r in tr.sent]
+    assert ts[1] == int(2e-3 * R.FPGA_CLOCK_HZ) - 1  # exactly the fake clock's 2 ms
+    e.handle_command("power_cycle", {"down_ms": 5})  # down until the emulator's clock says otherwise
+    ep.datagram_received(req, ("127.0.0.1", 40000))
+    c.advance(6 * MS)
+    ep.datagram_received(req, ("127.0.0.1", 40000))
+    assert ep.stats.down == 1 and len(tr.sent) == 3 and ep.stats.internal_errors == 0, ep.stats.last_error
+    own = BoardEndpoint(e, clock_ns=lambda: c() + MS)  # an injected clock is used as given
+    own.connection_made(tr)
+    own.datagram_received(req, ("127.0.0.1", 40000))
+    assert codec.quadlets_from_bytes(tr.sent[-1][20:260])[0] == int(1e-3 * R.FPGA_CLOCK_HZ) - 1
+
+
+async def test_ticker_stamps_ticks_with_its_clock():
+    got: list[int] = []
+    tk = PeriodicTicker(1_000_000, lambda t, n: got.append(t), clock_ns=lambda: 42)
+    tk.start()
+    try:
+        for _ in range(200):
+            await asyncio.sleep(0.005)
+            if len(got) >= 3:
+                break
+    finally:
+        tk.stop()
+    assert len(got) >= 3 and set(got) == {42}
+
+
+async def test_started_emulator_endpoint_and_ticker_run_on_its_clock(emu):
+    """Emulator.start wires its clock into the UDP endpoint and the ticker: over a real socket, a block read's
+    timestamp is exactly the fake clock's interval."""
+    e, c = emu
+    host, port = await e.start("127.0.0.1", 0)
+    loop = asyncio.get_running_loop()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setblocking(False)
+    try:
+        assert e.endpoint.clock_ns is e.clock_ns and e.ticker.clock_ns is e.clock_ns
+        stamps = []
+        for k in range(2):
+            sock.sendto(codec.encode_block_read(0, k, 0, 240), (host, port))
+            reply = await asyncio.wait_for(loop.sock_recv(sock, 2048), 5.0)
+            data, _ = codec.decode_block_response(reply, tl=k, node=0, nbytes=240)
+            stamps.append(codec.quadlets_from_bytes(data)[0])
+            c.advance(3 * MS)
+        assert stamps[1] == int(3e-3 * R.FPGA_CLOCK_HZ) - 1
+        assert e.endpoint.stats.internal_errors == 0, e.endpoint.stats.last_error
+    finally:
+        sock.close()
+        e.stop()
 
 
 # ---------------------------------------------------------------- counters

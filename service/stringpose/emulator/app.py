@@ -18,6 +18,7 @@ import asyncio
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,10 +67,15 @@ class UdpStats:
 
 
 class BoardEndpoint(asyncio.DatagramProtocol):
-    """The board's UDP socket: one reply per read request, through the reply faults."""
+    """The board's UDP socket: one reply per read request, through the reply faults.
 
-    def __init__(self, emu: Emulator) -> None:
+    Each datagram is stamped on arrival with ``clock_ns``, by default the emulator's clock -- the one its twin,
+    board and tick run on. (It used to be ``time.monotonic_ns`` whatever the emulator's clock: a test's fake clock
+    starting at 1000 s then asked the twin for times before its start on a machine up for less than that.)"""
+
+    def __init__(self, emu: Emulator, clock_ns: Callable[[], int] | None = None) -> None:
         self.emu = emu
+        self.clock_ns = emu.clock_ns if clock_ns is None else clock_ns
         self.transport: asyncio.DatagramTransport | None = None
         self.stats = UdpStats()
 
@@ -77,7 +83,7 @@ class BoardEndpoint(asyncio.DatagramProtocol):
         self.transport = transport
 
     def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
-        t = time.monotonic_ns()
+        t = self.clock_ns()
         st = self.stats
         st.datagrams += 1
         emu = self.emu
@@ -199,7 +205,7 @@ class Emulator:
         transport, proto = await self.loop.create_datagram_endpoint(lambda: BoardEndpoint(self), local_addr=(host,
                                                                                                             port))
         self.endpoint = proto
-        self.ticker = PeriodicTicker(int(1e9 / tick_hz), self._on_tick)
+        self.ticker = PeriodicTicker(int(1e9 / tick_hz), self._on_tick, clock_ns=self.clock_ns)
         self.ticker.start()
         return transport.get_extra_info("sockname")[:2]
 

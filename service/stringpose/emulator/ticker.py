@@ -42,13 +42,18 @@ def _libc():
 class PeriodicTicker:
     """Calls ``callback(t_mono_ns, expirations)`` every ``period_ns`` on the running loop.
 
-    ``expirations`` > 1 means periods were missed (the loop was busy); they are counted in ``missed``."""
+    ``expirations`` > 1 means periods were missed (the loop was busy); they are counted in ``missed``.
+    ``t_mono_ns`` is read from ``clock_ns`` when the tick fires: the emulator passes its own clock, so its ticks
+    and its board reads are stamped by one clock (the period itself is paced by CLOCK_MONOTONIC or the loop)."""
 
-    def __init__(self, period_ns: int, callback: Callable[[int, int], None]) -> None:
+    def __init__(
+        self, period_ns: int, callback: Callable[[int, int], None], *, clock_ns: Callable[[], int] = time.monotonic_ns
+    ) -> None:
         if period_ns < 50_000:
             raise ValueError(f"tick period {period_ns} ns is too short (at least 50 us)")
         self.period_ns = period_ns
         self.callback = callback
+        self.clock_ns = clock_ns
         self.ticks = 0
         self.missed = 0
         self.kind = "none"
@@ -99,7 +104,7 @@ class PeriodicTicker:
         self.ticks += 1
         if n > 1:
             self.missed += n - 1
-        self.callback(time.monotonic_ns(), n)
+        self.callback(self.clock_ns(), n)
 
     def stop(self) -> None:
         if self._fd >= 0 and self._loop is not None:
