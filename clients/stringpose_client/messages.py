@@ -39,6 +39,10 @@ class Flags(IntFlag):
     # FK converged next to a singular configuration (sigma_min of the inverse Jacobian below the core's
     # min_jacobian_sigma): length errors are amplified and a second solution may lie close by: invalid
     NEAR_SINGULAR = 2048
+    # FK could not establish that this pose is the only solution of the six lengths inside the workspace, nor pick
+    # it out by continuity from the last trusted pose (another solution lies within reach): invalid until the
+    # ambiguity is resolved. SEED_RESET on a valid sample means the pose came from that search and was resolved.
+    AMBIGUOUS = 4096
 
 
 # Flags that make a sample invalid. LATE and SEED_RESET describe a sample; they do not by themselves
@@ -53,6 +57,7 @@ INVALIDATING_FLAGS = (
     | Flags.LENGTH_JUMP
     | Flags.OUT_OF_WORKSPACE
     | Flags.NEAR_SINGULAR
+    | Flags.AMBIGUOUS
 )
 
 

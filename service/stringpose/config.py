@@ -210,9 +210,15 @@ class CoreConfig(_Model):
     # per-tick plausibility checks (stringpose.core.acquisition.Limits) and the board link policy
     max_length_rate_mm_s: float = Field(1000.0, gt=0)
     max_length_accel_m_s2: float = Field(60.0, gt=0)
-    max_translation_mm: float = Field(30.0, gt=0)
-    max_rotation_deg: float = Field(25.0, gt=0, le=90)
+    # The workspace: outside it OUT_OF_WORKSPACE; inside it a pose is valid only when it is the one solution of its
+    # lengths (or continuity picks it out): a wider box holds another solution for most poses (AMBIGUOUS). The
+    # uniqueness search's seeds were sized for boxes up to 15 mm / 15 deg (see core.acquisition.Limits).
+    max_translation_mm: float = Field(15.0, gt=0, le=40)
+    max_rotation_deg: float = Field(15.0, gt=0, le=30)
     min_jacobian_sigma: float = Field(0.15, ge=0)  # NEAR_SINGULAR below this (see core.acquisition.Limits)
+    # the fastest the helmet moves relative to the ring: the continuity rule's reach after a gap
+    max_speed_mm_s: float = Field(500.0, gt=0)
+    max_angular_speed_deg_s: float = Field(180.0, gt=0)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
     # Homed without an armed reset sentinel (board.reset_sentinel off, or no spare channel): a read outage this
     # long unhomes, because a board power-cycled within it cannot be told from one that kept its counters.

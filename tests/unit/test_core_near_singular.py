@@ -13,12 +13,13 @@ from .test_core_acquisition import TRUE, Rig, abs_counts
 
 
 def _near_singular_pose() -> np.ndarray:
-    """A seeded search for a pose in +-15 mm / +-10 deg whose FK (from nominal) converges where sigma_min < 0.1."""
+    """A seeded search for a pose inside the workspace (|t| < 14 mm, +-10 deg) whose FK (from nominal) converges
+    where sigma_min < 0.1."""
     fk = ForwardKinematics(TRUE)
     rng = np.random.default_rng(7)
     for _ in range(200_000):
         p = np.r_[rng.uniform(-15, 15, 3), np.radians(rng.uniform(-10, 10, 3))]
-        if fk.min_singular_value(p) > 0.1:
+        if np.linalg.norm(p[:3]) > 14.0 or fk.min_singular_value(p) > 0.1:
             continue
         r = fk.solve(lengths_from_pose(p, TRUE))
         if r.converged and fk.min_singular_value(r.pose) < 0.1:
@@ -31,7 +32,7 @@ def test_a_pose_next_to_a_singularity_is_flagged_and_invalid():
     rig = Rig()
     s = rig.tick(counts=abs_counts(p))
     assert s.flags & Flags.NEAR_SINGULAR and not s.valid
-    # the next tick starts again from nominal, not from a pose that may be the wrong solution
+    # the pose is not trusted: the next tick searches the workspace again (SEED_RESET) instead of tracking from it
     s2 = rig.tick(counts=abs_counts(p))
     assert s2.flags & Flags.SEED_RESET and s2.flags & Flags.NEAR_SINGULAR and not s2.valid
 

@@ -51,6 +51,7 @@ import numpy as np
 
 from stringpose_client.messages import INVALIDATING_FLAGS, Flags
 
+from ..kinematics import uniqueness
 from ..kinematics.fk import ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
@@ -76,7 +77,17 @@ class Limits:
     jump_window_ms:        a latched jump is released only within this time of the event
     jump_noise_mm:         noise margin per reading of the trajectory check (quantization and noise; it enters
                            scaled by 1 + d1/d2, the extrapolation's gain)
-    max_translation_mm/max_rotation_rad: the workspace (ring clearance ~15 mm); a pose outside is OUT_OF_WORKSPACE
+    max_translation_mm/max_rotation_rad: the workspace: |t| and every Euler angle. A pose outside is OUT_OF_WORKSPACE,
+                           and a pose is valid only when it is the one solution of its lengths inside it (or is
+                           picked out by continuity): 15 mm is the helmet's designed clearance in the ring and the
+                           positioner's own limit; a wider box holds another solution for most poses
+                           (docs/reliability.md, "the platform's other solutions")
+    max_speed_mm_s/max_angular_speed_rad_s: the fastest the helmet moves relative to the ring (the positioner's
+                           speed caps); with reach_margin_mm/reach_margin_rad they give the reach of the continuity
+                           rule after a gap of dt: speed * dt + margin (kinematics/uniqueness.py)
+    ambiguity_margin:      continuity picks a solution only when every other one is this many reaches away
+    search_margin_mm/search_margin_rad: the uniqueness search counts solutions this far outside the workspace too
+                           (quantization and noise move the solution of a pose on the workspace's edge out of it)
     min_jacobian_sigma:    a converged pose where sigma_min of the inverse Jacobian is below this is NEAR_SINGULAR.
                            0.15 flags 0.05 % of the +-10 mm / +-7 deg region and every seeded solve that landed
                            > 0.055 mm from the truth in a 200,000-pose study over +-15 mm / +-10 deg
@@ -92,9 +103,16 @@ class Limits:
     jump_margin_mm: float = 0.05
     jump_window_ms: float = 5.0
     jump_noise_mm: float = 0.05
-    max_translation_mm: float = 30.0
-    max_rotation_rad: float = math.radians(25.0)
+    max_translation_mm: float = 15.0
+    max_rotation_rad: float = math.radians(15.0)
     min_jacobian_sigma: float = 0.15
+    max_speed_mm_s: float = 500.0
+    max_angular_speed_rad_s: float = math.radians(180.0)
+    reach_margin_mm: float = 0.5
+    reach_margin_rad: float = math.radians(0.5)
+    ambiguity_margin: float = 2.0
+    search_margin_mm: float = 0.5
+    search_margin_rad: float = math.radians(0.5)
     late_threshold_ns: int = 500_000
 
 
@@ -265,6 +283,25 @@ class Acquisition:
             lim.min_jacobian_sigma,
         ]
         wf[kernel.F_NOMINAL : kernel.F_NOMINAL + 6] = NOMINAL_POSE
+        wf[kernel.F_REACH : kernel.F_REACH + 5] = [
+            lim.max_speed_mm_s * 1e-9,
+            lim.max_angular_speed_rad_s * 1e-9,
+            lim.reach_margin_mm,
+            lim.reach_margin_rad,
+            lim.ambiguity_margin,
+        ]
+        max_t, max_r = lim.max_translation_mm, lim.max_rotation_rad
+        wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7] = uniqueness.search_options(
+            uniqueness.SEARCH_TOLERANCE_MM, uniqueness.SEARCH_MAX_ITERATIONS, max_t, max_r
+        )
+        wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = [max_t] * 3 + [max_r] * 3
+        wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [
+            (lim.max_translation_mm + lim.search_margin_mm) ** 2,
+            lim.max_rotation_rad + lim.search_margin_rad,
+        ]
+        self.seeds = np.ascontiguousarray(uniqueness.SEEDS_UNIT, dtype=np.float64)
+        self.solutions = np.zeros((self.seeds.shape[0] + 3, 6))
+        self._solution_residuals = np.zeros(self.seeds.shape[0] + 3)
         self.wi[kernel.I_RESEED] = 1
         self.wi[kernel.I_J_IDX : kernel.I_J_IDX + size] = -1
         template, slots = kernel.build_template()
@@ -345,11 +382,20 @@ class Acquisition:
     def jump_events(self) -> int:
         return int(self.wi[kernel.I_J_EVENTS])
 
-    def reset_references(self, keep_latch: bool = False) -> None:
+    @property
+    def search_solutions(self) -> int:
+        """Solutions inside the workspace the last tick's uniqueness search found (0: it tracked, no search)."""
+        return int(self.wi[kernel.I_SEARCH_N])
+
+    def reset_references(self, keep_latch: bool = False, keep_trust: bool = False) -> None:
         """Forget the FK seed and the length-jump history; the latch too unless ``keep_latch`` (re-homing clears
-        it; a re-identified link keeps it: a slip stays a slip)."""
+        it; a re-identified link keeps it: a slip stays a slip); the trusted pose too unless ``keep_trust`` (a
+        re-identified link with its homing kept: the helmet was there, and the continuity rule's reach grows with
+        the time since)."""
         wi = self.wi
         wi[kernel.I_RESEED] = 1
+        if not keep_trust:
+            wi[kernel.I_HAVE_TRUST] = 0
         if not keep_latch:
             wi[kernel.I_J_LATCHED] = 0
         wi[kernel.I_J_HAVE_LAST] = 0
@@ -361,6 +407,10 @@ class Acquisition:
         n = len(cal.suffix)
         self.buf[t : t + n] = np.frombuffer(cal.suffix, dtype=np.uint8)
         self._n = t + n
+        if self._cal_in_buf is not None:
+            # another geometry: the trusted pose was solved with the old one; the next tick searches afresh
+            self.wi[kernel.I_RESEED] = 1
+            self.wi[kernel.I_HAVE_TRUST] = 0
         self._cal_in_buf = cal
 
     # ------------------------------------------------------------------ the hot path
@@ -394,6 +444,7 @@ class Acquisition:
         flags = kernel.tick_kernel(
             self._zero_counts if counts is None else counts, tick.index, tick.missed, t_ns, t_mono_ns,
             int(board_ticks), flags, mode, self.wi, self.wf, cal.pack, self.buf, self._scratch,
+            self.seeds, self.solutions, self._solution_residuals,
         )  # fmt: skip
         t1 = time.perf_counter_ns()
         payload = self.buf[: self._n].tobytes()

@@ -24,6 +24,7 @@ from numba import njit
 
 from stringpose_client.messages import INVALIDATING_FLAGS, POSE_FIELDS, WIRE_VERSION, Flags
 
+from ..kinematics import uniqueness as uq
 from ..kinematics.fk import CONVERGED, _jacobian, _solve6, fk_solve, jacobian_min_singular_value
 
 N = 6
@@ -40,6 +41,7 @@ F_LENGTH_JUMP = int(Flags.LENGTH_JUMP)
 F_TARED = int(Flags.TARED)
 F_OUT_OF_WORKSPACE = int(Flags.OUT_OF_WORKSPACE)
 F_NEAR_SINGULAR = int(Flags.NEAR_SINGULAR)
+F_AMBIGUOUS = int(Flags.AMBIGUOUS)
 INVALIDATING = int(INVALIDATING_FLAGS)
 
 # ---------------------------------------------------------------- mode bits (inputs of a tick)
@@ -52,10 +54,11 @@ M_TARED = 16
 # ---------------------------------------------------------------- counters (int64 workspace)
 C_SAMPLES, C_VALID, C_TIMEOUTS, C_ERRORS, C_FK_FAILURES, C_SEED_RESETS = 0, 1, 2, 3, 4, 5
 C_OUT_OF_RANGE, C_JUMPS, C_OUT_OF_WORKSPACE, C_NOT_HOMED, C_LATE, C_MISSED = 6, 7, 8, 9, 10, 11
-C_NEAR_SINGULAR = 12
+C_NEAR_SINGULAR, C_AMBIGUOUS, C_SEARCHES, C_CONTINUITY = 12, 13, 14, 15
 COUNTER_NAMES = (
     "samples", "valid", "board_timeouts", "board_errors", "fk_failures", "seed_resets",
     "out_of_range", "length_jumps", "out_of_workspace", "not_homed", "late", "missed_ticks", "near_singular",
+    "ambiguous", "searches", "resolved_by_continuity",
 )  # fmt: skip
 N_COUNTERS = 16
 
@@ -68,6 +71,8 @@ I_J_EVENTS = I_J_LATCHED + 2
 I_RESEED = I_J_LATCHED + 3
 I_HAS_POSE = I_J_LATCHED + 4  # FK converged this tick (the untared pose is in F_X)
 I_J_GAP = I_J_LATCHED + 5  # failed reads since the last accepted reading (the board clock may have skipped them)
+I_HAVE_TRUST = I_J_LATCHED + 6  # a trusted pose exists (F_TRUST, F_TRUST_T)
+I_SEARCH_N = I_J_LATCHED + 7  # solutions the last search found inside the workspace (0: no search this tick)
 I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
 I_SLOTS = I_J_LAST + N  # (24,) byte offsets of the value slots in the output buffer
 N_SLOTS = 24
@@ -99,7 +104,15 @@ F_J_EVENT_TH = F_J_LAST_TH + 1
 F_JAC = F_J_EVENT_TH + 1  # (36,) the inverse Jacobian at this tick's pose (near-singularity gate)
 F_UNIT = F_JAC + 36  # (6,) scratch: a unit vector
 F_COL = F_UNIT + N  # (6,) scratch: a column of the inverse of J
-F_SIZE = F_COL + N
+F_TRUST = F_COL + N  # (6,) the last trusted pose: the pose of the last valid sample (untared)
+F_TRUST_T = F_TRUST + N  # its time (host monotonic clock, ns)
+F_REACH = F_TRUST_T + 1  # max speed (mm/ns), max angular speed (rad/ns), reach margins (mm, rad), ambiguity margin
+F_SEARCH_OPTS = F_REACH + 5  # (7,) FK options of the uniqueness search (uniqueness.search_options)
+F_SEARCH_SCALE = F_SEARCH_OPTS + 7  # (6,) the workspace bounds that scale the unit seeds
+F_EXTRA = F_SEARCH_SCALE + N  # (3, 6) the search's own seeds: this tick's tracking result, the trusted pose, nominal
+F_SEARCH_BOX = F_EXTRA + 3 * N  # the region whose solutions count: (max_translation_mm + margin)^2, max_rot + margin
+F_SCRATCH6 = F_SEARCH_BOX + 2  # (6,) scratch
+F_SIZE = F_SCRATCH6 + N
 F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
 BOARD_NS_PER_TICK = 1e9 / 49.152e6
 
@@ -432,14 +445,88 @@ def _near_singular(B, H, x, min_sigma, wf):
     return jacobian_min_singular_value(B, H, x) < min_sigma
 
 
+@njit(cache=True, nogil=True)
+def _pose(B, H, lengths, opts, th, wi, wf, seeds, sols, sres):
+    """FK with the trust chain (kinematics/uniqueness.py) -> (status, iterations, residual, flags); pose in F_X.
+
+    Tracking (the previous sample was valid): one solve seeded with its pose, taken when it converges inside the
+    workspace within reach of it. Otherwise (SEED_RESET) the uniqueness search, resolved by ``uniqueness.choose``:
+    UNIQUE or CONTINUITY give the pose; AMBIGUOUS gives the candidate nearest the trusted pose, flagged. The
+    search counts every solution up to the search margin outside the workspace: the measured lengths' solution next
+    to a true pose on the workspace's edge may lie just outside it, and would otherwise leave another solution
+    inside looking unique. When no
+    solution lies inside the workspace, a production solve from the nominal pose decides between
+    OUT_OF_WORKSPACE (it converged outside) and FK_NOT_CONVERGED.
+    """
+    x = wf[F_X : F_X + N]
+    seed = wf[F_SEED : F_SEED + N]
+    trust = wf[F_TRUST : F_TRUST + N]
+    have_trust = wi[I_HAVE_TRUST] != 0
+    reach_t = 0.0
+    reach_r = 0.0
+    if have_trust:
+        dt = th - wf[F_TRUST_T]
+        if dt < 0.0:
+            dt = 0.0
+        reach_t = wf[F_REACH + 0] * dt + wf[F_REACH + 2]
+        reach_r = wf[F_REACH + 1] * dt + wf[F_REACH + 3]
+    max_t2 = wf[F_LIMITS + 3]
+    max_rot = wf[F_LIMITS + 4]
+    wi[I_SEARCH_N] = 0
+    iterations = 0
+    if wi[I_RESEED] == 0 and have_trust:
+        st, iterations, residual = fk_solve(B, H, lengths, trust, opts, x)
+        if st == CONVERGED and uq._inside(x, max_t2, max_rot) and uq.within_reach(x, trust, reach_t, reach_r):
+            return st, iterations, residual, 0
+    # ---- the search
+    extra = wf[F_EXTRA : F_EXTRA + 3 * N].reshape((3, N))
+    n_extra = 0
+    for i in range(N):
+        extra[n_extra, i] = seed[i]
+    n_extra += 1
+    if have_trust:
+        for i in range(N):
+            extra[n_extra, i] = trust[i]
+        n_extra += 1
+    for i in range(N):
+        extra[n_extra, i] = wf[F_NOMINAL + i]
+    n_extra += 1
+    wi[I_COUNTERS + C_SEARCHES] += 1
+    scratch = wf[F_SCRATCH6 : F_SCRATCH6 + N]
+    n, its = uq.search_solutions(
+        B, H, lengths, seeds, wf[F_SEARCH_SCALE : F_SEARCH_SCALE + N], extra, n_extra,
+        wf[F_SEARCH_OPTS : F_SEARCH_OPTS + 7], wf[F_SEARCH_BOX], wf[F_SEARCH_BOX + 1], sols, sres, scratch,
+    )  # fmt: skip
+    wi[I_SEARCH_N] = n
+    iterations += its
+    outcome, j = uq.choose(sols, n, trust, have_trust, reach_t, reach_r, wf[F_REACH + 4])
+    if outcome == uq.NO_SOLUTION:
+        st, it2, residual = fk_solve(B, H, lengths, wf[F_NOMINAL : F_NOMINAL + N], opts, x)
+        if st == CONVERGED and uq._inside(x, max_t2, max_rot):
+            # converged to the production tolerance but the search could not confirm it: not a pose to trust
+            return st, iterations + it2, residual, F_SEED_RESET | F_AMBIGUOUS
+        return st, iterations + it2, residual, F_SEED_RESET
+    for i in range(N):
+        x[i] = sols[j, i]
+    # (a solution in the search's margin outside the workspace is flagged OUT_OF_WORKSPACE by the caller)
+    if outcome == uq.CONTINUITY:
+        wi[I_COUNTERS + C_CONTINUITY] += 1
+    if outcome == uq.AMBIGUOUS:
+        return CONVERGED, iterations, sres[j], F_SEED_RESET | F_AMBIGUOUS
+    return CONVERGED, iterations, sres[j], F_SEED_RESET
+
+
 # ---------------------------------------------------------------- one tick
 @njit(cache=True, nogil=True)
-def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, wi, wf, cal, buf, scratch):
+def tick_kernel(
+    counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, wi, wf, cal, buf, scratch, seeds, sols, sres
+):
     """One tick -> its flags; the encoded sample is in ``buf`` (template + calibration suffix, filled in).
 
     counts (6,) int64 board counts; seq: tick index; missed: ticks skipped before it; t_ns/t_mono_ns: reply
     (or failure) times; board_ticks; flags: the flags known before (UNCALIBRATED, LATE, BOARD_ERROR for an
-    unidentified board); mode: M_* bits; wi/wf: workspaces; cal: calibration pack; scratch: (1,) float64.
+    unidentified board); mode: M_* bits; wi/wf: workspaces; cal: calibration pack; scratch: (1,) float64;
+    seeds (K, 6): the search's unit seeds (uniqueness.SEEDS_UNIT); sols (K + 3, 6), sres (K + 3,): its scratch.
     """
     c = wi[I_COUNTERS : I_COUNTERS + N_COUNTERS]
     readings = wf[F_READINGS : F_READINGS + N]
@@ -495,44 +582,28 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
                 B = cal[CAL_B:CAL_H].reshape((N, 3))
                 H = cal[CAL_H:CAL_DL].reshape((N, 3))
                 opts = cal[CAL_OPTS:CAL_SIZE]
-                seed = wf[F_SEED : F_SEED + N]
-                nominal = wf[F_NOMINAL : F_NOMINAL + N]
-                if wi[I_RESEED] != 0:
-                    flags |= F_SEED_RESET
-                    st, iterations, residual = fk_solve(B, H, lengths, nominal, opts, x)
-                else:
-                    st, iterations, residual = fk_solve(B, H, lengths, seed, opts, x)
-                    if st != CONVERGED:
-                        flags |= F_SEED_RESET
-                        st, it2, residual = fk_solve(B, H, lengths, nominal, opts, x)
-                        iterations += it2
+                st, iterations, residual, pflags = _pose(
+                    B, H, lengths, opts, float(t_mono_ns), wi, wf, seeds, sols, sres
+                )
+                flags |= pflags
                 if flags & F_SEED_RESET:
                     c[C_SEED_RESETS] += 1
                 if st != CONVERGED:
                     flags |= F_FK_NOT_CONVERGED
                     c[C_FK_FAILURES] += 1
-                    wi[I_RESEED] = 1
                 else:
                     has_pose = True
+                    if flags & F_AMBIGUOUS:
+                        c[C_AMBIGUOUS] += 1
                     max_rot = wf[F_LIMITS + 4]
-                    if (
-                        x[0] * x[0] + x[1] * x[1] + x[2] * x[2] > wf[F_LIMITS + 3]
-                        or abs(x[3]) > max_rot
-                        or abs(x[4]) > max_rot
-                        or abs(x[5]) > max_rot
-                    ):
+                    if not uq._inside(x, wf[F_LIMITS + 3], max_rot):
                         flags |= F_OUT_OF_WORKSPACE
                         c[C_OUT_OF_WORKSPACE] += 1
                     elif _near_singular(B, H, x, wf[F_LIMITS + 5], wf):
-                        # next to a singular configuration: the pose may be the wrong one of two nearby
-                        # solutions, or carry amplified length errors; not a seed either
+                        # next to a singular configuration: length errors are amplified and another solution may
+                        # lie close by; the pose stays the next search's first seed (continuity), never trusted
                         flags |= F_NEAR_SINGULAR
                         c[C_NEAR_SINGULAR] += 1
-                        wi[I_RESEED] = 1
-                    elif flags & F_LENGTH_JUMP == 0:
-                        for i in range(N):
-                            seed[i] = x[i]
-                        wi[I_RESEED] = 0
                     if mode & M_TARED:
                         flags |= F_TARED
                         _tare(x, wf[F_TARE : F_TARE + 9].reshape((3, 3)), wf[F_TARE + 9 : F_TARE + 12], out)
@@ -550,6 +621,21 @@ def tick_kernel(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode, 
     valid = (flags & INVALIDATING) == 0
     if valid:
         c[C_VALID] += 1
+    # the trust chain: only a valid sample's pose is trusted (the next tick tracks from it); any other sample makes
+    # the next tick search. A converged pose is the next search's first seed either way (continuity).
+    if valid and has_pose:
+        trust = wf[F_TRUST : F_TRUST + N]
+        for i in range(N):
+            trust[i] = x[i]
+        wf[F_TRUST_T] = float(t_mono_ns)
+        wi[I_HAVE_TRUST] = 1
+        wi[I_RESEED] = 0
+    else:
+        wi[I_RESEED] = 1
+    if has_pose:
+        seed = wf[F_SEED : F_SEED + N]
+        for i in range(N):
+            seed[i] = x[i]
     # ---- encode
     s = wi[I_SLOTS : I_SLOTS + N_SLOTS]
     _u64(buf, s[0], seq)

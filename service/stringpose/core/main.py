@@ -183,6 +183,8 @@ def build(settings, args: argparse.Namespace):
         max_translation_mm=core.max_translation_mm,
         max_rotation_rad=float(np.radians(core.max_rotation_deg)),
         min_jacobian_sigma=core.min_jacobian_sigma,
+        max_speed_mm_s=core.max_speed_mm_s,
+        max_angular_speed_rad_s=float(np.radians(core.max_angular_speed_deg_s)),
         late_threshold_ns=period_ns // 2,
     )
     if args.calibration:

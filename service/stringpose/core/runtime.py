@@ -636,7 +636,7 @@ class Core:
         if first and self.acq.homed and self._sentinel_capable() and self._sentinel_marker() is None:
             self._spawn_board_task(self._arm_sentinel_at_start())
         self.acq.board_identified = True
-        self.acq.reset_references(keep_latch=True)
+        self.acq.reset_references(keep_latch=True, keep_trust=True)
         self._fail_streak = 0
         self._identify_error = ""
         self.link = "ok"

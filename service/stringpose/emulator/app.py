@@ -176,6 +176,10 @@ class Emulator:
         self.robot = EmulatedUR3(cfg.robot_registration_pose, error_mm=cfg.robot_error_mm,
                                  error_rad=self.rig.robot_error_rad, speed_mm_s=cfg.robot_speed_mm_s,
                                  speed_deg_s=cfg.robot_speed_deg_s, settle_s=cfg.robot_settle_s,
+                                 # the robot reaches no further than the core's workspace: a pose outside it may
+                                 # have another solution inside, which no check could tell (core.acquisition)
+                                 max_translation_mm=settings.core.max_translation_mm,
+                                 max_rotation_deg=settings.core.max_rotation_deg,
                                  seed=self.seed + 11)
         self.twin = RigTwin(self.rig, self.robot, epoch_ns=now)
         self.board = DqlaBoard(self.twin, enc, channels=settings.board.channels, directions=settings.board.directions,

@@ -36,6 +36,7 @@ SINGULAR = 2
 STALLED = 3
 DIVERGED = 4
 BAD_INPUT = 5
+KNOWN = 6  # (fk_solve_avoiding only) the iterate reached a solution already known: not solved again
 STATUS_NAMES = {
     CONVERGED: "converged",
     MAX_ITERATIONS: "max_iterations",
@@ -43,6 +44,7 @@ STATUS_NAMES = {
     STALLED: "stalled",
     DIVERGED: "diverged",
     BAD_INPUT: "bad_input",
+    KNOWN: "known_solution",
 }
 
 
@@ -210,8 +212,15 @@ def _solve6(A, b, out):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def fk_solve(B, H, Lm, seed, opts, x_out):
-    """Damped, step-limited Newton FK for one sample.
+def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near_rad):
+    """:func:`fk_solve` that gives up on an iterate heading for a solution it was told of (the uniqueness search).
+
+    known (M, 6): solutions found already, the first n_known used. When an iterate with a residual below
+    ``near_mm`` lies within near_mm (translation, each axis) and near_rad (each angle) of one of them, the solve
+    ends as KNOWN with iterations so far: Newton that close to a regular root converges to it, so solving on would
+    only find it again. ``n_known = 0`` is exactly :func:`fk_solve`.
+
+    Damped, step-limited Newton FK for one sample.
 
     B, H: (6, 3) attachment points (mm); Lm: (6,) geometric lengths (mm, raw + dL);
     seed: (6,) starting pose; opts: FkOptions.as_array(); x_out: (6,) receives the pose.
@@ -275,6 +284,31 @@ def fk_solve(B, H, Lm, seed, opts, x_out):
             x_out[5]
         ) > max_exc_rad:
             return DIVERGED, it, res
+        if res < near_mm and res >= tol:
+            for j in range(n_known):
+                close = True
+                for i in range(6):
+                    lim = near_mm if i < 3 else near_rad
+                    if abs(x_out[i] - known[j, i]) > lim:
+                        close = False
+                        break
+                if close:
+                    return KNOWN, it, res
+
+
+_NO_KNOWN = np.zeros((0, 6))
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def fk_solve(B, H, Lm, seed, opts, x_out):
+    """Damped, step-limited Newton FK for one sample.
+
+    B, H: (6, 3) attachment points (mm); Lm: (6,) geometric lengths (mm, raw + dL);
+    seed: (6,) starting pose; opts: FkOptions.as_array(); x_out: (6,) receives the pose.
+    Returns (status, iterations, residual_mm). On any status but CONVERGED x_out holds the last
+    finite iterate (or the seed) and must not be used as a measurement.
+    """
+    return fk_solve_avoiding(B, H, Lm, seed, opts, x_out, _NO_KNOWN, 0, 0.0, 0.0)
 
 
 @njit(cache=True, fastmath=False, nogil=True)
