@@ -10,7 +10,13 @@ Figures, each beside its baseline measured in the same run:
   baseline: the per-sample Python loop above -> batch_speedup_vs_loop.
 - calibration of the full plan (738 poses x 6 legs, ms); baseline: scipy least_squares per leg on the same
   data and start -> calibration_speedup_vs_least_squares.
+- the core's tick kernel (core.kernel.tick_kernel through core.acquisition.Acquisition, the kernel call alone) on
+  the same trajectory's counts: a tracking tick (seeded with the previous valid pose: one solve, the gates, the
+  encoding) and a search tick (every tick forced to search: the uniqueness check of kinematics/uniqueness.py over
+  the seed set, as after an outage or an invalid sample) -> search_tick_vs_tracking_tick (p50 ratio) and
+  search_tick_vs_seeded_fk (p50 ratio against the seeded solve above).
 Targets (issue 2): seeded p50 <= 30 us and >= 20x least_squares; batch >= 200,000 samples/s; calibration <= 100 ms.
+Target (issue 13): the search tick's p99 <= 200 us (inside the 1 kHz budget).
 Usage: .venv/bin/python bench/fk.py [--samples N] [--ls-samples N] [--repeats N]
 """
 
@@ -28,6 +34,7 @@ from scipy.optimize import least_squares
 from stringpose.calibration import calibrate, calibration_plan
 from stringpose.config import designed_geometry, published_calibration
 from stringpose.kinematics import ForwardKinematics, inverse_jacobian, lengths_from_pose, poses_from_lengths
+from stringpose.kinematics.uniqueness import SEEDS_UNIT
 from stringpose.rig.model import RigModel
 
 TARGETS = {
@@ -35,7 +42,36 @@ TARGETS = {
     "speedup_vs_least_squares_min": 20.0,
     "batch_fk_samples_per_s_min": 200_000.0,
     "calibration_ms_max": 100.0,
+    "search_tick_p99_us_max": 200.0,
 }
+
+
+def kernel_ticks(geometry, truth: np.ndarray, search: bool) -> np.ndarray:
+    """The kernel time (ns) of one tick per pose of ``truth`` (counts quantized at 60/mm, homed at zero offsets);
+    ``search``: every tick runs the uniqueness search instead of tracking."""
+    from stringpose.core import kernel
+    from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
+    from stringpose.core.pacer import Tick
+    from stringpose.kinematics.ik import raw_lengths_from_pose
+
+    class Block:
+        ok = True
+        error = None
+        index_live = np.zeros(6, bool)
+
+    acq = Acquisition(ActiveCalibration.from_geometry("bench", geometry), Limits(), [0] * 6)
+    acq.board_identified = True
+    counts = np.floor(raw_lengths_from_pose(truth, geometry) * 60.0).astype(np.int64)
+    out = np.empty(len(truth), dtype=np.int64)
+    b = Block()
+    for k in range(len(truth)):
+        t = (k + 1) * 1_000_000
+        b.counts, b.t_ns, b.t_mono_ns, b.board_ticks = counts[k], t, t, round(t * 49.152e-3)
+        if search:
+            acq.wi[kernel.I_RESEED] = 1
+        acq.sample_from_block(Tick(k + 1, t, t, 0), b)
+        out[k] = acq.last.fk_ns
+    return out
 
 
 def trajectory(n: int, rate_hz: float = 1000.0) -> np.ndarray:
@@ -173,6 +209,14 @@ def main() -> int:
         ls_cal_s.append(time.perf_counter() - t0)
     ls_cal_ms = float(np.median(ls_cal_s)) * 1e3
 
+    # ---- the tick kernel: tracking vs search (issue 13)
+    m_k = min(n, 5000)
+    kernel_ticks(geometry, truth[:50], True)  # compile / load
+    track_ns = kernel_ticks(geometry, truth[:m_k], False)
+    search_ns = kernel_ticks(geometry, truth[:m_k], True)
+    tr50, tr99 = percentiles_us(track_ns[10:])
+    se50, se99 = percentiles_us(search_ns[10:])
+
     result = {
         "fk_seeded_p50_us": p50,
         "fk_seeded_p99_us": p99,
@@ -196,6 +240,13 @@ def main() -> int:
         "calibration_max_param_difference_vs_least_squares_mm": float(
             np.abs(ls_params - res.geometry.params).max()
         ),
+        "tracking_tick_p50_us": tr50,
+        "tracking_tick_p99_us": tr99,
+        "search_tick_p50_us": se50,
+        "search_tick_p99_us": se99,
+        "search_tick_vs_tracking_tick": se50 / tr50,
+        "search_tick_vs_seeded_fk": se50 / p50,
+        "search_seeds": len(SEEDS_UNIT) + 3,
         "samples": n,
         "least_squares_samples": m,
         "python": platform.python_version(),
@@ -207,6 +258,7 @@ def main() -> int:
         >= TARGETS["speedup_vs_least_squares_min"],
         "batch_fk": batch_rate >= TARGETS["batch_fk_samples_per_s_min"],
         "calibration": cal_ms <= TARGETS["calibration_ms_max"],
+        "search_tick_p99": se99 <= TARGETS["search_tick_p99_us_max"],
     }
     print(
         f"seeded FK: p50 {p50:.2f} us, p99 {p99:.2f} us ({iters.mean():.2f} iterations on average); "
@@ -216,6 +268,10 @@ def main() -> int:
         f"batch FK: {batch_rate:,.0f} samples/s ({result['batch_speedup_vs_loop']:.1f}x the per-sample loop)"
     )
     print(f"calibration of {plan.n_poses} poses: {cal_ms:.2f} ms (least_squares per leg {ls_cal_ms:.1f} ms)")
+    print(
+        f"tick kernel: tracking p50 {tr50:.1f} us p99 {tr99:.1f} us; search (uniqueness check) p50 {se50:.1f} us "
+        f"p99 {se99:.1f} us ({se50 / tr50:.1f}x tracking, {se50 / p50:.1f}x one seeded solve)"
+    )
     print(json.dumps(result))
     return 0
 
