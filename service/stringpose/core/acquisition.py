@@ -8,8 +8,10 @@ Chain for a good read (DESIGN.md; contracts):
 1. ``abs_count = board_count + offset``                 (homing offsets, counts)
 2. ``reading_mm = (abs_count + 0.5) / counts_per_mm``   (the raw encoder reading: the cell centre)
 3. ``length_mm = reading_mm + dL``                      (geometric length, active calibration)
-4. FK seeded with the previous converged pose; from the nominal pose after a reset or a failure (SEED_RESET),
-   and once more from nominal within the same tick when the seeded solve fails.
+4. FK tracked from the previous *valid* pose; on any other tick (start, outage, failure, any invalid sample, or a
+   tracked solve that jumped out of reach) the uniqueness search over the workspace (SEED_RESET), whose pose is
+   valid only if it is the one solution inside the workspace or continuity from the last valid pose picks it out
+   (else AMBIGUOUS). See kinematics/uniqueness.py for the rule.
 
 What the pose fields hold (the sample's ``valid`` says whether to trust them):
 
@@ -24,7 +26,8 @@ What the pose fields hold (the sample's ``valid`` says whether to trust them):
 
 Validity: ``valid`` is true exactly when no flag of ``INVALIDATING_FLAGS`` is set, i.e. the pose is fresh (the
 board answered this tick), homed (offsets set, not in homing mode), FK converged and every reading is inside
-the encoder's window and moved no faster than a string can (LENGTH_JUMP).
+the encoder's window and moved no faster than a string can (LENGTH_JUMP), the pose is inside the workspace, not next
+to a singular configuration (NEAR_SINGULAR) and the one solution of its lengths there (AMBIGUOUS).
 
 The numeric work of a tick is one compiled call (``kernel.tick_kernel``) over workspaces held here.
 
