@@ -50,6 +50,14 @@ class _Collector:
             yield counter("stringpose_board_errors", "board errors", st.board_errors)
             yield counter("stringpose_fk_failures", "FK failures", st.fk_failures)
             yield gauge("stringpose_valid_fraction", "fraction of valid samples", st.valid_fraction)
+            counters = st.counters or {}
+            for key, name, doc in (
+                ("ambiguous", "ambiguous_samples", "samples invalid: another solution of the lengths in the workspace"),
+                ("near_singular", "near_singular_samples", "samples invalid next to a singular configuration"),
+                ("searches", "uniqueness_searches", "ticks that searched the workspace (no valid pose to track from)"),
+            ):
+                if key in counters:
+                    yield counter(f"stringpose_{name}", doc, counters[key])
             yield gauge("stringpose_homed", "1 when homed", int(st.homed))
             yield gauge("stringpose_homing_mode", "1 in homing mode", int(st.homing_mode))
             yield gauge("stringpose_board_link_ok", "1 when the board link is ok", int(st.board_link == "ok"))
