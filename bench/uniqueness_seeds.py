@@ -33,7 +33,7 @@ from numba import njit
 
 from stringpose.config import designed_geometry, published_calibration
 from stringpose.kinematics import uniqueness as uq
-from stringpose.kinematics.fk import CONVERGED, FkOptions, fk_solve
+from stringpose.kinematics.fk import CONVERGED, FkOptions, fk_solve, jacobian_min_singular_value
 from stringpose.kinematics.ik import lengths_from_pose
 
 
@@ -63,7 +63,9 @@ def _distinct_inside(out, status, max_t, max_r) -> list[np.ndarray]:
 
 
 def _same(a, b) -> bool:
-    return bool(np.max(np.abs(a[:3] - b[:3])) <= 0.01 and np.max(np.abs(a[3:] - b[3:])) <= 1e-4)
+    """The core's own rule for two copies of one solution (uniqueness.SAME_*)."""
+    d_t = np.max(np.abs(a[:3] - b[:3]))
+    return bool(d_t <= uq.SAME_TRANSLATION_MM and np.max(np.abs(a[3:] - b[3:])) <= uq.SAME_ROTATION_RAD)
 
 
 class Study:
@@ -134,8 +136,12 @@ def derive(studies, rng, n_train: int, cover: int) -> np.ndarray:
     return unit[chosen]
 
 
-def check(study: Study, rng, n: int, seeds_unit) -> dict:
+def check(study: Study, rng, n: int, seeds_unit, min_sigma: float = 0.15) -> dict:
+    """A missed solution matters where the pose could be VALID: where sigma_min at the true pose clears the
+    NEAR_SINGULAR gate (next to a singular configuration the sample is invalid anyway, and the dense grid's copies
+    of one smeared solution are not told apart there). Both counts are reported."""
     n_sol, missed, t_search = [], [], []
+    missed_near_singular = 0
     for _ in range(n):
         p = study.sample(rng)
         L = lengths_from_pose(p, study.geometry)
@@ -145,7 +151,9 @@ def check(study: Study, rng, n: int, seeds_unit) -> dict:
         t_search.append(time.perf_counter_ns() - t0)
         lost = [r for r in ref if not any(_same(r, f) for f in found)]
         n_sol.append(len(ref))
-        if lost:
+        if lost and jacobian_min_singular_value(study.B, study.H, p) < min_sigma:
+            missed_near_singular += 1
+        elif lost:
             missed.append({"pose": np.round(p, 4).tolist(), "missed": [np.round(r, 4).tolist() for r in lost]})
     n_sol = np.array(n_sol)
     return {
@@ -154,6 +162,7 @@ def check(study: Study, rng, n: int, seeds_unit) -> dict:
         "unique_fraction": round(float(np.mean(n_sol == 1)), 4),
         "max_solutions": int(n_sol.max()),
         "poses_with_a_missed_solution": len(missed),
+        "near_singular_poses_with_a_missed_solution": missed_near_singular,
         "missed_examples": missed[:3],
         "search_p50_us_python_call": round(float(np.median(t_search)) / 1e3, 1),
     }
