@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "home": ("stringpose.tools.home", "home the encoders through the API, with progress per string"),
     "calibrate": ("stringpose.tools.calibrate", "calibration jobs (plan or dataset), list/show/activate calibrations"),
     "evaluate": ("stringpose.tools.evaluate", "the paper's accuracy test through the API; prints its tables"),
+    "workspace": ("stringpose.tools.workspace", "where a geometry's poses are singular, ambiguous or valid (offline)"),
     "watch": ("stringpose.tools.watch", "live view of a rig's poses, rate, lateness and flags (--plain for logs)"),
     "record": ("stringpose.tools.record", "record every pose sample with its timestamps to a file"),
     "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
