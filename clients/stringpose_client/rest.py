@@ -379,6 +379,25 @@ class ApiClient:
         """The PNG of error against displacement, before and after calibration."""
         return self.request("GET", f"/api/v1/evaluations/{_seg(eval_id)}/plot.png", timeout_s=60.0).content
 
+    # ------------------------------------------------------------------ workspace analysis
+    def workspace(
+        self, *, calibration: str | None = None, poses: int | None = None, slices: bool = False, timeout_s: float = 60.0
+    ) -> dict[str, Any]:
+        """Where a calibration's poses are singular, ambiguous or valid, the sensitivity and the quantization
+        region, over the API's configured workspace (default: the active calibration). Seconds of CPU on the
+        server the first time (then cached): hence the longer timeout."""
+        params: dict[str, Any] = {"slices": str(slices).lower()}
+        if calibration is not None:
+            params["calibration"] = calibration
+        if poses is not None:
+            params["poses"] = poses
+        return self._json("GET", "/api/v1/workspace", params=params, timeout_s=timeout_s)
+
+    def workspace_plot(self, *, calibration: str | None = None, timeout_s: float = 60.0) -> bytes:
+        """The PNG of the workspace's slices (region per cell, quantization contours)."""
+        params = {"calibration": calibration} if calibration is not None else None
+        return self.request("GET", "/api/v1/workspace/plot.png", params=params, timeout_s=timeout_s).content
+
     # ------------------------------------------------------------------ jobs
     def jobs(self) -> list[Job]:
         return [Job.from_dict(j) for j in self._json("GET", "/api/v1/jobs").get("jobs", [])]

@@ -316,9 +316,9 @@ def create_app(
         text = "; ".join(f"{e['loc']}: {e['msg']}" for e in errs) or "invalid request"
         return _error(422, "invalid_input", f"invalid request: {text}", {"errors": errs})
 
-    from .routers import calibrations, evaluations, health, homing, jobs, metrics, status
+    from .routers import calibrations, evaluations, health, homing, jobs, metrics, status, workspace
 
-    for r in (health, status, homing, calibrations, evaluations, jobs, metrics):
+    for r in (health, status, homing, calibrations, evaluations, workspace, jobs, metrics):
         app.include_router(r.router)
 
     # added last = outermost: request counting, the size limit, the token gate, then the app

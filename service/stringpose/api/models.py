@@ -190,3 +190,126 @@ class ActivateResponse(BaseModel):
     previous: str | None
     activated_at: str
     core_reply: dict[str, Any] = {}
+
+
+# ---------------------------------------------------------------- workspace analysis (kinematics/workspace.py)
+class RangeStats(BaseModel):
+    """Over the poses concerned; None when there are none."""
+
+    min: float | None
+    median: float | None
+    p95: float | None
+    max: float | None
+
+
+class WorkspaceGeometryRef(BaseModel):
+    name: str
+    digest: str = Field(description="Geometry.digest(): a content hash of B, H and dL")
+
+
+class WorkspaceBounds(BaseModel):
+    max_translation_mm: float = Field(description="|t| <= this (a ball)")
+    max_rotation_deg: float = Field(description="every Euler angle |a_i| <= this")
+    min_jacobian_sigma: float = Field(description="NEAR_SINGULAR below this sigma_min of the inverse Jacobian")
+    search_margin_mm: float = Field(description="a competing solution this far outside the workspace still counts")
+    search_margin_deg: float
+    counts_per_mm: float
+    shape: str
+
+
+class SeedSetInfo(BaseModel):
+    name: Literal["core", "dense"]
+    n_seeds: int
+    description: str
+    beyond_validated_workspace: bool = Field(description="the workspace exceeds what the core's seeds were sized for")
+
+
+class MonteCarlo(BaseModel):
+    poses: int
+    seed: int
+
+
+class RegionCounts(BaseModel):
+    valid: int
+    ambiguous: int
+    singular: int
+
+
+class RegionFractions(BaseModel):
+    valid: float
+    ambiguous: float
+    singular: float
+
+
+class SensitivityStats(BaseModel):
+    translation_mm_per_count: RangeStats
+    rotation_deg_per_count: RangeStats
+    sigma_min: RangeStats
+
+
+class Sensitivity(BaseModel):
+    definition: str
+    all: SensitivityStats = Field(description="over every sampled pose")
+    valid: SensitivityStats = Field(description="over the valid ones")
+
+
+class EpsQStats(BaseModel):
+    all: RangeStats
+    valid: RangeStats
+
+
+class Quantization(BaseModel):
+    definition: str
+    threshold_mm: float
+    eps_q_mm: EpsQStats
+    fraction_below: float = Field(description="fraction of the workspace where eps_q < threshold_mm")
+    fraction_valid_and_below: float
+
+
+class SliceAxis(BaseModel):
+    label: str
+    values: list[float]
+
+
+Grid = list[list[float | None]]
+
+
+class WorkspaceSlice(BaseModel):
+    """A plane of the workspace, n x n cells; row k lies at y.values[k], column j at x.values[j]."""
+
+    name: str
+    fixed: str = Field(description="the coordinates held at zero")
+    x: SliceAxis
+    y: SliceAxis
+    region: list[list[int]] = Field(description="0 valid, 1 ambiguous, 2 singular, 3 outside (see regions)")
+    fractions: RegionFractions = Field(description="of the cells inside the workspace")
+    sigma_min: Grid
+    translation_mm_per_count: Grid
+    rotation_deg_per_count: Grid
+    eps_q_mm: Grid
+
+
+class WorkspaceTiming(BaseModel):
+    poses: float
+    slices: float
+    total: float
+
+
+class WorkspaceReport(BaseModel):
+    """``GET /api/v1/workspace``: where the core can trust a pose of this calibration's geometry."""
+
+    calibration_id: str
+    geometry: WorkspaceGeometryRef
+    workspace: WorkspaceBounds
+    seed_set: SeedSetInfo
+    monte_carlo: MonteCarlo
+    counts: RegionCounts
+    fractions: RegionFractions
+    sensitivity: Sensitivity
+    quantization: Quantization
+    regions: list[str] = Field(description="region names by code")
+    warnings: list[str]
+    slices: list[WorkspaceSlice] | None = Field(None, description="with ?slices=true")
+    slice_grid: int | None = None
+    timing_s: WorkspaceTiming = Field(description="of the computation (a cached report keeps its own)")
+    cached: bool = Field(False, description="served from the cache (same geometry, workspace and query)")
