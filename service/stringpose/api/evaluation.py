@@ -12,17 +12,27 @@ numerical core's reproduce-paper does:
 
 FK is seeded, for every pose, with its geometry's reading at nominal. Poses where FK does not converge are
 counted and left out of the RMS, never scored.
+
+Each test pose (its ground truth) is also marked with its **region** in the evaluated calibration's workspace
+(kinematics/workspace.py, the configured workspace and gate): ``valid``, ``ambiguous`` (another solution of the
+same lengths lies inside the workspace: the core published it only because continuity from the previous pose
+picked it out; after an outage there it would be AMBIGUOUS until the helmet moves away), ``singular`` (the core
+flags it NEAR_SINGULAR) or ``outside``. Per pose in ``calibrated[kind]["region"]``, per shell in each row's
+``regions`` and in the table, in total in ``regions``: an error that grows there is the geometry, not the
+calibration.
 """
 
 from __future__ import annotations
 
 import io
 import math
+import textwrap
 from typing import Any
 
 import numpy as np
 
 from ..calibration.metrics import accuracy_table, poses_relative_to
+from ..kinematics import workspace as ws
 from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
 from ..kinematics.geometry import Geometry
 
@@ -71,15 +81,49 @@ def _section(
     return out
 
 
+def _mark_regions(
+    cal: dict[str, Any], geometry: Geometry, recordings: dict[str, dict[str, np.ndarray]], limits: ws.WorkspaceLimits
+) -> dict[str, Any]:
+    """Region of every test pose's ground truth in ``geometry``'s workspace, into the calibrated section (per
+    pose and per shell row); returns the report's ``regions`` summary."""
+    out: dict[str, Any] = {
+        "geometry": geometry.name,
+        "workspace": limits.to_dict(),
+        "seed_set": ws.CORE,
+        "definition": (
+            "region of the ground-truth pose in the evaluated geometry's workspace: valid (the one solution of its "
+            "lengths), ambiguous (another solution inside: valid only by continuity), singular (NEAR_SINGULAR), "
+            "outside (OUT_OF_WORKSPACE)"
+        ),
+        "counts": {},
+    }
+    for kind, rec in recordings.items():
+        c = ws.classify(geometry, np.asarray(rec["truth_ring"], dtype=float), limits, ws.CORE, workers=1)
+        names = [ws.REGION_NAMES[int(k)] for k in c.region]
+        disp = np.asarray(rec["displacement"], dtype=float)
+        sec = cal[kind]
+        sec["region"] = names
+        sec["region_counts"] = ws.region_counts(c.region)
+        for row in sec["rows"]:
+            row["regions"] = ws.region_counts(c.region[disp == row["displacement"]])
+        sec["overall"]["regions"] = sec["region_counts"]
+        out["counts"][kind] = sec["region_counts"]
+    return out
+
+
 def evaluation_report(
     recordings: dict[str, dict[str, np.ndarray]],
     nominal_raw_mm: np.ndarray,
     calibrated: Geometry,
     designed: Geometry,
+    limits: ws.WorkspaceLimits | None = None,
 ) -> dict[str, Any]:
-    """recordings[kind] = {displacement (n,), raw_lengths_mm (n, 6), truth_ring (n, 6)} -> the report (JSON-able)."""
+    """recordings[kind] = {displacement (n,), raw_lengths_mm (n, 6), truth_ring (n, 6)} -> the report (JSON-able).
+
+    limits: the workspace and gate the test poses' regions are judged in (default: the core's defaults)."""
     cal = _section(calibrated, False, recordings, nominal_raw_mm)
     unc = _section(designed, True, recordings, nominal_raw_mm)
+    regions = _mark_regions(cal, calibrated, recordings, limits or ws.WorkspaceLimits())
     summary: dict[str, Any] = {}
     for kind in recordings:
         e_u, e_c = unc[kind]["overall"]["epsilon_mm"], cal[kind]["overall"]["epsilon_mm"]
@@ -92,6 +136,7 @@ def evaluation_report(
                 "uncalibrated": unc[kind]["overall"]["dtheta_deg"],
                 "calibrated": cal[kind]["overall"]["dtheta_deg"],
             },
+            "regions": regions["counts"][kind],
         }
     return {
         "summary": summary,
@@ -99,6 +144,7 @@ def evaluation_report(
         "uncalibrated": unc,
         "recordings": {kind: {k: np.asarray(v).tolist() for k, v in rec.items()} for kind, rec in recordings.items()},
         "nominal_raw_lengths_mm": np.asarray(nominal_raw_mm).tolist(),
+        "regions": regions,
         "conventions": (
             "dt = ||t_e|| - ||t_r|| (mm), dtheta = ||log R_e|| - ||log R_r|| (deg), "
             "eps = RMS(dt) + 100 tan(RMS(dtheta)); uncalibrated = designed geometry (paper Table 1, dL = 0) "
@@ -127,8 +173,10 @@ def table_text(report: dict[str, Any]) -> str:
         lines.append(f"  uncalibrated = {unc['geometry']} (tared at nominal); calibrated = {cal['geometry']}")
         lines.append(f"  {'Displ.':>12} | {'Uncalibrated':^26} | {'Calibrated':^26} |")
         head = f"{'dt_' + s:>8}{'dth_' + s:>9}{'eps_' + s:>9}"
-        lines.append(f"  {'(' + UNITS[kind] + ')':>12} | {head} | {head} | FK not converged (unc / cal)")
-        rule = "  " + "-" * 74
+        marked = "region_counts" in cal[kind]  # reports stored before the regions were added have none
+        reg_head = f" {'v/a/s':^11} |" if marked else ""
+        lines.append(f"  {'(' + UNITS[kind] + ')':>12} | {head} | {head} |{reg_head} FK not converged (unc / cal)")
+        rule = "  " + "-" * (74 + (14 if marked else 0))
         lines.append(rule)
         rows = list(zip(unc[kind]["rows"], cal[kind]["rows"], strict=True))
         rows.append((unc[kind]["overall"], cal[kind]["overall"]))
@@ -136,11 +184,24 @@ def table_text(report: dict[str, Any]) -> str:
             if k == len(rows) - 1:
                 lines.append(rule)
             cells = [f"{_fmt(r['dt_mm']):>8}{_fmt(r['dtheta_deg']):>9}{_fmt(r['epsilon_mm']):>9}" for r in (ru, rc)]
+            reg = ""
+            if marked:
+                rg = rc.get("regions") or {}
+                reg = f" {rg.get('valid', 0):>3}/{rg.get('ambiguous', 0):>3}/{rg.get('singular', 0):>3} |"
             excl = (ru["n_excluded"], rc["n_excluded"])
             note = f" {excl[0]} / {excl[1]}" if any(excl) else ""
-            lines.append(f"  {ru['label']:>12} | {cells[0]} | {cells[1]} |{note}")
+            lines.append(f"  {ru['label']:>12} | {cells[0]} | {cells[1]} |{reg}{note}")
         red = report["summary"][kind]["epsilon_reduction"]
         lines.append(f"  eps reduced by {100 * red:.1f} %" if red is not None else "  eps reduction: n/a")
+        if marked:
+            rc = cal[kind]["region_counts"]
+            outside = f", {rc['outside']} outside the workspace" if rc.get("outside") else ""
+            text = (
+                f"test poses by region of {cal['geometry']}'s workspace (v/a/s): {rc['valid']} valid, "
+                f"{rc['ambiguous']} ambiguous (another solution inside: valid only by continuity), {rc['singular']} "
+                f"singular (NEAR_SINGULAR){outside}, of {sum(rc.values())}"
+            )
+            lines += textwrap.wrap(text, width=118, initial_indent="  ", subsequent_indent="    ")
         lines.append("")
     lines.append(report["conventions"])
     return "\n".join(lines) + "\n"

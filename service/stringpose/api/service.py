@@ -552,9 +552,12 @@ class RigService:
         calibrated = self.geometry_of(cal_id)
         designed = self.geometry_of(DESIGNED_ID) if self.store.exists(DESIGNED_ID) else _designed(self.settings)
         loop = asyncio.get_running_loop()
+        from ..kinematics.workspace import WorkspaceLimits
+
+        limits = WorkspaceLimits.from_settings(self.settings)  # the test poses' regions: the core's workspace and gate
         try:
             report = await loop.run_in_executor(
-                None, evaluation_report, recordings, nominal.raw_lengths_mm, calibrated, designed
+                None, evaluation_report, recordings, nominal.raw_lengths_mm, calibrated, designed, limits
             )
         except ValueError as exc:
             raise JobFailed(f"the evaluation could not be computed: {exc}") from None

@@ -229,10 +229,49 @@ def run(
             }
             section["tare"] = facts["tare"]
         out[label] = section
+    out["regions"] = _regions(truth)
     out["parameters"] = _parameters(result, truth)
     out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
     out["elapsed_s"] = time.perf_counter() - t0
     return out
+
+
+def _regions(truth: Geometry) -> dict:
+    """The test poses by region of the true geometry's workspace (kinematics/workspace.py, the core's default
+    workspace and gate): an ambiguous one is valid on the rig only by continuity, a singular one not at all."""
+    from ..kinematics import workspace as ws
+
+    lim = ws.WorkspaceLimits()
+    out: dict = {"geometry": "paper Table 2 (the simulated rig's truth)", "workspace": lim.to_dict()}
+    for test in (translation_test_set(), rotation_test_set()):
+        c = ws.classify(truth, test.poses, lim, workers=1)
+        out[test.kind] = {
+            "counts": ws.region_counts(c.region),
+            "by_shell": {
+                f"{r:g}": ws.region_counts(c.region[test.displacement == r]) for r in np.unique(test.displacement)
+            },
+        }
+    return out
+
+
+def _regions_lines(regions: dict | None) -> list[str]:
+    if not regions:
+        return []
+    w = regions["workspace"]
+    parts = []
+    for kind, unit in (("translation", "mm"), ("rotation", "deg")):
+        c = regions[kind]["counts"]
+        shells = [k for k, v in regions[kind]["by_shell"].items() if v["ambiguous"] or v["singular"]]
+        where = f" (at {', '.join(shells)} {unit})" if shells else ""
+        parts.append(f"{kind}al {c['valid']} valid, {c['ambiguous']} ambiguous, {c['singular']} singular{where}")
+    text = (
+        f"Test poses by region of the true geometry's workspace ({w['max_translation_mm']:g} mm / "
+        f"{w['max_rotation_deg']:g} deg, gate {w['min_jacobian_sigma']:g}; stringpose workspace): "
+        + "; ".join(parts)
+        + ". An ambiguous pose has another solution of its lengths inside the workspace: the core publishes it "
+        "as valid only by continuity from the previous pose."
+    )
+    return textwrap.wrap(text, width=118)
 
 
 def _parameters(result: CalibrationResult, truth: Geometry) -> list[dict]:
@@ -402,6 +441,7 @@ def format_report(out: dict) -> str:
         PAPER_TABLE4,
     )
     L.append("")
+    L += _regions_lines(out.get("regions"))
     L.append(
         "Notes: dt = ||t_e|| - ||t_r||, dth = ||log R_e|| - ||log R_r|| (the paper's magnitude differences); "
         "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. The simulated rig has only quantization "

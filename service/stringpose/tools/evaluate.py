@@ -69,12 +69,23 @@ def _main(args: argparse.Namespace) -> int:
                 red = s.get("epsilon_reduction")
                 print(f"{kind}: epsilon {s['epsilon_uncalibrated_mm']:.3f} mm (designed) -> "
                       f"{s['epsilon_calibrated_mm']:.3f} mm ({r.get('calibration_id')})"
-                      f"{'' if red is None else f', reduced by {100 * red:.0f} %'}")
+                      f"{'' if red is None else f', reduced by {100 * red:.0f} %'}{_regions_text(s.get('regions'))}")
         if args.plot:
             args.plot.write_bytes(api.evaluation_plot(eval_id))
             print(f"plot saved to {args.plot}")
         print(f"report: {api.url}/api/v1/evaluations/{eval_id}")
     return 0
+
+
+def _regions_text(counts: dict | None) -> str:
+    """The test poses by region of the workspace (kinematics/workspace.py); "" for a report without them."""
+    if not counts:
+        return ""
+    text = (
+        f"; test poses {counts.get('valid', 0)} valid, {counts.get('ambiguous', 0)} ambiguous, "
+        f"{counts.get('singular', 0)} singular"
+    )
+    return text + (f", {counts['outside']} outside" if counts.get("outside") else "")
 
 
 def main(args: argparse.Namespace) -> int:
