@@ -8,7 +8,8 @@ process a PoseSubscriber and a subscriber to ``stringpose/<rig>/emulator/truth``
 a case of its own (homing is dropped: the board may have been power-cycled).
 
 For each case: 0.3 s calm, the fault for its duration, clear, (re-home when the fault latches by design), until
-the samples are valid again, 0.3 s tail. Checked for every case:
+the samples are valid again, 0.3 s tail. A case with a ``pose_deg`` holds the helmet still (motion ``hold``) and has
+the robot turn it there before the fault and back to nominal after it (then the walk resumes). Checked for every case:
 
 * the core keeps running (same pid) and recovers -- by itself, or, for a fault that makes the string readings
   untrustworthy until the encoders are homed again (a slip, a detached string, a silence past the threshold),
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -81,6 +83,10 @@ class Case:
     latches: bool = True  # with rehome: every sample between clear and re-homing must be invalid
     verb: str = "fault"  # the emulator command that injects it ("power_cycle": nothing to clear afterwards)
     known_bug: str = ""  # a case that fails because of a known, reported bug: xfail(strict) until it is fixed
+    # the robot turns the helmet to these Euler angles (a_z, a_y, a_x) deg, still (motion hold), at turn_deg_s before
+    # the fault, and back to nominal after clear (recovery counted from clear: the way back is part of it)
+    pose_deg: tuple[float, float, float] | None = None
+    turn_deg_s: float = 10.0
     note: str = ""
 
 
@@ -120,6 +126,13 @@ CASES = [
     Case(f"board silent 2.5 s (> outage_unhome_ms {OUTAGE_UNHOME_MS:.0f})", {"kind": "silent"}, 2.5,
          F.BOARD_TIMEOUT, every_sample=True, rehome=True, allowed=F.NOT_HOMED,
          note="the board may have been power-cycled: homing dropped"),
+    Case("helmet pitched past the singular region (15 deg), board silent 80 ms there", {"kind": "silent"}, 0.08,
+         F.BOARD_TIMEOUT, every_sample=True, pose_deg=(0.0, 15.0, 0.0),
+         allowed=F.AMBIGUOUS | F.NEAR_SINGULAR | F.OUT_OF_WORKSPACE | F.FK_NOT_CONVERGED,
+         note="issue 13: past the singular configuration near +14 deg a_y the nominal-seeded solve lands on the "
+              "other solution of the six lengths (1.9 mm off at 15 deg; the old core marked it VALID). After the "
+              "silence the core must not give a valid pose until the pose is the only one (AMBIGUOUS meanwhile): "
+              "recovery is timed from clear and includes the turn back. baseline_* include the turn there"),
     Case("encoder glitch spikes 400 counts, 1 % per string", {"kind": "glitch", "probability": 0.01,
          "jump_counts": 400}, 1.5, F.LENGTH_JUMP, "glitch_spikes", counter_share=0.9, rehome_if_latched=True,
          settle_s=0.3, note="one-sample spikes: released when the next reading comes back within the release window "
@@ -216,6 +229,19 @@ class FaultRig:
     def board_counters(self) -> dict:
         return self.call(KEYS.cmd_counters)["board"]
 
+    def turn(self, angles_deg: tuple[float, float, float], speed_deg_s: float) -> None:
+        """The robot turns the helmet to ``angles_deg`` (a_z, a_y, a_x) at the nominal position; returns settled."""
+        pose = [0.0, 0.0, 0.0, *(math.radians(a) for a in angles_deg)]
+        r = self.emu("move", {"pose": pose, "speed_deg_s": speed_deg_s, "speed_mm_s": 50.0})
+        time.sleep(r["duration_s"])
+        wait_until(lambda: self.emu("state")["robot"]["settled"], 5, f"the robot settled at {angles_deg} deg")
+
+    def walk_again(self) -> None:
+        """Back to nominal and walking (a walk starts at zero offset: no jump)."""
+        if any(abs(v) > 1e-9 for v in self.emu("state")["robot"]["target"]):
+            self.turn((0.0, 0.0, 0.0), 15.0)
+        self.emu("motion", {"kind": "walk"})
+
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
@@ -242,6 +268,9 @@ def _wait_recovered(rig: FaultRig, since_ns: int, timeout_s: float = 10.0) -> No
 
 
 def run_case(rig: FaultRig, case: Case) -> dict:
+    if case.pose_deg is not None:
+        rig.emu("motion", {"kind": "hold"})  # drops the walk offset at once: may latch a jump (re-homed below)
+        time.sleep(0.1)
     rig.ensure_valid()
     emu_before = rig.emu("state")
     board_before = rig.board_counters()
@@ -250,6 +279,8 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     rig.truth.take()
     rig.samples.active = rig.truth.active = True
     time.sleep(0.3)
+    if case.pose_deg is not None:
+        rig.turn(case.pose_deg, case.turn_deg_s)
     t_fault = now_ns()
     if case.fault is not None:
         rig.emu(case.verb, case.fault)
@@ -258,6 +289,8 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     t_clear = now_ns()
     if case.fault is not None and case.verb == "fault":
         rig.emu("fault", {"kind": "clear"})
+    if case.pose_deg is not None:
+        rig.turn((0.0, 0.0, 0.0), case.turn_deg_s)
     t_ref = t_clear
     rehomed = case.rehome
     if case.rehome_if_latched:
@@ -395,6 +428,8 @@ def test_fault(rig, case):
     try:
         run_case(rig, case)
     finally:
+        if case.pose_deg is not None:
+            rig.walk_again()
         if case.known_bug:
             rig.home()  # whatever the bug left behind, the next case starts homed with the true offsets
 

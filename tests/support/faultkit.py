@@ -209,29 +209,34 @@ def check_against_truth(
     gappy = np.zeros(len(valid), dtype=bool)  # part of the sample's window has no truth (the emulator stalled)
     n_steps = int(np.max((hi - lo) // step_ns)) + 1
     for j in range(n_steps + 1):
-        tq = np.minimum(hi - j * step_ns, hi)
-        inside = tq >= lo
+        # only the samples whose window still reaches back this far (a few with wide windows, after the first
+        # steps): the cost is the sum of the windows, not the widest window times the samples
         if j == n_steps:  # make sure the earliest end is tried too
-            tq, inside = lo, np.ones(len(valid), dtype=bool)
-        if not inside.any():
+            idx = np.arange(len(valid))
+            tq = lo
+        else:
+            idx = np.nonzero(hi - j * step_ns >= lo)[0]
+            tq = hi[idx] - j * step_ns
+        if len(idx) == 0:
             continue
         tp = truth.pose_at(tq)
-        ok = inside & ~np.isnan(tp[:, 0])
-        gappy |= inside & np.isnan(tp[:, 0])
-        if not ok.any():
+        have = ~np.isnan(tp[:, 0])
+        gappy[idx[~have]] = True
+        if not have.any():
             continue
-        em = np.full(len(valid), np.inf)
-        ed = np.full(len(valid), np.inf)
-        em[ok] = np.linalg.norm(pos[ok] - tp[ok, :3], axis=1)
-        qt = _quat_from_euler(tp[ok, 3:])
-        dot = np.clip(np.abs(np.sum(qt * q[ok], axis=1)), 0.0, 1.0)
-        ed[ok] = np.degrees(2.0 * np.arccos(dot))
+        k = idx[have]
+        tp = tp[have]
+        em = np.linalg.norm(pos[k] - tp[:, :3], axis=1)
+        qt = _quat_from_euler(tp[:, 3:])
+        dot = np.clip(np.abs(np.sum(qt * q[k], axis=1)), 0.0, 1.0)
+        ed = np.degrees(2.0 * np.arccos(dot))
         score = np.maximum(em / bound_mm, ed / bound_deg)
-        better = score < best_score
-        best_score[better] = score[better]
-        best_mm[better] = em[better]
-        best_deg[better] = ed[better]
-        matched |= ok
+        better = score < best_score[k]
+        kb = k[better]
+        best_score[kb] = score[better]
+        best_mm[kb] = em[better]
+        best_deg[kb] = ed[better]
+        matched[k] = True
     out.n_matched = int(matched.sum())
     out.n_unmatched = int((~matched).sum())
     judged = matched & ~(gappy & (best_score > 1.0))
