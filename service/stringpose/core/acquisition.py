@@ -89,8 +89,12 @@ class Limits:
                            speed caps); with reach_margin_mm/reach_margin_rad they give the reach of the continuity
                            rule after a gap of dt: speed * dt + margin (kinematics/uniqueness.py)
     ambiguity_margin:      continuity picks a solution only when every other one is this many reaches away
-    search_margin_mm/search_margin_rad: the uniqueness search counts solutions this far outside the workspace too
-                           (quantization and noise move the solution of a pose on the workspace's edge out of it)
+    search_margin_mm/search_margin_rad: the uniqueness search counts solutions this far outside the workspace too:
+                           quantization and noise move the solution of a pose on the workspace's edge out of it, and
+                           a helmet turned past the rotation limit has its other solution inside (measured: at 15.5-20
+                           deg pitch the only solution inside a 15 deg box is one at ~13.7 deg, 3-6 mm off). 0.5 mm:
+                           translation beyond the box does not put another solution inside (none found up to 22 mm);
+                           5 deg costs 3 % of the cold-start valid fraction in the paper's +-10 mm / +-7 deg region
     min_jacobian_sigma:    a converged pose where sigma_min of the inverse Jacobian is below this is NEAR_SINGULAR.
                            0.15 flags 0.05 % of the +-10 mm / +-7 deg region and every seeded solve that landed
                            > 0.055 mm from the truth in a 200,000-pose study over +-15 mm / +-10 deg
@@ -114,8 +118,8 @@ class Limits:
     reach_margin_mm: float = 0.5
     reach_margin_rad: float = math.radians(0.5)
     ambiguity_margin: float = 2.0
-    search_margin_mm: float = 0.5
-    search_margin_rad: float = math.radians(0.5)
+    search_margin_mm: float = uniqueness.SEARCH_MARGIN_MM
+    search_margin_rad: float = uniqueness.SEARCH_MARGIN_RAD
     late_threshold_ns: int = 500_000
 
 

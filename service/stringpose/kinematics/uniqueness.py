@@ -58,6 +58,12 @@ SAME_ROTATION_RAD = 1e-3
 NEAR_KNOWN_MM = 0.2
 NEAR_KNOWN_RAD = math.radians(0.2)
 
+# The search counts solutions this far outside the workspace too (core.acquisition.Limits.search_margin_* explains
+# the figures): the solution next to a true pose on the edge can lie just outside, and a helmet turned past the
+# rotation limit has its other solution inside. Sized together with search_options' sanity box (1.5 x the bounds).
+SEARCH_MARGIN_MM = 0.5
+SEARCH_MARGIN_RAD = math.radians(5.0)
+
 # Fixed seeds, as fractions of the workspace bounds [t_x, t_y, t_z] / max_translation_mm and
 # [a_z, a_y, a_x] / max_rotation_rad. Chosen by a greedy cover (bench/uniqueness_seeds.py) from the 4^6 grid of
 # {-0.6, -0.2, 0.2, 0.6}; the study's figures are in docs/reliability.md.

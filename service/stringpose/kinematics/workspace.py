@@ -119,8 +119,8 @@ class WorkspaceLimits:
     max_translation_mm: float = 15.0
     max_rotation_rad: float = math.radians(15.0)
     min_jacobian_sigma: float = 0.15
-    search_margin_mm: float = 0.5
-    search_margin_rad: float = math.radians(0.5)
+    search_margin_mm: float = uq.SEARCH_MARGIN_MM
+    search_margin_rad: float = uq.SEARCH_MARGIN_RAD
     counts_per_mm: float = 60.0
 
     def __post_init__(self) -> None:
