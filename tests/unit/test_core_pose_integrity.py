@@ -144,6 +144,18 @@ def test_a_tracking_solve_that_jumps_further_than_the_reach_is_searched():
     assert s.flags & Flags.SEED_RESET
 
 
+def test_a_helmet_turned_past_the_rotation_limit_is_never_valid():
+    """Beyond the 15 deg box (no robot stops a head) the only solution inside is the other one, ~13.7 deg: the
+    search's 5 deg margin counts the true one too, so the sample is not valid (with a 0.5 deg margin all of these
+    were VALID, 3-6 mm off)."""
+    rng = np.random.default_rng(4)
+    for pitch_deg in (15.5, 16.0, 17.0, 18.0, 19.0):
+        for _ in range(5):
+            p = np.r_[rng.uniform(-2, 2, 3), np.radians([rng.uniform(-2, 2), pitch_deg, rng.uniform(-2, 2)])]
+            s = Rig().tick(pose=p)
+            assert not s.valid, (pitch_deg, pose_of(s).round(3).tolist(), s.flags)
+
+
 # ---------------------------------------------------------------- the resolution rule alone
 def _rule(sols, trust=None, reach=(1.0, math.radians(1.0)), margin=2.0):
     a = np.array(sols, dtype=float).reshape(-1, 6)
