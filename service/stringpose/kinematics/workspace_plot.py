@@ -52,8 +52,13 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
         raise ValueError("the report has no slices (computed without them); nothing to plot")
     ncol = 3
     nrow = -(-len(slices) // ncol)
-    fig = Figure(figsize=(4.2 * ncol, 4.0 * nrow + 1.2), dpi=dpi, layout="constrained")
-    axes = fig.subplots(nrow, ncol, squeeze=False)
+    height_in = 3.9 * nrow + 1.9
+    fig = Figure(figsize=(4.2 * ncol, height_in), dpi=dpi)
+    # fixed margins (a layout engine let an x label run into the title below it): 0.95 in for the legend, 1 in for
+    # the title, square panels with room for their two-line titles and axis labels
+    axes = fig.subplots(nrow, ncol, squeeze=False,
+                        gridspec_kw={"left": 0.06, "right": 0.985, "bottom": 0.95 / height_in,
+                                     "top": 1.0 - 1.0 / height_in, "hspace": 0.32, "wspace": 0.28})  # fmt: skip
     cmap = ListedColormap(REGION_COLORS)
     norm = BoundaryNorm(np.arange(-0.5, len(REGION_NAMES) + 0.5), cmap.N)
     for k, sl in enumerate(slices):
@@ -80,7 +85,7 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
         ax.set_xlabel(sl["x"]["label"], fontsize=9)
         ax.set_ylabel(sl["y"]["label"], fontsize=9)
         ax.tick_params(labelsize=8)
-        ax.set_aspect("equal", adjustable="box")
+        ax.set_box_aspect(1)  # both axes of a slice span the same bound: square is equal aspect
     for k in range(len(slices), nrow * ncol):
         axes[k // ncol, k % ncol].set_visible(False)
     w, g, f = report["workspace"], report["geometry"], report["fractions"]
@@ -99,7 +104,7 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
         Line2D([], [], color="k", lw=0.7, ls="dotted", label="eps_q = 0.1 mm"),
         Line2D([], [], color="k", marker="+", ls="none", markersize=9, label="nominal pose"),
     ]
-    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
