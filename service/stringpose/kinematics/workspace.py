@@ -318,8 +318,9 @@ def solution_counts(
 # ---------------------------------------------------------------------------------------------------- classification
 @dataclass(frozen=True)
 class Classified:
-    """Per pose (n,): region code (VALID ... OUTSIDE), solutions found (capped at 2; 0 where no search ran:
-    outside or singular) and the sensitivity arrays of :func:`sensitivity`."""
+    """Per pose (n,): region code (VALID ... OUTSIDE), solutions found (every one with the core's seeds, at most 2
+    with the dense set, which stops there; 0 where no search ran: outside or singular) and the sensitivity arrays
+    of :func:`sensitivity`."""
 
     region: np.ndarray
     n_solutions: np.ndarray
