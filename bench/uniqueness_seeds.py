@@ -1,10 +1,11 @@
 """Size the uniqueness search's seed set by measurement (kinematics/uniqueness.py, SEEDS_UNIT).
 
-For uniformly random poses of the workspace (|t| <= max_translation_mm, every Euler angle <= max_rotation_deg),
+For uniformly random poses of the region the core's search covers -- the workspace (|t| <= max_translation_mm,
+every Euler angle <= max_rotation_deg) widened by the search margins (0.5 mm, 5 deg; uniqueness.search_region) --
 for paper Table 1 and Table 2:
 
-1. **reference**: every solution of the pose's exact lengths inside the workspace that a dense grid of seeds
-   reaches (5^6 = 15 625 seeds over +-80 % of the workspace; the paper's FK options: 50 iterations, 0.01 mm,
+1. **reference**: every solution of the pose's exact lengths inside that region that a dense grid of seeds
+   reaches (5^6 = 15 625 seeds over +-80 % of the region; the paper's FK options: 50 iterations, 0.01 mm,
    polished to 1e-7 mm);
 2. **search**: the solutions :func:`uniqueness.search_solutions` finds with the candidate seed set, exactly as
    the core's tick runs it (nominal pose as the caller's seed).
@@ -69,15 +70,18 @@ def _same(a, b) -> bool:
 
 
 class Study:
-    def __init__(self, geometry, max_t: float, max_r: float) -> None:
+    """The core's workspace (w_t, w_r); everything happens over the region its search covers, the workspace widened
+    by the search margins (uniqueness.search_region): true poses are drawn there, and every solution there counts."""
+
+    def __init__(self, geometry, w_t: float, w_r: float) -> None:
         self.B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
         self.H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
         self.geometry = geometry
-        self.max_t, self.max_r = max_t, max_r
-        self.scale = np.array([max_t] * 3 + [max_r] * 3)
+        self.w_t, self.w_r = w_t, w_r
+        self.scale, self.opts, box_t2, self.max_r = uq.search_region(w_t, w_r)
+        self.max_t = math.sqrt(box_t2)
         self.dense = _grid(np.linspace(-0.8, 0.8, 5)) * self.scale
         self.ref_opts = FkOptions(tolerance_mm=1e-7).as_array()
-        self.opts = uq.search_options(uq.SEARCH_TOLERANCE_MM, uq.SEARCH_MAX_ITERATIONS, max_t, max_r)
 
     def sample(self, rng) -> np.ndarray:
         while True:
@@ -95,7 +99,7 @@ class Study:
         return _distinct_inside(*self.solve_each(L, self.dense, self.ref_opts), self.max_t, self.max_r)
 
     def search(self, L, seeds_unit) -> np.ndarray:
-        return uq.all_solutions(self.geometry, L, self.max_t, self.max_r, seeds_unit=seeds_unit,
+        return uq.all_solutions(self.geometry, L, self.w_t, self.w_r, seeds_unit=seeds_unit,
                                 extra_seeds=np.zeros((1, 6)))  # fmt: skip
 
 
@@ -192,7 +196,13 @@ def main(argv=None) -> int:
         for row in seeds:
             print("        [" + ", ".join(f"{v:.1f}" for v in row) + "],", file=sys.stderr)
         print("    ],\n    dtype=np.float64,\n)", file=sys.stderr)
-    out = {"workspace": [a.max_translation_mm, a.max_rotation_deg], "n_seeds": int(len(seeds)), "derived": a.derive}
+    s0 = next(iter(studies.values()))
+    out = {
+        "workspace": [a.max_translation_mm, a.max_rotation_deg],
+        "search_region": [round(s0.max_t, 3), round(math.degrees(s0.max_r), 3)],
+        "n_seeds": int(len(seeds)),
+        "derived": a.derive,
+    }
     for k, s in studies.items():
         out[k] = check(s, rng, a.poses, seeds)
         print(k, json.dumps(out[k]), file=sys.stderr)

@@ -212,9 +212,11 @@ class CoreConfig(_Model):
     max_length_accel_m_s2: float = Field(60.0, gt=0)
     # The workspace: outside it OUT_OF_WORKSPACE; inside it a pose is valid only when it is the one solution of its
     # lengths (or continuity picks it out): a wider box holds another solution for most poses (AMBIGUOUS). The
-    # uniqueness search's seeds were sized for boxes up to 15 mm / 15 deg (see core.acquisition.Limits).
-    max_translation_mm: float = Field(15.0, gt=0, le=40)
-    max_rotation_deg: float = Field(15.0, gt=0, le=30)
+    # uniqueness search's seeds were sized by measurement for 15 mm / 15 deg (bench/uniqueness_seeds.py): a larger
+    # box is refused (there the seeds miss other solutions: a wrong pose could pass as valid); a smaller one scales
+    # the same seeds (run the bench for it before relying on it).
+    max_translation_mm: float = Field(15.0, ge=5, le=15)
+    max_rotation_deg: float = Field(15.0, ge=5, le=15)
     min_jacobian_sigma: float = Field(0.15, ge=0)  # NEAR_SINGULAR below this (see core.acquisition.Limits)
     # the fastest the helmet moves relative to the ring: the continuity rule's reach after a gap
     max_speed_mm_s: float = Field(500.0, gt=0)

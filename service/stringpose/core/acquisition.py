@@ -297,15 +297,12 @@ class Acquisition:
             lim.reach_margin_rad,
             lim.ambiguity_margin,
         ]
-        max_t, max_r = lim.max_translation_mm, lim.max_rotation_rad
-        wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7] = uniqueness.search_options(
-            uniqueness.SEARCH_TOLERANCE_MM, uniqueness.SEARCH_MAX_ITERATIONS, max_t, max_r
+        scale, opts, box_t2, box_rot = uniqueness.search_region(
+            lim.max_translation_mm, lim.max_rotation_rad, lim.search_margin_mm, lim.search_margin_rad
         )
-        wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = [max_t] * 3 + [max_r] * 3
-        wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [
-            (lim.max_translation_mm + lim.search_margin_mm) ** 2,
-            lim.max_rotation_rad + lim.search_margin_rad,
-        ]
+        wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7] = opts
+        wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = scale
+        wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [box_t2, box_rot]
         self.seeds = np.ascontiguousarray(uniqueness.SEEDS_UNIT, dtype=np.float64)
         self.solutions = np.zeros((self.seeds.shape[0] + 3, 6))
         self._solution_residuals = np.zeros(self.seeds.shape[0] + 3)

@@ -117,6 +117,21 @@ def search_options(tolerance_mm: float, max_iterations: int, max_translation_mm:
     )
 
 
+def search_region(max_translation_mm: float, max_rotation_rad: float, margin_mm: float = SEARCH_MARGIN_MM,
+                  margin_rad: float = SEARCH_MARGIN_RAD):  # fmt: skip
+    """The search of a workspace -> (scale (6,), opts (7,), box_t2, box_rot).
+
+    The search covers the workspace widened by the margins, R = (max_translation_mm + margin_mm,
+    max_rotation_rad + margin_rad): the seeds are scaled to R, the sanity box is 1.5 x R, and every solution inside
+    R counts (box_t2 = R_t^2, box_rot = R_r). One definition for the core's tick, ``all_solutions`` and the
+    workspace analysis, so they search alike."""
+    r_t = max_translation_mm + margin_mm
+    r_r = max_rotation_rad + margin_rad
+    scale = np.array([r_t] * 3 + [r_r] * 3, dtype=np.float64)
+    opts = search_options(SEARCH_TOLERANCE_MM, SEARCH_MAX_ITERATIONS, r_t, r_r)
+    return scale, opts, r_t * r_t, r_r
+
+
 @njit(cache=True, nogil=True)
 def _inside(x, max_t2, max_rot):
     return (
@@ -228,15 +243,11 @@ def all_solutions(geometry, lengths_mm, max_translation_mm, max_rotation_rad, se
     (widened by margin_mm / margin_rad, as the core's search is by ``Limits.search_margin_*``)."""
     su = SEEDS_UNIT if seeds_unit is None else np.ascontiguousarray(seeds_unit, dtype=np.float64)
     ex = np.zeros((0, 6)) if extra_seeds is None else np.ascontiguousarray(extra_seeds, dtype=np.float64).reshape(-1, 6)
-    scale = np.array([max_translation_mm] * 3 + [max_rotation_rad] * 3, dtype=np.float64)
+    scale, opts, box_t2, box_rot = search_region(max_translation_mm, max_rotation_rad, margin_mm, margin_rad)
     sols = np.empty((su.shape[0] + ex.shape[0], 6))
     res = np.empty(su.shape[0] + ex.shape[0])
-    opts = search_options(SEARCH_TOLERANCE_MM, SEARCH_MAX_ITERATIONS, max_translation_mm, max_rotation_rad)
     B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     L = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(6)
-    box_t2 = (max_translation_mm + margin_mm) ** 2
-    n, _it = search_solutions(
-        B, H, L, su, scale, ex, ex.shape[0], opts, box_t2, max_rotation_rad + margin_rad, sols, res, np.empty(6)
-    )
+    n, _it = search_solutions(B, H, L, su, scale, ex, ex.shape[0], opts, box_t2, box_rot, sols, res, np.empty(6))
     return sols[:n].copy()

@@ -290,15 +290,13 @@ def solution_counts(
     chunk = seeds.shape[0] if (seed_set == CORE or stop_at <= 0) else DENSE_CHUNK
     stop = stop_at if stop_at > 0 else seeds.shape[0] + 3
     lim = limits
-    scale = np.array([lim.max_translation_mm] * 3 + [lim.max_rotation_rad] * 3, dtype=np.float64)
-    opts = uq.search_options(uq.SEARCH_TOLERANCE_MM, uq.SEARCH_MAX_ITERATIONS, lim.max_translation_mm,
-                             lim.max_rotation_rad)  # fmt: skip
+    scale, opts, box_t2, box_rot = uq.search_region(
+        lim.max_translation_mm, lim.max_rotation_rad, lim.search_margin_mm, lim.search_margin_rad
+    )
     B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     L = np.ascontiguousarray(lengths_from_pose(x, geometry))
     nominal = np.ascontiguousarray(NOMINAL_POSE, dtype=np.float64)
-    box_t2 = (lim.max_translation_mm + lim.search_margin_mm) ** 2
-    box_rot = lim.max_rotation_rad + lim.search_margin_rad
 
     def run(a: int, b: int) -> None:
         _solution_counts(B, H, L[a:b], x[a:b], nominal, seeds, chunk, scale, opts, box_t2, box_rot, stop, counts[a:b])
