@@ -64,9 +64,11 @@ NEAR_KNOWN_RAD = math.radians(0.2)
 SEARCH_MARGIN_MM = 0.5
 SEARCH_MARGIN_RAD = math.radians(5.0)
 
-# Fixed seeds, as fractions of the workspace bounds [t_x, t_y, t_z] / max_translation_mm and
-# [a_z, a_y, a_x] / max_rotation_rad. Chosen by a greedy cover (bench/uniqueness_seeds.py) from the 4^6 grid of
-# {-0.6, -0.2, 0.2, 0.6}; the study's figures are in docs/reliability.md.
+# Fixed seeds, as fractions of the search region's bounds (search_region: the workspace widened by the margins)
+# [t_x, t_y, t_z] / R_t and [a_z, a_y, a_x] / R_r. Chosen by a greedy cover (bench/uniqueness_seeds.py --derive
+# --train 1000 --cover 3) from the 4^6 grid of {-0.6, -0.2, 0.2, 0.6}; checked over the search region of the
+# 15 mm / 15 deg workspace against a dense grid (the figures are in docs/reliability.md). A set derived for that
+# region directly (--derive with the widened bounds) missed solutions this one finds: 50 of 800 poses.
 SEEDS_UNIT = np.array(
     [
         [-0.6, -0.6, -0.2, 0.2, -0.6, 0.2],
@@ -240,9 +242,12 @@ def choose(sols, n, trust, have_trust, reach_t, reach_r, margin):
 def all_solutions(geometry, lengths_mm, max_translation_mm, max_rotation_rad, seeds_unit=None,
                   extra_seeds=None, margin_mm=0.0, margin_rad=0.0) -> np.ndarray:  # fmt: skip
     """(6,) geometric lengths -> (n, 6) the distinct solutions the search of a tick finds inside the workspace
-    (widened by margin_mm / margin_rad, as the core's search is by ``Limits.search_margin_*``)."""
+    (widened by margin_mm / margin_rad, as the core's search is by ``Limits.search_margin_*``).
+
+    extra_seeds: the caller's seeds, tried first; default the nominal pose, which the core's search always has
+    (the seed set was sized with it)."""
     su = SEEDS_UNIT if seeds_unit is None else np.ascontiguousarray(seeds_unit, dtype=np.float64)
-    ex = np.zeros((0, 6)) if extra_seeds is None else np.ascontiguousarray(extra_seeds, dtype=np.float64).reshape(-1, 6)
+    ex = np.zeros((1, 6)) if extra_seeds is None else np.ascontiguousarray(extra_seeds, dtype=np.float64).reshape(-1, 6)
     scale, opts, box_t2, box_rot = search_region(max_translation_mm, max_rotation_rad, margin_mm, margin_rad)
     sols = np.empty((su.shape[0] + ex.shape[0], 6))
     res = np.empty(su.shape[0] + ex.shape[0])
