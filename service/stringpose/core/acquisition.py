@@ -476,3 +476,14 @@ class Acquisition:
         if self.wi[kernel.I_HAS_POSE]:
             return self.wf[kernel.F_X : kernel.F_X + 6].tolist()
         return []
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the tick kernel before the loop starts: run one failed and one homed tick."""
+    from ..config import designed_geometry
+    from ..fpga.client import BlockRead
+
+    acq = Acquisition(ActiveCalibration.from_geometry("warm-up", designed_geometry()), Limits(), [2400] * 6)
+    acq.board_identified = True
+    acq.sample_from_failure(Tick(0, 0, 0, 0), "timeout", 1, 1)
+    acq.sample_from_block(Tick(1, 1, 1, 0), BlockRead(ok=True, board_ticks=1, t_ns=1, t_mono_ns=2))

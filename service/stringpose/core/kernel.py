@@ -656,25 +656,3 @@ def tick_kernel(
     _u64(buf, s[23], flags)
     return flags
 
-
-def warm_up() -> None:
-    """Compile (or load from the cache) the kernel before the loop starts: run one failed and one homed tick."""
-    from ..config import designed_geometry
-    from .acquisition import Acquisition, ActiveCalibration, Limits
-    from .pacer import Tick
-
-    acq = Acquisition(ActiveCalibration.from_geometry("warm-up", designed_geometry()), Limits(), [2400] * 6)
-    acq.board_identified = True
-    t = Tick(0, 0, 0, 0)
-    acq.sample_from_failure(t, "timeout", 1, 1)
-
-    class _Block:
-        ok = True
-        error = None
-        counts = np.zeros(6, np.int64)
-        index_live = np.zeros(6, bool)
-        board_ticks = 1
-        t_ns = 1
-        t_mono_ns = 2
-
-    acq.sample_from_block(Tick(1, 1, 1, 0), _Block())

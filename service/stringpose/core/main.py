@@ -165,8 +165,7 @@ def build(settings, args: argparse.Namespace):
     from ..fpga.client import BoardClient
     from ..kinematics.ik import lengths_from_pose
     from ..kinematics.pose import NOMINAL_POSE
-    from . import kernel
-    from .acquisition import Acquisition, ActiveCalibration, Limits
+    from .acquisition import Acquisition, ActiveCalibration, Limits, warm_up
     from .commands import CommandError, check_geometry
     from .runtime import CoreOptions
 
@@ -200,7 +199,7 @@ def build(settings, args: argparse.Namespace):
             "designed", designed, uncalibrated=True
         )
     cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
-    kernel.warm_up()
+    warm_up()
     offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
