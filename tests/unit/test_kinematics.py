@@ -71,12 +71,12 @@ def test_inverse_jacobian_matches_finite_differences():
 
 
 def test_fk_jacobian_kernel_matches_the_numpy_one():
-    from stringpose.kinematics.fk import _jacobian
+    from stringpose.kinematics.fk import jacobian_into
 
     rng = np.random.default_rng(12)
     for x in _random_poses(rng, 20):
         J = np.empty((6, 6))
-        _jacobian(TRUTH.base_mm.copy(), TRUTH.helmet_mm.copy(), x, J)
+        jacobian_into(TRUTH.base_mm.copy(), TRUTH.helmet_mm.copy(), x, J)
         np.testing.assert_allclose(J, inverse_jacobian(x, TRUTH), atol=1e-12)
 
 

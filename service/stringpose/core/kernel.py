@@ -25,7 +25,7 @@ from numba import njit
 from stringpose_client.messages import INVALIDATING_FLAGS, POSE_FIELDS, WIRE_VERSION, Flags
 
 from ..kinematics import uniqueness as uq
-from ..kinematics.fk import CONVERGED, _jacobian, _solve6, fk_solve, jacobian_min_singular_value
+from ..kinematics.fk import CONVERGED, fk_solve, jacobian_into, jacobian_min_singular_value, solve6
 
 N = 6
 
@@ -428,7 +428,7 @@ def _near_singular(B, H, x, min_sigma, wf):
     if min_sigma <= 0.0:
         return False
     J = wf[F_JAC : F_JAC + 36].reshape((N, N))
-    _jacobian(B, H, x, J)
+    jacobian_into(B, H, x, J)
     e = wf[F_UNIT : F_UNIT + N]
     col = wf[F_COL : F_COL + N]
     acc = 0.0
@@ -436,7 +436,7 @@ def _near_singular(B, H, x, min_sigma, wf):
         for i in range(N):
             e[i] = 0.0
         e[j] = 1.0
-        if not _solve6(J, e, col):
+        if not solve6(J, e, col):
             return True  # numerically singular
         for i in range(N):
             acc += col[i] * col[i]
@@ -476,7 +476,7 @@ def _pose(B, H, lengths, opts, th, wi, wf, seeds, sols, sres):
     iterations = 0
     if wi[I_RESEED] == 0 and have_trust:
         st, iterations, residual = fk_solve(B, H, lengths, trust, opts, x)
-        if st == CONVERGED and uq._inside(x, max_t2, max_rot) and uq.within_reach(x, trust, reach_t, reach_r):
+        if st == CONVERGED and uq.inside_workspace(x, max_t2, max_rot) and uq.within_reach(x, trust, reach_t, reach_r):
             return st, iterations, residual, 0
     # ---- the search
     extra = wf[F_EXTRA : F_EXTRA + 3 * N].reshape((3, N))
@@ -502,7 +502,7 @@ def _pose(B, H, lengths, opts, th, wi, wf, seeds, sols, sres):
     outcome, j = uq.choose(sols, n, trust, have_trust, reach_t, reach_r, wf[F_REACH + 4])
     if outcome == uq.NO_SOLUTION:
         st, it2, residual = fk_solve(B, H, lengths, wf[F_NOMINAL : F_NOMINAL + N], opts, x)
-        if st == CONVERGED and uq._inside(x, max_t2, max_rot):
+        if st == CONVERGED and uq.inside_workspace(x, max_t2, max_rot):
             # converged to the production tolerance but the search could not confirm it: not a pose to trust
             return st, iterations + it2, residual, F_SEED_RESET | F_AMBIGUOUS
         return st, iterations + it2, residual, F_SEED_RESET
@@ -596,7 +596,7 @@ def tick_kernel(
                     if flags & F_AMBIGUOUS:
                         c[C_AMBIGUOUS] += 1
                     max_rot = wf[F_LIMITS + 4]
-                    if not uq._inside(x, wf[F_LIMITS + 3], max_rot):
+                    if not uq.inside_workspace(x, wf[F_LIMITS + 3], max_rot):
                         flags |= F_OUT_OF_WORKSPACE
                         c[C_OUT_OF_WORKSPACE] += 1
                     elif _near_singular(B, H, x, wf[F_LIMITS + 5], wf):

@@ -121,7 +121,7 @@ def _residual(B, H, Lm, x, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _jacobian(B, H, x, J):
+def jacobian_into(B, H, x, J):
     """Fill J (6, 6) with the inverse Jacobian dL/dx at x."""
     cz, sz = math.cos(x[3]), math.sin(x[3])
     cy, sy = math.cos(x[4]), math.sin(x[4])
@@ -162,7 +162,7 @@ def _jacobian(B, H, x, J):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _solve6(A, b, out):
+def solve6(A, b, out):
     """Solve A out = b (6 x 6) by Gaussian elimination with partial pivoting, in a copy.
 
     Returns False when a pivot is below 1e-10 of the largest entry (numerically singular).
@@ -251,8 +251,8 @@ def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near
             return CONVERGED, it, res
         if it >= max_iter:
             return MAX_ITERATIONS, it, res
-        _jacobian(B, H, x_out, J)
-        if not _solve6(J, r, dx):
+        jacobian_into(B, H, x_out, J)
+        if not solve6(J, r, dx):
             return SINGULAR, it, res
         tn = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
         rn = math.sqrt(dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
@@ -320,7 +320,7 @@ def jacobian_min_singular_value(B, H, x):
     surface (a seeded solve may converge to it). Callers gate validity on this value.
     """
     J = np.empty((6, 6))
-    _jacobian(B, H, x, J)
+    jacobian_into(B, H, x, J)
     _u, sv, _vt = np.linalg.svd(J)
     return sv[-1]
 

@@ -135,7 +135,8 @@ def search_region(max_translation_mm: float, max_rotation_rad: float, margin_mm:
 
 
 @njit(cache=True, nogil=True)
-def _inside(x, max_t2, max_rot):
+def inside_workspace(x, max_t2, max_rot):
+    """Pose x (6,) inside the workspace: |t|^2 <= max_t2 and every Euler angle within max_rot."""
     return (
         x[0] * x[0] + x[1] * x[1] + x[2] * x[2] <= max_t2
         and abs(x[3]) <= max_rot
@@ -185,7 +186,7 @@ def search_solutions(B, H, L, seeds_unit, scale, extra, n_extra, opts, max_t2, m
                 seed[i] = seeds_unit[k - n_extra, i] * scale[i]
         st, it, r = fk_solve_avoiding(B, H, L, seed, opts, x, sols, n, NEAR_KNOWN_MM, NEAR_KNOWN_RAD)
         total += it
-        if st != CONVERGED or not _inside(x, max_t2, max_rot):
+        if st != CONVERGED or not inside_workspace(x, max_t2, max_rot):
             continue
         m = _add_unique(x, sols, n)
         if m > n:
