@@ -44,6 +44,20 @@ def test_euler_zyx_is_intrinsic_z_then_y_then_x():
     np.testing.assert_allclose(rot.matrix_from_euler_zyx(a), _rz(0.3) @ _ry(-0.7) @ _rx(1.1), atol=1e-15)
 
 
+def test_the_scalar_form_plain_and_compiled_is_the_vectorized_one(rng):
+    """matrix_from_euler_zyx_scalar in Python and compiled (fk.rotation_zyx): the same bits; matrix_from_euler_zyx's
+    matrix (numpy's cos and sin may differ from math's in the last bit)."""
+    from numba import njit
+
+    from stringpose.kinematics.fk import rotation_zyx
+
+    compiled = njit(lambda az, ay, ax: rotation_zyx(az, ay, ax))
+    for e in _random_euler(rng, 200):
+        plain = np.array(rot.matrix_from_euler_zyx_scalar(*map(float, e)))
+        assert np.array_equal(np.array(compiled(*map(float, e))), plain)
+        np.testing.assert_allclose(plain, rot.matrix_from_euler_zyx(e), rtol=0, atol=1e-15)
+
+
 def test_euler_round_trip(rng):
     e = _random_euler(rng, 2000)
     R = rot.matrix_from_euler_zyx(e)

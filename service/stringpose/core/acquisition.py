@@ -58,6 +58,7 @@ from ..kinematics import uniqueness
 from ..kinematics.fk import ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
+from ..kinematics.rotations import matrix_from_euler_zyx_scalar
 from . import kernel
 from .pacer import Tick
 
@@ -152,34 +153,9 @@ class Tare:
     pose: tuple[float, ...]  # (6,) the pose vector at tare time
 
 
-def quat_wxyz_from_euler_zyx_scalar(az: float, ay: float, ax: float) -> list[float]:
-    """Intrinsic ZYX angles (rad) -> [w, x, y, z], w >= 0 (scalar form of kinematics.rotations)."""
-    cz, sz = math.cos(0.5 * az), math.sin(0.5 * az)
-    cy, sy = math.cos(0.5 * ay), math.sin(0.5 * ay)
-    cx, sx = math.cos(0.5 * ax), math.sin(0.5 * ax)
-    w = cz * cy * cx + sz * sy * sx
-    x = cz * cy * sx - sz * sy * cx
-    y = cz * sy * cx + sz * cy * sx
-    z = sz * cy * cx - cz * sy * sx
-    if w < 0.0:
-        return [-w, -x, -y, -z]
-    return [w, x, y, z]
-
-
-def _matrix_from_euler(az: float, ay: float, ax: float) -> tuple[tuple[float, float, float], ...]:
-    cz, sz = math.cos(az), math.sin(az)
-    cy, sy = math.cos(ay), math.sin(ay)
-    cx, sx = math.cos(ax), math.sin(ax)
-    return (
-        (cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx),
-        (sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx),
-        (-sy, cy * sx, cy * cx),
-    )
-
-
 def tare_from_pose(pose: np.ndarray | list[float]) -> Tare:
     p = [float(v) for v in pose]
-    return Tare(_matrix_from_euler(p[3], p[4], p[5]), (p[0], p[1], p[2]), tuple(p))
+    return Tare(matrix_from_euler_zyx_scalar(p[3], p[4], p[5]), (p[0], p[1], p[2]), tuple(p))
 
 
 def tared_pose(pose: np.ndarray | list[float], tare: Tare) -> list[float]:
@@ -188,7 +164,7 @@ def tared_pose(pose: np.ndarray | list[float], tare: Tare) -> list[float]:
     D maps a point fixed to the helmet at tare time to where that point is now (ring coordinates, mm);
     it is the identity right after the tare.
     """
-    Rc = _matrix_from_euler(float(pose[3]), float(pose[4]), float(pose[5]))
+    Rc = matrix_from_euler_zyx_scalar(float(pose[3]), float(pose[4]), float(pose[5]))
     Rt = tare.R
     # Rd = Rc @ Rt^T
     Rd = [[Rc[i][0] * Rt[j][0] + Rc[i][1] * Rt[j][1] + Rc[i][2] * Rt[j][2] for j in range(3)] for i in range(3)]

@@ -25,7 +25,7 @@ from numba import njit
 from stringpose_client.messages import INVALIDATING_FLAGS, POSE_FIELDS, WIRE_VERSION, Flags
 
 from ..kinematics import uniqueness as uq
-from ..kinematics.fk import CONVERGED, fk_solve, jacobian_into, jacobian_min_singular_value, solve6
+from ..kinematics.fk import CONVERGED, fk_solve, jacobian_into, jacobian_min_singular_value, rotation_zyx, solve6
 
 N = 6
 
@@ -371,23 +371,11 @@ def _accept(counts, tb, th, wi, wf):
 @njit(cache=True, nogil=True)
 def _tare(x, R, t, out):
     """out = the pose of D = T(x) @ inv(T_tare), T_tare = (R (3, 3), t (3,))."""
-    cz, sz = math.cos(x[3]), math.sin(x[3])
-    cy, sy = math.cos(x[4]), math.sin(x[4])
-    cx, sx = math.cos(x[5]), math.sin(x[5])
-    Rc = np.empty((3, 3))
-    Rc[0, 0] = cz * cy
-    Rc[0, 1] = cz * sy * sx - sz * cx
-    Rc[0, 2] = cz * sy * cx + sz * sx
-    Rc[1, 0] = sz * cy
-    Rc[1, 1] = sz * sy * sx + cz * cx
-    Rc[1, 2] = sz * sy * cx - cz * sx
-    Rc[2, 0] = -sy
-    Rc[2, 1] = cy * sx
-    Rc[2, 2] = cy * cx
+    Rc = rotation_zyx(x[3], x[4], x[5])
     Rd = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
-            Rd[i, j] = Rc[i, 0] * R[j, 0] + Rc[i, 1] * R[j, 1] + Rc[i, 2] * R[j, 2]
+            Rd[i, j] = Rc[i][0] * R[j, 0] + Rc[i][1] * R[j, 1] + Rc[i][2] * R[j, 2]
     for i in range(3):
         out[i] = x[i] - (Rd[i, 0] * t[0] + Rd[i, 1] * t[1] + Rd[i, 2] * t[2])
     s = -Rd[2, 0]

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 
+from ..kinematics.rotations import matrix_from_euler_zyx_scalar
 from ..rig.model import RigModel
 from .motion import HoldMotion, ReplayMotion, WalkMotion
 from .robot import EmulatedUR3
@@ -85,12 +86,7 @@ class RigTwin:
     def pose_raw_lengths(self, pose: tuple[float, ...]) -> list[float]:
         """Pose -> six true raw encoder lengths (mm): ||R H_i + t - B_i|| - dL_i (pure Python IK)."""
         tx, ty, tz, az, ay, ax = pose
-        cz, sz = math.cos(az), math.sin(az)
-        cy, sy = math.cos(ay), math.sin(ay)
-        cx, sx = math.cos(ax), math.sin(ax)
-        r00, r01, r02 = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
-        r10, r11, r12 = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
-        r20, r21, r22 = -sy, cy * sx, cy * cx
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = matrix_from_euler_zyx_scalar(az, ay, ax)
         out = []
         for (bx, by, bz), (hx, hy, hz), dl in zip(self._B, self._H, self._dl, strict=True):
             px = r00 * hx + r01 * hy + r02 * hz + tx - bx

@@ -29,6 +29,7 @@ from numba import njit
 
 from .geometry import Geometry
 from .pose import NOMINAL_POSE
+from .rotations import matrix_from_euler_zyx_scalar
 
 CONVERGED = 0
 MAX_ITERATIONS = 1
@@ -93,21 +94,15 @@ class FkResult:
         return STATUS_NAMES[self.status]
 
 
+# The rotation of a pose in the compiled kernels (these, the uniqueness search, the core's tick kernel): the plain
+# Python scalar form (rotations.py) compiled as it is, and inlined into each caller: no call, no tuple at run time.
+rotation_zyx = njit(nogil=True, inline="always")(matrix_from_euler_zyx_scalar)
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def _residual(B, H, Lm, x, r):
     """Fill r = Lm - L_hat(x); return ||r||. Also usable as the IK of one pose."""
-    cz, sz = math.cos(x[3]), math.sin(x[3])
-    cy, sy = math.cos(x[4]), math.sin(x[4])
-    cx, sx = math.cos(x[5]), math.sin(x[5])
-    r00 = cz * cy
-    r01 = cz * sy * sx - sz * cx
-    r02 = cz * sy * cx + sz * sx
-    r10 = sz * cy
-    r11 = sz * sy * sx + cz * cx
-    r12 = sz * sy * cx - cz * sx
-    r20 = -sy
-    r21 = cy * sx
-    r22 = cy * cx
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
     acc = 0.0
     for i in range(6):
         hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
@@ -123,18 +118,9 @@ def _residual(B, H, Lm, x, r):
 @njit(cache=True, fastmath=False, nogil=True)
 def jacobian_into(B, H, x, J):
     """Fill J (6, 6) with the inverse Jacobian dL/dx at x."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
     cz, sz = math.cos(x[3]), math.sin(x[3])
     cy, sy = math.cos(x[4]), math.sin(x[4])
-    cx, sx = math.cos(x[5]), math.sin(x[5])
-    r00 = cz * cy
-    r01 = cz * sy * sx - sz * cx
-    r02 = cz * sy * cx + sz * sx
-    r10 = sz * cy
-    r11 = sz * sy * sx + cz * cx
-    r12 = sz * sy * cx - cz * sx
-    r20 = -sy
-    r21 = cy * sx
-    r22 = cy * cx
     # columns of E (Euler-rate -> angular velocity): e_z, e_y, e_x
     e0x, e0y, e0z = 0.0, 0.0, 1.0
     e1x, e1y, e1z = -sz, cz, 0.0

@@ -7,16 +7,20 @@ Conventions (the paper's):
 - Rotation vectors are axis * angle (rad), angle in [0, pi]: the log map's ``(ln R)^vee``.
 
 All functions take arrays with any number of leading axes: ``(..., 3)`` angles or vectors,
-``(..., 4)`` quaternions, ``(..., 3, 3)`` matrices. Inputs are not validated here (the callers
-validate once at the edge).
+``(..., 4)`` quaternions, ``(..., 3, 3)`` matrices -- except :func:`matrix_from_euler_zyx_scalar`, the one pose
+form for code that handles a single pose in plain Python (numpy's per-call cost would dominate there) and, compiled,
+for the numba kernels (``fk.rotation_zyx``). Inputs are not validated here (the callers validate once at the edge).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 __all__ = [
     "matrix_from_euler_zyx",
+    "matrix_from_euler_zyx_scalar",
     "euler_zyx_from_matrix",
     "quat_wxyz_from_matrix",
     "matrix_from_quat_wxyz",
@@ -45,6 +49,23 @@ def matrix_from_euler_zyx(euler_zyx_rad: np.ndarray) -> np.ndarray:
     R[..., 2, 1] = cy * sx
     R[..., 2, 2] = cy * cx
     return R
+
+
+def matrix_from_euler_zyx_scalar(az: float, ay: float, ax: float) -> tuple[tuple[float, float, float], ...]:
+    """One pose's intrinsic ZYX angles (rad) -> its rotation matrix as three rows (plain floats).
+
+    The scalar form of :func:`matrix_from_euler_zyx` (the same products in the same order), for
+    callers that hold one pose in plain Python: the core's tare, the emulator's pure-Python IK. Pure arithmetic on
+    ``math``, so numba compiles it as it is: the FK and tick kernels call it as ``fk.rotation_zyx``, inlined.
+    """
+    cz, sz = math.cos(az), math.sin(az)
+    cy, sy = math.cos(ay), math.sin(ay)
+    cx, sx = math.cos(ax), math.sin(ax)
+    return (
+        (cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx),
+        (sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx),
+        (-sy, cy * sx, cy * cx),
+    )
 
 
 def euler_zyx_from_matrix(R: np.ndarray) -> np.ndarray:
