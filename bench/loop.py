@@ -210,15 +210,9 @@ class Procs:
         return p
 
     def stop(self, p: subprocess.Popen, timeout_s: float = 10.0) -> None:
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+        from stringpose.procutil import stop_process
+
+        stop_process(p, timeout_s)
 
     def stop_all(self) -> None:
         for _, p in reversed(self.procs):

@@ -147,17 +147,9 @@ class Procs:
         return p
 
     def stop(self, name: str, timeout_s: float = 15.0) -> int | None:
-        p = self.procs[name]
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
-        return p.returncode
+        from stringpose.procutil import stop_process
+
+        return stop_process(self.procs[name], timeout_s)
 
     def stop_all(self) -> None:
         for name in reversed(list(self.procs)):

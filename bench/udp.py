@@ -48,6 +48,7 @@ sys.path.insert(0, str(REPO))
 from tests.support.processes import free_tcp_port, free_udp_port  # noqa: E402
 
 from stringpose.fpga import codec  # noqa: E402
+from stringpose.procutil import stop_process  # noqa: E402
 
 ECHO_SRC = r"""
 import asyncio, sys
@@ -196,11 +197,7 @@ def main() -> int:
         return proc, port
 
     def stop(proc: subprocess.Popen) -> None:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 5, group=False)
 
     def pair(port: int, label: str) -> tuple[np.ndarray, np.ndarray]:
         """Interleaved rounds: echo, emulator, echo, emulator, ... (only these two servers running)."""

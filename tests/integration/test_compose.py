@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import re
 import shlex
@@ -30,6 +29,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from stringpose.procutil import send_signal, wait_or_kill
 from tests.support.processes import REPO, free_tcp_port, free_udp_port
 
 pytestmark = pytest.mark.integration
@@ -192,17 +192,11 @@ class Local:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 
     def stop_all(self) -> None:
-        for _, p, _ in reversed(self.procs):
+        for _, p, _ in reversed(self.procs):  # all at once (compose down), then each gets 10 s before SIGKILL
             if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)
+                send_signal(p, signal.SIGTERM)
         for _, p, _ in reversed(self.procs):
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+            wait_or_kill(p, 10)
 
     def stringpose(self, argv: list[str]) -> list[str]:
         assert argv[0] == "stringpose"

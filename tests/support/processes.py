@@ -12,6 +12,8 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from stringpose.procutil import send_signal, stop_process
+
 REPO = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable
 
@@ -57,17 +59,10 @@ class Proc:
             return ""
 
     def signal(self, sig: int) -> None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(self.popen.pid, sig)
+        send_signal(self.popen, sig)
 
     def stop(self, timeout_s: float = 5.0) -> int | None:
-        if self.alive():
-            self.signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.signal(signal.SIGKILL)
-                self.popen.wait(timeout_s)
+        stop_process(self.popen, timeout_s, kill_timeout_s=timeout_s)
         self._log.close()
         return self.popen.returncode
 

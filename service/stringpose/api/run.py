@@ -13,7 +13,6 @@ the API through its environment; the file's path is printed, the token never is.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import secrets
 import signal
@@ -26,6 +25,7 @@ import urllib.request
 from pathlib import Path
 
 from ..config import Settings, load_settings
+from ..procutil import stop_process
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -91,16 +91,7 @@ class Child:
         p = self.popen
         if p is None:
             return None
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout_s)
-        return p.returncode
+        return stop_process(p, timeout_s, kill_timeout_s=timeout_s)
 
 
 def _token_env(settings: Settings) -> tuple[dict[str, str], str]:

@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..procutil import stop_process
 from .common import CliError, open_zenoh, run_main
 
 DEFAULT_UDP, DEFAULT_ZENOH, DEFAULT_HTTP = 1394, 7447, 8000
@@ -138,18 +139,10 @@ class RunChild:
         return "\n".join(lines[-n:])
 
     def stop(self, timeout_s: float = 30.0) -> int | None:
-        p = self.popen
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p.pid, signal.SIGINT)  # `stringpose run` stops its children in reverse order
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+        # SIGINT to `stringpose run` alone: it stops its children in reverse order; SIGKILL to its group
+        rc = stop_process(self.popen, timeout_s, sig=signal.SIGINT, signal_group=False)
         self._log.close()
-        return p.returncode
+        return rc
 
 
 def wait_up(child: RunChild, api, timeout_s: float, say) -> dict:
