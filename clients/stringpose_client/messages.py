@@ -61,6 +61,11 @@ INVALIDATING_FLAGS = (
 )
 
 
+def flag_names(flags: int) -> list[str]:
+    """The names of the flags set in ``flags``, in bit order (``[]`` for none); unknown bits are left out."""
+    return [f.name for f in Flags if f.value and flags & f.value and f.name]
+
+
 class Keys:
     """Zenoh key expressions for one rig id (e.g. ``rig1``)."""
 

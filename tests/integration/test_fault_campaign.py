@@ -47,7 +47,7 @@ from tests.support.faultkit import (
     TruthRecorder,
     check_against_truth,
     first_at_or_after,
-    flag_names,
+    flags_text,
     inconsistent_validity,
     ms,
     now_ns,
@@ -354,7 +354,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         "detect_ms": ms(first.t_mono_ns, t_ack) if first is not None else None,
         "recover_ms": ms(t_rec, t_ref),
         "recovery": "after re-homing" if rehomed else "by itself",
-        "flags_seen": flag_names(flags_seen),
+        "flags_seen": flags_text(flags_seen),
         "seq_gaps": gaps,
         "stale_events": rig.sub.stats["stale_events"] - stale_before,
         "truth": check.summary(),
@@ -393,19 +393,19 @@ def run_case(rig: FaultRig, case: Case) -> dict:
             f"{timeline(samples, t_fault, t_clear, t_ref)}"
         )
     if expect:
-        assert first is not None, f"{case.name}: nothing flagged {flag_names(expect)}; seen {flag_names(flags_seen)}"
+        assert first is not None, f"{case.name}: nothing flagged {flags_text(expect)}; seen {flags_text(flags_seen)}"
     if case.counter:
         n = injected.get(case.counter, 0)
         assert n > 0, f"{case.name}: the emulator injected nothing ({injected})"
         assert len(with_expected) >= case.counter_share * n, (
-            f"{case.name}: {n} faults injected but only {len(with_expected)} samples flagged {flag_names(expect)}"
+            f"{case.name}: {n} faults injected but only {len(with_expected)} samples flagged {flags_text(expect)}"
         )
     if case.every_sample:
         on = [s for s in samples if first is not None and first.t_mono_ns <= s.t_mono_ns < t_clear]
         flagged = [s for s in on if s.flags & expect and not s.valid]
         result["unflagged_under_fault"] = len(on) - len(flagged)
         assert on and len(flagged) >= case.every_share * len(on), [
-            (s.seq, flag_names(s.flags)) for s in on if not s.flags & expect][:5]
+            (s.seq, flags_text(s.flags)) for s in on if not s.flags & expect][:5]
         assert result["stale_events"] >= 1, "the subscriber's staleness watchdog did not fire"
     if case.rehome and case.latches:
         latched = [s for s in samples if t_clear + 100_000_000 <= s.t_mono_ns < t_ref]
@@ -413,7 +413,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     # a loaded host times reads out now and then (background); anything else must be explained by the fault
     assert len(background) <= max(10, 0.3 * len(window)), (case.name, "host too loaded?", len(background))
     assert len(unexplained) <= max(2, 0.005 * len(window)), (
-        case.name, len(unexplained), [flag_names(s.flags) for s in unexplained[:10]])
+        case.name, len(unexplained), [flags_text(s.flags) for s in unexplained[:10]])
     if case.fault and case.fault.get("kind") == "duplicate":  # every duplicate was recognized and discarded
         assert injected.get("duplicated", 0) > 0, injected
         assert board_delta["duplicates"] >= 0.95 * injected["duplicated"], (injected, board_delta)
@@ -460,7 +460,7 @@ def timeline(samples, t_fault: int, t_clear: int, t_ref: int, limit: int = 60) -
     for s in samples:
         if s.t_mono_ns < t_fault - 5_000_000:
             continue
-        name = flag_names(s.flags) + ("" if s.valid else "!")
+        name = flags_text(s.flags) + ("" if s.valid else "!")
         if runs and runs[-1][0] == name:
             runs[-1][2] += 1
         else:

@@ -49,7 +49,7 @@ from tests.support.faultkit import (
     SampleRecorder,
     TruthRecorder,
     check_against_truth,
-    flag_names,
+    flags_text,
     inconsistent_validity,
     now_ns,
     recovered_at,
@@ -233,7 +233,7 @@ def profile(samples, angles_deg: np.ndarray, axis: int) -> list[dict]:
         n_read = int((sel & reading).sum())
         out.append({"deg": b, "samples": int(sel.sum()), "valid_fraction": round(float(valid[sel].mean()), 4),
                     "valid_fraction_of_readings": round(float(valid[sel & reading].sum() / max(n_read, 1)), 4),
-                    "flags": flag_names(int(np.bitwise_or.reduce(flags[sel])))})  # fmt: skip
+                    "flags": flags_text(int(np.bitwise_or.reduce(flags[sel])))})  # fmt: skip
     return out
 
 
@@ -325,7 +325,7 @@ def run_motion(rig: IntegrityRig, m: Motion) -> dict:
     assert not check.violations, (
         f"{m.name}: {len(check.violations)} VALID samples differ from the truth by more than {BOUND_MM} mm / "
         f"{BOUND_DEG} deg, e.g. (seq, mm, deg, flags) "
-        f"{[(q, round(e, 3), round(d, 3), flag_names(f)) for q, e, d, f in check.violations[:5]]}; max "
+        f"{[(q, round(e, 3), round(d, 3), flags_text(f)) for q, e, d, f in check.violations[:5]]}; max "
         f"{max(v[1] for v in check.violations):.3f} mm; flags {result['flags']}"
     )
     # every valid sample judged, but for a few a starved host's truth could not date (faultkit's conventions)

@@ -35,7 +35,7 @@ import yaml
 from stringpose_client.messages import INVALIDATING_FLAGS, Flags, Keys, encode_map
 from stringpose_client.recorder import Recording
 from stringpose_client.subscriber import PoseSubscriber
-from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, flag_names, now_ns
+from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, flags_text, now_ns
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
 pytestmark = pytest.mark.integration
@@ -266,7 +266,7 @@ def run_scenario(rig: Rig, name: str, kills: list[str], restarts: list[str], exp
         "no_samples_s": round(max(gaps), 3) if gaps else None,
         "to_valid_s": 0.0 if last_bad is None else (round((back.t_mono_ns - t_kill) / 1e9, 3) if back else None),
         "recovery": "after homing again (board restarted)" if rehomed else "by itself",
-        "flags_seen": flag_names(flags),
+        "flags_seen": flags_text(flags),
         "truth": check.summary(),
         "core_restarted": rig.procs["core"].pid != core_pid,
         "uncalibrated_valid": sum(s.valid and bool(s.flags & Flags.UNCALIBRATED) for s in samples),

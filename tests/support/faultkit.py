@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from stringpose_client.messages import INVALIDATING_FLAGS, Flags, PoseSample
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, PoseSample, flag_names
 
 INVALIDATING = int(INVALIDATING_FLAGS)
 
@@ -40,8 +40,9 @@ BOUND_MM = 0.5
 BOUND_DEG = 0.2
 
 
-def flag_names(flags: int) -> str:
-    return "|".join(f.name for f in Flags if f.value and flags & f.value) or "-"
+def flags_text(flags: int) -> str:
+    """``NOT_HOMED|LATE``, or ``-`` for none (for messages and reports)."""
+    return "|".join(flag_names(flags)) or "-"
 
 
 class TruthIndex:

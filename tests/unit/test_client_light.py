@@ -74,3 +74,10 @@ def test_the_blocker_itself_blocks():
     code = PROBE.split("import tempfile")[0] + "\nimport numpy\n"
     r = subprocess.run([sys.executable, "-c", code, ",".join(BLOCKED)], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "blocked heavy import: numpy" in r.stderr
+
+
+def test_flag_names_in_bit_order():
+    from stringpose_client.messages import Flags, flag_names
+
+    assert flag_names(int(Flags.AMBIGUOUS | Flags.LATE | Flags.NOT_HOMED)) == ["NOT_HOMED", "LATE", "AMBIGUOUS"]
+    assert flag_names(0) == [] and flag_names(1 << 40) == []

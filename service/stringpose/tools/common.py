@@ -9,7 +9,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from stringpose_client.messages import Flags
+from stringpose_client.messages import flag_names
 
 
 class CliError(Exception):
@@ -228,10 +228,6 @@ def core_alive(session, rig: str, timeout_s: float = 2.0) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------------- formatting
-def flag_names(flags: int) -> list[str]:
-    return [f.name for f in Flags if f.value and flags & f.value and f.name]
-
-
 def fmt_flags(flags: int) -> str:
     return ",".join(flag_names(flags)) or "-"
 

@@ -7,15 +7,11 @@ from dataclasses import asdict
 
 from fastapi import APIRouter, Request
 
-from stringpose_client.messages import Flags
+from stringpose_client.messages import flag_names
 
 from .deps import Svc
 
 router = APIRouter(prefix="/api/v1", tags=["status"])
-
-
-def flag_names(flags: int) -> list[str]:
-    return [f.name for f in Flags if f.value and flags & f.value and f.name]
 
 
 @router.get("/status", summary="health of the rig as this API sees it")
