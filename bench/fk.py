@@ -52,18 +52,14 @@ def kernel_ticks(geometry, truth: np.ndarray, search: bool) -> np.ndarray:
     from stringpose.core import kernel
     from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
     from stringpose.core.pacer import Tick
+    from stringpose.fpga.client import BlockRead
     from stringpose.kinematics.ik import raw_lengths_from_pose
-
-    class Block:
-        ok = True
-        error = None
-        index_live = np.zeros(6, bool)
 
     acq = Acquisition(ActiveCalibration.from_geometry("bench", geometry), Limits(), [0] * 6)
     acq.board_identified = True
     counts = np.floor(raw_lengths_from_pose(truth, geometry) * 60.0).astype(np.int64)
     out = np.empty(len(truth), dtype=np.int64)
-    b = Block()
+    b = BlockRead(ok=True)  # one read, refilled each tick (as the core's loop does)
     for k in range(len(truth)):
         t = (k + 1) * 1_000_000
         b.counts, b.t_ns, b.t_mono_ns, b.board_ticks = counts[k], t, t, round(t * 49.152e-3)

@@ -23,6 +23,7 @@ from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
 from stringpose.core.pacer import Tick
 from stringpose.kinematics.ik import raw_lengths_from_pose
 from stringpose_client.messages import Flags, decode_pose
+from tests.support.block import Block
 
 CPM = 6000.0
 LIMITS = Limits(counts_per_mm=CPM)
@@ -53,17 +54,6 @@ def _in_workspace(u: np.ndarray) -> np.ndarray:
     return np.r_[t, u[3:] * MAX_R]
 
 
-class _Block:
-    def __init__(self, counts, t_mono_ns):
-        self.ok = True
-        self.error = None
-        self.counts = counts
-        self.index_live = np.zeros(6, bool)
-        self.board_ticks = round(t_mono_ns * 49.152e-3)
-        self.t_ns = t_mono_ns
-        self.t_mono_ns = t_mono_ns
-
-
 class _Rig:
     def __init__(self, geometry):
         self.geometry = geometry
@@ -80,7 +70,9 @@ class _Rig:
         self.k += 1
         t = self.k * PERIOD_NS
         counts = np.floor(raw_lengths_from_pose(pose, self.geometry) * CPM).astype(np.int64)
-        return decode_pose(self.acq.sample_from_block(Tick(self.k, t, t, 0), _Block(counts, t + 100_000)))
+        rx = t + 100_000
+        block = Block(counts, rx, board_ticks=round(rx * 49.152e-3), t_ns=rx)
+        return decode_pose(self.acq.sample_from_block(Tick(self.k, t, t, 0), block))
 
     def set_last_pose(self, pose) -> None:
         """Make ``pose`` the kernel's last converged pose (the search's first seed), trusting nothing."""

@@ -17,23 +17,11 @@ from stringpose.core.pacer import Tick
 from stringpose.kinematics.ik import raw_lengths_from_pose
 from stringpose.kinematics.rotations import quat_wxyz_from_euler_zyx
 from stringpose_client.messages import INVALIDATING_FLAGS, Flags, decode_pose, encode_pose_fields
+from tests.support.block import Block
 
 TRUE = published_calibration()
 CPM = 60.0
 PERIOD_NS = 1_000_000
-
-
-class Block:
-    """A BlockRead-shaped read."""
-
-    def __init__(self, counts, t_mono_ns, ok=True, error=None, board_ticks=0):
-        self.ok = ok
-        self.error = error
-        self.counts = np.asarray(counts, dtype=np.int64)
-        self.index_live = np.zeros(6, bool)
-        self.board_ticks = board_ticks
-        self.t_ns = 1_700_000_000_000_000_000 + t_mono_ns
-        self.t_mono_ns = t_mono_ns
 
 
 def abs_counts(pose, geometry=TRUE):

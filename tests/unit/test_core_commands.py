@@ -25,6 +25,7 @@ from stringpose.core.commands import (
 from stringpose.core.pacer import Tick
 from stringpose.kinematics.ik import raw_lengths_from_pose
 from stringpose_client.messages import Flags, decode_pose, encode_map
+from tests.support.block import Block
 
 DESIGNED = designed_geometry()
 TRUE = published_calibration()
@@ -43,20 +44,14 @@ def acquisition(offsets=(0,) * 6):
     return acq
 
 
-class Block:
-    def __init__(self, counts, t=1_000_000):
-        self.ok, self.error = True, None
-        self.counts = np.asarray(counts, np.int64)
-        self.index_live = np.zeros(6, bool)
-        self.board_ticks, self.t_ns, self.t_mono_ns = 1, t, t
-
-
 def feed(acq, pose=None, n=2, geometry=DESIGNED):
     pose = np.zeros(6) if pose is None else pose
     counts = np.floor(raw_lengths_from_pose(pose, geometry) * 60).astype(np.int64)
     s = None
     for k in range(n):
-        s = decode_pose(acq.sample_from_block(Tick(k, k * 10**6, k * 10**6, 0), Block(counts, (k + 1) * 10**6)))
+        rx = (k + 1) * 10**6
+        block = Block(counts, rx, board_ticks=1, t_ns=rx)
+        s = decode_pose(acq.sample_from_block(Tick(k, k * 10**6, k * 10**6, 0), block))
     return s
 
 

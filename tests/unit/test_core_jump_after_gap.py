@@ -23,22 +23,12 @@ from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
 from stringpose.core.pacer import Tick
 from stringpose.kinematics.ik import raw_lengths_from_pose
 from stringpose_client.messages import Flags, decode_pose
+from tests.support.block import Block
 
 TRUE = published_calibration()
 CPM = 60.0
 PERIOD_NS = 1_000_000
 POSE = np.array([1.5, -2.0, 0.8, math.radians(1.0), math.radians(-0.8), math.radians(0.6)])
-
-
-class Block:
-    def __init__(self, counts, t_mono_ns, board_ticks, ok=True, error=None):
-        self.ok = ok
-        self.error = error
-        self.counts = np.asarray(counts, dtype=np.int64)
-        self.index_live = np.zeros(6, bool)
-        self.board_ticks = board_ticks
-        self.t_ns = 1_700_000_000_000_000_000 + t_mono_ns
-        self.t_mono_ns = t_mono_ns
 
 
 def counts_of(pose) -> np.ndarray:
@@ -60,7 +50,7 @@ class Rig:
         tick = Tick(self.k, t, t, 0)
         ticks = round((t if board_ns is None else board_ns) * 49.152e-3)
         c = counts_of(POSE) if counts is None else counts
-        block = Block(c, t + 100_000, ticks, ok, None if ok else "timeout")
+        block = Block(c, t + 100_000, ok, None if ok else "timeout", ticks)
         return decode_pose(self.acq.sample_from_block(tick, block))
 
 
