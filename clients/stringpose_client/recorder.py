@@ -14,21 +14,8 @@
 
 Only zenoh and msgpack are needed (numpy only if you ask ``to_columns(numpy=True)``).
 
-File format (version 1), big-endian, append-only so that a crash loses at most the frame being written:
-
-    magic   8 bytes  b"SPREC\\x00\\x01\\n"
-    frames  repeated: u32 n | u32 crc32(type + body) | type (1 byte) | body (n - 1 bytes, msgpack)
-
-    type H  header (first frame): format, version, wire_version, rig, key, created_t_ns, host, pid, meta
-    type S  a sample: [rx_t_ns, rx_mono_ns, payload] -- payload is the pose sample exactly as it came off the
-            wire (msgpack map, see messages.py), rx_* the receiving host's wall/monotonic clocks at arrival
-    type R  a recovered sample, same body as S: one that was lost on the way and fetched afterwards from the
-            core's pose history (late: written after newer samples; its rx_* are when it was recovered)
-    type D  drops so far: {dropped, received, written, t_ns} -- written whenever the count grows, so a recording
-            cut short by a crash still says how many samples it lost
-    type L  samples lost upstream that could not be recovered: {first_seq, last_seq, count, reason, t_ns}
-    type T  trailer (last frame, on a clean close): {received, written, dropped, queue_size, closed_t_ns, reason,
-            recovered, lost, skipped, duplicates}
+The file format (frames with CRCs after a header, append-only: a crash loses at most the frame being written) is in
+``recording_format.py``; the reader, :class:`Recording`, in ``recording.py`` (both names are importable from here).
 
 Drops. The Zenoh callback only puts (payload, rx times) into a bounded queue; a writer thread does the I/O.
 When the writer falls behind by ``queue_size`` samples, new samples are dropped and counted -- never silently:
@@ -39,92 +26,46 @@ when this process or its link stalls) show as gaps in ``seq``. With ``recover`` 
 from the core's pose history (see ``recovery.py``) and written as an R frame, so the file holds every published
 seq once (S or R); ticks the core never published are counted as ``skipped``; what could not be recovered is
 ``lost``, in L frames and the trailer. :meth:`Recording.summary` counts gaps over the seqs of S and R frames.
-
-Reading. A torn last frame (short, or failing its CRC at the very end of the file) is ignored and reported as
-``truncated_bytes``; a bad frame anywhere else raises :class:`RecordingError` with its byte offset.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
-import os
 import queue
-import socket
-import struct
 import threading
 import time
-import zlib
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
-import msgpack
-
-from .messages import POSE_FIELDS, WIRE_VERSION, DecodeError, Keys, PoseSample, decode_pose
+from .messages import DecodeError, Keys, PoseSample, decode_pose
+from .recording import COLUMNS, RecordedSample, Recording, read_recording
+from .recording_format import (
+    FORMAT,
+    FORMAT_VERSION,
+    MAGIC,
+    MAX_FRAME_BYTES,
+    T_DROPS,
+    T_HEADER,
+    T_LOST,
+    T_RECOVERED,
+    T_SAMPLE,
+    T_TRAILER,
+    RecordingError,
+    RecordingWriter,
+    header_map,
+    trailer_map,
+)
 from .recovery import OLD, RESTART, Lost, Recovery, SeqJudge
 from .session import DEFAULT_ENDPOINT, open_session_retrying
 
-MAGIC = b"SPREC\x00\x01\n"
-FORMAT = "stringpose-recording"
-FORMAT_VERSION = 1
-_FRAME_HEAD = struct.Struct(">II")  # length of (type + body), crc32 of (type + body)
-MAX_FRAME_BYTES = 16 * 1024 * 1024
-T_HEADER, T_SAMPLE, T_DROPS, T_TRAILER = b"H", b"S", b"D", b"T"
-T_RECOVERED, T_LOST = b"R", b"L"
+__all__ = [  # the live Recorder; the reader and the format are re-exported for ``from stringpose_client.recorder``
+    "COLUMNS", "FORMAT", "FORMAT_VERSION", "MAGIC", "MAX_FRAME_BYTES", "T_DROPS", "T_HEADER", "T_LOST", "T_RECOVERED",
+    "T_SAMPLE", "T_TRAILER", "RecordedSample", "Recorder", "Recording", "RecordingError", "RecordingWriter",
+    "read_recording",
+]  # fmt: skip
+
 _STOP = object()
-
-
-class RecordingError(ValueError):
-    """The file is not a stringpose recording, or is damaged beyond a torn last write."""
-
-
-# ---------------------------------------------------------------------------------------------------- writing
-class RecordingWriter:
-    """Frames to an append-only file (no thread; :class:`Recorder` runs one around it).
-
-    The file must not exist (a recording is never overwritten) unless ``overwrite``."""
-
-    def __init__(self, path: str | Path, header: dict[str, Any], *, overwrite: bool = False) -> None:
-        self.path = Path(path)
-        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
-        try:
-            fd = os.open(self.path, flags, 0o644)
-        except FileExistsError:
-            raise FileExistsError(
-                f"{self.path} already exists; a recording is never overwritten: choose another file name"
-            ) from None
-        self._f: BinaryIO = os.fdopen(fd, "wb", buffering=1 << 16)
-        self.bytes = 0
-        self._write_raw(MAGIC)
-        self.write_frame(T_HEADER, msgpack.packb(header, use_bin_type=True))
-        self.flush(fsync=True)
-
-    def _write_raw(self, b: bytes) -> None:
-        self._f.write(b)
-        self.bytes += len(b)
-
-    def write_frame(self, kind: bytes, body: bytes) -> None:
-        data = kind + body
-        self._write_raw(_FRAME_HEAD.pack(len(data), zlib.crc32(data)) + data)
-
-    def write_sample(self, rx_t_ns: int, rx_mono_ns: int, payload: bytes, recovered: bool = False) -> None:
-        body = msgpack.packb([rx_t_ns, rx_mono_ns, payload], use_bin_type=True)
-        self.write_frame(T_RECOVERED if recovered else T_SAMPLE, body)
-
-    def write_map(self, kind: bytes, m: dict[str, Any]) -> None:
-        self.write_frame(kind, msgpack.packb(m, use_bin_type=True))
-
-    def flush(self, fsync: bool = False) -> None:
-        self._f.flush()
-        if fsync:
-            os.fsync(self._f.fileno())
-
-    def close(self) -> None:
-        if not self._f.closed:
-            self.flush(fsync=True)
-            self._f.close()
 
 
 class Recorder:
@@ -180,21 +121,7 @@ class Recorder:
         self._recovery: Recovery | None = None
         self._lost_events: list[Lost] = []
         self._duplicates = 0
-        header = {
-            "format": FORMAT,
-            "version": FORMAT_VERSION,
-            "wire_version": WIRE_VERSION,
-            "rig": rig,
-            "key": self.keys.pose,
-            "created_t_ns": time.time_ns(),
-            "created_mono_ns": time.monotonic_ns(),
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "queue_size": self.queue_size,
-            "sample_frame": ["rx_t_ns", "rx_mono_ns", "payload"],
-            "pose_fields": list(POSE_FIELDS),
-            "meta": dict(meta or {}),
-        }
+        header = header_map(rig, self.keys.pose, self.queue_size, meta)
         self._writer = RecordingWriter(self.path, header, overwrite=overwrite)
         self._thread = threading.Thread(target=self._run, name="pose-recorder", daemon=True)
         self._thread.start()
@@ -366,20 +293,7 @@ class Recorder:
         self._q.put(_STOP)  # blocks only while the writer drains a full queue
         self._thread.join()
         st = self.stats
-        trailer = {
-            "received": st["received"],
-            "written": st["written"],
-            "dropped": st["dropped"],
-            "write_errors": st["write_errors"],
-            "error": st["error"],
-            "queue_size": self.queue_size,
-            "closed_t_ns": time.time_ns(),
-            "reason": reason,
-            "recovered": st["recovered"],
-            "lost": st["lost"],
-            "skipped": st["skipped"],
-            "duplicates": st["duplicates"],
-        }
+        trailer = trailer_map(st, self.queue_size, reason)
         try:
             self._writer.write_map(T_TRAILER, trailer)
             self._writer.close()
@@ -398,207 +312,3 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-# ---------------------------------------------------------------------------------------------------- reading
-@dataclass(frozen=True, slots=True)
-class RecordedSample:
-    rx_t_ns: int  # receiving host's wall clock at arrival, ns
-    rx_mono_ns: int  # receiving host's monotonic clock at arrival, ns
-    sample: PoseSample
-    recovered: bool = False  # lost upstream and fetched later from the core's history (an R frame): late
-
-
-COLUMNS = (
-    "rx_t_ns", "rx_mono_ns", "seq", "t_ns", "t_mono_ns", "board_ticks",
-    "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "a_z_rad", "a_y_rad", "a_x_rad",
-    "L1_mm", "L2_mm", "L3_mm", "L4_mm", "L5_mm", "L6_mm",
-    "residual_mm", "iterations", "valid", "flags", "calibration", "recovered",
-)  # fmt: skip
-
-
-def _row(r: RecordedSample) -> tuple:
-    s = r.sample
-    return (r.rx_t_ns, r.rx_mono_ns, s.seq, s.t_ns, s.t_mono_ns, s.board_ticks, *s.pos_mm, *s.quat_wxyz,
-            *s.euler_zyx_rad, *s.lengths_mm, s.residual_mm, s.iterations, s.valid, s.flags, s.calibration,
-            r.recovered)
-
-
-class Recording:
-    """A recording file, read back. Iterating yields :class:`RecordedSample` in file (arrival) order."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.header: dict[str, Any] = {}
-        self.trailer: dict[str, Any] | None = None
-        self.drops: list[dict[str, Any]] = []  # the D frames
-        self.lost: list[dict[str, Any]] = []  # the L frames (samples lost upstream, not recovered)
-        self.truncated_bytes = 0
-        self.decode_errors = 0
-        with open(self.path, "rb") as f:
-            if f.read(len(MAGIC)) != MAGIC:
-                raise RecordingError(f"{self.path} is not a stringpose recording (bad magic bytes)")
-            kind, body = next(self._frames(f), (None, b""))
-            if kind != T_HEADER:
-                raise RecordingError(f"{self.path}: the first frame is not a header (file cut before it?)")
-            self.header = msgpack.unpackb(body, raw=False)
-        if self.header.get("format") != FORMAT or self.header.get("version") != FORMAT_VERSION:
-            raise RecordingError(
-                f"{self.path}: format {self.header.get('format')!r} version {self.header.get('version')!r} "
-                f"is not {FORMAT!r} version {FORMAT_VERSION}"
-            )
-
-    def _frames(self, f: BinaryIO) -> Iterator[tuple[bytes, bytes]]:
-        size = os.fstat(f.fileno()).st_size
-        head_n = _FRAME_HEAD.size
-        while True:
-            off = f.tell()
-            head = f.read(head_n)
-            if not head:
-                return
-            if len(head) < head_n:
-                self.truncated_bytes = size - off
-                return
-            n, crc = _FRAME_HEAD.unpack(head)
-            if n == 0 or n > MAX_FRAME_BYTES:
-                if off + head_n + n > size or not f.read().strip(b"\0"):  # runs past the end, or only zeros follow
-                    self.truncated_bytes = size - off
-                    return
-                raise RecordingError(f"{self.path}: frame at byte {off} claims {n} bytes; the file is damaged")
-            data = f.read(n)
-            if len(data) < n:
-                self.truncated_bytes = size - off
-                return
-            if zlib.crc32(data) != crc:
-                if f.tell() == size:  # a torn last write
-                    self.truncated_bytes = size - off
-                    return
-                raise RecordingError(
-                    f"{self.path}: frame at byte {off} fails its CRC and is not the last one; the file is damaged "
-                    "(not just cut short by a crash)"
-                )
-            yield data[:1], data[1:]
-
-    def __iter__(self) -> Iterator[RecordedSample]:
-        return self.samples()
-
-    def samples(self, valid_only: bool = False) -> Iterator[RecordedSample]:
-        """Every sample (``valid_only``: only those the core marked valid), reading the file once."""
-        self.drops = []
-        self.lost = []
-        self.decode_errors = 0
-        self.truncated_bytes = 0
-        self.trailer = None
-        with open(self.path, "rb") as f:
-            f.seek(len(MAGIC))
-            for kind, body in self._frames(f):
-                if kind in (T_SAMPLE, T_RECOVERED):
-                    try:
-                        rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
-                        s = decode_pose(payload)
-                    except (DecodeError, ValueError, TypeError, msgpack.ExtraData):
-                        self.decode_errors += 1
-                        continue
-                    if valid_only and not s.valid:
-                        continue
-                    yield RecordedSample(int(rx_t), int(rx_mono), s, kind == T_RECOVERED)
-                elif kind == T_LOST:
-                    self.lost.append(msgpack.unpackb(body, raw=False))
-                elif kind == T_DROPS:
-                    self.drops.append(msgpack.unpackb(body, raw=False))
-                elif kind == T_TRAILER:
-                    self.trailer = msgpack.unpackb(body, raw=False)
-
-    @property
-    def dropped(self) -> int:
-        """Samples the recorder dropped (trailer, else the last D frame; read the file first)."""
-        if self.trailer is not None:
-            return int(self.trailer.get("dropped", 0))
-        return int(self.drops[-1]["dropped"]) if self.drops else 0
-
-    def to_columns(self, valid_only: bool = False, numpy: bool = False) -> dict[str, Any]:
-        """Column name (see COLUMNS) -> list of values, one per sample; ``numpy=True``: numpy arrays."""
-        rows = [_row(r) for r in self.samples(valid_only)]
-        cols: dict[str, Any] = {name: [row[i] for row in rows] for i, name in enumerate(COLUMNS)}
-        if numpy:
-            import numpy as np  # only when asked
-
-            cols = {k: np.asarray(v) for k, v in cols.items()}
-        return cols
-
-    def to_csv(self, path: str | Path, valid_only: bool = False) -> int:
-        """Write the columns as CSV (a header line, then one row per sample); returns the number of rows."""
-        n = 0
-        with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(COLUMNS)
-            for r in self.samples(valid_only):
-                w.writerow(_row(r))
-                n += 1
-        return n
-
-    def summary(self) -> dict[str, Any]:
-        """One pass over the file: counts, drops, seq gaps (over the seqs of live and recovered samples, in seq
-        order), recovered and lost samples, rate, time span and transport latency (of live samples)."""
-        n = valid = gaps = missed = recovered = 0
-        first = last = None
-        lat_ns: list[int] = []
-        seqs: list[int] = []
-        flags_seen = 0
-        for r in self.samples():
-            s = r.sample
-            n += 1
-            valid += s.valid
-            flags_seen |= s.flags
-            seqs.append(s.seq)
-            if r.recovered:
-                recovered += 1
-                continue
-            if first is None:
-                first = r
-            last = r
-            lat_ns.append(r.rx_t_ns - s.t_ns)
-        seqs.sort()
-        duplicates = 0
-        for a, b in zip(seqs, seqs[1:], strict=False):
-            if b == a:
-                duplicates += 1
-            elif b > a + 1:
-                gaps += 1
-                missed += b - a - 1
-        span_s = 0.0 if first is None or last is None else (last.sample.t_mono_ns - first.sample.t_mono_ns) / 1e9
-        lat_ns.sort()
-
-        def pct(q: float) -> float | None:
-            return None if not lat_ns else lat_ns[min(len(lat_ns) - 1, int(q * (len(lat_ns) - 1) + 0.5))] / 1e3
-
-        return {
-            "path": str(self.path),
-            "rig": self.header.get("rig"),
-            "samples": n,
-            "valid": valid,
-            "valid_fraction": valid / n if n else 0.0,
-            "dropped_by_recorder": self.dropped,
-            # samples received but not written (a full or failing disk); from the trailer, None without one
-            "write_errors": None if self.trailer is None else int(self.trailer.get("write_errors", 0)),
-            "seq_gaps": gaps,  # seqs missing from the file: ticks the core skipped, or lost (see lost_upstream)
-            "missed_upstream": missed,
-            "recovered": recovered,  # R frames: lost on the way, fetched afterwards from the core's history
-            "lost_upstream": (int(self.trailer.get("lost", 0)) if self.trailer is not None
-                              else sum(int(e.get("count", 0)) for e in self.lost)),  # fmt: skip
-            "duplicate_seqs": duplicates,
-            "first_seq": None if first is None else first.sample.seq,
-            "last_seq": None if last is None else last.sample.seq,
-            "duration_s": span_s,
-            "rate_hz": (n - 1) / span_s if span_s > 0 else 0.0,
-            "latency_p50_us": pct(0.5),  # rx wall clock - t_ns: meaningful when recorded on the core's host
-            "latency_p99_us": pct(0.99),
-            "flags_seen": flags_seen,
-            "complete": self.trailer is not None,
-            "truncated_bytes": self.truncated_bytes,
-            "decode_errors": self.decode_errors,
-        }
-
-
-def read_recording(path: str | Path) -> Recording:
-    return Recording(path)
