@@ -2,7 +2,7 @@
 
 Sections: ``rig`` (id, geometry files, encoder facts), ``board`` (where the FPGA board is, channel map),
 ``zenoh``, ``core``, ``emulator``, ``api``. Every section has defaults that give the single-machine
-loopback setup of DESIGN.md, so an empty file is a valid configuration.
+loopback setup (README.md, "The processes"), so an empty file is a valid configuration.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 No I/O here: :class:`Acquisition` turns one block read (or its failure) into the msgpack bytes of one sample
 and keeps the state that links ticks (FK seed, length-jump reference, homing, tare, counters).
 
-Chain for a good read (DESIGN.md; contracts):
+Chain for a good read (what a consumer sees of it: README.md, "The wire contract"):
 
 1. ``abs_count = board_count + offset``                 (homing offsets, counts)
 2. ``reading_mm = (abs_count + 0.5) / counts_per_mm``   (the raw encoder reading: the cell centre)

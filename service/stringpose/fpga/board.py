@@ -1,4 +1,4 @@
-"""The board interface the core depends on (DESIGN.md: hardware behind a small Protocol).
+"""The board interface the core depends on: the hardware behind a small Protocol.
 
 :class:`stringpose.fpga.client.BoardClient` implements it over UDP, against a real dVRK FPGA board or the
 emulator process (``stringpose emulator``, which speaks the same protocol); a test may substitute any object
