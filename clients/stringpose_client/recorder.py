@@ -46,10 +46,7 @@ from .recording_format import (
     MAGIC,
     MAX_FRAME_BYTES,
     T_DROPS,
-    T_HEADER,
     T_LOST,
-    T_RECOVERED,
-    T_SAMPLE,
     T_TRAILER,
     RecordingError,
     RecordingWriter,
@@ -59,10 +56,9 @@ from .recording_format import (
 from .recovery import OLD, RESTART, Lost, Recovery, SeqJudge
 from .session import DEFAULT_ENDPOINT, open_session_retrying
 
-__all__ = [  # the live Recorder; the reader and the format are re-exported for ``from stringpose_client.recorder``
-    "COLUMNS", "FORMAT", "FORMAT_VERSION", "MAGIC", "MAX_FRAME_BYTES", "T_DROPS", "T_HEADER", "T_LOST", "T_RECOVERED",
-    "T_SAMPLE", "T_TRAILER", "RecordedSample", "Recorder", "Recording", "RecordingError", "RecordingWriter",
-    "read_recording",
+__all__ = [  # the live Recorder; the reader and the format's main names too, as before the split
+    "COLUMNS", "FORMAT", "FORMAT_VERSION", "MAGIC", "MAX_FRAME_BYTES", "RecordedSample", "Recorder", "Recording",
+    "RecordingError", "RecordingWriter", "read_recording",
 ]  # fmt: skip
 
 _STOP = object()
