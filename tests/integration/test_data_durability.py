@@ -349,7 +349,7 @@ def upload_client(tmp_path_factory):
     from stringpose.api.app import create_app
     from stringpose.api.auth import Token
     from stringpose.config import Settings
-    from tests.unit.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
+    from tests.support.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
 
     root = tmp_path_factory.mktemp("uploads")
     link = FakeLink(FakeRig())

@@ -28,7 +28,7 @@ from hypothesis.errors import Unsatisfiable  # noqa: E402
 from stringpose.api.app import create_app  # noqa: E402
 from stringpose.api.auth import Token  # noqa: E402
 from stringpose.config import Settings  # noqa: E402
-from tests.unit.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner  # noqa: E402
+from tests.support.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner  # noqa: E402
 
 TOKEN = "schemathesis-token-0123456789abcdef"
 MUTATING = {"POST", "PUT", "PATCH", "DELETE"}

@@ -27,7 +27,7 @@ from stringpose.fpga import codec
 from stringpose.fpga import registers as reg
 from stringpose.fpga.client import BlockRead, BoardClient
 from tests.property.fuzz_support import apply_mutations, mutations, ref_response
-from tests.unit.fake_board import FakeBoard, FakeBoardState, _with_tl
+from tests.support.fake_board import FakeBoard, FakeBoardState, _with_tl
 
 pytestmark = pytest.mark.timeout(60)
 

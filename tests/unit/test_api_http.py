@@ -15,8 +15,8 @@ from stringpose.api.auth import Token, check_bind, load_token
 from stringpose.calibration.plans import calibration_plan
 from stringpose.config import Settings, published_calibration
 from stringpose.rig.model import RigModel
+from tests.support.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
 
-from .fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
 from .test_api_jobs import AUTH, TOKEN, wait_job
 
 HERE = Path(__file__).resolve().parent

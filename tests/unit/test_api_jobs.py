@@ -11,8 +11,7 @@ from fastapi.testclient import TestClient
 from stringpose.api.app import create_app
 from stringpose.api.auth import Token
 from stringpose.config import Settings, designed_geometry, published_calibration
-
-from .fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner, offsets_truth
+from tests.support.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner, offsets_truth
 
 TOKEN = "unit-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -16,8 +16,7 @@ from stringpose.api.app import create_app
 from stringpose.api.auth import Token
 from stringpose.config import Settings
 from stringpose.fpga.index_watch import FirstIndexWatch
-
-from .fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner, offsets_truth
+from tests.support.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner, offsets_truth
 
 TOKEN = "unit-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

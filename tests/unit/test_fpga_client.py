@@ -13,7 +13,7 @@ from stringpose.fpga import codec
 from stringpose.fpga import registers as reg
 from stringpose.fpga.board import Board
 from stringpose.fpga.client import BlockRead, BoardClient, BoardConfigError, BoardError, LatchUnsupported
-from tests.unit.fake_board import FakeBoard, FakeBoardState
+from tests.support.fake_board import FakeBoard, FakeBoardState
 
 TIMEOUT_MS = 15.0
 

@@ -6,8 +6,7 @@ import pytest
 
 from stringpose.fpga import registers as reg
 from stringpose.fpga.client import SENTINEL_MIN_ABS, SENTINEL_SPAN, BoardClient, BoardError
-
-from .fake_board import FakeBoard, FakeBoardState
+from tests.support.fake_board import FakeBoard, FakeBoardState
 
 TIMEOUT_MS = 50.0
 

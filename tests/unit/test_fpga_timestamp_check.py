@@ -16,8 +16,7 @@ import pytest
 
 from stringpose.fpga import registers as reg
 from stringpose.fpga.client import BoardClient
-
-from .fake_board import FakeBoard
+from tests.support.fake_board import FakeBoard
 
 NS_PER_TICK = 1e9 / reg.FPGA_CLOCK_HZ
 

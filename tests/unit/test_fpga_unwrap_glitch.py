@@ -12,7 +12,7 @@ from __future__ import annotations
 import pytest
 
 from stringpose.fpga.client import BoardClient
-from tests.unit.fake_board import FakeBoard
+from tests.support.fake_board import FakeBoard
 
 HALF = 1 << 23
 

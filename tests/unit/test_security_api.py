@@ -26,8 +26,7 @@ from stringpose.api import auth
 from stringpose.api.app import create_app
 from stringpose.api.auth import Token, check_bind, is_loopback
 from stringpose.config import Settings
-
-from .fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
+from tests.support.fake_rig import FakeLink, FakeRig, LinkEmulatorPositioner
 
 TOKEN = "security-test-token-0123456789abcdef"
 MUTATING = {"post", "put", "patch", "delete"}
