@@ -157,7 +157,10 @@ def test_a_helmet_turned_past_the_rotation_limit_is_never_valid():
 
 
 # ---------------------------------------------------------------- the resolution rule alone
-def _rule(sols, trust=None, reach=(1.0, math.radians(1.0)), margin=2.0):
+REACH_1MM_1DEG = (1.0, math.radians(1.0))
+
+
+def _rule(sols, trust=None, reach=REACH_1MM_1DEG, margin=2.0):
     a = np.array(sols, dtype=float).reshape(-1, 6)
     t = np.zeros(6) if trust is None else np.asarray(trust, float)
     buf = np.zeros((max(len(a), 1), 6))
