@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from stringpose.fpga import registers as reg
-from stringpose.fpga.client import SENTINEL_MIN_ABS, SENTINEL_SPAN, BoardClient, BoardError
+from stringpose.fpga.client import BoardClient, BoardError
+from stringpose.fpga.reset_detect import SENTINEL_MIN_ABS, SENTINEL_SPAN
 from tests.support.fake_board import FakeBoard, FakeBoardState
 
 TIMEOUT_MS = 50.0

@@ -1,13 +1,22 @@
 """asyncio UDP client of the dVRK FPGA board (or of ``stringpose emulator``, which speaks the same protocol).
 
-One datagram endpoint serves every transaction; each transaction has a transaction label (tl, 6 bits) and
-a future, completed by the endpoint when the matching reply arrives or by a timer when it does not. Block
-read requests are encoded once per (board, tl) at identify time, so the 1 kHz path does no packet building.
+:class:`BoardClient` implements :class:`stringpose.fpga.board.Board` from these parts, each in its own module:
+
+* :mod:`~stringpose.fpga.types` -- what a read gives (BlockRead, BoardInfo), why it failed (ReadFailure), the errors;
+* :mod:`~stringpose.fpga.transport` -- one datagram endpoint serving every transaction: transaction labels (tl, 6
+  bits), send/receive, expiry, stale and late replies;
+* :mod:`~stringpose.fpga.decode` -- identify registers -> BoardInfo, the block's layout (requests pre-encoded per
+  (board, tl) at identify time, so the 1 kHz path does no packet building), a reply's fields;
+* :mod:`~stringpose.fpga.unwrap` -- the pure count unwrapper (24-bit counters -> continuous counts);
+* :mod:`~stringpose.fpga.reset_detect` -- board reset detection (sentinel, zero jump, silence) and the block
+  timestamp window.
 
 What the caller gets (``read_block``) never raises for transport trouble: timeouts, dropped requests and
-garbage come back as ``BlockRead(ok=False, error=...)`` and are counted in ``stats``. Only a fatal
+garbage come back as ``BlockRead(ok=False, error=ReadFailure...)`` and are counted in ``stats``. Only a fatal
 misconfiguration raises :class:`BoardConfigError` (calling before ``identify``, a channel map the board
-cannot serve, a board that is not a QLA/DQLA).
+cannot serve, a board that is not a QLA/DQLA). Each read, identify and quadlet read takes the client's
+``timeout_s``/``retries`` unless the call gives its own (the core's ticks, its identify and its homing-mode extra
+reads each wait differently on one client).
 
 Real-time block size
     By default (``read_mode="full"``) the client reads the whole real-time block the host library reads,
@@ -23,229 +32,234 @@ Two QLA boards
     node to its own (host, port) when each board has its own IP (Ethernet-only, firmware rev 9+).
 
 Counts
-    ENC_DATA holds a 24-bit counter (position + 0x800000). The client unwraps it into continuous int64 counts
-    (a step is taken modulo 2^24 into [-2^23, 2^23)), multiplied by the leg's ``direction`` (+1: a longer
+    Continuous int64 counts (:mod:`~stringpose.fpga.unwrap`), multiplied by the leg's ``direction`` (+1: a longer
     string counts up). A preload restarts the unwrapping of that leg at the preloaded value.
 
-Board reset detection (what signals it)
-    1. The counters of a board jump back to the power-up value (every mapped channel within
-       ``RESET_ZERO_TOL`` counts of 0) from a reading where some channel was more than ``max_step_counts`` away:
-       strings do not move that far in one read, a board that restarted does.
-    2. A reply after a silence longer than ``reset_silence_ms``: the board may have been power-cycled; the
-       client re-identifies in the background and flags a reset if hardware, firmware, board id or channel
-       count changed, or if (1) fires on the first reading.
-    3. The reset sentinel (``arm_reset_sentinel``): a spare encoder channel of each board (one with no string
-       on it; the highest free channel, 7-8 on a DQLA) is preloaded with a random marker far from the power-up
-       value. Nothing moves that counter, and a board reset puts it back to the power-up value, so once armed,
-       every real-time block (which carries every channel's ENC_DATA) proves the board was not reset since
-       the marker was written -- on the very reading after a power cycle, however short the outage was and
-       wherever the strings were. Checks (1) and (2) cannot see a fast power cycle near the power-up pose.
-       A board with no spare channel (two QLAs with 4+2 legs on one) has no sentinel (``reset_sentinels``).
-       A mismatch must be confirmed by the next reading: a reply with a flipped bit there (replies carry no
-       CRC) is discarded as malformed (``sentinel_glitches``) instead of unhoming the rig for nothing.
+Board resets (:mod:`~stringpose.fpga.reset_detect` says what signals one)
     On a reset the client restarts unwrapping from the board's values, bumps ``stats['resets']``, sets
     ``BlockRead.reset`` on that reading and calls ``on_reset(node, reason)`` if given. Homing offsets are
-    void after a reset: the caller must re-home.
-
-Block timestamps (``timestamp_check``)
-    The first quadlet of a real-time block is the board's clock since its previous block read. Summed, it is
-    ``board_ticks``, the board's own dating of every sample -- so a flipped bit there (replies carry no CRC) would
-    shift every later sample's board time for good (seen in the fault campaign: 21 ms, 1.4 s and 11 s shifts in
-    one run of 10 % flipped replies). The host brackets that interval with hard bounds, no tuning: the board
-    executed the previous read it counts from no earlier than the host sent the last request whose reply was
-    accepted (``a``), and this one no later than its reply came back, so ``ts <= recv(k) - send(a)``; when no
-    other block request went to the board in between, it executed ``a`` no later than its reply came back and this
-    one no earlier than it was sent, so ``ts >= send(k) - recv(a)``. At 1 kHz that is a window of about 1 ms +-
-    the round trip. A timestamp outside it (less ``TS_SLACK_NS`` and ``TS_RATE_TOL``) is a corrupted reply: it is
-    discarded as malformed (``bad_timestamps``), like a reply that fails the codec, and changes nothing -- its
-    interval is missing from ``board_ticks`` as a lost reply's is. A flip smaller than the window's width (the two
-    round trips: ~0.1 ms on a quiet loopback, bits 0-12; more while the host stalls) passes.
-    Another host reading the same board resets its timestamp counter too, which shows as bad timestamps: turn
-    the check off (``timestamp_check=False``) only for such a setup.
-
-Stale replies
-    A reply whose tl is not awaited is discarded and counted (``stale_tl``; also ``duplicates`` when that tl
-    already completed, ``late`` when it had timed out). A tl whose transaction timed out is not reused for
-    ``TL_QUARANTINE_S`` (or until its late reply arrives), so a late reply cannot be taken for a new one.
+    void after a reset: the caller must re-home. A reply whose block timestamp the host's clock rules out, or a
+    first reset-sentinel mismatch, is discarded as MALFORMED (``bad_timestamps``, ``sentinel_glitches``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
-import secrets
-import socket
-import struct
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
 
 from . import codec
 from . import registers as reg
+from .decode import (
+    IDENTIFY_REGISTERS,
+    board_info,
+    check_channel_map,
+    decode_block,
+    plan_block,
+    usable_channels,
+)
 from .index import IndexEdge, IndexEdgeDetector, IndexEdgeDetectors
+from .reset_detect import (
+    ZERO_JUMP_REASON,
+    ResetSentinels,
+    Sentinel,
+    Silence,
+    TimestampWindow,
+    at_power_up,
+    identity_changed,
+)
+from .transport import Transport, resolve_ipv4, split_host_port
+from .types import N_LEGS, BlockRead, BoardConfigError, BoardError, BoardInfo, LatchUnsupported, ReadFailure
+from .unwrap import CountUnwrapper
 
 __all__ = [
     "BlockRead", "BoardClient", "BoardConfigError", "BoardError", "BoardInfo", "IndexEdge", "IndexEdgeDetector",
-    "IndexEdgeDetectors", "LatchUnsupported", "N_LEGS",
+    "IndexEdgeDetectors", "LatchUnsupported", "N_LEGS", "ReadFailure",
 ]
 
-N_LEGS = 6
-_HALF = 1 << 23
-_MASK24 = 0xFFFFFF
-_MID = reg.ENC_MIDRANGE
-_I_BIT = reg.ENC_I_BIT
-_OVER_BIT = reg.ENC_OVERFLOW_BIT
-_U32_FROM = struct.Struct(">I").unpack_from
-_TS_STATUS = struct.Struct(">II")
-TL_QUARANTINE_S = 0.5
-RESET_ZERO_TOL = 2
-# reset-sentinel markers: |marker| in [2^21, 2^21 + 2^22), far from the power-up value 0 and from the 24-bit wrap
-SENTINEL_MIN_ABS = 1 << 21
-SENTINEL_SPAN = 1 << 22
-# block timestamp check (see "Block timestamps"): board clock vs host clock rate tolerance (a crystal is good to
-# 50 ppm) and slack for the tick rounding and the host clock's granularity
-TS_RATE_TOL = 1e-3
-TS_SLACK_NS = 50_000
-_NS_PER_TICK = 1e9 / reg.FPGA_CLOCK_HZ
 # control-path transactions (arming and verifying the reset sentinel) wait at least this long for a reply: nothing
 # waits on them at 1 kHz, and a loaded host answers later than the tick's read timeout (under a CPU hog the 0.6 ms
 # of the core's ticks made arming fail three times in a row, and a homing with it)
 CONTROL_TIMEOUT_S = 0.005
-
-# tl states
-_FREE, _PENDING, _DONE, _EXPIRED = 0, 1, 2, 3
-
-
-class BoardConfigError(ValueError):
-    """A fatal misconfiguration: the message says what, with the value, and what to change."""
-
-
-class LatchUnsupported(BoardConfigError):
-    """read_latches() on a board without the index-latch extension."""
-
-
-class BoardError(RuntimeError):
-    """A non-hot-path request (identify) failed after its retries."""
-
-
-@dataclass(frozen=True)
-class BoardInfo:
-    """What identify() learned from one board.
-
-    n_channels is STATUS bits 31:28; n_motors/n_encoders as the host library assigns them from the hardware;
-    block_quadlets the full real-time block for this firmware; has_index_latch whether LATCH_ID (0x1E) read
-    the extension's signature.
-    """
-
-    hardware: int
-    firmware: int
-    board_id: int
-    n_channels: int
-    has_index_latch: bool
-    node: int = 0
-    hardware_name: str = ""
-    n_motors: int = 0
-    n_encoders: int = 0
-    block_quadlets: int = 0
-    fpga_major: int = 0
-    status: int = 0
-
-
-@dataclass(slots=True)
-class BlockRead:
-    """One real-time read of the six strings (all arrays in leg order).
-
-    ok:            True when every board answered; otherwise the arrays hold the last good values
-    error:         None, or 'timeout' | 'malformed' | 'dropped' (the last failure seen)
-    counts:        (6,) int64 continuous counts, sign per configured direction
-    index_live:    (6,) bool live I levels
-    enc_overflow:  (6,) bool sticky overflow bits
-    board_ticks:   cumulative board clock (49.152 MHz ticks) of the first board: sum of (block timestamp + 1)
-                   over the replies received (a lost reply loses its interval)
-    timestamp_ticks: the block's raw timestamp quadlet (ticks since the board's previous block read)
-    t_ns / t_mono_ns: time.time_ns() / time.monotonic_ns() when the (last) reply arrived, or at failure
-    status:        STATUS quadlet of the first board
-    reset:         a board reset was detected at this reading (counts restarted from the board's values)
-    sentinel_lost: that reset was detected by the reset sentinel (its channel no longer reads the marker)
-    attempts:      requests sent for this read (1 + retries used)
-    """
-
-    ok: bool = False
-    error: str | None = None
-    counts: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, np.int64))
-    index_live: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, bool))
-    enc_overflow: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, bool))
-    board_ticks: int = 0
-    timestamp_ticks: int = 0
-    t_ns: int = 0
-    t_mono_ns: int = 0
-    status: int = 0
-    reset: bool = False
-    sentinel_lost: bool = False
-    attempts: int = 0
-
-
-class _Slot:
-    """The state of one transaction label (reused; no allocation per transaction)."""
-
-    __slots__ = ("state", "fut", "kind", "node", "nbytes", "addr", "timer", "expired_at")
-
-    def __init__(self) -> None:
-        self.state = _FREE
-        self.fut: asyncio.Future | None = None
-        self.kind = 0  # codec.TCODE_QRESPONSE or TCODE_BRESPONSE
-        self.node = 0
-        self.nbytes = 0
-        self.addr: tuple[str, int] | None = None
-        self.timer: asyncio.TimerHandle | None = None
-        self.expired_at = 0.0
-
-
-class _Board:
-    """Per-node state: address, layout, pre-encoded block requests, unwrap state."""
-
-    def __init__(self, node: int, addr: tuple[str, int]) -> None:
-        self.node = node
-        self.addr = addr
-        self.info: BoardInfo | None = None
-        self.legs: list[int] = []  # leg indices on this board
-        self.nbytes = 0
-        self.block_requests: list[bytes] = []
-        self.enc_offsets: list[tuple[int, int]] = []  # (leg, byte offset of its ENC_DATA in the reply)
-        self.last_reply_mono = 0.0
-        self.sentinel_channel: int | None = None  # spare channel holding the reset-sentinel marker
-        self.sentinel_offset = 0  # byte offset of its ENC_DATA in the reply
-        self.sentinel_marker: int | None = None  # armed marker (signed position), None when not armed
-        self.sentinel_suspect = False  # the previous reading's sentinel did not match (confirm or forget)
-        # block timestamp check: the block requests sent to this board (one at a time: a reply being applied is
-        # always the latest one's), when the latest was sent, and the latest one whose reply came back
-        self.block_sends = 0
-        self.last_send_ns = 0
-        self.ts_ref_index = -1  # block_sends number of that request (-1: none yet)
-        self.ts_ref_send_ns = 0  # host monotonic time it was sent
-        self.ts_ref_recv_ns = 0  # host monotonic time its reply arrived
-
-
-class _Endpoint(asyncio.DatagramProtocol):
-    def __init__(self, client: BoardClient) -> None:
-        self.client = client
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.client._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        self.client._stats["socket_errors"] += 1
-
+_TIMEOUT, _MALFORMED = ReadFailure.TIMEOUT, ReadFailure.MALFORMED
+_DISCARD, _LOST, _GLITCH = Sentinel.DISCARD, Sentinel.LOST, Sentinel.GLITCH
 
 StatsKeys = (
     "sent", "received", "block_reads", "quadlet_reads", "quadlet_writes", "ok_reads", "failed_reads",
     "timeouts", "retries", "malformed", "dropped", "stale_tl", "duplicates", "late", "foreign", "send_errors",
     "socket_errors", "resets", "jumps", "identify", "sentinel_glitches", "bad_timestamps",
 )
+
+
+class _Board:
+    """Per-node state: address, identity (read by ``identify``), the block plan's requests and offsets (``prepare``),
+    reset detection."""
+
+    def __init__(self, node: int, legs: list[int], silence_s: float) -> None:
+        self.node = node
+        self.addr: tuple[str, int] = ("", 0)
+        self.info: BoardInfo | None = None
+        self.legs = legs  # leg indices on this board
+        self.nbytes = 0
+        self.block_requests: list[bytes] = []
+        self.enc_offsets: list[tuple[int, int]] = []  # (leg, byte offset of its ENC_DATA in the reply)
+        self.sentinel = Sentinel()
+        self.window = TimestampWindow()
+        self.silence = Silence(silence_s)
+
+    async def identify(self, read_quadlet: Callable[..., Awaitable[int | None]], timeout_s: float, retries: int,
+                       index_mode: str) -> BoardInfo:
+        """Read the identify registers through ``read_quadlet(node, address, timeout_s, retries)`` -> BoardInfo;
+        BoardError when a required one gets no reply, BoardConfigError for a board stringpose cannot read."""
+        regs: list[int | None] = []
+        for address, required in IDENTIFY_REGISTERS:
+            v = await read_quadlet(self.node, address, timeout_s, retries)
+            if v is None and required:
+                raise BoardError(
+                    f"no reply from board node {self.node} at {self.addr[0]}:{self.addr[1]} reading {required} "
+                    f"(0x{address:X}) after {retries + 1} attempt(s) of {timeout_s * 1000:g} ms: is the board (or "
+                    "`stringpose emulator`) running there, and are board.host/port/node right?")
+            regs.append(v)
+        return board_info(self.node, f"{self.addr[0]}:{self.addr[1]}", *regs, index_mode)  # type: ignore[arg-type]
+
+    def prepare(self, channels: Sequence[int], reset_sentinel: bool, read_mode: str, noforward: bool) -> None:
+        """After identify (``info``): check the channel map, choose the sentinel's channel, plan the block reads."""
+        info = self.info
+        assert info is not None
+        check_channel_map(info, self.node, self.legs, channels)
+        chans = [channels[i] for i in self.legs]
+        spare = [c for c in range(1, usable_channels(info) + 1) if c not in chans] if reset_sentinel else []
+        self.sentinel.choose(spare)  # keeps the channel over a re-identify (an armed marker lives there)
+        plan = plan_block(info, self.node, self.legs, channels, self.sentinel.channel, read_mode, noforward)
+        self.nbytes, self.block_requests, self.enc_offsets = plan.nbytes, plan.requests, plan.enc_offsets
+        if self.sentinel.channel is not None:
+            self.sentinel.offset = plan.sentinel_offset
+        self.silence.last = time.monotonic()
+
+
+class _BlockReader:
+    """The real-time block reads: the attempts (with retries) and how one block reply becomes part of a reading.
+
+    A reply: its timestamp against the host's clock and the reset sentinel (fpga.reset_detect), each leg's ENC_DATA
+    (fpga.decode), the unwrap (fpga.unwrap), then the zero jump and the silence (fpga.reset_detect). A detected reset
+    goes to ``on_reset(board, reason, reading)``, a reply after a long silence to ``on_silence(board)``."""
+
+    def __init__(self, transport: Transport, directions: Sequence[int], max_step_counts: int, first: _Board,
+                 timestamp_check: bool, on_reset: Callable[[_Board, str, BlockRead], None],
+                 on_silence: Callable[[_Board], None]) -> None:
+        self.stats = transport.stats
+        self.alloc_tl = transport.alloc_tl  # bound once: the per-tick path calls them
+        self.transact = transport.transact
+        self.unwrap = CountUnwrapper(directions, max_step_counts)
+        self.pos = [0] * N_LEGS  # the positions of the reply being applied (leg order, board sign)
+        self.board_ticks = 0  # of the first board
+        self.last = BlockRead()  # the last good reading
+        self.first = first
+        self.timestamp_check = timestamp_check
+        self.on_reset = on_reset
+        self.on_silence = on_silence
+
+    async def attempts(self, b: _Board, timeout_s: float, retries: int) -> tuple[tuple | None, ReadFailure, int]:
+        """Block read requests to ``b`` until one is answered -> (reply, None, attempts) or (None, why, attempts)."""
+        err = _TIMEOUT
+        for attempt in range(retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            tl = self.alloc_tl()
+            w = b.window
+            w.sends += 1
+            w.last_send_ns = time.monotonic_ns()
+            r = await self.transact(tl, b.block_requests[tl], codec.TCODE_BRESPONSE, b.node, b.nbytes, b.addr,
+                                    timeout_s)
+            if isinstance(r, tuple):
+                return r, None, attempt + 1
+            err = r
+        return None, err, retries + 1
+
+    def apply(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
+        """Decode one validated block reply into ``res`` and advance the unwrap state of its legs.
+
+        False for a reply whose contents are implausible: a timestamp the host clock rules out (nothing changed),
+        or a first reset-sentinel mismatch (its timestamp, plausible, still counts in ``board_ticks``; no counts
+        changed). The reply is the one to the latest block request sent to ``b``."""
+        data, t_ns, t_mono_ns = reply
+        sentinel, pos = b.sentinel, self.pos
+        # decoded first: a reply found implausible below changes no counts (the reading's arrays are restored)
+        ts, status, got = decode_block(data, b.enc_offsets, sentinel.offset if sentinel.marker is not None else 0,
+                                       pos, res.index_live, res.enc_overflow)
+        if not b.window.plausible(ts, t_mono_ns, self.timestamp_check):
+            self.stats["bad_timestamps"] += 1
+            return False
+        res.t_ns = t_ns
+        res.t_mono_ns = t_mono_ns
+        if b is self.first:
+            self.board_ticks += ts + 1
+            res.timestamp_ticks = ts
+            res.board_ticks = self.board_ticks
+            res.status = status
+        unwrap, legs = self.unwrap, b.legs
+        verdict = sentinel.check(got) if sentinel.marker is not None else 0
+        if verdict == _DISCARD:  # maybe a corrupted reply: the next reading decides
+            return False
+        if verdict == _LOST:
+            unwrap.forget(legs)  # restart the unwrapping at the board's values
+        elif verdict == _GLITCH:
+            self.stats["sentinel_glitches"] += 1
+        n_big = unwrap.jumps(legs, pos, seq)
+        reset = False
+        if n_big:
+            self.stats["jumps"] += n_big
+            reset = at_power_up(legs, pos)
+        unwrap.apply(legs, pos, reset)
+        silent = b.silence.reply(time.monotonic())
+        if verdict == _LOST:
+            res.sentinel_lost = True
+            self.on_reset(b, sentinel.lost_reason, res)
+        elif reset:
+            self.on_reset(b, ZERO_JUMP_REASON, res)
+        elif silent:
+            self.on_silence(b)
+        return True
+
+    def fail(self, res: BlockRead, err: ReadFailure) -> BlockRead:
+        """A read that failed with ``err``: flagged, with the last good reading's values."""
+        self.stats["failed_reads"] += 1
+        res.ok = False
+        res.error = err
+        res.t_ns = time.time_ns()
+        res.t_mono_ns = time.monotonic_ns()
+        last = self.last
+        if res is not last:
+            res.counts[:] = last.counts
+            res.index_live[:] = last.index_live
+            res.enc_overflow[:] = last.enc_overflow
+        return res
+
+    def latched(self, quadlets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The six legs' LATCH quadlets -> (latch counters, latched counts unwrapped against the latest reading)."""
+        counter = np.empty(N_LEGS, np.int64)
+        latched = np.empty(N_LEGS, np.int64)
+        for i, q in enumerate(quadlets):
+            counter[i], pos = reg.fields_from_latch(q)
+            latched[i] = self.unwrap.unwrap_near(i, pos)
+        return counter, latched
+
+    def finish(self, res: BlockRead) -> BlockRead:
+        """A read every board answered: the continuous counts in leg sign; it becomes the last good reading."""
+        self.stats["ok_reads"] += 1
+        res.ok = True
+        res.error = None
+        counts = res.counts
+        counts[:] = self.unwrap.out
+        last = self.last
+        last.counts[:] = counts
+        last.index_live[:] = res.index_live
+        last.enc_overflow[:] = res.enc_overflow
+        return res
 
 
 class BoardClient:
@@ -261,8 +275,8 @@ class BoardClient:
     max_step_counts: a per-read step larger than this counts as a jump (and feeds reset detection)
     reset_silence_ms: re-identify after a reply follows this long a silence
     on_reset:      callback(node, reason) on a detected board reset
-    reset_sentinel: use a spare channel per board as a reset sentinel (see "Board reset detection")
-    timestamp_check: discard replies whose block timestamp the host's own clock rules out (see "Block timestamps")
+    reset_sentinel: use a spare channel per board as a reset sentinel (see fpga.reset_detect)
+    timestamp_check: discard replies whose block timestamp the host's own clock rules out (see fpga.reset_detect)
     """
 
     def __init__(
@@ -286,24 +300,7 @@ class BoardClient:
         reset_sentinel: bool = True,
         timestamp_check: bool = True,
     ) -> None:
-        if len(channels) != N_LEGS or len(directions) != N_LEGS or (nodes is not None and len(nodes) != N_LEGS):
-            raise BoardConfigError(f"board channel map needs 6 channels, 6 directions and 6 nodes (or none); got "
-                                   f"channels={list(channels)}, directions={list(directions)}, nodes={nodes}")
-        if any(d not in (1, -1) for d in directions):
-            raise BoardConfigError(f"board directions must be +1 or -1 per leg, got {list(directions)}")
-        if any(not 1 <= c <= 15 for c in channels):
-            raise BoardConfigError(f"board channels are 1-based encoder channels 1..15, got {list(channels)}")
-        legs_nodes = tuple(nodes) if nodes is not None else (node,) * N_LEGS
-        if any(not 0 <= n <= 62 for n in legs_nodes):
-            raise BoardConfigError(f"board nodes must be 0..62 (63 is broadcast), got {list(legs_nodes)}")
-        pairs = list(zip(legs_nodes, channels, strict=True))
-        if len(set(pairs)) != N_LEGS:
-            raise BoardConfigError(f"board channel map assigns two strings to one (node, channel): {pairs}")
-        if timeout_ms <= 0 or not 0 <= retries <= 10:
-            raise BoardConfigError(f"timeout_ms must be > 0 and retries 0..10, got {timeout_ms}, {retries}")
-        if index_mode not in ("auto", "latch", "live") or read_mode not in ("full", "short"):
-            raise BoardConfigError(f"index_mode must be auto|latch|live and read_mode full|short, got "
-                                   f"{index_mode!r}, {read_mode!r}")
+        legs_nodes = _checked_map(node, timeout_ms, retries, channels, nodes, directions, index_mode, read_mode)
         self.host, self.port = host, int(port)
         self.timeout_s = timeout_ms / 1000.0
         self.retries = int(retries)
@@ -314,78 +311,41 @@ class BoardClient:
         self.noforward = noforward
         self.read_mode = read_mode
         self.max_step_counts = int(max_step_counts)
-        self.reset_silence_s = reset_silence_ms / 1000.0
         self.on_reset = on_reset
         self.reset_sentinel = bool(reset_sentinel)
         self.timestamp_check = bool(timestamp_check)
         self._addresses = dict(addresses or {})
-
+        silence_s = reset_silence_ms / 1000.0
         order = list(dict.fromkeys(legs_nodes))  # nodes in order of first leg
-        self._boards: list[_Board] = []
-        self._board_by_node: dict[int, _Board] = {}
-        for n in order:
-            b = _Board(n, ("", 0))
-            b.legs = [i for i in range(N_LEGS) if legs_nodes[i] == n]
-            self._boards.append(b)
-            self._board_by_node[n] = b
-        self._known_addrs: set[tuple[str, int]] = set()
-
-        self._slots = [_Slot() for _ in range(64)]
-        self._next_tl = 0
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._transport: asyncio.DatagramTransport | None = None
+        self._boards = [_Board(n, [i for i in range(N_LEGS) if legs_nodes[i] == n], silence_s) for n in order]
+        self._board_by_node = {b.node: b for b in self._boards}
         self._stats: dict[str, int] = dict.fromkeys(StatsKeys, 0)
+        self._transport = Transport(self._stats)
         self._identified = False
         self._bg_tasks: set[asyncio.Task] = set()
+        self._reader = _BlockReader(self._transport, directions, max_step_counts, self._boards[0],
+                                    self.timestamp_check, self._mark_reset,
+                                    lambda b: self._spawn(self._recheck_identity(b)))
+        self._unwrap = self._reader.unwrap
+        self._sentinels = ResetSentinels([(b.node, b.sentinel) for b in self._boards], self.read_quadlet,
+                                         self.write_quadlet)
 
-        # unwrap state, leg order
-        # (Python lists: six scalars per read are cheaper as ints than as numpy ops)
-        self._raw = [0] * N_LEGS  # last signed 24-bit positions (board sign)
-        self._cont = [0] * N_LEGS  # continuous counts (board sign)
-        self._out = [0] * N_LEGS  # the counts of the latest reading (= _cont unless it was an unconfirmed jump)
-        self._pend: list[tuple[int, int] | None] = [None] * N_LEGS  # (position, counts) of an unconfirmed jump
-        self._have = [False] * N_LEGS  # unwrap initialized
-        self._dirs = [int(d) for d in directions]
-        self._board_ticks = 0
-        self._send_seq = 0
-        self._preload_seq = [-1] * N_LEGS  # send seq of the latest preload per leg
-        self._last = BlockRead()
-
-    # ------------------------------------------------------------------ construction helpers
     @classmethod
     def from_config(cls, board: Any, **kwargs: Any) -> BoardClient:
         """Build from a ``stringpose.config.BoardConfig`` (fields host, port, node, timeout_ms, retries, channels,
         nodes, directions, index_mode; optional addresses, noforward, read_mode); kwargs override."""
-        params: dict[str, Any] = dict(host=board.host, port=board.port, node=board.node, timeout_ms=board.timeout_ms,
-                                      retries=board.retries, channels=board.channels, nodes=board.nodes,
-                                      directions=board.directions, index_mode=board.index_mode)
-        for opt in ("noforward", "read_mode", "reset_sentinel", "timestamp_check"):
-            if getattr(board, opt, None) is not None:
-                params[opt] = getattr(board, opt)
-        addrs = getattr(board, "addresses", None)
-        if addrs:
-            params["addresses"] = {int(n): _split_host_port(a, board.port) for n, a in addrs.items()}
-        params.update(kwargs)
-        return cls(**params)
+        return cls(**_params_from_config(board, kwargs))
 
     # ------------------------------------------------------------------ lifecycle
     async def open(self) -> None:
         """Resolve addresses and open the datagram endpoint (bound to 127.0.0.1 when every board is loopback)."""
-        if self._transport is not None:
+        if self._transport.is_open:
             return
         loop = asyncio.get_running_loop()
-        self._loop = loop
-        loopback = True
         for b in self._boards:
             host, port = self._addresses.get(b.node, (self.host, self.port))
-            ip = await _resolve_ipv4(loop, host)
-            b.addr = (ip, int(port))
-            loopback = loopback and ipaddress.ip_address(ip).is_loopback
-        self._known_addrs = {b.addr for b in self._boards}
-        local = ("127.0.0.1", 0) if loopback else ("0.0.0.0", 0)
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=local,
-                                                           family=socket.AF_INET)
-        self._transport = transport  # type: ignore[assignment]
+            b.addr = (await resolve_ipv4(loop, host), int(port))
+        await self._transport.open({b.addr for b in self._boards})
 
     async def close(self) -> None:
         for t in list(self._bg_tasks):
@@ -393,14 +353,7 @@ class BoardClient:
         for t in list(self._bg_tasks):
             with contextlib.suppress(BaseException):
                 await t
-        for s in self._slots:
-            if s.state == _PENDING and s.fut is not None and not s.fut.done():
-                s.fut.set_result(None)
-            if s.timer is not None:
-                s.timer.cancel()
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        self._transport.close()
 
     async def __aenter__(self) -> BoardClient:
         await self.open()
@@ -409,7 +362,7 @@ class BoardClient:
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
-    # ------------------------------------------------------------------ public API
+    # ------------------------------------------------------------------ what the board is
     @property
     def stats(self) -> dict[str, int]:
         """A copy of the counters (sent, received, timeouts, retries, malformed, dropped, stale_tl, ...)."""
@@ -441,67 +394,60 @@ class BoardClient:
         """node -> bytes requested by each real-time block read."""
         return {b.node: b.nbytes for b in self._boards}
 
-    async def identify(self) -> BoardInfo:
+    async def identify(self, *, timeout_s: float | None = None, retries: int | None = None) -> BoardInfo:
         """Identify every board (STATUS, hardware, firmware, ETH_STATUS, latch probe), check the channel map and
         prepare the block reads. Returns the BoardInfo of the first leg's board (all: ``board_infos``).
+        ``timeout_s``/``retries``: per quadlet read (default the client's).
 
         Raises BoardError if a board does not answer, BoardConfigError if the map does not fit the board."""
         self._require_open()
         for b in self._boards:
-            b.info = await self._identify_board(b)
-            self._prepare_board(b)
+            b.info = await self._identify_board(b, timeout_s, retries)
+            b.prepare(self.channels, self.reset_sentinel, self.read_mode, self.noforward)
         self._identified = True
         self._stats["identify"] += 1
         return self._boards[0].info  # type: ignore[return-value]
 
-    async def read_block(self, out: BlockRead | None = None) -> BlockRead:
+    # ------------------------------------------------------------------ the real-time read
+    async def read_block(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
+                         retries: int | None = None) -> BlockRead:
         """One real-time read of the six strings. Never raises for timeouts or garbage (see BlockRead.ok/error).
 
-        ``out``: a BlockRead to fill in place (no allocation); by default a new one is returned."""
+        ``out``: a BlockRead to fill in place (no allocation); by default a new one is returned.
+        ``timeout_s``/``retries``: per attempt and extra attempts of this read (default the client's)."""
         if not self._identified:
             raise BoardConfigError("read_block() before identify(): call `await client.identify()` after open()")
-        if self._transport is None:
+        if not self._transport.is_open:
             raise BoardConfigError("read_block() on a closed BoardClient: call `await client.open()` first")
-        res = out if out is not None else BlockRead(counts=self._last.counts.copy(),
-                                                    index_live=self._last.index_live.copy(),
-                                                    enc_overflow=self._last.enc_overflow.copy())
+        rd = self._reader
+        res = out if out is not None else BlockRead(counts=rd.last.counts.copy(), index_live=rd.last.index_live.copy(),
+                                                    enc_overflow=rd.last.enc_overflow.copy())
         res.reset = False
         res.sentinel_lost = False
         self._stats["block_reads"] += 1
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        retries = self.retries if retries is None else retries
         boards = self._boards
+        seq = self._transport.send_seq
         if len(boards) == 1:
             b = boards[0]
-            seq = self._send_seq
-            reply, err, attempts = await self._block_with_retries(b)
+            reply, err, attempts = await rd.attempts(b, timeout_s, retries)
             res.attempts = attempts
             if reply is None:
-                return self._fail(res, err)
-            ok = self._apply_block(b, reply, res, seq)
+                return rd.fail(res, err)
+            ok = rd.apply(b, reply, res, seq)
         else:
-            seq = self._send_seq
-            results = await asyncio.gather(*(self._block_with_retries(b) for b in boards))
+            results = await asyncio.gather(*(rd.attempts(b, timeout_s, retries) for b in boards))
             res.attempts = sum(r[2] for r in results)
             for _reply, err, _ in results:
                 if _reply is None:
-                    return self._fail(res, err)
+                    return rd.fail(res, err)
             ok = True
             for b, (reply, _, _) in zip(boards, results, strict=True):
-                ok = self._apply_block(b, reply, res, seq) and ok
-        if not ok:
-            return self._fail(res, "malformed")
-        self._stats["ok_reads"] += 1
-        res.ok = True
-        res.error = None
-        counts = res.counts
-        cont, dirs = self._out, self._dirs
-        for i in range(N_LEGS):
-            counts[i] = cont[i] * dirs[i]
-        last = self._last
-        last.counts[:] = res.counts
-        last.index_live[:] = res.index_live
-        last.enc_overflow[:] = res.enc_overflow
-        return res
+                ok = rd.apply(b, reply, res, seq) and ok
+        return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
 
+    # ------------------------------------------------------------------ control path
     async def preload(self, leg_index: int, value_counts: int) -> None:
         """Set leg ``leg_index``'s counter to ``value_counts`` (continuous leg counts, |value| < 2^23): a quadlet
         write of (direction*value + 0x800000) to (channel << 4) | 4. The board does not answer writes; the next
@@ -516,8 +462,7 @@ class BoardClient:
             raise BoardConfigError(f"preload of leg {leg_index}: {exc}") from None
         node = self.leg_nodes[leg_index]
         addr = reg.address(self.channels[leg_index], reg.OFF_ENC_LOAD)
-        self._preload_seq[leg_index] = self._send_seq
-        self._have[leg_index] = False
+        self._unwrap.preloaded(leg_index, self._transport.send_seq)
         await self.write_quadlet(node, addr, payload)
 
     async def read_latches(self, timeout_s: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
@@ -542,48 +487,22 @@ class BoardClient:
             for i in range(N_LEGS)))
         if any(v is None for v in results):
             return None
-        counter = np.empty(N_LEGS, np.int64)
-        latched = np.empty(N_LEGS, np.int64)
-        for i, q in enumerate(results):
-            n, pos = reg.fields_from_latch(q)  # type: ignore[arg-type]
-            counter[i] = n
-            if self._have[i]:
-                step = ((pos - self._raw[i] + _HALF) & _MASK24) - _HALF
-                latched[i] = self._cont[i] + step
-            else:
-                latched[i] = pos
-        return counter, latched * self.directions
+        return self._reader.latched(results)  # type: ignore[arg-type]
 
     @property
     def reset_sentinels(self) -> dict[int, dict[str, int | None]]:
         """node -> {"channel": spare channel or None, "marker": armed marker or None} (after identify)."""
-        return {b.node: {"channel": b.sentinel_channel, "marker": b.sentinel_marker} for b in self._boards}
+        return self._sentinels.as_dict()
 
     @property
     def reset_sentinel_marker(self) -> int | None:
         """The marker armed on every board, or None when some board has no armed sentinel."""
-        markers = {b.sentinel_marker for b in self._boards}
-        if len(markers) != 1:
-            return None
-        return next(iter(markers))
+        return self._sentinels.marker
 
     @property
     def reset_sentinel_capable(self) -> bool:
         """Every board has a spare channel for a reset sentinel (after identify)."""
-        return self._identified and all(b.sentinel_channel is not None for b in self._boards)
-
-    async def _sentinel_positions(self) -> list[int]:
-        """The position each board's sentinel channel reads now (quadlet reads); BoardError if one fails."""
-        out = []
-        for b in self._boards:
-            assert b.sentinel_channel is not None
-            q = await self.read_quadlet(b.node, reg.address(b.sentinel_channel, reg.OFF_ENC_DATA),
-                                        timeout_s=max(self.timeout_s, CONTROL_TIMEOUT_S))
-            if q is None:
-                raise BoardError(f"no reply from board node {b.node} reading its reset-sentinel channel "
-                                 f"{b.sentinel_channel}")
-            out.append((q & _MASK24) - _MID)
-        return out
+        return self._identified and self._sentinels.have_channels
 
     async def arm_reset_sentinel(self, attempts: int = 3) -> int | None:
         """Write a fresh random marker to every board's sentinel channel, confirm it reads back, and check every
@@ -594,29 +513,7 @@ class BoardClient:
         self._require_open()
         if not self.reset_sentinel_capable:
             return None
-        marker = SENTINEL_MIN_ABS + secrets.randbelow(SENTINEL_SPAN)
-        if secrets.randbelow(2):
-            marker = -marker
-        for b in self._boards:
-            b.sentinel_marker = None
-        seen: list[int] = []
-        for _ in range(attempts):
-            for b in self._boards:
-                assert b.sentinel_channel is not None
-                await self.write_quadlet(b.node, reg.address(b.sentinel_channel, reg.OFF_ENC_LOAD),
-                                         reg.preload_from_position(marker))
-            try:
-                seen = await self._sentinel_positions()
-            except BoardError:
-                continue
-            if all(v == marker for v in seen):
-                for b in self._boards:
-                    b.sentinel_marker = marker
-                    b.sentinel_suspect = False
-                return marker
-        raise BoardError(f"the reset-sentinel marker {marker} did not read back from the spare channel(s) "
-                         f"{[b.sentinel_channel for b in self._boards]} after {attempts} attempts (read {seen}): "
-                         "is something connected there? set board.reset_sentinel false if so")
+        return await self._sentinels.arm(attempts, max(self.timeout_s, CONTROL_TIMEOUT_S))
 
     async def verify_reset_sentinel(self, marker: int) -> str | None:
         """Check that every board's sentinel channel still reads ``marker`` (written before, perhaps by an earlier
@@ -625,346 +522,34 @@ class BoardClient:
         self._require_open()
         if not self.reset_sentinel_capable:
             return "the board has no spare encoder channel for a reset sentinel"
-        seen = await self._sentinel_positions()
-        bad = [(b, v) for b, v in zip(self._boards, seen, strict=True) if v != marker]
-        if bad:
-            b, v = bad[0]
-            return (f"board node {b.node}'s reset sentinel (channel {b.sentinel_channel}) reads {v}, not the marker "
-                    f"{marker}: the board restarted since the marker was written")
-        for b in self._boards:
-            b.sentinel_marker = marker
-            b.sentinel_suspect = False
-        return None
+        return await self._sentinels.verify(marker, max(self.timeout_s, CONTROL_TIMEOUT_S))
 
-    async def read_quadlet(self, node: int, address: int, timeout_s: float | None = None) -> int | None:
-        """Quadlet read with timeout (``timeout_s``, default the client's) and bounded retries -> value, or None
-        (counted in stats)."""
+    async def read_quadlet(self, node: int, address: int, timeout_s: float | None = None,
+                           retries: int | None = None) -> int | None:
+        """Quadlet read with timeout (``timeout_s``, default the client's) and bounded retries (``retries``, default
+        the client's) -> value, or None (counted in stats)."""
         self._require_open()
-        self._stats["quadlet_reads"] += 1
-        addr = self._addr_of(node)
-        for attempt in range(self.retries + 1):
-            if attempt:
-                self._stats["retries"] += 1
-            tl = self._alloc_tl()
-            pkt = codec.encode_quadlet_read(node, tl, address, noforward=self.noforward)
-            r = await self._transact(tl, pkt, codec.TCODE_QRESPONSE, node, 0, addr, timeout_s)
-            if isinstance(r, tuple):
-                return r[0]
-        return None
+        return await self._transport.read_quadlet(
+            node, address, self._addr_of(node), self.timeout_s if timeout_s is None else timeout_s,
+            self.retries if retries is None else retries, self.noforward)
 
     async def write_quadlet(self, node: int, address: int, value: int) -> None:
         """Quadlet write (no reply). Send errors are counted, not raised."""
         self._require_open()
-        tl = self._alloc_tl()
-        self._slots[tl].state = _DONE
-        pkt = codec.encode_quadlet_write(node, tl, address, value, noforward=self.noforward)
-        self._stats["quadlet_writes"] += 1
-        self._send(pkt, self._addr_of(node))
+        self._transport.write_quadlet(node, address, value, self._addr_of(node), self.noforward)
 
-    # ------------------------------------------------------------------ internals: transactions
+    # ------------------------------------------------------------------ internals
     def _require_open(self) -> None:
-        if self._transport is None:
+        if not self._transport.is_open:
             raise BoardConfigError("BoardClient is not open: call `await client.open()` first")
 
     def _addr_of(self, node: int) -> tuple[str, int]:
         b = self._board_by_node.get(node)
-        if b is not None:
-            return b.addr
-        return self._boards[0].addr
+        return b.addr if b is not None else self._boards[0].addr
 
-    def _alloc_tl(self) -> int:
-        slots = self._slots
-        now = time.monotonic()
-        tl = self._next_tl
-        for _ in range(64):
-            tl = (tl + 1) & 63
-            s = slots[tl]
-            if s.state == _PENDING:
-                continue
-            if s.state == _EXPIRED and now - s.expired_at < TL_QUARANTINE_S:
-                continue
-            break
-        else:  # everything pending or quarantined: take the oldest quarantined, never a pending one
-            cands = [i for i in range(64) if slots[i].state != _PENDING]
-            tl = min(cands, key=lambda i: slots[i].expired_at) if cands else (self._next_tl + 1) & 63
-        self._next_tl = tl
-        return tl
-
-    def _send(self, pkt: bytes, addr: tuple[str, int]) -> bool:
-        self._send_seq += 1
-        try:
-            self._transport.sendto(pkt, addr)  # type: ignore[union-attr]
-        except (OSError, AttributeError, RuntimeError):
-            self._stats["send_errors"] += 1
-            return False
-        self._stats["sent"] += 1
-        return True
-
-    async def _transact(self, tl: int, pkt: bytes, kind: int, node: int, nbytes: int,
-                        addr: tuple[str, int], timeout_s: float | None = None) -> tuple | str:
-        """Send one request, await its reply -> (payload, t_ns, t_mono_ns) or an error string."""
-        s = self._slots[tl]
-        fut = self._loop.create_future()  # type: ignore[union-attr]
-        s.state = _PENDING
-        s.fut = fut
-        s.kind = kind
-        s.node = node
-        s.nbytes = nbytes
-        s.addr = addr
-        if not self._send(pkt, addr):
-            s.state = _DONE
-            s.fut = None
-            return "timeout"
-        s.timer = self._loop.call_later(  # type: ignore[union-attr]
-            self.timeout_s if timeout_s is None else timeout_s, self._expire, tl, fut)
-        try:
-            r = await fut
-        finally:
-            if s.timer is not None:
-                s.timer.cancel()
-                s.timer = None
-            if s.fut is fut:
-                s.fut = None
-                if s.state == _PENDING:
-                    if fut.cancelled():  # the caller gave up: its reply may still come, so quarantine the tl
-                        s.state = _EXPIRED
-                        s.expired_at = time.monotonic()
-                    else:
-                        s.state = _DONE
-        return r if r is not None else "timeout"
-
-    def _expire(self, tl: int, fut: asyncio.Future) -> None:
-        s = self._slots[tl]
-        if fut.done():
-            return
-        self._stats["timeouts"] += 1
-        s.state = _EXPIRED
-        s.expired_at = time.monotonic()
-        s.timer = None
-        fut.set_result("timeout")
-
-    async def _block_with_retries(self, b: _Board) -> tuple[tuple | None, str | None, int]:
-        err = "timeout"
-        for attempt in range(self.retries + 1):
-            if attempt:
-                self._stats["retries"] += 1
-            tl = self._alloc_tl()
-            b.block_sends += 1
-            b.last_send_ns = time.monotonic_ns()
-            r = await self._transact(tl, b.block_requests[tl], codec.TCODE_BRESPONSE, b.node, b.nbytes, b.addr)
-            if isinstance(r, tuple):
-                return r, None, attempt + 1
-            err = r
-        return None, err, self.retries + 1
-
-    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
-        t_ns = time.time_ns()
-        t_mono_ns = time.monotonic_ns()
-        st = self._stats
-        st["received"] += 1
-        if addr not in self._known_addrs:
-            st["foreign"] += 1
-            return
-        slots = self._slots
-        if len(data) == codec.TRAILER_SIZE:  # "request dropped": no tl; charge a pending request to that addr
-            st["dropped"] += 1
-            for s in slots:
-                if s.state == _PENDING and s.addr == addr and s.fut is not None and not s.fut.done():
-                    s.state = _DONE
-                    s.fut.set_result("dropped")
-                    return
-            return
-        tl = codec.response_tl(data)
-        if tl is None:
-            st["malformed"] += 1
-            return
-        s = slots[tl]
-        if s.state != _PENDING or s.fut is None or s.fut.done() or s.addr != addr:
-            st["stale_tl"] += 1
-            if s.state == _DONE:
-                st["duplicates"] += 1
-            elif s.state == _EXPIRED:
-                st["late"] += 1
-                s.state = _DONE  # its late reply came: the tl is safe to reuse
-            return
-        try:
-            if s.kind == codec.TCODE_BRESPONSE:
-                codec.check_block_response(data, tl=tl, node=s.node, nbytes=s.nbytes)
-                payload: Any = data
-            else:
-                payload, _ = codec.decode_quadlet_response(data, tl=tl, node=s.node)
-        except codec.CodecError:
-            st["malformed"] += 1
-            s.state = _DONE
-            s.fut.set_result("malformed")
-            return
-        s.state = _DONE
-        s.fut.set_result((payload, t_ns, t_mono_ns))
-
-    # ------------------------------------------------------------------ internals: identify and blocks
-    async def _read_or_raise(self, b: _Board, address: int, what: str) -> int:
-        v = await self.read_quadlet(b.node, address)
-        if v is None:
-            raise BoardError(
-                f"no reply from board node {b.node} at {b.addr[0]}:{b.addr[1]} reading {what} (0x{address:X}) after "
-                f"{self.retries + 1} attempt(s) of {self.timeout_s * 1000:g} ms: is the board (or `stringpose "
-                f"emulator`) running there, and are board.host/port/node right?")
-        return v
-
-    async def _identify_board(self, b: _Board) -> BoardInfo:
-        status = await self._read_or_raise(b, reg.REG_STATUS, "STATUS")
-        hw = await self._read_or_raise(b, reg.REG_HARDWARE_VERSION, "HARDWARE_VERSION")
-        fw = await self._read_or_raise(b, reg.REG_FIRMWARE_VERSION, "FIRMWARE_VERSION")
-        eth = await self.read_quadlet(b.node, reg.REG_ETH_STATUS)
-        probe = await self.read_quadlet(b.node, reg.ADDR_LATCH_ID)
-        if hw not in reg.STRING_ENCODER_HARDWARE:
-            raise BoardConfigError(f"board node {b.node} at {b.addr[0]}:{b.addr[1]} reports hardware "
-                                   f"{reg.hardware_name(hw)} (0x{hw:08X}); stringpose reads encoders from a QLA1 or "
-                                   "DQLA board: check board.host/port/node")
-        if fw < reg.FIRMWARE_MIN_BLOCK_V8:
-            raise BoardConfigError(f"board node {b.node} runs firmware rev {fw}; stringpose needs rev 8+ (the "
-                                   "4 + 2*NM + 5*NE block with live A/B/I bits): update the board firmware")
-        nm, ne = reg.motors_encoders_from_hardware(hw)
-        n_ch = reg.channels_from_status(status) or ne
-        has_latch = probe == reg.LATCH_EXTENSION_ID
-        if self.index_mode == "latch" and not has_latch:
-            raise BoardConfigError(f"board.index_mode is 'latch' but board node {b.node} has no index-latch extension "
-                                   f"(0x1E read {probe!r}); use index_mode 'auto' or 'live' for a stock board")
-        return BoardInfo(hardware=hw, firmware=fw, board_id=reg.board_id_from_status(status), n_channels=n_ch,
-                         has_index_latch=has_latch, node=b.node, hardware_name=reg.hardware_name(hw), n_motors=nm,
-                         n_encoders=ne, block_quadlets=reg.block_quadlets(fw, nm, ne),
-                         fpga_major=reg.fpga_major_from_eth_status(eth) if eth is not None else 0, status=status)
-
-    def _prepare_board(self, b: _Board) -> None:
-        info = b.info
-        assert info is not None
-        usable = min(info.n_channels, info.n_encoders)
-        chans = [self.channels[i] for i in b.legs]
-        if max(chans) > usable:
-            raise BoardConfigError(f"board.channels maps legs {[i + 1 for i in b.legs]} to channels {chans} of board "
-                                   f"node {b.node}, a {info.hardware_name} with {usable} encoder channels: fix "
-                                   "board.channels (or board.nodes for two QLA boards)")
-        layout = reg.BlockLayout(info.n_motors, info.n_encoders)
-        spare = [c for c in range(1, usable + 1) if c not in chans] if self.reset_sentinel else []
-        if b.sentinel_channel not in spare:  # keep the channel over a re-identify (an armed marker lives there)
-            b.sentinel_channel = spare[-1] if spare else None
-            b.sentinel_marker = None
-        last = max(chans + ([b.sentinel_channel] if b.sentinel_channel else []))
-        quads = info.block_quadlets if self.read_mode == "full" else layout.quadlets_through_enc_data(last)
-        b.nbytes = 4 * quads
-        b.block_requests = [codec.encode_block_read(b.node, tl, 0, b.nbytes, noforward=self.noforward)
-                            for tl in range(64)]
-        b.enc_offsets = [(leg, codec.BRESPONSE_HEADER + 4 * layout.enc_data_index(self.channels[leg]))
-                         for leg in b.legs]
-        if b.sentinel_channel is not None:
-            b.sentinel_offset = codec.BRESPONSE_HEADER + 4 * layout.enc_data_index(b.sentinel_channel)
-        b.last_reply_mono = time.monotonic()
-
-    def _apply_block(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
-        """Decode one validated block reply into ``res`` and advance the unwrap state of its legs.
-
-        False for a reply whose contents are implausible: a timestamp the host clock rules out (nothing changed),
-        or a first reset-sentinel mismatch (its timestamp, plausible, still counts in ``board_ticks``; no counts
-        changed). The reply is the one to the latest block request sent to ``b``."""
-        data, t_ns, t_mono_ns = reply
-        sent_ns, index = b.last_send_ns, b.block_sends
-        ts, status = _TS_STATUS.unpack_from(data, codec.BRESPONSE_HEADER)
-        bad_ts = False
-        if self.timestamp_check and b.ts_ref_index >= 0:
-            ts_ns = (ts + 1) * _NS_PER_TICK
-            hi = (t_mono_ns - b.ts_ref_send_ns) * (1.0 + TS_RATE_TOL) + TS_SLACK_NS
-            lo = ((sent_ns - b.ts_ref_recv_ns) * (1.0 - TS_RATE_TOL) - TS_SLACK_NS
-                  if index == b.ts_ref_index + 1 else 0.0)
-            bad_ts = not lo <= ts_ns <= hi
-        # whatever its contents, this reply proves the board executed this request between its send and now
-        b.ts_ref_index, b.ts_ref_send_ns, b.ts_ref_recv_ns = index, sent_ns, t_mono_ns
-        if bad_ts:
-            self._stats["bad_timestamps"] += 1
-            return False
-        res.t_ns = t_ns
-        res.t_mono_ns = t_mono_ns
-        if b is self._boards[0]:
-            self._board_ticks += ts + 1
-            res.timestamp_ticks = ts
-            res.board_ticks = self._board_ticks
-            res.status = status
-        raw, cont, have, pseq = self._raw, self._cont, self._have, self._preload_seq
-        live, over = res.index_live, res.enc_overflow
-        unpack = _U32_FROM
-        max_step = self.max_step_counts
-        n_big = 0
-        all_zero = True
-        any_have = False
-        lost = ""
-        marker = b.sentinel_marker
-        if marker is not None:
-            (q,) = unpack(data, b.sentinel_offset)
-            if (q & _MASK24) - _MID != marker:
-                if not b.sentinel_suspect:  # maybe a corrupted reply: discard it, the next reading decides
-                    b.sentinel_suspect = True
-                    return False
-                lost = (f"its reset sentinel (channel {b.sentinel_channel}) reads {(q & _MASK24) - _MID}, not the "
-                        f"marker {marker} written to it, twice: the board restarted")
-                b.sentinel_marker = None
-                for leg in b.legs:  # restart the unwrapping at the board's values
-                    have[leg] = False
-            elif b.sentinel_suspect:
-                self._stats["sentinel_glitches"] += 1
-            b.sentinel_suspect = False
-        new: list[tuple[int, int, int, bool]] = []  # (leg, pos, step, restart)
-        for leg, off in b.enc_offsets:
-            (q,) = unpack(data, off)
-            pos = (q & _MASK24) - _MID
-            live[leg] = (q & _I_BIT) != 0
-            over[leg] = (q & _OVER_BIT) != 0
-            if have[leg]:
-                any_have = True
-                step = ((pos - raw[leg] + _HALF) & _MASK24) - _HALF
-                if step > max_step or step < -max_step:
-                    n_big += 1
-                new.append((leg, pos, step, False))
-            else:
-                # restart at the board's value, unless a preload was sent after this read's request
-                new.append((leg, pos, 0, pseq[leg] < seq))
-            if pos > RESET_ZERO_TOL or pos < -RESET_ZERO_TOL:
-                all_zero = False
-        now = time.monotonic()
-        silent = now - b.last_reply_mono > self.reset_silence_s
-        b.last_reply_mono = now
-        reset = False
-        if n_big:
-            self._stats["jumps"] += n_big
-            reset = all_zero and any_have
-        out, pend = self._out, self._pend
-        for leg, pos, step, restart in new:
-            if reset or restart:
-                cont[leg] = pos
-                have[leg] = True
-                pend[leg] = None
-            elif -max_step <= step <= max_step:
-                cont[leg] += step  # legs still waiting for their preload keep their old unwrap
-                pend[leg] = None
-            else:
-                # A jump. Report it as read (the core flags it), but make it the unwrap reference only once the
-                # next reading confirms it: a one-read glitch of exactly 2^23 (a flipped bit 23) would otherwise
-                # unwrap as -2^23 twice and leave the counts 2^24 off for good.
-                p = pend[leg]
-                if p is None or not -max_step <= ((pos - p[0] + _HALF) & _MASK24) - _HALF <= max_step:
-                    pend[leg] = (pos, cont[leg] + step)
-                    out[leg] = cont[leg] + step
-                    continue
-                cont[leg] = p[1] + ((pos - p[0] + _HALF) & _MASK24) - _HALF
-                pend[leg] = None
-            raw[leg] = pos
-            out[leg] = cont[leg]
-        if lost:
-            res.sentinel_lost = True
-            self._mark_reset(b, lost, res)
-        elif reset:
-            self._mark_reset(b, "counters jumped back to the power-up value", res)
-        elif silent:
-            self._spawn(self._recheck_identity(b))
-        return True
+    def _identify_board(self, b: _Board, timeout_s: float | None = None, retries: int | None = None):
+        return b.identify(self.read_quadlet, self.timeout_s if timeout_s is None else timeout_s,
+                          self.retries if retries is None else retries, self.index_mode)
 
     def _mark_reset(self, b: _Board, reason: str, res: BlockRead | None) -> None:
         self._stats["resets"] += 1
@@ -986,50 +571,45 @@ class BoardClient:
             new = await self._identify_board(b)
         except (BoardError, BoardConfigError):
             return
-        if old is not None and (new.hardware, new.firmware, new.board_id, new.n_channels) != (
-                old.hardware, old.firmware, old.board_id, old.n_channels):
+        if identity_changed(old, new):
             b.info = new
-            for leg in b.legs:
-                self._have[leg] = False
+            self._unwrap.forget(b.legs)
             self._mark_reset(b, f"board identity changed after a silence: {old} -> {new}", None)
 
-    def _fail(self, res: BlockRead, err: str | None) -> BlockRead:
-        self._stats["failed_reads"] += 1
-        res.ok = False
-        res.error = err or "timeout"
-        res.t_ns = time.time_ns()
-        res.t_mono_ns = time.monotonic_ns()
-        if res is not self._last:
-            res.counts[:] = self._last.counts
-            res.index_live[:] = self._last.index_live
-            res.enc_overflow[:] = self._last.enc_overflow
-        return res
+
+def _params_from_config(board: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
+    params: dict[str, Any] = dict(host=board.host, port=board.port, node=board.node, timeout_ms=board.timeout_ms,
+                                  retries=board.retries, channels=board.channels, nodes=board.nodes,
+                                  directions=board.directions, index_mode=board.index_mode)
+    for opt in ("noforward", "read_mode", "reset_sentinel", "timestamp_check"):
+        if getattr(board, opt, None) is not None:
+            params[opt] = getattr(board, opt)
+    addrs = getattr(board, "addresses", None)
+    if addrs:
+        params["addresses"] = {int(n): split_host_port(a, board.port) for n, a in addrs.items()}
+    params.update(kwargs)
+    return params
 
 
-def _split_host_port(text: str, default_port: int) -> tuple[str, int]:
-    host, sep, port = str(text).rpartition(":")
-    if not sep:
-        return str(text), int(default_port)
-    try:
-        return host, int(port)
-    except ValueError:
-        raise BoardConfigError(f"board address {text!r} must be 'host' or 'host:port'") from None
-
-
-async def _resolve_ipv4(loop: asyncio.AbstractEventLoop, host: str) -> str:
-    try:
-        ipaddress.IPv4Address(host)
-        return host
-    except ValueError:
-        pass
-    try:
-        infos = await loop.getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
-    except OSError as exc:
-        raise BoardConfigError(
-            f"board host {host!r} does not resolve to an IPv4 address ({exc}): fix board.host") from None
-    ip = infos[0][4][0]
-    addr = ipaddress.IPv4Address(ip)
-    if addr.is_multicast or ip == "255.255.255.255":
-        raise BoardConfigError(f"board host {host!r} resolves to {ip}, a broadcast/multicast address; "
-                               "stringpose only talks unicast")
-    return ip
+def _checked_map(node: int, timeout_ms: float, retries: int, channels: Sequence[int], nodes: Sequence[int] | None,
+                 directions: Sequence[int], index_mode: str, read_mode: str) -> tuple[int, ...]:
+    """BoardConfigError unless the client's settings make sense -> the node of each leg."""
+    if len(channels) != N_LEGS or len(directions) != N_LEGS or (nodes is not None and len(nodes) != N_LEGS):
+        raise BoardConfigError(f"board channel map needs 6 channels, 6 directions and 6 nodes (or none); got "
+                               f"channels={list(channels)}, directions={list(directions)}, nodes={nodes}")
+    if any(d not in (1, -1) for d in directions):
+        raise BoardConfigError(f"board directions must be +1 or -1 per leg, got {list(directions)}")
+    if any(not 1 <= c <= 15 for c in channels):
+        raise BoardConfigError(f"board channels are 1-based encoder channels 1..15, got {list(channels)}")
+    legs_nodes = tuple(nodes) if nodes is not None else (node,) * N_LEGS
+    if any(not 0 <= n <= 62 for n in legs_nodes):
+        raise BoardConfigError(f"board nodes must be 0..62 (63 is broadcast), got {list(legs_nodes)}")
+    pairs = list(zip(legs_nodes, channels, strict=True))
+    if len(set(pairs)) != N_LEGS:
+        raise BoardConfigError(f"board channel map assigns two strings to one (node, channel): {pairs}")
+    if timeout_ms <= 0 or not 0 <= retries <= 10:
+        raise BoardConfigError(f"timeout_ms must be > 0 and retries 0..10, got {timeout_ms}, {retries}")
+    if index_mode not in ("auto", "latch", "live") or read_mode not in ("full", "short"):
+        raise BoardConfigError(f"index_mode must be auto|latch|live and read_mode full|short, got "
+                               f"{index_mode!r}, {read_mode!r}")
+    return legs_nodes

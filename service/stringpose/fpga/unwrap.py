@@ -1,0 +1,121 @@
+"""Continuous encoder counts from the board's 24-bit counters: the pure count unwrapper.
+
+ENC_DATA holds a 24-bit counter (position + 0x800000). :class:`CountUnwrapper` turns each leg's successive signed
+24-bit positions into continuous int64 counts: a step between two readings is taken modulo 2^24 into
+[-2^23, 2^23). A step larger than ``max_step_counts`` is a jump (strings do not move that far in one read): it is
+reported as read, but becomes the unwrap reference only once the next reading confirms it -- a one-read glitch of
+exactly 2^23 (a flipped bit 23: replies carry no CRC) would otherwise unwrap as -2^23 twice and leave the counts
+2^24 off for good. A leg restarts at the board's value when it has no reference yet, after a preload (only from
+the first reading whose request followed the write: ``preloaded``), or when the caller says the board was reset.
+
+Pure: no I/O, no clock; one reading's legs in two passes (:meth:`CountUnwrapper.jumps`, then
+:meth:`CountUnwrapper.apply`) so that the caller can decide between them whether the reading is a board reset
+(``stringpose.fpga.reset_detect``). The state is in the board's sign; ``out``, the reading's counts, in each leg's
+(``directions``: +1 when a longer string counts up). Plain Python lists: six scalars per read are cheaper as ints
+than as numpy operations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+__all__ = ["CountUnwrapper", "wrap_step"]
+
+_HALF = 1 << 23
+_MASK24 = 0xFFFFFF
+
+
+def wrap_step(pos: int, ref: int) -> int:
+    """The step from 24-bit position ``ref`` to ``pos``, modulo 2^24 in [-2^23, 2^23)."""
+    return ((pos - ref + _HALF) & _MASK24) - _HALF
+
+
+class CountUnwrapper:
+    """Per-leg unwrap state (leg order).
+
+    raw: last signed 24-bit positions; cont: continuous counts; out: the counts of the latest reading in leg sign
+    (= cont * direction unless it was an unconfirmed jump); have: the leg has a reference; preload_seq: send
+    sequence number of the latest preload of each leg (a reading whose request was sent before it does not restart
+    the leg)."""
+
+    def __init__(self, directions: Sequence[int], max_step_counts: int) -> None:
+        n_legs = len(directions)
+        self.dirs = [int(d) for d in directions]
+        self.max_step = int(max_step_counts)
+        self.raw = [0] * n_legs
+        self.cont = [0] * n_legs
+        self.out = [0] * n_legs
+        self.pend: list[tuple[int, int] | None] = [None] * n_legs  # (position, counts) of an unconfirmed jump
+        self.have = [False] * n_legs
+        self.preload_seq = [-1] * n_legs
+        self._step = [0] * n_legs  # this reading's steps (first pass)
+        self._restart = [False] * n_legs  # this reading restarts the leg at the board's value (first pass)
+
+    def forget(self, legs: Sequence[int]) -> None:
+        """Restart these legs at the board's values on their next reading (the board restarted its counters)."""
+        have = self.have
+        for leg in legs:
+            have[leg] = False
+
+    def preloaded(self, leg: int, send_seq: int) -> None:
+        """A preload of ``leg`` went out as datagram ``send_seq``: restart it at the first reading sent after it."""
+        self.preload_seq[leg] = send_seq
+        self.have[leg] = False
+
+    def jumps(self, legs: Sequence[int], pos: Sequence[int], seq: int) -> int:
+        """First pass over one reading (``pos[leg]``: signed 24-bit positions; ``seq``: the send sequence number when
+        its request went out) -> how many of ``legs`` jumped more than ``max_step`` counts."""
+        raw, have, pseq, step, restart = self.raw, self.have, self.preload_seq, self._step, self._restart
+        hi = self.max_step
+        lo = -hi
+        n_big = 0
+        for leg in legs:
+            p = pos[leg]
+            if have[leg]:
+                s = ((p - raw[leg] + _HALF) & _MASK24) - _HALF
+                if s > hi or s < lo:
+                    n_big += 1
+                step[leg] = s
+                restart[leg] = False
+            else:
+                # restart at the board's value, unless a preload was sent after this read's request
+                step[leg] = 0
+                restart[leg] = pseq[leg] < seq
+        return n_big
+
+    def apply(self, legs: Sequence[int], pos: Sequence[int], reset: bool) -> None:
+        """Second pass: advance ``legs`` to this reading; ``reset``: the board restarted, every leg restarts at its
+        value. Legs still waiting for their preload keep their old unwrap."""
+        raw, cont, out, pend, have, dirs = self.raw, self.cont, self.out, self.pend, self.have, self.dirs
+        step, restart = self._step, self._restart
+        hi = self.max_step
+        lo = -hi
+        for leg in legs:
+            p = pos[leg]
+            s = step[leg]
+            if reset or restart[leg]:
+                cont[leg] = p
+                have[leg] = True
+                pend[leg] = None
+            elif lo <= s <= hi:
+                cont[leg] += s
+                pend[leg] = None
+            else:
+                # A jump. Report it as read (the core flags it), but make it the unwrap reference only once the
+                # next reading confirms it.
+                q = pend[leg]
+                if q is None or not lo <= ((p - q[0] + _HALF) & _MASK24) - _HALF <= hi:
+                    pend[leg] = (p, cont[leg] + s)
+                    out[leg] = (cont[leg] + s) * dirs[leg]
+                    continue
+                cont[leg] = q[1] + ((p - q[0] + _HALF) & _MASK24) - _HALF
+                pend[leg] = None
+            raw[leg] = p
+            out[leg] = cont[leg] * dirs[leg]
+
+    def unwrap_near(self, leg: int, pos: int) -> int:
+        """A position of ``leg`` read elsewhere (an index latch) -> continuous counts in leg sign, unwrapped against
+        the latest reading (valid within 2^23 counts of it); the position itself when the leg has no reference."""
+        if self.have[leg]:
+            return (self.cont[leg] + wrap_step(pos, self.raw[leg])) * self.dirs[leg]
+        return pos * self.dirs[leg]
