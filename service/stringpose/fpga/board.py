@@ -2,16 +2,20 @@
 
 :class:`stringpose.fpga.client.BoardClient` implements it over UDP, against a real dVRK FPGA board or the
 emulator process (``stringpose emulator``, which speaks the same protocol); a test may substitute any object
-with these members. The core never imports the emulator.
+with these members. The core never imports the emulator, and uses nothing of a board beyond these members.
+The types and errors they use are in :mod:`stringpose.fpga.types`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from .client import BlockRead, BoardInfo
+from .types import BlockRead, BoardInfo
+
+__all__ = ["Board"]
 
 
 @runtime_checkable
@@ -19,20 +23,34 @@ class Board(Protocol):
     """Six string encoders on one DQLA or two QLA boards.
 
     Lifecycle: ``await open()``, ``await identify()``, then ``await read_block()`` every tick; ``await close()``.
-    read_block never raises for transport trouble (BlockRead.ok / .error, counted in ``stats``).
+    read_block never raises for transport trouble (BlockRead.ok / .error, a ReadFailure, counted in ``stats``).
+    Every call that waits for the board takes its own ``timeout_s`` (per attempt) and ``retries`` when given, else
+    the board's defaults: a caller never changes the board's settings around a call.
+
+    Reset detection: the board calls ``on_reset(node, reason)`` (when set) on the loop thread when it sees a board
+    restart, before the reading that shows it is returned. The reset sentinel (``arm_reset_sentinel``,
+    ``verify_reset_sentinel``, ``reset_sentinel_marker``, ``reset_sentinel_capable``) proves between two calls that
+    the board was not reset (fpga/reset_detect.py).
     """
+
+    on_reset: Callable[[int, str], None] | None
 
     async def open(self) -> None: ...
 
     async def close(self) -> None: ...
 
-    async def identify(self) -> BoardInfo: ...
+    async def identify(self, *, timeout_s: float | None = None, retries: int | None = None) -> BoardInfo: ...
 
-    async def read_block(self, out: BlockRead | None = None) -> BlockRead: ...
+    async def read_block(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
+                         retries: int | None = None) -> BlockRead: ...
 
     async def preload(self, leg_index: int, value_counts: int) -> None: ...
 
     async def read_latches(self, timeout_s: float | None = None) -> tuple[np.ndarray, np.ndarray] | None: ...
+
+    async def arm_reset_sentinel(self, attempts: int = 3) -> int | None: ...
+
+    async def verify_reset_sentinel(self, marker: int) -> str | None: ...
 
     @property
     def stats(self) -> dict[str, int]: ...
@@ -42,3 +60,9 @@ class Board(Protocol):
 
     @property
     def index_source(self) -> Literal["latch", "live"]: ...
+
+    @property
+    def reset_sentinel_marker(self) -> int | None: ...
+
+    @property
+    def reset_sentinel_capable(self) -> bool: ...
