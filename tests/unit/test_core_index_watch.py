@@ -1,4 +1,4 @@
-"""The core's homing-mode watch of the live I bit (Core._watch_index), with a scripted board and pacer."""
+"""The core's homing-mode watch of the live I bit (Core.homing.watch_index), with a scripted board and pacer."""
 
 from __future__ import annotations
 
@@ -35,9 +35,10 @@ class ScriptedBoard:
         b.index_live[:] = [abs(self.pos - 700) <= 2, False, False, False, False, False]
         return b
 
-    async def read_block(self, out: BlockRead | None = None) -> BlockRead:
+    async def read_block(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
+                         retries: int | None = None) -> BlockRead:
         self.reads += 1
-        self.timeouts_seen.append(self.timeout_s)
+        self.timeouts_seen.append(self.timeout_s if timeout_s is None else timeout_s)
         await asyncio.sleep(0)
         return self.fill(out if out is not None else BlockRead())
 
@@ -54,7 +55,7 @@ def _core(board, homing_extra_reads=3, slack_ns=900_000) -> Core:
     acq = SimpleNamespace(homing_mode=False)
     core = Core(acq, board, session=None, options=CoreOptions(homing_extra_reads=homing_extra_reads),
                 designed=None)  # type: ignore[arg-type]
-    core.link = "ok"
+    core.link.state = "ok"
     core.pacer = Pacer(slack_ns)
     return core
 
@@ -62,7 +63,7 @@ def _core(board, homing_extra_reads=3, slack_ns=900_000) -> Core:
 def _ticks(core: Core, board: ScriptedBoard, n: int) -> None:
     async def run():
         for _ in range(n):
-            await core._watch_index(board.block())
+            await core.homing.watch_index(board.block(), core.pacer)
 
     asyncio.run(run())
 
@@ -71,24 +72,24 @@ def test_stock_board_in_homing_mode_reads_extra_and_finds_the_pulse():
     board = ScriptedBoard("live")
     core = _core(board)
     _ticks(core, board, 3)  # not in homing mode: nothing is watched, nothing extra read
-    assert core.index_watch.readings == 0 and board.reads == 0
+    assert core.homing.index_watch.readings == 0 and board.reads == 0
     core.acq.homing_mode = True
     _ticks(core, board, 10)
     # every tick's reading plus 3 extra reads each: 40 readings, one count apart -> the pulse exactly
-    assert core.index_watch.readings == 40 and core.index_extra_reads == 30 and board.reads == 30
-    e = core.index_watch.estimate(0)
+    assert core.homing.index_watch.readings == 40 and core.homing.extra_reads == 30 and board.reads == 30
+    e = core.homing.index_watch.estimate(0)
     assert e.complete and e.index_count == 700.0 and e.uncertainty_counts == 0.0
     assert set(board.timeouts_seen) == {0.0003} and board.timeout_s == 0.00085  # short timeout, restored
-    reply = core.index_state()
+    reply = core.homing.index_state()
     assert reply["index_source"] == "live"
     assert reply["index_watch"]["legs"][0]["index_count"] == 700.0 and reply["index_watch"]["extra_reads"] == 30
     # leaving homing mode keeps the result for the API; entering again starts afresh
     core.acq.homing_mode = False
     _ticks(core, board, 1)
-    assert core.index_state()["index_watch"]["legs"][0]["index_count"] == 700.0
+    assert core.homing.index_state()["index_watch"]["legs"][0]["index_count"] == 700.0
     core.acq.homing_mode = True
     _ticks(core, board, 1)
-    assert core.index_watch.readings == 4 and core.index_watch.estimate(0) is None
+    assert core.homing.index_watch.readings == 4 and core.homing.index_watch.estimate(0) is None
 
 
 def test_no_extra_reads_on_a_latch_board_or_without_slack():
@@ -96,12 +97,12 @@ def test_no_extra_reads_on_a_latch_board_or_without_slack():
     core = _core(latch)
     core.acq.homing_mode = True
     _ticks(core, latch, 5)
-    assert core.index_watch.readings == 5 and latch.reads == 0
+    assert core.homing.index_watch.readings == 5 and latch.reads == 0
     tight = ScriptedBoard("live")
     core = _core(tight, slack_ns=300_000)  # less than a read's timeout + margin before the next tick
     core.acq.homing_mode = True
     _ticks(core, tight, 5)
-    assert core.index_watch.readings == 5 and tight.reads == 0
+    assert core.homing.index_watch.readings == 5 and tight.reads == 0
 
 
 def test_a_count_jump_forgets_the_pulse():
@@ -109,8 +110,8 @@ def test_a_count_jump_forgets_the_pulse():
     core = _core(board, homing_extra_reads=0)
     core.acq.homing_mode = True
     _ticks(core, board, 30)
-    assert core.index_watch.estimate(0).complete
+    assert core.homing.index_watch.estimate(0).complete
     board.pos = 100_000  # the board restarted its counters somewhere else
     _ticks(core, board, 1)
-    assert core.index_watch.estimate(0) is None
-    assert np.isfinite(core.index_watch.readings)
+    assert core.homing.index_watch.estimate(0) is None
+    assert np.isfinite(core.homing.index_watch.readings)

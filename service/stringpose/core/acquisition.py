@@ -60,6 +60,7 @@ from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
 from ..kinematics.rotations import matrix_from_euler_zyx_scalar
 from . import kernel
+from .board import ReadFailure
 from .pacer import Tick
 
 F_UNCALIBRATED = int(Flags.UNCALIBRATED)
@@ -179,6 +180,18 @@ def tared_pose(pose: np.ndarray | list[float], tare: Tare) -> list[float]:
         az = math.atan2(-Rd[0][1], Rd[1][1])
         ax = 0.0
     return [td[0], td[1], td[2], az, ay, ax]
+
+
+# The read failures that flag a sample BOARD_TIMEOUT (the board did not answer in time, or no read was made while
+# the link connects); every other one is BOARD_ERROR. None: a failure without a reason, taken as a timeout.
+_TIMEOUT_FAILURES = frozenset({None, ReadFailure.TIMEOUT, ReadFailure.STALE, ReadFailure.NOT_CONNECTED})
+
+
+def failure_mode(failure: ReadFailure | str | None) -> int:
+    """Why a tick's read gave no counts -> the kernel's mode bits for its sample: ``kernel.M_TIMEOUT`` (the kernel
+    flags BOARD_TIMEOUT and counts ``board_timeouts``) for TIMEOUT, STALE and NOT_CONNECTED; 0 (BOARD_ERROR,
+    ``board_errors``) for DROPPED, MALFORMED and UNUSABLE. The one place that decides which flag a failure gets."""
+    return kernel.M_TIMEOUT if failure in _TIMEOUT_FAILURES else 0
 
 
 def flags_valid(flags: int) -> bool:
@@ -395,10 +408,10 @@ class Acquisition:
 
     # ------------------------------------------------------------------ the hot path
     def sample_from_failure(
-        self, tick: Tick, error: str | None, t_ns: int, t_mono_ns: int, board_ticks: int = 0
+        self, tick: Tick, error: ReadFailure | str | None, t_ns: int, t_mono_ns: int, board_ticks: int = 0
     ) -> bytes:
-        """A sample for a tick whose board read failed (timeout, malformed, dropped, not connected)."""
-        mode = self._mode | (kernel.M_TIMEOUT if error in (None, "timeout") else 0)
+        """A sample for a tick whose board read failed (``error``: why; its flag: ``failure_mode``)."""
+        mode = self._mode | failure_mode(error)
         return self._run(tick, None, t_ns, t_mono_ns, board_ticks, mode, (), ())
 
     def sample_from_block(self, tick: Tick, block) -> bytes:

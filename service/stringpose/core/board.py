@@ -1,9 +1,11 @@
-"""The board as the core sees it.
+"""The board as the core sees it: the one place the core imports the fpga package from.
 
-The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close, identify, read_block(out=None),
-preload, read_latches, stats, has_index_latch, index_source); ``stringpose.fpga.client.BoardClient`` implements
-it over UDP, and a test may pass any object with those members. The core never touches bytes: it awaits
-``read_block()`` once per tick and gets unwrapped counts in leg order, or ``ok=False`` with the reason.
+The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close, identify, read_block,
+preload, read_latches, the reset sentinel, stats, has_index_latch, index_source, on_reset);
+``stringpose.fpga.client.BoardClient`` implements it over UDP, and a test may pass any object with those members.
+The core never touches bytes: it awaits ``read_block()`` once per tick and gets unwrapped counts in leg order, or
+``ok=False`` with the reason (a ``ReadFailure``). Calls that wait for the board pass their own timeout: the core
+never changes a board's settings around a call.
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ from typing import Any
 import numpy as np
 
 from ..fpga.board import Board
+from ..fpga.types import BlockRead, BoardError, ReadFailure
 
-__all__ = ["Board", "board_info_dict"]
+__all__ = ["BlockRead", "Board", "BoardError", "ReadFailure", "board_info_dict"]
 
 
 def board_info_dict(info: Any) -> dict[str, Any]:

@@ -1,0 +1,186 @@
+"""The core's telemetry: per-tick histograms and windows, the loop's counters, the status message, the run stats.
+
+The tick adds to the histograms and counters held here directly (attribute stores and ``Histogram.add``: no call
+through this module per tick); the rest runs in slack time or at exit:
+
+* :meth:`Telemetry.status` -- ``stringpose/<rig>/status`` (messages.Status, ``status_rate_hz``): rates since the
+  previous status, lateness and FK percentiles of the window since then, the acquisition's, the loop's and the
+  board's counters, the board link;
+* :meth:`Telemetry.loop_counters`, :meth:`Telemetry.board_counters` -- also in the ``counters`` command's reply;
+* :meth:`Telemetry.run_stats` / :meth:`Telemetry.write_stats` -- whole-run histograms (``--stats-file``).
+
+Histograms (whole run): lateness (wake-up minus the scheduled time), FK, reply -> put returned, wake -> end of tick
+work, reply -> the tick resumes after its await, sample build, put, board RTT (read_block called -> reply arrived),
+timer wake (scheduled -> the timerfd's reader ran), timer -> tick (the event-loop hop).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from stringpose_client.messages import Status
+
+from .acquisition import Acquisition
+from .board import Board
+from .board_link import BoardLink
+from .history import HistoryServer
+from .pacer import Pacer
+from .stats import Histogram, Window
+
+log = logging.getLogger("stringpose.core")
+
+
+class Telemetry:
+    """What the core measures and counts (loop thread; the command counters also from the command worker)."""
+
+    def __init__(self, acq: Acquisition, board: Board, link: BoardLink, opt: Any,
+                 history_server: HistoryServer | None) -> None:
+        self.acq = acq
+        self.board = board
+        self.link = link
+        self.opt = opt
+        self.history_server = history_server
+        self.pacer: Pacer | None = None
+        self.lateness_win = Window()
+        self.fk_win = Window()
+        self.lateness_hist = Histogram()
+        self.fk_hist = Histogram()
+        self.work_hist = Histogram()  # board reply -> put returned
+        self.tick_hist = Histogram()  # wake -> end of tick work
+        self.resume_hist = Histogram()  # board reply -> the tick resumes after its await
+        self.build_hist = Histogram()  # sample_from_block
+        self.put_hist = Histogram()  # publisher.put
+        self.rtt_hist = Histogram()  # read_block called -> reply arrived
+        self.wake_hist = Histogram()  # scheduled -> the timerfd's reader callback ran (OS wake-up)
+        self.hop_hist = Histogram()  # reader callback -> the tick resumed (event-loop hop)
+        self.ticks = 0
+        self.first_tick_index = 0
+        self.last_tick_index = -1
+        self.commands_ok = 0
+        self.commands_refused = 0
+        self.stale_replies = 0
+        self.gc_collections = 0
+        self.gc_time_ns = 0
+        self.t_start_ns = 0
+        self.next_status_ns = 0
+        self._status_seq_mark = 0
+        self._status_time_mark = 0
+        self._status_valid_mark = 0
+
+    def start(self, pacer: Pacer, now_ns: int) -> None:
+        """The loop starts at ``now_ns``, paced by ``pacer``: the first status is due now."""
+        self.pacer = pacer
+        self.t_start_ns = self.next_status_ns = self._status_time_mark = now_ns
+
+    def _missed(self) -> int:
+        sched = self.pacer.schedule if self.pacer else None
+        return sched.missed if sched else 0
+
+    def board_counters(self) -> dict[str, int]:
+        try:
+            stats = self.board.stats
+        except Exception:  # noqa: BLE001 -- a board's counters never take the status down
+            return {}
+        if isinstance(stats, dict):
+            return {str(k): int(v) for k, v in stats.items() if isinstance(v, int | float)}
+        return {}
+
+    def loop_counters(self) -> dict[str, int]:
+        return {
+            "ticks": self.ticks,
+            "missed_ticks": self._missed(),
+            "commands_ok": self.commands_ok,
+            "commands_refused": self.commands_refused,
+            "gc_collections": self.gc_collections,
+            "gc_time_us": self.gc_time_ns // 1000,
+            "stale_replies": self.stale_replies,
+            **(self.history_server.counters() if self.history_server is not None else {}),
+        }
+
+    def status(self, now_ns: int | None = None) -> Status:
+        """The status message; starts the next status's window."""
+        now_ns = time.monotonic_ns() if now_ns is None else now_ns
+        acq, link = self.acq, self.link
+        c = acq.counters
+        dt = (now_ns - self._status_time_mark) / 1e9
+        dseq = c.samples - self._status_seq_mark
+        dvalid = c.valid - self._status_valid_mark
+        p50, p99 = self.lateness_win.percentiles_us()
+        fk50, fk99 = self.fk_win.percentiles_us()
+        st = Status(
+            t_ns=time.time_ns(),
+            seq=acq.last.seq,
+            rate_hz=dseq / dt if dt > 0 else 0.0,
+            target_rate_hz=self.opt.rate_hz,
+            lateness_p50_us=p50,
+            lateness_p99_us=p99,
+            lateness_max_us=self.lateness_win.max_us(),
+            missed_ticks=self._missed(),
+            late_ticks=c.late,
+            board_timeouts=c.board_timeouts,
+            board_errors=c.board_errors,
+            fk_failures=c.fk_failures,
+            valid_fraction=dvalid / dseq if dseq > 0 else 0.0,
+            homed=acq.homed,
+            homing_mode=acq.homing_mode,
+            calibration=acq.calibration.id,
+            board_link=link.state,
+            board_info=link.info,
+            counters={
+                **c.as_dict(),
+                **self.loop_counters(),
+                **{f"board_{k}": v for k, v in self.board_counters().items()},
+            },
+            uncalibrated=acq.calibration.uncalibrated,
+            tared=acq.tare is not None,
+            length_jump_latched=acq.jump_latched,
+            homing_lost_reason=link.homing_lost_reason,
+            fk_p50_us=fk50,
+            fk_p99_us=fk99,
+            last_flags=acq.last.flags,
+        )
+        self._status_time_mark = now_ns
+        self._status_seq_mark = c.samples
+        self._status_valid_mark = c.valid
+        self.lateness_win.reset()
+        self.fk_win.reset()
+        return st
+
+    def run_stats(self) -> dict[str, Any]:
+        now = time.monotonic_ns()
+        elapsed = (now - self.t_start_ns) / 1e9 if self.t_start_ns else 0.0
+        scheduled = self.last_tick_index - self.first_tick_index + 1 if self.ticks else 0
+        return {
+            "rate_hz_target": self.opt.rate_hz,
+            "elapsed_s": elapsed,
+            "ticks": self.ticks,
+            "scheduled_ticks": scheduled,
+            "missed_ticks": self._missed(),
+            "rate_hz": self.ticks / elapsed if elapsed > 0 else 0.0,
+            "lateness": self.lateness_hist.summary(),
+            "fk": self.fk_hist.summary(),
+            "reply_to_put": self.work_hist.summary(),
+            "tick_work": self.tick_hist.summary(),
+            "reply_to_resume": self.resume_hist.summary(),
+            "build": self.build_hist.summary(),
+            "put": self.put_hist.summary(),
+            "board_rtt": self.rtt_hist.summary(),
+            "timer_wake": self.wake_hist.summary(),
+            "timer_to_tick": self.hop_hist.summary(),
+            "counters": self.acq.counters.as_dict(),
+            "loop": self.loop_counters(),
+            "board": self.board_counters(),
+        }
+
+    def write_stats(self) -> None:
+        """The run stats to ``stats_file`` (when set)."""
+        if self.opt.stats_file is None:
+            return
+        try:
+            Path(self.opt.stats_file).write_text(json.dumps(self.run_stats(), indent=1))
+        except OSError as exc:
+            log.error("could not write stats file %s: %s", self.opt.stats_file, exc)
