@@ -157,23 +157,15 @@ def open_core_session(mode: str, connect: list[str], listen: list[str], config_f
     return zenoh.open(conf)
 
 
-def build(settings, args: argparse.Namespace):
-    """(acquisition, board, options, designed geometry) from the settings (no I/O besides reading files)."""
+def _limits(settings, period_ns: int):
+    """The per-tick checks' limits from the settings (rig.encoder, core)."""
     import numpy as np
 
-    from ..config import load_geometry
-    from ..fpga.client import BoardClient
-    from ..kinematics.ik import lengths_from_pose
-    from ..kinematics.pose import NOMINAL_POSE
-    from .acquisition import Acquisition, ActiveCalibration, Limits, warm_up
-    from .commands import CommandError, check_geometry
-    from .runtime import CoreOptions
+    from .acquisition import Limits
 
     core = settings.core
     enc = settings.rig.encoder
-    period_ns = int(round(1e9 / core.rate_hz))
-    designed = load_geometry(settings.rig.designed_geometry).with_name("designed")
-    limits = Limits(
+    return Limits(
         counts_per_mm=enc.counts_per_mm,
         min_length_mm=enc.min_length_mm,
         max_length_mm=enc.max_length_mm,
@@ -186,6 +178,14 @@ def build(settings, args: argparse.Namespace):
         max_angular_speed_rad_s=float(np.radians(core.max_angular_speed_deg_s)),
         late_threshold_ns=period_ns // 2,
     )
+
+
+def _calibration(settings, args: argparse.Namespace, limits, designed):
+    """The calibration to start with: ``--calibration``, else the store's active one, else the designed geometry."""
+    from ..config import load_geometry
+    from .acquisition import ActiveCalibration
+    from .commands import CommandError, check_geometry
+
     if args.calibration:
         try:
             geometry = load_geometry(args.calibration)
@@ -193,25 +193,23 @@ def build(settings, args: argparse.Namespace):
         except (ValueError, CommandError) as exc:
             raise SystemExit(f"stringpose core: calibration {args.calibration} is not usable: {exc}") from None
         cal_id = args.calibration_id or geometry.name
-        cal = ActiveCalibration.from_geometry(cal_id, geometry.with_name(cal_id), uncalibrated=False)
-    else:
-        cal = _active_calibration_from_store(settings, limits) or ActiveCalibration.from_geometry(
-            "designed", designed, uncalibrated=True
-        )
-    cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
-    warm_up()
-    offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
-    acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
-    # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
+        return ActiveCalibration.from_geometry(cal_id, geometry.with_name(cal_id), uncalibrated=False)
+    return _active_calibration_from_store(settings, limits) or ActiveCalibration.from_geometry(
+        "designed", designed, uncalibrated=True
+    )
+
+
+def _options(settings, args: argparse.Namespace, read_timeout_ms: float):
+    from .runtime import CoreOptions
+
+    core = settings.core
     b = settings.board
-    read_timeout_ms = min(b.timeout_ms, max(0.85 * period_ns / 1e6, 0.3))
-    board = BoardClient.from_config(b, timeout_ms=read_timeout_ms, retries=0, reset_silence_ms=core.outage_unhome_ms)
-    opts = CoreOptions(
+    return CoreOptions(
         rig=settings.rig.id,
         rate_hz=core.rate_hz,
         status_rate_hz=core.status_rate_hz,
         publish_counts=core.publish_counts,
-        range_mm=enc.range_mm,
+        range_mm=settings.rig.encoder.range_mm,
         outage_unhome_ms=core.outage_unhome_ms,
         unverified_outage_unhome_ms=core.unverified_outage_unhome_ms,
         identify_timeout_ms=b.timeout_ms,
@@ -223,10 +221,33 @@ def build(settings, args: argparse.Namespace):
         duration_s=args.duration,
         config_snapshot=settings.model_dump(mode="json"),
         homing_extra_reads=core.homing_extra_reads,
-        index_spacing_counts=enc.index_spacing_counts,
+        index_spacing_counts=settings.rig.encoder.index_spacing_counts,
         history_samples=core.pose_history_samples,
     )
-    return acq, board, opts, designed
+
+
+def build(settings, args: argparse.Namespace):
+    """(acquisition, board, options, designed geometry) from the settings (no I/O besides reading files)."""
+    from ..config import load_geometry
+    from ..fpga.client import BoardClient
+    from ..kinematics.ik import lengths_from_pose
+    from ..kinematics.pose import NOMINAL_POSE
+    from .acquisition import Acquisition, warm_up
+
+    core = settings.core
+    period_ns = int(round(1e9 / core.rate_hz))
+    designed = load_geometry(settings.rig.designed_geometry).with_name("designed")
+    limits = _limits(settings, period_ns)
+    cal = _calibration(settings, args, limits, designed)
+    cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
+    warm_up()
+    offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
+    acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
+    # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
+    b = settings.board
+    read_timeout_ms = min(b.timeout_ms, max(0.85 * period_ns / 1e6, 0.3))
+    board = BoardClient.from_config(b, timeout_ms=read_timeout_ms, retries=0, reset_silence_ms=core.outage_unhome_ms)
+    return acq, board, _options(settings, args, read_timeout_ms), designed
 
 
 def main(args: argparse.Namespace) -> int:
