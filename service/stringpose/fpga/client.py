@@ -126,6 +126,20 @@ class _Board:
             regs.append(v)
         return board_info(self.node, f"{self.addr[0]}:{self.addr[1]}", *regs, index_mode)  # type: ignore[arg-type]
 
+    async def recheck(self, read_quadlet: Callable[..., Awaitable[int | None]], timeout_s: float, retries: int,
+                      index_mode: str) -> str | None:
+        """After a long silence: identify again -> why the board is another one now (a reset), None when it is the
+        same or does not answer."""
+        old = self.info
+        try:
+            new = await self.identify(read_quadlet, timeout_s, retries, index_mode)
+        except (BoardError, BoardConfigError):
+            return None
+        if not identity_changed(old, new):
+            return None
+        self.info = new
+        return f"board identity changed after a silence: {old} -> {new}"
+
     def prepare(self, channels: Sequence[int], reset_sentinel: bool, read_mode: str, noforward: bool) -> None:
         """After identify (``info``): check the channel map, choose the sentinel's channel, plan the block reads."""
         info = self.info
@@ -209,12 +223,11 @@ class _BlockReader:
             unwrap.forget(legs)  # restart the unwrapping at the board's values
         elif verdict == _GLITCH:
             self.stats["sentinel_glitches"] += 1
-        n_big = unwrap.jumps(legs, pos, seq)
+        n_big = unwrap.update(legs, pos, seq, at_power_up)
         reset = False
-        if n_big:
+        if n_big:  # rare: was it the board restarting? (the unwrap asked the same)
             self.stats["jumps"] += n_big
             reset = at_power_up(legs, pos)
-        unwrap.apply(legs, pos, reset)
         silent = b.silence.reply(time.monotonic())
         if verdict == _LOST:
             res.sentinel_lost = True
@@ -326,7 +339,6 @@ class BoardClient:
         self._reader = _BlockReader(self._transport, directions, max_step_counts, self._boards[0],
                                     self.timestamp_check, self._mark_reset,
                                     lambda b: self._spawn(self._recheck_identity(b)))
-        self._unwrap = self._reader.unwrap
         self._sentinels = ResetSentinels([(b.node, b.sentinel) for b in self._boards], self.read_quadlet,
                                          self.write_quadlet)
 
@@ -402,7 +414,8 @@ class BoardClient:
         Raises BoardError if a board does not answer, BoardConfigError if the map does not fit the board."""
         self._require_open()
         for b in self._boards:
-            b.info = await self._identify_board(b, timeout_s, retries)
+            b.info = await b.identify(self.read_quadlet, self.timeout_s if timeout_s is None else timeout_s,
+                                      self.retries if retries is None else retries, self.index_mode)
             b.prepare(self.channels, self.reset_sentinel, self.read_mode, self.noforward)
         self._identified = True
         self._stats["identify"] += 1
@@ -462,7 +475,7 @@ class BoardClient:
             raise BoardConfigError(f"preload of leg {leg_index}: {exc}") from None
         node = self.leg_nodes[leg_index]
         addr = reg.address(self.channels[leg_index], reg.OFF_ENC_LOAD)
-        self._unwrap.preloaded(leg_index, self._transport.send_seq)
+        self._reader.unwrap.preloaded(leg_index, self._transport.send_seq)
         await self.write_quadlet(node, addr, payload)
 
     async def read_latches(self, timeout_s: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
@@ -547,10 +560,6 @@ class BoardClient:
         b = self._board_by_node.get(node)
         return b.addr if b is not None else self._boards[0].addr
 
-    def _identify_board(self, b: _Board, timeout_s: float | None = None, retries: int | None = None):
-        return b.identify(self.read_quadlet, self.timeout_s if timeout_s is None else timeout_s,
-                          self.retries if retries is None else retries, self.index_mode)
-
     def _mark_reset(self, b: _Board, reason: str, res: BlockRead | None) -> None:
         self._stats["resets"] += 1
         if res is not None:
@@ -566,16 +575,10 @@ class BoardClient:
 
     async def _recheck_identity(self, b: _Board) -> None:
         """After a long silence: re-identify; a changed identity is a reset."""
-        old = b.info
-        try:
-            new = await self._identify_board(b)
-        except (BoardError, BoardConfigError):
-            return
-        if identity_changed(old, new):
-            b.info = new
-            self._unwrap.forget(b.legs)
-            self._mark_reset(b, f"board identity changed after a silence: {old} -> {new}", None)
-
+        why = await b.recheck(self.read_quadlet, self.timeout_s, self.retries, self.index_mode)
+        if why is not None:
+            self._reader.unwrap.forget(b.legs)
+            self._mark_reset(b, why, None)
 
 def _params_from_config(board: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
     params: dict[str, Any] = dict(host=board.host, port=board.port, node=board.node, timeout_ms=board.timeout_ms,

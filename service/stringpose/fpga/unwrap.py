@@ -8,16 +8,16 @@ exactly 2^23 (a flipped bit 23: replies carry no CRC) would otherwise unwrap as 
 2^24 off for good. A leg restarts at the board's value when it has no reference yet, after a preload (only from
 the first reading whose request followed the write: ``preloaded``), or when the caller says the board was reset.
 
-Pure: no I/O, no clock; one reading's legs in two passes (:meth:`CountUnwrapper.jumps`, then
-:meth:`CountUnwrapper.apply`) so that the caller can decide between them whether the reading is a board reset
-(``stringpose.fpga.reset_detect``). The state is in the board's sign; ``out``, the reading's counts, in each leg's
+Pure: no I/O, no clock; one reading's legs in two passes (:meth:`CountUnwrapper.update`): the steps, then -- once
+the caller's rule (``stringpose.fpga.reset_detect.at_power_up``) has said whether a reading with a jump is a board
+reset -- the advance. The state is in the board's sign; ``out``, the reading's counts, in each leg's
 (``directions``: +1 when a longer string counts up). Plain Python lists: six scalars per read are cheaper as ints
 than as numpy operations.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 __all__ = ["CountUnwrapper", "wrap_step"]
 
@@ -48,8 +48,8 @@ class CountUnwrapper:
         self.pend: list[tuple[int, int] | None] = [None] * n_legs  # (position, counts) of an unconfirmed jump
         self.have = [False] * n_legs
         self.preload_seq = [-1] * n_legs
-        self._step = [0] * n_legs  # this reading's steps (first pass)
-        self._restart = [False] * n_legs  # this reading restarts the leg at the board's value (first pass)
+        # this reading's steps (first pass of update); None: the leg restarts at the board's value
+        self._step: list[int | None] = [0] * n_legs
 
     def forget(self, legs: Sequence[int]) -> None:
         """Restart these legs at the board's values on their next reading (the board restarted its counters)."""
@@ -62,38 +62,31 @@ class CountUnwrapper:
         self.preload_seq[leg] = send_seq
         self.have[leg] = False
 
-    def jumps(self, legs: Sequence[int], pos: Sequence[int], seq: int) -> int:
-        """First pass over one reading (``pos[leg]``: signed 24-bit positions; ``seq``: the send sequence number when
-        its request went out) -> how many of ``legs`` jumped more than ``max_step`` counts."""
-        raw, have, pseq, step, restart = self.raw, self.have, self.preload_seq, self._step, self._restart
+    def update(self, legs: Sequence[int], pos: Sequence[int], seq: int,
+               is_reset: Callable[[Sequence[int], Sequence[int]], bool]) -> int:
+        """Advance ``legs`` to one reading (``pos[leg]``: signed 24-bit positions; ``seq``: the send sequence number
+        when its request went out) -> how many legs jumped more than ``max_step`` counts. When some did,
+        ``is_reset(legs, pos)`` decides whether the board restarted: then every leg restarts at its value. Legs still
+        waiting for their preload keep their old unwrap."""
+        raw, cont, out, pend, have, dirs = self.raw, self.cont, self.out, self.pend, self.have, self.dirs
+        step, pseq = self._step, self.preload_seq
         hi = self.max_step
         lo = -hi
         n_big = 0
-        for leg in legs:
+        for leg in legs:  # first pass: the steps
             p = pos[leg]
             if have[leg]:
                 s = ((p - raw[leg] + _HALF) & _MASK24) - _HALF
                 if s > hi or s < lo:
                     n_big += 1
                 step[leg] = s
-                restart[leg] = False
-            else:
-                # restart at the board's value, unless a preload was sent after this read's request
-                step[leg] = 0
-                restart[leg] = pseq[leg] < seq
-        return n_big
-
-    def apply(self, legs: Sequence[int], pos: Sequence[int], reset: bool) -> None:
-        """Second pass: advance ``legs`` to this reading; ``reset``: the board restarted, every leg restarts at its
-        value. Legs still waiting for their preload keep their old unwrap."""
-        raw, cont, out, pend, have, dirs = self.raw, self.cont, self.out, self.pend, self.have, self.dirs
-        step, restart = self._step, self._restart
-        hi = self.max_step
-        lo = -hi
-        for leg in legs:
+            else:  # restart at the board's value (None), unless a preload was sent after this read's request (0)
+                step[leg] = None if pseq[leg] < seq else 0
+        reset = n_big > 0 and is_reset(legs, pos)
+        for leg in legs:  # second pass: advance
             p = pos[leg]
             s = step[leg]
-            if reset or restart[leg]:
+            if reset or s is None:
                 cont[leg] = p
                 have[leg] = True
                 pend[leg] = None
@@ -112,6 +105,7 @@ class CountUnwrapper:
                 pend[leg] = None
             raw[leg] = p
             out[leg] = cont[leg] * dirs[leg]
+        return n_big
 
     def unwrap_near(self, leg: int, pos: int) -> int:
         """A position of ``leg`` read elsewhere (an index latch) -> continuous counts in leg sign, unwrapped against
