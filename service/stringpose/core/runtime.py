@@ -205,7 +205,17 @@ class Core:
             t_put = time.monotonic_ns()
             if self._record is not None:
                 self._record(acq.last.seq, payload)
-            self._read_done(block, t_sent, t_resume, t_built, t_put)
+            if block.ok:
+                t_reply = block.t_mono_ns
+                tel.work_hist.add(t_put - t_reply)
+                tel.resume_hist.add(t_resume - t_reply)
+                tel.build_hist.add(t_built - t_resume)
+                tel.put_hist.add(t_put - t_built)
+                tel.rtt_hist.add(t_reply - t_sent)
+                link.fail_streak = 0
+                link.last_ok_mono_ns = t_reply
+            else:
+                link.read_failed(block)
         else:
             t_put = self._tick_without_read(tick)
         # ---- slack work
@@ -222,22 +232,6 @@ class Core:
         while self._jobs:
             await self._run_job(self._jobs.popleft())
         self._tick_ends(tick, t_put)
-
-    def _read_done(self, block: BlockRead, t_sent: int, t_resume: int, t_built: int, t_put: int) -> None:
-        """After the put of a tick that read: its timings, and the board link's view of the read."""
-        link = self.link
-        if block.ok:
-            tel = self.telemetry
-            t_reply = block.t_mono_ns
-            tel.work_hist.add(t_put - t_reply)
-            tel.resume_hist.add(t_resume - t_reply)
-            tel.build_hist.add(t_built - t_resume)
-            tel.put_hist.add(t_put - t_built)
-            tel.rtt_hist.add(t_reply - t_sent)
-            link.fail_streak = 0
-            link.last_ok_mono_ns = t_reply
-        else:
-            link.read_failed(block)
 
     def _tick_without_read(self, tick: Tick) -> int:
         """A tick while the link is not ok: a flagged sample (NOT_CONNECTED or UNUSABLE), and identify when due."""
