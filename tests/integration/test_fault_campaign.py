@@ -64,6 +64,18 @@ F = Flags
 READ_FAILURE = F.BOARD_TIMEOUT | F.BOARD_ERROR
 INVALIDATING = int(INVALIDATING_FLAGS)
 STRING_FAULT = F.LENGTH_JUMP | F.LENGTH_OUT_OF_RANGE | F.OUT_OF_WORKSPACE | F.FK_NOT_CONVERGED
+# what FK makes of lengths that are wrong: on a sample whose readings are flagged wrong (LENGTH_JUMP,
+# LENGTH_OUT_OF_RANGE), these follow from that flag and are explained by it
+FK_RESULT = F.FK_NOT_CONVERGED | F.OUT_OF_WORKSPACE | F.NEAR_SINGULAR | F.AMBIGUOUS
+BAD_READING = F.LENGTH_JUMP | F.LENGTH_OUT_OF_RANGE
+
+
+def _unexplained_bits(flags: int, explained: int) -> int:
+    """The invalidating flags of a sample that neither the fault nor a bad reading it caused explain."""
+    bits = flags & INVALIDATING & ~explained
+    if flags & BAD_READING & explained:
+        bits &= ~int(FK_RESULT)
+    return bits
 
 
 @dataclass(frozen=True)
@@ -321,7 +333,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     with_expected = [s for s in window if s.flags & expect] if expect else []
     # invalidating flags neither the fault nor a loaded host's background read timeouts explain
     explained = expect | case.allowed | F.BOARD_TIMEOUT
-    unexplained = [s for s in affected if s.flags & INVALIDATING & ~explained]
+    unexplained = [s for s in affected if _unexplained_bits(s.flags, explained)]
     background = [s for s in affected if not s.flags & (expect | case.allowed)]
     first = first_at_or_after(samples, t_ack, lambda s: bool(s.flags & expect)) if expect else None
     seqs = [s.seq for s in samples]
