@@ -141,6 +141,30 @@ def test_a_valid_pose_after_a_gap_is_the_truth(u, d, gap, geometry):
     _check(s, after, f"after a gap of {gap} ticks ({geometry})")
 
 
+@SETTINGS
+@given(u=units6, seed=units6, nominal=st.booleans(), geometry=st.sampled_from(sorted(GEOMETRIES)))
+def test_a_helmet_just_outside_the_workspace_is_never_valid(u, seed, nominal, geometry):
+    """A true pose outside the workspace but within the search's margins (0.5 mm, 5 deg) -- a head turned a little
+    past the limit -- is never published as a VALID pose inside it (its other solution)."""
+    from stringpose.kinematics import uniqueness as uq
+
+    r_t = MAX_T + uq.SEARCH_MARGIN_MM
+    r_r = MAX_R + uq.SEARCH_MARGIN_RAD
+    t = u[:3] * r_t
+    if np.linalg.norm(t) > r_t:
+        t = t * (r_t / np.linalg.norm(t)) * 0.999
+    truth = np.r_[t, u[3:] * r_r]
+    # push one angle into the band beyond the limit (the translation band is thin)
+    k = 3 + int(np.argmax(np.abs(u[3:])))
+    band = MAX_R + (0.05 + 0.9 * abs(u[k])) * uq.SEARCH_MARGIN_RAD
+    truth[k] = math.copysign(band, u[k] if u[k] != 0 else 1.0)
+    rig = _Rig(GEOMETRIES[geometry])
+    if not nominal:
+        rig.set_last_pose(_in_workspace(seed))
+    s = rig.tick(truth)
+    assert not s.valid, (truth.tolist(), s.flags, _eps_mm(s, truth))
+
+
 def test_the_properties_were_not_vacuous():
     """Most of the cases above gave a valid sample (the assertions were exercised, not skipped)."""
     for name, (n, valid) in _stats.items():
