@@ -274,3 +274,76 @@ def encode_map(m: dict[str, Any]) -> bytes:
 
 def decode_map(payload: bytes | bytearray | memoryview, kind: str = "message") -> dict[str, Any]:
     return _unpack_map(payload, kind)
+
+
+# ---------------------------------------------------------------- core commands (queryables cmd/<verb>)
+# The control plane builds these, the core parses them (stringpose.core.commands, which also validates the values
+# and refuses unknown fields). On the wire each is a msgpack map with the wire version (``encode_map``); a field
+# left at None is not sent. ``from_map`` takes the known fields as they came, without checking their types: the
+# core's parser says what is wrong with a value.
+class _Command:
+    """A core command's payload: ``to_map()`` / ``encode()`` to send it, ``from_map()`` / ``decode()`` to read it."""
+
+    VERB = ""
+
+    def to_map(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}  # type: ignore[call-overload]
+
+    def encode(self) -> bytes:
+        return encode_map(self.to_map())
+
+    @classmethod
+    def fields(cls) -> set[str]:
+        return set(cls.__dataclass_fields__)  # type: ignore[attr-defined]
+
+    @classmethod
+    def from_map(cls, m: dict[str, Any]):
+        return cls(**{k: m[k] for k in cls.fields() if k in m})
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview):
+        return cls.from_map(_unpack_map(payload, cls.VERB))
+
+
+@dataclass(frozen=True)
+class ActivateCalibrationCommand(_Command):
+    """``cmd/activate_calibration``: run calibration ``id``; ``geometry`` ``{name, legs: [6 x {B_mm, H_mm, dL_mm}]}``
+    is left out only for the designed geometry (id ``designed``)."""
+
+    VERB = "activate_calibration"
+    id: Any = None
+    geometry: Any = None
+
+
+@dataclass(frozen=True)
+class HomingCommand(_Command):
+    """``cmd/homing``: ``action`` enter | leave | set_offsets | clear; set_offsets carries the six
+    ``offsets_counts`` (absolute = board count + offset) and, when homing armed one, the board's ``reset_sentinel``."""
+
+    VERB = "homing"
+    action: Any = None
+    offsets_counts: Any = None
+    reset_sentinel: Any = None
+
+    def to_map(self) -> dict[str, Any]:
+        m = super().to_map()
+        if "offsets_counts" in m:
+            m["offsets_counts"] = list(m["offsets_counts"])
+        return m
+
+
+@dataclass(frozen=True)
+class TareCommand(_Command):
+    """``cmd/tare``: ``action`` set (the latest valid pose becomes the zero) | clear."""
+
+    VERB = "tare"
+    action: Any = None
+
+
+@dataclass(frozen=True)
+class CountersCommand(_Command):
+    """``cmd/counters``: the raw counts, loop counters and board facts; ``latches`` false skips the index-latch
+    read (default true)."""
+
+    VERB = "counters"
+    latches: Any = None

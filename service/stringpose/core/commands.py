@@ -34,7 +34,13 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from stringpose_client.messages import WIRE_VERSION
+from stringpose_client.messages import (
+    WIRE_VERSION,
+    ActivateCalibrationCommand,
+    CountersCommand,
+    HomingCommand,
+    TareCommand,
+)
 
 from ..config import GeometryFile
 from ..kinematics.fk import ForwardKinematics
@@ -152,14 +158,15 @@ def activate_calibration_steps(
 ) -> Generator[None, None, CalibrationRequest]:
     """Validate an activate_calibration payload step by step (yields between steps); returns the request or
     raises CommandError."""
-    verb = "activate_calibration"
-    _only_keys(m, {"id", "geometry"}, verb)
-    cal_id = m.get("id")
+    verb = ActivateCalibrationCommand.VERB
+    _only_keys(m, ActivateCalibrationCommand.fields(), verb)
+    cmd = ActivateCalibrationCommand.from_map(m)
+    cal_id = cmd.id
     if not isinstance(cal_id, str) or not cal_id or len(cal_id) > MAX_ID_LEN or not cal_id.isprintable():
         raise CommandError(
             f"{verb}: id must be a non-empty printable string of at most {MAX_ID_LEN} characters, got {cal_id!r}"
         )
-    g = m.get("geometry")
+    g = cmd.geometry
     if g is None:
         if cal_id == DESIGNED_ID:
             return CalibrationRequest(DESIGNED_ID, designed.with_name(DESIGNED_ID), True)
@@ -192,24 +199,23 @@ def apply_calibration(acq: Acquisition, req: CalibrationRequest, prepared: Activ
 
 
 # ---------------------------------------------------------------- homing
-@dataclass(frozen=True)
-class HomingRequest:
-    action: str
-    offsets_counts: tuple[int, ...] | None = None
-    reset_sentinel: int | None = None  # set_offsets: the marker armed when homing began (see core.runtime)
+# a parsed homing command: the wire type, its values checked (set_offsets: offsets_counts a tuple of 6 ints;
+# reset_sentinel the marker armed when homing began, see core.runtime)
+HomingRequest = HomingCommand
 
 
 HOMING_ACTIONS = ("enter", "leave", "set_offsets", "clear")
 
 
 def parse_homing(m: dict[str, Any]) -> HomingRequest:
-    verb = "homing"
-    _only_keys(m, {"action", "offsets_counts", "reset_sentinel"}, verb)
-    action = m.get("action")
+    verb = HomingCommand.VERB
+    _only_keys(m, HomingCommand.fields(), verb)
+    cmd = HomingCommand.from_map(m)
+    action = cmd.action
     if action not in HOMING_ACTIONS:
         raise CommandError(f"{verb}: action must be one of {list(HOMING_ACTIONS)}, got {action!r}")
-    off = m.get("offsets_counts")
-    marker = m.get("reset_sentinel")
+    off = cmd.offsets_counts
+    marker = cmd.reset_sentinel
     if action != "set_offsets":
         if off is not None or marker is not None:
             raise CommandError(
@@ -270,8 +276,8 @@ def apply_homing(acq: Acquisition, req: HomingRequest, range_mm: float = 200.0) 
 
 # ---------------------------------------------------------------- tare
 def parse_tare(m: dict[str, Any]) -> str:
-    _only_keys(m, {"action"}, "tare")
-    action = m.get("action")
+    _only_keys(m, TareCommand.fields(), TareCommand.VERB)
+    action = TareCommand.from_map(m).action
     if action not in ("set", "clear"):
         raise CommandError(f"tare: action must be 'set' or 'clear', got {action!r}")
     return action
@@ -294,8 +300,9 @@ def apply_tare(acq: Acquisition, action: str) -> dict:
 
 # ---------------------------------------------------------------- counters
 def parse_counters(m: dict[str, Any]) -> bool:
-    _only_keys(m, {"latches"}, "counters")
-    latches = m.get("latches", True)
+    _only_keys(m, CountersCommand.fields(), CountersCommand.VERB)
+    latches = CountersCommand.from_map(m).latches
+    latches = True if latches is None and "latches" not in m else latches
     if not isinstance(latches, bool):
         raise CommandError(f"counters: latches must be true or false, got {latches!r}")
     return latches
