@@ -1,0 +1,186 @@
+"""Calibration jobs: measure a plan through the positioner, or take an uploaded dataset, solve per-leg
+Gauss-Newton off the event loop, store the result (and activate it when asked).
+
+The calibration store (``calibration.store.CalibrationStore``: versioned records, each with its dataset, and the
+active pointer) is the one place calibration data lives; this module is the only writer of new records.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..calibration.store import dataset_sha256
+from ..kinematics.geometry import Geometry
+from .errors import BadInput, Conflict, CoreRefused, CoreUnavailable, JobFailed, PositionerUnavailable
+from .jobs import Job, finite
+from .models import CalibrationRequest, Dataset, PlanSpec
+
+if TYPE_CHECKING:
+    from .service import RigService
+
+
+class CalibrationJobs:
+    """Starts calibration jobs for one rig (the guards a calibration needs) and runs them."""
+
+    def __init__(self, svc: RigService) -> None:
+        self.svc = svc
+
+    def start(self, req: CalibrationRequest) -> Job:
+        """A dataset is solved even when the core is down (not while homing); a plan needs a homed, idle rig and a
+        positioner. Bad input (unknown initial geometry, another rig's dataset) fails before a job exists."""
+        svc = self.svc
+        initial = svc.store.get(req.initial)  # 404 for an unknown initial geometry, before a job exists
+        if req.dataset is not None:
+            if req.dataset.rig_id is not None and req.dataset.rig_id != svc.rig_id:
+                raise BadInput(
+                    f"the dataset was recorded on rig {req.dataset.rig_id!r}, this API serves rig {svc.rig_id!r}"
+                )
+            busy = svc.jobs.running(svc.rig_id)
+            if busy is not None and busy.kind == "homing":
+                raise Conflict(f"homing job {busy.id} is running; no calibration while homing")
+            return svc.jobs.submit(
+                "calibration",
+                svc.rig_id,
+                lambda job: self._dataset_job(job, req, initial.id),
+                {"source": "dataset", "n_poses": len(req.dataset.poses), "initial": initial.id},
+            )
+        svc.require_core()
+        svc.require_idle_homed("a calibration")
+        if svc.positioner.name == "none":
+            raise PositionerUnavailable(
+                "no positioner is configured (api.positioner = 'none'); upload a recorded dataset instead"
+            )
+        poses = plan_poses(req.plan)
+        return svc.jobs.submit(
+            "calibration",
+            svc.rig_id,
+            lambda job: self._plan_job(job, req, poses, initial.id),
+            {"source": "plan", "n_poses": int(len(poses)), "initial": initial.id, "plan": req.plan.model_dump()},
+        )
+
+    async def _plan_job(self, job: Job, req: CalibrationRequest, poses: np.ndarray, initial_id: str) -> dict[str, Any]:
+        epoch = self.svc.require_core()
+        measurer = self.svc.measurer()
+        acq = req.plan.acquisition
+        n = len(poses)
+        job.progress(0, n, "moving to the nominal pose to register the robot")
+        reg = await measurer.register_at_nominal(epoch, acq)
+        try:
+            meas = await measurer.measure_all(job, epoch, reg, poses, acq, "waypoint")
+        finally:
+            await measurer.back_to_nominal(acq)
+        L = np.array([m.raw_lengths_mm for m in meas])
+        X = np.array([m.pose_ring for m in meas])
+        dataset = {
+            "raw_lengths_mm": L.tolist(),
+            "poses": X.tolist(),
+            "commanded_poses": np.asarray(poses).tolist(),
+            "raw_std_mm": [m.raw_std_mm.tolist() for m in meas],
+            "samples_per_pose": acq.samples,
+            "registration": reg.to_dict(),
+        }
+        job.progress(n, n, "solving")
+        return await self._solve_and_store(job, L, X, dataset, "plan", initial_id, req)
+
+    async def _dataset_job(self, job: Job, req: CalibrationRequest, initial_id: str) -> dict[str, Any]:
+        L, X = req.dataset.arrays()
+        job.progress(0, 1, "solving")
+        dataset = {**req.dataset.canonical(), "note": req.dataset.note}
+        return await self._solve_and_store(job, L, X, dataset, "dataset", initial_id, req)
+
+    async def _solve_and_store(
+        self,
+        job: Job,
+        L: np.ndarray,
+        X: np.ndarray,
+        dataset: dict,
+        source: str,
+        initial_id: str,
+        req: CalibrationRequest,
+    ) -> dict[str, Any]:
+        svc = self.svc
+        initial = svc.geometry_of(initial_id)
+        loop = asyncio.get_running_loop()
+        try:
+            report, geometry = await loop.run_in_executor(None, solve_calibration, L, X, initial, req.holdout_every)
+        except ValueError as exc:
+            raise JobFailed(f"the calibration could not be solved: {exc}") from None
+        digest = dataset_sha256(dataset)
+        rec = svc.store.add(geometry, report, dataset_hash=digest, source=source, note=req.note, dataset=dataset)
+        result = {"calibration_id": rec.id, "dataset_sha256": digest, "n_poses": int(len(L)), **report}
+        if req.activate:
+            try:
+                result["activation"] = await svc.activate(rec.id, by=f"job {job.id}")
+            except (CoreUnavailable, CoreRefused) as exc:
+                result["activation"] = {"error": str(exc)}
+        job.progress(1, 1, f"stored as {rec.id}")
+        return result
+
+
+def plan_poses(plan: PlanSpec) -> np.ndarray:
+    """(N, 6) ring-frame waypoints of a plan."""
+    if plan.kind == "waypoints":
+        return np.asarray(plan.waypoints, dtype=float)
+    from ..calibration.plans import calibration_plan
+
+    p = calibration_plan(
+        plan.seed,
+        spacing_mm=plan.spacing_mm,
+        radius_mm=plan.radius_mm,
+        passes=plan.rotation_sets + 1,
+        rotation_sigma_deg=plan.rotation_sigma_deg,
+        rotation_per=plan.rotation_per,
+    )
+    return p.poses
+
+
+def solve_calibration(
+    L: np.ndarray, X: np.ndarray, initial: Geometry, holdout_every: int
+) -> tuple[dict[str, Any], Geometry]:
+    """Fit on all but every ``holdout_every``-th pose, validate on those -> (report, geometry). Off the loop."""
+    from ..calibration.gauss_newton import CalibrationInputError, calibrate, validate
+
+    n = len(L)
+    held = np.zeros(n, dtype=bool)
+    held[holdout_every - 1 :: holdout_every] = True
+    try:
+        res = calibrate(L[~held], X[~held], initial)
+        v_cal = validate(res.geometry, L[held], X[held])
+        v_init = validate(initial.with_name("initial"), L[held], X[held]) if held.any() else None
+    except CalibrationInputError as exc:
+        raise ValueError(str(exc)) from None
+    if not res.converged:
+        bad = [leg.leg for leg in res.legs if not leg.converged]
+        raise ValueError(f"Gauss-Newton did not converge for leg(s) {bad}; check the dataset")
+    d = res.to_dict()
+    report = {
+        "kind": "per-leg Gauss-Newton",
+        "initial": initial.name,
+        "n_fit": int((~held).sum()),
+        "n_holdout": int(held.sum()),
+        "holdout_every": holdout_every,
+        "parameters": [
+            {
+                "leg": leg["leg"],
+                "B_mm": leg["B_mm"],
+                "H_mm": leg["H_mm"],
+                "dL_mm": leg["dL_mm"],
+                "std_errors": leg["std_errors"],
+            }
+            for leg in d["legs"]
+        ],  # fmt: skip
+        "legs": d["legs"],
+        "converged": d["converged"],
+        "elapsed_ms": d["elapsed_ms"],
+        "rotation_spread_deg": d["rotation_spread_deg"],
+        "translation_spread_mm": d["translation_spread_mm"],
+        "validation": {"calibrated": v_cal.to_dict(), "initial": None if v_init is None else v_init.to_dict()},
+    }
+    return finite(report), res.geometry
+
+
+def dataset_model_from_arrays(L: np.ndarray, X: np.ndarray) -> Dataset:
+    return Dataset(raw_lengths_mm=np.asarray(L).tolist(), poses=np.asarray(X).tolist())

@@ -1,0 +1,150 @@
+"""The evaluation job (the paper's accuracy test through the positioner) and the stored evaluation reports.
+
+The job measures the nominal pose and the translation / rotation test sets, computes the report off the event
+loop (``evaluation.evaluation_report``: batch FK with the calibrated and the designed geometry) and stores it;
+``EvaluationStore`` is where those reports live.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..calibration.store import DESIGNED_ID, replace_file_atomic
+from ..config import Settings
+from ..kinematics.geometry import Geometry
+from .errors import Conflict, JobFailed, NotFound, PositionerUnavailable
+from .evaluation import evaluation_report
+from .jobs import Job, finite
+from .measuring import Measurer
+from .models import EvaluationRequest
+from .positioning import Registration
+
+if TYPE_CHECKING:
+    from .service import RigService
+
+
+class EvaluationStore:
+    """The rig's evaluation reports, ``<state_dir>/<rig>/evaluations/<job id>.json`` (written atomically)."""
+
+    def __init__(self, rig_dir: Path, rig_id: str) -> None:
+        self.rig_id = rig_id
+        self.dir = Path(rig_dir) / "evaluations"
+        self.dir.mkdir(parents=True, exist_ok=True)
+
+    def save(self, eval_id: str, report: dict[str, Any]) -> None:
+        replace_file_atomic(self.dir / f"{eval_id}.json", json.dumps(report, allow_nan=False).encode())
+
+    def get(self, eval_id: str) -> dict[str, Any]:
+        """The report; NotFound for an unknown id (and for one that is not a job id, so no path escapes)."""
+        if not eval_id.replace("-", "").isalnum():
+            raise NotFound(f"no evaluation {eval_id!r}")
+        try:
+            return json.loads((self.dir / f"{eval_id}.json").read_bytes())
+        except FileNotFoundError:
+            raise NotFound(
+                f"no evaluation {eval_id!r} for rig {self.rig_id!r}; GET /api/v1/evaluations lists them"
+            ) from None
+
+    def ids(self) -> list[str]:
+        return sorted(p.stem for p in self.dir.glob("*.json") if not p.name.startswith("."))
+
+
+class EvaluationJobs:
+    """Starts evaluation jobs for one rig (a calibration to evaluate, a homed idle rig, a positioner) and runs them."""
+
+    def __init__(self, svc: RigService, reports: EvaluationStore) -> None:
+        self.svc = svc
+        self.reports = reports
+
+    def start(self, req: EvaluationRequest) -> Job:
+        svc = self.svc
+        cal_id = req.calibration_id or svc.store.active_id()
+        if cal_id is None:
+            raise Conflict("no calibration is active and none was given (calibration_id); activate one first")
+        svc.store.get(cal_id)  # 404
+        svc.require_core()
+        svc.require_idle_homed("an evaluation")
+        if svc.positioner.name == "none":
+            raise PositionerUnavailable("no positioner is configured (api.positioner = 'none'); cannot evaluate")
+        return svc.jobs.submit(
+            "evaluation",
+            svc.rig_id,
+            lambda job: self._job(job, req, cal_id),
+            {**req.model_dump(), "calibration_id": cal_id},
+        )
+
+    async def _job(self, job: Job, req: EvaluationRequest, cal_id: str) -> dict[str, Any]:
+        svc = self.svc
+        epoch = svc.require_core()
+        measurer = svc.measurer()
+        reg, nominal_raw, recordings = await self._measure(job, epoch, measurer, req)
+        calibrated = svc.geometry_of(cal_id)
+        designed = svc.geometry_of(DESIGNED_ID) if svc.store.exists(DESIGNED_ID) else _designed(svc.settings)
+        from ..kinematics.workspace import WorkspaceLimits
+
+        limits = WorkspaceLimits.from_settings(svc.settings)  # the test poses' regions: the core's workspace and gate
+        loop = asyncio.get_running_loop()
+        try:
+            report = await loop.run_in_executor(
+                None, evaluation_report, recordings, nominal_raw, calibrated, designed, limits
+            )
+        except ValueError as exc:
+            raise JobFailed(f"the evaluation could not be computed: {exc}") from None
+        report = finite(
+            {
+                "id": job.id,
+                "rig_id": svc.rig_id,
+                "calibration_id": cal_id,
+                "created_ns": time.time_ns(),
+                "registration": reg.to_dict(),
+                "acquisition": req.acquisition.model_dump(),
+                **report,
+            }
+        )
+        self.reports.save(job.id, report)
+        return {"evaluation_id": job.id, "calibration_id": cal_id, "summary": report["summary"]}
+
+    async def _measure(
+        self, job: Job, epoch: int, measurer: Measurer, req: EvaluationRequest
+    ) -> tuple[Registration, np.ndarray, dict[str, dict[str, np.ndarray]]]:
+        """(registration, nominal raw lengths, recordings per motion): the saved registration when it was taken
+        with this positioner (else a new one at nominal), the nominal pose, then every test pose."""
+        from ..calibration.plans import rotation_test_set, translation_test_set
+
+        acq = req.acquisition
+        radii = tuple(float(r) for r in req.shells)
+        sets = {"translation": translation_test_set(radii), "rotation": rotation_test_set(radii)}
+        sets = {k: v for k, v in sets.items() if k in req.motions}
+        total = 1 + sum(len(s.poses) for s in sets.values())
+        reg = measurer.registrations.load()
+        if reg is None or reg.positioner != measurer.positioner.name:
+            job.progress(0, total, "registering the robot at the nominal pose")
+            reg = await measurer.register_at_nominal(epoch, acq)
+        recordings: dict[str, dict[str, np.ndarray]] = {}
+        try:
+            nominal = await measurer.measure(epoch, reg, np.zeros(6), acq, "the nominal pose")
+            step = 1
+            for kind, ts in sets.items():
+                meas = await measurer.measure_all(job, epoch, reg, ts.poses, acq, f"{kind} pose", step, total)
+                step += len(ts.poses)
+                recordings[kind] = {
+                    "displacement": ts.displacement,
+                    "commanded": ts.poses,
+                    "raw_lengths_mm": np.array([m.raw_lengths_mm for m in meas]),
+                    "truth_ring": np.array([m.pose_ring for m in meas]),
+                }
+        finally:
+            await measurer.back_to_nominal(acq)
+        return reg, nominal.raw_lengths_mm, recordings
+
+
+def _designed(settings: Settings) -> Geometry:
+    from ..config import load_geometry
+
+    return load_geometry(settings.rig.designed_geometry).with_name(DESIGNED_ID)
