@@ -313,3 +313,211 @@ class WorkspaceReport(BaseModel):
     slice_grid: int | None = None
     timing_s: WorkspaceTiming = Field(description="of the computation (a cached report keeps its own)")
     cached: bool = Field(False, description="served from the cache (same geometry, workspace and query)")
+
+
+# ---------------------------------------------------------------- responses of the other routes
+# Each names the fields every response has; ``extra="allow"`` keeps whatever else the service adds (reports carry
+# nested sections whose shape belongs to calibration/ and evaluation.py), so a response model never drops a field.
+class _Open(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class Health(BaseModel):
+    """``GET /healthz``: the process is up."""
+
+    ok: bool
+    uptime_s: float | None = Field(description="since the app started; None before the lifespan ran")
+
+
+class CoreLiveness(_Open):
+    alive: bool
+    epoch: int = Field(description="times the core's liveliness token appeared")
+    liveliness_key: str
+    status_age_s: float | None
+    endpoints: list[str]
+    zenoh_connected: bool
+    zenoh_error: str | None
+
+
+class LoopStats(_Open):
+    rate_hz: float
+    target_rate_hz: float
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_max_us: float
+    missed_ticks: int
+    late_ticks: int
+    board_timeouts: int
+    board_errors: int
+    fk_failures: int
+    valid_fraction: float
+
+
+class SavedHoming(_Open):
+    """A completed homing as saved by the API (``homing.HomingState``)."""
+
+    offsets_counts: list[int]
+    homed_ns: int
+    board: dict[str, Any]
+    latch_counter: list[int] | None
+    latched_counts: list[int] | None
+    job_id: str
+    reset_sentinel: int | None
+
+
+class CalibrationState(_Open):
+    core: str | None = Field(description="the calibration the core runs")
+    store_active: str | None = Field(description="the store's active pointer (or why it is unreadable)")
+
+
+class LastSample(_Open):
+    age_s: float | None
+    seq: int
+    valid: bool
+    flags: int
+    flag_names: list[str]
+    calibration: str
+    wall_clock_age_s: float
+
+
+class RunningJob(_Open):
+    id: str
+    kind: str
+    state: str
+
+
+class PositionerState(_Open):
+    kind: str
+    error: str | None
+
+
+class StatusReport(_Open):
+    """``GET /api/v1/status``; ``core_status`` (the core's whole status message) is added once one came."""
+
+    rig_id: str
+    t_ns: int
+    core: CoreLiveness
+    board_link: str | None
+    board_info: dict[str, Any] | None
+    loop: LoopStats | None
+    homed: bool | None
+    homing_mode: bool | None
+    saved_homing: SavedHoming | None
+    calibration: CalibrationState
+    last_sample: LastSample | None
+    samples_received: int
+    job: RunningJob | None
+    positioner: PositionerState
+    resync: dict[str, Any] | None = Field(description="the latest resync after a core (re)start")
+
+
+class CoreHoming(BaseModel):
+    homed: bool
+    homing_mode: bool
+
+
+class HomingInfo(BaseModel):
+    """``GET /api/v1/homing``."""
+
+    saved: SavedHoming | None
+    core: CoreHoming | None
+
+
+class CalibrationSummary(_Open):
+    """A stored calibration record (``calibration.store.CalibrationRecord``); the list leaves its report out."""
+
+    schema_: int = Field(alias="schema")
+    id: str
+    created_at: str
+    created_ns: int
+    rig_id: str
+    dataset_sha256: str
+    source: str
+    geometry: dict[str, Any]
+    note: str
+    record_sha256: str
+
+
+class CalibrationRecordOut(CalibrationSummary):
+    report: dict[str, Any]
+
+
+class CalibrationList(BaseModel):
+    """``GET /api/v1/calibrations``."""
+
+    active: str | None
+    calibrations: list[CalibrationSummary]
+    problems: list[str] = Field(description="unreadable record files, each with what is wrong")
+
+
+class ActivePointer(_Open):
+    id: str
+    activated_at: str
+    activated_ns: int
+    history: list[dict[str, Any]]
+
+
+class ActiveCalibration(BaseModel):
+    """``GET /api/v1/calibrations/active``."""
+
+    pointer: ActivePointer
+    calibration: CalibrationRecordOut
+
+
+class StoredDataset(_Open):
+    """The dataset a calibration was solved from, as stored (a plan's also has its commanded poses, spreads and
+    registration)."""
+
+    raw_lengths_mm: list[list[float]]
+    poses: list[list[float]]
+
+
+class EvaluationList(BaseModel):
+    evaluations: list[str]
+
+
+class EvaluationReport(_Open):
+    """A stored evaluation report (``evaluation.evaluation_report`` plus what the job adds)."""
+
+    id: str
+    rig_id: str
+    calibration_id: str
+    created_ns: int
+    registration: dict[str, Any]
+    acquisition: dict[str, Any]
+    summary: dict[str, Any]
+
+
+class JobProgress(BaseModel):
+    step: int
+    total: int
+    fraction: float
+    message: str
+    eta_s: float | None
+    detail: dict[str, Any]
+
+
+class JobInfo(BaseModel):
+    """A job: its state, progress, and once done its result or error (the list leaves results out)."""
+
+    id: str
+    kind: str
+    rig_id: str
+    state: str
+    params: dict[str, Any]
+    created_ns: int
+    started_ns: int | None
+    finished_ns: int | None
+    progress: JobProgress
+    error: str | None
+    result: dict[str, Any] | None
+
+
+class JobList(BaseModel):
+    jobs: list[JobInfo]
+
+
+class CancelResponse(BaseModel):
+    id: str
+    state: str
+    cancel_requested: bool

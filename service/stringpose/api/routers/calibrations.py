@@ -7,13 +7,21 @@ from fastapi.responses import PlainTextResponse
 
 from ..datasets import csv_from_dataset, dataset_from_upload
 from ..errors import NotFound
-from ..models import CalibrationRequest
+from ..models import (
+    ActivateResponse,
+    ActiveCalibration,
+    CalibrationList,
+    CalibrationRecordOut,
+    CalibrationRequest,
+    JobRef,
+    StoredDataset,
+)
 from .deps import AUTH, Svc, job_ref
 
 router = APIRouter(prefix="/api/v1/calibrations", tags=["calibrations"])
 
 
-@router.get("", summary="every stored calibration (oldest first) and which is active")
+@router.get("", summary="every stored calibration (oldest first) and which is active", response_model=CalibrationList)
 async def list_calibrations(svc: Svc) -> dict:
     records, problems = svc.store.list()
     return {
@@ -23,7 +31,7 @@ async def list_calibrations(svc: Svc) -> dict:
     }
 
 
-@router.get("/active", summary="the active calibration (pointer and record)")
+@router.get("/active", summary="the active calibration (pointer and record)", response_model=ActiveCalibration)
 async def active_calibration(svc: Svc) -> dict:
     pointer = svc.store.active()
     if pointer is None:
@@ -31,7 +39,13 @@ async def active_calibration(svc: Svc) -> dict:
     return {"pointer": pointer, "calibration": svc.store.get(pointer["id"]).to_dict()}
 
 
-@router.post("", status_code=202, dependencies=AUTH, summary="start a calibration job: a plan or a dataset")
+@router.post(
+    "",
+    status_code=202,
+    dependencies=AUTH,
+    summary="start a calibration job: a plan or a dataset",
+    response_model=JobRef,
+)
 async def start_calibration(svc: Svc, req: CalibrationRequest) -> dict:
     return job_ref(svc.start_calibration(req))
 
@@ -41,6 +55,7 @@ async def start_calibration(svc: Svc, req: CalibrationRequest) -> dict:
     status_code=202,
     dependencies=AUTH,
     summary="upload a dataset (application/json or text/csv body) and solve it offline",
+    response_model=JobRef,
     openapi_extra={
         "requestBody": {
             "required": True,
@@ -65,12 +80,17 @@ async def upload_dataset(
     return job_ref(svc.start_calibration(req))
 
 
-@router.get("/{cal_id}", summary="one calibration: geometry, dataset hash, report")
+@router.get("/{cal_id}", summary="one calibration: geometry, dataset hash, report", response_model=CalibrationRecordOut)
 async def get_calibration(svc: Svc, cal_id: str) -> dict:
     return svc.store.get(cal_id).to_dict()
 
 
-@router.get("/{cal_id}/dataset", summary="the dataset a calibration was solved from (JSON, or CSV with ?format=csv)")
+@router.get(
+    "/{cal_id}/dataset",
+    summary="the dataset a calibration was solved from (JSON, or CSV with ?format=csv)",
+    response_model=StoredDataset,
+    responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}}},
+)
 async def get_dataset(svc: Svc, cal_id: str, format: str = Query("json", pattern="^(json|csv)$")):
     rec = svc.store.get(cal_id)
     if rec.source == "import":
@@ -81,6 +101,11 @@ async def get_dataset(svc: Svc, cal_id: str, format: str = Query("json", pattern
     return ds
 
 
-@router.post("/{cal_id}/activate", dependencies=AUTH, summary="activate a stored calibration (or roll back to one)")
+@router.post(
+    "/{cal_id}/activate",
+    dependencies=AUTH,
+    summary="activate a stored calibration (or roll back to one)",
+    response_model=ActivateResponse,
+)
 async def activate(svc: Svc, cal_id: str) -> dict:
     return await svc.activate(cal_id)

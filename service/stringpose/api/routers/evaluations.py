@@ -6,23 +6,29 @@ from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse, Response
 
 from ..evaluation import plot_png, table_text
-from ..models import EvaluationRequest
+from ..models import EvaluationList, EvaluationReport, EvaluationRequest, JobRef
 from .deps import AUTH, Svc, job_ref
 
 router = APIRouter(prefix="/api/v1/evaluations", tags=["evaluations"])
 
 
-@router.post("", status_code=202, dependencies=AUTH, summary="start an evaluation job (140 + 140 poses by default)")
+@router.post(
+    "",
+    status_code=202,
+    dependencies=AUTH,
+    summary="start an evaluation job (140 + 140 poses by default)",
+    response_model=JobRef,
+)
 async def start_evaluation(svc: Svc, req: EvaluationRequest | None = None) -> dict:
     return job_ref(svc.start_evaluation(req or EvaluationRequest()))
 
 
-@router.get("", summary="stored evaluation ids")
+@router.get("", summary="stored evaluation ids", response_model=EvaluationList)
 async def list_evaluations(svc: Svc) -> dict:
     return {"evaluations": svc.evaluations()}
 
 
-@router.get("/{eval_id}", summary="an evaluation report (JSON)")
+@router.get("/{eval_id}", summary="an evaluation report (JSON)", response_model=EvaluationReport)
 async def get_evaluation(svc: Svc, eval_id: str) -> dict:
     return svc.evaluation(eval_id)
 
@@ -33,7 +39,10 @@ async def get_table(svc: Svc, eval_id: str) -> PlainTextResponse:
 
 
 @router.get(
-    "/{eval_id}/plot.png", summary="error against displacement, before and after calibration", response_class=Response
+    "/{eval_id}/plot.png",
+    summary="error against displacement, before and after calibration",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}, "description": "a PNG"}},
 )
 async def get_plot(svc: Svc, eval_id: str) -> Response:
     import asyncio

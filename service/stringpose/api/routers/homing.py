@@ -4,19 +4,19 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..models import HomingRequest
+from ..models import HomingInfo, HomingRequest, JobRef
 from .deps import AUTH, Svc, job_ref
 
 router = APIRouter(prefix="/api/v1/homing", tags=["homing"])
 
 
-@router.post("", status_code=202, dependencies=AUTH, summary="start a homing job")
+@router.post("", status_code=202, dependencies=AUTH, summary="start a homing job", response_model=JobRef)
 async def start_homing(svc: Svc, req: HomingRequest | None = None) -> dict:
     job = svc.start_homing(req or HomingRequest(timeout_s=svc.homing_timeout_s))
     return job_ref(job)
 
 
-@router.get("", summary="saved homing and the core's homing state")
+@router.get("", summary="saved homing and the core's homing state", response_model=HomingInfo)
 async def get_homing(svc: Svc) -> dict:
     saved = svc.homing_file.load()
     st = svc.link.status

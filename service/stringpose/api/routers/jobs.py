@@ -4,17 +4,20 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Query
 
+from ..models import CancelResponse, JobInfo, JobList
 from .deps import AUTH, Svc
 
 router = APIRouter(prefix="/api/v1/jobs", tags=["jobs"])
 
 
-@router.get("", summary="all jobs since the API started (newest last)")
+@router.get("", summary="all jobs since the API started (newest last)", response_model=JobList)
 async def list_jobs(svc: Svc) -> dict:
     return {"jobs": [j.to_dict(with_result=False) for j in svc.jobs.list()]}
 
 
-@router.get("/{job_id}", summary="a job: state, progress (k of n, time left), result or error")
+@router.get(
+    "/{job_id}", summary="a job: state, progress (k of n, time left), result or error", response_model=JobInfo
+)
 async def get_job(svc: Svc, job_id: str, wait_s: float = Query(0.0, ge=0.0, le=30.0)) -> dict:
     job = svc.jobs.get(job_id)
     if wait_s > 0 and not job.done:
@@ -22,12 +25,12 @@ async def get_job(svc: Svc, job_id: str, wait_s: float = Query(0.0, ge=0.0, le=3
     return job.to_dict()
 
 
-@router.delete("/{job_id}", dependencies=AUTH, summary="cancel a job")
+@router.delete("/{job_id}", dependencies=AUTH, summary="cancel a job", response_model=CancelResponse)
 async def delete_job(svc: Svc, job_id: str) -> dict:
     return _cancel(job_id, svc)
 
 
-@router.post("/{job_id}/cancel", dependencies=AUTH, summary="cancel a job")
+@router.post("/{job_id}/cancel", dependencies=AUTH, summary="cancel a job", response_model=CancelResponse)
 async def cancel_job(svc: Svc, job_id: str) -> dict:
     return _cancel(job_id, svc)
 

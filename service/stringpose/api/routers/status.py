@@ -9,12 +9,13 @@ from fastapi import APIRouter, Request
 
 from stringpose_client.messages import flag_names
 
+from ..models import StatusReport
 from .deps import Svc
 
 router = APIRouter(prefix="/api/v1", tags=["status"])
 
 
-@router.get("/status", summary="health of the rig as this API sees it")
+@router.get("/status", summary="health of the rig as this API sees it", response_model=StatusReport)
 async def get_status(svc: Svc, request: Request) -> dict:
     snap = svc.link.snapshot()
     st = snap["status"]
