@@ -193,70 +193,31 @@ class TokenGate:
         await self.app(scope, receive, send)
 
 
-def create_app(
-    settings: Settings | None = None,
-    *,
-    token: Token | None = None,
-    link: Any | None = None,
-    positioner: Any | None = None,
-    store_root: Path | None = None,
-    state_dir: Path | None = None,
-) -> FastAPI:
-    """The control-plane app. ``token`` None means no mutating endpoint can be used (all 401)."""
-    settings = settings or Settings()
+def _make_lifespan(
+    settings: Settings, link: Any | None, positioner: Any | None, store_root: Path | None, state_dir: Path | None
+):
+    """The app's lifespan: the store, the link, the service (``app.state``), the positioner once the link is open;
+    on shutdown the jobs, the positioner and the link are closed in that order."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from .service import RigService
-
-        root = Path(store_root or settings.core.calibration_store)
-        store = CalibrationStore.open(root, settings.rig.id)
-        seeded = seed_paper_calibrations(store)
-        if seeded:
-            log.info("seeded calibrations %s into %s", seeded, store.dir)
-        the_link = link if link is not None else CoreLink(
-            settings.rig.id, core_endpoints(settings), config_file=settings.zenoh.config_file
-        )
-        jobs = JobManager()
-        # the positioner is built once the link's session is open (the emulated one shares it)
-        the_positioner = positioner if positioner is not None else _LatePositioner()
-        service = RigService(settings, the_link, store, jobs, the_positioner, Path(state_dir or settings.api.state_dir))
-        service.homing_timeout_s = settings.api.homing_timeout_s
-        the_link.on_core_up.append(service.on_core_up)
-        app.state.store = store
-        app.state.link = the_link
-        app.state.positioner = the_positioner
-        app.state.jobs = jobs
-        app.state.service = service
-        app.state.started_mono = time.monotonic()
-
-        async def install_positioner(p) -> None:
-            if isinstance(p, _LatePositioner):
-                p = build_positioner(settings, the_link)
-                service.positioner = app.state.positioner = p
-            if hasattr(p, "connect"):
-                try:
-                    await p.connect()
-                    app.state.positioner_error = None
-                except Exception as exc:  # the API stays up (status shows it); plan-driven jobs fail clearly
-                    app.state.positioner_error = f"{type(exc).__name__}: {exc}"
-                    log.error("positioner %s did not connect: %s", getattr(p, "name", "?"), exc)
-
+        the_link, the_positioner, service = _build_state(app, settings, link, positioner, store_root, state_dir)
         pending: list[asyncio.Task] = []
+        install = _positioner_installer(app, settings, the_link, service)
         if isinstance(the_positioner, _LatePositioner) and settings.api.positioner == "emulated" and link is None:
             # the emulated positioner shares the link's session: build it when the session opens
             app.state.positioner_error = "waiting for the Zenoh session"
             the_link.on_session.append(
-                lambda _s: pending.append(asyncio.get_running_loop().create_task(install_positioner(the_positioner)))
+                lambda _s: pending.append(asyncio.get_running_loop().create_task(install(the_positioner)))
             )
             await the_link.open()
         else:
             await the_link.open()
-            await install_positioner(the_positioner)
+            await install(the_positioner)
         try:
             yield
         finally:
-            await jobs.shutdown()
+            await app.state.jobs.shutdown()
             for t in pending:
                 t.cancel()
             p = app.state.positioner
@@ -267,21 +228,59 @@ def create_app(
                     log.warning("closing the positioner: %s", exc)
             await the_link.close()
 
-    app = FastAPI(
-        title="stringpose control plane",
-        version=API_VERSION,
-        description=(
-            "Homing, calibration, evaluation and health of a stringpose rig. Reads are open; every request that "
-            "changes anything needs `Authorization: Bearer <token>` (STRINGPOSE_API_TOKEN or api.token_file)."
-        ),
-        lifespan=lifespan,
-    )
-    app.state.settings = settings
-    app.state.token = token
-    app.state.positioner_error = None
-    app.state.http_requests = {}
+    return lifespan
 
-    # ---- exception handlers: domain errors -> HTTP codes, messages that say what was wrong
+
+def _build_state(app: FastAPI, settings: Settings, link, positioner, store_root, state_dir):
+    """Open the store (seeding the paper's calibrations), make the link, the jobs and the service; on app.state."""
+    from .service import RigService
+
+    root = Path(store_root or settings.core.calibration_store)
+    store = CalibrationStore.open(root, settings.rig.id)
+    seeded = seed_paper_calibrations(store)
+    if seeded:
+        log.info("seeded calibrations %s into %s", seeded, store.dir)
+    the_link = link if link is not None else CoreLink(
+        settings.rig.id, core_endpoints(settings), config_file=settings.zenoh.config_file
+    )
+    jobs = JobManager()
+    # the positioner is built once the link's session is open (the emulated one shares it)
+    the_positioner = positioner if positioner is not None else _LatePositioner()
+    service = RigService(settings, the_link, store, jobs, the_positioner, Path(state_dir or settings.api.state_dir))
+    service.homing_timeout_s = settings.api.homing_timeout_s
+    the_link.on_core_up.append(service.on_core_up)
+    app.state.store = store
+    app.state.link = the_link
+    app.state.positioner = the_positioner
+    app.state.jobs = jobs
+    app.state.service = service
+    app.state.started_mono = time.monotonic()
+    return the_link, the_positioner, service
+
+
+def _positioner_installer(app: FastAPI, settings: Settings, the_link, service):
+    """``install(p)``: build the configured positioner in place of the placeholder, and connect it; a positioner
+    that does not connect leaves the API up (``/status`` shows why; plan-driven jobs fail clearly)."""
+
+    async def install_positioner(p) -> None:
+        if isinstance(p, _LatePositioner):
+            p = build_positioner(settings, the_link)
+            service.positioner = app.state.positioner = p
+        if hasattr(p, "connect"):
+            try:
+                await p.connect()
+                app.state.positioner_error = None
+            except Exception as exc:  # the API stays up (status shows it); plan-driven jobs fail clearly
+                app.state.positioner_error = f"{type(exc).__name__}: {exc}"
+                log.error("positioner %s did not connect: %s", getattr(p, "name", "?"), exc)
+
+    return install_positioner
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    """Domain errors -> HTTP codes, every error body ``{error, code, detail}`` with a message that says what was
+    wrong."""
+
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError):
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
@@ -315,6 +314,34 @@ def create_app(
             errs.append({"loc": loc, "msg": msg})
         text = "; ".join(f"{e['loc']}: {e['msg']}" for e in errs) or "invalid request"
         return _error(422, "invalid_input", f"invalid request: {text}", {"errors": errs})
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    token: Token | None = None,
+    link: Any | None = None,
+    positioner: Any | None = None,
+    store_root: Path | None = None,
+    state_dir: Path | None = None,
+) -> FastAPI:
+    """The control-plane app. ``token`` None means no mutating endpoint can be used (all 401)."""
+    settings = settings or Settings()
+
+    app = FastAPI(
+        title="stringpose control plane",
+        version=API_VERSION,
+        description=(
+            "Homing, calibration, evaluation and health of a stringpose rig. Reads are open; every request that "
+            "changes anything needs `Authorization: Bearer <token>` (STRINGPOSE_API_TOKEN or api.token_file)."
+        ),
+        lifespan=_make_lifespan(settings, link, positioner, store_root, state_dir),
+    )
+    app.state.settings = settings
+    app.state.token = token
+    app.state.positioner_error = None
+    app.state.http_requests = {}
+    _install_error_handlers(app)
 
     from .routers import calibrations, evaluations, health, homing, jobs, metrics, status, workspace
 

@@ -179,9 +179,7 @@ class HomingJob:
         return offsets_from_latches(index_counts, self.enc), index_counts
 
     async def _send_offsets(self, epoch: int, offsets: np.ndarray, marker: Any) -> None:
-        cmd = HomingCommand(
-            "set_offsets", [int(v) for v in offsets], None if marker is None else int(marker)
-        )
+        cmd = HomingCommand("set_offsets", [int(v) for v in offsets], None if marker is None else int(marker))
         await guarded(self.link, epoch, self.svc.command(cmd), "sending the offsets")
 
     async def _save(self, epoch, observe, offsets: np.ndarray, index_counts: np.ndarray, marker) -> dict[str, Any]:
@@ -331,29 +329,36 @@ class _LiveIndexObserver:
     def __call__(self, reply: dict[str, Any]) -> tuple[list[bool], Any, list[dict]] | None:
         legs = self._legs(reply)
         if legs is None:
-            raise JobFailed("the core reports no index_watch (live I bit) in its counters reply: a core too old "
-                            "for stock-board homing; update the core")
+            raise JobFailed(
+                "the core reports no index_watch (live I bit) in its counters reply: a core too old "
+                "for stock-board homing; update the core"
+            )
         self.legs = legs
         # done: passed through the pulse, its centre known well enough (a coarse one waits for more readings:
         # the way back up, a repeated gesture)
-        done = [bool(e is not None and e.get("complete") and e["uncertainty_counts"] <= self.max_uncertainty_counts)
-                for e in legs]
+        done = [
+            bool(e is not None and e.get("complete") and e["uncertainty_counts"] <= self.max_uncertainty_counts)
+            for e in legs
+        ]
         live = reply.get("index_live") or [False] * 6
         strings = []
         for i, e in enumerate(legs):
             e = e or {}
-            strings.append({
-                "leg": i + 1,
-                "latched": done[i],
-                "index_count": e.get("index_count"),
-                "uncertainty_counts": e.get("uncertainty_counts"),
-                "rise_count": e.get("rise_count"),
-                "rise_direction": e.get("rise_direction"),
-                "readings_high": e.get("readings_high", 0),
-                "index_live": bool(live[i]),
-            })
-        key = tuple((e or {}).get(k) for e in legs for k in ("index_count", "high_lo", "high_hi", "low_below",
-                                                             "low_above"))
+            strings.append(
+                {
+                    "leg": i + 1,
+                    "latched": done[i],
+                    "index_count": e.get("index_count"),
+                    "uncertainty_counts": e.get("uncertainty_counts"),
+                    "rise_count": e.get("rise_count"),
+                    "rise_direction": e.get("rise_direction"),
+                    "readings_high": e.get("readings_high", 0),
+                    "index_live": bool(live[i]),
+                }
+            )
+        key = tuple(
+            (e or {}).get(k) for e in legs for k in ("index_count", "high_lo", "high_hi", "low_below", "low_above")
+        )
         return done, key, strings
 
     def coarse_text(self) -> str:

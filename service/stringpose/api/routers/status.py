@@ -15,6 +15,33 @@ from .deps import Svc
 router = APIRouter(prefix="/api/v1", tags=["status"])
 
 
+LOOP_FIELDS = (
+    "rate_hz",
+    "target_rate_hz",
+    "lateness_p50_us",
+    "lateness_p99_us",
+    "lateness_max_us",
+    "missed_ticks",
+    "late_ticks",
+    "board_timeouts",
+    "board_errors",
+    "fk_failures",
+    "valid_fraction",
+)
+
+
+def _last_sample(pose, age_s: float | None) -> dict:
+    return {
+        "age_s": age_s,
+        "seq": pose.seq,
+        "valid": pose.valid,
+        "flags": pose.flags,
+        "flag_names": flag_names(pose.flags),
+        "calibration": pose.calibration,
+        "wall_clock_age_s": (time.time_ns() - pose.t_ns) / 1e9,
+    }
+
+
 @router.get("/status", summary="health of the rig as this API sees it", response_model=StatusReport)
 async def get_status(svc: Svc, request: Request) -> dict:
     snap = svc.link.snapshot()
@@ -40,36 +67,12 @@ async def get_status(svc: Svc, request: Request) -> dict:
         },
         "board_link": st.board_link if st else None,
         "board_info": st.board_info if st else None,
-        "loop": None
-        if st is None
-        else {
-            "rate_hz": st.rate_hz,
-            "target_rate_hz": st.target_rate_hz,
-            "lateness_p50_us": st.lateness_p50_us,
-            "lateness_p99_us": st.lateness_p99_us,
-            "lateness_max_us": st.lateness_max_us,
-            "missed_ticks": st.missed_ticks,
-            "late_ticks": st.late_ticks,
-            "board_timeouts": st.board_timeouts,
-            "board_errors": st.board_errors,
-            "fk_failures": st.fk_failures,
-            "valid_fraction": st.valid_fraction,
-        },
+        "loop": None if st is None else {k: getattr(st, k) for k in LOOP_FIELDS},
         "homed": st.homed if st else None,
         "homing_mode": st.homing_mode if st else None,
         "saved_homing": None if saved_homing is None else saved_homing.to_dict(),
         "calibration": {"core": st.calibration if st else None, "store_active": active},
-        "last_sample": None
-        if pose is None
-        else {
-            "age_s": snap["pose_age_s"],
-            "seq": pose.seq,
-            "valid": pose.valid,
-            "flags": pose.flags,
-            "flag_names": flag_names(pose.flags),
-            "calibration": pose.calibration,
-            "wall_clock_age_s": (time.time_ns() - pose.t_ns) / 1e9,
-        },
+        "last_sample": None if pose is None else _last_sample(pose, snap["pose_age_s"]),
         "samples_received": snap["pose_count"],
         "job": None if running is None else {"id": running.id, "kind": running.kind, "state": running.state},
         "positioner": {
