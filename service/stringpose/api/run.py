@@ -146,37 +146,50 @@ def main(args: argparse.Namespace) -> int:
                 print(f"stringpose run: {c.name} stopped (exit {rc})", flush=True)
 
     try:
-        for c in children:
-            c.start()
-            deadline = time.monotonic() + args.ready_timeout
-            while not c.ready():
-                if stopping.is_set():
-                    return 130
-                if not c.alive():
-                    print(f"stringpose run: {c.name} exited with {c.popen.returncode} while starting", file=sys.stderr)
-                    return 1
-                if time.monotonic() > deadline:
-                    print(f"stringpose run: {c.name} not ready after {args.ready_timeout:g} s", file=sys.stderr)
-                    return 1
-                time.sleep(0.1)
+        rc = _start_all(children, args, stopping)
+        if rc is not None:
+            return rc
         board = "emulated" if not real_board else "real"
         print(
             f"stringpose run: up. API {api_url} (token {token_where}); Zenoh {core_ep}; "
             f"board {settings.board.host}:{settings.board.port} ({board}); rig {settings.rig.id}. Ctrl-C stops.",
             flush=True,
         )
-        while not stopping.is_set():
-            for c in children:
-                if not c.alive() and not stopping.is_set():
-                    rc = c.popen.returncode
-                    if c.restarts >= args.max_restarts:
-                        print(f"stringpose run: {c.name} exited ({rc}) {c.restarts} times; giving up", file=sys.stderr)
-                        return 1
-                    c.restarts += 1
-                    print(f"stringpose run: {c.name} exited ({rc}); restart {c.restarts}", file=sys.stderr, flush=True)
-                    time.sleep(min(5.0, 0.5 * 2**c.restarts))
-                    c.start()
-            stopping.wait(0.2)
-        return 0
+        return _supervise(children, args, stopping)
     finally:
         stop_all()
+
+
+def _start_all(children: list[Child], args: argparse.Namespace, stopping: threading.Event) -> int | None:
+    """Start the children in order, each once the one before is ready; an exit code when that fails, else None."""
+    for c in children:
+        c.start()
+        deadline = time.monotonic() + args.ready_timeout
+        while not c.ready():
+            if stopping.is_set():
+                return 130
+            if not c.alive():
+                print(f"stringpose run: {c.name} exited with {c.popen.returncode} while starting", file=sys.stderr)
+                return 1
+            if time.monotonic() > deadline:
+                print(f"stringpose run: {c.name} not ready after {args.ready_timeout:g} s", file=sys.stderr)
+                return 1
+            time.sleep(0.1)
+    return None
+
+
+def _supervise(children: list[Child], args: argparse.Namespace, stopping: threading.Event) -> int:
+    """Restart a child that died (at most ``max_restarts`` times, backing off) until asked to stop."""
+    while not stopping.is_set():
+        for c in children:
+            if not c.alive() and not stopping.is_set():
+                rc = c.popen.returncode
+                if c.restarts >= args.max_restarts:
+                    print(f"stringpose run: {c.name} exited ({rc}) {c.restarts} times; giving up", file=sys.stderr)
+                    return 1
+                c.restarts += 1
+                print(f"stringpose run: {c.name} exited ({rc}); restart {c.restarts}", file=sys.stderr, flush=True)
+                time.sleep(min(5.0, 0.5 * 2**c.restarts))
+                c.start()
+        stopping.wait(0.2)
+    return 0
