@@ -63,8 +63,8 @@ class RigService:
         self.homing_file = HomingStateFile(self.state_dir, self.rig_id)
         self.registrations = RegistrationFile(self.rig_dir)
         self.evaluation_store = EvaluationStore(self.rig_dir, self.rig_id)
-        self.calibrations = CalibrationJobs(self)
-        self.evaluations_jobs = EvaluationJobs(self, self.evaluation_store)
+        self.calibration_jobs = CalibrationJobs(self)
+        self.evaluation_jobs = EvaluationJobs(self, self.evaluation_store)
         self.resync_log: list[dict[str, Any]] = []
         self._resync_lock = asyncio.Lock()
         self.homing_timeout_s = 120.0
@@ -186,10 +186,10 @@ class RigService:
         return self.jobs.submit("homing", self.rig_id, lambda job: HomingJob(self, job, req).run(), req.model_dump())
 
     def start_calibration(self, req: CalibrationRequest) -> Job:
-        return self.calibrations.start(req)
+        return self.calibration_jobs.start(req)
 
     def start_evaluation(self, req: EvaluationRequest) -> Job:
-        return self.evaluations_jobs.start(req)
+        return self.evaluation_jobs.start(req)
 
     def evaluation(self, eval_id: str) -> dict[str, Any]:
         return self.evaluation_store.get(eval_id)
