@@ -105,9 +105,11 @@ class RigService:
         return await self.link.core_command(cmd.VERB, cmd.to_map(), timeout_s=timeout_s)
 
     async def counters(self) -> dict[str, Any]:
+        """The core's counters reply with the index latches: what homing and the resync read the board by."""
         return await self.command(CountersCommand(latches=True))
 
     def geometry_of(self, cal_id: str) -> Geometry:
+        """A stored calibration's geometry (NotFound for an unknown id)."""
         return self.store.get(cal_id).to_geometry()
 
     def measurer(self) -> Measurer:
@@ -180,19 +182,25 @@ class RigService:
 
     # ------------------------------------------------------------------ dispatch
     def start_homing(self, req: HomingRequest) -> Job:
+        """Homing needs a live core that has sent its status, not homed or idle-checked: it is what homes the rig
+        (one job per rig still holds: the job manager refuses a second)."""
         self.require_core()
         if self.link.status is None:
             raise CoreUnavailable("no status from the core yet; wait a moment and retry")
         return self.jobs.submit("homing", self.rig_id, lambda job: HomingJob(self, job, req).run(), req.model_dump())
 
     def start_calibration(self, req: CalibrationRequest) -> Job:
+        """A calibration job (``calibration_jobs``): a plan through the positioner or an uploaded dataset."""
         return self.calibration_jobs.start(req)
 
     def start_evaluation(self, req: EvaluationRequest) -> Job:
+        """An evaluation job (``evaluation_job``) of the given or the active calibration."""
         return self.evaluation_jobs.start(req)
 
     def evaluation(self, eval_id: str) -> dict[str, Any]:
+        """A stored evaluation report (NotFound for an unknown id)."""
         return self.evaluation_store.get(eval_id)
 
     def evaluations(self) -> list[str]:
+        """The stored evaluation ids."""
         return self.evaluation_store.ids()
