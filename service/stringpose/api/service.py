@@ -182,8 +182,8 @@ class RigService:
 
     # ------------------------------------------------------------------ dispatch
     def start_homing(self, req: HomingRequest) -> Job:
-        """Homing needs a live core that has sent its status, not homed or idle-checked: it is what homes the rig
-        (one job per rig still holds: the job manager refuses a second)."""
+        """Homing needs a live core that has sent its status, and no homed rig (it is what homes it); the job
+        manager still runs one job per rig."""
         self.require_core()
         if self.link.status is None:
             raise CoreUnavailable("no status from the core yet; wait a moment and retry")
