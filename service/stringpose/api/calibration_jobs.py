@@ -8,24 +8,22 @@ active pointer) is the one place calibration data lives; this module is the only
 from __future__ import annotations
 
 import asyncio
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ..calibration.store import dataset_sha256
 from ..kinematics.geometry import Geometry
+from .context import RigContext
 from .errors import BadInput, Conflict, CoreRefused, CoreUnavailable, JobFailed, PositionerUnavailable
 from .jobs import Job, finite
 from .models import CalibrationRequest, Dataset, PlanSpec
-
-if TYPE_CHECKING:
-    from .service import RigService
 
 
 class CalibrationJobs:
     """Starts calibration jobs for one rig (the guards a calibration needs) and runs them."""
 
-    def __init__(self, svc: RigService) -> None:
+    def __init__(self, svc: RigContext) -> None:
         self.svc = svc
 
     def start(self, req: CalibrationRequest) -> Job:

@@ -11,22 +11,20 @@ import asyncio
 import json
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ..calibration.store import DESIGNED_ID, replace_file_atomic
 from ..config import Settings
 from ..kinematics.geometry import Geometry
+from .context import RigContext
 from .errors import Conflict, JobFailed, NotFound, PositionerUnavailable
 from .evaluation import evaluation_report
 from .jobs import Job, finite
 from .measuring import Measurer
 from .models import EvaluationRequest
 from .positioning import Registration
-
-if TYPE_CHECKING:
-    from .service import RigService
 
 
 class EvaluationStore:
@@ -58,7 +56,7 @@ class EvaluationStore:
 class EvaluationJobs:
     """Starts evaluation jobs for one rig (a calibration to evaluate, a homed idle rig, a positioner) and runs them."""
 
-    def __init__(self, svc: RigService, reports: EvaluationStore) -> None:
+    def __init__(self, svc: RigContext, reports: EvaluationStore) -> None:
         self.svc = svc
         self.reports = reports
 

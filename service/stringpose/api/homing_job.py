@@ -13,26 +13,24 @@ import asyncio
 import contextlib
 import logging
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from stringpose_client.messages import HomingCommand
 
+from .context import RigContext
 from .errors import CoreRefused, JobFailed
 from .homing import HomingState, board_identity, board_reset_reason, latches_of, offsets_from_latches
 from .jobs import Job
 from .models import HomingRequest
 from .positioning import guarded
 
-if TYPE_CHECKING:
-    from .service import RigService
-
 log = logging.getLogger("stringpose.api")
 QUIET_S = 0.5  # the index pulses seen must stay unchanged this long before the job takes them
 
 
-async def latches_retry(svc: RigService, epoch: int, what: str, attempts: int = 10):
+async def latches_retry(svc: RigContext, epoch: int, what: str, attempts: int = 10):
     """(counters reply, latches or None): a latch read that failed once is retried a few times (not on a stock
     board, which has none)."""
     for _ in range(attempts):
@@ -48,7 +46,7 @@ class HomingJob:
     """One homing run: enter homing mode, watch the index pulses (running the emulated gesture beside it), send
     the offsets, leave homing mode and save the homing. Homing mode is always left, even on failure."""
 
-    def __init__(self, svc: RigService, job: Job, req: HomingRequest) -> None:
+    def __init__(self, svc: RigContext, job: Job, req: HomingRequest) -> None:
         self.svc, self.job, self.req = svc, job, req
         self.link, self.enc = svc.link, svc.settings.rig.encoder
         self.gesture_task: asyncio.Task | None = None
@@ -215,7 +213,7 @@ class HomingJob:
 
 
 # ---------------------------------------------------------------------- resync after a core (re)start
-async def resync_saved_homing(svc: RigService) -> str:
+async def resync_saved_homing(svc: RigContext) -> str:
     """Re-send the saved homing to a freshly started core when the board provably kept its counters (its reset
     sentinel, else its latch fingerprint); drop it when the board was reset; keep it unsent when nothing is proven
     either way. Returns what was done, for ``/status``."""
@@ -254,7 +252,7 @@ async def resync_saved_homing(svc: RigService) -> str:
     return "saved homing offsets re-sent (the board kept its counters)"
 
 
-async def _resend_with_sentinel(svc: RigService, saved: HomingState) -> str:
+async def _resend_with_sentinel(svc: RigContext, saved: HomingState) -> str:
     # the core checks the board still holds the marker armed when homing began, before it takes the offsets
     try:
         await svc.command(HomingCommand("set_offsets", list(saved.offsets_counts), saved.reset_sentinel))
