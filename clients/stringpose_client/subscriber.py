@@ -56,26 +56,15 @@ import contextlib
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from .messages import DecodeError, Keys, PoseSample, decode_pose
 from .recovery import GAP, OLD, RESTART, Lost, Recovery, SeqJudge
 from .session import DEFAULT_ENDPOINT, open_session_retrying
+from .watchdog import StaleEvent, StaleWatchdog
 
-
-@dataclass(frozen=True)
-class StaleEvent:
-    """Why the stream went stale.
-
-    reason:        'no valid sample' | 'core gone' | 'closed'
-    age_ms:        time since the last valid sample was received (None: none since start)
-    last:          the last sample received (valid or not), for its flags; None if none
-    """
-
-    reason: str
-    age_ms: float | None
-    last: PoseSample | None
+_STAT_KEYS = ("received", "valid", "decode_errors", "seq_gaps", "missed", "too_old", "stale_events",
+              "callback_errors", "out_of_order", "restarts")
 
 
 class PoseStream:
@@ -143,6 +132,7 @@ class PoseSubscriber:
                          recovery thread); on_lost(Lost): runs of seqs that could not be recovered
     recover:             fetch gaps from the core's history (default: when on_recovered or on_lost is given)
     recovery_timeout_s:  of each history query
+    The staleness rule and its thread: ``watchdog.StaleWatchdog``.
     """
 
     def __init__(
@@ -178,55 +168,41 @@ class PoseSubscriber:
         self.on_sample = on_sample
         self.on_stale = on_stale
         self.on_fresh = on_fresh
+        self.on_recovered = on_recovered
+        self.on_lost = on_lost
         self._lock = threading.Lock()
+        self._stats = dict.fromkeys(_STAT_KEYS, 0)
         self._latest: PoseSample | None = None
-        self._latest_valid: PoseSample | None = None
         self._latest_rx_ns = 0
-        self._valid_rx_ns = 0
-        self._started_ns = time.monotonic_ns()
-        self._stale_reported = False
-        self._core_alive: bool | None = None
+        self._watchdog = StaleWatchdog(self.stale_after_ns, self._lock, self._stats, self._report_stale, self.latest)
         self._streams: set[PoseStream] = set()
         self._valid_event = threading.Event()
         self._closed = False
-        self._stats = {
-            "received": 0,
-            "valid": 0,
-            "decode_errors": 0,
-            "seq_gaps": 0,
-            "missed": 0,
-            "too_old": 0,
-            "stale_events": 0,
-            "callback_errors": 0,
-            "out_of_order": 0,
-            "restarts": 0,
-        }
         self._judge = SeqJudge()
-        self.on_recovered = on_recovered
-        self.on_lost = on_lost
         self._recovery: Recovery | None = None
+        self._declared: list[Any] = []
         self._own_session = session is None
         if session is None:
             session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
         self.session = session
-        self._declared: list[Any] = []
         if recover is None:
             recover = on_recovered is not None or on_lost is not None
+        self._declare(recover, watch_liveliness, recovery_timeout_s)
+        self._watchdog.start()
+
+    def _declare(self, recover: bool, watch_liveliness: bool, recovery_timeout_s: float) -> None:
+        """The recovery, the pose subscriber and the liveliness subscriber; on failure closes and raises."""
         try:
             if recover:
-                self._recovery = Recovery(session, self.keys.pose_history, self._deliver_recovered, self._lost,
+                self._recovery = Recovery(self.session, self.keys.pose_history, self._deliver_recovered, self._lost,
                                           timeout_s=recovery_timeout_s)  # fmt: skip
             self._declared.append(self.session.declare_subscriber(self.keys.pose, self._on_pose))
             if watch_liveliness:
-                self._declared.append(
-                    self.session.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True)
-                )
+                self._declared.append(self.session.liveliness().declare_subscriber(
+                    self.keys.alive, self._watchdog.on_alive, history=True))
         except Exception:
             self.close()
             raise
-        self._wake = threading.Event()
-        self._watchdog = threading.Thread(target=self._watch, name="pose-watchdog", daemon=True)
-        self._watchdog.start()
 
     # ------------------------------------------------------------------ zenoh threads
     def _on_pose(self, zsample: Any) -> None:
@@ -261,11 +237,7 @@ class PoseSubscriber:
                 self._latest_rx_ns = rx
                 if fresh_valid:
                     st["valid"] += 1
-                    self._latest_valid = s
-                    self._valid_rx_ns = rx
-                    if self._stale_reported:
-                        self._stale_reported = False
-                        came_back = True
+                    came_back = self._watchdog.fresh_locked(s, rx)
         if verdict == OLD:  # never "latest", never fresh; may be one that recovery is waiting for
             if rec is not None:
                 rec.late(zsample.payload.to_bytes(), s)
@@ -289,14 +261,8 @@ class PoseSubscriber:
     def _lost(self, ev: Lost) -> None:  # recovery thread
         self._call(self.on_lost, ev)
 
-    def _on_alive(self, zsample: Any) -> None:
-        import zenoh
-
-        alive = zsample.kind == zenoh.SampleKind.PUT
-        with self._lock:
-            self._core_alive = alive
-        if not alive:
-            self._wake.set()
+    def _report_stale(self, ev: StaleEvent) -> None:  # watchdog thread
+        self._call(self.on_stale, ev)
 
     def _call(self, fn: Callable | None, arg: Any) -> None:
         if fn is None:
@@ -306,49 +272,17 @@ class PoseSubscriber:
         except Exception:
             self._stats["callback_errors"] += 1
 
-    # ------------------------------------------------------------------ the watchdog thread
-    def _watch(self) -> None:
-        period_s = max(self.stale_after_ns / 4e9, 0.001)
-        while not self._closed:
-            self._wake.wait(period_s)
-            self._wake.clear()
-            if self._closed:
-                return
-            ev = None
-            with self._lock:
-                if not self._stale_reported and self._stale_locked(time.monotonic_ns(), report=True):
-                    self._stale_reported = True
-                    self._stats["stale_events"] += 1
-                    ev = self._event_locked()
-            if ev is not None:
-                self._call(self.on_stale, ev)
-
-    def _stale_locked(self, now_ns: int, report: bool = False) -> bool:
-        """Stale now? With ``report``: the watchdog's view, which gives a new subscriber stale_after_ms to
-        receive its first valid sample before it reports (the property is stale until then)."""
-        if self._core_alive is False:
-            return True
-        if self._latest_valid is None:
-            return now_ns - self._started_ns > self.stale_after_ns if report else True
-        return now_ns - self._valid_rx_ns > self.stale_after_ns
-
-    def _event_locked(self) -> StaleEvent:
-        now = time.monotonic_ns()
-        age = None if self._latest_valid is None else (now - self._valid_rx_ns) / 1e6
-        reason = "core gone" if self._core_alive is False else "no valid sample"
-        return StaleEvent(reason, age, self._latest)
-
     # ------------------------------------------------------------------ API
     @property
     def stale(self) -> bool:
         """True when no valid sample was received within ``stale_after_ms`` (or the core's token is gone)."""
         with self._lock:
-            return self._stale_locked(time.monotonic_ns())
+            return self._watchdog.stale_locked(time.monotonic_ns())
 
     @property
     def core_alive(self) -> bool | None:
         """The core's liveliness token: True present, False gone, None not seen yet."""
-        return self._core_alive
+        return self._watchdog.core_alive
 
     def latest(self) -> PoseSample | None:
         """The most recent sample received, valid or not (check ``.valid`` and ``.flags``)."""
@@ -357,16 +291,14 @@ class PoseSubscriber:
     def latest_valid(self) -> PoseSample | None:
         """The most recent valid sample if the stream is fresh, else None (never a stale pose)."""
         with self._lock:
-            if self._stale_locked(time.monotonic_ns()):
+            if self._watchdog.stale_locked(time.monotonic_ns()):
                 return None
-            return self._latest_valid
+            return self._watchdog.latest_valid
 
     def age_ms(self) -> float | None:
         """Milliseconds since the last valid sample was received (None: none yet)."""
         with self._lock:
-            if self._latest_valid is None:
-                return None
-            return (time.monotonic_ns() - self._valid_rx_ns) / 1e6
+            return self._watchdog.age_ms_locked()
 
     def wait_valid(self, timeout_s: float = 5.0) -> PoseSample:
         """Block until a fresh valid sample is there; TimeoutError says what was last seen."""
@@ -419,9 +351,7 @@ class PoseSubscriber:
         if self._closed:
             return
         self._closed = True
-        wake = getattr(self, "_wake", None)
-        if wake is not None:
-            wake.set()
+        self._watchdog.stop()
         for st in tuple(self._streams):
             st.close()
         for d in reversed(getattr(self, "_declared", [])):
@@ -432,9 +362,7 @@ class PoseSubscriber:
         if self._own_session:
             with contextlib.suppress(Exception):
                 self.session.close()
-        wd = getattr(self, "_watchdog", None)
-        if wd is not None and wd is not threading.current_thread():
-            wd.join(1.0)
+        self._watchdog.join(1.0)
 
     def __enter__(self) -> PoseSubscriber:
         return self
