@@ -227,6 +227,13 @@ def _checked_inputs(lengths_raw_mm, poses, initial: Geometry, opts: GaussNewtonO
             f"initial geometry must be a stringpose Geometry, got {type(initial).__name__}; "
             "load one with stringpose.config.load_geometry or designed_geometry()"
         )
+    L, X = _checked_arrays(lengths_raw_mm, poses, opts)
+    R, t, rs, ts = _checked_spreads(X, opts)
+    return L, X, R, t, rs, ts
+
+
+def _checked_arrays(lengths_raw_mm, poses, opts: GaussNewtonOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs as float arrays L (n, 6), X (n, 6), or CalibrationInputError (shape, count, finite, radians)."""
     try:
         L = np.asarray(lengths_raw_mm, dtype=float)
         X = np.asarray(poses, dtype=float)
@@ -266,6 +273,11 @@ def _checked_inputs(lengths_raw_mm, poses, initial: Geometry, opts: GaussNewtonO
             f"a pose has an Euler angle of {ang:.3g}: poses must be in radians and within +-90 deg "
             "(the calibration plan stays within about +-10 deg); convert degrees with numpy.radians"
         )
+    return L, X
+
+
+def _checked_spreads(X: np.ndarray, opts: GaussNewtonOptions):
+    """Poses (n, 6) -> R (n, 3, 3), t (n, 3), rotation spread (deg), translation spread (mm); refuses too little."""
     R = matrix_from_euler_zyx(X[:, 3:6])
     t = X[:, 0:3]
     rs = rotation_spread_deg(R)
@@ -283,7 +295,7 @@ def _checked_inputs(lengths_raw_mm, poses, initial: Geometry, opts: GaussNewtonO
             "changes no length, so they cannot be separated; add passes with rotations about all three axes "
             "(the plan: five passes with Euler angles ~ N(0, 3 deg))"
         )
-    return L, X, R, t, rs, ts
+    return R, t, rs, ts
 
 
 # ---------------------------------------------------------------- the solver
@@ -310,8 +322,29 @@ def calibrate(
 
     theta0 = initial.params.copy()
     theta0[:, 6] = 0.0
-    theta = theta0.copy()
-    f, P = leg_residuals_from_params(theta, L, R, t)
+    f, P, cost, J = _checked_start(theta0, L, R, t, opts, rs, ts)
+    it = _iterate(theta0.copy(), f, P, cost, J, L, R, t, opts)
+    legs = _leg_reports(it, theta0, n)
+    geometry = Geometry.from_params(it.theta, name=name or "calibration")
+    if name is None:
+        geometry = geometry.with_name(f"calibration-{geometry.digest()[:8]}")
+    return CalibrationResult(
+        geometry=geometry,
+        initial_geometry=initial,
+        legs=tuple(legs),
+        n_poses=n,
+        elapsed_ms=(time.perf_counter() - t0) * 1e3,
+        rotation_spread_deg=rs,
+        translation_spread_mm=ts,
+        options=opts,
+    )
+
+
+def _checked_start(theta0, L, R, t, opts: GaussNewtonOptions, rs: float, ts: float):
+    """Residuals f, leg vectors P, costs and Jacobians at the initial parameters; refuses a start that is
+    far off (units, homing, leg order) or ill-conditioned (poses that do not excite all 7 parameters)."""
+    n = L.shape[0]
+    f, P = leg_residuals_from_params(theta0, L, R, t)
     cost = np.einsum("ij,ij->i", f, f)
     rms0 = np.sqrt(cost / n)
     worst = int(np.argmax(rms0))
@@ -332,7 +365,25 @@ def calibrate(
             f"{ts:.3g} mm, rotation spread {rs:.3g} deg); use poses spread through the workspace in translation "
             "and rotation (the calibration plan)"
         )
+    return f, P, cost, J
 
+
+@dataclass
+class _Iteration:
+    """State of the six legs' Gauss-Newton iteration (at its end: the solution)."""
+
+    theta: np.ndarray
+    f: np.ndarray
+    cost: np.ndarray
+    J: np.ndarray
+    history: list[list[float]]
+    iterations: np.ndarray
+    reason: list[str]
+
+
+def _iterate(theta, f, P, cost, J, L, R, t, opts: GaussNewtonOptions) -> _Iteration:
+    """Gauss-Newton updates of all legs together until each leg has met its stopping rule."""
+    n = L.shape[0]
     history = [[float(c)] for c in cost]
     active = np.ones(N_LEGS, dtype=bool)
     iterations = np.zeros(N_LEGS, dtype=int)
@@ -359,22 +410,30 @@ def calibrate(
         for i in np.flatnonzero(active):
             iterations[i] += 1
             history[i].append(float(cost_new[i]))
-            if cost_new[i] <= floor_cost:
-                active[i] = False
-                reason[i] = "residual_floor"
-            elif abs(cost_new[i] - cost[i]) <= opts.rel_cost_tol * cost[i]:
-                active[i] = False
-                reason[i] = "cost_change"
-            elif iterations[i] >= opts.max_iterations or not np.isfinite(cost_new[i]):
-                active[i] = False
-                reason[i] = "max_iterations" if np.isfinite(cost_new[i]) else "non_finite"
+            _apply_stopping_rule(i, cost_new[i], cost[i], iterations[i], floor_cost, opts, active, reason)
         f, P, cost = f_new, P_new, cost_new
         J = _jacobians(P, R)
+    return _Iteration(theta, f, cost, J, history, iterations, reason)
 
-    # uncertainty and diagnostics at the solution
-    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+
+def _apply_stopping_rule(i, cost_new, cost_old, iterations, floor_cost, opts, active, reason) -> None:
+    """Leg i after an update: deactivate it (and record why) if a stopping rule fires."""
+    if cost_new <= floor_cost:
+        active[i] = False
+        reason[i] = "residual_floor"
+    elif abs(cost_new - cost_old) <= opts.rel_cost_tol * cost_old:
+        active[i] = False
+        reason[i] = "cost_change"
+    elif iterations >= opts.max_iterations or not np.isfinite(cost_new):
+        active[i] = False
+        reason[i] = "max_iterations" if np.isfinite(cost_new) else "non_finite"
+
+
+def _leg_reports(it: _Iteration, theta0: np.ndarray, n: int) -> list[LegReport]:
+    """Uncertainty and diagnostics at the solution, one LegReport per leg."""
+    _, sv, vt = np.linalg.svd(it.J, full_matrices=False)
     dof = n - N_PARAMS
-    sigma2 = cost / dof
+    sigma2 = it.cost / dof
     legs = []
     for i in range(N_LEGS):
         # (J^T J)^-1 through the SVD: V diag(1/s^2) V^T (better conditioned than inverting J^T J)
@@ -382,19 +441,19 @@ def calibrate(
         se = np.sqrt(np.maximum(np.diag(cov), 0.0))
         d = np.where(se > 0, se, 1.0)
         corr = cov / np.outer(d, d)
-        grew = history[i][-1] > history[i][0]
+        grew = it.history[i][-1] > it.history[i][0]
         legs.append(
             LegReport(
                 leg=i + 1,
-                params=theta[i].copy(),
+                params=it.theta[i].copy(),
                 std_errors=se,
                 initial_params=theta0[i].copy(),
-                converged=reason[i] in ("cost_change", "residual_floor") and not grew,
-                iterations=int(iterations[i]),
-                stop_reason=reason[i],
-                cost_history=tuple(history[i]),
-                residual_rms_mm=float(math.sqrt(cost[i] / n)),
-                residual_max_mm=float(np.abs(f[i]).max()),
+                converged=it.reason[i] in ("cost_change", "residual_floor") and not grew,
+                iterations=int(it.iterations[i]),
+                stop_reason=it.reason[i],
+                cost_history=tuple(it.history[i]),
+                residual_rms_mm=float(math.sqrt(it.cost[i] / n)),
+                residual_max_mm=float(np.abs(it.f[i]).max()),
                 sigma_mm=float(math.sqrt(sigma2[i])),
                 condition_number=float(sv[i, 0] / max(sv[i, -1], 1e-300)),
                 singular_values=sv[i].copy(),
@@ -402,19 +461,7 @@ def calibrate(
                 correlation=corr,
             )
         )
-    geometry = Geometry.from_params(theta, name=name or "calibration")
-    if name is None:
-        geometry = geometry.with_name(f"calibration-{geometry.digest()[:8]}")
-    return CalibrationResult(
-        geometry=geometry,
-        initial_geometry=initial,
-        legs=tuple(legs),
-        n_poses=n,
-        elapsed_ms=(time.perf_counter() - t0) * 1e3,
-        rotation_spread_deg=rs,
-        translation_spread_mm=ts,
-        options=opts,
-    )
+    return legs
 
 
 # ---------------------------------------------------------------- held-out validation

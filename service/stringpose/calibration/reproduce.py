@@ -43,6 +43,7 @@ from .metrics import AccuracyTable, accuracy_table, poses_relative_to
 from .plans import (
     PAPER_REPORTED_CALIBRATION_POSES,
     AccuracyTestSet,
+    CalibrationPlan,
     calibration_plan,
     rotation_test_set,
     translation_test_set,
@@ -189,7 +190,28 @@ def run(
     reported = rig.robot_measured_pose(plan.poses)
     result = calibrate(lengths, reported, nominal, name=f"reproduce-paper-seed{seed}")
 
-    out: dict = {
+    out = _setup(seed, noise_mm, robot_error_mm, robot_error_deg, rotation_per, rig, plan, result)
+    for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
+        out[label] = _accuracy_section(rig, geometry, tare)
+    out["regions"] = _regions(truth)
+    out["parameters"] = _parameters(result, truth)
+    out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
+    out["elapsed_s"] = time.perf_counter() - t0
+    return out
+
+
+def _setup(
+    seed: int,
+    noise_mm: float,
+    robot_error_mm: float,
+    robot_error_deg: float,
+    rotation_per: str,
+    rig: RigModel,
+    plan: CalibrationPlan,
+    result: CalibrationResult,
+) -> dict:
+    """The experiment's settings, plan and calibration outcome: the first sections of ``run``'s dict."""
+    return {
         "seed": seed,
         "simulation": {
             "truth": "paper Table 2 (config/geometry-published-calibration.yaml)",
@@ -212,28 +234,26 @@ def run(
             "rotation_spread_deg": result.rotation_spread_deg,
         },
     }
-    for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
-        section: dict = {"geometry": geometry.name}
-        for test in (translation_test_set(), rotation_test_set()):
-            table, facts = _evaluate(rig, test, geometry, tare)
-            o = table.overall
-            section[test.kind] = {
-                "dt_mm": o.dt_mm,
-                "dtheta_deg": o.dtheta_deg,
-                "epsilon_mm": o.epsilon_mm,
-                "n": o.n,
-                "fk_not_converged": facts["fk_not_converged"],
-                "full": {"et_mm": o.et_mm, "etheta_deg": o.etheta_deg, "epsilon_full_mm": o.epsilon_full_mm},
-                "rows": [r.to_dict() for r in table.rows],
-                "fk_failures": facts["fk_failures"],
-            }
-            section["tare"] = facts["tare"]
-        out[label] = section
-    out["regions"] = _regions(truth)
-    out["parameters"] = _parameters(result, truth)
-    out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
-    out["elapsed_s"] = time.perf_counter() - t0
-    return out
+
+
+def _accuracy_section(rig: RigModel, geometry: Geometry, tare: bool) -> dict:
+    """One geometry's errors on both test sets (the Table 3 and Table 4 columns) and its tare facts."""
+    section: dict = {"geometry": geometry.name}
+    for test in (translation_test_set(), rotation_test_set()):
+        table, facts = _evaluate(rig, test, geometry, tare)
+        o = table.overall
+        section[test.kind] = {
+            "dt_mm": o.dt_mm,
+            "dtheta_deg": o.dtheta_deg,
+            "epsilon_mm": o.epsilon_mm,
+            "n": o.n,
+            "fk_not_converged": facts["fk_not_converged"],
+            "full": {"et_mm": o.et_mm, "etheta_deg": o.etheta_deg, "epsilon_full_mm": o.epsilon_full_mm},
+            "rows": [r.to_dict() for r in table.rows],
+            "fk_failures": facts["fk_failures"],
+        }
+        section["tare"] = facts["tare"]
+    return section
 
 
 def _regions(truth: Geometry) -> dict:
@@ -375,53 +395,12 @@ def _overall(sec: dict) -> dict:
 
 
 def format_report(out: dict) -> str:
-    sim, plan = out["simulation"], out["plan"]
-    L: list[str] = []
-    L.append(f"stringpose reproduce-paper (seed {out['seed']})")
-    L.append(
-        f"Simulated rig: truth = {sim['truth']}; nominal = {sim['nominal']}; encoders quantized at "
-        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot error "
-        f"{sim['robot_error_mm_rms']:g} mm / {sim['robot_error_deg_rms']:g} deg RMS."
-    )
-    L.append(
-        f"Calibration plan: {plan['lattice_points']} lattice points x {plan['passes']} passes = {plan['n_poses']} "
-        f"poses (the paper reports {plan['paper_reported_n_poses']}: a 5 mm lattice in the closed 15 mm ball "
-        f"holds 123 points); rotations drawn per {plan['rotation_per']}."
-    )
+    L = _setup_lines(out)
     L.append("")
-    L.append("Table 2 - calibrated parameters (mm): recovered +- standard error, truth = paper Table 2")
-    L.append(
-        f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL"))
-    )
-    for p in out["parameters"]:
-        rec = p["B_mm"] + p["H_mm"] + [p["dL_mm"]]
-        se = p["std_errors"]["B_mm"] + p["std_errors"]["H_mm"] + [p["std_errors"]["dL_mm"]]
-        tr = p["truth"]["B_mm"] + p["truth"]["H_mm"] + [p["truth"]["dL_mm"]]
-        L.append(f"  {p['leg']:<4}{'recovered':<10}" + "".join(f"{v:10.2f}" for v in rec))
-        L.append(f"  {'':<4}{'+- SE':<10}" + "".join(f"{v:10.2f}" for v in se))
-        L.append(f"  {'':<4}{'truth':<10}" + "".join(f"{v:10.2f}" for v in tr))
-        L.append(
-            f"  {'':<4}{'':<10}  {p['iterations']} iterations ({p['stop_reason']}), residual RMS "
-            f"{p['residual_rms_mm']:.4f} mm, cond(J) {p['condition_number']:.0f}, "
-            f"max |error|/SE {np.nanmax(np.abs(p['error_over_se'])):.2f}"
-        )
-    cal = out["calibration"]
-    L.append(
-        f"  converged: {cal['converged']}; {cal['elapsed_ms']:.1f} ms for {plan['n_poses']} poses x 6 legs. "
-        "The weakest direction of every leg is B_i and H_i moving together (see gauss_newton.py)."
-    )
+    L += _parameter_lines(out)
+    L.append("")
+    L += _tare_lines(out)
     unc, calib = out["uncalibrated"], out["calibrated"]
-    t = unc["tare"]
-    t_mm = np.round(t["nominal_reading_pose"][:3], 2).tolist()
-    a_deg = np.round(np.degrees(t["nominal_reading_pose"][3:]), 3).tolist()
-    L.append("")
-    text = (
-        f"Tare (UNCALIBRATED columns only): uncalibrated FK at the nominal position reads t = {t_mm} mm "
-        f"(|t| = {t['nominal_reading_translation_norm_mm']:.2f} mm), ZYX angles {a_deg} deg; the uncalibrated "
-        "poses are reported relative to that reading. Calibrated FK at the nominal position reads |t| = "
-        f"{calib['tare']['nominal_reading_translation_norm_mm']:.3f} mm (no tare)."
-    )
-    L += textwrap.wrap(text, width=118)
     L.append("")
     L += _fmt_table(
         "Table 3 - RMS errors, translational displacements",
@@ -449,6 +428,67 @@ def format_report(out: dict) -> str:
     )
     L.append(f"Done in {out['elapsed_s']:.2f} s.")
     return "\n".join(L)
+
+
+def _setup_lines(out: dict) -> list[str]:
+    """The report's title, simulated rig and calibration plan."""
+    sim, plan = out["simulation"], out["plan"]
+    L: list[str] = []
+    L.append(f"stringpose reproduce-paper (seed {out['seed']})")
+    L.append(
+        f"Simulated rig: truth = {sim['truth']}; nominal = {sim['nominal']}; encoders quantized at "
+        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot error "
+        f"{sim['robot_error_mm_rms']:g} mm / {sim['robot_error_deg_rms']:g} deg RMS."
+    )
+    L.append(
+        f"Calibration plan: {plan['lattice_points']} lattice points x {plan['passes']} passes = {plan['n_poses']} "
+        f"poses (the paper reports {plan['paper_reported_n_poses']}: a 5 mm lattice in the closed 15 mm ball "
+        f"holds 123 points); rotations drawn per {plan['rotation_per']}."
+    )
+    return L
+
+
+def _parameter_lines(out: dict) -> list[str]:
+    """Table 2: each leg's recovered parameters, standard errors and truth, and the fit's summary."""
+    plan = out["plan"]
+    L: list[str] = []
+    L.append("Table 2 - calibrated parameters (mm): recovered +- standard error, truth = paper Table 2")
+    L.append(
+        f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL"))
+    )
+    for p in out["parameters"]:
+        rec = p["B_mm"] + p["H_mm"] + [p["dL_mm"]]
+        se = p["std_errors"]["B_mm"] + p["std_errors"]["H_mm"] + [p["std_errors"]["dL_mm"]]
+        tr = p["truth"]["B_mm"] + p["truth"]["H_mm"] + [p["truth"]["dL_mm"]]
+        L.append(f"  {p['leg']:<4}{'recovered':<10}" + "".join(f"{v:10.2f}" for v in rec))
+        L.append(f"  {'':<4}{'+- SE':<10}" + "".join(f"{v:10.2f}" for v in se))
+        L.append(f"  {'':<4}{'truth':<10}" + "".join(f"{v:10.2f}" for v in tr))
+        L.append(
+            f"  {'':<4}{'':<10}  {p['iterations']} iterations ({p['stop_reason']}), residual RMS "
+            f"{p['residual_rms_mm']:.4f} mm, cond(J) {p['condition_number']:.0f}, "
+            f"max |error|/SE {np.nanmax(np.abs(p['error_over_se'])):.2f}"
+        )
+    cal = out["calibration"]
+    L.append(
+        f"  converged: {cal['converged']}; {cal['elapsed_ms']:.1f} ms for {plan['n_poses']} poses x 6 legs. "
+        "The weakest direction of every leg is B_i and H_i moving together (see gauss_newton.py)."
+    )
+    return L
+
+
+def _tare_lines(out: dict) -> list[str]:
+    """What the uncalibrated columns' tare is, and what calibrated FK reads at the nominal position."""
+    unc, calib = out["uncalibrated"], out["calibrated"]
+    t = unc["tare"]
+    t_mm = np.round(t["nominal_reading_pose"][:3], 2).tolist()
+    a_deg = np.round(np.degrees(t["nominal_reading_pose"][3:]), 3).tolist()
+    text = (
+        f"Tare (UNCALIBRATED columns only): uncalibrated FK at the nominal position reads t = {t_mm} mm "
+        f"(|t| = {t['nominal_reading_translation_norm_mm']:.2f} mm), ZYX angles {a_deg} deg; the uncalibrated "
+        "poses are reported relative to that reading. Calibrated FK at the nominal position reads |t| = "
+        f"{calib['tare']['nominal_reading_translation_norm_mm']:.3f} mm (no tare)."
+    )
+    return textwrap.wrap(text, width=118)
 
 
 def main(args: argparse.Namespace) -> int:
