@@ -505,18 +505,9 @@ def analyze(
     c = classify(geometry, poses, limits, seed_set, workers)
     t1 = time.perf_counter()
     valid = c.region == VALID
-    below = c.eps_q_mm < EPS_THRESHOLD_MM
     counts = region_counts(c.region)
     counts.pop("outside")
     info = seed_set_info(seed_set, limits)
-    warnings = []
-    if info["beyond_validated_workspace"] and seed_set == CORE:
-        warnings.append(
-            f"the workspace ({limits.max_translation_mm:g} mm / {limits.max_rotation_deg:g} deg) is larger than the "
-            f"{CORE_SEEDS_VALIDATED_MM:g} mm / {CORE_SEEDS_VALIDATED_DEG:g} deg the core's seeds were validated for: "
-            "the search may miss solutions, so 'ambiguous' is a lower bound (the core's own search is the same); "
-            "run with the dense seed set for the platform's real figure"
-        )
     report: dict[str, Any] = {
         "geometry": {"name": geometry.name, "digest": geometry.digest()},
         "workspace": {**limits.to_dict(), "shape": "|t| <= max_translation_mm (ball), every |a_i| <= max_rotation"},
@@ -524,34 +515,10 @@ def analyze(
         "monte_carlo": {"poses": int(n_poses), "seed": int(seed)},
         "counts": counts,
         "fractions": _fractions(c.region),
-        "sensitivity": {
-            "definition": (
-                "pose error per count of length error in its worst direction: ||J^-1[:3,:]||_2 / counts_per_mm "
-                "(mm) and ||E J^-1[3:,:]||_2 / counts_per_mm (deg, the angle turned), J = dL/dx"
-            ),
-            "all": {
-                "translation_mm_per_count": _stats(c.translation_mm_per_count),
-                "rotation_deg_per_count": _stats(c.rotation_deg_per_count),
-                "sigma_min": _stats(c.sigma_min),
-            },
-            "valid": {
-                "translation_mm_per_count": _stats(c.translation_mm_per_count[valid]),
-                "rotation_deg_per_count": _stats(c.rotation_deg_per_count[valid]),
-                "sigma_min": _stats(c.sigma_min[valid]),
-            },
-        },
-        "quantization": {
-            "definition": (
-                "eps_q = max over length errors within +-0.5 count on every leg of |dt| + 100 mm * tan(|dtheta|) "
-                "(the 64 corners of the box, exact): the worst combined error quantization alone can cause"
-            ),
-            "threshold_mm": EPS_THRESHOLD_MM,
-            "eps_q_mm": {"all": _stats(c.eps_q_mm), "valid": _stats(c.eps_q_mm[valid])},
-            "fraction_below": float(np.mean(below)),
-            "fraction_valid_and_below": float(np.mean(valid & below)),
-        },
+        "sensitivity": _sensitivity_section(c, valid),
+        "quantization": _quantization_section(c, valid),
         "regions": list(REGION_NAMES),
-        "warnings": warnings,
+        "warnings": _seed_set_warnings(info, seed_set, limits),
         "slices": None,
         "timing_s": {"poses": t1 - t0},
     }
@@ -562,6 +529,54 @@ def analyze(
     report["timing_s"]["slices"] = t2 - t1
     report["timing_s"]["total"] = t2 - t0
     return report
+
+
+def _seed_set_warnings(info: dict[str, Any], seed_set: str, limits: WorkspaceLimits) -> list[str]:
+    """A warning when the core's seeds are used beyond the workspace they were validated for."""
+    warnings = []
+    if info["beyond_validated_workspace"] and seed_set == CORE:
+        warnings.append(
+            f"the workspace ({limits.max_translation_mm:g} mm / {limits.max_rotation_deg:g} deg) is larger than the "
+            f"{CORE_SEEDS_VALIDATED_MM:g} mm / {CORE_SEEDS_VALIDATED_DEG:g} deg the core's seeds were validated for: "
+            "the search may miss solutions, so 'ambiguous' is a lower bound (the core's own search is the same); "
+            "run with the dense seed set for the platform's real figure"
+        )
+    return warnings
+
+
+def _sensitivity_section(c: Classified, valid: np.ndarray) -> dict[str, Any]:
+    """The report's "sensitivity": pose error per count, over all poses and over the valid ones."""
+    return {
+        "definition": (
+            "pose error per count of length error in its worst direction: ||J^-1[:3,:]||_2 / counts_per_mm "
+            "(mm) and ||E J^-1[3:,:]||_2 / counts_per_mm (deg, the angle turned), J = dL/dx"
+        ),
+        "all": {
+            "translation_mm_per_count": _stats(c.translation_mm_per_count),
+            "rotation_deg_per_count": _stats(c.rotation_deg_per_count),
+            "sigma_min": _stats(c.sigma_min),
+        },
+        "valid": {
+            "translation_mm_per_count": _stats(c.translation_mm_per_count[valid]),
+            "rotation_deg_per_count": _stats(c.rotation_deg_per_count[valid]),
+            "sigma_min": _stats(c.sigma_min[valid]),
+        },
+    }
+
+
+def _quantization_section(c: Classified, valid: np.ndarray) -> dict[str, Any]:
+    """The report's "quantization": the worst combined error +-0.5 count can cause, and how often it is small."""
+    below = c.eps_q_mm < EPS_THRESHOLD_MM
+    return {
+        "definition": (
+            "eps_q = max over length errors within +-0.5 count on every leg of |dt| + 100 mm * tan(|dtheta|) "
+            "(the 64 corners of the box, exact): the worst combined error quantization alone can cause"
+        ),
+        "threshold_mm": EPS_THRESHOLD_MM,
+        "eps_q_mm": {"all": _stats(c.eps_q_mm), "valid": _stats(c.eps_q_mm[valid])},
+        "fraction_below": float(np.mean(below)),
+        "fraction_valid_and_below": float(np.mean(valid & below)),
+    }
 
 
 def summary_text(report: dict[str, Any]) -> str:

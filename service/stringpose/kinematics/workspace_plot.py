@@ -44,8 +44,6 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
     matplotlib.use("Agg")
     from matplotlib.colors import BoundaryNorm, ListedColormap
     from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
 
     slices = report.get("slices") or []
     if not slices:
@@ -62,40 +60,59 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
     cmap = ListedColormap(REGION_COLORS)
     norm = BoundaryNorm(np.arange(-0.5, len(REGION_NAMES) + 0.5), cmap.N)
     for k, sl in enumerate(slices):
-        ax = axes[k // ncol, k % ncol]
-        xv = np.asarray(sl["x"]["values"], dtype=float)
-        yv = np.asarray(sl["y"]["values"], dtype=float)
-        dx = (xv[-1] - xv[0]) / max(1, len(xv) - 1) / 2
-        dy = (yv[-1] - yv[0]) / max(1, len(yv) - 1) / 2
-        region = np.asarray(sl["region"], dtype=float)
-        ax.imshow(region, origin="lower", cmap=cmap, norm=norm, interpolation="nearest", aspect="auto",
-                  extent=(xv[0] - dx, xv[-1] + dx, yv[0] - dy, yv[-1] + dy))  # fmt: skip
-        eps = _grid(sl["eps_q_mm"])
-        if np.isfinite(eps).any() and np.nanmin(eps) < max(EPS_LEVELS_MM):
-            widths = [0.7 if lv < EPS_THRESHOLD_MM else 1.8 for lv in EPS_LEVELS_MM]
-            ax.contour(xv, yv, eps, levels=list(EPS_LEVELS_MM), colors="k", linewidths=widths,
-                       linestyles=["dotted", "dashed", "solid"])  # fmt: skip
-        ax.plot([0.0], [0.0], marker="+", color="k", markersize=10, mew=1.5)
-        fr = sl["fractions"]
-        ax.set_title(
-            f"{SLICE_TITLES.get(sl['name'], sl['name'])} ({sl['fixed']})\nvalid {100 * fr['valid']:.0f}%  "
-            f"ambiguous {100 * fr['ambiguous']:.0f}%  singular {100 * fr['singular']:.0f}%",
-            fontsize=9,
-        )
-        ax.set_xlabel(sl["x"]["label"], fontsize=9)
-        ax.set_ylabel(sl["y"]["label"], fontsize=9)
-        ax.tick_params(labelsize=8)
-        ax.set_box_aspect(1)  # both axes of a slice span the same bound: square is equal aspect
+        _draw_slice(axes[k // ncol, k % ncol], sl, cmap, norm)
     for k in range(len(slices), nrow * ncol):
         axes[k // ncol, k % ncol].set_visible(False)
+    fig.suptitle(_suptitle(report), fontsize=11)
+    fig.legend(handles=_legend_handles(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def _draw_slice(ax, sl: dict[str, Any], cmap, norm) -> None:
+    """One slice into its panel: cells coloured by region, the eps_q contours, the nominal pose, titles."""
+    xv = np.asarray(sl["x"]["values"], dtype=float)
+    yv = np.asarray(sl["y"]["values"], dtype=float)
+    dx = (xv[-1] - xv[0]) / max(1, len(xv) - 1) / 2
+    dy = (yv[-1] - yv[0]) / max(1, len(yv) - 1) / 2
+    region = np.asarray(sl["region"], dtype=float)
+    ax.imshow(region, origin="lower", cmap=cmap, norm=norm, interpolation="nearest", aspect="auto",
+              extent=(xv[0] - dx, xv[-1] + dx, yv[0] - dy, yv[-1] + dy))  # fmt: skip
+    eps = _grid(sl["eps_q_mm"])
+    if np.isfinite(eps).any() and np.nanmin(eps) < max(EPS_LEVELS_MM):
+        widths = [0.7 if lv < EPS_THRESHOLD_MM else 1.8 for lv in EPS_LEVELS_MM]
+        ax.contour(xv, yv, eps, levels=list(EPS_LEVELS_MM), colors="k", linewidths=widths,
+                   linestyles=["dotted", "dashed", "solid"])  # fmt: skip
+    ax.plot([0.0], [0.0], marker="+", color="k", markersize=10, mew=1.5)
+    fr = sl["fractions"]
+    ax.set_title(
+        f"{SLICE_TITLES.get(sl['name'], sl['name'])} ({sl['fixed']})\nvalid {100 * fr['valid']:.0f}%  "
+        f"ambiguous {100 * fr['ambiguous']:.0f}%  singular {100 * fr['singular']:.0f}%",
+        fontsize=9,
+    )
+    ax.set_xlabel(sl["x"]["label"], fontsize=9)
+    ax.set_ylabel(sl["y"]["label"], fontsize=9)
+    ax.tick_params(labelsize=8)
+    ax.set_box_aspect(1)  # both axes of a slice span the same bound: square is equal aspect
+
+
+def _suptitle(report: dict[str, Any]) -> str:
+    """The figure's title: the geometry, the workspace, the seed set and the whole workspace's fractions."""
     w, g, f = report["workspace"], report["geometry"], report["fractions"]
-    fig.suptitle(
+    return (
         f"Workspace of geometry '{g['name']}': |t| <= {w['max_translation_mm']:g} mm, angles <= "
         f"{w['max_rotation_deg']:g} deg, gate sigma_min >= {w['min_jacobian_sigma']:g}, seeds: "
         f"{report['seed_set']['name']}\nwhole workspace ({report['monte_carlo']['poses']} poses): valid "
-        f"{100 * f['valid']:.1f}%, ambiguous {100 * f['ambiguous']:.1f}%, singular {100 * f['singular']:.1f}%",
-        fontsize=11,
+        f"{100 * f['valid']:.1f}%, ambiguous {100 * f['ambiguous']:.1f}%, singular {100 * f['singular']:.1f}%"
     )
+
+
+def _legend_handles() -> list:
+    """The legend: the four regions' colours and the eps_q contours' line styles."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     handles = [Patch(facecolor=c, edgecolor="0.5", label=lab) for c, lab in zip(REGION_COLORS, REGION_LABELS,
                                                                                   strict=True)]  # fmt: skip
     handles += [
@@ -104,7 +121,4 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
         Line2D([], [], color="k", lw=0.7, ls="dotted", label="eps_q = 0.1 mm"),
         Line2D([], [], color="k", marker="+", ls="none", markersize=9, label="nominal pose"),
     ]
-    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
+    return handles
