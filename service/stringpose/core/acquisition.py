@@ -236,6 +236,46 @@ class LastSample:
     fk_ns: int = 0
 
 
+def _fill_parameter_blocks(wf: np.ndarray, lim: Limits, size: int, period_ns: int) -> None:
+    """Write the limits, in the kernel's units (counts, ns), into the float workspace's parameter blocks
+    (F_PARAMS, F_LIMITS, F_NOMINAL, F_REACH and the search region's F_SEARCH_*); size: the history rows."""
+    cpm = lim.counts_per_mm
+    accel_counts_ns2 = lim.max_length_accel_m_s2 * 1e3 * cpm * 1e-18
+    wf[kernel.F_PARAMS : kernel.F_PARAMS + 9] = [
+        lim.max_length_rate_mm_s * cpm * 1e-9,
+        lim.jump_margin_mm * cpm,
+        lim.jump_window_ms * 1e6,
+        lim.accel_window_ms * 1e6,
+        lim.jump_noise_mm * cpm,
+        size,
+        accel_counts_ns2,
+        0.0,
+        period_ns,
+    ]
+    wf[kernel.F_LIMITS : kernel.F_LIMITS + 6] = [
+        1.0 / cpm,
+        lim.min_length_mm,
+        lim.max_length_mm,
+        lim.max_translation_mm**2,
+        lim.max_rotation_rad,
+        lim.min_jacobian_sigma,
+    ]
+    wf[kernel.F_NOMINAL : kernel.F_NOMINAL + 6] = NOMINAL_POSE
+    wf[kernel.F_REACH : kernel.F_REACH + 5] = [
+        lim.max_speed_mm_s * 1e-9,
+        lim.max_angular_speed_rad_s * 1e-9,
+        lim.reach_margin_mm,
+        lim.reach_margin_rad,
+        lim.ambiguity_margin,
+    ]
+    scale, opts, box_t2, box_rot = uniqueness.search_region(
+        lim.max_translation_mm, lim.max_rotation_rad, lim.search_margin_mm, lim.search_margin_rad
+    )
+    wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7] = opts
+    wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = scale
+    wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [box_t2, box_rot]
+
+
 class Acquisition:
     """Per-tick state and the sample builder. Not thread-safe: the core's loop thread owns it.
 
@@ -251,47 +291,12 @@ class Acquisition:
         period_ns: int = 1_000_000,
     ) -> None:
         lim = self.limits = limits or Limits()
-        cpm = lim.counts_per_mm
         # jump-detector constants (see the module docstring)
         self.jump_w = max(1, int(math.ceil(lim.accel_window_ms * 1e6 / period_ns)))  # ticks in one span
         size = 2 * self.jump_w + 4  # history rows: two spans plus slack for irregular read times
         self.wi = np.zeros(kernel.int_workspace_size(size), dtype=np.int64)
         self.wf = np.zeros(kernel.float_workspace_size(size), dtype=np.float64)
-        wf = self.wf
-        accel_counts_ns2 = lim.max_length_accel_m_s2 * 1e3 * cpm * 1e-18
-        wf[kernel.F_PARAMS : kernel.F_PARAMS + 9] = [
-            lim.max_length_rate_mm_s * cpm * 1e-9,
-            lim.jump_margin_mm * cpm,
-            lim.jump_window_ms * 1e6,
-            lim.accel_window_ms * 1e6,
-            lim.jump_noise_mm * cpm,
-            size,
-            accel_counts_ns2,
-            0.0,
-            period_ns,
-        ]
-        wf[kernel.F_LIMITS : kernel.F_LIMITS + 6] = [
-            1.0 / cpm,
-            lim.min_length_mm,
-            lim.max_length_mm,
-            lim.max_translation_mm**2,
-            lim.max_rotation_rad,
-            lim.min_jacobian_sigma,
-        ]
-        wf[kernel.F_NOMINAL : kernel.F_NOMINAL + 6] = NOMINAL_POSE
-        wf[kernel.F_REACH : kernel.F_REACH + 5] = [
-            lim.max_speed_mm_s * 1e-9,
-            lim.max_angular_speed_rad_s * 1e-9,
-            lim.reach_margin_mm,
-            lim.reach_margin_rad,
-            lim.ambiguity_margin,
-        ]
-        scale, opts, box_t2, box_rot = uniqueness.search_region(
-            lim.max_translation_mm, lim.max_rotation_rad, lim.search_margin_mm, lim.search_margin_rad
-        )
-        wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7] = opts
-        wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = scale
-        wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [box_t2, box_rot]
+        _fill_parameter_blocks(self.wf, lim, size, period_ns)
         self.seeds = np.ascontiguousarray(uniqueness.SEEDS_UNIT, dtype=np.float64)
         self.solutions = np.zeros((self.seeds.shape[0] + 3, 6))
         self._solution_residuals = np.zeros(self.seeds.shape[0] + 3)

@@ -445,6 +445,9 @@ def _pose(B, H, lengths, opts, th, wi, wf, seeds, sols, sres):
     inside looking unique. When no
     solution lies inside the workspace, a production solve from the nominal pose decides between
     OUT_OF_WORKSPACE (it converged outside) and FK_NOT_CONVERGED.
+
+    Long on purpose: it is compiled and runs inside the one compiled call per tick; split into helpers it would
+    cost calls in numba's nopython mode (or, inlined, gain nothing), and the straight line is its documentation.
     """
     x = wf[F_X : F_X + N]
     seed = wf[F_SEED : F_SEED + N]
@@ -515,6 +518,9 @@ def tick_kernel(
     (or failure) times; board_ticks; flags: the flags known before (UNCALIBRATED, LATE, BOARD_ERROR for an
     unidentified board); mode: M_* bits; wi/wf: workspaces; cal: calibration pack; scratch: (1,) float64;
     seeds (K, 6): the search's unit seeds (uniqueness.SEEDS_UNIT); sols (K + 3, 6), sres (K + 3,): its scratch.
+
+    Long on purpose: it is the one compiled call per tick; split into helpers it would cost calls in numba's
+    nopython mode (or, inlined, gain nothing), and the straight line is its documentation.
     """
     c = wi[I_COUNTERS : I_COUNTERS + N_COUNTERS]
     readings = wf[F_READINGS : F_READINGS + N]

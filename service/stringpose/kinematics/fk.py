@@ -212,6 +212,9 @@ def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near
     seed: (6,) starting pose; opts: FkOptions.as_array(); x_out: (6,) receives the pose.
     Returns (status, iterations, residual_mm). On any status but CONVERGED x_out holds the last
     finite iterate (or the seed) and must not be used as a measurement.
+
+    Long on purpose: it is one compiled call per solve; split into helpers it would cost calls in numba's nopython
+    mode (or, inlined, gain nothing), and the straight line is its documentation.
     """
     tol = opts[0]
     max_iter = int(opts[1])
