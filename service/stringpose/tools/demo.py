@@ -187,24 +187,36 @@ def _emulator_motion(session, rig: str, kind: str) -> str | None:
 
 
 # ---------------------------------------------------------------------------------------------------- main
+def _on_term(signum, frame):  # `kill`, docker stop: stop everything like Ctrl-C does
+    raise KeyboardInterrupt
+
+
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+class _Live:
+    """What the demo opened after the processes (closed, if opened, before they stop)."""
+
+    def __init__(self) -> None:
+        self.session = None
+        self.watcher = None
+
+    def close(self) -> None:
+        if self.watcher is not None:
+            self.watcher.close()
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.close()
+
+
 def _main(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from stringpose_client.rest import ApiClient
-
-    from .home import run_homing
-    from .watch import Watcher, wait_first_sample, watch_loop
-
     console = Console()
     plain = args.plain or not console.is_terminal
-
-    def _on_term(signum, frame):  # `kill`, docker stop: stop everything like Ctrl-C does
-        raise KeyboardInterrupt
-
     signal.signal(signal.SIGTERM, _on_term)
-
-    def say(msg: str) -> None:
-        print(msg, flush=True)
+    say = _say
 
     state: Path = args.state_dir
     udp, zport, http, notes = choose_ports(args.free_ports)
@@ -218,43 +230,11 @@ def _main(args: argparse.Namespace) -> int:
     say(f"  starting emulator (board on udp 127.0.0.1:{udp}), core (Zenoh peer on {endpoint}) and API ({url})")
     say(f"  config {cfg}, log {log_path}")
     child = RunChild(cfg, log_path)
-    session = None
-    watcher = None
+    live = _Live()
     rc = 0
     try:
-        api = ApiClient(url, timeout_s=10.0)
-        t0 = time.monotonic()
-        st = wait_up(child, api, args.startup_timeout, say)
-        say(f"  up in {time.monotonic() - t0:.1f} s: core alive, board {st['board_link']}, loop "
-            f"{(st.get('loop') or {}).get('rate_hz', 0):.0f} Hz, homed {st['homed']}")
-        token_file = state / "api" / "api-token"
-        deadline = time.monotonic() + 10
-        while not token_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        api.token = token_file.read_text().strip()
-        say("homing: the emulated robot performs the homing gesture; each string must pass its first index pulse")
-        job = run_homing(api, plain=plain, timeout_s=120.0, console=console)
-        offs = (job.result or {}).get("offsets_counts")
-        say(f"  homed: offsets {offs} counts")
-        act = api.activate("paper-table2")
-        say(f"calibration: {act['id']} (paper Table 2, the emulator's true geometry) is active; "
-            f"previous {act.get('previous') or 'designed'}")
-        session = open_zenoh([endpoint], "client", timeout_s=5.0)
-        if args.motion == "walk":
-            err = _emulator_motion(session, "rig1", "walk")
-            say("motion: the emulated subject walks on a treadmill" if err is None
-                else f"motion: could not start walking ({err}); the helmet holds still")
-        watcher = Watcher(session, "rig1")
-        wait_first_sample(watcher, session, [endpoint], 10.0)
-        say(f"live poses on Zenoh key stringpose/rig1/pose ({endpoint}); REST on {url} (token in {token_file})")
-        say("  try in another terminal: .venv/bin/stringpose watch --zenoh-connect " + endpoint
-            + f"   or   curl -s {url}/api/v1/status")
-        say("  Ctrl-C stops everything." if args.duration is None else f"  stopping by itself in {args.duration:g} s.")
-        with contextlib.suppress(KeyboardInterrupt):
-            watch_loop(watcher, endpoint=endpoint, plain=plain, interval_s=args.interval, duration_s=args.duration,
-                       console=console)
-        s = watcher.sub.stats
-        say(f"stringpose demo: {s['received']} pose samples received ({s['valid']} valid, {s['seq_gaps']} gaps)")
+        token_file = _start_home_activate(child, url, state, args, plain, console)
+        _watch(live, args, endpoint, url, token_file, plain, console)
     except KeyboardInterrupt:
         say("stringpose demo: interrupted")
         rc = 130
@@ -262,15 +242,63 @@ def _main(args: argparse.Namespace) -> int:
         rc = 1
         raise
     finally:
-        if watcher is not None:
-            watcher.close()
-        if session is not None:
-            with contextlib.suppress(Exception):
-                session.close()
+        live.close()
         say("stringpose demo: stopping API, core and emulator ...")
         code = child.stop()
         say(f"stringpose demo: stopped (stringpose run exit {code}); log in {log_path}")
     return rc
+
+
+def _start_home_activate(child: RunChild, url: str, state: Path, args: argparse.Namespace, plain: bool,
+                         console) -> Path:  # fmt: skip
+    """Wait for the stack, home the rig, activate the paper's Table 2 calibration -> the API token's file."""
+    from stringpose_client.rest import ApiClient
+
+    from .home import run_homing
+
+    say = _say
+    api = ApiClient(url, timeout_s=10.0)
+    t0 = time.monotonic()
+    st = wait_up(child, api, args.startup_timeout, say)
+    say(f"  up in {time.monotonic() - t0:.1f} s: core alive, board {st['board_link']}, loop "
+        f"{(st.get('loop') or {}).get('rate_hz', 0):.0f} Hz, homed {st['homed']}")
+    token_file = state / "api" / "api-token"
+    deadline = time.monotonic() + 10
+    while not token_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    api.token = token_file.read_text().strip()
+    say("homing: the emulated robot performs the homing gesture; each string must pass its first index pulse")
+    job = run_homing(api, plain=plain, timeout_s=120.0, console=console)
+    offs = (job.result or {}).get("offsets_counts")
+    say(f"  homed: offsets {offs} counts")
+    act = api.activate("paper-table2")
+    say(f"calibration: {act['id']} (paper Table 2, the emulator's true geometry) is active; "
+        f"previous {act.get('previous') or 'designed'}")
+    return token_file
+
+
+def _watch(live: _Live, args: argparse.Namespace, endpoint: str, url: str, token_file: Path, plain: bool,
+           console) -> None:  # fmt: skip
+    """Open Zenoh, start the motion, show the live poses until Ctrl-C or ``--duration``, then the counts."""
+    from .watch import Watcher, wait_first_sample, watch_loop
+
+    say = _say
+    session = live.session = open_zenoh([endpoint], "client", timeout_s=5.0)
+    if args.motion == "walk":
+        err = _emulator_motion(session, "rig1", "walk")
+        say("motion: the emulated subject walks on a treadmill" if err is None
+            else f"motion: could not start walking ({err}); the helmet holds still")
+    watcher = live.watcher = Watcher(session, "rig1")
+    wait_first_sample(watcher, session, [endpoint], 10.0)
+    say(f"live poses on Zenoh key stringpose/rig1/pose ({endpoint}); REST on {url} (token in {token_file})")
+    say("  try in another terminal: .venv/bin/stringpose watch --zenoh-connect " + endpoint
+        + f"   or   curl -s {url}/api/v1/status")
+    say("  Ctrl-C stops everything." if args.duration is None else f"  stopping by itself in {args.duration:g} s.")
+    with contextlib.suppress(KeyboardInterrupt):
+        watch_loop(watcher, endpoint=endpoint, plain=plain, interval_s=args.interval, duration_s=args.duration,
+                   console=console)
+    s = watcher.sub.stats
+    say(f"stringpose demo: {s['received']} pose samples received ({s['valid']} valid, {s['seq_gaps']} gaps)")
 
 
 def main(args: argparse.Namespace) -> int:
