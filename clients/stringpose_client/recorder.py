@@ -102,6 +102,19 @@ class Recorder:
         self.queue_size = int(queue_size)
         self.flush_interval_s = float(flush_interval_s)
         self.fsync_interval_s = float(fsync_interval_s)
+        self._init_state()
+        header = header_map(rig, self.keys.pose, self.queue_size, meta)
+        self._writer = RecordingWriter(self.path, header, overwrite=overwrite)
+        self._thread = threading.Thread(target=self._run, name="pose-recorder", daemon=True)
+        self._thread.start()
+        self.session = None
+        self._own_session = False
+        self._sub = None
+        if subscribe:
+            self._subscribe(session, mode, connect, listen, config_file, open_timeout_s, recover, recovery_timeout_s)
+
+    def _init_state(self) -> None:
+        """The queue, the counters and the sequence judge, before the writer thread starts."""
         self._q: queue.Queue = queue.Queue(maxsize=self.queue_size)
         self._lock = threading.Lock()
         self._received = 0
@@ -117,26 +130,31 @@ class Recorder:
         self._recovery: Recovery | None = None
         self._lost_events: list[Lost] = []
         self._duplicates = 0
-        header = header_map(rig, self.keys.pose, self.queue_size, meta)
-        self._writer = RecordingWriter(self.path, header, overwrite=overwrite)
-        self._thread = threading.Thread(target=self._run, name="pose-recorder", daemon=True)
-        self._thread.start()
-        self.session = None
-        self._own_session = False
-        self._sub = None
-        if subscribe:
-            try:
-                if session is None:
-                    session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
-                    self._own_session = True
-                self.session = session
-                if recover:
-                    self._recovery = Recovery(session, self.keys.pose_history, self._on_recovered, self._on_lost,
-                                              timeout_s=recovery_timeout_s)  # fmt: skip
-                self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
-            except Exception:
-                self.close(reason="could not subscribe")
-                raise
+
+    def _subscribe(
+        self,
+        session: Any,
+        mode: str,
+        connect: Sequence[str],
+        listen: Sequence[str],
+        config_file: str | None,
+        open_timeout_s: float,
+        recover: bool,
+        recovery_timeout_s: float,
+    ) -> None:
+        """Open (or take) the session, start the recovery and subscribe; on failure close the recorder and raise."""
+        try:
+            if session is None:
+                session = open_session_retrying(mode, connect, listen, config_file, open_timeout_s)
+                self._own_session = True
+            self.session = session
+            if recover:
+                self._recovery = Recovery(session, self.keys.pose_history, self._on_recovered, self._on_lost,
+                                          timeout_s=recovery_timeout_s)  # fmt: skip
+            self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
+        except Exception:
+            self.close(reason="could not subscribe")
+            raise
 
     # ------------------------------------------------------------------ producer side (Zenoh thread)
     def _on_zenoh(self, zsample: Any) -> None:

@@ -149,7 +149,7 @@ class Recording:
     def summary(self) -> dict[str, Any]:
         """One pass over the file: counts, drops, seq gaps (over the seqs of live and recovered samples, in seq
         order), recovered and lost samples, rate, time span and transport latency (of live samples)."""
-        n = valid = gaps = missed = recovered = 0
+        n = valid = recovered = 0
         first = last = None
         lat_ns: list[int] = []
         seqs: list[int] = []
@@ -167,20 +167,9 @@ class Recording:
                 first = r
             last = r
             lat_ns.append(r.rx_t_ns - s.t_ns)
-        seqs.sort()
-        duplicates = 0
-        for a, b in zip(seqs, seqs[1:], strict=False):
-            if b == a:
-                duplicates += 1
-            elif b > a + 1:
-                gaps += 1
-                missed += b - a - 1
+        duplicates, gaps, missed = _seq_gaps(seqs)
         span_s = 0.0 if first is None or last is None else (last.sample.t_mono_ns - first.sample.t_mono_ns) / 1e9
         lat_ns.sort()
-
-        def pct(q: float) -> float | None:
-            return None if not lat_ns else lat_ns[min(len(lat_ns) - 1, int(q * (len(lat_ns) - 1) + 0.5))] / 1e3
-
         return {
             "path": str(self.path),
             "rig": self.header.get("rig"),
@@ -200,13 +189,32 @@ class Recording:
             "last_seq": None if last is None else last.sample.seq,
             "duration_s": span_s,
             "rate_hz": (n - 1) / span_s if span_s > 0 else 0.0,
-            "latency_p50_us": pct(0.5),  # rx wall clock - t_ns: meaningful when recorded on the core's host
-            "latency_p99_us": pct(0.99),
+            # latencies: rx wall clock - t_ns, meaningful when recorded on the core's host
+            "latency_p50_us": _percentile_us(lat_ns, 0.5),
+            "latency_p99_us": _percentile_us(lat_ns, 0.99),
             "flags_seen": flags_seen,
             "complete": self.trailer is not None,
             "truncated_bytes": self.truncated_bytes,
             "decode_errors": self.decode_errors,
         }
+
+
+def _seq_gaps(seqs: list[int]) -> tuple[int, int, int]:
+    """Seqs (sorted here, in place) -> (duplicates, gaps, seqs missing in the gaps)."""
+    seqs.sort()
+    duplicates = gaps = missed = 0
+    for a, b in zip(seqs, seqs[1:], strict=False):
+        if b == a:
+            duplicates += 1
+        elif b > a + 1:
+            gaps += 1
+            missed += b - a - 1
+    return duplicates, gaps, missed
+
+
+def _percentile_us(lat_ns: list[int], q: float) -> float | None:
+    """The q-quantile (nearest rank) of sorted latencies in ns, in us; None when there are none."""
+    return None if not lat_ns else lat_ns[min(len(lat_ns) - 1, int(q * (len(lat_ns) - 1) + 0.5))] / 1e3
 
 
 def read_recording(path: str | Path) -> Recording:
