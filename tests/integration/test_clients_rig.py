@@ -17,7 +17,16 @@ from stringpose_client.messages import INVALIDATING_FLAGS, encode_map
 from stringpose_client.recorder import Recording
 from stringpose_client.session import open_session
 from stringpose_client.subscriber import PoseSubscriber
-from tests.support.processes import PYTHON, REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import (
+    PYTHON,
+    REPO,
+    default_sigint,
+    free_tcp_port,
+    free_udp_port,
+    spawn,
+    stringpose_cmd,
+    wait_until,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -163,6 +172,7 @@ def test_watchdog_fires_and_the_robot_stops_when_the_core_stops(rig):
         [PYTHON, str(REPO / "examples" / "robot_controller.py"), "--zenoh-connect", rig.ep, "--stale-ms", "50",
          "--duration", "60"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, start_new_session=True,
+        preexec_fn=default_sigint,
     )  # fmt: skip
     rig.ensure_valid()
     lines: list[str] = []

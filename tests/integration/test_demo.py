@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from tests.support.processes import REPO, wait_until
+from tests.support.processes import REPO, default_sigint, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -36,7 +36,7 @@ def test_scripts_demo_shows_live_valid_poses_and_ctrl_c_stops_everything(tmp_pat
         p = subprocess.Popen(
             ["bash", str(REPO / "scripts" / "demo"), "--free-ports", "--plain", "--interval", "0.5",
              "--state-dir", str(state)],
-            stdout=out, stderr=subprocess.STDOUT, cwd=REPO, env=env, start_new_session=True,
+            stdout=out, stderr=subprocess.STDOUT, cwd=REPO, env=env, start_new_session=True, preexec_fn=default_sigint,
         )  # fmt: skip
     text = lambda: out_path.read_text(errors="replace")  # noqa: E731
     try:

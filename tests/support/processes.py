@@ -33,6 +33,13 @@ def free_udp_port() -> int:
     return free_port(socket.SOCK_DGRAM)
 
 
+def default_sigint() -> None:
+    """``preexec_fn`` for a child a test stops with SIGINT (Ctrl-C): the default disposition. A test run started in
+    the background of a non-interactive shell (``./scripts/test &``, nohup) has SIGINT ignored, every child inherits
+    that, and Python then installs no KeyboardInterrupt handler: the child would never see the test's Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Proc:
     """A child process in its own process group; output goes to a log file kept for failure messages."""
 
@@ -42,7 +49,8 @@ class Proc:
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.popen = subprocess.Popen(
-            args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env, cwd=REPO, start_new_session=True
+            args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env, cwd=REPO, start_new_session=True,
+            preexec_fn=default_sigint,
         )
 
     @property
