@@ -10,18 +10,31 @@ Phases (each figure beside its baseline, measured in the same run):
    process (normal scheduling) that sleeps until shortly before each deadline, then spins on perf_counter, doing
    no work -- this machine's pacing limit under the same load. Core figures come from the core's --stats-file
    (whole-run histograms): achieved rate, tick lateness (wake-up time minus the scheduled time) p50/p99/max,
-   missed ticks, FK (the compiled tick kernel) time per tick. End-to-end latency: the board reply's arrival (the
-   sample's t_mono_ns) to the subscriber's callback (monotonic clock of the same host), p50/p99.
+   missed ticks, FK (the compiled tick kernel) time per tick, the board transaction (read called -> reply
+   arrived), reply -> put. End-to-end latency: the board reply's arrival (the sample's t_mono_ns) to the
+   subscriber's callback (monotonic clock of the same host), p50/p99.
+   Before the core starts, the BARE CLIENT: a blocking socket sending the core's block read to the same server at
+   the same rate (one request per period, ``--bare-seconds``), timing send -> reply: the baseline of the core's
+   board transaction, and with the Zenoh floor the baseline of the end-to-end latency.
 1b. The same at normal priority for ``--plain-duration`` s (``no_rt_*`` figures), when phase 1 used SCHED_FIFO.
+1r. 1 kHz against the MINIMAL RESPONDER (bench/responder.py: the emulator's bytes with no model behind it), for
+   ``--responder-duration`` s: the core's own CPU time per second (psutil, over the steady part of the run; the
+   server's cost does not count), its board transaction against the bare client's to the responder, reply -> put
+   against FK.
 2. Zenoh floor: a bare publisher (timerfd-paced, same publisher options, the same encoded pose payload with
    t_mono_ns stamped just before the put) and the same subscriber process, with the emulator still running.
-3. 5 kHz: the same stack with the core at 5 kHz (``--duration-5khz`` s).
+3. 5 kHz against the minimal responder with the reference pacer at 5 kHz beside it (``--duration-5khz`` s), then
+   5 kHz against the emulator (``emu5k_*`` figures, for information).
 4. A quiet reference pacer (nothing else running), for information.
 
-Targets (issue 4): ticks_ratio_vs_reference >= 0.99; lateness_p99 <= 2x the reference's; latency p50 <= 1.5x the
-Zenoh floor. These machines are noisy shared VMs: the ratios are the figures that count.
+Targets (issue 15; each a ratio within this run): the core's board transaction p50 <= 1.3x the bare client's (to
+the emulator and to the responder); latency p50 <= 1.3x (bare rtt p50 + Zenoh floor p50), p99 <= 2x (bare rtt p99
++ floor p99); reply -> put p50 <= 3x FK p50; 5 kHz ticks >= 0.99 of the reference pacer's (responder); CPU at 1 kHz
+<= 15 % of one core (responder). Kept from issue 4: 1 kHz ticks >= 0.99 of the reference, lateness p99 <= 2x the
+reference's. These machines are noisy shared VMs: the ratios are the figures that count.
 
 Usage: .venv/bin/python bench/loop.py [--duration 60] [--duration-5khz 20] [--floor-duration 20]
+       [--responder-duration 20] [--bare-seconds 3]
 """
 
 from __future__ import annotations
@@ -42,7 +55,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 PY = sys.executable
 
-TARGETS = {"ticks_ratio_min": 0.99, "lateness_p99_ratio_max": 2.0, "latency_ratio_max": 1.5}
+TARGETS = {"ticks_ratio_min": 0.99, "lateness_p99_ratio_max": 2.0, "transaction_ratio_max": 1.3,
+           "latency_p50_ratio_max": 1.3, "latency_p99_ratio_max": 2.0, "reply_to_put_vs_fk_max": 3.0,
+           "ticks_5khz_ratio_min": 0.99, "cpu_fraction_max": 0.15}
 
 
 # ---------------------------------------------------------------------------------------------- roles
@@ -100,6 +115,58 @@ def role_reference(rate_hz: float, duration_s: float, out: Path, rt_priority: in
             }
         )
     )
+
+
+def bare_rtts(port: int, rate_hz: float, seconds: float) -> dict:
+    """The bare client: the core's block read request (a full 60-quadlet block) from a connected blocking socket,
+    one per period on an absolute schedule (as the core paces), send -> reply timed -> p50/p99 (us)."""
+    import socket
+
+    import numpy as np
+
+    from stringpose.fpga import codec
+
+    reqs = [codec.encode_block_read(0, tl, 0, 240) for tl in range(64)]
+    period = 1.0 / rate_hz
+    n = max(int(seconds * rate_hz), 100)
+    out = np.zeros(n, np.int64)
+    got = 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.connect(("127.0.0.1", port))
+        s.settimeout(0.05)
+        t0 = time.perf_counter() + 0.01
+        clock = time.perf_counter_ns
+        for i in range(n):
+            due = t0 + i * period
+            now = time.perf_counter()
+            if due > now:
+                time.sleep(due - now)
+            t = clock()
+            s.send(reqs[i & 63])
+            try:
+                s.recv(4096)
+            except TimeoutError:
+                continue
+            out[got] = clock() - t
+            got += 1
+    a = out[:got] / 1e3
+    return {"n": got, "lost": n - got, "p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99))}
+
+
+def start_responder(procs: Procs, tag: str) -> tuple[int, list[int]]:
+    """bench/responder.py on a free port -> (port, the homing offsets of its frozen counts)."""
+    p = procs.start(f"responder-{tag}", [PY, str(REPO / "bench" / "responder.py"), "--port", "0",
+                                         "--seconds", "3600"])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        for line in procs.log(f"responder-{tag}").splitlines():
+            if line.startswith("{"):
+                info = json.loads(line)
+                return int(info["port"]), list(info["homing_offsets_counts"])
+        if p.poll() is not None:
+            break
+        time.sleep(0.1)
+    raise RuntimeError(f"the minimal responder did not start\n{procs.log('responder-' + tag)[-3000:]}")
 
 
 def role_subscriber(rig: str, endpoint: str, out: Path) -> None:
@@ -263,17 +330,26 @@ def emulator_offsets(rig: str, endpoint: str) -> list[int]:
 
 
 def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_reference: bool,
-              rt: int | None = None, loop: str = "auto") -> dict:
-    """Emulator + core + subscriber (+ the reference pacer beside them) -> figures of one phase."""
+              rt: int | None = None, loop: str = "auto", server: str = "emulator", bare_s: float = 3.0) -> dict:
+    """A server (the emulator, or the minimal responder) + the bare client's baseline + core + subscriber (+ the
+    reference pacer beside them) -> figures of one phase."""
+    import psutil
+
     rig = "bench"
-    udp = free_port("udp")
-    zport = free_port("tcp")
-    ep = f"tcp/127.0.0.1:{zport}"
     tmp = procs.tmp
-    emu = procs.start(f"emulator-{tag}", [PY, "-m", "stringpose.cli", "emulator", "--port", str(udp), "--rig", rig,
-                                          "--zenoh-listen", ep, "--motion", "walk", "--seed", "3"])
-    time.sleep(2.0)
-    offsets = emulator_offsets(rig, ep)
+    zenoh_connect: list[str] = []
+    if server == "emulator":
+        udp = free_port("udp")
+        ep = f"tcp/127.0.0.1:{free_port('tcp')}"
+        emu = procs.start(f"emulator-{tag}", [PY, "-m", "stringpose.cli", "emulator", "--port", str(udp), "--rig",
+                                              rig, "--zenoh-listen", ep, "--motion", "walk", "--seed", "3"])
+        time.sleep(2.0)
+        offsets = emulator_offsets(rig, ep)
+        zenoh_connect = ["--zenoh-connect", ep]
+    else:
+        udp, offsets = start_responder(procs, tag)
+        emu = None
+    bare = bare_rtts(udp, rate_hz, bare_s) if bare_s > 0 else None
     stats_file = tmp / f"core-{tag}.json"
     sub_out = tmp / f"sub-{tag}.json"
     ref_out = tmp / f"ref-{tag}.json"
@@ -281,7 +357,7 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
     core_ep = f"tcp/127.0.0.1:{core_port}"
     core = procs.start(f"core-{tag}", [
         PY, "-m", "stringpose.cli", "core", "--board-port", str(udp), "--rig", rig, "--zenoh-listen", core_ep,
-        "--zenoh-connect", ep, "--rate-hz", str(rate_hz), "--calibration",
+        *zenoh_connect, "--rate-hz", str(rate_hz), "--calibration",
         str(REPO / "config/geometry-published-calibration.yaml"), "--homing-offsets", ",".join(map(str, offsets)),
         "--stats-file", str(stats_file), "--duration", str(duration_s + 3.0), "--loop", loop,
         *(["--realtime-priority", str(rt)] if rt else [])])
@@ -294,14 +370,19 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
         ref = procs.start(f"ref-{tag}", [PY, __file__, "--role", "reference", "--rate-hz", str(rate_hz),
                                          "--duration", str(duration_s), "--out", str(ref_out),
                                          *(["--realtime-priority", str(rt)] if rt else [])])
+    ps = psutil.Process(core.pid)
+    c0, w0 = ps.cpu_times(), time.monotonic()
     time.sleep(duration_s)
+    c1, w1 = ps.cpu_times(), time.monotonic()
+    cpu_fraction = ((c1.user + c1.system) - (c0.user + c0.system)) / (w1 - w0)
     core.wait(30)
     procs.stop(sub)
-    procs.stop(emu)
+    if emu is not None:
+        procs.stop(emu)
     core_stats = wait_file(stats_file, 10, f"core stats ({tag})\n{procs.log('core-' + tag)[-3000:]}")
     sub_stats = wait_file(sub_out, 10, f"subscriber ({tag})\n{procs.log('sub-' + tag)[-3000:]}")
     ref_stats = wait_file(ref_out, duration_s + 20, f"reference ({tag})") if ref is not None else None
-    return {"core": core_stats, "sub": sub_stats, "ref": ref_stats}
+    return {"core": core_stats, "sub": sub_stats, "ref": ref_stats, "bare": bare, "cpu_fraction": cpu_fraction}
 
 
 def run_floor(procs: Procs, rate_hz: float, duration_s: float) -> dict:
@@ -339,6 +420,9 @@ def main() -> int:
                          "0: never); the reference pacer stays a plain thread")
     ap.add_argument("--plain-duration", type=float, default=20.0,
                     help="a second 1 kHz run with the core at normal priority (no_rt_* figures); 0 skips it")
+    ap.add_argument("--responder-duration", type=float, default=20.0,
+                    help="1 kHz against the minimal responder (CPU, transaction, reply -> put figures)")
+    ap.add_argument("--bare-seconds", type=float, default=3.0, help="the bare client's baseline per phase")
     ap.add_argument("--loop", default="asyncio", choices=("auto", "asyncio", "uvloop"), help="the core's event loop")
     ap.add_argument("--keep", action="store_true", help="keep the temporary directory with logs")
     args = ap.parse_args()
@@ -361,16 +445,25 @@ def main() -> int:
         rt = args.realtime_priority if args.realtime_priority >= 0 else (50 if fifo_permitted() else 0)
         rt = rt or None
         print(f"core loop thread: {'SCHED_FIFO ' + str(rt) if rt else 'normal priority'}", flush=True)
-        one = run_stack(procs, "1khz", 1000.0, args.duration, with_reference=True, rt=rt, loop=args.loop)
+        one = run_stack(procs, "1khz", 1000.0, args.duration, with_reference=True, rt=rt, loop=args.loop,
+                        bare_s=args.bare_seconds)
         plain = None
         if rt and args.plain_duration > 0:
             print(f"phase 1b: 1 kHz at normal priority for {args.plain_duration} s, reference beside it", flush=True)
             plain = run_stack(procs, "plain", 1000.0, args.plain_duration, with_reference=True, rt=None,
                               loop=args.loop)
+        print(f"phase 1r: 1 kHz against the minimal responder for {args.responder_duration} s", flush=True)
+        resp = run_stack(procs, "resp", 1000.0, args.responder_duration, with_reference=False, rt=rt,
+                         loop=args.loop, server="responder", bare_s=args.bare_seconds)
         print(f"phase 2: Zenoh floor for {args.floor_duration} s", flush=True)
         floor = run_floor(procs, 1000.0, args.floor_duration)
-        print(f"phase 3: 5 kHz for {args.duration_5khz} s", flush=True)
-        five = run_stack(procs, "5khz", 5000.0, args.duration_5khz, with_reference=False, rt=rt, loop=args.loop)
+        print(f"phase 3: 5 kHz against the minimal responder for {args.duration_5khz} s, reference beside it",
+              flush=True)
+        five = run_stack(procs, "5khz", 5000.0, args.duration_5khz, with_reference=True, rt=rt, loop=args.loop,
+                         server="responder", bare_s=0)
+        print(f"phase 3e: 5 kHz against the emulator for {args.duration_5khz} s", flush=True)
+        five_emu = run_stack(procs, "5khz-emu", 5000.0, args.duration_5khz, with_reference=False, rt=rt,
+                             loop=args.loop, bare_s=0)
         print(f"phase 4: quiet reference pacer for {args.quiet_reference_duration} s", flush=True)
         qref_out = tmp / "ref-quiet.json"
         role_reference(1000.0, args.quiet_reference_duration, qref_out, None)
@@ -379,7 +472,8 @@ def main() -> int:
         procs.stop_all()
 
     c, s, r = one["core"], one["sub"], one["ref"]
-    c5 = five["core"]
+    c5, r5, c5e = five["core"], five["ref"], five_emu["core"]
+    cr, bare_e, bare_r = resp["core"], one["bare"], resp["bare"]
     # the steady figures: achieved rate over the whole core run (ticks / elapsed, start-up included)
     res = {
         "rate_hz": round(c["rate_hz"], 2),
@@ -408,14 +502,37 @@ def main() -> int:
         "zenoh_floor_p50_us": round(floor["p50_us"], 1),
         "zenoh_floor_p99_us": round(floor["p99_us"], 1),
         "latency_ratio_vs_zenoh": round(s["p50_us"] / floor["p50_us"], 3),
+        "bare_rtt_p50_us": round(bare_e["p50_us"], 1),
+        "bare_rtt_p99_us": round(bare_e["p99_us"], 1),
+        "transaction_ratio_vs_bare": round(c["board_rtt"]["p50_us"] / bare_e["p50_us"], 3),
+        "latency_p50_ratio_vs_bare_plus_floor": round(s["p50_us"] / (bare_e["p50_us"] + floor["p50_us"]), 3),
+        "latency_p99_ratio_vs_bare_plus_floor": round(s["p99_us"] / (bare_e["p99_us"] + floor["p99_us"]), 3),
+        "reply_to_put_vs_fk": round(c["reply_to_put"]["p50_us"] / max(c["fk"]["p50_us"], 1e-3), 3),
+        "responder_cpu_fraction": round(resp["cpu_fraction"], 4),
+        "responder_board_rtt_p50_us": cr["board_rtt"]["p50_us"],
+        "responder_bare_rtt_p50_us": round(bare_r["p50_us"], 1),
+        "responder_transaction_ratio_vs_bare": round(cr["board_rtt"]["p50_us"] / bare_r["p50_us"], 3),
+        "responder_reply_to_put_p50_us": cr["reply_to_put"]["p50_us"],
+        "responder_fk_p50_us": cr["fk"]["p50_us"],
+        "responder_reply_to_put_vs_fk": round(cr["reply_to_put"]["p50_us"] / max(cr["fk"]["p50_us"], 1e-3), 3),
+        "responder_valid_fraction": round(cr["counters"]["valid"] / max(cr["counters"]["samples"], 1), 5),
+        "responder_lateness_p99_us": cr["lateness"]["p99_us"],
+        "cpu_fraction_1khz_emulator": round(one["cpu_fraction"], 4),
         "subscriber_seq_gaps": s["stats"]["seq_gaps"],
         "valid_fraction": round(c["counters"]["valid"] / max(c["counters"]["samples"], 1), 5),
         "board_timeouts": c["counters"]["board_timeouts"],
         "rate_5khz_hz": round(c5["rate_hz"], 1),
+        "reference_rate_5khz_hz": round(r5["rate_hz"], 1),
+        "ticks_5khz_ratio_vs_reference": round(c5["rate_hz"] / r5["rate_hz"], 4),
         "missed_ticks_5khz": c5["missed_ticks"],
         "lateness_p99_us_5khz": c5["lateness"]["p99_us"],
         "latency_p50_us_5khz": round(five["sub"].get("p50_us", float("nan")), 1),
         "board_timeouts_5khz": c5["counters"]["board_timeouts"],
+        "valid_fraction_5khz": round(c5["counters"]["valid"] / max(c5["counters"]["samples"], 1), 5),
+        "cpu_fraction_5khz": round(five["cpu_fraction"], 4),
+        "emu5k_rate_hz": round(c5e["rate_hz"], 1),
+        "emu5k_missed_ticks": c5e["missed_ticks"],
+        "emu5k_board_timeouts": c5e["counters"]["board_timeouts"],
         "quiet_reference_rate_hz": round(qref["rate_hz"], 2),
         "quiet_reference_lateness_p99_us": round(qref["lateness_p99_us"], 1),
         "duration_s": args.duration,
@@ -442,7 +559,13 @@ def main() -> int:
     res["meets_targets"] = {
         "ticks": res["ticks_ratio_vs_reference"] >= TARGETS["ticks_ratio_min"],
         "lateness": res["lateness_p99_ratio_vs_reference"] <= TARGETS["lateness_p99_ratio_max"],
-        "latency": res["latency_ratio_vs_zenoh"] <= TARGETS["latency_ratio_max"],
+        "transaction_emulator": res["transaction_ratio_vs_bare"] <= TARGETS["transaction_ratio_max"],
+        "transaction_responder": res["responder_transaction_ratio_vs_bare"] <= TARGETS["transaction_ratio_max"],
+        "latency_p50": res["latency_p50_ratio_vs_bare_plus_floor"] <= TARGETS["latency_p50_ratio_max"],
+        "latency_p99": res["latency_p99_ratio_vs_bare_plus_floor"] <= TARGETS["latency_p99_ratio_max"],
+        "reply_to_put": res["responder_reply_to_put_vs_fk"] <= TARGETS["reply_to_put_vs_fk_max"],
+        "ticks_5khz": res["ticks_5khz_ratio_vs_reference"] >= TARGETS["ticks_5khz_ratio_min"],
+        "cpu_1khz": res["responder_cpu_fraction"] <= TARGETS["cpu_fraction_max"],
     }
     print(f"core 1 kHz: {res['rate_hz']} Hz (reference {res['reference_rate_hz']}), lateness p99 "
           f"{res['lateness_p99_us']} us (reference {res['reference_lateness_p99_us']}), missed {res['missed_ticks']}")

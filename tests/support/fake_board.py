@@ -162,3 +162,41 @@ def _with_tl(reply: bytes, tl: int) -> bytes:
     q0 = (q0 & ~(0x3F << 10)) | (tl << 10)
     b[0:4] = q0.to_bytes(4, "big")
     return bytes(b)
+
+
+class FakeBoardThread:
+    """A :class:`FakeBoard` served by its own event loop in a thread, for a client that blocks its own thread
+    while it waits (``BoardClient.read_block_now``): a board in the client's loop could never answer it.
+
+    ``board`` is the FakeBoard (its ``s``, ``requests``, ... as usual; set its state between reads). ``close()``
+    stops the loop and joins the thread."""
+
+    def __init__(self, state: FakeBoardState | None = None) -> None:
+        import threading
+
+        self.loop = asyncio.new_event_loop()
+        started = threading.Event()
+        holder: list[FakeBoard] = []
+
+        def run() -> None:
+            asyncio.set_event_loop(self.loop)
+            holder.append(self.loop.run_until_complete(FakeBoard.start(state)))
+            started.set()
+            self.loop.run_forever()
+
+        self._thread = threading.Thread(target=run, name="fake-board", daemon=True)
+        self._thread.start()
+        if not started.wait(10.0):
+            raise RuntimeError("the fake board's thread did not start")
+        self.board = holder[0]
+
+    @property
+    def port(self) -> int:
+        return self.board.port
+
+    def close(self) -> None:
+        if not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(self.board.close)
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(10.0)
+            self.loop.close()

@@ -3,9 +3,11 @@
 One asyncio loop thread owns everything that changes per tick. Per tick, in order:
 
 1. ``tick = await pacer.next_tick()``     (timerfd, absolute schedule; overruns skip, counted as missed)
-2. ``block = await board.read_block()``   (awaited within the tick; a late reply is discarded by the client's
-   tl check and never attributed to a later tick). While the board is not identified no read is made and the
-   sample is flagged BOARD_TIMEOUT (or BOARD_ERROR for an incompatible board).
+2. ``block = board.read_block_now()``    (the board's socket waited on directly, for at most the read timeout:
+   no future and no loop iteration between the reply and the sample; a board without it -- a test's fake -- is
+   awaited with ``read_block()``. A late reply is discarded by the client's tl check and never attributed to a
+   later tick). While the board is not identified no read is made and the sample is flagged BOARD_TIMEOUT (or
+   BOARD_ERROR for an incompatible board).
 3. ``payload = acquisition.sample_from_block(tick, block)`` and ``publisher.put(payload)`` -- nothing else runs
    between the board's reply and the put.
 4. Slack work: raw counts on ``/counts`` (when enabled or in homing mode), commands waiting to be applied (so a
@@ -53,7 +55,7 @@ from .commands import CommandError
 from .history import HistoryServer, PoseHistory
 from .homing_state import Homing
 from .pacer import Pacer, Tick
-from .telemetry import Telemetry
+from .telemetry import FLUSH_ROWS, Telemetry
 from .zenoh_side import ZenohSide
 
 log = logging.getLogger("stringpose.core")
@@ -116,6 +118,8 @@ class Core:
         self._step_wait = 0
         self._next_gc1_ns = 0
         self._block = BlockRead()  # the ticks' (read_block fills it in place: no allocation per tick)
+        # the tick's read: the board's blocking real-time read when it has one (fpga.BoardClient.read_block_now)
+        self._read_now: Callable[[BlockRead], BlockRead] | None = getattr(board, "read_block_now", None)
         self._put: Callable[[bytes], Any] = _not_running  # the pose publisher's put, bound once in run()
         self._record: Callable[[int, bytes], None] | None = None  # history.record, bound once in run()
         keys = Keys(options.rig)
@@ -179,16 +183,20 @@ class Core:
             tel.first_tick_index = tick.index
         tel.ticks += 1
         tel.last_tick_index = tick.index
-        lateness = tick.woke_ns - tick.scheduled_ns
+        scheduled, woke = tick.scheduled_ns, tick.woke_ns
         fired = self.pacer.fired_ns
-        if fired >= tick.scheduled_ns:
-            tel.wake_hist.add(fired - tick.scheduled_ns)
-            tel.hop_hist.add(tick.woke_ns - fired)
+        wake = hop = rtt = resume = build = put = work = -1  # telemetry.ROW: -1 where not measured
+        if fired >= scheduled:
+            wake, hop = fired - scheduled, woke - fired
         block = None
         if link.state == "ok":
             t_sent = time.monotonic_ns()
             try:
-                block = await self.board.read_block(self._block)
+                read_now = self._read_now
+                if read_now is not None:
+                    block = read_now(self._block)
+                else:
+                    block = await self.board.read_block(self._block)
             except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
                 block = link.read_raised(exc)
             t_resume = time.monotonic_ns()
@@ -207,11 +215,8 @@ class Core:
                 self._record(acq.last.seq, payload)
             if block.ok:
                 t_reply = block.t_mono_ns
-                tel.work_hist.add(t_put - t_reply)
-                tel.resume_hist.add(t_resume - t_reply)
-                tel.build_hist.add(t_built - t_resume)
-                tel.put_hist.add(t_put - t_built)
-                tel.rtt_hist.add(t_reply - t_sent)
+                work, resume, build, put, rtt = (t_put - t_reply, t_resume - t_reply, t_built - t_resume,
+                                                 t_put - t_built, t_reply - t_sent)
                 link.fail_streak = 0
                 link.last_ok_mono_ns = t_reply
             else:
@@ -219,19 +224,16 @@ class Core:
         else:
             t_put = self._tick_without_read(tick)
         # ---- slack work
-        tel.lateness_win.add(lateness)
-        tel.lateness_hist.add(lateness)
         if acq.homing_mode or self.homing.watching:
             await self.homing.watch_index(block, self.pacer)
-        fk_ns = acq.last.fk_ns
-        if fk_ns:
-            tel.fk_win.add(fk_ns)
-            tel.fk_hist.add(fk_ns)
+        fk = acq.last.fk_ns or -1
         if self.opt.publish_counts or acq.homing_mode:
             self.zenoh.publish_counts()
         while self._jobs:
             await self._run_job(self._jobs.popleft())
-        self._tick_ends(tick, t_put)
+        self._tick_ends(t_put)
+        tel.rows.append((woke - scheduled, wake, hop, rtt, resume, build, put, work, fk,
+                         time.monotonic_ns() - woke))
 
     def _tick_without_read(self, tick: Tick) -> int:
         """A tick while the link is not ok: a flagged sample (NOT_CONNECTED or UNUSABLE), and identify when due."""
@@ -245,7 +247,7 @@ class Core:
         link.not_connected(now)  # the outage rule; identify when due
         return t_put
 
-    def _tick_ends(self, tick: Tick, t_put: int) -> None:
+    def _tick_ends(self, t_put: int) -> None:
         """The tick's last slack work: a step of a stepped command, status when due, garbage collection."""
         tel = self.telemetry
         if self._stepped:
@@ -255,10 +257,11 @@ class Core:
                 self._step_wait = 0
                 self._step_jobs()
         if t_put >= tel.next_status_ns:
-            self.zenoh.publish_status(tel.status(t_put))
+            self.zenoh.publish_status(tel.status(t_put))  # (flushes the ticks' rows first)
             tel.next_status_ns = t_put + int(1e9 / self.opt.status_rate_hz)
+        elif len(tel.rows) >= FLUSH_ROWS:
+            tel.flush()
         self._collect_garbage()
-        tel.tick_hist.add(time.monotonic_ns() - tick.woke_ns)
 
     def _collect_garbage(self) -> None:
         """Young-generation collections in slack time only; a fuller one about once a second when there is room."""

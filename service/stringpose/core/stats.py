@@ -1,7 +1,9 @@
 """Loop statistics without allocation in the hot path: fixed-size ring buffers and histograms (numpy).
 
 ``Window`` keeps the last N values (for the status message's rolling percentiles); ``Histogram`` counts
-values in 1 us bins up to a cap (for the whole-run figures written at exit and used by bench/loop.py).
+values in 1 us bins up to a cap (for the whole-run figures written at exit and used by bench/loop.py). Both take
+one value (``add``) or a batch (``add_many``: the core's telemetry bins a batch of ticks at a time, see
+core/telemetry.py).
 """
 
 from __future__ import annotations
@@ -20,6 +22,20 @@ class Window:
     def add(self, v_ns: int) -> None:
         self.buf[self.n % self.size] = v_ns
         self.n += 1
+
+    def add_many(self, v_ns: np.ndarray) -> None:
+        """Append every value of ``v_ns`` in order (the oldest drop out past ``size``)."""
+        every = np.asarray(v_ns, dtype=np.int64)
+        v = every[-self.size:]
+        k = v.size
+        if k == 0:
+            return
+        start = (self.n + every.size - k) % self.size  # where the first kept value goes, as add would put it
+        first = min(k, self.size - start)
+        self.buf[start:start + first] = v[:first]
+        if first < k:
+            self.buf[: k - first] = v[first:]
+        self.n += every.size
 
     def values(self) -> np.ndarray:
         return self.buf[: min(self.n, self.size)]
@@ -57,6 +73,17 @@ class Histogram:
         self.n += 1
         if v_ns > self.max_ns:
             self.max_ns = v_ns
+
+    def add_many(self, v_ns: np.ndarray) -> None:
+        """``add`` of every value of ``v_ns``."""
+        v = np.asarray(v_ns, dtype=np.int64)
+        if v.size == 0:
+            return
+        np.add.at(self.counts, np.clip(v // 1000, 0, self.cap - 1), 1)
+        self.n += int(v.size)
+        m = int(v.max())
+        if m > self.max_ns:
+            self.max_ns = m
 
     def percentile_us(self, q: float) -> float:
         """Upper edge of the bin holding the q-th percentile (us, resolution 1 us)."""

@@ -1,7 +1,10 @@
 """The core's telemetry: per-tick histograms and windows, the loop's counters, the status message, the run stats.
 
-The tick adds to the histograms and counters held here directly (attribute stores and ``Histogram.add``: no call
-through this module per tick); the rest runs in slack time or at exit:
+Per tick, the loop appends ONE tuple of its timings to ``rows`` (see ``ROW``; -1 where a figure does not apply) and
+bumps a few counters: no call through this module and no histogram work in the tick (fourteen ``Histogram.add``
+calls were about 6 us of every tick). ``flush`` bins the rows into the histograms and windows in one numpy pass per
+figure; it runs before every status (so the status's percentiles include the tick just before it), before the run
+stats, and in the tick's slack whenever ``rows`` reaches ``FLUSH_ROWS``. The rest runs in slack time or at exit:
 
 * :meth:`Telemetry.status` -- ``stringpose/<rig>/status`` (messages.Status, ``status_rate_hz``): rates since the
   previous status, lateness and FK percentiles of the window since then, the acquisition's, the loop's and the
@@ -22,6 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stringpose_client.messages import Status
 
 from .acquisition import Acquisition
@@ -32,6 +37,10 @@ from .pacer import Pacer
 from .stats import Histogram, Window
 
 log = logging.getLogger("stringpose.core")
+
+# the columns of a tick's row (ns; -1: not measured this tick)
+ROW = ("lateness", "wake", "hop", "rtt", "resume", "build", "put", "work", "fk", "tick")
+FLUSH_ROWS = 2048
 
 
 class Telemetry:
@@ -57,6 +66,10 @@ class Telemetry:
         self.rtt_hist = Histogram()  # read_block called -> reply arrived
         self.wake_hist = Histogram()  # scheduled -> the timerfd's reader callback ran (OS wake-up)
         self.hop_hist = Histogram()  # reader callback -> the tick resumed (event-loop hop)
+        self.rows: list[tuple[int, ...]] = []  # one per tick since the last flush, columns ROW
+        # the histogram of each ROW column, in order
+        self._row_hists = (self.lateness_hist, self.wake_hist, self.hop_hist, self.rtt_hist, self.resume_hist,
+                           self.build_hist, self.put_hist, self.work_hist, self.fk_hist, self.tick_hist)
         self.ticks = 0
         self.first_tick_index = 0
         self.last_tick_index = -1
@@ -67,6 +80,7 @@ class Telemetry:
         self.gc_time_ns = 0
         self.t_start_ns = 0
         self.next_status_ns = 0
+        self._cpu_start = (0, 0)  # process and loop-thread CPU time when the loop started (ns)
         self._status_seq_mark = 0
         self._status_time_mark = 0
         self._status_valid_mark = 0
@@ -75,6 +89,21 @@ class Telemetry:
         """The loop starts at ``now_ns``, paced by ``pacer``: the first status is due now."""
         self.pacer = pacer
         self.t_start_ns = self.next_status_ns = self._status_time_mark = now_ns
+        self._cpu_start = (time.process_time_ns(), time.thread_time_ns())
+
+    def flush(self) -> None:
+        """Bin the ticks' rows into the histograms and the status windows (lateness, FK)."""
+        rows = self.rows
+        if not rows:
+            return
+        self.rows = []
+        a = np.array(rows, dtype=np.int64)
+        for col, hist in enumerate(self._row_hists):
+            v = a[:, col]
+            hist.add_many(v[v >= 0])
+        self.lateness_win.add_many(a[:, 0])
+        fk = a[:, 8]
+        self.fk_win.add_many(fk[fk > 0])
 
     def _missed(self) -> int:
         sched = self.pacer.schedule if self.pacer else None
@@ -104,6 +133,7 @@ class Telemetry:
     def status(self, now_ns: int | None = None) -> Status:
         """The status message; starts the next status's window."""
         now_ns = time.monotonic_ns() if now_ns is None else now_ns
+        self.flush()
         acq, link = self.acq, self.link
         c = acq.counters
         dt = (now_ns - self._status_time_mark) / 1e9
@@ -151,6 +181,7 @@ class Telemetry:
         return st
 
     def run_stats(self) -> dict[str, Any]:
+        self.flush()
         now = time.monotonic_ns()
         elapsed = (now - self.t_start_ns) / 1e9 if self.t_start_ns else 0.0
         scheduled = self.last_tick_index - self.first_tick_index + 1 if self.ticks else 0
@@ -172,6 +203,12 @@ class Telemetry:
             "timer_wake": self.wake_hist.summary(),
             "timer_to_tick": self.hop_hist.summary(),
             "counters": self.acq.counters.as_dict(),
+            # CPU time per second of the run: the whole process (Zenoh's threads too) and the loop thread alone
+            # (run_stats runs on the loop thread)
+            "cpu": {"process_fraction": (time.process_time_ns() - self._cpu_start[0]) / 1e9 / elapsed
+                    if elapsed > 0 else 0.0,
+                    "loop_thread_fraction": (time.thread_time_ns() - self._cpu_start[1]) / 1e9 / elapsed
+                    if elapsed > 0 else 0.0},
             "loop": self.loop_counters(),
             "board": self.board_counters(),
         }

@@ -86,6 +86,7 @@ __all__ = [
 # of the core's ticks made arming fail three times in a row, and a homing with it)
 CONTROL_TIMEOUT_S = 0.005
 _TIMEOUT, _MALFORMED = ReadFailure.TIMEOUT, ReadFailure.MALFORMED
+_BRESPONSE = codec.TCODE_BRESPONSE
 _DISCARD, _LOST, _GLITCH = Sentinel.DISCARD, Sentinel.LOST, Sentinel.GLITCH
 
 StatsKeys = (
@@ -166,6 +167,7 @@ class _BlockReader:
                  timestamp_check: bool, on_reset: Callable[[_Board, str, BlockRead], None],
                  on_silence: Callable[[_Board], None]) -> None:
         self.stats = transport.stats
+        self.transport = transport
         self.alloc_tl = transport.alloc_tl  # bound once: the per-tick path calls them
         self.transact = transport.transact
         self.unwrap = CountUnwrapper(directions, max_step_counts)
@@ -193,6 +195,61 @@ class _BlockReader:
                 return r, None, attempt + 1
             err = r
         return None, err, retries + 1
+
+    def attempts_now(self, boards: list[_Board], timeout_ns: int, retries: int) -> tuple[list | None, ReadFailure,
+                                                                                          int]:
+        """The blocking counterpart of ``attempts`` for every board at once (the real-time path, ``read_block_now``):
+        one request to each board, then wait on the socket until all are answered or ``timeout_ns`` has passed;
+        an unanswered board is asked again, ``retries`` times at most -> (replies in ``boards`` order, None,
+        attempts) or (None, why, attempts)."""
+        transport, stats, clock = self.transport, self.stats, time.monotonic_ns
+        if len(boards) == 1:  # the usual rig (one DQLA): no lists
+            b = boards[0]
+            w = b.window
+            begin, wait_one, alloc_tl = transport.begin, transport.wait_one, self.alloc_tl
+            requests, node, nbytes, addr = b.block_requests, b.node, b.nbytes, b.addr
+            r: tuple | ReadFailure = _TIMEOUT
+            for attempt in range(retries + 1):
+                if attempt:
+                    stats["retries"] += 1
+                tl = alloc_tl()
+                w.sends += 1
+                t_send = w.last_send_ns = clock()
+                begin(tl, requests[tl], _BRESPONSE, node, nbytes, addr)
+                r = wait_one(tl, t_send + timeout_ns)
+                if r.__class__ is tuple:
+                    return [r], None, attempt + 1
+            return None, r, retries + 1  # type: ignore[return-value]
+        replies: list = [None] * len(boards)
+        todo = list(range(len(boards)))
+        err = _TIMEOUT
+        attempts = 0
+        for attempt in range(retries + 1):
+            if attempt:
+                stats["retries"] += len(todo)
+            tls = []
+            for k in todo:
+                b = boards[k]
+                tl = self.alloc_tl()
+                w = b.window
+                w.sends += 1
+                w.last_send_ns = clock()
+                transport.begin(tl, b.block_requests[tl], codec.TCODE_BRESPONSE, b.node, b.nbytes, b.addr)
+                tls.append(tl)
+            attempts += len(todo)
+            transport.wait(tls, clock() + timeout_ns)
+            left = []
+            for k, tl in zip(todo, tls, strict=True):
+                r = transport.result(tl)
+                if isinstance(r, tuple):
+                    replies[k] = r
+                else:
+                    err = r
+                    left.append(k)
+            if not left:
+                return replies, None, attempts
+            todo = left
+        return None, err, attempts
 
     def apply(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> bool:
         """Decode one validated block reply into ``res`` and advance the unwrap state of its legs.
@@ -458,6 +515,39 @@ class BoardClient:
             ok = True
             for b, (reply, _, _) in zip(boards, results, strict=True):
                 ok = rd.apply(b, reply, res, seq) and ok
+        return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
+
+    def read_block_now(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
+                       retries: int | None = None) -> BlockRead:
+        """``read_block`` without the event loop, for the core's tick (the real-time path; issue 15).
+
+        Sends the request(s) and waits on the client's socket itself, for at most ``timeout_s`` per attempt: the
+        caller's thread blocks (and releases the GIL) until the reply is read, so nothing runs between the reply's
+        arrival and the return but its checks and decoding. Datagrams for other transactions read meanwhile are
+        handled as the loop would (their awaiting tasks resume after this returns). The checks are the same as
+        ``read_block``'s: transaction labels, sender, stale and late replies, the codec, timestamps, the reset
+        sentinel, the unwrap. Never call it from a loop that must answer the request itself (a board served in
+        the same event loop would never get to reply)."""
+        if not self._identified:
+            raise BoardConfigError("read_block_now() before identify(): call `await client.identify()` after open()")
+        if not self._transport.is_open:
+            raise BoardConfigError("read_block_now() on a closed BoardClient: call `await client.open()` first")
+        rd = self._reader
+        res = out if out is not None else BlockRead(counts=rd.last.counts.copy(), index_live=rd.last.index_live.copy(),
+                                                    enc_overflow=rd.last.enc_overflow.copy())
+        res.reset = False
+        res.sentinel_lost = False
+        self._stats["block_reads"] += 1
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        retries = self.retries if retries is None else retries
+        boards = self._boards
+        seq = self._transport.send_seq
+        replies, err, res.attempts = rd.attempts_now(boards, int(timeout_s * 1e9), retries)
+        if replies is None:
+            return rd.fail(res, err)
+        ok = True
+        for b, reply in zip(boards, replies, strict=True):
+            ok = rd.apply(b, reply, res, seq) and ok
         return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
 
     # ------------------------------------------------------------------ control path

@@ -386,6 +386,13 @@ def check_block_response(datagram: bytes | bytearray | memoryview, *, tl: int, n
     """Validate a block read response of ``nbytes`` without copying its data (data at bytes 20..20+nbytes).
 
     Returns the Trailer; raises DroppedReply / TlMismatch / CodecError like decode_block_response."""
+    validate_block_response(datagram, tl, node, nbytes)
+    return Trailer.decode(datagram, len(datagram) - TRAILER_SIZE)
+
+
+def validate_block_response(datagram: bytes | bytearray | memoryview, tl: int, node: int, nbytes: int) -> None:
+    """The checks of :func:`check_block_response` (same errors), without building the Trailer: the real-time
+    path's (the board client reads nothing of a block reply's trailer)."""
     n = len(datagram)
     if n == TRAILER_SIZE:
         trailer = Trailer.decode(datagram)
@@ -400,7 +407,6 @@ def check_block_response(datagram: bytes | bytearray | memoryview, *, tl: int, n
     (dcrc,) = _U32.unpack_from(datagram, BRESPONSE_HEADER + nbytes)
     if dcrc:
         _check_crc(dcrc, memoryview(datagram)[BRESPONSE_HEADER:BRESPONSE_HEADER + nbytes], "block response data")
-    return Trailer.decode(datagram, n - TRAILER_SIZE)
 
 
 def decode_block_response(datagram: bytes | bytearray | memoryview, *, tl: int, node: int,

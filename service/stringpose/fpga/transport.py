@@ -11,6 +11,20 @@ Stale replies
     already completed, ``late`` when it had timed out). A tl whose transaction timed out is not reused for
     ``TL_QUARANTINE_S`` (or until its late reply arrives), so a late reply cannot be taken for a new one.
 
+Two ways to wait for a reply
+    ``transact`` (a coroutine) awaits a future the datagram completes: the control path (identify, quadlet reads,
+    latches, the homing-mode extra reads) and any caller beside other tasks. ``begin`` + ``wait`` is the real-time
+    path (issue 15): the request is sent and the caller waits on the socket itself for at most the timeout -- no
+    future, no timer, no event-loop iteration between the reply and the caller. The wait is ``select`` on the one
+    socket with the time left (microseconds), then ``recvfrom`` of everything queued. (A blocking ``recvfrom``
+    bounded by ``SO_RCVTIMEO`` would save the select, but the kernel rounds that timeout up to whole jiffies --
+    4-10 ms: a silent board then held every tick for several periods; an integration test caught it.) Every
+    datagram read while waiting goes through the same ``on_datagram`` as the loop's reader, so a reply to another
+    transaction (a quadlet read of a task beside the ticks) completes that transaction's future as it would have;
+    the tl, sender, stale and late checks are the same code for both. The socket is the transport's own
+    (non-blocking, registered with the loop by ``add_reader``), so the loop reads it whenever the caller is not
+    waiting on it.
+
 Quadlet reads (with retries) and writes are whole transactions here; block reads are the client's (it dates
 each attempt for the timestamp check). Counters: the transport adds to the client's ``stats`` dict (sent, received,
 timeouts, malformed, dropped, stale_tl, duplicates, late, foreign, send_errors, socket_errors, quadlet_reads,
@@ -22,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
+import select
 import socket
 import time
 from typing import Any
@@ -36,16 +51,19 @@ TL_QUARANTINE_S = 0.5
 # tl states
 _FREE, _PENDING, _DONE, _EXPIRED = 0, 1, 2, 3
 _TIMEOUT, _DROPPED, _MALFORMED = ReadFailure.TIMEOUT, ReadFailure.DROPPED, ReadFailure.MALFORMED
+_BRESPONSE = codec.TCODE_BRESPONSE
+_validate_block = codec.validate_block_response
 
 
 class _Slot:
     """The state of one transaction label (reused; no allocation per transaction)."""
 
-    __slots__ = ("state", "fut", "kind", "node", "nbytes", "addr", "timer", "expired_at")
+    __slots__ = ("state", "fut", "result", "kind", "node", "nbytes", "addr", "timer", "expired_at")
 
     def __init__(self) -> None:
         self.state = _FREE
-        self.fut: asyncio.Future | None = None
+        self.fut: asyncio.Future | None = None  # an awaited transaction's (None for one waited on by ``wait``)
+        self.result: tuple | ReadFailure | None = None  # what ended the transaction (``wait``'s callers read it)
         self.kind = 0  # codec.TCODE_QRESPONSE or TCODE_BRESPONSE
         self.node = 0
         self.nbytes = 0
@@ -54,15 +72,10 @@ class _Slot:
         self.expired_at = 0.0
 
 
-class _Endpoint(asyncio.DatagramProtocol):
-    def __init__(self, transport: Transport) -> None:
-        self.transport = transport
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.transport.on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        self.transport.stats["socket_errors"] += 1
+# replies are at most a few hundred bytes (a 60-quadlet block: 272); anything longer is not the board's
+_RECV_BYTES = 4096
+_FD_SETSIZE = 1024  # select() takes descriptors below this
+_select = select.select
 
 
 class Transport:
@@ -78,15 +91,18 @@ class Transport:
         self._slots = [_Slot() for _ in range(64)]
         self._next_tl = 0
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._dgram: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._fd = -1
 
     @property
     def is_open(self) -> bool:
-        return self._dgram is not None
+        return self._sock is not None
 
     def get_extra_info(self, name: str, default: Any = None) -> Any:
-        """The datagram endpoint's (``sockname``, ...), as an asyncio transport answers it."""
-        return default if self._dgram is None else self._dgram.get_extra_info(name, default)
+        """``sockname`` of the endpoint (as an asyncio transport answers it); ``default`` for anything else."""
+        if self._sock is None or name != "sockname":
+            return default
+        return self._sock.getsockname()
 
     async def open(self, addrs: set[tuple[str, int]]) -> None:
         """Open the endpoint for the boards at ``addrs`` (resolved IPv4): bound to 127.0.0.1 when all are loopback."""
@@ -94,10 +110,16 @@ class Transport:
         self._loop = loop
         self.known_addrs = set(addrs)
         loopback = all(ipaddress.ip_address(ip).is_loopback for ip, _ in addrs)
-        local = ("127.0.0.1", 0) if loopback else ("0.0.0.0", 0)
-        dgram, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=local,
-                                                       family=socket.AF_INET)
-        self._dgram = dgram  # type: ignore[assignment]
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)  # only ``wait``'s select ever waits
+            sock.bind(("127.0.0.1", 0) if loopback else ("0.0.0.0", 0))
+            loop.add_reader(sock.fileno(), self._drain)
+        except BaseException:
+            sock.close()
+            raise
+        self._sock = sock
+        self._fd = sock.fileno()
 
     def close(self) -> None:
         """End every pending transaction (as a timeout) and close the endpoint."""
@@ -106,22 +128,28 @@ class Transport:
                 s.fut.set_result(None)
             if s.timer is not None:
                 s.timer.cancel()
-        if self._dgram is not None:
-            self._dgram.close()
-            self._dgram = None
+        if self._sock is not None:
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.remove_reader(self._fd)
+            self._sock.close()
+            self._sock = None
+            self._fd = -1
 
     def alloc_tl(self) -> int:
         """The next free tl: never a pending one, and a timed-out one only after its quarantine."""
         slots = self._slots
-        now = time.monotonic()
+        now = -1.0  # read only when a quarantined tl is met
         tl = self._next_tl
         for _ in range(64):
             tl = (tl + 1) & 63
-            s = slots[tl]
-            if s.state == _PENDING:
+            state = slots[tl].state
+            if state == _PENDING:
                 continue
-            if s.state == _EXPIRED and now - s.expired_at < TL_QUARANTINE_S:
-                continue
+            if state == _EXPIRED:
+                if now < 0.0:
+                    now = time.monotonic()
+                if now - slots[tl].expired_at < TL_QUARANTINE_S:
+                    continue
             break
         else:  # everything pending or quarantined: take the oldest quarantined, never a pending one
             cands = [i for i in range(64) if slots[i].state != _PENDING]
@@ -155,12 +183,107 @@ class Transport:
     def send(self, pkt: bytes, addr: tuple[str, int]) -> bool:
         self.send_seq += 1
         try:
-            self._dgram.sendto(pkt, addr)  # type: ignore[union-attr]
-        except (OSError, AttributeError, RuntimeError):
+            self._sock.sendto(pkt, addr)  # type: ignore[union-attr]
+        except (OSError, AttributeError):  # incl. BlockingIOError: a full send buffer drops it, as UDP would
             self.stats["send_errors"] += 1
             return False
         self.stats["sent"] += 1
         return True
+
+    # ------------------------------------------------------------------ the real-time path: begin + wait
+    def begin(self, tl: int, pkt: bytes, kind: int, node: int, nbytes: int, addr: tuple[str, int]) -> bool:
+        """Send one request whose reply ``wait`` will wait for (no future) -> False when it could not be sent
+        (``result(tl)`` is then TIMEOUT, as an awaited transaction's would be)."""
+        s = self._slots[tl]
+        s.fut = None
+        s.kind = kind
+        s.node = node
+        s.nbytes = nbytes
+        s.addr = addr
+        s.result = None
+        s.state = _PENDING
+        if not self.send(pkt, addr):
+            s.state = _DONE
+            s.result = _TIMEOUT
+            return False
+        return True
+
+    def wait(self, tls: tuple[int, ...] | list[int], deadline_ns: int) -> None:
+        """Read the socket until no slot of ``tls`` is pending or CLOCK_MONOTONIC reaches ``deadline_ns``; those
+        still pending then time out (counted, quarantined like an awaited one). Every datagram read here is
+        handled by ``on_datagram``, whoever it is for."""
+        slots = self._slots
+        sock = self._sock
+        if sock is None:
+            for tl in tls:
+                self._expire_slot(slots[tl])
+            return
+        recvfrom, handle, clock, fd = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd
+        rlist = [fd]
+        while True:
+            for tl in tls:
+                if slots[tl].state == _PENDING:
+                    break
+            else:
+                return
+            remaining_ns = deadline_ns - clock()
+            if remaining_ns <= 0:
+                break
+            try:
+                if fd < _FD_SETSIZE:
+                    ready = _select(rlist, (), (), remaining_ns * 1e-9)[0]
+                else:  # poll: whole milliseconds, rounded up
+                    ready = _poll_once(fd, remaining_ns)
+            except (OSError, ValueError):
+                self.stats["socket_errors"] += 1
+                break
+            if not ready:
+                continue  # the clock decides whether the deadline passed
+            while True:  # everything queued: a reply behind a stale one is not left for the next tick
+                try:
+                    data, addr = recvfrom(_RECV_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # e.g. ICMP port unreachable from an earlier send
+                    self.stats["socket_errors"] += 1
+                    break
+                handle(data, addr)
+        for tl in tls:
+            s = slots[tl]
+            if s.state == _PENDING:
+                self._expire_slot(s)
+
+    def wait_one(self, tl: int, deadline_ns: int) -> tuple | ReadFailure:
+        """``wait((tl,), deadline_ns)`` then ``result(tl)``: the one-board tick's read, in one call."""
+        self.wait((tl,), deadline_ns)
+        r = self._slots[tl].result
+        return r if r is not None else _TIMEOUT
+
+    def result(self, tl: int) -> tuple | ReadFailure:
+        """What ended the transaction on ``tl`` that ``begin`` started: (payload, t_ns, t_mono_ns) or a failure."""
+        r = self._slots[tl].result
+        return r if r is not None else _TIMEOUT
+
+    def _expire_slot(self, s: _Slot) -> None:
+        self.stats["timeouts"] += 1
+        s.state = _EXPIRED
+        s.expired_at = time.monotonic()
+        s.result = _TIMEOUT
+
+    def _drain(self) -> None:
+        """The loop's reader: every datagram queued on the socket, to ``on_datagram``."""
+        sock = self._sock
+        if sock is None:
+            return
+        for _ in range(256):  # bounded: a flood cannot hold the loop
+            try:
+                data, addr = sock.recvfrom(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self.stats["socket_errors"] += 1
+                return
+            self.on_datagram(data, addr)
 
     async def transact(self, tl: int, pkt: bytes, kind: int, node: int, nbytes: int,
                        addr: tuple[str, int], timeout_s: float) -> tuple | ReadFailure:
@@ -169,6 +292,7 @@ class Transport:
         fut = self._loop.create_future()  # type: ignore[union-attr]
         s.state = _PENDING
         s.fut = fut
+        s.result = None
         s.kind = kind
         s.node = node
         s.nbytes = nbytes
@@ -216,9 +340,8 @@ class Transport:
         if len(data) == codec.TRAILER_SIZE:  # "request dropped": no tl; charge a pending request to that addr
             st["dropped"] += 1
             for s in slots:
-                if s.state == _PENDING and s.addr == addr and s.fut is not None and not s.fut.done():
-                    s.state = _DONE
-                    s.fut.set_result(_DROPPED)
+                if s.state == _PENDING and s.addr == addr and (s.fut is None or not s.fut.done()):
+                    _complete(s, _DROPPED)
                     return
             return
         tl = codec.response_tl(data)
@@ -226,7 +349,7 @@ class Transport:
             st["malformed"] += 1
             return
         s = slots[tl]
-        if s.state != _PENDING or s.fut is None or s.fut.done() or s.addr != addr:
+        if s.state != _PENDING or s.addr != addr or (s.fut is not None and s.fut.done()):
             st["stale_tl"] += 1
             if s.state == _DONE:
                 st["duplicates"] += 1
@@ -235,18 +358,30 @@ class Transport:
                 s.state = _DONE  # its late reply came: the tl is safe to reuse
             return
         try:
-            if s.kind == codec.TCODE_BRESPONSE:
-                codec.check_block_response(data, tl=tl, node=s.node, nbytes=s.nbytes)
+            if s.kind == _BRESPONSE:
+                _validate_block(data, tl, s.node, s.nbytes)
                 payload: Any = data
             else:
                 payload, _ = codec.decode_quadlet_response(data, tl=tl, node=s.node)
         except codec.CodecError:
             st["malformed"] += 1
-            s.state = _DONE
-            s.fut.set_result(_MALFORMED)
+            _complete(s, _MALFORMED)
             return
-        s.state = _DONE
-        s.fut.set_result((payload, t_ns, t_mono_ns))
+        _complete(s, (payload, t_ns, t_mono_ns))
+
+
+def _complete(s: _Slot, result: tuple | ReadFailure) -> None:
+    """End the pending transaction of slot ``s`` with ``result`` (its future's, or ``wait``'s to read)."""
+    s.state = _DONE
+    s.result = result
+    if s.fut is not None:
+        s.fut.set_result(result)
+
+
+def _poll_once(fd: int, remaining_ns: int) -> bool:
+    p = select.poll()
+    p.register(fd, select.POLLIN)
+    return bool(p.poll(-(-remaining_ns // 1_000_000)))
 
 
 def split_host_port(text: str, default_port: int) -> tuple[str, int]:
