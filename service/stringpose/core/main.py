@@ -229,6 +229,7 @@ def _options(settings, args: argparse.Namespace, read_timeout_ms: float):
 def build(settings, args: argparse.Namespace):
     """(acquisition, board, options, designed geometry) from the settings (no I/O besides reading files)."""
     from ..config import load_geometry
+    from ..fpga import block_kernel
     from ..fpga.client import BoardClient
     from ..kinematics.ik import lengths_from_pose
     from ..kinematics.pose import NOMINAL_POSE
@@ -241,6 +242,7 @@ def build(settings, args: argparse.Namespace):
     cal = _calibration(settings, args, limits, designed)
     cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
     warm_up()
+    block_kernel.warm_up()  # the board client's compiled decode and unwrap, too
     offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.

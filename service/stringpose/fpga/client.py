@@ -52,24 +52,23 @@ from typing import Any, Literal
 
 import numpy as np
 
-from . import codec
+from . import block_kernel, codec
 from . import registers as reg
 from .decode import (
     IDENTIFY_REGISTERS,
     board_info,
     check_channel_map,
-    decode_block,
     plan_block,
     usable_channels,
 )
 from .index import IndexEdge, IndexEdgeDetector, IndexEdgeDetectors
 from .reset_detect import (
+    RESET_ZERO_TOL,
     ZERO_JUMP_REASON,
     ResetSentinels,
     Sentinel,
     Silence,
     TimestampWindow,
-    at_power_up,
     identity_changed,
 )
 from .transport import Transport, resolve_ipv4, split_host_port
@@ -87,6 +86,10 @@ __all__ = [
 CONTROL_TIMEOUT_S = 0.005
 _TIMEOUT, _MALFORMED = ReadFailure.TIMEOUT, ReadFailure.MALFORMED
 _BRESPONSE = codec.TCODE_BRESPONSE
+_HEADER = codec.BRESPONSE_HEADER
+_U8 = np.uint8
+_frombuffer = np.frombuffer
+_decode_into = block_kernel.decode_into
 _DISCARD, _LOST, _GLITCH = Sentinel.DISCARD, Sentinel.LOST, Sentinel.GLITCH
 
 StatsKeys = (
@@ -108,6 +111,8 @@ class _Board:
         self.nbytes = 0
         self.block_requests: list[bytes] = []
         self.enc_offsets: list[tuple[int, int]] = []  # (leg, byte offset of its ENC_DATA in the reply)
+        self.enc_legs = np.zeros(0, np.int64)
+        self.enc_offs = np.zeros(0, np.int64)
         self.sentinel = Sentinel()
         self.window = TimestampWindow()
         self.silence = Silence(silence_s)
@@ -151,6 +156,8 @@ class _Board:
         self.sentinel.choose(spare)  # keeps the channel over a re-identify (an armed marker lives there)
         plan = plan_block(info, self.node, self.legs, channels, self.sentinel.channel, read_mode, noforward)
         self.nbytes, self.block_requests, self.enc_offsets = plan.nbytes, plan.requests, plan.enc_offsets
+        self.enc_legs = np.array([leg for leg, _ in plan.enc_offsets], np.int64)  # (the compiled decode's)
+        self.enc_offs = np.array([off for _, off in plan.enc_offsets], np.int64)
         if self.sentinel.channel is not None:
             self.sentinel.offset = plan.sentinel_offset
         self.silence.last = time.monotonic()
@@ -170,8 +177,8 @@ class _BlockReader:
         self.transport = transport
         self.alloc_tl = transport.alloc_tl  # bound once: the per-tick path calls them
         self.transact = transport.transact
-        self.unwrap = CountUnwrapper(directions, max_step_counts)
-        self.pos = [0] * N_LEGS  # the positions of the reply being applied (leg order, board sign)
+        self.unwrap = CountUnwrapper(directions, max_step_counts, RESET_ZERO_TOL)
+        self.pos = np.zeros(N_LEGS, np.int64)  # the positions of the reply being applied (leg order, board sign)
         self.board_ticks = 0  # of the first board
         self.last = BlockRead()  # the last good reading
         self.first = first
@@ -259,9 +266,11 @@ class _BlockReader:
         changed). The reply is the one to the latest block request sent to ``b``."""
         data, t_ns, t_mono_ns = reply
         sentinel, pos = b.sentinel, self.pos
-        # decoded first: a reply found implausible below changes no counts (the reading's arrays are restored)
-        ts, status, got = decode_block(data, b.enc_offsets, sentinel.offset if sentinel.marker is not None else 0,
-                                       pos, res.index_live, res.enc_overflow)
+        # decoded first: a reply found implausible below changes no counts (the reading's arrays are restored);
+        # compiled (block_kernel.decode_into: fpga.decode.decode_block's rules)
+        ts, status, got = _decode_into(_frombuffer(data, _U8), b.enc_legs, b.enc_offs,
+                                       sentinel.offset if sentinel.marker is not None else 0, _HEADER, pos,
+                                       res.index_live, res.enc_overflow)
         if not b.window.plausible(ts, t_mono_ns, self.timestamp_check):
             self.stats["bad_timestamps"] += 1
             return False
@@ -280,12 +289,12 @@ class _BlockReader:
             unwrap.forget(legs)  # restart the unwrapping at the board's values
         elif verdict == _GLITCH:
             self.stats["sentinel_glitches"] += 1
-        n_big = unwrap.update(legs, pos, seq, at_power_up)
+        n_big = unwrap.update(b.enc_legs, pos, seq)
         reset = False
-        if n_big:  # rare: was it the board restarting? (the unwrap asked the same)
+        if n_big:  # rare: was it the board restarting? (the unwrap asked reset_detect.at_power_up's question)
             self.stats["jumps"] += n_big
-            reset = at_power_up(legs, pos)
-        silent = b.silence.reply(time.monotonic())
+            reset = unwrap.reset
+        silent = b.silence.reply(t_mono_ns * 1e-9)  # (the reply's arrival: the same clock as time.monotonic)
         if verdict == _LOST:
             res.sentinel_lost = True
             self.on_reset(b, sentinel.lost_reason, res)
@@ -545,9 +554,12 @@ class BoardClient:
         replies, err, res.attempts = rd.attempts_now(boards, int(timeout_s * 1e9), retries)
         if replies is None:
             return rd.fail(res, err)
-        ok = True
-        for b, reply in zip(boards, replies, strict=True):
-            ok = rd.apply(b, reply, res, seq) and ok
+        if len(boards) == 1:
+            ok = rd.apply(boards[0], replies[0], res, seq)
+        else:
+            ok = True
+            for b, reply in zip(boards, replies, strict=True):
+                ok = rd.apply(b, reply, res, seq) and ok
         return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
 
     # ------------------------------------------------------------------ control path

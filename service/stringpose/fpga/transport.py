@@ -254,9 +254,43 @@ class Transport:
                 self._expire_slot(s)
 
     def wait_one(self, tl: int, deadline_ns: int) -> tuple | ReadFailure:
-        """``wait((tl,), deadline_ns)`` then ``result(tl)``: the one-board tick's read, in one call."""
-        self.wait((tl,), deadline_ns)
-        r = self._slots[tl].result
+        """``wait((tl,), deadline_ns)`` then ``result(tl)`` -- the one-board tick's read, written out for one slot:
+        it returns as soon as that slot's reply is handled (datagrams still queued behind it are the loop's
+        reader's, or the next wait's)."""
+        s = self._slots[tl]
+        sock = self._sock
+        if sock is not None and s.state == _PENDING:
+            recvfrom, handle, clock, fd = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd
+            rlist = [fd]
+            stats = self.stats
+            while True:
+                remaining_ns = deadline_ns - clock()
+                if remaining_ns <= 0:
+                    break
+                try:
+                    if fd < _FD_SETSIZE:
+                        ready = _select(rlist, (), (), remaining_ns * 1e-9)[0]
+                    else:
+                        ready = _poll_once(fd, remaining_ns)
+                except (OSError, ValueError):
+                    stats["socket_errors"] += 1
+                    break
+                if not ready:
+                    continue
+                while True:
+                    try:
+                        data, addr = recvfrom(_RECV_BYTES)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        stats["socket_errors"] += 1
+                        break
+                    handle(data, addr)
+                    if s.state != _PENDING:
+                        return s.result  # type: ignore[return-value]
+        if s.state == _PENDING:
+            self._expire_slot(s)
+        r = s.result
         return r if r is not None else _TIMEOUT
 
     def result(self, tl: int) -> tuple | ReadFailure:

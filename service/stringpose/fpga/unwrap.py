@@ -11,15 +11,23 @@ the first reading whose request followed the write: ``preloaded``), or when the 
 Pure: no I/O, no clock; one reading's legs in two passes (:meth:`CountUnwrapper.update`): the steps, then -- once
 the caller's rule (``stringpose.fpga.reset_detect.at_power_up``) has said whether a reading with a jump is a board
 reset -- the advance. The state is in the board's sign; ``out``, the reading's counts, in each leg's
-(``directions``: +1 when a longer string counts up). Plain Python lists: six scalars per read are cheaper as ints
-than as numpy operations.
+(``directions``: +1 when a longer string counts up).
+
+Two implementations of the same rules: :class:`ReferenceUnwrapper`, plain Python, readable, the specification;
+and :class:`CountUnwrapper`, the client's, whose ``update`` is one compiled call
+(:func:`stringpose.fpga.block_kernel.unwrap_update`, issue 15) on a state array. A property test
+(tests/property/test_block_kernel.py) runs both over random sequences and compares every output.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-__all__ = ["CountUnwrapper", "wrap_step"]
+import numpy as np
+
+from . import block_kernel as bk
+
+__all__ = ["CountUnwrapper", "ReferenceUnwrapper", "wrap_step"]
 
 _HALF = 1 << 23
 _MASK24 = 0xFFFFFF
@@ -30,8 +38,9 @@ def wrap_step(pos: int, ref: int) -> int:
     return ((pos - ref + _HALF) & _MASK24) - _HALF
 
 
-class CountUnwrapper:
-    """Per-leg unwrap state (leg order).
+class ReferenceUnwrapper:
+    """Per-leg unwrap state (leg order), in plain Python: the specification :class:`CountUnwrapper` is checked
+    against.
 
     raw: last signed 24-bit positions; cont: continuous counts; out: the counts of the latest reading in leg sign
     (= cont * direction unless it was an unconfirmed jump); have: the leg has a reference; preload_seq: send
@@ -113,3 +122,42 @@ class CountUnwrapper:
         if self.have[leg]:
             return (self.cont[leg] + wrap_step(pos, self.raw[leg])) * self.dirs[leg]
         return pos * self.dirs[leg]
+
+
+class CountUnwrapper:
+    """The client's unwrapper: :class:`ReferenceUnwrapper`'s rules on a state array (``state``, rows
+    ``block_kernel.R_*``), ``update`` compiled. The reset rule is ``reset_detect.at_power_up``'s, with its tolerance
+    given here (``reset_zero_tol``); ``update`` says whether the reading was a reset in ``reset``."""
+
+    def __init__(self, directions: Sequence[int], max_step_counts: int, reset_zero_tol: int) -> None:
+        self.state = bk.new_state(directions)
+        self.max_step = int(max_step_counts)
+        self.reset_zero_tol = int(reset_zero_tol)
+        self.out = self.state[bk.R_OUT]  # (a view: the latest reading's counts in leg sign)
+        self.reset = False
+
+    def forget(self, legs: Sequence[int]) -> None:
+        """Restart these legs at the board's values on their next reading (the board restarted its counters)."""
+        for leg in legs:
+            self.state[bk.R_HAVE, leg] = 0
+
+    def preloaded(self, leg: int, send_seq: int) -> None:
+        """A preload of ``leg`` went out as datagram ``send_seq``: restart it at the first reading sent after it."""
+        self.state[bk.R_PRELOAD, leg] = send_seq
+        self.state[bk.R_HAVE, leg] = 0
+
+    def update(self, legs: np.ndarray, pos: np.ndarray, seq: int) -> int:
+        """Advance ``legs`` (int64 array) to one reading (``pos``: int64 signed 24-bit positions, leg order; ``seq``:
+        the send sequence number when its request went out) -> how many legs jumped; ``reset`` tells whether the
+        reading was a board reset (then every leg restarted at its value)."""
+        n_big, self.reset = bk.unwrap_update(self.state, legs, pos, seq, self.max_step, self.reset_zero_tol)
+        return n_big
+
+    def unwrap_near(self, leg: int, pos: int) -> int:
+        """A position of ``leg`` read elsewhere (an index latch) -> continuous counts in leg sign, unwrapped against
+        the latest reading (valid within 2^23 counts of it); the position itself when the leg has no reference."""
+        st = self.state
+        d = int(st[bk.R_DIRS, leg])
+        if st[bk.R_HAVE, leg]:
+            return (int(st[bk.R_CONT, leg]) + wrap_step(pos, int(st[bk.R_RAW, leg]))) * d
+        return pos * d

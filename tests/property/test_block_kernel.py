@@ -1,0 +1,99 @@
+"""The compiled block decode and unwrap (fpga/block_kernel.py) against their plain-Python references.
+
+``decode_into`` must read a block reply exactly as ``fpga.decode.decode_block`` does, and ``CountUnwrapper`` (the
+compiled update the client uses) must give exactly what ``ReferenceUnwrapper`` (the specification) gives, over
+random sequences of slow motion, 24-bit wraps, one-read glitches (bit 23 flips), persistent jumps, returns to the
+power-up value (resets), preloads and restarts. Hypothesis, derandomized.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stringpose.fpga import block_kernel as bk
+from stringpose.fpga import codec
+from stringpose.fpga import registers as reg
+from stringpose.fpga.decode import decode_block
+from stringpose.fpga.reset_detect import RESET_ZERO_TOL, at_power_up
+from stringpose.fpga.unwrap import CountUnwrapper, ReferenceUnwrapper
+
+HEADER = codec.BRESPONSE_HEADER
+N = 6
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(quadlets=st.lists(st.integers(0, 2**32 - 1), min_size=60, max_size=60),
+       channels=st.permutations(range(1, 9)), sentinel=st.booleans())
+def test_decode_into_reads_what_decode_block_reads(quadlets, channels, sentinel):
+    layout = reg.BlockLayout(*reg.motors_encoders_from_hardware(reg.HW_DQLA))
+    data = bytes(HEADER) + struct.pack(">60I", *quadlets) + bytes(12)
+    enc = [(leg, HEADER + 4 * layout.enc_data_index(channels[leg])) for leg in range(N)]
+    s_off = HEADER + 4 * layout.enc_data_index(channels[7]) if sentinel else 0
+    pos_ref, live_ref, over_ref = [0] * N, np.zeros(N, bool), np.zeros(N, bool)
+    want = decode_block(data, enc, s_off, pos_ref, live_ref, over_ref)
+    pos, live, over = np.zeros(N, np.int64), np.zeros(N, bool), np.zeros(N, bool)
+    got = bk.decode_into(np.frombuffer(data, np.uint8), np.array([e[0] for e in enc], np.int64),
+                         np.array([e[1] for e in enc], np.int64), s_off, HEADER, pos, live, over)
+    assert tuple(int(x) for x in got) == want
+    assert pos.tolist() == pos_ref and live.tolist() == live_ref.tolist() and over.tolist() == over_ref.tolist()
+
+
+_step = st.one_of(
+    st.integers(-300, 300),  # motion within a read
+    # jumps: a bit-23 flip, slips, a big glitch, and both sides of the jump threshold
+    st.sampled_from([1 << 23, -(1 << 23), 5000, -5000, 1 << 22, 2000, -2000, 2001, -2001]),
+)
+_event = st.one_of(
+    st.tuples(st.just("read"), st.lists(_step, min_size=N, max_size=N), st.booleans()),  # (steps, one-read only)
+    st.tuples(st.just("reset"), st.lists(st.integers(-RESET_ZERO_TOL, RESET_ZERO_TOL), min_size=N, max_size=N),
+              st.just(False)),  # every counter back at power-up
+    st.tuples(st.just("preload"), st.integers(0, N - 1), st.integers(-(1 << 22), 1 << 22)),
+    st.tuples(st.just("forget"), st.lists(st.integers(0, N - 1), max_size=3), st.just(False)),
+)
+
+
+@settings(derandomize=True, max_examples=400, deadline=None)
+@given(start=st.lists(st.integers(-(1 << 23), (1 << 23) - 1), min_size=N, max_size=N),
+       directions=st.lists(st.sampled_from([1, -1]), min_size=N, max_size=N),
+       legs_first=st.integers(1, N), events=st.lists(_event, min_size=1, max_size=60))
+def test_compiled_unwrap_is_the_reference(start, directions, legs_first, events):
+    ref = ReferenceUnwrapper(directions, 2000)
+    fast = CountUnwrapper(directions, 2000, RESET_ZERO_TOL)
+    # two "boards": legs [0, legs_first) and [legs_first, 6), read one after the other like the client does
+    boards = [list(range(legs_first)), list(range(legs_first, N))]
+    boards = [b for b in boards if b]
+    raw = list(start)
+    seq = 0
+    wrap = lambda p: ((p + (1 << 23)) & 0xFFFFFF) - (1 << 23)  # noqa: E731
+    for kind, a, b in events:
+        if kind == "preload":
+            seq += 1
+            ref.preloaded(a, seq)
+            fast.preloaded(a, seq)
+            raw[a] = b
+            continue
+        if kind == "forget":
+            ref.forget(a)
+            fast.forget(a)
+            continue
+        shown = list(raw)
+        if kind == "reset":
+            shown = raw = list(a)
+        elif b:  # a one-read glitch: shown once, the counters do not move
+            shown = [wrap(r + s) for r, s in zip(raw, a, strict=True)]
+        else:
+            raw = shown = [wrap(r + s) for r, s in zip(raw, a, strict=True)]
+        seq += 1
+        pos = np.array(shown, np.int64)
+        for legs in boards:
+            n_ref = ref.update(legs, shown, seq, at_power_up)
+            reset_ref = n_ref > 0 and at_power_up(legs, shown)
+            n_fast = fast.update(np.array(legs, np.int64), pos, seq)
+            assert (n_fast, bool(fast.reset) if n_fast else False) == (n_ref, reset_ref)
+        assert fast.out.tolist() == ref.out, (kind, a, b)
+        for leg in range(N):
+            assert fast.unwrap_near(leg, shown[leg] + 7) == ref.unwrap_near(leg, shown[leg] + 7)
