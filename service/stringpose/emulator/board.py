@@ -81,10 +81,12 @@ MAX_READ_BYTES = 2024  # the host library's limit: 2048 - 24 (header and CRC)
 TEMP_VALUE = 0x00002C2C  # two QLA temperature bytes, constant
 _BLOCK = struct.Struct(f">{BLOCK_QUADLETS}I")
 _LAYOUT = R.BlockLayout(N_CHANNELS, N_CHANNELS)
+_ENC_DATA_BYTE = 4 * _LAYOUT.enc_data
 _PERIOD_OFFSETS = (_LAYOUT.period, _LAYOUT.qtr1, _LAYOUT.qtr5)  # PERIOD, QTR1, QTR5 carry the same words here
 _U32 = struct.Struct(">I")
 _Q8 = struct.Struct(">8I")
 _ZERO4 = bytes(4)
+_BLOCK_BYTES = 4 * BLOCK_QUADLETS
 
 
 class _Part:
@@ -156,6 +158,7 @@ class DqlaBoard:
         self.encoders = EncoderBank(twin, encoder, channels, directions, noise_mm=noise_mm,
                                     index_halfwidth_counts=index_halfwidth_counts, seed=seed, stats=self.stats)
         self._wire = BoardWire(self.node, clock_ns)
+        self._reply_bufs: dict[int, bytearray] = {}  # block reply size -> its buffer (see _block_reply)
         self.ip_default = struct.unpack(">I", socket.inet_aton(ip_address))[0]
         self.generation = 0
         self.power_cycles = -1
@@ -212,9 +215,8 @@ class DqlaBoard:
         return self.encoders.enc_words(t_ns), self._period_words()
 
     # ---------------------------------------------------------------- the real-time block
-    def block_bytes(self, t_ns: int, nbytes: int) -> bytes:
-        """The first ``nbytes`` of the real-time block now (zeros past its 60 quadlets); latches the timestamp
-        (0 if no tick has passed since the previous block read: the board clock never goes back)."""
+    def _fill_block(self, t_ns: int) -> None:
+        """The real-time block buffer now: timestamp latched, ENC_DATA and PERIOD of every channel."""
         dt = t_ns - self.boot_ns
         ticks = int(dt * TICKS_PER_NS) if dt > 0 else 0
         prev = self.prev_block_ticks
@@ -224,12 +226,33 @@ class DqlaBoard:
             self.prev_block_ticks = ticks
         else:
             _U32.pack_into(buf, 0, 0)
-        _Q8.pack_into(buf, 4 * _LAYOUT.enc_data, *self.encoders.enc_words(t_ns))
+        _Q8.pack_into(buf, _ENC_DATA_BYTE, *self.encoders.enc_words(t_ns))
         if self._per_version != self.twin.knot_version:
             self._period_words()
+
+    def block_bytes(self, t_ns: int, nbytes: int) -> bytes:
+        """The first ``nbytes`` of the real-time block now (zeros past its 60 quadlets); latches the timestamp
+        (0 if no tick has passed since the previous block read: the board clock never goes back)."""
+        self._fill_block(t_ns)
+        buf = self._blk
         if nbytes <= 4 * BLOCK_QUADLETS:
             return bytes(buf[:nbytes])
         return bytes(buf) + bytes(nbytes - 4 * BLOCK_QUADLETS)
+
+    def _block_reply(self, tl: int, n: int, noforward: bool, nbytes_in: int, t_ns: int, t_arrival_ns: int) -> bytes:
+        """The whole reply to a real-time block read of ``n`` bytes (at most the 60-quadlet block): header (cached),
+        the block as ``block_bytes`` gives it, a zero data CRC and the trailer, written into one buffer per size --
+        the same bytes as ``b"".join((head, block_bytes(t_ns, n), zero CRC, trailer))``."""
+        buf = self._reply_bufs.get(n)
+        if buf is None:
+            buf = self._reply_bufs[n] = bytearray(codec.BRESPONSE_HEADER + n + 4 + codec.TRAILER_SIZE)
+        wire = self._wire
+        buf[: codec.BRESPONSE_HEADER] = wire.head(codec.TCODE_BRESPONSE, tl, n)
+        self._fill_block(t_ns)
+        buf[codec.BRESPONSE_HEADER : codec.BRESPONSE_HEADER + n] = memoryview(self._blk)[:n]
+        wire.trailer_into(buf, codec.BRESPONSE_HEADER + n + 4, noforward, nbytes_in, t_arrival_ns, self.generation,
+                          self.stats.get("malformed", 0))
+        return bytes(buf)
 
     def block_quadlets(self, t_ns: int) -> list[int]:
         """The full 60-quadlet real-time block now, as integers (latches the timestamp)."""
@@ -331,8 +354,11 @@ class DqlaBoard:
             if n > MAX_READ_BYTES:
                 self._count("oversize_reads")
                 return None
-            self._count("block_reads")
+            stats = self.stats
+            stats["block_reads"] = stats.get("block_reads", 0) + 1
             a = req.address & 0xFFFF
+            if a == 0 and n <= _BLOCK_BYTES:  # the real-time block: the reply built in place
+                return self._block_reply(req.tl, n, req.noforward, len(datagram), t_ns, t_arrival_ns)
             if a == 0:
                 data = self.block_bytes(t_ns, n)
             else:

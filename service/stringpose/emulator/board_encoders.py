@@ -107,7 +107,8 @@ class EncoderBank:
         return [math.floor(e) - o for e, o in zip(exact, self.origin, strict=True)]
 
     def enc_words(self, t_ns: int) -> list[int]:
-        """ENC_DATA of the board's channels 1..8 now (the hot path: plain Python, inlined)."""
+        """ENC_DATA of the board's channels 1..8 now (the hot path: plain Python, inlined; about a third of a block
+        reply's cost)."""
         L = self.twin.lengths_now(t_ns)
         j = self._noise_i
         self._noise_i = (j + N_LEGS) % _NOISE_LEN
@@ -118,26 +119,28 @@ class EncoderBank:
         w = self.index_halfwidth
         floor = math.floor
         spike = self.spike_probability
-        for i, (k_cpm, _, ch0, first, sgn, sp, n_idx) in enumerate(self.leg_consts):
-            e = L[i] * k_cpm
-            f = floor(e + nz[j + i])  # the shaft position this reading reports (absolute, board sign)
-            p = f - origin[i]
+        i = 0
+        for k_cpm, _, ch0, first, sgn, sp, n_idx in self.leg_consts:
+            f = floor(L[i] * k_cpm + nz[j + i])  # the shaft position this reading reports (absolute, board sign)
+            o = origin[i]
+            p = f - o
             if spike and i in self.spike_legs and self._rng.random() < spike:
                 p += self.spike_jump if self._rng.random() < 0.5 else -self.spike_jump
                 self.stats["glitch_spikes"] = self.stats.get("glitch_spikes", 0) + 1
+            q = ((p + _HALF) & _MASK24) | _AB[(p + o) & 3]
             if p < -_HALF or p >= _HALF:
                 overflow[i] = True
-            q = ((p + _HALF) & _MASK24) | _AB[(p + origin[i]) & 3]
-            # live I: the count read (before any glitch: that is on the wire, not the shaft) within w of an index
-            u = (f - first) * sgn
-            k = (u + (sp >> 1)) // sp
-            k = 0 if k < 0 else (n_idx - 1 if k >= n_idx else k)
-            d = u - k * sp
-            if -w <= d <= w:
-                q |= _I_BIT
             if overflow[i]:
                 q |= _OVF_BIT
+            # live I: the count read (before any glitch: that is on the wire, not the shaft) within w of an index
+            # (the nearest of the n_idx pulses sp apart from ``first``)
+            u = (f - first) * sgn
+            k = (u + (sp >> 1)) // sp
+            d = u - (0 if k < 0 else (n_idx - 1 if k >= n_idx else k)) * sp
+            if -w <= d <= w:
+                q |= _I_BIT
             enc[ch0] = q
+            i += 1
         return enc
 
     def period_words(self, slope_mm_per_ns: list[float]) -> list[int]:

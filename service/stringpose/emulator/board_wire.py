@@ -59,6 +59,15 @@ class BoardWire:
             self._head_cache[key] = h
         return h
 
+    def trailer_into(self, buf: bytearray, offset: int, noforward: bool, nbytes_in: int, t_arrival_ns: int,
+                     generation: int, errors: int) -> None:
+        """``trailer(...)`` written into ``buf`` at ``offset``."""
+        rx = _WIRE_TICKS[nbytes_in] if nbytes_in < len(_WIRE_TICKS) else wire_ticks(nbytes_in)
+        dt = self.clock_ns() - t_arrival_ns
+        elapsed = int(dt * TICKS_PER_NS) if dt > 0 else 0
+        _TRAILER.pack_into(buf, offset, codec.FLAG_NOFORWARD if noforward else 0, generation, 0, errors & 0xFF,
+                           rx & 0xFFFF, (rx + elapsed) & 0xFFFF)
+
     def trailer(self, noforward: bool, nbytes_in: int, t_arrival_ns: int, generation: int, errors: int) -> bytes:
         """The 8-byte trailer (layout of ``codec.Trailer``; a test checks they are identical)."""
         rx = _WIRE_TICKS[nbytes_in] if nbytes_in < len(_WIRE_TICKS) else wire_ticks(nbytes_in)
