@@ -9,8 +9,11 @@ Figures, each beside its baseline from the same run:
   codec-based client (a blocking socket; requests built with ``stringpose.fpga.codec``, replies checked with
   it after the clock stops); baseline: the same client against the echo server -> rtt_ratio_vs_echo.
   Runs alternate between the servers in rounds so drift hits both alike.
-- the same block read through the fpga ``BoardClient`` (asyncio) -> client_rtt_p50_us (extra; includes the
-  client's own decode/unwrap work).
+- the same block read through the fpga ``BoardClient``: awaited (``read_block``, asyncio) -> client_rtt_*; and the
+  core's real-time read (``read_block_now``: the client waits on its socket itself) -> client_now_rtt_*, both
+  including the client's checks, decode and unwrap, each beside the bare client in the same round
+  (client_now_ratio_vs_bare); against the emulator and against the MINIMAL RESPONDER (bench/responder.py: the
+  emulator's bytes with no model behind it) -> responder_client_now_ratio_vs_bare.
 - sustained block reads/s: the client keeps ``--window`` requests in flight for ``--seconds``; baseline: the
   echo server under the same load -> throughput_ratio_vs_echo.
 - rtt with truth publishing off (``--no-zenoh``) -> truth_publish_rtt_p50_ratio (ratio of the two
@@ -23,7 +26,8 @@ Figures, each beside its baseline from the same run:
   pays that vCPU's wake-up (tens of us), and the scheduler places the echo server and the emulator
   differently, so unpinned ratios measure placement luck (seen: 1.3x to 4x for the same code). Pinned, both
   servers pay the same wake-up and the ratio is the emulator's own work.
-Targets (issue 3): rtt p50 <= 1.5x echo; >= 5,000 block reads/s.
+- phase 1 again with nothing pinned (unpinned_* figures): the scheduler's placement is part of what a reply costs.
+Targets (issue 15): emulator rtt p50 <= 1.5x echo, pinned and unpinned; >= 20,000 block reads/s.
 Usage: .venv/bin/python bench/udp.py [--n N] [--rounds R] [--window W] [--seconds S]
 """
 
@@ -133,7 +137,10 @@ def throughput(port: int, window: int, seconds: float) -> float:
     return got / dt
 
 
-async def client_rtts(port: int, n: int) -> np.ndarray:
+async def client_rtts(port: int, n: int, rounds: int = 10) -> tuple[np.ndarray, ...]:
+    """Rounds alternating: the awaited read, the core's blocking read, the bare client -> (awaited, now, bare,
+    the blocking read's transaction: called -> reply arrived) ns. The client reads the full 60-quadlet block the
+    bare client reads."""
     from stringpose.fpga.client import BoardClient
 
     c = BoardClient(port=port)
@@ -141,16 +148,37 @@ async def client_rtts(port: int, n: int) -> np.ndarray:
     await c.identify()
     for _ in range(200):
         await c.read_block()
-    out = np.empty(n, np.int64)
-    clock = time.perf_counter_ns
-    for i in range(n):
-        t0 = clock()
-        r = await c.read_block()
-        out[i] = clock() - t0
-        if not r.ok:
-            raise RuntimeError(f"BoardClient read failed: {r.error}")
+        c.read_block_now()
+    clock, mono = time.perf_counter_ns, time.monotonic_ns
+    awaited, now, bare, transaction = [], [], [], []
+    per = max(n // rounds, 1)
+    for _ in range(rounds):
+        a = np.empty(per, np.int64)
+        for i in range(per):
+            t0 = clock()
+            r = await c.read_block()
+            a[i] = clock() - t0
+            if not r.ok:
+                raise RuntimeError(f"BoardClient read failed: {r.error}")
+        b = np.empty(per, np.int64)
+        tx = np.empty(per, np.int64)
+        for i in range(per):
+            t0 = clock()
+            t0_mono = mono()
+            r = c.read_block_now()
+            b[i] = clock() - t0
+            tx[i] = r.t_mono_ns - t0_mono  # the transaction as the core times it: read called -> reply arrived
+            if not r.ok:
+                raise RuntimeError(f"BoardClient read_block_now failed: {r.error}")
+        awaited.append(a)
+        now.append(b)
+        transaction.append(tx)
+        bare.append(rtt_samples(port, per, check=False))
+        # the bare client's reads moved the board's block-timestamp latch: the client's next reply is (rightly)
+        # ruled out by its timestamp check; one read re-establishes the reference
+        await c.read_block()
     await c.close()
-    return out
+    return np.concatenate(awaited), np.concatenate(now), np.concatenate(bare), np.concatenate(transaction)
 
 
 def state_over_zenoh(ep: str, rig: str) -> dict:
@@ -175,19 +203,24 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--no-pin", action="store_true", help="do not pin the bench and its servers to one CPU")
     a = ap.parse_args()
+    all_cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     pinned = None
-    if not a.no_pin and hasattr(os, "sched_setaffinity"):
-        pinned = min(os.sched_getaffinity(0))
+    if not a.no_pin and all_cpus is not None:
+        pinned = min(all_cpus)
         os.sched_setaffinity(0, {pinned})  # children inherit it
 
     py = sys.executable
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    echo_port = free_udp_port()
     tick10 = Path(tempfile.mkdtemp()) / "tick10.yaml"
     tick10.write_text("emulator:\n  tick_hz: 10\n")
     rig = "bench"
     probe = codec.encode_block_read(0, 0, 0, NBYTES)
-    echo_proc = subprocess.Popen([py, "-c", ECHO_SRC, str(echo_port)], env=env, stdout=subprocess.DEVNULL)
+
+    def echo_server() -> tuple[subprocess.Popen, int]:
+        port = free_udp_port()
+        proc = subprocess.Popen([py, "-c", ECHO_SRC, str(port)], env=env, stdout=subprocess.DEVNULL)
+        wait_udp(port, probe)
+        return proc, port
 
     def emulator(extra: list[str]) -> tuple[subprocess.Popen, int]:
         port = free_udp_port()
@@ -196,10 +229,17 @@ def main() -> int:
         wait_udp(port, probe)
         return proc, port
 
+    def responder() -> tuple[subprocess.Popen, int]:
+        proc = subprocess.Popen([py, str(REPO / "bench" / "responder.py"), "--port", "0", "--seconds", "600"],
+                                env=env, cwd=REPO, stdout=subprocess.PIPE, text=True)
+        port = int(json.loads(proc.stdout.readline())["port"])
+        wait_udp(port, probe)
+        return proc, port
+
     def stop(proc: subprocess.Popen) -> None:
         stop_process(proc, 5, group=False)
 
-    def pair(port: int, label: str) -> tuple[np.ndarray, np.ndarray]:
+    def pair(echo_port: int, port: int, label: str) -> tuple[np.ndarray, np.ndarray]:
         """Interleaved rounds: echo, emulator, echo, emulator, ... (only these two servers running)."""
         rtt_samples(echo_port, 1000, check=False)
         rtt_samples(port, 1000, check=True)
@@ -212,17 +252,18 @@ def main() -> int:
               f"(x{pct(m_a, 50) / pct(e_a, 50):.2f}); p99 {pct(e_a, 99):.1f} / {pct(m_a, 99):.1f} us")
         return e_a, m_a
 
+    echo_proc, echo_port = echo_server()
     try:
-        wait_udp(echo_port, probe)
         # phase 1: the emulator as it runs (1 kHz tick, truth on Zenoh)
         ep = f"tcp/127.0.0.1:{free_tcp_port()}"
         proc, port = emulator(["--rig", rig, "--zenoh-listen", ep])
         banner = proc.stdout.readline().strip()
         print(banner)
         try:
-            echo_a, emu_a = pair(port, "emulator (1 kHz tick, truth on Zenoh)")
-            cl = asyncio.run(client_rtts(port, 2000))
-            print(f"fpga BoardClient (asyncio) to the emulator: p50 {pct(cl, 50):.1f} us, p99 {pct(cl, 99):.1f} us")
+            echo_a, emu_a = pair(echo_port, port, "emulator (1 kHz tick, truth on Zenoh)")
+            cl, cl_now, cl_bare, cl_tx = asyncio.run(client_rtts(port, 2000))
+            print(f"fpga BoardClient to the emulator: awaited p50 {pct(cl, 50):.1f} us, read_block_now "
+                  f"{pct(cl_now, 50):.1f} us, bare blocking socket {pct(cl_bare, 50):.1f} us")
             thr_echo = throughput(echo_port, a.window, a.seconds)
             thr_emu = throughput(port, a.window, a.seconds)
             print(f"sustained with {a.window} in flight: echo {thr_echo:,.0f}/s, emulator {thr_emu:,.0f} block reads/s")
@@ -232,36 +273,74 @@ def main() -> int:
         tick = st["tick"]
         print(f"emulator tick: {tick['kind']}, {tick['ticks']} ticks, {tick['missed']} missed, cost mean "
               f"{tick['cost_us_mean']:.1f} us, max {tick['cost_us_max']:.1f} us; board {st['board']['stats']}")
+        # the minimal responder: the client's figures with no model behind the replies
+        proc, port = responder()
+        try:
+            _, r_now, r_bare, r_tx = asyncio.run(client_rtts(port, 2000))
+            print(f"fpga BoardClient to the minimal responder: read_block_now p50 {pct(r_now, 50):.1f} us, bare "
+                  f"{pct(r_bare, 50):.1f} us")
+        finally:
+            stop(proc)
         # phase 2: no truth publishing; phase 3: 10 Hz tick (diagnostic)
         proc, port = emulator(["--no-zenoh"])
         try:
-            echo_nz, nz_a = pair(port, "emulator without Zenoh")
+            echo_nz, nz_a = pair(echo_port, port, "emulator without Zenoh")
         finally:
             stop(proc)
         proc, port = emulator(["--no-zenoh", "--config", str(tick10)])
         try:
-            echo_t10, t10_a = pair(port, "emulator with a 10 Hz tick")
+            echo_t10, t10_a = pair(echo_port, port, "emulator with a 10 Hz tick")
         finally:
             stop(proc)
     finally:
         stop(echo_proc)
+    # phase 1 unpinned: new servers placed by the scheduler (the bench's own affinity restored first)
+    unpinned = None
+    if pinned is not None:
+        os.sched_setaffinity(0, all_cpus)
+        echo_proc, echo_port = echo_server()
+        try:
+            proc, port = emulator(["--rig", rig, "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
+            try:
+                unpinned = pair(echo_port, port, "unpinned: emulator (1 kHz tick, truth on Zenoh)")
+            finally:
+                stop(proc)
+        finally:
+            stop(echo_proc)
 
+    ratio = pct(emu_a, 50) / pct(echo_a, 50)
+    un_ratio = pct(unpinned[1], 50) / pct(unpinned[0], 50) if unpinned is not None else None
     res = {
         "rtt_p50_us": round(pct(emu_a, 50), 2),
         "rtt_p99_us": round(pct(emu_a, 99), 2),
         "echo_rtt_p50_us": round(pct(echo_a, 50), 2),
         "echo_rtt_p99_us": round(pct(echo_a, 99), 2),
-        "rtt_ratio_vs_echo": round(pct(emu_a, 50) / pct(echo_a, 50), 3),
+        "rtt_ratio_vs_echo": round(ratio, 3),
         "rtt_p99_ratio_vs_echo": round(pct(emu_a, 99) / pct(echo_a, 99), 3),
+        "unpinned_rtt_p50_us": round(pct(unpinned[1], 50), 2) if unpinned is not None else None,
+        "unpinned_echo_rtt_p50_us": round(pct(unpinned[0], 50), 2) if unpinned is not None else None,
+        "unpinned_rtt_ratio_vs_echo": round(un_ratio, 3) if un_ratio is not None else None,
         "no_zenoh_rtt_p50_us": round(pct(nz_a, 50), 2),
         "no_zenoh_rtt_p99_us": round(pct(nz_a, 99), 2),
         "no_zenoh_rtt_ratio_vs_echo": round(pct(nz_a, 50) / pct(echo_nz, 50), 3),
-        "truth_publish_rtt_p50_ratio": round(pct(emu_a, 50) / pct(echo_a, 50) / (pct(nz_a, 50) / pct(echo_nz, 50)), 3),
+        "truth_publish_rtt_p50_ratio": round(ratio / (pct(nz_a, 50) / pct(echo_nz, 50)), 3),
         "tick10_rtt_p50_us": round(pct(t10_a, 50), 2),
         "tick10_rtt_p99_us": round(pct(t10_a, 99), 2),
         "tick10_rtt_ratio_vs_echo": round(pct(t10_a, 50) / pct(echo_t10, 50), 3),
         "client_rtt_p50_us": round(pct(cl, 50), 2),
         "client_rtt_p99_us": round(pct(cl, 99), 2),
+        "client_now_rtt_p50_us": round(pct(cl_now, 50), 2),
+        "client_now_rtt_p99_us": round(pct(cl_now, 99), 2),
+        "client_bare_rtt_p50_us": round(pct(cl_bare, 50), 2),
+        "client_ratio_vs_bare": round(pct(cl, 50) / pct(cl_bare, 50), 3),
+        "client_now_ratio_vs_bare": round(pct(cl_now, 50) / pct(cl_bare, 50), 3),
+        "client_transaction_p50_us": round(pct(cl_tx, 50), 2),
+        "client_transaction_ratio_vs_bare": round(pct(cl_tx, 50) / pct(cl_bare, 50), 3),
+        "responder_transaction_p50_us": round(pct(r_tx, 50), 2),
+        "responder_transaction_ratio_vs_bare": round(pct(r_tx, 50) / pct(r_bare, 50), 3),
+        "responder_client_now_rtt_p50_us": round(pct(r_now, 50), 2),
+        "responder_bare_rtt_p50_us": round(pct(r_bare, 50), 2),
+        "responder_client_now_ratio_vs_bare": round(pct(r_now, 50) / pct(r_bare, 50), 3),
         "emulator_block_reads_per_s": round(thr_emu),
         "echo_reads_per_s": round(thr_echo),
         "throughput_ratio_vs_echo": round(thr_emu / thr_echo, 3),
@@ -270,10 +349,16 @@ def main() -> int:
         "ticks_missed": tick["missed"],
         "block_bytes": NBYTES,
         "samples_per_server": int(len(emu_a)),
-        "rtt_client": "minimal codec-based blocking-socket client (fpga BoardClient figures: client_rtt_*)",
+        "rtt_client": "minimal codec-based blocking-socket client (fpga BoardClient figures: client_*)",
         "event_loop": "uvloop" if "uvloop" in banner else "asyncio",
         "cpu_pinned": pinned,
-        "targets_met": bool(pct(emu_a, 50) <= 1.5 * pct(echo_a, 50) and thr_emu >= 5000),
+        "targets_met": {
+            "rtt_pinned": bool(ratio <= 1.5),
+            "rtt_unpinned": bool(un_ratio is not None and un_ratio <= 1.5),
+            "throughput": bool(thr_emu >= 20_000),
+            "transaction_emulator": bool(pct(cl_tx, 50) <= 1.3 * pct(cl_bare, 50)),
+            "transaction_responder": bool(pct(r_tx, 50) <= 1.3 * pct(r_bare, 50)),
+        },
     }
     print(json.dumps(res))
     return 0
