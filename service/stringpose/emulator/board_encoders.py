@@ -140,7 +140,7 @@ class EncoderBank:
             if -w <= d <= w:
                 q |= _I_BIT
             enc[ch0] = q
-            i += 1
+            i += 1  # noqa: SIM113 -- cheaper than enumerate and its tuple per leg on this path
         return enc
 
     def period_words(self, slope_mm_per_ns: list[float]) -> list[int]:
