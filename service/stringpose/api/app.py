@@ -341,12 +341,18 @@ def create_app(
     app.state.token = token
     app.state.positioner_error = None
     app.state.http_requests = {}
+    app.state.console_streams = 0  # open console streams (/metrics)
+    app.state.shutting_down = lambda: False  # the server replaces it (streams end when it stops)
     _install_error_handlers(app)
 
-    from .routers import calibrations, evaluations, health, homing, jobs, metrics, status, workspace
+    from fastapi.staticfiles import StaticFiles
 
-    for r in (health, status, homing, calibrations, evaluations, workspace, jobs, metrics):
+    from .console import STATIC_DIR
+    from .routers import calibrations, console, evaluations, health, homing, jobs, metrics, status, workspace
+
+    for r in (health, status, homing, calibrations, evaluations, workspace, jobs, metrics, console):
         app.include_router(r.router)
+    app.mount("/console/static", StaticFiles(directory=STATIC_DIR), name="console-static")
 
     # added last = outermost: request counting, the size limit, the token gate, then the app
     app.add_middleware(TokenGate, get_token=lambda: app.state.token)

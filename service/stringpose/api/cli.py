@@ -83,5 +83,6 @@ def main(args: argparse.Namespace) -> int:
     )
     logging.getLogger("uvicorn.access").addFilter(_NoQueryStrings())  # after uvicorn.Config set up its logging
     server = uvicorn.Server(config)
+    app.state.shutting_down = lambda: server.should_exit  # the console's endless streams end when the server stops
     server.run()
     return 0 if server.started else 1

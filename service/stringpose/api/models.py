@@ -521,3 +521,21 @@ class CancelResponse(BaseModel):
     id: str
     state: str
     cancel_requested: bool
+
+
+# ---------------------------------------------------------------- the operator console
+class ConsoleSettings(BaseModel):
+    """What the operator console (``/console/``) needs to know before it opens its stream."""
+
+    rig_id: str
+    token_configured: bool = Field(description="false: this API refuses every change (no token configured)")
+    stream_rate_hz: float = Field(description="the stream's default frame rate")
+    max_stream_rate_hz: float
+    stale_after_s: float = Field(description="a pose older than this is shown as stale, never as current")
+    min_length_mm: float = Field(description="the encoders' usable window (raw homed readings)")
+    max_length_mm: float
+
+
+class ConsoleLogin(BaseModel):
+    ok: bool
+    rig_id: str

@@ -95,6 +95,9 @@ class _Collector:
         cmds.add_metric(["sent"], svc.link.commands_sent)
         cmds.add_metric(["failed"], svc.link.command_failures)
         yield cmds
+        yield self.gauge(
+            "stringpose_console_streams", "open operator-console live streams", getattr(state, "console_streams", 0)
+        )
 
 
 @router.get(
