@@ -190,26 +190,35 @@ function buildGeometry(geometry) {
   }
   const helmet = new THREE.Group();
   helmet.userData.rig = true;
-  const hr = H.reduce((a, h) => a + h.length(), 0) / H.length;
-  const shell = new THREE.Mesh(new THREE.SphereGeometry(hr * 0.92, 32, 16),
-    new THREE.MeshStandardMaterial({ color: 0xd7c9a8, transparent: true, opacity: 0.75 }));
-  shell.scale.set(1, 1.15, 0.9);
-  helmet.add(shell);
+  // the head under the helmet: an ellipsoid below the anchors' plane, the helmet's rim through the anchors
+  const hz = H.reduce((a, h) => a + h.z, 0) / H.length;
+  const hr = H.reduce((a, h) => a + Math.hypot(h.x, h.y), 0) / H.length;
+  const head = new THREE.Mesh(new THREE.SphereGeometry(hr * 0.62, 32, 16),
+    new THREE.MeshStandardMaterial({ color: 0xd7c9a8, transparent: true, opacity: 0.85 }));
+  head.scale.set(1.0, 0.85, 1.1);
+  head.position.set(0, 0, hz - hr * 0.45);
+  helmet.add(head);
+  const rim = new THREE.LineLoop(new THREE.BufferGeometry().setFromPoints(H),
+    new THREE.LineBasicMaterial({ color: 0xffe082 }));
+  helmet.add(rim);
   for (const h of H) {
-    const m = new THREE.Mesh(new THREE.SphereGeometry(4), new THREE.MeshStandardMaterial({ color: 0x795548 }));
+    const m = new THREE.Mesh(new THREE.SphereGeometry(4), new THREE.MeshStandardMaterial({ color: 0xffb300 }));
     m.position.copy(h); helmet.add(m);
+    const arm = new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(0, 0, hz - hr * 0.1), h]);
+    helmet.add(new THREE.Line(arm, new THREE.LineBasicMaterial({ color: 0x8d6e63 })));
   }
   view.scene.add(helmet);
+  // the strings: thin cylinders (WebGL draws lines one pixel wide), coloured by their state
   view.strings = H.map(() => {
-    const g = new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(), new THREE.Vector3()]);
-    const line = new THREE.Line(g, new THREE.LineBasicMaterial({ color: STATE_COLOURS.not_homed }));
-    line.userData.rig = true;
-    view.scene.add(line);
-    return line;
+    const mesh = new THREE.Mesh(new THREE.CylinderGeometry(2.2, 2.2, 1, 8),
+      new THREE.MeshStandardMaterial({ color: STATE_COLOURS.not_homed }));
+    mesh.userData.rig = true;
+    view.scene.add(mesh);
+    return mesh;
   });
   Object.assign(view, { helmet, B, H });
-  view.controls.target.copy(centre);
-  view.camera.position.set(centre.x + radius * 2.2, centre.y - radius * 1.8, centre.z + radius * 1.3);
+  view.controls.target.set(centre.x, centre.y, centre.z * 0.5);
+  view.camera.position.set(centre.x + radius * 2.6, centre.y - radius * 2.2, centre.z + radius * 2.0);
 }
 
 function updateView(frame, current) {
@@ -223,25 +232,29 @@ function updateView(frame, current) {
   }
   state.view3d.stringColours = [];
   frame.strings.forEach((s, i) => {
-    const line = view.strings[i];
+    const mesh = view.strings[i];
     const tip = view.H[i].clone().applyMatrix4(view.helmet.matrixWorld);
-    line.geometry.setFromPoints([view.B[i], tip]);
+    const dir = tip.clone().sub(view.B[i]);
+    mesh.position.copy(view.B[i]).addScaledVector(dir, 0.5);
+    mesh.scale.set(1, Math.max(dir.length(), 1e-3), 1);
+    mesh.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), dir.normalize());
     const colour = current ? STATE_COLOURS[s.state] : STATE_COLOURS.not_homed;
-    line.material.color.setHex(colour);
+    mesh.material.color.setHex(colour);
     state.view3d.stringColours.push(colour);
   });
-  view.helmet.children[0].material.opacity = current ? 0.75 : 0.25;
+  view.helmet.children[0].material.opacity = current ? 0.85 : 0.3;
 }
 
 // ------------------------------------------------------------------ plots
 const plots = {};
 const buf = { t: [], x: [], y: [], z: [], az: [], ay: [], ax: [], res: [], p50: [], p99: [] };
 
-function makePlot(id, title, unit, series) {
+function makePlot(id, title, unit, series, yFromZero = false) {
   const el = $(`#${id}`);
+  const y = yFromZero ? { range: (u, min, max) => [0, Math.max(max || 0, 1e-6) * 1.1] } : {};
   const opts = {
     title, width: Math.max(280, el.clientWidth), height: 150,
-    scales: { x: { time: true } },
+    scales: { x: { time: true }, y },
     series: [{}, ...series.map(([label, stroke]) => ({ label, stroke, width: 1.5, spanGaps: false }))],
     axes: [{}, { label: unit, size: 55 }],
     legend: { live: false },
@@ -252,8 +265,8 @@ function makePlot(id, title, unit, series) {
 function setupPlots() {
   makePlot('plot-pos', 'position', 'mm', [['x', '#d32f2f', 'x'], ['y', '#388e3c', 'y'], ['z', '#1976d2', 'z']]);
   makePlot('plot-rot', 'rotation', 'deg', [['a_z', '#d32f2f', 'az'], ['a_y', '#388e3c', 'ay'], ['a_x', '#1976d2', 'ax']]);
-  makePlot('plot-res', 'FK residual', 'mm', [['residual', '#6a1b9a', 'res']]);
-  makePlot('plot-late', 'loop lateness', 'µs', [['p50', '#00838f', 'p50'], ['p99', '#ef6c00', 'p99']]);
+  makePlot('plot-res', 'FK residual', 'mm', [['residual', '#6a1b9a', 'res']], true);
+  makePlot('plot-late', 'loop lateness', 'µs', [['p50', '#00838f', 'p50'], ['p99', '#ef6c00', 'p99']], true);
 }
 
 function pushPlots(frame, current) {
@@ -294,9 +307,10 @@ function setBanner(level, st, text) {
 
 function showNumbers(frame, current) {
   const p = frame.pose;
-  const table = $('#pose-table');
-  table.classList.toggle('stale-values', !current);
-  const put = (id, v, d) => { $(id).textContent = current && p ? fmt(v, d) : '—'; };
+  // numbers only for a current, valid pose: an invalid or stale one is no measurement (the banner says why)
+  const show = Boolean(current && p && p.valid);
+  $('#pose-table').classList.toggle('stale-values', !show);
+  const put = (id, v, d) => { $(id).textContent = show ? fmt(v, d) : '—'; };
   put('#p-x', p && p.pos_mm[0], 3); put('#p-y', p && p.pos_mm[1], 3); put('#p-z', p && p.pos_mm[2], 3);
   put('#p-az', p && p.euler_zyx_deg[0], 3); put('#p-ay', p && p.euler_zyx_deg[1], 3); put('#p-ax', p && p.euler_zyx_deg[2], 3);
   put('#p-res', p && p.residual_mm, 4);
@@ -521,7 +535,8 @@ function setupStore() {
     try {
       const act = await api('GET', 'calibrations/active');
       const hist = act.pointer.history || [];
-      const prev = hist.length >= 2 ? hist[hist.length - 2].id : null;
+      // the activation before the current one; before the first, the core ran the designed geometry
+      const prev = hist.length >= 2 ? hist[hist.length - 2].id : (act.pointer.id !== 'designed' ? 'designed' : null);
       if (!prev) { err.textContent = 'nothing to roll back to: the store has no earlier activation'; return; }
       await activate(prev);
     } catch (e) { err.textContent = e.message; }
