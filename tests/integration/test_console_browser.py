@@ -340,5 +340,7 @@ def test_a_stopped_core_shows_stale_never_the_old_pose(page):
     page.rig.core.stop()
     page.wait("['stale', 'core_gone', 'stream_lost'].includes(window.consoleState.banner.state)", 20, "stale banner")
     assert page.text("#p-x") == "—" and page.text("#p-z") == "—"
+    assert page.js("return document.querySelectorAll('#strings tr[data-state=unknown]').length") == 6
+    assert page.js("return window.consoleState.view3d.stringColours.every(c => c === 0x9e9e9e)")
     assert page.js("return document.getElementById('banner').classList.contains('bad')")
     page.shot("10-stale")

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import time
 
+import httpx
 import pytest
 
 from tests.support.processes import REPO, default_sigint, wait_until
@@ -46,6 +47,11 @@ def test_scripts_demo_shows_live_valid_poses_and_ctrl_c_stops_everything(tmp_pat
         log = (state / "run.log").read_text()
         pids = {m[0]: int(m[1]) for m in re.findall(r"started (\w+) \(pid (\d+)\)", log)}
         assert set(pids) == {"emulator", "core", "api"}, log
+        # the demo prints the operator console's address (and opens nothing itself): the page answers there
+        console = re.search(r"operator console: (http://127\.0\.0\.1:\d+/console/)", text())
+        assert console, text()
+        page = httpx.get(console.group(1), timeout=10)
+        assert page.status_code == 200 and "stringpose console" in page.text
         os.killpg(p.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
         p.wait(60)
     finally:

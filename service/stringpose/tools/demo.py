@@ -291,6 +291,7 @@ def _watch(live: _Live, args: argparse.Namespace, endpoint: str, url: str, token
     watcher = live.watcher = Watcher(session, "rig1")
     wait_first_sample(watcher, session, [endpoint], 10.0)
     say(f"live poses on Zenoh key stringpose/rig1/pose ({endpoint}); REST on {url} (token in {token_file})")
+    say(f"  operator console: {url}/console/  (open it in a browser; log in with the token in {token_file})")
     say("  try in another terminal: .venv/bin/stringpose watch --zenoh-connect " + endpoint
         + f"   or   curl -s {url}/api/v1/status")
     say("  Ctrl-C stops everything." if args.duration is None else f"  stopping by itself in {args.duration:g} s.")

@@ -317,9 +317,12 @@ function showNumbers(frame, current) {
   $('#p-seq').textContent = p ? p.seq : '—';
   $('#p-age').textContent = p && p.age_s !== null ? fmt(p.age_s * 1000, 0) : '—';
   $('#p-cal').textContent = p ? p.calibration : '—';
-  $('#p-flags').textContent = p ? (p.flag_words.length ? p.flag_words.join('; ') : 'none') : '—';
-  const rows = frame.strings.map((s) => `<tr data-leg="${s.leg}" data-state="${s.state}"><td>${s.leg}</td>` +
-    `<td>${current ? fmt(s.length_mm, 2) : '—'}</td><td><span class="dot ${s.state}"></span>${STATE_WORDS[s.state]}</td></tr>`);
+  $('#p-flags').textContent = current && p ? (p.flag_words.length ? p.flag_words.join('; ') : 'none') : '—';
+  // a stale frame's string states are as old as its pose: not shown as the strings' state now
+  const rows = frame.strings.map((s) => current
+    ? `<tr data-leg="${s.leg}" data-state="${s.state}"><td>${s.leg}</td><td>${fmt(s.length_mm, 2)}</td>` +
+      `<td><span class="dot ${s.state}"></span>${STATE_WORDS[s.state]}</td></tr>`
+    : `<tr data-leg="${s.leg}" data-state="unknown"><td>${s.leg}</td><td>—</td><td>unknown (no current sample)</td></tr>`);
   $('#strings').innerHTML = '<tr><th>string</th><th>length (mm)</th><th>state</th></tr>' + rows.join('');
 }
 
@@ -559,6 +562,7 @@ function accuracyPlot(id, kind, report) {
       { label: 'designed geometry', stroke: '#c62828', width: 2, points: { show: true } },
       { label: 'calibrated', stroke: '#2e7d32', width: 2, points: { show: true } }],
     axes: [{ label: `displacement (${unit})` }, { label: 'ε (mm)', size: 55 }],
+    legend: { live: false },
   }, [xs, unc.rows.map((r) => r.epsilon_mm), cal.rows.map((r) => r.epsilon_mm)], el);
 }
 
