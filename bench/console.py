@@ -69,9 +69,10 @@ class StreamConsole:
             t.join(5)
 
     def _stream(self) -> None:
-        with httpx.Client(base_url=self.url, timeout=10) as c, c.stream(
-            "GET", "/api/v1/console/stream", params={"rate_hz": 30}
-        ) as r:
+        with (
+            httpx.Client(base_url=self.url, timeout=10) as c,
+            c.stream("GET", "/api/v1/console/stream", params={"rate_hz": 30}) as r,
+        ):
             for line in r.iter_lines():
                 if line.startswith("data: "):
                     json.loads(line[6:])
@@ -170,7 +171,7 @@ def main() -> int:
         )
         wait_until(lambda: _ok(url + "/healthz"), 90, "API", api)
         c = stack.enter_context(httpx.Client(base_url=url, timeout=30))
-        wait_until(lambda: (c.get("/api/v1/status").json().get("homed") is not None), 90, "core status", core)
+        wait_until(lambda: c.get("/api/v1/status").json().get("homed") is not None, 90, "core status", core)
         jid = c.post("/api/v1/homing", json={"timeout_s": 60}, headers=AUTH).json()["id"]
         wait_until(lambda: c.get(f"/api/v1/jobs/{jid}").json()["state"] == "succeeded", 90, "homing", api)
         assert c.post("/api/v1/calibrations/paper-table2/activate", headers=AUTH).status_code == 200

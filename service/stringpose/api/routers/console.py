@@ -91,12 +91,9 @@ async def _frames(request: Request, svc, period_s: float, limit: int | None) -> 
         app.state.console_streams -= 1
 
 
-@router.get(
-    "/api/v1/console/stream",
-    summary="the console's live stream (text/event-stream): one JSON frame per period",
-    response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}, "description": "event 'frame', data: one JSON frame"}},
-)
+# Not in the OpenAPI document: an event stream has no end, so a generic client (or a fuzzer) that GETs every
+# documented path would hang on it. Described in docs/console.md; tested in tests/unit/test_console.py.
+@router.get("/api/v1/console/stream", response_class=StreamingResponse, include_in_schema=False)
 async def console_stream(
     svc: Svc,
     request: Request,
