@@ -254,7 +254,12 @@ def test_the_live_pose_follows_the_robot(page):
         except AssertionError as exc:
             page.shot("05-live-failed")
             raise AssertionError(f"{exc}; last seen {seen}") from None
-    assert page.js("return window.consoleState.view3d.stringColours.every(c => c === 0x2e7d32)")
+    page.wait(  # green: in range (a frame in between may be stale on a loaded host, and grey)
+        "window.consoleState.view3d.stringColours.length === 6 && "
+        "window.consoleState.view3d.stringColours.every(c => c === 0x2e7d32)",
+        10,
+        "six green strings in the 3D view",
+    )
     page.shot("05-live")
 
 
