@@ -312,6 +312,11 @@ def test_activate_then_roll_back(page):
     page.wait(f"document.getElementById('store-active').textContent === '{previous}'", 15, "rolled back")
     wait_until(lambda: _core_calibration(page) == previous, 10, "the core runs the previous calibration again")
     assert _store_active(page) == previous
+    for cid in (previous, cal):  # compare the two: per-leg differences of the parameters
+        page.click(f'#store-table tr[data-id="{cid}"] input.cmp')
+    page.click("#compare")
+    page.wait("document.getElementById('compare-table')", 10, "the comparison")
+    assert page.js("return document.querySelectorAll('#compare-table tr').length") == 7
     page.shot("08-rolled-back", "#store")
 
 
@@ -340,6 +345,14 @@ def test_an_evaluation_and_its_plot(page):
     page.shot("09-evaluation", "#evaluation")
 
 
+def test_the_workspace_map(page):
+    page.click("#ws-load")
+    page.wait("document.getElementById('ws-png').complete && document.getElementById('ws-png').naturalWidth > 0",
+              180, "the workspace map")  # fmt: skip
+    assert "of the workspace" in page.text("#ws-summary")
+    page.shot("10-workspace", "#workspace")
+
+
 def test_a_stopped_core_shows_stale_never_the_old_pose(page):
     page.js("window.scrollTo(0, 0)")
     page.rig.core.stop()
@@ -348,4 +361,4 @@ def test_a_stopped_core_shows_stale_never_the_old_pose(page):
     assert page.js("return document.querySelectorAll('#strings tr[data-state=unknown]').length") == 6
     assert page.js("return window.consoleState.view3d.stringColours.every(c => c === 0x9e9e9e)")
     assert page.js("return document.getElementById('banner').classList.contains('bad')")
-    page.shot("10-stale")
+    page.shot("11-stale")
