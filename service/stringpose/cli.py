@@ -25,6 +25,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "workspace": ("stringpose.tools.workspace", "where a geometry's poses are singular, ambiguous or valid (offline)"),
     "watch": ("stringpose.tools.watch", "live view of a rig's poses, rate, lateness and flags (--plain for logs)"),
     "record": ("stringpose.tools.record", "record every pose sample with its timestamps to a file"),
+    "ros2": ("stringpose.tools.ros2", "the pose as ROS 2 topics through an rmw_zenohd router (no ROS install needed)"),
+    "foxglove": ("stringpose.tools.foxglove", "a Foxglove WebSocket server: live pose, transforms, 3D rig, status"),
+    "export-mcap": ("stringpose.tools.export_mcap", "convert a recording to MCAP (Foxglove schemas + ROS 2 pose)"),
     "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
 }
 
