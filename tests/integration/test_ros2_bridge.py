@@ -146,8 +146,6 @@ def test_a_sample_without_the_attachment_is_dropped_by_the_subscription(rig):
 def test_the_core_going_away_is_a_stale_status(rig):
     core, pose, status, bridge = rig
     core.close()  # its liveliness token goes with it
-    wait_until(
-        lambda: any(a.message.status[0].level == 3 for a in status.snapshot()), 15, "a STALE status", bridge
-    )
+    wait_until(lambda: any(a.message.status[0].level == 3 for a in status.snapshot()), 15, "a STALE status", bridge)
     st = next(a.message.status[0] for a in status.snapshot() if a.message.status[0].level == 3)
     assert st.message.startswith("STALE")

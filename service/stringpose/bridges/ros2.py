@@ -19,12 +19,14 @@ What rmw_zenoh requires and where it is checked: ``rmw_zenoh.py``.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import zenoh
+
 from stringpose_client.messages import PoseSample
 from stringpose_client.session import open_session_retrying
 from stringpose_client.subscriber import PoseSubscriber
@@ -153,16 +155,12 @@ class Ros2Bridge:
             p.close()
         self._publishers = []
         if self._node_token is not None:
-            try:
+            with contextlib.suppress(Exception):
                 self._node_token.undeclare()
-            except Exception:
-                pass
             self._node_token = None
         for s in self._sessions:
-            try:
+            with contextlib.suppress(Exception):
                 s.close()
-            except Exception:
-                pass
         self._sessions = []
 
     def __enter__(self) -> Ros2Bridge:

@@ -18,6 +18,7 @@ from functools import cache
 from typing import Any
 
 from rosbags.typesys import Stores, get_typestore
+
 from stringpose_client.messages import INVALIDATING_FLAGS, PoseSample, flag_names
 
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"

@@ -25,13 +25,18 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     add_config_arg(p)
     add_zenoh_args(p)
-    p.add_argument("--router", action="append", metavar="EP",
-                   help="the ROS deployment's rmw_zenohd endpoint, repeatable (default: tcp/127.0.0.1:7447)")
+    p.add_argument(
+        "--router",
+        action="append",
+        metavar="EP",
+        help="the ROS deployment's rmw_zenohd endpoint, repeatable (default: tcp/127.0.0.1:7447)",
+    )
     p.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (0)")
     p.add_argument("--distro", choices=("jazzy", "kilted"), default="jazzy", help="message definitions (jazzy)")
     p.add_argument("--frame-id", default="ring", help="header.frame_id of the poses (ring)")
-    p.add_argument("--stale-after-ms", type=float, default=100.0,
-                   help="no valid sample this long -> a STALE status (100)")
+    p.add_argument(
+        "--stale-after-ms", type=float, default=100.0, help="no valid sample this long -> a STALE status (100)"
+    )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--stats-every-s", type=float, default=0.0, help="print a JSON stats line this often (0: never)")
 
