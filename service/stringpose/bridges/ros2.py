@@ -60,10 +60,8 @@ class Ros2Publisher:
 
     def close(self) -> None:
         for d in (self._token, self._pub):
-            try:
+            with contextlib.suppress(Exception):  # the session may already be closed
                 d.undeclare()
-            except Exception:  # the session may already be closed
-                pass
 
 
 class Ros2Bridge:
