@@ -1,0 +1,1 @@
+"""Converting recordings to other formats (``mcap.py``: MCAP for Foxglove and ROS 2 tooling)."""
