@@ -13,6 +13,7 @@ position here is in metres (the wire contract's mm / 1000). Topics, under ``/str
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,12 @@ from foxglove.messages import (
     Vector3,
 )
 from stringpose_client.messages import PoseSample, flag_names
+
+@lru_cache(maxsize=4096)
+def _names(flags: int) -> tuple[str, ...]:
+    """flag_names, cached: a few distinct flag words recur at 1 kHz"""
+    return tuple(flag_names(flags))
+
 
 RING_FRAME, HELMET_FRAME = "ring", "helmet"
 _IDENTITY = Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
@@ -100,7 +107,7 @@ def sample_json(s: PoseSample) -> dict[str, Any]:
         "t_ns": s.t_ns,
         "valid": s.valid,
         "flags": s.flags,
-        "flag_names": flag_names(s.flags),
+        "flag_names": list(_names(s.flags)),
         "residual_mm": s.residual_mm,
         "iterations": s.iterations,
         "lengths_mm": list(s.lengths_mm),

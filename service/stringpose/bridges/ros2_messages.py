@@ -14,12 +14,18 @@
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any
 
 from rosbags.typesys import Stores, get_typestore
 
 from stringpose_client.messages import INVALIDATING_FLAGS, PoseSample, flag_names
+
+@lru_cache(maxsize=4096)
+def _names(flags: int) -> tuple[str, ...]:
+    """flag_names, cached: a few distinct flag words recur at 1 kHz"""
+    return tuple(flag_names(flags))
+
 
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 STATUS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
@@ -74,7 +80,7 @@ class Ros2Messages:
         return bytes(self.ts.serialize_cdr(self.pose_stamped(s), POSE_TYPE))
 
     def status(self, s: PoseSample) -> Any:
-        names = flag_names(s.flags)
+        names = _names(s.flags)
         if not s.valid:
             level = ERROR
         elif s.flags & ~int(INVALIDATING_FLAGS):
