@@ -82,7 +82,9 @@ def main() -> int:
         src.unlink(missing_ok=True)
         t = time.perf_counter()
         synthesize(src, args.samples)
-        print(f"synthesized {args.samples} samples in {time.perf_counter() - t:.1f} s: {src.stat().st_size / 1e6:.1f} MB")
+        print(
+            f"synthesized {args.samples} samples in {time.perf_counter() - t:.1f} s: {src.stat().st_size / 1e6:.1f} MB"
+        )
         base = child("read", src, out)
         print(f"baseline (read the recording): {base['elapsed_s']:.1f} s, peak RSS {base['maxrss_kb'] / 1024:.0f} MiB")
         exp = child("export", src, out)

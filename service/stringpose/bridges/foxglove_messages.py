@@ -33,7 +33,9 @@ from foxglove.messages import (
     Timestamp,
     Vector3,
 )
+
 from stringpose_client.messages import PoseSample, flag_names
+
 
 @lru_cache(maxsize=4096)
 def _names(flags: int) -> tuple[str, ...]:

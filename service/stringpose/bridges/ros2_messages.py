@@ -21,6 +21,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from stringpose_client.messages import INVALIDATING_FLAGS, PoseSample, flag_names
 
+
 @lru_cache(maxsize=4096)
 def _names(flags: int) -> tuple[str, ...]:
     """flag_names, cached: a few distinct flag words recur at 1 kHz"""

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
+
 from stringpose_client.recording import Recording
 
 from ..bridges import foxglove_messages as fx
