@@ -37,8 +37,10 @@ class FakeCore:
         self.seq += 1
         t_ns = time.time_ns()
         pos = [3.0, -4.0 + self.seq * 0.001, 150.0]
-        self.pub.put(encode_pose_fields(self.seq, t_ns, time.monotonic_ns(), 0, pos, [0.999, 0.0, 0.0447, 0.0],
-                                        [0.0, 0.0894, 0.0], [400.0] * 6, 1e-4, 3, valid, flags, "designed"))  # fmt: skip
+        quat = [0.999, 0.0, 0.0447, 0.0]
+        payload = encode_pose_fields(self.seq, t_ns, time.monotonic_ns(), 0, pos, quat, [0.0, 0.0894, 0.0],
+                                     [400.0] * 6, 1e-4, 3, valid, flags, "designed")  # fmt: skip
+        self.pub.put(payload)
         self.sent[t_ns] = (self.seq, pos, valid)
 
     def send_status(self) -> None:
