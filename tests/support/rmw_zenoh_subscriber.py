@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import struct
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -117,6 +118,7 @@ class Accepted:
     gid: bytes
     message: Any
     cdr: bytes
+    rx_t_ns: int = 0  # this host's wall clock when the sample arrived
 
 
 @dataclass
@@ -156,6 +158,7 @@ class RmwZenohSubscription:
                 self.bad_tokens.append(str(exc))
 
     def _on_sample(self, sample: Any) -> None:
+        rx_t_ns = time.time_ns()
         att = sample.attachment
         with self._lock:
             if att is None:
@@ -175,7 +178,7 @@ class RmwZenohSubscription:
             except Exception as exc:
                 self.rejected.append(f"payload does not deserialize as {self.ros_type}: {exc!r}")
                 return
-            self.accepted.append(Accepted(str(sample.key_expr), seq, ts_ns, a[17:], msg, cdr))
+            self.accepted.append(Accepted(str(sample.key_expr), seq, ts_ns, a[17:], msg, cdr, rx_t_ns))
 
     def publishers(self) -> list[Entity]:
         with self._lock:
