@@ -29,6 +29,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stale-after-ms", type=float, default=100.0, help="no valid sample this long -> a stale event")
     p.add_argument("--geometry", type=Path, help="geometry YAML for the scene when the core does not say (designed)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--open-timeout-s", type=float, default=10.0, help="keep trying to reach the endpoints this long")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -41,7 +42,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         geometry = load_geometry(args.geometry) if args.geometry else None
         bridge = FoxgloveBridge(rig, core, port=args.port, rate_hz=args.rate_hz, scene_hz=args.scene_hz,
-                                stale_after_ms=args.stale_after_ms, geometry=geometry)  # fmt: skip
+                                stale_after_ms=args.stale_after_ms, geometry=geometry,
+                                open_timeout_s=args.open_timeout_s)  # fmt: skip
     except (ValueError, ConnectionError, OSError) as exc:
         raise CliError(str(exc), code=2) from None
     stop = threading.Event()

@@ -38,6 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--stale-after-ms", type=float, default=100.0, help="no valid sample this long -> a STALE status (100)"
     )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--open-timeout-s", type=float, default=10.0, help="keep trying to reach the endpoints this long")
     p.add_argument("--stats-every-s", type=float, default=0.0, help="print a JSON stats line this often (0: never)")
 
 
@@ -50,7 +51,7 @@ def _run(args: argparse.Namespace) -> int:
     router = list(args.router or ["tcp/127.0.0.1:7447"])
     try:
         bridge = Ros2Bridge(rig, core, router, domain_id=args.domain_id, distro=args.distro, frame_id=args.frame_id,
-                            stale_after_ms=args.stale_after_ms)  # fmt: skip
+                            stale_after_ms=args.stale_after_ms, open_timeout_s=args.open_timeout_s)  # fmt: skip
     except (ValueError, ConnectionError) as exc:
         raise CliError(str(exc), code=2) from None
     stop = threading.Event()
