@@ -30,17 +30,23 @@ class FakeCore:
         self.token = self.session.liveliness().declare_token(self.keys.alive)
         self.seq = 0
         self.sent: dict[int, tuple[bool, int, int, list[float]]] = {}
+        self.payloads: dict[int, bytes] = {}
 
     def send(self, valid: bool = True, flags: int = 0) -> int:
         self.seq += 1
+        seq = self.seq
         t_ns = time.time_ns()
-        pos = [10.0 + self.seq * 0.001, -2.5, 150.0]
-        self.pub.put(encode_pose_fields(
-            self.seq, t_ns, time.monotonic_ns(), self.seq * 49152, pos, [0.9998, 0.02, 0.0, 0.0],
+        pos = [10.0 + seq * 0.001, -2.5, 150.0]
+        self.payloads[seq] = payload = encode_pose_fields(
+            seq, t_ns, time.monotonic_ns(), self.seq * 49152, pos, [0.9998, 0.02, 0.0, 0.0],
             [0.0, 0.0, 0.04], [400.0] * 6, 1e-4, 3, valid, flags, "paper-table2",
-        ))  # fmt: skip
-        self.sent[self.seq] = (valid, flags, t_ns, pos)
-        return self.seq
+        )  # fmt: skip
+        self.pub.put(payload)
+        self.sent.setdefault(seq, (valid, flags, t_ns, pos))
+        return seq
+
+    def resend(self, payload: bytes) -> None:
+        self.pub.put(payload)
 
     def close(self) -> None:
         self.session.close()
@@ -88,8 +94,11 @@ def test_poses_and_status_reach_an_rmw_zenoh_subscription(rig):
     def seqs_of(msgs):
         return [stamp[m.message.header.stamp.sec * 1_000_000_000 + m.message.header.stamp.nanosec] for m in msgs]
 
+    def sample_statuses():  # leave out STALE ones (the bridge may report one before the first sample): own stamp
+        return [a for a in status.snapshot() if a.message.status[0].level != 3]
+
     wait_until(lambda: max(seqs_of(pose.snapshot())) == last, 10, "the last pose", bridge)
-    wait_until(lambda: len([s for s in seqs_of(status.snapshot()) if s >= first]) == len(plan), 10, "all statuses")
+    wait_until(lambda: len([s for s in seqs_of(sample_statuses()) if s >= first]) == len(plan), 10, "all statuses")
 
     # rmw_zenoh's rules held for every sample (a rejected one would be listed) and for every token
     assert pose.rejected == [] and status.rejected == []
@@ -119,7 +128,7 @@ def test_poses_and_status_reach_an_rmw_zenoh_subscription(rig):
         range(all_pose[0].sequence_number, all_pose[0].sequence_number + len(all_pose))
     )  # the publisher's own sequence numbers: one more per sample, no gap
 
-    levels = {seqs_of([a])[0]: a.message.status[0] for a in status.snapshot()}
+    levels = {seqs_of([a])[0]: a.message.status[0] for a in sample_statuses()}
     for s in range(first, last + 1):
         valid, flags, _, _ = core.sent[s]
         st = levels[s]
@@ -131,7 +140,6 @@ def test_poses_and_status_reach_an_rmw_zenoh_subscription(rig):
 def test_a_sample_without_the_attachment_is_dropped_by_the_subscription(rig):
     """The acceptance rule is live: the same key without an attachment is what current rmw_zenoh drops."""
     core, pose, status, bridge = rig
-    n = len(pose.snapshot())
     s = open_session("client", [pose.router])
     try:
         pub = s.declare_publisher(pose.key)
@@ -140,7 +148,8 @@ def test_a_sample_without_the_attachment_is_dropped_by_the_subscription(rig):
     finally:
         s.close()
     assert pose.rejected[0] == "Unable to obtain attachment"
-    assert len(pose.snapshot()) == n
+    (mp,) = pose.publishers()
+    assert all(a.gid == mp.gid for a in pose.snapshot())  # what was accepted is the bridge's, with its attachment
 
 
 def test_the_core_going_away_is_a_stale_status(rig):
@@ -149,3 +158,26 @@ def test_the_core_going_away_is_a_stale_status(rig):
     wait_until(lambda: any(a.message.status[0].level == 3 for a in status.snapshot()), 15, "a STALE status", bridge)
     st = next(a.message.status[0] for a in status.snapshot() if a.message.status[0].level == 3)
     assert st.message.startswith("STALE")
+
+
+def test_a_sample_older_than_one_forwarded_is_never_republished(rig):
+    """A duplicate or late sample from the core (delivered again, after newer ones) does not become a ROS pose
+    again: ROS sees the pose stream only move forward."""
+    core, pose, status, bridge = rig
+    for _ in range(5):
+        core.send()
+        time.sleep(0.002)
+    newest = core.seq
+    wait_until(lambda: core.sent[newest][2] in stamps(pose), 10, "the newest pose", bridge)
+    n_before = len(pose.snapshot())
+    core.resend(core.payloads[newest - 3])  # an old sample, again
+    core.resend(core.payloads[newest])  # the newest, again
+    core.send()  # then a fresh one
+    wait_until(lambda: core.sent[core.seq][2] in stamps(pose), 10, "the fresh pose after the duplicates", bridge)
+    st = stamps(pose)
+    assert len(pose.snapshot()) == n_before + 1  # only the fresh one
+    assert len(st) == len(set(st)) and st == sorted(st)  # each once, never backwards in time
+
+
+def stamps(sub) -> list[int]:
+    return [a.message.header.stamp.sec * 1_000_000_000 + a.message.header.stamp.nanosec for a in sub.snapshot()]
