@@ -13,6 +13,7 @@ position here is in metres (the wire contract's mm / 1000). Topics, under ``/str
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from typing import Any
 
@@ -114,7 +115,7 @@ def sample_json(s: PoseSample) -> dict[str, Any]:
         "iterations": s.iterations,
         "lengths_mm": list(s.lengths_mm),
         "pos_mm": list(s.pos_mm),
-        "euler_zyx_deg": [float(np.degrees(a)) for a in s.euler_zyx_rad],
+        "euler_zyx_deg": [math.degrees(a) for a in s.euler_zyx_rad],
         "calibration": s.calibration,
     }
 
