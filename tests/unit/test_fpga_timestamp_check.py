@@ -85,7 +85,8 @@ async def test_a_flipped_timestamp_bit_is_discarded_and_does_not_shift_board_tim
 
 
 async def test_after_a_lost_reply_the_longer_interval_passes(board):
-    c = await _client(board, timeout_ms=5.0)
+    # 20 ms: the 3 ms replies below must come within the timeout on a loaded host too (5 ms did not, sometimes)
+    c = await _client(board, timeout_ms=20.0)
     try:
         await _reads(c, 5)
         board.s.mode, board.s.mode_count = "silent", 2  # the board read twice but both replies were lost
