@@ -10,6 +10,10 @@ position (``first_index_mm``), recorded before installation. Homing uses them to
 back into absolute lengths.
 
 The robot's reported pose carries robot-level error (about 0.1 mm, as the paper measured for the UR3).
+
+Further error sources (encoder scale, string exit guide, TCP offset, robot absolute error, registration) are a
+``RigErrorModel`` (rig/errors.py, with the named profiles ``ideal`` and ``paper-budget``); without one the rig
+has only quantization, the optional length noise and the robot noise given here.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.ik import lengths_from_pose
+from .errors import RigErrorModel
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,8 @@ class RigModel:
     robot_error_mm: RMS magnitude of the robot's translation error (per-axis sigma = this / sqrt(3))
     robot_error_rad: RMS magnitude of the robot's rotation error (rotation vector, per-axis sigma / sqrt(3))
     power_on_abs_counts: (6,) absolute count at which each board counter read 0 (set by power_on)
+    errors: the error sources (rig/errors.py); None: none but the robot noise above. When given, its
+        robot_noise_mm / robot_noise_deg replace robot_error_mm / robot_error_rad.
     """
 
     true_geometry: Geometry
@@ -71,13 +78,23 @@ class RigModel:
     robot_error_rad: float = math.radians(0.02)
     seed: int = 0
     power_on_abs_counts: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS, dtype=np.int64))
+    errors: RigErrorModel | None = None
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
+        if self.errors is None:
+            self.errors = RigErrorModel(robot_noise_mm=self.robot_error_mm,
+                                        robot_noise_deg=math.degrees(self.robot_error_rad))
+        else:
+            self.robot_error_mm = self.errors.robot_noise_mm
+            self.robot_error_rad = math.radians(self.errors.robot_noise_deg)
 
     # ---- lengths
     def true_raw_lengths_mm(self, pose: np.ndarray) -> np.ndarray:
-        """(..., 6) poses -> (..., 6) noiseless absolute encoder readings (mm): geometric length - dL."""
+        """(..., 6) poses -> (..., 6) noiseless absolute encoder readings (mm): geometric length - dL, with the
+        error model's length sources (encoder scale, exit guide) when it has any."""
+        if self.errors is not None and self.errors.has_length_errors:
+            return self.errors.raw_lengths_mm(pose, self.true_geometry)
         return lengths_from_pose(pose, self.true_geometry) - self.true_geometry.dl_mm
 
     def abs_counts_from_raw_mm(self, raw_mm: np.ndarray, noisy: bool = True) -> np.ndarray:
@@ -113,14 +130,7 @@ class RigModel:
 
     # ---- ground truth from the robot
     def robot_measured_pose(self, pose: np.ndarray) -> np.ndarray:
-        """(..., 6) true poses -> (..., 6) poses as the robot reports them (with robot-level error)."""
-        from ..kinematics.pose import pose_from_transform, transform_from_pose
-        from ..kinematics.rotations import matrix_from_rotvec
-
-        x = np.asarray(pose, dtype=float)
-        T = transform_from_pose(x)
-        dt = self.rng.normal(0.0, self.robot_error_mm / math.sqrt(3.0), x.shape[:-1] + (3,))
-        dr = self.rng.normal(0.0, self.robot_error_rad / math.sqrt(3.0), x.shape[:-1] + (3,))
-        T[..., :3, 3] += dt
-        T[..., :3, :3] = np.einsum("...ij,...jk->...ik", matrix_from_rotvec(dr), T[..., :3, :3])
-        return pose_from_transform(T)
+        """(..., 6) true poses -> (..., 6) poses as the robot reports them (robot noise and the error model's
+        robot-side sources: TCP offset, absolute error, registration)."""
+        assert self.errors is not None
+        return self.errors.reported_poses(pose, self.rng)

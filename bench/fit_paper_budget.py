@@ -1,0 +1,123 @@
+"""Fit the rig error model (stringpose.rig.errors) to the paper's Tables 3 and 4, shell by shell.
+
+The unknowns are the sources' values: six encoder scale errors (%), the string exit guide radius (mm), the TCP
+offset (3, mm), the robot's translation and rotation scale errors (%), and the robot noise (mm, deg). For a
+candidate, the paper's experiment runs on the emulated rig (stringpose.calibration.paper_budget: the same plan,
+calibration and test poses as ``stringpose reproduce-paper``, seed 0) and the residual vector is ours - paper for
+the four columns dt and dtheta, uncalibrated and calibrated, of the 10 shells of both tables, each divided by the
+issue's target (0.05 mm, 0.02 deg). scipy's least_squares (trust region, finite differences) minimises it from a
+few starts; the best is printed as a RigErrorModel literal to paste into rig/errors.py (PAPER_BUDGET).
+
+``--calibrated-weight`` weighs the calibrated columns against the uncalibrated ones (1: equal). The uncalibrated
+columns are dominated by the fixed difference between Table 1 and Table 2, which no error source removes, so
+they are hard to match; see docs/accuracy.md.
+
+Figures: the RMS over shells of |ours - paper| per column, for the fitted profile and for the ideal twin fitted
+in the same run (the baseline); their ratio. Prints ONE JSON object as its last line.
+Usage: .venv/bin/python bench/fit_paper_budget.py [--starts 3] [--max-evals 400]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "service"))
+
+import numpy as np  # noqa: E402
+from scipy.optimize import least_squares  # noqa: E402
+
+from stringpose.calibration import paper_budget as pb  # noqa: E402
+from stringpose.rig.errors import IDEAL, RigErrorModel  # noqa: E402
+
+NAMES = ("s1_pct", "s2_pct", "s3_pct", "s4_pct", "s5_pct", "s6_pct", "exit_r_mm", "tcp_x_mm", "tcp_y_mm",
+         "tcp_z_mm", "robot_kt_pct", "robot_kr_pct", "noise_mm", "noise_deg")
+LOWER = np.array([-8.0] * 6 + [0.0, -40.0, -40.0, -40.0, -10.0, -10.0, 0.0, 0.0])
+UPPER = np.array([8.0] * 6 + [15.0, 40.0, 40.0, 40.0, 10.0, 10.0, 0.4, 0.1])
+
+
+def model_from_vector(x: np.ndarray) -> RigErrorModel:
+    return RigErrorModel(
+        encoder_scale_error=tuple(float(v) / 100.0 for v in x[0:6]),
+        exit_guide_radius_mm=float(x[6]),
+        tcp_offset_mm=(float(x[7]), float(x[8]), float(x[9])),
+        robot_translation_scale_error=float(x[10]) / 100.0,
+        robot_rotation_scale_error=float(x[11]) / 100.0,
+        robot_noise_mm=float(x[12]),
+        robot_noise_deg=float(x[13]),
+    )
+
+
+def residual_vector(model: RigErrorModel, calibrated_weight: float) -> np.ndarray:
+    res = pb.residuals(pb.simulated_columns(model))
+    parts = []
+    for kind in ("translation", "rotation"):
+        for name, _ in pb.COLUMNS:
+            w = calibrated_weight if name.endswith("_cal") else 1.0
+            target = pb.TARGET_RMS[name.split("_")[0]]
+            r = np.nan_to_num(res[kind][name], nan=10.0 * target)
+            parts.append(w * r / target)
+    return np.concatenate(parts)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--starts", type=int, default=3, help="random starts besides the zero start (3)")
+    ap.add_argument("--max-evals", type=int, default=400, help="function evaluations per start (400)")
+    ap.add_argument("--calibrated-weight", type=float, default=1.0)
+    ap.add_argument("--start", default="", help="a JSON list of the 14 values to start from (e.g. the shipped fit)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(args.seed)
+    x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.02])]
+    if args.start:
+        x0s.insert(0, np.clip(np.array(json.loads(args.start), dtype=float), LOWER, UPPER))
+    for _ in range(args.starts):
+        x = np.concatenate([rng.normal(0, 3, 6), [rng.uniform(0, 5)], rng.normal(0, 10, 3), rng.normal(0, 3, 2),
+                            [0.1, 0.02]])
+        x0s.append(np.clip(x, LOWER + 1e-6, UPPER - 1e-6))
+    best = None
+    for k, x0 in enumerate(x0s):
+        fit = least_squares(
+            lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
+            x0, bounds=(LOWER, UPPER), x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 0.05, 0.01]),
+            diff_step=1e-3, max_nfev=args.max_evals, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+        )
+        print(f"start {k}: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
+        if best is None or fit.cost < best.cost:
+            best = fit
+    assert best is not None
+    model = model_from_vector(best.x)
+    fitted = pb.rms_differences(pb.simulated_columns(model))
+    ideal = pb.rms_differences(pb.simulated_columns(IDEAL))
+    res = pb.residuals(pb.simulated_columns(model))
+    print("fitted values:")
+    for n, v in zip(NAMES, best.x, strict=True):
+        print(f"  {n:>14} {v:9.4f}")
+    print("RigErrorModel literal:", repr(model))
+    print("per shell, ours - paper (fitted):")
+    for kind in res:
+        for name, v in res[kind].items():
+            print(f"  {kind:>11} {name:>8} " + " ".join(f"{x:+6.3f}" for x in v))
+    print("RMS over the 20 shells |ours - paper|: fitted", {k: round(v, 4) for k, v in fitted["both_tables"].items()},
+          "ideal", {k: round(v, 4) for k, v in ideal["both_tables"].items()})
+    out = {
+        "fitted_values": dict(zip(NAMES, best.x.tolist(), strict=True)),
+        "fitted_rms_over_shells": fitted,
+        "ideal_rms_over_shells": ideal,
+        "ratio_fitted_over_ideal": {k: fitted["both_tables"][k] / ideal["both_tables"][k] for k in ideal["both_tables"]},
+        "residuals_per_shell": {k: {n: v.tolist() for n, v in cols.items()} for k, cols in res.items()},
+        "starts": len(x0s),
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
