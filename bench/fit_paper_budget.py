@@ -13,7 +13,8 @@ columns are dominated by the fixed difference between Table 1 and Table 2, which
 they are hard to match; see docs/accuracy.md.
 
 Figures: the RMS over shells of |ours - paper| per column, for the fitted profile and for the ideal twin fitted
-in the same run (the baseline); their ratio. Prints ONE JSON object as its last line.
+in the same run (the baseline); their ratio. (noise_10um: robot noise in units of 0.01 mm, noise_mdeg in
+0.001 deg, so that one step size suits every value.) Prints ONE JSON object as its last line.
 Usage: .venv/bin/python bench/fit_paper_budget.py [--starts 3] [--max-evals 400]
 """
 
@@ -35,9 +36,9 @@ from stringpose.calibration import paper_budget as pb  # noqa: E402
 from stringpose.rig.errors import IDEAL, RigErrorModel  # noqa: E402
 
 NAMES = ("s1_pct", "s2_pct", "s3_pct", "s4_pct", "s5_pct", "s6_pct", "exit_r_mm", "tcp_x_mm", "tcp_y_mm",
-         "tcp_z_mm", "robot_kt_pct", "robot_kr_pct", "noise_mm", "noise_deg")
+         "tcp_z_mm", "robot_kt_pct", "robot_kr_pct", "noise_10um", "noise_mdeg")
 LOWER = np.array([-8.0] * 6 + [0.0, -40.0, -40.0, -40.0, -10.0, -10.0, 0.0, 0.0])
-UPPER = np.array([8.0] * 6 + [15.0, 40.0, 40.0, 40.0, 10.0, 10.0, 0.4, 0.1])
+UPPER = np.array([8.0] * 6 + [15.0, 40.0, 40.0, 40.0, 10.0, 10.0, 40.0, 100.0])
 
 
 def model_from_vector(x: np.ndarray) -> RigErrorModel:
@@ -47,8 +48,8 @@ def model_from_vector(x: np.ndarray) -> RigErrorModel:
         tcp_offset_mm=(float(x[7]), float(x[8]), float(x[9])),
         robot_translation_scale_error=float(x[10]) / 100.0,
         robot_rotation_scale_error=float(x[11]) / 100.0,
-        robot_noise_mm=float(x[12]),
-        robot_noise_deg=float(x[13]),
+        robot_noise_mm=float(x[12]) / 100.0,
+        robot_noise_deg=float(x[13]) / 1000.0,
     )
 
 
@@ -70,23 +71,32 @@ def main() -> int:
     ap.add_argument("--max-evals", type=int, default=400, help="function evaluations per start (400)")
     ap.add_argument("--calibrated-weight", type=float, default=1.0)
     ap.add_argument("--start", default="", help="a JSON list of the 14 values to start from (e.g. the shipped fit)")
+    ap.add_argument("--diff-step", type=float, default=0.05,
+                    help="relative finite-difference step (0.05): the counts' quantization makes the residuals "
+                    "step functions of the values, so small steps see only the steps")
+    ap.add_argument("--robot-scale-bound-pct", type=float, default=1.0,
+                    help="bound on the robot's scale errors, %% (1: a UR3's absolute error over 10 mm is well "
+                    "below that; with a loose bound the fit trades a common encoder scale against the robot's)")
+    ap.add_argument("--max-exit-radius-mm", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
     args = ap.parse_args()
+    LOWER[10:12], UPPER[10:12] = -args.robot_scale_bound_pct, args.robot_scale_bound_pct
+    LOWER[6], UPPER[6] = 0.0, args.max_exit_radius_mm
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
-    x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.02])]
+    x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 20.0])]
     if args.start:
         x0s.insert(0, np.clip(np.array(json.loads(args.start), dtype=float), LOWER, UPPER))
     for _ in range(args.starts):
-        x = np.concatenate([rng.normal(0, 3, 6), [rng.uniform(0, 5)], rng.normal(0, 10, 3), rng.normal(0, 3, 2),
-                            [0.1, 0.02]])
+        x = np.concatenate([rng.normal(0, 3, 6), [rng.uniform(0, 5)], rng.normal(0, 10, 3), rng.uniform(-1, 1, 2) * args.robot_scale_bound_pct,
+                            rng.uniform(5, 15, 1), rng.uniform(10, 40, 1)])
         x0s.append(np.clip(x, LOWER + 1e-6, UPPER - 1e-6))
     best = None
     for k, x0 in enumerate(x0s):
         fit = least_squares(
             lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
-            x0, bounds=(LOWER, UPPER), x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 0.05, 0.01]),
-            diff_step=1e-3, max_nfev=args.max_evals, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+            x0, bounds=(LOWER, UPPER), x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0]),
+            diff_step=args.diff_step, max_nfev=args.max_evals, ftol=1e-12, xtol=1e-12, gtol=1e-12,
         )
         print(f"start {k}: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
         if best is None or fit.cost < best.cost:

@@ -3,7 +3,10 @@
 The rig model (stringpose.rig.model) plays the real rig: its true geometry is the paper's Table 2
 (attachment points and string offsets dL), the nominal (designed) one is Table 1. Encoder readings are
 quantized at 60 counts/mm (optionally with Gaussian length noise); the robot that provides ground truth
-reports every pose with about 0.1 mm (and 0.02 deg) RMS error. Everything is seeded.
+reports every pose with robot-level error. Its further error sources are a named profile (rig/errors.py,
+``--profile``): ``paper-budget`` (the default: encoder scale errors, a string exit guide, a TCP offset, robot
+absolute error and noise, fitted to the paper's Tables 3 and 4 by bench/fit_paper_budget.py; a hypothesis,
+docs/accuracy.md) or ``ideal`` (quantization and 0.1 mm / 0.02 deg robot noise only). Everything is seeded.
 
 1. Calibration: the helmet visits the plan (123 lattice points x 6 passes = 738 poses, where the paper
    reports 732; see plans.py); raw lengths are measured at the true poses, the robot-reported poses are
@@ -18,8 +21,10 @@ reports every pose with about 0.1 mm (and 0.02 deg) RMS error. Everything is see
    left out of the RMS, never scored silently; with Table 1 some rotational test poses have no pose at
    all that reproduces the lengths (least squares from many seeds also ends above 0.01 mm).
 3. Printed: Table 2 (recovered parameters +- standard error beside the truth), Tables 3 and 4 in the
-   paper's layout with the paper's printed values in brackets, and the full errors the paper's
-   magnitude differences hide. ``--json`` prints one JSON object instead.
+   paper's layout with the paper's printed values in brackets, the full errors the paper's magnitude
+   differences hide, and the shell-by-shell differences from the paper (ours - paper) with their RMS over
+   the 20 shells beside the targets (0.05 mm for dt, 0.02 deg for dtheta). ``--json`` prints one JSON
+   object instead.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from ..config import designed_geometry, published_calibration
 from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
+from ..rig.errors import PROFILE_DESCRIPTIONS, PROFILES, RigErrorModel, error_profile
 from ..rig.model import RigModel
 from .gauss_newton import CalibrationResult, calibrate
 from .metrics import AccuracyTable, accuracy_table, poses_relative_to
@@ -90,10 +96,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian string-length noise, mm (0)")
     parser.add_argument(
-        "--robot-error-mm", type=float, default=0.1, help="robot position error, mm RMS (0.1)"
+        "--profile",
+        choices=sorted(PROFILES),
+        default="paper-budget",
+        help="the simulated rig's error sources (rig/errors.py): paper-budget (fitted to Tables 3 and 4, the "
+        "default) or ideal (quantization and robot noise only)",
     )
     parser.add_argument(
-        "--robot-error-deg", type=float, default=0.02, help="robot rotation error, deg RMS (0.02)"
+        "--robot-error-mm", type=float, default=None, help="robot position noise, mm RMS (the profile's)"
+    )
+    parser.add_argument(
+        "--robot-error-deg", type=float, default=None, help="robot rotation noise, deg RMS (the profile's)"
     )
     parser.add_argument(
         "--rotation-per",
@@ -167,32 +180,44 @@ def _least_squares_residual_mm(lengths_mm: np.ndarray, geometry: Geometry, *star
     return best
 
 
+def rig_errors(profile: str, robot_error_mm: float | None, robot_error_deg: float | None) -> RigErrorModel:
+    """The named profile, with its robot noise replaced where given."""
+    errors = error_profile(profile)
+    if robot_error_mm is not None:
+        errors = errors.replace(robot_noise_mm=float(robot_error_mm))
+    if robot_error_deg is not None:
+        errors = errors.replace(robot_noise_deg=float(robot_error_deg))
+    return errors
+
+
 def run(
     seed: int = 0,
     noise_mm: float = 0.0,
-    robot_error_mm: float = 0.1,
-    robot_error_deg: float = 0.02,
+    robot_error_mm: float | None = None,
+    robot_error_deg: float | None = None,
     rotation_per: str = "pass",
+    profile: str = "paper-budget",
 ) -> dict:
-    """The whole experiment -> a dict (also what ``--json`` prints; the tables are formatted from it)."""
+    """The whole experiment -> a dict (also what ``--json`` prints; the tables are formatted from it).
+
+    profile: the rig's error sources (rig/errors.py); robot_error_mm / _deg replace its robot noise."""
     t0 = time.perf_counter()
     truth = published_calibration()
     nominal = designed_geometry()
-    rig = RigModel(
-        truth,
-        noise_mm=noise_mm,
-        robot_error_mm=robot_error_mm,
-        robot_error_rad=math.radians(robot_error_deg),
-        seed=seed,
-    )
+    errors = rig_errors(profile, robot_error_mm, robot_error_deg)
+    rig = RigModel(truth, noise_mm=noise_mm, errors=errors, seed=seed)
     plan = calibration_plan(seed, rotation_per=rotation_per)
     lengths = rig.measured_raw_lengths_mm(plan.poses)
     reported = rig.robot_measured_pose(plan.poses)
     result = calibrate(lengths, reported, nominal, name=f"reproduce-paper-seed{seed}")
 
-    out = _setup(seed, noise_mm, robot_error_mm, robot_error_deg, rotation_per, rig, plan, result)
+    out = _setup(seed, noise_mm, errors.robot_noise_mm, errors.robot_noise_deg, rotation_per, rig, plan, result)
+    out["simulation"]["profile"] = profile
+    out["simulation"]["profile_description"] = PROFILE_DESCRIPTIONS[profile]
+    out["simulation"]["errors"] = errors.to_dict()
     for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
         out[label] = _accuracy_section(rig, geometry, tare)
+    out["paper_differences"] = paper_differences(out)
     out["regions"] = _regions(truth)
     out["parameters"] = _parameters(result, truth)
     out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
@@ -254,6 +279,65 @@ def _accuracy_section(rig: RigModel, geometry: Geometry, tare: bool) -> dict:
         }
         section["tare"] = facts["tare"]
     return section
+
+
+DIFFERENCE_TARGETS = {"dt_mm": 0.05, "dtheta_deg": 0.02}  # RMS over the 20 shells of |ours - paper|
+
+
+def paper_differences(out: dict) -> dict:
+    """ours - paper per shell for dt and dtheta, uncalibrated and calibrated, of both tables; the RMS over each
+    table's 10 shells and over the 20 shells of both, beside the targets. A shell with no converged pose is nan
+    (and so is every RMS it enters): never scored as a match."""
+    paper = {"translation": PAPER_TABLE3, "rotation": PAPER_TABLE4}
+    cols = {"dt_mm": 0, "dtheta_deg": 1}
+    per_shell: dict = {}
+    for label, offset in (("uncalibrated", 0), ("calibrated", 3)):
+        per_shell[label] = {}
+        for kind in ("translation", "rotation"):
+            rows = out[label][kind]["rows"]
+            per_shell[label][kind] = {
+                c: [float(r[c]) - float(paper[kind][k, offset + j]) for k, r in enumerate(rows)] for c, j in cols.items()
+            }
+    rms_both = {
+        label: {
+            c: float(np.sqrt(np.mean(np.square(per_shell[label]["translation"][c] + per_shell[label]["rotation"][c]))))
+            for c in cols
+        }
+        for label in per_shell
+    }
+    rms_table = {
+        label: {kind: {c: float(np.sqrt(np.mean(np.square(v[c])))) for c in cols} for kind, v in per.items()}
+        for label, per in per_shell.items()
+    }
+    meets = {label: {c: bool(v[c] <= DIFFERENCE_TARGETS[c]) for c in cols} for label, v in rms_both.items()}
+    return {
+        "per_shell": per_shell,
+        "rms_per_table": rms_table,
+        "rms_20_shells": rms_both,
+        "targets": DIFFERENCE_TARGETS,
+        "meets_targets": meets,
+    }
+
+
+def _difference_lines(d: dict | None) -> list[str]:
+    """The shell-by-shell differences from the paper, one line per column, and their RMS against the targets."""
+    if not d:
+        return []
+    L = ["Differences from the paper, ours - paper per shell (r = 1 .. 10), and the RMS over the 20 shells of both "
+         "tables (target: dt <= 0.05 mm, dth <= 0.02 deg)"]
+    for kind, tab, unit in (("translation", "Table 3", "mm"), ("rotation", "Table 4", "deg")):
+        for label in ("uncalibrated", "calibrated"):
+            for c, name in (("dt_mm", "dt (mm) "), ("dtheta_deg", "dth (deg)")):
+                v = d["per_shell"][label][kind][c]
+                rms_t = d["rms_per_table"][label][kind][c]
+                L.append(f"  {tab} {label:<12} {name} " + " ".join(f"{x:+6.3f}" for x in v) + f" | RMS {rms_t:.3f}")
+    for label in ("uncalibrated", "calibrated"):
+        parts = []
+        for c, unit in (("dt_mm", "mm"), ("dtheta_deg", "deg")):
+            v, ok = d["rms_20_shells"][label][c], d["meets_targets"][label][c]
+            parts.append(f"{c.split('_')[0]} {v:.3f} {unit} ({'meets' if ok else 'misses'} {d['targets'][c]:g})")
+        L.append(f"  RMS over the 20 shells, {label}: " + ", ".join(parts))
+    return L
 
 
 def _regions(truth: Geometry) -> dict:
@@ -420,11 +504,19 @@ def format_report(out: dict) -> str:
         PAPER_TABLE4,
     )
     L.append("")
+    L += _difference_lines(out.get("paper_differences"))
+    L.append("")
     L += _regions_lines(out.get("regions"))
+    sim = out["simulation"]
+    if sim.get("profile", "ideal") == "ideal":
+        rig_note = ("The simulated rig (profile ideal) has only quantization and robot noise, so the calibrated "
+                    "errors fall below the paper's measured ones.")
+    else:
+        rig_note = (f"The simulated rig is profile {sim['profile']}: {sim['profile_description']}; its values are "
+                    "a hypothesis fitted to the paper's numbers, not a measurement of a rig.")
     L.append(
         "Notes: dt = ||t_e|| - ||t_r||, dth = ||log R_e|| - ||log R_r|| (the paper's magnitude differences); "
-        "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. The simulated rig has only quantization "
-        "and robot error, so the calibrated errors fall below the paper's measured ones."
+        "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. " + rig_note
     )
     L.append(f"Done in {out['elapsed_s']:.2f} s.")
     return "\n".join(L)
@@ -437,9 +529,20 @@ def _setup_lines(out: dict) -> list[str]:
     L.append(f"stringpose reproduce-paper (seed {out['seed']})")
     L.append(
         f"Simulated rig: truth = {sim['truth']}; nominal = {sim['nominal']}; encoders quantized at "
-        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot error "
+        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot noise "
         f"{sim['robot_error_mm_rms']:g} mm / {sim['robot_error_deg_rms']:g} deg RMS."
     )
+    if "errors" in sim:
+        e = sim["errors"]
+        text = (
+            f"Error profile {sim['profile']} ({sim['profile_description']}): encoder scale errors "
+            f"{[round(100 * v, 2) for v in e['encoder_scale_error']]} %, exit guide radius "
+            f"{e['exit_guide_radius_mm']:g} mm, TCP offset {e['tcp_offset_mm']} mm, robot scale errors "
+            f"{100 * e['robot_translation_scale_error']:.2f} % (translation) / "
+            f"{100 * e['robot_rotation_scale_error']:.2f} % (rotation), registration error "
+            f"{e['registration_error_mm']} mm / {e['registration_error_deg']} deg."
+        )
+        L += textwrap.wrap(text, width=118)
     L.append(
         f"Calibration plan: {plan['lattice_points']} lattice points x {plan['passes']} passes = {plan['n_poses']} "
         f"poses (the paper reports {plan['paper_reported_n_poses']}: a 5 mm lattice in the closed 15 mm ball "
@@ -498,6 +601,7 @@ def main(args: argparse.Namespace) -> int:
         robot_error_mm=args.robot_error_mm,
         robot_error_deg=args.robot_error_deg,
         rotation_per=args.rotation_per,
+        profile=args.profile,
     )
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
@@ -506,4 +610,14 @@ def main(args: argparse.Namespace) -> int:
     return 0 if out["calibration"]["converged"] else 1
 
 
-__all__ = ["run", "format_report", "configure", "main", "PAPER_TABLE3", "PAPER_TABLE4", "N_LEGS"]
+__all__ = [
+    "run",
+    "format_report",
+    "configure",
+    "main",
+    "paper_differences",
+    "rig_errors",
+    "PAPER_TABLE3",
+    "PAPER_TABLE4",
+    "N_LEGS",
+]

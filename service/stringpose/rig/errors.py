@@ -137,9 +137,17 @@ class RigErrorModel:
 
 IDEAL = RigErrorModel()
 
-# Fitted by bench/fit_paper_budget.py to the paper's Tables 3 and 4 (docs/accuracy.md: the fit and residuals).
+# Fitted by bench/fit_paper_budget.py to the paper's Tables 3 and 4 (docs/accuracy.md: the fit and residuals),
+# rounded. A hypothesis, not a measurement: the common part of the encoder scale errors (about +3.7 %) and the
+# robot's translation scale error trade against each other in the fit (docs/accuracy.md).
 PAPER_BUDGET = RigErrorModel(
-    encoder_scale_error=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    encoder_scale_error=(0.0388, 0.0003, 0.0558, 0.0348, 0.0471, 0.0437),
+    exit_guide_radius_mm=3.34,
+    tcp_offset_mm=(3.77, 4.52, 2.89),
+    robot_translation_scale_error=0.0743,
+    robot_rotation_scale_error=0.0360,
+    robot_noise_mm=0.140,
+    robot_noise_deg=0.0817,
 )
 
 PROFILES: dict[str, RigErrorModel] = {"ideal": IDEAL, "paper-budget": PAPER_BUDGET}
