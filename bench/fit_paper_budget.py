@@ -35,8 +35,22 @@ from scipy.optimize import least_squares  # noqa: E402
 from stringpose.calibration import paper_budget as pb  # noqa: E402
 from stringpose.rig.errors import IDEAL, RigErrorModel  # noqa: E402
 
-NAMES = ("s1_pct", "s2_pct", "s3_pct", "s4_pct", "s5_pct", "s6_pct", "exit_r_mm", "tcp_x_mm", "tcp_y_mm",
-         "tcp_z_mm", "robot_kt_pct", "robot_kr_pct", "noise_10um", "noise_mdeg")
+NAMES = (
+    "s1_pct",
+    "s2_pct",
+    "s3_pct",
+    "s4_pct",
+    "s5_pct",
+    "s6_pct",
+    "exit_r_mm",
+    "tcp_x_mm",
+    "tcp_y_mm",
+    "tcp_z_mm",
+    "robot_kt_pct",
+    "robot_kr_pct",
+    "noise_10um",
+    "noise_mdeg",
+)
 LOWER = np.array([-8.0] * 6 + [0.0, -40.0, -40.0, -40.0, -10.0, -10.0, 0.0, 0.0])
 UPPER = np.array([8.0] * 6 + [15.0, 40.0, 40.0, 40.0, 10.0, 10.0, 40.0, 100.0])
 
@@ -71,12 +85,20 @@ def main() -> int:
     ap.add_argument("--max-evals", type=int, default=400, help="function evaluations per start (400)")
     ap.add_argument("--calibrated-weight", type=float, default=1.0)
     ap.add_argument("--start", default="", help="a JSON list of the 14 values to start from (e.g. the shipped fit)")
-    ap.add_argument("--diff-step", type=float, default=0.05,
-                    help="relative finite-difference step (0.05): the counts' quantization makes the residuals "
-                    "step functions of the values, so small steps see only the steps")
-    ap.add_argument("--robot-scale-bound-pct", type=float, default=1.0,
-                    help="bound on the robot's scale errors, %% (1: a UR3's absolute error over 10 mm is well "
-                    "below that; with a loose bound the fit trades a common encoder scale against the robot's)")
+    ap.add_argument(
+        "--diff-step",
+        type=float,
+        default=0.05,
+        help="relative finite-difference step (0.05): the counts' quantization makes the residuals "
+        "step functions of the values, so small steps see only the steps",
+    )
+    ap.add_argument(
+        "--robot-scale-bound-pct",
+        type=float,
+        default=1.0,
+        help="bound on the robot's scale errors, %% (1: a UR3's absolute error over 10 mm is well "
+        "below that; with a loose bound the fit trades a common encoder scale against the robot's)",
+    )
     ap.add_argument("--max-exit-radius-mm", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
     args = ap.parse_args()
@@ -88,15 +110,29 @@ def main() -> int:
     if args.start:
         x0s.insert(0, np.clip(np.array(json.loads(args.start), dtype=float), LOWER, UPPER))
     for _ in range(args.starts):
-        x = np.concatenate([rng.normal(0, 3, 6), [rng.uniform(0, 5)], rng.normal(0, 10, 3), rng.uniform(-1, 1, 2) * args.robot_scale_bound_pct,
-                            rng.uniform(5, 15, 1), rng.uniform(10, 40, 1)])
+        x = np.concatenate(
+            [
+                rng.normal(0, 3, 6),
+                [rng.uniform(0, 5)],
+                rng.normal(0, 10, 3),
+                rng.uniform(-1, 1, 2) * args.robot_scale_bound_pct,
+                rng.uniform(5, 15, 1),
+                rng.uniform(10, 40, 1),
+            ]
+        )
         x0s.append(np.clip(x, LOWER + 1e-6, UPPER - 1e-6))
     best = None
     for k, x0 in enumerate(x0s):
         fit = least_squares(
             lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
-            x0, bounds=(LOWER, UPPER), x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0]),
-            diff_step=args.diff_step, max_nfev=args.max_evals, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+            x0,
+            bounds=(LOWER, UPPER),
+            x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0]),
+            diff_step=args.diff_step,
+            max_nfev=args.max_evals,
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-12,
         )
         print(f"start {k}: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
         if best is None or fit.cost < best.cost:
@@ -114,13 +150,19 @@ def main() -> int:
     for kind in res:
         for name, v in res[kind].items():
             print(f"  {kind:>11} {name:>8} " + " ".join(f"{x:+6.3f}" for x in v))
-    print("RMS over the 20 shells |ours - paper|: fitted", {k: round(v, 4) for k, v in fitted["both_tables"].items()},
-          "ideal", {k: round(v, 4) for k, v in ideal["both_tables"].items()})
+    print(
+        "RMS over the 20 shells |ours - paper|: fitted",
+        {k: round(v, 4) for k, v in fitted["both_tables"].items()},
+        "ideal",
+        {k: round(v, 4) for k, v in ideal["both_tables"].items()},
+    )
     out = {
         "fitted_values": dict(zip(NAMES, best.x.tolist(), strict=True)),
         "fitted_rms_over_shells": fitted,
         "ideal_rms_over_shells": ideal,
-        "ratio_fitted_over_ideal": {k: fitted["both_tables"][k] / ideal["both_tables"][k] for k in ideal["both_tables"]},
+        "ratio_fitted_over_ideal": {
+            k: fitted["both_tables"][k] / ideal["both_tables"][k] for k in ideal["both_tables"]
+        },
         "residuals_per_shell": {k: {n: v.tolist() for n, v in cols.items()} for k, cols in res.items()},
         "starts": len(x0s),
         "elapsed_s": time.perf_counter() - t0,

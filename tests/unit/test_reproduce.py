@@ -1,7 +1,9 @@
-"""The paper reproduction: runs end to end, its JSON has the agreed shape, and calibration helps a lot."""
+"""The paper reproduction: runs end to end, its JSON has the agreed shape, and calibration helps a lot; the
+paper-budget profile (the default) reproduces Tables 3 and 4 shell by shell about as the fit says."""
 
 import json
 
+import numpy as np
 import pytest
 
 from stringpose.calibration import reproduce
@@ -10,6 +12,11 @@ from stringpose.cli import COMMANDS
 
 @pytest.fixture(scope="module")
 def out():
+    return reproduce.run(seed=0, profile="ideal")
+
+
+@pytest.fixture(scope="module")
+def budget():
     return reproduce.run(seed=0)
 
 
@@ -61,3 +68,64 @@ def test_cli_json(capsys):
     assert reproduce.main(p.parse_args(["--json", "--seed", "2"])) == 0
     d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert d["seed"] == 2
+
+
+def test_default_profile_is_paper_budget(budget):
+    assert budget["simulation"]["profile"] == "paper-budget"
+    assert budget["simulation"]["errors"]["exit_guide_radius_mm"] > 0
+
+
+def test_differences_are_ours_minus_paper_per_shell(budget):
+    d = budget["paper_differences"]
+    for label, off in (("uncalibrated", 0), ("calibrated", 3)):
+        for kind, paper in (("translation", reproduce.PAPER_TABLE3), ("rotation", reproduce.PAPER_TABLE4)):
+            rows = budget[label][kind]["rows"]
+            got = d["per_shell"][label][kind]
+            assert len(got["dt_mm"]) == len(got["dtheta_deg"]) == 10
+            for k in (0, 4, 9):
+                assert got["dt_mm"][k] == pytest.approx(rows[k]["dt_mm"] - paper[k, off])
+                assert got["dtheta_deg"][k] == pytest.approx(rows[k]["dtheta_deg"] - paper[k, off + 1])
+        both = np.array(d["per_shell"][label]["translation"]["dt_mm"] + d["per_shell"][label]["rotation"]["dt_mm"])
+        assert d["rms_20_shells"][label]["dt_mm"] == pytest.approx(float(np.sqrt(np.mean(both**2))))
+        assert d["meets_targets"][label]["dt_mm"] == (d["rms_20_shells"][label]["dt_mm"] <= 0.05)
+
+
+def test_paper_budget_is_close_to_the_paper_and_far_closer_than_the_ideal_twin(budget, out):
+    """The fitted profile's shell-by-shell RMS differences (docs/accuracy.md quotes them: 0.052 / 0.023
+    uncalibrated, 0.064 / 0.028 calibrated) stay near the targets; the ideal twin misses by several times."""
+    fit, ideal = budget["paper_differences"]["rms_20_shells"], out["paper_differences"]["rms_20_shells"]
+    for label in ("uncalibrated", "calibrated"):
+        assert fit[label]["dt_mm"] < 0.07
+        assert fit[label]["dtheta_deg"] < 0.035
+        assert ideal[label]["dt_mm"] > 2.0 * fit[label]["dt_mm"]
+        assert ideal[label]["dtheta_deg"] > 2.0 * fit[label]["dtheta_deg"]
+
+
+def test_fit_function_runs_the_same_experiment_as_the_command(budget):
+    """calibration/paper_budget.py (what the fit evaluates) gives the command's columns exactly."""
+    from stringpose.calibration import paper_budget
+    from stringpose.rig.errors import PAPER_BUDGET
+
+    cols = paper_budget.simulated_columns(PAPER_BUDGET, seed=0)
+    for label, tag in (("uncalibrated", "unc"), ("calibrated", "cal")):
+        for kind in ("translation", "rotation"):
+            rows = budget[label][kind]["rows"]
+            np.testing.assert_allclose(cols[kind][f"dt_{tag}"], [r["dt_mm"] for r in rows], atol=1e-12)
+            np.testing.assert_allclose(cols[kind][f"dth_{tag}"], [r["dtheta_deg"] for r in rows], atol=1e-12)
+
+
+def test_text_report_prints_the_differences(budget):
+    text = reproduce.format_report(budget)
+    assert "Differences from the paper" in text and "RMS over the 20 shells, calibrated" in text
+    assert "profile paper-budget" in text
+
+
+def test_cli_profile_and_robot_noise_override(capsys):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    reproduce.configure(p)
+    assert reproduce.main(p.parse_args(["--json", "--profile", "ideal", "--robot-error-mm", "0.05"])) == 0
+    d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert d["simulation"]["profile"] == "ideal"
+    assert d["simulation"]["robot_error_mm_rms"] == 0.05 and d["simulation"]["robot_error_deg_rms"] == 0.02

@@ -65,17 +65,13 @@ def simulated_columns(errors: RigErrorModel, seed: int = 0, noise_mm: float = 0.
 def residuals(columns: dict[str, dict]) -> dict[str, dict[str, np.ndarray]]:
     """ours - paper, per table and column, (10,) per shell."""
     paper = paper_tables()
-    return {
-        kind: {name: columns[kind][name] - paper[kind][:, idx] for name, idx in COLUMNS} for kind in paper
-    }
+    return {kind: {name: columns[kind][name] - paper[kind][:, idx] for name, idx in COLUMNS} for kind in paper}
 
 
 def rms_differences(columns: dict[str, dict]) -> dict:
     """RMS over shells of |ours - paper|: per table and column, and per column over both tables (20 shells)."""
     res = residuals(columns)
     per_table = {kind: {k: float(np.sqrt(np.mean(v**2))) for k, v in cols.items()} for kind, cols in res.items()}
-    both = {
-        name: float(np.sqrt(np.mean(np.concatenate([res[k][name] for k in res]) ** 2))) for name, _ in COLUMNS
-    }
+    both = {name: float(np.sqrt(np.mean(np.concatenate([res[k][name] for k in res]) ** 2))) for name, _ in COLUMNS}
     meets = {name: both[name] <= TARGET_RMS[name.split("_")[0]] for name in both}
     return {"per_table": per_table, "both_tables": both, "meets_target": meets, "target": TARGET_RMS}

@@ -296,7 +296,8 @@ def paper_differences(out: dict) -> dict:
         for kind in ("translation", "rotation"):
             rows = out[label][kind]["rows"]
             per_shell[label][kind] = {
-                c: [float(r[c]) - float(paper[kind][k, offset + j]) for k, r in enumerate(rows)] for c, j in cols.items()
+                c: [float(r[c]) - float(paper[kind][k, offset + j]) for k, r in enumerate(rows)]
+                for c, j in cols.items()
             }
     rms_both = {
         label: {
@@ -325,7 +326,7 @@ def _difference_lines(d: dict | None) -> list[str]:
         return []
     L = ["Differences from the paper, ours - paper per shell (r = 1 .. 10), and the RMS over the 20 shells of both "
          "tables (target: dt <= 0.05 mm, dth <= 0.02 deg)"]
-    for kind, tab, unit in (("translation", "Table 3", "mm"), ("rotation", "Table 4", "deg")):
+    for kind, tab in (("translation", "Table 3"), ("rotation", "Table 4")):
         for label in ("uncalibrated", "calibrated"):
             for c, name in (("dt_mm", "dt (mm) "), ("dtheta_deg", "dth (deg)")):
                 v = d["per_shell"][label][kind][c]

@@ -60,14 +60,23 @@ class RigErrorModel:
 
     def __post_init__(self) -> None:
         if len(self.encoder_scale_error) != N_LEGS:
-            raise ValueError(f"encoder_scale_error needs {N_LEGS} values (one per encoder), got "
-                             f"{len(self.encoder_scale_error)}")
+            raise ValueError(
+                f"encoder_scale_error needs {N_LEGS} values (one per encoder), got {len(self.encoder_scale_error)}"
+            )
         for name in ("tcp_offset_mm", "registration_error_mm", "registration_error_deg"):
             if len(getattr(self, name)) != 3:
                 raise ValueError(f"{name} needs 3 values, got {len(getattr(self, name))}")
-        values = [*self.encoder_scale_error, self.exit_guide_radius_mm, *self.tcp_offset_mm,
-                  self.robot_translation_scale_error, self.robot_rotation_scale_error, self.robot_noise_mm,
-                  self.robot_noise_deg, *self.registration_error_mm, *self.registration_error_deg]
+        values = [
+            *self.encoder_scale_error,
+            self.exit_guide_radius_mm,
+            *self.tcp_offset_mm,
+            self.robot_translation_scale_error,
+            self.robot_rotation_scale_error,
+            self.robot_noise_mm,
+            self.robot_noise_deg,
+            *self.registration_error_mm,
+            *self.registration_error_deg,
+        ]
         if not all(math.isfinite(float(v)) for v in values):
             raise ValueError("every error source must be a finite number")
         if min(self.exit_guide_radius_mm, self.robot_noise_mm, self.robot_noise_deg) < 0:

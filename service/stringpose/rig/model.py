@@ -83,8 +83,9 @@ class RigModel:
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
         if self.errors is None:
-            self.errors = RigErrorModel(robot_noise_mm=self.robot_error_mm,
-                                        robot_noise_deg=math.degrees(self.robot_error_rad))
+            self.errors = RigErrorModel(
+                robot_noise_mm=self.robot_error_mm, robot_noise_deg=math.degrees(self.robot_error_rad)
+            )
         else:
             self.robot_error_mm = self.errors.robot_noise_mm
             self.robot_error_rad = math.radians(self.errors.robot_noise_deg)
