@@ -253,6 +253,9 @@ class EmulatorConfig(_Model):
     robot_registration_pose: tuple[float, float, float, float, float, float] = (-300.0, 250.0, 150.0,
                                                                                 1.5707963267948966, 0.0, 0.0)
     robot_error_mm: float = Field(0.1, ge=0)
+    # the rig's systematic error sources (stringpose.rig.errors): "ideal" (none) or "paper-budget" (fitted to the
+    # paper's Tables 3 and 4, docs/accuracy.md); the robot's noise stays robot_error_mm whatever the profile
+    error_profile: Literal["ideal", "paper-budget"] = "ideal"
     robot_speed_mm_s: float = Field(50.0, gt=0, le=500)
     # (added for the API's tests: a fast emulated UR3) default angular speed and settling time after a move
     robot_speed_deg_s: float = Field(30.0, gt=0, le=180)

@@ -27,6 +27,7 @@ import msgpack
 import numpy as np
 
 from ..config import Settings, load_geometry
+from ..rig.errors import error_profile
 from ..rig.model import RigModel
 from .board import DqlaBoard
 from .faults import KINDS as REPLY_FAULTS
@@ -170,8 +171,9 @@ class Emulator:
         self.clock_ns = clock_ns
         geometry = load_geometry(cfg.true_geometry)
         enc = dataclasses.replace(settings.rig.encoder.to_spec(), index_halfwidth_counts=cfg.index_halfwidth_counts)
-        self.rig = RigModel(geometry, encoder=enc, noise_mm=cfg.noise_mm, robot_error_mm=cfg.robot_error_mm,
-                            seed=self.seed)
+        # the profile's systematic sources; the robot noise is the configured one (the UR3 below draws its own)
+        errors = error_profile(cfg.error_profile).replace(robot_noise_mm=cfg.robot_error_mm, robot_noise_deg=0.02)
+        self.rig = RigModel(geometry, encoder=enc, noise_mm=cfg.noise_mm, errors=errors, seed=self.seed)
         now = clock_ns()
         self.robot = EmulatedUR3(cfg.robot_registration_pose, error_mm=cfg.robot_error_mm,
                                  error_rad=self.rig.robot_error_rad, speed_mm_s=cfg.robot_speed_mm_s,
@@ -180,7 +182,7 @@ class Emulator:
                                  # have another solution inside, which no check could tell (core.acquisition)
                                  max_translation_mm=settings.core.max_translation_mm,
                                  max_rotation_deg=settings.core.max_rotation_deg,
-                                 seed=self.seed + 11)
+                                 seed=self.seed + 11, report_errors=errors)
         self.twin = RigTwin(self.rig, self.robot, epoch_ns=now)
         self.board = DqlaBoard(self.twin, enc, channels=settings.board.channels, directions=settings.board.directions,
                                board_id=cfg.board_id, node=cfg.node, noise_mm=cfg.noise_mm,

@@ -18,7 +18,9 @@ linear and angular speed limits, then a small decaying oscillation along the dir
 Error: at each new target the robot draws a static error (RMS ``error_mm`` in translation, ``error_rad`` in
 rotation — about 0.1 mm for the UR3, as the paper verified with a dial indicator), held while it stays there,
 plus a small read-to-read jitter. The *true* helmet pose is exactly the commanded one after settling; what the
-robot *reports* carries the error.
+robot *reports* carries the error. With ``report_errors`` (a rig/errors.py RigErrorModel with systematic robot-side
+sources: a TCP offset, the robot's scale errors, a misregistration) the report is that model's noise-free report of
+the true pose, plus the error above.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import random
 import numpy as np
 
 from ..kinematics.pose import invert_transform, pose_from_transform, transform_from_pose
+from ..rig.errors import RigErrorModel
 
 ZERO6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -77,11 +80,13 @@ class EmulatedUR3:
         settle_s: float = 0.2,
         seed: int = 0,
         t_s: float = 0.0,
+        report_errors: RigErrorModel | None = None,
     ) -> None:
         reg = np.asarray(registration_pose, dtype=float)
         if reg.shape != (6,) or not np.all(np.isfinite(reg)):
             raise ValueError(f"robot registration pose must be 6 finite numbers [t_mm, euler_zyx_rad], got {reg}")
         self.registration_pose = tuple(reg.tolist())
+        self.report_errors = report_errors if report_errors is not None and report_errors.has_robot_errors else None
         self.T_R_B = transform_from_pose(reg)
         self.error_mm = error_mm
         self.error_rad = error_rad
@@ -185,6 +190,8 @@ class EmulatedUR3:
         """The robot's reading expressed in the ring frame (what the calibration uses as X^r): the true pose
         plus the static per-target error (and read-to-read jitter)."""
         p = self.actual_pose_at(t_s)
+        if self.report_errors is not None:
+            p = tuple(self.report_errors.systematic_reported_poses(np.asarray(p, dtype=float)).tolist())
         e = self._error
         if jitter and self.jitter_mm > 0:
             k = self._jk = (self._jk + 3) % len(self._jitter)

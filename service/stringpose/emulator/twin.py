@@ -8,7 +8,8 @@ seconds since the twin started (``epoch_ns``). What sets the helmet pose:
   the walking head-motion offset (zero for hold);
 * ``replay``: the file's absolute poses.
 
-The string lengths are the rig model's true raw lengths (geometric length minus dL, true geometry) of that
+The string lengths are the rig model's true raw lengths (geometric length minus dL, true geometry, with the error
+model's length sources -- encoder scale, string exit guide, rig/errors.py -- when its profile has any) of that
 pose, then the string-level events (homing gesture, detached string), clamped to the encoder's travel.
 
 Sampling (documented choice): the model is evaluated exactly at *knots* — by the emulator's 1 kHz tick, one
@@ -51,6 +52,14 @@ class RigTwin:
         self._B = [tuple(map(float, b)) for b in g.base_mm]
         self._H = [tuple(map(float, h)) for h in g.helmet_mm]
         self._dl = [float(d) for d in g.dl_mm]
+        errors = rig.errors
+        self._length_errors = errors is not None and errors.has_length_errors
+        if self._length_errors:
+            assert errors is not None
+            self._scale = [1.0 + float(s) for s in errors.encoder_scale_error]
+            self._guide_r = float(errors.exit_guide_radius_mm)
+            u0 = g.helmet_mm - g.base_mm
+            self._u0 = [tuple(map(float, u / math.sqrt(float(u @ u)))) for u in u0]
         self.strings = StringEvents(min_len_mm=0.5, max_len_mm=float(rig.encoder.range_mm))
         self.motion: HoldMotion | WalkMotion | ReplayMotion = HoldMotion()
         self.motion_start_s = 0.0
@@ -87,12 +96,32 @@ class RigTwin:
         """Pose -> six true raw encoder lengths (mm): ||R H_i + t - B_i|| - dL_i (pure Python IK)."""
         tx, ty, tz, az, ay, ax = pose
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = matrix_from_euler_zyx_scalar(az, ay, ax)
+        if self._length_errors:
+            return self._raw_lengths_with_errors(tx, ty, tz, (r00, r01, r02, r10, r11, r12, r20, r21, r22))
         out = []
         for (bx, by, bz), (hx, hy, hz), dl in zip(self._B, self._H, self._dl, strict=True):
             px = r00 * hx + r01 * hy + r02 * hz + tx - bx
             py = r10 * hx + r11 * hy + r12 * hz + ty - by
             pz = r20 * hx + r21 * hy + r22 * hz + tz - bz
             out.append(math.sqrt(px * px + py * py + pz * pz) - dl)
+        return out
+
+    def _raw_lengths_with_errors(self, tx: float, ty: float, tz: float, r: tuple[float, ...]) -> list[float]:
+        """As pose_raw_lengths, with the error model's length sources: (||P|| + r_guide * phi - dL) * (1 + s_i),
+        phi the string's turn from its nominal direction (rig/errors.py, the same formula as RigModel)."""
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        out = []
+        for (bx, by, bz), (hx, hy, hz), dl, k, (ux, uy, uz) in zip(
+            self._B, self._H, self._dl, self._scale, self._u0, strict=True
+        ):
+            px = r00 * hx + r01 * hy + r02 * hz + tx - bx
+            py = r10 * hx + r11 * hy + r12 * hz + ty - by
+            pz = r20 * hx + r21 * hy + r22 * hz + tz - bz
+            n = math.sqrt(px * px + py * py + pz * pz)
+            if self._guide_r > 0.0:
+                c = (px * ux + py * uy + pz * uz) / n
+                n += self._guide_r * math.acos(-1.0 if c < -1.0 else (1.0 if c > 1.0 else c))
+            out.append((n - dl) * k)
         return out
 
     def raw_lengths_at(self, t_s: float) -> list[float]:

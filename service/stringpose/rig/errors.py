@@ -106,14 +106,22 @@ class RigErrorModel:
         return (length - geometry.dl_mm) * (1.0 + np.asarray(self.encoder_scale_error))
 
     # ---- ground truth
-    def reported_poses(self, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """(..., 6) true helmet poses -> (..., 6) what the robot reports (module docstring); draws the noise
-        from ``rng`` (always the same draws in the same order, whatever the values)."""
-        from ..kinematics.pose import pose_from_transform, transform_from_pose
-        from ..kinematics.rotations import matrix_from_euler_zyx, matrix_from_rotvec, rotvec_from_matrix
+    @property
+    def has_robot_errors(self) -> bool:
+        """Any systematic robot-side source (TCP offset, robot scale, registration); the noise is not one."""
+        return bool(
+            any(self.tcp_offset_mm)
+            or self.robot_translation_scale_error
+            or self.robot_rotation_scale_error
+            or any(self.registration_error_mm)
+            or any(self.registration_error_deg)
+        )
 
-        x = np.asarray(pose, dtype=float)
-        T = transform_from_pose(x)
+    def _motion_reported(self, T: np.ndarray) -> np.ndarray:
+        """(..., 4, 4) true helmet transforms -> the TCP motion the robot reports before noise and registration:
+        C^-1 X C (TCP offset), then its translation and rotation vector scaled (absolute error)."""
+        from ..kinematics.rotations import matrix_from_rotvec, rotvec_from_matrix
+
         d = np.asarray(self.tcp_offset_mm, dtype=float)
         if d.any():
             C = np.eye(4)
@@ -126,16 +134,40 @@ class RigErrorModel:
             T[..., :3, 3] *= 1.0 + self.robot_translation_scale_error
             rv = rotvec_from_matrix(T[..., :3, :3]) * (1.0 + self.robot_rotation_scale_error)
             T[..., :3, :3] = matrix_from_rotvec(rv)
+        return T
+
+    def _registered(self, T: np.ndarray) -> np.ndarray:
+        """E T: the report in the ring frame as a misregistration E makes it."""
+        from ..kinematics.rotations import matrix_from_euler_zyx
+
+        if not (any(self.registration_error_mm) or any(self.registration_error_deg)):
+            return T
+        E = np.eye(4)
+        E[:3, :3] = matrix_from_euler_zyx(np.radians(np.asarray(self.registration_error_deg, dtype=float)))
+        E[:3, 3] = self.registration_error_mm
+        return E @ T
+
+    def systematic_reported_poses(self, pose: np.ndarray) -> np.ndarray:
+        """(..., 6) true helmet poses -> (..., 6) what the robot reports without its noise (TCP offset, robot
+        scale errors, registration): the emulated UR3 adds its own per-target error and jitter to this."""
+        from ..kinematics.pose import pose_from_transform, transform_from_pose
+
+        T = transform_from_pose(np.asarray(pose, dtype=float))
+        return pose_from_transform(self._registered(self._motion_reported(T)))
+
+    def reported_poses(self, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(..., 6) true helmet poses -> (..., 6) what the robot reports (module docstring); draws the noise
+        from ``rng`` (always the same draws in the same order, whatever the values)."""
+        from ..kinematics.pose import pose_from_transform, transform_from_pose
+        from ..kinematics.rotations import matrix_from_rotvec
+
+        x = np.asarray(pose, dtype=float)
+        T = self._motion_reported(transform_from_pose(x))
         dt = rng.normal(0.0, self.robot_noise_mm / math.sqrt(3.0), x.shape[:-1] + (3,))
         dr = rng.normal(0.0, math.radians(self.robot_noise_deg) / math.sqrt(3.0), x.shape[:-1] + (3,))
         T[..., :3, 3] += dt
         T[..., :3, :3] = np.einsum("...ij,...jk->...ik", matrix_from_rotvec(dr), T[..., :3, :3])
-        if any(self.registration_error_mm) or any(self.registration_error_deg):
-            E = np.eye(4)
-            E[:3, :3] = matrix_from_euler_zyx(np.radians(np.asarray(self.registration_error_deg, dtype=float)))
-            E[:3, 3] = self.registration_error_mm
-            T = E @ T
-        return pose_from_transform(T)
+        return pose_from_transform(self._registered(T))
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
