@@ -32,6 +32,8 @@ class LegFile(_Model):
     B_mm: tuple[float, float, float]
     H_mm: tuple[float, float, float]
     dL_mm: float = 0.0
+    # the paper+scale model's k_i (geometric length = k_i * raw + dL_i); absent: exactly 1
+    length_scale: float = Field(1.0, gt=0.8, lt=1.2)
 
 
 class GeometryFile(_Model):
@@ -43,7 +45,8 @@ class GeometryFile(_Model):
 
     def to_geometry(self) -> Geometry:
         legs = self.legs
-        return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name)
+        return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name,
+                        length_scale=[leg.length_scale for leg in legs])
 
 
 def load_yaml(path: str | Path) -> dict:

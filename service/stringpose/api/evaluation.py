@@ -42,13 +42,13 @@ SYMBOL = {"translation": "T", "rotation": "R"}
 
 
 def _solve(geometry: Geometry, raw: np.ndarray, nominal_raw: np.ndarray, tare: bool) -> dict[str, Any]:
-    nominal = pose_from_lengths(nominal_raw + geometry.dl_mm, geometry)
+    nominal = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw), geometry)
     if not nominal.converged:
         raise ValueError(
             f"FK with geometry {geometry.name!r} does not converge at the nominal reading ({nominal.status_name}); "
             "the geometry does not fit this rig"
         )
-    fk = poses_from_lengths(raw + geometry.dl_mm, geometry, seed=nominal.pose, chain=False)
+    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw), geometry, seed=nominal.pose, chain=False)
     poses = poses_relative_to(fk.poses, nominal.pose) if tare else fk.poses
     return {"poses": poses, "fk": fk, "nominal_pose": nominal.pose}
 

@@ -507,8 +507,9 @@ def validate(
         geometry,
         GaussNewtonOptions(min_poses=1, min_rotation_spread_deg=0.0, min_translation_spread_mm=0.0),
     )
-    f, _ = leg_residuals_from_params(geometry.params, L, R, t)
-    fk = poses_from_lengths(L + geometry.dl_mm, geometry, seed=seed_pose, chain=False)
+    scaled = L * geometry.length_scale if geometry.has_length_scale else L
+    f, _ = leg_residuals_from_params(geometry.params, scaled, R, t)
+    fk = poses_from_lengths(geometry.lengths_from_raw_mm(L), geometry, seed=seed_pose, chain=False)
     ok = fk.converged
     if ok.any():
         te = np.linalg.norm(fk.poses[ok, 0:3] - t[ok], axis=1)

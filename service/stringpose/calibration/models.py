@@ -82,7 +82,8 @@ class ModelFit:
 
     @property
     def geometry(self) -> Geometry:
-        return Geometry.from_params(self.params[:, 0:7], name=f"calibration-{self.model}")
+        k = self.length_scale if self.params.shape[1] > 7 else None
+        return Geometry.from_params(self.params[:, 0:7], name=f"calibration-{self.model}", length_scale=k)
 
     @property
     def length_scale(self) -> np.ndarray:

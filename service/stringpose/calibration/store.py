@@ -160,9 +160,10 @@ def geometry_from_dict(d: dict[str, Any], name: str | None = None) -> Geometry:
         base = [[float(a) for a in leg["B_mm"]] for leg in legs]
         helmet = [[float(a) for a in leg["H_mm"]] for leg in legs]
         dl = [float(leg.get("dL_mm", 0.0)) for leg in legs]
-    except (KeyError, TypeError, ValueError) as exc:
+        scale = [float(leg.get("length_scale", 1.0)) for leg in legs]  # the paper+scale model's k_i
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"geometry legs need B_mm [3], H_mm [3], dL_mm: {exc!r}") from None
-    return Geometry(base, helmet, dl, name=name or str(d.get("name", "unnamed")))
+    return Geometry(base, helmet, dl, name=name or str(d.get("name", "unnamed")), length_scale=scale)
 
 
 @dataclass(frozen=True)

@@ -115,7 +115,7 @@ def check_geometry_steps(geometry: Geometry, min_length_mm: float, max_length_mm
             "dL is the string length offset in mm"
         )
     yield
-    raw = lengths_from_pose(NOMINAL_POSE, geometry) - geometry.dl_mm
+    raw = (lengths_from_pose(NOMINAL_POSE, geometry) - geometry.dl_mm) / geometry.length_scale
     for i, r in enumerate(raw.tolist()):
         if not (min_length_mm <= r <= max_length_mm):
             raise CommandError(

@@ -126,16 +126,24 @@ CAL_B = 0
 CAL_H = 18
 CAL_DL = 36
 CAL_OPTS = 42
-CAL_SIZE = 49
+CAL_SCALE = 49  # (6,) length scale k_i per leg: length = k_i * reading + dL_i (1.0 exactly without one)
+CAL_SIZE = 55
 
 
-def calibration_pack(base_mm: np.ndarray, helmet_mm: np.ndarray, dl_mm: np.ndarray, fk_opts: np.ndarray) -> np.ndarray:
-    """(6, 3), (6, 3), (6,), (7,) -> the (49,) float64 pack the kernel reads."""
+def calibration_pack(
+    base_mm: np.ndarray,
+    helmet_mm: np.ndarray,
+    dl_mm: np.ndarray,
+    fk_opts: np.ndarray,
+    length_scale: np.ndarray | None = None,
+) -> np.ndarray:
+    """(6, 3), (6, 3), (6,), (7,), (6,) or None (all 1) -> the (55,) float64 pack the kernel reads."""
     p = np.empty(CAL_SIZE)
     p[CAL_B:CAL_H] = np.asarray(base_mm, float).ravel()
     p[CAL_H:CAL_DL] = np.asarray(helmet_mm, float).ravel()
     p[CAL_DL:CAL_OPTS] = np.asarray(dl_mm, float)
-    p[CAL_OPTS:CAL_SIZE] = np.asarray(fk_opts, float)
+    p[CAL_OPTS:CAL_SCALE] = np.asarray(fk_opts, float)
+    p[CAL_SCALE:CAL_SIZE] = 1.0 if length_scale is None else np.asarray(length_scale, float)
     return p
 
 
@@ -562,11 +570,12 @@ def tick_kernel(
             hi = wf[F_LIMITS + 2]
             lengths = wf[F_LENGTHS : F_LENGTHS + N]
             dl = cal[CAL_DL : CAL_DL + N]
+            k = cal[CAL_SCALE : CAL_SCALE + N]  # 1.0 without a length scale: r * 1.0 is r exactly
             out_of_range = False
             for i in range(N):
                 r = (counts[i] + wi[I_OFFSETS + i] + 0.5) * inv_cpm
                 readings[i] = r
-                lengths[i] = r + dl[i]
+                lengths[i] = r * k[i] + dl[i]
                 if r < lo or r > hi:
                     out_of_range = True
             if out_of_range:
@@ -575,7 +584,7 @@ def tick_kernel(
             if mode & M_HOMING_MODE == 0:
                 B = cal[CAL_B:CAL_H].reshape((N, 3))
                 H = cal[CAL_H:CAL_DL].reshape((N, 3))
-                opts = cal[CAL_OPTS:CAL_SIZE]
+                opts = cal[CAL_OPTS:CAL_SCALE]
                 st, iterations, residual, pflags = _pose(
                     B, H, lengths, opts, float(t_mono_ns), wi, wf, seeds, sols, sres
                 )

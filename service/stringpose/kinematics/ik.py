@@ -28,13 +28,16 @@ def lengths_from_pose(pose: np.ndarray, geometry: Geometry) -> np.ndarray:
 
 
 def raw_lengths_from_pose(pose: np.ndarray, geometry: Geometry) -> np.ndarray:
-    """(..., 6) poses -> (..., 6) what the encoders read (mm): geometric length minus dL_i."""
-    return lengths_from_pose(pose, geometry) - geometry.dl_mm
+    """(..., 6) poses -> (..., 6) what the encoders read (mm): geometric length minus dL_i (divided by the
+    geometry's length scale k_i when it has one)."""
+    raw = lengths_from_pose(pose, geometry) - geometry.dl_mm
+    return raw / geometry.length_scale if geometry.has_length_scale else raw
 
 
 def geometric_from_raw_lengths(raw_mm: np.ndarray, geometry: Geometry) -> np.ndarray:
-    """(..., 6) encoder readings (mm) -> (..., 6) geometric lengths (mm): raw + dL_i."""
-    return np.asarray(raw_mm, dtype=float) + geometry.dl_mm
+    """(..., 6) encoder readings (mm) -> (..., 6) geometric lengths (mm): raw + dL_i (k_i raw + dL_i with a
+    length scale)."""
+    return geometry.lengths_from_raw_mm(raw_mm)
 
 
 def euler_rate_matrix(euler_zyx_rad: np.ndarray) -> np.ndarray:
