@@ -308,7 +308,8 @@ class _Command:
 @dataclass(frozen=True)
 class ActivateCalibrationCommand(_Command):
     """``cmd/activate_calibration``: run calibration ``id``; ``geometry`` ``{name, legs: [6 x {B_mm, H_mm, dL_mm}]}``
-    is left out only for the designed geometry (id ``designed``)."""
+    is left out only for the designed geometry (id ``designed``). A leg may add ``length_scale`` (k_i, the
+    paper+scale calibration model: length = k_i * reading + dL_i; absent = 1)."""
 
     VERB = "activate_calibration"
     id: Any = None

@@ -6,7 +6,7 @@ command changes nothing.
 
 Payloads and replies:
 
-``activate_calibration``  ``{id: str, geometry: {name, legs: [{B_mm: [3], H_mm: [3], dL_mm}] x 6}}``
+``activate_calibration``  ``{id: str, geometry: {name, legs: [{B_mm: [3], H_mm: [3], dL_mm, length_scale?}] x 6}}``
     -> ``{ok, id, previous, uncalibrated}``. ``{id: "designed"}`` without a geometry goes back to the designed
     geometry (samples flagged UNCALIBRATED). The geometry is validated (shape, finite, plausible sizes, the
     nominal pose inside the encoders' window, a well-conditioned Jacobian, FK round trip at nominal) before it
