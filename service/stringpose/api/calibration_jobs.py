@@ -103,7 +103,9 @@ class CalibrationJobs:
         initial = svc.geometry_of(initial_id)
         loop = asyncio.get_running_loop()
         try:
-            report, geometry = await loop.run_in_executor(None, solve_calibration, L, X, initial, req.holdout_every)
+            report, geometry = await loop.run_in_executor(
+                None, solve_calibration, L, X, initial, req.holdout_every, req.model
+            )
         except ValueError as exc:
             raise JobFailed(f"the calibration could not be solved: {exc}") from None
         digest = dataset_sha256(dataset)
@@ -136,14 +138,19 @@ def plan_poses(plan: PlanSpec) -> np.ndarray:
 
 
 def solve_calibration(
-    L: np.ndarray, X: np.ndarray, initial: Geometry, holdout_every: int
+    L: np.ndarray, X: np.ndarray, initial: Geometry, holdout_every: int, model: str = "paper"
 ) -> tuple[dict[str, Any], Geometry]:
-    """Fit on all but every ``holdout_every``-th pose, validate on those -> (report, geometry). Off the loop."""
+    """Fit on all but every ``holdout_every``-th pose, validate on those -> (report, geometry). Off the loop.
+
+    model: ``paper`` (per-leg Gauss-Newton, the report as it always was), ``paper+scale`` or ``select`` (both
+    fitted on the same poses, the one the held-out poses support is stored; calibration/models.py)."""
     from ..calibration.gauss_newton import CalibrationInputError, calibrate, validate
 
     n = len(L)
     held = np.zeros(n, dtype=bool)
     held[holdout_every - 1 :: holdout_every] = True
+    if model != "paper":
+        return _solve_extended(L, X, initial, held, holdout_every, model)
     try:
         res = calibrate(L[~held], X[~held], initial)
         v_cal = validate(res.geometry, L[held], X[held])
@@ -176,8 +183,60 @@ def solve_calibration(
         "rotation_spread_deg": d["rotation_spread_deg"],
         "translation_spread_mm": d["translation_spread_mm"],
         "validation": {"calibrated": v_cal.to_dict(), "initial": None if v_init is None else v_init.to_dict()},
+        "model": "paper",
     }
     return finite(report), res.geometry
+
+
+def _solve_extended(
+    L: np.ndarray, X: np.ndarray, initial: Geometry, held: np.ndarray, holdout_every: int, model: str
+) -> tuple[dict[str, Any], Geometry]:
+    """``paper+scale`` or ``select``: calibration/models.py on the same training / held-out poses."""
+    from ..calibration.gauss_newton import CalibrationInputError, validate
+    from ..calibration.models import MODELS, PARAM_NAMES_BY_MODEL, select_model
+
+    models = MODELS if model == "select" else (model,)
+    try:
+        sel = select_model(L, X, initial, models=models, held_out=held)
+        chosen = sel.scores[sel.chosen].fit
+        geometry = chosen.geometry
+        v_cal = validate(geometry, L[held], X[held])
+        v_init = validate(initial.with_name("initial"), L[held], X[held])
+    except CalibrationInputError as exc:
+        raise ValueError(str(exc)) from None
+    if not chosen.converged:
+        bad = [i + 1 for i in range(6) if chosen.iterations[i] >= 50]
+        raise ValueError(f"Gauss-Newton did not converge for model {sel.chosen} (legs {bad}); check the dataset")
+    names = PARAM_NAMES_BY_MODEL[sel.chosen]
+    parameters = []
+    for i in range(6):
+        p, se = chosen.params[i], chosen.std_errors[i]
+        row = {
+            "leg": i + 1,
+            "B_mm": p[0:3].tolist(),
+            "H_mm": p[3:6].tolist(),
+            "dL_mm": float(p[6]),
+            "std_errors": {"B_mm": se[0:3].tolist(), "H_mm": se[3:6].tolist(), "dL_mm": float(se[6])},
+        }
+        if len(names) > 7:
+            row["length_scale"] = float(p[7])
+            row["std_errors"]["length_scale"] = float(se[7])
+        parameters.append(row)
+    report = {
+        "kind": "per-leg Gauss-Newton, model " + sel.chosen,
+        "model": sel.chosen,
+        "model_asked": model,
+        "model_selection": sel.to_dict(),
+        "initial": initial.name,
+        "n_fit": int((~held).sum()),
+        "n_holdout": int(held.sum()),
+        "holdout_every": holdout_every,
+        "parameters": parameters,
+        "converged": chosen.converged,
+        "elapsed_ms": sum(s.fit.elapsed_ms for s in sel.scores.values()),
+        "validation": {"calibrated": v_cal.to_dict(), "initial": v_init.to_dict()},
+    }
+    return finite(report), geometry
 
 
 def dataset_model_from_arrays(L: np.ndarray, X: np.ndarray) -> Dataset:

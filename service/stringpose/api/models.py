@@ -137,6 +137,11 @@ class CalibrationRequest(_Strict):
     dataset: Dataset | None = None
     initial: str = Field("designed", description="calibration id whose geometry seeds the solve")
     holdout_every: int = Field(5, ge=2, le=100, description="every k-th pose is held out for validation")
+    model: Literal["paper", "paper+scale", "select"] = Field(
+        "paper",
+        description="calibration model: the paper's 7 parameters per leg, + a length scale per leg, or 'select': "
+        "fit both and keep the one the held-out poses support",
+    )
     activate: bool = Field(False, description="activate the result when the job succeeds")
     note: str = Field("", max_length=2000)
 

@@ -277,8 +277,11 @@ def select_model(
     seed: int = 0,
     z: float = 3.0,
     options: GaussNewtonOptions | None = None,
+    held_out: np.ndarray | None = None,
 ) -> ModelSelection:
-    """Fit each model on a seeded training split, score it on the held-out rest (module docstring)."""
+    """Fit each model on a seeded training split, score it on the held-out rest (module docstring).
+
+    held_out: (n,) bool, the poses to hold out (instead of the seeded random split)."""
     for m in models:
         checked_model(m)
     if not models:
@@ -287,7 +290,13 @@ def select_model(
     X = np.asarray(poses, dtype=float)
     if L.ndim != 2 or X.ndim != 2 or L.shape[0] != X.shape[0]:
         raise CalibrationInputError(f"lengths {L.shape} and poses {X.shape} must be (n, 6) with the same n")
-    train, held = holdout_split(L.shape[0], holdout_fraction, seed)
+    if held_out is not None:
+        mask = np.asarray(held_out, dtype=bool)
+        if mask.shape != (L.shape[0],) or not mask.any() or mask.all():
+            raise CalibrationInputError("held_out must mark some, not all, of the poses")
+        train, held = np.flatnonzero(~mask), np.flatnonzero(mask)
+    else:
+        train, held = holdout_split(L.shape[0], holdout_fraction, seed)
     scores: dict[str, ModelScore] = {}
     for m in models:
         fit = fit_model(m, L[train], X[train], initial, options)

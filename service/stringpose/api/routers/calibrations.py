@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import PlainTextResponse
 
@@ -73,10 +75,15 @@ async def upload_dataset(
     activate: bool = Query(False),
     initial: str = Query("designed", max_length=96),
     note: str = Query("", max_length=2000),
+    model: Literal["paper", "paper+scale", "select"] = Query(
+        "paper", description="calibration model (see CalibrationRequest.model)"
+    ),
 ) -> dict:
     body = await request.body()
     ds = dataset_from_upload(body, request.headers.get("content-type", ""))
-    req = CalibrationRequest(dataset=ds, holdout_every=holdout_every, activate=activate, initial=initial, note=note)
+    req = CalibrationRequest(
+        dataset=ds, holdout_every=holdout_every, activate=activate, initial=initial, note=note, model=model
+    )
     return job_ref(svc.start_calibration(req))
 
 
