@@ -317,21 +317,23 @@ class ApiClient:
         return r.text if fmt == "csv" else r.json()
 
     def calibrate_plan(self, plan: Mapping[str, Any] | None = None, *, holdout_every: int = 5,
-                       activate: bool = False, initial: str = "designed", note: str = "") -> Job:
-        """Start a calibration through the positioner; ``plan`` as the API's PlanSpec (default: the paper's)."""
+                       activate: bool = False, initial: str = "designed", note: str = "", model: str = "paper") -> Job:
+        """Start a calibration through the positioner; ``plan`` as the API's PlanSpec (default: the paper's);
+        ``model``: paper | paper+scale | select (the API's CalibrationRequest.model)."""
         body = {"plan": dict(plan or {}), "holdout_every": holdout_every, "activate": activate,
-                "initial": initial, "note": note}
+                "initial": initial, "note": note, "model": model}
         return self._job_ref(self._json("POST", "/api/v1/calibrations", json=body, auth=True))
 
     def calibrate_dataset(self, dataset: Mapping[str, Any], *, holdout_every: int = 5, activate: bool = False,
-                          initial: str = "designed", note: str = "") -> Job:
+                          initial: str = "designed", note: str = "", model: str = "paper") -> Job:
         """Solve offline from ``{"raw_lengths_mm": [[6]...], "poses": [[6]...]}``."""
         body = {"dataset": dict(dataset), "holdout_every": holdout_every, "activate": activate,
-                "initial": initial, "note": note}
+                "initial": initial, "note": note, "model": model}
         return self._job_ref(self._json("POST", "/api/v1/calibrations", json=body, auth=True))
 
     def upload_dataset(self, data: bytes | str | Path, *, content_type: str | None = None, holdout_every: int = 5,
-                       activate: bool = False, initial: str = "designed", note: str = "") -> Job:
+                       activate: bool = False, initial: str = "designed", note: str = "",
+                       model: str = "paper") -> Job:
         """Upload a dataset file (JSON or CSV; a Path's suffix picks the type) and solve it offline."""
         if isinstance(data, Path):
             if content_type is None:
@@ -343,7 +345,8 @@ class ApiClient:
         if isinstance(data, str):
             data = data.encode()
         ctype = content_type or ("application/json" if data.lstrip()[:1] in (b"{", b"[") else "text/csv")
-        params = {"holdout_every": holdout_every, "activate": str(activate).lower(), "initial": initial, "note": note}
+        params = {"holdout_every": holdout_every, "activate": str(activate).lower(), "initial": initial, "note": note,
+                  "model": model}
         return self._job_ref(self._json("POST", "/api/v1/calibrations/upload", content=data, params=params,
                                         headers={"Content-Type": ctype}, auth=True))
 

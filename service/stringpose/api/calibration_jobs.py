@@ -56,7 +56,13 @@ class CalibrationJobs:
             "calibration",
             svc.rig_id,
             lambda job: self._plan_job(job, req, poses, initial.id),
-            {"source": "plan", "n_poses": int(len(poses)), "initial": initial.id, "plan": req.plan.model_dump()},
+            {
+                "source": "plan",
+                "n_poses": int(len(poses)),
+                "initial": initial.id,
+                "plan": req.plan.model_dump(),
+                "estimated_duration_s": estimated_plan_duration_s(poses, req.plan, svc.settings),
+            },
         )
 
     async def _plan_job(self, job: Job, req: CalibrationRequest, poses: np.ndarray, initial_id: str) -> dict[str, Any]:
@@ -120,10 +126,34 @@ class CalibrationJobs:
         return result
 
 
+def estimated_plan_duration_s(poses: np.ndarray, plan: PlanSpec, settings: Any) -> float:
+    """How long the plan takes on the configured positioner: moves at its speed (the request's, else the UR's or the
+    emulated UR3's configured one) and the emulated UR3's angular speed, its settling time plus the request's, and
+    the samples at 1 kHz (stringpose.calibration.optimal_plan.plan_duration_s)."""
+    from ..calibration.optimal_plan import plan_duration_s
+
+    acq = plan.acquisition
+    emu = settings.emulator
+    ur = settings.api.ur if settings.api.positioner == "ur" else None
+    speed = acq.speed_mm_s or (ur.speed_m_s * 1000.0 if ur is not None else emu.robot_speed_mm_s)
+    return plan_duration_s(
+        poses, speed, emu.robot_speed_deg_s, emu.robot_settle_s + acq.settle_s, acq.samples / 1000.0
+    )
+
+
 def plan_poses(plan: PlanSpec) -> np.ndarray:
     """(N, 6) ring-frame waypoints of a plan."""
     if plan.kind == "waypoints":
         return np.asarray(plan.waypoints, dtype=float)
+    if plan.kind == "optimal":
+        from ..calibration.optimal_plan import d_optimal_plan
+        from ..config import designed_geometry
+
+        if plan.n_poses > 3321:
+            raise BadInput(f"an optimal plan has at most 3321 poses (the candidates), asked {plan.n_poses}")
+        return d_optimal_plan(
+            designed_geometry(), plan.n_poses, plan.optimal_model, plan.optimal_rotation_deg
+        ).poses
     from ..calibration.plans import calibration_plan
 
     p = calibration_plan(

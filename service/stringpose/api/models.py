@@ -103,9 +103,16 @@ class Acquisition(_Strict):
 
 
 class PlanSpec(_Strict):
-    """A calibration plan: the paper's (a lattice in a sphere, repeated with random rotations) or explicit waypoints."""
+    """A calibration plan: the paper's (a lattice in a sphere, repeated with random rotations), one chosen for
+    observability (``optimal``: greedy selection of ``n_poses`` from the lattice with rotations of
+    ``optimal_rotation_deg``, stringpose.calibration.optimal_plan) or explicit waypoints."""
 
-    kind: Literal["paper", "waypoints"] = "paper"
+    kind: Literal["paper", "optimal", "waypoints"] = "paper"
+    n_poses: int = Field(150, ge=24, le=1000, description="poses of an 'optimal' plan")
+    optimal_model: Literal["paper", "paper+scale"] = Field(
+        "paper", description="the calibration model an 'optimal' plan is chosen for"
+    )
+    optimal_rotation_deg: float = Field(10.0, gt=0.0, le=15.0, description="rotation of an 'optimal' plan's candidates")
     radius_mm: float = Field(15.0, gt=0.0, le=MAX_TRANSLATION_MM)
     spacing_mm: float = Field(5.0, gt=0.5, le=MAX_TRANSLATION_MM)
     rotation_sets: int = Field(5, ge=0, le=20, description="repeats of the lattice, each with random rotations")

@@ -5,7 +5,10 @@
     stringpose calibrate activate ID                            send it to the core (any earlier id rolls back)
     stringpose calibrate plan [--radius-mm 15 --spacing-mm 5 --rotation-sets 5 --samples 20 ...] [--activate]
                                                                 measure the paper's plan through the positioner
+    stringpose calibrate plan --optimal [--n-poses 150 --optimal-rotation-deg 10]
+                                                                a plan chosen for observability (150 poses)
     stringpose calibrate upload FILE.json|FILE.csv [--activate] solve a recorded dataset offline
+    --model paper|paper+scale|select                            the calibration model (paper; select: the data's)
 """
 
 from __future__ import annotations
@@ -42,6 +45,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         sp.add_argument("--initial", default="designed", help="calibration whose geometry seeds the solve (designed)")
         sp.add_argument("--activate", action="store_true", help="activate the result when the job succeeds")
         sp.add_argument("--note", default="", help="stored with the calibration")
+        sp.add_argument("--model", choices=("paper", "paper+scale", "select"), default="paper",
+                        help="calibration model: the paper's 7 per leg, + a length scale per leg, or the one the "
+                        "held-out poses support (paper)")
         sp.add_argument("--plain", action="store_true", help="a line per change instead of a progress bar")
         sp.add_argument("--json", action="store_true", help="print the job's result as JSON")
 
@@ -58,6 +64,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     pl.add_argument("--samples", type=int, default=20, help="samples averaged per waypoint (20)")
     pl.add_argument("--settle-s", type=float, default=0.05, help="wait after the robot settles (0.05 s)")
     pl.add_argument("--speed-mm-s", type=float, help="robot speed (positioner default)")
+    pl.add_argument("--optimal", action="store_true",
+                    help="a plan chosen for observability instead of the paper's (stringpose.calibration.optimal_plan)")
+    pl.add_argument("--n-poses", type=int, default=150, help="poses of the --optimal plan (150)")
+    pl.add_argument("--optimal-rotation-deg", type=float, default=10.0, help="rotation of its candidates (10)")
     job_opts(pl)
     up = common(sub.add_parser("upload", help="solve a dataset file offline (JSON or CSV)",
                                description="JSON {raw_lengths_mm: [[6]...], poses: [[6]...]} or CSV with columns "
@@ -140,7 +150,8 @@ def _dispatch(api: ApiClient, args: argparse.Namespace) -> int:
         r = api.activate(args.id)
         print(f"calibration {r['id']} is active (previous: {r.get('previous')}); the core switched between two ticks")
         return 0
-    common = dict(holdout_every=args.holdout_every, activate=args.activate, initial=args.initial, note=args.note)
+    common = dict(holdout_every=args.holdout_every, activate=args.activate, initial=args.initial, note=args.note,
+                  model=args.model)
     if args.action == "plan":
         acq: dict[str, Any] = {"samples": args.samples, "settle_s": args.settle_s}
         if args.speed_mm_s is not None:
@@ -148,6 +159,9 @@ def _dispatch(api: ApiClient, args: argparse.Namespace) -> int:
         plan = {"kind": "paper", "radius_mm": args.radius_mm, "spacing_mm": args.spacing_mm,
                 "rotation_sets": args.rotation_sets, "rotation_sigma_deg": args.rotation_sigma_deg,
                 "rotation_per": args.rotation_per, "seed": args.seed, "acquisition": acq}
+        if args.optimal:
+            plan = {"kind": "optimal", "n_poses": args.n_poses, "optimal_rotation_deg": args.optimal_rotation_deg,
+                    "optimal_model": "paper" if args.model == "paper" else "paper+scale", "acquisition": acq}
         job = api.calibrate_plan(plan, **common)
     else:
         if not args.file.is_file():
