@@ -129,3 +129,20 @@ def test_cli_profile_and_robot_noise_override(capsys):
     d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert d["simulation"]["profile"] == "ideal"
     assert d["simulation"]["robot_error_mm_rms"] == 0.05 and d["simulation"]["robot_error_deg_rms"] == 0.02
+
+
+def test_models_section_compares_the_paper_model_with_the_scale_model(budget, out):
+    """The paper-budget rig has encoder scale errors: held-out selection picks paper+scale there, and not on the
+    ideal rig; both models are scored on the shells out to the workspace edge."""
+    m = budget["models"]
+    assert m["selection"]["chosen"] == "paper+scale"
+    assert out["models"]["selection"]["chosen"] == "paper"
+    assert m["shells"] == [float(r) for r in range(1, 16)]
+    for name in ("paper", "paper+scale"):
+        for kind in ("translation", "rotation"):
+            assert len(m["calibrated"][name][kind]["epsilon_mm"]) == 15
+    # the same geometry as the Table 3 calibrated column, scored on fresh noise draws: about the same errors
+    a = np.array(m["calibrated"]["paper"]["translation"]["epsilon_mm"][:10])
+    b = np.array([r["epsilon_mm"] for r in budget["calibrated"]["translation"]["rows"]])
+    assert np.abs(a - b).max() < 0.5 * b.max()
+    assert "Calibration models on this rig" in reproduce.format_report(budget)

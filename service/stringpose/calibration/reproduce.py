@@ -123,11 +123,12 @@ def _evaluate(
     """Measure a test set on the rig, solve FK with ``geometry`` -> (table, facts about the FK run)."""
     raw = rig.measured_raw_lengths_mm(test.poses)
     truth_reported = rig.robot_measured_pose(test.poses)
-    nominal_reading = pose_from_lengths(rig.measured_raw_lengths_mm(NOMINAL_POSE) + geometry.dl_mm, geometry)
+    nominal_raw = rig.measured_raw_lengths_mm(NOMINAL_POSE)
+    nominal_reading = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw), geometry)
     if not nominal_reading.converged:
         raise RuntimeError(f"FK at the nominal position did not converge ({nominal_reading.status_name})")
     seed = nominal_reading.pose
-    fk = poses_from_lengths(raw + geometry.dl_mm, geometry, seed=seed, chain=False)
+    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw), geometry, seed=seed, chain=False)
     poses = poses_relative_to(fk.poses, seed) if tare else fk.poses
     ok = fk.converged
     table = accuracy_table(poses, truth_reported, test.displacement, ok)
@@ -149,7 +150,7 @@ def _evaluate(
                 "status": STATUS_NAMES[int(fk.status[k])],
                 "residual_mm": float(fk.residual_mm[k]),
                 "least_squares_residual_mm": _least_squares_residual_mm(
-                    raw[k] + geometry.dl_mm, geometry, fk.poses[k], seed
+                    geometry.lengths_from_raw_mm(raw[k]), geometry, fk.poses[k], seed
                 ),
             }
             for k in failed
@@ -218,6 +219,7 @@ def run(
     for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
         out[label] = _accuracy_section(rig, geometry, tare)
     out["paper_differences"] = paper_differences(out)
+    out["models"] = _models_section(rig, lengths, reported, nominal, result.geometry, seed)
     out["regions"] = _regions(truth)
     out["parameters"] = _parameters(result, truth)
     out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
@@ -279,6 +281,77 @@ def _accuracy_section(rig: RigModel, geometry: Geometry, tare: bool) -> dict:
         }
         section["tare"] = facts["tare"]
     return section
+
+
+EDGE_SHELLS = tuple(float(r) for r in range(1, 16))  # out to the workspace edge (15 mm, 15 deg)
+
+
+def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_geometry: Geometry, seed: int) -> dict:
+    """The paper's model against the extended one (calibration/models.py) on the same rig and plan: held-out
+    selection on the plan, then both fitted on all of it and scored, calibrated (no tare), on shells 1..15 mm and
+    1..15 deg (the rig's next noise draws: the paper model's numbers differ from its Table 3 / 4 columns by that
+    noise only). The paper's own columns above stay the paper model's."""
+    from .models import fit_model, select_model
+
+    sel = select_model(lengths, reported, nominal, seed=seed)
+    scale_fit = fit_model("paper+scale", lengths, reported, nominal)
+    geometries = {"paper": paper_geometry, "paper+scale": scale_fit.geometry}
+    shells: dict = {}
+    for name, geometry in geometries.items():
+        shells[name] = {}
+        for test in (translation_test_set(EDGE_SHELLS), rotation_test_set(EDGE_SHELLS)):
+            table, facts = _evaluate(rig, test, geometry, tare=False)
+            shells[name][test.kind] = {
+                "epsilon_mm": [r.epsilon_mm for r in table.rows],
+                "dt_mm": [r.dt_mm for r in table.rows],
+                "dtheta_deg": [r.dtheta_deg for r in table.rows],
+                "n_excluded": [r.n_excluded for r in table.rows],
+            }
+    ratio = {
+        kind: [
+            b / a if a > 0 else math.nan
+            for a, b in zip(shells["paper"][kind]["epsilon_mm"], shells["paper+scale"][kind]["epsilon_mm"], strict=True)
+        ]
+        for kind in ("translation", "rotation")
+    }
+    sel_d = sel.to_dict()
+    return {
+        "selection": {
+            "chosen": sel_d["chosen"],
+            "reason": sel_d["reason"],
+            "heldout_rms_mm": {k: v["heldout_rms_mm"] for k, v in sel_d["models"].items()},
+        },
+        "length_scale": scale_fit.length_scale.tolist(),
+        "length_scale_std_errors": scale_fit.std_errors[:, 7].tolist(),
+        "shells": list(EDGE_SHELLS),
+        "calibrated": shells,
+        "epsilon_ratio_extended_over_paper": ratio,
+    }
+
+
+def _models_lines(m: dict | None) -> list[str]:
+    if not m:
+        return []
+    sel = m["selection"]
+    L = [
+        "Calibration models on this rig (calibrated, no tare; eps per shell out to the workspace edge, 1..15 mm and "
+        "1..15 deg): the paper's 7 per leg against paper+scale (a length scale per leg; calibration/models.py)",
+        textwrap.fill(
+            f"  held-out selection on the plan: {sel['reason']}. Recovered scales k = "
+            f"{np.round(m['length_scale'], 4).tolist()} (SE {np.round(m['length_scale_std_errors'], 4).tolist()}).",
+            width=118,
+            subsequent_indent="    ",
+        ),
+    ]
+    paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
+    for kind, unit in (("translation", "mm"), ("rotation", "deg")):
+        L.append(f"  {kind} ({unit}) " + " ".join(f"{r:>6g}" for r in m["shells"]))
+        for name in ("paper", "paper+scale"):
+            v = m["calibrated"][name][kind]["epsilon_mm"]
+            L.append(f"  {name:>11} eps " + " ".join(f"{x:6.3f}" for x in v))
+        L.append(f"  {'ratio':>11}     " + " ".join(f"{x:6.2f}" for x in m["epsilon_ratio_extended_over_paper"][kind]))
+        L.append(f"  {'paper, printed':>15} " + " ".join(f"{x:6.2f}" for x in paper[kind]))
+    return L
 
 
 DIFFERENCE_TARGETS = {"dt_mm": 0.05, "dtheta_deg": 0.02}  # RMS over the 20 shells of |ours - paper|
@@ -506,6 +579,8 @@ def format_report(out: dict) -> str:
     )
     L.append("")
     L += _difference_lines(out.get("paper_differences"))
+    L.append("")
+    L += _models_lines(out.get("models"))
     L.append("")
     L += _regions_lines(out.get("regions"))
     sim = out["simulation"]
