@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
 from stringpose.calibration import paper_budget as pb  # noqa: E402
-from stringpose.rig.errors import IDEAL, RigErrorModel  # noqa: E402
+from stringpose.rig.errors import IDEAL, PAPER_BUDGET, RigErrorModel  # noqa: E402
 
 NAMES = (
     "s1_pct",
@@ -67,6 +67,15 @@ def model_from_vector(x: np.ndarray) -> RigErrorModel:
     )
 
 
+def vector_from_model(m: RigErrorModel) -> np.ndarray:
+    return np.array(
+        [100.0 * v for v in m.encoder_scale_error]
+        + [m.exit_guide_radius_mm, *m.tcp_offset_mm]
+        + [100.0 * m.robot_translation_scale_error, 100.0 * m.robot_rotation_scale_error]
+        + [100.0 * m.robot_noise_mm, 1000.0 * m.robot_noise_deg]
+    )
+
+
 def residual_vector(model: RigErrorModel, calibrated_weight: float) -> np.ndarray:
     res = pb.residuals(pb.simulated_columns(model))
     parts = []
@@ -95,10 +104,12 @@ def main() -> int:
     ap.add_argument(
         "--robot-scale-bound-pct",
         type=float,
-        default=1.0,
-        help="bound on the robot's scale errors, %% (1: a UR3's absolute error over 10 mm is well "
-        "below that; with a loose bound the fit trades a common encoder scale against the robot's)",
+        default=10.0,
+        help="bound on the robot's scale errors, %% (10; 1 is nearer a UR3, and fits the tables worse: with a "
+        "loose bound the fit trades a common encoder scale against the robot's, docs/accuracy.md)",
     )
+    ap.add_argument("--from-shipped", action="store_true", help="also start from the shipped paper-budget values")
+    ap.add_argument("--refine-diff-step", type=float, default=0.1, help="step of the final polish (0.1; 0: none)")
     ap.add_argument("--max-exit-radius-mm", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
     args = ap.parse_args()
@@ -107,6 +118,8 @@ def main() -> int:
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 20.0])]
+    if args.from_shipped:
+        x0s.insert(0, np.clip(vector_from_model(PAPER_BUDGET), LOWER, UPPER))
     if args.start:
         x0s.insert(0, np.clip(np.array(json.loads(args.start), dtype=float), LOWER, UPPER))
     for _ in range(args.starts):
@@ -138,9 +151,25 @@ def main() -> int:
         if best is None or fit.cost < best.cost:
             best = fit
     assert best is not None
+    if args.refine_diff_step > 0:  # polish the best start with a coarser step (the quantization steps)
+        fit = least_squares(
+            lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
+            best.x,
+            bounds=(LOWER, UPPER),
+            x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0]),
+            diff_step=args.refine_diff_step,
+            max_nfev=args.max_evals,
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-12,
+        )
+        print(f"refined: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
+        if fit.cost < best.cost:
+            best = fit
     model = model_from_vector(best.x)
     fitted = pb.rms_differences(pb.simulated_columns(model))
     ideal = pb.rms_differences(pb.simulated_columns(IDEAL))
+    shipped = pb.rms_differences(pb.simulated_columns(PAPER_BUDGET))
     res = pb.residuals(pb.simulated_columns(model))
     print("fitted values:")
     for n, v in zip(NAMES, best.x, strict=True):
@@ -160,6 +189,7 @@ def main() -> int:
         "fitted_values": dict(zip(NAMES, best.x.tolist(), strict=True)),
         "fitted_rms_over_shells": fitted,
         "ideal_rms_over_shells": ideal,
+        "shipped_paper_budget_rms_over_shells": shipped,
         "ratio_fitted_over_ideal": {
             k: fitted["both_tables"][k] / ideal["both_tables"][k] for k in ideal["both_tables"]
         },
