@@ -1,0 +1,96 @@
+"""The per-leg length scale end to end: a `stringpose emulator` with the paper-budget error profile (encoder scale
+errors of up to 5.6 %) held at the nominal pose, a `stringpose core` given Table 2: the poses are millimetres off;
+activated over Zenoh with the scales k_i = 1 / (1 + s_i) added to each leg, they are back within quantization (at
+the nominal pose the profile's exit guide adds nothing, phi = 0). Processes on free loopback ports, cleaned up."""
+
+from __future__ import annotations
+
+import contextlib
+
+import msgpack
+import numpy as np
+import pytest
+
+from stringpose.config import PUBLISHED_CALIBRATION_FILE, published_calibration
+from stringpose.kinematics.geometry import Geometry
+from stringpose.rig.errors import PAPER_BUDGET
+from stringpose_client.messages import Keys, encode_map
+from stringpose_client.subscriber import PoseSubscriber
+from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+
+pytestmark = pytest.mark.integration
+RIG = "scaletest"
+KEYS = Keys(RIG)
+
+
+def _call(sub: PoseSubscriber, key: str, payload: dict | None = None) -> dict:
+    replies = list(sub.session.get(key, payload=encode_map(payload or {}), timeout=5.0))
+    oks = [r.ok for r in replies if r.ok is not None]
+    assert oks, f"no reply from {key}"
+    return msgpack.unpackb(oks[0].payload.to_bytes())
+
+
+def _errors_mm(sub: PoseSubscriber, cal_id: str, n: int = 150) -> tuple[np.ndarray, int]:
+    """Translation errors (mm) of the valid samples of calibration cal_id (truth: the nominal pose) until n of them
+    are valid or 3000 samples came (a loaded host's BOARD_TIMEOUT samples are invalid, not wrong), and how many."""
+    got: list = []
+    sub.on_sample = lambda s: got.append(s) if s.calibration == cal_id else None
+    try:
+        wait_until(lambda: sum(s.valid for s in got) >= n or len(got) >= 3000, 30, f"samples of {cal_id}")
+    finally:
+        sub.on_sample = None
+    valid = [s for s in got if s.valid]
+    return np.array([np.linalg.norm(s.pos_mm) for s in valid]), len(valid)
+
+
+def test_the_core_applies_the_length_scale(tmp_path):
+    cfg = tmp_path / "emulator.yaml"
+    cfg.write_text("emulator:\n  error_profile: paper-budget\n  noise_mm: 0.0\n")
+    udp, ep = free_udp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
+    with contextlib.ExitStack() as stack:
+        core = stack.enter_context(
+            spawn(
+                stringpose_cmd(
+                    "core", "--rig", RIG, "--board-port", str(udp), "--zenoh-listen", ep,
+                    "--calibration", str(PUBLISHED_CALIBRATION_FILE), "--calibration-id", "table2",
+                ),
+                tmp_path,
+                "core",
+            )
+        )  # fmt: skip
+        emu = stack.enter_context(
+            spawn(
+                stringpose_cmd(
+                    "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-connect", ep,
+                    "--motion", "hold", "--seed", "3",
+                ),
+                tmp_path,
+                "emulator",
+            )
+        )  # fmt: skip
+        sub = PoseSubscriber(RIG, [ep], stale_after_ms=100, open_timeout_s=30)
+        stack.callback(sub.close)
+        wait_until(lambda: sub.latest() is not None, 60, "first pose sample", core)
+
+        def emulator_up() -> bool:
+            replies = list(sub.session.get(f"{KEYS.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
+            return any(r.ok is not None for r in replies)
+
+        wait_until(emulator_up, 30, "the emulator on Zenoh", emu)
+        offsets = _call(sub, f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
+        assert _call(sub, KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})["homed"]
+
+        err_plain, n_plain = _errors_mm(sub, "table2")
+        t2 = published_calibration()
+        k = 1.0 / (1.0 + np.array(PAPER_BUDGET.encoder_scale_error))
+        scaled = Geometry(t2.base_mm, t2.helmet_mm, t2.dl_mm, name="table2-scaled", length_scale=k).to_dict()
+        r = _call(sub, KEYS.cmd_activate_calibration, {"id": "table2-scaled", "geometry": scaled})
+        assert r["ok"], r
+        err_scaled, n_scaled = _errors_mm(sub, "table2-scaled")
+        assert n_scaled >= 150, n_scaled
+        # quantization (1/60 mm) and the FK's amplification of it are all that is left
+        assert np.median(err_scaled) < 0.05 and err_scaled.max() < 0.15, err_scaled.max()
+        # without the scales the same counts are millimetres off (or not even a valid pose)
+        assert n_plain == 0 or np.median(err_plain) > 1.0, (n_plain, np.median(err_plain))
+        print(f"\nlength scale: median error {np.median(err_scaled):.4f} mm with the scales, "
+              f"{np.median(err_plain) if n_plain else float('nan'):.3f} mm ({n_plain} valid) without")  # fmt: skip
