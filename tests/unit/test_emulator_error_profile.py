@@ -82,3 +82,18 @@ def test_robot_report_with_only_a_tcp_offset():
 def test_unknown_profile_is_refused_by_the_settings():
     with pytest.raises(ValueError, match="error_profile"):
         Settings.model_validate({"emulator": {"error_profile": "made-up"}})
+
+
+def test_robot_report_while_moving_is_close_to_the_exact_one_and_exact_when_settled():
+    r = EmulatedUR3(error_mm=0.0, error_rad=0.0, jitter_mm=0.0, report_errors=PAPER_BUDGET, speed_mm_s=20.0)
+    target = [10.0, -5.0, 8.0, math.radians(6.0), math.radians(-4.0), math.radians(3.0)]
+    r.move_to(target, 0.0)
+    worst = 0.0
+    for t in np.linspace(0.01, 2.0, 60):
+        p = np.array(r.actual_pose_at(float(t)))
+        exact = PAPER_BUDGET.systematic_reported_poses(p)
+        got = np.array(r.reported_pose_ring_frame(float(t)))
+        worst = max(worst, float(np.abs(got[0:3] - exact[0:3]).max()))
+    assert worst < 0.05, worst
+    settled = np.array(r.reported_pose_ring_frame(100.0))
+    np.testing.assert_allclose(settled, PAPER_BUDGET.systematic_reported_poses(np.array(target)), atol=1e-12)

@@ -87,6 +87,7 @@ class EmulatedUR3:
             raise ValueError(f"robot registration pose must be 6 finite numbers [t_mm, euler_zyx_rad], got {reg}")
         self.registration_pose = tuple(reg.tolist())
         self.report_errors = report_errors if report_errors is not None and report_errors.has_robot_errors else None
+        self._sys_cache: dict[tuple[float, ...], tuple[float, ...]] = {}
         self.T_R_B = transform_from_pose(reg)
         self.error_mm = error_mm
         self.error_rad = error_rad
@@ -191,13 +192,42 @@ class EmulatedUR3:
         plus the static per-target error (and read-to-read jitter)."""
         p = self.actual_pose_at(t_s)
         if self.report_errors is not None:
-            p = tuple(self.report_errors.systematic_reported_poses(np.asarray(p, dtype=float)).tolist())
+            p = self._systematic(p)
         e = self._error
         if jitter and self.jitter_mm > 0:
             k = self._jk = (self._jk + 3) % len(self._jitter)
             j = self._jitter[k:k + 3]
             return (p[0] + e[0] + j[0], p[1] + e[1] + j[1], p[2] + e[2] + j[2], p[3] + e[3], p[4] + e[4], p[5] + e[5])
         return tuple(p[k] + e[k] for k in range(6))
+
+    def _systematic_offset(self, pose: tuple[float, ...]) -> tuple[float, ...]:
+        """The report_errors' noise-free report minus the pose (6-vector), cached per pose (a numpy evaluation
+        costs ~0.3 ms: too much for every 1 kHz truth message)."""
+        hit = self._sys_cache.get(pose)
+        if hit is None:
+            assert self.report_errors is not None
+            r = self.report_errors.systematic_reported_poses(np.asarray(pose, dtype=float)).tolist()
+            hit = tuple(a - b for a, b in zip(r, pose, strict=True))
+            if len(self._sys_cache) > 64:
+                self._sys_cache.clear()
+            self._sys_cache[pose] = hit
+        return hit
+
+    def _systematic(self, p: tuple[float, ...]) -> tuple[float, ...]:
+        """The report of the true pose p with report_errors' systematic sources: exact at the move's start and
+        target (where the robot settles and is read); in between, the offset interpolated along the move (the
+        sources are smooth: the difference is micrometres, and a moving robot is never read for ground truth)."""
+        a, b = tuple(self._start), tuple(self._target)
+        if p in (b, a):
+            off = self._systematic_offset(p)
+        else:
+            oa, ob = self._systematic_offset(a), self._systematic_offset(b)
+            d = [y - x for x, y in zip(a, b, strict=True)]
+            dd = sum(v * v for v in d)
+            f = sum((pi - x) * v for pi, x, v in zip(p, a, d, strict=True)) / dd if dd > 0 else 1.0
+            f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+            off = tuple(x + f * (y - x) for x, y in zip(oa, ob, strict=True))
+        return tuple(pi + o for pi, o in zip(p, off, strict=True))
 
     def reported_pose_robot_frame(self, t_s: float) -> tuple[float, ...]:
         """What the robot interface returns: the TCP pose T_R_H in the robot's base frame (6-vector, mm/rad)."""

@@ -1,0 +1,141 @@
+"""The paper's model against the extended one, through the REST jobs, on the paper-budget twin.
+
+Processes: ``stringpose emulator`` with ``emulator.error_profile: paper-budget`` (docs/accuracy.md; UR3 run fast:
+250 mm/s, 180 deg/s, 20 ms settling), ``stringpose core``, ``stringpose api`` on free loopback ports. Steps: homing;
+ONE plan calibration job with ``model: select`` (the plan: ``--plan paper`` = 738 poses, or ``optimal`` = 150);
+the same stored dataset uploaded again with ``model: paper`` (so both models see the same poses); each result
+activated and evaluated by the evaluation job (140 + 140 poses, shells 1..10 mm and deg).
+
+Figures, each against its baseline from the same run: the extended model's calibrated eps per shell and overall
+against the paper model's (ratio), the paper's printed values beside them; the job's estimated duration against
+its measured one. Prints the two evaluation tables, then ONE JSON object as the last line of stdout.
+Usage: .venv/bin/python bench/api_models_paper_budget.py [--plan paper|optimal] [--samples 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import httpx  # noqa: E402
+import yaml  # noqa: E402
+from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until  # noqa: E402
+
+from stringpose.calibration.reproduce import PAPER_TABLE3, PAPER_TABLE4  # noqa: E402
+
+TOKEN = "bench-token-0123456789abcdef"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def _ok(url: str) -> bool:
+    try:
+        return httpx.get(url, timeout=0.5).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _wait_job(c: httpx.Client, jid: str, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        j = c.get(f"/api/v1/jobs/{jid}", params={"wait_s": 5.0}).json()
+        if j["state"] in ("succeeded", "failed", "cancelled"):
+            return j
+    raise RuntimeError(f"job {jid} not done in {timeout_s} s")
+
+
+def _evaluate(c: httpx.Client, cal_id: str, acq: dict) -> tuple[dict, str]:
+    assert c.post(f"/api/v1/calibrations/{cal_id}/activate", headers=AUTH).status_code == 200
+    j = _wait_job(c, c.post("/api/v1/evaluations", json={"acquisition": acq}, headers=AUTH).json()["id"], 3600)
+    assert j["state"] == "succeeded", j["error"]
+    eid = j["result"]["evaluation_id"]
+    return c.get(f"/api/v1/evaluations/{eid}").json(), c.get(f"/api/v1/evaluations/{eid}/table").text
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--plan", choices=("paper", "optimal"), default="paper")
+    ap.add_argument("--samples", type=int, default=10)
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-models-"))
+    udp, zport, http = free_udp_port(), free_tcp_port(), free_tcp_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    speed, settle = 250.0, 0.02
+    cfg = tmp / "rig.yaml"
+    cfg.write_text(yaml.safe_dump({
+        "board": {"port": udp},
+        "emulator": {"port": udp, "robot_speed_mm_s": speed, "robot_speed_deg_s": 180.0, "robot_settle_s": settle,
+                     "seed": 7, "error_profile": "paper-budget"},
+        "zenoh": {"listen": [ep]},
+        "core": {"calibration_store": str(tmp / "store")},
+        "api": {"port": http, "state_dir": str(tmp / "state")},
+    }))  # fmt: skip
+    acq = {"samples": a.samples, "settle_s": 0.0, "speed_mm_s": speed}
+    url = f"http://127.0.0.1:{http}"
+    with contextlib.ExitStack() as st:
+        st.enter_context(spawn(stringpose_cmd("emulator", "--config", str(cfg), "--zenoh-connect", ep), tmp, "emu"))
+        core = st.enter_context(spawn(stringpose_cmd("core", "--config", str(cfg)), tmp, "core"))
+        api = st.enter_context(
+            spawn(stringpose_cmd("api", "--config", str(cfg)), tmp, "api", env={"STRINGPOSE_API_TOKEN": TOKEN})
+        )
+        wait_until(lambda: _ok(url + "/healthz"), 60, "API", api)
+        c = httpx.Client(base_url=url, timeout=60)
+        wait_until(lambda: c.get("/api/v1/status").json()["core"]["alive"], 60, "core alive", core)
+        wait_until(lambda: c.get("/api/v1/status").json()["homed"] is not None, 30, "core status", core)
+        j = _wait_job(c, c.post("/api/v1/homing", json={}, headers=AUTH).json()["id"], 120)
+        assert j["state"] == "succeeded", j
+        plan = {"kind": a.plan, "acquisition": acq}
+        t0 = time.monotonic()
+        ref = c.post("/api/v1/calibrations", json={"plan": plan, "model": "select"}, headers=AUTH).json()
+        estimated_s = c.get(f"/api/v1/jobs/{ref['id']}").json().get("params", {}).get("estimated_duration_s")
+        j = _wait_job(c, ref["id"], 3600)
+        t_cal = time.monotonic() - t0
+        assert j["state"] == "succeeded", j["error"]
+        ext = j["result"]
+        ds = c.get(f"/api/v1/calibrations/{ext['calibration_id']}/dataset").json()
+        up = c.post("/api/v1/calibrations/upload", params={"model": "paper"}, headers=AUTH,
+                    json={"raw_lengths_mm": ds["raw_lengths_mm"], "poses": ds["poses"]}).json()  # fmt: skip
+        j = _wait_job(c, up["id"], 600)
+        assert j["state"] == "succeeded", j["error"]
+        pap = j["result"]
+        rep_ext, table_ext = _evaluate(c, ext["calibration_id"], acq)
+        rep_pap, table_pap = _evaluate(c, pap["calibration_id"], acq)
+    print(f"paper model ({pap['calibration_id']}):\n{table_pap}\nselected model {ext['model']} "
+          f"({ext['calibration_id']}):\n{table_ext}")  # fmt: skip
+    paper = {"translation": PAPER_TABLE3[:10, 5].tolist(), "rotation": PAPER_TABLE4[:10, 5].tolist()}
+    shells = {}
+    for kind in ("translation", "rotation"):
+        e_p = [r["epsilon_mm"] for r in rep_pap["calibrated"][kind]["rows"]]
+        e_x = [r["epsilon_mm"] for r in rep_ext["calibrated"][kind]["rows"]]
+        shells[kind] = {
+            "paper_model_eps_mm": e_p,
+            "extended_model_eps_mm": e_x,
+            "ratio_extended_over_paper_model": [x / p for x, p in zip(e_x, e_p, strict=True)],
+            "paper_printed_eps_mm": paper[kind],
+            "overall_ratio": rep_ext["calibrated"][kind]["overall"]["epsilon_mm"]
+            / rep_pap["calibrated"][kind]["overall"]["epsilon_mm"],
+        }
+    sel = ext.get("model_selection", {})
+    out = {
+        "plan": a.plan,
+        "n_poses": ext["n_poses"],
+        "selected_model": ext["model"],
+        "heldout_rms_mm": {k: v["heldout_rms_mm"] for k, v in sel.get("models", {}).items()},
+        "shells": shells,
+        "calibration_job_s": t_cal,
+        "estimated_duration_s": estimated_s,
+        "measured_over_estimated": (t_cal / estimated_s) if estimated_s else None,
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
