@@ -74,7 +74,10 @@ def main() -> int:
         "emulator": {"port": udp, "robot_speed_mm_s": speed, "robot_speed_deg_s": 180.0, "robot_settle_s": settle,
                      "seed": 7, "error_profile": "paper-budget"},
         "zenoh": {"listen": [ep]},
-        "core": {"calibration_store": str(tmp / "store")},
+        # a shared, loaded machine drops board replies now and then: tolerate silences without unhoming (a bench
+        # of accuracy, not of the outage rules)
+        "core": {"calibration_store": str(tmp / "store"), "outage_unhome_ms": 5000.0,
+                 "unverified_outage_unhome_ms": 5000.0},
         "api": {"port": http, "state_dir": str(tmp / "state")},
     }))  # fmt: skip
     acq = {"samples": a.samples, "settle_s": 0.0, "speed_mm_s": speed}
@@ -91,9 +94,12 @@ def main() -> int:
         wait_until(lambda: c.get("/api/v1/status").json()["homed"] is not None, 30, "core status", core)
         j = _wait_job(c, c.post("/api/v1/homing", json={}, headers=AUTH).json()["id"], 120)
         assert j["state"] == "succeeded", j
+        wait_until(lambda: c.get("/api/v1/status").json()["homed"] is True, 30, "homed in the status", core)
         plan = {"kind": a.plan, "acquisition": acq}
         t0 = time.monotonic()
-        ref = c.post("/api/v1/calibrations", json={"plan": plan, "model": "select"}, headers=AUTH).json()
+        r = c.post("/api/v1/calibrations", json={"plan": plan, "model": "select"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        ref = r.json()
         estimated_s = c.get(f"/api/v1/jobs/{ref['id']}").json().get("params", {}).get("estimated_duration_s")
         j = _wait_job(c, ref["id"], 3600)
         t_cal = time.monotonic() - t0
