@@ -63,6 +63,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--plan", choices=("paper", "optimal"), default="paper")
     ap.add_argument("--samples", type=int, default=10)
+    ap.add_argument("--profile", choices=("paper-budget", "ideal"), default="paper-budget")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-models-"))
     udp, zport, http = free_udp_port(), free_tcp_port(), free_tcp_port()
@@ -72,7 +73,7 @@ def main() -> int:
     cfg.write_text(yaml.safe_dump({
         "board": {"port": udp},
         "emulator": {"port": udp, "robot_speed_mm_s": speed, "robot_speed_deg_s": 180.0, "robot_settle_s": settle,
-                     "seed": 7, "error_profile": "paper-budget"},
+                     "seed": 7, "error_profile": a.profile},
         "zenoh": {"listen": [ep]},
         # a shared, loaded machine drops board replies now and then: tolerate silences without unhoming (a bench
         # of accuracy, not of the outage rules)
@@ -130,6 +131,7 @@ def main() -> int:
         }
     sel = ext.get("model_selection", {})
     out = {
+        "profile": a.profile,
         "plan": a.plan,
         "n_poses": ext["n_poses"],
         "selected_model": ext["model"],
