@@ -32,6 +32,8 @@ class LegFile(_Model):
     B_mm: tuple[float, float, float]
     H_mm: tuple[float, float, float]
     dL_mm: float = 0.0
+    # the paper+scale model's k_i (geometric length = k_i * raw + dL_i); absent: exactly 1
+    length_scale: float = Field(1.0, gt=0.8, lt=1.2)
 
 
 class GeometryFile(_Model):
@@ -43,7 +45,8 @@ class GeometryFile(_Model):
 
     def to_geometry(self) -> Geometry:
         legs = self.legs
-        return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name)
+        return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name,
+                        length_scale=[leg.length_scale for leg in legs])
 
 
 def load_yaml(path: str | Path) -> dict:
@@ -253,6 +256,9 @@ class EmulatorConfig(_Model):
     robot_registration_pose: tuple[float, float, float, float, float, float] = (-300.0, 250.0, 150.0,
                                                                                 1.5707963267948966, 0.0, 0.0)
     robot_error_mm: float = Field(0.1, ge=0)
+    # the rig's systematic error sources (stringpose.rig.errors): "ideal" (none) or "paper-budget" (fitted to the
+    # paper's Tables 3 and 4, docs/accuracy.md); the robot's noise stays robot_error_mm whatever the profile
+    error_profile: Literal["ideal", "paper-budget"] = "ideal"
     robot_speed_mm_s: float = Field(50.0, gt=0, le=500)
     # (added for the API's tests: a fast emulated UR3) default angular speed and settling time after a move
     robot_speed_deg_s: float = Field(30.0, gt=0, le=180)

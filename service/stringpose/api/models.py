@@ -103,9 +103,16 @@ class Acquisition(_Strict):
 
 
 class PlanSpec(_Strict):
-    """A calibration plan: the paper's (a lattice in a sphere, repeated with random rotations) or explicit waypoints."""
+    """A calibration plan: the paper's (a lattice in a sphere, repeated with random rotations), one chosen for
+    observability (``optimal``: greedy selection of ``n_poses`` from the lattice with rotations of
+    ``optimal_rotation_deg``, stringpose.calibration.optimal_plan) or explicit waypoints."""
 
-    kind: Literal["paper", "waypoints"] = "paper"
+    kind: Literal["paper", "optimal", "waypoints"] = "paper"
+    n_poses: int = Field(150, ge=24, le=1000, description="poses of an 'optimal' plan")
+    optimal_model: Literal["paper", "paper+scale"] = Field(
+        "paper", description="the calibration model an 'optimal' plan is chosen for"
+    )
+    optimal_rotation_deg: float = Field(10.0, gt=0.0, le=15.0, description="rotation of an 'optimal' plan's candidates")
     radius_mm: float = Field(15.0, gt=0.0, le=MAX_TRANSLATION_MM)
     spacing_mm: float = Field(5.0, gt=0.5, le=MAX_TRANSLATION_MM)
     rotation_sets: int = Field(5, ge=0, le=20, description="repeats of the lattice, each with random rotations")
@@ -137,6 +144,11 @@ class CalibrationRequest(_Strict):
     dataset: Dataset | None = None
     initial: str = Field("designed", description="calibration id whose geometry seeds the solve")
     holdout_every: int = Field(5, ge=2, le=100, description="every k-th pose is held out for validation")
+    model: Literal["paper", "paper+scale", "select"] = Field(
+        "paper",
+        description="calibration model: the paper's 7 parameters per leg, + a length scale per leg, or 'select': "
+        "fit both and keep the one the held-out poses support",
+    )
     activate: bool = Field(False, description="activate the result when the job succeeds")
     note: str = Field("", max_length=2000)
 

@@ -3,7 +3,10 @@
 The rig model (stringpose.rig.model) plays the real rig: its true geometry is the paper's Table 2
 (attachment points and string offsets dL), the nominal (designed) one is Table 1. Encoder readings are
 quantized at 60 counts/mm (optionally with Gaussian length noise); the robot that provides ground truth
-reports every pose with about 0.1 mm (and 0.02 deg) RMS error. Everything is seeded.
+reports every pose with robot-level error. Its further error sources are a named profile (rig/errors.py,
+``--profile``): ``paper-budget`` (the default: encoder scale errors, a string exit guide, a TCP offset, robot
+absolute error and noise, fitted to the paper's Tables 3 and 4 by bench/fit_paper_budget.py; a hypothesis,
+docs/accuracy.md) or ``ideal`` (quantization and 0.1 mm / 0.02 deg robot noise only). Everything is seeded.
 
 1. Calibration: the helmet visits the plan (123 lattice points x 6 passes = 738 poses, where the paper
    reports 732; see plans.py); raw lengths are measured at the true poses, the robot-reported poses are
@@ -18,8 +21,10 @@ reports every pose with about 0.1 mm (and 0.02 deg) RMS error. Everything is see
    left out of the RMS, never scored silently; with Table 1 some rotational test poses have no pose at
    all that reproduces the lengths (least squares from many seeds also ends above 0.01 mm).
 3. Printed: Table 2 (recovered parameters +- standard error beside the truth), Tables 3 and 4 in the
-   paper's layout with the paper's printed values in brackets, and the full errors the paper's
-   magnitude differences hide. ``--json`` prints one JSON object instead.
+   paper's layout with the paper's printed values in brackets, the full errors the paper's magnitude
+   differences hide, and the shell-by-shell differences from the paper (ours - paper) with their RMS over
+   the 20 shells beside the targets (0.05 mm for dt, 0.02 deg for dtheta). ``--json`` prints one JSON
+   object instead.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from ..config import designed_geometry, published_calibration
 from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
+from ..rig.errors import PROFILE_DESCRIPTIONS, PROFILES, RigErrorModel, error_profile
 from ..rig.model import RigModel
 from .gauss_newton import CalibrationResult, calibrate
 from .metrics import AccuracyTable, accuracy_table, poses_relative_to
@@ -90,10 +96,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian string-length noise, mm (0)")
     parser.add_argument(
-        "--robot-error-mm", type=float, default=0.1, help="robot position error, mm RMS (0.1)"
+        "--profile",
+        choices=sorted(PROFILES),
+        default="paper-budget",
+        help="the simulated rig's error sources (rig/errors.py): paper-budget (fitted to Tables 3 and 4, the "
+        "default) or ideal (quantization and robot noise only)",
     )
     parser.add_argument(
-        "--robot-error-deg", type=float, default=0.02, help="robot rotation error, deg RMS (0.02)"
+        "--robot-error-mm", type=float, default=None, help="robot position noise, mm RMS (the profile's)"
+    )
+    parser.add_argument(
+        "--robot-error-deg", type=float, default=None, help="robot rotation noise, deg RMS (the profile's)"
     )
     parser.add_argument(
         "--rotation-per",
@@ -110,11 +123,12 @@ def _evaluate(
     """Measure a test set on the rig, solve FK with ``geometry`` -> (table, facts about the FK run)."""
     raw = rig.measured_raw_lengths_mm(test.poses)
     truth_reported = rig.robot_measured_pose(test.poses)
-    nominal_reading = pose_from_lengths(rig.measured_raw_lengths_mm(NOMINAL_POSE) + geometry.dl_mm, geometry)
+    nominal_raw = rig.measured_raw_lengths_mm(NOMINAL_POSE)
+    nominal_reading = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw), geometry)
     if not nominal_reading.converged:
         raise RuntimeError(f"FK at the nominal position did not converge ({nominal_reading.status_name})")
     seed = nominal_reading.pose
-    fk = poses_from_lengths(raw + geometry.dl_mm, geometry, seed=seed, chain=False)
+    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw), geometry, seed=seed, chain=False)
     poses = poses_relative_to(fk.poses, seed) if tare else fk.poses
     ok = fk.converged
     table = accuracy_table(poses, truth_reported, test.displacement, ok)
@@ -136,7 +150,7 @@ def _evaluate(
                 "status": STATUS_NAMES[int(fk.status[k])],
                 "residual_mm": float(fk.residual_mm[k]),
                 "least_squares_residual_mm": _least_squares_residual_mm(
-                    raw[k] + geometry.dl_mm, geometry, fk.poses[k], seed
+                    geometry.lengths_from_raw_mm(raw[k]), geometry, fk.poses[k], seed
                 ),
             }
             for k in failed
@@ -167,32 +181,45 @@ def _least_squares_residual_mm(lengths_mm: np.ndarray, geometry: Geometry, *star
     return best
 
 
+def rig_errors(profile: str, robot_error_mm: float | None, robot_error_deg: float | None) -> RigErrorModel:
+    """The named profile, with its robot noise replaced where given."""
+    errors = error_profile(profile)
+    if robot_error_mm is not None:
+        errors = errors.replace(robot_noise_mm=float(robot_error_mm))
+    if robot_error_deg is not None:
+        errors = errors.replace(robot_noise_deg=float(robot_error_deg))
+    return errors
+
+
 def run(
     seed: int = 0,
     noise_mm: float = 0.0,
-    robot_error_mm: float = 0.1,
-    robot_error_deg: float = 0.02,
+    robot_error_mm: float | None = None,
+    robot_error_deg: float | None = None,
     rotation_per: str = "pass",
+    profile: str = "paper-budget",
 ) -> dict:
-    """The whole experiment -> a dict (also what ``--json`` prints; the tables are formatted from it)."""
+    """The whole experiment -> a dict (also what ``--json`` prints; the tables are formatted from it).
+
+    profile: the rig's error sources (rig/errors.py); robot_error_mm / _deg replace its robot noise."""
     t0 = time.perf_counter()
     truth = published_calibration()
     nominal = designed_geometry()
-    rig = RigModel(
-        truth,
-        noise_mm=noise_mm,
-        robot_error_mm=robot_error_mm,
-        robot_error_rad=math.radians(robot_error_deg),
-        seed=seed,
-    )
+    errors = rig_errors(profile, robot_error_mm, robot_error_deg)
+    rig = RigModel(truth, noise_mm=noise_mm, errors=errors, seed=seed)
     plan = calibration_plan(seed, rotation_per=rotation_per)
     lengths = rig.measured_raw_lengths_mm(plan.poses)
     reported = rig.robot_measured_pose(plan.poses)
     result = calibrate(lengths, reported, nominal, name=f"reproduce-paper-seed{seed}")
 
-    out = _setup(seed, noise_mm, robot_error_mm, robot_error_deg, rotation_per, rig, plan, result)
+    out = _setup(seed, noise_mm, errors.robot_noise_mm, errors.robot_noise_deg, rotation_per, rig, plan, result)
+    out["simulation"]["profile"] = profile
+    out["simulation"]["profile_description"] = PROFILE_DESCRIPTIONS[profile]
+    out["simulation"]["errors"] = errors.to_dict()
     for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
         out[label] = _accuracy_section(rig, geometry, tare)
+    out["paper_differences"] = paper_differences(out)
+    out["models"] = _models_section(rig, lengths, reported, nominal, result.geometry, seed)
     out["regions"] = _regions(truth)
     out["parameters"] = _parameters(result, truth)
     out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
@@ -254,6 +281,137 @@ def _accuracy_section(rig: RigModel, geometry: Geometry, tare: bool) -> dict:
         }
         section["tare"] = facts["tare"]
     return section
+
+
+EDGE_SHELLS = tuple(float(r) for r in range(1, 16))  # out to the workspace edge (15 mm, 15 deg)
+
+
+def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_geometry: Geometry, seed: int) -> dict:
+    """The paper's model against the extended one (calibration/models.py) on the same rig and plan: held-out
+    selection on the plan, then both fitted on all of it and scored, calibrated (no tare), on shells 1..15 mm and
+    1..15 deg (the rig's next noise draws: the paper model's numbers differ from its Table 3 / 4 columns by that
+    noise only). The paper's own columns above stay the paper model's."""
+    from .models import fit_model, select_model
+
+    sel = select_model(lengths, reported, nominal, seed=seed)
+    scale_fit = fit_model("paper+scale", lengths, reported, nominal)
+    geometries = {"paper": paper_geometry, "paper+scale": scale_fit.geometry}
+    shells: dict = {}
+    for name, geometry in geometries.items():
+        shells[name] = {}
+        for test in (translation_test_set(EDGE_SHELLS), rotation_test_set(EDGE_SHELLS)):
+            table, facts = _evaluate(rig, test, geometry, tare=False)
+            shells[name][test.kind] = {
+                "epsilon_mm": [r.epsilon_mm for r in table.rows],
+                "dt_mm": [r.dt_mm for r in table.rows],
+                "dtheta_deg": [r.dtheta_deg for r in table.rows],
+                "n_excluded": [r.n_excluded for r in table.rows],
+            }
+    ratio = {
+        kind: [
+            b / a if a > 0 else math.nan
+            for a, b in zip(shells["paper"][kind]["epsilon_mm"], shells["paper+scale"][kind]["epsilon_mm"], strict=True)
+        ]
+        for kind in ("translation", "rotation")
+    }
+    sel_d = sel.to_dict()
+    return {
+        "selection": {
+            "chosen": sel_d["chosen"],
+            "reason": sel_d["reason"],
+            "heldout_rms_mm": {k: v["heldout_rms_mm"] for k, v in sel_d["models"].items()},
+        },
+        "length_scale": scale_fit.length_scale.tolist(),
+        "length_scale_std_errors": scale_fit.std_errors[:, 7].tolist(),
+        "shells": list(EDGE_SHELLS),
+        "calibrated": shells,
+        "epsilon_ratio_extended_over_paper": ratio,
+    }
+
+
+def _models_lines(m: dict | None) -> list[str]:
+    if not m:
+        return []
+    sel = m["selection"]
+    L = [
+        "Calibration models on this rig (calibrated, no tare; eps per shell out to the workspace edge, 1..15 mm and "
+        "1..15 deg): the paper's 7 per leg against paper+scale (a length scale per leg; calibration/models.py)",
+        textwrap.fill(
+            f"  held-out selection on the plan: {sel['reason']}. Recovered scales k = "
+            f"{np.round(m['length_scale'], 4).tolist()} (SE {np.round(m['length_scale_std_errors'], 4).tolist()}).",
+            width=118,
+            subsequent_indent="    ",
+        ),
+    ]
+    paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
+    for kind, unit in (("translation", "mm"), ("rotation", "deg")):
+        L.append(f"  {kind} ({unit}) " + " ".join(f"{r:>6g}" for r in m["shells"]))
+        for name in ("paper", "paper+scale"):
+            v = m["calibrated"][name][kind]["epsilon_mm"]
+            L.append(f"  {name:>11} eps " + " ".join(f"{x:6.3f}" for x in v))
+        L.append(f"  {'ratio':>11}     " + " ".join(f"{x:6.2f}" for x in m["epsilon_ratio_extended_over_paper"][kind]))
+        L.append(f"  {'paper, printed':>15} " + " ".join(f"{x:6.2f}" for x in paper[kind]))
+    return L
+
+
+DIFFERENCE_TARGETS = {"dt_mm": 0.05, "dtheta_deg": 0.02}  # RMS over the 20 shells of |ours - paper|
+
+
+def paper_differences(out: dict) -> dict:
+    """ours - paper per shell for dt and dtheta, uncalibrated and calibrated, of both tables; the RMS over each
+    table's 10 shells and over the 20 shells of both, beside the targets. A shell with no converged pose is nan
+    (and so is every RMS it enters): never scored as a match."""
+    paper = {"translation": PAPER_TABLE3, "rotation": PAPER_TABLE4}
+    cols = {"dt_mm": 0, "dtheta_deg": 1}
+    per_shell: dict = {}
+    for label, offset in (("uncalibrated", 0), ("calibrated", 3)):
+        per_shell[label] = {}
+        for kind in ("translation", "rotation"):
+            rows = out[label][kind]["rows"]
+            per_shell[label][kind] = {
+                c: [float(r[c]) - float(paper[kind][k, offset + j]) for k, r in enumerate(rows)]
+                for c, j in cols.items()
+            }
+    rms_both = {
+        label: {
+            c: float(np.sqrt(np.mean(np.square(per_shell[label]["translation"][c] + per_shell[label]["rotation"][c]))))
+            for c in cols
+        }
+        for label in per_shell
+    }
+    rms_table = {
+        label: {kind: {c: float(np.sqrt(np.mean(np.square(v[c])))) for c in cols} for kind, v in per.items()}
+        for label, per in per_shell.items()
+    }
+    meets = {label: {c: bool(v[c] <= DIFFERENCE_TARGETS[c]) for c in cols} for label, v in rms_both.items()}
+    return {
+        "per_shell": per_shell,
+        "rms_per_table": rms_table,
+        "rms_20_shells": rms_both,
+        "targets": DIFFERENCE_TARGETS,
+        "meets_targets": meets,
+    }
+
+
+def _difference_lines(d: dict | None) -> list[str]:
+    """The shell-by-shell differences from the paper, one line per column, and their RMS against the targets."""
+    if not d:
+        return []
+    L = ["Differences from the paper, ours - paper per shell (r = 1 .. 10), and the RMS over the 20 shells of both "
+         "tables (target: dt <= 0.05 mm, dth <= 0.02 deg)"]
+    for kind, tab in (("translation", "Table 3"), ("rotation", "Table 4")):
+        for label in ("uncalibrated", "calibrated"):
+            for c, name in (("dt_mm", "dt (mm) "), ("dtheta_deg", "dth (deg)")):
+                v = d["per_shell"][label][kind][c]
+                rms_t = d["rms_per_table"][label][kind][c]
+                L.append(f"  {tab} {label:<12} {name} " + " ".join(f"{x:+6.3f}" for x in v) + f" | RMS {rms_t:.3f}")
+    for label in ("uncalibrated", "calibrated"):
+        parts = []
+        for c, unit in (("dt_mm", "mm"), ("dtheta_deg", "deg")):
+            v, ok = d["rms_20_shells"][label][c], d["meets_targets"][label][c]
+            parts.append(f"{c.split('_')[0]} {v:.3f} {unit} ({'meets' if ok else 'misses'} {d['targets'][c]:g})")
+        L.append(f"  RMS over the 20 shells, {label}: " + ", ".join(parts))
+    return L
 
 
 def _regions(truth: Geometry) -> dict:
@@ -420,11 +578,21 @@ def format_report(out: dict) -> str:
         PAPER_TABLE4,
     )
     L.append("")
+    L += _difference_lines(out.get("paper_differences"))
+    L.append("")
+    L += _models_lines(out.get("models"))
+    L.append("")
     L += _regions_lines(out.get("regions"))
+    sim = out["simulation"]
+    if sim.get("profile", "ideal") == "ideal":
+        rig_note = ("The simulated rig (profile ideal) has only quantization and robot noise, so the calibrated "
+                    "errors fall below the paper's measured ones.")
+    else:
+        rig_note = (f"The simulated rig is profile {sim['profile']}: {sim['profile_description']}; its values are "
+                    "a hypothesis fitted to the paper's numbers, not a measurement of a rig.")
     L.append(
         "Notes: dt = ||t_e|| - ||t_r||, dth = ||log R_e|| - ||log R_r|| (the paper's magnitude differences); "
-        "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. The simulated rig has only quantization "
-        "and robot error, so the calibrated errors fall below the paper's measured ones."
+        "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. " + rig_note
     )
     L.append(f"Done in {out['elapsed_s']:.2f} s.")
     return "\n".join(L)
@@ -437,9 +605,20 @@ def _setup_lines(out: dict) -> list[str]:
     L.append(f"stringpose reproduce-paper (seed {out['seed']})")
     L.append(
         f"Simulated rig: truth = {sim['truth']}; nominal = {sim['nominal']}; encoders quantized at "
-        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot error "
+        f"{sim['counts_per_mm']:g} counts/mm, length noise {sim['length_noise_mm']:g} mm; robot noise "
         f"{sim['robot_error_mm_rms']:g} mm / {sim['robot_error_deg_rms']:g} deg RMS."
     )
+    if "errors" in sim:
+        e = sim["errors"]
+        text = (
+            f"Error profile {sim['profile']} ({sim['profile_description']}): encoder scale errors "
+            f"{[round(100 * v, 2) for v in e['encoder_scale_error']]} %, exit guide radius "
+            f"{e['exit_guide_radius_mm']:g} mm, TCP offset {e['tcp_offset_mm']} mm, robot scale errors "
+            f"{100 * e['robot_translation_scale_error']:.2f} % (translation) / "
+            f"{100 * e['robot_rotation_scale_error']:.2f} % (rotation), registration error "
+            f"{e['registration_error_mm']} mm / {e['registration_error_deg']} deg."
+        )
+        L += textwrap.wrap(text, width=118)
     L.append(
         f"Calibration plan: {plan['lattice_points']} lattice points x {plan['passes']} passes = {plan['n_poses']} "
         f"poses (the paper reports {plan['paper_reported_n_poses']}: a 5 mm lattice in the closed 15 mm ball "
@@ -498,6 +677,7 @@ def main(args: argparse.Namespace) -> int:
         robot_error_mm=args.robot_error_mm,
         robot_error_deg=args.robot_error_deg,
         rotation_per=args.rotation_per,
+        profile=args.profile,
     )
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
@@ -506,4 +686,14 @@ def main(args: argparse.Namespace) -> int:
     return 0 if out["calibration"]["converged"] else 1
 
 
-__all__ = ["run", "format_report", "configure", "main", "PAPER_TABLE3", "PAPER_TABLE4", "N_LEGS"]
+__all__ = [
+    "run",
+    "format_report",
+    "configure",
+    "main",
+    "paper_differences",
+    "rig_errors",
+    "PAPER_TABLE3",
+    "PAPER_TABLE4",
+    "N_LEGS",
+]
