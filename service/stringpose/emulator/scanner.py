@@ -1,0 +1,146 @@
+"""An emulated PET scanner with its own clock: the far end of both sync wirings.
+
+* Its clock: ``scanner_s = offset_s + (1 + drift_ppm 1e-6) * board_s`` (list-mode time, 0 at the start of its
+  acquisition; the emulator's board clock is the reference). Before 0 and after ``duration_s`` it is not
+  acquiring and records nothing.
+* Sync out: :meth:`EmulatedScanner.gate_edge` is called for every edge of the board output wired to its gating
+  input; a rising edge becomes a gating tag (scanner time + jitter), unless lost (``tag_loss``). ``extra_tag_hz``
+  adds spurious tags (noise on the gating line).
+* Sync in: the scanner drives its own pseudo-random TTL (a :class:`~stringpose.sync.code.SyncCode` on its clock)
+  into a board digital input; :meth:`EmulatedScanner.ttl_level` is the level at a board time, and
+  :meth:`ttl_rising_scanner_ms` the scanner's own record of the edges it drove.
+
+:func:`simulate_sync_out` runs the sync-out chain with a simulated clock (no processes): 1 kHz block reads with
+pacer jitter, the core's schedule rule, the write latency, the scanner -- what a 10-minute recording would hold,
+in a second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..sync.code import BOARD_TICKS_PER_S, SyncCode
+from ..sync.edges import SyncOutSchedule
+
+
+@dataclass
+class ScannerModel:
+    offset_s: float = -7.25  # scanner time at board time 0 (negative: its list mode started after the board)
+    drift_ppm: float = 100.0
+    tag_loss: float = 0.02
+    tag_jitter_us: float = 20.0  # the scanner's time stamping of a gating tag (list-mode resolution)
+    extra_tag_hz: float = 0.0
+    duration_s: float = 1e9  # the acquisition's length on its clock
+    seed: int = 1
+    ttl_code: SyncCode = field(default_factory=lambda: SyncCode(seed=4242))
+
+    def scanner_s(self, board_s):
+        return self.offset_s + (1.0 + self.drift_ppm * 1e-6) * np.asarray(board_s, dtype=np.float64)
+
+    def board_s(self, scanner_s):
+        return (np.asarray(scanner_s, dtype=np.float64) - self.offset_s) / (1.0 + self.drift_ppm * 1e-6)
+
+
+class EmulatedScanner:
+    def __init__(self, model: ScannerModel | None = None) -> None:
+        self.model = model or ScannerModel()
+        self._rng = np.random.default_rng(self.model.seed)
+        self.tags_s: list[float] = []
+        self.edges_seen = 0
+        self.lost = 0
+        self._ttl_rises: np.ndarray | None = None
+
+    def acquiring(self, scanner_s: float) -> bool:
+        return 0.0 <= scanner_s <= self.model.duration_s
+
+    def gate_edge(self, board_s: float, level: bool) -> None:
+        """An edge on the gating input at board time ``board_s``."""
+        if not level:
+            return
+        t = float(self.model.scanner_s(board_s))
+        if not self.acquiring(t):
+            return
+        self.edges_seen += 1
+        if self._rng.random() < self.model.tag_loss:
+            self.lost += 1
+            return
+        self.tags_s.append(t + self._rng.normal(0.0, self.model.tag_jitter_us * 1e-6))
+
+    def tags_ms(self, until_scanner_s: float | None = None) -> np.ndarray:
+        """The gating tags in list-mode ms (sorted), with the spurious ones."""
+        tags = np.asarray(self.tags_s, dtype=np.float64)
+        if self.model.extra_tag_hz > 0 and len(tags):
+            hi = until_scanner_s if until_scanner_s is not None else float(tags.max())
+            n = self._rng.poisson(self.model.extra_tag_hz * hi)
+            tags = np.concatenate((tags, self._rng.uniform(0.0, hi, n)))
+        return np.sort(tags) * 1e3
+
+    # -- sync in: the TTL the scanner drives
+    def _rises(self, until_scanner_s: float) -> np.ndarray:
+        if self._ttl_rises is None or (len(self._ttl_rises) and self._ttl_rises[-1] < until_scanner_s):
+            ticks = self.model.ttl_code.rising_ticks(int((until_scanner_s + 10.0) * BOARD_TICKS_PER_S))
+            self._ttl_rises = ticks / BOARD_TICKS_PER_S  # the code's "ticks" counted on the scanner's clock
+        return self._ttl_rises
+
+    def ttl_level(self, board_s: float) -> bool:
+        t = float(self.model.scanner_s(board_s))
+        if not self.acquiring(t):
+            return False
+        r = self._rises(t)
+        i = int(np.searchsorted(r, t, side="right")) - 1
+        return i >= 0 and t < r[i] + self.model.ttl_code.pulse_ms * 1e-3
+
+    def ttl_rising_scanner_ms(self, until_scanner_s: float) -> np.ndarray:
+        r = self._rises(until_scanner_s)
+        return r[(r >= 0) & (r <= min(until_scanner_s, self.model.duration_s))] * 1e3
+
+
+def write_tags_csv(path: str | Path, tags_ms) -> Path:
+    """The scanner's tags as stringpose sync reads them: a ``t_ms`` header, one list-mode ms per line."""
+    path = Path(path)
+    with open(path, "w") as f:
+        f.write("t_ms\n")
+        for t in np.asarray(tags_ms, dtype=np.float64):
+            f.write(f"{t:.4f}\n")
+    return path
+
+
+@dataclass
+class SimulatedRun:
+    seq: np.ndarray
+    board_ticks: np.ndarray
+    ok: np.ndarray
+    tags_ms: np.ndarray
+    scanner: EmulatedScanner
+    edges_written: int
+
+
+def simulate_sync_out(duration_s: float, model: ScannerModel, code: SyncCode, *, rate_hz: float = 1000.0,
+                      jitter_us: float = 30.0, write_latency_us: tuple[float, float] = (60.0, 20.0),
+                      read_failure: float = 0.0, seed: int = 0) -> SimulatedRun:
+    """The sync-out chain on a simulated clock: block reads at ``rate_hz`` (each ``jitter_us`` late at random),
+    the core's schedule (:class:`SyncOutSchedule`) after each read, the write reaching the board a normal
+    ``write_latency_us`` (mean, sd) later, the scanner seeing the edges. Returns the samples' seq / board_ticks /
+    ok (what a recording holds) and the scanner's tags."""
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * rate_hz)
+    period = BOARD_TICKS_PER_S / rate_hz
+    late = np.abs(rng.normal(0.0, jitter_us, n)) * 1e-6 * BOARD_TICKS_PER_S
+    bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
+    ok = rng.random(n) >= read_failure
+    scanner = EmulatedScanner(model)
+    sched = SyncOutSchedule(code)
+    written = 0
+    lat_mean, lat_sd = write_latency_us
+    for k in np.nonzero(ok)[0]:
+        level = sched.on_block(int(bt[k]))
+        if level is None:
+            continue
+        written += 1
+        t_write = bt[k] / BOARD_TICKS_PER_S + max(5.0, rng.normal(lat_mean, lat_sd)) * 1e-6
+        scanner.gate_edge(t_write, level)
+    until = float(model.scanner_s(bt[-1] / BOARD_TICKS_PER_S))
+    return SimulatedRun(np.arange(1, n + 1), bt, ok, scanner.tags_ms(until), scanner, written)

@@ -1,0 +1,197 @@
+"""Matching the scanner's tags to the board's edges, and the robust offset + drift fit.
+
+``scanner_s ~= offset_s + scale * (board_s - ref_board_s)`` where ``scale = 1 + drift`` (the scanner's clock
+runs ``drift`` faster than the board's). Both inputs are event times in seconds, each on its own clock:
+
+* sync out: the board's times of the code's rising edges (:mod:`.edges`), the scanner's gating tags;
+* sync in: the board's times of the TTL edges seen on a digital input, the scanner's record of driving them.
+
+Steps (:func:`match_edges`):
+
+1. coarse offset: every tag of the first few seconds against every edge votes for ``tag - edge`` in 1 ms bins;
+   the code's random gaps make one offset collect (nearly) every vote. Too few votes, or a second offset
+   nearly as strong (a periodic signal, the wrong code), is :class:`SyncError` -- nothing is guessed.
+2. growing window: each tag is paired with the nearest edge under the current fit if within ``tol_s``; a least
+   squares fit of offset and drift on the pairs, outliers (beyond 4 robust sigmas) dropped, refit; the window
+   doubles until it covers every tag. Lost tags simply have no pair; extra tags find no edge within tolerance;
+   an edge is used at most once.
+3. checks: enough pairs, enough of the tags inside the edges' span paired, the drift within ``max_drift_ppm``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+class SyncError(ValueError):
+    """The code could not be matched (nothing is written then)."""
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    offset_s: float  # scanner time at ref_board_s
+    scale: float  # d(scanner)/d(board) = 1 + drift
+    ref_board_s: float  # the board time the offset refers to (the mean of the paired edges)
+    n_edges: int
+    n_tags: int
+    n_matched: int
+    n_extra_tags: int  # tags inside the edges' span with no edge
+    n_missing_tags: int  # edges inside the tags' span with no tag
+    residual_p50_us: float
+    residual_p99_us: float
+    residual_max_us: float
+    residual_rms_us: float
+    coarse_votes: int
+    coarse_runner_up_votes: int
+
+    @property
+    def drift_ppm(self) -> float:
+        return (self.scale - 1.0) * 1e6
+
+    def to_scanner_s(self, board_s):
+        return self.offset_s + self.scale * (np.asarray(board_s, dtype=np.float64) - self.ref_board_s)
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["drift_ppm"] = self.drift_ppm
+        return d
+
+
+def _coarse_offset(edges: np.ndarray, tags_w: np.ndarray, bin_s: float, exclude_bins: int) -> tuple[float, int, int]:
+    """(offset_s, votes of the best offset, votes of the best offset elsewhere) from tags_w against all edges."""
+    lo = tags_w[0] - edges[-1]
+    n_bins = int((tags_w[-1] - edges[0] - lo) / bin_s) + 3
+    counts = np.zeros(n_bins, dtype=np.int64)
+    for i in range(0, len(tags_w), 64):
+        d = (tags_w[i:i + 64, None] - edges[None, :]).ravel()
+        counts += np.bincount(((d - lo) / bin_s).astype(np.int64), minlength=n_bins)[:n_bins]
+    score = counts.copy()
+    score[1:] += counts[:-1]
+    score[:-1] += counts[1:]
+    best = int(np.argmax(score))
+    masked = score.copy()
+    masked[max(0, best - exclude_bins):best + exclude_bins + 1] = 0
+    runner_up = int(masked.max()) if len(masked) else 0
+    # the centre of mass of the three bins
+    sl = slice(max(0, best - 1), best + 2)
+    w = counts[sl].astype(np.float64)
+    centres = lo + (np.arange(sl.start, sl.start + len(w)) + 0.5) * bin_s
+    return float((w * centres).sum() / max(w.sum(), 1.0)), int(score[best]), runner_up
+
+
+def _pairs(edges: np.ndarray, tags: np.ndarray, a: float, b: float, ref: float, tol_s: float):
+    """Indices (tag, edge) of the tags within tol_s of an edge under the fit (each edge at most once)."""
+    pred = ref + (tags - a) / b  # the board time of each tag
+    j = np.clip(np.searchsorted(edges, pred), 1, len(edges) - 1)
+    left = edges[j - 1]
+    right = edges[j]
+    j = np.where(np.abs(pred - left) <= np.abs(right - pred), j - 1, j)
+    res = tags - (a + b * (edges[j] - ref))
+    ok = np.abs(res) <= tol_s
+    ti = np.nonzero(ok)[0]
+    ej = j[ok]
+    # an edge claimed twice: keep the closer tag
+    if len(ej) and len(np.unique(ej)) < len(ej):
+        order = np.lexsort((np.abs(res[ok]), ej))
+        keep = np.ones(len(order), bool)
+        keep[1:] = ej[order][1:] != ej[order][:-1]
+        sel = np.sort(order[keep])
+        ti, ej = ti[sel], ej[sel]
+    return ti, ej
+
+
+def _fit(x: np.ndarray, y: np.ndarray, fix_scale: bool) -> tuple[float, float, float]:
+    """Least squares y = a + b (x - ref), ref = mean(x) -> (a, b, ref)."""
+    ref = float(x.mean())
+    xc = x - ref
+    a = float(y.mean())
+    if fix_scale or len(x) < 3 or float(np.ptp(x)) <= 0:
+        return a, 1.0, ref
+    b = float((xc * (y - a)).sum() / (xc * xc).sum())
+    return a, b, ref
+
+
+def _robust_fit(x, y, fix_scale: bool, floor_s: float):
+    a, b, ref = _fit(x, y, fix_scale)
+    keep = np.ones(len(x), bool)
+    for _ in range(3):
+        r = y - (a + b * (x - ref))
+        sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        new_keep = np.abs(r) <= max(4 * sigma, floor_s)
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+        a, b, ref = _fit(x[keep], y[keep], fix_scale)
+    return a, b, ref, keep
+
+
+def match_edges(edges_s, tags_s, *, max_drift_ppm: float = 500.0, tol_s: float | None = None,
+                min_matched: int = 20, min_fraction: float = 0.5, bin_s: float = 1e-3,
+                coarse_window_s: float | None = None) -> MatchResult:
+    """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
+    code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
+    between edges, at most 5 ms)."""
+    edges = np.sort(np.asarray(edges_s, dtype=np.float64))
+    tags = np.sort(np.asarray(tags_s, dtype=np.float64))
+    if len(edges) < min_matched:
+        raise SyncError(f"only {len(edges)} board edges (at least {min_matched} needed): was the sync output "
+                        "driven (core.sync_out.enabled) or the sync input wired?")
+    if len(tags) < min_matched:
+        raise SyncError(f"only {len(tags)} scanner tags (at least {min_matched} needed): is the gating input "
+                        "wired and were its tags exported from list mode?")
+    min_gap = float(np.diff(edges).min())
+    if tol_s is None:
+        tol_s = min(5e-3, min_gap / 4)
+    drift = max_drift_ppm * 1e-6
+    if coarse_window_s is None:  # drift within the window stays below one bin
+        coarse_window_s = float(np.clip(2 * bin_s / max(drift, 1e-9), 4.0, 20.0))
+    tags_w = tags[tags <= tags[0] + coarse_window_s]
+    if len(tags_w) < min_matched:
+        tags_w = tags[:min_matched]
+    a, votes, runner_up = _coarse_offset(edges, tags_w, bin_s, int(np.ceil(2 * tol_s / bin_s)) + 2)
+    if votes < max(min_matched // 2, 0.3 * len(tags_w)):
+        raise SyncError(f"the code was not found: the best offset pairs only {votes} of the first {len(tags_w)} "
+                        "tags with an edge (wrong code seed, wrong input, or tags from another acquisition)")
+    if runner_up >= 0.6 * votes:
+        raise SyncError(f"the code matches at two offsets ({votes} and {runner_up} of {len(tags_w)} tags): a "
+                        "periodic signal cannot be matched without a coarse offset; use the pseudo-random code")
+    b, ref = 1.0, 0.0
+    t0 = tags[0]
+    span = coarse_window_s
+    floor_s = min(tol_s, 200e-6)
+    while True:
+        sel = tags[tags <= t0 + span]
+        ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
+        if len(ti) < 3:
+            raise SyncError(f"the match was lost after {span:.1f} s of tags")
+        a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
+        if span >= tags[-1] - t0:
+            break
+        span *= 2
+    ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
+    a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
+    ti, ej = ti[keep], ej[keep]
+    if abs(b - 1.0) > drift:
+        raise SyncError(f"the fitted drift {1e6 * (b - 1):.1f} ppm exceeds max_drift_ppm {max_drift_ppm}: not a "
+                        "match (or raise the limit)")
+    res = tags[ti] - (a + b * (edges[ej] - ref))
+    pred = ref + (tags - a) / b
+    in_span = int(((pred >= edges[0] - tol_s) & (pred <= edges[-1] + tol_s)).sum())
+    tag_lo, tag_hi = a + b * (edges[0] - ref), a + b * (edges[-1] - ref)
+    edges_pred = a + b * (edges - ref)
+    edges_in_tags = int(((edges_pred >= max(tags[0], tag_lo) - tol_s) & (edges_pred <= min(tags[-1], tag_hi) + tol_s)
+                         ).sum())
+    n = len(ti)
+    if n < min_matched or n < min_fraction * in_span:
+        raise SyncError(f"only {n} of {in_span} tags inside the recording's span paired with an edge "
+                        f"(at least {max(min_matched, int(np.ceil(min_fraction * in_span)))} needed)")
+    absr = np.sort(np.abs(res))
+    return MatchResult(
+        offset_s=a, scale=b, ref_board_s=ref, n_edges=len(edges), n_tags=len(tags), n_matched=n,
+        n_extra_tags=in_span - n, n_missing_tags=max(0, edges_in_tags - n),
+        residual_p50_us=float(np.percentile(absr, 50) * 1e6), residual_p99_us=float(np.percentile(absr, 99) * 1e6),
+        residual_max_us=float(absr[-1] * 1e6), residual_rms_us=float(np.sqrt(np.mean(res * res)) * 1e6),
+        coarse_votes=votes, coarse_runner_up_votes=runner_up,
+    )
