@@ -1,0 +1,98 @@
+"""``--to castor``: CASToR's involuntary (rigid) patient motion, three files beside ``OUT``:
+
+* ``OUT.dyn`` -- the dynamic file for ``-im``: one time frame spanning the export, ``nb_motion_triggers`` and
+  ``timestamp_motion_triggers``. CASToR reads the trigger times into unsigned 32-bit integers and only then
+  multiplies them by 1000 (ms): a fraction of a second is cut off. So triggers sit on whole seconds of the
+  list-mode clock, the first at 0 s (CASToR requires it: the reference). Each trigger's transform is the mean
+  pose over its second; a trigger is written only when that mean moved more than the frame thresholds from the
+  last trigger written (a still head gives one trigger).
+* ``OUT.rigid.txt`` -- one line per trigger: ``tx,ty,tz,rx,ry,rz`` -- translations in mm, rotations in degrees
+  about x, y, z of the motion M (the head at the trigger relative to the reference, scanner coordinates, see
+  export/transforms.py), with M's rotation = Rz(rz) Ry(ry) Rx(rx) (``Rotation_convention: ZYX``) applied before
+  the translation (``Transformation_mode: rotation_then_translation``). The first line is the reference: zeros.
+* ``OUT.deformation.conf`` -- the rigid deformation's configuration naming the parameters file with
+  ``Rotation_convention`` and ``Transformation_mode`` set explicitly (their defaults differ between CASToR's help
+  text and its code). Check the key names against ``castor-recon -help-motion`` of your version.
+
+Seconds without a valid sample (a gap) repeat the last trigger's transform; the report lists the gaps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .frames import Frame
+from .options import (
+    AtomicFile,
+    ExportError,
+    ExportOptions,
+    ExportReport,
+    check_out,
+    frames_of,
+    gap_dicts,
+    prepare,
+    report,
+)
+from .transforms import euler_zyx_deg, invert
+
+
+def _per_second(frames: list[Frame]) -> list[tuple[int, np.ndarray]]:
+    """(whole second, mean T over the frames' samples within it) for every second holding valid samples."""
+    acc: dict[int, list[tuple[float, np.ndarray]]] = {}
+    for f in frames:
+        s = int(np.floor(f.start_ms / 1000.0))
+        acc.setdefault(s, []).append((f.n_samples, f.T))
+    out = []
+    for s in sorted(acc):
+        w = np.array([a for a, _ in acc[s]], dtype=np.float64)
+        Ts = np.stack([T for _, T in acc[s]])
+        Tm = np.eye(4)
+        Tm[:3, 3] = (w[:, None] * Ts[:, :3, 3]).sum(axis=0) / w.sum()
+        u, _, vt = np.linalg.svd((w[:, None, None] * Ts[:, :3, :3]).sum(axis=0))
+        Tm[:3, :3] = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
+        out.append((s, Tm))
+    return out
+
+
+def write(recording: str | Path, out: str | Path, options: ExportOptions) -> ExportReport:
+    out = Path(out)
+    paths = [check_out(out.with_name(out.name + ext), options) for ext in (".dyn", ".rigid.txt", ".deformation.conf")]
+    p = prepare(recording, options)
+    frames, gaps = frames_of(p, options)
+    seconds = [(s, T) for s, T in _per_second(frames) if s >= 0]
+    before = sum(1 for f in frames if f.start_ms < 0)
+    if not seconds:
+        raise ExportError("no valid sample at or after the scanner's time 0: nothing for CASToR")
+    ref = seconds[0][1]
+    triggers = [(0, np.eye(4))]
+    last = np.eye(4)
+    for s, T in seconds[1:]:
+        M = T @ invert(ref)
+        d = M @ invert(last)
+        ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+        if np.linalg.norm(d[:3, 3]) > options.max_mm or ang > options.max_deg:
+            triggers.append((s, M))
+            last = M
+    end_s = int(np.ceil(max(f.stop_ms for f in frames) / 1000.0))
+    dyn, rigid, conf = paths
+    with AtomicFile(dyn) as f:
+        f.write("# CASToR dynamic file for -im (involuntary patient motion), written by stringpose export\n")
+        f.write("nb_frames: 1\n")
+        f.write("time_start_frame: 0\n")
+        f.write(f"duration_frame: {max(end_s, 1)}\n")
+        f.write(f"nb_motion_triggers: {len(triggers)}\n")
+        f.write("timestamp_motion_triggers: " + ",".join(str(s) for s, _ in triggers) + "\n")
+    with AtomicFile(rigid) as f:
+        for _, M in triggers:
+            t = M[:3, 3]
+            az, ay, ax = euler_zyx_deg(M)
+            f.write(f"{t[0]:.6f},{t[1]:.6f},{t[2]:.6f},{ax:.6f},{ay:.6f},{az:.6f}\n")
+    with AtomicFile(conf) as f:
+        f.write("# CASToR rigid deformation, written by stringpose export\n")
+        f.write(f"Transformation_parameters_file: {rigid.name}\n")
+        f.write("Rotation_convention: ZYX\n")
+        f.write("Transformation_mode: rotation_then_translation\n")
+    return report("castor", list(paths), p, options, frames=len(triggers), gaps=gap_dicts(gaps),
+                  before_acquisition=before)

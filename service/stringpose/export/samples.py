@@ -1,0 +1,192 @@
+"""A recording read for export: every intact sample, in seq order, as arrays -- and what was not intact.
+
+The recording's own reader (``stringpose_client.recording.Recording``) stops at the first damaged frame. Export
+reads on past it: a frame whose length or CRC is wrong is skipped up to the next frame that checks out (its
+length, type byte and CRC), and the skipped byte range is reported. A torn end (a crash mid-write) is reported
+as ``truncated_bytes``. Samples that do not decode are counted; a seq seen twice is kept once (counted).
+"""
+
+from __future__ import annotations
+
+import mmap
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+from stringpose_client.messages import DecodeError, decode_pose
+from stringpose_client.recording_format import (
+    FORMAT,
+    MAGIC,
+    MAX_FRAME_BYTES,
+    T_DROPS,
+    T_HEADER,
+    T_LOST,
+    T_RECOVERED,
+    T_SAMPLE,
+    T_TRAILER,
+    RecordingError,
+)
+
+_HEAD = struct.Struct(">II")
+_KINDS = {T_HEADER[0], T_SAMPLE[0], T_RECOVERED[0], T_DROPS[0], T_LOST[0], T_TRAILER[0]}
+_RESYNC_MAX_FRAME = 1 << 16  # a frame found by resync must be smaller than this (samples are ~300 bytes)
+
+
+@dataclass
+class ReadReport:
+    """What reading the recording found besides the samples."""
+
+    path: str
+    frames: int = 0
+    samples: int = 0
+    valid: int = 0
+    recovered: int = 0
+    decode_errors: int = 0
+    duplicate_seqs: int = 0
+    damaged: list[tuple[int, int]] = field(default_factory=list)  # [start, end) byte ranges skipped
+    truncated_bytes: int = 0
+    complete: bool = False  # a trailer was read
+    lost_upstream: int = 0
+    dropped_by_recorder: int = 0
+
+    @property
+    def intact(self) -> bool:
+        return not self.damaged and not self.truncated_bytes and not self.decode_errors
+
+    def problems(self) -> list[str]:
+        out = [f"bytes {a}..{b} damaged: skipped (samples in them are missing)" for a, b in self.damaged]
+        if self.truncated_bytes:
+            out.append(f"the last {self.truncated_bytes} bytes are a torn frame (the recorder was cut off)")
+        if self.decode_errors:
+            out.append(f"{self.decode_errors} sample frames did not decode: left out")
+        if not self.complete:
+            out.append("no trailer: the recording was not closed cleanly")
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["damaged"] = [list(r) for r in self.damaged]
+        d["problems"] = self.problems()
+        return d
+
+
+@dataclass
+class Samples:
+    """Columns, one row per sample, sorted by seq."""
+
+    header: dict[str, Any]
+    seq: np.ndarray
+    t_ns: np.ndarray
+    t_mono_ns: np.ndarray
+    board_ticks: np.ndarray
+    rx_t_ns: np.ndarray
+    rx_mono_ns: np.ndarray
+    pos_mm: np.ndarray  # (n, 3), helmet in ring
+    quat_wxyz: np.ndarray  # (n, 4)
+    euler_zyx_rad: np.ndarray  # (n, 3)
+    residual_mm: np.ndarray
+    valid: np.ndarray
+    flags: np.ndarray
+    recovered: np.ndarray
+    calibration: list[str]
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+
+def _valid_frame_at(buf, off: int, size: int, max_n: int) -> int:
+    """The frame's total length if a frame that checks out starts at ``off``, else 0."""
+    if off + 9 > size:
+        return 0
+    n, crc = _HEAD.unpack_from(buf, off)
+    if n == 0 or n > max_n or off + 8 + n > size or buf[off + 8] not in _KINDS:
+        return 0
+    return 8 + n if zlib.crc32(buf[off + 8:off + 8 + n]) == crc else 0
+
+
+def _frames(buf, size: int, rep: ReadReport):
+    off = len(MAGIC)
+    while off < size:
+        n = _valid_frame_at(buf, off, size, MAX_FRAME_BYTES)
+        if n:
+            yield buf[off + 8:off + 9], buf[off + 9:off + n]
+            off += n
+            continue
+        nxt = off + 1
+        while nxt < size and not _valid_frame_at(buf, nxt, size, _RESYNC_MAX_FRAME):
+            nxt += 1
+        if nxt >= size:
+            rep.truncated_bytes = size - off
+            return
+        rep.damaged.append((off, nxt))
+        off = nxt
+
+
+def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
+    """Every intact sample of the recording at ``path``; RecordingError if it is no recording at all."""
+    path = Path(path)
+    rep = ReadReport(str(path))
+    rows: dict[int, tuple] = {}
+    header: dict[str, Any] = {}
+    with open(path, "rb") as f:
+        size = f.seek(0, 2)
+        if size < len(MAGIC):
+            raise RecordingError(f"{path} is not a stringpose recording (shorter than its magic bytes)")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            if buf[: len(MAGIC)] != MAGIC:
+                raise RecordingError(f"{path} is not a stringpose recording (bad magic bytes)")
+            for kind, body in _frames(buf, size, rep):
+                rep.frames += 1
+                if kind in (T_SAMPLE, T_RECOVERED):
+                    try:
+                        rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
+                        s = decode_pose(payload)
+                    except (DecodeError, ValueError, TypeError, msgpack.ExtraData):
+                        rep.decode_errors += 1
+                        continue
+                    if s.seq in rows:
+                        rep.duplicate_seqs += 1
+                        continue
+                    rows[s.seq] = (s, int(rx_t), int(rx_mono), kind == T_RECOVERED)
+                elif kind == T_HEADER and not header:
+                    header = msgpack.unpackb(body, raw=False)
+                elif kind == T_TRAILER:
+                    tr = msgpack.unpackb(body, raw=False)
+                    rep.complete = True
+                    rep.lost_upstream = int(tr.get("lost", 0))
+                    rep.dropped_by_recorder = int(tr.get("dropped", 0))
+                elif kind == T_LOST and not rep.complete:
+                    rep.lost_upstream += int(msgpack.unpackb(body, raw=False).get("count", 0))
+                elif kind == T_DROPS and not rep.complete:
+                    rep.dropped_by_recorder = int(msgpack.unpackb(body, raw=False).get("dropped", 0))
+    if header.get("format") != FORMAT:
+        raise RecordingError(f"{path}: no intact header frame (format {header.get('format')!r})")
+    seqs = sorted(rows)
+    n = len(seqs)
+    ss = [rows[k] for k in seqs]
+    arr = np.asarray
+    out = Samples(
+        header=header,
+        seq=arr(seqs, dtype=np.int64),
+        t_ns=arr([r[0].t_ns for r in ss], dtype=np.int64),
+        t_mono_ns=arr([r[0].t_mono_ns for r in ss], dtype=np.int64),
+        board_ticks=arr([r[0].board_ticks for r in ss], dtype=np.int64),
+        rx_t_ns=arr([r[1] for r in ss], dtype=np.int64),
+        rx_mono_ns=arr([r[2] for r in ss], dtype=np.int64),
+        pos_mm=arr([r[0].pos_mm for r in ss], dtype=np.float64).reshape(n, 3),
+        quat_wxyz=arr([r[0].quat_wxyz for r in ss], dtype=np.float64).reshape(n, 4),
+        euler_zyx_rad=arr([r[0].euler_zyx_rad for r in ss], dtype=np.float64).reshape(n, 3),
+        residual_mm=arr([r[0].residual_mm for r in ss], dtype=np.float64),
+        valid=arr([r[0].valid for r in ss], dtype=bool),
+        flags=arr([r[0].flags for r in ss], dtype=np.int64),
+        recovered=arr([r[3] for r in ss], dtype=bool),
+        calibration=[r[0].calibration for r in ss],
+    )
+    rep.samples = n
+    rep.valid = int(out.valid.sum())
+    rep.recovered = int(out.recovered.sum())
+    return out, rep
