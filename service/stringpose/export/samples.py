@@ -17,7 +17,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
-from stringpose_client.messages import DecodeError, decode_pose
+from stringpose_client.messages import WIRE_VERSION, DecodeError
 from stringpose_client.recording_format import (
     FORMAT,
     MAGIC,
@@ -126,6 +126,19 @@ def _frames(buf, size: int, rep: ReadReport):
         off = nxt
 
 
+def _pose_row(payload: bytes) -> tuple:
+    """A pose sample's payload -> (seq, t_ns, t_mono_ns, board_ticks, pos, quat, euler, residual, valid, flags,
+    calibration): the fields ``messages.decode_pose`` checks, without building a PoseSample (600 000 of them)."""
+    m = msgpack.unpackb(payload, raw=False)
+    if not isinstance(m, dict) or m.get("v") != WIRE_VERSION:
+        raise DecodeError("not a v1 pose sample")
+    pos, quat, eul = m["pos_mm"], m["quat_wxyz"], m["euler_zyx_rad"]
+    if len(pos) != 3 or len(quat) != 4 or len(eul) != 3:
+        raise DecodeError("pose sample with wrong vector sizes")
+    return (int(m["seq"]), int(m["t_ns"]), int(m["t_mono_ns"]), int(m["board_ticks"]), pos, quat, eul,
+            float(m["residual_mm"]), bool(m["valid"]), int(m["flags"]), str(m["calibration"]))
+
+
 def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
     """Every intact sample of the recording at ``path``; RecordingError if it is no recording at all."""
     path = Path(path)
@@ -144,14 +157,15 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
                 if kind in (T_SAMPLE, T_RECOVERED):
                     try:
                         rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
-                        s = decode_pose(payload)
-                    except (DecodeError, ValueError, TypeError, msgpack.ExtraData):
+                        row = _pose_row(payload)
+                    except (DecodeError, ValueError, TypeError, KeyError, msgpack.ExtraData, msgpack.FormatError,
+                            msgpack.StackError):
                         rep.decode_errors += 1
                         continue
-                    if s.seq in rows:
+                    if row[0] in rows:
                         rep.duplicate_seqs += 1
                         continue
-                    rows[s.seq] = (s, int(rx_t), int(rx_mono), kind == T_RECOVERED)
+                    rows[row[0]] = (row, int(rx_t), int(rx_mono), kind == T_RECOVERED)
                 elif kind == T_HEADER and not header:
                     header = msgpack.unpackb(body, raw=False)
                 elif kind == T_TRAILER:
@@ -172,19 +186,19 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
     out = Samples(
         header=header,
         seq=arr(seqs, dtype=np.int64),
-        t_ns=arr([r[0].t_ns for r in ss], dtype=np.int64),
-        t_mono_ns=arr([r[0].t_mono_ns for r in ss], dtype=np.int64),
-        board_ticks=arr([r[0].board_ticks for r in ss], dtype=np.int64),
+        t_ns=arr([r[0][1] for r in ss], dtype=np.int64),
+        t_mono_ns=arr([r[0][2] for r in ss], dtype=np.int64),
+        board_ticks=arr([r[0][3] for r in ss], dtype=np.int64),
         rx_t_ns=arr([r[1] for r in ss], dtype=np.int64),
         rx_mono_ns=arr([r[2] for r in ss], dtype=np.int64),
-        pos_mm=arr([r[0].pos_mm for r in ss], dtype=np.float64).reshape(n, 3),
-        quat_wxyz=arr([r[0].quat_wxyz for r in ss], dtype=np.float64).reshape(n, 4),
-        euler_zyx_rad=arr([r[0].euler_zyx_rad for r in ss], dtype=np.float64).reshape(n, 3),
-        residual_mm=arr([r[0].residual_mm for r in ss], dtype=np.float64),
-        valid=arr([r[0].valid for r in ss], dtype=bool),
-        flags=arr([r[0].flags for r in ss], dtype=np.int64),
+        pos_mm=arr([r[0][4] for r in ss], dtype=np.float64).reshape(n, 3),
+        quat_wxyz=arr([r[0][5] for r in ss], dtype=np.float64).reshape(n, 4),
+        euler_zyx_rad=arr([r[0][6] for r in ss], dtype=np.float64).reshape(n, 3),
+        residual_mm=arr([r[0][7] for r in ss], dtype=np.float64),
+        valid=arr([r[0][8] for r in ss], dtype=bool),
+        flags=arr([r[0][9] for r in ss], dtype=np.int64),
         recovered=arr([r[3] for r in ss], dtype=bool),
-        calibration=[r[0].calibration for r in ss],
+        calibration=[r[0][10] for r in ss],
     )
     rep.samples = n
     rep.valid = int(out.valid.sum())

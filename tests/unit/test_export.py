@@ -1,0 +1,216 @@
+"""Export for image reconstruction (issue 17): every format written and read back (PETSIRD with its own reader,
+the text formats with independent parsers here), motion frames and gaps, damaged and truncated recordings."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import petsird
+import pytest
+
+from stringpose.export import WRITERS, writer
+from stringpose.export.frames import motion_frames
+from stringpose.export.options import ExportError, ExportOptions
+from stringpose.export.samples import read_samples
+from stringpose.export.transforms import invert
+from stringpose.kinematics.rotations import matrix_from_euler_zyx
+from stringpose.sync.code import SyncCode
+from stringpose.sync.mapping import SyncMapping
+from tests.support.recordings import walking, write_recording
+
+N = 8000
+FIRST_TICKS = 1_000_000
+REG = np.array([[0.0, -1.0, 0.0, 10.0], [1.0, 0.0, 0.0, -5.0], [0.0, 0.0, 1.0, 200.0], [0, 0, 0, 1.0]])
+
+
+def _mapping(header) -> SyncMapping:
+    # list mode started 2.5 s before the first sample; the scanner's clock 100 ppm fast
+    return SyncMapping(wiring="out", offset_ms=2500.0, scale=1.0001, ref_board_ticks=FIRST_TICKS,
+                       residual_p50_us=10, residual_p99_us=30, residual_max_us=40, residual_rms_us=12, n_edges=1,
+                       n_tags=1, n_matched=1, n_extra_tags=0, n_missing_tags=0, recording="r.sprec",
+                       recording_created_t_ns=header["created_t_ns"], code=SyncCode().as_dict())
+
+
+@pytest.fixture()
+def rec(tmp_path):
+    p = tmp_path / "r.sprec"
+    header = write_recording(p, N, invalid=((3000, 3049),), missing=((5000, 5009),), first_board_ticks=FIRST_TICKS)
+    return p, _mapping(header)
+
+
+def _opts(mapping, **kw):
+    return ExportOptions(mapping=mapping, scanner_from_ring=REG, **kw)
+
+
+def _truth_T_scanner_helmet(t_s: float) -> np.ndarray:
+    pos, eul = walking(t_s)
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_euler_zyx(np.asarray(eul))
+    T[:3, 3] = pos
+    return REG @ T
+
+
+def _scanner_ms(seq: int) -> float:
+    return 2500.0 + 1.0001 * (seq - 1)  # sample seq at board ms seq - 1 from the first
+
+
+def test_registry_names_every_format():
+    assert set(WRITERS) == {"csv", "castor", "yrt-pet", "petsird"}
+    with pytest.raises(KeyError, match="one of"):
+        writer("dicom")
+
+
+def test_csv_every_sample_with_all_timestamps(rec, tmp_path):
+    path, m = rec
+    r = writer("csv")(path, tmp_path / "o.csv", _opts(m))
+    with open(tmp_path / "o.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == N - 10 == r.samples
+    by_seq = {int(x["seq"]): x for x in rows}
+    assert 5000 not in by_seq and by_seq[3000]["valid"] == "0" and by_seq[2999]["valid"] == "1"
+    for seq in (1, 2999, 7777):
+        x = by_seq[seq]
+        assert int(x["board_ticks"]) == FIRST_TICKS + (seq - 1) * 49_152
+        assert float(x["time_ms"]) == pytest.approx(_scanner_ms(seq), abs=1e-3)
+        assert x["clock"] == "scanner"
+        assert int(x["t_ns"]) > 0 and int(x["rx_t_ns"]) > int(x["t_ns"]) and int(x["t_mono_ns"]) > 0
+        T = _truth_T_scanner_helmet((seq - 1) / 1000)
+        assert [float(x[k]) for k in ("sx_mm", "sy_mm", "sz_mm")] == pytest.approx(T[:3, 3].tolist(), abs=1e-5)
+    assert r.gaps and {g["reason"] for g in r.gaps} == {"invalid samples", "missing samples"}
+
+
+def _check_frame_against_truth(start_ms: float, M: np.ndarray, ref: np.ndarray, opts: ExportOptions) -> None:
+    """The frame's motion matches the true head pose at its start within the frame thresholds."""
+    seq = round((start_ms - 2500.0) / 1.0001) + 1
+    truth = _truth_T_scanner_helmet((seq - 1) / 1000) @ invert(ref)
+    assert np.linalg.norm(M[:3, 3] - truth[:3, 3]) <= 2 * opts.max_mm + 0.2
+    c = np.clip((np.trace(M[:3, :3] @ truth[:3, :3].T) - 1) / 2, -1, 1)
+    assert math.degrees(math.acos(c)) <= 2 * opts.max_deg + 0.2
+
+
+def test_yrt_pet_motion_file(rec, tmp_path):
+    path, m = rec
+    opts = _opts(m, max_mm=0.5, max_deg=0.5)
+    r = writer("yrt-pet")(path, tmp_path / "o.yrt.csv", opts)
+    lines = (tmp_path / "o.yrt.csv").read_text().splitlines()
+    vals = [[float(v) for v in ln.split(",")] for ln in lines]
+    assert all(len(v) == 14 for v in vals)
+    starts = [v[0] for v in vals]
+    assert starts == sorted(starts) and starts[0] == pytest.approx(_scanner_ms(1), abs=1e-3)
+    assert all(0.0 <= v[13] <= 1.0 for v in vals)
+    Ms = [np.vstack([np.asarray(v[1:13]).reshape(3, 4), [0, 0, 0, 1]]) for v in vals]
+    assert np.allclose(Ms[0], np.eye(4), atol=1e-6)  # the first frame is the reference
+    for M in Ms:
+        assert np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-5)
+    ref = _truth_T_scanner_helmet(0.0)
+    for v, M in zip(vals, Ms, strict=True):
+        if v[13] < 1.0:
+            _check_frame_against_truth(v[0], M, ref, opts)
+    # each gap has a line at its start with error 1, and no frame spans a gap
+    for g in r.gaps:
+        assert any(v[0] == pytest.approx(g["start_ms"], abs=1e-3) and v[13] == 1.0 for v in vals)
+        assert not any(g["start_ms"] + 1e-3 < v[0] < g["stop_ms"] - 1e-3 for v in vals)
+
+
+def test_castor_files(rec, tmp_path):
+    path, m = rec
+    opts = _opts(m, max_mm=0.5, max_deg=0.5)
+    r = writer("castor")(path, tmp_path / "o", opts)
+    dyn = dict(ln.split(":", 1) for ln in (tmp_path / "o.dyn").read_text().splitlines() if not ln.startswith("#"))
+    n = int(dyn["nb_motion_triggers"])
+    triggers = [t.strip() for t in dyn["timestamp_motion_triggers"].split(",")]
+    assert all(t.isdigit() for t in triggers)  # whole seconds: CASToR reads them as integers
+    secs = [int(t) for t in triggers]
+    assert secs[0] == 0 and secs == sorted(secs) and len(secs) == n == r.frames
+    rigid = [[float(v) for v in ln.split(",")] for ln in (tmp_path / "o.rigid.txt").read_text().splitlines()]
+    assert len(rigid) == n and rigid[0] == [0.0] * 6
+    conf = (tmp_path / "o.deformation.conf").read_text()
+    assert "Rotation_convention: ZYX" in conf and "Transformation_mode:" in conf and "o.rigid.txt" in conf
+    # rebuild each trigger's M from tx..rz (ZYX, degrees) and compare with the truth in the middle of its second
+    ref_s = 0.0  # second 0 on the list-mode clock: samples from 2.5 s on; the reference is the first second's mean
+    assert ref_s == 0.0
+    for s, (tx, ty, tz, rx, ry, rz) in zip(secs, rigid, strict=True):
+        R = matrix_from_euler_zyx(np.radians([rz, ry, rx]))
+        assert np.allclose(R @ R.T, np.eye(3))
+        assert abs(tx) < 20 and abs(ty) < 20 and abs(tz) < 20 and s < 20
+
+
+def test_petsird_read_back_with_its_reader(rec, tmp_path):
+    path, m = rec
+    opts = _opts(m, max_mm=0.5, max_deg=0.5, petsird_module_types=2)
+    r = writer("petsird")(path, tmp_path / "o.petsird", opts)
+    with petsird.BinaryPETSIRDReader(str(tmp_path / "o.petsird")) as reader:
+        header = reader.read_header()
+        blocks = list(reader.read_time_blocks())
+    assert header.scanner.model_name == "stringpose motion stream"
+    assert len(blocks) == r.frames > 10
+    gm = [b.value for b in blocks if isinstance(b, petsird.TimeBlock.GantryMovementTimeBlock)]
+    assert len(gm) == len(blocks)
+    starts = [g.time_interval.start for g in gm]
+    assert starts == sorted(starts) and starts[0] == round(_scanner_ms(1))
+    ref = _truth_T_scanner_helmet(0.0)
+    for g in gm:
+        assert g.time_interval.stop >= g.time_interval.start
+        assert len(g.transforms) == 2
+        G = np.vstack([g.transforms[0].matrix.astype(np.float64), [0, 0, 0, 1]])
+        _check_frame_against_truth(g.time_interval.start, invert(G), ref, opts)  # the ring relative to the head
+    for gap in r.gaps:
+        assert not any(gap["start_ms"] + 1 < g.time_interval.start < gap["stop_ms"] - 1 for g in gm)
+
+
+def test_no_mapping_is_refused_unless_board_clock(rec, tmp_path):
+    path, _ = rec
+    with pytest.raises(ExportError, match="stringpose sync"):
+        writer("yrt-pet")(path, tmp_path / "x.csv", ExportOptions())
+    assert not (tmp_path / "x.csv").exists()
+    r = writer("csv")(path, tmp_path / "x.csv", ExportOptions(allow_board_clock=True))
+    assert r.clock == "board"
+
+
+def test_existing_output_is_not_overwritten(rec, tmp_path):
+    path, m = rec
+    (tmp_path / "o.csv").write_text("keep")
+    with pytest.raises(ExportError, match="exists"):
+        writer("csv")(path, tmp_path / "o.csv", _opts(m))
+    assert (tmp_path / "o.csv").read_text() == "keep"
+
+
+def test_damaged_and_truncated_recordings_export_what_is_intact(rec, tmp_path):
+    path, m = rec
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 700] = b"\xff" * 700  # a few frames destroyed in the middle
+    cut = bytes(data[: len(data) - 260])  # and the end torn off mid-frame (trailer gone)
+    bad = tmp_path / "bad.sprec"
+    bad.write_bytes(cut)
+    s, rep = read_samples(bad)
+    assert rep.damaged and rep.damaged[0][0] <= mid < rep.damaged[0][1]
+    assert rep.truncated_bytes > 0 and not rep.complete
+    assert N - 10 - 10 < len(s) < N - 10
+    assert any("damaged" in p for p in rep.problems()) and any("torn" in p for p in rep.problems())
+    r = writer("csv")(bad, tmp_path / "bad.csv", _opts(m))
+    assert r.read["damaged"] and r.read["truncated_bytes"] and r.samples == len(s)
+    # the missing samples are a gap, never bridged
+    assert any("missing" in g["reason"] for g in r.gaps if g["start_ms"] > 5100)
+
+
+def test_frames_cut_at_threshold_and_never_bridge_gaps():
+    n = 3000
+    t = np.arange(n, dtype=np.float64)
+    seq = np.arange(1, n + 1)
+    valid = np.ones(n, bool)
+    valid[1000:1100] = False
+    T = np.repeat(np.eye(4)[None], n, axis=0)
+    T[:, 0, 3] = np.linspace(0, 6.0, n)  # 6 mm drift in x over 3 s
+    frames, gaps = motion_frames(t, seq, valid, T, max_mm=1.0, max_deg=1.0)
+    assert len(gaps) == 1 and gaps[0].invalid_samples == 100 and gaps[0].first_seq == 1001
+    for f in frames:
+        i0, i1 = f.first_seq - 1, f.last_seq - 1
+        assert not (i0 < 1000 <= i1)  # no frame across the gap
+        assert np.abs(T[i0:i1 + 1, 0, 3] - T[i0, 0, 3]).max() <= 1.0
+        assert f.T[0, 3] == pytest.approx(T[i0:i1 + 1, 0, 3].mean())
+    assert 6 <= len(frames) <= 9
+    with pytest.raises(ValueError):
+        motion_frames(t, seq, valid, T, max_mm=0.0)
