@@ -11,10 +11,12 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from .kinematics.geometry import N_LEGS, Geometry
+from .sync.code import SyncCode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = REPO_ROOT / "config"
@@ -200,6 +202,28 @@ class ZenohConfig(_Model):
     config_file: Path | None = None  # a zenoh JSON5 file for TLS / access control; merged under these keys
 
 
+class SyncOutConfig(_Model):
+    """The sync-out code on a board digital output (docs/reconstruction.md): off unless wired to a scanner."""
+
+    enabled: bool = False
+    line: int = Field(0, ge=0, le=3)  # the QLA's digital output (bit 0..3 of the address-6 write)
+    seed: int = Field(17, ge=0)
+    unit_ms: float = Field(5.0, gt=0, le=1000)
+    min_units: int = Field(4, ge=1)
+    max_units: int = Field(12, ge=2)
+    pulse_ms: float = Field(5.0, gt=0)
+    start_ms: float = Field(100.0, ge=0)
+
+    def code(self) -> SyncCode:
+        return SyncCode(seed=self.seed, unit_ms=self.unit_ms, min_units=self.min_units, max_units=self.max_units,
+                        pulse_ms=self.pulse_ms, start_ms=self.start_ms)
+
+    @model_validator(mode="after")
+    def _code_is_valid(self) -> SyncOutConfig:
+        self.code()  # ValueError for a code that cannot be drawn
+        return self
+
+
 class CoreConfig(_Model):
     rate_hz: float = Field(1000.0, gt=0, le=20000)
     publish_counts: bool = False
@@ -230,6 +254,49 @@ class CoreConfig(_Model):
     homing_extra_reads: int = Field(3, ge=0, le=10)
     # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
     pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
+    sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (issue 17)
+
+
+class ReconstructionConfig(_Model):
+    """The hand-off to image reconstruction (``stringpose sync`` / ``stringpose export``)."""
+
+    # the scanner-to-ring registration: ring coordinates (mm) -> scanner (list-mode, gantry) coordinates; a fixed
+    # rigid 4x4, row-major (measured once per rig with the scanner's own phantom registration)
+    scanner_from_ring: list[list[float]] = Field(
+        default_factory=lambda: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    )
+    frame_max_mm: float = Field(1.0, gt=0, le=50)  # a new motion frame after this much translation
+    frame_max_deg: float = Field(1.0, gt=0, le=30)  # or this much rotation
+    frame_max_gap_ms: float = Field(5.0, gt=0, le=1000)  # a longer hole between samples ends a frame (a gap)
+    max_drift_ppm: float = Field(500.0, gt=0, le=10_000)  # sync: a fitted drift beyond this is no match
+
+    @model_validator(mode="after")
+    def _rigid(self) -> ReconstructionConfig:
+        T = np.asarray(self.scanner_from_ring, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError("reconstruction.scanner_from_ring must be a 4x4 matrix of numbers")
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
+            raise ValueError("reconstruction.scanner_from_ring: its rotation is not orthonormal with det +1")
+        if not np.allclose(T[3], [0, 0, 0, 1]):
+            raise ValueError("reconstruction.scanner_from_ring: the last row must be 0 0 0 1")
+        return self
+
+
+class EmulatedScannerConfig(_Model):
+    """The emulator's PET scanner (emulator/scanner.py): its own clock, its gating input on a board output, its
+    TTL into a board input. Off unless enabled."""
+
+    enabled: bool = False
+    offset_s: float = -5.0  # its list-mode time at the board's power-up (negative: its acquisition starts later)
+    drift_ppm: float = Field(100.0, ge=-1000, le=1000)
+    tag_loss: float = Field(0.02, ge=0, le=1)
+    tag_jitter_us: float = Field(20.0, ge=0)
+    extra_tag_hz: float = Field(0.0, ge=0)
+    gate_output: int = Field(0, ge=0, le=3)  # the board output wired to its gating input (core.sync_out.line)
+    ttl_input: int = Field(0, ge=0, le=3)  # the board home input its TTL drives
+    tags_file: Path | None = None  # where it writes the gating tags it recorded (t_ms, list-mode ms), as they come
+    seed: int = 1
 
 
 class EmulatorConfig(_Model):
@@ -244,6 +311,7 @@ class EmulatorConfig(_Model):
     # --- added by the emulator (see stringpose.emulator)
     node: int | None = Field(None, ge=0, le=62)  # FireWire node the board answers as (None: = board_id)
     replay_loop: bool = True
+    scanner: EmulatedScannerConfig = EmulatedScannerConfig()
     walk: dict[str, float] = {}  # WalkParams overrides (step_hz, bob_mm, sway_mm, ...)
     index_halfwidth_counts: int = Field(2, ge=0, le=100)  # live I level high within this many counts
     # true: the stringpose index-latch extension (0xD latch, 0xE id); false: a stock board (live I bit only)
@@ -312,6 +380,7 @@ class Settings(_Model):
     core: CoreConfig = CoreConfig()
     emulator: EmulatorConfig = EmulatorConfig()
     api: ApiConfig = ApiConfig()
+    reconstruction: ReconstructionConfig = ReconstructionConfig()
 
     @model_validator(mode="after")
     def _channels_distinct(self) -> Settings:

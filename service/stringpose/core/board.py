@@ -1,7 +1,8 @@
 """The board as the core sees it: where the core's modules get the board's interface and types from.
 
 (The other imports of the fpga package in the core: main.py, the composition root, builds the BoardClient, and
-homing_state.py uses the pure first-index algorithm of fpga/index_watch.py.)
+homing_state.py uses the pure first-index algorithm of fpga/index_watch.py; sync_out.py the digital output's
+register encoding of fpga/registers.py.)
 
 The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close, identify, read_block,
 preload, read_latches, the reset sentinel, stats, has_index_latch, index_source, on_reset);

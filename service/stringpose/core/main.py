@@ -223,6 +223,8 @@ def _options(settings, args: argparse.Namespace, read_timeout_ms: float):
         homing_extra_reads=core.homing_extra_reads,
         index_spacing_counts=settings.rig.encoder.index_spacing_counts,
         history_samples=core.pose_history_samples,
+        sync_out=core.sync_out if core.sync_out.enabled else None,
+        sync_out_node=(b.nodes or [b.node])[0],
     )
 
 

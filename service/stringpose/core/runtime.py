@@ -53,6 +53,7 @@ from .commands import CommandError
 from .history import HistoryServer, PoseHistory
 from .homing_state import Homing
 from .pacer import Pacer, Tick
+from .sync_out import SyncOut
 from .telemetry import Telemetry
 from .zenoh_side import ZenohSide
 
@@ -86,6 +87,8 @@ class CoreOptions:
     homing_extra_reads: int = 3  # stock board, homing mode: extra block reads per tick (slack) for the live I bit
     index_spacing_counts: int = 4000
     history_samples: int = 10_000  # published samples kept for recovery (pose/history queryable); 0: none
+    sync_out: Any = None  # config.SyncOutConfig when the sync code is driven on a digital output (core/sync_out.py)
+    sync_out_node: int = 0  # the board whose output it is (the first board: its board_ticks date the edges)
 
 
 class Core:
@@ -123,6 +126,8 @@ class Core:
         self.history = PoseHistory(options.history_samples) if options.history_samples > 0 else None
         history_server = None if self.history is None else HistoryServer(self.history, keys.pose_history)
         self.link = BoardLink(board, acquisition, options, self.period_ns)
+        self.sync_out = (None if options.sync_out is None else
+                         SyncOut(board, options.sync_out_node, options.sync_out.line, options.sync_out.code()))
         self.homing = Homing(acquisition, board, self.link, options)
         self.telemetry = Telemetry(acquisition, board, self.link, options, history_server)
         self.zenoh = ZenohSide(session, keys, options, acquisition, designed, self.link, self.homing,
@@ -192,6 +197,8 @@ class Core:
             except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
                 block = link.read_raised(exc)
             t_resume = time.monotonic_ns()
+            if self.sync_out is not None:  # sync out (issue 17): the code's edge, if one is due, written now
+                await self.sync_out.after_block(block)
             if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
                 # The reply was taken after the read's timeout had passed: the loop stalled (a loaded host) and
                 # handled it late, so its arrival time is not when the board sampled -- the sample's age is

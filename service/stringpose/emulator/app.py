@@ -33,6 +33,7 @@ from .faults import KINDS as REPLY_FAULTS
 from .faults import ReplyFaults
 from .motion import HoldMotion, ReplayMotion, WalkMotion, WalkParams, replay_from_file
 from .robot import EmulatedUR3
+from .scanner import EmulatedScanner, ScannerModel
 from .ticker import PeriodicTicker
 from .twin import RigTwin
 
@@ -186,6 +187,7 @@ class Emulator:
                                board_id=cfg.board_id, node=cfg.node, noise_mm=cfg.noise_mm,
                                has_index_latch=cfg.index_latch, ip_address=cfg.host
                                if _is_ipv4(cfg.host) else "127.0.0.1", seed=self.seed + 3, clock_ns=clock_ns)
+        self.scanner = _attach_scanner(self.board, cfg.scanner)  # None unless emulator.scanner.enabled
         self.faults = ReplyFaults(seed=self.seed + 5)
         self.glitch: dict[str, Any] = {}
         self.down_until_ns = 0
@@ -429,6 +431,33 @@ class Emulator:
                                            else -self.board.origin[i] - 1 for i in range(6)],
             "commands": COMMAND_HELP,
         }
+
+
+def _attach_scanner(board: DqlaBoard, cfg) -> EmulatedScanner | None:
+    """The emulated scanner wired to ``board``: its gating input on output ``cfg.gate_output``, its TTL into home
+    input ``cfg.ttl_input``; its tags appended to ``cfg.tags_file`` as they come (flushed each)."""
+    if not cfg.enabled:
+        return None
+    model = ScannerModel(offset_s=cfg.offset_s, drift_ppm=cfg.drift_ppm, tag_loss=cfg.tag_loss,
+                         tag_jitter_us=cfg.tag_jitter_us, extra_tag_hz=cfg.extra_tag_hz, seed=cfg.seed)
+    sink = None
+    if cfg.tags_file is not None:
+        f = open(cfg.tags_file, "w", buffering=1)  # noqa: SIM115 - lives as long as the emulator
+        f.write("t_ms\n")
+
+        def sink(t_s: float) -> None:
+            f.write(f"{t_s * 1e3:.4f}\n")
+
+    scanner = EmulatedScanner(model, on_tag=sink)
+
+    def on_edge(t_ns: int, line: int, level: bool) -> None:
+        if line == cfg.gate_output:
+            scanner.gate_edge(board.board_ticks(t_ns) / 49.152e6, level)
+
+    board.dio.edge_listeners.append(on_edge)
+    bit = 1 << cfg.ttl_input
+    board.dio.inputs = lambda t_ns: bit if scanner.ttl_level(board.board_ticks(t_ns) / 49.152e6) else 0
+    return scanner
 
 
 def _is_ipv4(host: str) -> bool:

@@ -7,7 +7,8 @@ and emulator).
 
 Registers (main space, ``address = channel << 4 | offset``; other spaces read as 0):
 
-* channel 0: STATUS (8 channels << 28 | board id << 24), HARDWARE_VERSION, FIRMWARE_VERSION, DIGIN (0),
+* channel 0: STATUS (8 channels << 28 | board id << 24), HARDWARE_VERSION, FIRMWARE_VERSION, DIGIN (the digital
+  I/O word, ``board_dio.py``; also quadlet 2 of the block), DOUT (address 6, write: the digital outputs),
   IP_ADDR (writes stored; starts as the bound address), ETH_STATUS (0x40000000: FPGA V3), GIT_DESC (0);
   other offsets 0; writes other than IP_ADDR accepted and ignored.
 * channels 1..8: ENC_LOAD (write: preload; read: the last value written), ENC_DATA, PERIOD, QTR1, QTR5
@@ -69,6 +70,7 @@ import time
 from ..fpga import codec
 from ..fpga import registers as R
 from ..rig.model import EncoderSpec
+from .board_dio import DigitalIO
 from .board_encoders import N_CHANNELS, N_LEGS, PER_STILL, EncoderBank
 from .board_wire import TICKS_PER_NS, BoardWire, wire_ticks
 from .twin import RigTwin
@@ -156,6 +158,7 @@ class DqlaBoard:
         self.encoders = EncoderBank(twin, encoder, channels, directions, noise_mm=noise_mm,
                                     index_halfwidth_counts=index_halfwidth_counts, seed=seed, stats=self.stats)
         self._wire = BoardWire(self.node, clock_ns)
+        self.dio = DigitalIO()  # outputs (address 6), home inputs, the DIGIN word (board_dio.py)
         self.ip_default = struct.unpack(">I", socket.inet_aton(ip_address))[0]
         self.generation = 0
         self.power_cycles = -1
@@ -165,6 +168,7 @@ class DqlaBoard:
     def power_on(self, t_ns: int) -> None:
         """Board reset: every counter reads 0 at the current string lengths; latches, preloads, IP cleared."""
         self.encoders.power_on(t_ns)
+        self.dio.out_bits = 0  # outputs low after a reset
         self.boot_ns = t_ns
         # the real-time block, kept as bytes: constant parts written once, the rest patched per read
         blk = [0] * BLOCK_QUADLETS
@@ -225,6 +229,7 @@ class DqlaBoard:
         else:
             _U32.pack_into(buf, 0, 0)
         _Q8.pack_into(buf, 4 * _LAYOUT.enc_data, *self.encoders.enc_words(t_ns))
+        _U32.pack_into(buf, 4 * _LAYOUT.DIGIN, self.dio.word(t_ns))
         if self._per_version != self.twin.knot_version:
             self._period_words()
         if nbytes <= 4 * BLOCK_QUADLETS:
@@ -255,6 +260,8 @@ class DqlaBoard:
                 return self.ip_addr
             if off == R.REG_ETH_STATUS:
                 return R.ETH_STATUS_FPGA_V3
+            if off == R.REG_DIGIN:
+                return self.dio.word(t_ns)
             return 0
         if ch > N_CHANNELS:
             return 0
@@ -285,6 +292,9 @@ class DqlaBoard:
             if off == R.REG_IP_ADDR:
                 self.ip_addr = value & 0xFFFFFFFF
                 self._count("ip_writes")
+            elif off == R.REG_DOUT:
+                self.dio.write(value, t_ns)
+                self._count("dout_writes")
             return
         if ch > N_CHANNELS or off != R.OFF_ENC_LOAD:
             return

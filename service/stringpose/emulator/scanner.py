@@ -45,8 +45,12 @@ class ScannerModel:
 
 
 class EmulatedScanner:
-    def __init__(self, model: ScannerModel | None = None) -> None:
+    """``on_tag(t_s)``: called with each tag as it is recorded (the emulator appends it to a file)."""
+
+    def __init__(self, model: ScannerModel | None = None, on_tag=None) -> None:
         self.model = model or ScannerModel()
+        self.on_tag = on_tag
+        self._last_edge_s: float | None = None
         self._rng = np.random.default_rng(self.model.seed)
         self.tags_s: list[float] = []
         self.edges_seen = 0
@@ -64,19 +68,27 @@ class EmulatedScanner:
         if not self.acquiring(t):
             return
         self.edges_seen += 1
+        if self.model.extra_tag_hz > 0 and self._last_edge_s is not None:  # spurious tags since the last edge
+            lo = self._last_edge_s
+            for x in np.sort(self._rng.uniform(lo, t, self._rng.poisson(self.model.extra_tag_hz * (t - lo)))):
+                self._record(float(x))
+        self._last_edge_s = t
         if self._rng.random() < self.model.tag_loss:
             self.lost += 1
             return
-        self.tags_s.append(t + self._rng.normal(0.0, self.model.tag_jitter_us * 1e-6))
+        self._record(t + self._rng.normal(0.0, self.model.tag_jitter_us * 1e-6))
+
+    def _record(self, t_s: float) -> None:
+        self.tags_s.append(t_s)
+        if self.on_tag is not None:
+            self.on_tag(t_s)
 
     def tags_ms(self, until_scanner_s: float | None = None) -> np.ndarray:
-        """The gating tags in list-mode ms (sorted), with the spurious ones."""
-        tags = np.asarray(self.tags_s, dtype=np.float64)
-        if self.model.extra_tag_hz > 0 and len(tags):
-            hi = until_scanner_s if until_scanner_s is not None else float(tags.max())
-            n = self._rng.poisson(self.model.extra_tag_hz * hi)
-            tags = np.concatenate((tags, self._rng.uniform(0.0, hi, n)))
-        return np.sort(tags) * 1e3
+        """The gating tags in list-mode ms (sorted; spurious ones included), up to ``until_scanner_s``."""
+        tags = np.sort(np.asarray(self.tags_s, dtype=np.float64))
+        if until_scanner_s is not None:
+            tags = tags[tags <= until_scanner_s]
+        return tags * 1e3
 
     # -- sync in: the TTL the scanner drives
     def _rises(self, until_scanner_s: float) -> np.ndarray:

@@ -12,6 +12,9 @@ Pure: no I/O, no clock, no state between calls (a :class:`BlockPlan` is computed
   channel's position) and, per leg, the signed 24-bit position, the live I level and the overflow bit (written into
   the caller's lists and arrays: no allocation).
 * :func:`position` -- an ENC_DATA quadlet -> the signed 24-bit position (ENC_DATA holds position + 0x800000).
+* :func:`digital_word`, :func:`home_inputs`, :func:`output_levels` -- the DIGIN quadlet of a block reply (index 2,
+  after timestamp and STATUS; also address 10) and its fields on a QLA: bits 0-3 the home inputs, 12-15 the
+  digital outputs' state (inverted in hardware: returned here as 1 = pin high).
 """
 
 from __future__ import annotations
@@ -25,8 +28,8 @@ from . import registers as reg
 from .types import BoardConfigError, BoardInfo
 
 __all__ = [
-    "IDENTIFY_REGISTERS", "MASK24", "BlockPlan", "board_info", "check_channel_map", "decode_block", "plan_block",
-    "position", "usable_channels",
+    "IDENTIFY_REGISTERS", "MASK24", "BlockPlan", "board_info", "check_channel_map", "decode_block", "digital_word",
+    "home_inputs", "output_levels", "plan_block", "position", "usable_channels",
 ]
 
 MASK24 = 0xFFFFFF
@@ -135,3 +138,21 @@ def decode_block(data: bytes, enc_offsets: list[tuple[int, int]], sentinel_offse
         (q,) = unpack(data, sentinel_offset)
         return ts, status, (q & MASK24) - _MID
     return ts, status, 0
+
+
+_DIGIN_OFFSET = _HEADER + 4 * reg.BlockLayout.DIGIN
+
+
+def digital_word(data: bytes) -> int:
+    """The DIGIN quadlet of a block reply (checked by the codec)."""
+    return _U32_FROM(data, _DIGIN_OFFSET)[0]
+
+
+def home_inputs(word: int) -> int:
+    """DIGIN -> the four home inputs (bit i: input i high), the inputs a scanner's TTL is wired to."""
+    return word & 0xF
+
+
+def output_levels(word: int) -> int:
+    """DIGIN -> the four digital outputs as the board drives them (bit i: output i high)."""
+    return (~word >> 12) & 0xF

@@ -49,11 +49,31 @@ REG_STATUS: Final = 0  # bits 31:28 number of channels, 27:24 board id (rotary s
 REG_FW_PHY_REQ: Final = 1
 REG_FW_PHY_RESP: Final = 2
 REG_HARDWARE_VERSION: Final = 4
+REG_DOUT: Final = 6  # digital outputs (write): (mask << 8) | (~bits & mask), see dout_write_value
 REG_FIRMWARE_VERSION: Final = 7
 REG_DIGIN: Final = 10
 REG_IP_ADDR: Final = 11
 REG_ETH_STATUS: Final = 12
 REG_GIT_DESC: Final = 15
+
+N_DIGITAL_OUTPUTS: Final = 4  # a QLA's
+
+
+def dout_write_value(line: int, level: bool) -> int:
+    """The address-6 write that sets digital output ``line`` (0..3) to ``level`` (True: pin high) and leaves the
+    others: the outputs are inverted in hardware, so the value carries ``~bits`` under the mask (firmware 5+)."""
+    if not 0 <= line < N_DIGITAL_OUTPUTS:
+        raise ValueError(f"digital output {line} outside 0..{N_DIGITAL_OUTPUTS - 1}")
+    mask = 1 << line
+    bits = mask if level else 0
+    return (mask << 8) | (~bits & mask)
+
+
+def dout_from_write(value: int) -> tuple[int, int]:
+    """An address-6 write -> (mask, levels) of the outputs it sets (levels: 1 = pin high)."""
+    mask = (value >> 8) & 0xF
+    return mask, (~value) & mask
+
 
 STATUS_CHANNELS_SHIFT: Final = 28
 STATUS_CHANNELS_MASK: Final = 0xF0000000
