@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "workspace": ("stringpose.tools.workspace", "where a geometry's poses are singular, ambiguous or valid (offline)"),
     "watch": ("stringpose.tools.watch", "live view of a rig's poses, rate, lateness and flags (--plain for logs)"),
     "record": ("stringpose.tools.record", "record every pose sample with its timestamps to a file"),
+    "sync": ("stringpose.tools.sync", "fit a recording's board-to-scanner clock map from the sync code's tags"),
+    "export": ("stringpose.tools.export", "a recording's poses for reconstruction: petsird, castor, yrt-pet, csv"),
     "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
 }
 

@@ -27,10 +27,24 @@ REG = np.array([[0.0, -1.0, 0.0, 10.0], [1.0, 0.0, 0.0, -5.0], [0.0, 0.0, 1.0, 2
 
 def _mapping(header) -> SyncMapping:
     # list mode started 2.5 s before the first sample; the scanner's clock 100 ppm fast
-    return SyncMapping(wiring="out", offset_ms=2500.0, scale=1.0001, ref_board_ticks=FIRST_TICKS,
-                       residual_p50_us=10, residual_p99_us=30, residual_max_us=40, residual_rms_us=12, n_edges=1,
-                       n_tags=1, n_matched=1, n_extra_tags=0, n_missing_tags=0, recording="r.sprec",
-                       recording_created_t_ns=header["created_t_ns"], code=SyncCode().as_dict())
+    return SyncMapping(
+        wiring="out",
+        offset_ms=2500.0,
+        scale=1.0001,
+        ref_board_ticks=FIRST_TICKS,
+        residual_p50_us=10,
+        residual_p99_us=30,
+        residual_max_us=40,
+        residual_rms_us=12,
+        n_edges=1,
+        n_tags=1,
+        n_matched=1,
+        n_extra_tags=0,
+        n_missing_tags=0,
+        recording="r.sprec",
+        recording_created_t_ns=header["created_t_ns"],
+        code=SyncCode().as_dict(),
+    )
 
 
 @pytest.fixture()
@@ -181,7 +195,7 @@ def test_damaged_and_truncated_recordings_export_what_is_intact(rec, tmp_path):
     path, m = rec
     data = bytearray(path.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 700] = b"\xff" * 700  # a few frames destroyed in the middle
+    data[mid : mid + 700] = b"\xff" * 700  # a few frames destroyed in the middle
     cut = bytes(data[: len(data) - 260])  # and the end torn off mid-frame (trailer gone)
     bad = tmp_path / "bad.sprec"
     bad.write_bytes(cut)
@@ -209,8 +223,8 @@ def test_frames_cut_at_threshold_and_never_bridge_gaps():
     for f in frames:
         i0, i1 = f.first_seq - 1, f.last_seq - 1
         assert not (i0 < 1000 <= i1)  # no frame across the gap
-        assert np.abs(T[i0:i1 + 1, 0, 3] - T[i0, 0, 3]).max() <= 1.0
-        assert f.T[0, 3] == pytest.approx(T[i0:i1 + 1, 0, 3].mean())
+        assert np.abs(T[i0 : i1 + 1, 0, 3] - T[i0, 0, 3]).max() <= 1.0
+        assert f.T[0, 3] == pytest.approx(T[i0 : i1 + 1, 0, 3].mean())
     assert 6 <= len(frames) <= 9
     with pytest.raises(ValueError):
         motion_frames(t, seq, valid, T, max_mm=0.0)

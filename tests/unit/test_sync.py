@@ -34,7 +34,9 @@ def test_code_is_deterministic_and_chunk_independent():
     assert np.array_equal(a, np.asarray(b))
     assert not np.array_equal(a, SyncCode(seed=18).rising_ticks(60 * BOARD_TICKS_PER_S)[: len(a)])
     gaps_ms = np.diff(a) / 49_152
-    assert gaps_ms.min() >= CODE.unit_ms * CODE.min_units - 1e-6 and gaps_ms.max() <= CODE.unit_ms * CODE.max_units + 1e-6
+    assert (
+        gaps_ms.min() >= CODE.unit_ms * CODE.min_units - 1e-6 and gaps_ms.max() <= CODE.unit_ms * CODE.max_units + 1e-6
+    )
 
 
 def test_code_rejects_bad_parameters():
@@ -148,10 +150,24 @@ def test_scanner_ttl_for_sync_in():
 
 
 def test_mapping_sidecar_round_trip(tmp_path):
-    m = SyncMapping(wiring="out", offset_ms=1234.5, scale=1.0001, ref_board_ticks=49_152_000, residual_p50_us=1,
-                    residual_p99_us=2, residual_max_us=3, residual_rms_us=1.5, n_edges=10, n_tags=9, n_matched=9,
-                    n_extra_tags=0, n_missing_tags=1, recording="r.sprec", recording_created_t_ns=42,
-                    code=CODE.as_dict())
+    m = SyncMapping(
+        wiring="out",
+        offset_ms=1234.5,
+        scale=1.0001,
+        ref_board_ticks=49_152_000,
+        residual_p50_us=1,
+        residual_p99_us=2,
+        residual_max_us=3,
+        residual_rms_us=1.5,
+        n_edges=10,
+        n_tags=9,
+        n_matched=9,
+        n_extra_tags=0,
+        n_missing_tags=1,
+        recording="r.sprec",
+        recording_created_t_ns=42,
+        code=CODE.as_dict(),
+    )
     p = write_mapping(m, sidecar_path(tmp_path / "r.sprec"))
     assert p.name == "r.sprec.sync.json"
     back = read_mapping(p, {"created_t_ns": 42})

@@ -130,9 +130,17 @@ class SimulatedRun:
     edges_written: int
 
 
-def simulate_sync_out(duration_s: float, model: ScannerModel, code: SyncCode, *, rate_hz: float = 1000.0,
-                      jitter_us: float = 30.0, write_latency_us: tuple[float, float] = (60.0, 20.0),
-                      read_failure: float = 0.0, seed: int = 0) -> SimulatedRun:
+def simulate_sync_out(
+    duration_s: float,
+    model: ScannerModel,
+    code: SyncCode,
+    *,
+    rate_hz: float = 1000.0,
+    jitter_us: float = 30.0,
+    write_latency_us: tuple[float, float] = (60.0, 20.0),
+    read_failure: float = 0.0,
+    seed: int = 0,
+) -> SimulatedRun:
     """The sync-out chain on a simulated clock: block reads at ``rate_hz`` (each ``jitter_us`` late at random),
     the core's schedule (:class:`SyncOutSchedule`) after each read, the write reaching the board a normal
     ``write_latency_us`` (mean, sd) later, the scanner seeing the edges. Returns the samples' seq / board_ticks /

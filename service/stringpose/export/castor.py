@@ -94,5 +94,6 @@ def write(recording: str | Path, out: str | Path, options: ExportOptions) -> Exp
         f.write(f"Transformation_parameters_file: {rigid.name}\n")
         f.write("Rotation_convention: ZYX\n")
         f.write("Transformation_mode: rotation_then_translation\n")
-    return report("castor", list(paths), p, options, frames=len(triggers), gaps=gap_dicts(gaps),
-                  before_acquisition=before)
+    return report(
+        "castor", list(paths), p, options, frames=len(triggers), gaps=gap_dicts(gaps), before_acquisition=before
+    )

@@ -38,7 +38,17 @@ def write(recording: str | Path, out: str | Path, options: ExportOptions) -> Exp
         pose = np.concatenate([s.pos_mm, s.quat_wxyz, deg, sp], axis=1).tolist()
         res, val, fl = s.residual_mm.tolist(), s.valid.astype(int).tolist(), s.flags.tolist()
         for i in range(len(s)):
-            w.writerow([*ints[i], f"{t[i]:.4f}", p.clock, *(f"{v:.6f}" for v in pose[i]), f"{res[i]:.6f}", val[i],
-                        fl[i], s.calibration[i]])
+            w.writerow(
+                [
+                    *ints[i],
+                    f"{t[i]:.4f}",
+                    p.clock,
+                    *(f"{v:.6f}" for v in pose[i]),
+                    f"{res[i]:.6f}",
+                    val[i],
+                    fl[i],
+                    s.calibration[i],
+                ]
+            )
     _, gaps = frames_of(p, options)
     return report("csv", [out], p, options, gaps=gap_dicts(gaps))

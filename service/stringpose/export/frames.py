@@ -75,8 +75,17 @@ def _gap(t_ms, seq, valid, a: int, b: int, start_ms: float, stop_ms: float) -> G
     return Gap(start_ms, stop_ms, s0 + 1, s1 - 1, invalid, missing, " and ".join(reasons) or "clock jump")
 
 
-def motion_frames(t_ms: np.ndarray, seq: np.ndarray, valid: np.ndarray, T: np.ndarray, *, max_mm: float = 1.0,
-                  max_deg: float = 1.0, max_gap_ms: float = 5.0, min_samples: int = 1) -> tuple[list[Frame], list[Gap]]:
+def motion_frames(
+    t_ms: np.ndarray,
+    seq: np.ndarray,
+    valid: np.ndarray,
+    T: np.ndarray,
+    *,
+    max_mm: float = 1.0,
+    max_deg: float = 1.0,
+    max_gap_ms: float = 5.0,
+    min_samples: int = 1,
+) -> tuple[list[Frame], list[Gap]]:
     """Frames and gaps of samples (sorted by seq) with times ``t_ms``, validity and T_scanner_helmet ``T``."""
     if max_mm <= 0 or max_deg <= 0:
         raise ValueError("frame thresholds max_mm and max_deg must be > 0")
@@ -95,13 +104,13 @@ def motion_frames(t_ms: np.ndarray, seq: np.ndarray, valid: np.ndarray, T: np.nd
     def close(a: int, b: int, stop_ms: float) -> None:
         if b - a + 1 < min_samples:
             return
-        q = quat_arr[a:b + 1].copy()
+        q = quat_arr[a : b + 1].copy()
         q *= np.where(q @ q[0] < 0, -1.0, 1.0)[:, None]
         qm = q.mean(axis=0)
         qm /= np.linalg.norm(qm)
         Tm = np.eye(4)
         Tm[:3, :3] = matrix_from_quat_wxyz(qm)
-        p = T[a:b + 1, :3, 3]
+        p = T[a : b + 1, :3, 3]
         Tm[:3, 3] = p.mean(axis=0)
         spread_mm = float(np.linalg.norm(p - Tm[:3, 3], axis=1).max())
         spread_deg = float(np.degrees(2 * np.arccos(np.clip(np.abs(q @ qm), 0, 1))).max())
@@ -111,8 +120,17 @@ def motion_frames(t_ms: np.ndarray, seq: np.ndarray, valid: np.ndarray, T: np.nd
     prev_end = -1
     for a, b in runs:
         if prev_end >= 0 or a > 0:  # runs are maximal: whatever lies between two of them is a gap
-            gaps.append(_gap(t_ms, seq, valid, prev_end, a,
-                             float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0]), float(t_ms[a])))
+            gaps.append(
+                _gap(
+                    t_ms,
+                    seq,
+                    valid,
+                    prev_end,
+                    a,
+                    float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0]),
+                    float(t_ms[a]),
+                )
+            )
         start = a
         for i in range(a + 1, b + 1):
             if math.dist(pos[i], pos[start]) > max_mm or _angle_deg(quat[start], quat[i]) > max_deg:
@@ -121,6 +139,15 @@ def motion_frames(t_ms: np.ndarray, seq: np.ndarray, valid: np.ndarray, T: np.nd
         close(start, b, float(t_ms[b]) + period)
         prev_end = b
     if prev_end < n - 1:
-        gaps.append(_gap(t_ms, seq, valid, prev_end, n,
-                         float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0]), float(t_ms[-1]) + period))
+        gaps.append(
+            _gap(
+                t_ms,
+                seq,
+                valid,
+                prev_end,
+                n,
+                float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0]),
+                float(t_ms[-1]) + period,
+            )
+        )
     return frames, gaps

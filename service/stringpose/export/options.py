@@ -72,8 +72,10 @@ def prepare(recording: str | Path, options: ExportOptions) -> Prepared:
         t_ms = (s.board_ticks - s.board_ticks[ok][0] if ok.any() else s.board_ticks) / BOARD_TICKS_PER_MS
         clock = "board"
     else:
-        raise ExportError("no sync mapping: times would be on the board's clock, not the scanner's. Run "
-                          "`stringpose sync` first (or pass --sync MAPPING); --board-clock exports anyway")
+        raise ExportError(
+            "no sync mapping: times would be on the board's clock, not the scanner's. Run "
+            "`stringpose sync` first (or pass --sync MAPPING); --board-clock exports anyway"
+        )
     t_ms = np.asarray(t_ms, dtype=np.float64)
     # a sample without a board time (a failed read) has no time on any clock: it is invalid anyway
     valid = s.valid & ok
@@ -84,8 +86,16 @@ def prepare(recording: str | Path, options: ExportOptions) -> Prepared:
 
 
 def frames_of(p: Prepared, options: ExportOptions) -> tuple[list[Frame], list[Gap]]:
-    return motion_frames(p.t_ms, p.samples.seq, p.samples.valid, p.T_scanner_helmet, max_mm=options.max_mm,
-                         max_deg=options.max_deg, max_gap_ms=options.max_gap_ms, min_samples=options.min_samples)
+    return motion_frames(
+        p.t_ms,
+        p.samples.seq,
+        p.samples.valid,
+        p.T_scanner_helmet,
+        max_mm=options.max_mm,
+        max_deg=options.max_deg,
+        max_gap_ms=options.max_gap_ms,
+        min_samples=options.min_samples,
+    )
 
 
 def motion(frames: list[Frame]) -> np.ndarray:
@@ -115,10 +125,17 @@ def check_out(path: str | Path, options: ExportOptions) -> Path:
 
 
 def report(fmt: str, outputs: list[Path], p: Prepared, options: ExportOptions, **kw) -> ExportReport:
-    return ExportReport(format=fmt, outputs=[str(o) for o in outputs], clock=p.clock, read=p.read.as_dict(),
-                        samples=len(p.samples), valid_samples=int(p.samples.valid.sum()),
-                        bytes=sum(Path(o).stat().st_size for o in outputs),
-                        mapping=None if options.mapping is None else options.mapping.to_json(), **kw)
+    return ExportReport(
+        format=fmt,
+        outputs=[str(o) for o in outputs],
+        clock=p.clock,
+        read=p.read.as_dict(),
+        samples=len(p.samples),
+        valid_samples=int(p.samples.valid.sum()),
+        bytes=sum(Path(o).stat().st_size for o in outputs),
+        mapping=None if options.mapping is None else options.mapping.to_json(),
+        **kw,
+    )
 
 
 class AtomicFile:

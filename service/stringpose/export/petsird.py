@@ -7,7 +7,8 @@ reconstruction, which applies each block's transforms to the detector coordinate
 would have to be told out of band that six values are a pose, in which frame, and in which direction.
 
 Each block: ``time_interval`` = the motion frame's [start, stop) in whole ms since the start of acquisition on
-the scanner's clock (PETSIRD's uint32 ms: frames before 0 are left out and counted), ``transforms`` = one
+the scanner's clock (PETSIRD's uint32 ms: frames wholly before 0 are left out and counted, one under way at 0
+starts at 0), ``transforms`` = one
 ``RigidTransformation`` (3x4, mm) per module type (``--petsird-module-types``, default 1; the ring moves as one
 body), each ``inv(M)`` (export/transforms.py). Gaps (invalid or missing samples) have no block; they are in the
 report. The header's scanner is a stub (``model_name`` "stringpose motion stream", no geometry): merge the blocks
@@ -39,13 +40,19 @@ def write(recording: str | Path, out: str | Path, options: ExportOptions) -> Exp
     before = 0
     for f, g in zip(frames, G, strict=True):
         start, stop = int(round(f.start_ms)), int(round(f.stop_ms))
-        if start < 0 or stop > 0xFFFFFFFF:
+        if stop <= 0 or stop > 0xFFFFFFFF:  # wholly before the acquisition's start (or past uint32 ms)
             before += 1
             continue
+        start = max(start, 0)  # a frame under way when the acquisition started: from 0
         tr = petsird.RigidTransformation(matrix=g[:3].astype(np.float32))
-        blocks.append(petsird.TimeBlock.GantryMovementTimeBlock(petsird.GantryMovementTimeBlock(
-            time_interval=petsird.TimeInterval(start=start, stop=max(stop, start)),
-            transforms=[tr] * options.petsird_module_types)))
+        blocks.append(
+            petsird.TimeBlock.GantryMovementTimeBlock(
+                petsird.GantryMovementTimeBlock(
+                    time_interval=petsird.TimeInterval(start=start, stop=max(stop, start)),
+                    transforms=[tr] * options.petsird_module_types,
+                )
+            )
+        )
     header = petsird.Header(scanner=petsird.ScannerInformation(model_name=MODEL_NAME))
     tmp = out.with_name(f".{out.name}.partial")
     try:

@@ -17,6 +17,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
 from stringpose_client.messages import WIRE_VERSION, DecodeError
 from stringpose_client.recording_format import (
     FORMAT,
@@ -105,7 +106,7 @@ def _valid_frame_at(buf, off: int, size: int, max_n: int) -> int:
     n, crc = _HEAD.unpack_from(buf, off)
     if n == 0 or n > max_n or off + 8 + n > size or buf[off + 8] not in _KINDS:
         return 0
-    return 8 + n if zlib.crc32(buf[off + 8:off + 8 + n]) == crc else 0
+    return 8 + n if zlib.crc32(buf[off + 8 : off + 8 + n]) == crc else 0
 
 
 def _frames(buf, size: int, rep: ReadReport):
@@ -113,7 +114,7 @@ def _frames(buf, size: int, rep: ReadReport):
     while off < size:
         n = _valid_frame_at(buf, off, size, MAX_FRAME_BYTES)
         if n:
-            yield buf[off + 8:off + 9], buf[off + 9:off + n]
+            yield buf[off + 8 : off + 9], buf[off + 9 : off + n]
             off += n
             continue
         nxt = off + 1
@@ -135,8 +136,19 @@ def _pose_row(payload: bytes) -> tuple:
     pos, quat, eul = m["pos_mm"], m["quat_wxyz"], m["euler_zyx_rad"]
     if len(pos) != 3 or len(quat) != 4 or len(eul) != 3:
         raise DecodeError("pose sample with wrong vector sizes")
-    return (int(m["seq"]), int(m["t_ns"]), int(m["t_mono_ns"]), int(m["board_ticks"]), pos, quat, eul,
-            float(m["residual_mm"]), bool(m["valid"]), int(m["flags"]), str(m["calibration"]))
+    return (
+        int(m["seq"]),
+        int(m["t_ns"]),
+        int(m["t_mono_ns"]),
+        int(m["board_ticks"]),
+        pos,
+        quat,
+        eul,
+        float(m["residual_mm"]),
+        bool(m["valid"]),
+        int(m["flags"]),
+        str(m["calibration"]),
+    )
 
 
 def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
@@ -158,8 +170,15 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
                     try:
                         rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
                         row = _pose_row(payload)
-                    except (DecodeError, ValueError, TypeError, KeyError, msgpack.ExtraData, msgpack.FormatError,
-                            msgpack.StackError):
+                    except (
+                        DecodeError,
+                        ValueError,
+                        TypeError,
+                        KeyError,
+                        msgpack.ExtraData,
+                        msgpack.FormatError,
+                        msgpack.StackError,
+                    ):
                         rep.decode_errors += 1
                         continue
                     if row[0] in rows:

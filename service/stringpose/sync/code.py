@@ -34,8 +34,10 @@ class SyncCode:
         if not (self.unit_ms > 0 and 1 <= self.min_units < self.max_units):
             raise ValueError(f"sync code needs unit_ms > 0 and 1 <= min_units < max_units, got {self}")
         if not 0 < self.pulse_ms < self.unit_ms * self.min_units:
-            raise ValueError(f"sync code pulse_ms {self.pulse_ms} must be > 0 and shorter than the shortest gap "
-                             f"({self.unit_ms * self.min_units} ms)")
+            raise ValueError(
+                f"sync code pulse_ms {self.pulse_ms} must be > 0 and shorter than the shortest gap "
+                f"({self.unit_ms * self.min_units} ms)"
+            )
         if self.start_ms < 0:
             raise ValueError(f"sync code start_ms must be >= 0, got {self.start_ms}")
 

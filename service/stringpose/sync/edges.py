@@ -53,8 +53,10 @@ def sync_out_rising_ticks(seq, board_ticks, ok, code: SyncCode, write_latency_ti
     prev_ok[1:] = (seq[1:] == seq[:-1] + 1) & ok[1:] & ok[:-1] & (bt[1:] > bt[:-1])
     good_bt = bt[ok]
     if len(good_bt) > 1 and bool((np.diff(good_bt) <= 0).any()):
-        raise SyncError("board_ticks go back within the recording (the core restarted, its board clock origin "
-                        "moved): sync each core run's part separately")
+        raise SyncError(
+            "board_ticks go back within the recording (the core restarted, its board clock origin "
+            "moved): sync each core run's part separately"
+        )
     rises = code.rising_ticks(int(bt[ok].max()) + 1 if ok.any() else 0)
     if len(rises) == 0:
         return rises

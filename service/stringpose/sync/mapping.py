@@ -97,6 +97,8 @@ def read_mapping(path: str | Path, recording_header: dict[str, Any] | None = Non
     if recording_header is not None:
         created = recording_header.get("created_t_ns")
         if created is not None and int(created) != int(m.recording_created_t_ns):
-            raise MappingError(f"{path} was fitted on another recording ({m.recording!r}, created_t_ns "
-                               f"{m.recording_created_t_ns}), not this one (created_t_ns {created})")
+            raise MappingError(
+                f"{path} was fitted on another recording ({m.recording!r}, created_t_ns "
+                f"{m.recording_created_t_ns}), not this one (created_t_ns {created})"
+            )
     return m

@@ -65,14 +65,14 @@ def _coarse_offset(edges: np.ndarray, tags_w: np.ndarray, bin_s: float, exclude_
     n_bins = int((tags_w[-1] - edges[0] - lo) / bin_s) + 3
     counts = np.zeros(n_bins, dtype=np.int64)
     for i in range(0, len(tags_w), 64):
-        d = (tags_w[i:i + 64, None] - edges[None, :]).ravel()
+        d = (tags_w[i : i + 64, None] - edges[None, :]).ravel()
         counts += np.bincount(((d - lo) / bin_s).astype(np.int64), minlength=n_bins)[:n_bins]
     score = counts.copy()
     score[1:] += counts[:-1]
     score[:-1] += counts[1:]
     best = int(np.argmax(score))
     masked = score.copy()
-    masked[max(0, best - exclude_bins):best + exclude_bins + 1] = 0
+    masked[max(0, best - exclude_bins) : best + exclude_bins + 1] = 0
     runner_up = int(masked.max()) if len(masked) else 0
     # the centre of mass of the three bins
     sl = slice(max(0, best - 1), best + 2)
@@ -127,20 +127,32 @@ def _robust_fit(x, y, fix_scale: bool, floor_s: float):
     return a, b, ref, keep
 
 
-def match_edges(edges_s, tags_s, *, max_drift_ppm: float = 500.0, tol_s: float | None = None,
-                min_matched: int = 20, min_fraction: float = 0.5, bin_s: float = 1e-3,
-                coarse_window_s: float | None = None) -> MatchResult:
+def match_edges(
+    edges_s,
+    tags_s,
+    *,
+    max_drift_ppm: float = 500.0,
+    tol_s: float | None = None,
+    min_matched: int = 20,
+    min_fraction: float = 0.5,
+    bin_s: float = 1e-3,
+    coarse_window_s: float | None = None,
+) -> MatchResult:
     """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
     code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
     between edges, at most 5 ms)."""
     edges = np.sort(np.asarray(edges_s, dtype=np.float64))
     tags = np.sort(np.asarray(tags_s, dtype=np.float64))
     if len(edges) < min_matched:
-        raise SyncError(f"only {len(edges)} board edges (at least {min_matched} needed): was the sync output "
-                        "driven (core.sync_out.enabled) or the sync input wired?")
+        raise SyncError(
+            f"only {len(edges)} board edges (at least {min_matched} needed): was the sync output "
+            "driven (core.sync_out.enabled) or the sync input wired?"
+        )
     if len(tags) < min_matched:
-        raise SyncError(f"only {len(tags)} scanner tags (at least {min_matched} needed): is the gating input "
-                        "wired and were its tags exported from list mode?")
+        raise SyncError(
+            f"only {len(tags)} scanner tags (at least {min_matched} needed): is the gating input "
+            "wired and were its tags exported from list mode?"
+        )
     min_gap = float(np.diff(edges).min())
     if tol_s is None:
         tol_s = min(5e-3, min_gap / 4)
@@ -152,11 +164,15 @@ def match_edges(edges_s, tags_s, *, max_drift_ppm: float = 500.0, tol_s: float |
         tags_w = tags[:min_matched]
     a, votes, runner_up = _coarse_offset(edges, tags_w, bin_s, int(np.ceil(2 * tol_s / bin_s)) + 2)
     if votes < max(min_matched // 2, 0.3 * len(tags_w)):
-        raise SyncError(f"the code was not found: the best offset pairs only {votes} of the first {len(tags_w)} "
-                        "tags with an edge (wrong code seed, wrong input, or tags from another acquisition)")
+        raise SyncError(
+            f"the code was not found: the best offset pairs only {votes} of the first {len(tags_w)} "
+            "tags with an edge (wrong code seed, wrong input, or tags from another acquisition)"
+        )
     if runner_up >= 0.6 * votes:
-        raise SyncError(f"the code matches at two offsets ({votes} and {runner_up} of {len(tags_w)} tags): a "
-                        "periodic signal cannot be matched without a coarse offset; use the pseudo-random code")
+        raise SyncError(
+            f"the code matches at two offsets ({votes} and {runner_up} of {len(tags_w)} tags): a "
+            "periodic signal cannot be matched without a coarse offset; use the pseudo-random code"
+        )
     b, ref = 1.0, 0.0
     t0 = tags[0]
     span = coarse_window_s
@@ -174,24 +190,38 @@ def match_edges(edges_s, tags_s, *, max_drift_ppm: float = 500.0, tol_s: float |
     a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
     ti, ej = ti[keep], ej[keep]
     if abs(b - 1.0) > drift:
-        raise SyncError(f"the fitted drift {1e6 * (b - 1):.1f} ppm exceeds max_drift_ppm {max_drift_ppm}: not a "
-                        "match (or raise the limit)")
+        raise SyncError(
+            f"the fitted drift {1e6 * (b - 1):.1f} ppm exceeds max_drift_ppm {max_drift_ppm}: not a "
+            "match (or raise the limit)"
+        )
     res = tags[ti] - (a + b * (edges[ej] - ref))
     pred = ref + (tags - a) / b
     in_span = int(((pred >= edges[0] - tol_s) & (pred <= edges[-1] + tol_s)).sum())
     tag_lo, tag_hi = a + b * (edges[0] - ref), a + b * (edges[-1] - ref)
     edges_pred = a + b * (edges - ref)
-    edges_in_tags = int(((edges_pred >= max(tags[0], tag_lo) - tol_s) & (edges_pred <= min(tags[-1], tag_hi) + tol_s)
-                         ).sum())
+    edges_in_tags = int(
+        ((edges_pred >= max(tags[0], tag_lo) - tol_s) & (edges_pred <= min(tags[-1], tag_hi) + tol_s)).sum()
+    )
     n = len(ti)
     if n < min_matched or n < min_fraction * in_span:
-        raise SyncError(f"only {n} of {in_span} tags inside the recording's span paired with an edge "
-                        f"(at least {max(min_matched, int(np.ceil(min_fraction * in_span)))} needed)")
+        raise SyncError(
+            f"only {n} of {in_span} tags inside the recording's span paired with an edge "
+            f"(at least {max(min_matched, int(np.ceil(min_fraction * in_span)))} needed)"
+        )
     absr = np.sort(np.abs(res))
     return MatchResult(
-        offset_s=a, scale=b, ref_board_s=ref, n_edges=len(edges), n_tags=len(tags), n_matched=n,
-        n_extra_tags=in_span - n, n_missing_tags=max(0, edges_in_tags - n),
-        residual_p50_us=float(np.percentile(absr, 50) * 1e6), residual_p99_us=float(np.percentile(absr, 99) * 1e6),
-        residual_max_us=float(absr[-1] * 1e6), residual_rms_us=float(np.sqrt(np.mean(res * res)) * 1e6),
-        coarse_votes=votes, coarse_runner_up_votes=runner_up,
+        offset_s=a,
+        scale=b,
+        ref_board_s=ref,
+        n_edges=len(edges),
+        n_tags=len(tags),
+        n_matched=n,
+        n_extra_tags=in_span - n,
+        n_missing_tags=max(0, edges_in_tags - n),
+        residual_p50_us=float(np.percentile(absr, 50) * 1e6),
+        residual_p99_us=float(np.percentile(absr, 99) * 1e6),
+        residual_max_us=float(absr[-1] * 1e6),
+        residual_rms_us=float(np.sqrt(np.mean(res * res)) * 1e6),
+        coarse_votes=votes,
+        coarse_runner_up_votes=runner_up,
     )

@@ -1,0 +1,108 @@
+"""``stringpose export``: a recording's poses for image reconstruction, on the scanner's clock.
+
+    stringpose export RECORDING --to petsird|castor|yrt-pet|csv [--sync MAPPING] [--frames MM,DEG] -o OUT
+
+The times come from the sync mapping (``stringpose sync``; default RECORDING.sync.json); without one the export
+is refused unless ``--board-clock`` (times then on the board's clock from the first sample, and said so). The
+transforms are in scanner coordinates through ``reconstruction.scanner_from_ring`` of the config. Prints a JSON
+report: files and bytes written, samples, motion frames, gaps (never bridged), and what of the recording was not
+intact. Each format's layout, transform direction and frame: docs/reconstruction.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from .common import CliError, add_config_arg, load_settings, run_main
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    from ..export import WRITERS
+
+    p.description = __doc__.split("\n\n")[0]
+    p.add_argument("recording", type=Path)
+    p.add_argument("--to", required=True, choices=sorted(WRITERS), help="the format")
+    p.add_argument(
+        "-o",
+        "--out",
+        type=Path,
+        required=True,
+        help="output file (castor: a base name: OUT.dyn, OUT.rigid.txt, OUT.deformation.conf)",
+    )
+    p.add_argument("--sync", type=Path, help="the sync mapping (default RECORDING.sync.json)")
+    p.add_argument("--board-clock", action="store_true", help="export without a mapping, on the board's clock")
+    p.add_argument(
+        "--frames",
+        metavar="MM,DEG",
+        help="motion frame thresholds: a new frame after MM of translation or DEG of rotation "
+        "(config reconstruction.frame_max_mm / frame_max_deg: 1,1)",
+    )
+    p.add_argument("--petsird-module-types", type=int, default=1, help="transforms per gantry block (petsird)")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    add_config_arg(p)
+
+
+def _frames(text: str | None, settings) -> tuple[float, float]:
+    if text is None:
+        return settings.reconstruction.frame_max_mm, settings.reconstruction.frame_max_deg
+    try:
+        mm, deg = (float(v) for v in text.split(","))
+    except ValueError:
+        raise CliError(f"--frames {text!r}: expected MM,DEG, e.g. 1,0.5", code=2) from None
+    if not (mm > 0 and deg > 0):
+        raise CliError("--frames: both thresholds must be > 0", code=2)
+    return mm, deg
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from stringpose_client.recording_format import RecordingError
+
+    from ..export import writer
+    from ..export.options import ExportError, ExportOptions
+    from ..export.samples import read_samples
+    from ..sync.mapping import MappingError, read_mapping, sidecar_path
+
+    settings = load_settings(args)
+    max_mm, max_deg = _frames(args.frames, settings)
+    mapping = None
+    path = args.sync or sidecar_path(args.recording)
+    if args.sync is not None or path.exists():
+        try:
+            header = read_samples(args.recording)[0].header if path.exists() else None
+            mapping = read_mapping(path, header)
+        except (MappingError, RecordingError, OSError) as e:
+            raise CliError(str(e), code=2) from None
+    if args.petsird_module_types < 1:
+        raise CliError("--petsird-module-types must be >= 1", code=2)
+    opts = ExportOptions(
+        mapping=mapping,
+        allow_board_clock=args.board_clock,
+        scanner_from_ring=np.asarray(settings.reconstruction.scanner_from_ring, dtype=float),
+        max_mm=max_mm,
+        max_deg=max_deg,
+        max_gap_ms=settings.reconstruction.frame_max_gap_ms,
+        petsird_module_types=args.petsird_module_types,
+        overwrite=args.force,
+    )
+    t0 = time.perf_counter()
+    try:
+        rep = writer(args.to)(args.recording, args.out, opts)
+    except (ExportError, RecordingError, OSError, ValueError) as e:
+        raise CliError(f"nothing exported: {e}", code=2) from None
+    d = rep.as_dict()
+    d["seconds"] = round(time.perf_counter() - t0, 3)
+    print(json.dumps(d, indent=1, default=str))
+    if d["read"]["problems"]:
+        print("stringpose export: the recording was not intact: " + "; ".join(d["read"]["problems"]))
+    if d["gaps"]:
+        print(f"stringpose export: {len(d['gaps'])} gaps (invalid or missing samples) are left out, not bridged")
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_main("export", _run, args)
