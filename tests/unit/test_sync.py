@@ -13,6 +13,7 @@ from stringpose.sync.code import BOARD_TICKS_PER_S, SyncCode
 from stringpose.sync.edges import SyncOutSchedule, sync_out_rising_ticks
 from stringpose.sync.mapping import MappingError, SyncMapping, read_mapping, sidecar_path, write_mapping
 from stringpose.sync.match import SyncError, match_edges
+from stringpose.sync.recording_fit import fit_sync_out, to_mapping
 from stringpose.sync.tags import read_tags_ms
 
 CODE = SyncCode()
@@ -113,21 +114,47 @@ def test_replay_of_the_core_rule_gives_the_write_ticks():
     # and, from the scanner's start (board time 3 s) on, they are the times the scanner saw (no jitter, the
     # least write latency of the simulation: 5 us)
     seen = model.board_s(run.tags_ms / 1e3)
-    acquired = edges[edges / BOARD_TICKS_PER_S > 3.001] / BOARD_TICKS_PER_S
+    true_edges = run.true_board_ticks[np.searchsorted(run.board_ticks, edges)]  # (failed reads keep the last value)
+    acquired = true_edges[true_edges / BOARD_TICKS_PER_S > 3.001] / BOARD_TICKS_PER_S
     assert np.abs(np.subtract.outer(acquired, seen)).min(axis=1).max() < 10e-6
 
 
+def _fit_error_us(run, model):
+    fit = fit_sync_out(run.seq, run.board_ticks, run.ok, CODE, run.tags_ms, run.t_mono_ns)
+    m = to_mapping(fit, recording="r", recording_created_t_ns=0, code=CODE)
+    est_ms = m.scanner_ms(run.board_ticks, run.seq)
+    timed = run.ok & np.isfinite(est_ms)
+    truth_ms = model.scanner_s(run.true_board_ticks[timed] / BOARD_TICKS_PER_S) * 1e3
+    return fit, np.abs(est_ms[timed] - truth_ms) * 1e3, timed
+
+
 def test_sync_error_over_an_emulated_10_minute_recording():
-    """The issue's target: |error| <= 0.5 ms over 10 minutes, 100 ppm drift, 2 % of tags lost."""
+    """The issue's target: |error| <= 0.5 ms over 10 minutes, 100 ppm drift, 2 % of tags lost -- on every sample's
+    time, with 0.1 % of the board reads failing (each one a step in board_ticks)."""
     model = ScannerModel(offset_s=-17.3, drift_ppm=100.0, tag_loss=0.02, seed=11)
-    run = simulate_sync_out(600.0, model, CODE, seed=12)
+    run = simulate_sync_out(600.0, model, CODE, read_failure=0.001, seed=12)
     assert 0.01 < run.scanner.lost / run.scanner.edges_seen < 0.03
+    fit, err_us, timed = _fit_error_us(run, model)
+    assert err_us.max() <= 500.0
+    assert abs(fit.result.drift_ppm - 100.0) < 2.0
+    assert timed.sum() > 0.9 * run.ok.sum()  # stretches too short to hold a tag have no time (left out)
+
+
+def test_failed_reads_step_board_ticks_and_each_stretch_gets_its_own_offset():
+    model = ScannerModel(offset_s=2.0, drift_ppm=-80.0, tag_loss=0.0, seed=2)
+    run = simulate_sync_out(60.0, model, CODE, read_failure=0.002, seed=3)
+    assert (run.true_board_ticks - run.board_ticks).max() > 49_152 * 50  # ~120 failed reads: ~0.1 s lost
+    # one offset for the whole recording cannot follow the steps; per stretch it does
     edges = sync_out_rising_ticks(run.seq, run.board_ticks, run.ok, CODE)
-    r = match_edges(edges / BOARD_TICKS_PER_S, run.tags_ms / 1e3)
-    board_s = run.board_ticks / BOARD_TICKS_PER_S
-    err = np.abs(r.to_scanner_s(board_s) - model.scanner_s(board_s))  # every sample's time against the truth
-    assert err.max() <= 0.5e-3
-    assert abs(r.drift_ppm - 100.0) < 1.0
+    with pytest.raises(SyncError):
+        r = match_edges(edges / BOARD_TICKS_PER_S, run.tags_ms / 1e3)
+        bs = run.board_ticks[run.ok] / BOARD_TICKS_PER_S
+        truth = model.scanner_s(run.true_board_ticks[run.ok] / BOARD_TICKS_PER_S)
+        if np.abs(r.to_scanner_s(bs) - truth).max() > 0.5e-3:
+            raise SyncError("a single offset is off by more than 0.5 ms")
+    fit, err_us, timed = _fit_error_us(run, model)
+    assert err_us.max() <= 500.0
+    assert fit.samples_without_offset == (~timed & run.ok).sum()
 
 
 def test_tags_file_round_trip_and_bad_files(tmp_path):

@@ -128,6 +128,8 @@ class SimulatedRun:
     tags_ms: np.ndarray
     scanner: EmulatedScanner
     edges_written: int
+    true_board_ticks: np.ndarray  # the board's clock at each read (board_ticks lose the failed reads' intervals)
+    t_mono_ns: np.ndarray  # the core host's clock at each reply (the board's, plus the way back and jitter)
 
 
 def simulate_sync_out(
@@ -144,13 +146,19 @@ def simulate_sync_out(
     """The sync-out chain on a simulated clock: block reads at ``rate_hz`` (each ``jitter_us`` late at random),
     the core's schedule (:class:`SyncOutSchedule`) after each read, the write reaching the board a normal
     ``write_latency_us`` (mean, sd) later, the scanner seeing the edges. Returns the samples' seq / board_ticks /
-    ok (what a recording holds) and the scanner's tags."""
+    ok (what a recording holds) and the scanner's tags. A failed read (``read_failure``: its reply lost) had
+    reset the board's timestamp counter all the same: its interval is missing from every later ``board_ticks``,
+    as on the real board (``true_board_ticks`` keeps the board's own clock)."""
     rng = np.random.default_rng(seed)
     n = int(duration_s * rate_hz)
     period = BOARD_TICKS_PER_S / rate_hz
     late = np.abs(rng.normal(0.0, jitter_us, n)) * 1e-6 * BOARD_TICKS_PER_S
-    bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
+    true_bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
     ok = rng.random(n) >= read_failure
+    ok[0] = True
+    interval = np.diff(true_bt, prepend=0)
+    deficit = np.cumsum(np.where(ok, 0, interval))
+    bt = true_bt - deficit  # what the core sums; a failed read's sample keeps the last value
     scanner = EmulatedScanner(model)
     sched = SyncOutSchedule(code)
     written = 0
@@ -160,7 +168,8 @@ def simulate_sync_out(
         if level is None:
             continue
         written += 1
-        t_write = bt[k] / BOARD_TICKS_PER_S + max(5.0, rng.normal(lat_mean, lat_sd)) * 1e-6
+        t_write = true_bt[k] / BOARD_TICKS_PER_S + max(5.0, rng.normal(lat_mean, lat_sd)) * 1e-6
         scanner.gate_edge(t_write, level)
-    until = float(model.scanner_s(bt[-1] / BOARD_TICKS_PER_S))
-    return SimulatedRun(np.arange(1, n + 1), bt, ok, scanner.tags_ms(until), scanner, written)
+    until = float(model.scanner_s(true_bt[-1] / BOARD_TICKS_PER_S))
+    mono = (true_bt / BOARD_TICKS_PER_S * 1e9 + 1e9 + np.abs(rng.normal(40e3, 15e3, n))).astype(np.int64)
+    return SimulatedRun(np.arange(1, n + 1), bt, ok, scanner.tags_ms(until), scanner, written, true_bt, mono)

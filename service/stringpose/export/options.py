@@ -45,6 +45,7 @@ class ExportReport:
     gaps: list[dict[str, Any]] = field(default_factory=list)
     before_acquisition: int = 0  # frames or samples before the scanner's time 0, left out (formats without them)
     bytes: int = 0
+    unsynced_samples: int = 0  # left out: no scanner time for them (see sync/recording_fit.py)
     mapping: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -58,6 +59,7 @@ class Prepared:
     t_ms: np.ndarray  # every sample's time on the export's clock
     T_scanner_helmet: np.ndarray  # (n, 4, 4)
     clock: str
+    unsynced: int = 0  # samples without a scanner time (their stretch had no sync offset): invalid here
 
 
 def prepare(recording: str | Path, options: ExportOptions) -> Prepared:
@@ -66,7 +68,7 @@ def prepare(recording: str | Path, options: ExportOptions) -> Prepared:
         raise ExportError(f"{recording}: no intact samples to export ({'; '.join(rep.problems()) or 'empty'})")
     ok = s.board_ticks > 0
     if options.mapping is not None:
-        t_ms = options.mapping.scanner_ms(s.board_ticks)
+        t_ms = options.mapping.scanner_ms(s.board_ticks, s.seq)
         clock = "scanner"
     elif options.allow_board_clock:
         t_ms = (s.board_ticks - s.board_ticks[ok][0] if ok.any() else s.board_ticks) / BOARD_TICKS_PER_MS
@@ -78,11 +80,18 @@ def prepare(recording: str | Path, options: ExportOptions) -> Prepared:
         )
     t_ms = np.asarray(t_ms, dtype=np.float64)
     # a sample without a board time (a failed read) has no time on any clock: it is invalid anyway
-    valid = s.valid & ok
+    # a sample with no scanner time (its stretch of board time has no sync offset) is not exported as valid
+    timed = np.isfinite(t_ms)
+    unsynced = ok & ~timed
+    if not timed.any():
+        raise ExportError("the sync mapping gives no sample of this recording a scanner time")
+    # untimed samples are invalid; for the gaps' bounds they get times interpolated between their neighbours
+    t_ms = np.where(timed, t_ms, np.interp(np.arange(len(t_ms)), np.nonzero(timed)[0], t_ms[timed]))
+    valid = s.valid & ok & ~unsynced
     s.valid = valid
     R = check_registration(options.scanner_from_ring)
     T = R[None] @ ring_helmet(s.pos_mm, s.quat_wxyz)
-    return Prepared(s, rep, t_ms, T, clock)
+    return Prepared(s, rep, t_ms, T, clock, int(unsynced.sum()))
 
 
 def frames_of(p: Prepared, options: ExportOptions) -> tuple[list[Frame], list[Gap]]:

@@ -46,15 +46,28 @@ class SyncMapping:
     code: dict[str, Any] = field(default_factory=dict)  # the sync code's parameters (wiring "out")
     tags_file: str = ""
     line: int = 0  # the digital output or input used
+    # [first_seq, last_seq, offset_ms] per stretch of unbroken board time (sync/recording_fit.py); when present,
+    # a sample's time uses its stretch's offset, and a sample in no stretch has no scanner time
+    segments: list[list[float]] = field(default_factory=list)
 
     @property
     def drift_ppm(self) -> float:
         return (self.scale - 1.0) * 1e6
 
-    def scanner_ms(self, board_ticks):
-        """List-mode ms of board times (ticks; scalar or array)."""
+    def scanner_ms(self, board_ticks, seq=None):
+        """List-mode ms of samples' board times (ticks; scalar or array). With stretches, ``seq`` is needed: a
+        sample outside every stretch gets NaN (no scanner time)."""
         bt = np.asarray(board_ticks, dtype=np.float64)
-        return self.offset_ms + self.scale * (bt - self.ref_board_ticks) / BOARD_TICKS_PER_MS
+        rel = self.scale * (bt - self.ref_board_ticks) / BOARD_TICKS_PER_MS
+        if not self.segments:
+            return self.offset_ms + rel
+        if seq is None:
+            raise ValueError("this mapping has one offset per stretch of board time: pass the samples' seq")
+        seg = np.asarray(self.segments, dtype=np.float64).reshape(-1, 3)
+        q = np.asarray(seq, dtype=np.float64)
+        i = np.clip(np.searchsorted(seg[:, 0], q, side="right") - 1, 0, len(seg) - 1)
+        inside = (q >= seg[i, 0]) & (q <= seg[i, 1])
+        return np.where(inside, seg[i, 2], np.nan) + rel
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)

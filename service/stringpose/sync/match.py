@@ -45,13 +45,23 @@ class MatchResult:
     residual_rms_us: float
     coarse_votes: int
     coarse_runner_up_votes: int
+    # with edge segments (stretches of unbroken board time, see sync/edges.py): each segment's own offset
+    # (scanner s at ref_board_s) under the common scale; a segment without matched tags has none
+    segment_offsets_s: dict[int, float] | None = None
 
     @property
     def drift_ppm(self) -> float:
         return (self.scale - 1.0) * 1e6
 
-    def to_scanner_s(self, board_s):
-        return self.offset_s + self.scale * (np.asarray(board_s, dtype=np.float64) - self.ref_board_s)
+    def to_scanner_s(self, board_s, segment=None):
+        """Scanner s of board times; with segments, of board times in those segments (NaN: a segment with no
+        offset of its own)."""
+        b = np.asarray(board_s, dtype=np.float64)
+        if segment is None or self.segment_offsets_s is None:
+            return self.offset_s + self.scale * (b - self.ref_board_s)
+        seg = np.asarray(segment)
+        off = np.array([self.segment_offsets_s.get(int(k), np.nan) for k in np.ravel(seg)]).reshape(seg.shape)
+        return off + self.scale * (b - self.ref_board_s)
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -113,6 +123,31 @@ def _fit(x: np.ndarray, y: np.ndarray, fix_scale: bool) -> tuple[float, float, f
     return a, b, ref
 
 
+def _segment_fit(x, y, seg, floor_s: float):
+    """y = a[seg] + b (x - ref): one offset per segment, a common scale; robust (4 sigma). -> (a dict, b, ref,
+    keep)."""
+    ref = float(x.mean())
+    keep = np.ones(len(x), bool)
+    for _ in range(4):
+        xs, ys, ss = x[keep], y[keep], seg[keep]
+        uniq, inv = np.unique(ss, return_inverse=True)
+        cnt = np.bincount(inv).astype(np.float64)
+        xm = np.bincount(inv, xs) / cnt
+        ym = np.bincount(inv, ys) / cnt
+        dx, dy = xs - xm[inv], ys - ym[inv]
+        b = float((dx * dy).sum() / (dx * dx).sum()) if (dx * dx).sum() > 0 else 1.0
+        a = {int(k): float(ym[i] - b * (xm[i] - ref)) for i, k in enumerate(uniq)}
+        pred = np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)
+        r = y - pred
+        rk = r[keep]
+        sigma = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
+        new_keep = np.isfinite(r) & (np.abs(r) <= max(4 * sigma, floor_s))
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return a, b, ref, keep
+
+
 def _robust_fit(x, y, fix_scale: bool, floor_s: float):
     a, b, ref = _fit(x, y, fix_scale)
     keep = np.ones(len(x), bool)
@@ -137,11 +172,16 @@ def match_edges(
     min_fraction: float = 0.5,
     bin_s: float = 1e-3,
     coarse_window_s: float | None = None,
+    edge_segments=None,
 ) -> MatchResult:
     """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
     code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
-    between edges, at most 5 ms)."""
-    edges = np.sort(np.asarray(edges_s, dtype=np.float64))
+    between edges, at most 5 ms). ``edge_segments``: each edge's stretch of unbroken board time (sync/edges.py):
+    then one offset per stretch under the common drift."""
+    edges = np.asarray(edges_s, dtype=np.float64)
+    order = np.argsort(edges, kind="stable")
+    edges = edges[order]
+    segs = None if edge_segments is None else np.asarray(edge_segments)[order]
     tags = np.sort(np.asarray(tags_s, dtype=np.float64))
     if len(edges) < min_matched:
         raise SyncError(
@@ -188,13 +228,21 @@ def match_edges(
         span *= 2
     ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
     a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
+    seg_off = None
+    if segs is not None:  # board time steps at each segment: one offset per segment
+        seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
+        # the offset reported: that of the segment with the most pairs
+        a = seg_off[int(np.bincount(segs[ej][keep]).argmax())]
     ti, ej = ti[keep], ej[keep]
     if abs(b - 1.0) > drift:
         raise SyncError(
             f"the fitted drift {1e6 * (b - 1):.1f} ppm exceeds max_drift_ppm {max_drift_ppm}: not a "
             "match (or raise the limit)"
         )
-    res = tags[ti] - (a + b * (edges[ej] - ref))
+    if seg_off is None:
+        res = tags[ti] - (a + b * (edges[ej] - ref))
+    else:
+        res = tags[ti] - (np.array([seg_off[int(k)] for k in segs[ej]]) + b * (edges[ej] - ref))
     pred = ref + (tags - a) / b
     in_span = int(((pred >= edges[0] - tol_s) & (pred <= edges[-1] + tol_s)).sum())
     tag_lo, tag_hi = a + b * (edges[0] - ref), a + b * (edges[-1] - ref)
@@ -224,4 +272,5 @@ def match_edges(
         residual_rms_us=float(np.sqrt(np.mean(res * res)) * 1e6),
         coarse_votes=votes,
         coarse_runner_up_votes=runner_up,
+        segment_offsets_s=seg_off,
     )

@@ -47,10 +47,9 @@ def _run(args: argparse.Namespace) -> int:
 
     from ..export.samples import read_samples
     from ..fpga.registers import FPGA_CLOCK_HZ
-    from ..sync.code import BOARD_TICKS_PER_MS
-    from ..sync.edges import sync_out_rising_ticks
-    from ..sync.mapping import SyncMapping, sidecar_path, write_mapping
-    from ..sync.match import SyncError, match_edges
+    from ..sync.mapping import sidecar_path, write_mapping
+    from ..sync.match import SyncError
+    from ..sync.recording_fit import fit_sync_out, to_mapping
     from ..sync.tags import read_tags_ms
 
     settings = load_settings(args)
@@ -64,49 +63,37 @@ def _run(args: argparse.Namespace) -> int:
     code = settings.core.sync_out.code()
     ok = (samples.flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
     try:
-        edges = sync_out_rising_ticks(
+        tags_ms = read_tags_ms(args.tags)
+        fit = fit_sync_out(
             samples.seq,
             samples.board_ticks,
             ok,
             code,
+            tags_ms,
+            samples.t_mono_ns,
             write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
+            max_drift_ppm=args.max_drift_ppm or settings.reconstruction.max_drift_ppm,
         )
-        tags_ms = read_tags_ms(args.tags)
-        max_drift = args.max_drift_ppm or settings.reconstruction.max_drift_ppm
-        r = match_edges(edges / FPGA_CLOCK_HZ, tags_ms / 1e3, max_drift_ppm=max_drift)
     except SyncError as e:
         raise CliError(f"no mapping written: {e}", code=3) from None
-    ref_ticks = round(r.ref_board_s * FPGA_CLOCK_HZ)
-    # offset at the integer reference tick (the fit's own reference is a float)
-    offset_ms = float(r.to_scanner_s(ref_ticks / FPGA_CLOCK_HZ)) * 1e3
-    m = SyncMapping(
-        wiring="out",
-        offset_ms=offset_ms,
-        scale=r.scale,
-        ref_board_ticks=ref_ticks,
-        residual_p50_us=r.residual_p50_us,
-        residual_p99_us=r.residual_p99_us,
-        residual_max_us=r.residual_max_us,
-        residual_rms_us=r.residual_rms_us,
-        n_edges=r.n_edges,
-        n_tags=r.n_tags,
-        n_matched=r.n_matched,
-        n_extra_tags=r.n_extra_tags,
-        n_missing_tags=r.n_missing_tags,
+    m = to_mapping(
+        fit,
         recording=args.recording.name,
         recording_created_t_ns=int(samples.header.get("created_t_ns", 0)),
-        code=code.as_dict(),
+        code=code,
         tags_file=str(args.tags),
         line=settings.core.sync_out.line,
     )
     write_mapping(m, out)
     report = {
         "mapping": str(out),
-        "drift_ppm": m.drift_ppm,
         **m.to_json(),
+        "stretches": len(fit.segments),
+        "stretches_without_tags": fit.segments_without_offset,
+        "samples_without_scanner_time": fit.samples_without_offset,
         "recording_read": rep.as_dict(),
-        "board_ms_per_tick": 1 / BOARD_TICKS_PER_MS,
     }
+    report.pop("segments")
     print(json.dumps(report, indent=1))
     return 0
 
