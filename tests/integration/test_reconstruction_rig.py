@@ -1,0 +1,110 @@
+"""Issue 17 on the emulated rig: the core drives the sync code on a board output, the emulated scanner (its own
+clock: offset, 100 ppm drift, 2 % tag loss) records gating tags; 60 s are recorded, then `stringpose sync` and
+`stringpose export` to every format. The exported times are checked against the scanner's clock with tags held
+out of the fit: each held-out tag against the exported time of the sample whose tick wrote its edge."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import subprocess
+
+import numpy as np
+import petsird
+import pytest
+import yaml
+
+from stringpose.emulator.scanner import write_tags_csv
+from stringpose.sync.code import SyncCode
+from stringpose.sync.edges import sync_out_rising_ticks
+from stringpose.sync.tags import read_tags_ms
+from stringpose_client.messages import Flags
+from stringpose_client.subscriber import PoseSubscriber
+from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
+from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+
+pytestmark = pytest.mark.integration
+
+RECORD_S = 60
+
+
+def _run(args, timeout=300):
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+def test_sync_and_export_on_the_emulated_rig(tmp_path):
+    tags_file = tmp_path / "scanner-tags.csv"
+    cfg = tmp_path / "rig.yaml"
+    cfg.write_text(yaml.safe_dump({
+        "core": {"sync_out": {"enabled": True, "line": 1}},
+        "emulator": {"scanner": {"enabled": True, "offset_s": -3.0, "drift_ppm": 100.0, "tag_loss": 0.02,
+                                 "gate_output": 1, "tags_file": str(tags_file)}},
+    }))
+    udp = free_udp_port()
+    emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    zport = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    rec = tmp_path / "run.sprec"
+    with contextlib.ExitStack() as stack:
+        emulator = stack.enter_context(spawn(stringpose_cmd(
+            "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
+            "--motion", "walk", "--seed", "4"), tmp_path, "emulator"))  # fmt: skip
+        wait_until(lambda: _tcp_open(int(emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", emulator)
+        offsets = _true_offsets(emu_ep)
+        core = stack.enter_context(spawn(stringpose_cmd(
+            "core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
+            "--zenoh-connect", emu_ep, "--calibration", str(CALIBRATION),
+            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, "core"))  # fmt: skip
+        wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
+        with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
+            sub.wait_valid(60)
+        r = _run(stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(RECORD_S), "--quiet"),
+                 timeout=RECORD_S + 60)
+        assert r.returncode == 0, r.stdout + r.stderr
+    # hold every fourth tag out of the fit
+    tags = read_tags_ms(tags_file)
+    assert len(tags) > 0.8 * RECORD_S / 0.04  # ~25 rising edges a second, 2 % lost
+    held = tags[1::4]
+    fit_tags = write_tags_csv(tmp_path / "fit-tags.csv", np.delete(tags, np.s_[1::4]))
+    r = _run(stringpose_cmd("sync", str(rec), "--tags", str(fit_tags), "--config", str(cfg)))
+    assert r.returncode == 0, r.stdout + r.stderr
+    fit = json.loads(r.stdout)
+    assert abs(fit["drift_ppm"] - 100.0) < 20, fit
+    assert fit["residual_p50_us"] < 500, fit
+    outs = {"csv": tmp_path / "o.csv", "yrt-pet": tmp_path / "o.yrt.csv", "castor": tmp_path / "o",
+            "petsird": tmp_path / "o.petsird"}
+    reports = {}
+    for fmt, out in outs.items():
+        r = _run(stringpose_cmd("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg)))
+        assert r.returncode == 0, r.stdout + r.stderr
+        reports[fmt] = json.loads(r.stdout.split("\nstringpose export:")[0])
+        assert reports[fmt]["clock"] == "scanner"
+    # the exported CSV times of the samples whose ticks wrote the edges, against the held-out tags
+    with open(outs["csv"], newline="") as f:
+        rows = list(csv.DictReader(f))
+    seq = np.array([int(x["seq"]) for x in rows])
+    bt = np.array([int(x["board_ticks"]) for x in rows])
+    flags = np.array([int(x["flags"]) for x in rows])
+    t_ms = np.array([float(x["time_ms"]) for x in rows])
+    ok = (flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
+    edges = sync_out_rising_ticks(seq, bt, ok, SyncCode())
+    at = np.searchsorted(bt, edges)
+    edge_ms = t_ms[at]
+    valid_edge = np.array([x["valid"] == "1" for x in rows])[at]
+    edge_ms = edge_ms[valid_edge]
+    nearest = np.abs(np.subtract.outer(held, edge_ms)).min(axis=1)
+    inside = (held > edge_ms.min()) & (held < edge_ms.max())
+    err_ms = nearest[inside]
+    assert len(err_ms) > 100
+    assert np.median(err_ms) <= 0.5 and np.mean(err_ms <= 0.5) >= 0.9, np.percentile(err_ms, [50, 90, 99, 100])
+    # every format holds motion frames on the scanner's clock
+    yrt_starts = [float(ln.split(",")[0]) for ln in outs["yrt-pet"].read_text().splitlines()]
+    assert yrt_starts and min(yrt_starts) >= np.nanmin(t_ms) - 1e-3
+    with petsird.BinaryPETSIRDReader(str(outs["petsird"])) as rd:
+        rd.read_header()
+        blocks = [b.value for b in rd.read_time_blocks()]
+    assert blocks and all(b.time_interval.stop >= b.time_interval.start for b in blocks)
+    assert abs(blocks[0].time_interval.start - max(0.0, yrt_starts[0])) <= 1.0
+    dyn = (tmp_path / "o.dyn").read_text()
+    assert "timestamp_motion_triggers: 0" in dyn
