@@ -86,6 +86,14 @@ def test_tags_starting_late_and_ending_early_still_match():
     assert np.abs(r.to_scanner_s(edges) - truth).max() < 50e-6
 
 
+def test_a_recording_inside_a_longer_acquisition():
+    edges, tags = _synthetic(duration_s=400.0, offset_s=12.0)
+    part = edges[(edges > 150.0) & (edges < 210.0)]  # recorded 60 s of a 400 s acquisition
+    r = match_edges(part, tags)
+    assert np.abs(r.to_scanner_s(part) - (12.0 + (1 + 80e-6) * part)).max() < 50e-6
+    assert r.n_matched == len(part)
+
+
 def test_no_match_is_an_error():
     edges, _ = _synthetic()
     rng = np.random.default_rng(9)

@@ -199,31 +199,42 @@ def match_edges(
     drift = max_drift_ppm * 1e-6
     if coarse_window_s is None:  # drift within the window stays below one bin
         coarse_window_s = float(np.clip(2 * bin_s / max(drift, 1e-9), 4.0, 20.0))
-    tags_w = tags[tags <= tags[0] + coarse_window_s]
-    if len(tags_w) < min_matched:
-        tags_w = tags[:min_matched]
-    a, votes, runner_up = _coarse_offset(edges, tags_w, bin_s, int(np.ceil(2 * tol_s / bin_s)) + 2)
-    if votes < max(min_matched // 2, 0.3 * len(tags_w)):
+    # coarse: a few seconds of edges (at five places of the recording: the scanner may have acquired only part
+    # of it) against every tag; the window whose edges find the most tags at one offset wins
+    exclude = int(np.ceil(2 * tol_s / bin_s)) + 2
+    best = None
+    e_span = edges[-1] - edges[0]
+    for q in (0.0, 0.25, 0.5, 0.75, 1.0):
+        lo = edges[0] + q * max(0.0, e_span - coarse_window_s)
+        edges_w = edges[(edges >= lo) & (edges <= lo + coarse_window_s)]
+        if len(edges_w) < min_matched:
+            edges_w = edges[edges >= lo][:min_matched]
+        neg, votes, runner_up = _coarse_offset(tags, edges_w, bin_s, exclude)  # votes for edge - tag
+        cand = (votes / len(edges_w), -neg, votes, runner_up, edges_w)
+        if best is None or cand[0] > best[0]:
+            best = cand
+    _, a, votes, runner_up, edges_w = best
+    if votes < max(min_matched // 2, 0.3 * len(edges_w)):
         raise SyncError(
-            f"the code was not found: the best offset pairs only {votes} of the first {len(tags_w)} "
-            "tags with an edge (wrong code seed, wrong input, or tags from another acquisition)"
+            f"the code was not found: the best offset pairs only {votes} of {len(edges_w)} edges with a tag (wrong "
+            "code seed, wrong wiring, or tags from another acquisition)"
         )
     if runner_up >= 0.6 * votes:
         raise SyncError(
-            f"the code matches at two offsets ({votes} and {runner_up} of {len(tags_w)} tags): a "
+            f"the code matches at two offsets ({votes} and {runner_up} of {len(edges_w)} edges): a "
             "periodic signal cannot be matched without a coarse offset; use the pseudo-random code"
         )
     b, ref = 1.0, 0.0
-    t0 = tags[0]
+    t_c = a + float(edges_w.mean())  # the scanner time the growing window is centred on
     span = coarse_window_s
     floor_s = min(tol_s, 200e-6)
     while True:
-        sel = tags[tags <= t0 + span]
+        sel = tags[np.abs(tags - t_c) <= span]
         ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
         if len(ti) < 3:
-            raise SyncError(f"the match was lost after {span:.1f} s of tags")
+            raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
         a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
-        if span >= tags[-1] - t0:
+        if span >= max(t_c - tags[0], tags[-1] - t_c):
             break
         span *= 2
     ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
