@@ -54,11 +54,22 @@ def fit_sync_out(
     if len(edges) == 0:
         raise SyncError("no sync-out edge in the recording: was core.sync_out enabled while it was made?")
     good = np.nonzero(ok)[0]
-    # the board time missing at each stretch's start: host time across the break minus board time across it
+    # the board time missing at each break: host time across it minus board time across it. A break that lost
+    # no board time (a stale reply the core still counted, samples the recorder missed) is no break: about 0
+    # against about a tick for a lost reply -- below half a tick the two stretches are one.
+    period = float(np.median(np.diff(bt[good]))) if len(good) > 1 else 0.0
+    brk = np.zeros(len(seq), bool)
+    brk[good[1:]] = seg[good[1:]] != seg[good[:-1]]
     step = np.zeros(len(seq))
-    starts = good[1:][seg[good[1:]] != seg[good[:-1]]]
-    prevs = good[:-1][seg[good[1:]] != seg[good[:-1]]]
+    starts = np.nonzero(brk)[0]
+    prevs = good[np.searchsorted(good, starts) - 1]
     step[starts] = np.maximum((mono[starts] - mono[prevs]) * 1e-9 * BOARD_TICKS_PER_S - (bt[starts] - bt[prevs]), 0.0)
+    lost = brk & (step >= 0.5 * period)
+    step[~lost] = 0.0
+    new_seg = np.cumsum(lost & ok)
+    old_to_new = dict(zip(seg[good].tolist(), new_seg[good].tolist(), strict=True))
+    edge_seg = np.array([old_to_new[int(k)] for k in edge_seg], dtype=np.int64)
+    seg = np.where(ok, new_seg, -1)
     deficit = np.cumsum(step)  # per sample: board ticks lost before it
     # each edge's sample: the first good sample with its board_ticks (edges are board_ticks + latency)
     edge_idx = good[np.searchsorted(bt[good], edges - int(write_latency_ticks))]
