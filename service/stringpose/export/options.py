@@ -141,6 +141,7 @@ def report(fmt: str, outputs: list[Path], p: Prepared, options: ExportOptions, *
         read=p.read.as_dict(),
         samples=len(p.samples),
         valid_samples=int(p.samples.valid.sum()),
+        unsynced_samples=p.unsynced,
         bytes=sum(Path(o).stat().st_size for o in outputs),
         mapping=None if options.mapping is None else options.mapping.to_json(),
         **kw,

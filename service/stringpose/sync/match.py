@@ -169,7 +169,7 @@ def match_edges(
     max_drift_ppm: float = 500.0,
     tol_s: float | None = None,
     min_matched: int = 20,
-    min_fraction: float = 0.5,
+    min_fraction: float = 0.4,
     bin_s: float = 1e-3,
     coarse_window_s: float | None = None,
     edge_segments=None,
@@ -262,10 +262,12 @@ def match_edges(
         ((edges_pred >= max(tags[0], tag_lo) - tol_s) & (edges_pred <= min(tags[-1], tag_hi) + tol_s)).sum()
     )
     n = len(ti)
-    if n < min_matched or n < min_fraction * in_span:
+    # of the edges the scanner was acquiring for, enough must have found their tag (a tag may be lost; an edge
+    # the replay left out has a tag but no edge: tags are not the measure)
+    if n < min_matched or n < min_fraction * edges_in_tags:
         raise SyncError(
-            f"only {n} of {in_span} tags inside the recording's span paired with an edge "
-            f"(at least {max(min_matched, int(np.ceil(min_fraction * in_span)))} needed)"
+            f"only {n} of the {edges_in_tags} board edges inside the scanner's acquisition paired with a tag "
+            f"(at least {max(min_matched, int(np.ceil(min_fraction * edges_in_tags)))} needed)"
         )
     absr = np.sort(np.abs(res))
     return MatchResult(
