@@ -25,13 +25,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from stringpose_client.recording import Recording
 
 from stringpose.emulator.scanner import ScannerModel, simulate_sync_out
 from stringpose.export import WRITERS, writer
 from stringpose.export.options import ExportOptions
 from stringpose.sync.code import BOARD_TICKS_PER_S, SyncCode
 from stringpose.sync.recording_fit import fit_sync_out, to_mapping
+from stringpose_client.recording import Recording
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.support.recordings import write_recording  # noqa: E402
@@ -54,10 +54,15 @@ def sync_error(seconds: float, read_failure: float) -> dict:
     off = np.median(truth[run.ok] - host_ms[run.ok])  # the best single offset a host-clock map could have
     base_us = np.abs(host_ms[run.ok] + off - truth[run.ok]) * 1e3
     return {
-        "read_failure": read_failure, "tags": int(fit.result.n_tags), "matched": int(fit.result.n_matched),
-        "lost_tags": int(run.scanner.lost), "drift_ppm_fitted": round(fit.result.drift_ppm, 3),
-        "error_p50_us": round(float(np.median(err_us)), 1), "error_max_us": round(float(err_us.max()), 1),
-        "samples_without_time": int(fit.samples_without_offset), "fit_s": round(fit_s, 3),
+        "read_failure": read_failure,
+        "tags": int(fit.result.n_tags),
+        "matched": int(fit.result.n_matched),
+        "lost_tags": int(run.scanner.lost),
+        "drift_ppm_fitted": round(fit.result.drift_ppm, 3),
+        "error_p50_us": round(float(np.median(err_us)), 1),
+        "error_max_us": round(float(err_us.max()), 1),
+        "samples_without_time": int(fit.samples_without_offset),
+        "fit_s": round(fit_s, 3),
         "host_clock_error_p50_us": round(float(np.median(base_us)), 1),
         "host_clock_error_max_us": round(float(base_us.max()), 1),
         "error_vs_host_clock_p50": round(float(np.median(err_us) / np.median(base_us)), 4),
@@ -81,12 +86,30 @@ def export_figures(seconds: float, repeats: int) -> dict:
         code = SyncCode()
         from stringpose.sync.mapping import SyncMapping
 
-        mapping = SyncMapping(wiring="out", offset_ms=1000.0, scale=1.0001, ref_board_ticks=1_000_000,
-                              residual_p50_us=0, residual_p99_us=0, residual_max_us=0, residual_rms_us=0, n_edges=0,
-                              n_tags=0, n_matched=0, n_extra_tags=0, n_missing_tags=0, recording="r.sprec",
-                              recording_created_t_ns=header["created_t_ns"], code=code.as_dict())
-        out: dict = {"samples": n, "recording_bytes": rec_bytes, "synthesize_s": round(write_s, 2),
-                     "baseline_read_s": round(read_s, 3)}
+        mapping = SyncMapping(
+            wiring="out",
+            offset_ms=1000.0,
+            scale=1.0001,
+            ref_board_ticks=1_000_000,
+            residual_p50_us=0,
+            residual_p99_us=0,
+            residual_max_us=0,
+            residual_rms_us=0,
+            n_edges=0,
+            n_tags=0,
+            n_matched=0,
+            n_extra_tags=0,
+            n_missing_tags=0,
+            recording="r.sprec",
+            recording_created_t_ns=header["created_t_ns"],
+            code=code.as_dict(),
+        )
+        out: dict = {
+            "samples": n,
+            "recording_bytes": rec_bytes,
+            "synthesize_s": round(write_s, 2),
+            "baseline_read_s": round(read_s, 3),
+        }
         for fmt in WRITERS:
             times, size = [], 0
             for k in range(repeats):
@@ -97,8 +120,13 @@ def export_figures(seconds: float, repeats: int) -> dict:
                 size = rep.bytes
                 frames = rep.frames
             s = statistics.median(times)
-            out[fmt] = {"seconds": round(s, 3), "bytes": size, "frames": frames,
-                        "seconds_vs_read": round(s / read_s, 3), "bytes_vs_recording": round(size / rec_bytes, 5)}
+            out[fmt] = {
+                "seconds": round(s, 3),
+                "bytes": size,
+                "frames": frames,
+                "seconds_vs_read": round(s / read_s, 3),
+                "bytes_vs_recording": round(size / rec_bytes, 5),
+            }
             print(f"export {fmt}: {s:.2f} s, {size} bytes, {frames} frames", flush=True)
     return out
 
@@ -111,12 +139,19 @@ def main() -> int:
     syncs = []
     for fail in (0.0, 0.001):
         r = sync_error(args.seconds, fail)
-        print(f"sync, {100 * fail:g} % failed reads: p50 {r['error_p50_us']} us, max {r['error_max_us']} us", flush=True)
+        print(
+            f"sync, {100 * fail:g} % failed reads: p50 {r['error_p50_us']} us, max {r['error_max_us']} us", flush=True
+        )
         syncs.append(r)
     exports = export_figures(args.seconds, args.repeats)
-    result = {"bench": "reconstruction", "seconds": args.seconds, "sync": syncs, "export": exports,
-              "target_sync_error_max_us": 500.0,
-              "sync_target_met": all(r["error_max_us"] <= 500.0 for r in syncs)}
+    result = {
+        "bench": "reconstruction",
+        "seconds": args.seconds,
+        "sync": syncs,
+        "export": exports,
+        "target_sync_error_max_us": 500.0,
+        "sync_target_met": all(r["error_max_us"] <= 500.0 for r in syncs),
+    }
     print(json.dumps(result))
     return 0
 

@@ -36,11 +36,23 @@ def _run(args, timeout=300):
 def test_sync_and_export_on_the_emulated_rig(tmp_path):
     tags_file = tmp_path / "scanner-tags.csv"
     cfg = tmp_path / "rig.yaml"
-    cfg.write_text(yaml.safe_dump({
-        "core": {"sync_out": {"enabled": True, "line": 1}},
-        "emulator": {"scanner": {"enabled": True, "offset_s": -3.0, "drift_ppm": 100.0, "tag_loss": 0.02,
-                                 "gate_output": 1, "tags_file": str(tags_file)}},
-    }))
+    cfg.write_text(
+        yaml.safe_dump(
+            {
+                "core": {"sync_out": {"enabled": True, "line": 1}},
+                "emulator": {
+                    "scanner": {
+                        "enabled": True,
+                        "offset_s": -3.0,
+                        "drift_ppm": 100.0,
+                        "tag_loss": 0.02,
+                        "gate_output": 1,
+                        "tags_file": str(tags_file),
+                    }
+                },
+            }
+        )
+    )
     udp = free_udp_port()
     emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     zport = free_tcp_port()
@@ -59,8 +71,10 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
         wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
         with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
             sub.wait_valid(60)
-        r = _run(stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(RECORD_S), "--quiet"),
-                 timeout=RECORD_S + 60)
+        r = _run(
+            stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(RECORD_S), "--quiet"),
+            timeout=RECORD_S + 60,
+        )
         assert r.returncode == 0, r.stdout + r.stderr
     # hold every fourth tag out of the fit
     tags = read_tags_ms(tags_file)
@@ -72,11 +86,17 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
     fit = json.loads(r.stdout)
     assert abs(fit["drift_ppm"] - 100.0) < 25, fit
     assert fit["residual_p50_us"] < 500, fit
-    print(f"sync: {fit['n_matched']} of {fit['n_edges']} edges paired, drift {fit['drift_ppm']:.1f} ppm, residual "
-          f"p50 {fit['residual_p50_us']:.0f} us max {fit['residual_max_us']:.0f} us, "
-          f"{fit['samples_without_scanner_time']} samples without scanner time")
-    outs = {"csv": tmp_path / "o.csv", "yrt-pet": tmp_path / "o.yrt.csv", "castor": tmp_path / "o",
-            "petsird": tmp_path / "o.petsird"}
+    print(
+        f"sync: {fit['n_matched']} of {fit['n_edges']} edges paired, drift {fit['drift_ppm']:.1f} ppm, residual "
+        f"p50 {fit['residual_p50_us']:.0f} us max {fit['residual_max_us']:.0f} us, "
+        f"{fit['samples_without_scanner_time']} samples without scanner time"
+    )
+    outs = {
+        "csv": tmp_path / "o.csv",
+        "yrt-pet": tmp_path / "o.yrt.csv",
+        "castor": tmp_path / "o",
+        "petsird": tmp_path / "o.petsird",
+    }
     reports = {}
     for fmt, out in outs.items():
         r = _run(stringpose_cmd("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg)))
