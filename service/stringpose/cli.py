@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ros2": ("stringpose.tools.ros2", "the pose as ROS 2 topics through an rmw_zenohd router (no ROS install needed)"),
     "foxglove": ("stringpose.tools.foxglove", "a Foxglove WebSocket server: live pose, transforms, 3D rig, status"),
     "export-mcap": ("stringpose.tools.export_mcap", "convert a recording to MCAP (Foxglove schemas + ROS 2 pose)"),
+    "sync": ("stringpose.tools.sync", "fit a recording's board-to-scanner clock map from the sync code's tags"),
+    "export": ("stringpose.tools.export", "a recording's poses for reconstruction: petsird, castor, yrt-pet, csv"),
     "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
 }
 

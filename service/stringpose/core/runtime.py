@@ -55,6 +55,7 @@ from .commands import CommandError
 from .history import HistoryServer, PoseHistory
 from .homing_state import Homing
 from .pacer import Pacer, Tick
+from .sync_out import SyncOut
 from .telemetry import FLUSH_ROWS, Telemetry
 from .zenoh_side import ZenohSide
 
@@ -88,6 +89,8 @@ class CoreOptions:
     homing_extra_reads: int = 3  # stock board, homing mode: extra block reads per tick (slack) for the live I bit
     index_spacing_counts: int = 4000
     history_samples: int = 10_000  # published samples kept for recovery (pose/history queryable); 0: none
+    sync_out: Any = None  # config.SyncOutConfig when the sync code is driven on a digital output (core/sync_out.py)
+    sync_out_node: int = 0  # the board whose output it is (the first board: its board_ticks date the edges)
 
 
 class Core:
@@ -127,6 +130,8 @@ class Core:
         self.history = PoseHistory(options.history_samples) if options.history_samples > 0 else None
         history_server = None if self.history is None else HistoryServer(self.history, keys.pose_history)
         self.link = BoardLink(board, acquisition, options, self.period_ns)
+        self.sync_out = (None if options.sync_out is None else
+                         SyncOut(board, options.sync_out_node, options.sync_out.line, options.sync_out.code()))
         self.homing = Homing(acquisition, board, self.link, options)
         self.telemetry = Telemetry(acquisition, board, self.link, options, history_server)
         self.zenoh = ZenohSide(session, keys, options, acquisition, designed, self.link, self.homing,
@@ -211,6 +216,8 @@ class Core:
             t_built = time.monotonic_ns()
             self._put(payload)
             t_put = time.monotonic_ns()
+            if self.sync_out is not None:  # sync out (issue 17): the code's edge, if one is due, written now (after
+                await self.sync_out.after_block(block)  # the put: nothing comes between the reply and the put)
             if self._record is not None:
                 self._record(acq.last.seq, payload)
             if block.ok:

@@ -1,0 +1,102 @@
+"""``stringpose sync``: fit the board-to-scanner clock map of a recording from the sync code's edges and the
+scanner's gating tags, and store it beside the recording.
+
+    stringpose sync RECORDING --tags TAGS.csv [--config FILE] [-o MAPPING] [--force]
+
+Wiring "out" (the core drove ``core.sync_out``'s code on a board output into the scanner's gating input): the
+edges' board times come from the recording itself (the core's rule replayed on the samples' ``board_ticks``), the
+tags from TAGS.csv (a ``t_ms`` column of list-mode ms, exported from the list mode). Prints the fit (offset, drift,
+residuals, tags matched / lost / extra) as JSON and writes ``RECORDING.sync.json``; if the code cannot be matched
+it says why and writes nothing (exit 3). See docs/reconstruction.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .common import CliError, add_config_arg, load_settings, run_main
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = __doc__.split("\n\n")[0]
+    p.add_argument("recording", type=Path, help="the recording (stringpose record)")
+    p.add_argument("--tags", type=Path, required=True, help="the scanner's gating tags: a t_ms column, list-mode ms")
+    add_config_arg(p)
+    p.add_argument(
+        "--wiring",
+        choices=("out",),
+        default="out",
+        help="out: the core's code on a board output -> the scanner's gating input (the one supported)",
+    )
+    p.add_argument("-o", "--out", type=Path, help="where to write the mapping (default RECORDING.sync.json)")
+    p.add_argument("--force", action="store_true", help="replace an existing mapping")
+    p.add_argument(
+        "--write-latency-us",
+        type=float,
+        default=0.0,
+        help="add this to each edge's board time: the output write's way from the core to the board",
+    )
+    p.add_argument("--max-drift-ppm", type=float, help="a fitted drift beyond this is no match (config: 500)")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from stringpose_client.messages import Flags
+    from stringpose_client.recording_format import RecordingError
+
+    from ..export.samples import read_samples
+    from ..fpga.registers import FPGA_CLOCK_HZ
+    from ..sync.mapping import sidecar_path, write_mapping
+    from ..sync.match import SyncError
+    from ..sync.recording_fit import fit_sync_out, to_mapping
+    from ..sync.tags import read_tags_ms
+
+    settings = load_settings(args)
+    out = args.out or sidecar_path(args.recording)
+    if out.exists() and not args.force:
+        raise CliError(f"{out} exists; pass --force to replace it", code=2)
+    try:
+        samples, rep = read_samples(args.recording)
+    except (OSError, RecordingError) as e:
+        raise CliError(str(e), code=2) from None
+    code = settings.core.sync_out.code()
+    ok = (samples.flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
+    try:
+        tags_ms = read_tags_ms(args.tags)
+        fit = fit_sync_out(
+            samples.seq,
+            samples.board_ticks,
+            ok,
+            code,
+            tags_ms,
+            samples.t_mono_ns,
+            write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
+            max_drift_ppm=args.max_drift_ppm or settings.reconstruction.max_drift_ppm,
+        )
+    except SyncError as e:
+        raise CliError(f"no mapping written: {e}", code=3) from None
+    m = to_mapping(
+        fit,
+        recording=args.recording.name,
+        recording_created_t_ns=int(samples.header.get("created_t_ns", 0)),
+        code=code,
+        tags_file=str(args.tags),
+        line=settings.core.sync_out.line,
+    )
+    write_mapping(m, out)
+    report = {
+        "mapping": str(out),
+        **m.to_json(),
+        "stretches": len(fit.segments),
+        "stretches_without_tags": fit.segments_without_offset,
+        "samples_without_scanner_time": fit.samples_without_offset,
+        "recording_read": rep.as_dict(),
+    }
+    report.pop("segments")
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_main("sync", _run, args)
