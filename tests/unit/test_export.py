@@ -71,7 +71,7 @@ def _scanner_ms(seq: int) -> float:
 
 
 def test_registry_names_every_format():
-    assert set(WRITERS) == {"csv", "castor", "yrt-pet", "petsird"}
+    assert set(WRITERS) == {"csv", "castor", "yrt-pet", "petsird", "mcap"}
     with pytest.raises(KeyError, match="one of"):
         writer("dicom")
 

@@ -140,3 +140,20 @@ def test_bad_input_changes_nothing(tmp_path):
         write_mcap(not_a_recording, tmp_path / "y.mcap")
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "y.mcap").exists()
     assert not list(tmp_path.glob("*.partial"))
+
+
+def test_export_to_mcap_through_the_registry(tmp_path):
+    """``stringpose export --to mcap``: the registry's writer, read back with the mcap reader."""
+    from stringpose.export import writer
+    from stringpose.export.options import ExportOptions
+
+    rec = tmp_path / "run.sprec"
+    truth = make_recording(rec, 40)
+    out = tmp_path / "run.mcap"
+    rep = writer("mcap")(rec, out, ExportOptions()).as_dict()
+    assert rep["format"] == "mcap" and rep["samples"] == len(truth) and rep["read"]["problems"] == []
+    with out.open("rb") as f:
+        topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
+    assert topics and any("pose" in t for t in topics)
+    with pytest.raises(FileExistsError):  # an existing file is not overwritten unless asked
+        writer("mcap")(rec, out, ExportOptions())

@@ -1,4 +1,5 @@
-"""Exporting a recording for image reconstruction: one module per format, and the registry ``--to`` reads.
+"""Exporting a recording (for image reconstruction; and MCAP for Foxglove / ROS 2): one module per format, and
+the registry ``--to`` reads.
 
 Every writer is ``write(recording_path, out_path, options: ExportOptions) -> ExportReport`` (``options.py``);
 the shared steps -- reading what is intact (``samples.py``), the scanner's clock (the sync mapping), scanner
@@ -17,6 +18,7 @@ WRITERS: dict[str, str] = {
     "castor": "stringpose.export.castor",
     "yrt-pet": "stringpose.export.yrt_pet",
     "petsird": "stringpose.export.petsird",
+    "mcap": "stringpose.export.mcap",  # Foxglove and ROS 2 tooling (every sample; docs/foxglove.md)
 }
 
 

@@ -178,3 +178,23 @@ def write_mcap(
         "elapsed_s": elapsed,
         "samples_per_s": samples / elapsed if elapsed > 0 else None,
     }
+
+
+class _McapReport(dict):
+    """``write_mcap``'s report as the export registry's writers give theirs (``as_dict``; ``read.problems``, ``gaps``:
+    MCAP keeps every sample, valid or not, so there are no frames and no gaps)."""
+
+    def as_dict(self) -> dict[str, Any]:
+        problems = []
+        if self.get("decode_errors"):
+            problems.append(f"{self['decode_errors']} frames were not pose samples (not exported)")
+        if self.get("truncated_bytes"):
+            problems.append(f"{self['truncated_bytes']} bytes at the end were a torn frame (not exported)")
+        return {"format": "mcap", **self, "read": {"problems": problems}, "gaps": []}
+
+
+def write(recording_path: Path, out_path: Path, options: Any) -> _McapReport:
+    """The export registry's entry (``stringpose export RECORDING --to mcap -o OUT``): ``write_mcap`` with its
+    defaults (every channel, zstd chunks); ``options.overwrite`` is honoured, the reconstruction options (scanner
+    clock, frames) do not apply to MCAP, which keeps every sample on its own timestamps."""
+    return _McapReport(write_mcap(Path(recording_path), Path(out_path), overwrite=bool(options.overwrite)))

@@ -1,6 +1,7 @@
 """``stringpose export-mcap RECORDING OUT.mcap``: a recording as MCAP (Foxglove's schemas, ROS 2's pose messages).
 
-A minimal command until ``stringpose export RECORDING --to mcap`` exists; it calls ``export.mcap.write_mcap``.
+``stringpose export RECORDING --to mcap -o OUT`` writes the same file with the defaults; this command has the MCAP
+options (profile, compression, chunk size, scene rate, geometry).
 """
 
 from __future__ import annotations
