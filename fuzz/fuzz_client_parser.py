@@ -22,8 +22,13 @@ import atheris
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.*
 
 with atheris.instrument_imports(include=["stringpose"]):
-    from stringpose.fpga import codec
     from stringpose.fpga import registers as reg
+# the compiled kernels uninstrumented: numba compiles from the bytecode and cannot type atheris's branch probes
+# (the client's decode and unwrap are block_kernel.decode_into / unwrap_update)
+from stringpose.fpga import block_kernel  # noqa: E402, F401
+
+with atheris.instrument_imports(include=["stringpose"]):
+    from stringpose.fpga import codec
     from stringpose.fpga.client import BlockRead, BoardClient
 
 from tests.property.fuzz_support import ref_response  # noqa: E402
