@@ -15,12 +15,35 @@ from collections.abc import Callable
 from ..fpga import registers as R
 
 
+def _no_inputs(t_ns: int) -> int:
+    return 0
+
+
 class DigitalIO:
     def __init__(self) -> None:
-        self.out_bits = 0  # 1 = pin high
+        self._out_bits = 0  # 1 = pin high
         self.edge_listeners: list[Callable[[int, int, bool], None]] = []  # (t_ns, line, level)
-        self.inputs: Callable[[int], int] = lambda t_ns: 0
+        self._inputs: Callable[[int], int] = _no_inputs
+        self._outputs_word = 0xF << 12  # the outputs' part of the DIGIN word (inverted), kept with out_bits
         self.writes = 0
+
+    @property
+    def out_bits(self) -> int:
+        return self._out_bits
+
+    @out_bits.setter
+    def out_bits(self, bits: int) -> None:
+        self._out_bits = bits
+        self._outputs_word = (~bits & 0xF) << 12
+
+    @property
+    def inputs(self) -> Callable[[int], int]:
+        """The four home-input bits at a board time (nothing wired: always 0)."""
+        return self._inputs
+
+    @inputs.setter
+    def inputs(self, fn: Callable[[int], int]) -> None:
+        self._inputs = fn
 
     def write(self, value: int, t_ns: int) -> None:
         mask, levels = R.dout_from_write(value)
@@ -35,4 +58,7 @@ class DigitalIO:
                         fn(t_ns, line, bool(new >> line & 1))
 
     def word(self, t_ns: int) -> int:
-        return (self.inputs(t_ns) & 0xF) | ((~self.out_bits & 0xF) << 12)
+        """The DIGIN word at board time ``t_ns`` (every block read asks: nothing wired to the inputs costs no call)."""
+        if self._inputs is _no_inputs:
+            return self._outputs_word
+        return (self._inputs(t_ns) & 0xF) | self._outputs_word
