@@ -1,5 +1,5 @@
 """Shared pieces of the fuzz tests: byte-level mutations of valid datagrams, and an independent reference
-checker of board responses written from /work/shared/reference/fpga-udp-protocol.md (not from the codec).
+checker of board responses written from the board's protocol as fpga/registers.py states it (not from the codec).
 
 A mutation is a small tuple of ints drawn by hypothesis and applied at run time (so a test can mutate a reply
 whose transaction label it only learns then). ``apply_mutations`` never raises.

@@ -1,8 +1,8 @@
 """Address map and bit fields of the dVRK FPGA board (FPGA1394Eth + QLA/DQLA), plus stringpose's
 index-latch extension.
 
-Facts follow /work/shared/reference/fpga-udp-protocol.md (read from the public host library
-jhu-cisst/mechatronics-software: lib/BoardIO.h, lib/AmpIO.h, lib/code/AmpIO.cpp). Everything here is a
+Facts are the board's UDP protocol as the public host library jhu-cisst/mechatronics-software implements it
+(lib/BoardIO.h, lib/AmpIO.h, lib/code/AmpIO.cpp); this module is the project's own statement of them. Everything here is a
 constant or a small pure function on ints, shared by the client and the emulator.
 
 Addresses
