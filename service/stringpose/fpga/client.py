@@ -494,16 +494,7 @@ class BoardClient:
 
         ``out``: a BlockRead to fill in place (no allocation); by default a new one is returned.
         ``timeout_s``/``retries``: per attempt and extra attempts of this read (default the client's)."""
-        if not self._identified:
-            raise BoardConfigError("read_block() before identify(): call `await client.identify()` after open()")
-        if not self._transport.is_open:
-            raise BoardConfigError("read_block() on a closed BoardClient: call `await client.open()` first")
-        rd = self._reader
-        res = out if out is not None else BlockRead(counts=rd.last.counts.copy(), index_live=rd.last.index_live.copy(),
-                                                    enc_overflow=rd.last.enc_overflow.copy())
-        res.reset = False
-        res.sentinel_lost = False
-        self._stats["block_reads"] += 1
+        rd, res = self._start_read("read_block", out)
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
         retries = self.retries if retries is None else retries
         boards = self._boards
@@ -537,16 +528,7 @@ class BoardClient:
         ``read_block``'s: transaction labels, sender, stale and late replies, the codec, timestamps, the reset
         sentinel, the unwrap. Never call it from a loop that must answer the request itself (a board served in
         the same event loop would never get to reply)."""
-        if not self._identified:
-            raise BoardConfigError("read_block_now() before identify(): call `await client.identify()` after open()")
-        if not self._transport.is_open:
-            raise BoardConfigError("read_block_now() on a closed BoardClient: call `await client.open()` first")
-        rd = self._reader
-        res = out if out is not None else BlockRead(counts=rd.last.counts.copy(), index_live=rd.last.index_live.copy(),
-                                                    enc_overflow=rd.last.enc_overflow.copy())
-        res.reset = False
-        res.sentinel_lost = False
-        self._stats["block_reads"] += 1
+        rd, res = self._start_read("read_block_now", out)
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
         retries = self.retries if retries is None else retries
         boards = self._boards
@@ -561,6 +543,21 @@ class BoardClient:
             for b, reply in zip(boards, replies, strict=True):
                 ok = rd.apply(b, reply, res, seq) and ok
         return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
+
+    def _start_read(self, what: str, out: BlockRead | None) -> tuple[_BlockReader, BlockRead]:
+        """A real-time read's start, for both ways of waiting: BoardConfigError before identify or when closed ->
+        (the reader, the BlockRead to fill: ``out``, or a new one with the last good values)."""
+        if not self._identified:
+            raise BoardConfigError(f"{what}() before identify(): call `await client.identify()` after open()")
+        if not self._transport.is_open:
+            raise BoardConfigError(f"{what}() on a closed BoardClient: call `await client.open()` first")
+        rd = self._reader
+        res = out if out is not None else BlockRead(counts=rd.last.counts.copy(), index_live=rd.last.index_live.copy(),
+                                                    enc_overflow=rd.last.enc_overflow.copy())
+        res.reset = False
+        res.sentinel_lost = False
+        self._stats["block_reads"] += 1
+        return rd, res
 
     # ------------------------------------------------------------------ control path
     async def preload(self, leg_index: int, value_counts: int) -> None:

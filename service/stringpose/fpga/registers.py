@@ -2,8 +2,8 @@
 index-latch extension.
 
 Facts are the board's UDP protocol as the public host library jhu-cisst/mechatronics-software implements it
-(lib/BoardIO.h, lib/AmpIO.h, lib/code/AmpIO.cpp); this module is the project's own statement of them. Everything here is a
-constant or a small pure function on ints, shared by the client and the emulator.
+(lib/BoardIO.h, lib/AmpIO.h, lib/code/AmpIO.cpp); this module is the project's own statement of them.
+Everything here is a constant or a small pure function on ints, shared by the client and the emulator.
 
 Addresses
 ---------

@@ -39,6 +39,7 @@ import ipaddress
 import select
 import socket
 import time
+from collections.abc import Callable
 from typing import Any
 
 from . import codec
@@ -213,85 +214,55 @@ class Transport:
         still pending then time out (counted, quarantined like an awaited one). Every datagram read here is
         handled by ``on_datagram``, whoever it is for."""
         slots = self._slots
-        sock = self._sock
-        if sock is None:
-            for tl in tls:
+        self._read_until(lambda: all(slots[tl].state != _PENDING for tl in tls), deadline_ns)
+        for tl in tls:
+            if slots[tl].state == _PENDING:
                 self._expire_slot(slots[tl])
+
+    def wait_one(self, tl: int, deadline_ns: int) -> tuple | ReadFailure:
+        """``wait((tl,), deadline_ns)`` then ``result(tl)``: the one-board tick's read (returns as soon as that
+        slot's reply is handled; datagrams still queued behind it are the loop's reader's, or the next wait's)."""
+        s = self._slots[tl]
+        self._read_until(lambda: s.state != _PENDING, deadline_ns)
+        if s.state == _PENDING:
+            self._expire_slot(s)
+        r = s.result
+        return r if r is not None else _TIMEOUT
+
+    def _read_until(self, done: Callable[[], bool], deadline_ns: int) -> None:
+        """Wait on the socket (``select`` for the time left; ``poll`` in whole milliseconds beyond FD_SETSIZE) and
+        hand every datagram to ``on_datagram`` until ``done()`` (asked before waiting and after each datagram) or
+        CLOCK_MONOTONIC reaches ``deadline_ns``."""
+        sock = self._sock
+        if sock is None or done():
             return
-        recvfrom, handle, clock, fd = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd
+        recvfrom, handle, clock, fd, stats = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd, self.stats
         rlist = [fd]
         while True:
-            for tl in tls:
-                if slots[tl].state == _PENDING:
-                    break
-            else:
-                return
             remaining_ns = deadline_ns - clock()
             if remaining_ns <= 0:
-                break
+                return
             try:
                 if fd < _FD_SETSIZE:
                     ready = _select(rlist, (), (), remaining_ns * 1e-9)[0]
-                else:  # poll: whole milliseconds, rounded up
+                else:
                     ready = _poll_once(fd, remaining_ns)
             except (OSError, ValueError):
-                self.stats["socket_errors"] += 1
-                break
+                stats["socket_errors"] += 1
+                return
             if not ready:
                 continue  # the clock decides whether the deadline passed
-            while True:  # everything queued: a reply behind a stale one is not left for the next tick
+            while True:
                 try:
                     data, addr = recvfrom(_RECV_BYTES)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:  # e.g. ICMP port unreachable from an earlier send
-                    self.stats["socket_errors"] += 1
-                    break
-                handle(data, addr)
-        for tl in tls:
-            s = slots[tl]
-            if s.state == _PENDING:
-                self._expire_slot(s)
-
-    def wait_one(self, tl: int, deadline_ns: int) -> tuple | ReadFailure:
-        """``wait((tl,), deadline_ns)`` then ``result(tl)`` -- the one-board tick's read, written out for one slot:
-        it returns as soon as that slot's reply is handled (datagrams still queued behind it are the loop's
-        reader's, or the next wait's)."""
-        s = self._slots[tl]
-        sock = self._sock
-        if sock is not None and s.state == _PENDING:
-            recvfrom, handle, clock, fd = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd
-            rlist = [fd]
-            stats = self.stats
-            while True:
-                remaining_ns = deadline_ns - clock()
-                if remaining_ns <= 0:
-                    break
-                try:
-                    if fd < _FD_SETSIZE:
-                        ready = _select(rlist, (), (), remaining_ns * 1e-9)[0]
-                    else:
-                        ready = _poll_once(fd, remaining_ns)
-                except (OSError, ValueError):
                     stats["socket_errors"] += 1
                     break
-                if not ready:
-                    continue
-                while True:
-                    try:
-                        data, addr = recvfrom(_RECV_BYTES)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:
-                        stats["socket_errors"] += 1
-                        break
-                    handle(data, addr)
-                    if s.state != _PENDING:
-                        return s.result  # type: ignore[return-value]
-        if s.state == _PENDING:
-            self._expire_slot(s)
-        r = s.result
-        return r if r is not None else _TIMEOUT
+                handle(data, addr)
+                if done():
+                    return
 
     def result(self, tl: int) -> tuple | ReadFailure:
         """What ended the transaction on ``tl`` that ``begin`` started: (payload, t_ns, t_mono_ns) or a failure."""
