@@ -336,6 +336,19 @@ def test_an_evaluation_and_its_plot(page):
     page.fill("#eval-form [name=shells]", "2,6")
     page.click("#eval-start")
     page.wait("document.getElementById('eval-id') || document.querySelector('#eval-summary .bad-text')", 240, "eval")
+    if page.js("return document.getElementById('eval-id') === null") and "latched a length jump" in (
+            page.text("#eval-summary") or ""):
+        # A loaded host stalled the rig long enough for the core to latch a length jump (seen once in CI, after a
+        # 100 ms board outage during the robot's moves): the job refused, as it must, and said to re-home. Do what
+        # it says, through the console, and run the evaluation again -- once.
+        print(f"\nevaluation refused: {page.text('#eval-summary')}; re-homing and running it again")
+        page.fill("#home-form [name=timeout_s]", "60")
+        page.click("#home-start")
+        page.wait("document.querySelector('#home-result').textContent.includes('homed')", 90, "re-homing")
+        page.wait("window.consoleState.banner.state === 'valid'", 20, "valid poses after re-homing")
+        page.click("#eval-start")
+        page.wait("document.getElementById('eval-id') || document.querySelector('#eval-summary .bad-text')", 240,
+                  "eval again")  # fmt: skip
     assert page.js("return document.getElementById('eval-id') !== null"), page.text("#eval-summary")
     page.wait("document.getElementById('eval-png').complete && document.getElementById('eval-png').naturalWidth > 0",
               30, "the evaluation figure")  # fmt: skip

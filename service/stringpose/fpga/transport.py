@@ -241,7 +241,10 @@ class Transport:
         while True:
             remaining_ns = deadline_ns - clock()
             if remaining_ns <= 0:
-                return
+                # the deadline passed (perhaps while this thread was not running): what is already queued is read
+                # once more, as the awaited path's loop handles ready datagrams before its expired timers -- the
+                # caller's stale check then judges the reply by when it was read
+                remaining_ns = 0
             try:
                 if fd < _FD_SETSIZE:
                     ready = _select(rlist, (), (), remaining_ns * 1e-9)[0]
@@ -250,19 +253,21 @@ class Transport:
             except (OSError, ValueError):
                 stats["socket_errors"] += 1
                 return
-            if not ready:
-                continue  # the clock decides whether the deadline passed
-            while True:
-                try:
-                    data, addr = recvfrom(_RECV_BYTES)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError:  # e.g. ICMP port unreachable from an earlier send
-                    stats["socket_errors"] += 1
-                    break
-                handle(data, addr)
-                if done():
-                    return
+            if ready:
+                while True:
+                    try:
+                        data, addr = recvfrom(_RECV_BYTES)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:  # e.g. ICMP port unreachable from an earlier send
+                        stats["socket_errors"] += 1
+                        break
+                    handle(data, addr)
+                    if done():
+                        return
+            if remaining_ns == 0:
+                return
+            # (not ready, or only others' datagrams: the clock decides whether the deadline passed)
 
     def result(self, tl: int) -> tuple | ReadFailure:
         """What ended the transaction on ``tl`` that ``begin`` started: (payload, t_ns, t_mono_ns) or a failure."""
