@@ -342,6 +342,7 @@ def test_an_evaluation_and_its_plot(page):
         # 100 ms board outage during the robot's moves): the job refused, as it must, and said to re-home. Do what
         # it says, through the console, and run the evaluation again -- once.
         print(f"\nevaluation refused: {page.text('#eval-summary')}; re-homing and running it again")
+        page.js("document.querySelector('#home-result').textContent = ''")  # (it still says the first homing's)
         page.fill("#home-form [name=timeout_s]", "60")
         page.click("#home-start")
         page.wait("document.querySelector('#home-result').textContent.includes('homed')", 90, "re-homing")
