@@ -44,9 +44,12 @@ def test_decode_into_reads_what_decode_block_reads(quadlets, channels, sentinel)
 
 _step = st.one_of(
     st.integers(-300, 300),  # motion within a read
-    # jumps: a bit-23 flip, slips, a big glitch, and both sides of the jump threshold
-    st.sampled_from([1 << 23, -(1 << 23), 5000, -5000, 1 << 22, 2000, -2000, 2001, -2001]),
+    # jumps: a bit-23 flip, slips, a big glitch
+    st.sampled_from([1 << 23, -(1 << 23), 5000, -5000, 1 << 22]),
+    # both sides of the jump threshold, whatever max_step_counts the test drew (resolved in the test)
+    st.sampled_from(["at+", "at-", "over+", "over-"]),
 )
+_EDGE = {"at+": 0, "at-": 0, "over+": 1, "over-": 1}
 _event = st.one_of(
     st.tuples(st.just("read"), st.lists(_step, min_size=N, max_size=N), st.booleans()),  # (steps, one-read only)
     st.tuples(st.just("reset"), st.lists(st.integers(-RESET_ZERO_TOL, RESET_ZERO_TOL), min_size=N, max_size=N),
@@ -59,10 +62,18 @@ _event = st.one_of(
 @settings(derandomize=True, max_examples=400, deadline=None)
 @given(start=st.lists(st.integers(-(1 << 23), (1 << 23) - 1), min_size=N, max_size=N),
        directions=st.lists(st.sampled_from([1, -1]), min_size=N, max_size=N),
-       legs_first=st.integers(1, N), events=st.lists(_event, min_size=1, max_size=60))
-def test_compiled_unwrap_is_the_reference(start, directions, legs_first, events):
-    ref = ReferenceUnwrapper(directions, 2000)
-    fast = CountUnwrapper(directions, 2000, RESET_ZERO_TOL)
+       legs_first=st.integers(1, N), events=st.lists(_event, min_size=1, max_size=60),
+       max_step=st.sampled_from([1, 300, 2000, 1 << 20, (1 << 23) - 1]))  # BoardClient(max_step_counts=...)
+def test_compiled_unwrap_is_the_reference(start, directions, legs_first, events, max_step):
+    ref = ReferenceUnwrapper(directions, max_step)
+    fast = CountUnwrapper(directions, max_step, RESET_ZERO_TOL)
+
+    def step(x):
+        if isinstance(x, int):
+            return x
+        d = max_step + _EDGE[x]
+        return d if x.endswith("+") else -d
+
     # two "boards": legs [0, legs_first) and [legs_first, 6), read one after the other like the client does
     boards = [list(range(legs_first)), list(range(legs_first, N))]
     boards = [b for b in boards if b]
@@ -84,9 +95,9 @@ def test_compiled_unwrap_is_the_reference(start, directions, legs_first, events)
         if kind == "reset":
             shown = raw = list(a)
         elif b:  # a one-read glitch: shown once, the counters do not move
-            shown = [wrap(r + s) for r, s in zip(raw, a, strict=True)]
+            shown = [wrap(r + step(s)) for r, s in zip(raw, a, strict=True)]
         else:
-            raw = shown = [wrap(r + s) for r, s in zip(raw, a, strict=True)]
+            raw = shown = [wrap(r + step(s)) for r, s in zip(raw, a, strict=True)]
         seq += 1
         pos = np.array(shown, np.int64)
         for legs in boards:

@@ -2,9 +2,10 @@
 
 Per tick, the loop appends ONE tuple of its timings to ``rows`` (see ``ROW``; -1 where a figure does not apply) and
 bumps a few counters: no call through this module and no histogram work in the tick (fourteen ``Histogram.add``
-calls were about 6 us of every tick). ``flush`` bins the rows into the histograms and windows in one numpy pass per
-figure; it runs before every status (so the status's percentiles include the tick just before it), before the run
-stats, and in the tick's slack whenever ``rows`` reaches ``FLUSH_ROWS``. The rest runs in slack time or at exit:
+calls were 4.4-6.5 us of every tick, one tuple 0.1 us). ``flush`` bins the rows into the histograms and windows in
+one numpy pass per figure; it runs before every status (so the status's percentiles include the tick just before
+it), before the run stats, and in the tick's slack whenever ``rows`` reaches ``FLUSH_ROWS``.
+The rest runs in slack time or at exit:
 
 * :meth:`Telemetry.status` -- ``stringpose/<rig>/status`` (messages.Status, ``status_rate_hz``): rates since the
   previous status, lateness and FK percentiles of the window since then, the acquisition's, the loop's and the

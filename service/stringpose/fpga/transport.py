@@ -39,7 +39,6 @@ import ipaddress
 import select
 import socket
 import time
-from collections.abc import Callable
 from typing import Any
 
 from . import codec
@@ -90,6 +89,8 @@ class Transport:
         self.known_addrs: set[tuple[str, int]] = set()
         self.send_seq = 0
         self._slots = [_Slot() for _ in range(64)]
+        self._one = [(s,) for s in self._slots]  # each slot as the 1-tuple wait_one waits on (no allocation per tick)
+        self._rlist: list[int] = []  # [the socket's fd] for select (built once, at open)
         self._next_tl = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sock: socket.socket | None = None
@@ -121,6 +122,7 @@ class Transport:
             raise
         self._sock = sock
         self._fd = sock.fileno()
+        self._rlist = [self._fd]
 
     def close(self) -> None:
         """End every pending transaction (as a timeout) and close the endpoint."""
@@ -214,30 +216,31 @@ class Transport:
         still pending then time out (counted, quarantined like an awaited one). Every datagram read here is
         handled by ``on_datagram``, whoever it is for."""
         slots = self._slots
-        self._read_until(lambda: all(slots[tl].state != _PENDING for tl in tls), deadline_ns)
-        for tl in tls:
-            if slots[tl].state == _PENDING:
-                self._expire_slot(slots[tl])
+        waiting = tuple(slots[tl] for tl in tls)
+        self._read_until(waiting, deadline_ns)
+        for s in waiting:
+            if s.state == _PENDING:
+                self._expire_slot(s)
 
     def wait_one(self, tl: int, deadline_ns: int) -> tuple | ReadFailure:
         """``wait((tl,), deadline_ns)`` then ``result(tl)``: the one-board tick's read (returns as soon as that
         slot's reply is handled; datagrams still queued behind it are the loop's reader's, or the next wait's)."""
         s = self._slots[tl]
-        self._read_until(lambda: s.state != _PENDING, deadline_ns)
+        self._read_until(self._one[tl], deadline_ns)
         if s.state == _PENDING:
             self._expire_slot(s)
         r = s.result
         return r if r is not None else _TIMEOUT
 
-    def _read_until(self, done: Callable[[], bool], deadline_ns: int) -> None:
+    def _read_until(self, waiting: tuple[_Slot, ...], deadline_ns: int) -> None:
         """Wait on the socket (``select`` for the time left; ``poll`` in whole milliseconds beyond FD_SETSIZE) and
-        hand every datagram to ``on_datagram`` until ``done()`` (asked before waiting and after each datagram) or
-        CLOCK_MONOTONIC reaches ``deadline_ns``."""
+        hand every datagram to ``on_datagram`` until no slot of ``waiting`` is pending (asked before waiting and
+        after each datagram) or CLOCK_MONOTONIC reaches ``deadline_ns``."""
         sock = self._sock
-        if sock is None or done():
+        if sock is None or not _any_pending(waiting):
             return
         recvfrom, handle, clock, fd, stats = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd, self.stats
-        rlist = [fd]
+        rlist = self._rlist
         while True:
             remaining_ns = deadline_ns - clock()
             if remaining_ns <= 0:
@@ -263,7 +266,7 @@ class Transport:
                         stats["socket_errors"] += 1
                         break
                     handle(data, addr)
-                    if done():
+                    if not _any_pending(waiting):
                         return
             if remaining_ns == 0:
                 return
@@ -378,6 +381,13 @@ class Transport:
             _complete(s, _MALFORMED)
             return
         _complete(s, (payload, t_ns, t_mono_ns))
+
+
+def _any_pending(slots: tuple[_Slot, ...]) -> bool:
+    for s in slots:  # noqa: SIM110 -- a loop: any() builds a generator on every datagram of the tick
+        if s.state == _PENDING:
+            return True
+    return False
 
 
 def _complete(s: _Slot, result: tuple | ReadFailure) -> None:

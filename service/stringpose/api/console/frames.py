@@ -38,7 +38,8 @@ FLAG_WORDS = {
     "AMBIGUOUS": "ambiguous: another solution of these lengths is possible",
 }
 
-STATUS_FIELDS = (
+# the loop's figures of a Status (also GET /api/v1/status's "loop")
+LOOP_FIELDS = (
     "rate_hz",
     "target_rate_hz",
     "lateness_p50_us",
@@ -50,6 +51,9 @@ STATUS_FIELDS = (
     "board_errors",
     "fk_failures",
     "valid_fraction",
+)
+
+STATUS_FIELDS = LOOP_FIELDS + (
     "homed",
     "homing_mode",
     "calibration",

@@ -9,25 +9,13 @@ from fastapi import APIRouter, Request
 
 from stringpose_client.messages import flag_names
 
+from ..console.frames import LOOP_FIELDS
 from ..models import StatusReport
 from .deps import Svc
 
 router = APIRouter(prefix="/api/v1", tags=["status"])
 
 
-LOOP_FIELDS = (
-    "rate_hz",
-    "target_rate_hz",
-    "lateness_p50_us",
-    "lateness_p99_us",
-    "lateness_max_us",
-    "missed_ticks",
-    "late_ticks",
-    "board_timeouts",
-    "board_errors",
-    "fk_failures",
-    "valid_fraction",
-)
 
 
 def _last_sample(pose, age_s: float | None) -> dict:
