@@ -43,6 +43,11 @@ class Flags(IntFlag):
     # it out by continuity from the last trusted pose (another solution lies within reach): invalid until the
     # ambiguity is resolved. SEED_RESET on a valid sample means the pose came from that search and was resolved.
     AMBIGUOUS = 4096
+    # the first readings after a blind gap (no reading for longer than the core's blind_gap_ms, or a board link
+    # identified again): a string that came off during the gap reels in smoothly, indistinguishable from helmet
+    # motion once its onset is hidden, so the samples are held invalid until the strings' motion rules one out
+    # (no string shortening as fast as a reeling spring) or one would have reached its stop: invalid
+    AFTER_GAP = 8192
 
 
 # Flags that make a sample invalid. LATE and SEED_RESET describe a sample; they do not by themselves
@@ -58,6 +63,7 @@ INVALIDATING_FLAGS = (
     | Flags.OUT_OF_WORKSPACE
     | Flags.NEAR_SINGULAR
     | Flags.AMBIGUOUS
+    | Flags.AFTER_GAP
 )
 
 

@@ -248,6 +248,12 @@ class CoreConfig(_Model):
     # the fastest the helmet moves relative to the ring: the continuity rule's reach after a gap
     max_speed_mm_s: float = Field(500.0, gt=0)
     max_angular_speed_deg_s: float = Field(180.0, gt=0)
+    # The hold after a blind gap (AFTER_GAP, core.acquisition "The hold after a blind gap"): more than blind_gap_ms
+    # without a reading holds the samples at least hold_min_ms, until no string shortens at half reel_speed_mm_s
+    # (the slowest a detached string reels in: the encoder's spring; measure it on the rig)
+    blind_gap_ms: float = Field(2.5, gt=0, le=100)
+    hold_min_ms: float = Field(5.0, ge=2, le=1000)
+    reel_speed_mm_s: float = Field(500.0, gt=0)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
     # Homed without an armed reset sentinel (board.reset_sentinel off, or no spare channel): a read outage this
     # long unhomes, because a board power-cycled within it cannot be told from one that kept its counters.
@@ -258,6 +264,16 @@ class CoreConfig(_Model):
     # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
     pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
     sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (issue 17)
+
+    @model_validator(mode="after")
+    def _blind_gap_above_the_period(self) -> CoreConfig:
+        period_ms = 1000.0 / self.rate_hz
+        if self.blind_gap_ms < 1.5 * period_ms:
+            raise ValueError(
+                f"core.blind_gap_ms ({self.blind_gap_ms:g}) must be at least 1.5 tick periods ({1.5 * period_ms:g} ms "
+                f"at {self.rate_hz:g} Hz): every tick would be a blind gap"
+            )
+        return self
 
 
 class ReconstructionConfig(_Model):

@@ -331,8 +331,9 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     baseline = [s for s in samples if s.t_mono_ns < t_fault]
     affected = [s for s in window if not s.valid]
     with_expected = [s for s in window if s.flags & expect] if expect else []
-    # invalidating flags neither the fault nor a loaded host's background read timeouts explain
-    explained = expect | case.allowed | F.BOARD_TIMEOUT
+    # invalidating flags neither the fault nor a loaded host's background read timeouts explain (AFTER_GAP: the
+    # hold after any gap without readings, the fault's or the host's)
+    explained = expect | case.allowed | F.BOARD_TIMEOUT | F.AFTER_GAP
     unexplained = [s for s in affected if _unexplained_bits(s.flags, explained)]
     background = [s for s in affected if not s.flags & (expect | case.allowed)]
     first = first_at_or_after(samples, t_ack, lambda s: bool(s.flags & expect)) if expect else None

@@ -22,7 +22,7 @@ from stringpose.config import designed_geometry, published_calibration
 from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
 from stringpose.core.pacer import Tick
 from stringpose.kinematics.ik import raw_lengths_from_pose
-from stringpose_client.messages import Flags, decode_pose
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, decode_pose
 from tests.support.block import Block
 
 CPM = 6000.0
@@ -89,7 +89,8 @@ def _eps_mm(sample, truth) -> float:
 
 
 def _check(sample, truth, what):
-    if sample.valid:
+    # held after a blind gap only (AFTER_GAP: the strings are attached here, so the pose itself must be right)
+    if sample.valid or sample.flags & int(INVALIDATING_FLAGS) == Flags.AFTER_GAP:
         err = _eps_mm(sample, truth)
         assert err <= BOUND_MM, f"{what}: VALID sample {err:.3f} mm from the truth {truth.tolist()}"
     else:

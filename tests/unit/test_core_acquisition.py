@@ -113,7 +113,11 @@ def test_board_timeout_and_error_are_invalid_identity_then_reseeded():
     e = r.tick(pose=POSE, ok=False, error="malformed")
     assert e.flags & Flags.BOARD_ERROR and not e.flags & Flags.BOARD_TIMEOUT and not e.valid
     back = r.tick(pose=POSE)
-    assert back.valid and back.flags & Flags.SEED_RESET
+    # two reads without a reading are a blind gap: held (AFTER_GAP, test_core_gap_hold.py), the pose searched afresh
+    assert back.flags & Flags.SEED_RESET and back.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
+    assert np.allclose(pose_of(back), POSE, atol=0.02)  # (counts quantization)
+    held = [r.tick(pose=POSE) for _ in range(5)]
+    assert [s.valid for s in held] == [False] * 4 + [True]
     c = r.acq.counters
     assert c.board_timeouts == 1 and c.board_errors == 1
 
@@ -127,11 +131,13 @@ def test_unidentified_board_is_a_board_error():
 def test_late_and_missed_ticks_are_flagged_but_not_invalid():
     r = Rig()
     r.tick(pose=POSE)
-    s = r.tick(pose=POSE, missed=2)
+    s = r.tick(pose=POSE, missed=1)
     assert s.flags & Flags.LATE and s.valid and s.seq == r.k
     s = r.tick(pose=POSE, late_ns=600_000)
     assert s.flags & Flags.LATE and s.valid
-    assert r.acq.counters.missed_ticks == 2 and r.acq.counters.late == 2
+    assert r.acq.counters.missed_ticks == 1 and r.acq.counters.late == 2
+    s = r.tick(pose=POSE, missed=2)  # a stall of two periods without a reading: a blind gap, held
+    assert s.flags & Flags.LATE and s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
 
 
 def test_reading_outside_the_encoder_window_is_out_of_range():

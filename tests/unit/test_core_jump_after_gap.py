@@ -22,7 +22,7 @@ from stringpose.config import published_calibration
 from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
 from stringpose.core.pacer import Tick
 from stringpose.kinematics.ik import raw_lengths_from_pose
-from stringpose_client.messages import Flags, decode_pose
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, decode_pose
 from tests.support.block import Block
 
 TRUE = published_calibration()
@@ -68,7 +68,8 @@ def test_a_spike_right_after_failed_reads_is_flagged_and_released(failed_reads):
     s = r.tick(counts=spike)
     assert s.flags & Flags.LENGTH_JUMP and not s.valid, f"a 6.7 mm glitch after a gap came out {s}"
     after = [r.tick() for _ in range(3)]
-    assert all(a.valid for a in after), [a.flags for a in after]
+    # released: no jump; valid, or (two or more failed reads: a blind gap) held AFTER_GAP only
+    assert all(a.flags & INVALIDATING_FLAGS in (0, Flags.AFTER_GAP) for a in after), [a.flags for a in after]
     assert not r.acq.jump_latched
 
 
@@ -83,7 +84,8 @@ def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_
     spike[4] -= 400
     s = r.tick(counts=spike, board_ns=last_board_ns + PERIOD_NS)  # the board clock missed the two lost replies
     assert s.flags & Flags.LENGTH_JUMP and not s.valid
-    assert r.tick(board_ns=last_board_ns + 2 * PERIOD_NS).valid
+    s = r.tick(board_ns=last_board_ns + 2 * PERIOD_NS)
+    assert s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP  # released; held after the blind gap only
 
 
 def test_a_fast_move_across_lost_replies_is_not_a_jump():
@@ -120,7 +122,9 @@ def test_after_a_long_outage_real_motion_is_not_a_jump():
         r.tick(ok=False)
     moved = POSE + [8.0, 0, 0, math.radians(3), 0, 0]
     s = r.tick(counts=counts_of(moved))
-    assert not s.flags & Flags.LENGTH_JUMP and s.valid
+    assert not s.flags & Flags.LENGTH_JUMP and s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
+    held = [r.tick(counts=counts_of(moved)).valid for _ in range(6)]
+    assert held == [False] * 4 + [True] * 2
 
 
 @pytest.mark.parametrize("failed_reads", [1, 3])

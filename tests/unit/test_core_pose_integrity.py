@@ -16,7 +16,7 @@ from stringpose.core import kernel
 from stringpose.core.acquisition import ActiveCalibration
 from stringpose.kinematics import uniqueness as uq
 from stringpose.kinematics.ik import lengths_from_pose
-from stringpose_client.messages import Flags
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags
 
 from .test_core_acquisition import TRUE, Rig, abs_counts, pose_of
 
@@ -82,7 +82,8 @@ def test_a_short_gap_is_resolved_by_continuity():
     for _ in range(3):
         r.tick(pose=PITCH10, ok=False, error="timeout")
     s = r.tick(pose=PITCH10)
-    assert s.valid and s.flags & Flags.SEED_RESET, s.flags
+    # resolved (not AMBIGUOUS); held after the blind gap (AFTER_GAP) and nothing else
+    assert s.flags & Flags.SEED_RESET and s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP, s.flags
     assert r.acq.search_solutions == 2
     assert r.acq.counters.resolved_by_continuity == before + 1
     assert _eps_mm(s, PITCH10) < 0.1

@@ -42,6 +42,23 @@ is not released within ``jump_window_ms`` (a slip of more than ~0.4 mm, a detach
 encoders are homed again (``homing`` set_offsets or clear; status ``length_jump_latched``). A detach slower than
 the bounds is caught when a reading leaves the encoder window or the pose leaves the workspace
 (OUT_OF_WORKSPACE: ``|t| > max_translation_mm`` or an Euler angle beyond ``max_rotation_rad``).
+
+The hold after a blind gap (AFTER_GAP). A string that comes off reels in smoothly once its spring has it: only the
+velocity step at its onset tells it from helmet motion, and the jump check sees that step only when readings
+bracket it closely -- across a gap of g without readings the acceleration allowance (``amax g^2 / 2``) takes it in.
+Measured (tests/unit/test_core_gap_hold.py, before the hold): an onset inside 3 failed reads or a 3 ms host stall
+passed, and every sample until the string left the encoder's window was VALID, up to 15 mm off. So after more than
+``blind_gap_ms`` without any reading (on the larger of the board's and the host's clock), and after the board link
+is identified again, the samples are held (AFTER_GAP, invalid; the pose fields still hold this tick's solution)
+from the first reading on, until a reading at least ``hold_min_ms`` after it at which no leg has shortened from
+its largest reading since by more than ``reel_speed_mm_s / 2 * elapsed + 2 jump_noise_mm`` (a string that came
+off in the gap, or just after it while the jump check's history was being rebuilt, is reeling in at
+``reel_speed_mm_s`` or more), or until every leg would have reached the encoder window's lower edge reeling in
+from the hold's first reading (from then on a detached string reads LENGTH_OUT_OF_RANGE). A gap with the strings
+attached costs ``hold_min_ms`` of samples (5 at 1 kHz). One lost reply is no blind gap: across one, an onset at
+the emulated spring's 500 mm/s is still caught (the sweep); a detach slower than ~320 mm/s is not caught by the
+jump check even without a gap (its velocity step stays within the allowance), so ``reel_speed_mm_s`` must be
+the rig's real spring speed and above that.
 """
 
 from __future__ import annotations
@@ -101,6 +118,13 @@ class Limits:
                            0.15 flags 0.05 % of the +-10 mm / +-7 deg region and every seeded solve that landed
                            > 0.055 mm from the truth in a 200,000-pose study over +-15 mm / +-10 deg
     late_threshold_ns:     a tick that woke later than this after its due time is flagged LATE
+    blind_gap_ms:          more than this without any reading (failed reads, a stalled host) is a blind gap: the
+                           samples after it are held AFTER_GAP (see "The hold after a blind gap" above)
+    hold_min_ms:           the least a hold lasts: long enough for the jump check's history to be rebuilt after
+                           the gap (two readings accel_window_ms apart) and for a string that came off in the gap
+                           to show its reel-in
+    reel_speed_mm_s:       the slowest a detached string reels in (the encoder's spring: the emulated one 500 mm/s;
+                           measure it on the rig). A hold is released once no leg shortens at half this speed
     """
 
     counts_per_mm: float = 60.0
@@ -123,6 +147,9 @@ class Limits:
     search_margin_mm: float = uniqueness.SEARCH_MARGIN_MM
     search_margin_rad: float = uniqueness.SEARCH_MARGIN_RAD
     late_threshold_ns: int = 500_000
+    blind_gap_ms: float = 2.5
+    hold_min_ms: float = 5.0
+    reel_speed_mm_s: float = 500.0
 
 
 @dataclass(frozen=True)
@@ -276,6 +303,15 @@ def _fill_parameter_blocks(wf: np.ndarray, lim: Limits, size: int, period_ns: in
     wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7] = opts
     wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = scale
     wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [box_t2, box_rot]
+    reel_counts_ns = lim.reel_speed_mm_s * cpm * 1e-9
+    wf[kernel.F_H_PARAMS : kernel.F_H_PARAMS + 6] = [
+        lim.blind_gap_ms * 1e6,
+        lim.hold_min_ms * 1e6,
+        0.5 * reel_counts_ns,
+        2.0 * lim.jump_noise_mm * cpm,
+        reel_counts_ns,
+        2.0 * period_ns,
+    ]
 
 
 class Acquisition:
@@ -293,6 +329,11 @@ class Acquisition:
         period_ns: int = 1_000_000,
     ) -> None:
         lim = self.limits = limits or Limits()
+        if lim.blind_gap_ms * 1e6 < 1.5 * period_ns:
+            raise ValueError(
+                f"blind_gap_ms {lim.blind_gap_ms:g} is under 1.5 tick periods ({1.5e-6 * period_ns:g} ms): "
+                "every tick would be a blind gap"
+            )
         # jump-detector constants (see the module docstring)
         self.jump_w = max(1, int(math.ceil(lim.accel_window_ms * 1e6 / period_ns)))  # ticks in one span
         size = 2 * self.jump_w + 4  # history rows: two spans plus slack for irregular read times
@@ -399,6 +440,10 @@ class Acquisition:
         if not keep_latch:
             wi[kernel.I_J_LATCHED] = 0
         wi[kernel.I_J_HAVE_LAST] = 0
+        # a re-identified link (keep_latch): the board was out of sight, its first readings are held like those
+        # after any blind gap; a new homing starts afresh (the operator homes with every string attached)
+        wi[kernel.I_H_STATE] = 2 if keep_latch else 0
+        wi[kernel.I_H_HAVE_READ] = 0
         size = self.jump_w * 2 + 4
         wi[kernel.I_J_IDX : kernel.I_J_IDX + size] = -1
 

@@ -42,6 +42,7 @@ F_TARED = int(Flags.TARED)
 F_OUT_OF_WORKSPACE = int(Flags.OUT_OF_WORKSPACE)
 F_NEAR_SINGULAR = int(Flags.NEAR_SINGULAR)
 F_AMBIGUOUS = int(Flags.AMBIGUOUS)
+F_AFTER_GAP = int(Flags.AFTER_GAP)
 INVALIDATING = int(INVALIDATING_FLAGS)
 
 # ---------------------------------------------------------------- mode bits (inputs of a tick)
@@ -54,13 +55,13 @@ M_TARED = 16
 # ---------------------------------------------------------------- counters (int64 workspace)
 C_SAMPLES, C_VALID, C_TIMEOUTS, C_ERRORS, C_FK_FAILURES, C_SEED_RESETS = 0, 1, 2, 3, 4, 5
 C_OUT_OF_RANGE, C_JUMPS, C_OUT_OF_WORKSPACE, C_NOT_HOMED, C_LATE, C_MISSED = 6, 7, 8, 9, 10, 11
-C_NEAR_SINGULAR, C_AMBIGUOUS, C_SEARCHES, C_CONTINUITY = 12, 13, 14, 15
+C_NEAR_SINGULAR, C_AMBIGUOUS, C_SEARCHES, C_CONTINUITY, C_AFTER_GAP, C_GAP_HOLDS = 12, 13, 14, 15, 16, 17
 COUNTER_NAMES = (
     "samples", "valid", "board_timeouts", "board_errors", "fk_failures", "seed_resets",
     "out_of_range", "length_jumps", "out_of_workspace", "not_homed", "late", "missed_ticks", "near_singular",
-    "ambiguous", "searches", "resolved_by_continuity",
+    "ambiguous", "searches", "resolved_by_continuity", "after_gap", "gap_holds",
 )  # fmt: skip
-N_COUNTERS = 16
+N_COUNTERS = 18
 
 # ---------------------------------------------------------------- int64 workspace layout
 I_COUNTERS = 0
@@ -74,7 +75,10 @@ I_J_GAP = I_J_LATCHED + 5  # failed reads since the last accepted reading (the b
 I_HAVE_TRUST = I_J_LATCHED + 6  # a trusted pose exists (F_TRUST, F_TRUST_T)
 I_SEARCH_N = I_J_LATCHED + 7  # solutions the last search found inside the workspace (0: no search this tick)
 I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
-I_SLOTS = I_J_LAST + N  # (24,) byte offsets of the value slots in the output buffer
+I_H_STATE = I_J_LAST + N  # the hold after a blind gap: 0 none, 1 holding, 2 start at the next reading
+I_H_HAVE_READ = I_H_STATE + 1  # a reading (flagged or not) exists: F_H_READ_T/TH
+I_H_MAX = I_H_STATE + 2  # (6,) the largest counts of each leg since the hold started
+I_SLOTS = I_H_MAX + N  # (24,) byte offsets of the value slots in the output buffer
 N_SLOTS = 24
 I_J_IDX = I_SLOTS + N_SLOTS  # (size,) tick index of each history row; then (size, 6) history rows
 
@@ -112,7 +116,15 @@ F_SEARCH_SCALE = F_SEARCH_OPTS + 7  # (6,) the workspace bounds that scale the u
 F_EXTRA = F_SEARCH_SCALE + N  # (3, 6) the search's own seeds: this tick's tracking result, the trusted pose, nominal
 F_SEARCH_BOX = F_EXTRA + 3 * N  # the region whose solutions count: (max_translation_mm + margin)^2, max_rot + margin
 F_SCRATCH6 = F_SEARCH_BOX + 2  # (6,) scratch
-F_SIZE = F_SCRATCH6 + N
+F_H_READ_T = F_SCRATCH6 + N  # time of the last reading of any kind (board clock, ns); then the host's
+F_H_READ_TH = F_H_READ_T + 1
+F_H_T0 = F_H_READ_T + 2  # the hold's start: its first reading (board clock, ns); then the host's
+F_H_T0H = F_H_READ_T + 3
+F_H_UNTIL = F_H_READ_T + 4  # the hold's longest duration from its start (ns): a detached string would be at its stop
+# hold parameters: blind gap (ns), least observation (ns), release shortening rate (counts/ns), release margin
+# (counts), reel-in speed (counts/ns), stop margin (ns)
+F_H_PARAMS = F_H_READ_T + 5
+F_SIZE = F_H_PARAMS + 6
 F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
 BOARD_NS_PER_TICK = 1e9 / 49.152e6
 
@@ -377,6 +389,59 @@ def _accept(counts, tb, th, wi, wf):
 
 
 @njit(cache=True, nogil=True)
+def _gap_hold(counts, tb, th, homed, wi, wf):
+    """The hold after a blind gap (see acquisition.py): True while this reading is held (AFTER_GAP).
+
+    A blind gap is more than ``blind_gap_ms`` without any reading, on the larger of the board's and the host's
+    clock (a lost reply makes the board's skip its interval); a re-identified link asks for a hold too
+    (``I_H_STATE`` 2). The hold starts at the first reading after it and ends at the first reading, at least
+    ``hold_min_ms`` after the start, at which no leg has shortened from its largest reading since the start by
+    more than ``release_rate * elapsed + margin`` -- a string that came off in the gap (or just after it, before
+    the jump check's history was rebuilt) is reeling in at ``reel_speed`` or more, twice the release rate -- or
+    once every leg would have reached the encoder's lower window edge reeling in from its start reading
+    (``F_H_UNTIL``: from then on a detached string reads out of range).
+    """
+    p = F_H_PARAMS
+    hmax = wi[I_H_MAX : I_H_MAX + N]
+    if wi[I_H_HAVE_READ] != 0 and _elapsed(wf[F_H_READ_T], wf[F_H_READ_TH], tb, th) > wf[p]:
+        wi[I_H_STATE] = 2
+    wf[F_H_READ_T] = tb
+    wf[F_H_READ_TH] = th
+    wi[I_H_HAVE_READ] = 1
+    state = wi[I_H_STATE]
+    if state == 0:
+        return False
+    if state == 2:
+        wi[I_H_STATE] = 1
+        wi[I_COUNTERS + C_GAP_HOLDS] += 1
+        wf[F_H_T0] = tb
+        wf[F_H_T0H] = th
+        longest = 0.0
+        for i in range(N):
+            hmax[i] = counts[i]
+            if homed:
+                # counts to the window's lower edge (the reading is (counts + offset + 0.5) / cpm mm)
+                d = counts[i] + wi[I_OFFSETS + i] + 0.5 - wf[F_LIMITS + 1] / wf[F_LIMITS + 0]
+                if d > longest:
+                    longest = d
+        # not homed: no readings, the hold ends by the motion rule only (the samples are NOT_HOMED meanwhile)
+        wf[F_H_UNTIL] = longest / wf[p + 4] + wf[p + 5] if homed else 1e300
+        return True
+    el = _elapsed(wf[F_H_T0], wf[F_H_T0H], tb, th)
+    fast = False
+    lim = wf[p + 2] * el + wf[p + 3]
+    for i in range(N):
+        if counts[i] > hmax[i]:
+            hmax[i] = counts[i]
+        if hmax[i] - counts[i] > lim:
+            fast = True
+    if (el >= wf[p + 1] and not fast) or el >= wf[F_H_UNTIL]:
+        wi[I_H_STATE] = 0
+        return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _tare(x, R, t, out):
     """out = the pose of D = T(x) @ inv(T_tare), T_tare = (R (3, 3), t (3,))."""
     Rc = rotation_zyx(x[3], x[4], x[5])
@@ -561,6 +626,9 @@ def tick_kernel(
         if _jump_check(counts, tb, float(t_mono_ns), wi, wf):
             flags |= F_LENGTH_JUMP
             c[C_JUMPS] += 1
+        if _gap_hold(counts, tb, float(t_mono_ns), mode & M_HOMED != 0, wi, wf):
+            flags |= F_AFTER_GAP
+            c[C_AFTER_GAP] += 1
         if mode & M_HOMED == 0:
             for i in range(N):
                 readings[i] = 0.0

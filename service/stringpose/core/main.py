@@ -177,6 +177,9 @@ def _limits(settings, period_ns: int):
         max_speed_mm_s=core.max_speed_mm_s,
         max_angular_speed_rad_s=float(np.radians(core.max_angular_speed_deg_s)),
         late_threshold_ns=period_ns // 2,
+        blind_gap_ms=core.blind_gap_ms,
+        hold_min_ms=core.hold_min_ms,
+        reel_speed_mm_s=core.reel_speed_mm_s,
     )
 
 

@@ -36,6 +36,7 @@ FLAG_WORDS = {
     "OUT_OF_WORKSPACE": "outside the workspace",
     "NEAR_SINGULAR": "next to a singular configuration",
     "AMBIGUOUS": "ambiguous: another solution of these lengths is possible",
+    "AFTER_GAP": "held after a gap without readings (a string may have come off unseen)",
 }
 
 # the loop's figures of a Status (also GET /api/v1/status's "loop")

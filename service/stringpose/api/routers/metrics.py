@@ -62,6 +62,8 @@ class _Collector:
             ("ambiguous", "ambiguous_samples", "samples invalid: another solution of the lengths in the workspace"),
             ("near_singular", "near_singular_samples", "samples invalid next to a singular configuration"),
             ("searches", "uniqueness_searches", "ticks that searched the workspace (no valid pose to track from)"),
+            ("after_gap", "after_gap_samples", "samples held invalid after a blind gap (no reading for a while)"),
+            ("gap_holds", "gap_holds", "blind gaps the core held the samples after"),
         ):
             if key in counters:
                 yield counter(f"stringpose_{name}", doc, counters[key])

@@ -1,0 +1,189 @@
+"""The hold after a blind gap (core; AFTER_GAP): a string that comes off while the core sees no reading is never VALID.
+
+Found by a sweep (this file's first test, before the hold): a string reeling in at 500 mm/s whose onset fell inside a
+gap of as little as 3 failed reads, or a host stall of that length, passed the length-jump check -- its onset is a
+velocity step the check sees only across the gap, where the acceleration allowance (amax g^2 / 2) takes it in, and
+after it the reel-in is smooth -- and every sample until the string left the encoder's window was VALID, up to 15 mm
+off. Now the samples after such a gap are held (AFTER_GAP, invalid) until no string shortens at half the reel-in
+speed (at least ``hold_min_ms``), or until a string that came off would have reached its stop.
+
+The sweep is seeded; each case is judged against the true pose of every tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stringpose.config import published_calibration
+from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
+from stringpose.core.pacer import Tick
+from stringpose.kinematics.ik import raw_lengths_from_pose
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, decode_pose
+from tests.support.block import Block
+
+TRUE = published_calibration()
+CPM = 60.0
+PERIOD_NS = 1_000_000
+POSE = np.array([1.5, -2.0, 0.8, math.radians(1.0), math.radians(-0.8), math.radians(0.6)])
+BOUND_MM = 0.3  # a VALID sample further than this from the truth (position) is a failure
+START = 30  # the tick after which the gap starts
+
+
+class Rig:
+    """One tick per call, dated on the board's clock; a stall advances time without a reading or a failure."""
+
+    def __init__(self, limits: Limits | None = None) -> None:
+        cal = ActiveCalibration.from_geometry("cal", TRUE)
+        self.acq = Acquisition(cal, limits or Limits(), offsets_counts=[0] * 6, period_ns=PERIOD_NS)
+        self.acq.board_identified = True
+        self.k = 0
+
+    def tick(self, raw_mm=None, ok=True):
+        self.k += 1
+        t = self.k * PERIOD_NS
+        raw = raw_lengths_from_pose(POSE, TRUE) if raw_mm is None else raw_mm
+        counts = np.floor(np.asarray(raw) * CPM).astype(np.int64)
+        block = Block(counts, t + 100_000, ok, None if ok else "timeout", round(t * 49.152e-3))
+        return decode_pose(self.acq.sample_from_block(Tick(self.k, t, t, 0), block))
+
+    def stall(self) -> None:
+        self.k += 1
+
+
+def walking(k: int) -> np.ndarray:
+    t = k / 1000.0
+    w = 2 * math.pi
+    return POSE + np.array([3 * math.sin(w * 1.9 * t), 2 * math.cos(w * 1.3 * t), 1.5 * math.sin(w * 0.7 * t),
+                            math.radians(2) * math.sin(w * t), 0.0, 0.0])  # fmt: skip
+
+
+def still(k: int) -> np.ndarray:
+    return POSE
+
+
+def run(gap: int, onset: float, leg: int, speed_mm_ms: float, motion, stall: bool, limits=None, ticks: int = 220):
+    """``gap`` ticks without a reading (failed reads, or a stalled host) after tick START; string ``leg`` comes off at
+    tick START + ``onset`` (fractional; ``speed_mm_ms`` 0: it stays on) and reels in to 0.5 mm.
+    -> (VALID samples further than BOUND_MM from the truth, the worst of them, samples held AFTER_GAP)."""
+    r = Rig(limits)
+    bad, worst, held = 0, 0.0, 0
+    on_mm = raw_lengths_from_pose(motion(START + onset), TRUE)[leg]
+    for k in range(1, ticks):
+        truth = motion(k)
+        raw = raw_lengths_from_pose(truth, TRUE)
+        if speed_mm_ms > 0 and k > START + onset:
+            raw[leg] = max(0.5, on_mm - speed_mm_ms * (k - START - onset))
+        if START < k <= START + gap:
+            r.stall() if stall else r.tick(ok=False)
+            continue
+        s = r.tick(raw)
+        held += bool(s.flags & Flags.AFTER_GAP)
+        if s.valid:
+            err = float(np.linalg.norm(np.asarray(s.pos_mm) - truth[:3]))
+            if err > BOUND_MM:
+                bad, worst = bad + 1, max(worst, err)
+    return bad, worst, held
+
+
+def sweep(limits: Limits | None, seed: int, trials_per_gap: int):
+    rng = np.random.default_rng(seed)
+    failures = []
+    for gap in (1, 2, 3, 4, 6, 9, 15, 25, 40):
+        for _ in range(trials_per_gap):
+            case = dict(gap=gap, onset=float(rng.uniform(-2.0, gap + 6.0)), leg=int(rng.integers(6)),
+                        speed_mm_ms=float(rng.choice([0.5, 0.8])), motion=walking if rng.integers(2) else still,
+                        stall=bool(rng.integers(2)))  # fmt: skip
+            bad, worst, _ = run(limits=limits, **case)
+            if bad:
+                failures.append((case["gap"], round(case["onset"], 2), case["leg"], case["speed_mm_ms"],
+                                 case["motion"].__name__, case["stall"], bad, round(worst, 2)))  # fmt: skip
+    return failures
+
+
+def test_without_the_hold_the_sweep_finds_valid_poses_of_a_detached_string():
+    """The sweep can fail: with the hold off (a blind gap of 1 s) it finds the defect it was written for."""
+    failures = sweep(Limits(blind_gap_ms=1000.0), seed=11, trials_per_gap=2)
+    assert failures and max(f[-1] for f in failures) > 5.0, failures
+
+
+def test_a_string_coming_off_around_a_gap_is_never_valid():
+    """Gaps of 1-40 ticks (failed reads and host stalls), onsets from 2 ticks before the gap to 6 after it, still
+    and walking, reel-in at 500 and 800 mm/s: no VALID sample further than 0.3 mm from the truth."""
+    assert sweep(None, seed=7, trials_per_gap=4) == []
+
+
+@pytest.mark.parametrize("motion", [still, walking])
+@pytest.mark.parametrize("gap", [2, 5, 40])
+def test_a_gap_without_a_detach_costs_the_least_hold(gap, motion):
+    """No string came off: the hold lasts hold_min_ms (5 samples at 1 kHz), then the samples are valid again."""
+    bad, _, held = run(gap, onset=0.0, leg=0, speed_mm_ms=0.0, motion=motion, stall=False)
+    assert bad == 0 and held == 5
+
+
+def test_one_failed_read_or_a_late_reading_is_no_blind_gap():
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    r.tick(ok=False)
+    s = r.tick()
+    assert s.valid and not s.flags & Flags.AFTER_GAP
+    assert r.acq.counters.gap_holds == 0
+
+
+def test_each_blind_gap_is_a_hold_and_each_held_sample_is_counted():
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    for _ in range(3):
+        r.tick(ok=False)
+    flags = [r.tick().flags for _ in range(8)]
+    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 5 + [False] * 3
+    assert all(f & INVALIDATING_FLAGS == Flags.AFTER_GAP for f in flags[:5])  # held: the only reason
+    c = r.acq.counters
+    assert c.gap_holds == 1 and c.after_gap == 5
+
+
+def test_a_string_shortening_fast_keeps_the_hold_until_it_would_have_reached_its_stop():
+    """A leg that keeps shortening faster than half the reel-in speed holds the samples; the hold ends once a
+    detached string reeling in from the hold's first reading would be below the encoder's window (it is not: so
+    this one is attached), here with a fast reel-in (2000 mm/s) to keep the numbers small."""
+    lim = Limits(reel_speed_mm_s=2000.0, max_length_rate_mm_s=2000.0)
+    r = Rig(lim)
+    raw = raw_lengths_from_pose(POSE, TRUE).copy()
+    for _ in range(10):
+        r.tick(raw)
+    for _ in range(3):
+        r.tick(ok=False)
+    start_mm = raw[0]
+    # the longest leg's length above the window's 2 mm edge / the reel-in speed, plus the two-period margin
+    until_ms = (np.floor(raw * CPM).max() + 0.5 - lim.min_length_mm * CPM) / CPM / 2.0 + 2.0
+    held = []
+    for k in range(60):
+        raw[0] = start_mm - 1.2 * k  # 1200 mm/s, above the release rate of 1000 mm/s
+        held.append(bool(r.tick(raw).flags & Flags.AFTER_GAP))
+    first_free = held.index(False)
+    assert until_ms <= first_free < until_ms + 1.5, (first_free, until_ms)
+
+
+def test_a_re_identified_link_holds_the_first_readings():
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    r.acq.reset_references(keep_latch=True, keep_trust=True)  # what the core does when the link is identified again
+    flags = [r.tick().flags for _ in range(7)]
+    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 5 + [False] * 2
+
+
+def test_homing_ends_a_hold():
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    for _ in range(3):
+        r.tick(ok=False)
+    assert r.tick().flags & Flags.AFTER_GAP
+    r.acq.set_offsets([0] * 6)  # homed again: every string attached, by the operator's procedure
+    s = r.tick()
+    assert not s.flags & Flags.AFTER_GAP and s.valid
