@@ -58,6 +58,8 @@ from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringp
 
 pytestmark = pytest.mark.integration
 
+NOT_JUDGED = READ_FAILED | int(Flags.AFTER_GAP)
+
 RIG = "integrity"
 KEYS = Keys(RIG)
 # The issue measured at 4 deg/s: the module takes ~2.3 min at that speed (a slow host may set up to 8 deg/s)
@@ -271,9 +273,11 @@ def run_motion(rig: IntegrityRig, m: Motion) -> dict:
     valid = [s for s in samples if s.valid]
     # the core's own decisions: samples with a reading (a read that failed -- a silence, or a loaded host's
     # background timeouts -- is invalid whatever the core does)
-    read_near = [s for s in near_nominal if not s.flags & READ_FAILED]
+    # readings the uniqueness rule judged: not failed reads, nor samples held after a blind gap (AFTER_GAP: a
+    # loaded host's gaps hold 5 samples each, whatever the pose)
+    read_near = [s for s in near_nominal if not s.flags & NOT_JUDGED]
     last_clear = silences[-1][1] if silences else t_start
-    after_last = [s for s in samples if s.t_mono_ns >= last_clear and not s.flags & READ_FAILED]
+    after_last = [s for s in samples if s.t_mono_ns >= last_clear and not s.flags & NOT_JUDGED]
     first_valid = next((s for s in after_last if s.valid), None)
     rec = recovered_at(samples, last_clear)
     result = {
