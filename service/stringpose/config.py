@@ -252,7 +252,7 @@ class CoreConfig(_Model):
     # without a reading holds the samples at least hold_min_ms, until no string shortens at half reel_speed_mm_s
     # (the slowest a detached string reels in: the encoder's spring; measure it on the rig)
     blind_gap_ms: float = Field(2.5, gt=0, le=100)
-    hold_min_ms: float = Field(5.0, ge=2, le=1000)
+    hold_min_ms: float = Field(3.0, ge=2, le=1000)
     reel_speed_mm_s: float = Field(500.0, gt=0)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
     # Homed without an armed reset sentinel (board.reset_sentinel off, or no spare channel): a read outage this

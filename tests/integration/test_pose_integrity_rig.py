@@ -274,7 +274,7 @@ def run_motion(rig: IntegrityRig, m: Motion) -> dict:
     # the core's own decisions: samples with a reading (a read that failed -- a silence, or a loaded host's
     # background timeouts -- is invalid whatever the core does)
     # readings the uniqueness rule judged: not failed reads, nor samples held after a blind gap (AFTER_GAP: a
-    # loaded host's gaps hold 5 samples each, whatever the pose)
+    # loaded host's gaps hold 3 samples each, whatever the pose)
     read_near = [s for s in near_nominal if not s.flags & NOT_JUDGED]
     last_clear = silences[-1][1] if silences else t_start
     after_last = [s for s in samples if s.t_mono_ns >= last_clear and not s.flags & NOT_JUDGED]

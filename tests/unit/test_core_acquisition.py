@@ -116,8 +116,8 @@ def test_board_timeout_and_error_are_invalid_identity_then_reseeded():
     # two reads without a reading are a blind gap: held (AFTER_GAP, test_core_gap_hold.py), the pose searched afresh
     assert back.flags & Flags.SEED_RESET and back.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
     assert np.allclose(pose_of(back), POSE, atol=0.02)  # (counts quantization)
-    held = [r.tick(pose=POSE) for _ in range(5)]
-    assert [s.valid for s in held] == [False] * 4 + [True]
+    held = [r.tick(pose=POSE) for _ in range(3)]
+    assert [s.valid for s in held] == [False] * 2 + [True]
     c = r.acq.counters
     assert c.board_timeouts == 1 and c.board_errors == 1
 

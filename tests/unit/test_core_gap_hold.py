@@ -118,9 +118,9 @@ def test_a_string_coming_off_around_a_gap_is_never_valid():
 @pytest.mark.parametrize("motion", [still, walking])
 @pytest.mark.parametrize("gap", [2, 5, 40])
 def test_a_gap_without_a_detach_costs_the_least_hold(gap, motion):
-    """No string came off: the hold lasts hold_min_ms (5 samples at 1 kHz), then the samples are valid again."""
+    """No string came off: the hold lasts hold_min_ms (3 samples at 1 kHz), then the samples are valid again."""
     bad, _, held = run(gap, onset=0.0, leg=0, speed_mm_ms=0.0, motion=motion, stall=False)
-    assert bad == 0 and held == 5
+    assert bad == 0 and held == 3
 
 
 def test_one_failed_read_or_a_late_reading_is_no_blind_gap():
@@ -140,10 +140,10 @@ def test_each_blind_gap_is_a_hold_and_each_held_sample_is_counted():
     for _ in range(3):
         r.tick(ok=False)
     flags = [r.tick().flags for _ in range(8)]
-    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 5 + [False] * 3
-    assert all(f & INVALIDATING_FLAGS == Flags.AFTER_GAP for f in flags[:5])  # held: the only reason
+    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 3 + [False] * 5
+    assert all(f & INVALIDATING_FLAGS == Flags.AFTER_GAP for f in flags[:3])  # held: the only reason
     c = r.acq.counters
-    assert c.gap_holds == 1 and c.after_gap == 5
+    assert c.gap_holds == 1 and c.after_gap == 3
 
 
 def test_a_string_shortening_fast_keeps_the_hold_until_it_would_have_reached_its_stop():
@@ -174,7 +174,7 @@ def test_a_re_identified_link_holds_the_first_readings():
         r.tick()
     r.acq.reset_references(keep_latch=True, keep_trust=True)  # what the core does when the link is identified again
     flags = [r.tick().flags for _ in range(7)]
-    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 5 + [False] * 2
+    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 3 + [False] * 4
 
 
 def test_homing_ends_a_hold():

@@ -124,7 +124,7 @@ def test_after_a_long_outage_real_motion_is_not_a_jump():
     s = r.tick(counts=counts_of(moved))
     assert not s.flags & Flags.LENGTH_JUMP and s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
     held = [r.tick(counts=counts_of(moved)).valid for _ in range(6)]
-    assert held == [False] * 4 + [True] * 2
+    assert held == [False] * 2 + [True] * 4
 
 
 @pytest.mark.parametrize("failed_reads", [1, 3])

@@ -55,7 +55,7 @@ its largest reading since by more than ``reel_speed_mm_s / 2 * elapsed + 2 jump_
 off in the gap, or just after it while the jump check's history was being rebuilt, is reeling in at
 ``reel_speed_mm_s`` or more), or until every leg would have reached the encoder window's lower edge reeling in
 from the hold's first reading (from then on a detached string reads LENGTH_OUT_OF_RANGE). A gap with the strings
-attached costs ``hold_min_ms`` of samples (5 at 1 kHz). One lost reply is no blind gap: across one, an onset at
+attached costs ``hold_min_ms`` of samples (3 at 1 kHz). One lost reply is no blind gap: across one, an onset at
 the emulated spring's 500 mm/s is still caught (the sweep); a detach slower than ~320 mm/s is not caught by the
 jump check even without a gap (its velocity step stays within the allowance), so ``reel_speed_mm_s`` must be
 the rig's real spring speed and above that.
@@ -148,7 +148,7 @@ class Limits:
     search_margin_rad: float = uniqueness.SEARCH_MARGIN_RAD
     late_threshold_ns: int = 500_000
     blind_gap_ms: float = 2.5
-    hold_min_ms: float = 5.0
+    hold_min_ms: float = 3.0
     reel_speed_mm_s: float = 500.0
 
 
