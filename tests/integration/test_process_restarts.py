@@ -39,6 +39,7 @@ from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
 pytestmark = pytest.mark.integration
+BACKGROUND = int(Flags.BOARD_TIMEOUT | Flags.AFTER_GAP)
 
 RIG = "restarts"
 KEYS = Keys(RIG)
@@ -261,8 +262,10 @@ def run_scenario(rig: Rig, name: str, kills: list[str], restarts: list[str], exp
         "restarted": restarts,
         "samples": len(samples),
         "invalid": sum(not s.valid for s in samples),
-        # invalid for another reason than a read timeout (which a loaded host produces in the background)
-        "invalid_not_background": sum(bool(s.flags & INVALIDATING & ~int(Flags.BOARD_TIMEOUT)) for s in samples),
+        # invalid for another reason than a read timeout or the hold after one (a loaded host makes both in the
+        # background: a read that times out, a stall without reads)
+        "invalid_not_background": sum(bool(s.flags & INVALIDATING & ~BACKGROUND) for s in samples),
+        "held_after_gaps": sum(bool(s.flags & Flags.AFTER_GAP) for s in samples),
         "no_samples_s": round(max(gaps), 3) if gaps else None,
         "to_valid_s": 0.0 if last_bad is None else (round((back.t_mono_ns - t_kill) / 1e9, 3) if back else None),
         "recovery": "after homing again (board restarted)" if rehomed else "by itself",
