@@ -14,15 +14,19 @@ Models (``CalibrationModel``):
   their correlation and the condition number, and the fit is refused, with the weak direction named, when the
   poses cannot separate them (``max_condition``).
 
-Not offered, because no data can determine them next to free B_i and H_i: a robot-to-ring registration E applied
-to every pose (||E X H_i - B_i|| = ||X H_i - E^-1 B_i||: moving all six B_i rigidly is the same fit) and a TCP
-offset C (||X C H_i - B_i|| = ||X H_i' - B_i||, H_i' = C H_i). Both are exact gauge freedoms of the per-leg model:
-the calibrated geometry absorbs them, and the poses it reports are in the robot's frames (docs/accuracy.md).
+Next to free B_i and H_i a robot-to-ring registration E applied to every pose (||E X H_i - B_i|| =
+||X H_i - E^-1 B_i||: moving all six B_i rigidly is the same fit) and a TCP offset C (||X C H_i - B_i|| =
+||X H_i' - B_i||, H_i' = C H_i) are exact gauge freedoms: the calibrated geometry absorbs them, and the poses it
+reports are in the robot's frames. They are fitted by the fixed-attachment models of registration_models.py
+instead (``offsets`` [+registration] [+tcp] [+scale]: B_i and H_i held at the initial geometry's, a previous
+calibration's; the gauge is fixed by holding them).
 
 Selection (``select_model``): each model is fitted on the same seeded training split and scored on the held-out
-poses by the joint-space residual RMS (mm); the larger model is chosen only when its held-out squared residuals
-are smaller by more than ``z`` standard errors of the paired mean difference (otherwise the paper's model: a
-parameter the held-out data does not ask for is not added). The training residual is reported but never decides.
+poses by the joint-space residual RMS (mm). Among the models whose held-out squared residuals are not larger
+than the best model's by more than ``z`` standard errors of the paired mean difference, the one with the fewest
+parameters is chosen (a parameter the held-out data does not ask for is not added; for two nested models this is
+"the larger only when it is better by more than z SE"). The training residual is reported but never decides. A
+model the poses cannot determine is refused (its reason reported) and the others still compete.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..kinematics.geometry import N_LEGS, Geometry
+from . import registration_models as fixed
 from .gauss_newton import (
     CalibrationInputError,
     GaussNewtonOptions,
@@ -43,7 +48,9 @@ from .gauss_newton import (
     leg_residuals_from_params,
 )
 
-MODELS = ("paper", "paper+scale")
+FREE_ATTACHMENT_MODELS = ("paper", "paper+scale")
+FIXED_ATTACHMENT_MODELS = fixed.fixed_attachment_models()
+MODELS = FREE_ATTACHMENT_MODELS + FIXED_ATTACHMENT_MODELS
 PARAM_NAMES_BY_MODEL = {
     "paper": ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL"),
     "paper+scale": ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL", "k"),
@@ -53,10 +60,23 @@ PARAM_NAMES_BY_MODEL = {
 def checked_model(name: str) -> str:
     if name not in MODELS:
         raise CalibrationInputError(
-            f"unknown calibration model {name!r}; known: {', '.join(MODELS)} (the registration and the TCP offset "
-            "are not separable from the attachment points: see stringpose.calibration.models)"
+            f"unknown calibration model {name!r}; known: {', '.join(MODELS)} (a registration or TCP offset is "
+            "fitted only with the attachment points fixed: the 'offsets+...' models)"
         )
     return name
+
+
+def is_fixed_attachment(model: str) -> bool:
+    """The model holds B_i and H_i at the initial geometry's (registration_models.py)."""
+    return fixed.model_terms(model) is not None
+
+
+def n_parameters(model: str) -> int:
+    """Parameters the model fits over all legs."""
+    checked_model(model)
+    if is_fixed_attachment(model):
+        return len(fixed.parameter_names(model))
+    return N_LEGS * len(PARAM_NAMES_BY_MODEL[model])
 
 
 @dataclass(frozen=True)
@@ -146,8 +166,11 @@ def fit_model(
 
     Raises CalibrationInputError for bad input (as gauss_newton.calibrate) and when a leg's Jacobian at the
     solution has a condition number above ``options.max_condition``: the message names that leg's weakest
-    parameter combination."""
+    parameter combination. A fixed-attachment model (``offsets+...``) is fitted by registration_models.py
+    (a ``FixedAttachmentFit``, the same interface for selection and reports)."""
     checked_model(model)
+    if is_fixed_attachment(model):
+        return fixed.fit_fixed_attachment_model(model, lengths_raw_mm, poses, initial, options)  # type: ignore[return-value]
     opts = options or GaussNewtonOptions()
     t0 = time.perf_counter()
     L, X = _checked_arrays(lengths_raw_mm, poses, opts)
@@ -250,21 +273,25 @@ class ModelScore:
 
 @dataclass(frozen=True)
 class ModelSelection:
-    """The scores of every model tried and the one the held-out data supports."""
+    """The scores of every model tried, the ones refused (model -> why) and the one the held-out data supports."""
 
     scores: dict[str, ModelScore]
     chosen: str
     reason: str
     n_train: int
     n_heldout: int
+    refused: dict[str, str] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
             "chosen": self.chosen,
             "reason": self.reason,
+            "rule": "the fewest parameters among the models whose held-out squared residuals are within z standard "
+            "errors of the best model's",
             "n_train": self.n_train,
             "n_heldout": self.n_heldout,
             "models": {k: v.to_dict() for k, v in self.scores.items()},
+            "refused": dict(self.refused),
         }
 
 
@@ -272,7 +299,7 @@ def select_model(
     lengths_raw_mm: np.ndarray,
     poses: np.ndarray,
     initial: Geometry,
-    models: tuple[str, ...] = MODELS,
+    models: tuple[str, ...] = FREE_ATTACHMENT_MODELS,
     holdout_fraction: float = 0.2,
     seed: int = 0,
     z: float = 3.0,
@@ -281,7 +308,11 @@ def select_model(
 ) -> ModelSelection:
     """Fit each model on a seeded training split, score it on the held-out rest (module docstring).
 
-    held_out: (n,) bool, the poses to hold out (instead of the seeded random split)."""
+    models: the candidates; by default the free-attachment ones (the fixed-attachment models are meaningful only
+    when ``initial`` holds calibrated attachment points: ask for them). held_out: (n,) bool, the poses to hold out
+    (instead of the seeded random split). A model the training poses
+    cannot determine is refused (``refused``); when only one model is asked for, or every model is refused, the
+    CalibrationInputError is raised."""
     for m in models:
         checked_model(m)
     if not models:
@@ -298,8 +329,15 @@ def select_model(
     else:
         train, held = holdout_split(L.shape[0], holdout_fraction, seed)
     scores: dict[str, ModelScore] = {}
-    for m in models:
-        fit = fit_model(m, L[train], X[train], initial, options)
+    refused: dict[str, str] = {}
+    for m in dict.fromkeys(models):
+        try:
+            fit = fit_model(m, L[train], X[train], initial, options)
+        except CalibrationInputError as exc:
+            if len(models) == 1:
+                raise
+            refused[m] = str(exc)
+            continue
         f = fit.residuals_mm(L[held], X[held])
         scores[m] = ModelScore(
             fit=fit,
@@ -307,24 +345,41 @@ def select_model(
             heldout_rms_per_leg_mm=np.sqrt(np.mean(f**2, axis=1)),
             heldout_sq=np.sum(f**2, axis=0),
         )
-    order = [m for m in MODELS if m in scores]  # smallest first
-    chosen, reason = order[0], f"{order[0]}: the smallest model asked for"
-    for m in order[1:]:
-        d = scores[chosen].heldout_sq - scores[m].heldout_sq
-        gain = float(d.mean())
-        se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.inf
-        if gain > z * se:
-            reason = (
-                f"{m}: held-out residual {scores[m].heldout_rms_mm:.4f} mm against {scores[chosen].heldout_rms_mm:.4f}"
-                f" mm for {chosen}, a gain of {gain / max(se, 1e-300):.1f} standard errors (> {z:g})"
-            )
-            chosen = m
-        else:
-            reason = (
-                f"{chosen}: {m}'s held-out residual ({scores[m].heldout_rms_mm:.4f} mm against "
-                f"{scores[chosen].heldout_rms_mm:.4f} mm) is not better by more than {z:g} standard errors "
-                f"({gain / max(se, 1e-300):.1f})"
-            )
+    if not scores:
+        raise CalibrationInputError(
+            "no model asked for is determined by these poses: " + "; ".join(f"{k}: {v}" for k, v in refused.items())
+        )
+    chosen, reason = _parsimonious_choice(scores, z)
     return ModelSelection(
-        scores=scores, chosen=chosen, reason=reason, n_train=int(train.size), n_heldout=int(held.size)
+        scores=scores,
+        chosen=chosen,
+        reason=reason,
+        n_train=int(train.size),
+        n_heldout=int(held.size),
+        refused=refused,
     )
+
+
+def _parsimonious_choice(scores: dict[str, ModelScore], z: float) -> tuple[str, str]:
+    """The fewest-parameter model among those not worse than the best held-out one by more than z SE."""
+    best = min(scores, key=lambda m: (float(scores[m].heldout_sq.mean()), n_parameters(m)))
+    excess: dict[str, float] = {}
+    for m, sc in scores.items():
+        d = sc.heldout_sq - scores[best].heldout_sq
+        se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.inf
+        excess[m] = float(d.mean()) / se if se > 0 else (0.0 if float(d.mean()) == 0 else math.inf)
+    within = [m for m in scores if excess[m] <= z]
+    chosen = min(within, key=lambda m: (n_parameters(m), float(scores[m].heldout_sq.mean())))
+    rest = ", ".join(
+        f"{m} {scores[m].heldout_rms_mm:.4f} mm ({excess[m]:+.1f} SE)" for m in sorted(scores, key=n_parameters)
+    )
+    if chosen == best:
+        reason = f"{chosen}: the best held-out residual ({scores[chosen].heldout_rms_mm:.4f} mm)"
+    else:
+        reason = (
+            f"{chosen}: its held-out residual {scores[chosen].heldout_rms_mm:.4f} mm is within {z:g} standard "
+            f"errors of the best ({best}, {scores[best].heldout_rms_mm:.4f} mm) with fewer parameters"
+        )
+    if len(scores) > 1:
+        reason += f"; held-out residuals and their excess over the best: {rest}"
+    return chosen, reason
