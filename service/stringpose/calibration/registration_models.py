@@ -37,12 +37,13 @@ paper's model does (its free B_i, H_i absorb the same transforms):
 
 (E acting on a point as R_E p + e_t; the rotation leaves the norm unchanged). The stored geometry is (B', H', dL,
 k): a pose the core computes from it is the pose the robot would report (without its noise), which is what every
-evaluation compares against. The report keeps E, d and the unfolded attachment points too.
+evaluation compares against. The report keeps E, d, the offsets and scales (the unfolded attachment points
+are the initial geometry's).
 
 Uncertainty: the robot's per-pose error is shared by a pose's six residuals, so the covariance is clustered by pose
 (the sandwich (J^T J)^-1 (sum_j J_j^T f_j f_j^T J_j) (J^T J)^-1 x n / (n - p), J_j and f_j the six rows of pose
-j), not sigma^2 (J^T J)^-1: with the robot's 0.1 mm noise the latter is about 20 % optimistic. The condition number is that of the column-scaled J; above ``max_condition`` the fit is
-refused with the weakest direction named.
+j), not sigma^2 (J^T J)^-1: with the robot's 0.1 mm noise the latter is about 20 % optimistic. The condition
+number is that of the column-scaled J; above ``max_condition`` the fit is refused with the weakest direction named.
 """
 
 from __future__ import annotations
@@ -115,7 +116,12 @@ def _unpack(model_names: tuple[str, ...], theta: np.ndarray):
 
 
 def true_helmet_points_mm(
-    base_mm: np.ndarray, helmet_mm: np.ndarray, e_t: np.ndarray, e_deg: np.ndarray, d: np.ndarray, R: np.ndarray,
+    base_mm: np.ndarray,
+    helmet_mm: np.ndarray,
+    e_t: np.ndarray,
+    e_deg: np.ndarray,
+    d: np.ndarray,
+    R: np.ndarray,
     t: np.ndarray,
 ) -> np.ndarray:
     """(6, n, 3) P_ij = X_j H_i - B_i with X_j = D E^-1 Y_j D^-1 (module docstring); R (n, 3, 3), t (n, 3) of Y_j."""
@@ -140,7 +146,9 @@ def _jacobian(names, theta, geometry, L, R, t) -> np.ndarray:
         tp, tm = theta.copy(), theta.copy()
         tp[j] += h
         tm[j] -= h
-        cols.append(((_residuals(names, tp, geometry, L, R, t) - _residuals(names, tm, geometry, L, R, t)) / (2 * h)).ravel())
+        cols.append(
+            ((_residuals(names, tp, geometry, L, R, t) - _residuals(names, tm, geometry, L, R, t)) / (2 * h)).ravel()
+        )
     return np.stack(cols, axis=1)
 
 
