@@ -319,7 +319,8 @@ class ApiClient:
     def calibrate_plan(self, plan: Mapping[str, Any] | None = None, *, holdout_every: int = 5,
                        activate: bool = False, initial: str = "designed", note: str = "", model: str = "paper") -> Job:
         """Start a calibration through the positioner; ``plan`` as the API's PlanSpec (default: the paper's);
-        ``model``: paper | paper+scale | select (the API's CalibrationRequest.model)."""
+        ``model``: paper | paper+scale | offsets[+registration][+tcp][+scale] | select (the API's
+        CalibrationRequest.model)."""
         body = {"plan": dict(plan or {}), "holdout_every": holdout_every, "activate": activate,
                 "initial": initial, "note": note, "model": model}
         return self._job_ref(self._json("POST", "/api/v1/calibrations", json=body, auth=True))

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..calibration.store import dataset_sha256
+from ..calibration.store import DESIGNED_ID, dataset_sha256
 from ..kinematics.geometry import Geometry
 from .context import RigContext
 from .errors import BadInput, Conflict, CoreRefused, CoreUnavailable, JobFailed, PositionerUnavailable
@@ -31,6 +31,7 @@ class CalibrationJobs:
         positioner. Bad input (unknown initial geometry, another rig's dataset) fails before a job exists."""
         svc = self.svc
         initial = svc.store.get(req.initial)  # 404 for an unknown initial geometry, before a job exists
+        check_model_initial(req.model, initial.id)
         if req.dataset is not None:
             if req.dataset.rig_id is not None and req.dataset.rig_id != svc.rig_id:
                 raise BadInput(
@@ -110,7 +111,7 @@ class CalibrationJobs:
         loop = asyncio.get_running_loop()
         try:
             report, geometry = await loop.run_in_executor(
-                None, solve_calibration, L, X, initial, req.holdout_every, req.model
+                None, solve_calibration, L, X, initial, req.holdout_every, req.model, initial_id != DESIGNED_ID
             )
         except ValueError as exc:
             raise JobFailed(f"the calibration could not be solved: {exc}") from None
@@ -126,6 +127,20 @@ class CalibrationJobs:
         return result
 
 
+def check_model_initial(model: str, initial_id: str) -> None:
+    """A fixed-attachment model holds B_i and H_i at the initial geometry's: they must come from a calibration,
+    not the drawings (a 422 naming ``initial`` before a job exists). Every model needs the same dataset columns,
+    raw_lengths_mm and poses (calibration/registration_models.py: the robot's reports are the poses)."""
+    from ..calibration.models import is_fixed_attachment
+
+    if is_fixed_attachment(model) and initial_id == DESIGNED_ID:
+        raise BadInput(
+            f"model {model!r} holds the attachment points at the initial geometry's and fits only the robot's "
+            "registration, TCP offset, offsets and scales; 'initial' is 'designed', whose attachment points are "
+            "nominal, not calibrated: give initial=<a calibration id> of this rig, or use model 'paper'"
+        )
+
+
 def estimated_plan_duration_s(poses: np.ndarray, plan: PlanSpec, settings: Any) -> float:
     """How long the plan takes on the configured positioner: moves at its speed (the request's, else the UR's or the
     emulated UR3's configured one) and the emulated UR3's angular speed, its settling time plus the request's, and
@@ -136,9 +151,7 @@ def estimated_plan_duration_s(poses: np.ndarray, plan: PlanSpec, settings: Any) 
     emu = settings.emulator
     ur = settings.api.ur if settings.api.positioner == "ur" else None
     speed = acq.speed_mm_s or (ur.speed_m_s * 1000.0 if ur is not None else emu.robot_speed_mm_s)
-    return plan_duration_s(
-        poses, speed, emu.robot_speed_deg_s, emu.robot_settle_s + acq.settle_s, acq.samples / 1000.0
-    )
+    return plan_duration_s(poses, speed, emu.robot_speed_deg_s, emu.robot_settle_s + acq.settle_s, acq.samples / 1000.0)
 
 
 def plan_poses(plan: PlanSpec) -> np.ndarray:
@@ -151,9 +164,7 @@ def plan_poses(plan: PlanSpec) -> np.ndarray:
 
         if plan.n_poses > 3321:
             raise BadInput(f"an optimal plan has at most 3321 poses (the candidates), asked {plan.n_poses}")
-        return d_optimal_plan(
-            designed_geometry(), plan.n_poses, plan.optimal_model, plan.optimal_rotation_deg
-        ).poses
+        return d_optimal_plan(designed_geometry(), plan.n_poses, plan.optimal_model, plan.optimal_rotation_deg).poses
     from ..calibration.plans import calibration_plan
 
     p = calibration_plan(
@@ -168,19 +179,26 @@ def plan_poses(plan: PlanSpec) -> np.ndarray:
 
 
 def solve_calibration(
-    L: np.ndarray, X: np.ndarray, initial: Geometry, holdout_every: int, model: str = "paper"
+    L: np.ndarray,
+    X: np.ndarray,
+    initial: Geometry,
+    holdout_every: int,
+    model: str = "paper",
+    initial_calibrated: bool = False,
 ) -> tuple[dict[str, Any], Geometry]:
     """Fit on all but every ``holdout_every``-th pose, validate on those -> (report, geometry). Off the loop.
 
-    model: ``paper`` (per-leg Gauss-Newton, the report as it always was), ``paper+scale`` or ``select`` (both
-    fitted on the same poses, the one the held-out poses support is stored; calibration/models.py)."""
+    model: ``paper`` (per-leg Gauss-Newton, the report as it always was), ``paper+scale``, a fixed-attachment
+    model ``offsets+...`` or ``select`` (every model that applies fitted on the same poses, the one the held-out
+    poses support is stored; calibration/models.py). initial_calibrated: the initial geometry is a calibration
+    (not the designed one): only then does ``select`` try the fixed-attachment models."""
     from ..calibration.gauss_newton import CalibrationInputError, calibrate, validate
 
     n = len(L)
     held = np.zeros(n, dtype=bool)
     held[holdout_every - 1 :: holdout_every] = True
     if model != "paper":
-        return _solve_extended(L, X, initial, held, holdout_every, model)
+        return _solve_extended(L, X, initial, held, holdout_every, model, initial_calibrated)
     try:
         res = calibrate(L[~held], X[~held], initial)
         v_cal = validate(res.geometry, L[held], X[held])
@@ -219,13 +237,29 @@ def solve_calibration(
 
 
 def _solve_extended(
-    L: np.ndarray, X: np.ndarray, initial: Geometry, held: np.ndarray, holdout_every: int, model: str
+    L: np.ndarray,
+    X: np.ndarray,
+    initial: Geometry,
+    held: np.ndarray,
+    holdout_every: int,
+    model: str,
+    initial_calibrated: bool = False,
 ) -> tuple[dict[str, Any], Geometry]:
-    """``paper+scale`` or ``select``: calibration/models.py on the same training / held-out poses."""
+    """``paper+scale``, ``offsets+...`` or ``select``: calibration/models.py on the same training / held-out poses."""
     from ..calibration.gauss_newton import CalibrationInputError, validate
-    from ..calibration.models import MODELS, PARAM_NAMES_BY_MODEL, select_model
+    from ..calibration.models import FREE_ATTACHMENT_MODELS, MODELS, is_fixed_attachment, select_model
 
-    models = MODELS if model == "select" else (model,)
+    left_out: dict[str, str] = {}
+    if model == "select":
+        models = MODELS if initial_calibrated else FREE_ATTACHMENT_MODELS
+        if not initial_calibrated:
+            left_out = {
+                m: "not tried: the initial geometry is the designed one, whose attachment points are not calibrated"
+                for m in MODELS
+                if is_fixed_attachment(m)
+            }
+    else:
+        models = (model,)
     try:
         sel = select_model(L, X, initial, models=models, held_out=held)
         chosen = sel.scores[sel.chosen].fit
@@ -235,28 +269,20 @@ def _solve_extended(
     except CalibrationInputError as exc:
         raise ValueError(str(exc)) from None
     if not chosen.converged:
-        bad = [i + 1 for i in range(6) if chosen.iterations[i] >= 50]
-        raise ValueError(f"Gauss-Newton did not converge for model {sel.chosen} (legs {bad}); check the dataset")
-    names = PARAM_NAMES_BY_MODEL[sel.chosen]
-    parameters = []
-    for i in range(6):
-        p, se = chosen.params[i], chosen.std_errors[i]
-        row = {
-            "leg": i + 1,
-            "B_mm": p[0:3].tolist(),
-            "H_mm": p[3:6].tolist(),
-            "dL_mm": float(p[6]),
-            "std_errors": {"B_mm": se[0:3].tolist(), "H_mm": se[3:6].tolist(), "dL_mm": float(se[6])},
-        }
-        if len(names) > 7:
-            row["length_scale"] = float(p[7])
-            row["std_errors"]["length_scale"] = float(se[7])
-        parameters.append(row)
+        raise ValueError(
+            f"Gauss-Newton did not converge for model {sel.chosen} (iterations {np.asarray(chosen.iterations).tolist()}"
+            "); check the dataset"
+        )
+    fixed = is_fixed_attachment(sel.chosen)
+    parameters = _leg_parameters(chosen, fixed)
+    selection = sel.to_dict()
+    selection["refused"] = {**selection["refused"], **left_out}
     report = {
-        "kind": "per-leg Gauss-Newton, model " + sel.chosen,
+        "kind": ("joint Gauss-Newton, attachment points fixed, model " if fixed else "per-leg Gauss-Newton, model ")
+        + sel.chosen,
         "model": sel.chosen,
         "model_asked": model,
-        "model_selection": sel.to_dict(),
+        "model_selection": selection,
         "initial": initial.name,
         "n_fit": int((~held).sum()),
         "n_holdout": int(held.sum()),
@@ -266,7 +292,67 @@ def _solve_extended(
         "elapsed_ms": sum(s.fit.elapsed_ms for s in sel.scores.values()),
         "validation": {"calibrated": v_cal.to_dict(), "initial": v_init.to_dict()},
     }
+    if fixed:
+        report["robot"] = _robot_terms(chosen)
     return finite(report), geometry
+
+
+def _leg_parameters(fit: Any, fixed: bool) -> list[dict[str, Any]]:
+    """Per-leg rows of the stored geometry (B, H, dL, k) with the standard errors of what was fitted."""
+    from ..calibration.models import PARAM_NAMES_BY_MODEL
+
+    g = fit.geometry
+    rows = []
+    for i in range(6):
+        row: dict[str, Any] = {
+            "leg": i + 1,
+            "B_mm": g.base_mm[i].tolist(),
+            "H_mm": g.helmet_mm[i].tolist(),
+            "dL_mm": float(g.dl_mm[i]),
+        }
+        if fixed:
+            row["std_errors"] = {"dL_mm": fit.std_error(f"dL{i + 1}_mm")}
+            if f"k{i + 1}" in fit.parameter_names:
+                row["length_scale"] = float(fit.length_scale[i])
+                row["std_errors"]["length_scale"] = fit.std_error(f"k{i + 1}")
+        else:
+            se = fit.std_errors[i]
+            row["std_errors"] = {"B_mm": se[0:3].tolist(), "H_mm": se[3:6].tolist(), "dL_mm": float(se[6])}
+            if len(PARAM_NAMES_BY_MODEL[fit.model]) > 7:
+                row["length_scale"] = float(fit.params[i, 7])
+                row["std_errors"]["length_scale"] = float(se[7])
+        rows.append(row)
+    return rows
+
+
+def _robot_terms(fit: Any) -> dict[str, Any]:
+    """The robot-side terms a fixed-attachment model fitted, and how the stored geometry carries them."""
+    names = fit.parameter_names
+    e_t, e_deg = fit.registration_mm_deg
+
+    def se(prefix_names: tuple[str, ...]) -> list[float] | None:
+        return [fit.std_error(n) for n in prefix_names] if prefix_names[0] in names else None
+
+    return {
+        "registration_error": {
+            "translation_mm": e_t.tolist(),
+            "euler_zyx_deg": e_deg.tolist(),
+            "std_errors": {
+                "translation_mm": se(("Ex_mm", "Ey_mm", "Ez_mm")),
+                "euler_zyx_deg": se(("Eaz_deg", "Eay_deg", "Eax_deg")),
+            },
+            "fitted": "Ex_mm" in names,
+        },
+        "tcp_offset": {
+            "offset_mm": fit.tcp_offset_mm.tolist(),
+            "std_errors_mm": se(("dx_mm", "dy_mm", "dz_mm")),
+            "fitted": "dx_mm" in names,
+        },
+        "attachment_points": f"held at the initial geometry's ({fit.attachment.name})",
+        "folded_into_geometry": "the stored B_i = E (B_i0 - d), H_i = H_i0 - d: the core reports poses in the "
+        "robot's registered frame, as a 'paper' calibration does",
+        "condition_number": fit.condition_number,
+    }
 
 
 def dataset_model_from_arrays(L: np.ndarray, X: np.ndarray) -> Dataset:

@@ -37,6 +37,21 @@ def _finite_rows(rows: list[list[float]], name: str, width: int) -> np.ndarray:
 
 
 Row6 = Annotated[list[float], Field(min_length=6, max_length=6)]
+# calibration/models.py: the free-attachment models, the fixed-attachment family, and 'select'
+CALIBRATION_MODEL_NAMES = (
+    "paper",
+    "paper+scale",
+    "offsets",
+    "offsets+tcp",
+    "offsets+registration",
+    "offsets+scale",
+    "offsets+registration+tcp",
+    "offsets+tcp+scale",
+    "offsets+registration+scale",
+    "offsets+registration+tcp+scale",
+    "select",
+)
+CalibrationModelName = Literal[CALIBRATION_MODEL_NAMES]  # type: ignore[valid-type]
 
 
 class Dataset(_Strict):
@@ -144,10 +159,13 @@ class CalibrationRequest(_Strict):
     dataset: Dataset | None = None
     initial: str = Field("designed", description="calibration id whose geometry seeds the solve")
     holdout_every: int = Field(5, ge=2, le=100, description="every k-th pose is held out for validation")
-    model: Literal["paper", "paper+scale", "select"] = Field(
+    model: CalibrationModelName = Field(
         "paper",
-        description="calibration model: the paper's 7 parameters per leg, + a length scale per leg, or 'select': "
-        "fit both and keep the one the held-out poses support",
+        description="calibration model: 'paper' (7 parameters per leg), 'paper+scale' (+ a length scale per leg), "
+        "'offsets[+registration][+tcp][+scale]' (the attachment points held at the initial calibration's; fits the "
+        "robot's registration (6), its TCP offset (3), the offsets dL_i and the scales; needs an initial "
+        "calibration, not 'designed'), or 'select': fit every model that applies and keep the one the held-out "
+        "poses support",
     )
     activate: bool = Field(False, description="activate the result when the job succeeds")
     note: str = Field("", max_length=2000)

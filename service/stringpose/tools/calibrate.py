@@ -8,7 +8,9 @@
     stringpose calibrate plan --optimal [--n-poses 150 --optimal-rotation-deg 10]
                                                                 a plan chosen for observability (150 poses)
     stringpose calibrate upload FILE.json|FILE.csv [--activate] solve a recorded dataset offline
-    --model paper|paper+scale|select                            the calibration model (paper; select: the data's)
+    --model paper|paper+scale|offsets[+registration][+tcp][+scale]|select
+                                                                the calibration model (paper; select: the data's;
+                                                                offsets...: needs --initial a calibration id)
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any
 
 from stringpose_client.rest import ApiClient, Job
 
+from ..api.models import CALIBRATION_MODEL_NAMES
 from .common import CliError, add_api_args, add_config_arg, api_client, check_api, load_settings, run_main
 from .jobs import follow_job
 
@@ -45,9 +48,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         sp.add_argument("--initial", default="designed", help="calibration whose geometry seeds the solve (designed)")
         sp.add_argument("--activate", action="store_true", help="activate the result when the job succeeds")
         sp.add_argument("--note", default="", help="stored with the calibration")
-        sp.add_argument("--model", choices=("paper", "paper+scale", "select"), default="paper",
-                        help="calibration model: the paper's 7 per leg, + a length scale per leg, or the one the "
-                        "held-out poses support (paper)")
+        sp.add_argument("--model", choices=CALIBRATION_MODEL_NAMES, default="paper",
+                        help="calibration model: the paper's 7 per leg, + a length scale per leg, the attachment "
+                        "points held at --initial's with the robot's registration, TCP offset, scales "
+                        "(offsets+registration+tcp+scale and its subsets), or the one the held-out poses support "
+                        "(paper)")
         sp.add_argument("--plain", action="store_true", help="a line per change instead of a progress bar")
         sp.add_argument("--json", action="store_true", help="print the job's result as JSON")
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import PlainTextResponse
 
@@ -13,6 +11,7 @@ from ..models import (
     ActivateResponse,
     ActiveCalibration,
     CalibrationList,
+    CalibrationModelName,
     CalibrationRecordOut,
     CalibrationRequest,
     JobRef,
@@ -75,9 +74,7 @@ async def upload_dataset(
     activate: bool = Query(False),
     initial: str = Query("designed", max_length=96),
     note: str = Query("", max_length=2000),
-    model: Literal["paper", "paper+scale", "select"] = Query(
-        "paper", description="calibration model (see CalibrationRequest.model)"
-    ),
+    model: CalibrationModelName = Query("paper", description="calibration model (see CalibrationRequest.model)"),  # noqa: B008 (a Literal alias)
 ) -> dict:
     body = await request.body()
     ds = dataset_from_upload(body, request.headers.get("content-type", ""))
