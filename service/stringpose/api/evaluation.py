@@ -20,6 +20,13 @@ picked it out; after an outage there it would be AMBIGUOUS until the helmet move
 flags it NEAR_SINGULAR) or ``outside``. Per pose in ``calibrated[kind]["region"]``, per shell in each row's
 ``regions`` and in the table, in total in ``regions``: an error that grows there is the geometry, not the
 calibration.
+
+**Models side by side** (``model_comparison``): the same recordings solved, calibrated (no tare), with other
+geometries too: every model the evaluated calibration's job fitted next to the one it stored (the report's
+``model_selection``, each with its geometry) and any calibrations asked for by id. No extra robot time: FK is
+offline. Each gets dt, dtheta and eps per shell, beside the paper's printed calibrated columns (Tables 3 and 4);
+``table_text`` prints them as one table per motion and ``plot_png`` adds a row of eps per shell for each model with
+the paper's numbers dashed.
 """
 
 from __future__ import annotations
@@ -153,6 +160,92 @@ def evaluation_report(
     }
 
 
+def paper_printed_calibrated() -> dict[str, dict[int, dict[str, float]]]:
+    """The paper's calibrated columns per shell (Tables 3 and 4): {kind: {shell: {dt_mm, dtheta_deg, epsilon_mm}}}."""
+    from ..calibration.reproduce import PAPER_TABLE3, PAPER_TABLE4
+
+    out: dict[str, dict[int, dict[str, float]]] = {}
+    for kind, table in (("translation", PAPER_TABLE3), ("rotation", PAPER_TABLE4)):
+        out[kind] = {
+            r + 1: {"dt_mm": float(table[r, 3]), "dtheta_deg": float(table[r, 4]), "epsilon_mm": float(table[r, 5])}
+            for r in range(10)
+        }
+    return out
+
+
+def model_comparison(
+    recordings: dict[str, dict[str, np.ndarray]],
+    nominal_raw_mm: np.ndarray,
+    entries: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """entries: [{label, model, calibration_id, source, geometry: Geometry}] -> the report's ``models`` section.
+
+    Each geometry solves the recordings calibrated (no tare); one whose FK fails at the nominal reading is
+    reported with its error, not dropped silently."""
+    paper = paper_printed_calibrated()
+    out: dict[str, Any] = {
+        "definition": "calibrated (no tare) errors of each model on the same recordings; 'paper_printed' are the "
+        "paper's calibrated columns of Tables 3 and 4 for the same shells",
+        "models": [],
+        "paper_printed": {},
+    }
+    for kind, rec in recordings.items():
+        shells = sorted({float(d) for d in np.asarray(rec["displacement"], dtype=float)})
+        out["paper_printed"][kind] = [
+            {"displacement": d, **paper[kind][int(d)]} if float(d).is_integer() and int(d) in paper[kind] else None
+            for d in shells
+        ]
+    for e in entries:
+        item = {k: e[k] for k in ("label", "model", "calibration_id", "source")}
+        try:
+            sec = _section(e["geometry"], False, recordings, nominal_raw_mm)
+        except ValueError as exc:
+            item["error"] = str(exc)
+            out["models"].append(item)
+            continue
+        for kind in recordings:
+            item[kind] = {
+                "rows": [
+                    {k: r[k] for k in ("displacement", "dt_mm", "dtheta_deg", "epsilon_mm", "n_excluded")}
+                    for r in sec[kind]["rows"]
+                ],
+                "overall_epsilon_mm": sec[kind]["overall"]["epsilon_mm"],
+                "fk_not_converged": sec[kind]["fk_not_converged"],
+            }
+        out["models"].append(item)
+    return out
+
+
+def _comparison_lines(m: dict[str, Any] | None) -> list[str]:
+    if not m or not m.get("models"):
+        return []
+    lines = ["Models side by side (calibrated, no tare, same recordings; [paper] = the paper's printed columns)"]
+    for e in m["models"]:
+        if "error" in e:
+            lines.append(f"  {e['label']}: not evaluated: {e['error']}")
+    ok = [e for e in m["models"] if "error" not in e]
+    for kind in KINDS:
+        if kind not in m["paper_printed"] or not ok:
+            continue
+        lines.append(f"  {kind} ({UNITS[kind]}): eps (mm) per shell")
+        shells = [r["displacement"] for r in ok[0][kind]["rows"]]
+        width = max(len(e["label"]) for e in ok) + 2
+        lines.append(f"  {'model':<{width}}" + "".join(f"{d:>7g}" for d in shells) + f"{'overall':>9}")
+        for e in ok:
+            cells = "".join(f"{_fmt(r['epsilon_mm']):>7}" for r in e[kind]["rows"])
+            lines.append(f"  {e['label']:<{width}}{cells}{_fmt(e[kind]['overall_epsilon_mm']):>9}")
+        printed = m["paper_printed"][kind]
+        cells = "".join(f"{_fmt(p['epsilon_mm']) if p else '     -':>7}" for p in printed)
+        lines.append(f"  {'[paper]':<{width}}{cells}")
+        for name, key, unit in (("dt", "dt_mm", "mm"), ("dtheta", "dtheta_deg", "deg")):
+            lines.append(f"  {kind} ({UNITS[kind]}): {name} ({unit}) per shell")
+            for e in ok:
+                lines.append(f"  {e['label']:<{width}}" + "".join(f"{_fmt(r[key]):>7}" for r in e[kind]["rows"]))
+            lines.append(f"  {'[paper]':<{width}}" + "".join(f"{_fmt(p[key]) if p else '     -':>7}" for p in printed))
+    lines.append("")
+    return lines
+
+
 def _fmt(v: float) -> str:
     return "   nan" if v is None or not math.isfinite(v) else f"{v:6.2f}"
 
@@ -203,6 +296,7 @@ def table_text(report: dict[str, Any]) -> str:
             )
             lines += textwrap.wrap(text, width=118, initial_indent="  ", subsequent_indent="    ")
         lines.append("")
+    lines += _comparison_lines(report.get("models"))
     lines.append(report["conventions"])
     return "\n".join(lines) + "\n"
 
@@ -215,8 +309,10 @@ def plot_png(report: dict[str, Any]) -> bytes:
     from matplotlib.figure import Figure
 
     kinds = [k for k in KINDS if k in report["calibrated"]]
-    fig = Figure(figsize=(10, 3.6 * len(kinds)), dpi=100)
-    axes = fig.subplots(len(kinds), 2, squeeze=False)
+    comparison = report.get("models") or {}
+    compared = [e for e in comparison.get("models", []) if "error" not in e]
+    fig = Figure(figsize=(10, 3.6 * (len(kinds) + (1 if compared else 0))), dpi=100)
+    axes = fig.subplots(len(kinds) + (1 if compared else 0), 2, squeeze=False)
     for r, kind in enumerate(kinds):
         rec = report["recordings"][kind]
         disp = np.asarray(rec["displacement"], dtype=float)
@@ -246,8 +342,43 @@ def plot_png(report: dict[str, Any]) -> bytes:
             axes[r, c].legend(fontsize=8)
         axes[r, 0].set_title(f"{kind}al motion: dt" if kind == "translation" else "rotational motion: dt")
         axes[r, 1].set_title(f"{kind}al motion: dtheta" if kind == "translation" else "rotational motion: dtheta")
+    if compared:
+        _plot_comparison(axes[len(kinds)], kinds, compared, comparison["paper_printed"])
     fig.suptitle("Accuracy before and after calibration (points: each pose; lines: RMS per shell)")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
+
+
+def _plot_comparison(row: Any, kinds: list[str], compared: list[dict[str, Any]], printed: dict[str, Any]) -> None:
+    """One panel per motion: calibrated eps per shell of each model, the paper's printed eps dashed."""
+    markers = "sD^vo<>"
+    for c, kind in enumerate(kinds[:2]):
+        ax = row[c]
+        for k, e in enumerate(compared):
+            rows = e[kind]["rows"]
+            ax.plot(
+                [r["displacement"] for r in rows],
+                [r["epsilon_mm"] for r in rows],
+                marker=markers[k % len(markers)],
+                label=e["label"],
+            )
+        pts = [p for p in printed.get(kind, []) if p]
+        if pts:
+            ax.plot(
+                [p["displacement"] for p in pts],
+                [p["epsilon_mm"] for p in pts],
+                color="black",
+                ls="--",
+                marker="x",
+                label="the paper (printed)",
+            )
+        ax.set_xlabel(f"{kind} displacement ({UNITS[kind]})")
+        ax.set_ylabel("calibrated eps (mm)")
+        ax.set_title(f"models side by side: {kind}")
+        ax.set_ylim(bottom=0.0)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    if len(kinds) < 2:
+        row[1].set_axis_off()

@@ -20,7 +20,7 @@ from ..config import Settings
 from ..kinematics.geometry import Geometry
 from .context import RigContext
 from .errors import Conflict, JobFailed, NotFound, PositionerUnavailable
-from .evaluation import evaluation_report
+from .evaluation import evaluation_report, model_comparison
 from .jobs import Job, finite
 from .measuring import Measurer
 from .models import EvaluationRequest
@@ -66,6 +66,8 @@ class EvaluationJobs:
         if cal_id is None:
             raise Conflict("no calibration is active and none was given (calibration_id); activate one first")
         svc.store.get(cal_id)  # 404
+        for other in req.compare_calibration_ids:
+            svc.store.get(other)  # 404 before a job exists
         svc.require_core()
         svc.require_idle_homed("an evaluation")
         if svc.positioner.name == "none":
@@ -92,6 +94,8 @@ class EvaluationJobs:
             report = await loop.run_in_executor(
                 None, evaluation_report, recordings, nominal_raw, calibrated, designed, limits
             )
+            entries = self._compared(cal_id, calibrated, req.compare_calibration_ids)
+            report["models"] = await loop.run_in_executor(None, model_comparison, recordings, nominal_raw, entries)
         except ValueError as exc:
             raise JobFailed(f"the evaluation could not be computed: {exc}") from None
         report = finite(
@@ -107,6 +111,51 @@ class EvaluationJobs:
         )
         self.reports.save(job.id, report)
         return {"evaluation_id": job.id, "calibration_id": cal_id, "summary": report["summary"]}
+
+    def _compared(self, cal_id: str, calibrated: Geometry, others: list[str]) -> list[dict[str, Any]]:
+        """The geometries the report puts side by side: the evaluated calibration, every other model its job fitted
+        (its report's model_selection, each with the geometry it would have stored), then the calibrations asked
+        for by id."""
+        from ..calibration.store import geometry_from_dict
+
+        svc = self.svc
+        rec = svc.store.get(cal_id)
+        chosen = rec.report.get("model", "paper")
+        entries: list[dict[str, Any]] = [
+            {
+                "label": f"{chosen} ({cal_id})",
+                "model": chosen,
+                "calibration_id": cal_id,
+                "source": "evaluated",
+                "geometry": calibrated,
+            }
+        ]
+        fitted = (rec.report.get("model_selection") or {}).get("models") or {}
+        for name, m in fitted.items():
+            if name == chosen or "geometry" not in m:
+                continue  # reports stored before the geometries were kept have none
+            entries.append(
+                {
+                    "label": f"{name} (fitted in {cal_id})",
+                    "model": name,
+                    "calibration_id": cal_id,
+                    "source": "fitted with the evaluated calibration, not stored",
+                    "geometry": geometry_from_dict(m["geometry"], name=f"{cal_id}:{name}"),
+                }
+            )
+        for other in others:
+            orec = svc.store.get(other)
+            model = orec.report.get("model", "paper")
+            entries.append(
+                {
+                    "label": f"{model} ({other})",
+                    "model": model,
+                    "calibration_id": other,
+                    "source": "compared",
+                    "geometry": svc.geometry_of(other),
+                }
+            )
+        return entries
 
     async def _measure(
         self, job: Job, epoch: int, measurer: Measurer, req: EvaluationRequest

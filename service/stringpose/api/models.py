@@ -193,6 +193,12 @@ class EvaluationRequest(_Strict):
         default_factory=lambda: ["translation", "rotation"], min_length=1, max_length=2
     )
     acquisition: Acquisition = Acquisition()
+    compare_calibration_ids: list[Annotated[str, Field(max_length=96)]] = Field(
+        default_factory=list,
+        max_length=6,
+        description="other calibrations to solve the same recordings with, side by side in the report (offline: no "
+        "extra robot time); the models the evaluated calibration's job fitted next to it are always included",
+    )
 
     @field_validator("shells")
     @classmethod

@@ -268,6 +268,7 @@ class ModelScore:
             "heldout_rms_mm": self.heldout_rms_mm,
             "heldout_rms_per_leg_mm": self.heldout_rms_per_leg_mm.tolist(),
             "training_rms_mm": float(np.sqrt(np.mean(self.fit.residual_rms_mm**2))),
+            "geometry": self.fit.geometry.to_dict(),  # what the core would get were this model stored
         }
 
 
