@@ -89,3 +89,14 @@ def test_the_api_offers_the_optimal_plan_with_its_time_estimate(optimal):
     assert est_opt < 0.4 * est_full
     slow = estimated_plan_duration_s(poses, PlanSpec(kind="optimal", acquisition={"speed_mm_s": 5.0}), s)
     assert slow > est_opt
+
+
+def test_the_scale_model_needs_about_400_poses_not_150():
+    """docs/accuracy.md: k_i is pinned only by the spread of the lengths, which the 15 mm / 10 deg workspace bounds
+    per pose, so its standard error falls as 1 / sqrt(n) whatever the selection: 150 poses stay far from the
+    738-pose plan's, 400 reach it within 10 %."""
+    full = predicted_std_errors(NOMINAL, FULL, "paper+scale")
+    r150 = predicted_std_errors(NOMINAL, d_optimal_plan(NOMINAL, 150, "paper+scale").poses, "paper+scale") / full
+    assert r150.max() > 1.5 and r150.argmax(axis=1).tolist() == [7] * 6  # the worst is k in every leg
+    r400 = predicted_std_errors(NOMINAL, d_optimal_plan(NOMINAL, 400, "paper+scale").poses, "paper+scale") / full
+    assert r400.max() <= 1.10
