@@ -53,10 +53,18 @@ NAMES = (
 )
 LOWER = np.array([-8.0] * 6 + [0.0, -40.0, -40.0, -40.0, -10.0, -10.0, 0.0, 0.0])
 UPPER = np.array([8.0] * 6 + [15.0, 40.0, 40.0, 40.0, 10.0, 10.0, 40.0, 100.0])
+X_SCALE = np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0])
+# --with-registration: the robot-to-ring registration error as 6 more unknowns (mm; centidegrees, ZYX)
+REGISTRATION_NAMES = ("reg_x_mm", "reg_y_mm", "reg_z_mm", "reg_az_cdeg", "reg_ay_cdeg", "reg_ax_cdeg")
+REGISTRATION_BOUND = np.array([3.0, 3.0, 3.0, 50.0, 50.0, 50.0])
+REGISTRATION_X_SCALE = np.array([0.5, 0.5, 0.5, 10.0, 10.0, 10.0])
 
 
 def model_from_vector(x: np.ndarray) -> RigErrorModel:
+    reg = x[14:20] if x.size > 14 else np.zeros(6)
     return RigErrorModel(
+        registration_error_mm=(float(reg[0]), float(reg[1]), float(reg[2])),
+        registration_error_deg=(float(reg[3]) / 100.0, float(reg[4]) / 100.0, float(reg[5]) / 100.0),
         encoder_scale_error=tuple(float(v) / 100.0 for v in x[0:6]),
         exit_guide_radius_mm=float(x[6]),
         tcp_offset_mm=(float(x[7]), float(x[8]), float(x[9])),
@@ -67,12 +75,14 @@ def model_from_vector(x: np.ndarray) -> RigErrorModel:
     )
 
 
-def vector_from_model(m: RigErrorModel) -> np.ndarray:
+def vector_from_model(m: RigErrorModel, with_registration: bool = False) -> np.ndarray:
+    reg = [*m.registration_error_mm, *(100.0 * v for v in m.registration_error_deg)] if with_registration else []
     return np.array(
         [100.0 * v for v in m.encoder_scale_error]
         + [m.exit_guide_radius_mm, *m.tcp_offset_mm]
         + [100.0 * m.robot_translation_scale_error, 100.0 * m.robot_rotation_scale_error]
         + [100.0 * m.robot_noise_mm, 1000.0 * m.robot_noise_deg]
+        + reg
     )
 
 
@@ -112,14 +122,26 @@ def main() -> int:
     ap.add_argument("--refine-diff-step", type=float, default=0.1, help="step of the final polish (0.1; 0: none)")
     ap.add_argument("--max-exit-radius-mm", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
+    ap.add_argument(
+        "--with-registration",
+        action="store_true",
+        help="also fit a robot-to-ring registration error (6 values; a calibration absorbs it, so it acts on the "
+        "uncalibrated columns only)",
+    )
     args = ap.parse_args()
+    global LOWER, UPPER, X_SCALE, NAMES
+    if args.with_registration:
+        LOWER = np.concatenate([LOWER, -REGISTRATION_BOUND])
+        UPPER = np.concatenate([UPPER, REGISTRATION_BOUND])
+        X_SCALE = np.concatenate([X_SCALE, REGISTRATION_X_SCALE])
+        NAMES = NAMES + REGISTRATION_NAMES
     LOWER[10:12], UPPER[10:12] = -args.robot_scale_bound_pct, args.robot_scale_bound_pct
     LOWER[6], UPPER[6] = 0.0, args.max_exit_radius_mm
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
-    x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 20.0])]
+    x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 20.0] + [0.0] * (len(NAMES) - 14))]
     if args.from_shipped:
-        x0s.insert(0, np.clip(vector_from_model(PAPER_BUDGET), LOWER, UPPER))
+        x0s.insert(0, np.clip(vector_from_model(PAPER_BUDGET, args.with_registration), LOWER, UPPER))
     if args.start:
         x0s.insert(0, np.clip(np.array(json.loads(args.start), dtype=float), LOWER, UPPER))
     for _ in range(args.starts):
@@ -131,6 +153,7 @@ def main() -> int:
                 rng.uniform(-1, 1, 2) * args.robot_scale_bound_pct,
                 rng.uniform(5, 15, 1),
                 rng.uniform(10, 40, 1),
+                rng.uniform(-0.5, 0.5, len(NAMES) - 14) * REGISTRATION_BOUND[: len(NAMES) - 14],
             ]
         )
         x0s.append(np.clip(x, LOWER + 1e-6, UPPER - 1e-6))
@@ -140,7 +163,7 @@ def main() -> int:
             lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
             x0,
             bounds=(LOWER, UPPER),
-            x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0]),
+            x_scale=X_SCALE,
             diff_step=args.diff_step,
             max_nfev=args.max_evals,
             ftol=1e-12,
@@ -156,7 +179,7 @@ def main() -> int:
             lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
             best.x,
             bounds=(LOWER, UPPER),
-            x_scale=np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0]),
+            x_scale=X_SCALE,
             diff_step=args.refine_diff_step,
             max_nfev=args.max_evals,
             ftol=1e-12,

@@ -178,17 +178,21 @@ class RigErrorModel:
 
 IDEAL = RigErrorModel()
 
-# Fitted by bench/fit_paper_budget.py to the paper's Tables 3 and 4 (docs/accuracy.md: the fit and residuals),
-# rounded. A hypothesis, not a measurement: the common part of the encoder scale errors (about +3.7 %) and the
-# robot's translation scale error trade against each other in the fit (docs/accuracy.md).
+# Fitted by bench/fit_paper_budget.py --with-registration --from-shipped to the paper's Tables 3 and 4
+# (docs/accuracy.md: the fit and residuals), rounded to 3-4 digits (the counts' quantization makes the fit's
+# residuals step functions of the values: coarser rounding moves them). A hypothesis, not a measurement: the
+# common part of the encoder scale errors (about +4 %) and the robot's translation scale error trade against each
+# other in the fit (docs/accuracy.md).
 PAPER_BUDGET = RigErrorModel(
-    encoder_scale_error=(0.0388, 0.0003, 0.0558, 0.0348, 0.0471, 0.0437),
-    exit_guide_radius_mm=3.34,
-    tcp_offset_mm=(3.77, 4.52, 2.89),
-    robot_translation_scale_error=0.0743,
-    robot_rotation_scale_error=0.0360,
-    robot_noise_mm=0.140,
-    robot_noise_deg=0.0817,
+    encoder_scale_error=(0.04365, 0.00042, 0.06251, 0.03375, 0.05659, 0.03601),
+    exit_guide_radius_mm=3.383,
+    tcp_offset_mm=(4.969, 2.884, 2.029),
+    robot_translation_scale_error=0.07360,
+    robot_rotation_scale_error=0.04210,
+    robot_noise_mm=0.1093,
+    robot_noise_deg=0.06956,
+    registration_error_mm=(-0.071, -0.238, 0.141),
+    registration_error_deg=(0.0374, -0.0276, 0.0127),
 )
 
 PROFILES: dict[str, RigErrorModel] = {"ideal": IDEAL, "paper-budget": PAPER_BUDGET}
