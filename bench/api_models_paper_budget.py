@@ -3,8 +3,10 @@
 Processes: ``stringpose emulator`` with ``emulator.error_profile: paper-budget`` (docs/accuracy.md; UR3 run fast:
 250 mm/s, 180 deg/s, 20 ms settling), ``stringpose core``, ``stringpose api`` on free loopback ports. Steps: homing;
 ONE plan calibration job with ``model: select`` (the plan: ``--plan paper`` = 738 poses, or ``optimal`` = 150);
-the same stored dataset uploaded again with ``model: paper`` (so both models see the same poses); each result
-activated and evaluated by the evaluation job (140 + 140 poses, shells 1..10 mm and deg).
+the same stored dataset uploaded again with ``model: paper`` (so both models see the same poses); the selected
+calibration activated and evaluated by ONE evaluation job (140 + 140 poses, shells 1..10 mm and deg) with
+``compare_calibration_ids: [the paper one]``: the report's ``models`` section solves the same recordings with both
+(and with every other model the select job fitted), so the models are compared on the same noise draws.
 
 Figures, each against its baseline from the same run: the extended model's calibrated eps per shell and overall
 against the paper model's (ratio), the paper's printed values beside them; the job's estimated duration against
@@ -51,9 +53,10 @@ def _wait_job(c: httpx.Client, jid: str, timeout_s: float) -> dict:
     raise RuntimeError(f"job {jid} not done in {timeout_s} s")
 
 
-def _evaluate(c: httpx.Client, cal_id: str, acq: dict) -> tuple[dict, str]:
+def _evaluate(c: httpx.Client, cal_id: str, acq: dict, compare: list[str]) -> tuple[dict, str]:
     assert c.post(f"/api/v1/calibrations/{cal_id}/activate", headers=AUTH).status_code == 200
-    j = _wait_job(c, c.post("/api/v1/evaluations", json={"acquisition": acq}, headers=AUTH).json()["id"], 3600)
+    body = {"acquisition": acq, "compare_calibration_ids": compare}
+    j = _wait_job(c, c.post("/api/v1/evaluations", json=body, headers=AUTH).json()["id"], 3600)
     assert j["state"] == "succeeded", j["error"]
     eid = j["result"]["evaluation_id"]
     return c.get(f"/api/v1/evaluations/{eid}").json(), c.get(f"/api/v1/evaluations/{eid}/table").text
@@ -112,23 +115,29 @@ def main() -> int:
         j = _wait_job(c, up["id"], 600)
         assert j["state"] == "succeeded", j["error"]
         pap = j["result"]
-        rep_ext, table_ext = _evaluate(c, ext["calibration_id"], acq)
-        rep_pap, table_pap = _evaluate(c, pap["calibration_id"], acq)
-    print(f"paper model ({pap['calibration_id']}):\n{table_pap}\nselected model {ext['model']} "
-          f"({ext['calibration_id']}):\n{table_ext}")  # fmt: skip
+        rep, table = _evaluate(c, ext["calibration_id"], acq, [pap["calibration_id"]])
+    print(f"selected model {ext['model']} ({ext['calibration_id']}), paper model {pap['calibration_id']}:\n{table}")
+    models = {e["calibration_id"] + ":" + e["model"]: e for e in rep["models"]["models"] if "error" not in e}
+    e_ext = models[ext["calibration_id"] + ":" + ext["model"]]
+    e_pap = models[pap["calibration_id"] + ":paper"]
     paper = {"translation": PAPER_TABLE3[:10, 5].tolist(), "rotation": PAPER_TABLE4[:10, 5].tolist()}
     shells = {}
     for kind in ("translation", "rotation"):
-        e_p = [r["epsilon_mm"] for r in rep_pap["calibrated"][kind]["rows"]]
-        e_x = [r["epsilon_mm"] for r in rep_ext["calibrated"][kind]["rows"]]
+        e_p = [r["epsilon_mm"] for r in e_pap[kind]["rows"]]
+        e_x = [r["epsilon_mm"] for r in e_ext[kind]["rows"]]
         shells[kind] = {
             "paper_model_eps_mm": e_p,
             "extended_model_eps_mm": e_x,
             "ratio_extended_over_paper_model": [x / p for x, p in zip(e_x, e_p, strict=True)],
             "paper_printed_eps_mm": paper[kind],
-            "overall_ratio": rep_ext["calibrated"][kind]["overall"]["epsilon_mm"]
-            / rep_pap["calibrated"][kind]["overall"]["epsilon_mm"],
+            "overall_ratio": e_ext[kind]["overall_epsilon_mm"] / e_pap[kind]["overall_epsilon_mm"],
+            "halving_met_per_shell": [x <= 0.5 * p for x, p in zip(e_x, e_p, strict=True)],
+            "below_0_5_mm_per_shell": [x < 0.5 for x in e_x],
         }
+    others = {
+        k: {kind: [r["epsilon_mm"] for r in e[kind]["rows"]] for kind in ("translation", "rotation")}
+        for k, e in models.items()
+    }
     sel = ext.get("model_selection", {})
     out = {
         "profile": a.profile,
@@ -137,6 +146,7 @@ def main() -> int:
         "selected_model": ext["model"],
         "heldout_rms_mm": {k: v["heldout_rms_mm"] for k, v in sel.get("models", {}).items()},
         "shells": shells,
+        "every_model_eps_mm": others,
         "calibration_job_s": t_cal,
         "estimated_duration_s": estimated_s,
         "measured_over_estimated": (t_cal / estimated_s) if estimated_s else None,
