@@ -178,21 +178,21 @@ class RigErrorModel:
 
 IDEAL = RigErrorModel()
 
-# Fitted by bench/fit_paper_budget.py --with-registration --from-shipped to the paper's Tables 3 and 4
+# Fitted by bench/fit_paper_budget.py --with-registration (docs/accuracy.md: the runs) to the paper's Tables 3 and 4
 # (docs/accuracy.md: the fit and residuals), rounded to 3-4 digits (the counts' quantization makes the fit's
 # residuals step functions of the values: coarser rounding moves them). A hypothesis, not a measurement: the
 # common part of the encoder scale errors (about +4 %) and the robot's translation scale error trade against each
 # other in the fit (docs/accuracy.md).
 PAPER_BUDGET = RigErrorModel(
-    encoder_scale_error=(0.04365, 0.00042, 0.06251, 0.03375, 0.05659, 0.03601),
-    exit_guide_radius_mm=3.383,
-    tcp_offset_mm=(4.969, 2.884, 2.029),
-    robot_translation_scale_error=0.07360,
-    robot_rotation_scale_error=0.04210,
-    robot_noise_mm=0.1093,
-    robot_noise_deg=0.06956,
-    registration_error_mm=(-0.071, -0.238, 0.141),
-    registration_error_deg=(0.0374, -0.0276, 0.0127),
+    encoder_scale_error=(0.04429, 0.00097, 0.06377, 0.03445, 0.06117, 0.02973),
+    exit_guide_radius_mm=3.369,
+    tcp_offset_mm=(4.727, 3.557, 2.161),
+    robot_translation_scale_error=0.07526,
+    robot_rotation_scale_error=0.04009,
+    robot_noise_mm=0.0601,
+    robot_noise_deg=0.04617,
+    registration_error_mm=(-0.032, -0.296, 0.060),
+    registration_error_deg=(0.0411, -0.0508, 0.0108),
 )
 
 PROFILES: dict[str, RigErrorModel] = {"ideal": IDEAL, "paper-budget": PAPER_BUDGET}
