@@ -311,9 +311,8 @@ def select_model(
 
     models: the candidates; by default the free-attachment ones (the fixed-attachment models are meaningful only
     when ``initial`` holds calibrated attachment points: ask for them). held_out: (n,) bool, the poses to hold out
-    (instead of the seeded random split). A model the training poses
-    cannot determine is refused (``refused``); when only one model is asked for, or every model is refused, the
-    CalibrationInputError is raised."""
+    (instead of the seeded random split). A model the training poses cannot determine is refused (``refused``);
+    when only one model is asked for, or every model is refused, the CalibrationInputError is raised."""
     for m in models:
         checked_model(m)
     if not models:
