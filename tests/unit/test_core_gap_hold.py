@@ -88,13 +88,28 @@ def run(gap: int, onset: float, leg: int, speed_mm_ms: float, motion, stall: boo
     return bad, worst, held
 
 
+def held_at(rng) -> object:
+    """A helmet held anywhere in the workspace (up to 14 mm, 14 deg: the whole configured region, not only the
+    paper's), drawn from ``rng``."""
+    t = rng.uniform(-1.0, 1.0, 3)
+    t *= rng.uniform(0.0, 14.0) / max(float(np.linalg.norm(t)), 1e-9)
+    pose = np.r_[t, np.radians(rng.uniform(-14.0, 14.0, 3))]
+
+    def anywhere(k: int) -> np.ndarray:
+        return pose
+
+    return anywhere
+
+
 def sweep(limits: Limits | None, seed: int, trials_per_gap: int):
     rng = np.random.default_rng(seed)
     failures = []
     for gap in (1, 2, 3, 4, 6, 9, 15, 25, 40):
         for _ in range(trials_per_gap):
+            kind = int(rng.integers(3))
+            motion = (still, walking)[kind] if kind < 2 else held_at(rng)
             case = dict(gap=gap, onset=float(rng.uniform(-2.0, gap + 6.0)), leg=int(rng.integers(6)),
-                        speed_mm_ms=float(rng.choice([0.5, 0.8])), motion=walking if rng.integers(2) else still,
+                        speed_mm_ms=float(rng.choice([0.5, 0.8])), motion=motion,
                         stall=bool(rng.integers(2)))  # fmt: skip
             bad, worst, _ = run(limits=limits, **case)
             if bad:
@@ -111,7 +126,8 @@ def test_without_the_hold_the_sweep_finds_valid_poses_of_a_detached_string():
 
 def test_a_string_coming_off_around_a_gap_is_never_valid():
     """Gaps of 1-40 ticks (failed reads and host stalls), onsets from 2 ticks before the gap to 6 after it, still
-    and walking, reel-in at 500 and 800 mm/s: no VALID sample further than 0.3 mm from the truth."""
+    near nominal, walking, or held anywhere in the workspace, reel-in at 500 and 800 mm/s: no VALID sample further
+    than 0.3 mm from the truth."""
     assert sweep(None, seed=7, trials_per_gap=4) == []
 
 
