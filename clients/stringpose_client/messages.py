@@ -82,6 +82,7 @@ class Keys:
         self.counts = f"{root}/counts"
         self.alive = f"{root}/alive"
         self.config = f"{root}/config"
+        self.sync_in = f"{root}/sync/in"  # edges of the sync-in line (core.sync_in): SyncInEdge, one per edge
         # commands answered by the core (queryables; reply is a msgpack map {"ok": bool, ...})
         self.cmd = f"{root}/cmd"
         self.cmd_activate_calibration = f"{root}/cmd/activate_calibration"
@@ -218,6 +219,50 @@ def decode_pose(payload: bytes | bytearray | memoryview) -> PoseSample:
     if len(s.pos_mm) != 3 or len(s.quat_wxyz) != 4 or len(s.euler_zyx_rad) != 3 or len(s.lengths_mm) != 6:
         raise DecodeError("pose sample: pos_mm needs 3, quat_wxyz 4, euler_zyx_rad 3 and lengths_mm 6 values")
     return s
+
+
+@dataclass(slots=True)
+class SyncInEdge:
+    """An edge of the sync-in input (``stringpose/<rig>/sync/in``; the scanner's TTL on a board home input,
+    docs/reconstruction.md). The board samples its inputs at each block read, so the edge happened after the
+    block read of ``prev_board_ticks`` and at or before that of ``board_ticks`` (the sample ``seq``'s, on the
+    samples' ``board_ticks`` scale). ``prev_board_ticks`` is 0 when that interval is not known (a failed read
+    came between: the edge is then not usable for timing). ``n`` counts the edges the core saw since it started
+    (1, 2, ...): a gap in ``n`` is an edge lost on the way."""
+
+    n: int
+    seq: int
+    board_ticks: int
+    prev_board_ticks: int
+    level: bool  # the input's new level (True: rising edge)
+    line: int  # the home input (DIGIN bit 0..3)
+    v: int = WIRE_VERSION
+
+
+SYNC_IN_FIELDS = ("v", "n", "seq", "board_ticks", "prev_board_ticks", "level", "line")
+
+
+def encode_sync_in_edge(edge: SyncInEdge) -> bytes:
+    return msgpack.packb({k: getattr(edge, k) for k in SYNC_IN_FIELDS}, use_bin_type=True)
+
+
+def decode_sync_in_edge(payload: bytes | bytearray | memoryview) -> SyncInEdge:
+    """msgpack bytes -> SyncInEdge; DecodeError for anything else."""
+    m = _unpack_map(payload, "sync-in edge")
+    try:
+        e = SyncInEdge(
+            n=int(m["n"]),
+            seq=int(m["seq"]),
+            board_ticks=int(m["board_ticks"]),
+            prev_board_ticks=int(m["prev_board_ticks"]),
+            level=bool(m["level"]),
+            line=int(m["line"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DecodeError(f"sync-in edge: missing or malformed field ({exc!r})") from None
+    if e.n < 1 or e.board_ticks <= 0 or not 0 <= e.prev_board_ticks < e.board_ticks or not 0 <= e.line <= 3:
+        raise DecodeError(f"sync-in edge: implausible values {e}")
+    return e
 
 
 @dataclass(slots=True)

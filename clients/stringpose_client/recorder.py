@@ -26,6 +26,10 @@ when this process or its link stalls) show as gaps in ``seq``. With ``recover`` 
 from the core's pose history (see ``recovery.py``) and written as an R frame, so the file holds every published
 seq once (S or R); ticks the core never published are counted as ``skipped``; what could not be recovered is
 ``lost``, in L frames and the trailer. :meth:`Recording.summary` counts gaps over the seqs of S and R frames.
+
+Sync in. The recorder also subscribes to ``stringpose/<rig>/sync/in`` (the edges of the scanner's TTL on a board
+input, when the core watches one) and writes each as an E frame; a few a second, kept in their own list so the
+pose queue never holds them up.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import msgpack
+
 from .messages import DecodeError, Keys, PoseSample, decode_pose
 from .recording import COLUMNS, RecordedSample, Recording, read_recording
 from .recording_format import (
@@ -47,6 +53,7 @@ from .recording_format import (
     MAX_FRAME_BYTES,
     T_DROPS,
     T_LOST,
+    T_SYNC_IN,
     T_TRAILER,
     RecordingError,
     RecordingWriter,
@@ -110,6 +117,7 @@ class Recorder:
         self.session = None
         self._own_session = False
         self._sub = None
+        self._edge_sub = None
         if subscribe:
             self._subscribe(session, mode, connect, listen, config_file, open_timeout_s, recover, recovery_timeout_s)
 
@@ -130,6 +138,8 @@ class Recorder:
         self._recovery: Recovery | None = None
         self._lost_events: list[Lost] = []
         self._duplicates = 0
+        self._edges: list[tuple[int, int, bytes]] = []  # sync-in edges waiting for the writer (under _lock)
+        self._edges_written = 0
 
     def _subscribe(
         self,
@@ -152,6 +162,7 @@ class Recorder:
                 self._recovery = Recovery(session, self.keys.pose_history, self._on_recovered, self._on_lost,
                                           timeout_s=recovery_timeout_s)  # fmt: skip
             self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
+            self._edge_sub = session.declare_subscriber(self.keys.sync_in, self._on_sync_in)
         except Exception:
             self.close(reason="could not subscribe")
             raise
@@ -181,6 +192,26 @@ class Recorder:
         elif last is not None and s.seq > last + 1:
             rec.missing(last + 1, s.seq - 1)
         self.feed(payload)
+
+    def _on_sync_in(self, zsample: Any) -> None:
+        self.feed_sync_in(zsample.payload.to_bytes())
+
+    def feed_sync_in(self, payload: bytes, rx_t_ns: int | None = None, rx_mono_ns: int | None = None) -> bool:
+        """Queue one sync-in edge payload (as received) for an E frame; False once the recorder is closing."""
+        item = (time.time_ns() if rx_t_ns is None else rx_t_ns,
+                time.monotonic_ns() if rx_mono_ns is None else rx_mono_ns, bytes(payload))  # fmt: skip
+        with self._lock:
+            if self._closing:
+                return False
+            self._edges.append(item)
+        return True
+
+    def _write_edges(self) -> None:
+        with self._lock:
+            edges, self._edges = self._edges, []
+        for item in edges:
+            self._writer.write_frame(T_SYNC_IN, msgpack.packb(list(item), use_bin_type=True))
+            self._edges_written += 1
 
     def _on_recovered(self, payload: bytes, sample: PoseSample) -> None:  # recovery thread
         self.feed(payload, recovered=True)
@@ -249,6 +280,7 @@ class Recorder:
                     item = None
             dropped = self._dropped
             try:
+                self._write_edges()
                 if dropped != reported_drops:
                     w.write_map(T_DROPS, {"dropped": dropped, "received": self._received, "written": self._written,
                                           "t_ns": time.time_ns()})
@@ -290,15 +322,17 @@ class Recorder:
                 "error": self._error,
                 "bytes": self._writer.bytes,
                 "path": str(self.path),
+                "sync_in_edges": self._edges_written,
             }
 
     def close(self, reason: str = "closed") -> dict[str, Any]:
         """Stop subscribing, write what is queued, the trailer, fsync; returns the final stats (idempotent)."""
         if self._closed:
             return dict(self._summary or self.stats)
-        if self._sub is not None:
-            with contextlib.suppress(Exception):
-                self._sub.undeclare()
+        for sub in (self._sub, self._edge_sub):
+            if sub is not None:
+                with contextlib.suppress(Exception):
+                    sub.undeclare()
         if self._recovery is not None:
             self._recovery.wait_idle(self._recovery.timeout_s + 1.0)  # gaps seen so far: recovered or counted lost
             self._recovery.close()
@@ -306,6 +340,11 @@ class Recorder:
             self._closing = True
         self._q.put(_STOP)  # blocks only while the writer drains a full queue
         self._thread.join()
+        try:
+            self._write_edges()  # any that came after the writer's last pass
+        except Exception as exc:
+            self._write_errors += 1
+            self._error = f"{type(exc).__name__}: {exc}"
         st = self.stats
         trailer = trailer_map(st, self.queue_size, reason)
         try:

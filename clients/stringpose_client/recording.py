@@ -23,7 +23,7 @@ from typing import Any
 
 import msgpack
 
-from .messages import DecodeError, PoseSample, decode_pose
+from .messages import DecodeError, PoseSample, SyncInEdge, decode_pose, decode_sync_in_edge
 from .recording_format import (
     FORMAT,
     FORMAT_VERSION,
@@ -33,6 +33,7 @@ from .recording_format import (
     T_LOST,
     T_RECOVERED,
     T_SAMPLE,
+    T_SYNC_IN,
     T_TRAILER,
     FrameReader,
     RecordingError,
@@ -71,6 +72,7 @@ class Recording:
         self.trailer: dict[str, Any] | None = None
         self.drops: list[dict[str, Any]] = []  # the D frames
         self.lost: list[dict[str, Any]] = []  # the L frames (samples lost upstream, not recovered)
+        self.sync_in_edges: list[SyncInEdge] = []  # the E frames (sync-in edges), in file order
         self.truncated_bytes = 0
         self.decode_errors = 0
         with open(self.path, "rb") as f:
@@ -93,6 +95,7 @@ class Recording:
         """Every sample (``valid_only``: only those the core marked valid), reading the file once."""
         self.drops = []
         self.lost = []
+        self.sync_in_edges = []
         self.decode_errors = 0
         self.truncated_bytes = 0
         self.trailer = None
@@ -112,6 +115,11 @@ class Recording:
                     yield RecordedSample(int(rx_t), int(rx_mono), s, kind == T_RECOVERED)
                 elif kind == T_LOST:
                     self.lost.append(msgpack.unpackb(body, raw=False))
+                elif kind == T_SYNC_IN:
+                    try:
+                        self.sync_in_edges.append(decode_sync_in_edge(msgpack.unpackb(body, raw=False)[2]))
+                    except (DecodeError, ValueError, TypeError, IndexError, msgpack.ExtraData):
+                        self.decode_errors += 1
                 elif kind == T_DROPS:
                     self.drops.append(msgpack.unpackb(body, raw=False))
                 elif kind == T_TRAILER:

@@ -14,8 +14,10 @@ reads it back. Big-endian, append-only so that a crash loses at most the frame b
     type D  drops so far: {dropped, received, written, t_ns} -- written whenever the count grows, so a recording
             cut short by a crash still says how many samples it lost
     type L  samples lost upstream that could not be recovered: {first_seq, last_seq, count, reason, t_ns}
+    type E  a sync-in edge: [rx_t_ns, rx_mono_ns, payload] -- payload the SyncInEdge as it came off the wire
+            (``stringpose/<rig>/sync/in``, messages.py); readers that do not know E skip it
     type T  trailer (last frame, on a clean close): {received, written, dropped, queue_size, closed_t_ns, reason,
-            recovered, lost, skipped, duplicates}
+            recovered, lost, skipped, duplicates, sync_in_edges}
 
 A torn last frame (short, or failing its CRC at the very end of the file) is what a crash leaves: the frame reader
 ends there and reports its size; a bad frame anywhere else is damage, :class:`RecordingError` with its byte offset.
@@ -43,6 +45,7 @@ FRAME_HEAD = struct.Struct(">II")  # length of (type + body), crc32 of (type + b
 MAX_FRAME_BYTES = 16 * 1024 * 1024
 T_HEADER, T_SAMPLE, T_DROPS, T_TRAILER = b"H", b"S", b"D", b"T"
 T_RECOVERED, T_LOST = b"R", b"L"
+T_SYNC_IN = b"E"
 
 
 class RecordingError(ValueError):
@@ -83,6 +86,7 @@ def trailer_map(stats: dict[str, Any], queue_size: int, reason: str) -> dict[str
         "lost": stats["lost"],
         "skipped": stats["skipped"],
         "duplicates": stats["duplicates"],
+        "sync_in_edges": stats.get("sync_in_edges", 0),
     }
 
 

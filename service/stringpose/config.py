@@ -227,6 +227,15 @@ class SyncOutConfig(_Model):
         return self
 
 
+class SyncInConfig(_Model):
+    """Sync in (docs/reconstruction.md): the scanner's gate/frame TTL wired to one of the board's home inputs; the
+    core publishes its edges (stringpose/<rig>/sync/in). Off unless wired. The home inputs are not used by homing
+    (that uses the encoders' index pulses), so any of the four may be chosen; default input 0."""
+
+    enabled: bool = False
+    line: int = Field(0, ge=0, le=3)  # the QLA's home input (DIGIN bit 0..3)
+
+
 class CoreConfig(_Model):
     rate_hz: float = Field(1000.0, gt=0, le=20000)
     publish_counts: bool = False
@@ -258,6 +267,7 @@ class CoreConfig(_Model):
     # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
     pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
     sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (issue 17)
+    sync_in: SyncInConfig = SyncInConfig()  # the scanner's TTL on a home input (issue 17)
 
 
 class ReconstructionConfig(_Model):
@@ -299,6 +309,9 @@ class EmulatedScannerConfig(_Model):
     gate_output: int = Field(0, ge=0, le=3)  # the board output wired to its gating input (core.sync_out.line)
     ttl_input: int = Field(0, ge=0, le=3)  # the board home input its TTL drives
     tags_file: Path | None = None  # where it writes the gating tags it recorded (t_ms, list-mode ms), as they come
+    # where it logs the rising edges of the TTL it drives, on its own clock (t_ms, list-mode ms; sync in), as they
+    # pass (the log a real scanner's gating/frame record gives)
+    ttl_file: Path | None = None
     seed: int = 1
 
 

@@ -35,6 +35,7 @@ class FakeBoardState:
     delay_s: float = 0.0
     nodes: tuple[int, ...] = (0,)  # nodes this endpoint answers for (a hub forwards to several)
     preload_applies: bool = False  # an ENC_LOAD write sets that channel's position (else tests set it by hand)
+    digin: int = 0  # the block's DIGIN quadlet (home inputs in bits 0-3)
 
 
 class FakeBoard(asyncio.DatagramProtocol):
@@ -90,6 +91,7 @@ class FakeBoard(asyncio.DatagramProtocol):
         q[0] ^= s.timestamp_xor
         s.timestamp_xor = 0
         q[1] = reg.status_from_fields(s.n_channels, s.board_id + node)
+        q[reg.BlockLayout.DIGIN] = s.digin
         for ch in range(1, ne + 1):
             q[lay.enc_data_index(ch)] = reg.enc_data_from_position(s.positions[ch], index=s.index[ch],
                                                                    overflow=s.overflow[ch])

@@ -42,10 +42,11 @@ def write_recording(
     first_board_ticks: int = 1_000_000,
     board_ticks: np.ndarray | None = None,
     trailer: bool = True,
+    frames: tuple[tuple[bytes, bytes], ...] = (),
 ) -> dict:
     """Samples seq 1..n at ``rate_hz`` (board_ticks from ``first_board_ticks``, or the given array), the pose from
     ``motion``; seqs in ``invalid`` [a, b] ranges are flagged BOARD_TIMEOUT (invalid), those in ``missing`` not
-    written. Returns the header."""
+    written; ``frames`` (type, body) are written after the samples. Returns the header."""
     header = header_map("rig1", "stringpose/rig1/pose", 1024, {"synthetic": True})
     w = RecordingWriter(path, header)
     period_ticks = 49_152_000 / rate_hz
@@ -84,6 +85,8 @@ def write_recording(
             "paper-table2",
         )
         w.write_sample(t0 + int(t_s * 1e9) + 300_000, int(t_s * 1e9) + 5_000_300_000, payload)
+    for kind, body in frames:
+        w.write_frame(kind, body)
     if trailer:
         stats = {
             "received": n,

@@ -53,6 +53,19 @@ async def test_reads_what_the_awaited_read_reads(served):
         await c.close()
 
 
+async def test_the_block_s_digital_word_is_read_with_the_counts(served):
+    # sync in (core/sync_in.py) reads the home inputs from every block's DIGIN quadlet
+    c = await _client(served)
+    try:
+        served.board.s.digin = 0xF00B
+        r = c.read_block_now()
+        assert r.ok and r.digital_word == 0xF00B
+        served.board.s.digin = 0xF000
+        assert (await c.read_block()).digital_word == 0xF000
+    finally:
+        await c.close()
+
+
 async def test_silent_board_times_out_after_the_bounded_attempts(served):
     board = served.board
     c = await _client(served, retries=2)

@@ -225,6 +225,7 @@ def _options(settings, args: argparse.Namespace, read_timeout_ms: float):
         history_samples=core.pose_history_samples,
         sync_out=core.sync_out if core.sync_out.enabled else None,
         sync_out_node=(b.nodes or [b.node])[0],
+        sync_in=core.sync_in if core.sync_in.enabled else None,
     )
 
 

@@ -55,6 +55,7 @@ from .commands import CommandError
 from .history import HistoryServer, PoseHistory
 from .homing_state import Homing
 from .pacer import Pacer, Tick
+from .sync_in import SyncIn
 from .sync_out import SyncOut
 from .telemetry import FLUSH_ROWS, Telemetry
 from .zenoh_side import ZenohSide
@@ -91,6 +92,7 @@ class CoreOptions:
     history_samples: int = 10_000  # published samples kept for recovery (pose/history queryable); 0: none
     sync_out: Any = None  # config.SyncOutConfig when the sync code is driven on a digital output (core/sync_out.py)
     sync_out_node: int = 0  # the board whose output it is (the first board: its board_ticks date the edges)
+    sync_in: Any = None  # config.SyncInConfig when a home input is watched for the scanner's TTL (core/sync_in.py)
 
 
 class Core:
@@ -132,6 +134,7 @@ class Core:
         self.link = BoardLink(board, acquisition, options, self.period_ns)
         self.sync_out = (None if options.sync_out is None else
                          SyncOut(board, options.sync_out_node, options.sync_out.line, options.sync_out.code()))
+        self.sync_in = None if options.sync_in is None else SyncIn(options.sync_in.line)
         self.homing = Homing(acquisition, board, self.link, options)
         self.telemetry = Telemetry(acquisition, board, self.link, options, history_server)
         self.zenoh = ZenohSide(session, keys, options, acquisition, designed, self.link, self.homing,
@@ -148,6 +151,8 @@ class Core:
             _tune_process(self.opt)
             self.pacer = pacer = self._pacer_factory(self.period_ns)
             self._put = zs.pose_pub.put  # bound once: every tick calls it
+            if self.sync_in is not None:
+                self.sync_in.put = zs.declare_sync_in()
             self._record = self.history.record if self.history is not None else None
             gc.collect()
             gc.freeze()
@@ -218,6 +223,8 @@ class Core:
             t_put = time.monotonic_ns()
             if self.sync_out is not None:  # sync out (issue 17): the code's edge, if one is due, written now (after
                 await self.sync_out.after_block(block)  # the put: nothing comes between the reply and the put)
+            if self.sync_in is not None:  # sync in (issue 17): an edge of the scanner's TTL in this block's DIGIN
+                self.sync_in.after_block(block, acq.last.seq)
             if self._record is not None:
                 self._record(acq.last.seq, payload)
             if block.ok:

@@ -95,6 +95,17 @@ class ZenohSide:
             self._declared.append(s.declare_queryable(key, self._make_cmd_callback(verb, key)))
         self.token = s.liveliness().declare_token(k.alive)
 
+    def declare_sync_in(self):
+        """The sync-in edges' publisher (core/sync_in.py) -> its put. Reliable, never blocking the tick: an edge
+        dropped under congestion is a gap in the edges' count."""
+        import zenoh
+
+        pub = self.session.declare_publisher(
+            self.keys.sync_in, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._declared.append(pub)
+        return pub.put
+
     def undeclare(self) -> None:
         with contextlib.suppress(Exception):
             self.token.undeclare()

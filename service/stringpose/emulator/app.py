@@ -437,7 +437,8 @@ class Emulator:
 
 def _attach_scanner(board: DqlaBoard, cfg) -> EmulatedScanner | None:
     """The emulated scanner wired to ``board``: its gating input on output ``cfg.gate_output``, its TTL into home
-    input ``cfg.ttl_input``; its tags appended to ``cfg.tags_file`` as they come (flushed each)."""
+    input ``cfg.ttl_input``; its tags appended to ``cfg.tags_file`` as they come (flushed each), the rising edges
+    of its TTL to ``cfg.ttl_file`` as they pass (the board's reads of the input move its clock on)."""
     if not cfg.enabled:
         return None
     model = ScannerModel(offset_s=cfg.offset_s, drift_ppm=cfg.drift_ppm, tag_loss=cfg.tag_loss,
@@ -450,7 +451,15 @@ def _attach_scanner(board: DqlaBoard, cfg) -> EmulatedScanner | None:
         def sink(t_s: float) -> None:
             f.write(f"{t_s * 1e3:.4f}\n")
 
-    scanner = EmulatedScanner(model, on_tag=sink)
+    ttl_sink = None
+    if cfg.ttl_file is not None:
+        tf = open(cfg.ttl_file, "w", buffering=1)  # noqa: SIM115 - lives as long as the emulator
+        tf.write("t_ms\n")
+
+        def ttl_sink(t_s: float) -> None:
+            tf.write(f"{t_s * 1e3:.4f}\n")
+
+    scanner = EmulatedScanner(model, on_tag=sink, on_ttl=ttl_sink)
 
     def on_edge(t_ns: int, line: int, level: bool) -> None:
         if line == cfg.gate_output:

@@ -45,11 +45,14 @@ class ScannerModel:
 
 
 class EmulatedScanner:
-    """``on_tag(t_s)``: called with each tag as it is recorded (the emulator appends it to a file)."""
+    """``on_tag(t_s)``: called with each tag as it is recorded (the emulator appends it to a file); ``on_ttl(t_s)``
+    with each rising edge of its TTL once its time has passed (the scanner's own log of the edges it drove)."""
 
-    def __init__(self, model: ScannerModel | None = None, on_tag=None) -> None:
+    def __init__(self, model: ScannerModel | None = None, on_tag=None, on_ttl=None) -> None:
         self.model = model or ScannerModel()
         self.on_tag = on_tag
+        self.on_ttl = on_ttl
+        self._ttl_logged = 0  # rises passed to on_ttl (or passed over: before the acquisition)
         self._last_edge_s: float | None = None
         self._rng = np.random.default_rng(self.model.seed)
         self.tags_s: list[float] = []
@@ -103,6 +106,11 @@ class EmulatedScanner:
             return False
         r = self._rises(t)
         i = int(np.searchsorted(r, t, side="right")) - 1
+        if self.on_ttl is not None and i >= self._ttl_logged:
+            for x in r[self._ttl_logged : i + 1].tolist():
+                if self.acquiring(x):
+                    self.on_ttl(x)
+            self._ttl_logged = i + 1
         return i >= 0 and t < r[i] + self.model.ttl_code.pulse_ms * 1e-3
 
     def ttl_rising_scanner_ms(self, until_scanner_s: float) -> np.ndarray:
@@ -173,3 +181,101 @@ def simulate_sync_out(
     until = float(model.scanner_s(true_bt[-1] / BOARD_TICKS_PER_S))
     mono = (true_bt / BOARD_TICKS_PER_S * 1e9 + 1e9 + np.abs(rng.normal(40e3, 15e3, n))).astype(np.int64)
     return SimulatedRun(np.arange(1, n + 1), bt, ok, scanner.tags_ms(until), scanner, written, true_bt, mono)
+
+
+@dataclass
+class SimulatedSyncIn:
+    seq: np.ndarray
+    board_ticks: np.ndarray
+    ok: np.ndarray
+    t_mono_ns: np.ndarray
+    true_board_ticks: np.ndarray
+    edges: dict[str, np.ndarray]  # the SyncInEdge fields of the edges that reached the recording
+    scanner_edges_ms: np.ndarray  # the scanner's log of the rising edges it drove (list-mode ms)
+    scanner: EmulatedScanner
+    edges_seen: int  # edges the detector saw (before any was lost on the way)
+    edges_lost: int
+    glitches: int
+
+
+class _Block:
+    __slots__ = ("ok", "digital_word", "board_ticks")
+
+    def __init__(self) -> None:
+        self.ok = False
+        self.digital_word = 0
+        self.board_ticks = 0
+
+
+def simulate_sync_in(
+    duration_s: float,
+    model: ScannerModel,
+    *,
+    line: int = 0,
+    rate_hz: float = 1000.0,
+    jitter_us: float = 30.0,
+    read_failure: float = 0.0,
+    edge_loss: float = 0.0,
+    glitch_hz: float = 0.0,
+    seed: int = 0,
+) -> SimulatedSyncIn:
+    """The sync-in chain on a simulated clock: the scanner drives its TTL code (on its own clock) into home input
+    ``line``; block reads at ``rate_hz`` (each ``jitter_us`` late at random) sample it; the core's edge detector
+    (:class:`~stringpose.sync.sync_in.EdgeDetector`) runs after every read; a failed read (``read_failure``) loses
+    its interval from ``board_ticks`` as on the real board; ``edge_loss`` of the edges are lost on their way to
+    the recording; ``glitch_hz`` one-read pulses of noise on the line (extra edges the scanner never drove)."""
+    from ..sync.sync_in import EdgeDetector
+
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * rate_hz)
+    period = BOARD_TICKS_PER_S / rate_hz
+    late = np.abs(rng.normal(0.0, jitter_us, n)) * 1e-6 * BOARD_TICKS_PER_S
+    true_bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
+    ok = rng.random(n) >= read_failure
+    ok[0] = True
+    interval = np.diff(true_bt, prepend=0)
+    bt = true_bt - np.cumsum(np.where(ok, 0, interval))
+    scanner = EmulatedScanner(model)
+    t_sc = model.scanner_s(true_bt / BOARD_TICKS_PER_S)
+    until = float(t_sc[-1])
+    rises = scanner._rises(until)
+    k = np.searchsorted(rises, t_sc, side="right") - 1
+    level = (k >= 0) & (t_sc < rises[np.maximum(k, 0)] + model.ttl_code.pulse_ms * 1e-3)
+    level &= (t_sc >= 0) & (t_sc <= model.duration_s)
+    glitch = np.zeros(n, bool)
+    if glitch_hz > 0:
+        at = rng.integers(0, n, rng.poisson(glitch_hz * duration_s))
+        glitch[at] = ~level[at]
+    words = np.where(level ^ glitch, 1 << line, 0)
+    rows: list[tuple[int, int, int, int, bool]] = []
+    det = EdgeDetector(line, lambda *e: rows.append(e))
+    blk = _Block()
+    for i in range(n):
+        blk.ok = bool(ok[i])
+        blk.digital_word = int(words[i])
+        blk.board_ticks = int(bt[i])
+        det.after_block(blk, i + 1)
+    kept = rng.random(len(rows)) >= edge_loss
+    arr = np.array(rows, dtype=np.int64).reshape(-1, 5)[kept]
+    edges = {
+        "n": arr[:, 0],
+        "seq": arr[:, 1],
+        "board_ticks": arr[:, 2],
+        "prev_board_ticks": arr[:, 3],
+        "level": arr[:, 4].astype(bool),
+        "line": np.full(len(arr), line, np.int64),
+    }
+    mono = (true_bt / BOARD_TICKS_PER_S * 1e9 + 1e9 + np.abs(rng.normal(40e3, 15e3, n))).astype(np.int64)
+    return SimulatedSyncIn(
+        np.arange(1, n + 1),
+        bt,
+        ok,
+        mono,
+        true_bt,
+        edges,
+        scanner.ttl_rising_scanner_ms(until),
+        scanner,
+        len(rows),
+        int((~kept).sum()),
+        int(glitch.sum()),
+    )

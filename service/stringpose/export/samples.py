@@ -18,7 +18,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from stringpose_client.messages import WIRE_VERSION, DecodeError
+from stringpose_client.messages import WIRE_VERSION, DecodeError, decode_sync_in_edge
 from stringpose_client.recording_format import (
     FORMAT,
     MAGIC,
@@ -28,12 +28,14 @@ from stringpose_client.recording_format import (
     T_LOST,
     T_RECOVERED,
     T_SAMPLE,
+    T_SYNC_IN,
     T_TRAILER,
     RecordingError,
 )
 
 _HEAD = struct.Struct(">II")
-_KINDS = {T_HEADER[0], T_SAMPLE[0], T_RECOVERED[0], T_DROPS[0], T_LOST[0], T_TRAILER[0]}
+_KINDS = {T_HEADER[0], T_SAMPLE[0], T_RECOVERED[0], T_DROPS[0], T_LOST[0], T_TRAILER[0], T_SYNC_IN[0]}
+SYNC_IN_COLUMNS = ("n", "seq", "board_ticks", "prev_board_ticks", "level", "line")
 _RESYNC_MAX_FRAME = 1 << 16  # a frame found by resync must be smaller than this (samples are ~300 bytes)
 
 
@@ -53,6 +55,8 @@ class ReadReport:
     complete: bool = False  # a trailer was read
     lost_upstream: int = 0
     dropped_by_recorder: int = 0
+    sync_in_edges: int = 0  # E frames read (sync-in edges)
+    sync_in_decode_errors: int = 0
 
     @property
     def intact(self) -> bool:
@@ -64,6 +68,8 @@ class ReadReport:
             out.append(f"the last {self.truncated_bytes} bytes are a torn frame (the recorder was cut off)")
         if self.decode_errors:
             out.append(f"{self.decode_errors} sample frames did not decode: left out")
+        if self.sync_in_decode_errors:
+            out.append(f"{self.sync_in_decode_errors} sync-in edge frames did not decode: left out")
         if not self.complete:
             out.append("no trailer: the recording was not closed cleanly")
         return out
@@ -94,6 +100,8 @@ class Samples:
     flags: np.ndarray
     recovered: np.ndarray
     calibration: list[str]
+    # the sync-in edges (E frames), one array per SyncInEdge field (SYNC_IN_COLUMNS), in file order
+    sync_in: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.seq)
@@ -156,6 +164,7 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
     path = Path(path)
     rep = ReadReport(str(path))
     rows: dict[int, tuple] = {}
+    edges: list[tuple] = []
     header: dict[str, Any] = {}
     with open(path, "rb") as f:
         size = f.seek(0, 2)
@@ -185,6 +194,14 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
                         rep.duplicate_seqs += 1
                         continue
                     rows[row[0]] = (row, int(rx_t), int(rx_mono), kind == T_RECOVERED)
+                elif kind == T_SYNC_IN:
+                    try:
+                        e = decode_sync_in_edge(msgpack.unpackb(body, raw=False)[2])
+                    except (DecodeError, ValueError, TypeError, KeyError, IndexError, msgpack.ExtraData,
+                            msgpack.FormatError, msgpack.StackError):  # fmt: skip
+                        rep.sync_in_decode_errors += 1
+                        continue
+                    edges.append(tuple(getattr(e, k) for k in SYNC_IN_COLUMNS))
                 elif kind == T_HEADER and not header:
                     header = msgpack.unpackb(body, raw=False)
                 elif kind == T_TRAILER:
@@ -218,7 +235,12 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
         flags=arr([r[0][9] for r in ss], dtype=np.int64),
         recovered=arr([r[3] for r in ss], dtype=bool),
         calibration=[r[0][10] for r in ss],
+        sync_in={
+            k: np.asarray([e[i] for e in edges], dtype=bool if k == "level" else np.int64)
+            for i, k in enumerate(SYNC_IN_COLUMNS)
+        },
     )
+    rep.sync_in_edges = len(edges)
     rep.samples = n
     rep.valid = int(out.valid.sum())
     rep.recovered = int(out.recovered.sum())

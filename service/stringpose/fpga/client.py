@@ -58,6 +58,7 @@ from .decode import (
     IDENTIFY_REGISTERS,
     board_info,
     check_channel_map,
+    digital_word,
     plan_block,
     usable_channels,
 )
@@ -281,6 +282,7 @@ class _BlockReader:
             res.timestamp_ticks = ts
             res.board_ticks = self.board_ticks
             res.status = status
+            res.digital_word = digital_word(data)  # the DIGIN quadlet (sync in: core/sync_in.py)
         unwrap, legs = self.unwrap, b.legs
         verdict = sentinel.check(got) if sentinel.marker is not None else 0
         if verdict == _DISCARD:  # maybe a corrupted reply: the next reading decides

@@ -100,6 +100,8 @@ class BlockRead:
     timestamp_ticks: the block's raw timestamp quadlet (ticks since the board's previous block read)
     t_ns / t_mono_ns: time.time_ns() / time.monotonic_ns() when the (last) reply arrived, or at failure
     status:        STATUS quadlet of the first board
+    digital_word:  DIGIN quadlet of the first board's block (home inputs in bits 0-3: fpga.decode.home_inputs);
+                   sampled by the board at the block read, like the counts (sync in, docs/reconstruction.md)
     reset:         a board reset was detected at this reading (counts restarted from the board's values)
     sentinel_lost: that reset was detected by the reset sentinel (its channel no longer reads the marker)
     attempts:      requests sent for this read (1 + retries used)
@@ -115,6 +117,7 @@ class BlockRead:
     t_ns: int = 0
     t_mono_ns: int = 0
     status: int = 0
+    digital_word: int = 0
     reset: bool = False
     sentinel_lost: bool = False
     attempts: int = 0

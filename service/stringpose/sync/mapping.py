@@ -49,6 +49,9 @@ class SyncMapping:
     # [first_seq, last_seq, offset_ms] per stretch of unbroken board time (sync/recording_fit.py); when present,
     # a sample's time uses its stretch's offset, and a sample in no stretch has no scanner time
     segments: list[list[float]] = field(default_factory=list)
+    # how well each board edge's time is known, +- (sync in: half the interval between the two block reads that
+    # bracket the edge, the median; the fit averages it over many edges). 0: not stated (sync out)
+    edge_half_width_us: float = 0.0
 
     @property
     def drift_ppm(self) -> float:

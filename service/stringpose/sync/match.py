@@ -148,6 +148,55 @@ def _segment_fit(x, y, seg, floor_s: float):
     return a, b, ref, keep
 
 
+def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_sd_s: float):
+    """y = a[seg] + b (x - ref) like :func:`_segment_fit`, but neighbouring stretches' offsets are tied: in the
+    step-corrected board time ``x`` they differ only by the error of the step estimates, ``step_sd_s`` per break
+    (segment ids count the breaks). Weighted least squares, pairs ``pair_sd_s``; the tridiagonal system in the
+    offsets is solved with the drift eliminated (two banded solves). For edges whose times are quantised to the
+    read grid (sync in), a short stretch's own edges see the same quantisation phase; the ties average it over
+    the neighbours. Robust (4 sigma) -> (a dict, b, ref, keep)."""
+    from scipy.linalg import solve_banded
+
+    ref = float(x.mean())
+    y0 = float(y.mean())
+    keep = np.ones(len(x), bool)
+    wq = 1.0 / pair_sd_s**2
+    a, b = {}, 1.0
+    for _ in range(6):
+        xs, ys, ss = x[keep], y[keep] - y0, seg[keep]
+        uniq, inv = np.unique(ss, return_inverse=True)
+        dx = xs - ref
+        n = np.bincount(inv).astype(np.float64)
+        sdx = np.bincount(inv, dx)
+        sy = np.bincount(inv, ys)
+        wh = 1.0 / (step_sd_s**2 * np.maximum(np.diff(uniq), 1))  # ties between consecutive stretches
+        diag = wq * n
+        diag[:-1] += wh
+        diag[1:] += wh
+        ab = np.zeros((3, len(uniq)))
+        ab[0, 1:] = -wh
+        ab[1] = diag
+        ab[2, :-1] = -wh
+        u = solve_banded((1, 1), ab, wq * sy)
+        v = solve_banded((1, 1), ab, wq * sdx)
+        d = wq * float((dx * dx).sum())
+        rb = wq * float((dx * ys).sum())
+        c = wq * sdx
+        den = d - float(c @ v)
+        b = (rb - float(c @ u)) / den if den > 0 else 1.0
+        off = u - b * v + y0
+        a = {int(k): float(off[i]) for i, k in enumerate(uniq)}
+        pred = np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)
+        r = y - pred
+        rk = r[keep]
+        sigma = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
+        new_keep = np.isfinite(r) & (np.abs(r) <= max(4 * sigma, floor_s))
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return a, b, ref, keep
+
+
 def _robust_fit(x, y, fix_scale: bool, floor_s: float):
     a, b, ref = _fit(x, y, fix_scale)
     keep = np.ones(len(x), bool)
@@ -173,11 +222,15 @@ def match_edges(
     bin_s: float = 1e-3,
     coarse_window_s: float | None = None,
     edge_segments=None,
+    pair_sd_s: float | None = None,
+    step_sd_s: float | None = None,
 ) -> MatchResult:
     """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
     code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
     between edges, at most 5 ms). ``edge_segments``: each edge's stretch of unbroken board time (sync/edges.py):
-    then one offset per stretch under the common drift."""
+    then one offset per stretch under the common drift; with ``pair_sd_s`` and ``step_sd_s`` (how well an edge's
+    board time and a break's step are known) neighbouring stretches' offsets are tied (:func:`_chained_segment_fit`),
+    which sync in needs: its edge times are quantised to the reads."""
     edges = np.asarray(edges_s, dtype=np.float64)
     order = np.argsort(edges, kind="stable")
     edges = edges[order]
@@ -241,7 +294,10 @@ def match_edges(
     a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
     seg_off = None
     if segs is not None:  # board time steps at each segment: one offset per segment
-        seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
+        if pair_sd_s is not None and step_sd_s is not None:
+            seg_off, b, ref, keep = _chained_segment_fit(edges[ej], tags[ti], segs[ej], floor_s, pair_sd_s, step_sd_s)
+        else:
+            seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
         # the offset reported: that of the segment with the most pairs
         a = seg_off[int(np.bincount(segs[ej][keep]).argmax())]
     ti, ej = ti[keep], ej[keep]

@@ -1,5 +1,10 @@
-"""The sync-out fit of one recording: edges replayed from its samples, matched to the scanner's tags, one clock
-offset per stretch of unbroken board time under a common drift.
+"""The clock fit of one recording, for both wirings: the board's edge times against the scanner's times of the
+same edges, one clock offset per stretch of unbroken board time under a common drift.
+
+* sync out (:func:`fit_sync_out`): the edges replayed from the samples (sync/edges.py), against the scanner's
+  gating tags;
+* sync in (:func:`fit_sync_in`): the edges the core saw on its input (recorded, sync/sync_in.py), against the
+  scanner's log of the TTL edges it drove.
 
 Why stretches: ``board_ticks`` lose a failed read's interval (sync/edges.py:segment_ids), so board time steps
 back by about one tick at every failed read (not always: a request lost on its way reset nothing). For matching,
@@ -16,8 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .code import BOARD_TICKS_PER_S, SyncCode
-from .edges import segment_ranges, sync_out_rising_ticks
+from .edges import segment_ids, segment_ranges, sync_out_rising_ticks
 from .match import MatchResult, SyncError, match_edges
+from .sync_in import EdgeTimes, rising_edge_times
 
 
 @dataclass(frozen=True)
@@ -44,16 +50,83 @@ def fit_sync_out(
 ) -> RecordingFit:
     """``seq``, ``board_ticks``, ``ok`` (the read succeeded), ``t_mono_ns`` (the core's host clock): the samples;
     ``tags_ms``: the scanner's tags (list-mode ms)."""
+    seq, bt, ok, mono = _sorted_samples(seq, board_ticks, ok, t_mono_ns)
+    edges = sync_out_rising_ticks(seq, bt, ok, code, write_latency_ticks)
+    if len(edges) == 0:
+        raise SyncError("no sync-out edge in the recording: was core.sync_out enabled while it was made?")
+    good = np.nonzero(ok)[0]
+    # each edge's sample: the first good sample with its board_ticks (edges are board_ticks + latency)
+    edge_idx = good[np.searchsorted(bt[good], edges - int(write_latency_ticks))]
+    return _fit_edges(seq, bt, ok, mono, edges.astype(np.float64), edge_idx, tags_ms, max_drift_ppm)
+
+
+def fit_sync_in(
+    seq,
+    board_ticks,
+    ok,
+    t_mono_ns,
+    edges,
+    scanner_edges_ms,
+    *,
+    max_drift_ppm: float = 500.0,
+) -> tuple[RecordingFit, EdgeTimes]:
+    """Sync in: the recorded edges of the scanner's TTL (``edges``: a dict of SyncInEdge field arrays, n, seq,
+    board_ticks, prev_board_ticks, level) against the scanner's own log of the rising edges it drove
+    (``scanner_edges_ms``, list-mode ms). Each edge's board time is the middle of the interval between the two
+    reads that bracket it (sync/sync_in.py); the fit is the sync-out one (missing and extra edges left out)."""
+    seq, bt, ok, mono = _sorted_samples(seq, board_ticks, ok, t_mono_ns)
+    et = rising_edge_times(
+        edges["n"], edges["seq"], edges["board_ticks"], edges["prev_board_ticks"], edges["level"], seq, bt, ok
+    )
+    if len(et.ticks) == 0:
+        raise SyncError(
+            f"no usable sync-in edge in the recording ({et.edges} rising edges, {et.unusable} without a known "
+            "interval or sample): was core.sync_in enabled and the scanner's TTL wired to its line?"
+        )
+    scanner_ms = np.sort(np.asarray(scanner_edges_ms, dtype=np.float64))
+    # the pairing tolerance from the scanner's log (the clean side here: noise on the line adds board edges, so
+    # their shortest gap says nothing about the code's)
+    gaps = np.diff(scanner_ms)
+    tol_s = min(5e-3, float(gaps.min()) / 4e3) if len(gaps) and gaps.min() > 0 else None
+    # an edge's time is known to +- half its read interval (uniform); a break's step to the host clock's jitter
+    pair_sd_s = max(float(np.median(et.half_width_ticks)) / BOARD_TICKS_PER_S / np.sqrt(3), 1e-6)
+    ties = (pair_sd_s, _step_sd_s(seq, bt, ok, mono))
+    return _fit_edges(seq, bt, ok, mono, et.ticks, et.sample_index, scanner_ms, max_drift_ppm, tol_s, ties), et
+
+
+def _step_sd_s(seq, bt, ok, mono) -> float:
+    """How well the host clock measures a break's step: the spread of (host - board) time between consecutive
+    good samples (the reply's way and the loop's jitter at both ends), robust; at least 1 us."""
+    pair = ok[1:] & ok[:-1] & (seq[1:] == seq[:-1] + 1)
+    if pair.sum() < 10:
+        return 1e-3
+    d = (mono[1:] - mono[:-1]) * 1e-9 - (bt[1:] - bt[:-1]) / BOARD_TICKS_PER_S
+    d = d[pair]
+    return max(1.4826 * float(np.median(np.abs(d - np.median(d)))), 1e-6)
+
+
+def _sorted_samples(seq, board_ticks, ok, t_mono_ns):
     seq = np.asarray(seq, dtype=np.int64)
     order = np.argsort(seq, kind="stable")
     seq = seq[order]
     bt = np.asarray(board_ticks, dtype=np.int64)[order]
     ok = np.asarray(ok, dtype=bool)[order] & (bt > 0)
     mono = np.asarray(t_mono_ns, dtype=np.int64)[order]
-    edges, edge_seg, seg = sync_out_rising_ticks(seq, bt, ok, code, write_latency_ticks, with_segments=True)
-    if len(edges) == 0:
-        raise SyncError("no sync-out edge in the recording: was core.sync_out enabled while it was made?")
+    return seq, bt, ok, mono
+
+
+def _fit_edges(
+    seq, bt, ok, mono, edges, edge_idx, tags_ms, max_drift_ppm: float, tol_s=None, ties=None
+) -> RecordingFit:
+    """The fit of board edges (``edges``: recorded board ticks, float; ``edge_idx``: the index of each one's
+    sample) against the scanner's times of them (``tags_ms``), one offset per stretch of unbroken board time."""
     good = np.nonzero(ok)[0]
+    if len(good) > 1 and bool((np.diff(bt[good]) <= 0).any()):
+        raise SyncError(
+            "board_ticks go back within the recording (the core restarted, its board clock origin "
+            "moved): sync each core run's part separately"
+        )
+    seg = segment_ids(seq, bt, ok)
     # the board time missing at each break: host time across it minus board time across it. A break that lost
     # no board time (a stale reply the core still counted, samples the recorder missed) is no break: about 0
     # against about a tick for a lost reply -- below half a tick the two stretches are one.
@@ -67,15 +140,18 @@ def fit_sync_out(
     lost = brk & (step >= 0.5 * period)
     step[~lost] = 0.0
     new_seg = np.cumsum(lost & ok)
-    old_to_new = dict(zip(seg[good].tolist(), new_seg[good].tolist(), strict=True))
-    edge_seg = np.array([old_to_new[int(k)] for k in edge_seg], dtype=np.int64)
     seg = np.where(ok, new_seg, -1)
+    edge_seg = seg[edge_idx]
     deficit = np.cumsum(step)  # per sample: board ticks lost before it
-    # each edge's sample: the first good sample with its board_ticks (edges are board_ticks + latency)
-    edge_idx = good[np.searchsorted(bt[good], edges - int(write_latency_ticks))]
     edges_c = (edges + deficit[edge_idx]) / BOARD_TICKS_PER_S
     r = match_edges(
-        edges_c, np.asarray(tags_ms, dtype=np.float64) / 1e3, max_drift_ppm=max_drift_ppm, edge_segments=edge_seg
+        edges_c,
+        np.asarray(tags_ms, dtype=np.float64) / 1e3,
+        max_drift_ppm=max_drift_ppm,
+        edge_segments=edge_seg,
+        tol_s=tol_s,
+        pair_sd_s=None if ties is None else ties[0],
+        step_sd_s=None if ties is None else ties[1],
     )
     ref_ticks = round(r.ref_board_s * BOARD_TICKS_PER_S)
     offsets = r.segment_offsets_s or {}
@@ -100,17 +176,21 @@ def to_mapping(
     *,
     recording: str,
     recording_created_t_ns: int,
-    code: SyncCode,
+    code: SyncCode | None,
     tags_file: str = "",
     line: int = 0,
+    wiring: str = "out",
+    edge_half_width_us: float = 0.0,
 ):
-    """The :class:`~stringpose.sync.mapping.SyncMapping` of a fit (``offset_ms``: that of the longest stretch)."""
+    """The :class:`~stringpose.sync.mapping.SyncMapping` of a fit (``offset_ms``: that of the longest stretch).
+    ``code``: the sync-out code (None for sync in); ``edge_half_width_us``: how well each board edge time is known
+    (sync in: half the read interval, the median over the edges)."""
     from .mapping import SyncMapping
 
     r = fit.result
     longest = max(fit.segments, key=lambda g: g[1] - g[0])
     return SyncMapping(
-        wiring="out",
+        wiring=wiring,
         offset_ms=longest[2],
         scale=fit.scale,
         ref_board_ticks=fit.ref_board_ticks,
@@ -125,8 +205,9 @@ def to_mapping(
         n_missing_tags=r.n_missing_tags,
         recording=recording,
         recording_created_t_ns=recording_created_t_ns,
-        code=code.as_dict(),
+        code={} if code is None else code.as_dict(),
         tags_file=tags_file,
         line=line,
         segments=[[a, b, off] for a, b, off in fit.segments],
+        edge_half_width_us=edge_half_width_us,
     )

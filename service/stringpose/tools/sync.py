@@ -8,6 +8,10 @@ edges' board times come from the recording itself (the core's rule replayed on t
 tags from TAGS.csv (a ``t_ms`` column of list-mode ms, exported from the list mode). Prints the fit (offset, drift,
 residuals, tags matched / lost / extra) as JSON and writes ``RECORDING.sync.json``; if the code cannot be matched
 it says why and writes nothing (exit 3). See docs/reconstruction.md.
+
+Wiring "in" (the scanner's gate/frame TTL on a board home input, ``core.sync_in``): the edges the core saw are in
+the recording (E frames), TAGS.csv is the scanner's own log of the rising edges it drove (list-mode ms); same fit,
+same report, same mapping.
 """
 
 from __future__ import annotations
@@ -22,13 +26,19 @@ from .common import CliError, add_config_arg, load_settings, run_main
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = __doc__.split("\n\n")[0]
     p.add_argument("recording", type=Path, help="the recording (stringpose record)")
-    p.add_argument("--tags", type=Path, required=True, help="the scanner's gating tags: a t_ms column, list-mode ms")
+    p.add_argument(
+        "--tags",
+        type=Path,
+        required=True,
+        help="the scanner's times, a t_ms column of list-mode ms: its gating tags (out) or its TTL edges (in)",
+    )
     add_config_arg(p)
     p.add_argument(
         "--wiring",
-        choices=("out",),
+        choices=("out", "in"),
         default="out",
-        help="out: the core's code on a board output -> the scanner's gating input (the one supported)",
+        help="out: the core's code on a board output -> the scanner's gating input; in: the scanner's TTL -> a "
+        "board home input (core.sync_in)",
     )
     p.add_argument("-o", "--out", type=Path, help="where to write the mapping (default RECORDING.sync.json)")
     p.add_argument("--force", action="store_true", help="replace an existing mapping")
@@ -42,6 +52,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from stringpose_client.messages import Flags
     from stringpose_client.recording_format import RecordingError
 
@@ -49,7 +61,8 @@ def _run(args: argparse.Namespace) -> int:
     from ..fpga.registers import FPGA_CLOCK_HZ
     from ..sync.mapping import sidecar_path, write_mapping
     from ..sync.match import SyncError
-    from ..sync.recording_fit import fit_sync_out, to_mapping
+    from ..sync.recording_fit import fit_sync_in, fit_sync_out, to_mapping
+    from ..sync.sync_in import check_line
     from ..sync.tags import read_tags_ms
 
     settings = load_settings(args)
@@ -60,20 +73,37 @@ def _run(args: argparse.Namespace) -> int:
         samples, rep = read_samples(args.recording)
     except (OSError, RecordingError) as e:
         raise CliError(str(e), code=2) from None
-    code = settings.core.sync_out.code()
     ok = (samples.flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
+    max_drift = args.max_drift_ppm or settings.reconstruction.max_drift_ppm
+    extra: dict = {}
     try:
         tags_ms = read_tags_ms(args.tags)
-        fit = fit_sync_out(
-            samples.seq,
-            samples.board_ticks,
-            ok,
-            code,
-            tags_ms,
-            samples.t_mono_ns,
-            write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
-            max_drift_ppm=args.max_drift_ppm or settings.reconstruction.max_drift_ppm,
-        )
+        if args.wiring == "out":
+            code = settings.core.sync_out.code()
+            line = settings.core.sync_out.line
+            fit = fit_sync_out(
+                samples.seq,
+                samples.board_ticks,
+                ok,
+                code,
+                tags_ms,
+                samples.t_mono_ns,
+                write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
+                max_drift_ppm=max_drift,
+            )
+            half_width_us = 0.0
+        else:
+            code, line = None, settings.core.sync_in.line
+            if args.write_latency_us:
+                raise CliError("--write-latency-us is for the out wiring (no write in sync in)", code=2)
+            check_line(samples.sync_in.get("line", []), line)
+            fit, et = fit_sync_in(
+                samples.seq, samples.board_ticks, ok, samples.t_mono_ns, samples.sync_in, tags_ms,
+                max_drift_ppm=max_drift,
+            )  # fmt: skip
+            half_width_us = float(np.median(et.half_width_ticks)) / FPGA_CLOCK_HZ * 1e6
+            extra = {"sync_in_rising_edges": et.edges, "sync_in_edges_unusable": et.unusable,
+                     "sync_in_edges_lost": et.lost}  # fmt: skip
     except SyncError as e:
         raise CliError(f"no mapping written: {e}", code=3) from None
     m = to_mapping(
@@ -82,7 +112,9 @@ def _run(args: argparse.Namespace) -> int:
         recording_created_t_ns=int(samples.header.get("created_t_ns", 0)),
         code=code,
         tags_file=str(args.tags),
-        line=settings.core.sync_out.line,
+        line=line,
+        wiring=args.wiring,
+        edge_half_width_us=half_width_us,
     )
     write_mapping(m, out)
     report = {
@@ -91,6 +123,7 @@ def _run(args: argparse.Namespace) -> int:
         "stretches": len(fit.segments),
         "stretches_without_tags": fit.segments_without_offset,
         "samples_without_scanner_time": fit.samples_without_offset,
+        **extra,
         "recording_read": rep.as_dict(),
     }
     report.pop("segments")
