@@ -148,19 +148,21 @@ def _segment_fit(x, y, seg, floor_s: float):
     return a, b, ref, keep
 
 
-def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_sd_s: float):
+def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_var_s2):
     """y = a[seg] + b (x - ref) like :func:`_segment_fit`, but neighbouring stretches' offsets are tied: in the
-    step-corrected board time ``x`` they differ only by the error of the step estimates, ``step_sd_s`` per break
-    (segment ids count the breaks). Weighted least squares, pairs ``pair_sd_s``; the tridiagonal system in the
-    offsets is solved with the drift eliminated (two banded solves). For edges whose times are quantised to the
-    read grid (sync in), a short stretch's own edges see the same quantisation phase; the ties average it over
-    the neighbours. Robust (4 sigma) -> (a dict, b, ref, keep)."""
+    step-corrected board time ``x`` they differ only by the error of the step estimates (``step_var_s2[k]``: the
+    variance of the step at the start of stretch ``k``). Weighted least squares, pairs ``pair_sd_s``; the
+    tridiagonal system in the offsets is solved with the drift eliminated (two banded solves). For edges whose
+    times are quantised to the read grid (sync in), a short stretch's own edges all see about the same
+    quantisation phase (and, within it, the read grid's slope instead of the drift); the ties average that over
+    the neighbours. Robust (pairs beyond 4 sigma dropped) -> (a dict, b, ref, keep)."""
     from scipy.linalg import solve_banded
 
     ref = float(x.mean())
     y0 = float(y.mean())
     keep = np.ones(len(x), bool)
     wq = 1.0 / pair_sd_s**2
+    cum = np.cumsum(np.asarray(step_var_s2, dtype=np.float64))
     a, b = {}, 1.0
     for _ in range(6):
         xs, ys, ss = x[keep], y[keep] - y0, seg[keep]
@@ -169,7 +171,8 @@ def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_sd_s:
         n = np.bincount(inv).astype(np.float64)
         sdx = np.bincount(inv, dx)
         sy = np.bincount(inv, ys)
-        wh = 1.0 / (step_sd_s**2 * np.maximum(np.diff(uniq), 1))  # ties between consecutive stretches
+        # ties between consecutive stretches with pairs: the steps' variances between them add up
+        wh = 1.0 / np.maximum(cum[uniq[1:]] - cum[uniq[:-1]], 1e-12)
         diag = wq * n
         diag[:-1] += wh
         diag[1:] += wh
@@ -223,14 +226,14 @@ def match_edges(
     coarse_window_s: float | None = None,
     edge_segments=None,
     pair_sd_s: float | None = None,
-    step_sd_s: float | None = None,
+    step_var_s2=None,
 ) -> MatchResult:
     """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
     code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
     between edges, at most 5 ms). ``edge_segments``: each edge's stretch of unbroken board time (sync/edges.py):
-    then one offset per stretch under the common drift; with ``pair_sd_s`` and ``step_sd_s`` (how well an edge's
-    board time and a break's step are known) neighbouring stretches' offsets are tied (:func:`_chained_segment_fit`),
-    which sync in needs: its edge times are quantised to the reads."""
+    then one offset per stretch under the common drift; with ``pair_sd_s`` and ``step_var_s2`` (how well an edge's
+    board time and each stretch's step are known) neighbouring stretches' offsets are tied
+    (:func:`_chained_segment_fit`), which sync in needs: its edge times are quantised to the reads."""
     edges = np.asarray(edges_s, dtype=np.float64)
     order = np.argsort(edges, kind="stable")
     edges = edges[order]
@@ -294,8 +297,8 @@ def match_edges(
     a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
     seg_off = None
     if segs is not None:  # board time steps at each segment: one offset per segment
-        if pair_sd_s is not None and step_sd_s is not None:
-            seg_off, b, ref, keep = _chained_segment_fit(edges[ej], tags[ti], segs[ej], floor_s, pair_sd_s, step_sd_s)
+        if pair_sd_s is not None and step_var_s2 is not None:
+            seg_off, b, ref, keep = _chained_segment_fit(edges[ej], tags[ti], segs[ej], floor_s, pair_sd_s, step_var_s2)
         else:
             seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
         # the offset reported: that of the segment with the most pairs

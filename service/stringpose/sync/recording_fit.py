@@ -88,21 +88,51 @@ def fit_sync_in(
     # their shortest gap says nothing about the code's)
     gaps = np.diff(scanner_ms)
     tol_s = min(5e-3, float(gaps.min()) / 4e3) if len(gaps) and gaps.min() > 0 else None
-    # an edge's time is known to +- half its read interval (uniform); a break's step to the host clock's jitter
-    pair_sd_s = max(float(np.median(et.half_width_ticks)) / BOARD_TICKS_PER_S / np.sqrt(3), 1e-6)
-    ties = (pair_sd_s, _step_sd_s(seq, bt, ok, mono))
-    return _fit_edges(seq, bt, ok, mono, et.ticks, et.sample_index, scanner_ms, max_drift_ppm, tol_s, ties), et
+    # an edge's time is known to +- half its read interval (uniform): edges whose interval is wider than 1.5 reads
+    # (ticks the pacer skipped) are left out, the rest weigh alike
+    hw_med = float(np.median(et.half_width_ticks))
+    narrow = et.half_width_ticks <= 1.5 * hw_med
+    et = EdgeTimes(et.ticks[narrow], et.sample_index[narrow], et.half_width_ticks[narrow], et.edges,
+                   et.unusable + int((~narrow).sum()), et.lost)  # fmt: skip
+    pair_sd_s = max(hw_med / BOARD_TICKS_PER_S / np.sqrt(3), 1e-6)
+    return _fit_edges(seq, bt, ok, mono, et.ticks, et.sample_index, scanner_ms, max_drift_ppm, tol_s, pair_sd_s), et
 
 
-def _step_sd_s(seq, bt, ok, mono) -> float:
-    """How well the host clock measures a break's step: the spread of (host - board) time between consecutive
-    good samples (the reply's way and the loop's jitter at both ends), robust; at least 1 us."""
-    pair = ok[1:] & ok[:-1] & (seq[1:] == seq[:-1] + 1)
-    if pair.sum() < 10:
-        return 1e-3
-    d = (mono[1:] - mono[:-1]) * 1e-9 - (bt[1:] - bt[:-1]) / BOARD_TICKS_PER_S
-    d = d[pair]
-    return max(1.4826 * float(np.median(np.abs(d - np.median(d)))), 1e-6)
+def _low(v):
+    """The host-minus-board time of a few samples, taken where the replies were least delayed: a reply is only
+    ever handled late (a loaded host), never early, so the low end is the board's clock; the second lowest of
+    more than three (one freak early stamp does not set it)."""
+    if len(v) <= 3:
+        return float(v.min())
+    return float(np.partition(v, 1)[1])
+
+
+def _break_steps(bt, mono, seg, good, starts, prevs, n_side: int = 25):
+    """The board time lost at each break (ticks, and its variance): host time across it minus board time across
+    it, with the host-minus-board time on each side the median over up to ``n_side`` good samples of that
+    stretch (one late reply on a loaded host then does not make the step), its variance from their spread."""
+    h = mono[good] * (1e-9 * BOARD_TICKS_PER_S) - bt[good]  # host minus board, ticks, per good sample
+    sg = seg[good]
+    # one sample's jitter, robustly (consecutive good samples of one stretch): the floor of each side's spread
+    same = sg[1:] == sg[:-1]
+    dh = np.diff(h)[same]
+    jit = 1.4826 * float(np.median(np.abs(dh - np.median(dh)))) / np.sqrt(2) if len(dh) >= 10 else 50.0
+    jit = max(jit, 1.0)
+    ps = np.searchsorted(good, starts)
+    pp = np.searchsorted(good, prevs)
+    step = np.zeros(len(starts))
+    var = np.zeros(len(starts))
+    for j in range(len(starts)):
+        a = h[ps[j] : ps[j] + n_side]
+        a = a[sg[ps[j] : ps[j] + n_side] == sg[ps[j]]]
+        lo = max(0, pp[j] - n_side + 1)
+        b = h[lo : pp[j] + 1]
+        b = b[sg[lo : pp[j] + 1] == sg[pp[j]]]
+        k = min(len(a), len(b))
+        a, b = a[:k], b[len(b) - k :]  # as many on each side, the nearest to the break
+        step[j] = max(float(_low(a) - _low(b)), 0.0)
+        var[j] = 2 * jit * jit / k
+    return step, var
 
 
 def _sorted_samples(seq, board_ticks, ok, t_mono_ns):
@@ -134,12 +164,16 @@ def _fit_edges(
     brk = np.zeros(len(seq), bool)
     brk[good[1:]] = seg[good[1:]] != seg[good[:-1]]
     step = np.zeros(len(seq))
+    step_var = np.zeros(len(seq))
     starts = np.nonzero(brk)[0]
     prevs = good[np.searchsorted(good, starts) - 1]
-    step[starts] = np.maximum((mono[starts] - mono[prevs]) * 1e-9 * BOARD_TICKS_PER_S - (bt[starts] - bt[prevs]), 0.0)
+    step[starts], step_var[starts] = _break_steps(bt, mono, seg, good, starts, prevs)
     lost = brk & (step >= 0.5 * period)
     step[~lost] = 0.0
     new_seg = np.cumsum(lost & ok)
+    # the variance of the step at the start of each (new) stretch, in s^2 (stretch 0: none)
+    seg_step_var = np.zeros(int(new_seg[-1]) + 1 if len(new_seg) else 1)
+    seg_step_var[new_seg[lost & ok]] = step_var[lost & ok] / BOARD_TICKS_PER_S**2
     seg = np.where(ok, new_seg, -1)
     edge_seg = seg[edge_idx]
     deficit = np.cumsum(step)  # per sample: board ticks lost before it
@@ -150,8 +184,8 @@ def _fit_edges(
         max_drift_ppm=max_drift_ppm,
         edge_segments=edge_seg,
         tol_s=tol_s,
-        pair_sd_s=None if ties is None else ties[0],
-        step_sd_s=None if ties is None else ties[1],
+        pair_sd_s=None if ties is None else ties,
+        step_var_s2=None if ties is None else seg_step_var,
     )
     ref_ticks = round(r.ref_board_s * BOARD_TICKS_PER_S)
     offsets = r.segment_offsets_s or {}
