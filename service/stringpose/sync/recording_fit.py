@@ -107,17 +107,31 @@ def _low(v):
     return float(np.partition(v, 1)[1])
 
 
-def _break_steps(bt, mono, seg, good, starts, prevs, n_side: int = 25):
+def _pooled_slope(x, y, groups) -> float:
+    """The slope of y on x within groups (each group its own intercept), least squares; 0 without spread."""
+    _, inv = np.unique(groups, return_inverse=True)
+    cnt = np.bincount(inv).astype(np.float64)
+    dx = x - (np.bincount(inv, x) / cnt)[inv]
+    dy = y - (np.bincount(inv, y) / cnt)[inv]
+    sxx = float((dx * dx).sum())
+    return float((dx * dy).sum()) / sxx if sxx > 0 else 0.0
+
+
+def _break_steps(seq, bt, mono, seg, good, starts, prevs, n_side: int = 25, n_local: int = 200):
     """The board time lost at each break (ticks, and its variance): host time across it minus board time across
-    it, with the host-minus-board time on each side the median over up to ``n_side`` good samples of that
-    stretch (one late reply on a loaded host then does not make the step), its variance from their spread."""
-    h = mono[good] * (1e-9 * BOARD_TICKS_PER_S) - bt[good]  # host minus board, ticks, per good sample
+    it. The host-minus-board time (detrended by the host's rate against the board's, fitted within the
+    stretches) is flat within a stretch but for the replies handled late (a loaded host: only ever later, never
+    earlier), so each side's low end is taken: as many good samples of its stretch on each side (up to
+    ``n_side``, the nearest to the break), the second lowest of more than three. Variance: twice the local
+    jitter over that count, the jitter the robust spread of consecutive samples' differences among the
+    ``n_local`` good samples around the break (a break in a burst of load is measured worse, and says so)."""
     sg = seg[good]
-    # one sample's jitter, robustly (consecutive good samples of one stretch): the floor of each side's spread
+    x = bt[good].astype(np.float64)
+    h = mono[good] * (1e-9 * BOARD_TICKS_PER_S) - x
+    h = h - _pooled_slope(x, h, sg) * x
     same = sg[1:] == sg[:-1]
-    dh = np.diff(h)[same]
-    jit = 1.4826 * float(np.median(np.abs(dh - np.median(dh)))) / np.sqrt(2) if len(dh) >= 10 else 50.0
-    jit = max(jit, 1.0)
+    dh = np.where(same, np.abs(np.diff(h)), np.nan)  # |difference| to the next good sample of its stretch
+    glob = float(np.nanmedian(dh)) if np.isfinite(dh).sum() >= 10 else 50.0 / 1.4826 * np.sqrt(2)
     ps = np.searchsorted(good, starts)
     pp = np.searchsorted(good, prevs)
     step = np.zeros(len(starts))
@@ -131,6 +145,10 @@ def _break_steps(bt, mono, seg, good, starts, prevs, n_side: int = 25):
         k = min(len(a), len(b))
         a, b = a[:k], b[len(b) - k :]  # as many on each side, the nearest to the break
         step[j] = max(float(_low(a) - _low(b)), 0.0)
+        w = dh[max(0, ps[j] - n_local // 2) : ps[j] + n_local // 2]
+        w = w[np.isfinite(w)]
+        med = float(np.median(w)) if len(w) >= 10 else glob
+        jit = max(1.4826 * med / np.sqrt(2), 1.0)  # (the median |difference| of two samples: ~0.95 sd sqrt 2)
         var[j] = 2 * jit * jit / k
     return step, var
 
@@ -167,7 +185,7 @@ def _fit_edges(
     step_var = np.zeros(len(seq))
     starts = np.nonzero(brk)[0]
     prevs = good[np.searchsorted(good, starts) - 1]
-    step[starts], step_var[starts] = _break_steps(bt, mono, seg, good, starts, prevs)
+    step[starts], step_var[starts] = _break_steps(seq, bt, mono, seg, good, starts, prevs)
     lost = brk & (step >= 0.5 * period)
     step[~lost] = 0.0
     new_seg = np.cumsum(lost & ok)
