@@ -112,6 +112,39 @@ def _pairs(edges: np.ndarray, tags: np.ndarray, a: float, b: float, ref: float, 
     return ti, ej
 
 
+def _track_pairs(edges, tags, offset_s: float, centre_s: float, tol_s: float, n_recent: int = 15):
+    """Pairs (tag index, edge index) found by walking the edges in time from ``centre_s`` (the coarse match)
+    both ways, each edge paired with the nearest tag within ``tol_s`` of edge + the local offset, the local offset
+    the median of the last ``n_recent`` pairs' (tag - edge): it follows a slow wander of the edges' corrected
+    board time (a step of board time at a break measured a little wrong, many times over on a loaded host)
+    which one straight line would not. An edge pairs once; a tag claimed twice keeps the closer edge."""
+    i0 = int(np.clip(np.searchsorted(edges, centre_s), 0, len(edges) - 1))
+    got: dict[int, tuple[int, float]] = {}  # tag -> (edge, |residual|)
+    for order in (range(i0, len(edges)), range(i0 - 1, -1, -1)):
+        recent: list[float] = []
+        off = offset_s
+        for i in order:
+            p = edges[i] + off
+            j = int(np.searchsorted(tags, p))
+            best, dist = -1, tol_s
+            for k in (j - 1, j):
+                if 0 <= k < len(tags) and abs(tags[k] - p) <= dist:
+                    best, dist = k, abs(tags[k] - p)
+            if best < 0:
+                continue
+            if best in got and got[best][1] <= dist:
+                continue
+            got[best] = (i, dist)
+            recent.append(tags[best] - edges[i])
+            if len(recent) > n_recent:
+                recent.pop(0)
+            if len(recent) >= 3:
+                off = float(np.median(recent))
+    ti = np.array(sorted(got), dtype=np.int64)
+    ej = np.array([got[k][0] for k in ti.tolist()], dtype=np.int64)
+    return ti, ej
+
+
 def _fit(x: np.ndarray, y: np.ndarray, fix_scale: bool) -> tuple[float, float, float]:
     """Least squares y = a + b (x - ref), ref = mean(x) -> (a, b, ref)."""
     ref = float(x.mean())
@@ -281,20 +314,26 @@ def match_edges(
             "periodic signal cannot be matched without a coarse offset; use the pseudo-random code"
         )
     b, ref = 1.0, 0.0
-    t_c = a + float(edges_w.mean())  # the scanner time the growing window is centred on
-    span = coarse_window_s
     floor_s = min(tol_s, 200e-6)
-    while True:
-        sel = tags[np.abs(tags - t_c) <= span]
-        ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
+    if pair_sd_s is not None and step_var_s2 is not None:  # tied stretches: pairs found by tracking
+        ti, ej = _track_pairs(edges, tags, a, float(edges_w.mean()), tol_s)
         if len(ti) < 3:
-            raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
-        a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
-        if span >= max(t_c - tags[0], tags[-1] - t_c):
-            break
-        span *= 2
-    ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
-    a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
+            raise SyncError("the match was lost right after the coarse match")
+        keep = np.ones(len(ti), bool)
+    else:
+        t_c = a + float(edges_w.mean())  # the scanner time the growing window is centred on
+        span = coarse_window_s
+        while True:
+            sel = tags[np.abs(tags - t_c) <= span]
+            ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
+            if len(ti) < 3:
+                raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
+            a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
+            if span >= max(t_c - tags[0], tags[-1] - t_c):
+                break
+            span *= 2
+        ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
+        a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
     seg_off = None
     if segs is not None:  # board time steps at each segment: one offset per segment
         if pair_sd_s is not None and step_var_s2 is not None:
