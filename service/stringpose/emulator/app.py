@@ -29,6 +29,7 @@ import numpy as np
 from ..config import Settings, load_geometry
 from ..rig.errors import error_profile
 from ..rig.model import RigModel
+from .arrival import ArrivalStamps
 from .board import DqlaBoard
 from .faults import KINDS as REPLY_FAULTS
 from .faults import ReplyFaults
@@ -80,9 +81,12 @@ class BoardEndpoint(asyncio.DatagramProtocol):
         self.clock_ns = emu.clock_ns if clock_ns is None else clock_ns
         self.transport: asyncio.DatagramTransport | None = None
         self.stats = UdpStats()
+        self.arrivals = ArrivalStamps(None)  # the kernel's receive stamps, once the socket is there
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
         self.transport = transport
+        extra = getattr(transport, "get_extra_info", None)
+        self.arrivals = ArrivalStamps(_raw(extra("socket")) if extra is not None else None)
 
     def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
         t = self.clock_ns()
@@ -97,7 +101,8 @@ class BoardEndpoint(asyncio.DatagramProtocol):
             if t < emu.down_until_ns:
                 st.down += 1
                 return
-            reply = emu.board.respond(data, t, t)
+            # the board acts on a datagram as it arrives (an output write's edge: emulator/arrival.py)
+            reply = emu.board.respond(data, t, self.arrivals.arrival_ns(t))
             if reply is None:
                 return
             st.replies += 1
@@ -125,6 +130,11 @@ class BoardEndpoint(asyncio.DatagramProtocol):
         # e.g. ICMP port unreachable after a client went away: count, carry on
         self.stats.socket_errors += 1
         self.stats.last_error = f"{type(exc).__name__}: {exc}"
+
+
+def _raw(sock):
+    """The socket object asyncio's transport exposes (a TransportSocket: its fileno), or None."""
+    return sock if sock is not None and hasattr(sock, "fileno") else None
 
 
 def _num(payload: dict, key: str, default: float | None, lo: float, hi: float, what: str) -> float | None:
@@ -423,7 +433,9 @@ class Emulator:
             "robot": self.robot.describe(ts),
             "motion": self.twin.motion.describe(),
             "faults": self.faults_state(),
-            "udp": {} if ep is None else {k: v for k, v in vars(ep.stats).items() if k != "extra"},
+            "udp": {} if ep is None else {**{k: v for k, v in vars(ep.stats).items() if k != "extra"},
+                                          "handling_delay_max_us": ep.arrivals.max_delay_ns / 1e3,
+                                          "handled_late_over_1ms": ep.arrivals.late},
             "tick": {} if tk is None else {"kind": tk.kind, "ticks": tk.ticks, "missed": tk.missed,
                                            "cost_us_max": self.tick_cost_ns_max / 1e3,
                                            "cost_us_mean": self.tick_cost_ns_sum / max(tk.ticks, 1) / 1e3},

@@ -307,7 +307,9 @@ class DqlaBoard:
             return R.LATCH_EXTENSION_ID if ch == 1 and self.has_index_latch else 0
         return 0
 
-    def write_quadlet(self, address: int, value: int, t_ns: int) -> None:
+    def write_quadlet(self, address: int, value: int, t_ns: int, t_arrival_ns: int | None = None) -> None:
+        """A quadlet write handled at ``t_ns``; an output write (address 6) takes effect at ``t_arrival_ns``, when
+        the datagram arrived (the board sets its pins on arrival: emulator/arrival.py), if given."""
         a = address & 0xFFFF
         if a & 0xFF00:
             return
@@ -317,7 +319,7 @@ class DqlaBoard:
                 self.ip_addr = value & 0xFFFFFFFF
                 self._count("ip_writes")
             elif off == R.REG_DOUT:
-                self.dio.write(value, t_ns)
+                self.dio.write(value, t_ns if t_arrival_ns is None else min(t_arrival_ns, t_ns))
                 self._count("dout_writes")
             return
         if ch > N_CHANNELS or off != R.OFF_ENC_LOAD:
@@ -385,7 +387,7 @@ class DqlaBoard:
                                           self.stats.get("malformed", 0))))
         if tc == codec.TCODE_QWRITE:
             self._count("quadlet_writes")
-            self.write_quadlet(req.address, req.value or 0, t_ns)
+            self.write_quadlet(req.address, req.value or 0, t_ns, t_arrival_ns)
             return None
         self._count("block_writes")  # accepted and ignored (real-time motor block etc.)
         return None
