@@ -83,6 +83,7 @@ class Keys:
         self.alive = f"{root}/alive"
         self.config = f"{root}/config"
         self.sync_in = f"{root}/sync/in"  # edges of the sync-in line (core.sync_in): SyncInEdge, one per edge
+        self.sync_out = f"{root}/sync/out"  # the sync-out writes (core.sync_out): SyncOutWrite, one per edge
         # commands answered by the core (queryables; reply is a msgpack map {"ok": bool, ...})
         self.cmd = f"{root}/cmd"
         self.cmd_activate_calibration = f"{root}/cmd/activate_calibration"
@@ -263,6 +264,49 @@ def decode_sync_in_edge(payload: bytes | bytearray | memoryview) -> SyncInEdge:
     if e.n < 1 or e.board_ticks <= 0 or not 0 <= e.prev_board_ticks < e.board_ticks or not 0 <= e.line <= 3:
         raise DecodeError(f"sync-in edge: implausible values {e}")
     return e
+
+
+@dataclass(slots=True)
+class SyncOutWrite:
+    """A write of the sync-out code to the board output (``stringpose/<rig>/sync/out``, docs/reconstruction.md):
+    sent ``delay_ns`` (the core's clock) after the request of the block read of sample ``seq`` (its
+    ``board_ticks``): the edge reaches the board about that long after the board latched that block (the way
+    to the board is in both). ``n`` counts the writes since the core started (a gap: a record lost on the way,
+    or a write after a retried read, which has none)."""
+
+    n: int
+    seq: int
+    board_ticks: int
+    delay_ns: int
+    level: bool  # the output's new level (True: rising edge)
+    line: int  # the digital output (0..3)
+    v: int = WIRE_VERSION
+
+
+SYNC_OUT_FIELDS = ("v", "n", "seq", "board_ticks", "delay_ns", "level", "line")
+
+
+def encode_sync_out_write(w: SyncOutWrite) -> bytes:
+    return msgpack.packb({k: getattr(w, k) for k in SYNC_OUT_FIELDS}, use_bin_type=True)
+
+
+def decode_sync_out_write(payload: bytes | bytearray | memoryview) -> SyncOutWrite:
+    """msgpack bytes -> SyncOutWrite; DecodeError for anything else."""
+    m = _unpack_map(payload, "sync-out write")
+    try:
+        w = SyncOutWrite(
+            n=int(m["n"]),
+            seq=int(m["seq"]),
+            board_ticks=int(m["board_ticks"]),
+            delay_ns=int(m["delay_ns"]),
+            level=bool(m["level"]),
+            line=int(m["line"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DecodeError(f"sync-out write: missing or malformed field ({exc!r})") from None
+    if w.n < 1 or w.board_ticks <= 0 or w.delay_ns < 0 or not 0 <= w.line <= 3:
+        raise DecodeError(f"sync-out write: implausible values {w}")
+    return w
 
 
 @dataclass(slots=True)

@@ -27,9 +27,10 @@ from the core's pose history (see ``recovery.py``) and written as an R frame, so
 seq once (S or R); ticks the core never published are counted as ``skipped``; what could not be recovered is
 ``lost``, in L frames and the trailer. :meth:`Recording.summary` counts gaps over the seqs of S and R frames.
 
-Sync in. The recorder also subscribes to ``stringpose/<rig>/sync/in`` (the edges of the scanner's TTL on a board
-input, when the core watches one) and writes each as an E frame; a few a second, kept in their own list so the
-pose queue never holds them up.
+Sync. The recorder also subscribes to ``stringpose/<rig>/sync/in`` (the edges of the scanner's TTL on a board
+input, when the core watches one) and ``stringpose/<rig>/sync/out`` (the core's writes of the sync code), and
+writes each as an E or W frame; a few dozen a second, kept in their own list so the pose queue never holds them
+up.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ from .recording_format import (
     T_DROPS,
     T_LOST,
     T_SYNC_IN,
+    T_SYNC_OUT,
     T_TRAILER,
     RecordingError,
     RecordingWriter,
@@ -118,6 +120,7 @@ class Recorder:
         self._own_session = False
         self._sub = None
         self._edge_sub = None
+        self._write_sub = None
         if subscribe:
             self._subscribe(session, mode, connect, listen, config_file, open_timeout_s, recover, recovery_timeout_s)
 
@@ -138,8 +141,8 @@ class Recorder:
         self._recovery: Recovery | None = None
         self._lost_events: list[Lost] = []
         self._duplicates = 0
-        self._edges: list[tuple[int, int, bytes]] = []  # sync-in edges waiting for the writer (under _lock)
-        self._edges_written = 0
+        self._edges: list[tuple[bytes, int, int, bytes]] = []  # sync frames waiting for the writer (under _lock)
+        self._edges_written = {T_SYNC_IN: 0, T_SYNC_OUT: 0}
 
     def _subscribe(
         self,
@@ -163,6 +166,7 @@ class Recorder:
                                           timeout_s=recovery_timeout_s)  # fmt: skip
             self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
             self._edge_sub = session.declare_subscriber(self.keys.sync_in, self._on_sync_in)
+            self._write_sub = session.declare_subscriber(self.keys.sync_out, self._on_sync_out)
         except Exception:
             self.close(reason="could not subscribe")
             raise
@@ -196,9 +200,15 @@ class Recorder:
     def _on_sync_in(self, zsample: Any) -> None:
         self.feed_sync_in(zsample.payload.to_bytes())
 
-    def feed_sync_in(self, payload: bytes, rx_t_ns: int | None = None, rx_mono_ns: int | None = None) -> bool:
-        """Queue one sync-in edge payload (as received) for an E frame; False once the recorder is closing."""
-        item = (time.time_ns() if rx_t_ns is None else rx_t_ns,
+    def _on_sync_out(self, zsample: Any) -> None:
+        self.feed_sync_in(zsample.payload.to_bytes(), kind=T_SYNC_OUT)
+
+    def feed_sync_in(
+        self, payload: bytes, rx_t_ns: int | None = None, rx_mono_ns: int | None = None, kind: bytes = T_SYNC_IN
+    ) -> bool:
+        """Queue one sync payload (as received: a sync-in edge, or with ``kind`` T_SYNC_OUT a sync-out write) for
+        its frame; False once the recorder is closing."""
+        item = (kind, time.time_ns() if rx_t_ns is None else rx_t_ns,
                 time.monotonic_ns() if rx_mono_ns is None else rx_mono_ns, bytes(payload))  # fmt: skip
         with self._lock:
             if self._closing:
@@ -209,9 +219,9 @@ class Recorder:
     def _write_edges(self) -> None:
         with self._lock:
             edges, self._edges = self._edges, []
-        for item in edges:
-            self._writer.write_frame(T_SYNC_IN, msgpack.packb(list(item), use_bin_type=True))
-            self._edges_written += 1
+        for kind, *body in edges:
+            self._writer.write_frame(kind, msgpack.packb(body, use_bin_type=True))
+            self._edges_written[kind] += 1
 
     def _on_recovered(self, payload: bytes, sample: PoseSample) -> None:  # recovery thread
         self.feed(payload, recovered=True)
@@ -322,14 +332,15 @@ class Recorder:
                 "error": self._error,
                 "bytes": self._writer.bytes,
                 "path": str(self.path),
-                "sync_in_edges": self._edges_written,
+                "sync_in_edges": self._edges_written[T_SYNC_IN],
+                "sync_out_writes": self._edges_written[T_SYNC_OUT],
             }
 
     def close(self, reason: str = "closed") -> dict[str, Any]:
         """Stop subscribing, write what is queued, the trailer, fsync; returns the final stats (idempotent)."""
         if self._closed:
             return dict(self._summary or self.stats)
-        for sub in (self._sub, self._edge_sub):
+        for sub in (self._sub, self._edge_sub, self._write_sub):
             if sub is not None:
                 with contextlib.suppress(Exception):
                     sub.undeclare()

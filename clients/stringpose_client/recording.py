@@ -23,7 +23,15 @@ from typing import Any
 
 import msgpack
 
-from .messages import DecodeError, PoseSample, SyncInEdge, decode_pose, decode_sync_in_edge
+from .messages import (
+    DecodeError,
+    PoseSample,
+    SyncInEdge,
+    SyncOutWrite,
+    decode_pose,
+    decode_sync_in_edge,
+    decode_sync_out_write,
+)
 from .recording_format import (
     FORMAT,
     FORMAT_VERSION,
@@ -34,6 +42,7 @@ from .recording_format import (
     T_RECOVERED,
     T_SAMPLE,
     T_SYNC_IN,
+    T_SYNC_OUT,
     T_TRAILER,
     FrameReader,
     RecordingError,
@@ -73,6 +82,7 @@ class Recording:
         self.drops: list[dict[str, Any]] = []  # the D frames
         self.lost: list[dict[str, Any]] = []  # the L frames (samples lost upstream, not recovered)
         self.sync_in_edges: list[SyncInEdge] = []  # the E frames (sync-in edges), in file order
+        self.sync_out_writes: list[SyncOutWrite] = []  # the W frames (sync-out writes), in file order
         self.truncated_bytes = 0
         self.decode_errors = 0
         with open(self.path, "rb") as f:
@@ -96,6 +106,7 @@ class Recording:
         self.drops = []
         self.lost = []
         self.sync_in_edges = []
+        self.sync_out_writes = []
         self.decode_errors = 0
         self.truncated_bytes = 0
         self.trailer = None
@@ -115,9 +126,13 @@ class Recording:
                     yield RecordedSample(int(rx_t), int(rx_mono), s, kind == T_RECOVERED)
                 elif kind == T_LOST:
                     self.lost.append(msgpack.unpackb(body, raw=False))
-                elif kind == T_SYNC_IN:
+                elif kind in (T_SYNC_IN, T_SYNC_OUT):
                     try:
-                        self.sync_in_edges.append(decode_sync_in_edge(msgpack.unpackb(body, raw=False)[2]))
+                        payload = msgpack.unpackb(body, raw=False)[2]
+                        if kind == T_SYNC_IN:
+                            self.sync_in_edges.append(decode_sync_in_edge(payload))
+                        else:
+                            self.sync_out_writes.append(decode_sync_out_write(payload))
                     except (DecodeError, ValueError, TypeError, IndexError, msgpack.ExtraData):
                         self.decode_errors += 1
                 elif kind == T_DROPS:

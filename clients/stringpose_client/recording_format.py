@@ -16,8 +16,9 @@ reads it back. Big-endian, append-only so that a crash loses at most the frame b
     type L  samples lost upstream that could not be recovered: {first_seq, last_seq, count, reason, t_ns}
     type E  a sync-in edge: [rx_t_ns, rx_mono_ns, payload] -- payload the SyncInEdge as it came off the wire
             (``stringpose/<rig>/sync/in``, messages.py); readers that do not know E skip it
+    type W  a sync-out write: [rx_t_ns, rx_mono_ns, payload] -- the SyncOutWrite (``stringpose/<rig>/sync/out``)
     type T  trailer (last frame, on a clean close): {received, written, dropped, queue_size, closed_t_ns, reason,
-            recovered, lost, skipped, duplicates, sync_in_edges}
+            recovered, lost, skipped, duplicates, sync_in_edges, sync_out_writes}
 
 A torn last frame (short, or failing its CRC at the very end of the file) is what a crash leaves: the frame reader
 ends there and reports its size; a bad frame anywhere else is damage, :class:`RecordingError` with its byte offset.
@@ -46,6 +47,7 @@ MAX_FRAME_BYTES = 16 * 1024 * 1024
 T_HEADER, T_SAMPLE, T_DROPS, T_TRAILER = b"H", b"S", b"D", b"T"
 T_RECOVERED, T_LOST = b"R", b"L"
 T_SYNC_IN = b"E"
+T_SYNC_OUT = b"W"
 
 
 class RecordingError(ValueError):
@@ -87,6 +89,7 @@ def trailer_map(stats: dict[str, Any], queue_size: int, reason: str) -> dict[str
         "skipped": stats["skipped"],
         "duplicates": stats["duplicates"],
         "sync_in_edges": stats.get("sync_in_edges", 0),
+        "sync_out_writes": stats.get("sync_out_writes", 0),
     }
 
 

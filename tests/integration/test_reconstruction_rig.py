@@ -1,7 +1,8 @@
 """Issue 17 on the emulated rig: the core drives the sync code on a board output, the emulated scanner (its own
 clock: offset, 100 ppm drift, 2 % tag loss) records gating tags; 60 s are recorded, then `stringpose sync` and
 `stringpose export` to every format. The exported times are checked against the scanner's clock with tags held
-out of the fit: each held-out tag against the exported time of the sample whose tick wrote its edge."""
+out of the fit: each held-out tag against the mapped board time of its edge (the recorded write: its read's
+board time plus the measured delay)."""
 
 from __future__ import annotations
 
@@ -10,16 +11,19 @@ import csv
 import json
 import subprocess
 
+import msgpack
 import numpy as np
 import petsird
 import pytest
 import yaml
 
 from stringpose.emulator.scanner import write_tags_csv
-from stringpose.sync.code import SyncCode
-from stringpose.sync.edges import sync_out_rising_ticks
+from stringpose.export.samples import read_samples
+from stringpose.sync.mapping import read_mapping
+from stringpose.sync.recording_fit import recorded_write_ticks
 from stringpose.sync.tags import read_tags_ms
-from stringpose_client.messages import Flags
+from stringpose_client.messages import Flags, encode_map
+from stringpose_client.session import open_session
 from stringpose_client.subscriber import PoseSubscriber
 from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
 from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
@@ -27,6 +31,18 @@ from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, s
 pytestmark = pytest.mark.integration
 
 RECORD_S = 60
+
+
+def _emulator_state(endpoint: str) -> dict:
+    s = open_session("client", [endpoint], [])
+    try:
+        for _ in range(50):
+            for r in s.get(f"stringpose/{RIG}/emulator/cmd/state", payload=encode_map({}), timeout=2.0):
+                if r.ok is not None:
+                    return msgpack.unpackb(r.ok.payload.to_bytes())
+    finally:
+        s.close()
+    raise AssertionError("the emulator did not answer its state query")
 
 
 def _run(args, timeout=300):
@@ -76,6 +92,9 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
             timeout=RECORD_S + 60,
         )
         assert r.returncode == 0, r.stdout + r.stderr
+        udp_state = _emulator_state(emu_ep)["udp"]
+    print(f"emulator: datagrams handled up to {udp_state['handling_delay_max_us']:.0f} us after arrival, "
+          f"{udp_state['handled_late_over_1ms']} over 1 ms")  # fmt: skip
     # hold every fourth tag out of the fit
     tags = read_tags_ms(tags_file)
     assert len(tags) > 0.5 * RECORD_S / 0.04  # ~25 rising edges a second, 2 % lost (fewer on a loaded host)
@@ -103,27 +122,26 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
         assert r.returncode == 0, r.stdout + r.stderr
         reports[fmt] = json.loads(r.stdout.split("\nstringpose export:")[0])
         assert reports[fmt]["clock"] == "scanner"
-    # the exported CSV times of the samples whose ticks wrote the edges, against the held-out tags
-    with open(outs["csv"], newline="") as f:
-        rows = list(csv.DictReader(f))
-    seq = np.array([int(x["seq"]) for x in rows])
-    bt = np.array([int(x["board_ticks"]) for x in rows])
-    flags = np.array([int(x["flags"]) for x in rows])
-    t_ms = np.array([float(x["time_ms"]) for x in rows])
-    ok = (flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
-    edges = sync_out_rising_ticks(seq, bt, ok, SyncCode())
-    at = np.searchsorted(bt, edges)
-    edge_ms = t_ms[at]
-    valid_edge = np.array([x["valid"] == "1" for x in rows])[at]
-    edge_ms = edge_ms[valid_edge]
-    # each held-out tag with the exported edge nearest to it (within 5 ms: a tag whose edge the replay left out
-    # -- next to a failed or missing sample -- or whose stretch has no scanner time has none)
+    # the held-out tags against the mapped board times of the edges: each recorded write's read plus its
+    # measured delay (what `stringpose sync` fitted on)
+    samples, rep = read_samples(rec)
+    assert rep.sync_out_writes > 0.5 * RECORD_S * 50, rep  # a record per write (~50 a second), all but retried
+    m = read_mapping(rec.with_name(rec.name + ".sync.json"), samples.header)
+    ok = (samples.flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
+    valid = samples.valid
+    edge_ticks, idx = recorded_write_ticks(samples.sync_out, samples.seq, samples.board_ticks, ok)
+    edge_ms = m.scanner_ms(edge_ticks, samples.seq[idx])
+    edge_ms = edge_ms[np.isfinite(edge_ms) & valid[idx]]
+    # each held-out tag with the edge nearest to it (within 5 ms: a tag whose write has no record -- after a
+    # retried or failed read -- or whose stretch has no scanner time has none)
     nearest = np.abs(np.subtract.outer(held, edge_ms)).min(axis=1)
     err_ms = nearest[nearest <= 5.0]
     assert len(err_ms) >= 50, (len(held), len(edge_ms))
     q = np.percentile(err_ms, [50, 90, 99, 100])
     print(f"held-out tags: {len(err_ms)}, |error| p50 {q[0]:.3f} p90 {q[1]:.3f} p99 {q[2]:.3f} max {q[3]:.3f} ms")
     assert np.median(err_ms) <= 0.5 and np.mean(err_ms <= 0.5) >= 0.9, q
+    with open(outs["csv"], newline="") as f:
+        t_ms = np.array([float(x["time_ms"]) for x in csv.DictReader(f)])
     # every format holds motion frames on the scanner's clock
     yrt_starts = [float(ln.split(",")[0]) for ln in outs["yrt-pet"].read_text().splitlines()]
     assert yrt_starts and min(yrt_starts) >= np.nanmin(t_ms) - 1e-3

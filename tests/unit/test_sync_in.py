@@ -16,10 +16,17 @@ from stringpose.sync.code import BOARD_TICKS_PER_S, SyncCode
 from stringpose.sync.match import SyncError
 from stringpose.sync.recording_fit import fit_sync_in, to_mapping
 from stringpose.sync.sync_in import EdgeDetector, check_line, rising_edge_times
-from stringpose_client.messages import DecodeError, SyncInEdge, decode_sync_in_edge, encode_sync_in_edge
+from stringpose_client.messages import (
+    DecodeError,
+    SyncInEdge,
+    SyncOutWrite,
+    decode_sync_in_edge,
+    encode_sync_in_edge,
+    encode_sync_out_write,
+)
 from stringpose_client.recorder import Recorder
 from stringpose_client.recording import Recording
-from stringpose_client.recording_format import T_SYNC_IN
+from stringpose_client.recording_format import T_SYNC_IN, T_SYNC_OUT
 from tests.support.recordings import write_recording
 
 
@@ -149,14 +156,18 @@ def test_the_recorder_stores_edges_and_both_readers_read_them(tmp_path):
     e = SyncInEdge(n=1, seq=10, board_ticks=500_000, prev_board_ticks=450_848, level=True, line=0)
     assert rec.feed_sync_in(encode_sync_in_edge(e))
     rec.feed_sync_in(b"\x01garbage")
+    w = SyncOutWrite(n=4, seq=11, board_ticks=549_152, delay_ns=61_000, level=False, line=1)
+    assert rec.feed_sync_in(encode_sync_out_write(w), kind=T_SYNC_OUT)
     st = rec.close()
-    assert st["sync_in_edges"] == 2
+    assert st["sync_in_edges"] == 2 and st["sync_out_writes"] == 1
     r = Recording(path)
     list(r)
     assert r.sync_in_edges == [e] and r.decode_errors == 1 and r.trailer["sync_in_edges"] == 2
+    assert r.sync_out_writes == [w] and r.trailer["sync_out_writes"] == 1
     samples, rep = read_samples(path)
     assert rep.damaged == [] and rep.sync_in_edges == 1 and rep.sync_in_decode_errors == 1
     assert samples.sync_in["board_ticks"].tolist() == [500_000] and samples.sync_in["level"].tolist() == [True]
+    assert rep.sync_out_writes == 1 and samples.sync_out["delay_ns"].tolist() == [61_000]
 
 
 def _edge_frames(sim):
@@ -209,3 +220,28 @@ def test_stringpose_sync_wiring_in_refuses_and_writes_nothing(recorded, tmp_path
     ttl = write_tags_csv(tmp_path / "ttl.csv", sim.scanner_edges_ms)
     assert cli(["sync", str(rec), "--wiring", "in", "--tags", str(ttl), "--config", str(wrong), "-o", str(out)]) == 3
     assert "line 1" in capsys.readouterr().err and not out.exists()
+
+
+def test_sync_out_late_writes_need_their_recorded_delay():
+    """A write the core sends late (held up between its read and its write on a loaded host) reaches the board
+    late: replaying the schedule dates it at the read; the recorded write (SyncOutWrite) carries the delay."""
+    from stringpose.emulator.scanner import simulate_sync_out
+    from stringpose.sync.recording_fit import fit_sync_out
+
+    model = ScannerModel(offset_s=-4.0, drift_ppm=100.0, tag_loss=0.02, seed=11)
+    code = SyncCode()
+    sim = simulate_sync_out(120, model, code, late_writes=0.15, late_ms=(0.6, 5.0), seed=12)
+    truth = model.scanner_s(sim.true_board_ticks / BOARD_TICKS_PER_S) * 1e3
+
+    def err_us(fit):
+        m = to_mapping(fit, recording="x", recording_created_t_ns=0, code=code)
+        est = m.scanner_ms(sim.board_ticks, sim.seq)
+        return np.abs(est - truth)[np.isfinite(est)] * 1e3
+
+    with_records = fit_sync_out(sim.seq, sim.board_ticks, sim.ok, code, sim.tags_ms, sim.t_mono_ns,
+                                writes=sim.writes)  # fmt: skip
+    recorded = err_us(with_records)
+    assert recorded.max() <= 100.0 and with_records.result.residual_max_us < 200.0
+    replayed = fit_sync_out(sim.seq, sim.board_ticks, sim.ok, code, sim.tags_ms, sim.t_mono_ns)
+    # the replay dates every edge at its read: the late ones show in its residuals and pull the map off
+    assert replayed.result.residual_max_us > 500.0 and err_us(replayed).max() > 2 * recorded.max()

@@ -153,6 +153,8 @@ class Core:
             self._put = zs.pose_pub.put  # bound once: every tick calls it
             if self.sync_in is not None:
                 self.sync_in.put = zs.declare_sync_in()
+            if self.sync_out is not None:
+                self.sync_out.put = zs.declare_sync_out()
             self._record = self.history.record if self.history is not None else None
             gc.collect()
             gc.freeze()
@@ -179,6 +181,9 @@ class Core:
                 t.cancel()
             await self.link.close()
             self.telemetry.write_stats()
+            if self.sync_out is not None or self.sync_in is not None:  # issue 17: what the sync lines did
+                log.info("sync: out %s, in %s", self.sync_out and self.sync_out.stats(),
+                         self.sync_in and self.sync_in.stats())
             zs.undeclare()
             with contextlib.suppress(Exception):
                 await self.board.close()
@@ -222,7 +227,8 @@ class Core:
             self._put(payload)
             t_put = time.monotonic_ns()
             if self.sync_out is not None:  # sync out (issue 17): the code's edge, if one is due, written now (after
-                await self.sync_out.after_block(block)  # the put: nothing comes between the reply and the put)
+                await self.sync_out.after_block(block, acq.last.seq, t_sent)  # the put: nothing comes between
+                # the reply and the put)
             if self.sync_in is not None:  # sync in (issue 17): an edge of the scanner's TTL in this block's DIGIN
                 self.sync_in.after_block(block, acq.last.seq)
             if self._record is not None:

@@ -106,6 +106,16 @@ class ZenohSide:
         self._declared.append(pub)
         return pub.put
 
+    def declare_sync_out(self):
+        """The sync-out writes' publisher (core/sync_out.py) -> its put; as declare_sync_in."""
+        import zenoh
+
+        pub = self.session.declare_publisher(
+            self.keys.sync_out, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._declared.append(pub)
+        return pub.put
+
     def undeclare(self) -> None:
         with contextlib.suppress(Exception):
             self.token.undeclare()

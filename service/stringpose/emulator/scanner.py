@@ -138,6 +138,7 @@ class SimulatedRun:
     edges_written: int
     true_board_ticks: np.ndarray  # the board's clock at each read (board_ticks lose the failed reads' intervals)
     t_mono_ns: np.ndarray  # the core host's clock at each reply (the board's, plus the way back and jitter)
+    writes: dict = field(default_factory=dict)  # the SyncOutWrite records the core would publish (arrays)
 
 
 def simulate_sync_out(
@@ -149,6 +150,8 @@ def simulate_sync_out(
     jitter_us: float = 30.0,
     write_latency_us: tuple[float, float] = (60.0, 20.0),
     read_failure: float = 0.0,
+    late_writes: float = 0.0,
+    late_ms: tuple[float, float] = (1.0, 5.0),
     seed: int = 0,
 ) -> SimulatedRun:
     """The sync-out chain on a simulated clock: block reads at ``rate_hz`` (each ``jitter_us`` late at random),
@@ -156,7 +159,9 @@ def simulate_sync_out(
     ``write_latency_us`` (mean, sd) later, the scanner seeing the edges. Returns the samples' seq / board_ticks /
     ok (what a recording holds) and the scanner's tags. A failed read (``read_failure``: its reply lost) had
     reset the board's timestamp counter all the same: its interval is missing from every later ``board_ticks``,
-    as on the real board (``true_board_ticks`` keeps the board's own clock)."""
+    as on the real board (``true_board_ticks`` keeps the board's own clock). ``late_writes`` of the writes are
+    held up a uniform ``late_ms`` more (the core descheduled between its read and its write, a loaded host);
+    ``writes`` holds the records the core publishes, each with its measured delay."""
     rng = np.random.default_rng(seed)
     n = int(duration_s * rate_hz)
     period = BOARD_TICKS_PER_S / rate_hz
@@ -171,16 +176,24 @@ def simulate_sync_out(
     sched = SyncOutSchedule(code)
     written = 0
     lat_mean, lat_sd = write_latency_us
+    rec: list[tuple[int, int, int, int, bool]] = []
     for k in np.nonzero(ok)[0]:
         level = sched.on_block(int(bt[k]))
         if level is None:
             continue
         written += 1
-        t_write = true_bt[k] / BOARD_TICKS_PER_S + max(5.0, rng.normal(lat_mean, lat_sd)) * 1e-6
-        scanner.gate_edge(t_write, level)
+        lat_s = max(5.0, rng.normal(lat_mean, lat_sd)) * 1e-6
+        if late_writes > 0 and rng.random() < late_writes:
+            lat_s += rng.uniform(*late_ms) * 1e-3
+        scanner.gate_edge(true_bt[k] / BOARD_TICKS_PER_S + lat_s, level)
+        # the record's delay: from the read's request to the write's send (the two ways to the board cancel)
+        rec.append((written, int(k + 1), int(bt[k]), int(round(lat_s * 1e9)), bool(level)))
     until = float(model.scanner_s(true_bt[-1] / BOARD_TICKS_PER_S))
     mono = (true_bt / BOARD_TICKS_PER_S * 1e9 + 1e9 + np.abs(rng.normal(40e3, 15e3, n))).astype(np.int64)
-    return SimulatedRun(np.arange(1, n + 1), bt, ok, scanner.tags_ms(until), scanner, written, true_bt, mono)
+    arr = np.array(rec, dtype=np.int64).reshape(-1, 5)
+    writes = {"n": arr[:, 0], "seq": arr[:, 1], "board_ticks": arr[:, 2], "delay_ns": arr[:, 3],
+              "level": arr[:, 4].astype(bool), "line": np.zeros(len(arr), np.int64)}  # fmt: skip
+    return SimulatedRun(np.arange(1, n + 1), bt, ok, scanner.tags_ms(until), scanner, written, true_bt, mono, writes)
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from stringpose_client.messages import WIRE_VERSION, DecodeError, decode_sync_in_edge
+from stringpose_client.messages import WIRE_VERSION, DecodeError, decode_sync_in_edge, decode_sync_out_write
 from stringpose_client.recording_format import (
     FORMAT,
     MAGIC,
@@ -29,13 +29,15 @@ from stringpose_client.recording_format import (
     T_RECOVERED,
     T_SAMPLE,
     T_SYNC_IN,
+    T_SYNC_OUT,
     T_TRAILER,
     RecordingError,
 )
 
 _HEAD = struct.Struct(">II")
-_KINDS = {T_HEADER[0], T_SAMPLE[0], T_RECOVERED[0], T_DROPS[0], T_LOST[0], T_TRAILER[0], T_SYNC_IN[0]}
+_KINDS = {T_HEADER[0], T_SAMPLE[0], T_RECOVERED[0], T_DROPS[0], T_LOST[0], T_TRAILER[0], T_SYNC_IN[0], T_SYNC_OUT[0]}
 SYNC_IN_COLUMNS = ("n", "seq", "board_ticks", "prev_board_ticks", "level", "line")
+SYNC_OUT_COLUMNS = ("n", "seq", "board_ticks", "delay_ns", "level", "line")
 _RESYNC_MAX_FRAME = 1 << 16  # a frame found by resync must be smaller than this (samples are ~300 bytes)
 
 
@@ -56,7 +58,8 @@ class ReadReport:
     lost_upstream: int = 0
     dropped_by_recorder: int = 0
     sync_in_edges: int = 0  # E frames read (sync-in edges)
-    sync_in_decode_errors: int = 0
+    sync_in_decode_errors: int = 0  # E and W frames that did not decode
+    sync_out_writes: int = 0  # W frames read (sync-out writes)
 
     @property
     def intact(self) -> bool:
@@ -69,7 +72,7 @@ class ReadReport:
         if self.decode_errors:
             out.append(f"{self.decode_errors} sample frames did not decode: left out")
         if self.sync_in_decode_errors:
-            out.append(f"{self.sync_in_decode_errors} sync-in edge frames did not decode: left out")
+            out.append(f"{self.sync_in_decode_errors} sync edge/write frames did not decode: left out")
         if not self.complete:
             out.append("no trailer: the recording was not closed cleanly")
         return out
@@ -102,6 +105,8 @@ class Samples:
     calibration: list[str]
     # the sync-in edges (E frames), one array per SyncInEdge field (SYNC_IN_COLUMNS), in file order
     sync_in: dict[str, np.ndarray] = field(default_factory=dict)
+    # the sync-out writes (W frames), one array per SyncOutWrite field (SYNC_OUT_COLUMNS), in file order
+    sync_out: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.seq)
@@ -165,6 +170,7 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
     rep = ReadReport(str(path))
     rows: dict[int, tuple] = {}
     edges: list[tuple] = []
+    writes: list[tuple] = []
     header: dict[str, Any] = {}
     with open(path, "rb") as f:
         size = f.seek(0, 2)
@@ -194,14 +200,18 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
                         rep.duplicate_seqs += 1
                         continue
                     rows[row[0]] = (row, int(rx_t), int(rx_mono), kind == T_RECOVERED)
-                elif kind == T_SYNC_IN:
+                elif kind in (T_SYNC_IN, T_SYNC_OUT):
                     try:
-                        e = decode_sync_in_edge(msgpack.unpackb(body, raw=False)[2])
+                        payload = msgpack.unpackb(body, raw=False)[2]
+                        e = decode_sync_in_edge(payload) if kind == T_SYNC_IN else decode_sync_out_write(payload)
                     except (DecodeError, ValueError, TypeError, KeyError, IndexError, msgpack.ExtraData,
                             msgpack.FormatError, msgpack.StackError):  # fmt: skip
                         rep.sync_in_decode_errors += 1
                         continue
-                    edges.append(tuple(getattr(e, k) for k in SYNC_IN_COLUMNS))
+                    if kind == T_SYNC_IN:
+                        edges.append(tuple(getattr(e, k) for k in SYNC_IN_COLUMNS))
+                    else:
+                        writes.append(tuple(getattr(e, k) for k in SYNC_OUT_COLUMNS))
                 elif kind == T_HEADER and not header:
                     header = msgpack.unpackb(body, raw=False)
                 elif kind == T_TRAILER:
@@ -239,8 +249,13 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
             k: np.asarray([e[i] for e in edges], dtype=bool if k == "level" else np.int64)
             for i, k in enumerate(SYNC_IN_COLUMNS)
         },
+        sync_out={
+            k: np.asarray([e[i] for e in writes], dtype=bool if k == "level" else np.int64)
+            for i, k in enumerate(SYNC_OUT_COLUMNS)
+        },
     )
     rep.sync_in_edges = len(edges)
+    rep.sync_out_writes = len(writes)
     rep.samples = n
     rep.valid = int(out.valid.sum())
     rep.recovered = int(out.recovered.sum())

@@ -47,17 +47,42 @@ def fit_sync_out(
     *,
     write_latency_ticks: int = 0,
     max_drift_ppm: float = 500.0,
+    writes: dict | None = None,
 ) -> RecordingFit:
     """``seq``, ``board_ticks``, ``ok`` (the read succeeded), ``t_mono_ns`` (the core's host clock): the samples;
-    ``tags_ms``: the scanner's tags (list-mode ms)."""
+    ``tags_ms``: the scanner's tags (list-mode ms). ``writes``: the recorded SyncOutWrite fields (arrays): when
+    there are any, each rising edge's board time is its read's ``board_ticks`` plus the measured delay; else
+    the schedule is replayed on the samples (which cannot see a write the core sent late)."""
     seq, bt, ok, mono = _sorted_samples(seq, board_ticks, ok, t_mono_ns)
-    edges = sync_out_rising_ticks(seq, bt, ok, code, write_latency_ticks)
+    if writes is not None and len(writes.get("n", ())):
+        edges, edge_idx = recorded_write_ticks(writes, seq, bt, ok)
+        edges = edges + float(write_latency_ticks)
+    else:
+        edges = sync_out_rising_ticks(seq, bt, ok, code, write_latency_ticks)
+        good = np.nonzero(ok)[0]
+        # each edge's sample: the first good sample with its board_ticks (edges are board_ticks + latency)
+        edge_idx = good[np.searchsorted(bt[good], edges - int(write_latency_ticks))]
+        edges = edges.astype(np.float64)
     if len(edges) == 0:
         raise SyncError("no sync-out edge in the recording: was core.sync_out enabled while it was made?")
-    good = np.nonzero(ok)[0]
-    # each edge's sample: the first good sample with its board_ticks (edges are board_ticks + latency)
-    edge_idx = good[np.searchsorted(bt[good], edges - int(write_latency_ticks))]
-    return _fit_edges(seq, bt, ok, mono, edges.astype(np.float64), edge_idx, tags_ms, max_drift_ppm)
+    return _fit_edges(seq, bt, ok, mono, edges, edge_idx, tags_ms, max_drift_ppm)
+
+
+def recorded_write_ticks(writes: dict, seq, bt, ok) -> tuple[np.ndarray, np.ndarray]:
+    """The rising edges of the recorded sync-out writes -> (board ticks: the read's plus the measured delay,
+    float; the index of each one's sample). A write whose sample is missing, failed or has another board time
+    is left out."""
+    lev = np.asarray(writes["level"], dtype=bool)
+    wseq = np.asarray(writes["seq"], dtype=np.int64)[lev]
+    wbt = np.asarray(writes["board_ticks"], dtype=np.int64)[lev]
+    delay = np.asarray(writes["delay_ns"], dtype=np.float64)[lev]
+    if len(seq) == 0:
+        return np.zeros(0), np.zeros(0, np.int64)
+    i = np.clip(np.searchsorted(seq, wseq), 0, len(seq) - 1)
+    use = (seq[i] == wseq) & ok[i] & (bt[i] == wbt)
+    ticks = wbt[use] + delay[use] * (BOARD_TICKS_PER_S * 1e-9)
+    order = np.argsort(ticks, kind="stable")
+    return ticks[order], i[use][order]
 
 
 def fit_sync_in(

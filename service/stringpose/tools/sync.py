@@ -90,8 +90,11 @@ def _run(args: argparse.Namespace) -> int:
                 samples.t_mono_ns,
                 write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
                 max_drift_ppm=max_drift,
+                writes=samples.sync_out,
             )
             half_width_us = 0.0
+            extra = {"sync_out_writes_recorded": rep.sync_out_writes,
+                     "edges_from": "recorded writes" if rep.sync_out_writes else "schedule replay"}  # fmt: skip
         else:
             code, line = None, settings.core.sync_in.line
             if args.write_latency_us:
