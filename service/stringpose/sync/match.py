@@ -112,18 +112,55 @@ def _pairs(edges: np.ndarray, tags: np.ndarray, a: float, b: float, ref: float, 
     return ti, ej
 
 
+def _local_vote(edges, tags, i: int, step: int, off: float, reach_s: float, bin_s: float, n_edges: int = 40):
+    """The offset (tag - edge) that most of the ``n_edges`` edges from index ``i`` on (direction ``step``) agree
+    on within ``reach_s`` of ``off``, or None when no offset stands out (too few votes, or a runner-up with 60 %
+    of them)."""
+    idx = np.arange(i, i + step * n_edges, step)
+    idx = idx[(idx >= 0) & (idx < len(edges))]
+    if len(idx) < 8:
+        return None
+    e = edges[idx]
+    lo = np.searchsorted(tags, e.min() + off - reach_s)
+    hi = np.searchsorted(tags, e.max() + off + reach_s)
+    d = (tags[lo:hi][None, :] - e[:, None]).ravel()
+    d = d[np.abs(d - off) <= reach_s]
+    if len(d) == 0:
+        return None
+    k = np.floor((d - (off - reach_s)) / bin_s).astype(np.int64)
+    votes = np.bincount(k)
+    votes2 = votes.copy()
+    votes2[:-1] += votes[1:]  # two bins together: an offset on a bin's edge is not split
+    best = int(votes2.argmax())
+    v = int(votes2[best])
+    rest = votes2.copy()
+    rest[max(0, best - 2) : best + 3] = 0
+    if v < max(8, 0.3 * len(idx)) or (len(rest) and rest.max() >= 0.6 * v):
+        return None
+    sel = (k == best) | (k == best + 1)
+    return float(np.median(d[sel]))
+
+
 def _track_pairs(edges, tags, offset_s: float, centre_s: float, tol_s: float, n_recent: int = 15):
     """Pairs (tag index, edge index) found by walking the edges in time from ``centre_s`` (the coarse match)
     both ways, each edge paired with the nearest tag within ``tol_s`` of edge + the local offset, the local offset
     the median of the last ``n_recent`` pairs' (tag - edge): it follows a slow wander of the edges' corrected
     board time (a step of board time at a break measured a little wrong, many times over on a loaded host)
-    which one straight line would not. An edge pairs once; a tag claimed twice keeps the closer edge."""
+    which one straight line would not. After 6 edges in a row without a tag the offset is found again by a
+    local vote over the next edges, within 50 ms (a step measured badly by milliseconds). An edge pairs once; a
+    tag claimed twice keeps the closer edge."""
     i0 = int(np.clip(np.searchsorted(edges, centre_s), 0, len(edges) - 1))
     got: dict[int, tuple[int, float]] = {}  # tag -> (edge, |residual|)
-    for order in (range(i0, len(edges)), range(i0 - 1, -1, -1)):
+    for start, stop, step in ((i0, len(edges), 1), (i0 - 1, -1, -1)):
         recent: list[float] = []
         off = offset_s
-        for i in order:
+        misses = 0
+        for i in range(start, stop, step):
+            if misses >= 6:
+                found = _local_vote(edges, tags, i, step, off, 50e-3, max(tol_s / 4, 2e-4))
+                if found is not None:
+                    off, recent = found, []
+                misses = 0
             p = edges[i] + off
             j = int(np.searchsorted(tags, p))
             best, dist = -1, tol_s
@@ -131,7 +168,9 @@ def _track_pairs(edges, tags, offset_s: float, centre_s: float, tol_s: float, n_
                 if 0 <= k < len(tags) and abs(tags[k] - p) <= dist:
                     best, dist = k, abs(tags[k] - p)
             if best < 0:
+                misses += 1
                 continue
+            misses = 0
             if best in got and got[best][1] <= dist:
                 continue
             got[best] = (i, dist)
@@ -260,13 +299,17 @@ def match_edges(
     edge_segments=None,
     pair_sd_s: float | None = None,
     step_var_s2=None,
+    track: bool = False,
 ) -> MatchResult:
     """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
     code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
     between edges, at most 5 ms). ``edge_segments``: each edge's stretch of unbroken board time (sync/edges.py):
     then one offset per stretch under the common drift; with ``pair_sd_s`` and ``step_var_s2`` (how well an edge's
     board time and each stretch's step are known) neighbouring stretches' offsets are tied
-    (:func:`_chained_segment_fit`), which sync in needs: its edge times are quantised to the reads."""
+    (:func:`_chained_segment_fit`), which sync in needs: its edge times are quantised to the reads. ``track``:
+    the pairs are found by following the local offset from the coarse match (:func:`_track_pairs`) instead of
+    a growing window under one straight line (needed when the edges' board time is stitched across many breaks,
+    each step measured on the host's clock: a loaded host)."""
     edges = np.asarray(edges_s, dtype=np.float64)
     order = np.argsort(edges, kind="stable")
     edges = edges[order]
@@ -315,7 +358,7 @@ def match_edges(
         )
     b, ref = 1.0, 0.0
     floor_s = min(tol_s, 200e-6)
-    if pair_sd_s is not None and step_var_s2 is not None:  # tied stretches: pairs found by tracking
+    if track:  # pairs found by following the local offset
         ti, ej = _track_pairs(edges, tags, a, float(edges_w.mean()), tol_s)
         if len(ti) < 3:
             raise SyncError("the match was lost right after the coarse match")

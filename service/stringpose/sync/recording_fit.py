@@ -229,6 +229,7 @@ def _fit_edges(
         tol_s=tol_s,
         pair_sd_s=None if ties is None else ties,
         step_var_s2=None if ties is None else seg_step_var,
+        track=True,
     )
     ref_ticks = round(r.ref_board_s * BOARD_TICKS_PER_S)
     offsets = r.segment_offsets_s or {}
