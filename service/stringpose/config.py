@@ -280,6 +280,8 @@ class ReconstructionConfig(_Model):
     )
     frame_max_mm: float = Field(1.0, gt=0, le=50)  # a new motion frame after this much translation
     frame_max_deg: float = Field(1.0, gt=0, le=30)  # or this much rotation
+    # or, instead of both: a new frame when the paper's combined eps = d + 100 mm tan(theta) exceeds this (mm)
+    frame_max_eps_mm: float | None = Field(None, gt=0, le=100)
     frame_max_gap_ms: float = Field(5.0, gt=0, le=1000)  # a longer hole between samples ends a frame (a gap)
     max_drift_ppm: float = Field(500.0, gt=0, le=10_000)  # sync: a fitted drift beyond this is no match
 

@@ -228,3 +228,65 @@ def test_frames_cut_at_threshold_and_never_bridge_gaps():
     assert 6 <= len(frames) <= 9
     with pytest.raises(ValueError):
         motion_frames(t, seq, valid, T, max_mm=0.0)
+
+
+def _rot_z(deg):
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_euler_zyx(np.array([math.radians(deg), 0.0, 0.0]))
+    return T
+
+
+def test_frames_on_the_combined_eps_threshold():
+    from stringpose.calibration.metrics import combined_error_mm
+
+    n = 3000
+    t = np.arange(n, dtype=np.float64)
+    seq = np.arange(1, n + 1)
+    valid = np.ones(n, bool)
+    # the head turns 3 deg about z and moves 1.5 mm along y over 3 s
+    T = np.stack([_rot_z(a) for a in np.linspace(0.0, 3.0, n)])
+    T[:, 1, 3] = np.linspace(0.0, 1.5, n)
+    eps_max = 0.8
+
+    def eps(i, j):  # the paper's eps of the motion from sample i to sample j, computed here on its own
+        d = float(np.linalg.norm(T[j, :3, 3] - T[i, :3, 3]))
+        R = T[i, :3, :3].T @ T[j, :3, :3]
+        ang = math.acos(min(1.0, (np.trace(R) - 1) / 2))
+        return combined_error_mm(d, ang, 100.0)
+
+    frames, gaps = motion_frames(t, seq, valid, T, max_eps_mm=eps_max)
+    assert not gaps and sum(f.n_samples for f in frames) == n
+    for f, nxt in zip(frames, frames[1:], strict=False):
+        i0, i1 = f.first_seq - 1, f.last_seq - 1
+        assert max(eps(i0, i) for i in range(i0, i1 + 1)) <= eps_max + 1e-9  # every sample within eps
+        assert eps(i0, nxt.first_seq - 1) > eps_max  # and the next frame starts where it was exceeded
+    # 3 deg at a 100 mm lever is ~5.2 mm, plus 1.5 mm: about 8 frames of 0.8 mm; mm/deg (1, 1) makes 3-4
+    assert 7 <= len(frames) <= 10
+    assert len(motion_frames(t, seq, valid, T, max_mm=1.0, max_deg=1.0)[0]) <= 4
+    with pytest.raises(ValueError):
+        motion_frames(t, seq, valid, T, max_eps_mm=0.0)
+
+
+def test_export_frames_eps_option(tmp_path, capsys):
+    from stringpose.cli import main as cli
+
+    rec = tmp_path / "r.sprec"
+    write_recording(rec, 4000)
+    out = tmp_path / "o.csv"
+    assert cli(["export", str(rec), "--to", "yrt-pet", "--board-clock", "--frames", "eps=0.3", "-o", str(out)]) == 0
+    rep_eps = capsys.readouterr().out
+    assert cli(["export", str(rec), "--to", "yrt-pet", "--board-clock", "--frames", "eps=3", "-o", str(out),
+                "--force"]) == 0  # fmt: skip
+    rep_wide = capsys.readouterr().out
+    import json
+
+    n_eps = json.loads(rep_eps.split("\nstringpose export:")[0])["frames"]
+    n_wide = json.loads(rep_wide.split("\nstringpose export:")[0])["frames"]
+    assert n_eps > n_wide >= 1
+    errors = [float(ln.split(",")[-1]) for ln in out.read_text().splitlines()]
+    assert all(0.0 <= e <= 1.0 for e in errors)
+    for bad in ("eps=0", "eps=x", "eps=-1"):
+        assert cli(["export", str(rec), "--to", "csv", "--board-clock", "--frames", bad, "-o",
+                    str(tmp_path / "p.csv")]) == 2  # fmt: skip
+        assert "eps" in capsys.readouterr().err
+    assert not (tmp_path / "p.csv").exists()

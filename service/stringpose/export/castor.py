@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .frames import Frame
+from .frames import Frame, moved_beyond
 from .options import (
     AtomicFile,
     ExportError,
@@ -72,7 +72,8 @@ def write(recording: str | Path, out: str | Path, options: ExportOptions) -> Exp
         M = T @ invert(ref)
         d = M @ invert(last)
         ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
-        if np.linalg.norm(d[:3, 3]) > options.max_mm or ang > options.max_deg:
+        if moved_beyond(float(np.linalg.norm(d[:3, 3])), float(ang), options.max_mm, options.max_deg,
+                        options.max_eps_mm):  # fmt: skip
             triggers.append((s, M))
             last = M
     end_s = int(np.ceil(max(f.stop_ms for f in frames) / 1000.0))

@@ -2,11 +2,13 @@
 
 A frame starts at a valid sample and takes the following valid samples while the head stays within
 ``max_mm`` (the helmet origin's displacement in scanner coordinates) and ``max_deg`` (the rotation angle) of the
-frame's first sample. An invalid sample, a missing seq or a jump of the clock by more than ``max_gap_ms`` ends the
-frame: the stretch up to the next valid sample is a :class:`Gap` -- never bridged, always reported. A frame's
-transform is its mean pose (mean position; the normalised mean of the sign-aligned quaternions). Its interval is
-[first sample, last sample + one sample period) on the export's clock; a frame ended by motion stops where the
-next one starts.
+frame's first sample -- or, with ``max_eps_mm``, while the paper's combined measure of that displacement stays
+within it: eps = d + lever * tan(theta) (calibration/metrics.py ``combined_error_mm``, lever 100 mm, the largest
+head radius: about how far a point on the head's surface moved). An invalid sample, a missing seq or a jump of
+the clock by more than ``max_gap_ms`` ends the frame: the stretch up to the next valid sample is a
+:class:`Gap` -- never bridged, always reported. A frame's transform is its mean pose (mean position; the
+normalised mean of the sign-aligned quaternions). Its interval is [first sample, last sample + one sample period)
+on the export's clock; a frame ended by motion stops where the next one starts.
 """
 
 from __future__ import annotations
@@ -16,7 +18,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..calibration.metrics import HEAD_RADIUS_MM, combined_error_mm
 from ..kinematics.rotations import matrix_from_quat_wxyz, quat_wxyz_from_matrix
+
+
+def moved_beyond(dist_mm: float, angle_deg: float, max_mm: float, max_deg: float, max_eps_mm: float | None) -> bool:
+    """Has the head moved beyond the frame thresholds? (``max_eps_mm``: the combined eps instead of mm/deg.)"""
+    if max_eps_mm is not None:
+        return motion_eps_mm(dist_mm, angle_deg) > max_eps_mm
+    return dist_mm > max_mm or angle_deg > max_deg
+
+
+def motion_eps_mm(dist_mm: float, angle_deg: float) -> float:
+    """The paper's eps of a displacement: d + lever * tan(theta), lever the head radius (100 mm)."""
+    return combined_error_mm(dist_mm, math.radians(min(angle_deg, 89.0)), HEAD_RADIUS_MM)
 
 
 @dataclass(frozen=True)
@@ -85,10 +100,13 @@ def motion_frames(
     max_deg: float = 1.0,
     max_gap_ms: float = 5.0,
     min_samples: int = 1,
+    max_eps_mm: float | None = None,
 ) -> tuple[list[Frame], list[Gap]]:
     """Frames and gaps of samples (sorted by seq) with times ``t_ms``, validity and T_scanner_helmet ``T``."""
     if max_mm <= 0 or max_deg <= 0:
         raise ValueError("frame thresholds max_mm and max_deg must be > 0")
+    if max_eps_mm is not None and not max_eps_mm > 0:
+        raise ValueError("the frame threshold max_eps_mm must be > 0")
     n = len(seq)
     if n == 0:
         return [], []
@@ -133,7 +151,8 @@ def motion_frames(
             )
         start = a
         for i in range(a + 1, b + 1):
-            if math.dist(pos[i], pos[start]) > max_mm or _angle_deg(quat[start], quat[i]) > max_deg:
+            if moved_beyond(math.dist(pos[i], pos[start]), _angle_deg(quat[start], quat[i]), max_mm, max_deg,
+                            max_eps_mm):  # fmt: skip
                 close(start, i - 1, float(t_ms[i]))
                 start = i
         close(start, b, float(t_ms[b]) + period)

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..sync.code import BOARD_TICKS_PER_MS
 from ..sync.mapping import SyncMapping
-from .frames import Frame, Gap, motion_frames
+from .frames import Frame, Gap, motion_eps_mm, motion_frames
 from .samples import ReadReport, Samples, read_samples
 from .transforms import check_registration, invert, ring_helmet
 
@@ -27,6 +27,7 @@ class ExportOptions:
     scanner_from_ring: np.ndarray = field(default_factory=lambda: np.eye(4))
     max_mm: float = 1.0
     max_deg: float = 1.0
+    max_eps_mm: float | None = None  # frames on the paper's combined eps instead of mm / deg (export/frames.py)
     max_gap_ms: float = 5.0
     min_samples: int = 1
     petsird_module_types: int = 1
@@ -104,6 +105,7 @@ def frames_of(p: Prepared, options: ExportOptions) -> tuple[list[Frame], list[Ga
         max_deg=options.max_deg,
         max_gap_ms=options.max_gap_ms,
         min_samples=options.min_samples,
+        max_eps_mm=options.max_eps_mm,
     )
 
 
@@ -116,7 +118,10 @@ def motion(frames: list[Frame]) -> np.ndarray:
 
 
 def frame_error(f: Frame, options: ExportOptions) -> float:
-    """0..1: the frame's spread (largest sample distance from its mean pose) against the thresholds."""
+    """0..1: the frame's spread (largest sample distance from its mean pose) against the thresholds (with
+    ``max_eps_mm``: the spread's eps against it)."""
+    if options.max_eps_mm is not None:
+        return float(min(1.0, motion_eps_mm(f.spread_mm, f.spread_deg) / options.max_eps_mm))
     return float(min(1.0, max(f.spread_mm / options.max_mm, f.spread_deg / options.max_deg)))
 
 

@@ -1,6 +1,6 @@
 """``stringpose export``: a recording's poses for image reconstruction, on the scanner's clock.
 
-    stringpose export RECORDING --to petsird|castor|yrt-pet|csv [--sync MAPPING] [--frames MM,DEG] -o OUT
+    stringpose export RECORDING --to petsird|castor|yrt-pet|csv [--sync MAPPING] [--frames MM,DEG|eps=MM] -o OUT
 
 The times come from the sync mapping (``stringpose sync``; default RECORDING.sync.json); without one the export
 is refused unless ``--board-clock`` (times then on the board's clock from the first sample, and said so). The
@@ -36,25 +36,37 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--board-clock", action="store_true", help="export without a mapping, on the board's clock")
     p.add_argument(
         "--frames",
-        metavar="MM,DEG",
+        metavar="MM,DEG|eps=MM",
         help="motion frame thresholds: a new frame after MM of translation or DEG of rotation "
-        "(config reconstruction.frame_max_mm / frame_max_deg: 1,1)",
+        "(config reconstruction.frame_max_mm / frame_max_deg: 1,1); eps=MM: when the paper's combined "
+        "eps = d + 100 mm * tan(theta) of the motion exceeds MM (config reconstruction.frame_max_eps_mm)",
     )
     p.add_argument("--petsird-module-types", type=int, default=1, help="transforms per gantry block (petsird)")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     add_config_arg(p)
 
 
-def _frames(text: str | None, settings) -> tuple[float, float]:
+def _frames(text: str | None, settings) -> tuple[float, float, float | None]:
+    """-> (max_mm, max_deg, max_eps_mm or None)."""
+    rc = settings.reconstruction
     if text is None:
-        return settings.reconstruction.frame_max_mm, settings.reconstruction.frame_max_deg
+        return rc.frame_max_mm, rc.frame_max_deg, rc.frame_max_eps_mm
+    t = text.strip()
+    if t.lower().startswith("eps="):
+        try:
+            eps = float(t[4:])
+        except ValueError:
+            raise CliError(f"--frames {text!r}: expected eps=MM, e.g. eps=0.8", code=2) from None
+        if not (eps > 0 and eps < 1e3):
+            raise CliError("--frames: the eps threshold must be > 0 (mm)", code=2)
+        return rc.frame_max_mm, rc.frame_max_deg, eps
     try:
-        mm, deg = (float(v) for v in text.split(","))
+        mm, deg = (float(v) for v in t.split(","))
     except ValueError:
-        raise CliError(f"--frames {text!r}: expected MM,DEG, e.g. 1,0.5", code=2) from None
+        raise CliError(f"--frames {text!r}: expected MM,DEG (e.g. 1,0.5) or eps=MM (e.g. eps=0.8)", code=2) from None
     if not (mm > 0 and deg > 0):
         raise CliError("--frames: both thresholds must be > 0", code=2)
-    return mm, deg
+    return mm, deg, None
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -68,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..sync.mapping import MappingError, read_mapping, sidecar_path
 
     settings = load_settings(args)
-    max_mm, max_deg = _frames(args.frames, settings)
+    max_mm, max_deg, max_eps_mm = _frames(args.frames, settings)
     mapping = None
     path = args.sync or sidecar_path(args.recording)
     if args.sync is not None or path.exists():
@@ -85,6 +97,7 @@ def _run(args: argparse.Namespace) -> int:
         scanner_from_ring=np.asarray(settings.reconstruction.scanner_from_ring, dtype=float),
         max_mm=max_mm,
         max_deg=max_deg,
+        max_eps_mm=max_eps_mm,
         max_gap_ms=settings.reconstruction.frame_max_gap_ms,
         petsird_module_types=args.petsird_module_types,
         overwrite=args.force,
