@@ -143,8 +143,8 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
     with open(outs["csv"], newline="") as f:
         t_ms = np.array([float(x["time_ms"]) for x in csv.DictReader(f)])
     # every format holds motion frames on the scanner's clock
-    yrt_starts = [float(ln.split(",")[0]) for ln in outs["yrt-pet"].read_text().splitlines()]
-    assert yrt_starts and min(yrt_starts) >= np.nanmin(t_ms) - 1e-3
+    yrt_starts = [int(ln.split(",")[0]) for ln in outs["yrt-pet"].read_text().splitlines()]  # whole ms, >= 0
+    assert yrt_starts and min(yrt_starts) >= max(0.0, np.nanmin(t_ms) - 0.5)
     with petsird.BinaryPETSIRDReader(str(outs["petsird"])) as rd:
         rd.read_header()
         blocks = [b.value for b in rd.read_time_blocks()]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 
 import numpy as np
 import petsird
@@ -108,11 +109,10 @@ def test_yrt_pet_motion_file(rec, tmp_path):
     path, m = rec
     opts = _opts(m, max_mm=0.5, max_deg=0.5)
     r = writer("yrt-pet")(path, tmp_path / "o.yrt.csv", opts)
-    lines = (tmp_path / "o.yrt.csv").read_text().splitlines()
-    vals = [[float(v) for v in ln.split(",")] for ln in lines]
-    assert all(len(v) == 14 for v in vals)
+    vals = _read_yrt_motion((tmp_path / "o.yrt.csv").read_text())
     starts = [v[0] for v in vals]
-    assert starts == sorted(starts) and starts[0] == pytest.approx(_scanner_ms(1), abs=1e-3)
+    assert starts == sorted(starts) and len(set(starts)) == len(starts)
+    assert starts[0] == pytest.approx(_scanner_ms(1), abs=0.5)  # whole ms
     assert all(0.0 <= v[13] <= 1.0 for v in vals)
     Ms = [np.vstack([np.asarray(v[1:13]).reshape(3, 4), [0, 0, 0, 1]]) for v in vals]
     assert np.allclose(Ms[0], np.eye(4), atol=1e-6)  # the first frame is the reference
@@ -124,8 +124,35 @@ def test_yrt_pet_motion_file(rec, tmp_path):
             _check_frame_against_truth(v[0], M, ref, opts)
     # each gap has a line at its start with error 1, and no frame spans a gap
     for g in r.gaps:
-        assert any(v[0] == pytest.approx(g["start_ms"], abs=1e-3) and v[13] == 1.0 for v in vals)
-        assert not any(g["start_ms"] + 1e-3 < v[0] < g["stop_ms"] - 1e-3 for v in vals)
+        assert any(v[0] == pytest.approx(g["start_ms"], abs=0.5) and v[13] == 1.0 for v in vals)
+        assert not any(g["start_ms"] + 0.5 < v[0] < g["stop_ms"] - 0.5 for v in vals)
+
+
+def _read_yrt_motion(text: str) -> list[list[float]]:
+    """yrt-pet's motion file, read by the rules of its reader (LORMotion::readFromFile, yrt-pet v2.0.4): per
+    non-empty line an unsigned integer timestamp (ms), then 12 floats and the error, separated by commas or
+    spaces, nothing after. A line its reader would skip fails here."""
+    out = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line:
+            continue
+        m = re.fullmatch(r"(\d+)((?:[ ,]+[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?){13})\s*", line)
+        assert m is not None, f"line {n} is not a yrt-pet motion record: {line!r}"
+        t = int(m.group(1))
+        assert t < 2**32, f"line {n}: timestamp beyond uint32"
+        rest = [float(v) for v in re.split(r"[ ,]+", m.group(2).strip(" ,"))]
+        assert len(rest) == 13
+        out.append([float(t), *rest])
+    return out
+
+
+def test_the_yrt_motion_parser_refuses_what_yrt_pet_skips():
+    good = "2500," + ",".join(["1.0"] * 12) + ",0.5"
+    assert _read_yrt_motion(good)[0][0] == 2500.0
+    for bad in ("2500.000," + ",".join(["1.0"] * 12) + ",0.5", "-3," + ",".join(["1.0"] * 12) + ",0.5",
+                "2500," + ",".join(["1.0"] * 12), "2500," + ",".join(["1.0"] * 14)):  # fmt: skip
+        with pytest.raises(AssertionError):
+            _read_yrt_motion(bad)
 
 
 def test_castor_files(rec, tmp_path):

@@ -48,14 +48,15 @@ def test_sync_writes_the_mapping_and_export_times_are_on_the_scanner_clock(run, 
     bt = np.array([int(r["board_ticks"]) for r in rows])
     t_ms = np.array([float(r["time_ms"]) for r in rows])
     truth_ms = model.scanner_s(bt / BOARD_TICKS_PER_S) * 1e3
-    assert np.abs(t_ms - truth_ms).max() <= 0.5  # the target, on every sample
+    assert np.abs(t_ms - truth_ms).max() <= 0.1  # well inside the 0.5 ms, on every sample
     for fmt, out in (("yrt-pet", "o.yrt.csv"), ("castor", "o"), ("petsird", "o.petsird")):
         assert cli(["export", str(rec), "--to", fmt, "-o", str(d / out), "--frames", "0.5,0.5"]) == 0
         rep = json.loads(capsys.readouterr().out.split("\nstringpose export:")[0])
         assert rep["clock"] == "scanner" and rep["frames"] > 0 and rep["gaps"]
-    # yrt-pet: each line's start is a sample's time on the scanner's clock
-    starts = [float(ln.split(",")[0]) for ln in (d / "o.yrt.csv").read_text().splitlines()]
-    assert np.abs(np.subtract.outer(starts, truth_ms)).min(axis=1).max() <= 0.5
+    # yrt-pet: each line's start is a sample's time on the scanner's clock, in whole ms (yrt-pet reads an
+    # integer): within the rounding (0.5 ms) and this chain's sync error (< 0.1 ms, checked above on every sample)
+    starts = [int(ln.split(",")[0]) for ln in (d / "o.yrt.csv").read_text().splitlines()]
+    assert np.abs(np.subtract.outer(starts, truth_ms)).min(axis=1).max() <= 0.5 + 0.1
     with petsird.BinaryPETSIRDReader(str(d / "o.petsird")) as r:
         r.read_header()
         blocks = [b.value for b in r.read_time_blocks()]
