@@ -165,17 +165,52 @@ def test_castor_files(rec, tmp_path):
     assert all(t.isdigit() for t in triggers)  # whole seconds: CASToR reads them as integers
     secs = [int(t) for t in triggers]
     assert secs[0] == 0 and secs == sorted(secs) and len(secs) == n == r.frames
-    rigid = [[float(v) for v in ln.split(",")] for ln in (tmp_path / "o.rigid.txt").read_text().splitlines()]
-    assert len(rigid) == n and rigid[0] == [0.0] * 6
-    conf = (tmp_path / "o.deformation.conf").read_text()
-    assert "Rotation_convention: ZYX" in conf and "Transformation_mode:" in conf and "o.rigid.txt" in conf
-    # rebuild each trigger's M from tx..rz (ZYX, degrees) and compare with the truth in the middle of its second
-    ref_s = 0.0  # second 0 on the list-mode clock: samples from 2.5 s on; the reference is the first second's mean
-    assert ref_s == 0.0
-    for s, (tx, ty, tz, rx, ry, rz) in zip(secs, rigid, strict=True):
-        R = matrix_from_euler_zyx(np.radians([rz, ry, rx]))
-        assert np.allclose(R @ R.T, np.eye(3))
-        assert abs(tx) < 20 and abs(ty) < 20 and abs(tz) < 20 and s < 20
+    conv, mode, F = _read_castor_rigid((tmp_path / "o.deformation.conf").read_text(), n)
+    assert conv == "ZYX" and mode == 0
+    assert np.allclose(F[0], np.eye(4), atol=1e-9)  # the reference
+    assert not (tmp_path / "o.rigid.txt").exists()
+    # CASToR deforms the reference image by pulling through F: image_n(x) = image_ref(F x). For the head's motion
+    # over second s, image_n(x) = image_ref(M^-1 x): F is the inverse of the truth's motion, within the thresholds
+    ref = _truth_T_scanner_helmet(0.0)
+    for s, Fk in zip(secs, F, strict=True):
+        M = invert(Fk)
+        assert np.allclose(Fk[:3, :3] @ Fk[:3, :3].T, np.eye(3), atol=1e-9) and s < 20
+        if s > 3:  # (a whole second's mean against the truth in its middle)
+            truth = _truth_T_scanner_helmet((s + 0.5 - 2.5) / 1.0001) @ invert(ref)
+            assert np.linalg.norm(M[:3, 3] - truth[:3, 3]) <= 4 * opts.max_mm + 0.5
+
+
+def _read_castor_rigid(text: str, n: int) -> tuple[str, int, list[np.ndarray]]:
+    """A rigid deformation configuration, read by the rules of CASToR 3.1.1's iDeformationRigid: the optional
+    ``Rotation_convention`` (three of x/y/z, default XYZ) and ``Transformation_mode`` (0 or 1, default 1 in its
+    code), and after ``Transformation_parameters:`` ``n`` lines of six comma-separated numbers; each line's
+    matrix F = T(-t) R_a(rA) R_b(rB) R_c(rC) (active rotations about the convention's axes, radians from
+    degrees). Mode 1 chains the lines (F_k = F_k F_(k-1)); returned as given when 0."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    keys = {ln.split(":", 1)[0].strip(): ln.split(":", 1)[1].strip() for ln in lines if ":" in ln}
+    conv = keys.get("Rotation_convention", "XYZ")
+    mode = int(keys.get("Transformation_mode", "1"))
+    assert re.fullmatch(r"[XYZxyz]{3}", conv) and mode in (0, 1)
+    i = [k for k, ln in enumerate(lines) if ln.startswith("Transformation_parameters:")]
+    assert len(i) == 1, "one Transformation_parameters key"
+    rows = [[float(v) for v in ln.split(",")] for ln in lines[i[0] + 1 : i[0] + 1 + n]]
+    assert len(rows) == n and all(len(r) == 6 for r in rows)
+
+    def rot(axis, a):
+        c, s_ = math.cos(a), math.sin(a)
+        return {"X": np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]]),
+                "Y": np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]]),
+                "Z": np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])}[axis.upper()]  # fmt: skip
+
+    out = []
+    for tx, ty, tz, ra, rb, rc in rows:
+        F = np.eye(4)
+        F[:3, :3] = rot(conv[0], math.radians(ra)) @ rot(conv[1], math.radians(rb)) @ rot(conv[2], math.radians(rc))
+        T = np.eye(4)
+        T[:3, 3] = [-tx, -ty, -tz]
+        F = T @ F
+        out.append(F if mode == 0 or not out else F @ out[-1])
+    return conv, mode, out
 
 
 def test_petsird_read_back_with_its_reader(rec, tmp_path):
@@ -317,3 +352,22 @@ def test_export_frames_eps_option(tmp_path, capsys):
                     str(tmp_path / "p.csv")]) == 2  # fmt: skip
         assert "eps" in capsys.readouterr().err
     assert not (tmp_path / "p.csv").exists()
+
+
+def test_castor_parameters_rebuild_the_inverse_motion_as_castor_reads_them():
+    from stringpose.export.castor import castor_rigid_parameters
+
+    M = np.eye(4)
+    M[:3, :3] = matrix_from_euler_zyx(np.radians([7.0, -3.0, 2.0]))
+    M[:3, 3] = [1.5, -0.7, 2.2]
+    p = castor_rigid_parameters(M)
+    conf = "Rotation_convention: ZYX\nTransformation_mode: 0\nTransformation_parameters:\n"
+    conf += "0,0,0,0,0,0\n" + ",".join(f"{v:.9f}" for v in p) + "\n"
+    _, _, F = _read_castor_rigid(conf, 2)
+    assert np.allclose(F[1] @ M, np.eye(4), atol=1e-7)  # F = M^-1
+    # CASToR's code default (mode 1 chains the lines) would read the same lines as another motion
+    _, _, chained = _read_castor_rigid(conf.replace("Transformation_mode: 0\n", ""), 2)
+    assert np.allclose(chained[1], F[1])  # (after a zero first line the chain is the same; with more it is not)
+    conf3 = conf + ",".join(f"{v:.9f}" for v in p) + "\n"
+    _, _, F3 = _read_castor_rigid(conf3.replace("Transformation_mode: 0\n", ""), 3)
+    assert not np.allclose(F3[2] @ M, np.eye(4), atol=1e-3)

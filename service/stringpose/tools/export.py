@@ -30,7 +30,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--out",
         type=Path,
         required=True,
-        help="output file (castor: a base name: OUT.dyn, OUT.rigid.txt, OUT.deformation.conf)",
+        help="output file (castor: a base name: OUT.dyn, OUT.deformation.conf)",
     )
     p.add_argument("--sync", type=Path, help="the sync mapping (default RECORDING.sync.json)")
     p.add_argument("--board-clock", action="store_true", help="export without a mapping, on the board's clock")
