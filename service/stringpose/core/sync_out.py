@@ -58,12 +58,22 @@ class SyncOut:
             # needed a retry was latched at the retry, whose send time is not known here: no record
             if put is not None and block.attempts == 1 and 0 < t_sent_ns <= now:
                 try:
-                    put(encode_sync_out_write(SyncOutWrite(self.schedule.writes, seq, block.board_ticks,
-                                                           now - t_sent_ns, level, self.line)))
+                    put(
+                        encode_sync_out_write(
+                            SyncOutWrite(
+                                self.schedule.writes, seq, block.board_ticks, now - t_sent_ns, level, self.line
+                            )
+                        )
+                    )
                 except Exception:  # never stops the tick; a gap in n for the reader
                     self.publish_errors += 1
 
     def stats(self) -> dict[str, int]:
-        return {"line": self.line, "writes": self.schedule.writes, "level": int(self.schedule.level),
-                "turnaround_max_us": self.turnaround_max_ns / 1e3, "late_writes_over_500us": self.late_writes,
-                "publish_errors": self.publish_errors}
+        return {
+            "line": self.line,
+            "writes": self.schedule.writes,
+            "level": int(self.schedule.level),
+            "turnaround_max_us": self.turnaround_max_ns / 1e3,
+            "late_writes_over_500us": self.late_writes,
+            "publish_errors": self.publish_errors,
+        }
