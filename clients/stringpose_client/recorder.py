@@ -26,6 +26,11 @@ when this process or its link stalls) show as gaps in ``seq``. With ``recover`` 
 from the core's pose history (see ``recovery.py``) and written as an R frame, so the file holds every published
 seq once (S or R); ticks the core never published are counted as ``skipped``; what could not be recovered is
 ``lost``, in L frames and the trailer. :meth:`Recording.summary` counts gaps over the seqs of S and R frames.
+
+Sync. The recorder also subscribes to ``stringpose/<rig>/sync/in`` (the edges of the scanner's TTL on a board
+input, when the core watches one) and ``stringpose/<rig>/sync/out`` (the core's writes of the sync code), and
+writes each as an E or W frame; a few dozen a second, kept in their own list so the pose queue never holds them
+up.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import msgpack
+
 from .messages import DecodeError, Keys, PoseSample, decode_pose
 from .recording import COLUMNS, RecordedSample, Recording, read_recording
 from .recording_format import (
@@ -47,6 +54,8 @@ from .recording_format import (
     MAX_FRAME_BYTES,
     T_DROPS,
     T_LOST,
+    T_SYNC_IN,
+    T_SYNC_OUT,
     T_TRAILER,
     RecordingError,
     RecordingWriter,
@@ -110,6 +119,8 @@ class Recorder:
         self.session = None
         self._own_session = False
         self._sub = None
+        self._edge_sub = None
+        self._write_sub = None
         if subscribe:
             self._subscribe(session, mode, connect, listen, config_file, open_timeout_s, recover, recovery_timeout_s)
 
@@ -130,6 +141,8 @@ class Recorder:
         self._recovery: Recovery | None = None
         self._lost_events: list[Lost] = []
         self._duplicates = 0
+        self._edges: list[tuple[bytes, int, int, bytes]] = []  # sync frames waiting for the writer (under _lock)
+        self._edges_written = {T_SYNC_IN: 0, T_SYNC_OUT: 0}
 
     def _subscribe(
         self,
@@ -152,6 +165,8 @@ class Recorder:
                 self._recovery = Recovery(session, self.keys.pose_history, self._on_recovered, self._on_lost,
                                           timeout_s=recovery_timeout_s)  # fmt: skip
             self._sub = session.declare_subscriber(self.keys.pose, self._on_zenoh)
+            self._edge_sub = session.declare_subscriber(self.keys.sync_in, self._on_sync_in)
+            self._write_sub = session.declare_subscriber(self.keys.sync_out, self._on_sync_out)
         except Exception:
             self.close(reason="could not subscribe")
             raise
@@ -181,6 +196,32 @@ class Recorder:
         elif last is not None and s.seq > last + 1:
             rec.missing(last + 1, s.seq - 1)
         self.feed(payload)
+
+    def _on_sync_in(self, zsample: Any) -> None:
+        self.feed_sync_in(zsample.payload.to_bytes())
+
+    def _on_sync_out(self, zsample: Any) -> None:
+        self.feed_sync_in(zsample.payload.to_bytes(), kind=T_SYNC_OUT)
+
+    def feed_sync_in(
+        self, payload: bytes, rx_t_ns: int | None = None, rx_mono_ns: int | None = None, kind: bytes = T_SYNC_IN
+    ) -> bool:
+        """Queue one sync payload (as received: a sync-in edge, or with ``kind`` T_SYNC_OUT a sync-out write) for
+        its frame; False once the recorder is closing."""
+        item = (kind, time.time_ns() if rx_t_ns is None else rx_t_ns,
+                time.monotonic_ns() if rx_mono_ns is None else rx_mono_ns, bytes(payload))  # fmt: skip
+        with self._lock:
+            if self._closing:
+                return False
+            self._edges.append(item)
+        return True
+
+    def _write_edges(self) -> None:
+        with self._lock:
+            edges, self._edges = self._edges, []
+        for kind, *body in edges:
+            self._writer.write_frame(kind, msgpack.packb(body, use_bin_type=True))
+            self._edges_written[kind] += 1
 
     def _on_recovered(self, payload: bytes, sample: PoseSample) -> None:  # recovery thread
         self.feed(payload, recovered=True)
@@ -249,6 +290,7 @@ class Recorder:
                     item = None
             dropped = self._dropped
             try:
+                self._write_edges()
                 if dropped != reported_drops:
                     w.write_map(T_DROPS, {"dropped": dropped, "received": self._received, "written": self._written,
                                           "t_ns": time.time_ns()})
@@ -290,15 +332,18 @@ class Recorder:
                 "error": self._error,
                 "bytes": self._writer.bytes,
                 "path": str(self.path),
+                "sync_in_edges": self._edges_written[T_SYNC_IN],
+                "sync_out_writes": self._edges_written[T_SYNC_OUT],
             }
 
     def close(self, reason: str = "closed") -> dict[str, Any]:
         """Stop subscribing, write what is queued, the trailer, fsync; returns the final stats (idempotent)."""
         if self._closed:
             return dict(self._summary or self.stats)
-        if self._sub is not None:
-            with contextlib.suppress(Exception):
-                self._sub.undeclare()
+        for sub in (self._sub, self._edge_sub, self._write_sub):
+            if sub is not None:
+                with contextlib.suppress(Exception):
+                    sub.undeclare()
         if self._recovery is not None:
             self._recovery.wait_idle(self._recovery.timeout_s + 1.0)  # gaps seen so far: recovered or counted lost
             self._recovery.close()
@@ -306,6 +351,11 @@ class Recorder:
             self._closing = True
         self._q.put(_STOP)  # blocks only while the writer drains a full queue
         self._thread.join()
+        try:
+            self._write_edges()  # any that came after the writer's last pass
+        except Exception as exc:
+            self._write_errors += 1
+            self._error = f"{type(exc).__name__}: {exc}"
         st = self.stats
         trailer = trailer_map(st, self.queue_size, reason)
         try:

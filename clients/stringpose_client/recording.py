@@ -23,7 +23,15 @@ from typing import Any
 
 import msgpack
 
-from .messages import DecodeError, PoseSample, decode_pose
+from .messages import (
+    DecodeError,
+    PoseSample,
+    SyncInEdge,
+    SyncOutWrite,
+    decode_pose,
+    decode_sync_in_edge,
+    decode_sync_out_write,
+)
 from .recording_format import (
     FORMAT,
     FORMAT_VERSION,
@@ -33,6 +41,8 @@ from .recording_format import (
     T_LOST,
     T_RECOVERED,
     T_SAMPLE,
+    T_SYNC_IN,
+    T_SYNC_OUT,
     T_TRAILER,
     FrameReader,
     RecordingError,
@@ -71,6 +81,8 @@ class Recording:
         self.trailer: dict[str, Any] | None = None
         self.drops: list[dict[str, Any]] = []  # the D frames
         self.lost: list[dict[str, Any]] = []  # the L frames (samples lost upstream, not recovered)
+        self.sync_in_edges: list[SyncInEdge] = []  # the E frames (sync-in edges), in file order
+        self.sync_out_writes: list[SyncOutWrite] = []  # the W frames (sync-out writes), in file order
         self.truncated_bytes = 0
         self.decode_errors = 0
         with open(self.path, "rb") as f:
@@ -93,6 +105,8 @@ class Recording:
         """Every sample (``valid_only``: only those the core marked valid), reading the file once."""
         self.drops = []
         self.lost = []
+        self.sync_in_edges = []
+        self.sync_out_writes = []
         self.decode_errors = 0
         self.truncated_bytes = 0
         self.trailer = None
@@ -112,6 +126,15 @@ class Recording:
                     yield RecordedSample(int(rx_t), int(rx_mono), s, kind == T_RECOVERED)
                 elif kind == T_LOST:
                     self.lost.append(msgpack.unpackb(body, raw=False))
+                elif kind in (T_SYNC_IN, T_SYNC_OUT):
+                    try:
+                        payload = msgpack.unpackb(body, raw=False)[2]
+                        if kind == T_SYNC_IN:
+                            self.sync_in_edges.append(decode_sync_in_edge(payload))
+                        else:
+                            self.sync_out_writes.append(decode_sync_out_write(payload))
+                    except (DecodeError, ValueError, TypeError, IndexError, msgpack.ExtraData):
+                        self.decode_errors += 1
                 elif kind == T_DROPS:
                     self.drops.append(msgpack.unpackb(body, raw=False))
                 elif kind == T_TRAILER:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 
 import numpy as np
 import petsird
@@ -108,11 +109,10 @@ def test_yrt_pet_motion_file(rec, tmp_path):
     path, m = rec
     opts = _opts(m, max_mm=0.5, max_deg=0.5)
     r = writer("yrt-pet")(path, tmp_path / "o.yrt.csv", opts)
-    lines = (tmp_path / "o.yrt.csv").read_text().splitlines()
-    vals = [[float(v) for v in ln.split(",")] for ln in lines]
-    assert all(len(v) == 14 for v in vals)
+    vals = _read_yrt_motion((tmp_path / "o.yrt.csv").read_text())
     starts = [v[0] for v in vals]
-    assert starts == sorted(starts) and starts[0] == pytest.approx(_scanner_ms(1), abs=1e-3)
+    assert starts == sorted(starts) and len(set(starts)) == len(starts)
+    assert starts[0] == pytest.approx(_scanner_ms(1), abs=0.5)  # whole ms
     assert all(0.0 <= v[13] <= 1.0 for v in vals)
     Ms = [np.vstack([np.asarray(v[1:13]).reshape(3, 4), [0, 0, 0, 1]]) for v in vals]
     assert np.allclose(Ms[0], np.eye(4), atol=1e-6)  # the first frame is the reference
@@ -124,8 +124,35 @@ def test_yrt_pet_motion_file(rec, tmp_path):
             _check_frame_against_truth(v[0], M, ref, opts)
     # each gap has a line at its start with error 1, and no frame spans a gap
     for g in r.gaps:
-        assert any(v[0] == pytest.approx(g["start_ms"], abs=1e-3) and v[13] == 1.0 for v in vals)
-        assert not any(g["start_ms"] + 1e-3 < v[0] < g["stop_ms"] - 1e-3 for v in vals)
+        assert any(v[0] == pytest.approx(g["start_ms"], abs=0.5) and v[13] == 1.0 for v in vals)
+        assert not any(g["start_ms"] + 0.5 < v[0] < g["stop_ms"] - 0.5 for v in vals)
+
+
+def _read_yrt_motion(text: str) -> list[list[float]]:
+    """yrt-pet's motion file, read by the rules of its reader (LORMotion::readFromFile, yrt-pet v2.0.4): per
+    non-empty line an unsigned integer timestamp (ms), then 12 floats and the error, separated by commas or
+    spaces, nothing after. A line its reader would skip fails here."""
+    out = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line:
+            continue
+        m = re.fullmatch(r"(\d+)((?:[ ,]+[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?){13})\s*", line)
+        assert m is not None, f"line {n} is not a yrt-pet motion record: {line!r}"
+        t = int(m.group(1))
+        assert t < 2**32, f"line {n}: timestamp beyond uint32"
+        rest = [float(v) for v in re.split(r"[ ,]+", m.group(2).strip(" ,"))]
+        assert len(rest) == 13
+        out.append([float(t), *rest])
+    return out
+
+
+def test_the_yrt_motion_parser_refuses_what_yrt_pet_skips():
+    good = "2500," + ",".join(["1.0"] * 12) + ",0.5"
+    assert _read_yrt_motion(good)[0][0] == 2500.0
+    for bad in ("2500.000," + ",".join(["1.0"] * 12) + ",0.5", "-3," + ",".join(["1.0"] * 12) + ",0.5",
+                "2500," + ",".join(["1.0"] * 12), "2500," + ",".join(["1.0"] * 14)):  # fmt: skip
+        with pytest.raises(AssertionError):
+            _read_yrt_motion(bad)
 
 
 def test_castor_files(rec, tmp_path):
@@ -138,17 +165,52 @@ def test_castor_files(rec, tmp_path):
     assert all(t.isdigit() for t in triggers)  # whole seconds: CASToR reads them as integers
     secs = [int(t) for t in triggers]
     assert secs[0] == 0 and secs == sorted(secs) and len(secs) == n == r.frames
-    rigid = [[float(v) for v in ln.split(",")] for ln in (tmp_path / "o.rigid.txt").read_text().splitlines()]
-    assert len(rigid) == n and rigid[0] == [0.0] * 6
-    conf = (tmp_path / "o.deformation.conf").read_text()
-    assert "Rotation_convention: ZYX" in conf and "Transformation_mode:" in conf and "o.rigid.txt" in conf
-    # rebuild each trigger's M from tx..rz (ZYX, degrees) and compare with the truth in the middle of its second
-    ref_s = 0.0  # second 0 on the list-mode clock: samples from 2.5 s on; the reference is the first second's mean
-    assert ref_s == 0.0
-    for s, (tx, ty, tz, rx, ry, rz) in zip(secs, rigid, strict=True):
-        R = matrix_from_euler_zyx(np.radians([rz, ry, rx]))
-        assert np.allclose(R @ R.T, np.eye(3))
-        assert abs(tx) < 20 and abs(ty) < 20 and abs(tz) < 20 and s < 20
+    conv, mode, F = _read_castor_rigid((tmp_path / "o.deformation.conf").read_text(), n)
+    assert conv == "ZYX" and mode == 0
+    assert np.allclose(F[0], np.eye(4), atol=1e-9)  # the reference
+    assert not (tmp_path / "o.rigid.txt").exists()
+    # CASToR deforms the reference image by pulling through F: image_n(x) = image_ref(F x). For the head's motion
+    # over second s, image_n(x) = image_ref(M^-1 x): F is the inverse of the truth's motion, within the thresholds
+    ref = _truth_T_scanner_helmet(0.0)
+    for s, Fk in zip(secs, F, strict=True):
+        M = invert(Fk)
+        assert np.allclose(Fk[:3, :3] @ Fk[:3, :3].T, np.eye(3), atol=1e-9) and s < 20
+        if s > 3:  # (a whole second's mean against the truth in its middle)
+            truth = _truth_T_scanner_helmet((s + 0.5 - 2.5) / 1.0001) @ invert(ref)
+            assert np.linalg.norm(M[:3, 3] - truth[:3, 3]) <= 4 * opts.max_mm + 0.5
+
+
+def _read_castor_rigid(text: str, n: int) -> tuple[str, int, list[np.ndarray]]:
+    """A rigid deformation configuration, read by the rules of CASToR 3.1.1's iDeformationRigid: the optional
+    ``Rotation_convention`` (three of x/y/z, default XYZ) and ``Transformation_mode`` (0 or 1, default 1 in its
+    code), and after ``Transformation_parameters:`` ``n`` lines of six comma-separated numbers; each line's
+    matrix F = T(-t) R_a(rA) R_b(rB) R_c(rC) (active rotations about the convention's axes, radians from
+    degrees). Mode 1 chains the lines (F_k = F_k F_(k-1)); returned as given when 0."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    keys = {ln.split(":", 1)[0].strip(): ln.split(":", 1)[1].strip() for ln in lines if ":" in ln}
+    conv = keys.get("Rotation_convention", "XYZ")
+    mode = int(keys.get("Transformation_mode", "1"))
+    assert re.fullmatch(r"[XYZxyz]{3}", conv) and mode in (0, 1)
+    i = [k for k, ln in enumerate(lines) if ln.startswith("Transformation_parameters:")]
+    assert len(i) == 1, "one Transformation_parameters key"
+    rows = [[float(v) for v in ln.split(",")] for ln in lines[i[0] + 1 : i[0] + 1 + n]]
+    assert len(rows) == n and all(len(r) == 6 for r in rows)
+
+    def rot(axis, a):
+        c, s_ = math.cos(a), math.sin(a)
+        return {"X": np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]]),
+                "Y": np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]]),
+                "Z": np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])}[axis.upper()]  # fmt: skip
+
+    out = []
+    for tx, ty, tz, ra, rb, rc in rows:
+        F = np.eye(4)
+        F[:3, :3] = rot(conv[0], math.radians(ra)) @ rot(conv[1], math.radians(rb)) @ rot(conv[2], math.radians(rc))
+        T = np.eye(4)
+        T[:3, 3] = [-tx, -ty, -tz]
+        F = T @ F
+        out.append(F if mode == 0 or not out else F @ out[-1])
+    return conv, mode, out
 
 
 def test_petsird_read_back_with_its_reader(rec, tmp_path):
@@ -228,3 +290,84 @@ def test_frames_cut_at_threshold_and_never_bridge_gaps():
     assert 6 <= len(frames) <= 9
     with pytest.raises(ValueError):
         motion_frames(t, seq, valid, T, max_mm=0.0)
+
+
+def _rot_z(deg):
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_euler_zyx(np.array([math.radians(deg), 0.0, 0.0]))
+    return T
+
+
+def test_frames_on_the_combined_eps_threshold():
+    from stringpose.calibration.metrics import combined_error_mm
+
+    n = 3000
+    t = np.arange(n, dtype=np.float64)
+    seq = np.arange(1, n + 1)
+    valid = np.ones(n, bool)
+    # the head turns 3 deg about z and moves 1.5 mm along y over 3 s
+    T = np.stack([_rot_z(a) for a in np.linspace(0.0, 3.0, n)])
+    T[:, 1, 3] = np.linspace(0.0, 1.5, n)
+    eps_max = 0.8
+
+    def eps(i, j):  # the paper's eps of the motion from sample i to sample j, computed here on its own
+        d = float(np.linalg.norm(T[j, :3, 3] - T[i, :3, 3]))
+        R = T[i, :3, :3].T @ T[j, :3, :3]
+        ang = math.acos(min(1.0, (np.trace(R) - 1) / 2))
+        return combined_error_mm(d, ang, 100.0)
+
+    frames, gaps = motion_frames(t, seq, valid, T, max_eps_mm=eps_max)
+    assert not gaps and sum(f.n_samples for f in frames) == n
+    for f, nxt in zip(frames, frames[1:], strict=False):
+        i0, i1 = f.first_seq - 1, f.last_seq - 1
+        assert max(eps(i0, i) for i in range(i0, i1 + 1)) <= eps_max + 1e-9  # every sample within eps
+        assert eps(i0, nxt.first_seq - 1) > eps_max  # and the next frame starts where it was exceeded
+    # 3 deg at a 100 mm lever is ~5.2 mm, plus 1.5 mm: about 8 frames of 0.8 mm; mm/deg (1, 1) makes 3-4
+    assert 7 <= len(frames) <= 10
+    assert len(motion_frames(t, seq, valid, T, max_mm=1.0, max_deg=1.0)[0]) <= 4
+    with pytest.raises(ValueError):
+        motion_frames(t, seq, valid, T, max_eps_mm=0.0)
+
+
+def test_export_frames_eps_option(tmp_path, capsys):
+    from stringpose.cli import main as cli
+
+    rec = tmp_path / "r.sprec"
+    write_recording(rec, 4000)
+    out = tmp_path / "o.csv"
+    assert cli(["export", str(rec), "--to", "yrt-pet", "--board-clock", "--frames", "eps=0.3", "-o", str(out)]) == 0
+    rep_eps = capsys.readouterr().out
+    assert cli(["export", str(rec), "--to", "yrt-pet", "--board-clock", "--frames", "eps=3", "-o", str(out),
+                "--force"]) == 0  # fmt: skip
+    rep_wide = capsys.readouterr().out
+    import json
+
+    n_eps = json.loads(rep_eps.split("\nstringpose export:")[0])["frames"]
+    n_wide = json.loads(rep_wide.split("\nstringpose export:")[0])["frames"]
+    assert n_eps > n_wide >= 1
+    errors = [float(ln.split(",")[-1]) for ln in out.read_text().splitlines()]
+    assert all(0.0 <= e <= 1.0 for e in errors)
+    for bad in ("eps=0", "eps=x", "eps=-1"):
+        assert cli(["export", str(rec), "--to", "csv", "--board-clock", "--frames", bad, "-o",
+                    str(tmp_path / "p.csv")]) == 2  # fmt: skip
+        assert "eps" in capsys.readouterr().err
+    assert not (tmp_path / "p.csv").exists()
+
+
+def test_castor_parameters_rebuild_the_inverse_motion_as_castor_reads_them():
+    from stringpose.export.castor import castor_rigid_parameters
+
+    M = np.eye(4)
+    M[:3, :3] = matrix_from_euler_zyx(np.radians([7.0, -3.0, 2.0]))
+    M[:3, 3] = [1.5, -0.7, 2.2]
+    p = castor_rigid_parameters(M)
+    conf = "Rotation_convention: ZYX\nTransformation_mode: 0\nTransformation_parameters:\n"
+    conf += "0,0,0,0,0,0\n" + ",".join(f"{v:.9f}" for v in p) + "\n"
+    _, _, F = _read_castor_rigid(conf, 2)
+    assert np.allclose(F[1] @ M, np.eye(4), atol=1e-7)  # F = M^-1
+    # CASToR's code default (mode 1 chains the lines) would read the same lines as another motion
+    _, _, chained = _read_castor_rigid(conf.replace("Transformation_mode: 0\n", ""), 2)
+    assert np.allclose(chained[1], F[1])  # (after a zero first line the chain is the same; with more it is not)
+    conf3 = conf + ",".join(f"{v:.9f}" for v in p) + "\n"
+    _, _, F3 = _read_castor_rigid(conf3.replace("Transformation_mode: 0\n", ""), 3)
+    assert not np.allclose(F3[2] @ M, np.eye(4), atol=1e-3)

@@ -112,6 +112,78 @@ def _pairs(edges: np.ndarray, tags: np.ndarray, a: float, b: float, ref: float, 
     return ti, ej
 
 
+def _local_vote(edges, tags, i: int, step: int, off: float, reach_s: float, bin_s: float, n_edges: int = 40):
+    """The offset (tag - edge) that most of the ``n_edges`` edges from index ``i`` on (direction ``step``) agree
+    on within ``reach_s`` of ``off``, or None when no offset stands out (too few votes, or a runner-up with 60 %
+    of them)."""
+    idx = np.arange(i, i + step * n_edges, step)
+    idx = idx[(idx >= 0) & (idx < len(edges))]
+    if len(idx) < 8:
+        return None
+    e = edges[idx]
+    lo = np.searchsorted(tags, e.min() + off - reach_s)
+    hi = np.searchsorted(tags, e.max() + off + reach_s)
+    d = (tags[lo:hi][None, :] - e[:, None]).ravel()
+    d = d[np.abs(d - off) <= reach_s]
+    if len(d) == 0:
+        return None
+    k = np.floor((d - (off - reach_s)) / bin_s).astype(np.int64)
+    votes = np.bincount(k)
+    votes2 = votes.copy()
+    votes2[:-1] += votes[1:]  # two bins together: an offset on a bin's edge is not split
+    best = int(votes2.argmax())
+    v = int(votes2[best])
+    rest = votes2.copy()
+    rest[max(0, best - 2) : best + 3] = 0
+    if v < max(8, 0.3 * len(idx)) or (len(rest) and rest.max() >= 0.6 * v):
+        return None
+    sel = (k == best) | (k == best + 1)
+    return float(np.median(d[sel]))
+
+
+def _track_pairs(edges, tags, offset_s: float, centre_s: float, tol_s: float, n_recent: int = 15):
+    """Pairs (tag index, edge index) found by walking the edges in time from ``centre_s`` (the coarse match)
+    both ways, each edge paired with the nearest tag within ``tol_s`` of edge + the local offset, the local offset
+    the median of the last ``n_recent`` pairs' (tag - edge): it follows a slow wander of the edges' corrected
+    board time (a step of board time at a break measured a little wrong, many times over on a loaded host)
+    which one straight line would not. After 6 edges in a row without a tag the offset is found again by a
+    local vote over the next edges, within 50 ms (a step measured badly by milliseconds). An edge pairs once; a
+    tag claimed twice keeps the closer edge."""
+    i0 = int(np.clip(np.searchsorted(edges, centre_s), 0, len(edges) - 1))
+    got: dict[int, tuple[int, float]] = {}  # tag -> (edge, |residual|)
+    for start, stop, step in ((i0, len(edges), 1), (i0 - 1, -1, -1)):
+        recent: list[float] = []
+        off = offset_s
+        misses = 0
+        for i in range(start, stop, step):
+            if misses >= 6:
+                found = _local_vote(edges, tags, i, step, off, 50e-3, max(tol_s / 4, 2e-4))
+                if found is not None:
+                    off, recent = found, []
+                misses = 0
+            p = edges[i] + off
+            j = int(np.searchsorted(tags, p))
+            best, dist = -1, tol_s
+            for k in (j - 1, j):
+                if 0 <= k < len(tags) and abs(tags[k] - p) <= dist:
+                    best, dist = k, abs(tags[k] - p)
+            if best < 0:
+                misses += 1
+                continue
+            misses = 0
+            if best in got and got[best][1] <= dist:
+                continue
+            got[best] = (i, dist)
+            recent.append(tags[best] - edges[i])
+            if len(recent) > n_recent:
+                recent.pop(0)
+            if len(recent) >= 3:
+                off = float(np.median(recent))
+    ti = np.array(sorted(got), dtype=np.int64)
+    ej = np.array([got[k][0] for k in ti.tolist()], dtype=np.int64)
+    return ti, ej
+
+
 def _fit(x: np.ndarray, y: np.ndarray, fix_scale: bool) -> tuple[float, float, float]:
     """Least squares y = a + b (x - ref), ref = mean(x) -> (a, b, ref)."""
     ref = float(x.mean())
@@ -148,6 +220,58 @@ def _segment_fit(x, y, seg, floor_s: float):
     return a, b, ref, keep
 
 
+def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_var_s2):
+    """y = a[seg] + b (x - ref) like :func:`_segment_fit`, but neighbouring stretches' offsets are tied: in the
+    step-corrected board time ``x`` they differ only by the error of the step estimates (``step_var_s2[k]``: the
+    variance of the step at the start of stretch ``k``). Weighted least squares, pairs ``pair_sd_s``; the
+    tridiagonal system in the offsets is solved with the drift eliminated (two banded solves). For edges whose
+    times are quantised to the read grid (sync in), a short stretch's own edges all see about the same
+    quantisation phase (and, within it, the read grid's slope instead of the drift); the ties average that over
+    the neighbours. Robust (pairs beyond 4 sigma dropped) -> (a dict, b, ref, keep)."""
+    from scipy.linalg import solve_banded
+
+    ref = float(x.mean())
+    y0 = float(y.mean())
+    keep = np.ones(len(x), bool)
+    wq = 1.0 / pair_sd_s**2
+    cum = np.cumsum(np.asarray(step_var_s2, dtype=np.float64))
+    a, b = {}, 1.0
+    for _ in range(6):
+        xs, ys, ss = x[keep], y[keep] - y0, seg[keep]
+        uniq, inv = np.unique(ss, return_inverse=True)
+        dx = xs - ref
+        n = np.bincount(inv).astype(np.float64)
+        sdx = np.bincount(inv, dx)
+        sy = np.bincount(inv, ys)
+        # ties between consecutive stretches with pairs: the steps' variances between them add up
+        wh = 1.0 / np.maximum(cum[uniq[1:]] - cum[uniq[:-1]], 1e-12)
+        diag = wq * n
+        diag[:-1] += wh
+        diag[1:] += wh
+        ab = np.zeros((3, len(uniq)))
+        ab[0, 1:] = -wh
+        ab[1] = diag
+        ab[2, :-1] = -wh
+        u = solve_banded((1, 1), ab, wq * sy)
+        v = solve_banded((1, 1), ab, wq * sdx)
+        d = wq * float((dx * dx).sum())
+        rb = wq * float((dx * ys).sum())
+        c = wq * sdx
+        den = d - float(c @ v)
+        b = (rb - float(c @ u)) / den if den > 0 else 1.0
+        off = u - b * v + y0
+        a = {int(k): float(off[i]) for i, k in enumerate(uniq)}
+        pred = np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)
+        r = y - pred
+        rk = r[keep]
+        sigma = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
+        new_keep = np.isfinite(r) & (np.abs(r) <= max(4 * sigma, floor_s))
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return a, b, ref, keep
+
+
 def _robust_fit(x, y, fix_scale: bool, floor_s: float):
     a, b, ref = _fit(x, y, fix_scale)
     keep = np.ones(len(x), bool)
@@ -173,11 +297,19 @@ def match_edges(
     bin_s: float = 1e-3,
     coarse_window_s: float | None = None,
     edge_segments=None,
+    pair_sd_s: float | None = None,
+    step_var_s2=None,
+    track: bool = False,
 ) -> MatchResult:
     """Match ``tags_s`` (scanner clock) to ``edges_s`` (board clock) and fit offset and drift; SyncError if the
     code cannot be matched. ``tol_s``: how far a tag may be from its edge (default a quarter of the shortest gap
     between edges, at most 5 ms). ``edge_segments``: each edge's stretch of unbroken board time (sync/edges.py):
-    then one offset per stretch under the common drift."""
+    then one offset per stretch under the common drift; with ``pair_sd_s`` and ``step_var_s2`` (how well an edge's
+    board time and each stretch's step are known) neighbouring stretches' offsets are tied
+    (:func:`_chained_segment_fit`), which sync in needs: its edge times are quantised to the reads. ``track``:
+    the pairs are found by following the local offset from the coarse match (:func:`_track_pairs`) instead of
+    a growing window under one straight line (needed when the edges' board time is stitched across many breaks,
+    each step measured on the host's clock: a loaded host)."""
     edges = np.asarray(edges_s, dtype=np.float64)
     order = np.argsort(edges, kind="stable")
     edges = edges[order]
@@ -225,23 +357,32 @@ def match_edges(
             "periodic signal cannot be matched without a coarse offset; use the pseudo-random code"
         )
     b, ref = 1.0, 0.0
-    t_c = a + float(edges_w.mean())  # the scanner time the growing window is centred on
-    span = coarse_window_s
     floor_s = min(tol_s, 200e-6)
-    while True:
-        sel = tags[np.abs(tags - t_c) <= span]
-        ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
+    if track:  # pairs found by following the local offset
+        ti, ej = _track_pairs(edges, tags, a, float(edges_w.mean()), tol_s)
         if len(ti) < 3:
-            raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
-        a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
-        if span >= max(t_c - tags[0], tags[-1] - t_c):
-            break
-        span *= 2
-    ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
-    a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
+            raise SyncError("the match was lost right after the coarse match")
+        keep = np.ones(len(ti), bool)
+    else:
+        t_c = a + float(edges_w.mean())  # the scanner time the growing window is centred on
+        span = coarse_window_s
+        while True:
+            sel = tags[np.abs(tags - t_c) <= span]
+            ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
+            if len(ti) < 3:
+                raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
+            a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
+            if span >= max(t_c - tags[0], tags[-1] - t_c):
+                break
+            span *= 2
+        ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
+        a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
     seg_off = None
     if segs is not None:  # board time steps at each segment: one offset per segment
-        seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
+        if pair_sd_s is not None and step_var_s2 is not None:
+            seg_off, b, ref, keep = _chained_segment_fit(edges[ej], tags[ti], segs[ej], floor_s, pair_sd_s, step_var_s2)
+        else:
+            seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
         # the offset reported: that of the segment with the most pairs
         a = seg_off[int(np.bincount(segs[ej][keep]).argmax())]
     ti, ej = ti[keep], ej[keep]
