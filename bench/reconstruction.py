@@ -152,8 +152,10 @@ def export_figures(seconds: float, repeats: int) -> dict:
                 t0 = time.perf_counter()
                 rep = writer(fmt)(rec, target, ExportOptions(mapping=mapping))
                 times.append(time.perf_counter() - t0)
-                size = rep.bytes
-                frames = rep.frames
+                # every writer's own count of what it wrote; MCAP's report (export/mcap.py) gives neither: the file's
+                # size, and no frames (it keeps every sample on its own timestamp)
+                size = rep.bytes if hasattr(rep, "bytes") else target.stat().st_size
+                frames = getattr(rep, "frames", 0)
             s = statistics.median(times)
             out[fmt] = {
                 "seconds": round(s, 3),
