@@ -6,10 +6,8 @@ board time plus the measured delay)."""
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
-import subprocess
 
 import msgpack
 import numpy as np
@@ -24,9 +22,9 @@ from stringpose.sync.recording_fit import recorded_write_ticks
 from stringpose.sync.tags import read_tags_ms
 from stringpose_client.messages import Flags, encode_map
 from stringpose_client.session import open_session
-from stringpose_client.subscriber import PoseSubscriber
-from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
-from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.integration.test_clients_rig import RIG
+from tests.support.processes import stringpose_cmd
+from tests.support.recording_rig import recording_rig, run_cli
 
 pytestmark = pytest.mark.integration
 
@@ -43,10 +41,6 @@ def _emulator_state(endpoint: str) -> dict:
     finally:
         s.close()
     raise AssertionError("the emulator did not answer its state query")
-
-
-def _run(args, timeout=300):
-    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=REPO)
 
 
 def test_sync_and_export_on_the_emulated_rig(tmp_path):
@@ -69,29 +63,7 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
             }
         )
     )
-    udp = free_udp_port()
-    emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    zport = free_tcp_port()
-    ep = f"tcp/127.0.0.1:{zport}"
-    rec = tmp_path / "run.sprec"
-    with contextlib.ExitStack() as stack:
-        emulator = stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
-            "--motion", "walk", "--seed", "4"), tmp_path, "emulator"))  # fmt: skip
-        wait_until(lambda: _tcp_open(int(emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", emulator)
-        offsets = _true_offsets(emu_ep)
-        core = stack.enter_context(spawn(stringpose_cmd(
-            "core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
-            "--zenoh-connect", emu_ep, "--calibration", str(CALIBRATION),
-            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, "core"))  # fmt: skip
-        wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
-        with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
-            sub.wait_valid(60)
-        r = _run(
-            stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(RECORD_S), "--quiet"),
-            timeout=RECORD_S + 60,
-        )
-        assert r.returncode == 0, r.stdout + r.stderr
+    with recording_rig(tmp_path, cfg, RECORD_S) as (emu_ep, rec):
         udp_state = _emulator_state(emu_ep)["udp"]
     print(f"emulator: datagrams handled up to {udp_state['handling_delay_max_us']:.0f} us after arrival, "
           f"{udp_state['handled_late_over_1ms']} over 1 ms")  # fmt: skip
@@ -100,7 +72,7 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
     assert len(tags) > 0.5 * RECORD_S / 0.04  # ~25 rising edges a second, 2 % lost (fewer on a loaded host)
     held = tags[1::4]
     fit_tags = write_tags_csv(tmp_path / "fit-tags.csv", np.delete(tags, np.s_[1::4]))
-    r = _run(stringpose_cmd("sync", str(rec), "--tags", str(fit_tags), "--config", str(cfg)))
+    r = run_cli(stringpose_cmd("sync", str(rec), "--tags", str(fit_tags), "--config", str(cfg)))
     assert r.returncode == 0, r.stdout + r.stderr
     fit = json.loads(r.stdout)
     assert abs(fit["drift_ppm"] - 100.0) < 25, fit
@@ -118,7 +90,7 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
     }
     reports = {}
     for fmt, out in outs.items():
-        r = _run(stringpose_cmd("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg)))
+        r = run_cli(stringpose_cmd("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg)))
         assert r.returncode == 0, r.stdout + r.stderr
         reports[fmt] = json.loads(r.stdout.split("\nstringpose export:")[0])
         assert reports[fmt]["clock"] == "scanner"

@@ -6,9 +6,7 @@ mapped time of the edge the board saw."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import subprocess
 
 import numpy as np
 import pytest
@@ -20,18 +18,13 @@ from stringpose.sync.mapping import read_mapping
 from stringpose.sync.sync_in import rising_edge_times
 from stringpose.sync.tags import read_tags_ms
 from stringpose_client.messages import Flags
-from stringpose_client.subscriber import PoseSubscriber
-from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
-from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import stringpose_cmd
+from tests.support.recording_rig import recording_rig, run_cli
 
 pytestmark = pytest.mark.integration
 
 RECORD_S = 40
 LINE = 2
-
-
-def _run(args, timeout=300):
-    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=REPO)
 
 
 def test_sync_in_on_the_emulated_rig(tmp_path):
@@ -53,29 +46,8 @@ def test_sync_in_on_the_emulated_rig(tmp_path):
             }
         )
     )
-    udp = free_udp_port()
-    emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    zport = free_tcp_port()
-    ep = f"tcp/127.0.0.1:{zport}"
-    rec = tmp_path / "run.sprec"
-    with contextlib.ExitStack() as stack:
-        emulator = stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
-            "--motion", "walk", "--seed", "4"), tmp_path, "emulator"))  # fmt: skip
-        wait_until(lambda: _tcp_open(int(emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", emulator)
-        offsets = _true_offsets(emu_ep)
-        core = stack.enter_context(spawn(stringpose_cmd(
-            "core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
-            "--zenoh-connect", emu_ep, "--calibration", str(CALIBRATION),
-            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, "core"))  # fmt: skip
-        wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
-        with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
-            sub.wait_valid(60)
-        r = _run(
-            stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(RECORD_S), "--quiet"),
-            timeout=RECORD_S + 60,
-        )
-        assert r.returncode == 0, r.stdout + r.stderr
+    with recording_rig(tmp_path, cfg, RECORD_S) as (_, rec):
+        pass  # recorded; the processes stop here
     samples, rep = read_samples(rec)
     assert rep.sync_in_edges > RECORD_S * 25 * 0.5, rep  # ~25 rising (and as many falling) edges a second
     assert set(samples.sync_in["line"].tolist()) == {LINE}
@@ -83,7 +55,7 @@ def test_sync_in_on_the_emulated_rig(tmp_path):
     log_ms = read_tags_ms(ttl_file)
     held = log_ms[1::4]
     fit_log = write_tags_csv(tmp_path / "fit-ttl.csv", np.delete(log_ms, np.s_[1::4]))
-    r = _run(stringpose_cmd("sync", str(rec), "--wiring", "in", "--tags", str(fit_log), "--config", str(cfg)))
+    r = run_cli(stringpose_cmd("sync", str(rec), "--wiring", "in", "--tags", str(fit_log), "--config", str(cfg)))
     assert r.returncode == 0, r.stdout + r.stderr
     fit = json.loads(r.stdout)
     # the drift: on a calm host within a few ppm; on a loaded one (stretches of a few reads, each step measured

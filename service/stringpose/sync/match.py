@@ -209,15 +209,22 @@ def _segment_fit(x, y, seg, floor_s: float):
         dx, dy = xs - xm[inv], ys - ym[inv]
         b = float((dx * dy).sum() / (dx * dx).sum()) if (dx * dx).sum() > 0 else 1.0
         a = {int(k): float(ym[i] - b * (xm[i] - ref)) for i, k in enumerate(uniq)}
-        pred = np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)
-        r = y - pred
-        rk = r[keep]
-        sigma = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
-        new_keep = np.isfinite(r) & (np.abs(r) <= max(4 * sigma, floor_s))
-        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+        new_keep = _inliers(y - (np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)), keep, floor_s)
+        if new_keep is None:
             break
         keep = new_keep
     return a, b, ref, keep
+
+
+def _inliers(r, keep, floor_s: float):
+    """The pairs within 4 robust sigmas (MAD of the kept residuals ``r[keep]``, at least ``floor_s``) of a per-stretch
+    fit -> the new keep mask, or None when the fit has converged (no change) or too few pairs would remain."""
+    rk = r[keep]
+    sigma = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
+    new_keep = np.isfinite(r) & (np.abs(r) <= max(4 * sigma, floor_s))
+    if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+        return None
+    return new_keep
 
 
 def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_var_s2):
@@ -261,12 +268,8 @@ def _chained_segment_fit(x, y, seg, floor_s: float, pair_sd_s: float, step_var_s
         b = (rb - float(c @ u)) / den if den > 0 else 1.0
         off = u - b * v + y0
         a = {int(k): float(off[i]) for i, k in enumerate(uniq)}
-        pred = np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)
-        r = y - pred
-        rk = r[keep]
-        sigma = 1.4826 * float(np.median(np.abs(rk - np.median(rk))))
-        new_keep = np.isfinite(r) & (np.abs(r) <= max(4 * sigma, floor_s))
-        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+        new_keep = _inliers(y - (np.array([a.get(int(k), np.nan) for k in seg]) + b * (x - ref)), keep, floor_s)
+        if new_keep is None:
             break
         keep = new_keep
     return a, b, ref, keep

@@ -1,0 +1,50 @@
+"""The emulated rig recording on loopback, for the reconstruction hand-off's integration tests.
+
+``recording_rig(tmp_path, cfg, seconds)`` starts ``stringpose emulator`` (walking subject, seed 4) and ``stringpose
+core`` (the published calibration, homed with the emulator's true offsets) from the config file ``cfg``, waits for a
+valid pose, runs ``stringpose record`` for ``seconds`` and yields ``(emulator_endpoint, recording_path)`` while both
+processes still run (the caller may ask the emulator what it saw); they are stopped on exit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+from stringpose_client.subscriber import PoseSubscriber
+from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
+from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+
+
+def run_cli(args, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+@contextlib.contextmanager
+def recording_rig(tmp_path: Path, cfg: Path, seconds: float) -> Iterator[tuple[str, Path]]:
+    udp = free_udp_port()
+    emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    zport = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    rec = tmp_path / "run.sprec"
+    with contextlib.ExitStack() as stack:
+        emulator = stack.enter_context(spawn(stringpose_cmd(
+            "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
+            "--motion", "walk", "--seed", "4"), tmp_path, "emulator"))  # fmt: skip
+        wait_until(lambda: _tcp_open(int(emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", emulator)
+        offsets = _true_offsets(emu_ep)
+        core = stack.enter_context(spawn(stringpose_cmd(
+            "core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
+            "--zenoh-connect", emu_ep, "--calibration", str(CALIBRATION),
+            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, "core"))  # fmt: skip
+        wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
+        with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
+            sub.wait_valid(60)
+        r = run_cli(
+            stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(seconds), "--quiet"),
+            timeout=seconds + 60,
+        )
+        assert r.returncode == 0, r.stdout + r.stderr
+        yield emu_ep, rec
