@@ -141,6 +141,21 @@ class SimulatedRun:
     writes: dict = field(default_factory=dict)  # the SyncOutWrite records the core would publish (arrays)
 
 
+def _read_timeline(rng, duration_s: float, rate_hz: float, jitter_us: float, read_failure: float):
+    """The core's reads on a simulated clock: ``n`` reads at ``rate_hz``, each late by |N(0, jitter_us)|, a fraction
+    ``read_failure`` of them failed (the first never) -> (n, period in board ticks, the board's own clock at each
+    read, ok, the ``board_ticks`` the core sums: a failed read's interval is missing from every later one, and its
+    sample keeps the last value)."""
+    n = int(duration_s * rate_hz)
+    period = BOARD_TICKS_PER_S / rate_hz
+    late = np.abs(rng.normal(0.0, jitter_us, n)) * 1e-6 * BOARD_TICKS_PER_S
+    true_bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
+    ok = rng.random(n) >= read_failure
+    ok[0] = True
+    interval = np.diff(true_bt, prepend=0)
+    return n, period, true_bt, ok, true_bt - np.cumsum(np.where(ok, 0, interval))
+
+
 def simulate_sync_out(
     duration_s: float,
     model: ScannerModel,
@@ -163,15 +178,7 @@ def simulate_sync_out(
     held up a uniform ``late_ms`` more (the core descheduled between its read and its write, a loaded host);
     ``writes`` holds the records the core publishes, each with its measured delay."""
     rng = np.random.default_rng(seed)
-    n = int(duration_s * rate_hz)
-    period = BOARD_TICKS_PER_S / rate_hz
-    late = np.abs(rng.normal(0.0, jitter_us, n)) * 1e-6 * BOARD_TICKS_PER_S
-    true_bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
-    ok = rng.random(n) >= read_failure
-    ok[0] = True
-    interval = np.diff(true_bt, prepend=0)
-    deficit = np.cumsum(np.where(ok, 0, interval))
-    bt = true_bt - deficit  # what the core sums; a failed read's sample keeps the last value
+    n, period, true_bt, ok, bt = _read_timeline(rng, duration_s, rate_hz, jitter_us, read_failure)
     scanner = EmulatedScanner(model)
     sched = SyncOutSchedule(code)
     written = 0
@@ -240,14 +247,7 @@ def simulate_sync_in(
     from ..sync.sync_in import EdgeDetector
 
     rng = np.random.default_rng(seed)
-    n = int(duration_s * rate_hz)
-    period = BOARD_TICKS_PER_S / rate_hz
-    late = np.abs(rng.normal(0.0, jitter_us, n)) * 1e-6 * BOARD_TICKS_PER_S
-    true_bt = np.maximum.accumulate((np.arange(1, n + 1) * period + late).astype(np.int64))
-    ok = rng.random(n) >= read_failure
-    ok[0] = True
-    interval = np.diff(true_bt, prepend=0)
-    bt = true_bt - np.cumsum(np.where(ok, 0, interval))
+    n, period, true_bt, ok, bt = _read_timeline(rng, duration_s, rate_hz, jitter_us, read_failure)
     scanner = EmulatedScanner(model)
     t_sc = model.scanner_s(true_bt / BOARD_TICKS_PER_S)
     until = float(t_sc[-1])
