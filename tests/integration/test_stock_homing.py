@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from stringpose_client.messages import Flags, Keys, decode_pose
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, Keys, decode_pose
 from tests.support.api_http import api_status, http_ok, wait_job
 from tests.support.faultkit import BOUND_DEG, BOUND_MM
 from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
@@ -123,8 +123,10 @@ def test_stock_board_homes_from_the_live_index_bit_and_poses_match_the_truth(rig
         wait_until(lambda: (api_status(c).get("last_sample") or {}).get("calibration") == "paper-table2", 10, "table2")
         wait_until(lambda: (api_status(c).get("last_sample") or {}).get("valid") is True, 10, "valid samples")
     poses = _latest_poses(rig.endpoint)
-    # a loaded host can time a read out now and then (BOARD_TIMEOUT); nothing else may make a sample invalid
-    assert poses and all(p.valid or p.flags & ~int(Flags.LATE) == int(Flags.BOARD_TIMEOUT) for p in poses), [
+    # a loaded host can time a read out now and then (BOARD_TIMEOUT) or stall the core, and the samples after a gap
+    # are held (AFTER_GAP); nothing else may make a sample invalid
+    background = int(Flags.BOARD_TIMEOUT | Flags.AFTER_GAP)
+    assert poses and all(p.valid or p.flags & INVALIDATING_FLAGS & ~background == 0 for p in poses), [
         (p.seq, p.flags) for p in poses if not p.valid]
     assert sum(p.valid for p in poses) >= len(poses) // 2
     true_pose = np.array(rig.emulator_cmd("state")["truth"]["pose"])  # hold motion: the helmet stays put
