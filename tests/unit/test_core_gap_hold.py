@@ -89,11 +89,12 @@ def run(gap: int, onset: float, leg: int, speed_mm_ms: float, motion, stall: boo
 
 
 def held_at(rng) -> object:
-    """A helmet held anywhere in the workspace (up to 14 mm, 14 deg: the whole configured region, not only the
-    paper's), drawn from ``rng``."""
+    """A helmet held anywhere in the workspace the core accepts (``Limits``: |t| up to max_translation_mm, each angle
+    up to max_rotation_rad -- the whole configured region, not only the paper's), drawn from ``rng``."""
+    lim = Limits()
     t = rng.uniform(-1.0, 1.0, 3)
-    t *= rng.uniform(0.0, 14.0) / max(float(np.linalg.norm(t)), 1e-9)
-    pose = np.r_[t, np.radians(rng.uniform(-14.0, 14.0, 3))]
+    t *= rng.uniform(0.0, lim.max_translation_mm) / max(float(np.linalg.norm(t)), 1e-9)
+    pose = np.r_[t, rng.uniform(-lim.max_rotation_rad, lim.max_rotation_rad, 3)]
 
     def anywhere(k: int) -> np.ndarray:
         return pose

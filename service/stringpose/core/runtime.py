@@ -226,9 +226,10 @@ class Core:
             t_built = time.monotonic_ns()
             self._put(payload)
             t_put = time.monotonic_ns()
-            if self.sync_out is not None:  # sync out (issue 17): the code's edge, if one is due, written now (after
-                await self.sync_out.after_block(block, acq.last.seq, t_sent)  # the put: nothing comes between
-                # the reply and the put)
+            # sync out (issue 17): the code's edge, if one is due, written now -- after the put, so nothing comes
+            # between the reply and the put
+            if self.sync_out is not None and (level := self.sync_out.due(block)) is not None:
+                await self.sync_out.write(block, level, acq.last.seq, t_sent)
             if self.sync_in is not None:  # sync in (issue 17): an edge of the scanner's TTL in this block's DIGIN
                 self.sync_in.after_block(block, acq.last.seq)
             if self._record is not None:

@@ -1,10 +1,10 @@
 """Sync out: the core drives the clock-sync code on one of the board's digital outputs (docs/reconstruction.md).
 
-After each successful block read the tick calls :meth:`SyncOut.after_block`: when the code's schedule
+After each block read the tick calls :meth:`SyncOut.due`; when the code's schedule
 (``sync.edges.SyncOutSchedule``: the first tick whose ``board_ticks`` reach the next edge) says the level
-changes, one address-6 quadlet write goes out (no reply, no wait). The edge's board time is that read's
-``board_ticks`` plus the write's delay after the reply and its way to the board. The delay is usually tens of
-microseconds, but on a loaded host the core can be held up between the read and the write for milliseconds
+changes, :meth:`SyncOut.write` sends one address-6 quadlet write (no reply, no wait). The edge's board time is
+that read's ``board_ticks`` plus the write's delay after the reply and its way to the board. The delay is usually
+tens of microseconds, but on a loaded host the core can be held up between the read and the write for milliseconds
 (measured: 17 % of the writes over 0.5 ms, up to 5 ms, at a load of 5 on 2 cores), so each write is published
 with its measured delay (``SyncOutWrite`` on ``stringpose/<rig>/sync/out``; the recorder stores it as a W frame)
 and ``stringpose sync`` uses it. A recording without W frames (an older core, or the records lost) falls back
@@ -38,35 +38,31 @@ class SyncOut:
         self.put = None  # the sync/out publisher's put, bound when declared
         self.publish_errors = 0
 
-    async def after_block(self, block, seq: int = 0, t_sent_ns: int = 0) -> None:
-        """The tick's hook, right after its block read (``block``: the fpga BlockRead; ``seq``: its sample;
-        ``t_sent_ns``: when the read was started, the core's monotonic clock)."""
-        if not block.ok:
-            return
-        level = self.schedule.on_block(block.board_ticks)
-        if level is not None:
-            now = time.monotonic_ns()
-            late = now - block.t_mono_ns
-            await self.board.write_quadlet(self.node, R.REG_DOUT, self._high if level else self._low)
-            if late > self.turnaround_max_ns:
-                self.turnaround_max_ns = late
-            if late > 500_000:
-                self.late_writes += 1
-            put = self.put
-            # the record: the write's delay after the read's request (the board latched the block about one way
-            # after it, the write reaches the board about one way after being sent: the two cancel). A read that
-            # needed a retry was latched at the retry, whose send time is not known here: no record
-            if put is not None and block.attempts == 1 and 0 < t_sent_ns <= now:
-                try:
-                    put(
-                        encode_sync_out_write(
-                            SyncOutWrite(
-                                self.schedule.writes, seq, block.board_ticks, now - t_sent_ns, level, self.line
-                            )
-                        )
-                    )
-                except Exception:  # never stops the tick; a gap in n for the reader
-                    self.publish_errors += 1
+    def due(self, block) -> bool | None:
+        """The tick's check, right after its block read (``block``: the fpga BlockRead): the level to write now, or
+        None (no edge due, or a failed read). Plain code: most ticks stop here, with no coroutine to run."""
+        return self.schedule.on_block(block.board_ticks) if block.ok else None
+
+    async def write(self, block, level: bool, seq: int, t_sent_ns: int) -> None:
+        """Write the ``level`` that :meth:`due` gave for ``block`` (``seq``: its sample; ``t_sent_ns``: when the read
+        was started, the core's monotonic clock) and publish the write's record."""
+        now = time.monotonic_ns()
+        late = now - block.t_mono_ns
+        await self.board.write_quadlet(self.node, R.REG_DOUT, self._high if level else self._low)
+        if late > self.turnaround_max_ns:
+            self.turnaround_max_ns = late
+        if late > 500_000:
+            self.late_writes += 1
+        put = self.put
+        # the record: the write's delay after the read's request (the board latched the block about one way
+        # after it, the write reaches the board about one way after being sent: the two cancel). A read that
+        # needed a retry was latched at the retry, whose send time is not known here: no record
+        if put is not None and block.attempts == 1 and 0 < t_sent_ns <= now:
+            try:
+                put(encode_sync_out_write(
+                    SyncOutWrite(self.schedule.writes, seq, block.board_ticks, now - t_sent_ns, level, self.line)))
+            except Exception:  # never stops the tick; a gap in n for the reader
+                self.publish_errors += 1
 
     def stats(self) -> dict[str, int]:
         return {
