@@ -92,7 +92,7 @@ def test_sync_and_export_on_the_emulated_rig(tmp_path):
     for fmt, out in outs.items():
         r = run_cli(stringpose_cmd("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg)))
         assert r.returncode == 0, r.stdout + r.stderr
-        reports[fmt] = json.loads(r.stdout.split("\nstringpose export:")[0])
+        reports[fmt] = json.loads(r.stdout)  # stdout is JSON only
         assert reports[fmt]["clock"] == "scanner"
     # the held-out tags against the mapped board times of the edges: each recorded write's read plus its
     # measured delay (what `stringpose sync` fitted on)

@@ -16,7 +16,7 @@ from stringpose.export.frames import motion_frames
 from stringpose.export.options import ExportError, ExportOptions
 from stringpose.export.samples import read_samples
 from stringpose.export.transforms import invert
-from stringpose.kinematics.rotations import matrix_from_euler_zyx
+from stringpose.kinematics.rotations import matrix_from_euler_zyx, matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from stringpose.sync.code import SyncCode
 from stringpose.sync.mapping import SyncMapping
 from tests.support.recordings import walking, write_recording
@@ -105,6 +105,21 @@ def _check_frame_against_truth(start_ms: float, M: np.ndarray, ref: np.ndarray, 
     assert math.degrees(math.acos(c)) <= 2 * opts.max_deg + 0.2
 
 
+def _yrt_pet_move(vals: list[list[float]], t_ms: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """What yrt-pet does to a point of an event's LOR detected at list-mode time t (ms): the line k whose
+    [start_k, start_k+1) holds the event's integer ms timestamp (ListMode::addLORMotion; before the first line:
+    the identity, after the last: the last), then p' = R p + t (ProjectionData::getLOR)."""
+    starts = np.array([v[0] for v in vals])
+    stamp = np.floor(t_ms)
+    k = np.searchsorted(starts, stamp, side="right") - 1
+    out = points.copy()
+    for i in range(len(t_ms)):
+        if k[i] >= 0:
+            m = np.asarray(vals[k[i]][1:13]).reshape(3, 4)
+            out[i] = m[:, :3] @ points[i] + m[:, 3]
+    return out
+
+
 def test_yrt_pet_motion_file(rec, tmp_path):
     path, m = rec
     opts = _opts(m, max_mm=0.5, max_deg=0.5)
@@ -120,8 +135,23 @@ def test_yrt_pet_motion_file(rec, tmp_path):
         assert np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-5)
     ref = _truth_T_scanner_helmet(0.0)
     for v, M in zip(vals, Ms, strict=True):
-        if v[13] < 1.0:
-            _check_frame_against_truth(v[0], M, ref, opts)
+        if v[13] < 1.0:  # each line is the inverse of the head's motion: M^-1
+            _check_frame_against_truth(v[0], invert(M), ref, opts)
+    # by yrt-pet's rules, a point fixed in the head at its true place at an event's time goes back to where it
+    # was at the reference: within the frame thresholds (0.5 mm, 0.5 deg at 60 mm) and the ms of the stamps
+    head_pt = np.array([[60.0, 0.0, 0.0], [0.0, -60.0, 20.0]])
+    seqs = np.arange(5, N - 50, 37)
+    seqs = seqs[((seqs < 2990) | (seqs > 3060)) & ((seqs < 4990) | (seqs > 5020))]  # not in or next to a gap
+    t_ev = np.array([_scanner_ms(int(q)) + 0.3 for q in seqs])
+    for p_h in head_pt:
+        at_t = np.array([(_truth_T_scanner_helmet((q - 1 + 0.3) / 1000) @ np.append(p_h, 1))[:3] for q in seqs])
+        back = _yrt_pet_move(vals, t_ev, at_t)
+        want = (ref @ np.append(p_h, 1))[:3]
+        err = np.linalg.norm(back - want, axis=1)
+        assert err.max() <= 2 * (0.5 + 60 * math.radians(0.5)) + 0.1, err.max()
+        # and the matrices the first round wrote (M, not its inverse) move it the wrong way
+        wrong = [[v[0], *np.asarray(invert(Mk)[:3]).reshape(-1), v[13]] for v, Mk in zip(vals, Ms, strict=True)]
+        assert np.linalg.norm(_yrt_pet_move(wrong, t_ev, at_t) - want, axis=1).max() > 2 * err.max() + 1.0
     # each gap has a line at its start with error 1, and no frame spans a gap
     for g in r.gaps:
         assert any(v[0] == pytest.approx(g["start_ms"], abs=0.5) and v[13] == 1.0 for v in vals)
@@ -167,17 +197,36 @@ def test_castor_files(rec, tmp_path):
     assert secs[0] == 0 and secs == sorted(secs) and len(secs) == n == r.frames
     conv, mode, F = _read_castor_rigid((tmp_path / "o.deformation.conf").read_text(), n)
     assert conv == "ZYX" and mode == 0
-    assert np.allclose(F[0], np.eye(4), atol=1e-9)  # the reference
     assert not (tmp_path / "o.rigid.txt").exists()
+    assert set(dyn) == {"nb_motion_triggers", "timestamp_motion_triggers"}  # the keys CASToR reads, no others
+    text = (tmp_path / "o.dyn").read_text() + (tmp_path / "o.deformation.conf").read_text()
+    assert "-g o.dyn -im deformationRigid:o.deformation.conf" in text and "-rm" not in text
+
     # CASToR deforms the reference image by pulling through F: image_n(x) = image_ref(F x). For the head's motion
-    # over second s, image_n(x) = image_ref(M^-1 x): F is the inverse of the truth's motion, within the thresholds
+    # over second s, image_n(x) = image_ref(M^-1 x): F is the inverse of the head's mean pose over its second
+    # (every valid sample with s <= t < s + 1 on the scanner's clock), computed here independently
+    def second_mean(sec: int) -> np.ndarray:
+        seqs = [q for q in range(1, N + 1) if 1000 * sec <= _scanner_ms(q) < 1000 * (sec + 1)
+                and not 3000 <= q <= 3049 and not 5000 <= q <= 5009]  # fmt: skip
+        Ts = np.stack([_truth_T_scanner_helmet((q - 1) / 1000) for q in seqs])
+        q = quat_wxyz_from_matrix(Ts[:, :3, :3])
+        q *= np.where(q @ q[0] < 0, -1.0, 1.0)[:, None]
+        Tm = np.eye(4)
+        Tm[:3, :3] = matrix_from_quat_wxyz(q.mean(axis=0) / np.linalg.norm(q.mean(axis=0)))
+        Tm[:3, 3] = Ts[:, :3, 3].mean(axis=0)
+        return Tm
+
+    first_s = int(_scanner_ms(1) // 1000)  # trigger 0 s holds the first second with samples (2 s here)
+    means = [second_mean(first_s if s == 0 else s) for s in secs]
+    M = [invert(Fk) for Fk in F]
+    for k in range(len(secs)):
+        assert np.allclose(F[k][:3, :3] @ F[k][:3, :3].T, np.eye(3), atol=1e-9) and secs[k] < 20
+        rel, want = M[k] @ invert(M[0]), means[k] @ invert(means[0])  # free of the reference
+        assert np.linalg.norm(rel[:3, 3] - want[:3, 3]) < 2e-3
+        assert np.allclose(rel[:3, :3], want[:3, :3], atol=1e-5)
+    # the reference is every format's: the first motion frame (within its thresholds of the first sample)
     ref = _truth_T_scanner_helmet(0.0)
-    for s, Fk in zip(secs, F, strict=True):
-        M = invert(Fk)
-        assert np.allclose(Fk[:3, :3] @ Fk[:3, :3].T, np.eye(3), atol=1e-9) and s < 20
-        if s > 3:  # (a whole second's mean against the truth in its middle)
-            truth = _truth_T_scanner_helmet((s + 0.5 - 2.5) / 1.0001) @ invert(ref)
-            assert np.linalg.norm(M[:3, 3] - truth[:3, 3]) <= 4 * opts.max_mm + 0.5
+    assert np.linalg.norm((means[0] @ invert(ref))[:3, 3] - M[0][:3, 3]) <= opts.max_mm + 0.05
 
 
 def _read_castor_rigid(text: str, n: int) -> tuple[str, int, list[np.ndarray]]:
@@ -342,8 +391,8 @@ def test_export_frames_eps_option(tmp_path, capsys):
     rep_wide = capsys.readouterr().out
     import json
 
-    n_eps = json.loads(rep_eps.split("\nstringpose export:")[0])["frames"]
-    n_wide = json.loads(rep_wide.split("\nstringpose export:")[0])["frames"]
+    n_eps = json.loads(rep_eps)["frames"]
+    n_wide = json.loads(rep_wide)["frames"]
     assert n_eps > n_wide >= 1
     errors = [float(ln.split(",")[-1]) for ln in out.read_text().splitlines()]
     assert all(0.0 <= e <= 1.0 for e in errors)

@@ -51,8 +51,19 @@ def test_sync_writes_the_mapping_and_export_times_are_on_the_scanner_clock(run, 
     assert np.abs(t_ms - truth_ms).max() <= 0.1  # well inside the 0.5 ms, on every sample
     for fmt, out in (("yrt-pet", "o.yrt.csv"), ("castor", "o"), ("petsird", "o.petsird")):
         assert cli(["export", str(rec), "--to", fmt, "-o", str(d / out), "--frames", "0.5,0.5"]) == 0
-        rep = json.loads(capsys.readouterr().out.split("\nstringpose export:")[0])
+        out_err = capsys.readouterr()
+        rep = json.loads(out_err.out)  # stdout is the JSON report only
         assert rep["clock"] == "scanner" and rep["frames"] > 0 and rep["gaps"]
+        assert "gaps" in out_err.err  # the sentence about them goes to stderr
+    # --board-clock is honoured although r.sprec.sync.json exists: the times are the board's, as asked
+    assert cli(["export", str(rec), "--to", "csv", "--board-clock", "-o", str(d / "b.csv")]) == 0
+    assert json.loads(capsys.readouterr().out)["clock"] == "board"
+    with open(d / "b.csv", newline="") as f:
+        first = next(csv.DictReader(f))
+    assert first["clock"] == "board" and float(first["time_ms"]) == pytest.approx(0.0, abs=1e-6)
+    assert cli(["export", str(rec), "--to", "csv", "--board-clock", "--sync", str(d / "r.sprec.sync.json"),
+                "-o", str(d / "c.csv")]) == 2  # fmt: skip
+    assert "choose one" in capsys.readouterr().err and not (d / "c.csv").exists()
     # yrt-pet: each line's start is a sample's time on the scanner's clock, in whole ms (yrt-pet reads an
     # integer): within the rounding (0.5 ms) and this chain's sync error (< 0.1 ms, checked above on every sample)
     starts = [int(ln.split(",")[0]) for ln in (d / "o.yrt.csv").read_text().splitlines()]

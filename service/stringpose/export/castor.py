@@ -1,25 +1,36 @@
-"""``--to castor``: CASToR's involuntary (rigid) patient motion, two files beside ``OUT``.
+"""``--to castor``: CASToR's involuntary (rigid) patient motion, two files beside ``OUT``, for
 
-Checked against CASToR 3.1.1's source (``oDynamicDataManager::InitDynamicDataPatientMotion``,
-``iDeformationRigid``, ``oMatrix``; docs/reconstruction.md says what was read):
+    castor-recon ... -g OUT.dyn -im deformationRigid:OUT.deformation.conf
 
-* ``OUT.dyn`` -- the dynamic file for ``-im``: one time frame spanning the export, ``nb_motion_triggers`` and
-  ``timestamp_motion_triggers``. CASToR reads the trigger times into unsigned 32-bit integers and only then
-  multiplies them by 1000 (ms): a fraction of a second is cut off. So triggers sit on whole seconds of the
-  list-mode clock, the first at 0 s (CASToR refuses a file whose first trigger is not 0: the reference). Each
-  trigger's transform is the mean pose over its second; a trigger is written only when that mean moved more than
-  the frame thresholds from the last trigger written (a still head gives one trigger).
-* ``OUT.deformation.conf`` -- the rigid deformation's configuration (pass it to ``-rm deformationRigid:FILE``).
-  CASToR reads the parameters from this file itself, after the ``Transformation_parameters:`` key, one line of
-  ``tx,ty,tz,rA,rB,rC`` per trigger (mm, degrees). For each it builds the matrix it applies to the reference
-  image, ``F = T(-t) R``, ``R = R_a(rA) R_b(rB) R_c(rC)`` with ``a b c`` the letters of ``Rotation_convention``,
-  and deforms by pulling, ``image_n(x) = image_ref(F x)``. For the head moved by ``M`` (export/transforms.py)
-  ``image_n(x) = image_ref(M^-1 x)``, so each line encodes ``F = M^-1``: ``R = M_R^T``, ``t = M_R^T M_t``, the
-  angles of ``M_R^T`` as ``Rz(rA) Ry(rB) Rx(rC)`` (``Rotation_convention: ZYX``). ``Transformation_mode: 0``: each
-  line is from the reference position (CASToR's help says 0 is the default, its code starts from 1 -- the
-  previous position to this one -- so it is written explicitly). The first line is the reference: zeros.
+(``-g`` the dynamic file, ``-im`` the involuntary-motion deformation; ``-rm`` is respiratory motion, and CASToR
+refuses the two together: ``oDynamicDataManager::InitDynamicData``). Checked against CASToR 3.1.1's source
+(``oDynamicDataManager::InitDynamicDataPatientMotion`` and ``DynamicSwitch``, ``iDeformationRigid``, ``oMatrix``;
+docs/reconstruction.md says what was read):
 
-Seconds without a valid sample (a gap) repeat the last trigger's transform; the report lists the gaps.
+* ``OUT.dyn`` -- the dynamic file: ``nb_motion_triggers`` and ``timestamp_motion_triggers``, the only keys
+  CASToR reads from it for this motion (the time frames come from ``-frm`` or the data file). CASToR reads the
+  trigger times into unsigned 32-bit integers and only then multiplies them by 1000 (ms): a fraction of a second
+  is cut off. So triggers sit on whole seconds of the list-mode clock, the first at 0 s (CASToR refuses a file
+  whose first trigger is not 0: the reference); an event uses the last trigger at or before its timestamp
+  (``DynamicSwitch``). Each trigger's transform is the **mean pose over the valid samples of its second**
+  ``[s, s + 1)`` (mean position; normalised mean of the sign-aligned quaternions); a trigger is written only when
+  that mean moved more than the frame thresholds from the last trigger written (a still head gives one trigger).
+  Within a second a walking head stays millimetres from that mean: CASToR cannot follow it closer, whatever the
+  export does (docs/reconstruction.md; ``stringpose correct`` moves each event instead).
+* ``OUT.deformation.conf`` -- the rigid deformation's configuration. CASToR reads the parameters from this file
+  itself, after the ``Transformation_parameters:`` key, one line of ``tx,ty,tz,rA,rB,rC`` per trigger (mm,
+  degrees). For each it builds the matrix it applies to the reference image, ``F = T(-t) R``,
+  ``R = R_a(rA) R_b(rB) R_c(rC)`` with ``a b c`` the letters of ``Rotation_convention``, and deforms by pulling,
+  ``image_n(x) = image_ref(F x)``: a line of response L of trigger n sees the reference image along ``F L``. For
+  the head moved by ``M`` (export/transforms.py) ``image_n(x) = image_ref(M^-1 x)``, so each line encodes
+  ``F = M^-1``: ``R = M_R^T``, ``t = M_R^T M_t``, the angles of ``M_R^T`` as ``Rz(rA) Ry(rB) Rx(rC)``
+  (``Rotation_convention: ZYX``). ``Transformation_mode: 0``: each line is from the reference position (CASToR's
+  help says 0 is the default, its code starts from 1 -- the previous position to this one -- so it is written
+  explicitly). The reference is every format's, the first motion frame; the first line (trigger 0 s) is second
+  0's pose from it -- zeros when the head was still from the first frame to the end of second 0.
+
+Seconds without a valid sample (a gap) repeat the last trigger's transform (CASToR has no way to leave their
+events out); the report lists the gaps.
 """
 
 from __future__ import annotations
@@ -28,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .frames import Frame, moved_beyond
+from ..kinematics.rotations import matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from .frames import moved_beyond
 from .options import (
     AtomicFile,
     ExportError,
@@ -54,21 +66,24 @@ def castor_rigid_parameters(M: np.ndarray) -> np.ndarray:
     return np.array([t[0], t[1], t[2], az, ay, ax])
 
 
-def _per_second(frames: list[Frame]) -> list[tuple[int, np.ndarray]]:
-    """(whole second, mean T over the frames' samples within it) for every second holding valid samples."""
-    acc: dict[int, list[tuple[float, np.ndarray]]] = {}
-    for f in frames:
-        s = int(np.floor(f.start_ms / 1000.0))
-        acc.setdefault(s, []).append((f.n_samples, f.T))
+def _per_second(t_ms: np.ndarray, T: np.ndarray, valid: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(whole second s, mean T_scanner_helmet over the valid samples with s <= t / 1000 < s + 1) for every
+    second holding valid samples: mean position, normalised mean of the sign-aligned quaternions."""
+    v = np.nonzero(valid & np.isfinite(t_ms))[0]
+    if not len(v):
+        return []
+    sec = np.floor(t_ms[v] / 1000.0).astype(np.int64)
+    q_all = quat_wxyz_from_matrix(T[v, :3, :3])
     out = []
-    for s in sorted(acc):
-        w = np.array([a for a, _ in acc[s]], dtype=np.float64)
-        Ts = np.stack([T for _, T in acc[s]])
+    bounds = np.nonzero(np.diff(sec))[0] + 1
+    for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [len(v)]]), strict=True):
+        q = q_all[a:b].copy()
+        q *= np.where(q @ q[0] < 0, -1.0, 1.0)[:, None]
+        qm = q.mean(axis=0)
         Tm = np.eye(4)
-        Tm[:3, 3] = (w[:, None] * Ts[:, :3, 3]).sum(axis=0) / w.sum()
-        u, _, vt = np.linalg.svd((w[:, None, None] * Ts[:, :3, :3]).sum(axis=0))
-        Tm[:3, :3] = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
-        out.append((s, Tm))
+        Tm[:3, :3] = matrix_from_quat_wxyz(qm / np.linalg.norm(qm))
+        Tm[:3, 3] = T[v[a:b], :3, 3].mean(axis=0)
+        out.append((int(sec[a]), Tm))
     return out
 
 
@@ -77,13 +92,18 @@ def write(recording: str | Path, out: str | Path, options: ExportOptions) -> Exp
     paths = [check_out(out.with_name(out.name + ext), options) for ext in (".dyn", ".deformation.conf")]
     p = prepare(recording, options)
     frames, gaps = frames_of(p, options)
-    seconds = [(s, T) for s, T in _per_second(frames) if s >= 0]
-    before = sum(1 for f in frames if f.start_ms < 0)
+    order = np.argsort(p.t_ms, kind="stable")  # seq order is time order but for a step back at a stretch
+    per_s = _per_second(p.t_ms[order], p.T_scanner_helmet[order], p.samples.valid[order])
+    seconds = [(s, T) for s, T in per_s if s >= 0]
+    before = sum(1 for s, _ in per_s if s < 0)  # seconds of valid samples before the scanner's 0, left out
     if not seconds:
         raise ExportError("no valid sample at or after the scanner's time 0: nothing for CASToR")
-    ref = seconds[0][1]
-    triggers = [(0, np.eye(4))]
-    last = np.eye(4)
+    # the reference is every format's (the first motion frame, export/transforms.py), so CASToR's image is in
+    # the same place as yrt-pet's and PETSIRD's; trigger 0 carries second 0's own pose (CASToR requires the
+    # trigger at 0 s, not zero parameters: zeros only when the head is then where it was at the reference)
+    ref = frames[0].T
+    triggers = [(0, seconds[0][1] @ invert(ref))]
+    last = triggers[0][1]
     for s, T in seconds[1:]:
         M = T @ invert(ref)
         d = M @ invert(last)
@@ -92,17 +112,19 @@ def write(recording: str | Path, out: str | Path, options: ExportOptions) -> Exp
                         options.max_eps_mm):  # fmt: skip
             triggers.append((s, M))
             last = M
-    end_s = int(np.ceil(max(f.stop_ms for f in frames) / 1000.0))
     dyn, conf = paths
     with AtomicFile(dyn) as f:
-        f.write("# CASToR dynamic file for -im (involuntary patient motion), written by stringpose export\n")
-        f.write("nb_frames: 1\n")
-        f.write("time_start_frame: 0\n")
-        f.write(f"duration_frame: {max(end_s, 1)}\n")
+        f.write(
+            f"# CASToR dynamic file (involuntary patient motion), written by stringpose export: -g {dyn.name} "
+            f"-im deformationRigid:{conf.name}\n"
+        )
         f.write(f"nb_motion_triggers: {len(triggers)}\n")
         f.write("timestamp_motion_triggers: " + ",".join(str(s) for s, _ in triggers) + "\n")
     with AtomicFile(conf) as f:
-        f.write("# CASToR rigid deformation (-rm deformationRigid:this file), written by stringpose export\n")
+        f.write(
+            f"# CASToR rigid deformation, written by stringpose export: -g {dyn.name} "
+            f"-im deformationRigid:{conf.name}\n"
+        )
         f.write("Rotation_convention: ZYX\n")
         f.write("Transformation_mode: 0\n")
         f.write("Transformation_parameters:\n")

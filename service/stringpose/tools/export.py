@@ -13,10 +13,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 from .common import CliError, add_config_arg, load_settings, run_main
+
+_GAP_NOTE = {
+    "yrt-pet": "a line with error 1 at each gap's start, but yrt-pet does not use the error: it corrects a gap's "
+    "events with the pose held from before it (stringpose correct --invalid drop leaves them out)",
+    "castor": "seconds without a valid sample repeat the last trigger's transform",
+    "petsird": "no gantry block covers a gap",
+    "csv": "their samples are written with valid 0",
+    "mcap": "their samples are written as they are",
+}
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -33,7 +43,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="output file (castor: a base name: OUT.dyn, OUT.deformation.conf)",
     )
     p.add_argument("--sync", type=Path, help="the sync mapping (default RECORDING.sync.json)")
-    p.add_argument("--board-clock", action="store_true", help="export without a mapping, on the board's clock")
+    p.add_argument(
+        "--board-clock",
+        action="store_true",
+        help="export on the board's clock (ms from the first sample), not the scanner's, even if a mapping exists",
+    )
     p.add_argument(
         "--frames",
         metavar="MM,DEG|eps=MM",
@@ -82,8 +96,11 @@ def _run(args: argparse.Namespace) -> int:
     settings = load_settings(args)
     max_mm, max_deg, max_eps_mm = _frames(args.frames, settings)
     mapping = None
+    if args.board_clock and args.sync is not None:
+        raise CliError("--board-clock and --sync: choose one (the board's clock, or the scanner's via MAPPING)", code=2)
     path = args.sync or sidecar_path(args.recording)
-    if args.sync is not None or path.exists():
+    # --board-clock is honoured even when RECORDING.sync.json exists: the times are then the board's, as asked
+    if not args.board_clock and (args.sync is not None or path.exists()):
         try:
             header = read_samples(args.recording)[0].header if path.exists() else None
             mapping = read_mapping(path, header)
@@ -109,11 +126,14 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(f"nothing exported: {e}", code=2) from None
     d = rep.as_dict()
     d["seconds"] = round(time.perf_counter() - t0, 3)
-    print(json.dumps(d, indent=1, default=str))
+    print(json.dumps(d, indent=1, default=str))  # stdout is the JSON report only; sentences go to stderr
     if d["read"]["problems"]:
-        print("stringpose export: the recording was not intact: " + "; ".join(d["read"]["problems"]))
+        print("stringpose export: the recording was not intact: " + "; ".join(d["read"]["problems"]), file=sys.stderr)
     if d["gaps"]:
-        print(f"stringpose export: {len(d['gaps'])} gaps (invalid or missing samples) are left out, not bridged")
+        print(
+            f"stringpose export: {len(d['gaps'])} gaps (invalid or missing samples): " + _GAP_NOTE.get(args.to, ""),
+            file=sys.stderr,
+        )
     return 0
 
 
