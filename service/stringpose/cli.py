@@ -30,6 +30,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export-mcap": ("stringpose.tools.export_mcap", "convert a recording to MCAP (Foxglove schemas + ROS 2 pose)"),
     "sync": ("stringpose.tools.sync", "fit a recording's board-to-scanner clock map from the sync code's tags"),
     "export": ("stringpose.tools.export", "a recording's poses for reconstruction: petsird, castor, yrt-pet, csv"),
+    "correct": (
+        "stringpose.tools.correct",
+        "move each list-mode event by the head's pose at its time (CASToR, PETSIRD)",
+    ),
     "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
 }
 

@@ -83,6 +83,29 @@ def _frames(text: str | None, settings) -> tuple[float, float, float | None]:
     return mm, deg, None
 
 
+def mapping_for(recording: Path, sync: Path | None, board_clock: bool):
+    """The sync mapping to use: ``sync`` or ``RECORDING.sync.json`` -- none with ``board_clock`` (honoured even
+    when the sidecar exists; with ``sync`` as well it is an error). CliError when the mapping does not read or
+    belongs to another recording."""
+    from stringpose_client.recording_format import RecordingError
+
+    from ..export.samples import read_samples
+    from ..sync.mapping import MappingError, read_mapping, sidecar_path
+
+    if board_clock and sync is not None:
+        raise CliError("--board-clock and --sync: choose one (the board's clock, or the scanner's via MAPPING)", code=2)
+    if board_clock:
+        return None
+    path = sync or sidecar_path(recording)
+    if sync is None and not path.exists():
+        return None
+    try:
+        header = read_samples(recording)[0].header if path.exists() else None
+        return read_mapping(path, header)
+    except (MappingError, RecordingError, OSError) as e:
+        raise CliError(str(e), code=2) from None
+
+
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -90,22 +113,10 @@ def _run(args: argparse.Namespace) -> int:
 
     from ..export import writer
     from ..export.options import ExportError, ExportOptions
-    from ..export.samples import read_samples
-    from ..sync.mapping import MappingError, read_mapping, sidecar_path
 
     settings = load_settings(args)
     max_mm, max_deg, max_eps_mm = _frames(args.frames, settings)
-    mapping = None
-    if args.board_clock and args.sync is not None:
-        raise CliError("--board-clock and --sync: choose one (the board's clock, or the scanner's via MAPPING)", code=2)
-    path = args.sync or sidecar_path(args.recording)
-    # --board-clock is honoured even when RECORDING.sync.json exists: the times are then the board's, as asked
-    if not args.board_clock and (args.sync is not None or path.exists()):
-        try:
-            header = read_samples(args.recording)[0].header if path.exists() else None
-            mapping = read_mapping(path, header)
-        except (MappingError, RecordingError, OSError) as e:
-            raise CliError(str(e), code=2) from None
+    mapping = mapping_for(args.recording, args.sync, args.board_clock)
     if args.petsird_module_types < 1:
         raise CliError("--petsird-module-types must be >= 1", code=2)
     opts = ExportOptions(
