@@ -1,9 +1,12 @@
 """The emulated rig recording on loopback, for the reconstruction hand-off's integration tests.
 
-``recording_rig(tmp_path, cfg, seconds)`` starts ``stringpose emulator`` (walking subject, seed 4) and ``stringpose
-core`` (the published calibration, homed with the emulator's true offsets) from the config file ``cfg``, waits for a
-valid pose, runs ``stringpose record`` for ``seconds`` and yields ``(emulator_endpoint, recording_path)`` while both
-processes still run (the caller may ask the emulator what it saw); they are stopped on exit.
+``recording_rig(tmp_path, cfg, seconds)`` starts ``stringpose emulator`` (walking subject, seed 4; or
+``emulator_args``) and ``stringpose core`` (the published calibration, homed with the emulator's true offsets) from
+the config file ``cfg``, waits for a valid pose, runs ``stringpose record`` for ``seconds`` and yields
+``(emulator_endpoint, recording_path)`` while both processes still run (the caller may ask the emulator what it
+saw); they are stopped on exit. ``name``: the recording's and the logs' name (default ``run``). ``more``: after
+the first recording, for each ``(name, seconds, motion)`` the emulator's motion command ``motion`` is sent and
+``name.sprec`` recorded for ``seconds`` (one rig for several motions).
 """
 
 from __future__ import annotations
@@ -13,6 +16,10 @@ import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
+
+from stringpose_client.messages import encode_map
+from stringpose_client.session import open_session
 from stringpose_client.subscriber import PoseSubscriber
 from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
 from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
@@ -23,22 +30,30 @@ def run_cli(args, timeout: float = 300) -> subprocess.CompletedProcess:
 
 
 @contextlib.contextmanager
-def recording_rig(tmp_path: Path, cfg: Path, seconds: float) -> Iterator[tuple[str, Path]]:
+def recording_rig(
+    tmp_path: Path,
+    cfg: Path,
+    seconds: float,
+    emulator_args: tuple[str, ...] = ("--motion", "walk", "--seed", "4"),
+    name: str = "run",
+    more: tuple[tuple[str, float, dict], ...] = (),
+) -> Iterator[tuple[str, Path]]:
     udp = free_udp_port()
     emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     zport = free_tcp_port()
     ep = f"tcp/127.0.0.1:{zport}"
-    rec = tmp_path / "run.sprec"
+    rec = tmp_path / f"{name}.sprec"
+    logs = "" if name == "run" else f"{name}-"
     with contextlib.ExitStack() as stack:
         emulator = stack.enter_context(spawn(stringpose_cmd(
             "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
-            "--motion", "walk", "--seed", "4"), tmp_path, "emulator"))  # fmt: skip
+            *emulator_args), tmp_path, logs + "emulator"))  # fmt: skip
         wait_until(lambda: _tcp_open(int(emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", emulator)
         offsets = _true_offsets(emu_ep)
         core = stack.enter_context(spawn(stringpose_cmd(
             "core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
             "--zenoh-connect", emu_ep, "--calibration", str(CALIBRATION),
-            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, "core"))  # fmt: skip
+            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, logs + "core"))  # fmt: skip
         wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
         with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
             sub.wait_valid(60)
@@ -47,4 +62,25 @@ def recording_rig(tmp_path: Path, cfg: Path, seconds: float) -> Iterator[tuple[s
             timeout=seconds + 60,
         )
         assert r.returncode == 0, r.stdout + r.stderr
+        for more_name, more_s, motion in more:  # the same rig, another motion, another recording
+            emulator_command(emu_ep, "motion", motion)
+            r = run_cli(
+                stringpose_cmd("record", str(tmp_path / f"{more_name}.sprec"), "--zenoh-connect", ep, "--duration",
+                               str(more_s), "--quiet"),
+                timeout=more_s + 60,
+            )  # fmt: skip
+            assert r.returncode == 0, r.stdout + r.stderr
         yield emu_ep, rec
+
+
+def emulator_command(endpoint: str, name: str, payload: dict) -> dict:
+    """One of the emulator's Zenoh commands (emulator/app.py ``COMMAND_HELP``); its reply."""
+    s = open_session("client", [endpoint], [])
+    try:
+        for _ in range(50):
+            for r in s.get(f"stringpose/{RIG}/emulator/cmd/{name}", payload=encode_map(payload), timeout=2.0):
+                if r.ok is not None:
+                    return msgpack.unpackb(r.ok.payload.to_bytes())
+    finally:
+        s.close()
+    raise AssertionError(f"the emulator did not answer its {name} command")
