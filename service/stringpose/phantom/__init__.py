@@ -26,6 +26,10 @@ The API (stable; ``tests/unit/test_phantom.py`` pins it):
   ``reference_points(track.reference, sources)`` (the sources where the head was at the motion's reference,
   the first motion frame): 1.5 mm in CI, 3 mm for the image table.
 
+* ``consumers`` (``phantom/consumers.py``): each export's motion applied to events as its consumer's source does
+  -- ``consumers.yrt_pet(text, t_ms, p1, p2)``, ``consumers.castor(dyn_text, conf_text, ...)``,
+  ``consumers.petsird(path, ...)`` -> the moved end points (the rules and their citations in its docstring).
+
 Where this sits: above ``correct`` (its scanner and pose track), below ``tools``.
 """
 
