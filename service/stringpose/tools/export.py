@@ -5,8 +5,10 @@
 The times come from the sync mapping (``stringpose sync``; default RECORDING.sync.json); without one the export
 is refused unless ``--board-clock`` (times then on the board's clock from the first sample, and said so). The
 transforms are in scanner coordinates through ``reconstruction.scanner_from_ring`` of the config. Prints a JSON
-report (stdout holds the JSON only; sentences about damage and gaps go to stderr): files and bytes written, samples, motion frames, gaps (never bridged), and what of the recording was not
-intact. Each format's layout, transform direction and frame: docs/reconstruction.md.
+report (stdout holds the JSON only; sentences about damage and gaps go to stderr): files and bytes written,
+samples, motion frames, gaps (never bridged), and what of the recording was not intact. ``--board-clock`` is
+honoured even when RECORDING.sync.json exists. Each format's layout, transform direction and frame:
+docs/reconstruction.md.
 """
 
 from __future__ import annotations
