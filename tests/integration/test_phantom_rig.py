@@ -66,6 +66,10 @@ def _judge(tmp_path, cfg, rec, name) -> dict:
     # where the recording knows the pose (valid samples at most MAX_INTERP_MS apart): the truth there is measured;
     # in the recording's gaps it is interpolated by the simulator, and no format can know it
     known = track.at(ev.t_ms, MAX_INTERP_MS)[1]
+    assert known.sum() >= 2000, (
+        f"{name}: only {int(known.sum())} of {N_EVENTS} events fall where the recording has a pose -- the host was "
+        "too loaded for the rig to record (see the core's log)"
+    )
     pts = reference_points(track.reference)
     p1, p2 = sc.endpoints(ev.c1, ev.c2)
     still = simulate(sc, static_pose(track.reference), t_start_ms=t0, t_stop_ms=t1, n_events=N_EVENTS, seed=25)
