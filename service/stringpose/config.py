@@ -15,7 +15,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .kinematics.geometry import N_LEGS, Geometry
+from .kinematics.geometry import MAX_LEGS, MIN_LEGS, N_LEGS, Geometry
 from .sync.code import SyncCode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -39,11 +39,12 @@ class LegFile(_Model):
 
 
 class GeometryFile(_Model):
-    """A geometry file: paper Table 1 (designed) or Table 2 (a calibration)."""
+    """A geometry file: paper Table 1 (designed) or Table 2 (a calibration); six legs, or seven or eight on a rig with
+    redundant strings (docs/redundant-strings.md)."""
 
     name: str
     source: str = ""
-    legs: list[LegFile] = Field(min_length=N_LEGS, max_length=N_LEGS)
+    legs: list[LegFile] = Field(min_length=MIN_LEGS, max_length=MAX_LEGS)
 
     def to_geometry(self) -> Geometry:
         legs = self.legs

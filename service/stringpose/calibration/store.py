@@ -37,7 +37,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ..kinematics.geometry import N_LEGS, Geometry
+from ..kinematics.geometry import MAX_LEGS, MIN_LEGS, Geometry
 
 SCHEMA_VERSION = 1
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,95}$")
@@ -152,10 +152,11 @@ def _utc_iso(ns: int) -> str:
 
 
 def geometry_from_dict(d: dict[str, Any], name: str | None = None) -> Geometry:
-    """``{"name", "legs": [{"B_mm", "H_mm", "dL_mm"}] * 6}`` -> Geometry (ValueError says what is wrong)."""
+    """``{"name", "legs": [{"B_mm", "H_mm", "dL_mm"}] * n}`` (n = 6; 7 or 8 with redundant strings, each with its own
+    per-leg parameters) -> Geometry (ValueError says what is wrong)."""
     legs = d.get("legs")
-    if not isinstance(legs, list) or len(legs) != N_LEGS:
-        raise ValueError(f"geometry needs 'legs' with {N_LEGS} entries, got {legs!r:.200}")
+    if not isinstance(legs, list) or not MIN_LEGS <= len(legs) <= MAX_LEGS:
+        raise ValueError(f"geometry needs 'legs' with {MIN_LEGS} to {MAX_LEGS} entries, got {legs!r:.200}")
     try:
         base = [[float(a) for a in leg["B_mm"]] for leg in legs]
         helmet = [[float(a) for a in leg["H_mm"]] for leg in legs]

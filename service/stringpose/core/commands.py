@@ -100,6 +100,13 @@ def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: floa
 def check_geometry_steps(geometry: Geometry, min_length_mm: float, max_length_mm: float) -> Iterator[None]:
     """check_geometry as a generator: it yields between its steps (each well under 0.2 ms), so the core can run
     it between ticks, one step per tick, in its loop thread."""
+    if geometry.n_legs != 6:
+        # geometry files and the store take 7 or 8 strings (docs/redundant-strings.md); this core's tick, board
+        # channel map and wire contract read six
+        raise CommandError(
+            f"activate_calibration: geometry {geometry.name!r} has {geometry.n_legs} strings; this core reads six "
+            "(the N-string core path is not built yet: docs/redundant-strings.md)"
+        )
     coords = np.concatenate([geometry.base_mm.ravel(), geometry.helmet_mm.ravel()])
     worst = float(np.max(np.abs(coords)))
     if worst > MAX_COORD_MM:

@@ -181,6 +181,9 @@ class Emulator:
         self.seed = cfg.seed if seed is None else seed
         self.clock_ns = clock_ns
         geometry = load_geometry(cfg.true_geometry)
+        if geometry.n_legs != 6:
+            raise ValueError(f"emulator.true_geometry {cfg.true_geometry} has {geometry.n_legs} strings; the emulated "
+                             "board models six (docs/redundant-strings.md)")
         enc = dataclasses.replace(settings.rig.encoder.to_spec(), index_halfwidth_counts=cfg.index_halfwidth_counts)
         # the profile's systematic sources; the robot noise is the configured one (the UR3 below draws its own)
         errors = error_profile(cfg.error_profile).replace(robot_noise_mm=cfg.robot_error_mm, robot_noise_deg=0.02)

@@ -340,6 +340,16 @@ def fk_solve_batch(B, H, Lm, seed, reseed, opts, poses, iterations, residuals, s
                 cur[i] = seed[i]
 
 
+def _six_strings(geometry: Geometry) -> None:
+    """The square Newton FK here solves six strings; a redundant geometry needs kinematics/redundant.py (which would
+    otherwise be solved on its first six strings only, the others silently ignored)."""
+    if geometry.n_legs != 6:
+        raise ValueError(
+            f"geometry {geometry.name!r} has {geometry.n_legs} strings: the six-string FK cannot solve it "
+            "(kinematics/redundant.py solves 7 or 8)"
+        )
+
+
 class ForwardKinematics:
     """FK bound to one geometry, with preallocated buffers for the per-sample hot path.
 
@@ -347,6 +357,7 @@ class ForwardKinematics:
     """
 
     def __init__(self, geometry: Geometry, options: FkOptions | None = None) -> None:
+        _six_strings(geometry)
         self.geometry = geometry
         self.options = options or FkOptions()
         self._B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
@@ -404,6 +415,7 @@ def poses_from_lengths(
     chain=True: each sample is seeded with its predecessor's converged result (the first sample, and any
     after a failure, with ``seed``); chain=False: every sample is seeded with ``seed`` (nominal default).
     """
+    _six_strings(geometry)
     lm = np.ascontiguousarray(lengths_mm, dtype=np.float64)
     if lm.ndim != 2 or lm.shape[1] != 6:
         raise ValueError(f"lengths_mm must have shape (N, 6), got {lm.shape}")

@@ -1,6 +1,8 @@
 """Stewart-platform geometry of the string-encoder rig.
 
-A geometry is six legs. Leg i joins base point ``B_i`` (ring frame, mm) to helmet point ``H_i``
+A geometry is six legs -- or seven or eight on a rig with redundant strings (MIN_LEGS..MAX_LEGS; a DQLA has eight
+encoder channels; kinematics/redundant.py solves the over-determined pose).
+Leg i joins base point ``B_i`` (ring frame, mm) to helmet point ``H_i``
 (helmet frame, mm); ``dL_i`` (mm) is the string length offset of the paper's calibration:
 the geometric leg length is ``raw reading + dL_i`` (paper eq. for f_i: L_i + dL_i - ||X*H_i - B_i||).
 A calibration of the model ``paper+scale`` (calibration/models.py) adds a length scale ``k_i`` per leg: the
@@ -17,7 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-N_LEGS = 6
+N_LEGS = 6  # the six strings of a Stewart platform: the least that fix a pose, and the rig's default
+MIN_LEGS = 6
+MAX_LEGS = 8  # a DQLA board's encoder channels
 MAX_LENGTH_SCALE_ERROR = 0.2  # |k_i - 1| accepted in a geometry
 
 
@@ -25,11 +29,11 @@ MAX_LENGTH_SCALE_ERROR = 0.2  # |k_i - 1| accepted in a geometry
 class Geometry:
     """Attachment points and length offsets.
 
-    base_mm:   (6, 3) B_i in the ring (base) frame, mm
-    helmet_mm: (6, 3) H_i in the helmet frame, mm
-    dl_mm:     (6,)   string length offsets dL_i, mm
+    base_mm:   (n, 3) B_i in the ring (base) frame, mm (n = 6 strings, or 7 or 8 with redundant ones)
+    helmet_mm: (n, 3) H_i in the helmet frame, mm
+    dl_mm:     (n,)   string length offsets dL_i, mm
     name:      a label (e.g. ``designed``, ``published-calibration`` or a calibration id)
-    length_scale: (6,) k_i, dimensionless (None: all exactly 1); each within MAX_LENGTH_SCALE_ERROR of 1
+    length_scale: (n,) k_i, dimensionless (None: all exactly 1); each within MAX_LENGTH_SCALE_ERROR of 1
     """
 
     base_mm: np.ndarray
@@ -42,16 +46,18 @@ class Geometry:
         b = np.array(self.base_mm, dtype=float)
         h = np.array(self.helmet_mm, dtype=float)
         d = np.array(self.dl_mm, dtype=float)
-        if b.shape != (N_LEGS, 3) or h.shape != (N_LEGS, 3) or d.shape != (N_LEGS,):
+        n = b.shape[0] if b.ndim == 2 else -1
+        if not MIN_LEGS <= n <= MAX_LEGS or b.shape != (n, 3) or h.shape != (n, 3) or d.shape != (n,):
             raise ValueError(
-                f"geometry needs base_mm (6, 3), helmet_mm (6, 3), dl_mm (6,); got {b.shape}, {h.shape}, {d.shape}"
+                f"geometry needs base_mm (n, 3), helmet_mm (n, 3), dl_mm (n,) for n = {MIN_LEGS}..{MAX_LEGS} "
+                f"strings; got {b.shape}, {h.shape}, {d.shape}"
             )
         for label, a in (("base_mm", b), ("helmet_mm", h), ("dl_mm", d)):
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"geometry {label} holds a non-finite value: {a.tolist()}")
-        k = np.ones(N_LEGS) if self.length_scale is None else np.array(self.length_scale, dtype=float)
-        if k.shape != (N_LEGS,) or not np.all(np.isfinite(k)):
-            raise ValueError(f"geometry length_scale needs 6 finite values, got {k.tolist()}")
+        k = np.ones(n) if self.length_scale is None else np.array(self.length_scale, dtype=float)
+        if k.shape != (n,) or not np.all(np.isfinite(k)):
+            raise ValueError(f"geometry length_scale needs {n} finite values, got {k.tolist()}")
         if np.abs(k - 1.0).max() > MAX_LENGTH_SCALE_ERROR:
             raise ValueError(
                 f"geometry length_scale {k.tolist()} is more than {MAX_LENGTH_SCALE_ERROR:g} away from 1: no "
@@ -66,11 +72,27 @@ class Geometry:
 
     @classmethod
     def from_params(cls, params: np.ndarray, name: str = "unnamed", length_scale: np.ndarray | None = None) -> Geometry:
-        """(6, 7) per-leg parameter rows [Bx, By, Bz, Hx, Hy, Hz, dL] (and optionally (6,) k_i) -> Geometry."""
+        """(n, 7) per-leg parameter rows [Bx, By, Bz, Hx, Hy, Hz, dL] (and optionally (n,) k_i) -> Geometry."""
         p = np.asarray(params, dtype=float)
-        if p.shape != (N_LEGS, 7):
-            raise ValueError(f"per-leg parameters must have shape (6, 7), got {p.shape}")
+        if p.ndim != 2 or not MIN_LEGS <= p.shape[0] <= MAX_LEGS or p.shape[1] != 7:
+            raise ValueError(f"per-leg parameters must have shape (n, 7), n = {MIN_LEGS}..{MAX_LEGS}, got {p.shape}")
         return cls(p[:, 0:3], p[:, 3:6], p[:, 6], name=name, length_scale=length_scale)
+
+    @property
+    def n_legs(self) -> int:
+        """The number of strings (6; 7 or 8 with redundant ones)."""
+        return int(self.base_mm.shape[0])
+
+    @property
+    def redundant(self) -> bool:
+        """More strings than the pose's six degrees of freedom."""
+        return self.n_legs > N_LEGS
+
+    def subset(self, legs, name: str | None = None) -> Geometry:
+        """The geometry of the strings ``legs`` (indices, in that order), e.g. the first six of an eight-string rig."""
+        idx = np.asarray(list(legs), dtype=int)
+        k = None if not self.has_length_scale else self.length_scale[idx]  # type: ignore[index]
+        return Geometry(self.base_mm[idx], self.helmet_mm[idx], self.dl_mm[idx], name=name or self.name, length_scale=k)
 
     @property
     def has_length_scale(self) -> bool:
@@ -79,7 +101,7 @@ class Geometry:
         return bool(np.any(self.length_scale != 1.0))
 
     def lengths_from_raw_mm(self, raw_mm: np.ndarray) -> np.ndarray:
-        """(..., 6) raw readings -> geometric lengths k_i * raw + dL_i (mm); exactly raw + dL_i without a scale."""
+        """(..., n) raw readings -> geometric lengths k_i * raw + dL_i (mm); exactly raw + dL_i without a scale."""
         raw = np.asarray(raw_mm, dtype=float)
         if not self.has_length_scale:
             return raw + self.dl_mm
@@ -87,7 +109,7 @@ class Geometry:
 
     @property
     def params(self) -> np.ndarray:
-        """(6, 7) per-leg parameter rows [Bx, By, Bz, Hx, Hy, Hz, dL] (the paper's theta_i)."""
+        """(n, 7) per-leg parameter rows [Bx, By, Bz, Hx, Hy, Hz, dL] (the paper's theta_i)."""
         return np.concatenate([self.base_mm, self.helmet_mm, self.dl_mm[:, None]], axis=1)
 
     def with_name(self, name: str) -> Geometry:
@@ -96,11 +118,11 @@ class Geometry:
     def to_dict(self) -> dict:
         legs = [
             {"B_mm": self.base_mm[i].tolist(), "H_mm": self.helmet_mm[i].tolist(), "dL_mm": float(self.dl_mm[i])}
-            for i in range(N_LEGS)
+            for i in range(self.n_legs)
         ]
         if self.has_length_scale:
             assert self.length_scale is not None
-            for i in range(N_LEGS):
+            for i in range(self.n_legs):
                 legs[i]["length_scale"] = float(self.length_scale[i])
         return {"name": self.name, "legs": legs}
 

@@ -247,6 +247,11 @@ def all_solutions(geometry, lengths_mm, max_translation_mm, max_rotation_rad, se
 
     extra_seeds: the caller's seeds, tried first; default the nominal pose, which the core's search always has
     (the seed set was sized with it)."""
+    if geometry.n_legs != 6:
+        raise ValueError(
+            f"all_solutions solves six strings; geometry {geometry.name!r} has {geometry.n_legs} "
+            "(kinematics/redundant.py: all_solutions_n)"
+        )
     su = SEEDS_UNIT if seeds_unit is None else np.ascontiguousarray(seeds_unit, dtype=np.float64)
     ex = np.zeros((1, 6)) if extra_seeds is None else np.ascontiguousarray(extra_seeds, dtype=np.float64).reshape(-1, 6)
     scale, opts, box_t2, box_rot = search_region(max_translation_mm, max_rotation_rad, margin_mm, margin_rad)

@@ -339,6 +339,11 @@ def classify(
     AMBIGUOUS too); valid otherwise.
     """
     x = np.asarray(poses, dtype=float).reshape(-1, 6)
+    if geometry.n_legs != 6:
+        raise ValueError(
+            f"the workspace analysis classifies six strings; geometry {geometry.name!r} has "
+            f"{geometry.n_legs} (kinematics/redundant_design.py classifies 7 or 8)"
+        )
     sens = sensitivity(geometry, x, limits.counts_per_mm)
     region = np.full(len(x), VALID, dtype=np.int64)
     ins = inside(x, limits)

@@ -1,0 +1,539 @@
+"""Forward kinematics with more strings than degrees of freedom (7 or 8 strings): least squares, consistency, and
+leave-one-out.
+
+Six lengths always have *a* solution, so a string that slips, comes off or moves on its own reads as helmet motion.
+With N > 6 strings the pose is over-determined and a wrong length shows as a residual. This module, compiled like
+``fk.py`` (numba, no allocation on the per-sample path beyond small scratch), does the numerics:
+
+* :func:`fk_solve_lsq` -- damped Gauss-Newton on the included strings (``use`` mask): each step solves the 6 x 6
+  normal equations ``J_u^T J_u dx = J_u^T r_u`` (``fk.solve6``), step-limited and halved like ``fk.fk_solve`` (the
+  same :class:`fk.FkOptions` array: step limits, halvings, sanity box). It ends CONVERGED when the residual is
+  below the tolerance or the step becomes negligible (``STEP_TOL_MM`` / ``STEP_TOL_RAD``: the least-squares
+  minimum, where a redundant set's residual is not zero), with every string's residual ``L_m - L_hat(x)``
+  (included or not) in ``r``.
+* :func:`consistency` -- are the included lengths one pose's lengths, given how wrong each may be? Every length
+  may be off by at most ``e_j = q / 2 + c`` (``q`` the quantisation step 1/counts_per_mm, ``c`` the calibration and
+  noise bound ``consistency_noise_mm``). To first order the residuals at the least-squares pose are
+  ``r = M e`` with ``M = I - J (J_u^T J_u)^-1 J_u^T`` (rows: every string; columns: the included ones), so
+  ``|r_i| <= tol_i = sum_j |M_ij| e_j`` (+ ``e_i`` for an excluded string). A string over its tolerance makes the
+  set inconsistent: a length error larger than the bounds allow is certain, never a false alarm while the bounds
+  hold. The same pass gives a lower bound on sigma_min of ``J_u`` (``1 / sqrt(trace((J_u^T J_u)^-1))``).
+* :func:`solve_redundant` -- the per-sample step: solve over the included strings; consistent: done.
+  Inconsistent, with at least seven strings included: leave each out in turn (seeded from the full solution) and
+  name string k when (1) the set without it is consistent (solved from the caller's seed, then from the full
+  set's solution), (2) string k is inconsistent with that set's pose,
+  (3) that set is well conditioned (sigma_min >= ``min_sigma``), and (4) every *other* set of the same size --
+  each holds string k -- is inconsistent. The pose is then the one from the other strings and string k is
+  excluded. Otherwise the sample is INCONSISTENT (invalid) and nothing is excluded. Rule (4) is what makes the
+  name safe: a fault can hide in one set's residual space (that set then fits although it holds the faulty
+  string, and its left-out string looks wrong); measured before the rule, 1-2 % of single-string faults on an
+  8-string rig were pinned on a good string, with the pose up to 1.1 mm off.
+
+Why eight and not seven for naming a string: leaving one of seven strings out leaves six, which always fit
+exactly, so rule (4) never holds. Seven strings detect a fault (INCONSISTENT); eight can name it (two redundant
+lengths: a rank-2 residual space in which the faults of different strings point in different directions where
+the geometry makes them distinguishable -- the design analysis measures how often).
+
+Statuses are ``fk``'s (CONVERGED, MAX_ITERATIONS, SINGULAR, STALLED, DIVERGED, BAD_INPUT).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .fk import BAD_INPUT, CONVERGED, DIVERGED, MAX_ITERATIONS, SINGULAR, STALLED, FkOptions, rotation_zyx, solve6
+from .geometry import Geometry
+from .pose import NOMINAL_POSE
+from .uniqueness import SEEDS_UNIT, _add_unique, search_region
+from .uniqueness import inside_workspace as _inside
+
+MAX_STRINGS = 8
+
+# Gauss-Newton on a redundant set ends at the least-squares minimum, not at a zero residual: converged when a full
+# step is this small (far below a count, 1/60 mm, and 1e-8 rad x 100 mm = 1e-6 mm at the helmet's points).
+STEP_TOL_MM = 1e-7
+STEP_TOL_RAD = 1e-9
+
+# outcomes of solve_redundant
+R_CONSISTENT = 0  # the included strings agree: the pose is theirs
+R_EXCLUDED = 1  # one string was named and left out: the pose is the others'
+R_INCONSISTENT = 2  # the lengths disagree and no single string could be named (or too few strings to try)
+R_NOT_CONVERGED = 3  # the least-squares solve did not converge (status says why)
+R_ILL_CONDITIONED = 4  # consistent, but the included strings' Jacobian is near singular (sigma_min < min_sigma)
+OUTCOME_NAMES = {
+    R_CONSISTENT: "consistent",
+    R_EXCLUDED: "excluded",
+    R_INCONSISTENT: "inconsistent",
+    R_NOT_CONVERGED: "not_converged",
+    R_ILL_CONDITIONED: "ill_conditioned",
+}
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def residuals_into(B, H, Lm, use, x, r):
+    """r[i] = Lm[i] - L_hat_i(x) for every string; returns ||r|| over the included ones (use[i] != 0)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
+    acc = 0.0
+    for i in range(B.shape[0]):
+        hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
+        px = r00 * hx + r01 * hy + r02 * hz + x[0] - B[i, 0]
+        py = r10 * hx + r11 * hy + r12 * hz + x[1] - B[i, 1]
+        pz = r20 * hx + r21 * hy + r22 * hz + x[2] - B[i, 2]
+        d = Lm[i] - math.sqrt(px * px + py * py + pz * pz)
+        r[i] = d
+        if use[i] != 0:
+            acc += d * d
+    return math.sqrt(acc)
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def jacobian_n_into(B, H, x, J):
+    """J (n, 6): the inverse Jacobian dL/dx of every string at x (rows as ``fk.jacobian_into``)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
+    cz, sz = math.cos(x[3]), math.sin(x[3])
+    cy, sy = math.cos(x[4]), math.sin(x[4])
+    e1x, e1y = -sz, cz
+    e2x, e2y, e2z = cz * cy, sz * cy, -sy
+    for i in range(B.shape[0]):
+        hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
+        qx = r00 * hx + r01 * hy + r02 * hz
+        qy = r10 * hx + r11 * hy + r12 * hz
+        qz = r20 * hx + r21 * hy + r22 * hz
+        px = qx + x[0] - B[i, 0]
+        py = qy + x[1] - B[i, 1]
+        pz = qz + x[2] - B[i, 2]
+        n = math.sqrt(px * px + py * py + pz * pz)
+        ux, uy, uz = px / n, py / n, pz / n
+        wx = qy * uz - qz * uy
+        wy = qz * ux - qx * uz
+        wz = qx * uy - qy * ux
+        J[i, 0] = ux
+        J[i, 1] = uy
+        J[i, 2] = uz
+        J[i, 3] = wz
+        J[i, 4] = wx * e1x + wy * e1y
+        J[i, 5] = wx * e2x + wy * e2y + wz * e2z
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _normal_equations(J, r, use, A, g):
+    """A = J_u^T J_u (6, 6), g = J_u^T r_u (6,)."""
+    for a in range(6):
+        g[a] = 0.0
+        for b in range(6):
+            A[a, b] = 0.0
+    for i in range(J.shape[0]):
+        if use[i] == 0:
+            continue
+        for a in range(6):
+            g[a] += J[i, a] * r[i]
+            for b in range(a, 6):
+                A[a, b] += J[i, a] * J[i, b]
+    for a in range(6):
+        for b in range(a):
+            A[a, b] = A[b, a]
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r):
+    """Damped, step-limited Gauss-Newton over the included strings -> (status, iterations, ||r_u|| mm).
+
+    B, H (n, 3); Lm (n,) geometric lengths; use (n,) int64 mask (at least six set); seed (6,); opts:
+    ``FkOptions.as_array()``; x_out (6,) receives the pose; r (n,) every string's residual at it. On any status but
+    CONVERGED x_out holds the last finite iterate (or the seed) and is not a measurement.
+    """
+    tol = opts[0]
+    max_iter = int(opts[1])
+    max_step_mm = opts[2]
+    max_step_rad = opts[3]
+    max_halvings = int(opts[4])
+    max_exc_mm = opts[5]
+    max_exc_rad = opts[6]
+    n = B.shape[0]
+    for i in range(6):
+        x_out[i] = seed[i]
+    m = 0
+    for i in range(n):
+        if use[i] != 0:
+            m += 1
+            if not math.isfinite(Lm[i]):
+                return BAD_INPUT, 0, math.inf
+    for i in range(6):
+        if not math.isfinite(seed[i]):
+            return BAD_INPUT, 0, math.inf
+    if m < 6:
+        return BAD_INPUT, 0, math.inf
+    r_try = np.empty(n)
+    J = np.empty((n, 6))
+    A = np.empty((6, 6))
+    g = np.empty(6)
+    dx = np.empty(6)
+    x_try = np.empty(6)
+    res = residuals_into(B, H, Lm, use, x_out, r)
+    it = 0
+    while True:
+        if res < tol * 1e-4:
+            return CONVERGED, it, res
+        if it >= max_iter:
+            return MAX_ITERATIONS, it, res
+        jacobian_n_into(B, H, x_out, J)
+        _normal_equations(J, r, use, A, g)
+        if not solve6(A, g, dx):
+            return SINGULAR, it, res
+        tn = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
+        rn = math.sqrt(dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
+        if not (math.isfinite(tn) and math.isfinite(rn)):
+            return SINGULAR, it, res
+        if tn < STEP_TOL_MM and rn < STEP_TOL_RAD:
+            return CONVERGED, it, res
+        s = 1.0
+        if tn * s > max_step_mm:
+            s = max_step_mm / tn
+        if rn * s > max_step_rad:
+            s = max_step_rad / rn
+        accepted = False
+        res_try = res
+        for _h in range(max_halvings + 1):
+            for i in range(6):
+                x_try[i] = x_out[i] + s * dx[i]
+            res_try = residuals_into(B, H, Lm, use, x_try, r_try)
+            if res_try < res:
+                accepted = True
+                break
+            s *= 0.5
+        it += 1
+        if not accepted:
+            # at the minimum a full step that small cannot lower the residual in floating point: that is the answer
+            if tn < 1e3 * STEP_TOL_MM and rn < 1e3 * STEP_TOL_RAD:
+                return CONVERGED, it, res
+            return STALLED, it, res
+        for i in range(6):
+            x_out[i] = x_try[i]
+        for i in range(n):
+            r[i] = r_try[i]
+        res = res_try
+        tt = math.sqrt(x_out[0] * x_out[0] + x_out[1] * x_out[1] + x_out[2] * x_out[2])
+        if tt > max_exc_mm or abs(x_out[3]) > max_exc_rad or abs(x_out[4]) > max_exc_rad or abs(x_out[5]) > max_exc_rad:
+            return DIVERGED, it, res
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def consistency(B, H, use, x, r, ebound, tol):
+    """The consistency test at the least-squares pose x of the included strings.
+
+    r (n,): every string's residual at x (from :func:`fk_solve_lsq`); ebound (n,): the bound on each length's error
+    (mm); tol (n,) receives each string's tolerance (see the module docstring). Returns (number of included strings
+    over their tolerance, lower bound of sigma_min of J_u; 0 when J_u is singular).
+    """
+    n = B.shape[0]
+    J = np.empty((n, 6))
+    A = np.empty((6, 6))
+    g = np.empty(6)
+    Ainv = np.empty((6, 6))
+    e = np.zeros(6)
+    col = np.empty(6)
+    jacobian_n_into(B, H, x, J)
+    _normal_equations(J, r, use, A, g)
+    tr = 0.0
+    for b in range(6):
+        for a in range(6):
+            e[a] = 0.0
+        e[b] = 1.0
+        if not solve6(A, e, col):
+            for i in range(n):
+                tol[i] = 0.0
+            return n, 0.0
+        for a in range(6):
+            Ainv[a, b] = col[a]
+        tr += col[b]
+    sigma_lb = 1.0 / math.sqrt(tr) if tr > 0.0 else 0.0
+    bad = 0
+    for i in range(n):
+        # G_i = J_i Ainv (6,)
+        for a in range(6):
+            s = 0.0
+            for b in range(6):
+                s += J[i, b] * Ainv[b, a]
+            col[a] = s
+        t = 0.0 if use[i] != 0 else ebound[i]
+        for j in range(n):
+            if use[j] == 0:
+                continue
+            mij = -(col[0] * J[j, 0] + col[1] * J[j, 1] + col[2] * J[j, 2] + col[3] * J[j, 3] + col[4] * J[j, 4]
+                    + col[5] * J[j, 5])  # fmt: skip
+            if j == i:
+                mij += 1.0
+            t += abs(mij) * ebound[j]
+        tol[i] = t
+        if use[i] != 0 and abs(r[i]) > t:
+            bad += 1
+    return bad, sigma_lb
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _sigma_min(B, H, use, x):
+    """sigma_min of J_u (the included rows of the inverse Jacobian) at x, by SVD."""
+    n = B.shape[0]
+    J = np.empty((n, 6))
+    jacobian_n_into(B, H, x, J)
+    m = 0
+    for i in range(n):
+        if use[i] != 0:
+            m += 1
+    Ju = np.empty((m, 6))
+    k = 0
+    for i in range(n):
+        if use[i] != 0:
+            for a in range(6):
+                Ju[k, a] = J[i, a]
+            k += 1
+    _u, sv, _vt = np.linalg.svd(Ju)
+    return sv[-1]
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def well_conditioned(B, H, use, x, sigma_lb, min_sigma):
+    """sigma_min of J_u >= min_sigma; the SVD only when the cheap lower bound cannot settle it."""
+    if min_sigma <= 0.0 or sigma_lb >= min_sigma:
+        return True
+    return _sigma_min(B, H, use, x) >= min_sigma
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol, out_i):
+    """One sample over N strings: least squares, the consistency test, leave-one-out.
+
+    use (n,) int64: the strings included now (an excluded string has 0); the rest as :func:`fk_solve_lsq` and
+    :func:`consistency`. Outputs: x_out (6,) the pose; r (n,) every string's residual at it; tol (n,) the
+    tolerances; out_i (4,) int64: [outcome (R_*), the named string (-1: none), FK status, iterations].
+    Returns the outcome. For R_EXCLUDED the pose, residuals and tolerances are those of the set without the named
+    string (``use`` itself is not changed: the caller keeps the exclusion state).
+    """
+    n = B.shape[0]
+    out_i[1] = -1
+    st, it, _res = fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r)
+    out_i[2] = st
+    out_i[3] = it
+    if st != CONVERGED:
+        out_i[0] = R_NOT_CONVERGED
+        return R_NOT_CONVERGED
+    bad, slb = consistency(B, H, use, x_out, r, ebound, tol)
+    if bad == 0:
+        if not well_conditioned(B, H, use, x_out, slb, min_sigma):
+            out_i[0] = R_ILL_CONDITIONED
+            return R_ILL_CONDITIONED
+        out_i[0] = R_CONSISTENT
+        return R_CONSISTENT
+    m = 0
+    for i in range(n):
+        if use[i] != 0:
+            m += 1
+    if m < 7:
+        out_i[0] = R_INCONSISTENT
+        return R_INCONSISTENT
+    sub = use.copy()
+    xs = np.empty(6)
+    rs = np.empty(n)
+    ts = np.empty(n)
+    best = -1
+    n_fit = 0
+    xb = np.empty(6)
+    rb = np.empty(n)
+    tb = np.empty(n)
+    for k in range(n):
+        if use[k] == 0:
+            continue
+        sub[k] = 0
+        fits = False
+        named = False
+        # from the caller's seed (the last pose: next to the truth), then from the full set's solution, which a
+        # faulty string has pulled off -- near a singular surface the least squares has local minima a few mm apart
+        for attempt in range(2):
+            st2, it2, _r2 = fk_solve_lsq(B, H, Lm, sub, seed if attempt == 0 else x_out, opts, xs, rs)
+            out_i[3] += it2
+            if st2 == CONVERGED:
+                bad2, slb2 = consistency(B, H, sub, xs, rs, ebound, ts)
+                fits = bad2 == 0
+                if fits:
+                    named = abs(rs[k]) > ts[k] and well_conditioned(B, H, sub, xs, slb2, min_sigma)
+                    break
+        sub[k] = 1
+        if fits:
+            n_fit += 1
+        if named:
+            best = k
+            for i in range(6):
+                xb[i] = xs[i]
+            for i in range(n):
+                rb[i] = rs[i]
+                tb[i] = ts[i]
+    # string k is named only when the others agree without it, it disagrees with them, and every other set of the
+    # same size (string k in it) disagrees: a fault that hides in some set's residual space cannot be pinned on one
+    # string (and with seven strings every six fit exactly, so seven detect but never name)
+    if best < 0 or n_fit != 1:
+        out_i[0] = R_INCONSISTENT
+        return R_INCONSISTENT
+    for i in range(6):
+        x_out[i] = xb[i]
+    for i in range(n):
+        r[i] = rb[i]
+        tol[i] = tb[i]
+    out_i[0] = R_EXCLUDED
+    out_i[1] = best
+    return R_EXCLUDED
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def search_solutions_n(B, H, Lm, use, seeds_unit, scale, extra, n_extra, opts, max_t2, max_rot, ebound, sols, res):
+    """Every distinct *consistent* least-squares solution of the included strings inside the workspace that the
+    seeds reach (the N-string form of ``uniqueness.search_solutions``): a converged minimum counts only when the
+    consistency test passes there -- with more strings than six, the platform's other solutions of six lengths
+    do not fit the others, and a local minimum of the least squares is not a solution.
+
+    Same arguments as ``uniqueness.search_solutions`` plus use (n,) and ebound (n,); returns (count, iterations).
+    """
+    n_str = B.shape[0]
+    n = 0
+    total = 0
+    seed = np.empty(6)
+    x = np.empty(6)
+    r = np.empty(n_str)
+    tol = np.empty(n_str)
+    for k in range(n_extra + seeds_unit.shape[0]):
+        if k < n_extra:
+            for i in range(6):
+                seed[i] = extra[k, i]
+        else:
+            for i in range(6):
+                seed[i] = seeds_unit[k - n_extra, i] * scale[i]
+        st, it, rr = fk_solve_lsq(B, H, Lm, use, seed, opts, x, r)
+        total += it
+        if st != CONVERGED or not _inside(x, max_t2, max_rot):
+            continue
+        bad, _slb = consistency(B, H, use, x, r, ebound, tol)
+        if bad != 0:
+            continue
+        m = _add_unique(x, sols, n)
+        if m > n:
+            res[n] = rr
+            n = m
+    return n, total
+
+
+# ---------------------------------------------------------------- Python side
+def error_bounds_mm(n: int, counts_per_mm: float, noise_mm: float | np.ndarray) -> np.ndarray:
+    """(n,) the bound on each length's error: half a count (quantisation) plus the calibration and noise bound."""
+    c = np.broadcast_to(np.asarray(noise_mm, dtype=float), (n,))
+    return np.ascontiguousarray(0.5 / counts_per_mm + c, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class RedundantResult:
+    """One sample over N strings.
+
+    pose (6,); outcome: ``R_*`` (name: :attr:`outcome_name`); excluded: the named string (0-based) or -1;
+    residual_mm (n,) every string's residual at the pose; tolerance_mm (n,) its tolerance; status, iterations: the
+    (first) least-squares solve's."""
+
+    pose: np.ndarray
+    outcome: int
+    excluded: int
+    residual_mm: np.ndarray
+    tolerance_mm: np.ndarray
+    status: int
+    iterations: int
+
+    @property
+    def outcome_name(self) -> str:
+        return OUTCOME_NAMES[self.outcome]
+
+    @property
+    def has_pose(self) -> bool:
+        return self.outcome in (R_CONSISTENT, R_EXCLUDED)
+
+
+class RedundantFk:
+    """FK over the N strings of one geometry with the consistency test and leave-one-out (not thread-safe)."""
+
+    def __init__(self, geometry: Geometry, counts_per_mm: float = 60.0, noise_mm: float = 0.02,
+                 min_sigma: float = 0.15, options: FkOptions | None = None) -> None:  # fmt: skip
+        self.geometry = geometry
+        self.n = geometry.n_legs
+        self._B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+        self._H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
+        self._opts = (options or FkOptions()).as_array()
+        self.ebound = error_bounds_mm(self.n, counts_per_mm, noise_mm)
+        self.min_sigma = float(min_sigma)
+
+    def mask(self, excluded=()) -> np.ndarray:
+        use = np.ones(self.n, dtype=np.int64)
+        for k in excluded:
+            use[int(k)] = 0
+        return use
+
+    def solve(self, lengths_mm, seed=None, excluded=()) -> RedundantResult:
+        """(n,) geometric lengths (mm), a seed pose (nominal by default), strings excluded already -> result."""
+        lm = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(self.n)
+        s = NOMINAL_POSE if seed is None else np.ascontiguousarray(seed, dtype=np.float64).reshape(6)
+        x = np.empty(6)
+        r = np.empty(self.n)
+        tol = np.empty(self.n)
+        oi = np.zeros(4, dtype=np.int64)
+        solve_redundant(self._B, self._H, lm, self.mask(excluded), s, self._opts, self.ebound, self.min_sigma, x, r,
+                        tol, oi)  # fmt: skip
+        return RedundantResult(x, int(oi[0]), int(oi[1]), r, tol, int(oi[2]), int(oi[3]))
+
+    def lsq(self, lengths_mm, seed=None, excluded=()) -> tuple[int, np.ndarray, np.ndarray]:
+        """The least-squares solve alone -> (status, pose (6,), residuals (n,))."""
+        lm = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(self.n)
+        s = NOMINAL_POSE if seed is None else np.ascontiguousarray(seed, dtype=np.float64).reshape(6)
+        x = np.empty(6)
+        r = np.empty(self.n)
+        st, _it, _res = fk_solve_lsq(self._B, self._H, lm, self.mask(excluded), s, self._opts, x, r)
+        return int(st), x, r
+
+
+def all_solutions_n(geometry: Geometry, lengths_mm, max_translation_mm: float, max_rotation_rad: float,
+                    counts_per_mm: float = 60.0, noise_mm: float = 0.02, excluded=(), extra_seeds=None,
+                    margin_mm: float = 0.0, margin_rad: float = 0.0) -> np.ndarray:  # fmt: skip
+    """(n,) geometric lengths -> (k, 6) the distinct consistent solutions inside the workspace (``search_solutions_n``
+    from the core's seeds scaled to the workspace widened by the margins, plus ``extra_seeds``, default nominal)."""
+    n_str = geometry.n_legs
+    ex = np.zeros((1, 6)) if extra_seeds is None else np.ascontiguousarray(extra_seeds, dtype=np.float64).reshape(-1, 6)
+    scale, opts, box_t2, box_rot = search_region(max_translation_mm, max_rotation_rad, margin_mm, margin_rad)
+    # the least squares needs a few more iterations than the square solve's search allows at the step limit
+    opts = opts.copy()
+    opts[1] = max(opts[1], 25)
+    k = SEEDS_UNIT.shape[0] + ex.shape[0]
+    sols = np.empty((k, 6))
+    res = np.empty(k)
+    use = np.ones(n_str, dtype=np.int64)
+    for j in excluded:
+        use[int(j)] = 0
+    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
+    L = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(n_str)
+    eb = error_bounds_mm(n_str, counts_per_mm, noise_mm)
+    m, _it = search_solutions_n(B, H, L, use, SEEDS_UNIT, scale, ex, ex.shape[0], opts, box_t2, box_rot, eb, sols, res)
+    return sols[:m].copy()
+
+
+__all__ = [
+    "all_solutions_n",
+    "search_solutions_n",
+    "CONVERGED",
+    "DIVERGED",
+    "MAX_ITERATIONS",
+    "SINGULAR",
+    "STALLED",
+    "RedundantFk",
+    "RedundantResult",
+    "consistency",
+    "error_bounds_mm",
+    "fk_solve_lsq",
+    "solve_redundant",
+]

@@ -1,0 +1,297 @@
+"""Where to put strings 7 and 8: attachment points on the ring's inner surface and the helmet, chosen by measurement.
+
+What a redundant string has to give (kinematics/redundant.py):
+
+* **identifiability** -- a fault on string k shows as the residual ``P e_k f`` (P the projector on the residual
+  space of the Jacobian J of all strings). It is visible at all iff the strings without k still fix the pose, and
+  the faults of strings j and k are told apart iff the strings without both still fix it. With eight strings that
+  is: *every six of them* must form a non-singular platform. The measure is the worst case, over a sample of the
+  workspace and over the six-string subsets that hold the new string, of sigma_min of their inverse Jacobian
+  (mm per mm and mm per rad, like the core's NEAR_SINGULAR gate). The six strings of Table 2 on their own have a
+  singular surface near +14 deg pitch; no choice of the others changes that subset, so it is left out of the
+  measure (it only matters when both new strings fail at once).
+* **conditioning** -- the worst-case pose error of a one-count error on every length (the count box
+  ``[-q, q]^n``, q = 1/counts_per_mm): ``max_i sum_j |J^+_ij| q`` in translation (mm) and rotation (deg), over the
+  sample.
+* **uniqueness** -- the fraction of the workspace where the quantised lengths have exactly one consistent solution
+  (``redundant.all_solutions_n``): valid without continuity.
+
+Constraints on a candidate: its base point on the ring's inner cylinder (radius and half-width of the ring: those
+of the geometry's base points unless given), its helmet point on the helmet's cylinder (likewise), its length
+inside the encoder's window (with a margin) everywhere in the workspace sample, and at least ``clearance_mm`` from
+every other string everywhere (no two strings crossing, nor rubbing).
+
+The search is greedy: the best seventh string given the six, then the best eighth given the seven, over a grid of
+candidates (angle of the base point, angle of the helmet point relative to it, heights on the ring and on the
+helmet), scored by conditioning (the fraction of the sample where all strings together clear the NEAR_SINGULAR
+gate) plus half the identifiability (the mean over the sample of the subsets' worst sigma_min relative to the gate,
+capped at 1); the best few are then ranked by the measured valid (unique, well-conditioned) fraction. Pure
+computation, no files.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import redundant as rd
+from . import uniqueness as uq
+from .geometry import MAX_LEGS, Geometry
+from .ik import euler_rate_matrix, inverse_jacobian, leg_vectors_from_pose, lengths_from_pose
+from .rotations import matrix_from_euler_zyx
+
+
+@dataclass(frozen=True)
+class DesignSpace:
+    """Where strings may go and what they must satisfy (mm, deg)."""
+
+    max_translation_mm: float = 15.0
+    max_rotation_deg: float = 15.0
+    min_length_mm: float = 2.0
+    max_length_mm: float = 198.0
+    length_margin_mm: float = 5.0
+    clearance_mm: float = 5.0
+    ring_radius_mm: float | None = None  # default: the mean radius of the geometry's base points
+    ring_half_width_mm: float | None = None  # default: the largest |z| of its base points
+    helmet_radius_mm: float | None = None  # default: the mean radius of its helmet points
+    helmet_half_height_mm: float | None = None  # default: the largest |z| of its helmet points
+    angle_step_deg: float = 15.0
+    offsets_deg: tuple[float, ...] = (-60.0, -45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0)
+    heights: tuple[float, ...] = (-1.0, 0.0, 1.0)  # fractions of the half-width / half-height
+    counts_per_mm: float = 60.0
+    min_sigma: float = 0.15
+    noise_mm: float = 0.02
+    poses: int = 200
+    seed: int = 0
+
+
+@dataclass
+class Candidate:
+    base_mm: np.ndarray
+    helmet_mm: np.ndarray
+    identifiability: float  # mean over the poses of min(1, worst sigma_min of the 6-subsets holding it / min_sigma)
+    worst_sigma: float  # the worst case over the poses and those subsets of sigma_min
+    conditioned: float  # the fraction of the poses where all strings together clear min_sigma (not NEAR_SINGULAR)
+    worst_full_sigma: float  # the worst case of that sigma_min
+    lengths_mm: tuple[float, float]
+    clearance_mm: float
+
+    @property
+    def score(self) -> float:
+        """Conditioning first (it decides the valid fraction), identifiability second."""
+        return self.conditioned + 0.5 * self.identifiability
+
+
+@dataclass
+class DesignResult:
+    geometry: Geometry
+    added: list[Candidate]
+    table: dict[int, dict[str, float]]  # n strings -> fractions (valid, ambiguous, singular) and sensitivity
+    seconds: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def sample_poses(space: DesignSpace, n: int, seed: int) -> np.ndarray:
+    """n poses uniform in the workspace (ball in translation, box in angles) plus its 14 extreme corners."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    t = d * space.max_translation_mm * rng.uniform(size=(n, 1)) ** (1.0 / 3.0)
+    r = math.radians(space.max_rotation_deg)
+    a = rng.uniform(-r, r, size=(n, 3))
+    corners = np.array([[0, 0, 0, *c] for c in itertools.product((-r, r), repeat=3)], dtype=float)
+    axes = np.array([[s * space.max_translation_mm if i == j else 0.0 for j in range(3)] + [0.0] * 3
+                     for i in range(3) for s in (-1, 1)])  # fmt: skip
+    return np.vstack([np.hstack([t, a]), corners, axes])
+
+
+def _surfaces(geometry: Geometry, space: DesignSpace) -> tuple[float, float, float, float]:
+    b, h = geometry.base_mm, geometry.helmet_mm
+    rr = space.ring_radius_mm or float(np.mean(np.hypot(b[:, 0], b[:, 1])))
+    rw = space.ring_half_width_mm or float(np.max(np.abs(b[:, 2])))
+    hr = space.helmet_radius_mm or float(np.mean(np.hypot(h[:, 0], h[:, 1])))
+    hh = space.helmet_half_height_mm or float(np.max(np.abs(h[:, 2])))
+    return rr, rw, hr, hh
+
+
+def candidates(geometry: Geometry, space: DesignSpace) -> tuple[np.ndarray, np.ndarray]:
+    """The grid of candidate strings -> base points (m, 3), helmet points (m, 3)."""
+    rr, rw, hr, hh = _surfaces(geometry, space)
+    bs, hs = [], []
+    for th in np.arange(0.0, 360.0, space.angle_step_deg):
+        for off in space.offsets_deg:
+            for zb in space.heights:
+                for zh in space.heights:
+                    t, p = math.radians(th), math.radians(th + off)
+                    bs.append([rr * math.cos(t), rr * math.sin(t), zb * rw])
+                    hs.append([hr * math.cos(p), hr * math.sin(p), zh * hh])
+    return np.array(bs), np.array(hs)
+
+
+def _jacobian_rows(base: np.ndarray, helmet: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(m, 3), (m, 3), (P, 6) -> (P, m, 6) inverse-Jacobian rows of those strings at each pose (as ik.inverse_jacobian:
+    [u, (R H x u) . E])."""
+    R = matrix_from_euler_zyx(poses[:, 3:6])
+    q = np.einsum("pab,mb->pma", R, helmet)
+    p = q + poses[:, None, :3] - base[None]
+    u = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    w = np.cross(q, u)
+    E = euler_rate_matrix(poses[:, 3:6])  # (P, 3, 3)
+    return np.concatenate([u, np.einsum("pma,pab->pmb", w, E)], axis=-1)
+
+
+def _segments(base: np.ndarray, helmet: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """String end points in the ring frame: B (m, 3) and R H + t (P, m, 3)."""
+    R = matrix_from_euler_zyx(poses[:, 3:6])
+    return base, np.einsum("pab,mb->pma", R, helmet) + poses[:, None, :3]
+
+
+def _segment_distance(p0, p1, q0, q1) -> np.ndarray:
+    """Closest distance between segments p0-p1 and q0-q1 (broadcast over leading axes), sampled finely."""
+    s = np.linspace(0.0, 1.0, 21)
+    a = p0[..., None, :] + (p1 - p0)[..., None, :] * s[:, None]  # (..., 21, 3)
+    b = q0[..., None, :] + (q1 - q0)[..., None, :] * s[:, None]
+    d = np.linalg.norm(a[..., :, None, :] - b[..., None, :, :], axis=-1)
+    return d.min(axis=(-1, -2))
+
+
+def _sigma_min(M: np.ndarray) -> np.ndarray:
+    """(..., k, 6) -> (...,) sigma_min, from the eigenvalues of M^T M."""
+    w = np.linalg.eigvalsh(np.einsum("...ka,...kb->...ab", M, M))
+    return np.sqrt(np.maximum(w[..., 0], 0.0))
+
+
+def evaluate_candidate(J_cur: np.ndarray, J_new: np.ndarray) -> np.ndarray:
+    """(P, n, 6) current rows, (P, 6) the candidate's -> (P,) min sigma_min over the 6-subsets holding it."""
+    n = J_cur.shape[1]
+    worst = np.full(J_cur.shape[0], np.inf)
+    for rest in itertools.combinations(range(n), 5):
+        M = np.concatenate([J_cur[:, list(rest), :], J_new[:, None, :]], axis=1)
+        worst = np.minimum(worst, _sigma_min(M))
+    return worst
+
+
+def best_candidates(geometry: Geometry, space: DesignSpace, poses: np.ndarray, keep: int = 5) -> list[Candidate]:
+    """The ``keep`` best next strings for ``geometry`` by worst-case identifiability, feasible ones only."""
+    bs, hs = candidates(geometry, space)
+    J_cur = inverse_jacobian(poses, geometry)  # (P, n, 6)
+    B_cur, E_cur = _segments(geometry.base_mm, geometry.helmet_mm, poses)
+    lo = space.min_length_mm + space.length_margin_mm
+    hi = space.max_length_mm - space.length_margin_mm
+    out: list[Candidate] = []
+    for b, h in zip(bs, hs, strict=True):
+        _, e = _segments(b[None], h[None], poses)  # (P, 1, 3)
+        lengths = np.linalg.norm(e[:, 0, :] - b, axis=1)
+        if lengths.min() < lo or lengths.max() > hi:
+            continue
+        # the distance to every other string at every pose (P, n)
+        d = _segment_distance(np.broadcast_to(b, E_cur.shape), np.broadcast_to(e, E_cur.shape),
+                              np.broadcast_to(B_cur, E_cur.shape), E_cur)  # fmt: skip
+        clear = float(d.min())
+        if clear < space.clearance_mm:
+            continue
+        J_new = _jacobian_rows(b[None], h[None], poses)[:, 0, :]
+        sig = evaluate_candidate(J_cur, J_new)
+        full = _sigma_min(np.concatenate([J_cur, J_new[:, None, :]], axis=1))
+        ident = float(np.mean(np.minimum(sig / space.min_sigma, 1.0)))
+        conditioned = float(np.mean(full >= space.min_sigma))
+        out.append(Candidate(b, h, ident, float(sig.min()), conditioned, float(full.min()),
+                             (float(lengths.min()), float(lengths.max())), clear))  # fmt: skip
+    out.sort(key=lambda c: -c.score)
+    return out[:keep]
+
+
+def add_string(geometry: Geometry, c: Candidate, name: str | None = None) -> Geometry:
+    return Geometry(np.vstack([geometry.base_mm, c.base_mm]), np.vstack([geometry.helmet_mm, c.helmet_mm]),
+                    np.r_[geometry.dl_mm, 0.0], name=name or geometry.name)  # fmt: skip
+
+
+def sensitivity_per_count(geometry: Geometry, poses: np.ndarray, counts_per_mm: float) -> tuple[float, float]:
+    """Worst case over the poses of the pose error from one count on every length (the count box, any signs):
+    (mm, deg) -- ``max_i sum_j |J^+_ij| / counts_per_mm``."""
+    J = inverse_jacobian(poses, geometry)
+    Jp = np.linalg.pinv(J)  # (P, 6, n)
+    per = np.abs(Jp).sum(axis=2) / counts_per_mm
+    return float(per[:, :3].max()), float(np.degrees(per[:, 3:].max()))
+
+
+def classify(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> dict[str, float]:
+    """Fractions of the poses that are valid without continuity (one consistent solution, not near singular),
+    ambiguous (another consistent solution inside the workspace) and singular (sigma_min < min_sigma), from the
+    quantised lengths; with the worst-case sensitivity."""
+    n_str = geometry.n_legs
+    rmax = math.radians(space.max_rotation_deg)
+    tmax = space.max_translation_mm
+    inside = (np.sum(poses[:, :3] ** 2, axis=1) <= tmax * tmax + 1e-9) & np.all(np.abs(poses[:, 3:]) <= rmax + 1e-12,
+                                                                              axis=1)  # fmt: skip
+    x_in = poses[inside]
+    J = inverse_jacobian(x_in, geometry)
+    sing = _sigma_min(J) < space.min_sigma
+    amb = np.zeros(len(x_in), bool)
+    none = np.zeros(len(x_in), bool)
+    for i, x in enumerate(x_in):
+        if sing[i]:
+            continue
+        raw = lengths_from_pose(x, geometry) - geometry.dl_mm
+        L = (np.floor(raw * space.counts_per_mm) + 0.5) / space.counts_per_mm + geometry.dl_mm
+        seeds = np.vstack([x, np.zeros(6)])
+        margin_mm, margin_rad = uq.SEARCH_MARGIN_MM, uq.SEARCH_MARGIN_RAD
+        if n_str == 6:
+            s = uq.all_solutions(geometry, L, tmax, rmax, extra_seeds=seeds, margin_mm=margin_mm, margin_rad=margin_rad)
+        else:
+            s = rd.all_solutions_n(geometry, L, tmax, rmax, space.counts_per_mm, space.noise_mm, extra_seeds=seeds,
+                                   margin_mm=margin_mm, margin_rad=margin_rad)  # fmt: skip
+        amb[i] = len(s) > 1
+        none[i] = len(s) == 0
+    n = max(1, len(x_in))
+    t_mm, r_deg = sensitivity_per_count(geometry, x_in[~sing] if np.any(~sing) else x_in, space.counts_per_mm)
+    return {
+        "valid": float(np.sum(~sing & ~amb & ~none) / n),
+        "ambiguous": float(np.sum(amb) / n),
+        "singular": float(np.sum(sing) / n),
+        "no_solution": float(np.sum(none) / n),
+        "worst_mm_per_count": t_mm,
+        "worst_deg_per_count": r_deg,
+        "poses": int(len(x_in)),
+    }
+
+
+def design(geometry: Geometry, space: DesignSpace | None = None, n_total: int = MAX_LEGS, keep: int = 4,
+           rank_poses: int = 60) -> DesignResult:  # fmt: skip
+    """Propose strings up to ``n_total`` on top of ``geometry`` (6 strings): greedy by identifiability, the best
+    ``keep`` at each step ranked by the valid (unique) fraction over ``rank_poses`` poses; then the table for 6..n."""
+    sp = space or DesignSpace()
+    t0 = time.perf_counter()
+    poses = sample_poses(sp, sp.poses, sp.seed)
+    rank = sample_poses(sp, rank_poses, sp.seed + 1)[:rank_poses]
+    g = geometry
+    added: list[Candidate] = []
+    steps: list[list[dict[str, Any]]] = []
+    while g.n_legs < n_total:
+        best = best_candidates(g, sp, poses, keep)
+        if not best:
+            raise ValueError(f"no feasible place for string {g.n_legs + 1} in this design space")
+        scored = []
+        for c in best:
+            gc = add_string(g, c)
+            cl = classify(gc, rank, sp)
+            scored.append((cl["valid"], c.score, c, cl))
+        scored.sort(key=lambda s: (-s[0], -s[1]))
+        steps.append([{"valid": s[0], "score": s[1], "identifiability": s[2].identifiability,
+                       "conditioned": s[2].conditioned, "base_mm": s[2].base_mm.round(2).tolist(),
+                       "helmet_mm": s[2].helmet_mm.round(2).tolist()} for s in scored])  # fmt: skip
+        c = scored[0][2]
+        added.append(c)
+        g = add_string(g, c)
+    final = g.with_name(f"{geometry.name}+{n_total - geometry.n_legs}")
+    table = {n: classify(final.subset(range(n)), poses, sp) for n in range(geometry.n_legs, n_total + 1)}
+    return DesignResult(final, added, table, time.perf_counter() - t0, {"candidates_ranked": steps})
+
+
+__all__ = ["Candidate", "DesignResult", "DesignSpace", "classify", "design", "sensitivity_per_count",
+           "leg_vectors_from_pose"]  # fmt: skip
