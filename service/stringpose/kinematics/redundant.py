@@ -522,7 +522,157 @@ def all_solutions_n(geometry: Geometry, lengths_mm, max_translation_mm: float, m
     return sols[:m].copy()
 
 
+# sample outcomes of the tracker (what a core sample would say)
+T_VALID = "valid"  # consistent (or one string named and left out), well conditioned, the one solution / in reach
+T_INCONSISTENT = "inconsistent"  # the lengths disagree and no string could be named: invalid
+T_AMBIGUOUS = "ambiguous"  # consistent, but not unique and not picked out by continuity: invalid
+T_FAILED = "failed"  # no pose (not converged, ill-conditioned, nothing consistent found): invalid
+
+
+@dataclass(frozen=True)
+class TrackedSample:
+    """One reading through :class:`RedundantTracker`: ``valid`` only for T_VALID; ``excluded`` the strings left out
+    after it (0-based, sorted); ``named`` the string this reading named (-1: none)."""
+
+    outcome: str
+    pose: np.ndarray
+    excluded: tuple[int, ...]
+    named: int
+    residual_mm: np.ndarray
+
+    @property
+    def valid(self) -> bool:
+        return self.outcome == T_VALID
+
+
+class RedundantTracker:
+    """The per-reading rule for N > 6 strings, as the core's tick would apply it (reference, in Python).
+
+    * Tracking -- the last sample was valid: :func:`solve_redundant` seeded with its pose over the included
+      strings; taken when the pose is within reach of it (``reach_mm`` / ``reach_rad`` per reading: the helmet's
+      top speed over the time since, plus a margin).
+    * Search -- otherwise (start, after an invalid sample, a jump out of reach): every consistent solution inside
+      the workspace (:func:`search_solutions_n`); one: valid; none: each string left out in turn, and a string is
+      named only when leaving it out, and it alone, gives exactly one consistent solution.
+    * Exclusion -- a named string stays excluded (its reading ignored) until it has been consistent with the pose
+      for ``reinclude_readings`` readings in a row, or :meth:`rehome`. Time between readings does not enter the
+      test: a fault that started in a gap of any length is judged at the first reading after it exactly as at
+      onset.
+    """
+
+    def __init__(self, geometry: Geometry, counts_per_mm: float = 60.0, noise_mm: float = 0.02,
+                 min_sigma: float = 0.15, max_translation_mm: float = 15.0, max_rotation_rad: float = math.radians(15),
+                 reach_mm: float = 1.0, reach_rad: float = math.radians(0.7), reinclude_readings: int = 3,
+                 margin_mm: float = 0.5, margin_rad: float = math.radians(5.0)) -> None:  # fmt: skip
+        if geometry.n_legs < 7:
+            raise ValueError("RedundantTracker needs 7 or 8 strings")
+        self.fk = RedundantFk(geometry, counts_per_mm, noise_mm, min_sigma)
+        self.geometry = geometry
+        self.n = geometry.n_legs
+        self.limits = (max_translation_mm, max_rotation_rad, margin_mm, margin_rad)
+        self.reach = (reach_mm, reach_rad)
+        self.reinclude_readings = int(reinclude_readings)
+        self.counts_per_mm = counts_per_mm
+        self.noise_mm = noise_mm
+        self.excluded: set[int] = set()
+        self._run = [0] * self.n
+        self.trust: np.ndarray | None = None
+        self._last_valid = False
+
+    def rehome(self) -> None:
+        self.excluded.clear()
+        self._run = [0] * self.n
+        self.trust = None
+        self._last_valid = False
+
+    def _within_reach(self, x: np.ndarray, gap_readings: int) -> bool:
+        assert self.trust is not None
+        k = 1 + max(0, gap_readings)
+        return bool(np.linalg.norm(x[:3] - self.trust[:3]) <= k * self.reach[0]
+                    and np.abs(x[3:] - self.trust[3:]).max() <= k * self.reach[1])  # fmt: skip
+
+    def _inside(self, x: np.ndarray) -> bool:
+        return bool(np.dot(x[:3], x[:3]) <= self.limits[0] ** 2 and np.abs(x[3:]).max() <= self.limits[1])
+
+    def _solutions(self, lengths: np.ndarray, excluded) -> np.ndarray:
+        seeds = [np.zeros(6)] if self.trust is None else [self.trust, np.zeros(6)]
+        t, r, mm, mr = self.limits
+        return all_solutions_n(self.geometry, lengths, t, r, self.counts_per_mm, self.noise_mm, tuple(excluded),
+                               np.vstack(seeds), mm, mr)  # fmt: skip
+
+    def _search(self, lengths: np.ndarray) -> tuple[str, np.ndarray, int]:
+        sols = self._solutions(lengths, self.excluded)
+        if len(sols) == 1:
+            return T_VALID, sols[0], -1
+        if len(sols) > 1:
+            return T_AMBIGUOUS, sols[0], -1
+        if self.n - len(self.excluded) < 7:
+            return T_FAILED, np.zeros(6), -1
+        found = []
+        for k in range(self.n):
+            if k in self.excluded:
+                continue
+            s = self._solutions(lengths, self.excluded | {k})
+            if len(s) >= 1:
+                found.append((k, s))
+        if len(found) == 1 and len(found[0][1]) == 1:
+            return T_VALID, found[0][1][0], found[0][0]
+        return T_INCONSISTENT, np.zeros(6), -1
+
+    def step(self, lengths_mm, gap_readings: int = 0) -> TrackedSample:
+        """One reading of the N geometric lengths; ``gap_readings``: readings lost since the previous one (they widen
+        the continuity reach only)."""
+        lm = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(self.n)
+        named = -1
+        outcome = T_FAILED
+        pose = np.zeros(6)
+        r = np.zeros(self.n)
+        tracked = False
+        if self._last_valid and self.trust is not None:
+            res = self.fk.solve(lm, self.trust, sorted(self.excluded))
+            r = res.residual_mm
+            if res.has_pose and self._inside(res.pose) and self._within_reach(res.pose, gap_readings):
+                tracked = True
+                outcome, pose, named = T_VALID, res.pose, res.excluded
+            elif res.outcome == R_INCONSISTENT:
+                tracked = True
+                outcome = T_INCONSISTENT
+        if not tracked:
+            outcome, pose, named = self._search(lm)
+            if outcome == T_VALID:
+                res = self.fk.solve(lm, pose, sorted(self.excluded | ({named} if named >= 0 else set())))
+                r = res.residual_mm
+                if not res.has_pose:
+                    outcome = T_FAILED
+                else:
+                    pose = res.pose
+        if outcome == T_VALID:
+            if named >= 0:
+                self.excluded.add(named)
+                self._run[named] = 0
+            # an excluded string consistent with the pose counts towards its return
+            x = np.empty(6)
+            rr = np.empty(self.n)
+            tol = np.empty(self.n)
+            use = self.fk.mask(sorted(self.excluded))
+            residuals_into(self.fk._B, self.fk._H, lm, use, pose, rr)
+            consistency(self.fk._B, self.fk._H, use, pose, rr, self.fk.ebound, tol)
+            del x
+            for j in sorted(self.excluded):
+                if j == named:
+                    continue
+                self._run[j] = self._run[j] + 1 if abs(rr[j]) <= tol[j] else 0
+                if self._run[j] >= self.reinclude_readings:
+                    self.excluded.discard(j)
+                    self._run[j] = 0
+            self.trust = pose.copy()
+        self._last_valid = outcome == T_VALID
+        return TrackedSample(outcome, pose, tuple(sorted(self.excluded)), named, r)
+
+
 __all__ = [
+    "RedundantTracker",
+    "TrackedSample",
     "all_solutions_n",
     "search_solutions_n",
     "CONVERGED",

@@ -1,0 +1,45 @@
+"""The single-string fault campaign on the proposed 8-string geometry (kinematics/redundant_campaign.py), bounded.
+
+Every fault (detach, slip, glitch, a string moving on its own) on every one of the eight strings, at onset and with
+its onset inside a gap of 7 readings (seeded): no VALID sample more than 0.5 mm off the truth, never a good string
+excluded, a step fault caught (the sample invalid or the string excluded) within 2 readings of the first reading
+that shows it, a detach named. The full campaign with gaps of 1-40 readings is bench/redundant_faults.py.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from stringpose.config import REPO_ROOT, load_geometry
+from stringpose.kinematics import redundant_campaign as rc
+
+GEOMETRY = load_geometry(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return rc.campaign(GEOMETRY, seed=11, gaps=(0, 7), repeats=1, readings=60, onset=25)
+
+
+def test_no_valid_sample_is_more_than_half_a_millimetre_off_and_no_good_string_is_excluded(runs):
+    assert len(runs) == 4 * 8 * 2
+    for r in runs:
+        assert r.worst_valid_error_mm <= 0.5, r
+        assert not r.wrong_string, r
+
+
+def test_a_step_fault_is_caught_within_two_readings_of_the_first_that_shows_it(runs):
+    for r in runs:
+        if r.fault == "drift":
+            assert r.caught_after is not None, r  # a string moving on its own at 50 mm/s: caught once it shows
+        elif r.seen:
+            assert r.caught_after is not None and r.caught_after <= 2, r
+        else:
+            assert r.fault == "glitch" and r.gap > 0  # its one reading was lost in the gap
+
+
+def test_a_detached_string_is_named_and_the_pose_without_it_stays_on_the_truth(runs):
+    detach = [r for r in runs if r.fault == "detach"]
+    assert sum(r.named for r in detach) >= 0.9 * len(detach)
+    s = rc.summary(runs)
+    assert s["detach"]["excluded_median_error_mm"] <= 0.05
