@@ -90,9 +90,11 @@ def test_exact_lengths_give_the_pose_and_noise_inside_the_bound_is_never_a_false
         assert np.abs(exact.pose - x).max() < 1e-5 and np.abs(exact.residual_mm).max() < 1e-5
         res = fk.solve(_measured(g, x, rng), x + STEP)
         outcomes.append(res.outcome)
-        assert res.outcome in (rd.R_CONSISTENT, rd.R_ILL_CONDITIONED), res.outcome_name
+        # consistent lengths: never INCONSISTENT, never a string excluded (UNPROTECTED and ILL_CONDITIONED are about
+        # the pose, not the lengths)
+        assert res.outcome in (rd.R_CONSISTENT, rd.R_ILL_CONDITIONED, rd.R_UNPROTECTED), res.outcome_name
         assert np.all(np.abs(res.residual_mm) <= res.tolerance_mm)
-    assert outcomes.count(rd.R_CONSISTENT) >= 0.9 * len(outcomes)
+    assert outcomes.count(rd.R_CONSISTENT) >= (0.5 if n == 8 else 0.05) * len(outcomes)
 
 
 def test_a_faulty_string_among_eight_is_named_or_the_sample_is_inconsistent_never_a_good_one_named():
@@ -114,10 +116,13 @@ def test_a_faulty_string_among_eight_is_named_or_the_sample_is_inconsistent_neve
                     assert np.abs(res.pose[:3] - x[:3]).max() < 0.1
                     assert abs(res.residual_mm[k] - fault_mm) < 0.5  # the named string's residual is its fault
                     named += 1
-                elif res.outcome == rd.R_CONSISTENT and np.abs(res.pose[:3] - x[:3]).max() > 0.5:
-                    hidden += 1  # a fault in a direction this geometry cannot see at this pose
+                elif res.outcome == rd.R_CONSISTENT and np.linalg.norm(res.pose[:3] - x[:3]) > 0.5:
+                    # a consistent pose off the truth: never within reach of the last pose (the tracker's continuity
+                    # rejects it: another branch of the faulty lengths near a singular surface, not a small fault)
+                    assert np.linalg.norm(res.pose[:3] - seed[:3]) > 1.0
+                    hidden += 1
     assert named >= 0.3 * tried  # this test geometry; the shipped proposal: docs/redundant-strings.md
-    assert hidden <= 0.02 * tried
+    assert hidden <= 0.01 * tried
 
 
 def test_seven_strings_detect_a_fault_but_never_name_one():
@@ -143,7 +148,7 @@ def test_an_excluded_string_is_left_out_of_the_solve_and_bad_input_is_refused():
     lm = lengths_from_pose(x, g)
     lm[6] = math.nan  # a string already excluded may read anything
     res = fk.solve(lm, x, excluded=[6])
-    assert res.outcome == rd.R_CONSISTENT and np.abs(res.pose - x).max() < 1e-5
+    assert res.outcome in (rd.R_CONSISTENT, rd.R_UNPROTECTED) and np.abs(res.pose - x).max() < 1e-5
     bad = fk.solve(lm, x)
     assert bad.outcome == rd.R_NOT_CONVERGED and bad.status == BAD_INPUT and not bad.has_pose
 

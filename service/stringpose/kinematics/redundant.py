@@ -18,7 +18,14 @@ With N > 6 strings the pose is over-determined and a wrong length shows as a res
   ``|r_i| <= tol_i = sum_j |M_ij| e_j`` (+ ``e_i`` for an excluded string). A string over its tolerance makes the
   set inconsistent: a length error larger than the bounds allow is certain, never a false alarm while the bounds
   hold. The same pass gives a lower bound on sigma_min of ``J_u`` (``1 / sqrt(trace((J_u^T J_u)^-1))``).
-* :func:`solve_redundant` -- the per-sample step: solve over the included strings; consistent: done.
+* :func:`protection_level` -- a fault smaller than the tolerances passes the test; the largest position error such a
+  fault of one string can cause is the protection level (as in satellite navigation's integrity monitoring). A
+  consistent sample is only a pose to trust where it is at most ``alert_mm`` (ALERT_MM): elsewhere UNPROTECTED.
+  Measured on the proposed 8-string geometry over 400 poses of the 15 mm / 15 deg workspace: protected on 81 % with
+  the default noise bound of 0.02 mm, 93 % with 0.01 mm, 97 % with 0.005 mm -- the calibration's quality is the
+  redundancy's availability. Found by the fault campaign: without the gate a string moving on its own at 50 mm/s
+  in a direction the other strings cannot see at that pose stayed consistent for 29 readings, the pose 0.85 mm off.
+* :func:`solve_redundant` -- the per-sample step: solve over the included strings; consistent (and protected): done.
   Inconsistent, with at least seven strings included: leave each out in turn (seeded from the full solution) and
   name string k when (1) the set without it is consistent (solved from the caller's seed, then from the full
   set's solution), (2) string k is inconsistent with that set's pose,
@@ -27,7 +34,10 @@ With N > 6 strings the pose is over-determined and a wrong length shows as a res
   excluded. Otherwise the sample is INCONSISTENT (invalid) and nothing is excluded. Rule (4) is what makes the
   name safe: a fault can hide in one set's residual space (that set then fits although it holds the faulty
   string, and its left-out string looks wrong); measured before the rule, 1-2 % of single-string faults on an
-  8-string rig were pinned on a good string, with the pose up to 1.1 mm off.
+  8-string rig were pinned on a good string, with the pose up to 1.1 mm off. After a string is excluded the pose is
+  not gated on the protection level (the single-fault model: the named string was the fault; seven strings have
+  one redundant length and no protection level worth the name) -- a second fault, on another string, is caught
+  only where it shows (INCONSISTENT: seven strings detect but never name).
 
 Why eight and not seven for naming a string: leaving one of seven strings out leaves six, which always fit
 exactly, so rule (4) never holds. Seven strings detect a fault (INCONSISTENT); eight can name it (two redundant
@@ -53,6 +63,11 @@ from .uniqueness import inside_workspace as _inside
 
 MAX_STRINGS = 8
 
+# The protection level a valid pose needs: the largest position error a fault the consistency test cannot see
+# may cause (protection_level) must stay below this; with the noise's own error (a few hundredths of a mm) a
+# VALID pose is then within 0.5 mm of the truth under any single-string fault.
+ALERT_MM = 0.4
+
 # Gauss-Newton on a redundant set ends at the least-squares minimum, not at a zero residual: converged when a full
 # step is this small (far below a count, 1/60 mm, and 1e-8 rad x 100 mm = 1e-6 mm at the helmet's points).
 STEP_TOL_MM = 1e-7
@@ -64,12 +79,14 @@ R_EXCLUDED = 1  # one string was named and left out: the pose is the others'
 R_INCONSISTENT = 2  # the lengths disagree and no single string could be named (or too few strings to try)
 R_NOT_CONVERGED = 3  # the least-squares solve did not converge (status says why)
 R_ILL_CONDITIONED = 4  # consistent, but the included strings' Jacobian is near singular (sigma_min < min_sigma)
+R_UNPROTECTED = 5  # consistent, but a fault the test cannot see here could move the pose by more than alert_mm
 OUTCOME_NAMES = {
     R_CONSISTENT: "consistent",
     R_EXCLUDED: "excluded",
     R_INCONSISTENT: "inconsistent",
     R_NOT_CONVERGED: "not_converged",
     R_ILL_CONDITIONED: "ill_conditioned",
+    R_UNPROTECTED: "unprotected",
 }
 
 
@@ -275,6 +292,59 @@ def consistency(B, H, use, x, r, ebound, tol):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def protection_level(B, H, use, x, tol):
+    """The largest position error (mm) one included string's fault can cause at pose x and still pass the consistency
+    test: a fault f on string k moves the least-squares pose by ``f (J_u^T J_u)^-1 J_k^T`` and the residuals by
+    ``f M e_k``; it passes while ``|f M_ik| <= tol_i`` for every included i, so up to ``f_k = min_i tol_i / |M_ik|``.
+    Returns ``max_k f_k ||dx_k[:3]||`` (0 when no string is included twice over; inf when a string's fault leaves no
+    residual at all -- it is not redundant here). Same idea as a GNSS receiver's protection level."""
+    n = B.shape[0]
+    J = np.empty((n, 6))
+    A = np.empty((6, 6))
+    g = np.empty(6)
+    Ainv = np.empty((6, 6))
+    e = np.zeros(6)
+    col = np.empty(6)
+    r0 = np.zeros(n)
+    jacobian_n_into(B, H, x, J)
+    _normal_equations(J, r0, use, A, g)
+    for b in range(6):
+        for a in range(6):
+            e[a] = 0.0
+        e[b] = 1.0
+        if not solve6(A, e, col):
+            return math.inf
+        for a in range(6):
+            Ainv[a, b] = col[a]
+    worst = 0.0
+    for k in range(n):
+        if use[k] == 0:
+            continue
+        # dx_k = Ainv J_k^T
+        for a in range(6):
+            s = 0.0
+            for b in range(6):
+                s += Ainv[a, b] * J[k, b]
+            col[a] = s
+        fk = math.inf
+        for i in range(n):
+            if use[i] == 0:
+                continue
+            mik = -(J[i, 0] * col[0] + J[i, 1] * col[1] + J[i, 2] * col[2] + J[i, 3] * col[3] + J[i, 4] * col[4]
+                    + J[i, 5] * col[5])  # fmt: skip
+            if i == k:
+                mik += 1.0
+            if abs(mik) > 1e-12:
+                f = tol[i] / abs(mik)
+                if f < fk:
+                    fk = f
+        pl = fk * math.sqrt(col[0] * col[0] + col[1] * col[1] + col[2] * col[2])
+        if pl > worst:
+            worst = pl
+    return worst
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def _sigma_min(B, H, use, x):
     """sigma_min of J_u (the included rows of the inverse Jacobian) at x, by SVD."""
     n = B.shape[0]
@@ -304,7 +374,7 @@ def well_conditioned(B, H, use, x, sigma_lb, min_sigma):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol, out_i):
+def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, alert_mm, x_out, r, tol, out_i):
     """One sample over N strings: least squares, the consistency test, leave-one-out.
 
     use (n,) int64: the strings included now (an excluded string has 0); the rest as :func:`fk_solve_lsq` and
@@ -326,6 +396,14 @@ def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol,
         if not well_conditioned(B, H, use, x_out, slb, min_sigma):
             out_i[0] = R_ILL_CONDITIONED
             return R_ILL_CONDITIONED
+        m_used = 0
+        for i in range(n):
+            if use[i] != 0:
+                m_used += 1
+        # gated only with every string in: after an exclusion the single-fault model holds (module docstring)
+        if alert_mm > 0.0 and m_used == n and protection_level(B, H, use, x_out, tol) > alert_mm:
+            out_i[0] = R_UNPROTECTED
+            return R_UNPROTECTED
         out_i[0] = R_CONSISTENT
         return R_CONSISTENT
     m = 0
@@ -382,8 +460,8 @@ def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol,
     for i in range(n):
         r[i] = rb[i]
         tol[i] = tb[i]
-    out_i[0] = R_EXCLUDED
     out_i[1] = best
+    out_i[0] = R_EXCLUDED
     return R_EXCLUDED
 
 
@@ -460,7 +538,8 @@ class RedundantFk:
     """FK over the N strings of one geometry with the consistency test and leave-one-out (not thread-safe)."""
 
     def __init__(self, geometry: Geometry, counts_per_mm: float = 60.0, noise_mm: float = 0.02,
-                 min_sigma: float = 0.15, options: FkOptions | None = None) -> None:  # fmt: skip
+                 min_sigma: float = 0.15, alert_mm: float = ALERT_MM,
+                 options: FkOptions | None = None) -> None:  # fmt: skip
         self.geometry = geometry
         self.n = geometry.n_legs
         self._B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
@@ -468,6 +547,7 @@ class RedundantFk:
         self._opts = (options or FkOptions()).as_array()
         self.ebound = error_bounds_mm(self.n, counts_per_mm, noise_mm)
         self.min_sigma = float(min_sigma)
+        self.alert_mm = float(alert_mm)
 
     def mask(self, excluded=()) -> np.ndarray:
         use = np.ones(self.n, dtype=np.int64)
@@ -483,8 +563,8 @@ class RedundantFk:
         r = np.empty(self.n)
         tol = np.empty(self.n)
         oi = np.zeros(4, dtype=np.int64)
-        solve_redundant(self._B, self._H, lm, self.mask(excluded), s, self._opts, self.ebound, self.min_sigma, x, r,
-                        tol, oi)  # fmt: skip
+        solve_redundant(self._B, self._H, lm, self.mask(excluded), s, self._opts, self.ebound, self.min_sigma,
+                        self.alert_mm, x, r, tol, oi)  # fmt: skip
         return RedundantResult(x, int(oi[0]), int(oi[1]), r, tol, int(oi[2]), int(oi[3]))
 
     def lsq(self, lengths_mm, seed=None, excluded=()) -> tuple[int, np.ndarray, np.ndarray]:
@@ -527,6 +607,7 @@ T_VALID = "valid"  # consistent (or one string named and left out), well conditi
 T_INCONSISTENT = "inconsistent"  # the lengths disagree and no string could be named: invalid
 T_AMBIGUOUS = "ambiguous"  # consistent, but not unique and not picked out by continuity: invalid
 T_FAILED = "failed"  # no pose (not converged, ill-conditioned, nothing consistent found): invalid
+T_UNPROTECTED = "unprotected"  # consistent, but a fault the test cannot see could move it by more than alert_mm
 
 
 @dataclass(frozen=True)
@@ -563,10 +644,11 @@ class RedundantTracker:
     def __init__(self, geometry: Geometry, counts_per_mm: float = 60.0, noise_mm: float = 0.02,
                  min_sigma: float = 0.15, max_translation_mm: float = 15.0, max_rotation_rad: float = math.radians(15),
                  reach_mm: float = 1.0, reach_rad: float = math.radians(0.7), reinclude_readings: int = 3,
-                 margin_mm: float = 0.5, margin_rad: float = math.radians(5.0)) -> None:  # fmt: skip
+                 margin_mm: float = 0.5, margin_rad: float = math.radians(5.0),
+                 alert_mm: float = ALERT_MM) -> None:  # fmt: skip
         if geometry.n_legs < 7:
             raise ValueError("RedundantTracker needs 7 or 8 strings")
-        self.fk = RedundantFk(geometry, counts_per_mm, noise_mm, min_sigma)
+        self.fk = RedundantFk(geometry, counts_per_mm, noise_mm, min_sigma, alert_mm)
         self.geometry = geometry
         self.n = geometry.n_legs
         self.limits = (max_translation_mm, max_rotation_rad, margin_mm, margin_rad)
@@ -637,12 +719,18 @@ class RedundantTracker:
             elif res.outcome == R_INCONSISTENT:
                 tracked = True
                 outcome = T_INCONSISTENT
+            elif res.outcome == R_UNPROTECTED:
+                tracked = True
+                outcome = T_UNPROTECTED
+                pose = res.pose
         if not tracked:
             outcome, pose, named = self._search(lm)
             if outcome == T_VALID:
                 res = self.fk.solve(lm, pose, sorted(self.excluded | ({named} if named >= 0 else set())))
                 r = res.residual_mm
-                if not res.has_pose:
+                if res.outcome == R_UNPROTECTED:
+                    outcome = T_UNPROTECTED
+                elif not res.has_pose:
                     outcome = T_FAILED
                 else:
                     pose = res.pose

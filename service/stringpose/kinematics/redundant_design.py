@@ -19,7 +19,8 @@ What a redundant string has to give (kinematics/redundant.py):
 Constraints on a candidate: its base point on the ring's inner cylinder (radius and half-width of the ring: those
 of the geometry's base points unless given), its helmet point on the helmet's cylinder (likewise), its length
 inside the encoder's window (with a margin) everywhere in the workspace sample, and at least ``clearance_mm`` from
-every other string everywhere (no two strings crossing, nor rubbing).
+every other string everywhere (no two strings crossing, nor rubbing), and it may run no deeper into the helmet (the
+cylinder of its attachment band, in the helmet frame) than the given strings do, plus 1 mm.
 
 The search is greedy: the best seventh string given the six, then the best eighth given the seven, over a grid of
 candidates (angle of the base point, angle of the helmet point relative to it, heights on the ring and on the
@@ -31,6 +32,7 @@ computation, no files.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -160,6 +162,20 @@ def _segment_distance(p0, p1, q0, q1) -> np.ndarray:
     return d.min(axis=(-1, -2))
 
 
+def helmet_depth_mm(b: np.ndarray, h: np.ndarray, poses: np.ndarray, radius_mm: float, half_height_mm: float) -> float:
+    """How deep the string runs into the helmet at worst over the sample: the helmet is the cylinder of its attachment
+    band (radius, |z| <= half-height; helmet frame), and the depth is how far a point of the string inside the band
+    lies inside the cylinder, or inside its own helmet point's radius if that is smaller (0: never inside)."""
+    R = matrix_from_euler_zyx(poses[:, 3:6])  # (P, 3, 3)
+    b_h = np.einsum("pba,pb->pa", R, b[None, :] - poses[:, :3])  # the ring point in the helmet frame
+    s = np.linspace(0.05, 1.0, 20)
+    pts = h[None, None, :] + (b_h - h)[:, None, :] * s[None, :, None]
+    inner = min(radius_mm, float(np.hypot(h[0], h[1])))
+    band = np.abs(pts[..., 2]) <= half_height_mm
+    depth = np.where(band, inner - np.hypot(pts[..., 0], pts[..., 1]), 0.0)
+    return float(max(0.0, depth.max()))
+
+
 def _sigma_min(M: np.ndarray) -> np.ndarray:
     """(..., k, 6) -> (...,) sigma_min, from the eigenvalues of M^T M."""
     w = np.linalg.eigvalsh(np.einsum("...ka,...kb->...ab", M, M))
@@ -179,6 +195,10 @@ def evaluate_candidate(J_cur: np.ndarray, J_new: np.ndarray) -> np.ndarray:
 def best_candidates(geometry: Geometry, space: DesignSpace, poses: np.ndarray, keep: int = 5) -> list[Candidate]:
     """The ``keep`` best next strings for ``geometry`` by worst-case identifiability, feasible ones only."""
     bs, hs = candidates(geometry, space)
+    _rr, _rw, hr, hh = _surfaces(geometry, space)
+    # a new string may run no deeper into the helmet's band than the given strings do (+ 1 mm)
+    max_depth = 1.0 + max(helmet_depth_mm(geometry.base_mm[i], geometry.helmet_mm[i], poses, hr, hh)
+                          for i in range(geometry.n_legs))  # fmt: skip
     J_cur = inverse_jacobian(poses, geometry)  # (P, n, 6)
     B_cur, E_cur = _segments(geometry.base_mm, geometry.helmet_mm, poses)
     lo = space.min_length_mm + space.length_margin_mm
@@ -188,6 +208,8 @@ def best_candidates(geometry: Geometry, space: DesignSpace, poses: np.ndarray, k
         _, e = _segments(b[None], h[None], poses)  # (P, 1, 3)
         lengths = np.linalg.norm(e[:, 0, :] - b, axis=1)
         if lengths.min() < lo or lengths.max() > hi:
+            continue
+        if helmet_depth_mm(b, h, poses, hr, hh) > max_depth:
             continue
         # the distance to every other string at every pose (P, n)
         d = _segment_distance(np.broadcast_to(b, E_cur.shape), np.broadcast_to(e, E_cur.shape),
@@ -293,5 +315,90 @@ def design(geometry: Geometry, space: DesignSpace | None = None, n_total: int = 
     return DesignResult(final, added, table, time.perf_counter() - t0, {"candidates_ranked": steps})
 
 
-__all__ = ["Candidate", "DesignResult", "DesignSpace", "classify", "design", "sensitivity_per_count",
+def design_report(result: DesignResult, base: Geometry, space: DesignSpace) -> dict[str, Any]:
+    """The design as a JSON-able dict: the proposed points, their figures, the table for 6..n (what the CLI prints
+    and the figure draws)."""
+    g = result.geometry
+    table = {str(n): v for n, v in result.table.items()}
+    n_max = max(result.table)
+    summary = ", ".join(f"{n} strings {100 * v['valid']:.1f} % valid" for n, v in sorted(result.table.items()))
+    return {
+        "geometry": {
+            "name": g.name,
+            "digest": g.digest(),
+            "base_mm": g.base_mm.tolist(),
+            "helmet_mm": g.helmet_mm.tolist(),
+        },  # fmt: skip
+        "base_geometry": {"name": base.name, "digest": base.digest()},
+        "base_strings": base.n_legs,
+        "added": [
+            {
+                "string": base.n_legs + 1 + i,
+                "B_mm": c.base_mm.round(2).tolist(),
+                "H_mm": c.helmet_mm.round(2).tolist(),
+                "length_range_mm": [round(v, 1) for v in c.lengths_mm],
+                "clearance_mm": round(c.clearance_mm, 1),
+                "identifiability": round(c.identifiability, 3),
+                "conditioned": round(c.conditioned, 3),
+                "worst_sigma_min_all": round(c.worst_full_sigma, 3),
+            }
+            for i, c in enumerate(result.added)
+        ],  # fmt: skip
+        "table": table,
+        "space": dataclasses.asdict(space),
+        "seconds": round(result.seconds, 1),
+        "summary": summary,
+        "strings": n_max,
+    }
+
+
+def summary_text(report: dict[str, Any]) -> str:
+    lines = [
+        f"redundant strings on {report['base_geometry']['name']} ({report['base_strings']} strings), "
+        f"workspace {report['space']['max_translation_mm']:g} mm / {report['space']['max_rotation_deg']:g} deg"
+    ]
+    for a in report["added"]:
+        lines.append(
+            f"  string {a['string']}: ring B {a['B_mm']} mm, helmet H {a['H_mm']} mm; length "
+            f"{a['length_range_mm'][0]}-{a['length_range_mm'][1]} mm; >= {a['clearance_mm']} mm from the "
+            f"others; conditioned {100 * a['conditioned']:.0f} % of the sample"
+        )
+    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses")
+    for n, v in sorted(report["table"].items(), key=lambda kv: int(kv[0])):
+        lines.append(
+            f"  {int(n):7d}  {100 * v['valid']:5.1f} %  {100 * v['ambiguous']:6.1f} %  "
+            f"{100 * v['singular']:6.1f} %  {v['worst_mm_per_count']:14.3f}  {v['worst_deg_per_count']:15.3f}"
+            f"  {v['poses']:5d}"
+        )
+    lines.append(f"  ({report['seconds']} s; valid: one consistent solution inside the workspace, not near singular)")
+    return "\n".join(lines)
+
+
+def geometry_yaml(report: dict[str, Any], base: Geometry, name: str) -> str:
+    """The proposed geometry as a geometry file: the base geometry's legs as they are, the new ones with dL 0."""
+    lines = [
+        f"# {base.name} plus {len(report['added'])} redundant strings proposed by stringpose workspace --design",
+        f"name: {name}",
+        f'source: "{base.name} + stringpose workspace --design"',
+        "legs:",
+    ]
+    for i in range(base.n_legs):
+        b, h = base.base_mm[i], base.helmet_mm[i]
+        lines.append(
+            f"  - {{B_mm: [{b[0]:.2f}, {b[1]:.2f}, {b[2]:.2f}], H_mm: [{h[0]:.2f}, {h[1]:.2f}, {h[2]:.2f}], "
+            f"dL_mm: {base.dl_mm[i]:.2f}}}"
+        )
+    for a in report["added"]:
+        b, h = a["B_mm"], a["H_mm"]
+        lines.append(
+            f"  - {{B_mm: [{b[0]:.2f}, {b[1]:.2f}, {b[2]:.2f}], H_mm: [{h[0]:.2f}, {h[1]:.2f}, {h[2]:.2f}], "
+            "dL_mm: 0.0}"
+        )
+    return "\n".join(lines) + "\n"
+
+
+__all__ = [
+    "design_report",
+    "geometry_yaml",
+    "summary_text","Candidate", "DesignResult", "DesignSpace", "classify", "design", "sensitivity_per_count",
            "leg_vectors_from_pose"]  # fmt: skip

@@ -1,0 +1,92 @@
+"""The single-string fault campaign for redundant strings (kinematics/redundant_campaign.py), in full, with figures.
+
+Every fault (detach, slip, glitch, a string moving on its own) on every string of a 7- or 8-string geometry, at
+onset and with its onset inside gaps of 1-40 readings, ``--repeats`` times (seeded), through the per-reading rule
+of kinematics/redundant.py (``RedundantTracker``: numerics only, no processes -- the core does not run N > 6 strings
+yet). Baseline, measured in the same run on the same readings: the six-string FK of strings 1-6 with no redundancy,
+which takes every one of these faults for helmet motion -- its worst pose error is what a six-string rig without
+the length-jump check and the gap hold would publish.
+
+Prints a table per fault, then one JSON object as the last line: counts, the worst VALID error and its ratio to
+the baseline's worst error, the median error with the faulty string excluded, the valid fraction.
+
+    .venv/bin/python bench/redundant_faults.py [--geometry config/geometry-table2-plus-2.yaml] [--repeats 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+from stringpose.config import REPO_ROOT, load_geometry
+from stringpose.kinematics import redundant_campaign as rc
+from stringpose.kinematics.fk import ForwardKinematics
+from stringpose.kinematics.ik import lengths_from_pose
+
+
+def six_string_baseline(geometry, seed: int, runs: int = 40) -> float:
+    """Worst position error (mm) of the six-string FK (strings 1-6, tracked from the last pose) under a 3 mm slip or
+    a 500 mm/s detach of one of its strings, over ``runs`` seeded runs: every such fault is a pose."""
+    g6 = geometry.subset(range(6))
+    fk = ForwardKinematics(g6)
+    rng = np.random.default_rng(seed)
+    worst = 0.0
+    for r in range(runs):
+        center = np.r_[rng.uniform(-5, 5, 3), np.radians(rng.uniform(-5, 5, 3))]
+        string = r % 6
+        x_prev = center.copy()
+        for k in range(40):
+            x = center + np.r_[0.002 * k, 0, 0, 0, 0, 0]
+            raw = lengths_from_pose(x, g6) - g6.dl_mm
+            if k >= 20:
+                raw[string] += -3.0 if r % 2 else -(0.5 * (k - 19))
+            res = fk.solve(raw + g6.dl_mm, x_prev)
+            if res.converged:
+                x_prev = res.pose
+                worst = max(worst, float(np.linalg.norm(res.pose[:3] - x[:3])))
+    return worst
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--geometry", default=str(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml"))
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--noise-mm", type=float, default=0.02, help="the consistency test's calibration/noise bound")
+    args = p.parse_args()
+    g = load_geometry(args.geometry)
+    t0 = time.perf_counter()
+    runs = rc.campaign(g, seed=args.seed, gaps=(0, 1, 2, 5, 10, 20, 40), repeats=args.repeats, noise_mm=args.noise_mm)
+    t1 = time.perf_counter()
+    base = six_string_baseline(g, args.seed)
+    s = rc.summary(runs)
+    print(f"{g.name}: {g.n_legs} strings, {len(runs)} runs in {t1 - t0:.0f} s (loaded host; numerics only)")
+    print("  fault   runs  unseen  caught<=2  later  never  wrong  named  worst VALID mm  excluded median mm  valid")
+    for fault, v in s.items():
+        med = v["excluded_median_error_mm"]
+        print(f"  {fault:6s} {v['runs']:5d} {v['unseen']:7d} {v['caught_within_2']:10d} {v['caught_later']:6d} "
+              f"{v['never_caught']:6d} {v['wrong_string']:6d} {v['named']:6d} {v['worst_valid_error_mm']:15.3f} "
+              f"{'-' if med is None else f'{med:.4f}':>19s} {v['valid_fraction']:6.3f}")  # fmt: skip
+    print(f"  baseline: six strings without redundancy publish faults as poses up to {base:.2f} mm off")
+    late = [(r.fault, r.string + 1, r.gap, r.caught_after) for r in runs if r.caught_after and r.caught_after > 2]
+    if late:
+        print(f"  caught later than 2 readings (fault, string, gap, readings): {late[:12]}")
+    out = {
+        "bench": "redundant_faults",
+        "geometry": g.name,
+        "strings": g.n_legs,
+        "runs": len(runs),
+        "seconds": round(t1 - t0, 1),
+        "summary": s,
+        "baseline_six_string_worst_error_mm": base,
+        "worst_valid_error_ratio_to_baseline": s["all"]["worst_valid_error_mm"] / base if base > 0 else math.nan,
+    }
+    print(json.dumps(out, allow_nan=True))
+
+
+if __name__ == "__main__":
+    main()

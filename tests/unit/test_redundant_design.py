@@ -1,0 +1,57 @@
+"""Where to put strings 7 and 8 (kinematics/redundant_design.py): constraints hold, the measures measure.
+
+Small seeded samples: a coarse candidate grid on Table 2, and the shipped proposal (config/geometry-table2-plus-2.yaml)
+classified against its first six strings.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import yaml
+
+from stringpose.config import REPO_ROOT, GeometryFile, load_geometry, published_calibration
+from stringpose.kinematics import redundant_design as rdd
+from stringpose.kinematics.ik import lengths_from_pose
+
+T2 = published_calibration()
+SHIPPED = load_geometry(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml")
+COARSE = rdd.DesignSpace(angle_step_deg=90.0, offsets_deg=(0.0, 45.0), heights=(-1.0, 0.0, 1.0), poses=12)
+
+
+def test_every_proposed_string_keeps_the_window_the_clearance_and_out_of_the_helmet():
+    poses = rdd.sample_poses(COARSE, COARSE.poses, 0)
+    best = rdd.best_candidates(T2, COARSE, poses, keep=50)
+    assert best, "the coarse grid has feasible candidates"
+    assert [c.score for c in best] == sorted((c.score for c in best), reverse=True)
+    _rr, _rw, hr, hh = rdd._surfaces(T2, COARSE)
+    allowed = 1.0 + max(rdd.helmet_depth_mm(T2.base_mm[i], T2.helmet_mm[i], poses, hr, hh) for i in range(6))
+    for c in best:
+        g = rdd.add_string(T2, c)
+        L = lengths_from_pose(poses, g)[:, 6]
+        assert L.min() >= COARSE.min_length_mm + COARSE.length_margin_mm
+        assert L.max() <= COARSE.max_length_mm - COARSE.length_margin_mm
+        assert c.clearance_mm >= COARSE.clearance_mm
+        assert rdd.helmet_depth_mm(c.base_mm, c.helmet_mm, poses, hr, hh) <= allowed
+        assert 0.0 <= c.conditioned <= 1.0 and 0.0 <= c.identifiability <= 1.0
+
+
+def test_the_shipped_proposal_is_unique_where_six_strings_are_ambiguous():
+    space = rdd.DesignSpace(poses=24, seed=4)
+    poses = rdd.sample_poses(space, space.poses, space.seed)
+    six = rdd.classify(SHIPPED.subset(range(6)), poses, space)
+    eight = rdd.classify(SHIPPED, poses, space)
+    assert six["ambiguous"] + six["singular"] > 0.2  # Table 2 alone: about half the workspace
+    assert eight["valid"] >= 0.95 and eight["ambiguous"] == 0.0
+    assert eight["worst_mm_per_count"] < six["worst_mm_per_count"]
+
+
+def test_the_design_writes_a_geometry_file_the_config_reads():
+    c = rdd.best_candidates(T2, COARSE, rdd.sample_poses(COARSE, COARSE.poses, 0), keep=1)[0]
+    g = rdd.add_string(T2, c)
+    result = rdd.DesignResult(g, [c], {6: rdd.classify(T2, np.zeros((1, 6)), COARSE)}, 0.0)
+    report = rdd.design_report(result, T2, COARSE)
+    text = rdd.geometry_yaml(report, T2, "t2-plus-1")
+    back = GeometryFile.model_validate(yaml.safe_load(text)).to_geometry()
+    assert back.n_legs == 7 and back.subset(range(6)).digest() == T2.digest()
+    assert np.allclose(back.base_mm[6], c.base_mm, atol=0.005)
+    assert "string 7" in rdd.summary_text(report)
