@@ -31,7 +31,7 @@ def test_config_file_validates(path):
     data = load_yaml(path)
     if "legs" in data:
         g = GeometryFile.model_validate(data).to_geometry()
-        assert g.base_mm.shape == (6, 3) and np.all(np.isfinite(g.params))
+        assert g.base_mm.shape == (g.n_legs, 3) and 6 <= g.n_legs <= 8 and np.all(np.isfinite(g.params))
     else:
         Settings.model_validate(data)
 

@@ -55,3 +55,23 @@ def test_the_design_writes_a_geometry_file_the_config_reads():
     assert back.n_legs == 7 and back.subset(range(6)).digest() == T2.digest()
     assert np.allclose(back.base_mm[6], c.base_mm, atol=0.005)
     assert "string 7" in rdd.summary_text(report)
+
+
+def test_per_leg_gauss_newton_calibrates_each_of_eight_strings_and_six_are_unchanged():
+    from stringpose.calibration import calibrate, calibration_plan
+    from stringpose.config import designed_geometry
+    from stringpose.kinematics import raw_lengths_from_pose
+
+    plan = calibration_plan(seed=0)
+    truth = SHIPPED  # Table 2 + 2; the new strings' dL 0, give them one to recover
+    truth = type(truth)(truth.base_mm, truth.helmet_mm, np.r_[truth.dl_mm[:6], 2.5, -1.5], name="truth8")
+    designed = designed_geometry()
+    # a designed start for eight strings: Table 1's six, the new two 1 mm off their true points
+    start = type(truth)(np.vstack([designed.base_mm, truth.base_mm[6:] + 1.0]),
+                        np.vstack([designed.helmet_mm, truth.helmet_mm[6:] - 1.0]), np.zeros(8))  # fmt: skip
+    raw = raw_lengths_from_pose(plan.poses, truth)
+    r = calibrate(raw, plan.poses, start)
+    assert r.converged and r.geometry.n_legs == 8 and len(r.legs) == 8
+    np.testing.assert_allclose(r.geometry.params, truth.params, atol=1e-5, rtol=0)
+    r6 = calibrate(raw[:, :6], plan.poses, designed)
+    np.testing.assert_array_equal(r6.geometry.params, r.geometry.params[:6])  # each string on its own

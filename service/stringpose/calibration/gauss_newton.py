@@ -15,7 +15,8 @@ residual floor (``residual_floor_mm``): on exact synthetic data the cost falls t
 its relative change is noise and the paper's rule alone would never fire.
 
 The six legs are iterated together in one vectorized (6, n, 7) computation; a leg's parameters stop
-changing once that leg has met its stopping rule, so the result is exactly that of six separate solves.
+changing once that leg has met its stopping rule, so the result is exactly that of six separate solves. A geometry
+of 7 or 8 strings (docs/redundant-strings.md) is calibrated the same way, each string on its own: (N, n, 7).
 
 Uncertainty, per leg: sigma^2 = C / (n - 7) and Cov(theta_i) = sigma^2 (J^T J)^-1 at the solution;
 the standard errors are the square roots of its diagonal. They assume independent length errors of
@@ -184,14 +185,16 @@ def leg_residuals_from_params(
 
 def leg_jacobians_from_params(params: np.ndarray, rotations: np.ndarray, translations_mm: np.ndarray) -> np.ndarray:
     """(6, 7) params, (n, 3, 3) R_j, (n, 3) t_j -> (6, n, 7) J_f per leg (the paper's eq. for J_f)."""
-    _, P = leg_residuals_from_params(params, np.zeros((rotations.shape[0], N_LEGS)), rotations, translations_mm)
+    _, P = leg_residuals_from_params(
+        params, np.zeros((rotations.shape[0], params.shape[0])), rotations, translations_mm
+    )
     return _jacobians(P, rotations)
 
 
 def _jacobians(P: np.ndarray, rotations: np.ndarray) -> np.ndarray:
     n = P.shape[1]
     U = P / np.linalg.norm(P, axis=-1, keepdims=True)
-    J = np.empty((N_LEGS, n, N_PARAMS))
+    J = np.empty((P.shape[0], n, N_PARAMS))
     J[..., 0:3] = U
     J[..., 3:6] = -np.einsum("ija,jab->ijb", U, rotations)
     J[..., 6] = 1.0
@@ -227,21 +230,25 @@ def _checked_inputs(lengths_raw_mm, poses, initial: Geometry, opts: GaussNewtonO
             f"initial geometry must be a stringpose Geometry, got {type(initial).__name__}; "
             "load one with stringpose.config.load_geometry or designed_geometry()"
         )
-    L, X = _checked_arrays(lengths_raw_mm, poses, opts)
+    L, X = _checked_arrays(lengths_raw_mm, poses, opts, initial.n_legs)
     R, t, rs, ts = _checked_spreads(X, opts)
     return L, X, R, t, rs, ts
 
 
-def _checked_arrays(lengths_raw_mm, poses, opts: GaussNewtonOptions) -> tuple[np.ndarray, np.ndarray]:
-    """The inputs as float arrays L (n, 6), X (n, 6), or CalibrationInputError (shape, count, finite, radians)."""
+def _checked_arrays(
+    lengths_raw_mm, poses, opts: GaussNewtonOptions, n_legs: int = N_LEGS
+) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs as float arrays L (n, legs), X (n, 6), or CalibrationInputError (shape, count, finite, radians).
+    ``n_legs``: the strings of the initial geometry (6; 7 or 8 with redundant strings, each calibrated on its own)."""
     try:
         L = np.asarray(lengths_raw_mm, dtype=float)
         X = np.asarray(poses, dtype=float)
     except (TypeError, ValueError) as exc:
         raise CalibrationInputError(f"lengths and poses must be numeric arrays: {exc}") from None
-    if L.ndim != 2 or L.shape[1] != N_LEGS:
+    if L.ndim != 2 or L.shape[1] != n_legs:
         raise CalibrationInputError(
-            f"lengths_raw_mm must have shape (n, 6) (one raw encoder reading per leg per pose, mm), got {L.shape}"
+            f"lengths_raw_mm must have shape (n, {n_legs}) (one raw encoder reading per leg per pose, mm), "
+            f"got {L.shape}"
         )
     if X.ndim != 2 or X.shape[1] != 6:
         raise CalibrationInputError(
@@ -385,11 +392,12 @@ def _iterate(theta, f, P, cost, J, L, R, t, opts: GaussNewtonOptions) -> _Iterat
     """Gauss-Newton updates of all legs together until each leg has met its stopping rule."""
     n = L.shape[0]
     history = [[float(c)] for c in cost]
-    active = np.ones(N_LEGS, dtype=bool)
-    iterations = np.zeros(N_LEGS, dtype=int)
-    reason = ["max_iterations"] * N_LEGS
+    n_legs = theta.shape[0]
+    active = np.ones(n_legs, dtype=bool)
+    iterations = np.zeros(n_legs, dtype=int)
+    reason = ["max_iterations"] * n_legs
     floor_cost = n * opts.residual_floor_mm**2
-    for i in range(N_LEGS):
+    for i in range(n_legs):
         if cost[i] <= floor_cost:
             active[i] = False
             reason[i] = "residual_floor"
@@ -435,7 +443,7 @@ def _leg_reports(it: _Iteration, theta0: np.ndarray, n: int) -> list[LegReport]:
     dof = n - N_PARAMS
     sigma2 = it.cost / dof
     legs = []
-    for i in range(N_LEGS):
+    for i in range(it.theta.shape[0]):
         # (J^T J)^-1 through the SVD: V diag(1/s^2) V^T (better conditioned than inverting J^T J)
         cov = sigma2[i] * (vt[i].T / sv[i] ** 2) @ vt[i]
         se = np.sqrt(np.maximum(np.diag(cov), 0.0))

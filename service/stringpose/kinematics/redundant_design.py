@@ -82,11 +82,13 @@ class Candidate:
     worst_full_sigma: float  # the worst case of that sigma_min
     lengths_mm: tuple[float, float]
     clearance_mm: float
+    protected: float = 0.0  # the fraction of the poses where the protection level is below the alert limit
 
     @property
     def score(self) -> float:
-        """Conditioning first (it decides the valid fraction), identifiability second."""
-        return self.conditioned + 0.5 * self.identifiability
+        """Conditioning (it decides the valid fraction) and protection (the fraction a hidden fault cannot spoil)
+        first, identifiability second."""
+        return self.conditioned + self.protected + 0.5 * self.identifiability
 
 
 @dataclass
@@ -176,6 +178,25 @@ def helmet_depth_mm(b: np.ndarray, h: np.ndarray, poses: np.ndarray, radius_mm: 
     return float(max(0.0, depth.max()))
 
 
+def protected_fraction(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> float:
+    """The fraction of the poses where every string included, the protection level (redundant.protection_level,
+    with the design's noise bound) is at most redundant.ALERT_MM: where a VALID pose is guarded against any fault of
+    one string the consistency test cannot see."""
+    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
+    n = geometry.n_legs
+    use = np.ones(n, dtype=np.int64)
+    eb = rd.error_bounds_mm(n, space.counts_per_mm, space.noise_mm)
+    r = np.zeros(n)
+    tol = np.empty(n)
+    ok = 0
+    for x in poses:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        rd.consistency(B, H, use, x, r, eb, tol)
+        ok += rd.protection_level(B, H, use, x, tol) <= rd.ALERT_MM
+    return ok / max(1, len(poses))
+
+
 def _sigma_min(M: np.ndarray) -> np.ndarray:
     """(..., k, 6) -> (...,) sigma_min, from the eigenvalues of M^T M."""
     w = np.linalg.eigvalsh(np.einsum("...ka,...kb->...ab", M, M))
@@ -222,8 +243,9 @@ def best_candidates(geometry: Geometry, space: DesignSpace, poses: np.ndarray, k
         full = _sigma_min(np.concatenate([J_cur, J_new[:, None, :]], axis=1))
         ident = float(np.mean(np.minimum(sig / space.min_sigma, 1.0)))
         conditioned = float(np.mean(full >= space.min_sigma))
+        protected = protected_fraction(add_string(geometry, Candidate(b, h, 0, 0, 0, 0, (0, 0), 0)), poses, space)
         out.append(Candidate(b, h, ident, float(sig.min()), conditioned, float(full.min()),
-                             (float(lengths.min()), float(lengths.max())), clear))  # fmt: skip
+                             (float(lengths.min()), float(lengths.max())), clear, protected))  # fmt: skip
     out.sort(key=lambda c: -c.score)
     return out[:keep]
 
@@ -274,6 +296,7 @@ def classify(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> dict[
     t_mm, r_deg = sensitivity_per_count(geometry, x_in[~sing] if np.any(~sing) else x_in, space.counts_per_mm)
     return {
         "valid": float(np.sum(~sing & ~amb & ~none) / n),
+        "protected": protected_fraction(geometry, x_in, space) if n_str > 6 else None,
         "ambiguous": float(np.sum(amb) / n),
         "singular": float(np.sum(sing) / n),
         "no_solution": float(np.sum(none) / n),
@@ -305,7 +328,8 @@ def design(geometry: Geometry, space: DesignSpace | None = None, n_total: int = 
             scored.append((cl["valid"], c.score, c, cl))
         scored.sort(key=lambda s: (-s[0], -s[1]))
         steps.append([{"valid": s[0], "score": s[1], "identifiability": s[2].identifiability,
-                       "conditioned": s[2].conditioned, "base_mm": s[2].base_mm.round(2).tolist(),
+                       "conditioned": s[2].conditioned, "protected": s[2].protected,
+                       "base_mm": s[2].base_mm.round(2).tolist(),
                        "helmet_mm": s[2].helmet_mm.round(2).tolist()} for s in scored])  # fmt: skip
         c = scored[0][2]
         added.append(c)
@@ -341,6 +365,7 @@ def design_report(result: DesignResult, base: Geometry, space: DesignSpace) -> d
                 "identifiability": round(c.identifiability, 3),
                 "conditioned": round(c.conditioned, 3),
                 "worst_sigma_min_all": round(c.worst_full_sigma, 3),
+                "protected": round(c.protected, 3),
             }
             for i, c in enumerate(result.added)
         ],  # fmt: skip
@@ -363,14 +388,17 @@ def summary_text(report: dict[str, Any]) -> str:
             f"{a['length_range_mm'][0]}-{a['length_range_mm'][1]} mm; >= {a['clearance_mm']} mm from the "
             f"others; conditioned {100 * a['conditioned']:.0f} % of the sample"
         )
-    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses")
+    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses  protected")
     for n, v in sorted(report["table"].items(), key=lambda kv: int(kv[0])):
         lines.append(
             f"  {int(n):7d}  {100 * v['valid']:5.1f} %  {100 * v['ambiguous']:6.1f} %  "
             f"{100 * v['singular']:6.1f} %  {v['worst_mm_per_count']:14.3f}  {v['worst_deg_per_count']:15.3f}"
-            f"  {v['poses']:5d}"
+            f"  {v['poses']:5d}  " + ("-" if v.get("protected") is None else f"{100 * v['protected']:.1f} %")
         )
-    lines.append(f"  ({report['seconds']} s; valid: one consistent solution inside the workspace, not near singular)")
+    lines.append(
+        f"  ({report['seconds']} s; valid: one consistent solution inside the workspace, not near singular; "
+        f"protected: a hidden single-string fault moves the pose by at most {rd.ALERT_MM} mm)"
+    )
     return "\n".join(lines)
 
 

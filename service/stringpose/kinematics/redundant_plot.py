@@ -23,7 +23,7 @@ def plot_png(report: dict[str, Any], dpi: int = 90) -> bytes:
     table = report["table"]
     ns = sorted(int(n) for n in table)
     fig = Figure(figsize=(13.5, 4.6), dpi=dpi)
-    axes = fig.subplots(1, 3, gridspec_kw={"left": 0.05, "right": 0.985, "bottom": 0.13, "top": 0.84, "wspace": 0.3})
+    axes = fig.subplots(1, 3, gridspec_kw={"left": 0.05, "right": 0.985, "bottom": 0.13, "top": 0.84, "wspace": 0.45})
     ax = axes[0]
     bottom = np.zeros(len(ns))
     for key, color in zip(("valid", "ambiguous", "singular"), REGION_COLORS[:3], strict=True):

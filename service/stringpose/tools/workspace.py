@@ -159,7 +159,7 @@ def _redundant(args: argparse.Namespace, settings, geometry, where: str) -> int:
         poses = rdd.sample_poses(space, space.poses, space.seed)
         table = {n: rdd.classify(geometry.subset(range(n)), poses, space) for n in range(6, geometry.n_legs + 1)}
         result = DesignResult(geometry, [], table, 0.0)
-        base = geometry.subset(range(6))
+        base = geometry.subset(range(6), name=f"{geometry.name} strings 1-6")
     report = rdd.design_report(result, base, space)
     report["source"] = where
     if args.write_geometry is not None:
