@@ -75,3 +75,31 @@ def test_per_leg_gauss_newton_calibrates_each_of_eight_strings_and_six_are_uncha
     np.testing.assert_allclose(r.geometry.params, truth.params, atol=1e-5, rtol=0)
     r6 = calibrate(raw[:, :6], plan.poses, designed)
     np.testing.assert_array_equal(r6.geometry.params, r.geometry.params[:6])  # each string on its own
+
+
+def test_the_workspace_command_designs_writes_a_geometry_and_a_figure_and_refuses_bad_options(tmp_path, capsys):
+    import json
+
+    from stringpose import cli
+
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(yaml.safe_dump({"core": {"calibration_store": str(tmp_path / "store")}}))
+    out, png = tmp_path / "g.yaml", tmp_path / "d.png"
+    argv = ["workspace", "--config", str(cfg), "--calibration", "paper-table2", "--design", "--strings", "7",
+            "--design-poses", "6", "--design-step-deg", "90", "--poses", "6", "--write-geometry", str(out),
+            "--plot", str(png), "--json"]  # fmt: skip
+    assert cli.main(argv) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert set(r["table"]) == {"6", "7"} and len(r["added"]) == 1 and r["added"][0]["string"] == 7
+    g = load_geometry(out)
+    assert g.n_legs == 7 and g.subset(range(6)).digest() == T2.digest()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # an 8-string file gets the table, not the six-string analysis
+    assert cli.main(["workspace", "--config", str(cfg), "--geometry", str(out), "--poses", "6"]) == 0
+    assert "strings   valid" in capsys.readouterr().out
+    # refused by name, nothing written
+    assert cli.main(["workspace", "--config", str(cfg), "--write-geometry", str(tmp_path / "x.yaml")]) == 2
+    assert cli.main(["workspace", "--config", str(cfg), "--geometry", str(out), "--design"]) == 2
+    assert not (tmp_path / "x.yaml").exists()
+    err = capsys.readouterr().err
+    assert "add --design" in err and "six-string geometry" in err
