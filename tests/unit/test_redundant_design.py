@@ -103,3 +103,18 @@ def test_the_workspace_command_designs_writes_a_geometry_and_a_figure_and_refuse
     assert not (tmp_path / "x.yaml").exists()
     err = capsys.readouterr().err
     assert "add --design" in err and "six-string geometry" in err
+
+
+def test_a_held_out_evaluation_of_eight_strings_solves_over_all_of_them():
+    from stringpose.calibration import validate
+    from stringpose.calibration.plans import rotation_test_set
+    from stringpose.kinematics import raw_lengths_from_pose
+
+    poses = rotation_test_set().poses[:40]
+    raw = raw_lengths_from_pose(poses, SHIPPED)
+    rep = validate(SHIPPED, raw, poses)
+    assert rep.fk_converged == len(poses) and rep.translation_rms_mm < 1e-4
+    raw_bad = raw.copy()
+    raw_bad[:, 7] += 0.5  # string 8 off: the least squares spreads it, the residual of leg 8 shows it
+    rep2 = validate(SHIPPED, raw_bad, poses)
+    assert rep2.residual_rms_mm[7] > 0.4 and rep2.translation_rms_mm > 1e-3

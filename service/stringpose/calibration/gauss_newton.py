@@ -501,7 +501,7 @@ class ValidationReport:
 def validate(
     geometry: Geometry, lengths_raw_mm: np.ndarray, poses: np.ndarray, seed_pose: np.ndarray | None = None
 ) -> ValidationReport:
-    """Score a geometry on held-out (n, 6) raw lengths and (n, 6) ground-truth poses -> ValidationReport.
+    """Score a geometry on held-out (n, strings) raw lengths and (n, 6) ground-truth poses -> ValidationReport.
 
     FK is seeded with ``seed_pose`` (nominal by default) for every sample, as at a cold start.
     Raises CalibrationInputError on mismatched shapes or non-finite values (min_poses does not apply).
@@ -517,7 +517,12 @@ def validate(
     )
     scaled = L * geometry.length_scale if geometry.has_length_scale else L
     f, _ = leg_residuals_from_params(geometry.params, scaled, R, t)
-    fk = poses_from_lengths(geometry.lengths_from_raw_mm(L), geometry, seed=seed_pose, chain=False)
+    if geometry.redundant:  # 7 or 8 strings: least squares over all of them (kinematics/redundant.py)
+        from ..kinematics.redundant import poses_from_lengths_n
+
+        fk = poses_from_lengths_n(geometry.lengths_from_raw_mm(L), geometry, seed=seed_pose, chain=False)
+    else:
+        fk = poses_from_lengths(geometry.lengths_from_raw_mm(L), geometry, seed=seed_pose, chain=False)
     ok = fk.converged
     if ok.any():
         te = np.linalg.norm(fk.poses[ok, 0:3] - t[ok], axis=1)

@@ -602,6 +602,40 @@ def all_solutions_n(geometry: Geometry, lengths_mm, max_translation_mm: float, m
     return sols[:m].copy()
 
 
+def poses_from_lengths_n(lengths_mm, geometry: Geometry, seed=None, chain: bool = True,
+                         options: FkOptions | None = None):  # fmt: skip
+    """Batch least-squares FK over all strings of a 7- or 8-string geometry: (m, n) geometric lengths ->
+    ``fk.BatchFkResult`` (residual_mm: the norm over the strings at the minimum). ``chain`` as
+    ``fk.poses_from_lengths``: each sample seeded with its predecessor's converged pose, else all with ``seed``."""
+    from .fk import BatchFkResult
+
+    n_str = geometry.n_legs
+    lm = np.ascontiguousarray(lengths_mm, dtype=np.float64)
+    if lm.ndim != 2 or lm.shape[1] != n_str:
+        raise ValueError(f"lengths_mm must have shape (N, {n_str}), got {lm.shape}")
+    s0 = np.array(NOMINAL_POSE if seed is None else seed, dtype=np.float64).reshape(6)
+    m = lm.shape[0]
+    poses = np.empty((m, 6))
+    iterations = np.empty(m, dtype=np.int64)
+    residuals = np.empty(m)
+    status = np.empty(m, dtype=np.int64)
+    opts = (options or FkOptions()).as_array()
+    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
+    use = np.ones(n_str, dtype=np.int64)
+    cur = s0.copy()
+    x = np.empty(6)
+    r = np.empty(n_str)
+    for k in range(m):
+        st, it, res = fk_solve_lsq(B, H, lm[k], use, cur, opts, x, r)
+        poses[k] = x
+        iterations[k] = it
+        residuals[k] = res
+        status[k] = st
+        cur = x.copy() if (chain and st == CONVERGED) else s0.copy()
+    return BatchFkResult(poses=poses, iterations=iterations, residual_mm=residuals, status=status)
+
+
 # sample outcomes of the tracker (what a core sample would say)
 T_VALID = "valid"  # consistent (or one string named and left out), well conditioned, the one solution / in reach
 T_INCONSISTENT = "inconsistent"  # the lengths disagree and no string could be named: invalid
@@ -759,6 +793,7 @@ class RedundantTracker:
 
 
 __all__ = [
+    "poses_from_lengths_n",
     "RedundantTracker",
     "TrackedSample",
     "all_solutions_n",
