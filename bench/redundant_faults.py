@@ -62,6 +62,8 @@ def main() -> None:
     t0 = time.perf_counter()
     runs = rc.campaign(g, seed=args.seed, gaps=(0, 1, 2, 5, 10, 20, 40), repeats=args.repeats, noise_mm=args.noise_mm)
     t1 = time.perf_counter()
+    rng = np.random.default_rng(args.seed + 1000)
+    clean = [rc.run_one(g, "none", 0, gap, rng, noise_mm=args.noise_mm) for gap in (0, 1, 2, 5, 10, 20, 40) * 8]
     base = six_string_baseline(g, args.seed)
     s = rc.summary(runs)
     print(f"{g.name}: {g.n_legs} strings, {len(runs)} runs in {t1 - t0:.0f} s (loaded host; numerics only)")
@@ -71,6 +73,11 @@ def main() -> None:
         print(f"  {fault:6s} {v['runs']:5d} {v['unseen']:7d} {v['caught_within_2']:10d} {v['caught_later']:6d} "
               f"{v['never_caught']:6d} {v['wrong_string']:6d} {v['named']:6d} {v['worst_valid_error_mm']:15.3f} "
               f"{'-' if med is None else f'{med:.4f}':>19s} {v['valid_fraction']:6.3f}")  # fmt: skip
+    print(
+        f"  no fault ({len(clean)} runs, same gaps): valid fraction {np.mean([r.valid_fraction for r in clean]):.3f}, "
+        f"worst VALID error {max(r.worst_valid_error_mm for r in clean):.3f} mm, "
+        f"a string excluded in {sum(r.named or r.wrong_string for r in clean)} runs"
+    )
     print(f"  baseline: six strings without redundancy publish faults as poses up to {base:.2f} mm off")
     late = [(r.fault, r.string + 1, r.gap, r.caught_after) for r in runs if r.caught_after and r.caught_after > 2]
     if late:
@@ -82,6 +89,12 @@ def main() -> None:
         "runs": len(runs),
         "seconds": round(t1 - t0, 1),
         "summary": s,
+        "no_fault": {
+            "runs": len(clean),
+            "valid_fraction": float(np.mean([r.valid_fraction for r in clean])),
+            "worst_valid_error_mm": max(r.worst_valid_error_mm for r in clean),
+            "runs_with_an_exclusion": sum(r.named or r.wrong_string for r in clean),
+        },  # fmt: skip
         "baseline_six_string_worst_error_mm": base,
         "worst_valid_error_ratio_to_baseline": s["all"]["worst_valid_error_mm"] / base if base > 0 else math.nan,
     }

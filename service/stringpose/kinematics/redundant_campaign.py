@@ -28,7 +28,7 @@ from .geometry import Geometry
 from .ik import lengths_from_pose
 from .redundant import RedundantTracker
 
-FAULTS = ("detach", "slip", "glitch", "drift")
+FAULTS = ("detach", "slip", "glitch", "drift")  # run_one also takes "none": the same run without a fault
 
 
 @dataclass
