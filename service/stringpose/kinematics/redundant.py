@@ -3,7 +3,8 @@ leave-one-out.
 
 Six lengths always have *a* solution, so a string that slips, comes off or moves on its own reads as helmet motion.
 With N > 6 strings the pose is over-determined and a wrong length shows as a residual. This module, compiled like
-``fk.py`` (numba, no allocation on the per-sample path beyond small scratch), does the numerics:
+``fk.py`` (numba; each call still allocates its small scratch arrays -- the core's tick would pass workspaces),
+does the numerics:
 
 * :func:`fk_solve_lsq` -- damped Gauss-Newton on the included strings (``use`` mask): each step solves the 6 x 6
   normal equations ``J_u^T J_u dx = J_u^T r_u`` (``fk.solve6``), step-limited and halved like ``fk.fk_solve`` (the
@@ -21,13 +22,12 @@ With N > 6 strings the pose is over-determined and a wrong length shows as a res
 * :func:`protection_level` -- a fault smaller than the tolerances passes the test; the largest position error such a
   fault of one string can cause is the protection level (as in satellite navigation's integrity monitoring). A
   consistent sample is only a pose to trust where it is at most ``alert_mm`` (ALERT_MM): elsewhere UNPROTECTED.
-  Measured on the proposed 8-string geometry over 400 poses of the 15 mm / 15 deg workspace: protected on 81 % with
-  the default noise bound of 0.02 mm, 93 % with 0.01 mm, 97 % with 0.005 mm -- the calibration's quality is the
-  redundancy's availability. Found by the fault campaign: without the gate a string moving on its own at 50 mm/s
+  Gated only with every string included. Measured on the proposed 8-string geometry (config/geometry-table2-plus-2
+  .yaml) over 600 poses of the 15 mm / 15 deg workspace: protected on 83.7 % with the default noise bound of
+  0.02 mm, 93.2 % with 0.01 mm, 97.9 % with 0.005 mm -- the calibration's quality is the redundancy's availability. Found by the fault campaign: without the gate a string moving on its own at 50 mm/s
   in a direction the other strings cannot see at that pose stayed consistent for 29 readings, the pose 0.85 mm off.
 * :func:`solve_redundant` -- the per-sample step: solve over the included strings; consistent (and protected): done.
-  Inconsistent, with at least seven strings included: leave each out in turn (seeded from the full solution) and
-  name string k when (1) the set without it is consistent (solved from the caller's seed, then from the full
+  Inconsistent, with at least seven strings included: leave each out in turn and name string k when (1) the set without it is consistent (solved from the caller's seed, then from the full
   set's solution), (2) string k is inconsistent with that set's pose,
   (3) that set is well conditioned (sigma_min >= ``min_sigma``), and (4) every *other* set of the same size --
   each holds string k -- is inconsistent. The pose is then the one from the other strings and string k is
