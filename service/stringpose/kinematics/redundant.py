@@ -22,15 +22,17 @@ does the numerics:
 * :func:`protection_level` -- a fault smaller than the tolerances passes the test; the largest position error such a
   fault of one string can cause is the protection level (as in satellite navigation's integrity monitoring). A
   consistent sample is only a pose to trust where it is at most ``alert_mm`` (ALERT_MM): elsewhere UNPROTECTED.
-  Gated only with every string included. Measured on the proposed 8-string geometry (config/geometry-table2-plus-2
-  .yaml) over 600 poses of the 15 mm / 15 deg workspace: protected on 83.7 % with the default noise bound of
-  0.02 mm, 93.2 % with 0.01 mm, 97.9 % with 0.005 mm -- the calibration's quality is the redundancy's availability. Found by the fault campaign: without the gate a string moving on its own at 50 mm/s
+  Gated only with every string included. Measured on the proposed 8-string geometry
+  (config/geometry-table2-plus-2.yaml) over 600 poses of the 15 mm / 15 deg workspace: protected on 83.7 % with the
+  default noise bound of 0.02 mm, 93.2 % with 0.01 mm, 97.9 % with 0.005 mm -- the calibration's quality is the
+  redundancy's availability. Found by the fault campaign: without the gate a string moving on its own at 50 mm/s
   in a direction the other strings cannot see at that pose stayed consistent for 29 readings, the pose 0.85 mm off.
 * :func:`solve_redundant` -- the per-sample step: solve over the included strings; consistent (and protected): done.
-  Inconsistent, with at least seven strings included: leave each out in turn and name string k when (1) the set without it is consistent (solved from the caller's seed, then from the full
-  set's solution), (2) string k is inconsistent with that set's pose,
-  (3) that set is well conditioned (sigma_min >= ``min_sigma``), and (4) every *other* set of the same size --
-  each holds string k -- is inconsistent. The pose is then the one from the other strings and string k is
+  Inconsistent, with at least seven strings included: leave each out in turn and name string k when (1) the set
+  without it is consistent (solved from the caller's seed, then from the full set's solution), (2) string k is
+  inconsistent with that set's pose, (3) that set is well conditioned (sigma_min >= ``min_sigma``), and (4) every
+  *other* set of the same size -- each holds string k -- is inconsistent. The pose is then the one from the other
+  strings and string k is
   excluded. Otherwise the sample is INCONSISTENT (invalid) and nothing is excluded. Rule (4) is what makes the
   name safe: a fault can hide in one set's residual space (that set then fits although it holds the faulty
   string, and its left-out string looks wrong); measured before the rule, 1-2 % of single-string faults on an
