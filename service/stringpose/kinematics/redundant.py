@@ -770,6 +770,8 @@ class RedundantTracker:
                     outcome = T_FAILED
                 else:
                     pose = res.pose
+                    if res.outcome == R_EXCLUDED:  # the polish named a string the search did not: keep its state
+                        named = res.excluded
         if outcome == T_VALID:
             if named >= 0:
                 self.excluded.add(named)
