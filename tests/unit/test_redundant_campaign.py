@@ -43,3 +43,36 @@ def test_a_detached_string_is_named_and_the_pose_without_it_stays_on_the_truth(r
     assert sum(r.named for r in detach) >= 0.9 * len(detach)
     s = rc.summary(runs)
     assert s["detach"]["excluded_median_error_mm"] <= 0.05
+
+
+def _readings(n: int, k_fault: int, string: int, fault_mm: float, once: bool):
+    import math
+
+    import numpy as np
+
+    from stringpose.kinematics.ik import lengths_from_pose
+
+    rng = np.random.default_rng(3)
+    center = np.array([2.0, -1.0, 1.0, math.radians(2.0), math.radians(-1.0), 0.0])
+    for k in range(n):
+        x = center + np.array([0.5 * math.sin(k / 50.0), 0.0, 0.0, 0.0, 0.0, 0.0])
+        raw = lengths_from_pose(x, GEOMETRY) - GEOMETRY.dl_mm
+        if k == k_fault or (k > k_fault and not once):
+            raw[string] += fault_mm
+        yield x, (np.floor(raw * 60) + 0.5) / 60 + GEOMETRY.dl_mm + rng.uniform(-0.005, 0.005, 8)
+
+
+def test_an_excluded_string_comes_back_after_three_consistent_readings_and_a_slip_stays_out_until_rehomed():
+    from stringpose.kinematics.redundant import RedundantTracker
+
+    tr = RedundantTracker(GEOMETRY)
+    states = [tr.step(lm) for _x, lm in _readings(20, 10, 7, 2.0, once=True)]  # a glitch on string 8
+    assert states[9].excluded == () and states[9].valid
+    assert states[10].named == 7 and states[10].excluded == (7,) and states[10].valid
+    assert [s.excluded for s in states[11:14]] == [(7,), (7,), ()]  # consistent at 11, 12, 13: back at the third
+    assert all(s.valid for s in states[10:])
+    tr = RedundantTracker(GEOMETRY)
+    states = [tr.step(lm) for _x, lm in _readings(30, 10, 7, 2.0, once=False)]  # a slip on string 8
+    assert all(s.excluded == (7,) and s.valid for s in states[10:])
+    tr.rehome()
+    assert tr.excluded == set() and tr.trust is None
