@@ -15,8 +15,8 @@ import yaml
 from PIL import Image
 
 from stringpose import cli
-from stringpose.api.evaluation import evaluation_report, table_text
 from stringpose.api.workspace import WorkspaceAnalyses
+from stringpose.calibration.evaluation import evaluation_report, table_text
 from stringpose.calibration.plans import rotation_test_set, translation_test_set
 from stringpose.calibration.store import CalibrationStore, seed_paper_calibrations
 from stringpose.config import designed_geometry, published_calibration

@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from ..calibration.store import DESIGNED_ID, replace_file_atomic
+from ..calibration.evaluation import evaluation_report, model_comparison
+from ..calibration.store import DESIGNED_ID, finite, replace_file_atomic
 from ..config import Settings
 from ..kinematics.geometry import Geometry
 from .context import RigContext
 from .errors import Conflict, JobFailed, NotFound, PositionerUnavailable
-from .evaluation import evaluation_report, model_comparison
-from .jobs import Job, finite
+from .jobs import Job
 from .measuring import Measurer
 from .models import EvaluationRequest
 from .positioning import Registration

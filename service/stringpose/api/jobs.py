@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import time
 import uuid
 from collections import OrderedDict
@@ -195,14 +194,3 @@ class JobManager:
             if not self._jobs[oldest_id].done:
                 break
             del self._jobs[oldest_id]
-
-
-def finite(obj: Any) -> Any:
-    """Replace non-finite floats by None, so a job's result or a stored report is valid JSON."""
-    if isinstance(obj, dict):
-        return {k: finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [finite(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj

@@ -19,7 +19,7 @@ from stringpose_client.messages import ActivateCalibrationCommand, CountersComma
 from ..calibration.store import DESIGNED_ID, CalibrationStore
 from ..config import Settings
 from ..kinematics.geometry import Geometry
-from .calibration_jobs import CalibrationJobs, plan_poses, solve_calibration  # noqa: F401 (re-exported)
+from .calibration_jobs import CalibrationJobs
 from .errors import Conflict, CoreUnavailable
 from .evaluation_job import EvaluationJobs, EvaluationStore
 from .homing import HomingStateFile

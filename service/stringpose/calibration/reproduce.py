@@ -39,13 +39,13 @@ import time
 import numpy as np
 
 from ..config import designed_geometry, published_calibration
-from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
 from ..rig.errors import PROFILE_DESCRIPTIONS, PROFILES, RigErrorModel, error_profile
 from ..rig.model import RigModel
+from .evaluation import PAPER_TABLE3, PAPER_TABLE4, evaluate_geometry
 from .gauss_newton import CalibrationResult, calibrate
-from .metrics import AccuracyTable, accuracy_table, poses_relative_to
+from .metrics import AccuracyTable
 from .plans import (
     PAPER_REPORTED_CALIBRATION_POSES,
     AccuracyTestSet,
@@ -55,45 +55,10 @@ from .plans import (
     translation_test_set,
 )
 
-# The paper's Tables 3 and 4 as printed: rows r = 1..10 then "Overall RMS";
-# columns dt, dtheta (deg), eps uncalibrated, then dt, dtheta, eps calibrated.
-PAPER_TABLE3 = np.array(
-    [
-        [0.12, 0.04, 0.18, 0.09, 0.01, 0.11],
-        [0.22, 0.05, 0.31, 0.12, 0.02, 0.17],
-        [0.30, 0.06, 0.41, 0.15, 0.03, 0.20],
-        [0.39, 0.08, 0.52, 0.15, 0.03, 0.20],
-        [0.49, 0.09, 0.65, 0.18, 0.04, 0.24],
-        [0.56, 0.11, 0.75, 0.25, 0.04, 0.32],
-        [0.65, 0.13, 0.87, 0.25, 0.05, 0.33],
-        [0.76, 0.14, 1.00, 0.28, 0.06, 0.38],
-        [0.84, 0.16, 1.11, 0.30, 0.06, 0.41],
-        [0.93, 0.18, 1.25, 0.34, 0.07, 0.47],
-        [0.59, 0.11, 0.78, 0.22, 0.05, 0.30],
-    ]
-)
-PAPER_TABLE4 = np.array(
-    [
-        [0.13, 0.05, 0.22, 0.08, 0.04, 0.14],
-        [0.17, 0.11, 0.36, 0.09, 0.05, 0.18],
-        [0.25, 0.16, 0.53, 0.11, 0.07, 0.22],
-        [0.37, 0.22, 0.75, 0.13, 0.07, 0.26],
-        [0.46, 0.28, 0.95, 0.15, 0.09, 0.30],
-        [0.59, 0.34, 1.18, 0.20, 0.11, 0.39],
-        [0.74, 0.41, 1.46, 0.23, 0.12, 0.44],
-        [0.94, 0.49, 1.79, 0.29, 0.15, 0.55],
-        [1.16, 0.58, 2.16, 0.33, 0.18, 0.65],
-        [1.49, 0.75, 2.80, 0.41, 0.21, 0.78],
-        [0.76, 0.40, 1.45, 0.23, 0.12, 0.44],
-    ]
-)
-
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
-    parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the plan's rotations and of all noise (0)"
-    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the plan's rotations and of all noise (0)")
     parser.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian string-length noise, mm (0)")
     parser.add_argument(
         "--profile",
@@ -117,47 +82,43 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------- the experiment
-def _evaluate(
-    rig: RigModel, test: AccuracyTestSet, geometry: Geometry, tare: bool
-) -> tuple[AccuracyTable, dict]:
-    """Measure a test set on the rig, solve FK with ``geometry`` -> (table, facts about the FK run)."""
+def _evaluate(rig: RigModel, test: AccuracyTestSet, geometry: Geometry, tare: bool) -> tuple[AccuracyTable, dict]:
+    """Measure a test set on the rig, score ``geometry`` on it (calibration/evaluation.py) -> (table, facts about
+    the FK run)."""
     raw = rig.measured_raw_lengths_mm(test.poses)
     truth_reported = rig.robot_measured_pose(test.poses)
     nominal_raw = rig.measured_raw_lengths_mm(NOMINAL_POSE)
-    nominal_reading = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw), geometry)
-    if not nominal_reading.converged:
-        raise RuntimeError(f"FK at the nominal position did not converge ({nominal_reading.status_name})")
-    seed = nominal_reading.pose
-    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw), geometry, seed=seed, chain=False)
-    poses = poses_relative_to(fk.poses, seed) if tare else fk.poses
-    ok = fk.converged
-    table = accuracy_table(poses, truth_reported, test.displacement, ok)
-    failed = np.flatnonzero(~ok)
+    run = evaluate_geometry(geometry, raw, truth_reported, test.displacement, nominal_raw, tare)
+    seed = run.nominal.pose
+    fk = run.fk
+    ok = run.converged
+    failures = run.failures(test.displacement)
     facts = {
         "tare": {
             "applied": tare,
-            "nominal_reading_pose": nominal_reading.pose.tolist(),
-            "nominal_reading_translation_norm_mm": float(np.linalg.norm(nominal_reading.pose[:3])),
+            "nominal_reading_pose": seed.tolist(),
+            "nominal_reading_translation_norm_mm": float(np.linalg.norm(seed[:3])),
         },
-        "fk_not_converged": int(failed.size),
+        "fk_not_converged": len(failures),
         "fk_failures": [
             {
-                "index": int(k),
-                "displacement": float(test.displacement[k]),
+                "index": f["index"],
+                "displacement": f["displacement"],
                 "commanded": (
                     test.poses[k, 0:3] if test.kind == "translation" else np.degrees(test.poses[k, 3:6])
                 ).tolist(),
-                "status": STATUS_NAMES[int(fk.status[k])],
-                "residual_mm": float(fk.residual_mm[k]),
+                "status": f["status"],
+                "residual_mm": f["residual_mm"],
                 "least_squares_residual_mm": _least_squares_residual_mm(
                     geometry.lengths_from_raw_mm(raw[k]), geometry, fk.poses[k], seed
                 ),
             }
-            for k in failed
+            for f in failures
+            for k in (f["index"],)
         ],
         "fk_iterations_max": int(fk.iterations[ok].max()) if ok.any() else None,
     }
-    return table, facts
+    return run.table, facts
 
 
 def _least_squares_residual_mm(lengths_mm: np.ndarray, geometry: Geometry, *starts: np.ndarray) -> float:
@@ -397,8 +358,10 @@ def _difference_lines(d: dict | None) -> list[str]:
     """The shell-by-shell differences from the paper, one line per column, and their RMS against the targets."""
     if not d:
         return []
-    L = ["Differences from the paper, ours - paper per shell (r = 1 .. 10), and the RMS over the 20 shells of both "
-         "tables (target: dt <= 0.05 mm, dth <= 0.02 deg)"]
+    L = [
+        "Differences from the paper, ours - paper per shell (r = 1 .. 10), and the RMS over the 20 shells of both "
+        "tables (target: dt <= 0.05 mm, dth <= 0.02 deg)"
+    ]
     for kind, tab in (("translation", "Table 3"), ("rotation", "Table 4")):
         for label in ("uncalibrated", "calibrated"):
             for c, name in (("dt_mm", "dt (mm) "), ("dtheta_deg", "dth (deg)")):
@@ -500,26 +463,19 @@ def _fmt_table(title: str, unit: str, sym: str, unc: dict, cal: dict, paper: np.
         cells = []
         for r, off in ((ru, 0), (rc, 3)):
             vals = (r["dt_mm"], r["dtheta_deg"], r["epsilon_mm"])
-            cells.append(
-                "  ".join(f"{v:6.2f} [{p:4.2f}]" for v, p in zip(vals, paper[k, off : off + 3], strict=True))
-            )
+            cells.append("  ".join(f"{v:6.2f} [{p:4.2f}]" for v, p in zip(vals, paper[k, off : off + 3], strict=True)))
         excl = [r.get("n_excluded", 0) for r in (ru, rc)]
         note = f" {excl[0]} / {excl[1]}" if any(excl) else ""
         lines.append(f"  {ru['label']:>11} | {cells[0]} | {cells[1]} |{note}")
     lines.append("")
-    lines.append(
-        "  Full errors (not in the paper): RMS ||t_e - t_r|| (mm), RMS angle(R_e^T R_r) (deg), eps from them"
-    )
+    lines.append("  Full errors (not in the paper): RMS ||t_e - t_r|| (mm), RMS angle(R_e^T R_r) (deg), eps from them")
     hdr = "  ".join(f"{c:>8}" for c in ("et", "eth", "eps"))
     lines.append(f"  {'':>11} | {hdr} | {hdr}")
     for ru, rc in zip(rows_u, rows_c, strict=True):
         a = (ru["et_mm"], ru["etheta_deg"], ru["epsilon_full_mm"])
         b = (rc["et_mm"], rc["etheta_deg"], rc["epsilon_full_mm"])
         lines.append(
-            f"  {ru['label']:>11} | "
-            + "  ".join(f"{v:8.3f}" for v in a)
-            + " | "
-            + "  ".join(f"{v:8.3f}" for v in b)
+            f"  {ru['label']:>11} | " + "  ".join(f"{v:8.3f}" for v in a) + " | " + "  ".join(f"{v:8.3f}" for v in b)
         )
     for label, sec in (("uncalibrated", unc), ("calibrated", cal)):
         n_bad = sec["fk_not_converged"]
@@ -585,11 +541,15 @@ def format_report(out: dict) -> str:
     L += _regions_lines(out.get("regions"))
     sim = out["simulation"]
     if sim.get("profile", "ideal") == "ideal":
-        rig_note = ("The simulated rig (profile ideal) has only quantization and robot noise, so the calibrated "
-                    "errors fall below the paper's measured ones.")
+        rig_note = (
+            "The simulated rig (profile ideal) has only quantization and robot noise, so the calibrated "
+            "errors fall below the paper's measured ones."
+        )
     else:
-        rig_note = (f"The simulated rig is profile {sim['profile']}: {sim['profile_description']}; its values are "
-                    "a hypothesis fitted to the paper's numbers, not a measurement of a rig.")
+        rig_note = (
+            f"The simulated rig is profile {sim['profile']}: {sim['profile_description']}; its values are "
+            "a hypothesis fitted to the paper's numbers, not a measurement of a rig."
+        )
     L.append(
         "Notes: dt = ||t_e|| - ||t_r||, dth = ||log R_e|| - ||log R_r|| (the paper's magnitude differences); "
         "eps = RMS(dt) + 100 tan(RMS(dth)) per row, as in the paper. " + rig_note
@@ -632,9 +592,7 @@ def _parameter_lines(out: dict) -> list[str]:
     plan = out["plan"]
     L: list[str] = []
     L.append("Table 2 - calibrated parameters (mm): recovered +- standard error, truth = paper Table 2")
-    L.append(
-        f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL"))
-    )
+    L.append(f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL")))
     for p in out["parameters"]:
         rec = p["B_mm"] + p["H_mm"] + [p["dL_mm"]]
         se = p["std_errors"]["B_mm"] + p["std_errors"]["H_mm"] + [p["std_errors"]["dL_mm"]]

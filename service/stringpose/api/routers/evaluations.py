@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse, Response
 
-from ..evaluation import plot_png, table_text
+from ...calibration.evaluation import plot_png, table_text
 from ..models import EvaluationList, EvaluationReport, EvaluationRequest, JobRef
 from .deps import AUTH, Svc, job_ref
 

@@ -1,9 +1,14 @@
-"""The accuracy evaluation's analysis: recorded lengths -> batch FK with two geometries -> the paper's tables.
+"""The accuracy evaluation: recorded lengths -> batch FK with two geometries -> the paper's tables.
+
+One evaluation for both its users: the control plane's evaluation job (api/evaluation_job.py: lengths measured
+through the positioner) and ``stringpose reproduce-paper`` (calibration/reproduce.py: lengths from the simulated
+rig). ``evaluate_geometry`` is the step they share (FK seeded at the nominal reading -> tare -> accuracy table ->
+FK failures); ``evaluation_report``, ``model_comparison``, ``table_text`` and ``plot_png`` are the REST report.
 
 Inputs per motion kind (translation / rotation): the test poses' displacement (mm or deg), the averaged raw
 lengths recorded there (n, 6) and the robot's ground truth in the ring frame (n, 6); plus the raw lengths at
-the nominal pose. Both geometries are solved offline with batch FK from the same recordings, as the
-numerical core's reproduce-paper does:
+the nominal pose. Both geometries are solved offline with batch FK from the same recordings
+(``evaluate_geometry``, the step reproduce-paper scores its simulated rig with):
 
 * calibrated: FK with the evaluated calibration (lengths + its dL), no tare;
 * designed (uncalibrated): FK with the designed geometry (dL = 0), tared at its own reading at the nominal
@@ -34,30 +39,117 @@ from __future__ import annotations
 import io
 import math
 import textwrap
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..calibration.metrics import accuracy_table, poses_relative_to
 from ..kinematics import workspace as ws
-from ..kinematics.fk import STATUS_NAMES, pose_from_lengths, poses_from_lengths
+from ..kinematics.fk import STATUS_NAMES, BatchFkResult, FkResult, pose_from_lengths, poses_from_lengths
 from ..kinematics.geometry import Geometry
+from .metrics import AccuracyTable, accuracy_table, pose_errors, poses_relative_to
 
 KINDS = ("translation", "rotation")
 UNITS = {"translation": "mm", "rotation": "deg"}
 SYMBOL = {"translation": "T", "rotation": "R"}
 
 
-def _solve(geometry: Geometry, raw: np.ndarray, nominal_raw: np.ndarray, tare: bool) -> dict[str, Any]:
-    nominal = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw), geometry)
+# The paper's Tables 3 and 4 as printed: rows r = 1..10 then "Overall RMS";
+# columns dt, dtheta (deg), eps uncalibrated, then dt, dtheta, eps calibrated.
+PAPER_TABLE3 = np.array(
+    [
+        [0.12, 0.04, 0.18, 0.09, 0.01, 0.11],
+        [0.22, 0.05, 0.31, 0.12, 0.02, 0.17],
+        [0.30, 0.06, 0.41, 0.15, 0.03, 0.20],
+        [0.39, 0.08, 0.52, 0.15, 0.03, 0.20],
+        [0.49, 0.09, 0.65, 0.18, 0.04, 0.24],
+        [0.56, 0.11, 0.75, 0.25, 0.04, 0.32],
+        [0.65, 0.13, 0.87, 0.25, 0.05, 0.33],
+        [0.76, 0.14, 1.00, 0.28, 0.06, 0.38],
+        [0.84, 0.16, 1.11, 0.30, 0.06, 0.41],
+        [0.93, 0.18, 1.25, 0.34, 0.07, 0.47],
+        [0.59, 0.11, 0.78, 0.22, 0.05, 0.30],
+    ]
+)
+PAPER_TABLE4 = np.array(
+    [
+        [0.13, 0.05, 0.22, 0.08, 0.04, 0.14],
+        [0.17, 0.11, 0.36, 0.09, 0.05, 0.18],
+        [0.25, 0.16, 0.53, 0.11, 0.07, 0.22],
+        [0.37, 0.22, 0.75, 0.13, 0.07, 0.26],
+        [0.46, 0.28, 0.95, 0.15, 0.09, 0.30],
+        [0.59, 0.34, 1.18, 0.20, 0.11, 0.39],
+        [0.74, 0.41, 1.46, 0.23, 0.12, 0.44],
+        [0.94, 0.49, 1.79, 0.29, 0.15, 0.55],
+        [1.16, 0.58, 2.16, 0.33, 0.18, 0.65],
+        [1.49, 0.75, 2.80, 0.41, 0.21, 0.78],
+        [0.76, 0.40, 1.45, 0.23, 0.12, 0.44],
+    ]
+)
+
+
+class NominalNotConverged(ValueError):
+    """FK with a geometry does not converge at the nominal reading: the geometry does not fit this rig."""
+
+
+@dataclass(frozen=True)
+class GeometryRun:
+    """One geometry's FK over a test set and its scores: what both evaluations are made of.
+
+    nominal: FK at the nominal reading (the seed of every pose, and the tare); fk: the batch FK of the test poses;
+    poses: its poses, relative to ``nominal`` when tared; table: the accuracy table over the converged poses."""
+
+    nominal: FkResult
+    fk: BatchFkResult
+    poses: np.ndarray
+    table: AccuracyTable
+
+    @property
+    def converged(self) -> np.ndarray:
+        return self.fk.converged
+
+    def failures(self, displacement: np.ndarray) -> list[dict[str, Any]]:
+        """The poses FK did not converge on (left out of every RMS): index, displacement, status, residual."""
+        return [
+            {
+                "index": int(k),
+                "displacement": float(displacement[k]),
+                "status": STATUS_NAMES[int(self.fk.status[k])],
+                "residual_mm": float(self.fk.residual_mm[k]),
+            }
+            for k in np.flatnonzero(~self.fk.converged)
+        ]
+
+
+def nominal_reading(geometry: Geometry, nominal_raw_mm: np.ndarray) -> FkResult:
+    """FK with ``geometry`` at the nominal reading (the tracking state a system homed there starts from), or
+    NominalNotConverged."""
+    nominal = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw_mm), geometry)
     if not nominal.converged:
-        raise ValueError(
+        raise NominalNotConverged(
             f"FK with geometry {geometry.name!r} does not converge at the nominal reading ({nominal.status_name}); "
             "the geometry does not fit this rig"
         )
-    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw), geometry, seed=nominal.pose, chain=False)
+    return nominal
+
+
+def evaluate_geometry(
+    geometry: Geometry,
+    raw_lengths_mm: np.ndarray,
+    truth: np.ndarray,
+    displacement: np.ndarray,
+    nominal_raw_mm: np.ndarray,
+    tare: bool,
+) -> GeometryRun:
+    """Score ``geometry`` on a test set: (n, 6) raw lengths, (n, 6) ground-truth poses, (n,) displacements.
+
+    FK is seeded, for every pose, with the geometry's reading at nominal (no chaining from pose to pose); tared,
+    the poses are taken relative to that reading. Poses where FK does not converge are left out of the table."""
+    nominal = nominal_reading(geometry, nominal_raw_mm)
+    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw_lengths_mm), geometry, seed=nominal.pose, chain=False)
     poses = poses_relative_to(fk.poses, nominal.pose) if tare else fk.poses
-    return {"poses": poses, "fk": fk, "nominal_pose": nominal.pose}
+    table = accuracy_table(poses, truth, displacement, fk.converged)
+    return GeometryRun(nominal=nominal, fk=fk, poses=poses, table=table)
 
 
 def _section(
@@ -65,26 +157,18 @@ def _section(
 ) -> dict[str, Any]:
     out: dict[str, Any] = {"geometry": geometry.name, "tared_at_nominal": tare}
     for kind, rec in recordings.items():
-        s = _solve(geometry, rec["raw_lengths_mm"], nominal_raw, tare)
-        ok = s["fk"].converged
-        table = accuracy_table(s["poses"], rec["truth_ring"], rec["displacement"], ok)
-        failed = np.flatnonzero(~ok)
+        run = evaluate_geometry(
+            geometry, rec["raw_lengths_mm"], rec["truth_ring"], rec["displacement"], nominal_raw, tare
+        )
+        failures = run.failures(rec["displacement"])
         out[kind] = {
-            **table.to_dict(),
-            "fk_not_converged": int(failed.size),
-            "fk_failures": [
-                {
-                    "index": int(k),
-                    "displacement": float(rec["displacement"][k]),
-                    "status": STATUS_NAMES[int(s["fk"].status[k])],
-                    "residual_mm": float(s["fk"].residual_mm[k]),
-                }
-                for k in failed
-            ],
-            "poses": s["poses"].tolist(),
-            "converged": ok.tolist(),
+            **run.table.to_dict(),
+            "fk_not_converged": len(failures),
+            "fk_failures": failures,
+            "poses": run.poses.tolist(),
+            "converged": run.converged.tolist(),
         }
-        out["nominal_reading_pose"] = s["nominal_pose"].tolist()
+        out["nominal_reading_pose"] = run.nominal.pose.tolist()
     return out
 
 
@@ -162,8 +246,6 @@ def evaluation_report(
 
 def paper_printed_calibrated() -> dict[str, dict[int, dict[str, float]]]:
     """The paper's calibrated columns per shell (Tables 3 and 4): {kind: {shell: {dt_mm, dtheta_deg, epsilon_mm}}}."""
-    from ..calibration.reproduce import PAPER_TABLE3, PAPER_TABLE4
-
     out: dict[str, dict[int, dict[str, float]]] = {}
     for kind, table in (("translation", PAPER_TABLE3), ("rotation", PAPER_TABLE4)):
         out[kind] = {
@@ -323,8 +405,6 @@ def plot_png(report: dict[str, Any]) -> bytes:
         ):
             poses = np.asarray(sec[kind]["poses"], dtype=float)
             ok = np.asarray(sec[kind]["converged"], dtype=bool)
-            from ..calibration.metrics import pose_errors
-
             err = pose_errors(poses[ok], truth[ok])
             rows = sec[kind]["rows"]
             xs = [row["displacement"] for row in rows]
