@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "core": ("stringpose.core.main", "run the real-time core: 1 kHz board reads, FK, poses on Zenoh"),
     "emulator": ("stringpose.emulator.cli", "run an emulated DQLA board (UDP) with the rig twin and a UR3"),
     "api": ("stringpose.api.cli", "run the control plane (FastAPI): homing, calibration, evaluation, health"),
-    "run": ("stringpose.api.run", "start emulator, core and API on loopback and supervise them"),
+    "run": ("stringpose.tools.run", "start emulator, core and API on loopback and supervise them"),
     "demo": ("stringpose.tools.demo", "the emulated rig, homed and calibrated, live in this terminal (./scripts/demo)"),
     "home": ("stringpose.tools.home", "home the encoders through the API, with progress per string"),
     "calibrate": ("stringpose.tools.calibrate", "calibration jobs (plan or dataset), list/show/activate calibrations"),
