@@ -11,16 +11,18 @@ import asyncio
 import contextlib
 import logging
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from stringpose_client.messages import ActivateCalibrationCommand, CountersCommand
+from stringpose_client.messages import ActivateCalibrationCommand, CountersCommand, flag_names
 
 from ..calibration.store import DESIGNED_ID, CalibrationStore
 from ..config import Settings
 from ..kinematics.geometry import Geometry
 from .calibration_jobs import CalibrationJobs
-from .errors import Conflict, CoreUnavailable
+from .console.frames import LOOP_FIELDS
+from .errors import Conflict, CoreUnavailable, NotFound
 from .evaluation_job import EvaluationJobs, EvaluationStore
 from .homing import HomingStateFile
 from .homing_job import HomingJob, _LatchObserver, _LiveIndexObserver, resync_saved_homing  # noqa: F401
@@ -204,3 +206,123 @@ class RigService:
     def evaluations(self) -> list[str]:
         """The stored evaluation ids."""
         return self.evaluation_store.ids()
+
+    # ------------------------------------------------------------------ what the routers read
+    def link_snapshot(self) -> dict[str, Any]:
+        """What the API last heard from the core (``CoreLink.snapshot``): liveliness, status, last pose, ages."""
+        return self.link.snapshot()
+
+    def command_counts(self) -> tuple[int, int]:
+        """(Zenoh commands sent, failed) since the API started."""
+        return self.link.commands_sent, self.link.command_failures
+
+    def calibrations(self) -> dict[str, Any]:
+        """Every stored calibration's summary (oldest first), the active id and the records that failed to load."""
+        records, problems = self.store.list()
+        return {"active": self.store.active_id(), "calibrations": [r.summary() for r in records], "problems": problems}
+
+    def active_calibration(self) -> dict[str, Any]:
+        """The active pointer and its record; NotFound when nothing was ever activated."""
+        pointer = self.store.active()
+        if pointer is None:
+            raise NotFound("no calibration has been activated yet; POST /api/v1/calibrations/{id}/activate")
+        return {"pointer": pointer, "calibration": self.store.get(pointer["id"]).to_dict()}
+
+    def calibration(self, cal_id: str) -> dict[str, Any]:
+        """A stored calibration record (NotFound for an unknown id)."""
+        return self.store.get(cal_id).to_dict()
+
+    def calibration_dataset(self, cal_id: str) -> dict[str, Any]:
+        """The dataset a calibration was solved from; NotFound for an unknown id or an imported calibration."""
+        rec = self.store.get(cal_id)
+        if rec.source == "import":
+            raise NotFound(f"calibration {cal_id!r} was imported from a file; it has no dataset")
+        return self.store.get_dataset(rec.dataset_sha256)
+
+    def calibration_or_active(self, cal_id: str | None) -> tuple[str, Geometry]:
+        """(id, geometry) of the given calibration, else the active one, else the designed geometry (NotFound for
+        an unknown id)."""
+        cal_id = cal_id or self.store.active_id() or DESIGNED_ID
+        return cal_id, self.geometry_of(cal_id)
+
+    def jobs_since_start(self) -> list[Job]:
+        """Every job the API kept since it started (newest last)."""
+        return self.jobs.list()
+
+    async def job(self, job_id: str, wait_s: float = 0.0) -> Job:
+        """A job (NotFound for an unknown id), after waiting up to ``wait_s`` for it to finish."""
+        job = self.jobs.get(job_id)
+        if wait_s > 0 and not job.done:
+            await self.jobs.wait(job_id, wait_s)
+        return job
+
+    def cancel_job(self, job_id: str) -> Job:
+        """Ask a job to stop (NotFound for an unknown id)."""
+        return self.jobs.cancel(job_id)
+
+    def running_job(self) -> Job | None:
+        """The job running on this rig, if any."""
+        return self.jobs.running(self.rig_id)
+
+    def job_counts(self) -> dict[str, int]:
+        """Finished jobs by ``<kind>_<state>``."""
+        return dict(self.jobs.counts)
+
+    def homing_info(self) -> dict[str, Any]:
+        """The saved homing and the core's homing state as its last status says."""
+        saved = self.homing_file.load()
+        st = self.link.status
+        return {
+            "saved": None if saved is None else saved.to_dict(),
+            "core": None if st is None else {"homed": st.homed, "homing_mode": st.homing_mode},
+        }
+
+    def status_report(self, positioner_error: str | None) -> dict[str, Any]:
+        """``/api/v1/status``: the rig's health as this API sees it (``models.StatusReport``)."""
+        snap = self.link.snapshot()
+        st, pose, running = snap["status"], snap["pose"], self.running_job()
+        saved_homing = self.homing_file.load()
+        try:
+            active = self.store.active_id()
+        except Exception as exc:  # a damaged pointer shows here rather than breaking /status
+            active = f"<unreadable: {exc}>"
+        out = {
+            "rig_id": self.rig_id,
+            "t_ns": time.time_ns(),
+            "core": {
+                "alive": snap["core_alive"],
+                "epoch": snap["core_epoch"],
+                "liveliness_key": self.link.keys.alive,
+                "status_age_s": snap["status_age_s"],
+                "endpoints": self.link.connect,
+                "zenoh_connected": snap.get("zenoh_connected", True),
+                "zenoh_error": snap.get("zenoh_error"),
+            },
+            "board_link": st.board_link if st else None,
+            "board_info": st.board_info if st else None,
+            "loop": None if st is None else {k: getattr(st, k) for k in LOOP_FIELDS},
+            "homed": st.homed if st else None,
+            "homing_mode": st.homing_mode if st else None,
+            "saved_homing": None if saved_homing is None else saved_homing.to_dict(),
+            "calibration": {"core": st.calibration if st else None, "store_active": active},
+            "last_sample": None if pose is None else _last_sample(pose, snap["pose_age_s"]),
+            "samples_received": snap["pose_count"],
+            "job": None if running is None else {"id": running.id, "kind": running.kind, "state": running.state},
+            "positioner": {"kind": getattr(self.positioner, "name", "?"), "error": positioner_error},
+            "resync": self.resync_log[-1] if self.resync_log else None,
+        }
+        if st is not None:
+            out["core_status"] = {k: v for k, v in asdict(st).items() if k not in ("board_info",)}
+        return out
+
+
+def _last_sample(pose: Any, age_s: float | None) -> dict[str, Any]:
+    return {
+        "age_s": age_s,
+        "seq": pose.seq,
+        "valid": pose.valid,
+        "flags": pose.flags,
+        "flag_names": flag_names(pose.flags),
+        "calibration": pose.calibration,
+        "wall_clock_age_s": (time.time_ns() - pose.t_ns) / 1e9,
+    }

@@ -6,7 +6,6 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import PlainTextResponse
 
 from ..datasets import csv_from_dataset, dataset_from_upload
-from ..errors import NotFound
 from ..models import (
     ActivateResponse,
     ActiveCalibration,
@@ -24,20 +23,12 @@ router = APIRouter(prefix="/api/v1/calibrations", tags=["calibrations"])
 
 @router.get("", summary="every stored calibration (oldest first) and which is active", response_model=CalibrationList)
 async def list_calibrations(svc: Svc) -> dict:
-    records, problems = svc.store.list()
-    return {
-        "active": svc.store.active_id(),
-        "calibrations": [r.summary() for r in records],
-        "problems": problems,
-    }
+    return svc.calibrations()
 
 
 @router.get("/active", summary="the active calibration (pointer and record)", response_model=ActiveCalibration)
 async def active_calibration(svc: Svc) -> dict:
-    pointer = svc.store.active()
-    if pointer is None:
-        raise NotFound("no calibration has been activated yet; POST /api/v1/calibrations/{id}/activate")
-    return {"pointer": pointer, "calibration": svc.store.get(pointer["id"]).to_dict()}
+    return svc.active_calibration()
 
 
 @router.post(
@@ -86,7 +77,7 @@ async def upload_dataset(
 
 @router.get("/{cal_id}", summary="one calibration: geometry, dataset hash, report", response_model=CalibrationRecordOut)
 async def get_calibration(svc: Svc, cal_id: str) -> dict:
-    return svc.store.get(cal_id).to_dict()
+    return svc.calibration(cal_id)
 
 
 @router.get(
@@ -96,10 +87,7 @@ async def get_calibration(svc: Svc, cal_id: str) -> dict:
     responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}}},
 )
 async def get_dataset(svc: Svc, cal_id: str, format: str = Query("json", pattern="^(json|csv)$")):
-    rec = svc.store.get(cal_id)
-    if rec.source == "import":
-        raise NotFound(f"calibration {cal_id!r} was imported from a file; it has no dataset")
-    ds = svc.store.get_dataset(rec.dataset_sha256)
+    ds = svc.calibration_dataset(cal_id)
     if format == "csv":
         return PlainTextResponse(csv_from_dataset(ds["raw_lengths_mm"], ds["poses"]), media_type="text/csv")
     return ds

@@ -77,7 +77,7 @@ async def _frames(request: Request, svc, period_s: float, limit: int | None) -> 
         next_t = loop.time()
         sent = 0
         while not app.state.shutting_down() and (limit is None or sent < limit):
-            frame = build_frame(svc.link.snapshot(), window)
+            frame = build_frame(svc.link_snapshot(), window)
             yield "event: frame\ndata: " + json.dumps(frame, separators=(",", ":"), allow_nan=False) + "\n\n"
             sent += 1
             if sent == limit:

@@ -18,9 +18,4 @@ async def start_homing(svc: Svc, req: HomingRequest | None = None) -> dict:
 
 @router.get("", summary="saved homing and the core's homing state", response_model=HomingInfo)
 async def get_homing(svc: Svc) -> dict:
-    saved = svc.homing_file.load()
-    st = svc.link.status
-    return {
-        "saved": None if saved is None else saved.to_dict(),
-        "core": None if st is None else {"homed": st.homed, "homing_mode": st.homing_mode},
-    }
+    return svc.homing_info()

@@ -12,17 +12,12 @@ router = APIRouter(prefix="/api/v1/jobs", tags=["jobs"])
 
 @router.get("", summary="all jobs since the API started (newest last)", response_model=JobList)
 async def list_jobs(svc: Svc) -> dict:
-    return {"jobs": [j.to_dict(with_result=False) for j in svc.jobs.list()]}
+    return {"jobs": [j.to_dict(with_result=False) for j in svc.jobs_since_start()]}
 
 
-@router.get(
-    "/{job_id}", summary="a job: state, progress (k of n, time left), result or error", response_model=JobInfo
-)
+@router.get("/{job_id}", summary="a job: state, progress (k of n, time left), result or error", response_model=JobInfo)
 async def get_job(svc: Svc, job_id: str, wait_s: float = Query(0.0, ge=0.0, le=30.0)) -> dict:
-    job = svc.jobs.get(job_id)
-    if wait_s > 0 and not job.done:
-        await svc.jobs.wait(job_id, wait_s)
-    return job.to_dict()
+    return (await svc.job(job_id, wait_s)).to_dict()
 
 
 @router.delete("/{job_id}", dependencies=AUTH, summary="cancel a job", response_model=CancelResponse)
@@ -36,5 +31,5 @@ async def cancel_job(svc: Svc, job_id: str) -> dict:
 
 
 def _cancel(job_id: str, svc) -> dict:
-    job = svc.jobs.cancel(job_id)
+    job = svc.cancel_job(job_id)
     return {"id": job.id, "state": job.state, "cancel_requested": True}

@@ -7,7 +7,6 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 
-from ...calibration.store import DESIGNED_ID
 from ...kinematics.workspace import WorkspaceLimits
 from ..models import ErrorBody, WorkspaceReport
 from ..workspace import DEFAULT_POSES, WorkspaceAnalyses
@@ -33,11 +32,6 @@ def analyses(request: Request) -> WorkspaceAnalyses:
     return a
 
 
-def _calibration(svc, cal_id: str | None):
-    cal_id = cal_id or svc.store.active_id() or DESIGNED_ID
-    return cal_id, svc.store.get(cal_id).to_geometry()  # unknown id: 404
-
-
 @router.get(
     "",
     summary="where the calibration's poses are singular, ambiguous or valid; sensitivity; quantization region",
@@ -51,7 +45,7 @@ async def get_workspace(
     poses: Poses = DEFAULT_POSES,
     slices: Annotated[bool, Query(description="include the 2-D slices (41 x 41 cells each)")] = False,
 ) -> dict[str, Any]:
-    cal_id, geometry = _calibration(svc, calibration)
+    cal_id, geometry = svc.calibration_or_active(calibration)  # unknown id: 404
     report = await analyses(request).report(geometry, n_poses=poses, with_slices=slices)
     return {**report, "calibration_id": cal_id, "geometry": {**report["geometry"], "name": cal_id}}
 
@@ -63,6 +57,6 @@ async def get_workspace(
     responses={200: {"content": {"image/png": {}}, "description": "a PNG"}, **NOT_FOUND},
 )
 async def get_workspace_plot(svc: Svc, request: Request, calibration: CalibrationId = None) -> Response:
-    cal_id, geometry = _calibration(svc, calibration)
+    cal_id, geometry = svc.calibration_or_active(calibration)  # unknown id: 404
     png = await analyses(request).plot(geometry.with_name(cal_id))
     return Response(png, media_type="image/png")
