@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from stringpose.bridges import foxglove_messages as fx
 from stringpose.bridges.foxglove_layout import layout_json
 from stringpose.config import published_calibration
+from stringpose.interop import foxglove_messages as fx
 from stringpose_client.messages import Flags, PoseSample
 from tests.support.foxglove_decode import ProtobufDecoder
 from tests.support.processes import REPO

@@ -12,7 +12,7 @@ import zenoh
 import zenoh.ext as zext
 
 from stringpose.bridges import rmw_zenoh as rz
-from stringpose.bridges.ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, type_hash, typestore
+from stringpose.interop.ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, type_hash, typestore
 from stringpose_client.messages import Flags, PoseSample
 from tests.support.rmw_zenoh_subscriber import Rejected, parse_qos, parse_token
 

@@ -2,10 +2,11 @@
 
     core --(stringpose/<rig>/pose, /status)--> bridge --(ws://127.0.0.1:8765, foxglove.websocket.v1)--> Foxglove
 
-Runs as its own process (``stringpose foxglove``). Channels under ``/stringpose/<rig>`` (``foxglove_messages.py``
-says what each holds): ``pose`` (PoseInFrame), ``tf`` (FrameTransforms ring -> helmet), ``scene`` (SceneUpdate:
-ring, helmet, strings), ``sample`` (JSON quality of each forwarded sample, and ``stale`` events), ``status`` (the
-core's status, JSON). ``docs/foxglove/stringpose-layout.json`` is a layout that shows them.
+Runs as its own process (``stringpose foxglove``). Channels under ``/stringpose/<rig>``
+(``interop/foxglove_messages.py`` says what each holds): ``pose`` (PoseInFrame), ``tf`` (FrameTransforms ring ->
+helmet), ``scene`` (SceneUpdate: ring, helmet, strings), ``sample`` (JSON quality of each forwarded sample, and
+``stale`` events), ``status`` (the core's status, JSON). ``docs/foxglove/stringpose-layout.json`` is a layout that
+shows them.
 
 A browser does not need 1000 poses a second: samples are forwarded at most ``rate_hz`` times a second (default
 100), except that a change of validity or flags is forwarded at once; strings are drawn ``scene_hz`` times a second.
@@ -33,7 +34,7 @@ from stringpose_client.session import open_session_retrying
 from stringpose_client.subscriber import PoseSubscriber
 from stringpose_client.watchdog import StaleEvent
 
-from . import foxglove_messages as fx
+from ..interop import foxglove_messages as fx
 
 
 class _Listener:

@@ -32,8 +32,8 @@ from stringpose_client.session import open_session_retrying
 from stringpose_client.subscriber import PoseSubscriber
 from stringpose_client.watchdog import StaleEvent
 
+from ..interop.ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, type_hash
 from . import rmw_zenoh as rz
-from .ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, type_hash
 
 
 class Ros2Publisher:

@@ -16,8 +16,8 @@ topic                      schema                                        encodin
 ``sample``                 stringpose.PoseSampleQuality (jsonschema)     json                    every one
 =========================  ============================================  ======================  ===============
 
-The ROS 2 messages are the bridge's (``bridges/ros2_messages.py``), the Foxglove ones the live server's
-(``bridges/foxglove_messages.py``): a recording looks the same as the live rig. Memory stays bounded whatever the
+The ROS 2 messages are the bridge's (``interop/ros2_messages.py``), the Foxglove ones the live server's
+(``interop/foxglove_messages.py``): a recording looks the same as the live rig. Memory stays bounded whatever the
 recording's length: the recording is read one frame at a time and the MCAP writer keeps one chunk (``chunk_size``
 bytes, compressed with zstd or lz4) plus one index entry per chunk. ``bench/mcap_export.py`` measures rate and peak
 RSS for a 10-minute, 1 kHz recording.
@@ -34,8 +34,8 @@ from mcap.writer import CompressionType, Writer
 
 from stringpose_client.recording import Recording
 
-from ..bridges import foxglove_messages as fx
-from ..bridges.ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, typestore
+from ..interop import foxglove_messages as fx
+from ..interop.ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, typestore
 
 PROFILES = ("foxglove+ros2", "ros2", "foxglove")
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
