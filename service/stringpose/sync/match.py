@@ -313,6 +313,41 @@ def match_edges(
     the pairs are found by following the local offset from the coarse match (:func:`_track_pairs`) instead of
     a growing window under one straight line (needed when the edges' board time is stitched across many breaks,
     each step measured on the host's clock: a loaded host)."""
+    edges, segs, tags = _sorted_inputs(edges_s, tags_s, edge_segments, min_matched)
+    if tol_s is None:
+        tol_s = min(5e-3, float(np.diff(edges).min()) / 4)
+    drift = max_drift_ppm * 1e-6
+    if coarse_window_s is None:  # drift within the window stays below one bin
+        coarse_window_s = float(np.clip(2 * bin_s / max(drift, 1e-9), 4.0, 20.0))
+    a, votes, runner_up, edges_w = _coarse_match(edges, tags, tol_s, bin_s, coarse_window_s, min_matched)
+    floor_s = min(tol_s, 200e-6)
+    if track:  # pairs found by following the local offset
+        ti, ej = _track_pairs(edges, tags, a, float(edges_w.mean()), tol_s)
+        if len(ti) < 3:
+            raise SyncError("the match was lost right after the coarse match")
+        b, ref, keep = 1.0, 0.0, np.ones(len(ti), bool)
+    else:
+        ti, ej, a, b, ref, keep = _grown_fit(edges, tags, a, float(edges_w.mean()), tol_s, coarse_window_s, floor_s)
+    seg_off = None
+    if segs is not None:  # board time steps at each segment: one offset per segment
+        if pair_sd_s is not None and step_var_s2 is not None:
+            seg_off, b, ref, keep = _chained_segment_fit(edges[ej], tags[ti], segs[ej], floor_s, pair_sd_s, step_var_s2)
+        else:
+            seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
+        # the offset reported: that of the segment with the most pairs
+        a = seg_off[int(np.bincount(segs[ej][keep]).argmax())]
+    ti, ej = ti[keep], ej[keep]
+    if abs(b - 1.0) > drift:
+        raise SyncError(
+            f"the fitted drift {1e6 * (b - 1):.1f} ppm exceeds max_drift_ppm {max_drift_ppm}: not a "
+            "match (or raise the limit)"
+        )
+    fit = _Fit(a, b, ref, seg_off)
+    return _checked_result(edges, tags, segs, ti, ej, fit, tol_s, min_matched, min_fraction, votes, runner_up)
+
+
+def _sorted_inputs(edges_s, tags_s, edge_segments, min_matched: int):
+    """(edges sorted, their segments in the same order or None, tags sorted); SyncError when either has too few."""
     edges = np.asarray(edges_s, dtype=np.float64)
     order = np.argsort(edges, kind="stable")
     edges = edges[order]
@@ -328,14 +363,14 @@ def match_edges(
             f"only {len(tags)} scanner tags (at least {min_matched} needed): is the gating input "
             "wired and were its tags exported from list mode?"
         )
-    min_gap = float(np.diff(edges).min())
-    if tol_s is None:
-        tol_s = min(5e-3, min_gap / 4)
-    drift = max_drift_ppm * 1e-6
-    if coarse_window_s is None:  # drift within the window stays below one bin
-        coarse_window_s = float(np.clip(2 * bin_s / max(drift, 1e-9), 4.0, 20.0))
-    # coarse: a few seconds of edges (at five places of the recording: the scanner may have acquired only part
-    # of it) against every tag; the window whose edges find the most tags at one offset wins
+    return edges, segs, tags
+
+
+def _coarse_match(edges, tags, tol_s: float, bin_s: float, coarse_window_s: float, min_matched: int):
+    """The coarse offset (edge - tag): a few seconds of edges (at five places of the recording: the scanner may
+    have acquired only part of it) against every tag; the window whose edges find the most tags at one offset
+    wins -> (offset, votes, runner-up votes, that window's edges). SyncError when the code is not found or is
+    found at two offsets."""
     exclude = int(np.ceil(2 * tol_s / bin_s)) + 2
     best = None
     e_span = edges[-1] - edges[0]
@@ -359,41 +394,45 @@ def match_edges(
             f"the code matches at two offsets ({votes} and {runner_up} of {len(edges_w)} edges): a "
             "periodic signal cannot be matched without a coarse offset; use the pseudo-random code"
         )
+    return a, votes, runner_up, edges_w
+
+
+def _grown_fit(edges, tags, a: float, edges_w_mean: float, tol_s: float, coarse_window_s: float, floor_s: float):
+    """Pairs under one straight line, from a window around the coarse match doubled until it holds every tag,
+    then refitted on all of them -> (tag index, edge index, offset, scale, reference, kept)."""
     b, ref = 1.0, 0.0
-    floor_s = min(tol_s, 200e-6)
-    if track:  # pairs found by following the local offset
-        ti, ej = _track_pairs(edges, tags, a, float(edges_w.mean()), tol_s)
+    t_c = a + edges_w_mean  # the scanner time the growing window is centred on
+    span = coarse_window_s
+    while True:
+        sel = tags[np.abs(tags - t_c) <= span]
+        ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
         if len(ti) < 3:
-            raise SyncError("the match was lost right after the coarse match")
-        keep = np.ones(len(ti), bool)
-    else:
-        t_c = a + float(edges_w.mean())  # the scanner time the growing window is centred on
-        span = coarse_window_s
-        while True:
-            sel = tags[np.abs(tags - t_c) <= span]
-            ti, ej = _pairs(edges, sel, a, b, ref, tol_s)
-            if len(ti) < 3:
-                raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
-            a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
-            if span >= max(t_c - tags[0], tags[-1] - t_c):
-                break
-            span *= 2
-        ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
-        a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
-    seg_off = None
-    if segs is not None:  # board time steps at each segment: one offset per segment
-        if pair_sd_s is not None and step_var_s2 is not None:
-            seg_off, b, ref, keep = _chained_segment_fit(edges[ej], tags[ti], segs[ej], floor_s, pair_sd_s, step_var_s2)
-        else:
-            seg_off, b, ref, keep = _segment_fit(edges[ej], tags[ti], segs[ej], floor_s)
-        # the offset reported: that of the segment with the most pairs
-        a = seg_off[int(np.bincount(segs[ej][keep]).argmax())]
-    ti, ej = ti[keep], ej[keep]
-    if abs(b - 1.0) > drift:
-        raise SyncError(
-            f"the fitted drift {1e6 * (b - 1):.1f} ppm exceeds max_drift_ppm {max_drift_ppm}: not a "
-            "match (or raise the limit)"
-        )
+            raise SyncError(f"the match was lost {span:.1f} s around the coarse match")
+        a, b, ref, keep = _robust_fit(edges[ej], sel[ti], fix_scale=span < 4 * coarse_window_s, floor_s=floor_s)
+        if span >= max(t_c - tags[0], tags[-1] - t_c):
+            break
+        span *= 2
+    ti, ej = _pairs(edges, tags, a, b, ref, tol_s)
+    a, b, ref, keep = _robust_fit(edges[ej], tags[ti], fix_scale=False, floor_s=floor_s)
+    return ti, ej, a, b, ref, keep
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """The fitted map: scanner = offset + scale (board - ref), with one offset per segment when ``seg_off``."""
+
+    a: float
+    b: float
+    ref: float
+    seg_off: np.ndarray | None
+
+
+def _checked_result(
+    edges, tags, segs, ti, ej, fit: _Fit, tol_s: float, min_matched: int, min_fraction: float, votes, runner_up
+) -> MatchResult:
+    """The residuals and the coverage of the kept pairs -> MatchResult; SyncError when too few of the edges
+    inside the scanner's acquisition found their tag."""
+    a, b, ref, seg_off = fit.a, fit.b, fit.ref, fit.seg_off
     if seg_off is None:
         res = tags[ti] - (a + b * (edges[ej] - ref))
     else:
