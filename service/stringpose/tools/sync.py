@@ -52,61 +52,24 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from stringpose_client.messages import Flags
-    from stringpose_client.recording_format import RecordingError
 
-    from ..export.samples import read_samples
-    from ..fpga.registers import FPGA_CLOCK_HZ
     from ..sync.mapping import sidecar_path, write_mapping
     from ..sync.match import SyncError
-    from ..sync.recording_fit import fit_sync_in, fit_sync_out, to_mapping
-    from ..sync.sync_in import check_line
+    from ..sync.recording_fit import to_mapping
     from ..sync.tags import read_tags_ms
 
     settings = load_settings(args)
     out = args.out or sidecar_path(args.recording)
     if out.exists() and not args.force:
         raise CliError(f"{out} exists; pass --force to replace it", code=2)
-    try:
-        samples, rep = read_samples(args.recording)
-    except (OSError, RecordingError) as e:
-        raise CliError(str(e), code=2) from None
+    samples, rep = _read(args.recording)
     ok = (samples.flags & int(Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)) == 0
     max_drift = args.max_drift_ppm or settings.reconstruction.max_drift_ppm
-    extra: dict = {}
     try:
         tags_ms = read_tags_ms(args.tags)
-        if args.wiring == "out":
-            code = settings.core.sync_out.code()
-            line = settings.core.sync_out.line
-            fit = fit_sync_out(
-                samples.seq,
-                samples.board_ticks,
-                ok,
-                code,
-                tags_ms,
-                samples.t_mono_ns,
-                write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
-                max_drift_ppm=max_drift,
-                writes=samples.sync_out,
-            )
-            half_width_us = 0.0
-            extra = {"sync_out_writes_recorded": rep.sync_out_writes,
-                     "edges_from": "recorded writes" if rep.sync_out_writes else "schedule replay"}  # fmt: skip
-        else:
-            code, line = None, settings.core.sync_in.line
-            if args.write_latency_us:
-                raise CliError("--write-latency-us is for the out wiring (no write in sync in)", code=2)
-            check_line(samples.sync_in.get("line", []), line)
-            fit, et = fit_sync_in(
-                samples.seq, samples.board_ticks, ok, samples.t_mono_ns, samples.sync_in, tags_ms,
-                max_drift_ppm=max_drift,
-            )  # fmt: skip
-            half_width_us = float(np.median(et.half_width_ticks)) / FPGA_CLOCK_HZ * 1e6
-            extra = {"sync_in_rising_edges": et.edges, "sync_in_edges_unusable": et.unusable,
-                     "sync_in_edges_lost": et.lost}  # fmt: skip
+        fit_wiring = _fit_out if args.wiring == "out" else _fit_in
+        fit, code, line, half_width_us, extra = fit_wiring(args, settings, samples, rep, ok, tags_ms, max_drift)
     except SyncError as e:
         raise CliError(f"no mapping written: {e}", code=3) from None
     m = to_mapping(
@@ -132,6 +95,66 @@ def _run(args: argparse.Namespace) -> int:
     report.pop("segments")
     print(json.dumps(report, indent=1))
     return 0
+
+
+def _read(recording: Path):
+    """The recording's samples and its read report; a CliError (exit 2) when it cannot be read."""
+    from stringpose_client.recording_format import RecordingError
+
+    from ..export.samples import read_samples
+
+    try:
+        return read_samples(recording)
+    except (OSError, RecordingError) as e:
+        raise CliError(str(e), code=2) from None
+
+
+def _fit_out(args, settings, samples, rep, ok, tags_ms, max_drift: float):
+    """Wiring out: the core's code on a board output -> (fit, code, line, edge half width (us), report extras)."""
+    from ..fpga.registers import FPGA_CLOCK_HZ
+    from ..sync.recording_fit import fit_sync_out
+
+    code = settings.core.sync_out.code()
+    fit = fit_sync_out(
+        samples.seq,
+        samples.board_ticks,
+        ok,
+        code,
+        tags_ms,
+        samples.t_mono_ns,
+        write_latency_ticks=round(args.write_latency_us * 1e-6 * FPGA_CLOCK_HZ),
+        max_drift_ppm=max_drift,
+        writes=samples.sync_out,
+    )
+    extra = {
+        "sync_out_writes_recorded": rep.sync_out_writes,
+        "edges_from": "recorded writes" if rep.sync_out_writes else "schedule replay",
+    }
+    return fit, code, settings.core.sync_out.line, 0.0, extra
+
+
+def _fit_in(args, settings, samples, rep, ok, tags_ms, max_drift: float):
+    """Wiring in: the scanner's TTL on a board home input -> (fit, None, line, edge half width (us), extras)."""
+    import numpy as np
+
+    from ..fpga.registers import FPGA_CLOCK_HZ
+    from ..sync.recording_fit import fit_sync_in
+    from ..sync.sync_in import check_line
+
+    line = settings.core.sync_in.line
+    if args.write_latency_us:
+        raise CliError("--write-latency-us is for the out wiring (no write in sync in)", code=2)
+    check_line(samples.sync_in.get("line", []), line)
+    fit, et = fit_sync_in(
+        samples.seq, samples.board_ticks, ok, samples.t_mono_ns, samples.sync_in, tags_ms, max_drift_ppm=max_drift
+    )
+    half_width_us = float(np.median(et.half_width_ticks)) / FPGA_CLOCK_HZ * 1e6
+    extra = {
+        "sync_in_rising_edges": et.edges,
+        "sync_in_edges_unusable": et.unusable,
+        "sync_in_edges_lost": et.lost,
+    }
+    return fit, None, line, half_width_us, extra
 
 
 def main(args: argparse.Namespace) -> int:
