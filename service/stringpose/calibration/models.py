@@ -189,6 +189,29 @@ def fit_model(
             f"at the initial geometry a leg misses the poses by {np.sqrt(cost.max() / n):.3g} mm RMS (limit "
             f"{opts.max_initial_residual_mm} mm): check units (mm, rad), the homing offsets and the leg order"
         )
+    theta, P, cost, iterations, converged = _gauss_newton_legs(theta, f, P, cost, L, R, t, opts)
+    se, corr, cond, weak = _uncertainty(_jacobians(P, R, L, p), cost, n)
+    _check_determined(model, names, cond, weak, opts)
+    return ModelFit(
+        model=model,
+        params=theta,
+        std_errors=se,
+        correlation=corr,
+        condition_number=cond,
+        weakest_direction=weak,
+        residual_rms_mm=np.sqrt(cost / n),
+        converged=bool(converged.all()),
+        iterations=iterations,
+        n_poses=n,
+        elapsed_ms=(time.perf_counter() - t0) * 1e3,
+    )
+
+
+def _gauss_newton_legs(theta, f, P, cost, L, R, t, opts: GaussNewtonOptions):
+    """Gauss-Newton steps for every leg still active, each stopped by the paper's rule (cost below the floor, or
+    its relative change below ``rel_cost_tol``) or the iteration limit -> (theta, P, cost, iterations,
+    converged)."""
+    n, p = L.shape[0], theta.shape[1]
     active = np.ones(N_LEGS, dtype=bool)
     iterations = np.zeros(N_LEGS, dtype=int)
     converged = np.zeros(N_LEGS, dtype=bool)
@@ -212,7 +235,13 @@ def fit_model(
             elif iterations[i] >= opts.max_iterations or not np.isfinite(cost_new[i]):
                 active[i] = False
         f, cost = f_new, cost_new
-    J = _jacobians(P, R, L, p)
+    return theta, P, cost, iterations, converged
+
+
+def _uncertainty(J: np.ndarray, cost: np.ndarray, n: int):
+    """Per leg, from the Jacobian at the solution (column-scaled SVD) -> (standard errors, correlation,
+    condition number, unit weakest direction with its largest component positive)."""
+    p = J.shape[2]
     se = np.empty((N_LEGS, p))
     corr = np.empty((N_LEGS, p, p))
     cond = np.empty(N_LEGS)
@@ -229,6 +258,12 @@ def fit_model(
         se[i] = np.sqrt(np.maximum(np.diag(cov), 0.0))
         dd = np.where(se[i] > 0, se[i], 1.0)
         corr[i] = cov / np.outer(dd, dd)
+    return se, corr, cond, weak
+
+
+def _check_determined(model: str, names, cond: np.ndarray, weak: np.ndarray, opts: GaussNewtonOptions) -> None:
+    """CalibrationInputError naming the worst leg's weakest parameter combination when its condition number is
+    above ``opts.max_condition``."""
     worst = int(np.argmax(cond))
     if cond[worst] > opts.max_condition:
         top = np.argsort(-np.abs(weak[worst]))[:3]
@@ -238,19 +273,6 @@ def fit_model(
             f"{cond[worst]:.3g} > {opts.max_condition:.3g}); the weak direction is {combo}: spread the poses "
             "further in translation and rotation, or use a smaller model"
         )
-    return ModelFit(
-        model=model,
-        params=theta,
-        std_errors=se,
-        correlation=corr,
-        condition_number=cond,
-        weakest_direction=weak,
-        residual_rms_mm=np.sqrt(cost / n),
-        converged=bool(converged.all()),
-        iterations=iterations,
-        n_poses=n,
-        elapsed_ms=(time.perf_counter() - t0) * 1e3,
-    )
 
 
 @dataclass(frozen=True)
@@ -319,15 +341,7 @@ def select_model(
         raise CalibrationInputError("no calibration model to fit: ask for at least one of " + ", ".join(MODELS))
     L = np.asarray(lengths_raw_mm, dtype=float)
     X = np.asarray(poses, dtype=float)
-    if L.ndim != 2 or X.ndim != 2 or L.shape[0] != X.shape[0]:
-        raise CalibrationInputError(f"lengths {L.shape} and poses {X.shape} must be (n, 6) with the same n")
-    if held_out is not None:
-        mask = np.asarray(held_out, dtype=bool)
-        if mask.shape != (L.shape[0],) or not mask.any() or mask.all():
-            raise CalibrationInputError("held_out must mark some, not all, of the poses")
-        train, held = np.flatnonzero(~mask), np.flatnonzero(mask)
-    else:
-        train, held = holdout_split(L.shape[0], holdout_fraction, seed)
+    train, held = _training_split(L, X, held_out, holdout_fraction, seed)
     scores: dict[str, ModelScore] = {}
     refused: dict[str, str] = {}
     for m in dict.fromkeys(models):
@@ -358,6 +372,18 @@ def select_model(
         n_heldout=int(held.size),
         refused=refused,
     )
+
+
+def _training_split(L: np.ndarray, X: np.ndarray, held_out, holdout_fraction: float, seed: int):
+    """(training indices, held-out indices): the poses ``held_out`` marks, else a seeded random split."""
+    if L.ndim != 2 or X.ndim != 2 or L.shape[0] != X.shape[0]:
+        raise CalibrationInputError(f"lengths {L.shape} and poses {X.shape} must be (n, 6) with the same n")
+    if held_out is None:
+        return holdout_split(L.shape[0], holdout_fraction, seed)
+    mask = np.asarray(held_out, dtype=bool)
+    if mask.shape != (L.shape[0],) or not mask.any() or mask.all():
+        raise CalibrationInputError("held_out must mark some, not all, of the poses")
+    return np.flatnonzero(~mask), np.flatnonzero(mask)
 
 
 def _parsimonious_choice(scores: dict[str, ModelScore], z: float) -> tuple[str, str]:

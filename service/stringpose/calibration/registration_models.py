@@ -264,6 +264,39 @@ def fit_fixed_attachment_model(
             f"at the initial geometry the legs miss the poses by {np.sqrt(cost / f.size):.3g} mm RMS (limit "
             f"{opts.max_initial_residual_mm} mm): check units (mm, rad), the homing offsets and the leg order"
         )
+    theta, f, iterations, converged = _gauss_newton(names, theta, f, cost, initial, L, R, t, opts)
+    J = _jacobian(names, theta, initial, L, R, t)
+    s = np.linalg.norm(J, axis=0)
+    s = np.where(s > 0, s, 1.0)
+    _, sv, vt = np.linalg.svd(J / s, full_matrices=False)
+    cond = float(sv[0] / max(sv[-1], 1e-300))
+    w = vt[-1] / s
+    w = w / np.linalg.norm(w)
+    weak = w * (1.0 if w[np.argmax(np.abs(w))] > 0 else -1.0)
+    _check_determined(model, names, cond, weak, opts)
+    cov = _clustered_covariance(J, f, s, sv, vt, n, p)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    dd = np.where(se > 0, se, 1.0)
+    return FixedAttachmentFit(
+        model=model,
+        parameter_names=names,
+        params=theta,
+        std_errors=se,
+        correlation=cov / np.outer(dd, dd),
+        condition_number=cond,
+        weakest_direction=weak,
+        residual_rms_mm=np.sqrt(np.mean(f**2, axis=1)),
+        converged=converged,
+        iterations=iterations,
+        n_poses=n,
+        elapsed_ms=(time.perf_counter() - t0) * 1e3,
+        attachment=initial,
+    )
+
+
+def _gauss_newton(names, theta, f, cost: float, initial: Geometry, L, R, t, opts: GaussNewtonOptions):
+    """Joint Gauss-Newton steps (column-scaled least squares) until the paper's stopping rule or the iteration
+    limit -> (theta, residuals, iterations, converged)."""
     floor = f.size * opts.residual_floor_mm**2
     converged, iterations = False, 0
     while iterations < opts.max_iterations:
@@ -282,14 +315,12 @@ def fit_fixed_attachment_model(
         if done:
             converged = True
             break
-    J = _jacobian(names, theta, initial, L, R, t)
-    s = np.linalg.norm(J, axis=0)
-    s = np.where(s > 0, s, 1.0)
-    _, sv, vt = np.linalg.svd(J / s, full_matrices=False)
-    cond = float(sv[0] / max(sv[-1], 1e-300))
-    w = vt[-1] / s
-    w = w / np.linalg.norm(w)
-    weak = w * (1.0 if w[np.argmax(np.abs(w))] > 0 else -1.0)
+    return theta, f, iterations, converged
+
+
+def _check_determined(model: str, names, cond: float, weak: np.ndarray, opts: GaussNewtonOptions) -> None:
+    """CalibrationInputError naming the weakest parameter combination when the condition number exceeds
+    ``opts.max_condition``."""
     if cond > opts.max_condition:
         top = np.argsort(-np.abs(weak))[:3]
         combo = " + ".join(f"{weak[j]:+.2f} {names[j]}" for j in top)
@@ -299,25 +330,11 @@ def fit_fixed_attachment_model(
             "three axes, the registration and the scales translations across the whole workspace; or use a "
             "smaller model"
         )
-    # pose-clustered (sandwich) covariance: a pose's six residuals share its robot error (module docstring)
+
+
+def _clustered_covariance(J, f, s, sv, vt, n: int, p: int) -> np.ndarray:
+    """The pose-clustered (sandwich) covariance: a pose's six residuals share its robot error (module docstring)."""
     a_inv = ((vt.T / sv**2) @ vt) / np.outer(s, s)  # (J^T J)^-1
     g = np.einsum("inp,in->np", J.reshape(N_LEGS, n, p), f)  # (n, p) J_j^T f_j per pose
     meat = g.T @ g * (n / max(n - p, 1))
-    cov = a_inv @ meat @ a_inv
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    dd = np.where(se > 0, se, 1.0)
-    return FixedAttachmentFit(
-        model=model,
-        parameter_names=names,
-        params=theta,
-        std_errors=se,
-        correlation=cov / np.outer(dd, dd),
-        condition_number=cond,
-        weakest_direction=weak,
-        residual_rms_mm=np.sqrt(np.mean(f**2, axis=1)),
-        converged=converged,
-        iterations=iterations,
-        n_poses=n,
-        elapsed_ms=(time.perf_counter() - t0) * 1e3,
-        attachment=initial,
-    )
+    return a_inv @ meat @ a_inv
