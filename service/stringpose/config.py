@@ -272,8 +272,8 @@ class CoreConfig(_Model):
     homing_extra_reads: int = Field(3, ge=0, le=10)
     # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
     pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
-    sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (issue 17)
-    sync_in: SyncInConfig = SyncInConfig()  # the scanner's TTL on a home input (issue 17)
+    sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (docs/reconstruction.md)
+    sync_in: SyncInConfig = SyncInConfig()  # the scanner's TTL on a home input (docs/reconstruction.md)
 
     @model_validator(mode="after")
     def _blind_gap_above_the_period(self) -> CoreConfig:

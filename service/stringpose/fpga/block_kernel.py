@@ -1,7 +1,7 @@
 """The real-time read's decoding and count unwrapping, compiled (numba): what a block reply becomes per tick.
 
-Two kernels, each one compiled call on the tick's path (issue 15: the same work in Python was about 14 us of every
-tick on the 2-core VMs, the compiled calls about 3):
+Two kernels, each one compiled call on the tick's path (the same work in Python was about 14 us of every tick on
+the 2-core VMs, the compiled calls about 3; docs/performance.md):
 
 * :func:`decode_into` -- a checked block reply (its bytes as a uint8 array) -> the timestamp quadlet, the STATUS
   quadlet and the reset sentinel's position; each leg's signed 24-bit position, live I level and overflow bit

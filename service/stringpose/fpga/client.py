@@ -521,7 +521,7 @@ class BoardClient:
 
     def read_block_now(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
                        retries: int | None = None) -> BlockRead:
-        """``read_block`` without the event loop, for the core's tick (the real-time path; issue 15).
+        """``read_block`` without the event loop, for the core's tick (the real-time path; docs/performance.md).
 
         Sends the request(s) and waits on the client's socket itself, for at most ``timeout_s`` per attempt: the
         caller's thread blocks (and releases the GIL) until the reply is read, so nothing runs between the reply's

@@ -14,7 +14,7 @@ Stale replies
 Two ways to wait for a reply
     ``transact`` (a coroutine) awaits a future the datagram completes: the control path (identify, quadlet reads,
     latches, the homing-mode extra reads) and any caller beside other tasks. ``begin`` + ``wait`` is the real-time
-    path (issue 15): the request is sent and the caller waits on the socket itself for at most the timeout -- no
+    path (the tick's): the request is sent and the caller waits on the socket itself for at most the timeout -- no
     future, no timer, no event-loop iteration between the reply and the caller. The wait is ``select`` on the one
     socket with the time left (microseconds), then ``recvfrom`` of everything queued. (A blocking ``recvfrom``
     bounded by ``SO_RCVTIMEO`` would save the select, but the kernel rounds that timeout up to whole jiffies --

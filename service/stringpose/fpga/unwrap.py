@@ -15,8 +15,8 @@ reset -- the advance. The state is in the board's sign; ``out``, the reading's c
 
 Two implementations of the same rules: :class:`ReferenceUnwrapper`, plain Python, readable, the specification;
 and :class:`CountUnwrapper`, the client's, whose ``update`` is one compiled call
-(:func:`stringpose.fpga.block_kernel.unwrap_update`, issue 15) on a state array. A property test
-(tests/property/test_block_kernel.py) runs both over random sequences and compares every output.
+(:func:`stringpose.fpga.block_kernel.unwrap_update`: in Python it cost the tick microseconds) on a state array. A
+property test (tests/property/test_block_kernel.py) runs both over random sequences and compares every output.
 """
 
 from __future__ import annotations
