@@ -52,7 +52,7 @@ def kernel_ticks(geometry, truth: np.ndarray, search: bool) -> np.ndarray:
     from stringpose.core import kernel
     from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
     from stringpose.core.pacer import Tick
-    from stringpose.fpga.client import BlockRead
+    from stringpose.fpga.types import BlockRead
     from stringpose.kinematics.ik import raw_lengths_from_pose
 
     acq = Acquisition(ActiveCalibration.from_geometry("bench", geometry), Limits(), [0] * 6)

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from stringpose.fpga import registers as reg
-from stringpose.fpga.client import BlockRead, BoardClient
+from stringpose.fpga.client import BoardClient
 from stringpose.fpga.index import IndexEdgeDetectors
+from stringpose.fpga.types import BlockRead
 from stringpose_client.messages import Keys
 from stringpose_client.session import open_session
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until

@@ -25,7 +25,8 @@ from hypothesis import strategies as st
 
 from stringpose.fpga import codec
 from stringpose.fpga import registers as reg
-from stringpose.fpga.client import BlockRead, BoardClient
+from stringpose.fpga.client import BoardClient
+from stringpose.fpga.types import BlockRead
 from tests.property.fuzz_support import apply_mutations, mutations, ref_response
 from tests.support.fake_board import FakeBoard, FakeBoardState, _with_tl
 

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from stringpose.core.runtime import Core, CoreOptions
-from stringpose.fpga.client import BlockRead
+from stringpose.fpga.types import BlockRead
 
 
 class ScriptedBoard:

@@ -12,7 +12,8 @@ from stringpose.config import BoardConfig
 from stringpose.fpga import codec
 from stringpose.fpga import registers as reg
 from stringpose.fpga.board import Board
-from stringpose.fpga.client import BlockRead, BoardClient, BoardConfigError, BoardError, LatchUnsupported
+from stringpose.fpga.client import BoardClient
+from stringpose.fpga.types import BlockRead, BoardConfigError, BoardError, LatchUnsupported
 from tests.support.fake_board import FakeBoard, FakeBoardState
 
 TIMEOUT_MS = 15.0

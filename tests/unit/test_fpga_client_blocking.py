@@ -14,7 +14,8 @@ import time
 import pytest
 
 from stringpose.fpga import registers as reg
-from stringpose.fpga.client import BlockRead, BoardClient, BoardConfigError
+from stringpose.fpga.client import BoardClient
+from stringpose.fpga.types import BlockRead, BoardConfigError
 from tests.support.fake_board import FakeBoardState, FakeBoardThread
 
 TIMEOUT_MS = 15.0
