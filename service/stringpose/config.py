@@ -11,11 +11,11 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from .kinematics.geometry import N_LEGS, Geometry
+from .kinematics.pose import check_rigid_transform
 from .sync.code import SyncCode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -303,14 +303,7 @@ class ReconstructionConfig(_Model):
 
     @model_validator(mode="after")
     def _rigid(self) -> ReconstructionConfig:
-        T = np.asarray(self.scanner_from_ring, dtype=float)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError("reconstruction.scanner_from_ring must be a 4x4 matrix of numbers")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
-            raise ValueError("reconstruction.scanner_from_ring: its rotation is not orthonormal with det +1")
-        if not np.allclose(T[3], [0, 0, 0, 1]):
-            raise ValueError("reconstruction.scanner_from_ring: the last row must be 0 0 0 1")
+        check_rigid_transform(self.scanner_from_ring, "reconstruction.scanner_from_ring")
         return self
 
 

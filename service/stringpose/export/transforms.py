@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..kinematics.pose import check_rigid_transform
 from ..kinematics.rotations import euler_zyx_from_matrix, matrix_from_quat_wxyz
 
 
@@ -38,16 +39,8 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 
 def check_registration(T: np.ndarray) -> np.ndarray:
-    """ValueError unless T is a 4x4 rigid transform (rotation orthonormal, det +1, last row 0 0 0 1)."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"the scanner-to-ring registration must be a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
-        raise ValueError("the scanner-to-ring registration's rotation is not orthonormal with det +1")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError("the scanner-to-ring registration's last row must be 0 0 0 1")
-    return T
+    """ValueError unless T is a 4x4 rigid transform (kinematics/pose.py ``check_rigid_transform``)."""
+    return check_rigid_transform(T, "the scanner-to-ring registration")
 
 
 def euler_zyx_deg(T: np.ndarray) -> np.ndarray:

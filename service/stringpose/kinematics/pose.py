@@ -40,3 +40,17 @@ def invert_transform(T: np.ndarray) -> np.ndarray:
     Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
     Ti[..., 3, 3] = 1.0
     return Ti
+
+
+def check_rigid_transform(T: np.ndarray, what: str) -> np.ndarray:
+    """``T`` as a float (4, 4) array; ValueError naming ``what`` unless it is a rigid transform: finite, its rotation
+    orthonormal with det +1 (to 1e-6), its last row 0 0 0 1. The one check of a configured or given registration."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
+        raise ValueError(f"{what}: its rotation is not orthonormal with det +1")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError(f"{what}: the last row must be 0 0 0 1")
+    return T
