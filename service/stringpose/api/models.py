@@ -7,10 +7,15 @@ Raw lengths are what the encoders read after homing (mm), before the calibration
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_type_hints
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
+
+from stringpose_client.messages import Status
+
+from ..calibration.store import RECORD_FIELDS, CalibrationRecord
+from .console.frames import LOOP_FIELDS
 
 N_LEGS = 6
 MIN_DATASET_POSES = 20  # 7 unknowns per leg; the paper used 732 poses
@@ -358,6 +363,14 @@ class _Open(BaseModel):
     model_config = ConfigDict(extra="allow")
 
 
+def _fields_of(source: type, names: tuple[str, ...], aliased: dict[str, str] | None = None) -> dict[str, Any]:
+    """Required pydantic fields for ``names`` of the dataclass ``source``, typed as it types them: a response model
+    derived from the one definition instead of written again. ``aliased``: field -> attribute name for a field whose
+    name a BaseModel reserves (``schema``), kept on the wire under its own name."""
+    hints, aliased = get_type_hints(source), aliased or {}
+    return {aliased.get(n, n): (hints[n], Field(alias=n) if n in aliased else ...) for n in names}
+
+
 class Health(BaseModel):
     """``GET /healthz``: the process is up."""
 
@@ -375,18 +388,8 @@ class CoreLiveness(_Open):
     zenoh_error: str | None
 
 
-class LoopStats(_Open):
-    rate_hz: float
-    target_rate_hz: float
-    lateness_p50_us: float
-    lateness_p99_us: float
-    lateness_max_us: float
-    missed_ticks: int
-    late_ticks: int
-    board_timeouts: int
-    board_errors: int
-    fk_failures: int
-    valid_fraction: float
+# the loop's fields of the core's status message (stringpose_client.messages.Status), typed as the wire types them
+LoopStats = create_model("LoopStats", __base__=_Open, __module__=__name__, **_fields_of(Status, LOOP_FIELDS))
 
 
 class SavedHoming(_Open):
@@ -459,23 +462,24 @@ class HomingInfo(BaseModel):
     core: CoreHoming | None
 
 
-class CalibrationSummary(_Open):
-    """A stored calibration record (``calibration.store.CalibrationRecord``); the list leaves its report out."""
-
-    schema_: int = Field(alias="schema")
-    id: str
-    created_at: str
-    created_ns: int
-    rig_id: str
-    dataset_sha256: str
-    source: str
-    geometry: dict[str, Any]
-    note: str
-    record_sha256: str
-
-
-class CalibrationRecordOut(CalibrationSummary):
-    report: dict[str, Any]
+# a stored calibration record as the store writes it (calibration.store: RECORD_FIELDS, then record_sha256)
+CalibrationSummary = create_model(
+    "CalibrationSummary",
+    __base__=_Open,
+    __module__=__name__,
+    __doc__="A stored calibration record (``calibration.store.CalibrationRecord``); the list leaves its report out.",
+    **_fields_of(
+        CalibrationRecord,
+        tuple(f for f in RECORD_FIELDS if f != "report") + ("record_sha256",),
+        aliased={"schema": "schema_"},
+    ),
+)
+CalibrationRecordOut = create_model(
+    "CalibrationRecordOut",
+    __base__=CalibrationSummary,
+    __module__=__name__,
+    **_fields_of(CalibrationRecord, ("report",)),
+)
 
 
 class CalibrationList(BaseModel):

@@ -178,6 +178,12 @@ def geometry_from_dict(d: dict[str, Any], name: str | None = None) -> Geometry:
     return Geometry(base, helmet, dl, name=name or str(d.get("name", "unnamed")), length_scale=scale)
 
 
+# A record's JSON fields, in the order a record file gives them (``record_sha256``, the checksum of these, follows);
+# the REST API's record models are derived from this and the dataclass below (api/models.py).
+RECORD_FIELDS = ("schema", "id", "created_at", "created_ns", "rig_id", "dataset_sha256", "source", "geometry", "report",
+                 "note")  # fmt: skip
+
+
 @dataclass(frozen=True)
 class CalibrationRecord:
     id: str
@@ -193,18 +199,8 @@ class CalibrationRecord:
     schema: int = SCHEMA_VERSION
 
     def body(self) -> dict[str, Any]:
-        return {
-            "schema": self.schema,
-            "id": self.id,
-            "created_at": self.created_at,
-            "created_ns": self.created_ns,
-            "rig_id": self.rig_id,
-            "dataset_sha256": self.dataset_sha256,
-            "source": self.source,
-            "geometry": self.geometry,
-            "report": self.report,
-            "note": self.note,
-        }
+        """The fields the checksum covers (``RECORD_FIELDS``, in order)."""
+        return {k: getattr(self, k) for k in RECORD_FIELDS}
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.body(), "record_sha256": self.record_sha256}
