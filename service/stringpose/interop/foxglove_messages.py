@@ -37,6 +37,8 @@ from foxglove.messages import (
 
 from stringpose_client.messages import PoseSample, flag_names
 
+from ..kinematics.rotations import matrix_from_quat_wxyz
+
 
 @lru_cache(maxsize=4096)
 def _names(flags: int) -> tuple[str, ...]:
@@ -161,21 +163,13 @@ def rig_scene(base_mm: np.ndarray, helmet_mm: np.ndarray, t_ns: int) -> SceneUpd
     return SceneUpdate(entities=[ring, helmet])
 
 
-def _rotation(w: float, x: float, y: float, z: float) -> np.ndarray:
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-
-
 def strings_scene(base_mm: np.ndarray, helmet_mm: np.ndarray, s: PoseSample) -> SceneUpdate:
     """The six strings B_i -> T*H_i in the ring frame, drawn red when the sample is invalid (then from the last
     pose the core gave, which is not trusted: the colour says so)."""
     q = np.asarray(s.quat_wxyz, dtype=float)
-    n = float(np.linalg.norm(q))
-    q = q / n if n > 0 else np.array([1.0, 0.0, 0.0, 0.0])
-    tips = helmet_mm @ _rotation(*q).T + np.asarray(s.pos_mm, dtype=float)
+    if not float(np.linalg.norm(q)) > 0:
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+    tips = helmet_mm @ matrix_from_quat_wxyz(q).T + np.asarray(s.pos_mm, dtype=float)
     pts = np.empty((12, 3))
     pts[0::2], pts[1::2] = base_mm, tips
     line = LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_IDENTITY, thickness=2.0, scale_invariant=True,
