@@ -15,7 +15,6 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from .kinematics.geometry import N_LEGS, Geometry
-from .kinematics.pose import check_rigid_transform
 from .sync.code import SyncCode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -303,6 +302,8 @@ class ReconstructionConfig(_Model):
 
     @model_validator(mode="after")
     def _rigid(self) -> ReconstructionConfig:
+        from .kinematics.pose import check_rigid_transform
+
         check_rigid_transform(self.scanner_from_ring, "reconstruction.scanner_from_ring")
         return self
 
