@@ -244,40 +244,17 @@ def simulate_sync_in(
     (:class:`~stringpose.sync.sync_in.EdgeDetector`) runs after every read; a failed read (``read_failure``) loses
     its interval from ``board_ticks`` as on the real board; ``edge_loss`` of the edges are lost on their way to
     the recording; ``glitch_hz`` one-read pulses of noise on the line (extra edges the scanner never drove)."""
-    from ..sync.sync_in import EdgeDetector
-
     rng = np.random.default_rng(seed)
     n, period, true_bt, ok, bt = _read_timeline(rng, duration_s, rate_hz, jitter_us, read_failure)
     scanner = EmulatedScanner(model)
-    t_sc = model.scanner_s(true_bt / BOARD_TICKS_PER_S)
-    until = float(t_sc[-1])
-    rises = scanner._rises(until)
-    k = np.searchsorted(rises, t_sc, side="right") - 1
-    level = (k >= 0) & (t_sc < rises[np.maximum(k, 0)] + model.ttl_code.pulse_ms * 1e-3)
-    level &= (t_sc >= 0) & (t_sc <= model.duration_s)
+    level, until = _ttl_level(scanner, model, true_bt)
     glitch = np.zeros(n, bool)
     if glitch_hz > 0:
         at = rng.integers(0, n, rng.poisson(glitch_hz * duration_s))
         glitch[at] = ~level[at]
-    words = np.where(level ^ glitch, 1 << line, 0)
-    rows: list[tuple[int, int, int, int, bool]] = []
-    det = EdgeDetector(line, lambda *e: rows.append(e))
-    blk = _Block()
-    for i in range(n):
-        blk.ok = bool(ok[i])
-        blk.digital_word = int(words[i])
-        blk.board_ticks = int(bt[i])
-        det.after_block(blk, i + 1)
+    rows = _detected_edges(np.where(level ^ glitch, 1 << line, 0), ok, bt, line)
     kept = rng.random(len(rows)) >= edge_loss
-    arr = np.array(rows, dtype=np.int64).reshape(-1, 5)[kept]
-    edges = {
-        "n": arr[:, 0],
-        "seq": arr[:, 1],
-        "board_ticks": arr[:, 2],
-        "prev_board_ticks": arr[:, 3],
-        "level": arr[:, 4].astype(bool),
-        "line": np.full(len(arr), line, np.int64),
-    }
+    edges = _edge_columns(np.array(rows, dtype=np.int64).reshape(-1, 5)[kept], line)
     mono = (true_bt / BOARD_TICKS_PER_S * 1e9 + 1e9 + np.abs(rng.normal(40e3, 15e3, n))).astype(np.int64)
     return SimulatedSyncIn(
         np.arange(1, n + 1),
@@ -292,3 +269,42 @@ def simulate_sync_in(
         int((~kept).sum()),
         int(glitch.sum()),
     )
+
+
+def _ttl_level(scanner: EmulatedScanner, model: ScannerModel, true_bt: np.ndarray) -> tuple[np.ndarray, float]:
+    """The scanner's TTL level at each read's true board time (high for a pulse after each rising edge, low
+    outside the acquisition) and the last read's scanner time (s)."""
+    t_sc = model.scanner_s(true_bt / BOARD_TICKS_PER_S)
+    until = float(t_sc[-1])
+    rises = scanner._rises(until)
+    k = np.searchsorted(rises, t_sc, side="right") - 1
+    level = (k >= 0) & (t_sc < rises[np.maximum(k, 0)] + model.ttl_code.pulse_ms * 1e-3)
+    level &= (t_sc >= 0) & (t_sc <= model.duration_s)
+    return level, until
+
+
+def _detected_edges(words: np.ndarray, ok: np.ndarray, bt: np.ndarray, line: int) -> list[tuple]:
+    """The core's edge detector run after every read (its DIGIN word, ok or failed, board ticks) -> its edges."""
+    from ..sync.sync_in import EdgeDetector
+
+    rows: list[tuple[int, int, int, int, bool]] = []
+    det = EdgeDetector(line, lambda *e: rows.append(e))
+    blk = _Block()
+    for i in range(len(words)):
+        blk.ok = bool(ok[i])
+        blk.digital_word = int(words[i])
+        blk.board_ticks = int(bt[i])
+        det.after_block(blk, i + 1)
+    return rows
+
+
+def _edge_columns(arr: np.ndarray, line: int) -> dict[str, np.ndarray]:
+    """(k, 5) detected edges -> the recording's E-frame columns."""
+    return {
+        "n": arr[:, 0],
+        "seq": arr[:, 1],
+        "board_ticks": arr[:, 2],
+        "prev_board_ticks": arr[:, 3],
+        "level": arr[:, 4].astype(bool),
+        "line": np.full(len(arr), line, np.int64),
+    }
