@@ -168,10 +168,7 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
     """Every intact sample of the recording at ``path``; RecordingError if it is no recording at all."""
     path = Path(path)
     rep = ReadReport(str(path))
-    rows: dict[int, tuple] = {}
-    edges: list[tuple] = []
-    writes: list[tuple] = []
-    header: dict[str, Any] = {}
+    got = _Frames()
     with open(path, "rb") as f:
         size = f.seek(0, 2)
         if size < len(MAGIC):
@@ -181,82 +178,99 @@ def read_samples(path: str | Path) -> tuple[Samples, ReadReport]:
                 raise RecordingError(f"{path} is not a stringpose recording (bad magic bytes)")
             for kind, body in _frames(buf, size, rep):
                 rep.frames += 1
-                if kind in (T_SAMPLE, T_RECOVERED):
-                    try:
-                        rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
-                        row = _pose_row(payload)
-                    except (
-                        DecodeError,
-                        ValueError,
-                        TypeError,
-                        KeyError,
-                        msgpack.ExtraData,
-                        msgpack.FormatError,
-                        msgpack.StackError,
-                    ):
-                        rep.decode_errors += 1
-                        continue
-                    if row[0] in rows:
-                        rep.duplicate_seqs += 1
-                        continue
-                    rows[row[0]] = (row, int(rx_t), int(rx_mono), kind == T_RECOVERED)
-                elif kind in (T_SYNC_IN, T_SYNC_OUT):
-                    try:
-                        payload = msgpack.unpackb(body, raw=False)[2]
-                        e = decode_sync_in_edge(payload) if kind == T_SYNC_IN else decode_sync_out_write(payload)
-                    except (DecodeError, ValueError, TypeError, KeyError, IndexError, msgpack.ExtraData,
-                            msgpack.FormatError, msgpack.StackError):  # fmt: skip
-                        rep.sync_in_decode_errors += 1
-                        continue
-                    if kind == T_SYNC_IN:
-                        edges.append(tuple(getattr(e, k) for k in SYNC_IN_COLUMNS))
-                    else:
-                        writes.append(tuple(getattr(e, k) for k in SYNC_OUT_COLUMNS))
-                elif kind == T_HEADER and not header:
-                    header = msgpack.unpackb(body, raw=False)
-                elif kind == T_TRAILER:
-                    tr = msgpack.unpackb(body, raw=False)
-                    rep.complete = True
-                    rep.lost_upstream = int(tr.get("lost", 0))
-                    rep.dropped_by_recorder = int(tr.get("dropped", 0))
-                elif kind == T_LOST and not rep.complete:
-                    rep.lost_upstream += int(msgpack.unpackb(body, raw=False).get("count", 0))
-                elif kind == T_DROPS and not rep.complete:
-                    rep.dropped_by_recorder = int(msgpack.unpackb(body, raw=False).get("dropped", 0))
-    if header.get("format") != FORMAT:
-        raise RecordingError(f"{path}: no intact header frame (format {header.get('format')!r})")
-    seqs = sorted(rows)
-    n = len(seqs)
-    ss = [rows[k] for k in seqs]
-    arr = np.asarray
-    out = Samples(
-        header=header,
-        seq=arr(seqs, dtype=np.int64),
-        t_ns=arr([r[0][1] for r in ss], dtype=np.int64),
-        t_mono_ns=arr([r[0][2] for r in ss], dtype=np.int64),
-        board_ticks=arr([r[0][3] for r in ss], dtype=np.int64),
-        rx_t_ns=arr([r[1] for r in ss], dtype=np.int64),
-        rx_mono_ns=arr([r[2] for r in ss], dtype=np.int64),
-        pos_mm=arr([r[0][4] for r in ss], dtype=np.float64).reshape(n, 3),
-        quat_wxyz=arr([r[0][5] for r in ss], dtype=np.float64).reshape(n, 4),
-        euler_zyx_rad=arr([r[0][6] for r in ss], dtype=np.float64).reshape(n, 3),
-        residual_mm=arr([r[0][7] for r in ss], dtype=np.float64),
-        valid=arr([r[0][8] for r in ss], dtype=bool),
-        flags=arr([r[0][9] for r in ss], dtype=np.int64),
-        recovered=arr([r[3] for r in ss], dtype=bool),
-        calibration=[r[0][10] for r in ss],
-        sync_in={
-            k: np.asarray([e[i] for e in edges], dtype=bool if k == "level" else np.int64)
-            for i, k in enumerate(SYNC_IN_COLUMNS)
-        },
-        sync_out={
-            k: np.asarray([e[i] for e in writes], dtype=bool if k == "level" else np.int64)
-            for i, k in enumerate(SYNC_OUT_COLUMNS)
-        },
-    )
-    rep.sync_in_edges = len(edges)
-    rep.sync_out_writes = len(writes)
-    rep.samples = n
+                got.take(kind, body, rep)
+    if got.header.get("format") != FORMAT:
+        raise RecordingError(f"{path}: no intact header frame (format {got.header.get('format')!r})")
+    out = got.samples()
+    rep.sync_in_edges = len(got.edges)
+    rep.sync_out_writes = len(got.writes)
+    rep.samples = len(out.seq)
     rep.valid = int(out.valid.sum())
     rep.recovered = int(out.recovered.sum())
     return out, rep
+
+
+_UNDECODABLE = (DecodeError, ValueError, TypeError, KeyError, msgpack.ExtraData, msgpack.FormatError,
+                msgpack.StackError)  # fmt: skip
+
+
+class _Frames:
+    """What the frames of one recording hold, as they are read: samples by seq (the first of a duplicate kept),
+    sync-in edges, sync-out writes, the header; the counts of what could not be used go into the ReadReport."""
+
+    def __init__(self) -> None:
+        self.rows: dict[int, tuple] = {}
+        self.edges: list[tuple] = []
+        self.writes: list[tuple] = []
+        self.header: dict[str, Any] = {}
+
+    def take(self, kind: int, body: bytes, rep: ReadReport) -> None:
+        if kind in (T_SAMPLE, T_RECOVERED):
+            self._sample(kind, body, rep)
+        elif kind in (T_SYNC_IN, T_SYNC_OUT):
+            self._sync(kind, body, rep)
+        elif kind == T_HEADER and not self.header:
+            self.header = msgpack.unpackb(body, raw=False)
+        elif kind == T_TRAILER:
+            tr = msgpack.unpackb(body, raw=False)
+            rep.complete = True
+            rep.lost_upstream = int(tr.get("lost", 0))
+            rep.dropped_by_recorder = int(tr.get("dropped", 0))
+        elif kind == T_LOST and not rep.complete:
+            rep.lost_upstream += int(msgpack.unpackb(body, raw=False).get("count", 0))
+        elif kind == T_DROPS and not rep.complete:
+            rep.dropped_by_recorder = int(msgpack.unpackb(body, raw=False).get("dropped", 0))
+
+    def _sample(self, kind: int, body: bytes, rep: ReadReport) -> None:
+        try:
+            rx_t, rx_mono, payload = msgpack.unpackb(body, raw=False)
+            row = _pose_row(payload)
+        except _UNDECODABLE:
+            rep.decode_errors += 1
+            return
+        if row[0] in self.rows:
+            rep.duplicate_seqs += 1
+            return
+        self.rows[row[0]] = (row, int(rx_t), int(rx_mono), kind == T_RECOVERED)
+
+    def _sync(self, kind: int, body: bytes, rep: ReadReport) -> None:
+        try:
+            payload = msgpack.unpackb(body, raw=False)[2]
+            e = decode_sync_in_edge(payload) if kind == T_SYNC_IN else decode_sync_out_write(payload)
+        except (*_UNDECODABLE, IndexError):
+            rep.sync_in_decode_errors += 1
+            return
+        if kind == T_SYNC_IN:
+            self.edges.append(tuple(getattr(e, k) for k in SYNC_IN_COLUMNS))
+        else:
+            self.writes.append(tuple(getattr(e, k) for k in SYNC_OUT_COLUMNS))
+
+    def samples(self) -> Samples:
+        """The samples in seq order as columns."""
+        seqs = sorted(self.rows)
+        n = len(seqs)
+        ss = [self.rows[k] for k in seqs]
+        arr = np.asarray
+        return Samples(
+            header=self.header,
+            seq=arr(seqs, dtype=np.int64),
+            t_ns=arr([r[0][1] for r in ss], dtype=np.int64),
+            t_mono_ns=arr([r[0][2] for r in ss], dtype=np.int64),
+            board_ticks=arr([r[0][3] for r in ss], dtype=np.int64),
+            rx_t_ns=arr([r[1] for r in ss], dtype=np.int64),
+            rx_mono_ns=arr([r[2] for r in ss], dtype=np.int64),
+            pos_mm=arr([r[0][4] for r in ss], dtype=np.float64).reshape(n, 3),
+            quat_wxyz=arr([r[0][5] for r in ss], dtype=np.float64).reshape(n, 4),
+            euler_zyx_rad=arr([r[0][6] for r in ss], dtype=np.float64).reshape(n, 3),
+            residual_mm=arr([r[0][7] for r in ss], dtype=np.float64),
+            valid=arr([r[0][8] for r in ss], dtype=bool),
+            flags=arr([r[0][9] for r in ss], dtype=np.int64),
+            recovered=arr([r[3] for r in ss], dtype=bool),
+            calibration=[r[0][10] for r in ss],
+            sync_in=_columns(self.edges, SYNC_IN_COLUMNS),
+            sync_out=_columns(self.writes, SYNC_OUT_COLUMNS),
+        )
+
+
+def _columns(rows: list[tuple], names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    return {k: np.asarray([e[i] for e in rows], dtype=bool if k == "level" else np.int64) for i, k in enumerate(names)}
