@@ -118,55 +118,42 @@ def motion_frames(
     quat = quat_arr.tolist()
     frames: list[Frame] = []
     gaps: list[Gap] = []
-
-    def close(a: int, b: int, stop_ms: float) -> None:
-        if b - a + 1 < min_samples:
-            return
-        q = quat_arr[a : b + 1].copy()
-        q *= np.where(q @ q[0] < 0, -1.0, 1.0)[:, None]
-        qm = q.mean(axis=0)
-        qm /= np.linalg.norm(qm)
-        Tm = np.eye(4)
-        Tm[:3, :3] = matrix_from_quat_wxyz(qm)
-        p = T[a : b + 1, :3, 3]
-        Tm[:3, 3] = p.mean(axis=0)
-        spread_mm = float(np.linalg.norm(p - Tm[:3, 3], axis=1).max())
-        spread_deg = float(np.degrees(2 * np.arccos(np.clip(np.abs(q @ qm), 0, 1))).max())
-        frames.append(Frame(float(t_ms[a]), stop_ms, b - a + 1, int(seq[a]), int(seq[b]), Tm, spread_mm, spread_deg))
-
-    runs = _runs(t_ms, seq, valid, max_gap_ms)
     prev_end = -1
-    for a, b in runs:
+    for a, b in _runs(t_ms, seq, valid, max_gap_ms):
+        gap_from = float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0])
         if prev_end >= 0 or a > 0:  # runs are maximal: whatever lies between two of them is a gap
-            gaps.append(
-                _gap(
-                    t_ms,
-                    seq,
-                    valid,
-                    prev_end,
-                    a,
-                    float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0]),
-                    float(t_ms[a]),
-                )
-            )
-        start = a
-        for i in range(a + 1, b + 1):
-            if moved_beyond(math.dist(pos[i], pos[start]), _angle_deg(quat[start], quat[i]), max_mm, max_deg,
-                            max_eps_mm):  # fmt: skip
-                close(start, i - 1, float(t_ms[i]))
-                start = i
-        close(start, b, float(t_ms[b]) + period)
+            gaps.append(_gap(t_ms, seq, valid, prev_end, a, gap_from, float(t_ms[a])))
+        for start, stop, stop_ms in _still_stretches(pos, quat, t_ms, a, b, period, max_mm, max_deg, max_eps_mm):
+            if stop - start + 1 >= min_samples:
+                frames.append(_mean_frame(T, quat_arr, t_ms, seq, start, stop, stop_ms))
         prev_end = b
     if prev_end < n - 1:
-        gaps.append(
-            _gap(
-                t_ms,
-                seq,
-                valid,
-                prev_end,
-                n,
-                float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0]),
-                float(t_ms[-1]) + period,
-            )
-        )
+        gap_from = float(t_ms[prev_end]) + period if prev_end >= 0 else float(t_ms[0])
+        gaps.append(_gap(t_ms, seq, valid, prev_end, n, gap_from, float(t_ms[-1]) + period))
     return frames, gaps
+
+
+def _still_stretches(pos, quat, t_ms, a: int, b: int, period: float, max_mm, max_deg, max_eps_mm):
+    """The run a..b cut where the head moved beyond the thresholds from a stretch's first sample -> (first, last,
+    stop time (ms)) of each stretch, in order."""
+    start = a
+    for i in range(a + 1, b + 1):
+        if moved_beyond(math.dist(pos[i], pos[start]), _angle_deg(quat[start], quat[i]), max_mm, max_deg, max_eps_mm):
+            yield start, i - 1, float(t_ms[i])
+            start = i
+    yield start, b, float(t_ms[b]) + period
+
+
+def _mean_frame(T, quat_arr, t_ms, seq, a: int, b: int, stop_ms: float) -> Frame:
+    """The frame of samples a..b: their mean pose (quaternions on one hemisphere, averaged) and its spread."""
+    q = quat_arr[a : b + 1].copy()
+    q *= np.where(q @ q[0] < 0, -1.0, 1.0)[:, None]
+    qm = q.mean(axis=0)
+    qm /= np.linalg.norm(qm)
+    Tm = np.eye(4)
+    Tm[:3, :3] = matrix_from_quat_wxyz(qm)
+    p = T[a : b + 1, :3, 3]
+    Tm[:3, 3] = p.mean(axis=0)
+    spread_mm = float(np.linalg.norm(p - Tm[:3, 3], axis=1).max())
+    spread_deg = float(np.degrees(2 * np.arccos(np.clip(np.abs(q @ qm), 0, 1))).max())
+    return Frame(float(t_ms[a]), stop_ms, b - a + 1, int(seq[a]), int(seq[b]), Tm, spread_mm, spread_deg)
