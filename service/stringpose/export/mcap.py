@@ -74,6 +74,56 @@ def write_mcap(
     that looks whole; an existing ``out_path`` is an error unless ``overwrite``.
     """
     recording_path, out_path = Path(recording_path), Path(out_path)
+    _check_options(profile, compression, chunk_size, scene_hz)
+    if out_path.exists() and not overwrite:
+        raise FileExistsError(f"{out_path} exists; choose another name or pass overwrite")
+    rec = Recording(recording_path)  # raises RecordingError for a file that is not a recording
+    rig = str(rec.header.get("rig", "rig1"))
+    geom = _geometry(geometry)
+    want_ros, want_fox = profile in ("foxglove+ros2", "ros2"), profile in ("foxglove+ros2", "foxglove")
+    ros = Ros2Messages(rig, distro=distro) if want_ros else None
+    partial = out_path.with_name(out_path.name + ".partial")
+    t0 = time.perf_counter()
+    span = _Span()
+    try:
+        with open(partial, "wb") as f:
+            w = Writer(f, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
+            w.start(profile="ros2" if profile == "ros2" else "", library="stringpose export (mcap-python)")
+            out = _Channels(w, f"/stringpose/{rig}")
+            _register(out, distro if ros is not None else None, want_fox)
+            scene = _Scene(geom.base_mm, geom.helmet_mm, scene_hz)
+            for r in rec.samples():
+                span.add(r.sample)
+                _put_sample(out, r.sample, ros, scene if want_fox else None)
+            w.finish()
+    except BaseException:
+        partial.unlink(missing_ok=True)  # never a half-written MCAP left behind
+        raise
+    partial.replace(out_path)
+    elapsed = time.perf_counter() - t0
+    head = {"recording": str(recording_path), "out": str(out_path), "profile": profile, "compression": compression,
+            "rig": rig, "geometry": getattr(geom, "name", "?")}  # fmt: skip
+    return {**head, **_counts(rec, span, out.counts), "out_bytes": out_path.stat().st_size, "elapsed_s": elapsed,
+            "samples_per_s": span.samples / elapsed if elapsed > 0 else None}  # fmt: skip
+
+
+def _counts(rec: Recording, span: _Span, messages: dict[str, int]) -> dict[str, Any]:
+    """The report's counts: samples (valid, invalid), what the recording could not give, messages per topic."""
+    return {
+        "samples": span.samples,
+        "valid": span.valid,
+        "invalid": span.samples - span.valid,
+        "decode_errors": rec.decode_errors,  # frames that were not a pose sample: counted, not exported
+        "truncated_bytes": rec.truncated_bytes,
+        "dropped_by_recorder": rec.dropped,
+        "lost_upstream": sum(int(x.get("count", 0)) for x in rec.lost),
+        "messages": messages,
+        "start_t_ns": span.first_t,
+        "end_t_ns": span.last_t,
+    }
+
+
+def _check_options(profile: str, compression: str, chunk_size: int, scene_hz: float) -> None:
     if profile not in PROFILES:
         raise ValueError(f"profile {profile!r}: choose one of {', '.join(PROFILES)}")
     if compression not in COMPRESSIONS:
@@ -82,102 +132,92 @@ def write_mcap(
         raise ValueError(f"chunk_size must be at least 1024 bytes, got {chunk_size}")
     if not scene_hz >= 0:
         raise ValueError(f"scene_hz must be >= 0, got {scene_hz}")
-    if out_path.exists() and not overwrite:
-        raise FileExistsError(f"{out_path} exists; choose another name or pass overwrite")
-    rec = Recording(recording_path)  # raises RecordingError for a file that is not a recording
-    rig = str(rec.header.get("rig", "rig1"))
-    geom = _geometry(geometry)
-    base_mm, helmet_mm = geom.base_mm, geom.helmet_mm
-    want_ros, want_fox = profile in ("foxglove+ros2", "ros2"), profile in ("foxglove+ros2", "foxglove")
-    ros = Ros2Messages(rig, distro=distro) if want_ros else None
-    prefix = f"/stringpose/{rig}"
-    counts: dict[str, int] = {}
-    partial = out_path.with_name(out_path.name + ".partial")
-    t0 = time.perf_counter()
-    samples = valid = 0
-    first_t = last_t = None
-    try:
-        with open(partial, "wb") as f:
-            w = Writer(f, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
-            w.start(profile="ros2" if profile == "ros2" else "", library="stringpose export (mcap-python)")
-            ch: dict[str, int] = {}
 
-            def channel(topic: str, schema_name: str, schema_enc: str, schema_data: bytes, msg_enc: str) -> None:
-                sid = w.register_schema(name=schema_name, encoding=schema_enc, data=schema_data)
-                ch[topic] = w.register_channel(topic=f"{prefix}/{topic}", message_encoding=msg_enc, schema_id=sid)
-                counts[f"{prefix}/{topic}"] = 0
 
-            if ros is not None:
-                ts = typestore(distro)
-                for topic, ros_type in (("pose", POSE_TYPE), ("pose_status", STATUS_TYPE)):
-                    channel(topic, ros_type, "ros2msg", ts.generate_msgdef(ros_type, ros_version=2)[0].encode(), "cdr")
-            if want_fox:
-                for topic, cls in (("foxglove/pose", fx.PoseInFrame), ("tf", fx.FrameTransforms),
-                                   ("scene", fx.SceneUpdate)):  # fmt: skip
-                    sc = cls.get_schema()
-                    channel(topic, sc.name, sc.encoding, bytes(sc.data), "protobuf")
-                channel(
-                    "sample", fx.SAMPLE_SCHEMA["title"], "jsonschema", json.dumps(fx.SAMPLE_SCHEMA).encode(), "json"
-                )
-            seqs = dict.fromkeys(ch, 0)
+class _Channels:
+    """The MCAP's channels under ``prefix``: registered once, then one message at a time with its own sequence."""
 
-            def put(topic: str, t_ns: int, data: bytes) -> None:
-                seqs[topic] += 1
-                w.add_message(ch[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=seqs[topic])
-                counts[f"{prefix}/{topic}"] += 1
+    def __init__(self, writer: Writer, prefix: str) -> None:
+        self.w, self.prefix = writer, prefix
+        self.ids: dict[str, int] = {}
+        self.seqs: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
 
-            scene_every_ns = int(1e9 / scene_hz) if scene_hz > 0 else None
-            next_scene_ns = None
-            for r in rec.samples():
-                s = r.sample
-                t = s.t_ns
-                samples += 1
-                first_t = t if first_t is None else min(first_t, t)
-                last_t = t if last_t is None else max(last_t, t)
-                if s.valid:
-                    valid += 1
-                if ros is not None:
-                    if s.valid:
-                        put("pose", t, ros.pose_cdr(s))
-                    put("pose_status", t, ros.status_cdr(s))
-                if want_fox:
-                    if s.valid:
-                        put("foxglove/pose", t, fx.pose_in_frame(s).encode())
-                        put("tf", t, fx.frame_transforms(s).encode())
-                    if next_scene_ns is None:
-                        put("scene", t, fx.rig_scene(base_mm, helmet_mm, t).encode())
-                        next_scene_ns = t
-                    if scene_every_ns is not None and t >= next_scene_ns:
-                        put("scene", t, fx.strings_scene(base_mm, helmet_mm, s).encode())
-                        next_scene_ns = t + scene_every_ns
-                    put("sample", t, json.dumps(fx.sample_json(s), separators=(",", ":")).encode())
-            w.finish()
-    except BaseException:
-        partial.unlink(missing_ok=True)  # never a half-written MCAP left behind
-        raise
-    partial.replace(out_path)
-    elapsed = time.perf_counter() - t0
-    return {
-        "recording": str(recording_path),
-        "out": str(out_path),
-        "profile": profile,
-        "compression": compression,
-        "rig": rig,
-        "geometry": getattr(geom, "name", "?"),
-        "samples": samples,
-        "valid": valid,
-        "invalid": samples - valid,
-        "decode_errors": rec.decode_errors,  # frames that were not a pose sample: counted, not exported
-        "truncated_bytes": rec.truncated_bytes,
-        "dropped_by_recorder": rec.dropped,
-        "lost_upstream": sum(int(x.get("count", 0)) for x in rec.lost),
-        "messages": counts,
-        "start_t_ns": first_t,
-        "end_t_ns": last_t,
-        "out_bytes": out_path.stat().st_size,
-        "elapsed_s": elapsed,
-        "samples_per_s": samples / elapsed if elapsed > 0 else None,
-    }
+    def channel(self, topic: str, schema_name: str, schema_enc: str, schema_data: bytes, msg_enc: str) -> None:
+        sid = self.w.register_schema(name=schema_name, encoding=schema_enc, data=schema_data)
+        self.ids[topic] = self.w.register_channel(
+            topic=f"{self.prefix}/{topic}", message_encoding=msg_enc, schema_id=sid
+        )
+        self.seqs[topic] = 0
+        self.counts[f"{self.prefix}/{topic}"] = 0
+
+    def put(self, topic: str, t_ns: int, data: bytes) -> None:
+        self.seqs[topic] += 1
+        self.w.add_message(self.ids[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=self.seqs[topic])
+        self.counts[f"{self.prefix}/{topic}"] += 1
+
+
+def _register(out: _Channels, ros_distro: str | None, want_fox: bool) -> None:
+    """The ROS 2 channels (``pose``, ``pose_status``) when ``ros_distro``, the Foxglove ones when ``want_fox``."""
+    if ros_distro is not None:
+        ts = typestore(ros_distro)
+        for topic, ros_type in (("pose", POSE_TYPE), ("pose_status", STATUS_TYPE)):
+            out.channel(topic, ros_type, "ros2msg", ts.generate_msgdef(ros_type, ros_version=2)[0].encode(), "cdr")
+    if want_fox:
+        for topic, cls in (("foxglove/pose", fx.PoseInFrame), ("tf", fx.FrameTransforms), ("scene", fx.SceneUpdate)):
+            sc = cls.get_schema()
+            out.channel(topic, sc.name, sc.encoding, bytes(sc.data), "protobuf")
+        out.channel("sample", fx.SAMPLE_SCHEMA["title"], "jsonschema", json.dumps(fx.SAMPLE_SCHEMA).encode(), "json")
+
+
+class _Scene:
+    """The 3D scene's schedule: the rig once at the first sample, then the strings every ``1 / scene_hz`` s."""
+
+    def __init__(self, base_mm: Any, helmet_mm: Any, scene_hz: float) -> None:
+        self.base_mm, self.helmet_mm = base_mm, helmet_mm
+        self.every_ns = int(1e9 / scene_hz) if scene_hz > 0 else None
+        self.next_ns: int | None = None
+
+    def put(self, out: _Channels, s: Any, t: int) -> None:
+        if self.next_ns is None:
+            out.put("scene", t, fx.rig_scene(self.base_mm, self.helmet_mm, t).encode())
+            self.next_ns = t
+        if self.every_ns is not None and t >= self.next_ns:
+            out.put("scene", t, fx.strings_scene(self.base_mm, self.helmet_mm, s).encode())
+            self.next_ns = t + self.every_ns
+
+
+def _put_sample(out: _Channels, s: Any, ros: Ros2Messages | None, scene: _Scene | None) -> None:
+    """One sample's messages: the ROS 2 pose (valid only) and status; the Foxglove pose and transform (valid only),
+    the scene when due and the sample's quality (``scene`` None: no Foxglove channels)."""
+    t = s.t_ns
+    if ros is not None:
+        if s.valid:
+            out.put("pose", t, ros.pose_cdr(s))
+        out.put("pose_status", t, ros.status_cdr(s))
+    if scene is not None:
+        if s.valid:
+            out.put("foxglove/pose", t, fx.pose_in_frame(s).encode())
+            out.put("tf", t, fx.frame_transforms(s).encode())
+        scene.put(out, s, t)
+        out.put("sample", t, json.dumps(fx.sample_json(s), separators=(",", ":")).encode())
+
+
+class _Span:
+    """Samples and valid ones counted, and the first and last wall-clock stamps seen."""
+
+    def __init__(self) -> None:
+        self.samples = self.valid = 0
+        self.first_t: int | None = None
+        self.last_t: int | None = None
+
+    def add(self, s: Any) -> None:
+        t = s.t_ns
+        self.samples += 1
+        self.first_t = t if self.first_t is None else min(self.first_t, t)
+        self.last_t = t if self.last_t is None else max(self.last_t, t)
+        if s.valid:
+            self.valid += 1
 
 
 class _McapReport(dict):
