@@ -114,7 +114,7 @@ class BoardLink:
     async def _identify(self) -> None:
         opt = self.opt
         try:  # identify is not in the tick: it may wait as long as the config says
-            info = await self.board.identify(timeout_s=opt.identify_timeout_ms / 1000.0, retries=opt.identify_retries)
+            info = await self.board.identify(timeout_s=opt.timing.control_timeout_s, retries=opt.identify_retries)
         except Exception as exc:  # the board did not answer (-> BOARD_TIMEOUT), or is not usable (-> BOARD_ERROR)
             unusable = isinstance(exc, ValueError)
             self.state = "error" if unusable else "connecting"

@@ -25,6 +25,7 @@ import logging
 from typing import Any
 
 from ..fpga.index_watch import FirstIndexWatch
+from ..fpga.timing import EXTRA_READ_GUARD_NS, EXTRA_READ_TIMEOUT_S, LATCH_TIMEOUT_S
 from .acquisition import Acquisition
 from .board import BlockRead, Board, BoardError
 from .board_link import BoardLink
@@ -33,9 +34,6 @@ from .pacer import Pacer
 
 log = logging.getLogger("stringpose.core")
 
-EXTRA_READ_TIMEOUT_S = 0.0003  # a homing-mode extra read's timeout: it must end well before the next tick
-EXTRA_READ_GUARD_NS = 150_000  # ... with this much to spare
-LATCH_TIMEOUT_S = 0.003  # a latch quadlet read's timeout at least (a loaded host answers later than a tick's read)
 
 
 class Homing:
@@ -105,7 +103,7 @@ class Homing:
         Six quadlet reads, each with a timeout of its own (at least ``timeout_s``: a loaded host answers later than
         the tick's read timeout); the block reads of the ticks keep theirs."""
         err = ""
-        timeout_s = max(self.opt.read_timeout_ms / 1000.0, timeout_s)
+        timeout_s = self.opt.timing.latch_timeout_s(timeout_s)
         for _ in range(attempts):
             if self.link.state != "ok":
                 return {"latches_error": f"board link is {self.link.state}; no latches read"}
@@ -169,7 +167,7 @@ class Homing:
     async def _extra_reads(self, n: int, pacer: Pacer, timeout_s: float = EXTRA_READ_TIMEOUT_S) -> None:
         blk = self._block
         guard_ns = int(timeout_s * 1e9) + EXTRA_READ_GUARD_NS  # a read (or its timeout) must end before the next tick
-        timeout_s = min(self.opt.read_timeout_ms / 1000.0, timeout_s)
+        timeout_s = self.opt.timing.extra_read_timeout_s(timeout_s)
         try:
             for _ in range(n):
                 if self.link.state != "ok" or pacer is None or pacer.slack_ns() < guard_ns:

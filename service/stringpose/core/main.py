@@ -202,7 +202,7 @@ def _calibration(settings, args: argparse.Namespace, limits, designed):
     )
 
 
-def _options(settings, args: argparse.Namespace, read_timeout_ms: float):
+def _options(settings, args: argparse.Namespace, timing):
     from .runtime import CoreOptions
 
     core = settings.core
@@ -215,8 +215,7 @@ def _options(settings, args: argparse.Namespace, read_timeout_ms: float):
         range_mm=settings.rig.encoder.range_mm,
         outage_unhome_ms=core.outage_unhome_ms,
         unverified_outage_unhome_ms=core.unverified_outage_unhome_ms,
-        identify_timeout_ms=b.timeout_ms,
-        read_timeout_ms=read_timeout_ms,
+        timing=timing,
         identify_retries=b.retries,
         realtime_priority=core.realtime_priority,
         cpu_affinity=core.cpu_affinity,
@@ -237,6 +236,7 @@ def build(settings, args: argparse.Namespace):
     from ..config import load_geometry
     from ..fpga import block_kernel
     from ..fpga.client import BoardClient
+    from ..fpga.timing import BoardTiming
     from ..kinematics.ik import lengths_from_pose
     from ..kinematics.pose import NOMINAL_POSE
     from .acquisition import Acquisition, warm_up
@@ -253,9 +253,11 @@ def build(settings, args: argparse.Namespace):
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
     b = settings.board
-    read_timeout_ms = min(b.timeout_ms, max(0.85 * period_ns / 1e6, 0.3))
-    board = BoardClient.from_config(b, timeout_ms=read_timeout_ms, retries=0, reset_silence_ms=core.outage_unhome_ms)
-    return acq, board, _options(settings, args, read_timeout_ms), designed
+    timing = BoardTiming.for_loop(b.timeout_ms, period_ns)
+    board = BoardClient.from_config(
+        b, timeout_ms=timing.read_timeout_ms, retries=0, reset_silence_ms=core.outage_unhome_ms
+    )
+    return acq, board, _options(settings, args, timing), designed
 
 
 def main(args: argparse.Namespace) -> int:

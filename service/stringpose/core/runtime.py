@@ -47,6 +47,7 @@ from typing import Any
 
 from stringpose_client.messages import Keys
 
+from ..fpga.timing import BoardTiming
 from ..kinematics.geometry import Geometry
 from .acquisition import Acquisition
 from .board import BlockRead, Board, ReadFailure
@@ -78,8 +79,7 @@ class CoreOptions:
     outage_unhome_ms: float = 1000.0
     unverified_outage_unhome_ms: float = 20.0
     identify_retry_ms: float = 200.0
-    identify_timeout_ms: float = 20.0
-    read_timeout_ms: float = 0.85  # the tick's read timeout (the board's): a reply handled later than this is stale
+    timing: BoardTiming = field(default_factory=BoardTiming)  # the board's timeouts and windows (fpga/timing.py)
     identify_retries: int = 1
     realtime_priority: int | None = None
     cpu_affinity: list[int] | None = None
@@ -112,7 +112,7 @@ class Core:
         self.board = board
         self.opt = options
         self.period_ns = int(round(1e9 / options.rate_hz))
-        self.stale_reply_ns = int(options.read_timeout_ms * 1e6)
+        self.stale_reply_ns = options.timing.stale_reply_ns
         self._pacer_factory = pacer_factory or (lambda p: Pacer(p))
         self.pacer: Pacer | None = None
         self._stop = asyncio.Event()

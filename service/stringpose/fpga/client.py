@@ -72,6 +72,7 @@ from .reset_detect import (
     TimestampWindow,
     identity_changed,
 )
+from .timing import CONTROL_TIMEOUT_S
 from .transport import Transport, resolve_ipv4, split_host_port
 from .types import N_LEGS, BlockRead, BoardConfigError, BoardError, BoardInfo, LatchUnsupported, ReadFailure
 from .unwrap import CountUnwrapper
@@ -81,10 +82,6 @@ __all__ = [
     "IndexEdgeDetectors", "LatchUnsupported", "N_LEGS", "ReadFailure",
 ]
 
-# control-path transactions (arming and verifying the reset sentinel) wait at least this long for a reply: nothing
-# waits on them at 1 kHz, and a loaded host answers later than the tick's read timeout (under a CPU hog the 0.6 ms
-# of the core's ticks made arming fail three times in a row, and a homing with it)
-CONTROL_TIMEOUT_S = 0.005
 _TIMEOUT, _MALFORMED = ReadFailure.TIMEOUT, ReadFailure.MALFORMED
 _BRESPONSE = codec.TCODE_BRESPONSE
 _HEADER = codec.BRESPONSE_HEADER
