@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import re
 import tempfile
@@ -78,6 +79,17 @@ def _no_hook(step: str, path: Path) -> None:
 def canonical_json(obj: Any) -> bytes:
     """Deterministic JSON bytes (sorted keys, no whitespace, NaN refused) used for hashing."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def finite(obj: Any) -> Any:
+    """Replace non-finite floats by None, so a job's result or a stored report is valid JSON."""
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def sha256_hex(data: bytes) -> str:
@@ -167,6 +179,12 @@ def geometry_from_dict(d: dict[str, Any], name: str | None = None) -> Geometry:
     return Geometry(base, helmet, dl, name=name or str(d.get("name", "unnamed")), length_scale=scale)
 
 
+# A record's JSON fields, in the order a record file gives them (``record_sha256``, the checksum of these, follows);
+# the REST API's record models are derived from this and the dataclass below (api/models.py).
+RECORD_FIELDS = ("schema", "id", "created_at", "created_ns", "rig_id", "dataset_sha256", "source", "geometry", "report",
+                 "note")  # fmt: skip
+
+
 @dataclass(frozen=True)
 class CalibrationRecord:
     id: str
@@ -182,18 +200,8 @@ class CalibrationRecord:
     schema: int = SCHEMA_VERSION
 
     def body(self) -> dict[str, Any]:
-        return {
-            "schema": self.schema,
-            "id": self.id,
-            "created_at": self.created_at,
-            "created_ns": self.created_ns,
-            "rig_id": self.rig_id,
-            "dataset_sha256": self.dataset_sha256,
-            "source": self.source,
-            "geometry": self.geometry,
-            "report": self.report,
-            "note": self.note,
-        }
+        """The fields the checksum covers (``RECORD_FIELDS``, in order)."""
+        return {k: getattr(self, k) for k in RECORD_FIELDS}
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.body(), "record_sha256": self.record_sha256}
