@@ -186,3 +186,27 @@ def rotation_test_set(radii: tuple[float, ...] = TEST_SHELL_RADII) -> AccuracyTe
     pts, rad = shell_points(radii)
     poses = np.concatenate([np.zeros_like(pts), np.radians(pts)], axis=1)
     return AccuracyTestSet("rotation", poses, rad, "deg")
+
+
+def held_out_test_set(kind: str, seed: int, radii: tuple[float, ...] = TEST_SHELL_RADII) -> AccuracyTestSet:
+    """The shells of the accuracy test set with their 14 directions turned by one seeded random rotation: other
+    poses on the same shells, for choosing a model without touching the test poses (judges.select_by_shells).
+    kind: "translation" (mm) or "rotation" (ZYX Euler angles, deg). A rotation that maps a direction onto a test
+    direction is possible but has probability zero."""
+    if kind not in ("translation", "rotation"):
+        raise ValueError(f"kind must be 'translation' or 'rotation', got {kind!r}")
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    turn = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    pts, rad = shell_points(radii)
+    pts = pts @ turn.T
+    if kind == "translation":
+        return AccuracyTestSet("translation", np.concatenate([pts, np.zeros_like(pts)], axis=1), rad, "mm")
+    return AccuracyTestSet("rotation", np.concatenate([np.zeros_like(pts), np.radians(pts)], axis=1), rad, "deg")
