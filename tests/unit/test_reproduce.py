@@ -146,3 +146,30 @@ def test_models_section_compares_the_paper_model_with_the_scale_model(budget, ou
     b = np.array([r["epsilon_mm"] for r in budget["calibrated"]["translation"]["rows"]])
     assert np.abs(a - b).max() < 0.5 * b.max()
     assert "Calibration models on this rig" in reproduce.format_report(budget)
+
+
+def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
+    """Every model judged against the robot and against the truth, on the same measurements; the choice by eps per
+    held-out shell for each judge; what the plan determines of the robot's errors."""
+    m = budget["models"]
+    assert m["models"] == ["paper", "paper+scale", "paper+scale+k_r"]
+    for key in ("calibrated", "calibrated_truth"):
+        for name in m["models"]:
+            for kind in ("translation", "rotation"):
+                assert len(m[key][name][kind]["epsilon_mm"]) == 15
+    # the same FK poses, two references: the paper-budget robot's errors make them differ
+    a = np.array(m["calibrated"]["paper"]["rotation"]["epsilon_mm"][:10])
+    b = np.array(m["calibrated_truth"]["paper"]["rotation"]["epsilon_mm"][:10])
+    assert np.all(b > a)
+    for judge in ("robot", "truth"):
+        ss = m["shell_selection"][judge]
+        assert ss["judge"] == judge and ss["baseline"] == "paper"
+        assert ss["chosen"] in m["models"] and ss["chosen"] not in ss["rejected"]
+        for name, why in ss["rejected"].items():
+            assert why and f"{name} not chosen" in ss["reason"]
+    assert m["chosen"] == m["shell_selection"]["truth"]["chosen"]
+    ident = m["robot_errors"]["identifiability"]
+    assert ident["paper+scale"]["determined"] == ["k_r"]
+    assert ident["paper"]["determined"] == ["k_t", "k_r"]
+    text = reproduce.format_report(budget)
+    assert "Choice by eps per held-out shell" in text and "gauge freedoms" in text

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .metrics import AccuracyTable, HEAD_RADIUS_MM, PoseErrors, accuracy_table, pose_errors
+from .metrics import HEAD_RADIUS_MM, AccuracyTable, PoseErrors, accuracy_table, pose_errors
 
 JUDGES = ("robot", "truth")
 JUDGE_DESCRIPTIONS = {
@@ -66,12 +66,38 @@ class ShellDifference:
         with np.errstate(divide="ignore", invalid="ignore"):
             return self.epsilon_mm / self.baseline_epsilon_mm
 
+    def lost(self) -> np.ndarray:
+        """(n_shells,) bool: where the model is worse than the baseline beyond the rule (module docstring)."""
+        with np.errstate(invalid="ignore"):
+            worse = ~np.isfinite(self.difference_mm) | (self.difference_mm > self.difference_se_mm)
+        return (self.n_failed > self.baseline_n_failed) | worse
+
+    def summary(self, unit: str) -> str:
+        """The shells lost, in one phrase ("" when none): which, and the range of the excess and its SE."""
+        lost = self.lost()
+        if not lost.any():
+            return ""
+        where = ", ".join(f"{r:g}" for r in self.shells[lost])
+        d, se = self.difference_mm[lost], self.difference_se_mm[lost]
+        fin = np.isfinite(d)
+        text = f"{self.kind} {where} {unit}"
+        if fin.any():
+            text += (
+                f" (eps +{np.min(d[fin]):.3f}..+{np.max(d[fin]):.3f} mm, SE {np.nanmin(se):.3f}..{np.nanmax(se):.3f})"
+            )
+        n_fail = int(np.sum(np.maximum(self.n_failed - self.baseline_n_failed, 0)))
+        if n_fail:
+            text += f", FK failing on {n_fail} more poses"
+        return text
+
     def losses(self, unit: str) -> list[str]:
-        """Where the model is worse than the baseline beyond the rule (module docstring), in words."""
+        """Every shell lost, in words (the report's ``rejected``)."""
         out = []
         for k, r in enumerate(self.shells):
             if self.n_failed[k] > self.baseline_n_failed[k]:
-                out.append(f"{r:g} {unit}: FK failed on {self.n_failed[k]} poses (baseline {self.baseline_n_failed[k]})")
+                out.append(
+                    f"{r:g} {unit}: FK failed on {self.n_failed[k]} poses (baseline {self.baseline_n_failed[k]})"
+                )
             elif not np.isfinite(self.difference_mm[k]) or self.difference_mm[k] > self.difference_se_mm[k]:
                 out.append(
                     f"{r:g} {unit}: eps {self.epsilon_mm[k]:.3f} against {self.baseline_epsilon_mm[k]:.3f} mm "
@@ -181,6 +207,7 @@ def select_by_shells(
     differences: dict[str, dict[str, ShellDifference]] = {}
     mean_ratio: dict[str, float] = {}
     rejected: dict[str, list[str]] = {}
+    summaries: dict[str, str] = {}
     for model, per_kind in measured.items():
         differences[model] = {}
         for kind, (poses, ok) in per_kind.items():
@@ -200,11 +227,14 @@ def select_by_shells(
             lost = [f"{kind} {x}" for kind, s in differences[model].items() for x in s.losses(UNITS.get(kind, ""))]
             if lost:
                 rejected[model] = lost
+                summaries[model] = "; ".join(
+                    t for kind, s in differences[model].items() if (t := s.summary(UNITS.get(kind, "")))
+                )
     eligible = [m for m in measured if m not in rejected]
     chosen = min(eligible, key=lambda m: (mean_ratio[m], m != baseline))
     parts = [f"{chosen}: mean eps ratio to {baseline} {mean_ratio[chosen]:.3f} over all shells ({judge} judge)"]
-    for m, why in rejected.items():
-        parts.append(f"{m} not chosen (mean ratio {mean_ratio[m]:.3f}): worse than {baseline} in " + "; ".join(why))
+    for m in rejected:
+        parts.append(f"{m} not chosen (mean ratio {mean_ratio[m]:.3f}): worse than {baseline} in {summaries[m]}")
     for m in eligible:
         if m not in (chosen,):
             parts.append(f"{m} eligible, mean ratio {mean_ratio[m]:.3f}")

@@ -247,33 +247,90 @@ def _accuracy_section(rig: RigModel, geometry: Geometry, tare: bool) -> dict:
 EDGE_SHELLS = tuple(float(r) for r in range(1, 16))  # out to the workspace edge (15 mm, 15 deg)
 
 
+SELECTION_SEED_OFFSET = 1000  # the held-out shells' directions: seed + this (the test shells' are fixed)
+ROTATION_SCALE_MODEL = "paper+scale+k_r"  # paper+scale fitted with the robot's rotation scale error (robot_errors.py)
+
+
+def _judged_runs(rig: RigModel, tests, geometries: dict[str, Geometry]) -> tuple[dict, dict]:
+    """Measure each test set once on the rig (lengths, the robot's reports, the truth) and solve it with every
+    geometry -> (runs[model][kind] = GeometryRun against the robot, references[kind] = {judge: poses})."""
+    nominal_raw = rig.measured_raw_lengths_mm(NOMINAL_POSE)
+    runs: dict = {name: {} for name in geometries}
+    refs: dict = {}
+    for test in tests:
+        raw = rig.measured_raw_lengths_mm(test.poses)
+        refs[test.kind] = {"robot": rig.robot_measured_pose(test.poses), "truth": test.poses}
+        for name, geometry in geometries.items():
+            runs[name][test.kind] = evaluate_geometry(
+                geometry, raw, refs[test.kind]["robot"], test.displacement, nominal_raw, tare=False
+            )
+    return runs, refs
+
+
 def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_geometry: Geometry, seed: int) -> dict:
-    """The paper's model against the extended one (calibration/models.py) on the same rig and plan: held-out
-    selection on the plan, then both fitted on all of it and scored, calibrated (no tare), on shells 1..15 mm and
-    1..15 deg (the rig's next noise draws: the paper model's numbers differ from its Table 3 / 4 columns by that
-    noise only). The paper's own columns above stay the paper model's."""
+    """The paper's model against the extended ones on the same rig and plan, judged against the robot's report and
+    against the truth (judges.py): held-out length selection on the plan (models.py), then every model fitted on
+    all of it and scored, calibrated (no tare), on shells 1..15 mm and 1..15 deg, every model on the same
+    measurements (one draw of the rig's noise per test set); the choice by eps per shell on held-out shell poses
+    (plans.held_out_test_set, other directions, measured apart); and what the plan determines of the robot's
+    systematic errors (robot_errors.py). The paper's own columns above stay the paper model's."""
+    from .judges import JUDGE_DESCRIPTIONS, JUDGES, select_by_shells
+    from .metrics import accuracy_table
     from .models import fit_model, select_model
+    from .plans import held_out_test_set
+    from .robot_errors import fit_rotation_scale, identifiability
 
     sel = select_model(lengths, reported, nominal, seed=seed)
     scale_fit = fit_model("paper+scale", lengths, reported, nominal)
-    geometries = {"paper": paper_geometry, "paper+scale": scale_fit.geometry}
-    shells: dict = {}
-    for name, geometry in geometries.items():
-        shells[name] = {}
-        for test in (translation_test_set(EDGE_SHELLS), rotation_test_set(EDGE_SHELLS)):
-            table, facts = _evaluate(rig, test, geometry, tare=False)
-            shells[name][test.kind] = {
-                "epsilon_mm": [r.epsilon_mm for r in table.rows],
-                "dt_mm": [r.dt_mm for r in table.rows],
-                "dtheta_deg": [r.dtheta_deg for r in table.rows],
-                "n_excluded": [r.n_excluded for r in table.rows],
-            }
+    rot_fit = fit_rotation_scale(lengths, reported, nominal, model="paper+scale")
+    geometries = {
+        "paper": paper_geometry,
+        "paper+scale": scale_fit.geometry,
+        ROTATION_SCALE_MODEL: rot_fit.fit.geometry.with_name(f"calibration-{ROTATION_SCALE_MODEL}"),
+    }
+    tests = (translation_test_set(EDGE_SHELLS), rotation_test_set(EDGE_SHELLS))
+    runs, refs = _judged_runs(rig, tests, geometries)
+    shells: dict = {judge: {} for judge in JUDGES}
+    for judge in JUDGES:
+        for name in geometries:
+            shells[judge][name] = {}
+            for test in tests:
+                run = runs[name][test.kind]
+                table = accuracy_table(run.poses, refs[test.kind][judge], test.displacement, run.converged)
+                shells[judge][name][test.kind] = {
+                    "epsilon_mm": [r.epsilon_mm for r in table.rows],
+                    "dt_mm": [r.dt_mm for r in table.rows],
+                    "dtheta_deg": [r.dtheta_deg for r in table.rows],
+                    "n_excluded": [r.n_excluded for r in table.rows],
+                }
     ratio = {
-        kind: [
-            b / a if a > 0 else math.nan
-            for a, b in zip(shells["paper"][kind]["epsilon_mm"], shells["paper+scale"][kind]["epsilon_mm"], strict=True)
-        ]
-        for kind in ("translation", "rotation")
+        judge: {
+            name: {
+                kind: [
+                    b / a if a > 0 else math.nan
+                    for a, b in zip(
+                        shells[judge]["paper"][kind]["epsilon_mm"], shells[judge][name][kind]["epsilon_mm"], strict=True
+                    )
+                ]
+                for kind in ("translation", "rotation")
+            }
+            for name in geometries
+            if name != "paper"
+        }
+        for judge in JUDGES
+    }
+    held = (
+        held_out_test_set("translation", seed + SELECTION_SEED_OFFSET),
+        held_out_test_set("rotation", seed + SELECTION_SEED_OFFSET),
+    )
+    held_runs, held_refs = _judged_runs(rig, held, geometries)
+    measured = {name: {k: (r.poses, r.converged) for k, r in per.items()} for name, per in held_runs.items()}
+    disp = {t.kind: t.displacement for t in held}
+    shell_selection = {
+        judge: select_by_shells(
+            measured, {k: v[judge] for k, v in held_refs.items()}, disp, baseline="paper", judge=judge, seed=seed
+        ).to_dict()
+        for judge in JUDGES
     }
     sel_d = sel.to_dict()
     return {
@@ -282,11 +339,30 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
             "reason": sel_d["reason"],
             "heldout_rms_mm": {k: v["heldout_rms_mm"] for k, v in sel_d["models"].items()},
         },
+        "shell_selection": shell_selection,
+        "chosen": shell_selection["truth"]["chosen"],
+        "chosen_by": "eps per held-out shell against the truth (the twin's); shell_selection.robot is what a rig, "
+        "which has only the robot's report, would choose",
+        "judges": dict(JUDGE_DESCRIPTIONS),
         "length_scale": scale_fit.length_scale.tolist(),
         "length_scale_std_errors": scale_fit.std_errors[:, 7].tolist(),
         "shells": list(EDGE_SHELLS),
-        "calibrated": shells,
-        "epsilon_ratio_extended_over_paper": ratio,
+        "models": list(geometries),
+        "calibrated": shells["robot"],
+        "calibrated_truth": shells["truth"],
+        "epsilon_ratio_over_paper": ratio,
+        "epsilon_ratio_extended_over_paper": ratio["robot"]["paper+scale"],
+        "robot_errors": {
+            "identifiability": {
+                "paper+scale": identifiability(lengths, reported, scale_fit.geometry, with_length_scale=True).to_dict(),
+                "paper": identifiability(lengths, reported, paper_geometry, with_length_scale=False).to_dict(),
+            },
+            "rotation_scale_fit": rot_fit.to_dict(),
+            "profile": {
+                "k_t": rig.errors.robot_translation_scale_error if rig.errors else 0.0,
+                "k_r": rig.errors.robot_rotation_scale_error if rig.errors else 0.0,
+            },
+        },
     }
 
 
@@ -296,22 +372,62 @@ def _models_lines(m: dict | None) -> list[str]:
     sel = m["selection"]
     L = [
         "Calibration models on this rig (calibrated, no tare; eps per shell out to the workspace edge, 1..15 mm and "
-        "1..15 deg): the paper's 7 per leg against paper+scale (a length scale per leg; calibration/models.py)",
+        "1..15 deg), each judged against the robot's report and against the truth: the paper's 7 per leg, "
+        "paper+scale (a length scale per leg; calibration/models.py), paper+scale+k_r (with the robot's rotation "
+        "scale error fitted; calibration/robot_errors.py)",
         textwrap.fill(
-            f"  held-out selection on the plan: {sel['reason']}. Recovered scales k = "
+            f"  held-out length residual on the plan: {sel['reason']}. Recovered scales k = "
             f"{np.round(m['length_scale'], 4).tolist()} (SE {np.round(m['length_scale_std_errors'], 4).tolist()}).",
             width=118,
             subsequent_indent="    ",
         ),
     ]
     paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
+    names = m.get("models", ["paper", "paper+scale"])
     for kind, unit in (("translation", "mm"), ("rotation", "deg")):
-        L.append(f"  {kind} ({unit}) " + " ".join(f"{r:>6g}" for r in m["shells"]))
-        for name in ("paper", "paper+scale"):
-            v = m["calibrated"][name][kind]["epsilon_mm"]
-            L.append(f"  {name:>11} eps " + " ".join(f"{x:6.3f}" for x in v))
-        L.append(f"  {'ratio':>11}     " + " ".join(f"{x:6.2f}" for x in m["epsilon_ratio_extended_over_paper"][kind]))
-        L.append(f"  {'paper, printed':>15} " + " ".join(f"{x:6.2f}" for x in paper[kind]))
+        L.append(f"  {kind} ({unit})" + " " * (17 - len(kind) - len(unit)) + " ".join(f"{r:>6g}" for r in m["shells"]))
+        for judge, key in (("robot", "calibrated"), ("truth", "calibrated_truth")):
+            if key not in m:
+                continue
+            for name in names:
+                v = m[key][name][kind]["epsilon_mm"]
+                L.append(f"  {judge:>5} {name:>15} " + " ".join(f"{x:6.3f}" for x in v))
+            for name in names[1:]:
+                r = m["epsilon_ratio_over_paper"][judge][name][kind]
+                L.append(f"  {judge:>5} {'ratio ' + name:>15} " + " ".join(f"{x:6.2f}" for x in r))
+        L.append(f"  {'paper, printed':>21} " + " ".join(f"{x:6.2f}" for x in paper[kind]))
+    for judge in ("truth", "robot"):
+        ss = m.get("shell_selection", {}).get(judge)
+        if ss:
+            L += textwrap.wrap(
+                f"Choice by eps per held-out shell ({ss['judge_description']}): {ss['reason']}",
+                width=118,
+                initial_indent="  ",
+                subsequent_indent="    ",
+            )
+    rob = m.get("robot_errors")
+    if rob:
+        ident = rob["identifiability"]
+        parts = []
+        for model, d in ident.items():
+            det = ", ".join(
+                f"{n} (SE {d['std_errors'][n]:.4f})" for n in d["determined"] if d["std_errors"][n] is not None
+            )
+            parts.append(
+                f"with {model} ({d['gauge_dimension']} gauge directions) determined: {det or 'none'}; gauge freedoms: "
+                + ", ".join(d["gauge_parameters"])
+            )
+        fit = rob["rotation_scale_fit"]
+        prof = rob["profile"]
+        L += textwrap.wrap(
+            "The robot's systematic errors from the calibration data alone (robot_errors.py): "
+            + "; ".join(parts)
+            + f". Fitted k_r {fit['k_r']:+.4f} (the profile's {prof['k_r']:+.4f}; cost {fit['cost_mm2']:.5f} "
+            f"against {fit['cost_at_zero_mm2']:.5f} mm^2 at 0).",
+            width=118,
+            initial_indent="  ",
+            subsequent_indent="    ",
+        )
     return L
 
 
