@@ -215,6 +215,8 @@ class FakeLink:
         if verb == "gesture":
             r.gesture()
             return {"ok": True, "duration_s": 0.0}
+        if verb == "state":  # the part of the emulator's state the tests read: the true helmet pose
+            return {"ok": True, "truth": {"pose": r.pose().tolist()}}
         raise ValueError(verb)
 
     # ---- samples
@@ -285,3 +287,7 @@ class LinkEmulatorPositioner:
     async def homing_gesture(self) -> bool:
         await self._cmd("gesture", {"kind": "homing"})
         return True
+
+    async def true_pose_ring_frame(self) -> np.ndarray:
+        """The twin's true pose (as EmulatedPositioner: the emulator's state)."""
+        return np.asarray((await self._cmd("state"))["truth"]["pose"], dtype=float)

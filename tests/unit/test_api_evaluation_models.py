@@ -68,7 +68,23 @@ def test_models_side_by_side_in_the_report_table_and_plot(client):  # noqa: F811
         assert [p["displacement"] for p in printed] == SHELLS
         assert [p["epsilon_mm"] for p in printed] == [float(table[s - 1, 5]) for s in SHELLS]
         assert [p["dt_mm"] for p in printed] == [float(table[s - 1, 3]) for s in SHELLS]
+    # both judges: the twin's truth beside the robot's report, for the report and every model
+    assert rep["judges"] == ["robot", "truth"]
+    for kind in ("translation", "rotation"):
+        assert len(rep["recordings"][kind]["true_pose_ring"]) == len(rep["recordings"][kind]["truth_ring"])
+        t = rep["calibrated"][kind]["against_truth"]
+        assert [r["displacement"] for r in t["rows"]] == SHELLS
+        assert rep["summary"][kind]["epsilon_calibrated_against_truth_mm"] == t["overall"]["epsilon_mm"]
+        # the robot's per-target error makes the two judges differ
+        assert [r["epsilon_mm"] for r in t["rows"]] != [r["epsilon_mm"] for r in rep["calibrated"][kind]["rows"]]
+        for e in m["models"]:
+            assert len(e[kind]["against_truth"]["rows"]) == len(SHELLS)
+    for judge in ("robot", "truth"):
+        ss = m["shell_selection"][judge]
+        assert ss["baseline"] == labels[0] and ss["chosen"] in labels
+        assert set(ss["models"]) == set(labels)
     text = c.get(f"/api/v1/evaluations/{eid}/table").text
+    assert "against the truth" in text and "Shell by shell against the paper model" in text
     assert "Models side by side" in text
     for label in labels:
         assert label in text

@@ -178,7 +178,9 @@ class EvaluationJobs:
             nominal = await measurer.measure(epoch, reg, np.zeros(6), acq, "the nominal pose")
             step = 1
             for kind, ts in sets.items():
-                meas = await measurer.measure_all(job, epoch, reg, ts.poses, acq, f"{kind} pose", step, total)
+                meas = await measurer.measure_all(
+                    job, epoch, reg, ts.poses, acq, f"{kind} pose", step, total, with_truth=True
+                )
                 step += len(ts.poses)
                 recordings[kind] = {
                     "displacement": ts.displacement,
@@ -186,6 +188,8 @@ class EvaluationJobs:
                     "raw_lengths_mm": np.array([m.raw_lengths_mm for m in meas]),
                     "truth_ring": np.array([m.pose_ring for m in meas]),
                 }
+                if meas and all(m.pose_true_ring is not None for m in meas):
+                    recordings[kind]["true_pose_ring"] = np.array([m.pose_true_ring for m in meas])
         finally:
             await measurer.back_to_nominal(acq)
         return reg, nominal.raw_lengths_mm, recordings

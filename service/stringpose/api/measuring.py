@@ -63,12 +63,14 @@ class Measurer:
         self.registrations.save(reg)
         return reg
 
-    async def measure(self, epoch: int, reg: Registration, pose: np.ndarray, acq: Acquisition, what: str):
-        """One waypoint measured as ``acq`` says (``measure_waypoint``)."""
+    async def measure(
+        self, epoch: int, reg: Registration, pose: np.ndarray, acq: Acquisition, what: str, with_truth: bool = False
+    ):
+        """One waypoint measured as ``acq`` says (``measure_waypoint``; with_truth: the twin's true pose too)."""
         return await measure_waypoint(
             self.link, self.positioner, reg, pose,
             samples=acq.samples, settle_s=acq.settle_s, speed_mm_s=acq.speed_mm_s,
-            sample_timeout_s=acq.sample_timeout_s, epoch=epoch, what=what,
+            sample_timeout_s=acq.sample_timeout_s, epoch=epoch, what=what, with_truth=with_truth,
         )  # fmt: skip
 
     async def measure_all(
@@ -81,13 +83,14 @@ class Measurer:
         label: str,
         step0: int = 0,
         total: int | None = None,
+        with_truth: bool = False,
     ) -> list[Measurement]:
         """Every pose in turn, the job's progress advanced after each (steps ``step0 + 1 ..`` of ``total``)."""
         out = []
         total = total or len(poses)
         for k, pose in enumerate(poses):
             what = f"{label} {k + 1} of {len(poses)} ({np.round(pose, 4).tolist()})"
-            out.append(await self.measure(epoch, reg, pose, acq, what))
+            out.append(await self.measure(epoch, reg, pose, acq, what, with_truth))
             job.progress(step0 + k + 1, total, f"{label} {k + 1} of {len(poses)}")
         return out
 

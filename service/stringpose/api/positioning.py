@@ -105,6 +105,9 @@ class Measurement:
     pose_ring: np.ndarray  # (6,)
     seq_first: int
     seq_last: int
+    # the true helmet pose in the ring frame when the positioner knows it (the emulator's twin: a real robot does
+    # not), read after the lengths when ``measure_waypoint(with_truth=True)``; None otherwise
+    pose_true_ring: np.ndarray | None = None
 
 
 async def guarded(link: CoreLink, epoch: int, coro, what: str):
@@ -152,8 +155,10 @@ async def measure_waypoint(
     sample_timeout_s: float,
     epoch: int,
     what: str,
+    with_truth: bool = False,
 ) -> Measurement:
-    """Visit a waypoint, wait, average ``samples`` valid fresh samples' raw lengths, read the robot."""
+    """Visit a waypoint, wait, average ``samples`` valid fresh samples' raw lengths, read the robot; with_truth: also
+    the true pose where the positioner has one (``true_pose_ring_frame``: the emulator's twin)."""
     await guarded(link, epoch, move_and_settle(positioner, pose_ring, speed_mm_s), f"the move to {what}")
     if settle_s > 0:
         await asyncio.sleep(settle_s)
@@ -177,6 +182,9 @@ async def measure_waypoint(
         raise JobFailed(f"at {what}: {exc}; {hint}") from None
     L = np.array([s.lengths_mm for s in got], dtype=float)
     pose_robot = await guarded(link, epoch, positioner.robot_pose(), f"reading the robot at {what}")
+    pose_true = None
+    if with_truth and hasattr(positioner, "true_pose_ring_frame"):
+        pose_true = await guarded(link, epoch, positioner.true_pose_ring_frame(), f"reading the twin's truth at {what}")
     return Measurement(
         raw_lengths_mm=L.mean(axis=0),
         raw_std_mm=L.std(axis=0),
@@ -185,4 +193,5 @@ async def measure_waypoint(
         pose_ring=registration.ring_pose(pose_robot),
         seq_first=got[0].seq,
         seq_last=got[-1].seq,
+        pose_true_ring=None if pose_true is None else np.asarray(pose_true, dtype=float),
     )

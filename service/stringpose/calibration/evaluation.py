@@ -32,6 +32,15 @@ geometries too: every model the evaluated calibration's job fitted next to the o
 offline. Each gets dt, dtheta and eps per shell, beside the paper's printed calibrated columns (Tables 3 and 4);
 ``table_text`` prints them as one table per motion and ``plot_png`` adds a row of eps per shell for each model with
 the paper's numbers dashed.
+
+**Two judges** (calibration/judges.py): the robot's report (``truth_ring``: what a real rig can measure) always;
+on the twin also the true pose (``true_pose_ring`` in the recordings: the emulated positioner reads it from the
+emulator's truth with each measurement). Then every section has ``against_truth`` (rows and overall, the same
+measures) beside its robot-judged rows, the summary the calibrated eps against the truth, and ``table_text`` /
+``plot_png`` show both (the truth dotted). The models side by side are also compared **shell by shell** with the
+paper model (the entry whose model is ``paper``): ``models.shell_selection[judge]`` says which one the paper's eps
+per shell supports and why the others are not chosen (judges.select_by_shells). The evaluation's test poses serve
+as the held-out shells here: the calibration never saw them, and the choice is reported, not applied.
 """
 
 from __future__ import annotations
@@ -168,6 +177,10 @@ def _section(
             "poses": run.poses.tolist(),
             "converged": run.converged.tolist(),
         }
+        if "true_pose_ring" in rec:  # the twin's second judge
+            out[kind]["against_truth"] = accuracy_table(
+                run.poses, rec["true_pose_ring"], rec["displacement"], run.converged
+            ).to_dict()
         out["nominal_reading_pose"] = run.nominal.pose.tolist()
     return out
 
@@ -229,7 +242,12 @@ def evaluation_report(
             },
             "regions": regions["counts"][kind],
         }
+        if "against_truth" in cal[kind]:
+            summary[kind]["epsilon_calibrated_against_truth_mm"] = cal[kind]["against_truth"]["overall"]["epsilon_mm"]
+            summary[kind]["epsilon_uncalibrated_against_truth_mm"] = unc[kind]["against_truth"]["overall"]["epsilon_mm"]
+    judges = ["robot"] + (["truth"] if all("true_pose_ring" in rec for rec in recordings.values()) else [])
     return {
+        "judges": judges,
         "summary": summary,
         "calibrated": cal,
         "uncalibrated": unc,
@@ -277,6 +295,8 @@ def model_comparison(
             {"displacement": d, **paper[kind][int(d)]} if float(d).is_integer() and int(d) in paper[kind] else None
             for d in shells
         ]
+    keys = ("displacement", "dt_mm", "dtheta_deg", "epsilon_mm", "n_excluded")
+    solved: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     for e in entries:
         item = {k: e[k] for k in ("label", "model", "calibration_id", "source")}
         try:
@@ -285,17 +305,47 @@ def model_comparison(
             item["error"] = str(exc)
             out["models"].append(item)
             continue
+        solved[e["label"]] = {
+            kind: (np.asarray(sec[kind]["poses"], dtype=float), np.asarray(sec[kind]["converged"], dtype=bool))
+            for kind in recordings
+        }
         for kind in recordings:
             item[kind] = {
-                "rows": [
-                    {k: r[k] for k in ("displacement", "dt_mm", "dtheta_deg", "epsilon_mm", "n_excluded")}
-                    for r in sec[kind]["rows"]
-                ],
+                "rows": [{k: r[k] for k in keys} for r in sec[kind]["rows"]],
                 "overall_epsilon_mm": sec[kind]["overall"]["epsilon_mm"],
                 "fk_not_converged": sec[kind]["fk_not_converged"],
             }
+            if "against_truth" in sec[kind]:
+                t = sec[kind]["against_truth"]
+                item[kind]["against_truth"] = {
+                    "rows": [{k: r[k] for k in keys} for r in t["rows"]],
+                    "overall_epsilon_mm": t["overall"]["epsilon_mm"],
+                }
         out["models"].append(item)
+    out["shell_selection"] = _shell_selection(recordings, entries, solved)
     return out
+
+
+def _shell_selection(
+    recordings: dict[str, dict[str, np.ndarray]],
+    entries: list[dict[str, Any]],
+    solved: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]],
+) -> dict[str, Any]:
+    """The models compared with the paper model shell by shell, per judge (judges.select_by_shells); {} unless a
+    paper-model entry and another one were solved."""
+    from .judges import select_by_shells
+
+    paper = [e["label"] for e in entries if e["model"] == "paper" and e["label"] in solved]
+    if not paper or len(solved) < 2:
+        return {}
+    refs = {"robot": {k: rec["truth_ring"] for k, rec in recordings.items()}}
+    if all("true_pose_ring" in rec for rec in recordings.values()):
+        refs["truth"] = {k: rec["true_pose_ring"] for k, rec in recordings.items()}
+    disp = {k: rec["displacement"] for k, rec in recordings.items()}
+    return {
+        judge: select_by_shells(solved, ref, disp, baseline=paper[0], judge=judge).to_dict()
+        for judge, ref in refs.items()
+    }
 
 
 def _comparison_lines(m: dict[str, Any] | None) -> list[str]:
@@ -316,6 +366,13 @@ def _comparison_lines(m: dict[str, Any] | None) -> list[str]:
         for e in ok:
             cells = "".join(f"{_fmt(r['epsilon_mm']):>7}" for r in e[kind]["rows"])
             lines.append(f"  {e['label']:<{width}}{cells}{_fmt(e[kind]['overall_epsilon_mm']):>9}")
+        truth = [e for e in ok if "against_truth" in e[kind]]
+        if truth:
+            lines.append(f"  {kind} ({UNITS[kind]}): eps (mm) per shell against the truth (the twin's)")
+            for e in truth:
+                t = e[kind]["against_truth"]
+                cells = "".join(f"{_fmt(r['epsilon_mm']):>7}" for r in t["rows"])
+                lines.append(f"  {e['label']:<{width}}{cells}{_fmt(t['overall_epsilon_mm']):>9}")
         printed = m["paper_printed"][kind]
         cells = "".join(f"{_fmt(p['epsilon_mm']) if p else '     -':>7}" for p in printed)
         lines.append(f"  {'[paper]':<{width}}{cells}")
@@ -324,6 +381,13 @@ def _comparison_lines(m: dict[str, Any] | None) -> list[str]:
             for e in ok:
                 lines.append(f"  {e['label']:<{width}}" + "".join(f"{_fmt(r[key]):>7}" for r in e[kind]["rows"]))
             lines.append(f"  {'[paper]':<{width}}" + "".join(f"{_fmt(p[key]) if p else '     -':>7}" for p in printed))
+    for ss in (m.get("shell_selection") or {}).values():
+        lines += textwrap.wrap(
+            f"Shell by shell against the paper model ({ss['judge_description']}): {ss['reason']}",
+            width=118,
+            initial_indent="  ",
+            subsequent_indent="    ",
+        )
     lines.append("")
     return lines
 
@@ -438,12 +502,22 @@ def _plot_comparison(row: Any, kinds: list[str], compared: list[dict[str, Any]],
         ax = row[c]
         for k, e in enumerate(compared):
             rows = e[kind]["rows"]
-            ax.plot(
+            (line,) = ax.plot(
                 [r["displacement"] for r in rows],
                 [r["epsilon_mm"] for r in rows],
                 marker=markers[k % len(markers)],
-                label=e["label"],
+                label=f"{e['label']} (robot)" if "against_truth" in e[kind] else e["label"],
             )
+            if "against_truth" in e[kind]:
+                t = e[kind]["against_truth"]["rows"]
+                ax.plot(
+                    [r["displacement"] for r in t],
+                    [r["epsilon_mm"] for r in t],
+                    marker=markers[k % len(markers)],
+                    ls=":",
+                    color=line.get_color(),
+                    label=f"{e['label']} (truth)",
+                )
         pts = [p for p in printed.get(kind, []) if p]
         if pts:
             ax.plot(

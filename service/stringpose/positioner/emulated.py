@@ -150,6 +150,12 @@ class EmulatedPositioner:
             raise RuntimeError("read_pose_ring_frame needs the registration T_R_B: call register_at_nominal() first")
         return _ring_from_robot(await self.read_pose_robot_frame(), self.T_R_B)
 
+    async def true_pose_ring_frame(self) -> np.ndarray:
+        """(6,) the twin's true helmet pose in the ring frame now (the emulator's truth; a real robot has none):
+        what an evaluation's second judge compares against."""
+        r = await self._call("state")
+        return np.asarray(r["truth"]["pose"], dtype=float)
+
     async def register_at_nominal(self) -> np.ndarray:
         await self.move_to(np.zeros(6))
         if not await self.wait_settled():
