@@ -25,6 +25,10 @@ docs/accuracy.md) or ``ideal`` (quantization and 0.1 mm / 0.02 deg robot noise o
    differences hide, and the shell-by-shell differences from the paper (ours - paper) with their RMS over
    the 20 shells beside the targets (0.05 mm for dt, 0.02 deg for dtheta). ``--json`` prints one JSON
    object instead.
+4. Calibration models (``_models_section``): paper, paper+scale and paper+scale+k_r (the robot's rotation scale
+   fitted, robot_errors.py) on the same measurements, each judged against the robot's report and against the
+   truth (judges.py); the choice by eps per held-out shell for each judge; what the plan determines of the
+   robot's systematic errors and which of them are gauge freedoms (docs/accuracy.md, "Two judges").
 """
 
 from __future__ import annotations

@@ -549,21 +549,40 @@ function setupStore() {
 
 // ------------------------------------------------------------------ evaluation
 function accuracyPlot(id, kind, report) {
+  // eps per shell: the designed and the calibrated geometry, then every model side by side (report.models), each
+  // against the robot's report (solid) and, on the twin, against the truth (dashed)
   const el = $(`#${id}`);
   el.innerHTML = '';
   const cal = report.calibrated[kind], unc = report.uncalibrated[kind];
   if (!cal || !unc) return;
   const xs = cal.rows.map((r) => r.displacement);
   const unit = kind === 'translation' ? 'mm' : 'deg';
+  const colours = ['#1565c0', '#6a1b9a', '#ef6c00', '#00838f', '#5d4037', '#ad1457'];
+  const series = [{ label: `displacement (${unit})` },
+    { label: 'designed geometry', stroke: '#c62828', width: 2, points: { show: true } },
+    { label: 'calibrated', stroke: '#2e7d32', width: 2, points: { show: true } }];
+  const data = [xs, unc.rows.map((r) => r.epsilon_mm), cal.rows.map((r) => r.epsilon_mm)];
+  if (cal.against_truth) {
+    series.push({ label: 'calibrated, against the truth', stroke: '#2e7d32', width: 2, dash: [6, 4], points: { show: true } });
+    data.push(cal.against_truth.rows.map((r) => r.epsilon_mm));
+  }
+  const models = ((report.models || {}).models || []).filter((m) => !m.error && m[kind]);
+  models.forEach((m, k) => {
+    const stroke = colours[k % colours.length];
+    series.push({ label: `${m.label} (robot)`, stroke, width: 1, points: { show: true } });
+    data.push(m[kind].rows.map((r) => r.epsilon_mm));
+    if (m[kind].against_truth) {
+      series.push({ label: `${m.label} (truth)`, stroke, width: 1, dash: [6, 4], points: { show: true } });
+      data.push(m[kind].against_truth.rows.map((r) => r.epsilon_mm));
+    }
+  });
   new uPlot({
     title: `${kind}: ε against displacement`, width: Math.max(300, el.clientWidth), height: 200,
     scales: { x: { time: false } },
-    series: [{ label: `displacement (${unit})` },
-      { label: 'designed geometry', stroke: '#c62828', width: 2, points: { show: true } },
-      { label: 'calibrated', stroke: '#2e7d32', width: 2, points: { show: true } }],
+    series,
     axes: [{ label: `displacement (${unit})` }, { label: 'ε (mm)', size: 55 }],
     legend: { live: false },
-  }, [xs, unc.rows.map((r) => r.epsilon_mm), cal.rows.map((r) => r.epsilon_mm)], el);
+  }, data, el);
 }
 
 function setupEvaluation() {
@@ -585,7 +604,8 @@ function setupEvaluation() {
     ]);
     const s = report.summary;
     $('#eval-summary').innerHTML = `<p>evaluation <b id="eval-id">${esc(eid)}</b>: ` + Object.entries(s).map(([k, v]) =>
-      `${esc(k)} ε ${fmt(v.epsilon_uncalibrated_mm)} → ${fmt(v.epsilon_calibrated_mm)} mm (reduced ${fmt(100 * v.epsilon_reduction, 0)} %)`).join('; ') + '</p>';
+      `${esc(k)} ε ${fmt(v.epsilon_uncalibrated_mm)} → ${fmt(v.epsilon_calibrated_mm)} mm (reduced ${fmt(100 * v.epsilon_reduction, 0)} %)` +
+      (v.epsilon_calibrated_against_truth_mm !== undefined ? `, against the truth ${fmt(v.epsilon_calibrated_against_truth_mm)} mm` : '')).join('; ') + '</p>';
     accuracyPlot('eval-plot-t', 'translation', report);
     accuracyPlot('eval-plot-r', 'rotation', report);
     $('#eval-table').textContent = table;
