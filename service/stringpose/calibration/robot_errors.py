@@ -58,15 +58,19 @@ def true_poses_from_reports(reports: np.ndarray, robot: np.ndarray) -> np.ndarra
     return pose_from_transform(C @ T @ Ci)
 
 
-def _residuals(rig: np.ndarray, robot: np.ndarray, lengths: np.ndarray, reports: np.ndarray) -> np.ndarray:
-    """rig (6, 8) [B, H, dL, k] -> (6 n,) residuals k L + dL - ||X H - B||."""
+def _rig_residuals(rig: np.ndarray, lengths: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """rig (6, 8) [B, H, dL, k], (n, 6) true poses -> (6 n,) residuals k L + dL - ||X H - B||."""
     from ..kinematics.rotations import matrix_from_euler_zyx
 
-    X = true_poses_from_reports(reports, robot)
     R = matrix_from_euler_zyx(X[:, 3:6])
     P = np.einsum("jab,ib->ija", R, rig[:, 3:6]) + X[None, :, 0:3] - rig[:, None, 0:3]
     f = rig[:, 7:8] * lengths.T + rig[:, 6:7] - np.linalg.norm(P, axis=-1)
     return f.ravel()
+
+
+def _residuals(rig: np.ndarray, robot: np.ndarray, lengths: np.ndarray, reports: np.ndarray) -> np.ndarray:
+    """rig (6, 8), the 11 robot parameters -> (6 n,) residuals with the poses the reports stand for."""
+    return _rig_residuals(rig, lengths, true_poses_from_reports(reports, robot))
 
 
 @dataclass(frozen=True)
@@ -120,20 +124,21 @@ def identifiability(
     rig_cols = 8 if with_length_scale else 7
     n_rig = N_LEGS * rig_cols
     cols = []
+    X0 = true_poses_from_reports(Y, robot)  # the rig's columns all see these poses
     for i in range(N_LEGS):
         for c in range(rig_cols):
             h = 1e-6 if c == 7 else 1e-3
             a, b = rig.copy(), rig.copy()
             a[i, c] += h
             b[i, c] -= h
-            cols.append((_residuals(a, robot, L, Y) - _residuals(b, robot, L, Y)) / (2 * h))
+            cols.append((_rig_residuals(a, L, X0) - _rig_residuals(b, L, X0)) / (2 * h))
     for c, h in enumerate(_ROBOT_STEPS):
         a, b = robot.copy(), robot.copy()
         a[c] += h
         b[c] -= h
         cols.append((_residuals(rig, a, L, Y) - _residuals(rig, b, L, Y)) / (2 * h))
     J = np.stack(cols, axis=1)
-    f = _residuals(rig, robot, L, Y)
+    f = _rig_residuals(rig, L, X0)
     scale = np.linalg.norm(J, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
