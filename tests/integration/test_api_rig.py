@@ -252,7 +252,14 @@ def test_activate_and_evaluate_shows_eps_reduced(rig):
         eid = j["result"]["evaluation_id"]
         table = c.get(f"/api/v1/evaluations/{eid}/table").text
         png = c.get(f"/api/v1/evaluations/{eid}/plot.png")
+        report = c.get(f"/api/v1/evaluations/{eid}").json()
     print("\n" + table)
+    # the emulated positioner reads the twin's truth with every measurement: the second judge
+    assert report["judges"] == ["robot", "truth"]
+    for kind in ("translation", "rotation"):
+        truth = np.asarray(report["recordings"][kind]["true_pose_ring"])
+        assert truth.shape == np.asarray(report["recordings"][kind]["truth_ring"]).shape
+        assert report["calibrated"][kind]["against_truth"]["overall"]["n"] > 0
     (rig.tmp / "evaluation_summary.json").write_text(json.dumps(s))
     for kind in ("translation", "rotation"):
         assert s[kind]["epsilon_reduction"] >= 0.60, s
