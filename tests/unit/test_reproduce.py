@@ -152,7 +152,7 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
     """Every model judged against the robot and against the truth, on the same measurements; the choice by eps per
     held-out shell for each judge; what the plan determines of the robot's errors."""
     m = budget["models"]
-    assert m["models"] == ["paper", "paper+scale", "paper+scale+k_r"]
+    assert m["models"] == ["paper", "paper+scale", "paper+scale+k_r", "paper+guide", "paper+scale+guide"]
     for key in ("calibrated", "calibrated_truth"):
         for name in m["models"]:
             for kind in ("translation", "rotation"):
@@ -171,5 +171,11 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
     ident = m["robot_errors"]["identifiability"]
     assert ident["paper+scale"]["determined"] == ["k_r"]
     assert ident["paper"]["determined"] == ["k_t", "k_r"]
+    # the exit guide (3.4 mm in the profile) is found by both guide models, and against the robot the one with a
+    # scale too halves the paper model's eps in every shell 1..10 of both tables
+    r = np.array(m["guide"]["paper+scale+guide"]["guide_radius_mm"])
+    assert np.all((r > 2.5) & (r < 4.5))
+    for kind in ("translation", "rotation"):
+        assert max(m["epsilon_ratio_over_paper"]["robot"]["paper+scale+guide"][kind][:10]) < 0.5
     text = reproduce.format_report(budget)
     assert "Choice by eps per held-out shell" in text and "gauge freedoms" in text

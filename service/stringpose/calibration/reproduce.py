@@ -278,6 +278,7 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     measurements (one draw of the rig's noise per test set); the choice by eps per shell on held-out shell poses
     (plans.held_out_test_set, other directions, measured apart); and what the plan determines of the robot's
     systematic errors (robot_errors.py). The paper's own columns above stay the paper model's."""
+    from .guide_model import GUIDE_MODELS, fit_guide_model
     from .judges import JUDGE_DESCRIPTIONS, JUDGES, select_by_shells
     from .metrics import accuracy_table
     from .models import fit_model, select_model
@@ -287,10 +288,12 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     sel = select_model(lengths, reported, nominal, seed=seed)
     scale_fit = fit_model("paper+scale", lengths, reported, nominal)
     rot_fit = fit_rotation_scale(lengths, reported, nominal, model="paper+scale")
+    guide_fits = {m: fit_guide_model(m, lengths, reported, nominal) for m in GUIDE_MODELS}
     geometries = {
         "paper": paper_geometry,
         "paper+scale": scale_fit.geometry,
         ROTATION_SCALE_MODEL: rot_fit.fit.geometry.with_name(f"calibration-{ROTATION_SCALE_MODEL}"),
+        **{m: f.geometry for m, f in guide_fits.items()},
     }
     tests = (translation_test_set(EDGE_SHELLS), rotation_test_set(EDGE_SHELLS))
     runs, refs = _judged_runs(rig, tests, geometries)
@@ -350,6 +353,15 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
         "judges": dict(JUDGE_DESCRIPTIONS),
         "length_scale": scale_fit.length_scale.tolist(),
         "length_scale_std_errors": scale_fit.std_errors[:, 7].tolist(),
+        "guide": {
+            m: {
+                "guide_radius_mm": f.guide_radius_mm.tolist(),
+                "guide_radius_std_errors_mm": f.std_errors[:, -1].tolist(),
+                "condition_number": f.condition_number.tolist(),
+                "residual_rms_mm": f.residual_rms_mm.tolist(),
+            }
+            for m, f in guide_fits.items()
+        },
         "shells": list(EDGE_SHELLS),
         "models": list(geometries),
         "calibrated": shells["robot"],
@@ -378,7 +390,8 @@ def _models_lines(m: dict | None) -> list[str]:
         "Calibration models on this rig (calibrated, no tare; eps per shell out to the workspace edge, 1..15 mm and "
         "1..15 deg), each judged against the robot's report and against the truth: the paper's 7 per leg, "
         "paper+scale (a length scale per leg; calibration/models.py), paper+scale+k_r (with the robot's rotation "
-        "scale error fitted; calibration/robot_errors.py)",
+        "scale error fitted; calibration/robot_errors.py), paper+guide and paper+scale+guide (an exit-guide radius "
+        "per leg; calibration/guide_model.py)",
         textwrap.fill(
             f"  held-out length residual on the plan: {sel['reason']}. Recovered scales k = "
             f"{np.round(m['length_scale'], 4).tolist()} (SE {np.round(m['length_scale_std_errors'], 4).tolist()}).",
@@ -386,20 +399,26 @@ def _models_lines(m: dict | None) -> list[str]:
             subsequent_indent="    ",
         ),
     ]
+    for gm, g in m.get("guide", {}).items():
+        L.append(
+            f"  {gm}: guide radius r = {np.round(g['guide_radius_mm'], 3).tolist()} mm (SE "
+            f"{np.round(g['guide_radius_std_errors_mm'], 3).tolist()})"
+        )
     paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
     names = m.get("models", ["paper", "paper+scale"])
+    w = max(len(n) for n in names) + 6
     for kind, unit in (("translation", "mm"), ("rotation", "deg")):
-        L.append(f"  {kind} ({unit})" + " " * (17 - len(kind) - len(unit)) + " ".join(f"{r:>6g}" for r in m["shells"]))
+        L.append(f"  {kind + ' (' + unit + ')':<{w + 6}}" + " ".join(f"{r:>6g}" for r in m["shells"]))
         for judge, key in (("robot", "calibrated"), ("truth", "calibrated_truth")):
             if key not in m:
                 continue
             for name in names:
                 v = m[key][name][kind]["epsilon_mm"]
-                L.append(f"  {judge:>5} {name:>15} " + " ".join(f"{x:6.3f}" for x in v))
+                L.append(f"  {judge:<5} {name:<{w}}" + " ".join(f"{x:6.3f}" for x in v))
             for name in names[1:]:
                 r = m["epsilon_ratio_over_paper"][judge][name][kind]
-                L.append(f"  {judge:>5} {'ratio ' + name:>15} " + " ".join(f"{x:6.2f}" for x in r))
-        L.append(f"  {'paper, printed':>21} " + " ".join(f"{x:6.2f}" for x in paper[kind]))
+                L.append(f"  {judge:<5} {'ratio ' + name:<{w}}" + " ".join(f"{x:6.2f}" for x in r))
+        L.append(f"  {'paper, printed':<{w + 6}}" + " ".join(f"{x:6.2f}" for x in paper[kind]))
     for judge in ("truth", "robot"):
         ss = m.get("shell_selection", {}).get(judge)
         if ss:

@@ -73,6 +73,13 @@ def _residuals(rig: np.ndarray, robot: np.ndarray, lengths: np.ndarray, reports:
     return _rig_residuals(rig, lengths, true_poses_from_reports(reports, robot))
 
 
+def _singular(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Singular values and right singular vectors of a tall A through its R factor (the same values; U, which is
+    not needed, never formed)."""
+    _, sv, vt = np.linalg.svd(np.linalg.qr(A, mode="r"))
+    return sv, vt
+
+
 @dataclass(frozen=True)
 class Identifiability:
     """What the calibration data determine of the robot's systematic errors (module docstring)."""
@@ -142,7 +149,7 @@ def identifiability(
     scale = np.linalg.norm(J, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
-    _, sv, vt = np.linalg.svd(Js, full_matrices=False)
+    sv, vt = _singular(Js)
     N = vt[sv < rel_tol * sv[0]]  # (g, p) exact null directions, scaled coordinates
     if with_length_scale:
         # the common scale (B, H, dL, k all x sigma, 1 + k_t / sigma): J v = f, the residual itself: not a null
@@ -161,7 +168,7 @@ def identifiability(
     else:
         scale_mismatch = math.nan
     P = np.eye(J.shape[1]) - N.T @ N
-    _, svc, vtc = np.linalg.svd(Js @ P, full_matrices=False)
+    svc, vtc = _singular(Js @ P)
     keep = svc > rel_tol * svc[0]
     dof = max(J.shape[0] - int(keep.sum()), 1)
     sigma2 = float(f @ f) / dof

@@ -303,7 +303,15 @@ class CalibrationStore:
         created_ns: int | None = None,
         dataset: dict[str, Any] | None = None,
     ) -> CalibrationRecord:
-        """Store a new calibration (never replaces one). Returns the record written."""
+        """Store a new calibration (never replaces one). Returns the record written.
+
+        A geometry with an exit guide is refused (ValueError): the core does not apply one yet, and a stored
+        record keeps only what the core takes."""
+        if getattr(geometry, "has_guide", False):
+            raise ValueError(
+                f"geometry {geometry.name!r} has an exit guide (guide_radius_mm): the core does not apply one yet, "
+                "so it cannot be stored; use a model without a guide"
+            )
         with self._lock:
             created_ns = time.time_ns() if created_ns is None else created_ns
             if cal_id is None:

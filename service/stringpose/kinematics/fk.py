@@ -101,15 +101,24 @@ rotation_zyx = njit(nogil=True, inline="always")(matrix_from_euler_zyx_scalar)
 
 @njit(cache=True, fastmath=False, nogil=True)
 def _residual(B, H, Lm, x, r):
-    """Fill r = Lm - L_hat(x); return ||r||. Also usable as the IK of one pose."""
+    """Fill r = Lm - L_hat(x); return ||r||. Also usable as the IK of one pose.
+
+    B (6, 3), or (6, 7) with an exit guide per leg: [Bx, By, Bz, r_i, a_i] (Geometry.fk_base): where r_i > 0 the
+    length is ||P_i|| + r_i acos(P_i . a_i / ||P_i||); a (6, 3) B never enters that branch (the old arithmetic)."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
+    guided = B.shape[1] > 3
     acc = 0.0
     for i in range(6):
         hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
         px = r00 * hx + r01 * hy + r02 * hz + x[0] - B[i, 0]
         py = r10 * hx + r11 * hy + r12 * hz + x[1] - B[i, 1]
         pz = r20 * hx + r21 * hy + r22 * hz + x[2] - B[i, 2]
-        d = Lm[i] - math.sqrt(px * px + py * py + pz * pz)
+        if guided and B[i, 3] > 0.0:
+            n = math.sqrt(px * px + py * py + pz * pz)
+            c = min(1.0, max(-1.0, (px * B[i, 4] + py * B[i, 5] + pz * B[i, 6]) / n))
+            d = Lm[i] - (n + B[i, 3] * math.acos(c))
+        else:
+            d = Lm[i] - math.sqrt(px * px + py * py + pz * pz)
         r[i] = d
         acc += d * d
     return math.sqrt(acc)
@@ -125,6 +134,7 @@ def jacobian_into(B, H, x, J):
     e0x, e0y, e0z = 0.0, 0.0, 1.0
     e1x, e1y, e1z = -sz, cz, 0.0
     e2x, e2y, e2z = cz * cy, sz * cy, -sy
+    guided = B.shape[1] > 3
     for i in range(6):
         hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
         qx = r00 * hx + r01 * hy + r02 * hz
@@ -135,6 +145,16 @@ def jacobian_into(B, H, x, J):
         pz = qz + x[2] - B[i, 2]
         n = math.sqrt(px * px + py * py + pz * pz)
         ux, uy, uz = px / n, py / n, pz / n
+        if guided and B[i, 3] > 0.0:
+            # d(r phi)/dP = -r g / (n ||g||), g = a - (a . u) u: the row's direction u becomes u + that (phi = 0,
+            # where the cone has no derivative, adds nothing)
+            ax, ay, az = B[i, 4], B[i, 5], B[i, 6]
+            c = ux * ax + uy * ay + uz * az
+            gx, gy, gz = ax - c * ux, ay - c * uy, az - c * uz
+            gn = math.sqrt(gx * gx + gy * gy + gz * gz)
+            if gn > 1e-12:
+                f = B[i, 3] / (n * gn)
+                ux, uy, uz = ux - f * gx, uy - f * gy, uz - f * gz
         # w = (R H) x u
         wx = qy * uz - qz * uy
         wy = qz * ux - qx * uz
@@ -269,9 +289,7 @@ def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near
             r[i] = r_try[i]
         res = res_try
         tt = math.sqrt(x_out[0] * x_out[0] + x_out[1] * x_out[1] + x_out[2] * x_out[2])
-        if tt > max_exc_mm or abs(x_out[3]) > max_exc_rad or abs(x_out[4]) > max_exc_rad or abs(
-            x_out[5]
-        ) > max_exc_rad:
+        if tt > max_exc_mm or abs(x_out[3]) > max_exc_rad or abs(x_out[4]) > max_exc_rad or abs(x_out[5]) > max_exc_rad:
             return DIVERGED, it, res
         if res < near_mm and res >= tol:
             for j in range(n_known):
@@ -349,7 +367,7 @@ class ForwardKinematics:
     def __init__(self, geometry: Geometry, options: FkOptions | None = None) -> None:
         self.geometry = geometry
         self.options = options or FkOptions()
-        self._B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+        self._B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)
         self._H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
         self._opts = self.options.as_array()
         self._x = np.empty(6)
@@ -414,7 +432,7 @@ def poses_from_lengths(
     residuals = np.empty(n)
     status = np.empty(n, dtype=np.int64)
     opts = (options or FkOptions()).as_array()
-    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     fk_solve_batch(B, H, lm, s, chain, opts, poses, iterations, residuals, status)
     return BatchFkResult(poses=poses, iterations=iterations, residual_mm=residuals, status=status)

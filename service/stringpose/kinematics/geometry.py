@@ -6,6 +6,12 @@ the geometric leg length is ``raw reading + dL_i`` (paper eq. for f_i: L_i + dL_
 A calibration of the model ``paper+scale`` (calibration/models.py) adds a length scale ``k_i`` per leg: the
 geometric length is then ``k_i * raw reading + dL_i``; without one every k_i is exactly 1 and nothing changes
 (not in the lengths, the dict, nor the digest).
+An **exit guide** (``guide_radius_mm``, r_i >= 0 per leg; calibration/guide_model.py) is the string's wrap round a
+guide of radius r_i at its exit: the reading then covers ||P_i|| + r_i phi_i, phi_i the angle between the string
+P_i = R H_i + t - B_i and the guide's axis a_i, the string's direction at the nominal pose ((H_i - B_i) /
+||H_i - B_i||, ``guide_axis``). FK takes it through ``fk_base`` (B_i packed with r_i and a_i, kinematics/fk.py);
+without one (None, or every r_i 0) ``fk_base`` is ``base_mm`` itself and FK runs exactly the old arithmetic. The
+core does not apply a guide yet: the store refuses a geometry with one.
 
 This module only holds and checks arrays; reading YAML files is done by ``stringpose.config``.
 """
@@ -19,6 +25,7 @@ import numpy as np
 
 N_LEGS = 6
 MAX_LENGTH_SCALE_ERROR = 0.2  # |k_i - 1| accepted in a geometry
+MAX_GUIDE_RADIUS_MM = 20.0  # an exit guide's radius accepted in a geometry
 
 
 @dataclass(frozen=True)
@@ -30,6 +37,7 @@ class Geometry:
     dl_mm:     (6,)   string length offsets dL_i, mm
     name:      a label (e.g. ``designed``, ``published-calibration`` or a calibration id)
     length_scale: (6,) k_i, dimensionless (None: all exactly 1); each within MAX_LENGTH_SCALE_ERROR of 1
+    guide_radius_mm: (6,) r_i of the exit guides, mm, 0 <= r_i <= MAX_GUIDE_RADIUS_MM (None: no guide, all 0)
     """
 
     base_mm: np.ndarray
@@ -37,6 +45,7 @@ class Geometry:
     dl_mm: np.ndarray
     name: str = "unnamed"
     length_scale: np.ndarray | None = None
+    guide_radius_mm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = np.array(self.base_mm, dtype=float)
@@ -57,8 +66,16 @@ class Geometry:
                 f"geometry length_scale {k.tolist()} is more than {MAX_LENGTH_SCALE_ERROR:g} away from 1: no "
                 "plausible encoder is that far off its counts per mm"
             )
-        for a in (b, h, d, k):
+        g = np.zeros(N_LEGS) if self.guide_radius_mm is None else np.array(self.guide_radius_mm, dtype=float)
+        if g.shape != (N_LEGS,) or not np.all(np.isfinite(g)) or g.min() < 0 or g.max() > MAX_GUIDE_RADIUS_MM:
+            raise ValueError(
+                f"geometry guide_radius_mm needs 6 finite values in 0 .. {MAX_GUIDE_RADIUS_MM:g} mm, got {g.tolist()}"
+            )
+        if np.any(g > 0) and np.any(np.linalg.norm(h - b, axis=1) <= 0):
+            raise ValueError("an exit guide needs each string's nominal direction: some H_i equals its B_i")
+        for a in (b, h, d, k, g):
             a.setflags(write=False)
+        object.__setattr__(self, "guide_radius_mm", g)
         object.__setattr__(self, "length_scale", k)
         object.__setattr__(self, "base_mm", b)
         object.__setattr__(self, "helmet_mm", h)
@@ -90,8 +107,49 @@ class Geometry:
         """(6, 7) per-leg parameter rows [Bx, By, Bz, Hx, Hy, Hz, dL] (the paper's theta_i)."""
         return np.concatenate([self.base_mm, self.helmet_mm, self.dl_mm[:, None]], axis=1)
 
+    @property
+    def has_guide(self) -> bool:
+        """Some exit guide has a radius above 0."""
+        assert self.guide_radius_mm is not None
+        return bool(np.any(self.guide_radius_mm > 0))
+
+    @property
+    def guide_axis(self) -> np.ndarray:
+        """(6, 3) a_i: each string's unit direction at the nominal pose, (H_i - B_i) / ||H_i - B_i||."""
+        v = self.helmet_mm - self.base_mm
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    @property
+    def fk_base(self) -> np.ndarray:
+        """What FK takes as B: ``base_mm`` (6, 3) without a guide (the very array); with one (6, 7) rows
+        [Bx, By, Bz, r_i, a_x, a_y, a_z] (kinematics/fk.py applies r_i phi_i where r_i > 0)."""
+        if not self.has_guide:
+            return self.base_mm
+        assert self.guide_radius_mm is not None
+        return np.ascontiguousarray(
+            np.concatenate([self.base_mm, self.guide_radius_mm[:, None], self.guide_axis], axis=1)
+        )
+
+    def with_guide(self, guide_radius_mm: np.ndarray | None) -> Geometry:
+        """The same geometry with these exit-guide radii (None: none)."""
+        return Geometry(
+            self.base_mm,
+            self.helmet_mm,
+            self.dl_mm,
+            name=self.name,
+            length_scale=self.length_scale,
+            guide_radius_mm=guide_radius_mm,
+        )
+
     def with_name(self, name: str) -> Geometry:
-        return Geometry(self.base_mm, self.helmet_mm, self.dl_mm, name=name, length_scale=self.length_scale)
+        return Geometry(
+            self.base_mm,
+            self.helmet_mm,
+            self.dl_mm,
+            name=name,
+            length_scale=self.length_scale,
+            guide_radius_mm=self.guide_radius_mm,
+        )
 
     def to_dict(self) -> dict:
         legs = [
@@ -102,6 +160,10 @@ class Geometry:
             assert self.length_scale is not None
             for i in range(N_LEGS):
                 legs[i]["length_scale"] = float(self.length_scale[i])
+        if self.has_guide:
+            assert self.guide_radius_mm is not None
+            for i in range(N_LEGS):
+                legs[i]["guide_radius_mm"] = float(self.guide_radius_mm[i])
         return {"name": self.name, "legs": legs}
 
     def digest(self) -> str:
@@ -110,4 +172,8 @@ class Geometry:
         if self.has_length_scale:
             assert self.length_scale is not None
             h.update(np.ascontiguousarray(self.length_scale).tobytes())
+        if self.has_guide:
+            assert self.guide_radius_mm is not None
+            h.update(b"guide")
+            h.update(np.ascontiguousarray(self.guide_radius_mm).tobytes())
         return h.hexdigest()[:16]

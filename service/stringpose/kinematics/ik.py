@@ -23,8 +23,14 @@ def leg_vectors_from_pose(pose: np.ndarray, geometry: Geometry) -> np.ndarray:
 
 
 def lengths_from_pose(pose: np.ndarray, geometry: Geometry) -> np.ndarray:
-    """(..., 6) poses -> (..., 6) geometric leg lengths ||R H_i + t - B_i|| (mm)."""
-    return np.linalg.norm(leg_vectors_from_pose(pose, geometry), axis=-1)
+    """(..., 6) poses -> (..., 6) geometric leg lengths ||R H_i + t - B_i|| (mm), plus r_i phi_i where the
+    geometry has an exit guide (geometry.py; the same length FK solves for)."""
+    P = leg_vectors_from_pose(pose, geometry)
+    n = np.linalg.norm(P, axis=-1)
+    if not geometry.has_guide:
+        return n
+    c = np.clip(np.einsum("...ia,ia->...i", P, geometry.guide_axis) / n, -1.0, 1.0)
+    return n + geometry.guide_radius_mm * np.arccos(c)
 
 
 def raw_lengths_from_pose(pose: np.ndarray, geometry: Geometry) -> np.ndarray:
@@ -61,7 +67,14 @@ def inverse_jacobian(pose: np.ndarray, geometry: Geometry) -> np.ndarray:
     R = matrix_from_euler_zyx(x[..., 3:6])
     RH = np.einsum("...jk,ik->...ij", R, geometry.helmet_mm)
     P = RH + x[..., None, 0:3] - geometry.base_mm
-    U = P / np.linalg.norm(P, axis=-1, keepdims=True)
+    n = np.linalg.norm(P, axis=-1, keepdims=True)
+    U = P / n
+    if geometry.has_guide:  # as kinematics/fk.py's jacobian_into: u + d(r phi)/dP
+        a = geometry.guide_axis
+        G = a - np.einsum("...ia,ia->...i", U, a)[..., None] * U
+        gn = np.linalg.norm(G, axis=-1, keepdims=True)
+        f = np.where(gn > 1e-12, geometry.guide_radius_mm[:, None] / (n * np.where(gn > 1e-12, gn, 1.0)), 0.0)
+        U = U - f * G
     W = np.cross(RH, U)
     E = euler_rate_matrix(x[..., 3:6])
     return np.concatenate([U, np.einsum("...ij,...jk->...ik", W, E)], axis=-1)

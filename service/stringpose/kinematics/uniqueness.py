@@ -252,7 +252,7 @@ def all_solutions(geometry, lengths_mm, max_translation_mm, max_rotation_rad, se
     scale, opts, box_t2, box_rot = search_region(max_translation_mm, max_rotation_rad, margin_mm, margin_rad)
     sols = np.empty((su.shape[0] + ex.shape[0], 6))
     res = np.empty(su.shape[0] + ex.shape[0])
-    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)  # with its exit guides, if any
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     L = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(6)
     n, _it = search_solutions(B, H, L, su, scale, ex, ex.shape[0], opts, box_t2, box_rot, sols, res, np.empty(6))

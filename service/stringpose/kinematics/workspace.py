@@ -293,7 +293,7 @@ def solution_counts(
     scale, opts, box_t2, box_rot = uq.search_region(
         lim.max_translation_mm, lim.max_rotation_rad, lim.search_margin_mm, lim.search_margin_rad
     )
-    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)  # with its exit guides, if any
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     L = np.ascontiguousarray(lengths_from_pose(x, geometry))
     nominal = np.ascontiguousarray(NOMINAL_POSE, dtype=np.float64)
