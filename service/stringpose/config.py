@@ -11,7 +11,6 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -272,8 +271,8 @@ class CoreConfig(_Model):
     homing_extra_reads: int = Field(3, ge=0, le=10)
     # published samples the core keeps for subscribers that lost some on the way (pose/history queryable); 0: none
     pose_history_samples: int = Field(10_000, ge=0, le=1_000_000)
-    sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (issue 17)
-    sync_in: SyncInConfig = SyncInConfig()  # the scanner's TTL on a home input (issue 17)
+    sync_out: SyncOutConfig = SyncOutConfig()  # the clock-sync code on a digital output (docs/reconstruction.md)
+    sync_in: SyncInConfig = SyncInConfig()  # the scanner's TTL on a home input (docs/reconstruction.md)
 
     @model_validator(mode="after")
     def _blind_gap_above_the_period(self) -> CoreConfig:
@@ -303,14 +302,9 @@ class ReconstructionConfig(_Model):
 
     @model_validator(mode="after")
     def _rigid(self) -> ReconstructionConfig:
-        T = np.asarray(self.scanner_from_ring, dtype=float)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError("reconstruction.scanner_from_ring must be a 4x4 matrix of numbers")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
-            raise ValueError("reconstruction.scanner_from_ring: its rotation is not orthonormal with det +1")
-        if not np.allclose(T[3], [0, 0, 0, 1]):
-            raise ValueError("reconstruction.scanner_from_ring: the last row must be 0 0 0 1")
+        from .kinematics.pose import check_rigid_transform
+
+        check_rigid_transform(self.scanner_from_ring, "reconstruction.scanner_from_ring")
         return self
 
 
