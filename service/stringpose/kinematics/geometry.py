@@ -37,7 +37,6 @@ class Geometry:
     dl_mm:     (6,)   string length offsets dL_i, mm
     name:      a label (e.g. ``designed``, ``published-calibration`` or a calibration id)
     length_scale: (6,) k_i, dimensionless (None: all exactly 1); each within MAX_LENGTH_SCALE_ERROR of 1
-    guide_radius_mm: (6,) r_i of the exit guides, mm, 0 <= r_i <= MAX_GUIDE_RADIUS_MM (None: no guide, all 0)
     """
 
     base_mm: np.ndarray
@@ -45,6 +44,7 @@ class Geometry:
     dl_mm: np.ndarray
     name: str = "unnamed"
     length_scale: np.ndarray | None = None
+    # (n,) r_i of the exit guides, mm, 0 <= r_i <= MAX_GUIDE_RADIUS_MM (None: no guide, all 0; module docstring)
     guide_radius_mm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -66,10 +66,12 @@ class Geometry:
                 f"geometry length_scale {k.tolist()} is more than {MAX_LENGTH_SCALE_ERROR:g} away from 1: no "
                 "plausible encoder is that far off its counts per mm"
             )
-        g = np.zeros(N_LEGS) if self.guide_radius_mm is None else np.array(self.guide_radius_mm, dtype=float)
-        if g.shape != (N_LEGS,) or not np.all(np.isfinite(g)) or g.min() < 0 or g.max() > MAX_GUIDE_RADIUS_MM:
+        n_legs = b.shape[0]
+        g = np.zeros(n_legs) if self.guide_radius_mm is None else np.array(self.guide_radius_mm, dtype=float)
+        if g.shape != (n_legs,) or not np.all(np.isfinite(g)) or g.min() < 0 or g.max() > MAX_GUIDE_RADIUS_MM:
             raise ValueError(
-                f"geometry guide_radius_mm needs 6 finite values in 0 .. {MAX_GUIDE_RADIUS_MM:g} mm, got {g.tolist()}"
+                f"geometry guide_radius_mm needs {n_legs} finite values in 0 .. {MAX_GUIDE_RADIUS_MM:g} mm, got "
+                f"{g.tolist()}"
             )
         if np.any(g > 0) and np.any(np.linalg.norm(h - b, axis=1) <= 0):
             raise ValueError("an exit guide needs each string's nominal direction: some H_i equals its B_i")
@@ -115,13 +117,13 @@ class Geometry:
 
     @property
     def guide_axis(self) -> np.ndarray:
-        """(6, 3) a_i: each string's unit direction at the nominal pose, (H_i - B_i) / ||H_i - B_i||."""
+        """(n, 3) a_i: each string's unit direction at the nominal pose, (H_i - B_i) / ||H_i - B_i||."""
         v = self.helmet_mm - self.base_mm
         return v / np.linalg.norm(v, axis=1, keepdims=True)
 
     @property
     def fk_base(self) -> np.ndarray:
-        """What FK takes as B: ``base_mm`` (6, 3) without a guide (the very array); with one (6, 7) rows
+        """What FK takes as B: ``base_mm`` (n, 3) without a guide (the very array); with one (n, 7) rows
         [Bx, By, Bz, r_i, a_x, a_y, a_z] (kinematics/fk.py applies r_i phi_i where r_i > 0)."""
         if not self.has_guide:
             return self.base_mm
