@@ -33,6 +33,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
 }
 
+# verbs of a command served by another module: `stringpose emulator [options]` runs the emulator process, while
+# `stringpose emulator move|motion|replay|fault|state ...` is a Zenoh client of a running one (tools/emulator_cmd.py)
+VERBS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "emulator": ("stringpose.tools.emulator_cmd", ("move", "motion", "replay", "fault", "state")),
+}
+
 
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
@@ -59,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stringpose: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, help_text = COMMANDS[name]
+    if name in VERBS and len(argv) > 1 and argv[1] in VERBS[name][1]:
+        module_name = VERBS[name][0]
+        help_text = f"{help_text}: commands to a running one"
     module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"stringpose {name}", description=help_text)
     module.configure(parser)

@@ -33,7 +33,7 @@ from .arrival import ArrivalStamps
 from .board import DqlaBoard
 from .faults import KINDS as REPLY_FAULTS
 from .faults import ReplyFaults
-from .motion import HoldMotion, ReplayMotion, WalkMotion, WalkParams, replay_from_file
+from .motion import HoldMotion, ReplayMotion, StepsMotion, StepsParams, WalkMotion, WalkParams, replay_from_file
 from .robot import EmulatedUR3
 from .scanner import EmulatedScanner, ScannerModel
 from .ticker import PeriodicTicker
@@ -42,15 +42,40 @@ from .twin import RigTwin
 WIRE_VERSION = 1
 
 COMMAND_HELP = {
-    "move": "{pose: [x,y,z mm, a_z,a_y,a_x rad] (ring frame), speed_mm_s?, speed_deg_s?} -> {duration_s}",
-    "motion": "{kind: hold|walk|replay, walk params (step_hz, bob_mm, ...)?, file?|table?, loop?} -> {motion}",
+    "move": "{pose: [x,y,z mm, a_z,a_y,a_x rad] (ring frame), speed_mm_s?, speed_deg_s?} -> {duration_s, target}",
+    "motion": "{kind: hold|walk|steps|replay, walk params (step_hz, bob_mm, ...)? | steps params (hold_s=6, "
+              "ramp_s=0.4, step_mm=4, step_deg=2, count=8, seed=0)? | file?|table?, loop?=true} -> {motion}",
     "gesture": "{kind: homing, speed_mm_s?=30, hold_s?=0.2, margin_mm?=3, sequential?=false, legs?} -> "
                "{duration_s, low_mm}",
-    "fault": "{kind: drop|delay|corrupt|duplicate|silent|detach|glitch|clear, ...} -> {faults}",
+    "fault": "{kind: drop {fraction?=1, notify?} | delay {delay_ms, jitter_ms?=0, fraction?=1} | corrupt {mode?="
+             "header|truncate|payload, fraction?=1} | duplicate {fraction?=1} | silent | detach {leg|legs, "
+             "speed_mm_s?=500} | glitch {leg?|legs?, jump_counts?=400, probability?=0.01 | persistent: true} | "
+             "clear {what?: one kind (all if absent), leg?|legs? (detach)}} -> {faults}",
     "robot_pose": "{} -> {pose_robot_frame, settled}",
     "state": "{} -> everything (truth, board, robot, faults, stats)",
     "power_cycle": "{down_ms?=0} -> board reset: counters restart at 0 at the current lengths",
 }
+
+# the keys each command (and each fault kind) takes besides kind and v: anything else is refused, so a misspelt
+# parameter is an error rather than a default (``fault drop {fractoin: 0.01}`` would otherwise drop every reply)
+MOVE_KEYS = frozenset({"pose", "speed_mm_s", "speed_deg_s"})
+FAULT_KEYS = {
+    "drop": frozenset({"fraction", "notify"}),
+    "delay": frozenset({"delay_ms", "jitter_ms", "fraction"}),
+    "corrupt": frozenset({"mode", "fraction"}),
+    "duplicate": frozenset({"fraction"}),
+    "silent": frozenset(),
+    "detach": frozenset({"leg", "legs", "speed_mm_s"}),
+    "glitch": frozenset({"leg", "legs", "jump_counts", "probability", "persistent"}),
+    "clear": frozenset({"what", "fault", "leg", "legs"}),
+}
+
+
+def _check_keys(what: str, params: dict, known: frozenset) -> None:
+    unknown = sorted(str(k) for k in params if k not in known)
+    if unknown:
+        raise CommandError(f"{what}: unknown parameter(s) {unknown}; it takes {sorted(known) or 'none'}")
+
 
 
 class CommandError(ValueError):
@@ -310,6 +335,7 @@ class Emulator:
     def cmd_move(self, p: dict) -> dict:
         if "pose" not in p:
             raise CommandError("move: pose [x, y, z mm, a_z, a_y, a_x rad] (ring frame) is required")
+        _check_keys("move", {k: v for k, v in p.items() if k != "v"}, MOVE_KEYS)
         t, ts = self._now()
         self.board.update_latches(t)
         speed = _num(p, "speed_mm_s", None, 1e-6, 500.0, "move")
@@ -327,6 +353,8 @@ class Emulator:
             m = HoldMotion()
         elif kind == "walk":
             m = WalkMotion(WalkParams.from_dict(params.get("params", params)))
+        elif kind == "steps":
+            m = StepsMotion(StepsParams.from_dict(params.get("params", params)))
         elif kind == "replay":
             loop = bool(params.get("loop", True))
             if "file" in params:
@@ -337,7 +365,7 @@ class Emulator:
                 raise CommandError("motion replay: give file (CSV or .npy path) or table ([[t_s, x, y, z, a_z, a_y, "
                                    "a_x], ...])")
         else:
-            raise CommandError(f"motion: kind must be hold, walk or replay, got {kind!r}")
+            raise CommandError(f"motion: kind must be hold, walk, steps or replay, got {kind!r}")
         self.twin.set_motion(m, t)
         return {"motion": m.describe()}
 
@@ -362,6 +390,8 @@ class Emulator:
     def cmd_fault(self, p: dict) -> dict:
         kind = p.get("kind")
         params = {k: v for k, v in p.items() if k not in ("kind", "v")}
+        if kind in FAULT_KEYS:
+            _check_keys(f"fault {kind}", params, FAULT_KEYS[kind])
         t, ts = self._now()
         self.board.update_latches(t)
         if kind in REPLY_FAULTS:

@@ -8,6 +8,9 @@ Zenoh: with ``--zenoh-connect`` it connects to those endpoints; with only ``--ze
 there; with neither it connects where the config says the core listens (default tcp/127.0.0.1:7447), in
 peer mode, so it starts whether or not the core is up yet. ``--no-zenoh``: UDP only (no truth, no commands).
 ``--stock-board``: no index-latch extension (a stock board; the core homes from the live I bit).
+
+A running emulator takes commands from the command line too (a Zenoh client, ``tools/emulator_cmd.py``):
+``stringpose emulator move|motion|replay|fault|state ...`` (docs/emulator.md).
 """
 
 from __future__ import annotations
@@ -18,8 +21,17 @@ import contextlib
 import signal
 import sys
 
+EPILOG = """commands to a running emulator (Zenoh; each has --help with its payload, docs/emulator.md):
+  stringpose emulator move X_MM Y_MM Z_MM A_Z_DEG A_Y_DEG A_X_DEG   move the robot (the mean head pose)
+  stringpose emulator motion hold|still|walk|steps [params]         choose the head motion
+  stringpose emulator replay FILE [--once]                          replay a recorded trajectory
+  stringpose emulator fault KIND [params] | fault clear [KIND]      inject or clear faults
+  stringpose emulator state                                         truth, motion, faults, robot, stats"""
+
 
 def configure(p: argparse.ArgumentParser) -> None:
+    p.epilog = EPILOG
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("--config", help="YAML config file (default: built-in defaults)")
     p.add_argument("--host", help="UDP address to bind (default: emulator.host, 127.0.0.1)")
     p.add_argument("--port", type=int, help="UDP port (default: emulator.port, 1394)")

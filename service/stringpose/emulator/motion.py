@@ -1,4 +1,4 @@
-"""Motion sources of the emulated helmet: hold, treadmill walking, replay from a file.
+"""Motion sources of the emulated helmet: hold, treadmill walking, step motion, replay from a file.
 
 A motion source is a pure function of time ``offset_at(t_s) -> 6-vector`` or ``pose_at(t_s)``. Poses are the
 project's 6-vector ``[t_x, t_y, t_z (mm), a_z, a_y, a_x (rad)]``, helmet in ring (base) frame.
@@ -11,6 +11,10 @@ project's 6-vector ``[t_x, t_y, t_z (mm), a_z, a_y, a_x (rad)]``, helmet in ring
   surge at the step frequency; rotations of a degree or two: nodding (a_y) at the step frequency, side tilt
   (a_x) and turning (a_z) at the stride frequency; a slow drift. Amplitudes and frequencies are parameters;
   the trajectory is checked at construction against the helmet/ring clearance (paper: about 15 mm).
+* ``StepsMotion``: step motion, *added* to the robot's pose like walking: the head holds a pose for ``hold_s``
+  (6 s by default), then moves smoothly (a cosine ramp over ``ramp_s``) to the next of ``count`` poses drawn once
+  from a seeded generator within +-``step_mm`` and +-``step_deg`` per axis, the first at zero offset; the cycle
+  repeats. What a subject who shifts now and then looks like; checked against the clearance like walking.
 * ``ReplayMotion``: absolute poses from a file (CSV or .npy), rows ``t_s, x, y, z, a_z, a_y, a_x``
   (mm, rad), linearly interpolated, looped by default.
 
@@ -139,6 +143,102 @@ class WalkMotion:
 
     def describe(self) -> dict:
         return {"kind": self.kind, **asdict(self.params)}
+
+
+@dataclass(frozen=True)
+class StepsParams:
+    """Step motion (see the module docstring): poses held ``hold_s``, a cosine ramp of ``ramp_s`` between them.
+
+    hold_s:   how long each pose holds (s), the ramp included
+    ramp_s:   the move from one pose to the next (s), at the end of each hold
+    step_mm:  each translation axis of a pose is drawn uniformly in +-step_mm
+    step_deg: each rotation (a_z, a_y, a_x) is drawn uniformly in +-step_deg
+    count:    poses in the cycle (the first is zero offset)
+    seed:     the generator's seed (the same seed, the same poses)
+    clearance_mm: the largest displacement any helmet rim point may see (paper: about 15 mm)
+    """
+
+    hold_s: float = 6.0
+    ramp_s: float = 0.4
+    step_mm: float = 4.0
+    step_deg: float = 2.0
+    count: int = 8
+    seed: int = 0
+    clearance_mm: float = 15.0
+
+    @classmethod
+    def from_dict(cls, m: dict) -> StepsParams:
+        """Build from a (command) mapping; unknown keys and out-of-range values are errors."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(m) - known)
+        if unknown:
+            raise ValueError(f"steps motion: unknown parameter(s) {unknown}; known: {sorted(known)}")
+        vals: dict = {}
+        for k, v in m.items():
+            if k in ("count", "seed"):
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise ValueError(f"steps motion: {k} must be an integer, got {v!r}")
+                vals[k] = v
+                continue
+            try:
+                vals[k] = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"steps motion: {k} must be a number, got {v!r}") from None
+            if not math.isfinite(vals[k]) or vals[k] < 0:
+                raise ValueError(f"steps motion: {k} must be finite and >= 0, got {v!r}")
+        return cls(**vals)
+
+
+class StepsMotion:
+    """Poses held, then a smooth move to the next (see ``StepsParams``). ``offset_at(0)`` is zero, so switching
+    to it from hold does not jump."""
+
+    kind = "steps"
+
+    def __init__(self, params: StepsParams | None = None) -> None:
+        self.params = p = params or StepsParams()
+        if not 0.5 <= p.hold_s <= 3600.0:
+            raise ValueError(f"steps motion: hold_s must be in [0.5, 3600] s, got {p.hold_s}")
+        if not 0.05 <= p.ramp_s < p.hold_s:
+            raise ValueError(f"steps motion: ramp_s must be in [0.05 s, hold_s), got {p.ramp_s}")
+        if not 2 <= p.count <= 1000:
+            raise ValueError(f"steps motion: count must be in [2, 1000], got {p.count}")
+        if p.step_mm > 20.0 or p.step_deg > 10.0:
+            raise ValueError(f"steps motion: step_mm <= 20 and step_deg <= 10, got {p.step_mm}, {p.step_deg}")
+        rng = np.random.default_rng(p.seed)
+        lim = np.array([p.step_mm] * 3 + [math.radians(p.step_deg)] * 3)
+        poses = rng.uniform(-1.0, 1.0, size=(p.count, 6)) * lim
+        poses[0] = 0.0
+        self._poses = [tuple(float(v) for v in row) for row in poses]
+        self.period_s = p.count * p.hold_s
+        worst = float(rim_displacements_mm(poses).max())
+        if worst > p.clearance_mm:
+            raise ValueError(
+                f"steps motion: with these amplitudes a helmet rim point moves up to {worst:.1f} mm, more than the "
+                f"{p.clearance_mm:g} mm clearance; lower step_mm / step_deg or change the seed"
+            )
+
+    def offset_at(self, t_s: float) -> tuple[float, ...]:
+        p = self.params
+        if t_s <= 0.0:
+            return self._poses[0]
+        t = t_s % self.period_s
+        i = int(t // p.hold_s) % p.count
+        into = t - i * p.hold_s
+        a = self._poses[i]
+        start_ramp = p.hold_s - p.ramp_s
+        if into <= start_ramp:
+            return a
+        b = self._poses[(i + 1) % p.count]
+        f = 0.5 - 0.5 * math.cos(math.pi * (into - start_ramp) / p.ramp_s)
+        return tuple(a[k] + f * (b[k] - a[k]) for k in range(6))
+
+    def poses(self) -> list[tuple[float, ...]]:
+        """The cycle's held offsets (mm, rad), in order."""
+        return list(self._poses)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, **asdict(self.params), "period_s": self.period_s}
 
 
 def offsets_from_times(motion, t_s: np.ndarray) -> np.ndarray:
