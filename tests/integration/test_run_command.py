@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
 import stat
+import subprocess
 import time
 
 import httpx
@@ -13,7 +15,7 @@ import pytest
 import yaml
 
 from stringpose.cli import COMMANDS
-from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -69,6 +71,10 @@ def test_run_starts_supervises_and_stops_everything(tmp_path):
         assert token not in run.log()
         r = httpx.post(url + "/api/v1/calibrations/paper-table2/activate", headers={"Authorization": f"Bearer {token}"})
         assert r.status_code == 200, r.text
+        # the emulator's commands from a shell reach it at the config's default endpoint (where the core listens)
+        emu = subprocess.run(stringpose_cmd("emulator", "motion", "walk", "--config", str(cfg), "--json"), cwd=REPO,
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert emu.returncode == 0 and json.loads(emu.stdout)["motion"]["kind"] == "walk", (emu.stdout, emu.stderr)
         run.signal(signal.SIGINT)  # what Ctrl-C does
         run.popen.wait(30)
         assert run.popen.returncode == 0, run.log()[-3000:]

@@ -395,8 +395,12 @@ def describe(verb: str, payload: dict, reply: dict) -> str:
             f"robot settled {tr.get('robot_settled')}; faults active {sorted(f.get('active', {}))}, detached "
             f"{f.get('detached', [])}, glitch {f.get('glitch') or 'none'}",
         ]
-        if robot:
-            lines.append(f"robot: {json.dumps(robot, sort_keys=True, default=str)[:300]}")
+        if robot.get("target"):
+            tg = robot["target"]
+            lines.append(
+                f"robot target x,y,z [{_mm(tg[:3])}] mm, a_z,a_y,a_x [{_deg(tg[3:6])}] deg, "
+                f"moves {robot.get('moves')}, settled {robot.get('settled')}"
+            )
         return "\n".join(lines)
     return json.dumps(reply, sort_keys=True, default=str)
 
