@@ -460,11 +460,12 @@ def one_motion(motion: str, a: argparse.Namespace, work: Path, programs: dict) -
             truth,
         )
         entry = {"static_share": s_static, "uncorrected": s_unc / s_static, "export_triggers": s_trig / s_static}
-        corrected = correct_output(rec, cfg, moving, c, dur)
+        corrected, creport = correct_output(rec, cfg, moving, c, conf, dur)
         if corrected is None:
             entry["correct"] = None
             entry["correct_note"] = "stringpose correct is not available on this branch"
         else:
+            entry["correct_report"] = {k: v for k, v in creport.items() if k != "frames"}
             entry["correct"] = (
                 share_within(castor_recon(b, conf, c, corrected, "corrected", sens=sens), truth) / s_static
             )
@@ -473,17 +474,23 @@ def one_motion(motion: str, a: argparse.Namespace, work: Path, programs: dict) -
     return out
 
 
-def correct_output(rec: Path, cfg: Path, moving, d: Path, duration_s: int) -> Path | None:
-    """`stringpose correct` on the moving events as CASToR list mode, or None when the command does not exist."""
+def correct_output(rec: Path, cfg: Path, moving, d: Path, conf: Path, duration_s: int) -> tuple[Path | None, dict]:
+    """`stringpose correct` on the moving events as CASToR list mode: (corrected .cdh, its report), or (None, {})
+    when the command does not exist. Events without a pose are left out (``--invalid drop``, counted)."""
     from stringpose.cli import COMMANDS
 
     if "correct" not in COMMANDS:
-        return None
+        return None, {}
     src = castor_listmode(d, "to-correct", moving, duration_s)
     out = d / "corrected.cdh"
-    run(stringpose("correct", str(rec), "--listmode", str(src), "-o", str(out), "--config", str(cfg),
-                   "--castor-lut", str(d / "castor-config" / "scanner" / f"{CASTOR_SCANNER}.lut")))  # fmt: skip
-    return out
+    r = run(stringpose("correct", str(src), "--recording", str(rec), "-o", str(out), "--config", str(cfg),
+                       "--scanner", str(conf / "scanner" / f"{CASTOR_SCANNER}.hscan"), "--invalid", "drop",
+                       "--force"))  # fmt: skip
+    try:
+        report = json.loads(r.stdout)
+    except ValueError:
+        report = {"stdout": r.stdout[-2000:]}
+    return out, report
 
 
 def main() -> int:
