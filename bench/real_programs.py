@@ -145,6 +145,30 @@ def make_recording(motion: str, seconds: float, work: Path) -> tuple[Path, Path]
     return rec, cfg
 
 
+def synthetic_recording(motion: str, seconds: float, work: Path) -> tuple[Path, Path]:
+    """A recording written with the recorder's own writer (tests/support/recordings.py), every sample valid, the
+    head moved by the emulator's own motion model (emulator/motion.py WalkMotion / StepsMotion, defaults): what a
+    recording of the emulated rig holds on a quiet host, without the host. Board clock only (no scanner)."""
+    from tests.support.recordings import write_recording
+
+    from stringpose.emulator.motion import StepsMotion, WalkMotion
+
+    m = WalkMotion() if motion == "walk" else StepsMotion()
+    d = work / motion
+    d.mkdir(parents=True, exist_ok=True)
+    rec = d / f"{motion}.sprec"
+    rec.unlink(missing_ok=True)
+
+    def pose(t_s: float):
+        o = m.offset_at(t_s)
+        return list(o[:3]), list(o[3:])
+
+    write_recording(rec, int(seconds * 1000), motion=pose)
+    cfg = d / f"{motion}.yaml"
+    cfg.write_text("{}\n")
+    return rec, cfg
+
+
 def emulator_state(endpoint: str) -> dict | None:
     """`stringpose emulator state --json` against the emulator at ``endpoint``; None while it does not answer."""
     r = subprocess.run(
@@ -164,8 +188,11 @@ def _tcp_open(port: int) -> bool:
         return False
 
 
+BOARD_CLOCK: list[str] = []  # ["--board-clock"] for synthetic recordings (no scanner, no sync mapping)
+
+
 def export(rec: Path, cfg: Path, fmt: str, out: Path) -> dict:
-    r = run(stringpose("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg), "--force"))
+    r = run(stringpose("export", str(rec), "--to", fmt, "-o", str(out), "--config", str(cfg), "--force", *BOARD_CLOCK))
     return json.loads(r.stdout)
 
 
@@ -184,9 +211,12 @@ def simulate(rec: Path, n_events: int):
     from stringpose.phantom import simulate as sim
     from stringpose.sync.mapping import read_mapping, sidecar_path
 
-    header = read_samples(rec)[0].header
-    mapping = read_mapping(sidecar_path(rec), header)
-    track = track_from_recording(rec, ExportOptions(mapping=mapping))
+    if BOARD_CLOCK:
+        track = track_from_recording(rec, ExportOptions(allow_board_clock=True))
+    else:
+        header = read_samples(rec)[0].header
+        mapping = read_mapping(sidecar_path(rec), header)
+        track = track_from_recording(rec, ExportOptions(mapping=mapping))
     scanner = build_scanner(RADIUS_MM, N_CRYSTALS, N_RINGS, PITCH_MM)
     t0 = max(0.0, float(track.t_ms[0]))
     t1 = float(track.t_ms[-1])
@@ -368,14 +398,15 @@ def read_interfile(hdr: Path) -> np.ndarray:
             keys[k.strip().lstrip("!").lower()] = v.strip()
     n = [int(keys[f"matrix size [{i}]"]) for i in (1, 2, 3)]
     data = hdr.with_name(Path(keys["name of data file"]).name)
-    dtype = "<f4" if keys.get("imagedata byte order", "LITTLEENDIAN").upper().startswith("LITTLE") else ">f4"
+    order = "<" if keys.get("imagedata byte order", "LITTLEENDIAN").upper().startswith("LITTLE") else ">"
+    dtype = f"{order}f{int(keys.get('number of bytes per pixel', '4'))}"  # CASToR's FLTNB: 4 or 8 bytes
     return np.fromfile(data, dtype=dtype, count=n[0] * n[1] * n[2]).reshape(n[2], n[1], n[0]).astype(np.float64)
 
 
 def castor_recon(bindir: Path, conf: Path, d: Path, cdh: Path, name: str, motion: tuple[Path, Path] | None = None,
                  sens: Path | None = None) -> np.ndarray:  # fmt: skip
-    """OSEM 3 x 8 of ``cdh``. ``sens``: a sensitivity image computed earlier (motion-free data only: with ``motion``
-    CASToR computes its own, deformed by the motion)."""
+    """OSEM 3 x 8 of ``cdh``. ``sens``: a sensitivity image computed earlier (else CASToR computes its own first;
+    with ``motion``, deformed by the motion)."""
     out = d / name
     args = [bindir / "castor-recon", "-df", cdh, "-opti", "MLEM", "-it", "3:8", "-proj", "incrementalSiddon",
             "-dim", f"{DIM[0]},{DIM[1]},{DIM[2]}", "-vox", f"{VOX_MM},{VOX_MM},{VOX_MM}", "-dout", out,
@@ -383,7 +414,7 @@ def castor_recon(bindir: Path, conf: Path, d: Path, cdh: Path, name: str, motion
     if motion is not None:
         dyn, rigid = motion
         args += ["-g", dyn, "-im", f"deformationRigid:{rigid}"]
-    elif sens is not None and sens.exists():
+    if sens is not None and sens.exists():
         args += ["-sens", sens]
     t = time.perf_counter()
     run(["nice", "-n", "10", *args], cwd=d)
@@ -401,8 +432,12 @@ def one_motion(motion: str, a: argparse.Namespace, work: Path, programs: dict) -
             cfg = work / "default.yaml"
             cfg.write_text("{}\n")
     else:
-        log(f"{motion}: recording {a.seconds:g} s of the emulated rig")
-        rec, cfg = make_recording(motion, a.seconds, work)
+        if a.synthetic:
+            log(f"{motion}: a synthetic recording of {a.seconds:g} s (the emulator's motion model, all valid)")
+            rec, cfg = synthetic_recording(motion, a.seconds, work)
+        else:
+            log(f"{motion}: recording {a.seconds:g} s of the emulated rig")
+            rec, cfg = make_recording(motion, a.seconds, work)
     d = work / motion
     d.mkdir(parents=True, exist_ok=True)
     rep_yrt = export(rec, cfg, "yrt-pet", d / "motion.yrt.csv")
@@ -451,15 +486,28 @@ def one_motion(motion: str, a: argparse.Namespace, work: Path, programs: dict) -
         dur = int(math.ceil(t1 / 1000.0)) + 1
         b = programs["castor"]
         still_cdh = castor_listmode(c, "static", still, dur)
-        s_static = share_within(castor_recon(b, conf, c, still_cdh, "static"), truth)
-        sens = c / "static" / "static_sensitivity.hdr"  # the static run's, for the other motion-free runs
+        # the motion-free runs' sensitivity depends on the scanner and the grid only: computed by the first static
+        # run, kept in the work directory, reused
+        shared = work / "castor-sensitivity"
+        sens = shared / "static_sensitivity.hdr"
+        s_static = share_within(castor_recon(b, conf, c, still_cdh, "static", sens=sens), truth)
+        if not sens.exists():
+            shared.mkdir(parents=True, exist_ok=True)
+            for f in (c / "static").glob("static_sensitivity.*"):
+                shutil.copy(f, shared / f.name)
         moving_cdh = castor_listmode(c, "moving", moving, dur)
         s_unc = share_within(castor_recon(b, conf, c, moving_cdh, "uncorrected", sens=sens), truth)
         s_trig = share_within(
-            castor_recon(b, conf, c, moving_cdh, "triggers", motion=(d / "motion.dyn", d / "motion.deformation.conf")),
+            castor_recon(b, conf, c, moving_cdh, "triggers", motion=(d / "motion.dyn", d / "motion.deformation.conf"),
+                         sens=sens if a.castor_reuse_sensitivity else None),
             truth,
-        )
-        entry = {"static_share": s_static, "uncorrected": s_unc / s_static, "export_triggers": s_trig / s_static}
+        )  # fmt: skip
+        entry = {
+            "static_share": s_static,
+            "uncorrected": s_unc / s_static,
+            "export_triggers": s_trig / s_static,
+            "triggers_sensitivity": "static (reused)" if a.castor_reuse_sensitivity else "CASToR's own",
+        }
         corrected, creport = correct_output(rec, cfg, moving, c, conf, dur)
         if corrected is None:
             entry["correct"] = None
@@ -485,7 +533,7 @@ def correct_output(rec: Path, cfg: Path, moving, d: Path, conf: Path, duration_s
     out = d / "corrected.cdh"
     r = run(stringpose("correct", str(src), "--recording", str(rec), "-o", str(out), "--config", str(cfg),
                        "--scanner", str(conf / "scanner" / f"{CASTOR_SCANNER}.hscan"), "--invalid", "drop",
-                       "--force"))  # fmt: skip
+                       "--force", *BOARD_CLOCK))  # fmt: skip
     try:
         report = json.loads(r.stdout)
     except ValueError:
@@ -508,7 +556,22 @@ def main() -> int:
         action="store_true",
         help="only make the recordings (into --work: <motion>/<motion>.sprec, for --recordings later)",
     )
+    ap.add_argument(
+        "--castor-reuse-sensitivity",
+        action="store_true",
+        help="CASToR with the triggers: the static sensitivity image rather than its own motion-deformed "
+        "one (saves one sensitivity computation a motion)",
+    )
+    ap.add_argument(
+        "--synthetic",
+        action="store_true",
+        help="no rig: recordings written with the recorder's writer, the emulator's motion model, every "
+        "sample valid, on the board's clock (export/correct --board-clock): for a host too loaded to "
+        "record the emulated rig at 1 kHz",
+    )
     a = ap.parse_args()
+    if a.synthetic:
+        BOARD_CLOCK.append("--board-clock")
     if a.record_only:
         work = a.work or Path(os.environ.get("TMPDIR", "/tmp")) / f"stringpose-recordings-{os.getpid()}"
         out = {"bench": "real_programs", "record_only": True, "load_average_start": os.getloadavg()[0]}
@@ -545,7 +608,12 @@ def main() -> int:
     work = a.work or Path(os.environ.get("TMPDIR", "/tmp")) / f"stringpose-real-programs-{os.getpid()}"
     work.mkdir(parents=True, exist_ok=True)
     log(f"work in {work}; programs {sorted(programs)}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
-    result = {"bench": "real_programs", "skipped": skipped, "load_average_start": os.getloadavg()[0]}
+    result = {
+        "bench": "real_programs",
+        "skipped": skipped,
+        "load_average_start": os.getloadavg()[0],
+        "recordings": "synthetic (recorder's writer, emulator motion model)" if a.synthetic else "emulated rig",
+    }
     for motion in a.motions.split(","):
         result[motion] = one_motion(motion, a, work, programs)
         log(f"{motion}: {json.dumps(result[motion]['programs'])}")
