@@ -347,6 +347,10 @@ class Status:
     fk_p50_us: float = 0.0  # FK solve time over the status window
     fk_p99_us: float = 0.0
     last_flags: int = 0  # flags of the latest sample
+    # the core's tick thread: SCHED_FIFO granted (docs/realtime.md); priority 0 when not; why not / how to grant it
+    realtime: bool = False
+    realtime_priority: int = 0
+    realtime_reason: str = ""
 
 
 def encode_status(status: Status) -> bytes:

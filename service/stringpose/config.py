@@ -240,7 +240,11 @@ class CoreConfig(_Model):
     rate_hz: float = Field(1000.0, gt=0, le=20000)
     publish_counts: bool = False
     status_rate_hz: float = Field(5.0, gt=0, le=100)
-    realtime_priority: int | None = Field(None, ge=1, le=99)
+    # The tick thread's SCHED_FIFO priority, taken whenever the host permits it (root, CAP_SYS_NICE or an rtprio
+    # limit; docs/realtime.md); refused, one log line says why and how to grant it and the status says realtime
+    # false. 0 or None: never. 50: above the emulator's board loop (40) and every normal thread; equal to the
+    # kernel's threaded interrupt handlers (their default), so it never preempts them; it sleeps between ticks.
+    realtime_priority: int | None = Field(50, ge=0, le=99)
     cpu_affinity: list[int] | None = None
     calibration_store: Path = Path("var/calibrations")
     # per-tick plausibility checks (stringpose.core.acquisition.Limits) and the board link policy
@@ -362,6 +366,9 @@ class EmulatorConfig(_Model):
     # (added for the API's tests: a fast emulated UR3) default angular speed and settling time after a move
     robot_speed_deg_s: float = Field(30.0, gt=0, le=180)
     robot_settle_s: float = Field(0.2, ge=0, le=5)
+    # The board loop's SCHED_FIFO priority when the host permits it (it stands in for hardware, which a loaded host
+    # does not starve; docs/realtime.md); below the core's 50. 0 or None: never.
+    realtime_priority: int | None = Field(40, ge=0, le=99)
 
     @field_validator("host")
     @classmethod

@@ -37,7 +37,6 @@ import contextlib
 import gc
 import inspect
 import logging
-import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -48,6 +47,7 @@ from typing import Any
 from stringpose_client.messages import Keys
 
 from ..kinematics.geometry import Geometry
+from ..realtime import RealtimeState, log_outcome, make_normal, make_realtime
 from .acquisition import Acquisition
 from .board import BlockRead, Board, ReadFailure
 from .board_link import BoardLink
@@ -117,6 +117,7 @@ class Core:
         self.pacer: Pacer | None = None
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.realtime: RealtimeState | None = None  # what the loop thread obtained (core/realtime: status)
         self._jobs: deque = deque()
         self._board_tasks: set[asyncio.Task] = set()
         self._stepped: list = []
@@ -148,7 +149,8 @@ class Core:
         zs.start_worker()
         try:
             await self.board.open()
-            _tune_process(self.opt)
+            # after the Zenoh threads and the command worker started: they stay at normal priority
+            self.realtime = self.telemetry.realtime = _tune_process(self.opt)
             self.pacer = pacer = self._pacer_factory(self.period_ns)
             self._put = zs.pose_pub.put  # bound once: every tick calls it
             if self.sync_in is not None:
@@ -174,6 +176,8 @@ class Core:
                     break
         finally:
             gc.enable()
+            if self.realtime is not None:
+                make_normal(self.realtime)  # the thread may live on (a test's): not real-time outside the loop
             if self.pacer is not None:
                 self.pacer.stop()
             zs.stop_worker()
@@ -363,22 +367,9 @@ def _not_running(payload: bytes) -> None:
     raise RuntimeError("Core: a tick outside run() (nothing is declared on Zenoh)")
 
 
-def _tune_process(opt: CoreOptions) -> None:
-    """CPU affinity and SCHED_FIFO for the loop thread, when configured and permitted (never required)."""
-    if opt.cpu_affinity:
-        try:
-            os.sched_setaffinity(0, set(opt.cpu_affinity))
-            log.info("loop thread pinned to CPUs %s", sorted(opt.cpu_affinity))
-        except (OSError, ValueError) as exc:
-            log.warning("CPU affinity %s not applied (%s); running unpinned", opt.cpu_affinity, exc)
-    if opt.realtime_priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opt.realtime_priority))
-            log.info("loop thread runs SCHED_FIFO priority %d", opt.realtime_priority)
-        except (OSError, AttributeError) as exc:
-            log.warning(
-                "SCHED_FIFO priority %d not granted (%s); running at normal priority "
-                "(grant CAP_SYS_NICE or an rtprio limit to use it)",
-                opt.realtime_priority,
-                exc,
-            )
+def _tune_process(opt: CoreOptions) -> RealtimeState:
+    """CPU affinity, SCHED_FIFO and locked memory for the loop thread when configured and permitted (never required:
+    a refusal is one warning that says how to grant it, and the status says ``realtime`` false)."""
+    st = make_realtime(opt.realtime_priority, opt.cpu_affinity)
+    log_outcome(log, "core loop thread", st)
+    return st

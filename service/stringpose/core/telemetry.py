@@ -54,6 +54,7 @@ class Telemetry:
         self.link = link
         self.opt = opt
         self.history_server = history_server
+        self.realtime: Any = None  # stringpose.realtime.RealtimeState of the loop thread, once it runs
         self.pacer: Pacer | None = None
         self.lateness_win = Window()
         self.fk_win = Window()
@@ -173,6 +174,7 @@ class Telemetry:
             fk_p50_us=fk50,
             fk_p99_us=fk99,
             last_flags=acq.last.flags,
+            **self._realtime_fields(),
         )
         self._status_time_mark = now_ns
         self._status_seq_mark = c.samples
@@ -180,6 +182,13 @@ class Telemetry:
         self.lateness_win.reset()
         self.fk_win.reset()
         return st
+
+    def _realtime_fields(self) -> dict[str, Any]:
+        """Status's realtime fields: what the loop thread obtained (stringpose.realtime); not yet known: refused."""
+        rt = self.realtime
+        if rt is None:
+            return {"realtime": False, "realtime_priority": 0, "realtime_reason": "the loop has not started"}
+        return rt.as_status()
 
     def run_stats(self) -> dict[str, Any]:
         self.flush()
@@ -212,6 +221,7 @@ class Telemetry:
                     if elapsed > 0 else 0.0},
             "loop": self.loop_counters(),
             "board": self.board_counters(),
+            **self._realtime_fields(),
         }
 
     def write_stats(self) -> None:

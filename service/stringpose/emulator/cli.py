@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import logging
 import signal
 import sys
 
@@ -35,6 +36,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stock-board", action="store_true",
                    help="a stock board: no index-latch extension, index pulses only as the live I bit "
                         "(emulator.index_latch: false)")
+    p.add_argument("--realtime-priority", type=int, default=None,
+                   help="SCHED_FIFO priority of the board loop when permitted (default: emulator.realtime_priority, "
+                        "40; 0: never)")
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
                    help="event loop (auto: uvloop when installed)")
 
@@ -45,8 +49,8 @@ def _settings(args: argparse.Namespace):
     s = load_settings(args.config)
     emu = {}
     for key, attr in (("host", "host"), ("port", "port"), ("motion", "motion"), ("replay_file", "replay_file"),
-                      ("seed", "seed"), ("board_id", "board_id")):
-        v = getattr(args, attr)
+                      ("seed", "seed"), ("board_id", "board_id"), ("realtime_priority", "realtime_priority")):
+        v = getattr(args, attr, None)
         if v is not None:
             emu[key] = v
     if getattr(args, "stock_board", False):
@@ -86,6 +90,13 @@ async def _amain(args: argparse.Namespace) -> int:
         zdesc = f"zenoh {mode} connect={connect} listen={listen} keys stringpose/{emu.rig_id}/emulator/..."
     else:
         zdesc = "zenoh off"
+    # the board loop (this thread) real-time, as the hardware it stands in for is never starved by the host's load;
+    # after Zenoh's threads started, so they stay at normal priority (docs/realtime.md)
+    from ..realtime import make_normal, make_realtime, outcome_lines
+
+    rt = make_realtime(cfg.realtime_priority)
+    for level, line in outcome_lines("stringpose emulator: board loop", rt):
+        print(line, file=sys.stderr if level >= logging.WARNING else sys.stdout, flush=True)
     loop_name = type(asyncio.get_running_loop()).__module__.split(".")[0]
     print(f"stringpose emulator: DQLA board id {cfg.board_id} on udp {host}:{port} ({loop_name} loop, "
           f"tick {emu.ticker.kind} {cfg.tick_hz:g} Hz, motion {emu.twin.motion.kind}); {zdesc}", flush=True)
@@ -97,6 +108,7 @@ async def _amain(args: argparse.Namespace) -> int:
     try:
         await stop.wait()
     finally:
+        make_normal(rt)
         st = emu.endpoint.stats if emu.endpoint else None
         if link is not None:
             link.close()

@@ -159,6 +159,9 @@ def status_hints(st: Status) -> list[str]:
                    "re-homed with `stringpose home`")
     if st.board_link != "ok":
         out.append(f"board link {st.board_link}: is the board (or emulator) up and reachable?")
+    if not st.realtime and st.realtime_reason:  # (an older core sends neither)
+        out.append("core not real-time (normal priority): a loaded host will starve it; see its log or "
+                   "docs/realtime.md to grant SCHED_FIFO")
     return out
 
 

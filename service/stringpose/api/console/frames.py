@@ -65,6 +65,7 @@ STATUS_FIELDS = LOOP_FIELDS + (
     "homing_lost_reason",
     "fk_p50_us",
     "fk_p99_us",
+    "realtime",
 )
 
 

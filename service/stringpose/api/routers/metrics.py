@@ -67,6 +67,10 @@ class _Collector:
         ):
             if key in counters:
                 yield counter(f"stringpose_{name}", doc, counters[key])
+        yield gauge("stringpose_core_realtime", "1 when the core's tick thread runs SCHED_FIFO (docs/realtime.md)",
+                    int(st.realtime))
+        yield gauge("stringpose_core_realtime_priority", "the tick thread's SCHED_FIFO priority (0: normal)",
+                    st.realtime_priority)
         yield gauge("stringpose_homed", "1 when homed", int(st.homed))
         yield gauge("stringpose_homing_mode", "1 in homing mode", int(st.homing_mode))
         yield gauge("stringpose_board_link_ok", "1 when the board link is ok", int(st.board_link == "ok"))

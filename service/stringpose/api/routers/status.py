@@ -68,6 +68,10 @@ async def get_status(svc: Svc, request: Request) -> dict:
             "error": request.app.state.positioner_error,
         },
         "resync": svc.resync_log[-1] if svc.resync_log else None,
+        # the core's tick thread: SCHED_FIFO granted or not, and why not (docs/realtime.md); None before a status
+        "realtime": None if st is None else {
+            "granted": st.realtime, "priority": st.realtime_priority, "reason": st.realtime_reason,
+        },
     }
     if st is not None:
         out["core_status"] = {k: v for k, v in asdict(st).items() if k not in ("board_info",)}

@@ -364,6 +364,7 @@ function setupStream() {
 const HEALTH = [
   ['core', (s) => (s.core.alive ? 'alive' : 'GONE'), (s) => !s.core.alive],
   ['board link', (s) => s.board_link || '—', (s) => s.board_link !== 'ok'],
+  ['real-time (core loop)', (s) => !s.realtime ? '—' : (s.realtime.granted ? `SCHED_FIFO ${s.realtime.priority}` : `NO: normal priority (${s.realtime.reason || 'refused'})`), (s) => Boolean(s.realtime) && !s.realtime.granted],
   ['loop rate', (s) => s.loop ? `${fmt(s.loop.rate_hz, 1)} / ${fmt(s.loop.target_rate_hz, 0)} Hz` : '—'],
   ['lateness p50 / p99 / max', (s) => s.loop ? `${fmt(s.loop.lateness_p50_us, 0)} / ${fmt(s.loop.lateness_p99_us, 0)} / ${fmt(s.loop.lateness_max_us, 0)} µs` : '—'],
   ['missed ticks', (s) => s.loop ? s.loop.missed_ticks : '—'],
@@ -379,7 +380,7 @@ const HEALTH = [
 ];
 const METRIC_NAMES = ['stringpose_loop_rate_hz', 'stringpose_lateness_p99_us', 'stringpose_missed_ticks_total',
   'stringpose_valid_fraction', 'stringpose_board_timeouts_total', 'stringpose_ambiguous_samples_total',
-  'stringpose_pose_age_seconds', 'stringpose_console_streams'];
+  'stringpose_pose_age_seconds', 'stringpose_console_streams', 'stringpose_core_realtime'];
 
 async function refreshHealth() {
   try {
