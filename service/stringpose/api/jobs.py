@@ -20,11 +20,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import Conflict, JobFailed, NotFound
+from .link import retry_listener
 
 log = logging.getLogger("stringpose.api.jobs")
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED = "queued", "running", "succeeded", "failed", "cancelled"
 FINAL_STATES = (SUCCEEDED, FAILED, CANCELLED)
+MAX_NOTES = 50
 
 
 @dataclass
@@ -56,6 +58,14 @@ class Job:
     _task: asyncio.Task | None = None
     _t0_mono: float = 0.0
     _cancel_reason: str = ""
+    notes: list[str] = field(default_factory=list)  # what the job met on the way (a command retried), in order
+
+    def note(self, message: str) -> None:
+        """Something the job's messages must say (a core command retried after a timeout); kept in order (at most
+        MAX_NOTES) and shown in ``progress.detail.notes``."""
+        if len(self.notes) < MAX_NOTES:
+            self.notes.append(message)
+        log.info("job %s: %s", self.id, message)
 
     def progress(self, step: int, total: int, message: str = "", **detail: Any) -> None:
         """Report step k of n; the time left is extrapolated from the time per step so far."""
@@ -89,7 +99,7 @@ class Job:
                 "fraction": p.fraction,
                 "message": p.message,
                 "eta_s": p.eta_s,
-                "detail": p.detail,
+                "detail": {**p.detail, "notes": list(self.notes)} if self.notes else p.detail,
             },
             "error": self.error,
             "result": self.result if with_result else None,
@@ -130,6 +140,7 @@ class JobManager:
 
     async def _run(self, job: Job, fn: JobFn) -> None:
         job.state, job.started_ns, job._t0_mono = RUNNING, time.time_ns(), time.monotonic()
+        retry_listener.set(job.note)  # this task's context: the link says here when it sent a command again
         try:
             result = await fn(job)
         except asyncio.CancelledError:

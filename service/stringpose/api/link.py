@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import logging
 import threading
 import time
@@ -33,6 +34,44 @@ from stringpose_client.messages import (
 from .errors import CoreRefused, CoreUnavailable
 
 log = logging.getLogger("stringpose.api.link")
+
+# A core command that timed out is sent again when it is idempotent (the same command twice leaves the core as once),
+# at most COMMAND_RETRIES more times, COMMAND_RETRY_PAUSE_S apart: a loaded host (a starved core loop, a slow Zenoh
+# thread) makes a command miss its timeout now and then, and a job should ride that out instead of failing. Refusals
+# (ok false for a reason) are never retried, nor are commands whose effect depends on when they land (tare set).
+COMMAND_RETRIES = 2
+COMMAND_RETRY_PAUSE_S = 0.25
+# who hears of a retry: the running job sets it (api/jobs.py) and says so in its messages; None outside a job
+retry_listener: contextvars.ContextVar[Callable[[str], None] | None] = contextvars.ContextVar(
+    "stringpose_command_retry_listener", default=None
+)
+
+
+def idempotent(verb: str, payload: dict[str, Any] | None) -> bool:
+    """Whether sending this core command twice leaves the core as sending it once (so a timed-out one may be sent
+    again): counters (a read); activate_calibration (the same id and geometry); homing enter / leave / clear /
+    set_offsets (a state, not a step: enter again arms a fresh reset marker and returns it, which is the one in
+    force; set_offsets again sets the same offsets, with the same marker checked again). Not tare set: the zero is
+    the pose at the moment it lands."""
+    m = payload or {}
+    if verb in ("counters", "activate_calibration"):
+        return True
+    if verb == "homing":
+        return m.get("action") in ("enter", "leave", "clear", "set_offsets")
+    if verb == "tare":
+        return m.get("action") == "clear"
+    return False
+
+
+def timed_out(exc: Exception) -> bool:
+    """A command that got no answer in time, as opposed to one the core refused: no reply within the timeout, Zenoh's
+    own timeout reply, or the core's loop that did not get to it in time (a starved loop)."""
+    if isinstance(exc, CoreUnavailable):
+        return "no answer from" in exc.message
+    if isinstance(exc, CoreRefused):
+        text = exc.message
+        return text.endswith("answered with an error: Timeout") or "did not apply the command within" in text
+    return False
 
 
 def decode_reply(payload: bytes, what: str) -> dict[str, Any]:
@@ -109,6 +148,7 @@ class CoreLink:
         self.on_core_down: list[Callable[[int], None]] = []
         self.commands_sent = 0
         self.command_failures = 0
+        self.command_retries = 0  # idempotent core commands sent again after a timeout (core_command)
         self.open_error: str | None = None
         self.on_session: list[Callable[[Any], None]] = []  # called with the session once it is open
         self._retry_task: asyncio.Task | None = None
@@ -279,7 +319,30 @@ class CoreLink:
         return m
 
     async def core_command(self, verb: str, payload: dict[str, Any] | None = None, timeout_s: float | None = None):
-        return await self.query(f"{self.keys.cmd}/{verb}", payload, timeout_s)
+        """A core command (``query`` on ``cmd/<verb>``); an idempotent one that timed out is sent again, at most
+        ``COMMAND_RETRIES`` times (the running job hears of each retry: ``retry_listener``); the last failure raises,
+        its message saying how many attempts were made."""
+        key = f"{self.keys.cmd}/{verb}"
+        attempts = 1 + (COMMAND_RETRIES if idempotent(verb, payload) else 0)
+        for attempt in range(1, attempts + 1):
+            try:
+                return await self.query(key, payload, timeout_s)
+            except (CoreUnavailable, CoreRefused) as exc:
+                if attempt >= attempts or not timed_out(exc):
+                    if attempt > 1:
+                        exc.message = f"{exc.message} (after {attempt} attempts: the core timed out each time)"
+                        exc.args = (exc.message,)
+                    raise
+                self.command_retries += 1
+                note = (f"core command {verb} timed out ({exc.message}); sending it again "
+                        f"(attempt {attempt + 1} of {attempts}; it is idempotent)")  # fmt: skip
+                log.warning("%s", note)
+                listener = retry_listener.get()
+                if listener is not None:
+                    with contextlib.suppress(Exception):
+                        listener(note)
+                await asyncio.sleep(COMMAND_RETRY_PAUSE_S)
+        raise AssertionError("unreachable")  # the loop returns or raises
 
     # ------------------------------------------------------------ samples
     async def collect(self, n: int, timeout_s: float, reject_flags: int | None = None) -> list[PoseSample]:

@@ -100,6 +100,7 @@ class _Collector:
         cmds = CounterMetricFamily("stringpose_api_zenoh_commands", "Zenoh commands sent / failed", labels=["result"])
         cmds.add_metric(["sent"], svc.link.commands_sent)
         cmds.add_metric(["failed"], svc.link.command_failures)
+        cmds.add_metric(["retried"], getattr(svc.link, "command_retries", 0))  # timed out, idempotent: sent again
         yield cmds
         yield self.gauge(
             "stringpose_console_streams", "open operator-console live streams", getattr(state, "console_streams", 0)
