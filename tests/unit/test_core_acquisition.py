@@ -113,11 +113,12 @@ def test_board_timeout_and_error_are_invalid_identity_then_reseeded():
     e = r.tick(pose=POSE, ok=False, error="malformed")
     assert e.flags & Flags.BOARD_ERROR and not e.flags & Flags.BOARD_TIMEOUT and not e.valid
     back = r.tick(pose=POSE)
-    # two reads without a reading are a blind gap: held (AFTER_GAP, test_core_gap_hold.py), the pose searched afresh
-    assert back.flags & Flags.SEED_RESET and back.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
+    # two reads without a reading are a blind gap, carried from the reading before it (test_core_gap_hold.py): this
+    # consistent reading is released at once; the pose searched afresh
+    assert back.flags & Flags.SEED_RESET and back.flags & INVALIDATING_FLAGS == 0
     assert np.allclose(pose_of(back), POSE, atol=0.02)  # (counts quantization)
-    held = [r.tick(pose=POSE) for _ in range(3)]
-    assert [s.valid for s in held] == [False] * 2 + [True]
+    after = [r.tick(pose=POSE) for _ in range(3)]
+    assert [s.valid for s in after] == [True] * 3
     c = r.acq.counters
     assert c.board_timeouts == 1 and c.board_errors == 1
 
@@ -136,7 +137,9 @@ def test_late_and_missed_ticks_are_flagged_but_not_invalid():
     s = r.tick(pose=POSE, late_ns=600_000)
     assert s.flags & Flags.LATE and s.valid
     assert r.acq.counters.missed_ticks == 1 and r.acq.counters.late == 2
-    s = r.tick(pose=POSE, missed=2)  # a stall of two periods without a reading: a blind gap, held
+    s = r.tick(pose=POSE, missed=2)  # a stall of two periods: a blind gap, carried from the reading before it
+    assert s.flags & Flags.LATE and s.flags & INVALIDATING_FLAGS == 0
+    s = r.tick(pose=POSE, missed=6)  # a longer stall (7 ms, beyond hold_carry_ms): held after it
     assert s.flags & Flags.LATE and s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP
 
 

@@ -7,7 +7,16 @@ after it the reel-in is smooth -- and every sample until the string left the enc
 off. Now the samples after such a gap are held (AFTER_GAP, invalid) until no string shortens at half the reel-in
 speed (at least ``hold_min_ms``), or until a string that came off would have reached its stop.
 
-The sweep is seeded; each case is judged against the true pose of every tick.
+Issue 25: on a starved host (no real-time) the readings come 2-4 ms apart, each gap a blind gap, and a hold that
+restarted at every gap released almost nothing (36 % valid). The reel-in test now carries across readings: a gap
+during a hold does not restart it, and a short gap (``hold_carry_ms``) after a reading that was not held starts the
+hold at that reading, so the reading after the gap is judged at once -- released only if no leg shortened at the
+release rate across the gap and it lies on the trajectory of the readings before the gap within the helmet's own
+acceleration (``hold_release_accel_m_s2``). The second sweep (strings coming off between the sparse readings of a
+starved host) holds that to the same bound; without the trajectory test it finds VALID samples up to 0.8 mm off
+(19 of 200 cases; with the bound at the jump check's 60 m/s^2 too; at 40 m/s^2 4, at 30 1, at 20 and below none).
+
+The sweeps are seeded; each case is judged against the true pose of every tick.
 """
 
 from __future__ import annotations
@@ -133,11 +142,21 @@ def test_a_string_coming_off_around_a_gap_is_never_valid():
 
 
 @pytest.mark.parametrize("motion", [still, walking])
-@pytest.mark.parametrize("gap", [2, 5, 40])
+@pytest.mark.parametrize("gap", [5, 40])
 def test_a_gap_without_a_detach_costs_the_least_hold(gap, motion):
     """No string came off: the hold lasts hold_min_ms (3 samples at 1 kHz), then the samples are valid again."""
     bad, _, held = run(gap, onset=0.0, leg=0, speed_mm_ms=0.0, motion=motion, stall=False)
     assert bad == 0 and held == 3
+
+
+@pytest.mark.parametrize("motion", [still, walking])
+@pytest.mark.parametrize("stall", [False, True])
+@pytest.mark.parametrize("gap", [2, 3])
+def test_a_short_gap_is_carried_from_the_reading_before_it(gap, stall, motion):
+    """2-3 ticks without a reading (3-4 ms between readings, within hold_carry_ms), no string came off: the hold
+    starts at the reading before the gap, and the reading after it, consistent, is released at once."""
+    bad, _, held = run(gap, onset=0.0, leg=0, speed_mm_ms=0.0, motion=motion, stall=stall)
+    assert bad == 0 and held == 0
 
 
 def test_one_failed_read_or_a_late_reading_is_no_blind_gap():
@@ -154,7 +173,7 @@ def test_each_blind_gap_is_a_hold_and_each_held_sample_is_counted():
     r = Rig()
     for _ in range(10):
         r.tick()
-    for _ in range(3):
+    for _ in range(5):  # 6 ms between readings: beyond hold_carry_ms, the hold starts after the gap
         r.tick(ok=False)
     flags = [r.tick().flags for _ in range(8)]
     assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] * 3 + [False] * 5
@@ -172,7 +191,7 @@ def test_a_string_shortening_fast_keeps_the_hold_until_it_would_have_reached_its
     raw = raw_lengths_from_pose(POSE, TRUE).copy()
     for _ in range(10):
         r.tick(raw)
-    for _ in range(3):
+    for _ in range(5):  # beyond hold_carry_ms
         r.tick(ok=False)
     start_mm = raw[0]
     # the longest leg's length above the window's 2 mm edge / the reel-in speed, plus the two-period margin
@@ -198,9 +217,86 @@ def test_homing_ends_a_hold():
     r = Rig()
     for _ in range(10):
         r.tick()
-    for _ in range(3):
+    for _ in range(5):
         r.tick(ok=False)
     assert r.tick().flags & Flags.AFTER_GAP
     r.acq.set_offsets([0] * 6)  # homed again: every string attached, by the operator's procedure
     s = r.tick()
     assert not s.flags & Flags.AFTER_GAP and s.valid
+
+
+# ---------------------------------------------------------------- a starved host: readings 2-4 ms apart (issue 25)
+def starved(seed: int, limits: Limits | None = None, detach: bool = True, ticks: int = 400):
+    """Readings 1 ms apart for 50 ticks, then 2-4 ms apart (the host's stalls, drawn from ``seed``); with ``detach``
+    a string comes off at a random tick 60-300 and reels in at 500 or 800 mm/s.
+    -> (VALID samples further than BOUND_MM from the truth, the worst of them, VALID samples, readings)."""
+    rng = np.random.default_rng(seed)
+    kind = int(rng.integers(3))
+    motion = (still, walking)[kind] if kind < 2 else held_at(rng)
+    leg, speed = int(rng.integers(6)), float(rng.choice([0.5, 0.8]))
+    onset = float(rng.uniform(60, 300)) if detach else math.inf
+    on_mm = raw_lengths_from_pose(motion(onset), TRUE)[leg] if detach else 0.0
+    r = Rig(limits)
+    bad, worst, valid, n, k = 0, 0.0, 0, 0, 1
+    while k < ticks:
+        truth = motion(k)
+        raw = raw_lengths_from_pose(truth, TRUE)
+        if k > onset:
+            raw[leg] = max(0.5, on_mm - speed * (k - onset))
+        s = r.tick(raw)
+        n += 1
+        if s.valid:
+            valid += 1
+            err = float(np.linalg.norm(np.asarray(s.pos_mm) - truth[:3]))
+            if err > BOUND_MM:
+                bad, worst = bad + 1, max(worst, err)
+        step = 1 if k < 50 else int(rng.integers(2, 5))
+        for _ in range(step - 1):
+            r.stall()
+        k += step
+    return bad, worst, valid, n
+
+
+def starved_sweep(limits: Limits | None, seeds) -> list[tuple[int, int, float]]:
+    return [(seed, bad, round(worst, 2)) for seed in seeds for bad, worst, _, _ in [starved(seed, limits)] if bad]
+
+
+def test_a_string_coming_off_between_the_readings_of_a_starved_host_is_never_valid():
+    """80 cases: still, walking or held anywhere in the workspace, a string coming off at a random time between
+    readings 2-4 ms apart: no VALID sample further than 0.3 mm from the truth."""
+    assert starved_sweep(None, range(80)) == []
+
+
+def test_without_the_release_trajectory_test_the_starved_sweep_finds_valid_poses_of_a_detached_string():
+    """The sweep can fail: with the release test's acceleration bound out of the way (1e6 m/s^2) it finds VALID
+    samples of a string that came off just before a reading."""
+    failures = starved_sweep(Limits(hold_release_accel_m_s2=1e6), range(80))
+    assert failures and max(f[-1] for f in failures) > 0.3, failures
+
+
+@pytest.mark.parametrize("motion", ["still", "walking"])
+def test_the_consistent_readings_of_a_starved_host_are_valid(motion):
+    """No string came off: readings 2-4 ms apart are valid as readings 1 ms apart are (the hold restarted at every
+    gap before issue 25: 36 % valid). Seeds whose draw is still / walking."""
+    seeds = [s for s in range(40) if int(np.random.default_rng(s).integers(3)) == ("still", "walking").index(motion)]
+    for seed in seeds[:4]:
+        bad, _, valid, n = starved(seed, detach=False)
+        assert bad == 0 and valid == n, (seed, valid, n)
+
+
+def test_a_gap_during_a_hold_does_not_restart_it():
+    """A hold after a long gap (10 failed reads), then readings 3 ms apart (a starved host): the hold goes on from
+    its start and releases at the second reading; it used to restart at each gap and never release."""
+    r = Rig()
+    for _ in range(10):
+        r.tick()
+    for _ in range(10):
+        r.tick(ok=False)
+    flags = []
+    for _ in range(6):
+        flags.append(r.tick().flags)
+        r.stall()
+        r.stall()
+    assert [bool(f & Flags.AFTER_GAP) for f in flags] == [True] + [False] * 5
+    # one after the long gap (the second reading goes on with it), then one carried across each further short gap
+    assert r.acq.counters.gap_holds == 1 + 4

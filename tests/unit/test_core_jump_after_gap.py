@@ -85,7 +85,8 @@ def test_a_spike_after_lost_replies_is_flagged_although_the_board_clock_skipped_
     s = r.tick(counts=spike, board_ns=last_board_ns + PERIOD_NS)  # the board clock missed the two lost replies
     assert s.flags & Flags.LENGTH_JUMP and not s.valid
     s = r.tick(board_ns=last_board_ns + 2 * PERIOD_NS)
-    assert s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP  # released; held after the blind gap only
+    # released: the latch (on the trajectory again) and the hold carried from the reading before the 3 ms gap
+    assert s.flags & INVALIDATING_FLAGS == 0
 
 
 def test_a_fast_move_across_lost_replies_is_not_a_jump():

@@ -82,8 +82,9 @@ def test_a_short_gap_is_resolved_by_continuity():
     for _ in range(3):
         r.tick(pose=PITCH10, ok=False, error="timeout")
     s = r.tick(pose=PITCH10)
-    # resolved (not AMBIGUOUS); held after the blind gap (AFTER_GAP) and nothing else
-    assert s.flags & Flags.SEED_RESET and s.flags & INVALIDATING_FLAGS == Flags.AFTER_GAP, s.flags
+    # resolved (not AMBIGUOUS) and valid: the 4 ms gap is carried from the reading before it, and this reading is
+    # consistent with it (the hold's test, test_core_gap_hold.py)
+    assert s.flags & Flags.SEED_RESET and s.flags & INVALIDATING_FLAGS == 0, s.flags
     assert r.acq.search_solutions == 2
     assert r.acq.counters.resolved_by_continuity == before + 1
     assert _eps_mm(s, PITCH10) < 0.1

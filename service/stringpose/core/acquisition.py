@@ -54,11 +54,22 @@ from the first reading on, until a reading at least ``hold_min_ms`` after it at 
 its largest reading since by more than ``reel_speed_mm_s / 2 * elapsed + 2 jump_noise_mm`` (a string that came
 off in the gap, or just after it while the jump check's history was being rebuilt, is reeling in at
 ``reel_speed_mm_s`` or more), or until every leg would have reached the encoder window's lower edge reeling in
-from the hold's first reading (from then on a detached string reads LENGTH_OUT_OF_RANGE). A gap with the strings
-attached costs ``hold_min_ms`` of samples (3 at 1 kHz). One lost reply is no blind gap: across one, an onset at
-the emulated spring's 500 mm/s is still caught (the sweep); a detach slower than ~320 mm/s is not caught by the
-jump check even without a gap (its velocity step stays within the allowance), so ``reel_speed_mm_s`` must be
-the rig's real spring speed and above that.
+from the hold's first reading (from then on a detached string reads LENGTH_OUT_OF_RANGE). A gap longer than
+``hold_carry_ms`` with the strings attached costs ``hold_min_ms`` of samples (3 at 1 kHz; a shorter one: below).
+One lost reply is no blind gap: across one, an onset at the emulated spring's 500 mm/s is still caught (the sweep);
+a detach slower than ~320 mm/s is not caught by the jump check even without a gap (its velocity step stays within
+the allowance), so ``reel_speed_mm_s`` must be the rig's real spring speed and above that.
+
+The reel-in test carries across readings (issue 25: on a starved host the readings come 2-4 ms apart, every gap is
+blind, and a hold that restarted at each gap released almost nothing). A gap during a hold does not restart it: the
+hold goes on from its start, readings however far apart release it. A gap of at most ``hold_carry_ms`` after a
+reading that was not held starts the hold at that reading, so the reading after the gap is judged at once. A
+reading after a gap is released only if it also lies on the trajectory of the readings before the gap within
+``hold_release_accel_m_s2`` (the helmet's own acceleration, a sixth of the jump check's): a string that came off
+just before it has barely shortened yet, and only the kink in its trajectory shows it (measured, the starved-host
+sweep in tests/unit/test_core_gap_hold.py: without this test 19 of 200 cases gave a VALID sample up to 0.8 mm
+off; with it none). The decision is ``kernel._gap_hold`` alone: the tick kernel calls it for every reading and
+sets AFTER_GAP when it says so.
 """
 
 from __future__ import annotations
@@ -125,6 +136,11 @@ class Limits:
                            to show its reel-in
     reel_speed_mm_s:       the slowest a detached string reels in (the encoder's spring: the emulated one 500 mm/s;
                            measure it on the rig). A hold is released once no leg shortens at half this speed
+    hold_carry_ms:         a gap of at most this after a reading that was not held is judged from that reading:
+                           the reading after it may be released at once (0: every blind gap holds the reading after
+                           it). Above the 2-4 ms between readings of a starved host
+    hold_release_accel_m_s2: a reading after a gap is released only on the trajectory of the readings before it
+                           within this acceleration (the helmet's own relative to the ring; above it: held)
     """
 
     counts_per_mm: float = 60.0
@@ -150,6 +166,8 @@ class Limits:
     blind_gap_ms: float = 2.5
     hold_min_ms: float = 3.0
     reel_speed_mm_s: float = 500.0
+    hold_carry_ms: float = 4.5
+    hold_release_accel_m_s2: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -304,13 +322,15 @@ def _fill_parameter_blocks(wf: np.ndarray, lim: Limits, size: int, period_ns: in
     wf[kernel.F_SEARCH_SCALE : kernel.F_SEARCH_SCALE + 6] = scale
     wf[kernel.F_SEARCH_BOX : kernel.F_SEARCH_BOX + 2] = [box_t2, box_rot]
     reel_counts_ns = lim.reel_speed_mm_s * cpm * 1e-9
-    wf[kernel.F_H_PARAMS : kernel.F_H_PARAMS + 6] = [
+    wf[kernel.F_H_PARAMS : kernel.F_H_PARAMS + 8] = [
         lim.blind_gap_ms * 1e6,
         lim.hold_min_ms * 1e6,
         0.5 * reel_counts_ns,
         2.0 * lim.jump_noise_mm * cpm,
         reel_counts_ns,
         2.0 * period_ns,
+        lim.hold_carry_ms * 1e6,
+        lim.hold_release_accel_m_s2 * 1e3 * cpm * 1e-18,
     ]
 
 

@@ -77,7 +77,7 @@ I_SEARCH_N = I_J_LATCHED + 7  # solutions the last search found inside the works
 I_J_LAST = I_J_LATCHED + 8  # (6,) last accepted counts
 I_H_STATE = I_J_LAST + N  # the hold after a blind gap: 0 none, 1 holding, 2 start at the next reading
 I_H_HAVE_READ = I_H_STATE + 1  # a reading (flagged or not) exists: F_H_READ_T/TH
-I_H_MAX = I_H_STATE + 2  # (6,) the largest counts of each leg since the hold started
+I_H_MAX = I_H_STATE + 2  # (6,) the largest counts of each leg since the hold started; outside a hold the last reading
 I_SLOTS = I_H_MAX + N  # (24,) byte offsets of the value slots in the output buffer
 N_SLOTS = 24
 I_J_IDX = I_SLOTS + N_SLOTS  # (size,) tick index of each history row; then (size, 6) history rows
@@ -122,9 +122,10 @@ F_H_T0 = F_H_READ_T + 2  # the hold's start: its first reading (board clock, ns)
 F_H_T0H = F_H_READ_T + 3
 F_H_UNTIL = F_H_READ_T + 4  # the hold's longest duration from its start (ns): a detached string would be at its stop
 # hold parameters: blind gap (ns), least observation (ns), release shortening rate (counts/ns), release margin
-# (counts), reel-in speed (counts/ns), stop margin (ns)
+# (counts), reel-in speed (counts/ns), stop margin (ns), the longest gap a hold is carried across from the reading
+# before it (ns), the acceleration bound of the release test after a gap (counts/ns^2)
 F_H_PARAMS = F_H_READ_T + 5
-F_SIZE = F_H_PARAMS + 6
+F_SIZE = F_H_PARAMS + 8
 F_J_T = F_SIZE  # (size,) times of the history rows (board clock, ns); the workspace is F_SIZE + size long
 BOARD_NS_PER_TICK = 1e9 / 49.152e6
 
@@ -262,12 +263,13 @@ def _elapsed(tb0, th0, tb, th):
 
 
 @njit(cache=True, nogil=True)
-def _on_trajectory(counts, tb, th, wi, wf, strict=False):
+def _on_trajectory(counts, tb, th, wi, wf, strict=False, accel=-1.0):
     """Could an attached string have produced this reading, given the accepted ones before it?
 
     ``strict``: without two accepted readings to extrapolate (the history restarted after failed reads), say no
     -- a latch must not be released by the rate bound alone, which grows with the time since the event until it
-    takes in any slip.
+    takes in any slip. ``accel`` >= 0: that acceleration bound (counts/ns^2) instead of ``amax``, and no without
+    two readings to extrapolate from (the hold's release test after a gap, ``_gap_hold``).
 
     1. rate: no string moved further from the last accepted reading than ``rate * elapsed + margin``;
     2. trajectory: extrapolating the two accepted readings at least W apart (board clock) before it, the reading
@@ -288,14 +290,15 @@ def _on_trajectory(counts, tb, th, wi, wf, strict=False):
     for k in range(size):
         if idx[k] >= 0 and tb - ht[k] >= span and (k1 < 0 or ht[k] > ht[k1]):
             k1 = k
+    need = strict or accel >= 0.0  # no two readings to extrapolate from: say no
     if k1 < 0:
-        return not strict
+        return not need
     k2 = -1
     for k in range(size):
         if idx[k] >= 0 and ht[k1] - ht[k] >= span and (k2 < 0 or ht[k] > ht[k2]):
             k2 = k
     if k2 < 0:
-        return not strict
+        return not need
     d1 = tb - ht[k1]
     if wi[I_J_GAP] != 0:
         # failed reads since the last accepted reading: lost replies make the board clock skip their intervals,
@@ -311,7 +314,8 @@ def _on_trajectory(counts, tb, th, wi, wf, strict=False):
         # since, it would take in any slip after a few ms
         since = _elapsed(wf[F_J_EVENT_T], wf[F_J_EVENT_TH], tb, th)
         da = d1 - since if d1 > since else 0.0
-    lim = wf[F_PARAMS + 4] * (1.0 + r) + 0.5 * wf[F_PARAMS + 6] * da * (da + d2)
+    amax = wf[F_PARAMS + 6] if accel < 0.0 else accel
+    lim = wf[F_PARAMS + 4] * (1.0 + r) + 0.5 * amax * da * (da + d2)
     for i in range(N):
         dev = (counts[i] - hist[k1, i]) - (hist[k1, i] - hist[k2, i]) * r
         if dev > lim or -dev > lim:
@@ -390,43 +394,64 @@ def _accept(counts, tb, th, wi, wf):
 
 @njit(cache=True, nogil=True)
 def _gap_hold(counts, tb, th, homed, wi, wf):
-    """The hold after a blind gap (see acquisition.py): True while this reading is held (AFTER_GAP).
+    """The hold after a blind gap (see acquisition.py, "The hold after a blind gap"): True while this reading is
+    held (AFTER_GAP). The one place the decision is made: the tick kernel calls it for every reading (flagged or not)
+    and sets AFTER_GAP when it returns True.
 
-    A blind gap is more than ``blind_gap_ms`` without any reading, on the larger of the board's and the host's
-    clock (a lost reply makes the board's skip its interval); a re-identified link asks for a hold too
-    (``I_H_STATE`` 2). The hold starts at the first reading after it and ends at the first reading, at least
-    ``hold_min_ms`` after the start, at which no leg has shortened from its largest reading since the start by
-    more than ``release_rate * elapsed + margin`` -- a string that came off in the gap (or just after it, before
-    the jump check's history was rebuilt) is reeling in at ``reel_speed`` or more, twice the release rate -- or
-    once every leg would have reached the encoder's lower window edge reeling in from its start reading
-    (``F_H_UNTIL``: from then on a detached string reads out of range).
+    A blind gap is more than ``blind_gap_ms`` without any reading, on the larger of the board's and the host's clock
+    (a lost reply makes the board's skip its interval); a re-identified link asks for a hold too (``I_H_STATE`` 2).
+    A hold watches the readings from its start and ends at the first reading, at least ``hold_min_ms`` after the
+    start, at which no leg has shortened from its largest reading since the start by more than
+    ``release_rate * elapsed + margin`` -- a string that came off before the start is reeling in at ``reel_speed``
+    or more, twice the release rate -- or once every leg would have reached the encoder's lower window edge reeling
+    in from the start (``F_H_UNTIL``: from then on a detached string reads out of range).
+
+    Where a hold starts, and what a further gap does (the reel-in test carries across readings, so readings far
+    apart -- a starved host -- release a hold as readings close together do):
+
+    * a gap during a hold does not restart it: the hold goes on from its start, its test sees the reading after the
+      gap like any other;
+    * a gap of at most ``hold_carry_ms`` after a reading that was not held starts the hold at that reading, the last
+      one before the gap (``I_H_MAX`` holds its counts): the reading after the gap is judged by the test at once,
+      released when the gap is at least ``hold_min_ms`` and no leg shortened at the release rate across it;
+    * a longer gap (or a re-identified link) starts the hold at the first reading after it, which is held.
     """
     p = F_H_PARAMS
     hmax = wi[I_H_MAX : I_H_MAX + N]
-    if wi[I_H_HAVE_READ] != 0 and _elapsed(wf[F_H_READ_T], wf[F_H_READ_TH], tb, th) > wf[p]:
-        wi[I_H_STATE] = 2
+    state = wi[I_H_STATE]
+    after_gap = False
+    if wi[I_H_HAVE_READ] != 0:
+        gap = _elapsed(wf[F_H_READ_T], wf[F_H_READ_TH], tb, th)
+        after_gap = gap > wf[p]
+        if after_gap:
+            if state == 0 and gap <= wf[p + 6]:
+                # carried: the hold starts at the reading before the gap (its counts are in hmax)
+                state = 1
+                wi[I_COUNTERS + C_GAP_HOLDS] += 1
+                wf[F_H_T0] = wf[F_H_READ_T]
+                wf[F_H_T0H] = wf[F_H_READ_TH]
+                wf[F_H_UNTIL] = _hold_until(hmax, homed, wi, wf)
+            elif state == 0:
+                state = 2
+            # state 1: the hold goes on; state 2: it starts at this reading
     wf[F_H_READ_T] = tb
     wf[F_H_READ_TH] = th
     wi[I_H_HAVE_READ] = 1
-    state = wi[I_H_STATE]
     if state == 0:
+        for i in range(N):
+            hmax[i] = counts[i]  # the last reading: where a carried hold starts
+        wi[I_H_STATE] = 0
         return False
     if state == 2:
         wi[I_H_STATE] = 1
         wi[I_COUNTERS + C_GAP_HOLDS] += 1
         wf[F_H_T0] = tb
         wf[F_H_T0H] = th
-        longest = 0.0
         for i in range(N):
             hmax[i] = counts[i]
-            if homed:
-                # counts to the window's lower edge (the reading is (counts + offset + 0.5) / cpm mm)
-                d = counts[i] + wi[I_OFFSETS + i] + 0.5 - wf[F_LIMITS + 1] / wf[F_LIMITS + 0]
-                if d > longest:
-                    longest = d
-        # not homed: no readings, the hold ends by the motion rule only (the samples are NOT_HOMED meanwhile)
-        wf[F_H_UNTIL] = longest / wf[p + 4] + wf[p + 5] if homed else 1e300
+        wf[F_H_UNTIL] = _hold_until(hmax, homed, wi, wf)
         return True
+    wi[I_H_STATE] = 1
     el = _elapsed(wf[F_H_T0], wf[F_H_T0H], tb, th)
     fast = False
     lim = wf[p + 2] * el + wf[p + 3]
@@ -435,10 +460,34 @@ def _gap_hold(counts, tb, th, homed, wi, wf):
             hmax[i] = counts[i]
         if hmax[i] - counts[i] > lim:
             fast = True
+    if el >= wf[p + 1] and not fast and after_gap:
+        # a reading after a gap: a string that came off in it, shortly before this reading, has not shortened much
+        # yet -- it must also lie on the trajectory of the readings before the gap within the helmet's own
+        # acceleration (hold_release_accel_m_s2), else the hold goes on
+        fast = not _on_trajectory(counts, tb, th, wi, wf, False, wf[p + 7])
     if (el >= wf[p + 1] and not fast) or el >= wf[F_H_UNTIL]:
         wi[I_H_STATE] = 0
+        for i in range(N):
+            hmax[i] = counts[i]
         return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def _hold_until(start_counts, homed, wi, wf):
+    """A hold's longest duration from its start (ns): until every leg, reeling in from its start reading, would be
+    below the encoder window's lower edge (plus the stop margin). Not homed: no readings, the hold ends by the motion
+    rule only (the samples are NOT_HOMED meanwhile)."""
+    if not homed:
+        return 1e300
+    p = F_H_PARAMS
+    longest = 0.0
+    for i in range(N):
+        # counts to the window's lower edge (the reading is (counts + offset + 0.5) / cpm mm)
+        d = start_counts[i] + wi[I_OFFSETS + i] + 0.5 - wf[F_LIMITS + 1] / wf[F_LIMITS + 0]
+        if d > longest:
+            longest = d
+    return longest / wf[p + 4] + wf[p + 5]
 
 
 @njit(cache=True, nogil=True)

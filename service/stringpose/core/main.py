@@ -180,6 +180,8 @@ def _limits(settings, period_ns: int):
         blind_gap_ms=core.blind_gap_ms,
         hold_min_ms=core.hold_min_ms,
         reel_speed_mm_s=core.reel_speed_mm_s,
+        hold_carry_ms=core.hold_carry_ms,
+        hold_release_accel_m_s2=core.hold_release_accel_m_s2,
     )
 
 
