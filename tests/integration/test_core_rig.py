@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from stringpose.config import PUBLISHED_CALIBRATION_FILE, published_calibration
-from stringpose_client.messages import Flags, Keys, decode_status, encode_map
+from stringpose_client.messages import INVALIDATING_FLAGS, Flags, Keys, decode_status, encode_map
 from stringpose_client.subscriber import PoseSubscriber
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
@@ -273,13 +273,21 @@ def test_activating_a_calibration_mid_stream_leaves_no_gap(rig):
         time.sleep(0.1)
     finally:
         rig.sub.on_sample = None
-    switches = [(a, b) for a, b in zip(out, out[1:], strict=False) if a.calibration != b.calibration]
-    assert [b.calibration for _, b in switches] == expected
-    gapless = [b.seq == a.seq + 1 for a, b in switches]
-    for (a, b), ok in zip(switches, gapless, strict=True):
+    switches = [(i, a, b) for i, (a, b) in enumerate(zip(out, out[1:], strict=False)) if a.calibration != b.calibration]
+    assert [b.calibration for _, _, b in switches] == expected
+    gapless = [b.seq == a.seq + 1 for _, a, b in switches]
+    for (i, a, b), ok in zip(switches, gapless, strict=True):
         assert ok or b.flags & Flags.LATE, (a.seq, b.seq, b.flags)
-        assert b.valid or b.flags & Flags.BOARD_TIMEOUT, (b.seq, b.flags)  # (a loaded host's late reply)
-    assert sum(gapless) >= 8, [(a.seq, b.seq) for a, b in switches]
+        # Valid, or what a loaded host makes of any sample: a late reply (BOARD_TIMEOUT), or the hold after a blind
+        # gap (AFTER_GAP: the product holds the readings after >2.5 ms without one) -- and then a gap must be there
+        # to explain it: a missed tick, a LATE wake-up or a failed read among the samples just before.
+        why = Flags(b.flags & INVALIDATING_FLAGS & ~(Flags.BOARD_TIMEOUT | Flags.AFTER_GAP))
+        assert b.valid or not why, (b.seq, b.flags)
+        if b.flags & Flags.AFTER_GAP:
+            before = out[max(0, i - 10) : i + 2]
+            assert any(y.seq > x.seq + 1 or y.flags & (Flags.LATE | Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)
+                       for x, y in zip(before, before[1:], strict=False)), [(s.seq, s.flags) for s in before]
+    assert sum(gapless) >= 8, [(a.seq, b.seq) for _, a, b in switches]
     assert all(s.flags & Flags.UNCALIBRATED for s in out if s.calibration == "designed")
     r = rig.call(KEYS.cmd_activate_calibration, {"id": "table2", "geometry": geometry})
     assert r["ok"]

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import yaml
 
@@ -410,8 +411,20 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     if case.counter:
         n = injected.get(case.counter, 0)
         assert n > 0, f"{case.name}: the emulator injected nothing ({injected})"
-        assert len(with_expected) >= case.counter_share * n, (
-            f"{case.name}: {n} faults injected but only {len(with_expected)} samples flagged {flags_text(expect)}"
+        shown, lost = len(with_expected), 0.0
+        if case.fault and case.fault.get("kind") == "glitch" and not case.fault.get("persistent"):
+            # What the product does with a spike on a loaded host besides LENGTH_JUMP (issue 25): one in a reply the
+            # core took too late is never judged (BOARD_TIMEOUT: the emulator counted it all the same), one in the
+            # first reading after a blind gap is held (AFTER_GAP: across the gap the jump check's acceleration
+            # allowance may take it in; the hold's test does not). Held spikes are seen in the lengths; the spikes
+            # lost in timed-out replies are what the spike rate makes of those reads.
+            shown += len(_held_spikes(window))
+            p_read = 1.0 - (1.0 - case.fault["probability"]) ** 6
+            lost = p_read * sum(1 for s in window if s.flags & F.BOARD_TIMEOUT)
+        result["counter_shown"], result["counter_lost_in_timeouts"] = shown, round(lost, 1)
+        assert shown >= case.counter_share * (n - lost), (
+            f"{case.name}: {n} faults injected (~{lost:.0f} in replies the core timed out) but only {shown} samples "
+            f"flagged {flags_text(expect)}"
         )
     if case.every_sample:
         on = [s for s in samples if first is not None and first.t_mono_ns <= s.t_mono_ns < t_clear]
@@ -433,6 +446,20 @@ def run_case(rig: FaultRig, case: Case) -> dict:
     if case.fault and case.fault.get("kind") == "delay":
         assert board_delta["late"] + board_delta["stale_tl"] > 0, board_delta  # the late replies were discarded
     return result
+
+
+def _held_spikes(window: list) -> list:
+    """Samples held AFTER_GAP (not LENGTH_JUMP) whose lengths show a spike: a leg 5 mm or more off the median of the
+    readings around it (the glitch case's spikes are 400 counts, 6.7 mm)."""
+    read = [s for s in window if any(s.lengths_mm)]
+    out = []
+    for k, s in enumerate(read):
+        if not s.flags & F.AFTER_GAP or s.flags & F.LENGTH_JUMP or s.valid:
+            continue
+        near = [r.lengths_mm for r in read[max(0, k - 3) : k] + read[k + 1 : k + 4]]
+        if near and np.max(np.abs(np.asarray(s.lengths_mm) - np.median(np.asarray(near), axis=0))) >= 5.0:
+            out.append(s)
+    return out
 
 
 @pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=c.known_bug))

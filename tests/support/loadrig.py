@@ -1,0 +1,210 @@
+"""The emulated rig beside CPU hogs (issue 25): what a loaded host does to the pose stream, with and without real-time.
+
+``LoadedRig`` starts ``stringpose emulator`` (walking subject) and ``stringpose core`` (calibrated with the
+emulator's true geometry, homed with its true offsets) on free loopback ports, as shipped: real-time where the host
+permits. ``core_rt="refused"`` starts the core without the permission (CAP_SYS_NICE dropped from its bounding and
+inheritable sets with ``setpriv``, ``ulimit -r 0``), which is what a host that does not grant it gives; ``"off"``
+configures it off (``core.realtime_priority: 0``) where ``setpriv`` cannot drop it. ``measure(seconds)`` records every
+sample an independent subscriber (this process) receives and the emulator's truth, then judges them
+(tests/support/faultkit.py): received and valid fractions of the ticks in the window, and the VALID samples
+further than 0.5 mm / 0.2 deg from the truth.
+
+``CpuHogs(n, max_s)``: n processes spinning at normal priority, each ending by itself after ``max_s`` and killed
+(by its pid) when the block ends, however it ends. Used by tests/integration/test_loaded_host.py and
+bench/loaded_host.py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+import yaml
+
+from stringpose.config import PUBLISHED_CALIBRATION_FILE
+from stringpose_client.messages import Keys, Status, decode_status, encode_map
+from stringpose_client.subscriber import PoseSubscriber
+from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, inconsistent_validity
+from tests.support.processes import PYTHON, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+
+RIG = "load1"
+KEYS = Keys(RIG)
+HOG = "import time\nend = time.monotonic() + {max_s}\nwhile time.monotonic() < end:\n    pass\n"
+
+
+class CpuHogs:
+    """``n`` CPU-bound processes at normal priority for at most ``max_s`` (each stops by itself then); ended at exit."""
+
+    def __init__(self, n: int, max_s: float) -> None:
+        self.n, self.max_s = n, max_s
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> CpuHogs:
+        for _ in range(self.n):
+            self.procs.append(subprocess.Popen([sys.executable, "-c", HOG.format(max_s=self.max_s)],
+                                               start_new_session=True))  # fmt: skip
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGKILL)
+        for p in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(5)
+        self.procs.clear()
+
+
+def refused_prefix() -> list[str] | None:
+    """A command prefix that starts a process without permission for SCHED_FIFO, or None where this host cannot."""
+    setpriv = shutil.which("setpriv")
+    if setpriv is None or os.geteuid() != 0:
+        return None if _may_fifo() else []  # an unprivileged runner is refused anyway
+    return ["bash", "-c", 'ulimit -r 0 && exec "$@"', "refused", setpriv, "--bounding-set", "-sys_nice",
+            "--inh-caps", "-sys_nice", "--"]  # fmt: skip
+
+
+def _may_fifo() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@dataclass
+class Measurement:
+    seconds: float
+    hogs: int
+    ticks: int  # the ticks in the window (seq span)
+    received: int
+    valid: int
+    realtime: bool | None  # the core's status
+    realtime_reason: str
+    truth: dict  # faultkit TruthCheck.summary()
+    violations: list = field(default_factory=list)  # VALID samples off the truth: (seq, mm, deg, flags)
+    inconsistent: list = field(default_factory=list)  # valid disagreeing with the flags (must be empty)
+    load_1min: float = 0.0
+
+    @property
+    def received_fraction(self) -> float:
+        return self.received / self.ticks if self.ticks else 0.0
+
+    @property
+    def valid_fraction(self) -> float:
+        return self.valid / self.ticks if self.ticks else 0.0
+
+    def as_dict(self) -> dict:
+        return {"seconds": self.seconds, "hogs": self.hogs, "ticks": self.ticks, "received": self.received_fraction,
+                "valid": self.valid_fraction, "realtime": self.realtime, "realtime_reason": self.realtime_reason,
+                "violations": len(self.violations), "inconsistent": len(self.inconsistent), "truth": self.truth,
+                "load_1min": self.load_1min}  # fmt: skip
+
+
+class LoadedRig:
+    """Emulator + core as shipped (see the module docstring); ``core_rt``: "default", "refused" or "off"."""
+
+    def __init__(self, tmp: Path, core_rt: str = "default") -> None:
+        self.tmp = Path(tmp)
+        self.core_rt = core_rt
+        self.stack = contextlib.ExitStack()
+        self.status: Status | None = None
+
+    def __enter__(self) -> LoadedRig:
+        try:
+            self._start()
+        except BaseException:
+            self.stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stack.close()
+
+    def _start(self) -> None:
+        udp, ep = free_udp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
+        core_cfg: dict = {}
+        prefix: list[str] = []
+        if self.core_rt == "off":
+            core_cfg["realtime_priority"] = 0
+        elif self.core_rt == "refused":
+            p = refused_prefix()
+            if p is None:
+                raise RuntimeError("this host cannot start a process without SCHED_FIFO permission; use core_rt='off'")
+            prefix = p
+        cfg = self.tmp / f"core-{self.core_rt}.yaml"
+        cfg.write_text(yaml.safe_dump({"rig": {"id": RIG}, "board": {"port": udp}, "zenoh": {"listen": [ep]},
+                                       "core": core_cfg}))  # fmt: skip
+        core_cmd = stringpose_cmd("core", "--config", str(cfg), "--calibration", str(PUBLISHED_CALIBRATION_FILE),
+                                  "--calibration-id", "table2")  # fmt: skip
+        if prefix and prefix[0] == "bash":
+            core_cmd = [*prefix, *core_cmd]
+        self.core = self.stack.enter_context(spawn(core_cmd, self.tmp, f"core-{self.core_rt}"))
+        self.emulator = self.stack.enter_context(spawn(stringpose_cmd(
+            "emulator", "--port", str(udp), "--rig", RIG, "--zenoh-connect", ep, "--motion", "walk", "--seed", "5"),
+            self.tmp, f"emulator-{self.core_rt}"))  # fmt: skip
+        self.samples = SampleRecorder()
+        self.sub = PoseSubscriber(RIG, [ep], on_sample=self.samples, stale_after_ms=50, open_timeout_s=60)
+        self.stack.callback(self.sub.close)
+        self.truth = TruthRecorder(self.sub.session, KEYS.emulator_truth)
+        self.stack.callback(self.truth.close)
+        st_sub = self.sub.session.declare_subscriber(KEYS.status, self._on_status)
+        self.stack.callback(st_sub.undeclare)
+        wait_until(lambda: self.status is not None and self.status.board_link == "ok", 120, "board identified",
+                   self.core)  # fmt: skip
+        wait_until(self._emulator_up, 60, "the emulator on Zenoh", self.emulator)
+        offsets = self.call(f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
+        r = self.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})
+        assert r["ok"] and r["homed"], r
+        wait_until(lambda: (s := self.sub.latest()) is not None and s.valid, 30, "a valid sample", self.core)
+
+    def _on_status(self, sample) -> None:
+        with contextlib.suppress(Exception):
+            self.status = decode_status(sample.payload.to_bytes())
+
+    def _emulator_up(self) -> bool:
+        replies = list(self.sub.session.get(f"{KEYS.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
+        return any(r.ok is not None for r in replies)
+
+    def call(self, key: str, payload: dict | None = None, timeout_s: float = 10.0) -> dict:
+        for _ in range(3):  # a loaded host: a query may time out (as the API's link, this retries idempotent ones)
+            replies = list(self.sub.session.get(key, payload=encode_map(payload or {}), timeout=timeout_s))
+            oks = [r.ok for r in replies if r.ok is not None]
+            if oks:
+                return msgpack.unpackb(oks[0].payload.to_bytes())
+        raise AssertionError(f"no reply from {key}")
+
+    def measure(self, seconds: float, hogs: int = 0) -> Measurement:
+        """Record ``seconds`` of samples and truth (beside ``hogs`` CPU hogs started 1 s before) and judge them."""
+        with CpuHogs(hogs, seconds + 10.0):
+            if hogs:
+                time.sleep(1.0)
+            self.samples.take()
+            self.truth.take()
+            self.samples.active = self.truth.active = True
+            time.sleep(seconds)
+            self.samples.active = self.truth.active = False
+            load = os.getloadavg()[0]
+        samples = self.samples.take()
+        truth = self.truth.take()
+        seqs = sorted({s.seq for s in samples})
+        ticks = seqs[-1] - seqs[0] + 1 if seqs else 0
+        check = check_against_truth(samples, truth)
+        st = self.status
+        return Measurement(seconds=seconds, hogs=hogs, ticks=ticks, received=len(seqs),
+                           valid=sum(1 for s in samples if s.valid), realtime=None if st is None else st.realtime,
+                           realtime_reason="" if st is None else st.realtime_reason, truth=check.summary(),
+                           violations=check.violations, inconsistent=inconsistent_validity(samples),
+                           load_1min=load)  # fmt: skip
+
+
+__all__ = ["PYTHON", "CpuHogs", "LoadedRig", "Measurement", "refused_prefix"]
