@@ -30,10 +30,21 @@ sys.path.insert(0, str(REPO))
 
 from tests.support.loadrig import LoadedRig, refused_prefix  # noqa: E402
 
+DUMPS = Path(os.environ.get("STRINGPOSE_BENCH_DUMPS", tempfile.gettempdir()))  # violations' evidence goes here
 
-def _phase(rig: LoadedRig, seconds: float, hogs: int) -> dict:
-    m = rig.measure(seconds, hogs=hogs)
-    return m.as_dict()
+
+def _phase(rig: LoadedRig, seconds: float, hogs: int, name: str) -> dict:
+    dump = DUMPS / f"loaded-host-violations-{name}.jsonl"
+    m = rig.measure(seconds, hogs=hogs, dump=dump)
+    d = m.as_dict()
+    if m.violations:
+        d["dump"] = str(dump)
+        print(
+            f"{name}: {len(m.violations)} VALID samples off the truth, e.g. (seq, mm, deg, flags) "
+            f"{m.violations[:5]}; every sample and the truth in {dump}",
+            flush=True,
+        )
+    return d
 
 
 def main() -> int:
@@ -52,12 +63,13 @@ def main() -> int:
             d = Path(tmp) / mode
             d.mkdir()
             with LoadedRig(d, mode) as rig:
-                quiet = _phase(rig, args.seconds, 0)
-                loaded = _phase(rig, args.seconds, args.hogs)
+                quiet = _phase(rig, args.seconds, 0, f"{mode}-quiet")
+                loaded = _phase(rig, args.seconds, args.hogs, f"{mode}-loaded")
             setup = {
                 "core_realtime": loaded["realtime"],
                 "quiet": {k: quiet[k] for k in ("received", "valid", "violations", "load_1min")},
                 "loaded": {k: loaded[k] for k in ("received", "valid", "violations", "load_1min")},
+                "truth_loaded": loaded["truth"],
                 "loaded_vs_quiet": {
                     "received": loaded["received"] / quiet["received"] if quiet["received"] else None,
                     "valid": loaded["valid"] / quiet["valid"] if quiet["valid"] else None,
@@ -70,8 +82,10 @@ def main() -> int:
             d = Path(tmp) / "walk"
             d.mkdir()
             with LoadedRig(d, "default") as rig:
-                walk = _phase(rig, args.walk_seconds, args.hogs)
-            out["walk"] = {k: walk[k] for k in ("seconds", "received", "valid", "violations", "realtime", "load_1min")}
+                walk = _phase(rig, args.walk_seconds, args.hogs, "walk")
+            out["walk"] = {
+                k: walk[k] for k in ("seconds", "received", "valid", "violations", "realtime", "load_1min", "truth")
+            }
     print(f"\n| set-up | quiet: received / valid | {args.hogs} CPU hogs: received / valid | loaded/quiet valid | "
           "core real-time | load (quiet, loaded) |")  # fmt: skip
     print("|---|---|---|---|---|---|")

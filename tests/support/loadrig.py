@@ -17,6 +17,7 @@ bench/loaded_host.py.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -35,8 +36,7 @@ from stringpose_client.subscriber import PoseSubscriber
 from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, inconsistent_validity
 from tests.support.processes import PYTHON, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
-RIG = "load1"
-KEYS = Keys(RIG)
+_RIG_COUNT = [0]  # each LoadedRig its own rig id (its own Zenoh keys), so nothing of an earlier one is taken for it
 HOG = "import time\nend = time.monotonic() + {max_s}\nwhile time.monotonic() < end:\n    pass\n"
 
 
@@ -132,6 +132,9 @@ class LoadedRig:
 
     def _start(self) -> None:
         udp, ep = free_udp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
+        _RIG_COUNT[0] += 1
+        self.rig_id = rig = f"load{os.getpid()}x{_RIG_COUNT[0]}"
+        self.keys = keys = Keys(rig)
         core_cfg: dict = {}
         prefix: list[str] = []
         if self.core_rt == "off":
@@ -142,7 +145,7 @@ class LoadedRig:
                 raise RuntimeError("this host cannot start a process without SCHED_FIFO permission; use core_rt='off'")
             prefix = p
         cfg = self.tmp / f"core-{self.core_rt}.yaml"
-        cfg.write_text(yaml.safe_dump({"rig": {"id": RIG}, "board": {"port": udp}, "zenoh": {"listen": [ep]},
+        cfg.write_text(yaml.safe_dump({"rig": {"id": rig}, "board": {"port": udp}, "zenoh": {"listen": [ep]},
                                        "core": core_cfg}))  # fmt: skip
         core_cmd = stringpose_cmd("core", "--config", str(cfg), "--calibration", str(PUBLISHED_CALIBRATION_FILE),
                                   "--calibration-id", "table2")  # fmt: skip
@@ -150,21 +153,24 @@ class LoadedRig:
             core_cmd = [*prefix, *core_cmd]
         self.core = self.stack.enter_context(spawn(core_cmd, self.tmp, f"core-{self.core_rt}"))
         self.emulator = self.stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--port", str(udp), "--rig", RIG, "--zenoh-connect", ep, "--motion", "walk", "--seed", "5"),
+            "emulator", "--port", str(udp), "--rig", rig, "--zenoh-connect", ep, "--motion", "walk", "--seed", "5"),
             self.tmp, f"emulator-{self.core_rt}"))  # fmt: skip
         self.samples = SampleRecorder()
-        self.sub = PoseSubscriber(RIG, [ep], on_sample=self.samples, stale_after_ms=50, open_timeout_s=60)
+        self.sub = PoseSubscriber(rig, [ep], on_sample=self.samples, stale_after_ms=50, open_timeout_s=60)
         self.stack.callback(self.sub.close)
-        self.truth = TruthRecorder(self.sub.session, KEYS.emulator_truth)
+        self.truth = TruthRecorder(self.sub.session, keys.emulator_truth)
         self.stack.callback(self.truth.close)
-        st_sub = self.sub.session.declare_subscriber(KEYS.status, self._on_status)
+        st_sub = self.sub.session.declare_subscriber(keys.status, self._on_status)
         self.stack.callback(st_sub.undeclare)
         wait_until(lambda: self.status is not None and self.status.board_link == "ok", 120, "board identified",
                    self.core)  # fmt: skip
         wait_until(self._emulator_up, 60, "the emulator on Zenoh", self.emulator)
-        offsets = self.call(f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
-        r = self.call(KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})
-        assert r["ok"] and r["homed"], r
+        offsets = self.call(f"{keys.emulator_cmd}/state")["true_homing_offsets_counts"]
+        for _ in range(5):  # idempotent; a starved loop may not get to it in time (the API's link retries it too)
+            r = self.call(keys.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})
+            if r["ok"] or "did not apply the command within" not in str(r.get("error")):
+                break
+        assert r["ok"] and r["homed"], (self.core_rt, r)
         wait_until(lambda: (s := self.sub.latest()) is not None and s.valid, 30, "a valid sample", self.core)
 
     def _on_status(self, sample) -> None:
@@ -172,7 +178,7 @@ class LoadedRig:
             self.status = decode_status(sample.payload.to_bytes())
 
     def _emulator_up(self) -> bool:
-        replies = list(self.sub.session.get(f"{KEYS.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
+        replies = list(self.sub.session.get(f"{self.keys.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
         return any(r.ok is not None for r in replies)
 
     def call(self, key: str, payload: dict | None = None, timeout_s: float = 10.0) -> dict:
@@ -183,7 +189,7 @@ class LoadedRig:
                 return msgpack.unpackb(oks[0].payload.to_bytes())
         raise AssertionError(f"no reply from {key}")
 
-    def measure(self, seconds: float, hogs: int = 0) -> Measurement:
+    def measure(self, seconds: float, hogs: int = 0, dump: Path | None = None) -> Measurement:
         """Record ``seconds`` of samples and truth (beside ``hogs`` CPU hogs started 1 s before) and judge them."""
         with CpuHogs(hogs, seconds + 10.0):
             if hogs:
@@ -199,6 +205,27 @@ class LoadedRig:
         seqs = sorted({s.seq for s in samples})
         ticks = seqs[-1] - seqs[0] + 1 if seqs else 0
         check = check_against_truth(samples, truth)
+        if check.violations and dump is not None:  # the evidence: every sample and the truth, for analysis
+            with Path(dump).open("w") as f:
+                f.write(json.dumps({"violations": check.violations[:200], "summary": check.summary()}) + "\n")
+                for s in samples:
+                    f.write(
+                        json.dumps(
+                            [
+                                s.seq,
+                                s.t_mono_ns,
+                                s.board_ticks,
+                                s.flags,
+                                s.valid,
+                                s.pos_mm,
+                                s.euler_zyx_rad,
+                                s.lengths_mm,
+                            ]
+                        )
+                        + "\n"
+                    )
+                for t_ns, pose in zip(truth.t.tolist(), truth.pose.tolist(), strict=True):
+                    f.write(json.dumps(["T", t_ns, pose]) + "\n")
         st = self.status
         return Measurement(seconds=seconds, hogs=hogs, ticks=ticks, received=len(seqs),
                            valid=sum(1 for s in samples if s.valid), realtime=None if st is None else st.realtime,
