@@ -414,7 +414,13 @@ def _gap_hold(counts, tb, th, homed, wi, wf):
     * a gap of at most ``hold_carry_ms`` after a reading that was not held starts the hold at that reading, the last
       one before the gap (``I_H_MAX`` holds its counts): the reading after the gap is judged by the test at once,
       released when the gap is at least ``hold_min_ms`` and no leg shortened at the release rate across it;
-    * a longer gap (or a re-identified link) starts the hold at the first reading after it, which is held.
+    * a longer gap (or a re-identified link) starts the hold at the first reading after it, which is held;
+    * a reading after a gap is released only if it also lies on the trajectory of the readings before the gap within
+      ``hold_release_accel_m_s2`` (``_on_trajectory`` with that bound): a string that came off just before it has
+      barely shortened yet, only the kink in its trajectory shows.
+
+    A condition that skips the hold (e.g. strings enough to see a detach in the residual) belongs in this function,
+    after the bookkeeping of the reading's time (``F_H_READ_T``) and counts, so the AFTER_GAP decision stays here.
     """
     p = F_H_PARAMS
     hmax = wi[I_H_MAX : I_H_MAX + N]
