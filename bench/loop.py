@@ -360,7 +360,7 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
         *zenoh_connect, "--rate-hz", str(rate_hz), "--calibration",
         str(REPO / "config/geometry-published-calibration.yaml"), "--homing-offsets", ",".join(map(str, offsets)),
         "--stats-file", str(stats_file), "--duration", str(duration_s + 3.0), "--loop", loop,
-        *(["--realtime-priority", str(rt)] if rt else [])])
+        "--realtime-priority", str(rt or 0)])
     wait_tcp(core_port, 30, f"core ({tag})\n{procs.log('core-' + tag)[-3000:]}")
     sub = procs.start(f"sub-{tag}", [PY, __file__, "--role", "subscriber", "--rig", rig, "--endpoint", core_ep,
                                      "--out", str(sub_out)])
@@ -369,7 +369,7 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
     if with_reference:
         ref = procs.start(f"ref-{tag}", [PY, __file__, "--role", "reference", "--rate-hz", str(rate_hz),
                                          "--duration", str(duration_s), "--out", str(ref_out),
-                                         *(["--realtime-priority", str(rt)] if rt else [])])
+                                         "--realtime-priority", str(rt or 0)])
     ps = psutil.Process(core.pid)
     c0, w0 = ps.cpu_times(), time.monotonic()
     time.sleep(duration_s)
