@@ -38,7 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "(emulator.index_latch: false)")
     p.add_argument("--realtime-priority", type=int, default=None,
                    help="SCHED_FIFO priority of the board loop when permitted (default: emulator.realtime_priority, "
-                        "40; 0: never)")
+                        "0: never; 40 stands in for hardware a loaded host does not starve)")
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
                    help="event loop (auto: uvloop when installed)")
 
