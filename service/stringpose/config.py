@@ -240,7 +240,11 @@ class CoreConfig(_Model):
     rate_hz: float = Field(1000.0, gt=0, le=20000)
     publish_counts: bool = False
     status_rate_hz: float = Field(5.0, gt=0, le=100)
-    realtime_priority: int | None = Field(None, ge=1, le=99)
+    # The tick thread's SCHED_FIFO priority, taken whenever the host permits it (root, CAP_SYS_NICE or an rtprio
+    # limit; docs/realtime.md); refused, one log line says why and how to grant it and the status says realtime
+    # false. 0 or None: never. 50: above the emulator's board loop (40) and every normal thread; equal to the
+    # kernel's threaded interrupt handlers (their default), so it never preempts them; it sleeps between ticks.
+    realtime_priority: int | None = Field(50, ge=0, le=99)
     cpu_affinity: list[int] | None = None
     calibration_store: Path = Path("var/calibrations")
     # per-tick plausibility checks (stringpose.core.acquisition.Limits) and the board link policy
@@ -263,6 +267,14 @@ class CoreConfig(_Model):
     blind_gap_ms: float = Field(2.5, gt=0, le=100)
     hold_min_ms: float = Field(3.0, ge=2, le=1000)
     reel_speed_mm_s: float = Field(500.0, gt=0)
+    # issue 25: the reel-in test carries across readings. A gap of at most hold_carry_ms after a reading that was not
+    # held is judged from that reading (0: every blind gap starts a hold after it); a reading after a gap is released
+    # only on the trajectory of the readings before it within hold_release_accel_m_s2 (the helmet's own acceleration
+    # relative to the ring; a walking head stays well under it, a reading beyond it is held, not lost). Bounded by
+    # what the starved-host sweep measured safe (tests/unit/test_core_gap_hold.py: gaps up to 4 ms; at 30 m/s^2 and
+    # above it found VALID samples of a detached string): larger values are refused
+    hold_carry_ms: float = Field(4.5, ge=0, le=4.5)
+    hold_release_accel_m_s2: float = Field(10.0, gt=0, le=20)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled
     # Homed without an armed reset sentinel (board.reset_sentinel off, or no spare channel): a read outage this
     # long unhomes, because a board power-cycled within it cannot be told from one that kept its counters.
@@ -357,6 +369,10 @@ class EmulatorConfig(_Model):
     # (added for the API's tests: a fast emulated UR3) default angular speed and settling time after a move
     robot_speed_deg_s: float = Field(30.0, gt=0, le=180)
     robot_settle_s: float = Field(0.2, ge=0, le=5)
+    # The board loop's SCHED_FIFO priority when the host permits it (it then stands in for hardware, which a loaded
+    # host does not starve; docs/realtime.md); below the core's 50. Off by default (0): with it on, the process-restart
+    # tests failed after an emulator restart (not understood yet, docs/realtime.md); the load test and bench use 40.
+    realtime_priority: int | None = Field(0, ge=0, le=99)
 
     @field_validator("host")
     @classmethod

@@ -71,6 +71,16 @@ class MetricsCollector:
         ):
             if key in counters:
                 yield counter(f"stringpose_{name}", doc, counters[key])
+        yield gauge(
+            "stringpose_core_realtime",
+            "1 when the core's tick thread runs SCHED_FIFO (docs/realtime.md)",
+            int(st.realtime),
+        )
+        yield gauge(
+            "stringpose_core_realtime_priority",
+            "the tick thread's SCHED_FIFO priority (0: normal)",
+            st.realtime_priority,
+        )
         yield gauge("stringpose_homed", "1 when homed", int(st.homed))
         yield gauge("stringpose_homing_mode", "1 in homing mode", int(st.homing_mode))
         yield gauge("stringpose_board_link_ok", "1 when the board link is ok", int(st.board_link == "ok"))
@@ -96,9 +106,10 @@ class MetricsCollector:
             reqs.add_metric([method, route, str(code)], n)
         yield reqs
         cmds = CounterMetricFamily("stringpose_api_zenoh_commands", "Zenoh commands sent / failed", labels=["result"])
-        sent, failed = svc.command_counts()
+        sent, failed, retried = svc.command_counts()
         cmds.add_metric(["sent"], sent)
         cmds.add_metric(["failed"], failed)
+        cmds.add_metric(["retried"], retried)  # timed out, idempotent: sent again
         yield cmds
         yield self.gauge(
             "stringpose_console_streams", "open operator-console live streams", getattr(state, "console_streams", 0)

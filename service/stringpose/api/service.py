@@ -212,9 +212,9 @@ class RigService:
         """What the API last heard from the core (``CoreLink.snapshot``): liveliness, status, last pose, ages."""
         return self.link.snapshot()
 
-    def command_counts(self) -> tuple[int, int]:
-        """(Zenoh commands sent, failed) since the API started."""
-        return self.link.commands_sent, self.link.command_failures
+    def command_counts(self) -> tuple[int, int, int]:
+        """(Zenoh commands sent, failed, retried) since the API started."""
+        return self.link.commands_sent, self.link.command_failures, getattr(self.link, "command_retries", 0)
 
     def calibrations(self) -> dict[str, Any]:
         """Every stored calibration's summary (oldest first), the active id and the records that failed to load."""
@@ -310,6 +310,14 @@ class RigService:
             "job": None if running is None else {"id": running.id, "kind": running.kind, "state": running.state},
             "positioner": {"kind": getattr(self.positioner, "name", "?"), "error": positioner_error},
             "resync": self.resync_log[-1] if self.resync_log else None,
+            # the core's tick thread: SCHED_FIFO granted or not, and why not (docs/realtime.md); None before a status
+            "realtime": None
+            if st is None
+            else {
+                "granted": st.realtime,
+                "priority": st.realtime_priority,
+                "reason": st.realtime_reason,
+            },
         }
         if st is not None:
             out["core_status"] = {k: v for k, v in asdict(st).items() if k not in ("board_info",)}
