@@ -30,7 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export-mcap": ("stringpose.tools.export_mcap", "convert a recording to MCAP (Foxglove schemas + ROS 2 pose)"),
     "sync": ("stringpose.tools.sync", "fit a recording's board-to-scanner clock map from the sync code's tags"),
     "export": ("stringpose.tools.export", "a recording's poses for reconstruction: petsird, castor, yrt-pet, csv"),
-    "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
+    "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core, API or router is healthy (docker)"),
+    "router": ("stringpose.tools.router", "a Zenoh router from a zenohd JSON5 file (docker/zenohd.json5), no zenohd needed"),
 }
 
 

@@ -6,8 +6,10 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ..config import Settings, load_settings
+if TYPE_CHECKING:  # the config imports the compiled kinematics: not for `stringpose healthcheck auto`'s parser
+    from ..config import Settings  # noqa: F401
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +27,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
+    from ..config import Settings, load_settings
+
     s = load_settings(args.config)
     api: dict = {}
     if args.host:

@@ -2,6 +2,7 @@
 
     stringpose healthcheck emulator --board HOST:PORT          the board (or emulator) answers identify
     stringpose healthcheck core --rig R --zenoh-connect EP     the core's liveliness token stringpose/R/alive is there
+    stringpose healthcheck router --zenoh-connect EP           a Zenoh router answers there
     stringpose healthcheck api --url URL                       GET URL (default path /healthz) answers 200
     stringpose healthcheck auto [--cmdline "stringpose core ..."]
                                                                derive the check from this container's command
@@ -37,6 +38,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     c.add_argument("--zenoh-connect", action="append", metavar="EP",
                    help="endpoint of the core or the router (tcp/127.0.0.1:7447), repeatable")
     c.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
+    r = sub.add_parser("router", help="a Zenoh router answers at the endpoint",
+                       description="Open a Zenoh client session to the endpoint (a client session opens only when a "
+                       "router or peer answers there) and ask for the router's id.")
+    r.add_argument("--zenoh-connect", action="append", metavar="EP",
+                   help="endpoint of the router (tcp/127.0.0.1:7447), repeatable")
+    r.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
     a = sub.add_parser("api", help="the control plane's /healthz answers 200",
                        description="GET the URL (path /healthz if none given) and expect 200.")
     a.add_argument("--url", default="http://127.0.0.1:8000/healthz", help="URL (http://127.0.0.1:8000/healthz)")
@@ -59,18 +66,35 @@ def check_emulator(board: str, timeout_s: float) -> tuple[bool, str]:
         host = "127.0.0.1"
 
     async def probe() -> tuple[bool, str]:
-        from ..fpga.client import BoardClient
+        # The identify reads through the board client's transport and decoder alone: BoardClient would import the
+        # compiled block kernels (numba), seconds of a healthcheck's few on a loaded host, for reads it never makes.
+        from collections import defaultdict
 
-        attempt_ms = max(50.0, min(500.0, timeout_s * 1000 / 4))
-        c = BoardClient(host, int(port), timeout_ms=attempt_ms, retries=2)
+        from ..fpga.decode import IDENTIFY_REGISTERS, board_info
+        from ..fpga.transport import Transport, resolve_ipv4
+
+        attempt_s = max(0.05, min(0.5, timeout_s / 4))
+        transport = Transport(defaultdict(int))
         try:
-            await c.open()
-            info = await asyncio.wait_for(c.identify(), timeout_s)
+            addr = (await resolve_ipv4(asyncio.get_running_loop(), host), int(port))
+            await transport.open({addr})
+
+            async def identify() -> list[int | None]:
+                regs: list[int | None] = []
+                for address, required in IDENTIFY_REGISTERS:
+                    v = await transport.read_quadlet(0, address, addr, attempt_s, 2, True)
+                    if v is None and required:
+                        raise TimeoutError(f"no reply reading {required} (0x{address:X})")
+                    regs.append(v)
+                return regs
+
+            regs = await asyncio.wait_for(identify(), timeout_s)
+            info = board_info(0, f"{host}:{port}", *regs, "auto")
         except Exception as exc:
             return False, (f"no board answered identify at {host}:{port} within {timeout_s:g} s ({exc}); is "
                            "`stringpose emulator` (or the board) running there?")
         finally:
-            await c.close()
+            transport.close()
         name = info.hardware_name or hex(info.hardware)
         return True, (f"board at {host}:{port} answers: {name} id {info.board_id} firmware {info.firmware}, "
                       f"{info.n_channels} channels, index latch {'yes' if info.has_index_latch else 'no'}")
@@ -113,8 +137,34 @@ def check_core(rig: str, endpoints: list[str], timeout_s: float, config_file=Non
         session.close()
 
 
+def check_router(endpoints: list[str], timeout_s: float, config_file=None) -> tuple[bool, str]:
+    from stringpose_client.session import open_session
+
+    deadline = time.monotonic() + timeout_s
+    last = ""
+    while True:
+        try:
+            session = open_session("client", endpoints, [], config_file)
+            break
+        except Exception as exc:
+            last = str(exc)
+            if time.monotonic() >= deadline:
+                return False, (f"no Zenoh router answered on {', '.join(endpoints)} within {timeout_s:g} s ({last}); "
+                               "is `stringpose router` (or zenohd) running there?")
+            time.sleep(0.2)
+    try:
+        routers = [str(z) for z in session.info.routers_zid()]
+    finally:
+        session.close()
+    if not routers:
+        return False, f"something answered on {', '.join(endpoints)}, but it is not a Zenoh router (a peer?)"
+    return True, f"Zenoh router {routers[0]} answers on {', '.join(endpoints)}"
+
+
 def check_api(url: str, timeout_s: float) -> tuple[bool, str]:
-    import httpx
+    # the standard library's client: httpx would import rich and asyncio, seconds of a healthcheck on a loaded host
+    import urllib.error
+    import urllib.request
 
     if "://" not in url:
         url = "http://" + url
@@ -123,11 +173,14 @@ def check_api(url: str, timeout_s: float) -> tuple[bool, str]:
         url = url + "/healthz"
     url = url.replace("://0.0.0.0", "://127.0.0.1")
     try:
-        r = httpx.get(url, timeout=timeout_s)
-    except httpx.HTTPError as exc:
+        with urllib.request.urlopen(url, timeout=timeout_s) as r:
+            status, body = r.status, r.read(200)
+    except urllib.error.HTTPError as exc:
+        status, body = exc.code, exc.read(200)
+    except (OSError, ValueError) as exc:
         return False, f"no API answered at {url} within {timeout_s:g} s ({type(exc).__name__}); is it running?"
-    if r.status_code != 200:
-        return False, f"{url} answered {r.status_code}: {r.text[:200]}"
+    if status != 200:
+        return False, f"{url} answered {status}: {body.decode(errors='replace')}"
     return True, f"API at {url} answers 200"
 
 
@@ -148,6 +201,19 @@ def check_from_cmdline(argv: list[str], timeout_s: float) -> tuple[bool, str]:
     cmd, rest = argv[i + 1], argv[i + 2:]
     from ..cli import COMMANDS
 
+    if cmd == "router":
+        from .router import DEFAULT_LISTEN, configure, router_config
+
+        parser = argparse.ArgumentParser(prog="stringpose router", add_help=False)
+        configure(parser)
+        args, _ = parser.parse_known_args(rest)
+        import json
+
+        conf = router_config(args.config, args.listen, args.connect)
+        from .common import loopback_endpoint
+
+        eps = json.loads(conf.get_json("listen/endpoints")) or [DEFAULT_LISTEN]
+        return check_router([loopback_endpoint(e) for e in eps], timeout_s)
     if cmd not in ("emulator", "core", "api"):
         if cmd in COMMANDS:
             return True, f"`stringpose {cmd}` has no health probe beyond running; it is running"
@@ -158,24 +224,35 @@ def check_from_cmdline(argv: list[str], timeout_s: float) -> tuple[bool, str]:
     parser = argparse.ArgumentParser(prog=f"stringpose {cmd}", add_help=False)
     module.configure(parser)
     args, _ = parser.parse_known_args(rest)
-    from ..config import load_settings
+    config = getattr(args, "config", None)
+    loaded = []
 
-    settings = load_settings(getattr(args, "config", None))
+    def setting(given, section: str, name: str):
+        """The command line's value, else the config's (loaded only then: the config imports numba's kernels)."""
+        if given is not None and config is None:
+            return given
+        if not loaded:
+            from ..config import load_settings
+
+            loaded.append(load_settings(config))
+        return given if given is not None else getattr(getattr(loaded[0], section), name)
+
     if cmd == "emulator":
-        host = args.host or settings.emulator.host
-        port = args.port or settings.emulator.port
+        host = setting(args.host, "emulator", "host")
+        port = setting(args.port, "emulator", "port")
         return check_emulator(f"{host}:{port}", timeout_s)
     if cmd == "core":
         from .common import loopback_endpoint
 
-        rig = args.rig or settings.rig.id
-        mode = args.zenoh_mode or settings.zenoh.mode
-        listen = settings.zenoh.listen if args.zenoh_listen is None else args.zenoh_listen
-        connect = settings.zenoh.connect if args.zenoh_connect is None else args.zenoh_connect
+        rig = setting(args.rig, "rig", "id")
+        mode = setting(args.zenoh_mode, "zenoh", "mode")
+        listen = setting(args.zenoh_listen, "zenoh", "listen")
+        connect = setting(args.zenoh_connect, "zenoh", "connect")
+        config_file = setting(None, "zenoh", "config_file") if config is not None else None
         eps = list(connect) if mode == "client" else (list(listen) or list(connect))
-        return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s, settings.zenoh.config_file)
-    host = args.host or settings.api.host
-    port = args.port or settings.api.port
+        return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s, config_file)
+    host = setting(args.host, "api", "host")
+    port = setting(args.port, "api", "port")
     if host in ("0.0.0.0", "::"):
         host = "127.0.0.1"
     return check_api(f"http://{host}:{port}/healthz", timeout_s)
@@ -187,6 +264,8 @@ def main(args: argparse.Namespace) -> int:
             ok, msg = check_emulator(args.board, args.timeout)
         elif args.target == "core":
             ok, msg = check_core(args.rig, args.zenoh_connect or ["tcp/127.0.0.1:7447"], args.timeout)
+        elif args.target == "router":
+            ok, msg = check_router(args.zenoh_connect or ["tcp/127.0.0.1:7447"], args.timeout)
         elif args.target == "api":
             ok, msg = check_api(args.url, args.timeout)
         else:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import signal
 import threading
 import time
 from collections import deque
@@ -280,5 +281,17 @@ def _main(args: argparse.Namespace) -> int:
         session.close()
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM ends the view as Ctrl-C does (summary line, exit 0): `docker compose down` runs it as PID 1, where
+    an unhandled SIGTERM is ignored and the container would wait to be killed."""
+
+    def on_term(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    with contextlib.suppress(ValueError):  # not the main thread (embedded): leave the signal alone
+        signal.signal(signal.SIGTERM, on_term)
+
+
 def main(args: argparse.Namespace) -> int:
+    _stop_on_sigterm()
     return run_main("watch", _main, args)

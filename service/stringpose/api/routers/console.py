@@ -25,6 +25,12 @@ router = APIRouter(tags=["console"])
 NO_CACHE = {"Cache-Control": "no-cache"}
 
 
+@router.get("/", include_in_schema=False)
+async def root_redirect() -> Response:
+    # a person who opens the API's address lands on the console (relative, as below)
+    return RedirectResponse("console/", status_code=307)
+
+
 @router.get("/console", include_in_schema=False)
 async def console_redirect() -> Response:
     # relative, so that behind a proxy at /some/prefix/console the browser goes to /some/prefix/console/
