@@ -47,7 +47,7 @@ services:
     volumes:
       - ./zenohd.json5:/etc/zenoh/zenohd.json5:ro
     ports:
-      - "127.0.0.1:7447:7447"
+      - "127.0.0.1:${STRINGPOSE_ROUTER_PORT:-7447}:7447"   # the host's port: STRINGPOSE_ROUTER_PORT (7447)
     init: true
     restart: unless-stopped
 
@@ -62,7 +62,16 @@ services:
         PIP_EXTRA_INDEX_URL:
         PIP_TRUSTED_HOST:
       secrets: [pip_cert]   # PIP_CERT's CA bundle, for the install only (not kept in the image)
-    # the emulated DQLA board on UDP 1394 (reachable as emulator:1394 inside the compose network) + emulated UR3
+    # the emulated DQLA board on UDP 1394 (reachable as emulator:1394 inside the compose network) + emulated UR3.
+    # It stands in for hardware, which answers in microseconds whatever the host does: it runs at SCHED_FIFO 40
+    # (below the core's 50) where the engine grants it (root with only SYS_NICE, as the core; on cgroup v1 with
+    # real-time group scheduling also docker/compose.rt-budget.yaml), else at normal priority, saying so.
+    user: "0:0"
+    cap_drop: [ALL]
+    cap_add: [SYS_NICE]
+    entrypoint: ["sh", "-c", "if chrt -f 40 true 2>/dev/null; then exec chrt -f 40 stringpose \"$$@\"; fi;
+                 echo 'emulator: SCHED_FIFO 40 refused by the engine; normal priority' >&2; exec stringpose \"$$@\"",
+                 "stringpose"]
     command: ["emulator", "--host", "0.0.0.0", "--port", "1394", "--rig", "rig1",
               "--zenoh-mode", "peer", "--zenoh-connect", "tcp/zenoh:7447", "--motion", "walk"]
     healthcheck:
@@ -108,7 +117,7 @@ services:
     environment:
       STRINGPOSE_API_TOKEN: ${STRINGPOSE_API_TOKEN:?set STRINGPOSE_API_TOKEN to a secret before starting the rig}
     ports:
-      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:${STRINGPOSE_API_PORT:-8000}:8000"      # the host's port: STRINGPOSE_API_PORT (8000)
     volumes:
       - ../config:/app/config:ro
       - calibrations:/app/var   # calibration store (var/calibrations) and API state (var/api)

@@ -1,4 +1,4 @@
-"""docker/compose.yaml and docker/Dockerfile, tested without a Docker engine (there is none on these machines).
+"""docker/compose.yaml and docker/Dockerfile, tested without a Docker engine (test_compose_engine.py runs them on one).
 
 1. The files: the compose file parses and has the expected services (the Zenoh router pinned to the
    eclipse-zenoh version in pyproject.toml, emulator, core, api, viewer), ports published on loopback only,
@@ -8,9 +8,9 @@
    started as the same process locally: compose host names -> 127.0.0.1, container ports -> free loopback ports,
    0.0.0.0 -> 127.0.0.1 (loopback only), cwd a fresh directory standing for /app. Each service must reach health
    through the healthcheck command the compose file gives it, in dependency order.
-   The router service is the one exception: there is no zenohd binary here, so a router-equivalent runs instead,
-   the eclipse-zenoh Python package's own router mode, from the same docker/zenohd.json5 (listen endpoint
-   replaced by a loopback one). Through it, the API homes the rig and activates paper-table2 (so API, core and
+   The router service is the one exception: there is no zenohd binary here, so the project's own router runs
+   instead (docker/compose.router-stringpose.yaml: ``stringpose router``, the eclipse-zenoh package's router
+   mode), from the same docker/zenohd.json5 (listen endpoint replaced by a loopback one). Through it, the API homes the rig and activates paper-table2 (so API, core and
    emulator really talk through the router), and the viewer shows valid poses.
 """
 
@@ -59,7 +59,7 @@ def dockerfile_env() -> dict[str, str]:
         if line.strip().startswith("ENV "):
             for kv in shlex.split(line.strip()[4:]):
                 k, _, v = kv.partition("=")
-                env[k] = v
+                env[k] = os.path.expandvars(v)  # PATH=/opt/stringpose/bin:$PATH
     return env
 
 
@@ -86,11 +86,26 @@ def test_compose_services_ports_healthchecks():
     assert s["zenoh"]["image"] == f"eclipse/zenoh:{zenoh_version()}", "router image must match the Python package"
     assert s["zenoh"]["command"] == ["-c", "/etc/zenoh/zenohd.json5"]
     assert "./zenohd.json5:/etc/zenoh/zenohd.json5:ro" in s["zenoh"]["volumes"]
-    published = {name: svc.get("ports", []) for name, svc in s.items() if svc.get("ports")}
+    published = {name: [interpolate(p, {}) for p in svc.get("ports", [])] for name, svc in s.items() if svc.get("ports")}
     assert published == {"zenoh": ["127.0.0.1:7447:7447"], "api": ["127.0.0.1:8000:8000"]}  # loopback only
+    moved = {"STRINGPOSE_ROUTER_PORT": "17447", "STRINGPOSE_API_PORT": "18000"}  # another host port, still loopback
+    assert [interpolate(p, moved) for p in s["api"]["ports"]] == ["127.0.0.1:18000:8000"]
+    assert [interpolate(p, moved) for p in s["zenoh"]["ports"]] == ["127.0.0.1:17447:7447"]
+    # one build (the emulator's) makes the image every stringpose service runs; the others never pull it
+    builds = {name for name, svc in s.items() if "build" in svc}
+    assert builds == {"emulator"} and s["emulator"]["build"]["dockerfile"] == "docker/Dockerfile"
+    args = s["emulator"]["build"]["args"]
+    assert interpolate(args["BASE_IMAGE"], {}) == "python:3.11-slim"
+    assert interpolate(args["BASE_IMAGE"], {"STRINGPOSE_BASE_IMAGE": "local/base:1"}) == "local/base:1"
+    assert {"PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_TRUSTED_HOST"} <= set(args)
+    assert all(args[k] is None for k in ("PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_TRUSTED_HOST"))  # shell's
     for name in STRINGPOSE_SERVICES:
         svc = s[name]
-        assert svc["image"] == "stringpose:0.1.0" and svc["build"]["dockerfile"] == "docker/Dockerfile"
+        assert svc["image"] == "stringpose:0.1.0"
+        assert svc["init"] is True, f"{name} needs an init as PID 1 (SIGTERM passed on)"
+        assert svc["restart"] == "unless-stopped"
+        if name != "emulator":
+            assert svc["pull_policy"] == "never", name
         assert "../config:/app/config:ro" in svc["volumes"]
         assert "zenoh" in svc["depends_on"], name
         cmd = svc["command"]
@@ -110,6 +125,28 @@ def test_compose_services_ports_healthchecks():
     assert s["viewer"]["depends_on"]["core"]["condition"] == "service_healthy"
     assert "calibrations:/app/var" in s["api"]["volumes"] and "calibrations" in c["volumes"]
     assert "STRINGPOSE_API_TOKEN" in s["api"]["environment"]
+    assert s["zenoh"]["init"] is True
+    # the core's real-time priority (README "Docker"): asked for, and what grants it in a container
+    core = s["core"]
+    assert core["command"][core["command"].index("--realtime-priority") + 1] == "50"
+    assert core["user"] == "0:0" and core["cap_drop"] == ["ALL"] and core["cap_add"] == ["SYS_NICE"]
+    emu = s["emulator"]
+    assert emu["cap_drop"] == ["ALL"] and emu["cap_add"] == ["SYS_NICE"] and emu["entrypoint"][:2] == ["sh", "-c"]
+
+
+def test_override_files_router_from_the_project_image_and_the_rt_budget():
+    router = yaml.safe_load((DOCKER / "compose.router-stringpose.yaml").read_text())["services"]
+    assert set(router) == {"zenoh"}
+    z = router["zenoh"]
+    assert z["image"] == "stringpose:0.1.0" and z["pull_policy"] == "never"
+    assert z["command"] == ["router", "-c", "/etc/zenoh/zenohd.json5"]  # the file the base mounts there
+    assert z["healthcheck"]["test"][:4] == ["CMD", "stringpose", "healthcheck", "router"]
+    rt = yaml.safe_load((DOCKER / "compose.rt-budget.yaml").read_text())["services"]
+    assert set(rt) == {"core", "emulator"}
+    budget = sum(svc["cpu_rt_runtime"] for svc in rt.values())
+    engine = (REPO / "scripts/engine.sh").read_text()
+    dockerd_budget = int(re.search(r"^DOCKERD_RT_RUNTIME_US=(\d+)$", engine, re.M).group(1))
+    assert budget <= dockerd_budget, "the containers' real-time budgets must fit in dockerd's"
 
 
 def test_api_token_is_required_not_defaulted():
@@ -121,7 +158,9 @@ def test_api_token_is_required_not_defaulted():
 
 def test_dockerfile_is_slim_non_root_with_a_healthcheck():
     text = DOCKERFILE.read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", text, re.M)  # the default base; another by build arg
+    assert re.search(r"^FROM \$\{BASE_IMAGE\}$", text, re.M)
+    assert "RUN python3 -m stringpose.tools.compile_kernels" in text  # numba's cache filled at build time
     users = re.findall(r"^USER (\S+)", text, re.M)
     assert users and users[-1] not in ("root", "0")
     assert re.search(r'^HEALTHCHECK .*CMD \["stringpose", "healthcheck", "auto"\]', text, re.M)
@@ -130,6 +169,11 @@ def test_dockerfile_is_slim_non_root_with_a_healthcheck():
         for part in src.split():
             assert (REPO / part).exists(), f"Dockerfile copies {part}, which is not in the repository"
     assert "chown stringpose:stringpose /app/var" in text  # the API's volume must be writable by that user
+    # the build context is what the image copies, never .venv/ or var/ (a gigabyte)
+    rules = [ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines() if ln.strip()[:1] not in ("", "#")]
+    assert rules[0] == "*", rules
+    copied = {p.rstrip("/") for src in re.findall(r"^COPY (?:--\S+ )*(.+) \S+$", text, re.M) for p in src.split()}
+    assert copied <= {r[1:].rstrip("/") for r in rules if r.startswith("!")}, (copied, rules)
 
 
 def test_router_config_is_a_router_without_multicast():
@@ -173,7 +217,7 @@ class Local:
     def env(self, svc: dict) -> dict[str, str]:
         env = {k: v for k, v in os.environ.items() if k != "STRINGPOSE_API_TOKEN"}
         env.update(dockerfile_env())
-        env["NUMBA_CACHE_DIR"] = str(self.tmp / "numba-cache")
+        env["NUMBA_CACHE_DIR"] = str(self.tmp / "numba-cache")  # filled first, as the image's build does
         shell = {"STRINGPOSE_API_TOKEN": TOKEN}
         for k, v in (svc.get("environment") or {}).items():
             env[k] = interpolate(v, shell)
@@ -243,6 +287,7 @@ def _order(services: dict) -> list[str]:
     return done
 
 
+@pytest.mark.timeout(600)  # compiling numba's kernels (the image's build step) first takes a minute or more
 def test_every_service_command_starts_locally_and_reaches_health(tmp_path):
     from stringpose_client.rest import ApiClient
 
@@ -251,14 +296,19 @@ def test_every_service_command_starts_locally_and_reaches_health(tmp_path):
     assert order[0] == "zenoh" and order.index("emulator") < order.index("core") < order.index("api")
     local = Local(tmp_path, services)
     try:
-        # the router: a router-equivalent from the same config file (no zenohd binary here; see the docstring)
+        # the router: the project's own (docker/compose.router-stringpose.yaml; no zenohd binary here), its command
+        # with the mounted file's path mapped to the repository's and a loopback listen endpoint instead of 0.0.0.0
+        own = yaml.safe_load((DOCKER / "compose.router-stringpose.yaml").read_text())["services"]["zenoh"]
+        argv = [str(DOCKER / "zenohd.json5") if a == "/etc/zenoh/zenohd.json5" else a for a in own["command"]]
         router_ep = f"tcp/127.0.0.1:{local.ports[7447]}"
-        router = local.start("zenoh", [sys.executable, str(REPO / "tests/support/zenoh_router.py"),
-                                       str(DOCKER / "zenohd.json5"), router_ep], dict(os.environ))
-        deadline = time.monotonic() + 30
-        while "ROUTER READY" not in local.log("zenoh"):
-            assert router.poll() is None and time.monotonic() < deadline, local.log("zenoh")
-            time.sleep(0.05)
+        router = local.start("zenoh", [sys.executable, "-m", "stringpose.cli", *argv, "--listen", router_ep],
+                             dict(os.environ))
+        local.wait_healthy("zenoh", own, router, dict(os.environ))
+        # the image's build step: numba's cache filled before any container starts (the Dockerfile's RUN)
+        env0 = local.env(services["core"])
+        build_step = [sys.executable, "-m", "stringpose.tools.compile_kernels"]
+        r = subprocess.run(build_step, capture_output=True, text=True, env=env0, cwd=tmp_path, timeout=600)
+        assert r.returncode == 0 and "compiled" in r.stdout, r.stdout + r.stderr
         health = {}
         procs = {}
         for name in order[1:]:

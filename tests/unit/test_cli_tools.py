@@ -34,7 +34,7 @@ def test_top_level_help_lists_every_command():
         (["evaluate", "--help"], ["--calibration", "--shells", "--plot", "Tables 3 and 4"]),
         (["watch", "--help"], ["--plain", "--duration", "--zenoh-connect", "--rig", "lateness"]),
         (["record", "--help"], ["--duration", "--queue-size", "--read", "timestamps"]),
-        (["healthcheck", "--help"], ["emulator", "core", "api", "auto"]),
+        (["healthcheck", "--help"], ["emulator", "core", "api", "router", "auto"]),
         (["healthcheck", "core", "--help"], ["--rig", "--zenoh-connect", "liveliness"]),
     ],
 )
@@ -96,6 +96,7 @@ def test_evaluate_checks_its_arguments_before_anything(capsys):
         (["healthcheck", "emulator", "--board", "127.0.0.1:{udp}", "--timeout", "0.5"], "no board answered identify"),
         (["healthcheck", "core", "--zenoh-connect", "tcp/127.0.0.1:{tcp}", "--timeout", "1"], "no core answered"),
         (["healthcheck", "emulator", "--board", "nonsense"], "HOST:PORT"),
+        (["healthcheck", "router", "--zenoh-connect", "tcp/127.0.0.1:{tcp}", "--timeout", "1"], "no Zenoh router"),
     ],
 )
 def test_healthchecks_fail_with_exit_1_and_a_reason(capsys, argv, needle):
@@ -125,7 +126,32 @@ def test_healthcheck_auto_derives_the_check_from_the_command(monkeypatch):
         ("api", "http://127.0.0.1:8001/healthz"),
         ("emulator", "0.0.0.0:1395"),
     ]
+    monkeypatch.setattr(healthcheck, "check_router", lambda eps, t: calls.append(("router", eps)) or (True, ""))
+    assert hc(["stringpose", "router", "-c", str(REPO / "docker/zenohd.json5")], 1.0)[0]  # its endpoint, on loopback
+    assert hc(["stringpose", "router", "--listen", "tcp/127.0.0.1:7449"], 1.0)[0]
+    assert calls[-2:] == [("router", ["tcp/127.0.0.1:7447"]), ("router", ["tcp/127.0.0.1:7449"])]
     ok, msg = hc(["stringpose", "watch", "--plain"], 1.0)
     assert ok and "running" in msg
     ok, msg = hc(["sleep", "100"], 1.0)
     assert not ok and "cannot tell" in msg
+
+
+def test_healthchecks_do_not_import_the_compiled_kernels():
+    """A container's healthcheck must answer within its timeout on a loaded host: the emulator, API and router
+    checks, and ``auto`` for a command line that names what it checks, never import numba (seconds to import)."""
+    code = """
+import sys
+from stringpose import cli
+from stringpose.tools import healthcheck
+for argv in (["healthcheck", "emulator", "--board", "127.0.0.1:{udp}", "--timeout", "0.3"],
+             ["healthcheck", "api", "--url", "http://127.0.0.1:{tcp}/healthz", "--timeout", "0.3"],
+             ["healthcheck", "router", "--zenoh-connect", "tcp/127.0.0.1:{tcp}", "--timeout", "0.3"]):
+    assert cli.main(argv) == 1
+for line in ("stringpose emulator --host 0.0.0.0 --port {udp}", "stringpose api --host 0.0.0.0 --port {tcp}",
+             "stringpose core --rig rig1 --zenoh-mode client --zenoh-connect tcp/127.0.0.1:{tcp}"):
+    assert not healthcheck.check_from_cmdline(line.split(), 0.3)[0]
+print("numba" in sys.modules, "httpx" in sys.modules)
+""".format(udp=free_udp_port(), tcp=free_tcp_port())
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[-2:] == ["False", "False"], r.stdout
