@@ -246,8 +246,8 @@ def check_from_cmdline(argv: list[str], timeout_s: float) -> tuple[bool, str]:
 
         rig = setting(args.rig, "rig", "id")
         mode = setting(args.zenoh_mode, "zenoh", "mode")
-        listen = setting(args.zenoh_listen, "zenoh", "listen")
         connect = setting(args.zenoh_connect, "zenoh", "connect")
+        listen = [] if mode == "client" else setting(args.zenoh_listen, "zenoh", "listen")
         config_file = setting(None, "zenoh", "config_file") if config is not None else None
         eps = list(connect) if mode == "client" else (list(listen) or list(connect))
         return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s, config_file)
