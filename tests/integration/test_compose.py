@@ -10,7 +10,8 @@
    through the healthcheck command the compose file gives it, in dependency order.
    The router service is the one exception: there is no zenohd binary here, so the project's own router runs
    instead (docker/compose.router-stringpose.yaml: ``stringpose router``, the eclipse-zenoh package's router
-   mode), from the same docker/zenohd.json5 (listen endpoint replaced by a loopback one). Through it, the API homes the rig and activates paper-table2 (so API, core and
+   mode), from the same docker/zenohd.json5 (listen endpoint replaced by a loopback one). Through it, the API
+   homes the rig and activates paper-table2 (so API, core and
    emulator really talk through the router), and the viewer shows valid poses.
 """
 
@@ -86,7 +87,7 @@ def test_compose_services_ports_healthchecks():
     assert s["zenoh"]["image"] == f"eclipse/zenoh:{zenoh_version()}", "router image must match the Python package"
     assert s["zenoh"]["command"] == ["-c", "/etc/zenoh/zenohd.json5"]
     assert "./zenohd.json5:/etc/zenoh/zenohd.json5:ro" in s["zenoh"]["volumes"]
-    published = {name: [interpolate(p, {}) for p in svc.get("ports", [])] for name, svc in s.items() if svc.get("ports")}
+    published = {n: [interpolate(p, {}) for p in svc.get("ports", [])] for n, svc in s.items() if svc.get("ports")}
     assert published == {"zenoh": ["127.0.0.1:7447:7447"], "api": ["127.0.0.1:8000:8000"]}  # loopback only
     moved = {"STRINGPOSE_ROUTER_PORT": "17447", "STRINGPOSE_API_PORT": "18000"}  # another host port, still loopback
     assert [interpolate(p, moved) for p in s["api"]["ports"]] == ["127.0.0.1:18000:8000"]

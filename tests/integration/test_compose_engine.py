@@ -155,8 +155,12 @@ def test_compose_rig_on_a_real_engine(rig: ComposeRig):
         restarts = rig.restart_count("core")
         pid = rig.main_pid("core")
         os.kill(pid, signal.SIGKILL)
-        poses.wait(lambda: rig.restart_count("core") > restarts, 120,
-                   "the core's container was not restarted after its process was killed", rig)
+        poses.wait(
+            lambda: rig.restart_count("core") > restarts,
+            120,
+            "the core's container was not restarted after its process was killed",
+            rig,
+        )
         rig.wait_healthy(("core",), timeout_s=300)
         n0 = poses.count()
         poses.wait(lambda: poses.count() > n0, 60, "no pose after the core was killed", rig)

@@ -111,8 +111,9 @@ class ComposeRig:
             argv += ["-f", str(f)]
         r = _run([*argv, *args], timeout_s, self.env)
         if check and r.returncode != 0:
-            raise AssertionError(f"docker compose {' '.join(args)} failed ({r.returncode}):\n{r.stdout[-3000:]}\n"
-                                 f"{r.stderr[-3000:]}")
+            raise AssertionError(
+                f"docker compose {' '.join(args)} failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+            )
         return r
 
     def build(self, timeout_s: float = 1500.0) -> float:
@@ -123,7 +124,8 @@ class ComposeRig:
             argv += ["-f", str(f)]
         r = _run([*argv, "build"], timeout_s, self.env)
         if r.returncode != 0:
-            raise AssertionError(f"docker compose build failed ({r.returncode}):\n{r.stdout[-4000:]}\n{r.stderr[-4000:]}")
+            out = f"{r.stdout[-4000:]}\n{r.stderr[-4000:]}"
+            raise AssertionError(f"docker compose build failed ({r.returncode}):\n{out}")
         return time.monotonic() - t0
 
     def states(self) -> dict[str, dict]:
@@ -133,8 +135,12 @@ class ComposeRig:
         text = r.stdout.strip()
         rows = json.loads(text) if text.startswith("[") else [json.loads(line) for line in text.splitlines() if line]
         for row in rows:
-            out[row["Service"]] = {"state": row.get("State"), "health": row.get("Health") or "",
-                                   "exit_code": row.get("ExitCode"), "id": row.get("ID")}
+            out[row["Service"]] = {
+                "state": row.get("State"),
+                "health": row.get("Health") or "",
+                "exit_code": row.get("ExitCode"),
+                "id": row.get("ID"),
+            }
         return out
 
     def wait_healthy(self, services=SERVICES, timeout_s: float = 600.0, since_restarts: dict | None = None) -> float:
@@ -144,8 +150,7 @@ class ComposeRig:
         states: dict[str, dict] = {}
         while time.monotonic() - t0 < timeout_s:
             states = self.states()
-            if all(states.get(s, {}).get("state") == "running" and states[s]["health"] == "healthy"
-                   for s in services):
+            if all(states.get(s, {}).get("state") == "running" and states[s]["health"] == "healthy" for s in services):
                 return time.monotonic() - t0
             time.sleep(0.5)
         raise AssertionError(f"not healthy within {timeout_s:g} s: {states}\n{self.logs_tail()}")
@@ -176,9 +181,11 @@ class ComposeRig:
         """Containers, volumes and networks of this project still in the engine."""
         label = f"label=com.docker.compose.project={self.project}"
         out = {}
-        for kind, argv in (("containers", ["docker", "ps", "-aq", "--filter", label]),
-                           ("volumes", ["docker", "volume", "ls", "-q", "--filter", label]),
-                           ("networks", ["docker", "network", "ls", "-q", "--filter", label])):
+        for kind, argv in (
+            ("containers", ["docker", "ps", "-aq", "--filter", label]),
+            ("volumes", ["docker", "volume", "ls", "-q", "--filter", label]),
+            ("networks", ["docker", "network", "ls", "-q", "--filter", label]),
+        ):
             out[kind] = _run(argv, 30).stdout.split()
         return out
 
