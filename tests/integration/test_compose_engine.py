@@ -80,18 +80,23 @@ def _valid_with_table2(samples) -> bool:
     return any(valid and cal == "paper-table2" for _, valid, cal in samples)
 
 
-def _home(rig: ComposeRig, attempts: int = 3) -> None:
-    """``stringpose home`` through ``exec api``; a refusal that says to retry (a board reply or a command lost to a
-    stalled host: nothing changed) is retried, as an operator would, up to ``attempts`` times."""
+def _through_api(rig: ComposeRig, *argv: str, attempts: int = 3) -> str:
+    """``stringpose ARGV`` in the API's container (``docker compose exec api``); its output. A command the core did
+    not answer in time, or a refusal that says to retry (a board reply lost to a stalled host; nothing changed), is
+    retried as an operator would, up to ``attempts`` times."""
     for attempt in range(attempts):
-        r = rig.exec("api", "stringpose", "home", "--plain")
+        r = rig.exec("api", "stringpose", *argv)
         if r.returncode == 0:
-            assert "homed" in r.stdout, r.stdout
-            return
+            return r.stdout
         retriable = "retry" in r.stderr or "Timeout" in r.stderr
         assert retriable and attempt + 1 < attempts, (
-            f"stringpose home through exec api failed:\n{r.stdout}\n{r.stderr}\n{rig.logs_tail()}"
+            f"stringpose {' '.join(argv)} through exec api failed:\n{r.stdout}\n{r.stderr}\n{rig.logs_tail()}"
         )
+    raise AssertionError("unreachable")
+
+
+def _home(rig: ComposeRig) -> None:
+    assert "homed" in _through_api(rig, "home", "--plain")
 
 
 def test_compose_rig_on_a_real_engine(rig: ComposeRig):
@@ -119,8 +124,7 @@ def test_compose_rig_on_a_real_engine(rig: ComposeRig):
 
     # homing and paper-table2 through `docker compose exec api`, the poses on the host through the router
     _home(rig)
-    r = rig.exec("api", "stringpose", "calibrate", "activate", "paper-table2")
-    assert r.returncode == 0, f"{r.stdout}\n{r.stderr}"
+    assert "paper-table2" in _through_api(rig, "calibrate", "activate", "paper-table2")
     poses = Poses(rig.router_endpoint)
     try:
         poses.wait(lambda: poses.count() > 0, 60, "no pose sample reached the host through the router", rig)
