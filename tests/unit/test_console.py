@@ -117,6 +117,8 @@ def client(tmp_path):
 def test_page_and_assets_are_served_with_relative_urls_only(client):
     r = client.get("/console", follow_redirects=False)
     assert r.status_code == 307 and r.headers["location"] == "console/"  # relative: works under a proxy's prefix
+    r = client.get("/", follow_redirects=False)  # the API's address leads a person to the console
+    assert r.status_code == 307 and r.headers["location"] == "console/"
     page = client.get("/console/")
     assert page.status_code == 200 and "text/html" in page.headers["content-type"]
     refs = re.findall(r'(?:src|href)="([^"]+)"', page.text) + re.findall(r'"three":\s*"([^"]+)"', page.text)

@@ -1,0 +1,286 @@
+"""The compose rig on this machine's engine: time to healthy, the pose stream through the router against a core
+outside containers, recovery after a restart and a SIGKILL of the core, the image's size.
+
+    .venv/bin/python bench/compose.py [--duration 30] [--no-cache]
+
+Needs the engine scripts/engine.sh provides (root: dockerd, compose v2, STRINGPOSE_BASE_IMAGE where no registry
+answers); `source scripts/engine.sh && ensure_engine "$PWD"` first, or run it after ./scripts/test did. The rig is
+docker/compose.yaml with the project's router (compose.router-stringpose.yaml) and, where dockerd grants one, the
+real-time budget (compose.rt-budget.yaml), as tests/integration/test_compose_engine.py runs it, on free ports.
+
+Figures, in this order (one run; the host's load average is given at each step, as the machine is shared):
+
+* build_s: ``docker compose build`` (``--no-cache``: every layer again, pip's downloads included; else what the
+  engine's cache leaves to do); image_mb: the image's size;
+* baseline (the same rig's processes outside containers, on loopback, at the same priorities: the emulator at
+  SCHED_FIFO 40, the core at 50, started homed with the emulator's true offsets and paper Table 2): a subscriber
+  on this host, connected to the core, counts the samples and the valid ones over ``--duration`` s;
+* compose: ``up -d`` to every service healthy (up_healthy_first_s: the first start of the image); homing and
+  paper-table2 through ``exec api``; a host subscriber through the router's published port counts over
+  ``--duration`` s; received_ratio and valid_ratio are those against the baseline's;
+* restart_recovery_s / restart_valid_s: ``docker compose restart core`` to the first sample (first valid sample) the
+  host receives after it; kill_recovery_s / kill_valid_s: the same after a SIGKILL of the core's process;
+* up_healthy_again_s: ``down`` then ``up -d`` to healthy again (the image and its numba cache already there).
+
+The LAST line of stdout is one JSON object with these figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.support.compose_engine import ComposeRig, engine_unavailable  # noqa: E402
+from tests.support.processes import REPO, free_tcp_port, free_udp_port  # noqa: E402
+
+PY = sys.executable
+
+
+def load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+class Counter:
+    """Samples a host subscriber receives: (monotonic arrival, seq, valid)."""
+
+    def __init__(self, endpoint: str) -> None:
+        from stringpose_client.subscriber import PoseSubscriber
+
+        self.lock = threading.Lock()
+        self.rows: list[tuple[float, int, bool]] = []
+        self.sub = PoseSubscriber("rig1", [endpoint], on_sample=self._on, stale_after_ms=200, open_timeout_s=60)
+
+    def _on(self, s) -> None:
+        with self.lock:
+            self.rows.append((time.monotonic(), s.seq, s.valid))
+
+    def window(self, duration_s: float) -> dict:
+        t0 = time.monotonic()
+        time.sleep(duration_s)
+        t1 = time.monotonic()
+        with self.lock:
+            rows = [r for r in self.rows if t0 <= r[0] < t1]
+        n = len(rows)
+        valid = sum(1 for r in rows if r[2])
+        return {
+            "received": n,
+            "valid": valid,
+            "rate_hz": round(n / (t1 - t0), 1),
+            "valid_fraction": round(valid / n, 4) if n else 0.0,
+        }
+
+    def first_after(self, t: float, valid: bool, timeout_s: float) -> float | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                for r in self.rows[-5000:]:
+                    if r[0] > t and (r[2] or not valid):
+                        return round(r[0] - t, 2)
+            time.sleep(0.05)
+        return None
+
+    def close(self) -> None:
+        self.sub.close()
+
+
+def baseline(duration_s: float, tmp: Path) -> dict:
+    """Emulator and core as host processes (the same priorities as in the containers), a subscriber on the core."""
+    import msgpack
+    import yaml
+
+    from stringpose_client.messages import Keys, encode_map
+    from stringpose_client.session import open_session
+
+    keys = Keys("rig1")
+    udp = free_udp_port()
+    ep, emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}", f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = tmp / "rig.yaml"
+    cfg.write_text(
+        yaml.safe_dump(
+            {
+                "board": {"port": udp},
+                "zenoh": {"listen": [ep]},
+                "core": {"calibration_store": str(tmp / "store")},
+                "emulator": {"port": udp, "motion": "walk"},
+            }
+        )
+    )
+    procs: list[subprocess.Popen] = []
+
+    def start(name: str, argv: list[str]) -> None:
+        procs.append(
+            subprocess.Popen(
+                argv,
+                stdout=open(tmp / f"{name}.log", "wb"),  # noqa: SIM115
+                stderr=subprocess.STDOUT,
+                cwd=tmp,
+            )
+        )
+
+    counter = None
+    try:
+        start(
+            "emulator",
+            [
+                "chrt",
+                "-f",
+                "40",
+                PY,
+                "-m",
+                "stringpose.cli",
+                "emulator",
+                "--config",
+                str(cfg),
+                "--zenoh-connect",
+                ep,
+                "--zenoh-listen",
+                emu_ep,
+            ],
+        )
+        deadline = time.monotonic() + 120
+        offsets = None
+        while offsets is None:
+            assert time.monotonic() < deadline, (tmp / "emulator.log").read_text()
+            try:
+                s = open_session("client", [emu_ep])
+                try:
+                    for r in s.get(f"{keys.emulator_cmd}/state", payload=encode_map({}), timeout=2.0):
+                        if r.ok is not None:
+                            offsets = msgpack.unpackb(r.ok.payload.to_bytes())["true_homing_offsets_counts"]
+                finally:
+                    s.close()
+            except Exception:
+                time.sleep(0.5)
+        start(
+            "core",
+            [
+                PY,
+                "-m",
+                "stringpose.cli",
+                "core",
+                "--config",
+                str(cfg),
+                "--realtime-priority",
+                "50",
+                "--calibration",
+                str(REPO / "config/geometry-published-calibration.yaml"),
+                "--calibration-id",
+                "paper-table2",
+                "--homing-offsets",
+                ",".join(map(str, offsets)),
+            ],
+        )
+        counter = Counter(ep)
+        assert counter.first_after(0.0, True, 120) is not None, (tmp / "core.log").read_text()[-3000:]
+        time.sleep(2)
+        out = counter.window(duration_s)
+        out["load"] = load()
+        out["core_realtime"] = "runs SCHED_FIFO" in (tmp / "core.log").read_text()
+        return out
+    finally:
+        if counter is not None:
+            counter.close()
+        for p in reversed(procs):
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def through_api(rig: ComposeRig, *argv: str) -> None:
+    for attempt in range(3):
+        r = rig.exec("api", "stringpose", *argv)
+        if r.returncode == 0:
+            return
+        if attempt == 2 or not ("retry" in r.stderr or "Timeout" in r.stderr):
+            raise RuntimeError(f"stringpose {' '.join(argv)}: {r.stdout}\n{r.stderr}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds each pose stream is counted (30)")
+    ap.add_argument("--no-cache", action="store_true", help="build every layer again (a cold build)")
+    args = ap.parse_args()
+    why = engine_unavailable()
+    if why:
+        print(f"bench/compose.py: {why}", file=sys.stderr)
+        return 2
+    res: dict = {"bench": "compose", "duration_s": args.duration, "load_start": load(), "nproc": os.cpu_count()}
+    rig = ComposeRig(f"stringpose-bench-{os.getpid()}")
+    res["rt_budget"] = rig.rt_budget
+    tmp = Path(tempfile.mkdtemp(prefix="stringpose-bench-compose-"))
+    t0 = time.monotonic()
+    if args.no_cache:
+        rig.compose("build", "--no-cache", timeout_s=3000)
+    else:
+        rig.build()
+    res["build_s"] = round(time.monotonic() - t0, 1)
+    res["build_no_cache"] = args.no_cache
+    size = subprocess.run(
+        ["docker", "image", "inspect", "-f", "{{.Size}}", "stringpose:0.1.0"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    ).stdout.strip()
+    res["image_mb"] = round(int(size) / 1e6, 1)
+    print(f"compose bench: built in {res['build_s']} s, image {res['image_mb']} MB; baseline next", flush=True)
+    res["baseline"] = baseline(args.duration, tmp)
+    print(f"compose bench: baseline {res['baseline']}", flush=True)
+    counter = None
+    try:
+        t0 = time.monotonic()
+        rig.compose("up", "-d", timeout_s=600)
+        rig.wait_healthy()
+        res["up_healthy_first_s"] = round(time.monotonic() - t0, 1)
+        res["load_up"] = load()
+        through_api(rig, "home", "--plain")
+        through_api(rig, "calibrate", "activate", "paper-table2")
+        counter = Counter(rig.router_endpoint)
+        assert counter.first_after(0.0, True, 120) is not None, "no valid sample through the router"
+        time.sleep(2)
+        comp = counter.window(args.duration)
+        comp["load"] = load()
+        comp["core_realtime"] = "runs SCHED_FIFO" in rig.logs("core")
+        res["compose"] = comp
+        b = res["baseline"]
+        res["received_ratio"] = round(comp["received"] / b["received"], 4) if b["received"] else None
+        res["valid_ratio"] = round(comp["valid"] / b["valid"], 4) if b["valid"] else None
+        print(f"compose bench: through the router {comp}", flush=True)
+        t = time.monotonic()
+        rig.compose("restart", "core", timeout_s=180)
+        res["restart_recovery_s"] = counter.first_after(t, False, 180)
+        res["restart_valid_s"] = counter.first_after(t, True, 180)
+        t = time.monotonic()
+        os.kill(rig.main_pid("core"), signal.SIGKILL)
+        res["kill_recovery_s"] = counter.first_after(t, False, 180)
+        res["kill_valid_s"] = counter.first_after(t, True, 180)
+        counter.close()
+        counter = None
+        rig.compose("down", "-t", "30", timeout_s=300)
+        t0 = time.monotonic()
+        rig.compose("up", "-d", timeout_s=600)
+        rig.wait_healthy()
+        res["up_healthy_again_s"] = round(time.monotonic() - t0, 1)
+    finally:
+        if counter is not None:
+            counter.close()
+        rig.down()
+    res["load_end"] = load()
+    print(json.dumps(res), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
