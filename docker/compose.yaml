@@ -15,7 +15,8 @@
 # No registry at all: build the base image locally and name it, e.g.
 #   export STRINGPOSE_BASE_IMAGE=$(docker/base-image.sh)      (Debian's python3 with debootstrap; needs root)
 # pip's index settings are passed to the build when set in the shell (PIP_INDEX_URL, PIP_EXTRA_INDEX_URL,
-# PIP_TRUSTED_HOST).
+# PIP_TRUSTED_HOST; PIP_CERT's CA bundle as a build secret). The core's real-time budget on cgroup v1 kernels with
+# real-time group scheduling: docker/compose.rt-budget.yaml (see the core's service below).
 #
 # From the host: the API on http://127.0.0.1:8000 (the console at /) and the router on tcp/127.0.0.1:7447 (both
 # loopback only), e.g.  .venv/bin/stringpose watch --zenoh-connect tcp/127.0.0.1:7447
@@ -29,7 +30,7 @@ name: stringpose
 
 x-stringpose: &stringpose
   image: stringpose:0.1.0   # built once, by the emulator's build section, for every service
-  init: true                # PID 1 is an init (docker-init) that passes SIGTERM on and reaps: `down` stops in < 1 s
+  init: true                # PID 1 is an init (docker-init): SIGTERM reaches the process, `down` needs no SIGKILL
   restart: unless-stopped   # a Zenoh client exits when the router is not up yet; it is restarted until it is
   volumes:
     - ../config:/app/config:ro
