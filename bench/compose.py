@@ -128,6 +128,10 @@ def baseline(duration_s: float, tmp: Path) -> dict:
         )
 
     counter = None
+    # warm, as the image is: its build fills numba's cache the same way
+    subprocess.run(
+        [PY, "-m", "stringpose.tools.compile_kernels"], check=True, cwd=tmp, timeout=900, capture_output=True
+    )
     try:
         start(
             "emulator",
