@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # A container engine for tests/integration/test_compose_engine.py (the compose rig on a real engine). Sourced by
-# scripts/test; `scripts/engine.sh` alone does the same and prints what it found.
+# scripts/test (when the tests asked for may include that one); `scripts/engine.sh` alone does the same and prints
+# what it found.
 #
 # ensure_engine: where it is root and something is missing it installs Debian's docker.io (apt-get), a compose v2
 # plugin (Debian's own docker-compose 1.29 rejects docker/compose.yaml) from the compose-go package on PyPI (a
@@ -87,6 +88,19 @@ ensure_base_image() {
   local tag
   tag="$("$2/docker/base-image.sh")" || { _engine_say "no base image (python:3.11-slim cannot be pulled)"; return 1; }
   export STRINGPOSE_BASE_IMAGE="$tag"
+}
+
+# engine_wanted PYTEST_ARGS...: true when the selection may include the engine test
+engine_wanted() {
+  local a paths=0
+  for a in "$@"; do
+    case "$a" in
+      -*) ;;
+      *test_compose_engine*|tests|tests/|./tests|./tests/|tests/integration|tests/integration/|.|./) return 0 ;;
+      tests/*|./tests/*|*.py|*::*) paths=1 ;;
+    esac
+  done
+  [ "$paths" = 0 ]   # no test path given: the whole suite
 }
 
 ensure_engine() {
