@@ -15,7 +15,8 @@ Figures, in this order (one run; the host's load average is given at each step, 
 * baseline (the same rig's processes outside containers, on loopback, at the same priorities: the emulator at
   SCHED_FIFO 40, the core at 50, started homed with the emulator's true offsets and paper Table 2): a subscriber
   on this host, connected to the core, counts the samples and the valid ones over ``--duration`` s;
-* compose: ``up -d`` to every service healthy (up_healthy_first_s: the first start of the image); homing and
+* compose: ``up -d`` to router, emulator, core and API healthy (up_healthy_first_s: the first start of the image;
+  viewer_healthy_first: when the viewer was too, None if not within 2 more minutes); homing and
   paper-table2 through ``exec api``; a host subscriber through the router's published port counts over
   ``--duration`` s; received_ratio and valid_ratio are those against the baseline's;
 * restart_recovery_s / restart_valid_s: ``docker compose restart core`` to the first sample (first valid sample) the
@@ -203,6 +204,20 @@ def baseline(duration_s: float, tmp: Path) -> dict:
                 p.kill()
 
 
+# up -> healthy is timed on the rig's own services; the viewer (a client like any other) is reported beside them:
+# on a loaded host its healthcheck, a Python process in a starved container, can take longer than its timeout
+RIG_SERVICES = ("zenoh", "emulator", "core", "api")
+
+
+def viewer_healthy(rig: ComposeRig, t0: float, timeout_s: float = 120.0) -> float | None:
+    """Seconds from ``t0`` until the viewer is healthy too, or None when not within ``timeout_s`` more."""
+    try:
+        rig.wait_healthy(("viewer",), timeout_s=timeout_s)
+    except AssertionError:
+        return None
+    return round(time.monotonic() - t0, 1)
+
+
 def through_api(rig: ComposeRig, *argv: str) -> None:
     for attempt in range(3):
         r = rig.exec("api", "stringpose", *argv)
@@ -246,8 +261,9 @@ def main() -> int:
     try:
         t0 = time.monotonic()
         rig.compose("up", "-d", timeout_s=600)
-        rig.wait_healthy()
+        rig.wait_healthy(RIG_SERVICES)
         res["up_healthy_first_s"] = round(time.monotonic() - t0, 1)
+        res["viewer_healthy_first"] = viewer_healthy(rig, t0)
         res["load_up"] = load()
         through_api(rig, "home", "--plain")
         through_api(rig, "calibrate", "activate", "paper-table2")
@@ -275,8 +291,9 @@ def main() -> int:
         rig.compose("down", "-t", "30", timeout_s=300)
         t0 = time.monotonic()
         rig.compose("up", "-d", timeout_s=600)
-        rig.wait_healthy()
+        rig.wait_healthy(RIG_SERVICES)
         res["up_healthy_again_s"] = round(time.monotonic() - t0, 1)
+        res["viewer_healthy_again"] = viewer_healthy(rig, t0)
     finally:
         if counter is not None:
             counter.close()

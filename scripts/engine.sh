@@ -55,6 +55,19 @@ ensure_dockerd() {
   return 1
 }
 
+# On a cgroup v1 host whose processes all sit in the root cpu cgroup (a sandbox, no systemd slices), dockerd's
+# containers share ONE cgroup (/docker) whose CPU weight is that of a single host process: five services together
+# get what one process of the host gets, and on a loaded host the rig starves while the same processes outside
+# containers do not. Give the group the weight of its services (as a service slice of its own would have).
+DOCKER_CPU_SHARES=5120
+
+weigh_docker_cgroup() {
+  _engine_root || return 0
+  local cg=/sys/fs/cgroup/cpu
+  [ -f "$cg/cpu.shares" ] || return 0   # cgroup v1 only
+  mkdir -p "$cg/docker" 2>/dev/null && echo "$DOCKER_CPU_SHARES" > "$cg/docker/cpu.shares" 2>/dev/null || true
+}
+
 ensure_compose_v2() {
   docker compose version >/dev/null 2>&1 && return 0
   local plugins
@@ -110,6 +123,7 @@ ensure_engine() {
   local why=""
   ensure_docker_cli "$state" || why="no docker engine installed"
   [ -z "$why" ] && { ensure_dockerd "$state" || why="no Docker daemon runs (see $state/dockerd.log)"; }
+  [ -z "$why" ] && weigh_docker_cgroup
   [ -z "$why" ] && { ensure_compose_v2 "$state" || why="no compose v2 plugin"; }
   [ -z "$why" ] && { ensure_base_image "$state" "$root" || why="no base image for docker/Dockerfile"; }
   if [ -n "$why" ]; then
