@@ -19,8 +19,8 @@ Figures, in this order (one run; the host's load average is given at each step, 
   viewer_healthy_first: when the viewer was too, None if not within 2 more minutes); homing and
   paper-table2 through ``exec api``; a host subscriber through the router's published port counts over
   ``--duration`` s; received_ratio and valid_ratio are those against the baseline's;
-* restart_recovery_s / restart_valid_s: ``docker compose restart core`` to the first sample (first valid sample) the
-  host receives after it; kill_recovery_s / kill_valid_s: the same after a SIGKILL of the core's process;
+* restart_recovery_s / restart_valid_s: ``docker compose restart core`` to the first sample (first valid sample)
+  of the new core the host receives; kill_recovery_s / kill_valid_s: the same after a SIGKILL of the core's process;
 * up_healthy_again_s: ``down`` then ``up -d`` to healthy again (the image and its numba cache already there).
 
 The LAST line of stdout is one JSON object with these figures.
@@ -80,14 +80,23 @@ class Counter:
             "valid_fraction": round(valid / n, 4) if n else 0.0,
         }
 
-    def first_after(self, t: float, valid: bool, timeout_s: float) -> float | None:
+    def first_after(self, t: float, valid: bool, timeout_s: float, new_core: bool = False) -> float | None:
+        """Seconds from ``t`` to the first sample (valid one) that arrived after it; with ``new_core``, the first
+        one from a core started after ``t`` (its seq below the last one received before ``t``: a new core counts
+        from 0), not a last sample of the old one."""
+        with self.lock:
+            before = [r[1] for r in self.rows if r[0] <= t]
+        last_seq = before[-1] if before else None
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self.lock:
-                for r in self.rows[-5000:]:
-                    if r[0] > t and (r[2] or not valid):
-                        return round(r[0] - t, 2)
-            time.sleep(0.05)
+                rows = [r for r in self.rows if r[0] > t]
+            for r in rows:
+                if new_core and last_seq is not None and r[1] >= last_seq:
+                    continue
+                if r[2] or not valid:
+                    return round(r[0] - t, 2)
+            time.sleep(0.1)
         return None
 
     def close(self) -> None:
@@ -280,12 +289,12 @@ def main() -> int:
         print(f"compose bench: through the router {comp}", flush=True)
         t = time.monotonic()
         rig.compose("restart", "core", timeout_s=180)
-        res["restart_recovery_s"] = counter.first_after(t, False, 180)
-        res["restart_valid_s"] = counter.first_after(t, True, 180)
+        res["restart_recovery_s"] = counter.first_after(t, False, 180, new_core=True)
+        res["restart_valid_s"] = counter.first_after(t, True, 180, new_core=True)
         t = time.monotonic()
         os.kill(rig.main_pid("core"), signal.SIGKILL)
-        res["kill_recovery_s"] = counter.first_after(t, False, 180)
-        res["kill_valid_s"] = counter.first_after(t, True, 180)
+        res["kill_recovery_s"] = counter.first_after(t, False, 180, new_core=True)
+        res["kill_valid_s"] = counter.first_after(t, True, 180, new_core=True)
         counter.close()
         counter = None
         rig.compose("down", "-t", "30", timeout_s=300)
