@@ -34,7 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "stringpose.tools.correct",
         "move each list-mode event by the head's pose at its time (CASToR, PETSIRD)",
     ),
-    "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core or API is healthy (docker)"),
+    "healthcheck": ("stringpose.tools.healthcheck", "exit 0 if an emulator, core, API or router is healthy (docker)"),
+    "router": ("stringpose.tools.router", "a Zenoh router from a zenohd JSON5 file (docker/zenohd.json5), no zenohd needed"),
 }
 
 # verbs of a command served by another module: `stringpose emulator [options]` runs the emulator process, while
