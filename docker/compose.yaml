@@ -66,15 +66,14 @@ services:
     # the emulated DQLA board on UDP 1394 (reachable as emulator:1394 inside the compose network) + emulated UR3.
     # It stands in for hardware, which answers in microseconds whatever the host does: it runs at SCHED_FIFO 40
     # (below the core's 50) where the engine grants it (root with only SYS_NICE, as the core; on cgroup v1 with
-    # real-time group scheduling also docker/compose.rt-budget.yaml), else at normal priority, saying so.
+    # real-time group scheduling also docker/compose.rt-budget.yaml), else at normal priority, saying so. Only its
+    # board loop thread takes it (--realtime-priority, stringpose/realtime.py); its Zenoh threads stay normal.
     user: "0:0"
     cap_drop: [ALL]
     cap_add: [SYS_NICE]
-    entrypoint: ["sh", "-c", "if chrt -f 40 true 2>/dev/null; then exec chrt -f 40 stringpose \"$$@\"; fi;
-                 echo 'emulator: SCHED_FIFO 40 refused by the engine; normal priority' >&2; exec stringpose \"$$@\"",
-                 "stringpose"]
     command: ["emulator", "--host", "0.0.0.0", "--port", "1394", "--rig", "rig1",
-              "--zenoh-mode", "peer", "--zenoh-connect", "tcp/zenoh:7447", "--motion", "walk"]
+              "--zenoh-mode", "peer", "--zenoh-connect", "tcp/zenoh:7447", "--motion", "walk",
+              "--realtime-priority", "40"]
     healthcheck:
       test: ["CMD", "stringpose", "healthcheck", "emulator", "--board", "127.0.0.1:1394"]
       interval: 5s

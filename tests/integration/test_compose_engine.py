@@ -105,9 +105,9 @@ def test_compose_rig_on_a_real_engine(rig: ComposeRig):
     core_log = rig.logs("core")
     # the core's real-time request: granted where the engine gives a budget, else the refusal is logged
     if rig.rt_budget:
-        assert "runs SCHED_FIFO priority 50" in core_log, core_log[-3000:]
+        assert "core loop thread: real-time SCHED_FIFO 50" in core_log, core_log[-3000:]
     else:
-        assert "SCHED_FIFO" in core_log, core_log[-3000:]
+        assert "core loop thread: real-time refused" in core_log, core_log[-3000:]
 
     # the API's address leads to the console
     class NoRedirect(urllib.request.HTTPRedirectHandler):
