@@ -340,7 +340,7 @@ def _geometry_with(edit_fn):
 
 GEOMETRY_CASES = [
     (lambda g: g["legs"].pop(), "legs"),
-    (lambda g: g["legs"].append(g["legs"][0]), "legs"),
+    (lambda g: g["legs"].extend(g["legs"][:3]), "legs"),  # nine strings: more than the DQLA's eight channels
     (lambda g: g.update(legs=[]), "legs"),
     (lambda g: g["legs"][0].update(B_mm=[1.0, 2.0]), "legs.0.B_mm"),
     (lambda g: g["legs"][1].update(H_mm=[1.0, 2.0, 3.0, 4.0]), "legs.1.H_mm"),
