@@ -132,7 +132,9 @@ def test_compose_services_ports_healthchecks():
     assert core["command"][core["command"].index("--realtime-priority") + 1] == "50"
     assert core["user"] == "0:0" and core["cap_drop"] == ["ALL"] and core["cap_add"] == ["SYS_NICE"]
     emu = s["emulator"]
-    assert emu["cap_drop"] == ["ALL"] and emu["cap_add"] == ["SYS_NICE"] and emu["entrypoint"][:2] == ["sh", "-c"]
+    assert emu["cap_drop"] == ["ALL"] and emu["cap_add"] == ["SYS_NICE"]
+    # only the board loop thread real-time (stringpose/realtime.py), as outside containers: no chrt on the process
+    assert emu["command"][emu["command"].index("--realtime-priority") + 1] == "40" and "entrypoint" not in emu
 
 
 def test_override_files_router_from_the_project_image_and_the_rt_budget():
