@@ -1,10 +1,12 @@
 """The 6-string path bit for bit as before redundant strings (issue 27): same samples on the same inputs.
 
-The digests below were taken from the code on main before N > 6 strings existed (commit 92826fb), by this file's
-own scenario: a walking helmet read through the core's sample builder (``Acquisition``) with failed reads, a host
+The batch-FK digest was taken from the code on main before N > 6 strings existed (commit 92826fb). The samples'
+digest was taken from the same code with only the reworked hold after a gap merged (branch issue-25, 002fcc0: a
+gap during a hold carries the reel-in test instead of restarting it, which changes this scenario's held samples by
+design), so it pins the 6-string samples against everything else merged beside it. Both by this file's own scenario: a walking helmet read through the core's sample builder (``Acquisition``) with failed reads, a host
 stall (a blind gap and its hold), a one-sample glitch, a slip that latches, a cold start and a tare; and a chained
 batch FK over the same lengths. Any change to the 6-string arithmetic, flags, template or order of operations
-changes a byte and fails here. To re-derive them, run this file's ``_scenario``/``_batch`` on that commit.
+changes a byte and fails here. To re-derive them, run this file's ``_scenario``/``_batch`` on those commits.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ PERIOD_NS = 1_000_000
 POSE = np.array([1.5, -2.0, 0.8, math.radians(1.0), math.radians(-0.8), math.radians(0.6)])
 N_TICKS = 400
 
-GOLDEN_SAMPLES_SHA256 = "74c6eb8dd7a9491d269b72dc008c273144359ecd4490fec345fbba5b7ee2159b"
+GOLDEN_SAMPLES_SHA256 = "000217186106463ef05b72875489cdcf6e4972548873525d55ec6c09040a456d"
 GOLDEN_BATCH_SHA256 = "a39b2c5b8410a13119ecd19241f4536686dfcebc6489cdaa986f260198c38b2d"
 
 
