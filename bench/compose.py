@@ -199,7 +199,7 @@ def baseline(duration_s: float, tmp: Path) -> dict:
         time.sleep(2)
         out = counter.window(duration_s)
         out["load"] = load()
-        out["core_realtime"] = "runs SCHED_FIFO" in (tmp / "core.log").read_text()
+        out["core_realtime"] = "real-time SCHED_FIFO" in (tmp / "core.log").read_text()
         return out
     finally:
         if counter is not None:
@@ -281,7 +281,7 @@ def main() -> int:
         time.sleep(2)
         comp = counter.window(args.duration)
         comp["load"] = load()
-        comp["core_realtime"] = "runs SCHED_FIFO" in rig.logs("core")
+        comp["core_realtime"] = "real-time SCHED_FIFO" in rig.logs("core")
         res["compose"] = comp
         b = res["baseline"]
         res["received_ratio"] = round(comp["received"] / b["received"], 4) if b["received"] else None
