@@ -73,6 +73,35 @@ __all__ = [  # the live Recorder; the reader and the format's main names too, as
 _STOP = object()
 
 
+class _Bookkeeping:
+    """What the writer thread has put in the file besides samples: D frames as the drops grow, an L frame for each
+    loss upstream; and when it last flushed (every ``flush_interval_s``) and fsynced (every ``fsync_interval_s``)."""
+
+    def __init__(self, flush_interval_s: float, fsync_interval_s: float) -> None:
+        self.flush_interval_s, self.fsync_interval_s = flush_interval_s, fsync_interval_s
+        self.reported_drops = 0
+        self.reported_lost = 0
+        self.last_flush = self.last_fsync = time.monotonic()
+
+    def after_pass(self, w: RecordingWriter, dropped: int, received: int, written: int, lost: list[Lost]) -> None:
+        """After one pass of the writer: the drops and losses not yet in the file, then the flush when due."""
+        if dropped != self.reported_drops:
+            w.write_map(T_DROPS, {"dropped": dropped, "received": received, "written": written, "t_ns": time.time_ns()})
+            self.reported_drops = dropped
+        while self.reported_lost < len(lost):
+            ev = lost[self.reported_lost]
+            w.write_map(T_LOST, {"first_seq": ev.first_seq, "last_seq": ev.last_seq, "count": ev.count,
+                                 "reason": ev.reason, "t_ns": time.time_ns()})  # fmt: skip
+            self.reported_lost += 1
+        now = time.monotonic()
+        if now - self.last_flush >= self.flush_interval_s:
+            do_sync = now - self.last_fsync >= self.fsync_interval_s
+            w.flush(fsync=do_sync)
+            self.last_flush = now
+            if do_sync:
+                self.last_fsync = now
+
+
 class Recorder:
     """Subscribes to ``stringpose/<rig>/pose`` and writes every sample to ``path`` from a writer thread.
 
@@ -260,56 +289,44 @@ class Recorder:
         self._writer.write_sample(*item)
 
     def _run(self) -> None:
-        w = self._writer
-        last_flush = last_fsync = time.monotonic()
-        reported_drops = 0
-        reported_lost = 0
+        book = _Bookkeeping(self.flush_interval_s, self.fsync_interval_s)
         stop = False
         while not stop:
-            try:
-                item = self._q.get(timeout=self.flush_interval_s)
-            except queue.Empty:
-                item = None
-            batch = 0
-            while item is not None:
-                if item is _STOP:
-                    stop = True
-                    break
-                try:
-                    self._write_sample(item)
-                    self._written += 1
-                except Exception as exc:  # a full disk: count, remember, keep draining (never block the producer)
-                    self._write_errors += 1
-                    self._error = f"{type(exc).__name__}: {exc}"
-                batch += 1
-                if batch >= 1024:
-                    break
-                try:
-                    item = self._q.get_nowait()
-                except queue.Empty:
-                    item = None
+            stop = self._drain()
             dropped = self._dropped
             try:
                 self._write_edges()
-                if dropped != reported_drops:
-                    w.write_map(T_DROPS, {"dropped": dropped, "received": self._received, "written": self._written,
-                                          "t_ns": time.time_ns()})
-                    reported_drops = dropped
-                while reported_lost < len(self._lost_events):
-                    ev = self._lost_events[reported_lost]
-                    w.write_map(T_LOST, {"first_seq": ev.first_seq, "last_seq": ev.last_seq, "count": ev.count,
-                                         "reason": ev.reason, "t_ns": time.time_ns()})  # fmt: skip
-                    reported_lost += 1
-                now = time.monotonic()
-                if now - last_flush >= self.flush_interval_s:
-                    do_sync = now - last_fsync >= self.fsync_interval_s
-                    w.flush(fsync=do_sync)
-                    last_flush = now
-                    if do_sync:
-                        last_fsync = now
+                book.after_pass(self._writer, dropped, self._received, self._written, self._lost_events)
             except Exception as exc:
-                self._write_errors += 1
-                self._error = f"{type(exc).__name__}: {exc}"
+                self._note_error(exc)
+
+    def _drain(self) -> bool:
+        """Write what is queued, up to 1024 samples (waiting up to ``flush_interval_s`` for the first); True at the
+        stop mark. A write that fails (a full disk) is counted and remembered, and draining goes on: the producer
+        never blocks."""
+        try:
+            item = self._q.get(timeout=self.flush_interval_s)
+        except queue.Empty:
+            return False
+        batch = 0
+        while item is not _STOP:
+            try:
+                self._write_sample(item)
+                self._written += 1
+            except Exception as exc:
+                self._note_error(exc)
+            batch += 1
+            if batch >= 1024:
+                return False
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return False
+        return True
+
+    def _note_error(self, exc: BaseException) -> None:
+        self._write_errors += 1
+        self._error = f"{type(exc).__name__}: {exc}"
 
     # ------------------------------------------------------------------ API
     @property
@@ -354,8 +371,7 @@ class Recorder:
         try:
             self._write_edges()  # any that came after the writer's last pass
         except Exception as exc:
-            self._write_errors += 1
-            self._error = f"{type(exc).__name__}: {exc}"
+            self._note_error(exc)
         st = self.stats
         trailer = trailer_map(st, self.queue_size, reason)
         try:

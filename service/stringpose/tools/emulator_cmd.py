@@ -102,6 +102,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def configure_verbs(sub) -> None:
     """Add the command verbs to ``stringpose emulator``'s subparsers."""
     fmt = argparse.RawDescriptionHelpFormatter
+    _add_move(sub, fmt)
+    _add_motion(sub, fmt)
+    _add_replay(sub, fmt)
+    _add_fault(sub, fmt)
+    _add_state(sub, fmt)
+
+
+def _add_move(sub, fmt) -> None:
+    """``move``: the emulated robot to a pose in the ring frame."""
     p = sub.add_parser(
         "move",
         formatter_class=fmt,
@@ -121,6 +130,9 @@ def configure_verbs(sub) -> None:
     p.add_argument("--speed-deg-s", type=_positive, help="rotation speed (default: emulator.robot_speed_deg_s)")
     _common(p)
 
+
+def _add_motion(sub, fmt) -> None:
+    """``motion hold|still|walk|steps``: the head's motion, its parameters with their defaults."""
     p = sub.add_parser(
         "motion",
         formatter_class=fmt,
@@ -150,6 +162,9 @@ def configure_verbs(sub) -> None:
         )
     _common(s)
 
+
+def _add_replay(sub, fmt) -> None:
+    """``replay FILE``: a recorded trajectory."""
     p = sub.add_parser(
         "replay",
         formatter_class=fmt,
@@ -169,6 +184,9 @@ def configure_verbs(sub) -> None:
     )
     _common(p)
 
+
+def _add_fault(sub, fmt) -> None:
+    """``fault KIND``: one kind of fault into the board's replies or the strings, or ``clear``."""
     p = sub.add_parser(
         "fault",
         formatter_class=fmt,
@@ -216,6 +234,9 @@ def configure_verbs(sub) -> None:
     f.add_argument("--leg", type=_leg, action="append", help="with detach: only these legs (default: all)")
     _common(f)
 
+
+def _add_state(sub, fmt) -> None:
+    """``state``: the emulator's state."""
     p = sub.add_parser(
         "state",
         formatter_class=fmt,

@@ -102,23 +102,29 @@ def check_emulator(board: str, timeout_s: float) -> tuple[bool, str]:
     return asyncio.run(probe())
 
 
+def _open_client(endpoints: list[str], deadline: float, config_file=None) -> tuple[object | None, str]:
+    """A Zenoh client session to ``endpoints``, tried until ``deadline`` (it opens only when a router or a peer
+    answers there) -> (session, "") or (None, the last error)."""
+    from stringpose_client.session import open_session
+
+    while True:
+        try:
+            return open_session("client", endpoints, [], config_file), ""
+        except Exception as exc:
+            if time.monotonic() >= deadline:
+                return None, str(exc)
+            time.sleep(0.2)
+
+
 def check_core(rig: str, endpoints: list[str], timeout_s: float, config_file=None) -> tuple[bool, str]:
     from stringpose_client.messages import Keys
-    from stringpose_client.session import open_session
 
     key = Keys(rig).alive
     deadline = time.monotonic() + timeout_s
-    session = None
-    last = ""
-    while session is None:
-        try:
-            session = open_session("client", endpoints, [], config_file)
-        except Exception as exc:
-            last = str(exc)
-            if time.monotonic() >= deadline:
-                return False, (f"no core answered on {', '.join(endpoints)} within {timeout_s:g} s ({last}) — is "
-                               "`stringpose core` (or the router) running?")
-            time.sleep(0.2)
+    session, last = _open_client(endpoints, deadline, config_file)
+    if session is None:
+        return False, (f"no core answered on {', '.join(endpoints)} within {timeout_s:g} s ({last}) — is "
+                       "`stringpose core` (or the router) running?")
     try:
         while True:
             left = deadline - time.monotonic()
@@ -138,20 +144,10 @@ def check_core(rig: str, endpoints: list[str], timeout_s: float, config_file=Non
 
 
 def check_router(endpoints: list[str], timeout_s: float, config_file=None) -> tuple[bool, str]:
-    from stringpose_client.session import open_session
-
-    deadline = time.monotonic() + timeout_s
-    last = ""
-    while True:
-        try:
-            session = open_session("client", endpoints, [], config_file)
-            break
-        except Exception as exc:
-            last = str(exc)
-            if time.monotonic() >= deadline:
-                return False, (f"no Zenoh router answered on {', '.join(endpoints)} within {timeout_s:g} s ({last}); "
-                               "is `stringpose router` (or zenohd) running there?")
-            time.sleep(0.2)
+    session, last = _open_client(endpoints, time.monotonic() + timeout_s, config_file)
+    if session is None:
+        return False, (f"no Zenoh router answered on {', '.join(endpoints)} within {timeout_s:g} s ({last}); "
+                       "is `stringpose router` (or zenohd) running there?")
     try:
         routers = [str(z) for z in session.info.routers_zid()]
     finally:
@@ -202,18 +198,7 @@ def check_from_cmdline(argv: list[str], timeout_s: float) -> tuple[bool, str]:
     from ..cli import COMMANDS
 
     if cmd == "router":
-        from .router import DEFAULT_LISTEN, configure, router_config
-
-        parser = argparse.ArgumentParser(prog="stringpose router", add_help=False)
-        configure(parser)
-        args, _ = parser.parse_known_args(rest)
-        import json
-
-        conf = router_config(args.config, args.listen, args.connect)
-        from .common import loopback_endpoint
-
-        eps = json.loads(conf.get_json("listen/endpoints")) or [DEFAULT_LISTEN]
-        return check_router([loopback_endpoint(e) for e in eps], timeout_s)
+        return _check_router_command(rest, timeout_s)
     if cmd not in ("emulator", "core", "api"):
         if cmd in COMMANDS:
             return True, f"`stringpose {cmd}` has no health probe beyond running; it is running"
@@ -224,38 +209,63 @@ def check_from_cmdline(argv: list[str], timeout_s: float) -> tuple[bool, str]:
     parser = argparse.ArgumentParser(prog=f"stringpose {cmd}", add_help=False)
     module.configure(parser)
     args, _ = parser.parse_known_args(rest)
-    config = getattr(args, "config", None)
-    loaded = []
-
-    def setting(given, section: str, name: str):
-        """The command line's value, else the config's (loaded only then: the config imports numba's kernels)."""
-        if given is not None and config is None:
-            return given
-        if not loaded:
-            from ..config import load_settings
-
-            loaded.append(load_settings(config))
-        return given if given is not None else getattr(getattr(loaded[0], section), name)
-
+    setting = _Setting(getattr(args, "config", None))
     if cmd == "emulator":
-        host = setting(args.host, "emulator", "host")
-        port = setting(args.port, "emulator", "port")
-        return check_emulator(f"{host}:{port}", timeout_s)
+        return check_emulator(f"{setting(args.host, 'emulator', 'host')}:{setting(args.port, 'emulator', 'port')}",
+                              timeout_s)  # fmt: skip
     if cmd == "core":
-        from .common import loopback_endpoint
-
-        rig = setting(args.rig, "rig", "id")
-        mode = setting(args.zenoh_mode, "zenoh", "mode")
-        connect = setting(args.zenoh_connect, "zenoh", "connect")
-        listen = [] if mode == "client" else setting(args.zenoh_listen, "zenoh", "listen")
-        config_file = setting(None, "zenoh", "config_file") if config is not None else None
-        eps = list(connect) if mode == "client" else (list(listen) or list(connect))
-        return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s, config_file)
+        return _check_core_command(args, setting, timeout_s)
     host = setting(args.host, "api", "host")
     port = setting(args.port, "api", "port")
     if host in ("0.0.0.0", "::"):
         host = "127.0.0.1"
     return check_api(f"http://{host}:{port}/healthz", timeout_s)
+
+
+class _Setting:
+    """A command's setting: the command line's value, else the config's (loaded only then, once: the config
+    imports numba's kernels, seconds of a healthcheck on a loaded host)."""
+
+    def __init__(self, config) -> None:
+        self.config = config
+        self._loaded = None
+
+    def __call__(self, given, section: str, name: str):
+        if given is not None and self.config is None:
+            return given
+        if self._loaded is None:
+            from ..config import load_settings
+
+            self._loaded = load_settings(self.config)
+        return given if given is not None else getattr(getattr(self._loaded, section), name)
+
+
+def _check_router_command(rest: list[str], timeout_s: float) -> tuple[bool, str]:
+    """``stringpose router ...``: its listen endpoints (from its options and config file), checked on loopback."""
+    import json
+
+    from .common import loopback_endpoint
+    from .router import DEFAULT_LISTEN, configure, router_config
+
+    parser = argparse.ArgumentParser(prog="stringpose router", add_help=False)
+    configure(parser)
+    args, _ = parser.parse_known_args(rest)
+    conf = router_config(args.config, args.listen, args.connect)
+    eps = json.loads(conf.get_json("listen/endpoints")) or [DEFAULT_LISTEN]
+    return check_router([loopback_endpoint(e) for e in eps], timeout_s)
+
+
+def _check_core_command(args: argparse.Namespace, setting: _Setting, timeout_s: float) -> tuple[bool, str]:
+    """``stringpose core ...``: its liveliness token, looked for where the core connects (a client) or listens."""
+    from .common import loopback_endpoint
+
+    rig = setting(args.rig, "rig", "id")
+    mode = setting(args.zenoh_mode, "zenoh", "mode")
+    connect = setting(args.zenoh_connect, "zenoh", "connect")
+    listen = [] if mode == "client" else setting(args.zenoh_listen, "zenoh", "listen")
+    config_file = setting(None, "zenoh", "config_file") if setting.config is not None else None
+    eps = list(connect) if mode == "client" else (list(listen) or list(connect))
+    return check_core(rig, [loopback_endpoint(e) for e in eps], timeout_s, config_file)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -118,20 +118,46 @@ def resolve_geometry(args: argparse.Namespace, settings):
     return geometry, f"{where}: no calibration is active in {store.dir}"
 
 
+def _limits(args: argparse.Namespace, settings):
+    """The workspace and the gate: the config's core settings, each overridden by its option; CliError if bad."""
+    from ..kinematics import workspace as ws
+
+    try:
+        return ws.WorkspaceLimits.from_settings(
+            settings,
+            max_translation_mm=args.max_translation_mm,
+            max_rotation_rad=None if args.max_rotation_deg is None else math.radians(args.max_rotation_deg),
+            min_jacobian_sigma=args.min_sigma,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc), code=2) from None
+
+
+def _emit(args: argparse.Namespace, report: dict, plot_png, summary_text, written: tuple) -> None:
+    """The figure to ``--plot`` (if asked), then the report: one JSON object, or the table, where the geometry came
+    from and the files written (``written``: (label, path or None) pairs)."""
+    if args.plot is not None:
+        try:
+            args.plot.write_bytes(plot_png(report))
+        except OSError as exc:
+            raise CliError(f"cannot write the plot to {args.plot}: {exc.strerror}") from None
+    if args.json:
+        sys.stdout.write(json.dumps(report, allow_nan=False) + "\n")
+        return
+    print(summary_text(report))
+    print(f"  geometry from {report['source']}")
+    for label, path in written:
+        if path is not None:
+            print(f"{label} {path}")
+
+
 def _redundant(args: argparse.Namespace, settings, geometry, where: str) -> int:
     """--design, or a 7- or 8-string geometry: the redundant strings' table (and the design)."""
     from ..core.acquisition import Limits
     from ..kinematics import redundant_design as rdd
-    from ..kinematics import workspace as ws
+    from ..kinematics.redundant_plot import plot_png
 
-    try:
-        lim = ws.WorkspaceLimits.from_settings(
-            settings, max_translation_mm=args.max_translation_mm,
-            max_rotation_rad=None if args.max_rotation_deg is None else math.radians(args.max_rotation_deg),
-            min_jacobian_sigma=args.min_sigma,
-        )  # fmt: skip
-    except ValueError as exc:
-        raise CliError(str(exc), code=2) from None
+    lim = _limits(args, settings)
     if args.poses is not None and not 1 <= args.poses <= 100_000:
         raise CliError(f"--poses must be 1 .. 100000 for the redundant strings' table, got {args.poses}", code=2)
     window = Limits()
@@ -144,22 +170,7 @@ def _redundant(args: argparse.Namespace, settings, geometry, where: str) -> int:
         raise CliError(f"--design-poses must be 4 .. 2000, got {args.design_poses}", code=2)
     if not 5.0 <= args.design_step_deg <= 90.0:
         raise CliError(f"--design-step-deg must be 5 .. 90, got {args.design_step_deg:g}", code=2)
-    if args.design:
-        if geometry.n_legs != 6:
-            raise CliError(f"--design adds strings to a six-string geometry; {where} has {geometry.n_legs}", code=2)
-        sp_design = dataclasses.replace(space, poses=args.design_poses)
-        result = rdd.design(geometry, sp_design, args.strings, keep=3, rank_poses=args.design_poses)
-        poses = rdd.sample_poses(space, space.poses, space.seed)
-        result.table = {n: rdd.classify(result.geometry.subset(range(n)), poses, space)
-                        for n in range(geometry.n_legs, args.strings + 1)}  # fmt: skip
-        base = geometry
-    else:
-        from ..kinematics.redundant_design import DesignResult
-
-        poses = rdd.sample_poses(space, space.poses, space.seed)
-        table = {n: rdd.classify(geometry.subset(range(n)), poses, space) for n in range(6, geometry.n_legs + 1)}
-        result = DesignResult(geometry, [], table, 0.0)
-        base = geometry.subset(range(6), name=f"{geometry.name} strings 1-6")
+    result, base = _design_or_table(args, geometry, space, where)
     report = rdd.design_report(result, base, space)
     report["source"] = where
     if args.write_geometry is not None:
@@ -169,26 +180,32 @@ def _redundant(args: argparse.Namespace, settings, geometry, where: str) -> int:
             args.write_geometry.write_text(rdd.geometry_yaml(report, base, f"{base.name}-plus-{len(result.added)}"))
         except OSError as exc:
             raise CliError(f"cannot write {args.write_geometry}: {exc.strerror}") from None
-    if args.plot is not None:
-        from ..kinematics.redundant_plot import plot_png
-
-        try:
-            args.plot.write_bytes(plot_png(report))
-        except OSError as exc:
-            raise CliError(f"cannot write the plot to {args.plot}: {exc.strerror}") from None
-    if args.json:
-        sys.stdout.write(json.dumps(report, allow_nan=False) + "\n")
-    else:
-        print(rdd.summary_text(report))
-        print(f"  geometry from {where}")
-        for label, path in (("geometry written to", args.write_geometry), ("plot saved to", args.plot)):
-            if path is not None:
-                print(f"{label} {path}")
+    _emit(args, report, plot_png, rdd.summary_text,
+          (("geometry written to", args.write_geometry), ("plot saved to", args.plot)))  # fmt: skip
     return 0
+
+
+def _design_or_table(args: argparse.Namespace, geometry, space, where: str):
+    """(the design's result, the six-string geometry under it): with --design, strings added to a six-string
+    geometry; else the table of a 7- or 8-string geometry for 6 .. all of its strings."""
+    from ..kinematics import redundant_design as rdd
+
+    if args.design and geometry.n_legs != 6:
+        raise CliError(f"--design adds strings to a six-string geometry; {where} has {geometry.n_legs}", code=2)
+    poses = rdd.sample_poses(space, space.poses, space.seed)
+    if args.design:
+        sp_design = dataclasses.replace(space, poses=args.design_poses)
+        result = rdd.design(geometry, sp_design, args.strings, keep=3, rank_poses=args.design_poses)
+        result.table = {n: rdd.classify(result.geometry.subset(range(n)), poses, space)
+                        for n in range(geometry.n_legs, args.strings + 1)}  # fmt: skip
+        return result, geometry
+    table = {n: rdd.classify(geometry.subset(range(n)), poses, space) for n in range(6, geometry.n_legs + 1)}
+    return rdd.DesignResult(geometry, [], table, 0.0), geometry.subset(range(6), name=f"{geometry.name} strings 1-6")
 
 
 def _main(args: argparse.Namespace) -> int:
     from ..kinematics import workspace as ws
+    from ..kinematics.workspace_plot import plot_png
 
     settings = load_settings(args)
     if args.design or args.write_geometry is not None:
@@ -203,15 +220,7 @@ def _main(args: argparse.Namespace) -> int:
         raise CliError(f"--grid must be 3 .. 401, got {args.grid}", code=2)
     if args.plot is not None and args.no_slices:
         raise CliError("--plot draws the slices; drop --no-slices", code=2)
-    try:
-        limits = ws.WorkspaceLimits.from_settings(
-            settings,
-            max_translation_mm=args.max_translation_mm,
-            max_rotation_rad=None if args.max_rotation_deg is None else math.radians(args.max_rotation_deg),
-            min_jacobian_sigma=args.min_sigma,
-        )
-    except ValueError as exc:
-        raise CliError(str(exc), code=2) from None
+    limits = _limits(args, settings)
     geometry, where = resolve_geometry(args, settings)
     if geometry.redundant:
         args.poses = poses_given
@@ -219,20 +228,7 @@ def _main(args: argparse.Namespace) -> int:
     report = ws.analyze(geometry, limits, n_poses=args.poses, seed=args.seed, seed_set=args.seeds,
                         n_grid=args.grid, with_slices=not args.no_slices)  # fmt: skip
     report["source"] = where
-    if args.plot is not None:
-        from ..kinematics.workspace_plot import plot_png
-
-        try:
-            args.plot.write_bytes(plot_png(report))
-        except OSError as exc:
-            raise CliError(f"cannot write the plot to {args.plot}: {exc.strerror}") from None
-    if args.json:
-        sys.stdout.write(json.dumps(report, allow_nan=False) + "\n")
-    else:
-        print(ws.summary_text(report))
-        print(f"  geometry from {where}")
-        if args.plot is not None:
-            print(f"plot saved to {args.plot}")
+    _emit(args, report, plot_png, ws.summary_text, (("plot saved to", args.plot),))
     return 0
 
 
