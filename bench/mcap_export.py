@@ -4,7 +4,7 @@ Synthesizes a recording of ``--samples`` (600 000 = 10 min at 1 kHz) pose sample
 (``RecordingWriter``), one in ten invalid, then runs in fresh child processes:
 
 * baseline: read the recording through ``Recording`` (what any consumer of the file must do);
-* export:   ``write_mcap`` of the same file (all channels, zstd).
+* export:   ``export.mcap.write`` of the same file (all channels, zstd).
 
 Figures: peak RSS of each child (``ru_maxrss``) and the export's samples per second; as ratios, export RSS / baseline
 RSS and export time / baseline read time. The target is export RSS <= 200 MB for 600 000 samples.
@@ -34,8 +34,8 @@ if mode == "read":
     n = sum(1 for _ in Recording(src))
     rep = {"samples": n}
 else:
-    from stringpose.export.mcap import write_mcap
-    rep = write_mcap(src, out, overwrite=True)
+    from stringpose.export.mcap import McapOptions, write
+    rep = write(src, out, McapOptions(overwrite=True)).as_dict()
 el = time.perf_counter() - t0
 print(json.dumps({"elapsed_s": el, "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "samples": rep["samples"], "out_bytes": rep.get("out_bytes"), "messages": rep.get("messages")}))

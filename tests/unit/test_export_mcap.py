@@ -12,7 +12,8 @@ from mcap.reader import make_reader
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.msg import get_types_from_msg
 
-from stringpose.export.mcap import write_mcap
+from stringpose.export.mcap import McapOptions, McapReport, write
+from stringpose.export.options import ExportOptions, ExportReport
 from stringpose_client.messages import Flags, Keys, encode_pose_fields
 from stringpose_client.recording_format import RecordingWriter, header_map
 from tests.support.foxglove_decode import ProtobufDecoder
@@ -42,11 +43,14 @@ def make_recording(path, n: int, invalid_every: int = 5) -> dict[int, tuple[bool
 def test_round_trip_through_the_mcap_reader(tmp_path):
     src, out = tmp_path / "r.sprec", tmp_path / "r.mcap"
     truth = make_recording(src, 3000)
-    report = write_mcap(src, out, chunk_size=64 * 1024)
+    report = write(src, out, McapOptions(chunk_size=64 * 1024))
+    assert isinstance(report, ExportReport)  # like every writer of the registry
     n_valid = sum(v[0] for v in truth.values())
-    assert (report["samples"], report["valid"], report["decode_errors"]) == (3000, n_valid, 0)
+    assert (report.samples, report.valid_samples, report.valid, report.decode_errors) == (3000, n_valid, n_valid, 0)
+    assert report.outputs == [str(out)] and report.bytes == report.out_bytes == out.stat().st_size
+    assert (report.frames, report.gaps, report.read) == (0, [], {"problems": []})
     p = f"/stringpose/{RIG}"
-    assert report["messages"][f"{p}/pose"] == n_valid and report["messages"][f"{p}/pose_status"] == 3000
+    assert report.messages[f"{p}/pose"] == n_valid and report.messages[f"{p}/pose_status"] == 3000
     assert not (tmp_path / "r.mcap.partial").exists()
 
     ros = get_typestore(Stores.EMPTY)
@@ -57,7 +61,7 @@ def test_round_trip_through_the_mcap_reader(tmp_path):
         summary = reader.get_summary()
         assert len(summary.chunk_indexes) > 1  # chunked
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
-        assert summary.statistics.message_count == sum(report["messages"].values())
+        assert summary.statistics.message_count == sum(report.messages.values())
         for schema, channel, message in reader.iter_messages(log_time_order=True):
             if schema.encoding == "ros2msg":
                 if schema.name not in ros.types:  # the definition text in the file, parsed by rosbags
@@ -69,7 +73,7 @@ def test_round_trip_through_the_mcap_reader(tmp_path):
                 assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
                 msg = json.loads(message.data)
             seen.setdefault(channel.topic, []).append((message.log_time, msg))
-    assert set(seen) == set(report["messages"])
+    assert set(seen) == set(report.messages)
 
     poses = seen[f"{p}/pose"]
     assert len(poses) == n_valid
@@ -116,7 +120,7 @@ def _types_from_concatenated(name: str, text: str) -> dict:
 def test_the_ros2_profile_has_only_ros2_channels(tmp_path):
     src, out = tmp_path / "r.sprec", tmp_path / "r.mcap"
     make_recording(src, 200)
-    write_mcap(src, out, profile="ros2", compression="lz4")
+    write(src, out, McapOptions(profile="ros2", compression="lz4"))
     with open(out, "rb") as f:
         reader = make_reader(f)
         assert reader.get_header().profile == "ros2"
@@ -130,14 +134,19 @@ def test_bad_input_changes_nothing(tmp_path):
     make_recording(src, 10)
     out.write_bytes(b"keep")
     with pytest.raises(FileExistsError):
-        write_mcap(src, out)
+        write(src, out)
     assert out.read_bytes() == b"keep"
-    with pytest.raises(ValueError, match="profile"):
-        write_mcap(src, tmp_path / "x.mcap", profile="rosbag")
+    for bad, match in (
+        ({"profile": "rosbag"}, "profile"),
+        ({"chunk_size": 10}, "chunk_size"),
+        ({"scene_hz": -1}, "scene"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            McapOptions(**bad)  # refused when made, before anything is read or written
     not_a_recording = tmp_path / "junk.sprec"
     not_a_recording.write_bytes(b"hello")
     with pytest.raises(ValueError, match="not a stringpose recording"):
-        write_mcap(not_a_recording, tmp_path / "y.mcap")
+        write(not_a_recording, tmp_path / "y.mcap")
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "y.mcap").exists()
     assert not list(tmp_path.glob("*.partial"))
 
@@ -145,13 +154,16 @@ def test_bad_input_changes_nothing(tmp_path):
 def test_export_to_mcap_through_the_registry(tmp_path):
     """``stringpose export --to mcap``: the registry's writer, read back with the mcap reader."""
     from stringpose.export import writer
-    from stringpose.export.options import ExportOptions
 
     rec = tmp_path / "run.sprec"
     truth = make_recording(rec, 40)
     out = tmp_path / "run.mcap"
-    rep = writer("mcap")(rec, out, ExportOptions()).as_dict()
+    report = writer("mcap")(rec, out, ExportOptions())
+    assert isinstance(report, McapReport) and report.profile == "foxglove+ros2" and report.compression == "zstd"
+    rep = report.as_dict()
     assert rep["format"] == "mcap" and rep["samples"] == len(truth) and rep["read"]["problems"] == []
+    write(rec, tmp_path / "defaults.mcap", McapOptions())  # plain export options: the MCAP's defaults, to the byte
+    assert (tmp_path / "defaults.mcap").read_bytes() == out.read_bytes()
     with out.open("rb") as f:
         topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
     assert topics and any("pose" in t for t in topics)

@@ -1,7 +1,7 @@
 """A recording (``stringpose record``) -> an MCAP file that opens in Foxglove and in ROS 2 tooling.
 
-    report = write_mcap(Path("run1.sprec"), Path("run1.mcap"))                 # everything
-    report = write_mcap(src, out, profile="ros2")                             # only the ROS 2 channels
+    report = write(Path("run1.sprec"), Path("run1.mcap"))                      # everything, zstd chunks
+    report = write(src, out, McapOptions(profile="ros2"))                      # only the ROS 2 channels
 
 Channels (topics under ``/stringpose/<rig>``; log and publish time = the sample's own wall clock ``t_ns``):
 
@@ -21,12 +21,18 @@ The ROS 2 messages are the bridge's (``interop/ros2_messages.py``), the Foxglove
 recording's length: the recording is read one frame at a time and the MCAP writer keeps one chunk (``chunk_size``
 bytes, compressed with zstd or lz4) plus one index entry per chunk. ``bench/mcap_export.py`` measures rate and peak
 RSS for a 10-minute, 1 kHz recording.
+
+Like every writer of the registry, :func:`write` takes the export's options and returns an ``ExportReport``: here
+:class:`McapOptions` (the export's options and the MCAP's own; plain ``ExportOptions`` give the defaults, and of
+them only ``overwrite`` applies: the scanner's clock and the motion frames do not, MCAP keeps every sample on its
+own timestamps) and :class:`McapReport` (the report's counts and the MCAP's own).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +42,7 @@ from stringpose_client.recording import Recording
 
 from ..interop import foxglove_messages as fx
 from ..interop.ros2_messages import POSE_TYPE, STATUS_TYPE, Ros2Messages, typestore
+from .options import ExportOptions, ExportReport
 
 PROFILES = ("foxglove+ros2", "ros2", "foxglove")
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -53,67 +60,117 @@ def _geometry(geometry: Any) -> Any:
     return geometry
 
 
-def write_mcap(
-    recording_path: Path,
-    out_path: Path,
-    *,
-    profile: str = "foxglove+ros2",
-    compression: str = "zstd",
-    chunk_size: int = 1 << 20,
-    scene_hz: float = 30.0,
-    geometry: Any = None,
-    distro: str = "jazzy",
-    overwrite: bool = False,
-) -> dict[str, Any]:
-    """Convert ``recording_path`` into ``out_path``; returns a report (counts per topic, what was skipped and why).
+@dataclass
+class McapOptions(ExportOptions):
+    """The MCAP's options beside the export's (``overwrite``; the rest do not apply to MCAP); checked when made.
 
     profile: ``foxglove+ros2`` (all channels), ``ros2`` (only ``pose`` and ``pose_status``, MCAP profile ros2, for
         ``ros2 bag``), ``foxglove`` (only the Foxglove channels)
-    geometry: the rig's geometry for the scene (a Geometry or a geometry YAML path; default the designed one)
-    The output is written to ``<out>.partial`` and renamed when complete, so a failed export leaves no MCAP file
-    that looks whole; an existing ``out_path`` is an error unless ``overwrite``.
+    geometry: the rig's geometry for the scene (a Geometry or a geometry YAML path; None: the designed one)
     """
+
+    profile: str = "foxglove+ros2"
+    compression: str = "zstd"
+    chunk_size: int = 1 << 20  # bytes of a chunk before compression
+    scene_hz: float = 30.0  # string drawings per second of recording
+    geometry: Any = None
+    distro: str = "jazzy"
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile {self.profile!r}: choose one of {', '.join(PROFILES)}")
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"compression {self.compression!r}: choose one of {', '.join(COMPRESSIONS)}")
+        if not self.chunk_size >= 1024:
+            raise ValueError(f"chunk_size must be at least 1024 bytes, got {self.chunk_size}")
+        if not self.scene_hz >= 0:
+            raise ValueError(f"scene_hz must be >= 0, got {self.scene_hz}")
+
+
+@dataclass
+class McapReport(ExportReport):
+    """The export's report (``frames`` 0 and ``gaps`` empty: MCAP keeps every sample, valid or not, on its own wall
+    clock ``t_ns``: ``clock`` "wall"; ``bytes``: the file's) and the MCAP's own: counts per topic (``messages``),
+    what the recording could not give, the time span and the rate."""
+
+    recording: str = ""
+    out: str = ""
+    profile: str = ""
+    compression: str = ""
+    rig: str = ""
+    geometry: str = ""
+    valid: int = 0  # = valid_samples
+    invalid: int = 0
+    decode_errors: int = 0  # frames that were not a pose sample: counted, not exported
+    truncated_bytes: int = 0
+    dropped_by_recorder: int = 0
+    lost_upstream: int = 0
+    messages: dict[str, int] = field(default_factory=dict)
+    start_t_ns: int | None = None
+    end_t_ns: int | None = None
+    out_bytes: int = 0  # = bytes
+    elapsed_s: float = 0.0
+    samples_per_s: float | None = None
+
+
+def write(recording_path: Path, out_path: Path, options: ExportOptions | None = None) -> McapReport:
+    """Convert ``recording_path`` into ``out_path`` (``stringpose export RECORDING --to mcap -o OUT`` with plain
+    options, ``stringpose export-mcap`` with :class:`McapOptions`); returns the report.
+
+    The output is written to ``<out>.partial`` and renamed when complete, so a failed export leaves no MCAP file
+    that looks whole; an existing ``out_path`` is an error unless ``options.overwrite``.
+    """
+    opts = options if isinstance(options, McapOptions) else McapOptions(overwrite=bool(options and options.overwrite))
     recording_path, out_path = Path(recording_path), Path(out_path)
-    _check_options(profile, compression, chunk_size, scene_hz)
-    if out_path.exists() and not overwrite:
+    if out_path.exists() and not opts.overwrite:
         raise FileExistsError(f"{out_path} exists; choose another name or pass overwrite")
     rec = Recording(recording_path)  # raises RecordingError for a file that is not a recording
     rig = str(rec.header.get("rig", "rig1"))
-    geom = _geometry(geometry)
-    want_ros, want_fox = profile in ("foxglove+ros2", "ros2"), profile in ("foxglove+ros2", "foxglove")
-    ros = Ros2Messages(rig, distro=distro) if want_ros else None
+    geom = _geometry(opts.geometry)
     partial = out_path.with_name(out_path.name + ".partial")
     t0 = time.perf_counter()
-    span = _Span()
     try:
         with open(partial, "wb") as f:
-            w = Writer(f, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
-            w.start(profile="ros2" if profile == "ros2" else "", library="stringpose export (mcap-python)")
-            out = _Channels(w, f"/stringpose/{rig}")
-            _register(out, distro if ros is not None else None, want_fox)
-            scene = _Scene(geom.base_mm, geom.helmet_mm, scene_hz)
-            for r in rec.samples():
-                span.add(r.sample)
-                _put_sample(out, r.sample, ros, scene if want_fox else None)
-            w.finish()
+            span, counts = _write_file(f, rec, rig, geom, opts)
     except BaseException:
         partial.unlink(missing_ok=True)  # never a half-written MCAP left behind
         raise
     partial.replace(out_path)
     elapsed = time.perf_counter() - t0
-    head = {"recording": str(recording_path), "out": str(out_path), "profile": profile, "compression": compression,
-            "rig": rig, "geometry": getattr(geom, "name", "?")}  # fmt: skip
-    return {**head, **_counts(rec, span, out.counts), "out_bytes": out_path.stat().st_size, "elapsed_s": elapsed,
-            "samples_per_s": span.samples / elapsed if elapsed > 0 else None}  # fmt: skip
+    size = out_path.stat().st_size
+    return McapReport(
+        format="mcap", outputs=[str(out_path)], clock="wall", read={"problems": _problems(rec)},
+        samples=span.samples, valid_samples=span.valid, bytes=size, recording=str(recording_path),
+        out=str(out_path), profile=opts.profile, compression=opts.compression, rig=rig,
+        geometry=getattr(geom, "name", "?"), out_bytes=size, elapsed_s=elapsed,
+        samples_per_s=span.samples / elapsed if elapsed > 0 else None, **_counts(rec, span, counts),
+    )  # fmt: skip
+
+
+def _write_file(f: Any, rec: Recording, rig: str, geom: Any, opts: McapOptions) -> tuple[_Span, dict[str, int]]:
+    """The MCAP into the open file ``f``: header, channels, every sample's messages, summary -> (span, counts)."""
+    want_ros = opts.profile in ("foxglove+ros2", "ros2")
+    want_fox = opts.profile in ("foxglove+ros2", "foxglove")
+    ros = Ros2Messages(rig, distro=opts.distro) if want_ros else None
+    span = _Span()
+    w = Writer(f, chunk_size=opts.chunk_size, compression=COMPRESSIONS[opts.compression])
+    w.start(profile="ros2" if opts.profile == "ros2" else "", library="stringpose export (mcap-python)")
+    out = _Channels(w, f"/stringpose/{rig}")
+    _register(out, opts.distro if ros is not None else None, want_fox)
+    scene = _Scene(geom.base_mm, geom.helmet_mm, opts.scene_hz)
+    for r in rec.samples():
+        span.add(r.sample)
+        _put_sample(out, r.sample, ros, scene if want_fox else None)
+    w.finish()
+    return span, out.counts
 
 
 def _counts(rec: Recording, span: _Span, messages: dict[str, int]) -> dict[str, Any]:
     """The report's counts: samples (valid, invalid), what the recording could not give, messages per topic."""
     return {
-        "samples": span.samples,
         "valid": span.valid,
         "invalid": span.samples - span.valid,
-        "decode_errors": rec.decode_errors,  # frames that were not a pose sample: counted, not exported
+        "decode_errors": rec.decode_errors,
         "truncated_bytes": rec.truncated_bytes,
         "dropped_by_recorder": rec.dropped,
         "lost_upstream": sum(int(x.get("count", 0)) for x in rec.lost),
@@ -123,15 +180,14 @@ def _counts(rec: Recording, span: _Span, messages: dict[str, int]) -> dict[str, 
     }
 
 
-def _check_options(profile: str, compression: str, chunk_size: int, scene_hz: float) -> None:
-    if profile not in PROFILES:
-        raise ValueError(f"profile {profile!r}: choose one of {', '.join(PROFILES)}")
-    if compression not in COMPRESSIONS:
-        raise ValueError(f"compression {compression!r}: choose one of {', '.join(COMPRESSIONS)}")
-    if not chunk_size >= 1024:
-        raise ValueError(f"chunk_size must be at least 1024 bytes, got {chunk_size}")
-    if not scene_hz >= 0:
-        raise ValueError(f"scene_hz must be >= 0, got {scene_hz}")
+def _problems(rec: Recording) -> list[str]:
+    """What of the recording was not intact, as sentences (the report's ``read.problems``)."""
+    problems = []
+    if rec.decode_errors:
+        problems.append(f"{rec.decode_errors} frames were not pose samples (not exported)")
+    if rec.truncated_bytes:
+        problems.append(f"{rec.truncated_bytes} bytes at the end were a torn frame (not exported)")
+    return problems
 
 
 class _Channels:
@@ -218,23 +274,3 @@ class _Span:
         self.last_t = t if self.last_t is None else max(self.last_t, t)
         if s.valid:
             self.valid += 1
-
-
-class _McapReport(dict):
-    """``write_mcap``'s report as the export registry's writers give theirs (``as_dict``; ``read.problems``, ``gaps``:
-    MCAP keeps every sample, valid or not, so there are no frames and no gaps)."""
-
-    def as_dict(self) -> dict[str, Any]:
-        problems = []
-        if self.get("decode_errors"):
-            problems.append(f"{self['decode_errors']} frames were not pose samples (not exported)")
-        if self.get("truncated_bytes"):
-            problems.append(f"{self['truncated_bytes']} bytes at the end were a torn frame (not exported)")
-        return {"format": "mcap", **self, "read": {"problems": problems}, "gaps": []}
-
-
-def write(recording_path: Path, out_path: Path, options: Any) -> _McapReport:
-    """The export registry's entry (``stringpose export RECORDING --to mcap -o OUT``): ``write_mcap`` with its
-    defaults (every channel, zstd chunks); ``options.overwrite`` is honoured, the reconstruction options (scanner
-    clock, frames) do not apply to MCAP, which keeps every sample on its own timestamps."""
-    return _McapReport(write_mcap(Path(recording_path), Path(out_path), overwrite=bool(options.overwrite)))

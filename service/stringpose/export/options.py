@@ -38,7 +38,9 @@ class ExportOptions:
 class ExportReport:
     format: str
     outputs: list[str]
-    clock: str  # "scanner" (list-mode ms, via the mapping) or "board" (NOT the scanner's: no mapping)
+    # "scanner" (list-mode ms, via the mapping) or "board" (NOT the scanner's: no mapping); MCAP: "wall" (each
+    # sample's own wall-clock t_ns, as the live rig publishes it)
+    clock: str
     read: dict[str, Any]
     samples: int
     valid_samples: int

@@ -29,15 +29,15 @@ def configure(p: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace) -> int:
     from stringpose_client.recording_format import RecordingError
 
-    from ..export.mcap import write_mcap
+    from ..export.mcap import McapOptions, write
 
     try:
-        report = write_mcap(args.recording, args.out, profile=args.profile, compression=args.compression,
-                            chunk_size=args.chunk_size, scene_hz=args.scene_hz, geometry=args.geometry,
-                            overwrite=args.overwrite)  # fmt: skip
+        options = McapOptions(profile=args.profile, compression=args.compression, chunk_size=args.chunk_size,
+                              scene_hz=args.scene_hz, geometry=args.geometry, overwrite=args.overwrite)  # fmt: skip
+        report = write(args.recording, args.out, options)
     except (FileNotFoundError, FileExistsError, RecordingError, ValueError) as exc:
         raise CliError(str(exc), code=2) from None
-    print(json.dumps(report, indent=1))
+    print(json.dumps(report.as_dict(), indent=1))
     return 0
 
 
