@@ -15,8 +15,9 @@ Figures, each beside its baseline measured in the same run:
   encoding) and a search tick (every tick forced to search: the uniqueness check of kinematics/uniqueness.py over
   the seed set, as after an outage or an invalid sample) -> search_tick_vs_tracking_tick (p50 ratio) and
   search_tick_vs_seeded_fk (p50 ratio against the seeded solve above).
-Targets (issue 2): seeded p50 <= 30 us and >= 20x least_squares; batch >= 200,000 samples/s; calibration <= 100 ms.
-Target (issue 13): the search tick's p99 <= 200 us (inside the 1 kHz budget).
+Targets (FK many times inside a tick): seeded p50 <= 30 us and >= 20x least_squares; batch >= 200,000 samples/s;
+calibration <= 100 ms.
+Target (the search proving the pose unique): the search tick's p99 <= 200 us (inside the 1 kHz budget).
 Usage: .venv/bin/python bench/fk.py [--samples N] [--ls-samples N] [--repeats N]
 """
 
@@ -205,7 +206,7 @@ def main() -> int:
         ls_cal_s.append(time.perf_counter() - t0)
     ls_cal_ms = float(np.median(ls_cal_s)) * 1e3
 
-    # ---- the tick kernel: tracking vs search (issue 13)
+    # ---- the tick kernel: tracking vs search (the search proves the pose the only solution in the workspace)
     m_k = min(n, 5000)
     kernel_ticks(geometry, truth[:50], True)  # compile / load
     track_ns = kernel_ticks(geometry, truth[:m_k], False)

@@ -1,4 +1,5 @@
-"""Hand-off to reconstruction benchmark (issue 17). Prints a few lines, then ONE JSON object as the last line.
+"""Hand-off to reconstruction benchmark (clock sync with the scanner, exports). Prints a few lines, then ONE JSON object
+as the last line.
 
 Figures, each beside its baseline measured in the same run:
 - sync error over an emulated 10-minute recording (simulated clock, emulator/scanner.py: 1 kHz reads with pacer
@@ -13,7 +14,7 @@ Figures, each beside its baseline measured in the same run:
   motion, one invalid stretch): per format, seconds and bytes (median of --repeats runs);
   baseline: reading the same file with the client's own reader (Recording.to_columns) -> seconds_vs_read, and
   bytes_vs_recording against the recording's size.
-Target (issue 17): sync |error| <= 500 us over the 10 minutes.
+Target (a pose dated to well under a list-mode ms): sync |error| <= 500 us over the 10 minutes.
 Usage: .venv/bin/python bench/reconstruction.py [--seconds 600] [--repeats 3]   (--repeats 0: no export figures)
 """
 
@@ -152,10 +153,9 @@ def export_figures(seconds: float, repeats: int) -> dict:
                 t0 = time.perf_counter()
                 rep = writer(fmt)(rec, target, ExportOptions(mapping=mapping))
                 times.append(time.perf_counter() - t0)
-                # every writer's own count of what it wrote; MCAP's report (export/mcap.py) gives neither: the file's
-                # size, and no frames (it keeps every sample on its own timestamp)
-                size = rep.bytes if hasattr(rep, "bytes") else target.stat().st_size
-                frames = getattr(rep, "frames", 0)
+                # every writer's own count of what it wrote (MCAP: the file's size, and no frames: it keeps every
+                # sample on its own timestamp)
+                size, frames = rep.bytes, rep.frames
             s = statistics.median(times)
             out[fmt] = {
                 "seconds": round(s, 3),

@@ -267,12 +267,13 @@ class CoreConfig(_Model):
     blind_gap_ms: float = Field(2.5, gt=0, le=100)
     hold_min_ms: float = Field(3.0, ge=2, le=1000)
     reel_speed_mm_s: float = Field(500.0, gt=0)
-    # issue 25: the reel-in test carries across readings. A gap of at most hold_carry_ms after a reading that was not
-    # held is judged from that reading (0: every blind gap starts a hold after it); a reading after a gap is released
-    # only on the trajectory of the readings before it within hold_release_accel_m_s2 (the helmet's own acceleration
-    # relative to the ring; a walking head stays well under it, a reading beyond it is held, not lost). Bounded by
-    # what the starved-host sweep measured safe (tests/unit/test_core_gap_hold.py: gaps up to 4 ms; at 30 m/s^2 and
-    # above it found VALID samples of a detached string): larger values are refused
+    # The reel-in test carries across readings (on a starved host the readings come 2-4 ms apart, each gap a blind gap;
+    # a hold restarted at every gap would leave few samples valid). A gap of at most hold_carry_ms after a reading that
+    # was not held is judged from that reading (0: every blind gap starts a hold after it); a reading after a gap is
+    # released only on the trajectory of the readings before it within hold_release_accel_m_s2 (the helmet's own
+    # acceleration relative to the ring; a walking head stays well under it, a reading beyond it is held, not lost).
+    # Bounded by what the starved-host sweep measured safe (tests/unit/test_core_gap_hold.py: gaps up to 4 ms; at 30
+    # m/s^2 and above it found VALID samples of a detached string): larger values are refused
     hold_carry_ms: float = Field(4.5, ge=0, le=4.5)
     hold_release_accel_m_s2: float = Field(10.0, gt=0, le=20)
     outage_unhome_ms: float = Field(1000.0, gt=0)  # a board silent this long may have been power-cycled

@@ -142,7 +142,7 @@ CASES = [
     Case("helmet pitched past the singular region (15 deg), board silent 80 ms there", {"kind": "silent"}, 0.08,
          F.BOARD_TIMEOUT, every_sample=True, pose_deg=(0.0, 15.0, 0.0),
          allowed=F.AMBIGUOUS | F.NEAR_SINGULAR | F.OUT_OF_WORKSPACE | F.FK_NOT_CONVERGED,
-         note="issue 13: past the singular configuration near +14 deg a_y the nominal-seeded solve lands on the "
+         note="past the singular configuration near +14 deg a_y the nominal-seeded solve lands on the "
               "other solution of the six lengths (1.9 mm off at 15 deg; the old core marked it VALID). After the "
               "silence the core must not give a valid pose until the pose is the only one (AMBIGUOUS meanwhile): "
               "recovery is timed from clear and includes the turn back. baseline_* include the turn there"),
@@ -413,7 +413,7 @@ def run_case(rig: FaultRig, case: Case) -> dict:
         assert n > 0, f"{case.name}: the emulator injected nothing ({injected})"
         shown, lost = len(with_expected), 0.0
         if case.fault and case.fault.get("kind") == "glitch" and not case.fault.get("persistent"):
-            # What the product does with a spike on a loaded host besides LENGTH_JUMP (issue 25): one in a reply the
+            # What the product does with a spike on a loaded host besides LENGTH_JUMP: one in a reply the
             # core took too late is never judged (BOARD_TIMEOUT: the emulator counted it all the same), one in the
             # first reading after a blind gap is held (AFTER_GAP: across the gap the jump check's acceleration
             # allowance may take it in; the hold's test does not). Held spikes are seen in the lengths; the spikes

@@ -1,4 +1,4 @@
-"""Issue 24, the image is the measure: recordings from the emulated rig (walking; step motion: poses held 6 s),
+"""The image is the measure: recordings from the emulated rig (walking; step motion: poses held 6 s),
 exported to every format and corrected with `stringpose correct`; the phantom (service/stringpose/phantom: five
 point sources fixed in the head, list-mode events placed by the recorded head pose at each event's time) is
 corrected by each format's rules as its consumer's source applies them (phantom/consumers.py) and scored by the

@@ -1,4 +1,5 @@
-"""Pose integrity on the emulated rig (issue 13): a VALID pose is never the platform's other solution.
+"""Pose integrity on the emulated rig (the FK may land on the platform's other solution): a VALID pose is never the
+platform's other solution.
 
 The platform has a singular configuration near +14 deg pitch (a_y, Table 2 geometry); past it, an FK solve seeded
 from the nominal pose converges to another real solution of the same six lengths (1.9 mm off at 15 deg). Here the
@@ -67,7 +68,8 @@ SPEED_DEG_S = float(os.environ.get("STRINGPOSE_INTEGRITY_SPEED_DEG_S", "4"))
 SILENCE_S = 0.08
 SILENCES_PER_TARGET = 3
 SILENCE_GAP_S = 0.25  # between two silences (and after the last): time to find the pose again
-# the flags the report counts by name (AMBIGUOUS is new with issue 13: absent from an older client, counted as 0)
+# the flags the report counts by name (AMBIGUOUS came with the uniqueness rule: absent from an older client, counted
+# as 0)
 REPORTED_FLAGS = ("AMBIGUOUS", "NEAR_SINGULAR", "SEED_RESET", "BOARD_TIMEOUT", "OUT_OF_WORKSPACE")
 CORE_COUNTERS = ("samples", "valid", "seed_resets", "searches", "ambiguous", "resolved_by_continuity",
                  "near_singular", "out_of_workspace", "fk_failures", "board_timeouts", "late")  # fmt: skip

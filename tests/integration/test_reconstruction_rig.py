@@ -1,8 +1,8 @@
-"""Issue 17 on the emulated rig: the core drives the sync code on a board output, the emulated scanner (its own
-clock: offset, 100 ppm drift, 2 % tag loss) records gating tags; 60 s are recorded, then `stringpose sync` and
-`stringpose export` to every format. The exported times are checked against the scanner's clock with tags held
-out of the fit: each held-out tag against the mapped board time of its edge (the recorded write: its read's
-board time plus the measured delay)."""
+"""The hand-off to reconstruction on the emulated rig (clock sync with the scanner, export): the core drives the sync
+code on a board output, the emulated scanner (its own clock: offset, 100 ppm drift, 2 % tag loss) records gating tags;
+60 s are recorded, then `stringpose sync` and `stringpose export` to every format. The exported times are checked
+against the scanner's clock with tags held out of the fit: each held-out tag against the mapped board time of its edge
+(the recorded write: its read's board time plus the measured delay)."""
 
 from __future__ import annotations
 

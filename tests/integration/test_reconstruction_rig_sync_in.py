@@ -1,8 +1,8 @@
-"""Issue 17, sync in, on the emulated rig: the emulated scanner (its own clock: offset, 100 ppm drift) drives its
-pseudo-random TTL into board home input 2 and logs the rising edges it drove on its clock; the core watches that
-input (core.sync_in) and publishes each edge, the recorder stores them; `stringpose sync --wiring in` fits the
-map with a quarter of the scanner's log held out, and each held-out edge's scanner time is checked against the
-mapped time of the edge the board saw."""
+"""Clock sync by sync in (the scanner's TTL into a board input), on the emulated rig: the emulated scanner (its own
+clock: offset, 100 ppm drift) drives its pseudo-random TTL into board home input 2 and logs the rising edges it drove on
+its clock; the core watches that input (core.sync_in) and publishes each edge, the recorder stores them; `stringpose
+sync --wiring in` fits the map with a quarter of the scanner's log held out, and each held-out edge's scanner time is
+checked against the mapped time of the edge the board saw."""
 
 from __future__ import annotations
 

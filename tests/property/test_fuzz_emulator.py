@@ -11,7 +11,7 @@ endpoint (BoardEndpoint) in front of it never records an internal error.
 One clock: the boards, the twin and the endpoint all run on the emulator's fake clock (the endpoint takes the
 emulator's clock by default), so nothing here depends on the machine's monotonic clock. (The endpoint used to
 stamp datagrams with time.monotonic_ns(): on a machine up for less than T0 = 1000 s the twin was asked for times
-before its start and the endpoint test failed -- issue 12.)
+before its start and the endpoint test failed.)
 """
 
 from __future__ import annotations

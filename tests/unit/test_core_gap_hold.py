@@ -7,7 +7,7 @@ after it the reel-in is smooth -- and every sample until the string left the enc
 off. Now the samples after such a gap are held (AFTER_GAP, invalid) until no string shortens at half the reel-in
 speed (at least ``hold_min_ms``), or until a string that came off would have reached its stop.
 
-Issue 25: on a starved host (no real-time) the readings come 2-4 ms apart, each gap a blind gap, and a hold that
+On a starved host (no real-time) the readings come 2-4 ms apart, each gap a blind gap, and a hold that
 restarted at every gap released almost nothing (36 % valid). The reel-in test now carries across readings: a gap
 during a hold does not restart it, and a short gap (``hold_carry_ms``) after a reading that was not held starts the
 hold at that reading, so the reading after the gap is judged at once -- released only if no leg shortened at the
@@ -225,7 +225,7 @@ def test_homing_ends_a_hold():
     assert not s.flags & Flags.AFTER_GAP and s.valid
 
 
-# ---------------------------------------------------------------- a starved host: readings 2-4 ms apart (issue 25)
+# ---------------------------------------------------------------- a starved host: readings 2-4 ms apart
 def starved(seed: int, limits: Limits | None = None, detach: bool = True, ticks: int = 400):
     """Readings 1 ms apart for 50 ticks, then 2-4 ms apart (the host's stalls, drawn from ``seed``); with ``detach``
     a string comes off at a random tick 60-300 and reels in at 500 or 800 mm/s.
@@ -276,8 +276,8 @@ def test_without_the_release_trajectory_test_the_starved_sweep_finds_valid_poses
 
 @pytest.mark.parametrize("motion", ["still", "walking"])
 def test_the_consistent_readings_of_a_starved_host_are_valid(motion):
-    """No string came off: readings 2-4 ms apart are valid as readings 1 ms apart are (the hold restarted at every
-    gap before issue 25: 36 % valid). Seeds whose draw is still / walking."""
+    """No string came off: readings 2-4 ms apart are valid as readings 1 ms apart are (when the hold restarted at
+    every gap: 36 % valid). Seeds whose draw is still / walking."""
     seeds = [s for s in range(40) if int(np.random.default_rng(s).integers(3)) == ("still", "walking").index(motion)]
     for seed in seeds[:4]:
         bad, _, valid, n = starved(seed, detach=False)

@@ -1,5 +1,6 @@
-"""The emulated board applies an output write at the datagram's arrival (the kernel's receive stamp), not when
-its loop got round to it: what a real board does, and what the sync-out edge's time depends on (issue 17)."""
+"""The emulated board applies an output write at the datagram's arrival (the kernel's receive stamp), not when its loop
+got round to it: what a real board does, and what the sync-out edge's time (the clock sync with a scanner) depends
+on."""
 
 from __future__ import annotations
 

@@ -158,9 +158,10 @@ def test_block_timestamp_never_goes_back(emu):
 
 
 def test_board_asked_before_the_twins_start_answers_as_at_power_up(emu):
-    """Issue 12: a request stamped before the twin's start (the UDP endpoint used the real monotonic clock, a test's
-    fake clock started at 1000 s, the machine had been up 60 s) made respond raise ZeroDivisionError. It is answered
-    as at the board's power-up (counts 0, board clock 0) and counted as what it is."""
+    """Found on a fresh machine: a request stamped before the twin's start (the UDP endpoint used the real monotonic
+    clock, a test's fake clock started at 1000 s, the machine had been up 60 s) made respond raise
+    ZeroDivisionError. It is answered as at the board's power-up (counts 0, board clock 0) and counted as what it
+    is."""
     c = FakeClock()
     e = Emulator(Settings.model_validate({"emulator": {"noise_mm": 0.0, "motion": "walk"}}), clock_ns=c)
     early = e.twin.epoch_ns - 940 * 10**9  # walking: an answer for any other instant would show
@@ -192,7 +193,7 @@ class _Transport:
 
 def test_board_endpoint_stamps_datagrams_with_the_emulators_clock(emu):
     """The UDP endpoint's arrival times come from the emulator's clock, the one the twin and the board run on
-    (issue 12: it read time.monotonic_ns(), and with a fake clock ahead of it the twin was asked for times before
+    (it once read time.monotonic_ns(), and with a fake clock ahead of it the twin was asked for times before
     its start -- internal errors on a machine up for less than 1000 s)."""
     e, c = emu
     ep = BoardEndpoint(e)

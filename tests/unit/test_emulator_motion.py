@@ -144,7 +144,7 @@ def test_robot_refuses_targets_outside_the_workspace():
 
 def test_robot_before_its_move_was_commanded_is_at_the_moves_start():
     """The robot keeps no history of earlier moves: a time before the current move is that move's start pose --
-    also for a zero-length move, whose duration is 0 (a time before one was a ZeroDivisionError: issue 12, the
+    also for a zero-length move, whose duration is 0 (a time before one was a ZeroDivisionError once: the
     twin asked the robot at its power-up move for a time before the twin's start)."""
     r = EmulatedUR3(seed=1)
     assert r.actual_pose_at(-940.0) == (0.0,) * 6  # before the power-up "move" (zero length, at t = 0)
@@ -159,8 +159,8 @@ def test_robot_before_its_move_was_commanded_is_at_the_moves_start():
 def test_twin_before_its_start_answers_with_its_start_state():
     """Documented choice (twin module docstring): a time before ``epoch_ns`` is answered with the state at the
     start -- lengths, knot and model time of ``epoch_ns`` -- and counted in ``before_start``; never an exception.
-    Issue 12: a test's fake clock started at 1000 s while the UDP endpoint stamped datagrams with the real
-    monotonic clock of a machine up for 60 s, and the twin raised ZeroDivisionError."""
+    Found on a freshly booted machine: a test's fake clock started at 1000 s while the UDP endpoint stamped
+    datagrams with the real monotonic clock of a machine up for 60 s, and the twin raised ZeroDivisionError."""
     g = published_calibration()
     epoch = 10**12
 

@@ -1,4 +1,4 @@
-"""Export for image reconstruction (issue 17): every format written and read back (PETSIRD with its own reader,
+"""Export for image reconstruction: every format written and read back (PETSIRD with its own reader,
 the text formats with independent parsers here), motion frames and gaps, damaged and truncated recordings."""
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""The phantom test without processes (issue 24): recordings written with the recorder's writer from the emulator's
-own motion sources (emulator/motion.py: the treadmill walk; a replay of poses held 6 s), with stretches of invalid
-and missing samples; every export applied by its consumer's rules (phantom/consumers.py) and `stringpose correct`
-judged by the share of lines of response within 1.5 mm of the reference source positions. The emulated rig with
-real processes: tests/integration/test_phantom_rig.py."""
+"""The phantom test (the image as the measure of motion correction) without processes: recordings written with the
+recorder's writer from the emulator's own motion sources (emulator/motion.py: the treadmill walk; a replay of poses held
+6 s), with stretches of invalid and missing samples; every export applied by its consumer's rules (phantom/consumers.py)
+and `stringpose correct` judged by the share of lines of response within 1.5 mm of the reference source positions. The
+emulated rig with real processes: tests/integration/test_phantom_rig.py."""
 
 from __future__ import annotations
 

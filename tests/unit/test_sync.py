@@ -1,5 +1,5 @@
-"""Clock sync (issue 17): the code, the schedule rule, matching and the offset+drift fit on synthetic tags, and the
-sync error over an emulated 10-minute recording (simulated clock: the emulated scanner, no processes)."""
+"""Clock sync with a PET scanner: the code, the schedule rule, matching and the offset+drift fit on synthetic tags, and
+the sync error over an emulated 10-minute recording (simulated clock: the emulated scanner, no processes)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""Sync in (issue 17): the core's edge detector on the blocks' DIGIN words, the recorded edges, the fit of the
-board's edge times against the scanner's own log of the TTL edges it drove, and `stringpose sync --wiring in`."""
+"""Sync in (the scanner's TTL into a board input, for the clock sync): the core's edge detector on the blocks'
+DIGIN words, the recorded edges, the fit of the board's edge times against the scanner's own log of the TTL edges
+it drove, and `stringpose sync --wiring in`."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """The phantom: list-mode events from point sources fixed in the head, for judging motion correction by the image's
-own measure (issue 24). Own code, seeded; no reconstruction program needed.
+own measure (a sharper image of sources fixed in the head is better correction, whatever the pose figures say).
+Own code, seeded; no reconstruction program needed.
 
 The API (stable; ``tests/unit/test_phantom.py`` pins it):
 
