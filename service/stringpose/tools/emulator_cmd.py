@@ -101,21 +101,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def configure_verbs(sub) -> None:
     """Add the command verbs to ``stringpose emulator``'s subparsers."""
-    fmt = argparse.RawDescriptionHelpFormatter
-    _add_move(sub, fmt)
-    _add_motion(sub, fmt)
-    _add_replay(sub, fmt)
-    _add_fault(sub, fmt)
-    _add_state(sub, fmt)
+    _add_move(sub)
+    _add_motion(sub)
+    _add_replay(sub)
+    _add_fault(sub)
+    _add_state(sub)
 
 
-def _add_move(sub, fmt) -> None:
+def _verb(sub, name: str, help_: str, description: str) -> argparse.ArgumentParser:
+    """One verb's parser (its description printed as written: the payload's help has line breaks)."""
+    return sub.add_parser(name, formatter_class=argparse.RawDescriptionHelpFormatter, help=help_,
+                          description=description)  # fmt: skip
+
+
+def _add_move(sub) -> None:
     """``move``: the emulated robot to a pose in the ring frame."""
-    p = sub.add_parser(
+    p = _verb(
+        sub,
         "move",
-        formatter_class=fmt,
-        help="move the emulated robot (the subject's mean head pose)",
-        description="Move the emulated UR3, and with it the helmet, to a pose in the ring frame at "
+        "move the emulated robot (the subject's mean head pose)",
+        "Move the emulated UR3, and with it the helmet, to a pose in the ring frame at "
         "finite speed (it settles after the move). A walk or step motion rides on top of it.\n\n"
         "payload: " + _help("move"),
     )
@@ -131,13 +136,13 @@ def _add_move(sub, fmt) -> None:
     _common(p)
 
 
-def _add_motion(sub, fmt) -> None:
+def _add_motion(sub) -> None:
     """``motion hold|still|walk|steps``: the head's motion, its parameters with their defaults."""
-    p = sub.add_parser(
+    p = _verb(
+        sub,
         "motion",
-        formatter_class=fmt,
-        help="choose the head motion: hold (still), walk, steps",
-        description="Choose the emulated head's motion. hold (or still): no head motion, the helmet "
+        "choose the head motion: hold (still), walk, steps",
+        "Choose the emulated head's motion. hold (or still): no head motion, the helmet "
         "stays where the robot put it. walk: treadmill walking added to the robot's pose. steps: "
         "poses held hold_s, a smooth move between them. A parameter not given keeps its default "
         "(shown).\n\npayload: " + _help("motion"),
@@ -145,31 +150,31 @@ def _add_motion(sub, fmt) -> None:
     kinds = p.add_subparsers(dest="kind", required=True, metavar="KIND")
     for k in ("hold", "still"):
         _common(kinds.add_parser(k, help="no head motion" + (" (same as hold)" if k == "still" else "")))
-    w = kinds.add_parser("walk", help="treadmill walking (emulator/motion.py WalkParams)")
-    for name, default in _walk_params():
-        w.add_argument(
-            f"--{name.replace('_', '-')}", dest=f"p_{name}", type=_nonneg, metavar="V", help=f"default {default:g}"
-        )
-    _common(w)
-    s = kinds.add_parser("steps", help="step motion: poses held, then a smooth move (StepsParams)")
-    for name, default in _steps_params():
-        s.add_argument(
+    _add_params(kinds.add_parser("walk", help="treadmill walking (emulator/motion.py WalkParams)"), _walk_params())
+    _add_params(kinds.add_parser("steps", help="step motion: poses held, then a smooth move (StepsParams)"),
+                _steps_params())  # fmt: skip
+
+
+def _add_params(p: argparse.ArgumentParser, params: list[tuple[str, object]]) -> None:
+    """One option a motion parameter (``--name V``, its default shown; an int stays an int), then the common ones."""
+    for name, default in params:
+        p.add_argument(
             f"--{name.replace('_', '-')}",
             dest=f"p_{name}",
             metavar="V",
             type=int if isinstance(default, int) else _nonneg,
             help=f"default {default:g}",
         )
-    _common(s)
+    _common(p)
 
 
-def _add_replay(sub, fmt) -> None:
+def _add_replay(sub) -> None:
     """``replay FILE``: a recorded trajectory."""
-    p = sub.add_parser(
+    p = _verb(
+        sub,
         "replay",
-        formatter_class=fmt,
-        help="replay a recorded trajectory (CSV or .npy)",
-        description="Replay absolute helmet poses from a file: rows t_s, x, y, z (mm), a_z, a_y, a_x "
+        "replay a recorded trajectory (CSV or .npy)",
+        "Replay absolute helmet poses from a file: rows t_s, x, y, z (mm), a_z, a_y, a_x "
         "(rad), comma or space separated, '#' comments and a header line skipped; .npy: an (N, 7) "
         "array. Linear interpolation, looped unless --once (then the last pose holds). The file "
         "is checked here; the emulator opens it by its absolute path (same machine) unless "
@@ -185,13 +190,13 @@ def _add_replay(sub, fmt) -> None:
     _common(p)
 
 
-def _add_fault(sub, fmt) -> None:
+def _add_fault(sub) -> None:
     """``fault KIND``: one kind of fault into the board's replies or the strings, or ``clear``."""
-    p = sub.add_parser(
+    p = _verb(
+        sub,
         "fault",
-        formatter_class=fmt,
-        help="inject a fault (board replies, strings) or clear faults",
-        description="Inject a fault into the emulated board's replies or its strings, or clear "
+        "inject a fault (board replies, strings) or clear faults",
+        "Inject a fault into the emulated board's replies or its strings, or clear "
         "them. Several may be active at once; each is reported by `stringpose emulator state`."
         "\n\npayload: " + _help("fault"),
     )
@@ -235,13 +240,13 @@ def _add_fault(sub, fmt) -> None:
     _common(f)
 
 
-def _add_state(sub, fmt) -> None:
+def _add_state(sub) -> None:
     """``state``: the emulator's state."""
-    p = sub.add_parser(
+    p = _verb(
+        sub,
         "state",
-        formatter_class=fmt,
-        help="the emulator's state: truth, motion, faults, robot, stats",
-        description="payload: " + _help("state"),
+        "the emulator's state: truth, motion, faults, robot, stats",
+        "payload: " + _help("state"),
     )
     _common(p)
 

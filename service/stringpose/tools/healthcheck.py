@@ -27,33 +27,35 @@ def configure(p: argparse.ArgumentParser) -> None:
         "compose, scripts)."
     )
     sub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
-    e = sub.add_parser("emulator", help="the board or emulator answers identify over UDP",
-                       description="Send the board's identify reads (UDP) and wait for the answers.")
-    e.add_argument("--board", default="127.0.0.1:1394", help="HOST:PORT of the board (127.0.0.1:1394)")
-    e.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
-    c = sub.add_parser("core", help="the core's liveliness token is present on Zenoh",
-                       description="Open a Zenoh client session and look for the core's liveliness token "
-                       "stringpose/<rig>/alive.")
-    c.add_argument("--rig", default="rig1", help="rig id (rig1)")
-    c.add_argument("--zenoh-connect", action="append", metavar="EP",
-                   help="endpoint of the core or the router (tcp/127.0.0.1:7447), repeatable")
-    c.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
-    r = sub.add_parser("router", help="a Zenoh router answers at the endpoint",
-                       description="Open a Zenoh client session to the endpoint (a client session opens only when a "
-                       "router or peer answers there) and ask for the router's id.")
-    r.add_argument("--zenoh-connect", action="append", metavar="EP",
-                   help="endpoint of the router (tcp/127.0.0.1:7447), repeatable")
-    r.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
-    a = sub.add_parser("api", help="the control plane's /healthz answers 200",
-                       description="GET the URL (path /healthz if none given) and expect 200.")
-    a.add_argument("--url", default="http://127.0.0.1:8000/healthz", help="URL (http://127.0.0.1:8000/healthz)")
-    a.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
-    u = sub.add_parser("auto", help="derive the check from this container's command (Dockerfile HEALTHCHECK)",
-                       description="Read PID 1's command line (or --cmdline), find the stringpose command it runs "
-                       "and check that process with the matching target: emulator, core or api; other commands "
-                       "(watch, record, ...) are healthy while they run.")
-    u.add_argument("--cmdline", help="the command line to derive from (default: /proc/1/cmdline)")
-    u.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
+    for name, help_, description, options in _TARGETS:
+        t = sub.add_parser(name, help=help_, description=description)
+        for flag, kwargs in options:
+            t.add_argument(flag, **kwargs)
+        t.add_argument("--timeout", type=float, default=3.0, help="seconds (3)")
+
+
+# target -> (its help, its description, its own options); each has --timeout as well
+_TARGETS = (
+    ("emulator", "the board or emulator answers identify over UDP",
+     "Send the board's identify reads (UDP) and wait for the answers.",
+     (("--board", {"default": "127.0.0.1:1394", "help": "HOST:PORT of the board (127.0.0.1:1394)"}),)),
+    ("core", "the core's liveliness token is present on Zenoh",
+     "Open a Zenoh client session and look for the core's liveliness token stringpose/<rig>/alive.",
+     (("--rig", {"default": "rig1", "help": "rig id (rig1)"}),
+      ("--zenoh-connect", {"action": "append", "metavar": "EP",
+                           "help": "endpoint of the core or the router (tcp/127.0.0.1:7447), repeatable"}))),
+    ("router", "a Zenoh router answers at the endpoint",
+     "Open a Zenoh client session to the endpoint (a client session opens only when a router or peer answers there) "
+     "and ask for the router's id.",
+     (("--zenoh-connect", {"action": "append", "metavar": "EP",
+                           "help": "endpoint of the router (tcp/127.0.0.1:7447), repeatable"}),)),
+    ("api", "the control plane's /healthz answers 200", "GET the URL (path /healthz if none given) and expect 200.",
+     (("--url", {"default": "http://127.0.0.1:8000/healthz", "help": "URL (http://127.0.0.1:8000/healthz)"}),)),
+    ("auto", "derive the check from this container's command (Dockerfile HEALTHCHECK)",
+     "Read PID 1's command line (or --cmdline), find the stringpose command it runs and check that process with the "
+     "matching target: emulator, core or api; other commands (watch, record, ...) are healthy while they run.",
+     (("--cmdline", {"help": "the command line to derive from (default: /proc/1/cmdline)"}),)),
+)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------------- checks
