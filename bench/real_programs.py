@@ -1,6 +1,6 @@
-"""The phantom reconstructed by the real programs (issue 24): yrt-pet and CASToR, built from source outside the
-repository (docs/reconstruction-programs.md says how). By hand, not in CI: it needs both programs, and it takes
-minutes. Prints a few lines, then ONE JSON object as the last line.
+"""The phantom reconstructed by the real programs (the image as the measure of correction): yrt-pet and CASToR,
+built from source outside the repository (docs/reconstruction-programs.md says how). By hand, not in CI: it needs
+both programs, and it takes minutes. Prints a few lines, then ONE JSON object as the last line.
 
     .venv/bin/python bench/real_programs.py --yrtpet-bin DIR --castor-bin DIR --castor-config DIR \\
         [--seconds 60] [--events 1000000] [--work DIR] [--recordings DIR] [--motions walk,steps]
@@ -31,7 +31,6 @@ A program that is not given (or not found) is skipped and named in the JSON's ``
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -75,9 +74,7 @@ def stringpose(*argv: str) -> list[str]:
 # ---------------------------------------------------------------------------------------------------- recording
 def make_recording(motion: str, seconds: float, work: Path) -> tuple[Path, Path]:
     """One recording of the emulated rig with the head in ``motion`` (walk | steps), synced: (recording, config)."""
-    from tests.support.processes import free_tcp_port, free_udp_port, spawn, wait_until
-
-    from stringpose_client.subscriber import PoseSubscriber
+    from stringpose.loopback import emulated_rig
 
     calibration = REPO / "config" / "geometry-published-calibration.yaml"
 
@@ -105,32 +102,10 @@ def make_recording(motion: str, seconds: float, work: Path) -> tuple[Path, Path]
     rec = d / f"{motion}.sprec"
     for p in (rec, rec.with_name(rec.name + ".sync.json")):
         p.unlink(missing_ok=True)
-    udp, zport = free_udp_port(), free_tcp_port()
-    emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    ep = f"tcp/127.0.0.1:{zport}"
-    with contextlib.ExitStack() as stack:
-        emulator = stack.enter_context(
-            spawn(
-                stringpose("emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
-                           "--seed", "4"),
-                d,
-                "emulator",
-            )
-        )  # fmt: skip
-        wait_until(lambda: emulator_state(emu_ep) is not None, 60, "the emulator answering its commands", emulator)
-        offsets = emulator_state(emu_ep)["true_homing_offsets_counts"]  # homed as by a perfect homing
-        core = stack.enter_context(
-            spawn(
-                stringpose("core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
-                           "--zenoh-connect", emu_ep, "--calibration", str(calibration),
-                           "--homing-offsets", ",".join(map(str, offsets))),
-                d,
-                "core",
-            )
-        )  # fmt: skip
-        wait_until(lambda: _tcp_open(zport), 600, "the core's Zenoh endpoint", core)
-        with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
-            sub.wait_valid(120)
+    # the core's first start may compile its kernels (minutes on a cold cache): each wait up to 600 s
+    with emulated_rig(d, RIG, calibration=calibration, config=cfg, emulator_args=("--seed", "4"), timeout_s=600,
+                      cwd=REPO) as rig:  # fmt: skip
+        emu_ep, ep = rig.emulator_endpoint, rig.core_endpoint
         run(stringpose("emulator", "motion", motion, "--rig", RIG, "--zenoh-connect", emu_ep))
         time.sleep(1.0)
         # the scanner's acquisition starts after the recording did (as at the rig): the tags it logged before are
@@ -167,25 +142,6 @@ def synthetic_recording(motion: str, seconds: float, work: Path) -> tuple[Path, 
     cfg = d / f"{motion}.yaml"
     cfg.write_text("{}\n")
     return rec, cfg
-
-
-def emulator_state(endpoint: str) -> dict | None:
-    """`stringpose emulator state --json` against the emulator at ``endpoint``; None while it does not answer."""
-    r = subprocess.run(
-        stringpose("emulator", "state", "--json", "--rig", RIG, "--zenoh-connect", endpoint, "--timeout-s", "2"),
-        capture_output=True, text=True, timeout=60, cwd=REPO,
-    )  # fmt: skip
-    return json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0 else None
-
-
-def _tcp_open(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 BOARD_CLOCK: list[str] = []  # ["--board-clock"] for synthetic recordings (no scanner, no sync mapping)

@@ -8,14 +8,13 @@ import re
 import signal
 import subprocess
 import threading
-import time
 
 import msgpack
 import pytest
 
+from stringpose.loopback import true_homing_offsets
 from stringpose_client.messages import INVALIDATING_FLAGS, encode_map
 from stringpose_client.recorder import Recording
-from stringpose_client.session import open_session
 from stringpose_client.subscriber import PoseSubscriber
 from tests.support.processes import (
     PYTHON,
@@ -25,6 +24,7 @@ from tests.support.processes import (
     free_udp_port,
     spawn,
     stringpose_cmd,
+    tcp_open,
     wait_until,
 )
 
@@ -32,29 +32,6 @@ pytestmark = pytest.mark.integration
 
 RIG = "rig1"
 CALIBRATION = REPO / "config" / "geometry-published-calibration.yaml"
-
-
-def _tcp_open(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
-def _true_offsets(endpoint: str) -> list[int]:
-    s = open_session("client", [endpoint], [])
-    try:
-        for _ in range(100):
-            for r in s.get(f"stringpose/{RIG}/emulator/cmd/state", payload=encode_map({}), timeout=2.0):
-                if r.ok is not None:
-                    return list(msgpack.unpackb(r.ok.payload.to_bytes())["true_homing_offsets_counts"])
-            time.sleep(0.1)
-    finally:
-        s.close()
-    raise AssertionError("the emulator did not answer its state query")
 
 
 class Rig:
@@ -90,14 +67,14 @@ def rig(tmp_path_factory):
         r.emulator = stack.enter_context(spawn(stringpose_cmd(
             "emulator", "--port", str(r.udp), "--rig", RIG, "--zenoh-listen", r.emu_ep, "--motion", "hold",
             "--seed", "3"), tmp, "emulator"))  # fmt: skip
-        wait_until(lambda: _tcp_open(int(r.emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", r.emulator)
-        r.offsets = offsets = _true_offsets(r.emu_ep)
+        wait_until(lambda: tcp_open(int(r.emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", r.emulator)
+        r.offsets = offsets = true_homing_offsets(RIG, r.emu_ep)
         r.core_args = stringpose_cmd(
             "core", "--board-port", str(r.udp), "--rig", RIG, "--zenoh-listen", r.ep, "--zenoh-connect", r.emu_ep,
             "--calibration", str(CALIBRATION), "--homing-offsets", ",".join(map(str, offsets)),
         )  # fmt: skip
         r.core = stack.enter_context(spawn(r.core_args, tmp, "core"))
-        wait_until(lambda: _tcp_open(r.zport), 60, "core's Zenoh endpoint", r.core)
+        wait_until(lambda: tcp_open(r.zport), 60, "core's Zenoh endpoint", r.core)
         r.ensure_valid(60)
         yield r
 

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import msgpack
 
+from stringpose.loopback import emulated_rig
 from stringpose_client.messages import encode_map
 from stringpose_client.session import open_session
-from stringpose_client.subscriber import PoseSubscriber
-from tests.integration.test_clients_rig import CALIBRATION, RIG, _tcp_open, _true_offsets
-from tests.support.processes import REPO, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.integration.test_clients_rig import CALIBRATION, RIG
+from tests.support.processes import REPO, stringpose_cmd
 
 
 def run_cli(args, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -38,39 +38,25 @@ def recording_rig(
     name: str = "run",
     more: tuple[tuple[str, float, dict], ...] = (),
 ) -> Iterator[tuple[str, Path]]:
-    udp = free_udp_port()
-    emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    zport = free_tcp_port()
-    ep = f"tcp/127.0.0.1:{zport}"
     rec = tmp_path / f"{name}.sprec"
     logs = "" if name == "run" else f"{name}-"
-    with contextlib.ExitStack() as stack:
-        emulator = stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-listen", emu_ep,
-            *emulator_args), tmp_path, logs + "emulator"))  # fmt: skip
-        wait_until(lambda: _tcp_open(int(emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", emulator)
-        offsets = _true_offsets(emu_ep)
-        core = stack.enter_context(spawn(stringpose_cmd(
-            "core", "--config", str(cfg), "--board-port", str(udp), "--rig", RIG, "--zenoh-listen", ep,
-            "--zenoh-connect", emu_ep, "--calibration", str(CALIBRATION),
-            "--homing-offsets", ",".join(map(str, offsets))), tmp_path, logs + "core"))  # fmt: skip
-        wait_until(lambda: _tcp_open(zport), 60, "core's Zenoh endpoint", core)
-        with PoseSubscriber(RIG, [ep], stale_after_ms=200) as sub:
-            sub.wait_valid(60)
+    with emulated_rig(tmp_path, RIG, calibration=CALIBRATION, config=cfg, emulator_args=emulator_args,
+                      log_prefix=logs, cwd=REPO) as rig:  # fmt: skip
+        ep = rig.core_endpoint
         r = run_cli(
             stringpose_cmd("record", str(rec), "--zenoh-connect", ep, "--duration", str(seconds), "--quiet"),
             timeout=seconds + 60,
         )
         assert r.returncode == 0, r.stdout + r.stderr
         for more_name, more_s, motion in more:  # the same rig, another motion, another recording
-            emulator_command(emu_ep, "motion", motion)
+            emulator_command(rig.emulator_endpoint, "motion", motion)
             r = run_cli(
                 stringpose_cmd("record", str(tmp_path / f"{more_name}.sprec"), "--zenoh-connect", ep, "--duration",
                                str(more_s), "--quiet"),
                 timeout=more_s + 60,
             )  # fmt: skip
             assert r.returncode == 0, r.stdout + r.stderr
-        yield emu_ep, rec
+        yield rig.emulator_endpoint, rec
 
 
 def emulator_command(endpoint: str, name: str, payload: dict) -> dict:
