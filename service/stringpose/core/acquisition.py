@@ -22,7 +22,9 @@ What the pose fields hold (the sample's ``valid`` says whether to trust them):
 * ``lengths_mm`` holds the six raw encoder readings (mm, absolute, before dL) when homing offsets are set and
   the board answered; zeros otherwise.
 * ``residual_mm``/``iterations`` are those of the FK solve; ``-1.0``/``0`` when FK did not run.
-* ``t_ns``/``t_mono_ns`` are the board reply's arrival (for a timeout: when the read gave up).
+* ``t_ns``/``t_mono_ns`` are the board reply's arrival (the kernel's receive stamp where it can be trusted,
+  fpga/rx_stamp.py; for a timeout: when the read gave up). ``LATE``: the tick woke late or skipped ticks, or
+  its reply, in time, was read after the read's timeout: the sample was published later than its stamps say.
 
 Validity: ``valid`` is true exactly when no flag of ``INVALIDATING_FLAGS`` is set, i.e. the pose is fresh (the
 board answered this tick), homed (offsets set, not in homing mode), FK converged and every reading is inside
@@ -486,20 +488,23 @@ class Acquisition:
         mode = self._mode | failure_mode(error)
         return self._run(tick, None, t_ns, t_mono_ns, board_ticks, mode, (), ())
 
-    def sample_from_block(self, tick: Tick, block) -> bytes:
-        """One board read (see board.BlockReadLike) -> the encoded sample of this tick."""
+    def sample_from_block(self, tick: Tick, block, read_late: bool = False) -> bytes:
+        """One board read (see board.BlockReadLike) -> the encoded sample of this tick. ``read_late``: the reply
+        arrived in time but was read after the read's timeout (a stalled thread): the sample is LATE."""
         if not block.ok:
             return self.sample_from_failure(tick, block.error, block.t_ns, block.t_mono_ns, block.board_ticks)
         return self._run(
             tick, block.counts, block.t_ns, block.t_mono_ns, block.board_ticks, self._mode | kernel.M_OK,
-            block.counts, block.index_live,
+            block.counts, block.index_live, F_LATE if read_late else 0,
         )  # fmt: skip
 
-    def _run(self, tick: Tick, counts, t_ns: int, t_mono_ns: int, board_ticks: int, mode: int, c, il) -> bytes:
+    def _run(self, tick: Tick, counts, t_ns: int, t_mono_ns: int, board_ticks: int, mode: int, c, il,
+             flags: int = 0) -> bytes:  # fmt: skip
         cal = self.calibration
         if cal is not self._cal_in_buf:
             self._load_calibration(cal)
-        flags = F_UNCALIBRATED if cal.uncalibrated else 0
+        if cal.uncalibrated:
+            flags |= F_UNCALIBRATED
         if tick.missed or tick.woke_ns - tick.scheduled_ns > self._late_ns:
             flags |= F_LATE
         if not self.board_identified and mode & kernel.M_OK:

@@ -220,13 +220,16 @@ class Core:
                 block = link.read_raised(exc)
             t_resume = time.monotonic_ns()
             if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
-                # The reply was taken after the read's timeout had passed: the loop stalled (a loaded host) and
-                # handled it late, so its arrival time is not when the board sampled -- the sample's age is
-                # unknown by up to that stall. It is a timed-out read: BOARD_TIMEOUT, never a fresh pose.
+                # The reply arrived after the read's timeout (``t_mono_ns`` is its arrival: the kernel's receive
+                # stamp where there is one, else when it was read): the board answered late or the stamp could not
+                # be trusted, so when the board sampled is unknown by up to that delay. It is a timed-out read:
+                # BOARD_TIMEOUT, never a fresh pose.
                 tel.stale_replies += 1
                 payload = acq.sample_from_failure(tick, _STALE, block.t_ns, block.t_mono_ns, block.board_ticks)
             else:
-                payload = acq.sample_from_block(tick, block)
+                # arrived in time: judged by its arrival, dated by it (t_ns/t_mono_ns); read after the timeout (a
+                # stalled thread), so published late: LATE says so
+                payload = acq.sample_from_block(tick, block, t_resume - t_sent > self.stale_reply_ns)
             t_built = time.monotonic_ns()
             self._put(payload)
             t_put = time.monotonic_ns()

@@ -16,7 +16,7 @@ Two ways to wait for a reply
     latches, the homing-mode extra reads) and any caller beside other tasks. ``begin`` + ``wait`` is the real-time
     path (the tick's): the request is sent and the caller waits on the socket itself for at most the timeout -- no
     future, no timer, no event-loop iteration between the reply and the caller. The wait is ``select`` on the one
-    socket with the time left (microseconds), then ``recvfrom`` of everything queued. (A blocking ``recvfrom``
+    socket with the time left (microseconds), then ``recvmsg`` of everything queued. (A blocking ``recvfrom``
     bounded by ``SO_RCVTIMEO`` would save the select, but the kernel rounds that timeout up to whole jiffies --
     4-10 ms: a silent board then held every tick for several periods; an integration test caught it.) Every
     datagram read while waiting goes through the same ``on_datagram`` as the loop's reader, so a reply to another
@@ -24,6 +24,11 @@ Two ways to wait for a reply
     the tl, sender, stale and late checks are the same code for both. The socket is the transport's own
     (non-blocking, registered with the loop by ``add_reader``), so the loop reads it whenever the caller is not
     waiting on it.
+
+When a reply arrived
+    Both ways read with ``recvmsg`` and date each datagram by the kernel's receive stamp (``SO_TIMESTAMPNS``,
+    mapped onto the monotonic clock: fpga/rx_stamp.py), so a reply read late by a starved thread still carries
+    the time it arrived; where the stamp cannot be trusted, the time it was read.
 
 Quadlet reads (with retries) and writes are whole transactions here; block reads are the client's (it dates
 each attempt for the timestamp check). Counters: the transport adds to the client's ``stats`` dict (sent, received,
@@ -41,7 +46,7 @@ import socket
 import time
 from typing import Any
 
-from . import codec
+from . import codec, rx_stamp
 from .types import BoardConfigError, ReadFailure
 
 __all__ = ["TL_QUARANTINE_S", "Transport", "resolve_ipv4", "split_host_port"]
@@ -74,6 +79,7 @@ class _Slot:
 
 # replies are at most a few hundred bytes (a 60-quadlet block: 272); anything longer is not the board's
 _RECV_BYTES = 4096
+_ANC_BYTES = rx_stamp.ANC_BYTES  # room for the kernel's receive stamp
 _FD_SETSIZE = 1024  # select() takes descriptors below this
 _select = select.select
 
@@ -95,6 +101,7 @@ class Transport:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sock: socket.socket | None = None
         self._fd = -1
+        self.rx = rx_stamp.RxStamps()  # each datagram dated by its arrival (the kernel's stamp) where it can be
 
     @property
     def is_open(self) -> bool:
@@ -115,6 +122,7 @@ class Transport:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.setblocking(False)  # only ``wait``'s select ever waits
+            rx_stamp.enable(sock)
             sock.bind(("127.0.0.1", 0) if loopback else ("0.0.0.0", 0))
             loop.add_reader(sock.fileno(), self._drain)
         except BaseException:
@@ -239,14 +247,15 @@ class Transport:
         sock = self._sock
         if sock is None or not _any_pending(waiting):
             return
-        recvfrom, handle, clock, fd, stats = sock.recvfrom, self.on_datagram, time.monotonic_ns, self._fd, self.stats
+        recvmsg, handle, clock, fd, stats = sock.recvmsg, self.on_datagram, time.monotonic_ns, self._fd, self.stats
+        arrival = self.rx.arrival
         rlist = self._rlist
         while True:
             remaining_ns = deadline_ns - clock()
             if remaining_ns <= 0:
                 # the deadline passed (perhaps while this thread was not running): what is already queued is read
                 # once more, as the awaited path's loop handles ready datagrams before its expired timers -- the
-                # caller's stale check then judges the reply by when it was read
+                # caller's stale check then judges the reply by when it arrived (its kernel stamp, rx_stamp.py)
                 remaining_ns = 0
             try:
                 if fd < _FD_SETSIZE:
@@ -259,13 +268,13 @@ class Transport:
             if ready:
                 while True:
                     try:
-                        data, addr = recvfrom(_RECV_BYTES)
+                        data, anc, _, addr = recvmsg(_RECV_BYTES, _ANC_BYTES)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:  # e.g. ICMP port unreachable from an earlier send
                         stats["socket_errors"] += 1
                         break
-                    handle(data, addr)
+                    handle(data, addr, *arrival(anc))
                     if not _any_pending(waiting):
                         return
             if remaining_ns == 0:
@@ -290,13 +299,13 @@ class Transport:
             return
         for _ in range(256):  # bounded: a flood cannot hold the loop
             try:
-                data, addr = sock.recvfrom(_RECV_BYTES)
+                data, anc, _, addr = sock.recvmsg(_RECV_BYTES, _ANC_BYTES)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 self.stats["socket_errors"] += 1
                 return
-            self.on_datagram(data, addr)
+            self.on_datagram(data, addr, *self.rx.arrival(anc))
 
     async def transact(self, tl: int, pkt: bytes, kind: int, node: int, nbytes: int,
                        addr: tuple[str, int], timeout_s: float) -> tuple | ReadFailure:
@@ -341,9 +350,11 @@ class Transport:
         s.timer = None
         fut.set_result(_TIMEOUT)
 
-    def on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
-        t_ns = time.time_ns()
-        t_mono_ns = time.monotonic_ns()
+    def on_datagram(self, data: bytes, addr: tuple[str, int], t_ns: int = -1, t_mono_ns: int = -1) -> None:
+        """One datagram, dated ``t_ns``/``t_mono_ns`` (its arrival; -1: now) -> the transaction it answers."""
+        if t_mono_ns < 0:
+            t_ns = time.time_ns()
+            t_mono_ns = time.monotonic_ns()
         st = self.stats
         st["received"] += 1
         if addr not in self.known_addrs:

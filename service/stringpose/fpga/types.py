@@ -98,7 +98,8 @@ class BlockRead:
     board_ticks:   cumulative board clock (49.152 MHz ticks) of the first board: sum of (block timestamp + 1)
                    over the replies received (a lost reply loses its interval)
     timestamp_ticks: the block's raw timestamp quadlet (ticks since the board's previous block read)
-    t_ns / t_mono_ns: time.time_ns() / time.monotonic_ns() when the (last) reply arrived, or at failure
+    t_ns / t_mono_ns: time.time_ns() / time.monotonic_ns() when the (last) reply arrived (the kernel's receive
+                   stamp where it can be trusted, fpga/rx_stamp.py, else when it was read), or at failure
     status:        STATUS quadlet of the first board
     digital_word:  DIGIN quadlet of the first board's block (home inputs in bits 0-3: fpga.decode.home_inputs);
                    sampled by the board at the block read, like the counts (sync in, docs/reconstruction.md)
