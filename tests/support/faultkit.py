@@ -8,7 +8,8 @@ sampled when the emulator received the request. On a loaded host the core may pr
 read timeout), so ``t_mono_ns`` alone would misdate some samples by more than the walk moves within the accuracy
 bound. The sample's ``board_ticks`` (the board's clock: the sum of the block timestamps the client saw) dates the
 sampling exactly up to an offset that is constant over a run of good reads and grows by the interval of every
-reply the client did not see (see ``data_time_bounds_ns``). Each valid sample's pose is compared with the truth
+reply the client did not see (see ``data_time_bounds_ns``; a sample the subscriber did not receive ends a run too:
+it may have been such a reply's timeout). Each valid sample's pose is compared with the truth
 interpolated over the interval its sampling time must lie in (a point for samples in long runs; a few ms at most
 for short runs between failures), less 1 ms (the reply latency, the truth's own tick), and the best match kept: at
 the walk's peak speed (~50 mm/s) 1 ms forgives at most 0.05 mm. Truth ticks more than ``max_gap_ns`` apart (truth
@@ -130,7 +131,8 @@ def data_time_bounds_ns(
     monotonic clock, and the processing lag (M,) ns (``t_mono_ns`` minus the latest).
 
     See the module docstring. ``d = t_mono_ns - board_ns`` is ``offset + latency + processing lag``; the offset
-    is constant within a run of good reads and grows by each interval the board clock skips (a lost reply), so
+    is constant within a run of good reads of consecutive seqs (a sample this subscriber did not receive may have
+    been a failed read) and grows by each interval the board clock skips (a lost reply), so
     across runs it never decreases -- except where the board clock itself jumps (a flipped timestamp bit, a board
     restart), which starts a new epoch. A run of ``reliable_run`` or more reads pins its offset at its smallest
     ``d``; a shorter run's offset lies between the reliable runs around it (and at most its own smallest ``d``).
@@ -145,10 +147,14 @@ def data_time_bounds_ns(
     epoch = 0
     prev: int | None = None
     for k in range(n):
+        # a failed read ends a run; so does a seq gap: the samples not received may have been failed reads
+        # whose intervals the board clock's sum lost (a starved subscriber loses samples exactly when the core's
+        # reads fail), so the offset after it may be larger than before
+        gap = k > 0 and samples[k].seq != samples[k - 1].seq + 1
+        if (not good[k] or gap) and runs and runs[-1]:
+            runs.append([])
+            epoch_of_run.append(epoch)
         if not good[k]:
-            if runs and runs[-1]:
-                runs.append([])
-                epoch_of_run.append(epoch)
             continue
         if prev is not None and abs(d[k] - d[prev]) > 50_000_000:
             epoch += 1  # the board clock jumped
