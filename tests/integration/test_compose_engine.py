@@ -5,7 +5,8 @@ base named by STRINGPOSE_BASE_IMAGE where no registry answers: scripts/engine.sh
 service reaches health through its own healthcheck, the API homes the rig and activates paper-table2 through
 ``docker compose exec api``, a subscriber on the host receives the pose stream through the router's published port,
 the API's address leads to the console, the core comes back after ``docker compose restart core`` and after a
-SIGKILL of its process (the restart policy), every service stops on SIGTERM (none needs the engine's SIGKILL), and
+SIGKILL of its process (the restart policy) and gives valid poses again with no one's help (the API re-sends the
+calibration and the saved homing: no re-homing), every service stops on SIGTERM (none needs the engine's SIGKILL), and
 ``down -v`` leaves no container, volume or network of the project behind.
 
 The router is the project's own (docker/compose.router-stringpose.yaml): eclipse/zenoh cannot be pulled here.
@@ -27,6 +28,8 @@ import pytest
 from tests.support.compose_engine import ComposeRig, engine_unavailable
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(2400)]
+
+VALID_AGAIN_S = 90  # after a restart or a SIGKILL of the core: the API's resync and the board's first readings
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +98,14 @@ def _through_api(rig: ComposeRig, *argv: str, attempts: int = 3) -> str:
     raise AssertionError("unreachable")
 
 
+def _resync(rig: ComposeRig) -> str:
+    """The API's last resync with the core (GET /api/v1/status), for a failure's message."""
+    r = rig.exec("api", "python", "-c", "import json, os, urllib.request as u; print(json.load(u.urlopen(u.Request("
+                 "'http://127.0.0.1:8000/api/v1/status', headers={'Authorization': 'Bearer ' + "
+                 "os.environ['STRINGPOSE_API_TOKEN']})))['resync'])")  # fmt: skip
+    return r.stdout.strip() or r.stderr.strip()[-2000:]
+
+
 def _home(rig: ComposeRig) -> None:
     assert "homed" in _through_api(rig, "home", "--plain")
 
@@ -144,6 +155,14 @@ def test_compose_rig_on_a_real_engine(rig: ComposeRig):
             _home(rig)
             assert valid_soon(poses.count(), 60), f"no valid paper-table2 sample {what}\n{rig.logs_tail()}"
 
+        def valid_again(n0: int, what: str) -> None:
+            # the README's promise: a restarted core resumes the active calibration and, the board kept powered,
+            # its homing (the API re-sends both) -- valid poses again with no one's help
+            assert valid_soon(n0, VALID_AGAIN_S), (
+                f"no valid paper-table2 sample within {VALID_AGAIN_S} s {what}, without re-homing; the API's resync: "
+                f"{_resync(rig)}\n{rig.logs_tail()}"
+            )
+
         valid_or_rehome(0, "after homing and activation")
         seqs = [s for s, _, _ in poses.since(0)]
         assert seqs == sorted(seqs), "the host received samples out of order"
@@ -153,7 +172,7 @@ def test_compose_rig_on_a_real_engine(rig: ComposeRig):
         rig.wait_healthy(("core",), timeout_s=300)
         n0 = poses.count()
         poses.wait(lambda: poses.count() > n0, 60, "no pose after `restart core`", rig)
-        valid_or_rehome(n0, "after `restart core`")
+        valid_again(n0, "after `restart core`")
 
         # a SIGKILL of the core's process (a crash): the restart policy brings the container back
         restarts = rig.restart_count("core")
@@ -168,7 +187,7 @@ def test_compose_rig_on_a_real_engine(rig: ComposeRig):
         rig.wait_healthy(("core",), timeout_s=300)
         n0 = poses.count()
         poses.wait(lambda: poses.count() > n0, 60, "no pose after the core was killed", rig)
-        valid_or_rehome(n0, "after the core's SIGKILL")
+        valid_again(n0, "after the core's SIGKILL")
     finally:
         poses.close()
 
