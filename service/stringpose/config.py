@@ -369,10 +369,9 @@ class EmulatorConfig(_Model):
     # (added for the API's tests: a fast emulated UR3) default angular speed and settling time after a move
     robot_speed_deg_s: float = Field(30.0, gt=0, le=180)
     robot_settle_s: float = Field(0.2, ge=0, le=5)
-    # The board loop's SCHED_FIFO priority when the host permits it (it then stands in for hardware, which a loaded
-    # host does not starve; docs/realtime.md); below the core's 50. Off by default (0): with it on, the process-restart
-    # tests failed after an emulator restart (not understood yet, docs/realtime.md); the load test and bench use 40.
-    realtime_priority: int | None = Field(0, ge=0, le=99)
+    # The board loop's SCHED_FIFO priority when the host permits it (it stands in for hardware, which a loaded host
+    # does not starve; docs/realtime.md); below the core's 50; only that thread (Zenoh's stay normal). 0: never.
+    realtime_priority: int | None = Field(40, ge=0, le=99)
 
     @field_validator("host")
     @classmethod

@@ -9,8 +9,8 @@ sample an independent subscriber (this process) receives and the emulator's trut
 (tests/support/faultkit.py): received and valid fractions of the ticks in the window, and the VALID samples
 further than 0.5 mm / 0.2 deg from the truth.
 
-The emulator's board loop runs SCHED_FIFO 40 where permitted (``--realtime-priority 40``): it stands in for
-hardware, which a loaded host does not starve (issue 25's table measured the same way).
+The emulator runs as shipped: its board loop SCHED_FIFO 40 where permitted (``emulator.realtime_priority``): it
+stands in for hardware, which a loaded host does not starve (issue 25's table measured the same way).
 
 ``CpuHogs(n, max_s)``: n processes spinning at normal priority, each ending by itself after ``max_s`` and killed
 (by its pid) when the block ends, however it ends. Used by tests/integration/test_loaded_host.py and
@@ -156,8 +156,7 @@ class LoadedRig:
             core_cmd = [*prefix, *core_cmd]
         self.core = self.stack.enter_context(spawn(core_cmd, self.tmp, f"core-{self.core_rt}"))
         self.emulator = self.stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--port", str(udp), "--rig", rig, "--zenoh-connect", ep, "--motion", "walk", "--seed", "5",
-            "--realtime-priority", "40"),
+            "emulator", "--port", str(udp), "--rig", rig, "--zenoh-connect", ep, "--motion", "walk", "--seed", "5"),
             self.tmp, f"emulator-{self.core_rt}"))  # fmt: skip
         self.samples = SampleRecorder()
         self.sub = PoseSubscriber(rig, [ep], on_sample=self.samples, stale_after_ms=50, open_timeout_s=60)

@@ -83,5 +83,5 @@ def test_the_status_says_realtime():
 
 def test_real_time_is_the_default_for_the_core_and_the_emulator():
     s = Settings()
-    assert s.core.realtime_priority == 50 and s.emulator.realtime_priority == 0  # (the emulator: docs/realtime.md)
+    assert s.core.realtime_priority == 50 and s.emulator.realtime_priority == 40  # below the core's
     assert Settings.model_validate({"core": {"realtime_priority": 0}}).core.realtime_priority == 0

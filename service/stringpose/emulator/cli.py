@@ -50,7 +50,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "(emulator.index_latch: false)")
     p.add_argument("--realtime-priority", type=int, default=None,
                    help="SCHED_FIFO priority of the board loop when permitted (default: emulator.realtime_priority, "
-                        "0: never; 40 stands in for hardware a loaded host does not starve)")
+                        "40: it stands in for hardware a loaded host does not starve; 0: never)")
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
                    help="event loop (auto: uvloop when installed)")
 
