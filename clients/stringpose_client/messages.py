@@ -48,6 +48,17 @@ class Flags(IntFlag):
     # motion once its onset is hidden, so the samples are held invalid until the strings' motion rules one out
     # (no string shortening as fast as a reeling spring) or one would have reached its stop: invalid
     AFTER_GAP = 8192
+    # redundant strings (a rig of seven or eight; never set on a six-string rig): the lengths of the strings in use
+    # disagree by more than quantisation and calibration allow and no single string could be named and left out
+    # (seven strings detect a faulty string but cannot name it): invalid until they agree again or re-homing
+    INCONSISTENT = 16384
+    # one string is left out of the pose (``string_excluded`` says which): it disagreed with the others, who agree
+    # without it; the pose is the others' least-squares solution. Not invalidating: the other strings fix the pose
+    # with a length to spare. Clears when the string has agreed with the pose again for a few readings, or re-homing
+    STRING_EXCLUDED = 32768
+    # redundant strings, all in use and consistent, but at this pose a fault of one string too small for the
+    # consistency test could move the pose by more than the alert limit (0.4 mm): invalid
+    UNPROTECTED = 65536
 
 
 # Flags that make a sample invalid. LATE and SEED_RESET describe a sample; they do not by themselves
@@ -64,6 +75,8 @@ INVALIDATING_FLAGS = (
     | Flags.NEAR_SINGULAR
     | Flags.AMBIGUOUS
     | Flags.AFTER_GAP
+    | Flags.INCONSISTENT
+    | Flags.UNPROTECTED
 )
 
 
@@ -120,10 +133,22 @@ class PoseSample:
     flags: int
     calibration: str
     v: int = WIRE_VERSION
+    # a rig of seven or eight strings (fields only sent then; a six-string sample has none of them and decodes with
+    # these defaults). lengths_mm keeps the first six strings' readings, so a six-string consumer reads on unchanged
+    n_strings: int = 6
+    string_lengths_mm: list[float] = field(default_factory=list)  # (n,) every string's homed reading (mm, before dL)
+    string_residual_mm: list[float] = field(default_factory=list)  # (n,) measured minus fitted length at the pose
+    string_excluded: list[bool] = field(default_factory=list)  # (n,) left out of the pose (STRING_EXCLUDED)
+    string_inconsistent: list[bool] = field(default_factory=list)  # (n,) over its tolerance at this reading
 
     @property
     def flag_set(self) -> Flags:
         return Flags(self.flags)
+
+    @property
+    def all_lengths_mm(self) -> list[float]:
+        """Every string's homed reading: ``string_lengths_mm`` on a rig of seven or eight, else ``lengths_mm``."""
+        return self.string_lengths_mm if self.n_strings > 6 else self.lengths_mm
 
 
 POSE_FIELDS = (
@@ -143,13 +168,31 @@ POSE_FIELDS = (
     "calibration",
 )
 
+# the fields a sample of a rig with seven or eight strings adds (before ``calibration``, which stays the map's last)
+REDUNDANT_FIELDS = (
+    "n_strings",
+    "string_lengths_mm",
+    "string_residual_mm",
+    "string_excluded",
+    "string_inconsistent",
+)
+MIN_STRINGS = 6
+MAX_STRINGS = 8
+
+
+def pose_fields(n_strings: int = 6) -> tuple[str, ...]:
+    """The keys of a pose sample of a rig of ``n_strings``, in the order the core writes them."""
+    if n_strings <= MIN_STRINGS:
+        return POSE_FIELDS
+    return POSE_FIELDS[:-1] + REDUNDANT_FIELDS + POSE_FIELDS[-1:]
+
 
 class DecodeError(ValueError):
     """A payload that is not a v1 message of the expected kind."""
 
 
 def encode_pose(sample: PoseSample) -> bytes:
-    return msgpack.packb({k: getattr(sample, k) for k in POSE_FIELDS}, use_bin_type=True)
+    return msgpack.packb({k: getattr(sample, k) for k in pose_fields(sample.n_strings)}, use_bin_type=True)
 
 
 def encode_pose_fields(
@@ -225,7 +268,27 @@ def decode_pose(payload: bytes | bytearray | memoryview) -> PoseSample:
         raise DecodeError(f"pose sample: missing or malformed field ({exc!r})") from None
     if len(s.pos_mm) != 3 or len(s.quat_wxyz) != 4 or len(s.euler_zyx_rad) != 3 or len(s.lengths_mm) != 6:
         raise DecodeError("pose sample: pos_mm needs 3, quat_wxyz 4, euler_zyx_rad 3 and lengths_mm 6 values")
+    if "n_strings" in m:
+        _decode_strings(m, s)
     return s
+
+
+def _decode_strings(m: dict[str, Any], s: PoseSample) -> None:
+    """The fields of a rig of seven or eight strings into ``s`` (DecodeError if malformed)."""
+    try:
+        n = int(m["n_strings"])
+        s.string_lengths_mm = [float(a) for a in m["string_lengths_mm"]]
+        s.string_residual_mm = [float(a) for a in m["string_residual_mm"]]
+        s.string_excluded = [bool(a) for a in m["string_excluded"]]
+        s.string_inconsistent = [bool(a) for a in m["string_inconsistent"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DecodeError(f"pose sample: missing or malformed per-string field ({exc!r})") from None
+    lists = (s.string_lengths_mm, s.string_residual_mm, s.string_excluded, s.string_inconsistent)
+    if not MIN_STRINGS < n <= MAX_STRINGS or any(len(v) != n for v in lists):
+        raise DecodeError(f"pose sample: n_strings {n} must be 7 or 8 with that many values in each per-string field")
+    if s.string_lengths_mm[:6] != s.lengths_mm:
+        raise DecodeError("pose sample: lengths_mm must be the first six of string_lengths_mm")
+    s.n_strings = n
 
 
 @dataclass(slots=True)
