@@ -52,7 +52,7 @@ class Pacer:
 
 
 def _core(board, homing_extra_reads=3, slack_ns=900_000) -> Core:
-    acq = SimpleNamespace(homing_mode=False)
+    acq = SimpleNamespace(homing_mode=False, n_strings=6)
     core = Core(acq, board, session=None, options=CoreOptions(homing_extra_reads=homing_extra_reads),
                 designed=None)  # type: ignore[arg-type]
     core.link.state = "ok"

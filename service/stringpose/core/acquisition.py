@@ -83,11 +83,12 @@ import numpy as np
 from stringpose_client.messages import INVALIDATING_FLAGS, Flags
 
 from ..kinematics import uniqueness
-from ..kinematics.fk import ForwardKinematics
+from ..kinematics.fk import FkOptions, ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.pose import NOMINAL_POSE
+from ..kinematics.redundant import ALERT_MM
 from ..kinematics.rotations import matrix_from_euler_zyx_scalar
-from . import kernel
+from . import kernel, redundant_tick
 from .board import ReadFailure
 from .pacer import Tick
 
@@ -141,6 +142,10 @@ class Limits:
                            it). Above the 2-4 ms between readings of a starved host
     hold_release_accel_m_s2: a reading after a gap is released only on the trajectory of the readings before it
                            within this acceleration (the helmet's own relative to the ring; above it: held)
+    string_noise_mm:       seven or eight strings: the calibration and noise bound of each length (on top of half a
+                           count) in the consistency test (kinematics/redundant.py; docs/redundant-strings.md)
+    alert_mm:              seven or eight strings, all in use: the largest protection level a pose may have
+    reinclude_readings:    an excluded string comes back after agreeing with the pose this many readings in a row
     """
 
     counts_per_mm: float = 60.0
@@ -168,23 +173,34 @@ class Limits:
     reel_speed_mm_s: float = 500.0
     hold_carry_ms: float = 4.5
     hold_release_accel_m_s2: float = 10.0
+    string_noise_mm: float = 0.02
+    alert_mm: float = ALERT_MM
+    reinclude_readings: int = 3
 
 
 @dataclass(frozen=True)
 class ActiveCalibration:
-    """A geometry ready for the hot path: its id, FK bound to it, its dL (6,) and whether it is the designed one."""
+    """A geometry ready for the hot path: its id, FK bound to it, its dL (n,) and whether it is the designed one.
+
+    Six strings: the six-string FK and ``kernel``'s pack; seven or eight: no six-string FK (``fk`` None) and
+    ``redundant_tick``'s pack (the least squares takes the same FK options)."""
 
     id: str
     geometry: Geometry
-    fk: ForwardKinematics
+    fk: ForwardKinematics | None
     dl_mm: np.ndarray
     uncalibrated: bool
-    pack: np.ndarray  # (55,) the kernel's calibration pack (B, H, dL, FK options, length scale)
+    pack: np.ndarray  # the kernel's calibration pack (B, H, dL, FK options, length scale)
     suffix: bytes  # the msgpack encoding of the id (the sample's last value)
 
     @classmethod
     def from_geometry(cls, cal_id: str, geometry: Geometry, uncalibrated: bool = False) -> ActiveCalibration:
         dl = np.ascontiguousarray(geometry.dl_mm, dtype=np.float64)
+        if geometry.n_legs > N_LEGS:
+            opts = FkOptions().as_array()
+            pack = redundant_tick.calibration_pack_n(geometry.base_mm, geometry.helmet_mm, dl, opts,
+                                                     geometry.length_scale)  # fmt: skip
+            return cls(cal_id, geometry, None, dl, uncalibrated, pack, kernel.calibration_suffix(cal_id))
         fk = ForwardKinematics(geometry)
         pack = kernel.calibration_pack(
             geometry.base_mm, geometry.helmet_mm, dl, fk.options.as_array(), geometry.length_scale
@@ -249,8 +265,9 @@ def flags_valid(flags: int) -> bool:
 class Counters:
     """Cumulative event counts (a view of the kernel's counters): samples, valid, board_timeouts, ..."""
 
-    def __init__(self, arr: np.ndarray) -> None:
+    def __init__(self, arr: np.ndarray, extra=None) -> None:
         self._a = arr
+        self._extra = extra  # () -> dict of the seven- or eight-string tick's own counters, or None
 
     def __getattr__(self, name: str) -> int:
         try:
@@ -259,7 +276,10 @@ class Counters:
             raise AttributeError(name) from None
 
     def as_dict(self) -> dict[str, int]:
-        return {k: int(self._a[i]) for i, k in enumerate(kernel.COUNTER_NAMES)}
+        d = {k: int(self._a[i]) for i, k in enumerate(kernel.COUNTER_NAMES)}
+        if self._extra is not None:
+            d.update(self._extra())
+        return d
 
 
 @dataclass
@@ -365,15 +385,26 @@ class Acquisition:
         self._solution_residuals = np.zeros(self.seeds.shape[0] + 3)
         self.wi[kernel.I_RESEED] = 1
         self.wi[kernel.I_J_IDX : kernel.I_J_IDX + size] = -1
-        template, slots = kernel.build_template()
-        self.wi[kernel.I_SLOTS : kernel.I_SLOTS + kernel.N_SLOTS] = slots
+        self.n_strings = calibration.geometry.n_legs
+        self._red: redundant_tick.RedundantState | None = None
+        if self.n_strings > N_LEGS:
+            self._red = redundant_tick.RedundantState(
+                self.n_strings, lim.counts_per_mm, lim.string_noise_mm, lim.alert_mm, lim.reinclude_readings,
+                self.wf[kernel.F_SEARCH_OPTS : kernel.F_SEARCH_OPTS + 7],
+            )  # fmt: skip
+            template = self._red.template
+            self._zero_counts = self._red.zero_counts
+        else:
+            template, slots = kernel.build_template()
+            self.wi[kernel.I_SLOTS : kernel.I_SLOTS + kernel.N_SLOTS] = slots
         self._template_len = len(template)
         self.buf = np.zeros(len(template) + 4 + 3 * 512, dtype=np.uint8)
         self.buf[: len(template)] = np.frombuffer(template, dtype=np.uint8)
         self._scratch = np.zeros(1)
         self._n = 0
         self._cal_in_buf: ActiveCalibration | None = None
-        self.counters = Counters(self.wi[kernel.I_COUNTERS : kernel.I_COUNTERS + kernel.N_COUNTERS])
+        extra = self._red.counters if self._red is not None else None
+        self.counters = Counters(self.wi[kernel.I_COUNTERS : kernel.I_COUNTERS + kernel.N_COUNTERS], extra)
         self.last = LastSample()
         self.board_identified = False
         self._late_ns = lim.late_threshold_ns
@@ -386,6 +417,22 @@ class Acquisition:
             self.set_offsets(offsets_counts)
 
     # ------------------------------------------------------------------ state changes (between ticks)
+    @property
+    def calibration(self) -> ActiveCalibration:
+        return self._calibration
+
+    @calibration.setter
+    def calibration(self, cal: ActiveCalibration) -> None:
+        if cal.geometry.n_legs != self.n_strings:
+            raise ValueError(f"calibration {cal.id!r} has {cal.geometry.n_legs} strings; this core reads "
+                             f"{self.n_strings}")  # fmt: skip
+        self._calibration = cal
+
+    @property
+    def excluded_strings(self) -> list[int]:
+        """The strings (0-based) left out of the pose now (seven or eight strings; always [] for six)."""
+        return self._red.excluded if self._red is not None else []
+
     @property
     def homed(self) -> bool:
         return self.offsets_counts is not None
@@ -422,15 +469,19 @@ class Acquisition:
         self._mode = m
 
     def set_offsets(self, offsets_counts) -> None:
-        off = np.asarray(offsets_counts, dtype=np.int64).reshape(N_LEGS).copy()
+        off = np.asarray(offsets_counts, dtype=np.int64).reshape(self.n_strings).copy()
         off.setflags(write=False)
-        self.wi[kernel.I_OFFSETS : kernel.I_OFFSETS + N_LEGS] = off
+        self.wi[kernel.I_OFFSETS : kernel.I_OFFSETS + N_LEGS] = off[:N_LEGS]
+        if self._red is not None:
+            self._red.set_offsets(off)
         self.offsets_counts = off
         self.reset_references()
         self._update_mode()
 
     def clear_offsets(self) -> None:
         self.offsets_counts = None
+        if self._red is not None:
+            self._red.reset_exclusions()
         self.tare = None
         self.reset_references()
         self._update_mode()
@@ -506,11 +557,18 @@ class Acquisition:
             flags |= F_BOARD_ERROR
             self.wi[kernel.I_COUNTERS + kernel.C_ERRORS] += 1
         t0 = time.perf_counter_ns()
-        flags = kernel.tick_kernel(
-            self._zero_counts if counts is None else counts, tick.index, tick.missed, t_ns, t_mono_ns,
-            int(board_ticks), flags, mode, self.wi, self.wf, cal.pack, self.buf, self._scratch,
-            self.seeds, self.solutions, self._solution_residuals,
-        )  # fmt: skip
+        if self._red is not None:
+            flags = redundant_tick.tick_kernel_n(
+                self._zero_counts if counts is None else counts, tick.index, tick.missed, t_ns, t_mono_ns,
+                int(board_ticks), flags, mode, self.wi, self.wf, cal.pack, self.buf, self._scratch,
+                self.seeds, self.solutions, self._solution_residuals, self._red.wn, self._red.fn,
+            )  # fmt: skip
+        else:
+            flags = kernel.tick_kernel(
+                self._zero_counts if counts is None else counts, tick.index, tick.missed, t_ns, t_mono_ns,
+                int(board_ticks), flags, mode, self.wi, self.wf, cal.pack, self.buf, self._scratch,
+                self.seeds, self.solutions, self._solution_residuals,
+            )  # fmt: skip
         t1 = time.perf_counter_ns()
         payload = self.buf[: self._n].tobytes()
         last = self.last
@@ -539,12 +597,17 @@ class Acquisition:
         return []
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) the tick kernel before the loop starts: run one failed and one homed tick."""
+def warm_up(geometry: Geometry | None = None) -> None:
+    """Compile (or load from the cache) the tick kernel before the loop starts: run one failed and one homed tick
+    (on ``geometry``'s strings when given: seven or eight compile the redundant tick)."""
     from ..config import designed_geometry
     from ..fpga.client import BlockRead
 
-    acq = Acquisition(ActiveCalibration.from_geometry("warm-up", designed_geometry()), Limits(), [2400] * 6)
+    g = geometry or designed_geometry()
+    n = g.n_legs
+    acq = Acquisition(ActiveCalibration.from_geometry("warm-up", g), Limits(), [2400] * n)
     acq.board_identified = True
     acq.sample_from_failure(Tick(0, 0, 0, 0), "timeout", 1, 1)
-    acq.sample_from_block(Tick(1, 1, 1, 0), BlockRead(ok=True, board_ticks=1, t_ns=1, t_mono_ns=2))
+    zero = np.zeros(n, np.int64)
+    block = BlockRead(ok=True, board_ticks=1, t_ns=1, t_mono_ns=2, counts=zero, index_live=np.zeros(n, bool))
+    acq.sample_from_block(Tick(1, 1, 1, 0), block)

@@ -159,6 +159,11 @@ class BoardLink:
         self._identify_error = ""
         self.state = "ok"
         log.info("board identified: %s", new_info)
+        if first and not getattr(b, "reset_sentinel_capable", True):
+            # every channel wired (eight strings on a DQLA) or board.reset_sentinel off: said once, not silently
+            log.warning("no reset sentinel (no spare encoder channel, or board.reset_sentinel false): a read outage "
+                        "> %g ms unhomes, and a board reset is otherwise seen only by the zero jump or a silence",
+                        self.opt.unverified_outage_unhome_ms)  # fmt: skip
 
     async def _arm_sentinel_at_start(self) -> None:
         """Started homed (--homing-offsets): arm the reset sentinel at the first identification."""

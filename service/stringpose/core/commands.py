@@ -43,10 +43,11 @@ from stringpose_client.messages import (
 )
 
 from ..config import GeometryFile
-from ..kinematics.fk import ForwardKinematics
+from ..kinematics.fk import CONVERGED, STATUS_NAMES, ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.ik import inverse_jacobian, lengths_from_pose
 from ..kinematics.pose import NOMINAL_POSE
+from ..kinematics.redundant import RedundantFk
 from .acquisition import Acquisition, ActiveCalibration, tare_from_pose
 
 DESIGNED_ID = "designed"
@@ -91,21 +92,22 @@ class CalibrationRequest:
     uncalibrated: bool
 
 
-def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: float) -> None:
-    """Plausibility of a geometry for this rig; raises CommandError saying what is wrong."""
-    for _ in check_geometry_steps(geometry, min_length_mm, max_length_mm):
+def check_geometry(geometry: Geometry, min_length_mm: float, max_length_mm: float, n_strings: int = 6) -> None:
+    """Plausibility of a geometry for this rig (of ``n_strings``); raises CommandError saying what is wrong."""
+    for _ in check_geometry_steps(geometry, min_length_mm, max_length_mm, n_strings):
         pass
 
 
-def check_geometry_steps(geometry: Geometry, min_length_mm: float, max_length_mm: float) -> Iterator[None]:
+def check_geometry_steps(
+    geometry: Geometry, min_length_mm: float, max_length_mm: float, n_strings: int = 6
+) -> Iterator[None]:
     """check_geometry as a generator: it yields between its steps (each well under 0.2 ms), so the core can run
     it between ticks, one step per tick, in its loop thread."""
-    if geometry.n_legs != 6:
-        # geometry files and the store take 7 or 8 strings (docs/redundant-strings.md); this core's tick, board
-        # channel map and wire contract read six
+    if geometry.n_legs != n_strings:
+        # the board reads as many channels as the rig has strings (board.channels): another count cannot be solved
         raise CommandError(
-            f"activate_calibration: geometry {geometry.name!r} has {geometry.n_legs} strings; this core reads six "
-            "(the N-string core path is not built yet: docs/redundant-strings.md)"
+            f"activate_calibration: geometry {geometry.name!r} has {geometry.n_legs} strings; this rig has "
+            f"{n_strings} (board.channels, rig.designed_geometry)"
         )
     coords = np.concatenate([geometry.base_mm.ravel(), geometry.helmet_mm.ravel()])
     worst = float(np.max(np.abs(coords)))
@@ -140,11 +142,16 @@ def check_geometry_steps(geometry: Geometry, min_length_mm: float, max_length_mm
         )
     yield
     probe = np.array([2.0, -1.5, 1.0, 0.02, -0.015, 0.01])
-    res = ForwardKinematics(geometry).solve(lengths_from_pose(probe, geometry), None)
-    if not res.converged or float(np.max(np.abs(res.pose - probe))) > 1e-3:
+    if geometry.n_legs > 6:
+        st, pose, _r = RedundantFk(geometry).lsq(lengths_from_pose(probe, geometry))
+        converged, status_name = st == CONVERGED, STATUS_NAMES.get(st, str(st))
+    else:
+        res = ForwardKinematics(geometry).solve(lengths_from_pose(probe, geometry), None)
+        converged, pose, status_name = res.converged, res.pose, res.status_name
+    if not converged or float(np.max(np.abs(pose - probe))) > 1e-3:
         raise CommandError(
             f"activate_calibration: FK does not recover a test pose near nominal with this geometry "
-            f"(status {res.status_name}); the geometry is not usable"
+            f"(status {status_name}); the geometry is not usable"
         )
 
 
@@ -194,7 +201,7 @@ def activate_calibration_steps(
     except ValueError as exc:
         raise CommandError(f"{verb}: geometry is malformed ({exc})") from None
     yield
-    yield from check_geometry_steps(geometry, min_length_mm, max_length_mm)
+    yield from check_geometry_steps(geometry, min_length_mm, max_length_mm, designed.n_legs)
     return CalibrationRequest(cal_id, geometry.with_name(cal_id), False)
 
 
@@ -214,7 +221,7 @@ HomingRequest = HomingCommand
 HOMING_ACTIONS = ("enter", "leave", "set_offsets", "clear")
 
 
-def parse_homing(m: dict[str, Any]) -> HomingRequest:
+def parse_homing(m: dict[str, Any], n_strings: int = N_LEGS) -> HomingRequest:
     verb = HomingCommand.VERB
     _only_keys(m, HomingCommand.fields(), verb)
     cmd = HomingCommand.from_map(m)
@@ -234,8 +241,10 @@ def parse_homing(m: dict[str, Any]) -> HomingRequest:
             f"{verb}: reset_sentinel = {marker!r} is not a 24-bit signed position; pass the marker the core gave "
             "in its reply to action 'enter' (or leave it out)"
         )
-    if not isinstance(off, list | tuple) or len(off) != N_LEGS:
-        raise CommandError(f"{verb}: set_offsets needs offsets_counts, a list of 6 integers (counts), got {off!r}")
+    if not isinstance(off, list | tuple) or len(off) != n_strings:
+        raise CommandError(
+            f"{verb}: set_offsets needs offsets_counts, a list of {n_strings} integers (counts), got {off!r}"
+        )
     for i, v in enumerate(off):
         if isinstance(v, bool) or not isinstance(v, int) or abs(v) > MAX_OFFSET_ABS:
             raise CommandError(
@@ -266,10 +275,13 @@ def apply_homing(acq: Acquisition, req: HomingRequest, range_mm: float = 200.0) 
         acq.clear_offsets()
     else:
         off = np.asarray(req.offsets_counts, dtype=np.int64)
+        n = acq.n_strings
+        if off.shape != (n,):
+            raise CommandError(f"homing: set_offsets needs {n} offsets on this rig, got {off.shape[0]}")
         counts = acq.last.counts
-        if len(counts) == N_LEGS and acq.last.t_mono_ns:
+        if len(counts) == n and acq.last.t_mono_ns:
             readings = (np.asarray(counts, dtype=np.int64) + off + 0.5) / acq.limits.counts_per_mm
-            bad = [i for i in range(N_LEGS) if not (0.0 <= readings[i] <= range_mm)]
+            bad = [i for i in range(n) if not (0.0 <= readings[i] <= range_mm)]
             if bad:
                 i = bad[0]
                 raise CommandError(

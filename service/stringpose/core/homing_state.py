@@ -24,6 +24,8 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+import numpy as np
+
 from ..fpga.index_watch import FirstIndexWatch
 from ..fpga.timing import EXTRA_READ_GUARD_NS, EXTRA_READ_TIMEOUT_S, LATCH_TIMEOUT_S
 from .acquisition import Acquisition
@@ -44,11 +46,14 @@ class Homing:
         self.board = board
         self.link = link
         self.opt = opt
-        self.index_watch = FirstIndexWatch(opt.index_spacing_counts)
+        n = acq.n_strings  # six, or seven or eight: every string's index pulse is watched
+        self.index_watch = FirstIndexWatch(opt.index_spacing_counts, n=n)
         self.watching = False  # homing mode began and the watch has its readings since
         self.extra_reads = 0
         self.extra_failed = 0
-        self._block = BlockRead()  # the extra reads' (no allocation per read)
+        # the extra reads' (no allocation per read)
+        self._block = BlockRead(counts=np.zeros(n, np.int64), index_live=np.zeros(n, bool),
+                                enc_overflow=np.zeros(n, bool))  # fmt: skip
 
     # ------------------------------------------------------------------ the homing command and the reset sentinel
     def command(self, req: HomingRequest) -> Any:

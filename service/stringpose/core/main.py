@@ -53,7 +53,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
 
 
-def _active_calibration_from_store(settings, limits):
+def _active_calibration_from_store(settings, limits, n_strings: int = 6):
     """The calibration store's active calibration for this rig (``core.calibration_store``), or None.
 
     A restarted core thus resumes with the calibration the control plane activated last, instead of publishing
@@ -69,7 +69,7 @@ def _active_calibration_from_store(settings, limits):
         if found is None:
             return None
         cal_id, geometry = found
-        check_geometry(geometry, limits.min_length_mm, limits.max_length_mm)
+        check_geometry(geometry, limits.min_length_mm, limits.max_length_mm, n_strings)
     except Exception as exc:  # noqa: BLE001 - any damage: say so, fall back to the designed geometry
         log.error(
             "calibration store %s: the active calibration is not usable (%s); starting with the designed geometry",
@@ -194,12 +194,12 @@ def _calibration(settings, args: argparse.Namespace, limits, designed):
     if args.calibration:
         try:
             geometry = load_geometry(args.calibration)
-            check_geometry(geometry, limits.min_length_mm, limits.max_length_mm)
+            check_geometry(geometry, limits.min_length_mm, limits.max_length_mm, designed.n_legs)
         except (ValueError, CommandError) as exc:
             raise SystemExit(f"stringpose core: calibration {args.calibration} is not usable: {exc}") from None
         cal_id = args.calibration_id or geometry.name
         return ActiveCalibration.from_geometry(cal_id, geometry.with_name(cal_id), uncalibrated=False)
-    return _active_calibration_from_store(settings, limits) or ActiveCalibration.from_geometry(
+    return _active_calibration_from_store(settings, limits, designed.n_legs) or ActiveCalibration.from_geometry(
         "designed", designed, uncalibrated=True
     )
 
@@ -246,12 +246,17 @@ def build(settings, args: argparse.Namespace):
     core = settings.core
     period_ns = int(round(1e9 / core.rate_hz))
     designed = load_geometry(settings.rig.designed_geometry).with_name("designed")
+    n_strings = len(settings.board.channels)
+    if designed.n_legs != n_strings:
+        raise SystemExit(f"stringpose core: rig.designed_geometry {settings.rig.designed_geometry} has "
+                         f"{designed.n_legs} strings but board.channels maps {n_strings}")  # fmt: skip
     limits = _limits(settings, period_ns)
     cal = _calibration(settings, args, limits, designed)
-    cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
-    warm_up()
+    if cal.fk is not None:
+        cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
+    warm_up(cal.geometry if n_strings > 6 else None)
     block_kernel.warm_up()  # the board client's compiled decode and unwrap, too
-    offsets = _int_list(args.homing_offsets, 6, "--homing-offsets") if args.homing_offsets else None
+    offsets = _int_list(args.homing_offsets, n_strings, "--homing-offsets") if args.homing_offsets else None
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
     b = settings.board

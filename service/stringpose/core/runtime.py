@@ -44,6 +44,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stringpose_client.messages import Keys
 
 from ..fpga.timing import BoardTiming
@@ -123,7 +125,10 @@ class Core:
         self._stepped: list = []
         self._step_wait = 0
         self._next_gc1_ns = 0
-        self._block = BlockRead()  # the ticks' (read_block fills it in place: no allocation per tick)
+        n = acquisition.n_strings
+        # the ticks' (read_block fills it in place: no allocation per tick)
+        self._block = BlockRead(counts=np.zeros(n, np.int64), index_live=np.zeros(n, bool),
+                                enc_overflow=np.zeros(n, bool))  # fmt: skip
         # the tick's read: the board's blocking real-time read when it has one (fpga.BoardClient.read_block_now)
         self._read_now: Callable[[BlockRead], BlockRead] | None = getattr(board, "read_block_now", None)
         self._put: Callable[[bytes], Any] = _not_running  # the pose publisher's put, bound once in run()

@@ -249,7 +249,7 @@ class ZenohSide:
 
             return self.on_loop(steps)
         if verb == "homing":
-            req = parse_homing(m)
+            req = parse_homing(m, acq.n_strings)
             return self.on_loop(lambda: self.homing.command(req), board=req.action in ("enter", "set_offsets"))
         if verb == "tare":
             action = parse_tare(m)

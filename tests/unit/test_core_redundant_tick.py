@@ -1,0 +1,143 @@
+"""The core's tick on seven and eight strings (core/redundant_tick.py through Acquisition): a walking helmet read
+from quantised counts, a string fault (detach, slip) at onset and inside a gap of failed reads.
+
+Judged against the truth of every reading: no VALID sample more than 0.5 mm off; eight strings name the faulty
+string within 2 readings of the first one that shows the fault and keep the pose VALID from the others; seven
+strings catch it within 2 readings but cannot name it (the samples are invalid, INCONSISTENT).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stringpose.config import CONFIG_DIR, load_geometry
+from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
+from stringpose.core.pacer import Tick
+from stringpose.kinematics.geometry import Geometry
+from stringpose.kinematics.ik import raw_lengths_from_pose
+from stringpose_client.messages import Flags, decode_pose
+from tests.support.block import Block
+
+CPM = 60.0
+PERIOD_NS = 1_000_000
+POSE = np.array([1.0, -1.5, 0.8, math.radians(1.0), math.radians(-0.8), math.radians(0.6)])
+BOUND_MM = 0.5
+EIGHT = load_geometry(CONFIG_DIR / "geometry-table2-plus-2.yaml")
+
+
+def _seven() -> Geometry:
+    g = EIGHT
+    return Geometry(g.base_mm[:7], g.helmet_mm[:7], g.dl_mm[:7], name="table2-plus-1")
+
+
+def _truth(k: int) -> np.ndarray:
+    t = k / 1000.0
+    w = 2 * math.pi
+    return POSE + np.array([3 * math.sin(w * 1.9 * t), 2 * math.cos(w * 1.3 * t), 1.5 * math.sin(w * 0.7 * t),
+                            math.radians(2) * math.sin(w * t), math.radians(1.5) * math.cos(w * 0.8 * t),
+                            math.radians(1) * math.sin(w * 1.1 * t)])  # fmt: skip
+
+
+class Rig:
+    """Counts of a walking helmet on ``geometry``, with one fault on string ``leg`` from reading ``onset``."""
+
+    def __init__(self, geometry: Geometry, fault: str | None = None, leg: int = 0, onset: int = 10**9,
+                 gap: tuple[int, int] = (0, 0)) -> None:  # fmt: skip
+        self.g = geometry
+        self.fault, self.leg, self.onset, self.gap = fault, leg, onset, gap
+        self.acq = Acquisition(ActiveCalibration.from_geometry("cal", geometry), Limits(),
+                               offsets_counts=[0] * geometry.n_legs, period_ns=PERIOD_NS)  # fmt: skip
+        self.acq.board_identified = True
+        self.rng = np.random.default_rng(7)
+
+    def raw(self, k: int) -> np.ndarray:
+        raw = raw_lengths_from_pose(_truth(k), self.g) + self.rng.uniform(-0.005, 0.005, self.g.n_legs)
+        if k >= self.onset:
+            if self.fault == "detach":
+                raw[self.leg] -= 0.5 * (k - self.onset + 1)  # the spring reels it in at 500 mm/s
+            elif self.fault == "slip":
+                raw[self.leg] += 1.5
+        return raw
+
+    def run(self, n_ticks: int):
+        out = []
+        for k in range(1, n_ticks + 1):
+            t = k * PERIOD_NS
+            if self.gap[0] <= k < self.gap[1]:
+                block = Block(np.zeros(self.g.n_legs, np.int64), t + 100_000, False, "timeout", 0)
+            else:
+                counts = np.floor(self.raw(k) * CPM).astype(np.int64)
+                block = Block(counts, t + 100_000, True, None, round(t * 49.152e-3))
+                block.index_live = np.zeros(self.g.n_legs, bool)
+            out.append((k, decode_pose(self.acq.sample_from_block(Tick(k, t, t, 0), block))))
+        return out
+
+
+def _worst_valid_error(samples) -> float:
+    worst = 0.0
+    for k, s in samples:
+        if s.valid:
+            worst = max(worst, float(np.linalg.norm(np.array(s.pos_mm) - _truth(k)[:3])))
+    return worst
+
+
+@pytest.mark.parametrize("geometry", [EIGHT, _seven()], ids=["8", "7"])
+def test_walk_without_fault_valid_and_right(geometry):
+    samples = Rig(geometry).run(300)
+    n = geometry.n_legs
+    s = samples[-1][1]
+    assert s.n_strings == n and len(s.string_lengths_mm) == n and s.string_lengths_mm[:6] == s.lengths_mm
+    assert not any(s.string_excluded)
+    valid = sum(s.valid for _k, s in samples)
+    assert valid >= 0.9 * len(samples), [Flags(s.flags) for _k, s in samples if not s.valid][:5]
+    assert _worst_valid_error(samples) <= BOUND_MM
+    assert not any(s.flags & (Flags.LENGTH_JUMP | Flags.AFTER_GAP) for _k, s in samples)
+
+
+@pytest.mark.parametrize("fault", ["detach", "slip"])
+@pytest.mark.parametrize("gap", [(0, 0), (148, 155)], ids=["onset", "in-gap"])
+@pytest.mark.parametrize("leg", [1, 6])
+def test_eight_strings_name_the_fault_and_stay_valid(fault, gap, leg):
+    onset = 150
+    rig = Rig(EIGHT, fault, leg, onset, gap)
+    samples = rig.run(260)
+    first = max(onset, gap[1])  # the first reading that shows it
+    after = [(k, s) for k, s in samples if k >= first and not s.flags & Flags.BOARD_TIMEOUT]
+    caught = [k for k, s in after if s.string_excluded[leg] or not s.valid]
+    assert caught and caught[0] - first <= 1, [(k, Flags(s.flags)) for k, s in after[:4]]
+    assert _worst_valid_error(samples) <= BOUND_MM
+    # named: the faulty string, and no other, is excluded; the pose stays VALID from the others
+    late = [s for k, s in after if k >= first + 2]
+    assert all(s.string_excluded[leg] for s in late)
+    assert not any(s.string_excluded[j] for s in late for j in range(8) if j != leg)
+    assert sum(s.valid for s in late) >= 0.9 * len(late)
+    assert all(s.flags & Flags.STRING_EXCLUDED for s in late)
+    # re-homing puts every string back in use
+    rig.acq.set_offsets([0] * 8)
+    assert rig.acq.excluded_strings == []
+
+
+@pytest.mark.parametrize("fault", ["detach", "slip"])
+@pytest.mark.parametrize("gap", [(0, 0), (148, 155)], ids=["onset", "in-gap"])
+def test_seven_strings_catch_the_fault_but_do_not_name_it(fault, gap):
+    onset, leg = 150, 3
+    samples = Rig(_seven(), fault, leg, onset, gap).run(220)
+    first = max(onset, gap[1])
+    after = [(k, s) for k, s in samples if k >= first and not s.flags & Flags.BOARD_TIMEOUT]
+    caught = [k for k, s in after if not s.valid]
+    assert caught and caught[0] - first <= 1
+    assert _worst_valid_error(samples) <= BOUND_MM
+    assert not any(any(s.string_excluded) for _k, s in samples)
+    late = [s for k, s in after if k >= first + 2]
+    assert not any(s.valid for s in late)
+    # the lengths disagree; later a detached string far off leaves no least-squares pose at all (FK_NOT_CONVERGED)
+    assert all(s.flags & Flags.INCONSISTENT for s in late[:5])
+
+
+def test_calibration_of_another_string_count_refused():
+    acq = Rig(EIGHT).acq
+    with pytest.raises(ValueError, match="8"):
+        acq.calibration = ActiveCalibration.from_geometry("seven", _seven())
