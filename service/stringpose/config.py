@@ -14,7 +14,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .kinematics.geometry import MAX_LEGS, MIN_LEGS, N_LEGS, Geometry
+from .kinematics.geometry import MAX_LEGS, MIN_LEGS, Geometry
 from .sync.code import SyncCode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -122,8 +122,10 @@ class EncoderConfig(_Model):
     counts_per_mm: float = 60.0
     range_mm: float = 200.0
     index_spacing_counts: int = 4000
-    # Absolute string length (mm) at each encoder's first index pulse, recorded before installation.
-    first_index_mm: tuple[float, float, float, float, float, float] = (12.0, 13.5, 11.25, 14.0, 12.75, 13.0)
+    # Absolute string length (mm) at each encoder's first index pulse, recorded before installation: one per string
+    # (six, or seven or eight: as many as board.channels)
+    first_index_mm: tuple[float, ...] = Field((12.0, 13.5, 11.25, 14.0, 12.75, 13.0), min_length=MIN_LEGS,
+                                              max_length=MAX_LEGS)  # fmt: skip
     # Usable length window for a valid pose (mm, raw reading); outside it LENGTH_OUT_OF_RANGE.
     min_length_mm: float = 2.0
     max_length_mm: float = 198.0
@@ -161,12 +163,13 @@ class BoardConfig(_Model):
     node: int = Field(0, ge=0, le=62)
     timeout_ms: float = Field(20.0, gt=0, le=10_000)
     retries: int = Field(1, ge=0, le=10)
-    # Board channel (1-based) of each string, in leg order 1..6. With two QLA boards, ``boards`` lists
-    # the node of the board of each string.
-    channels: tuple[int, int, int, int, int, int] = (1, 2, 3, 4, 5, 6)
-    nodes: tuple[int, int, int, int, int, int] | None = None
-    # Counting direction per string: +1 when a longer string counts up.
-    directions: tuple[int, int, int, int, int, int] = (1, 1, 1, 1, 1, 1)
+    # Board channel (1-based) of each string, in leg order 1..n: six strings, or seven or eight on one DQLA (its
+    # eight encoder channels; the number of channels here is the rig's number of strings, and rig.designed_geometry
+    # must have as many legs). With two QLA boards, ``nodes`` lists the node of the board of each string.
+    channels: tuple[int, ...] = Field((1, 2, 3, 4, 5, 6), min_length=MIN_LEGS, max_length=MAX_LEGS)
+    nodes: tuple[int, ...] | None = None
+    # Counting direction per string (one per channel): +1 when a longer string counts up.
+    directions: tuple[int, ...] = (1, 1, 1, 1, 1, 1)
     # "auto": use the latch extension register if the board has it, else watch the live I bit.
     index_mode: Literal["auto", "latch", "live"] = "auto"
     # Boards at their own addresses (two QLA boards, Ethernet-only): node -> "host" or "host:port".
@@ -184,6 +187,14 @@ class BoardConfig(_Model):
     @classmethod
     def _host(cls, v: str) -> str:
         return _unicast_host(v, "board host")
+
+    @model_validator(mode="after")
+    def _one_per_string(self) -> BoardConfig:
+        n = len(self.channels)
+        if len(self.directions) != n or (self.nodes is not None and len(self.nodes) != n):
+            raise ValueError(f"board.directions (and board.nodes) need one entry per channel: {n} channels, "
+                             f"directions {list(self.directions)}, nodes {self.nodes}")  # fmt: skip
+        return self
 
     @field_validator("addresses")
     @classmethod
@@ -432,9 +443,13 @@ class Settings(_Model):
 
     @model_validator(mode="after")
     def _channels_distinct(self) -> Settings:
-        nodes = self.board.nodes or (self.board.node,) * N_LEGS
+        n = len(self.board.channels)
+        nodes = self.board.nodes or (self.board.node,) * n
         pairs = list(zip(nodes, self.board.channels, strict=True))
-        if len(set(pairs)) != N_LEGS:
+        if len(self.rig.encoder.first_index_mm) != n:
+            raise ValueError(f"rig.encoder.first_index_mm gives {len(self.rig.encoder.first_index_mm)} encoders' first "
+                             f"index; board.channels maps {n} strings: one per string")  # fmt: skip
+        if len(set(pairs)) != n:
             raise ValueError(f"board channel map assigns two strings to one (node, channel): {pairs}")
         return self
 

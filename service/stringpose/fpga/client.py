@@ -74,7 +74,7 @@ from .reset_detect import (
 )
 from .timing import CONTROL_TIMEOUT_S
 from .transport import Transport, resolve_ipv4, split_host_port
-from .types import N_LEGS, BlockRead, BoardConfigError, BoardError, BoardInfo, LatchUnsupported, ReadFailure
+from .types import MAX_LEGS, N_LEGS, BlockRead, BoardConfigError, BoardError, BoardInfo, LatchUnsupported, ReadFailure
 from .unwrap import CountUnwrapper
 
 __all__ = [
@@ -176,9 +176,12 @@ class _BlockReader:
         self.alloc_tl = transport.alloc_tl  # bound once: the per-tick path calls them
         self.transact = transport.transact
         self.unwrap = CountUnwrapper(directions, max_step_counts, RESET_ZERO_TOL)
-        self.pos = np.zeros(N_LEGS, np.int64)  # the positions of the reply being applied (leg order, board sign)
+        n = len(directions)
+        self.pos = np.zeros(n, np.int64)  # the positions of the reply being applied (leg order, board sign)
         self.board_ticks = 0  # of the first board
-        self.last = BlockRead()  # the last good reading
+        # the last good reading
+        self.last = BlockRead(counts=np.zeros(n, np.int64), index_live=np.zeros(n, bool),
+                              enc_overflow=np.zeros(n, bool))  # fmt: skip
         self.first = first
         self.timestamp_check = timestamp_check
         self.on_reset = on_reset
@@ -318,9 +321,9 @@ class _BlockReader:
         return res
 
     def latched(self, quadlets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """The six legs' LATCH quadlets -> (latch counters, latched counts unwrapped against the latest reading)."""
-        counter = np.empty(N_LEGS, np.int64)
-        latched = np.empty(N_LEGS, np.int64)
+        """Every leg's LATCH quadlet -> (latch counters, latched counts unwrapped against the latest reading)."""
+        counter = np.empty(len(quadlets), np.int64)
+        latched = np.empty(len(quadlets), np.int64)
         for i, q in enumerate(quadlets):
             counter[i], pos = reg.fields_from_latch(q)
             latched[i] = self.unwrap.unwrap_near(i, pos)
@@ -395,7 +398,8 @@ class BoardClient:
         self._addresses = dict(addresses or {})
         silence_s = reset_silence_ms / 1000.0
         order = list(dict.fromkeys(legs_nodes))  # nodes in order of first leg
-        self._boards = [_Board(n, [i for i in range(N_LEGS) if legs_nodes[i] == n], silence_s) for n in order]
+        self.n_legs = len(legs_nodes)  # six strings, or seven or eight on one DQLA
+        self._boards = [_Board(n, [i for i in range(self.n_legs) if legs_nodes[i] == n], silence_s) for n in order]
         self._board_by_node = {b.node: b for b in self._boards}
         self._stats: dict[str, int] = dict.fromkeys(StatsKeys, 0)
         self._transport = Transport(self._stats)
@@ -564,8 +568,8 @@ class BoardClient:
         write of (direction*value + 0x800000) to (channel << 4) | 4. The board does not answer writes; the next
         block read whose request follows this write restarts that leg's unwrapping at the board's value."""
         self._require_open()
-        if not 0 <= leg_index < N_LEGS:
-            raise BoardConfigError(f"leg index {leg_index} outside 0..5")
+        if not 0 <= leg_index < self.n_legs:
+            raise BoardConfigError(f"leg index {leg_index} outside 0..{self.n_legs - 1}")
         board_value = int(self.directions[leg_index]) * int(value_counts)
         try:
             payload = reg.preload_from_position(board_value)
@@ -595,7 +599,7 @@ class BoardClient:
                                    "with IndexEdgeDetectors, or set board.index_mode to 'live'")
         results = await asyncio.gather(*(
             self.read_quadlet(self.leg_nodes[i], reg.address(self.channels[i], reg.OFF_LATCH), timeout_s)
-            for i in range(N_LEGS)))
+            for i in range(self.n_legs)))
         if any(v is None for v in results):
             return None
         return self._reader.latched(results)  # type: ignore[arg-type]
@@ -695,18 +699,20 @@ def _params_from_config(board: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
 def _checked_map(node: int, timeout_ms: float, retries: int, channels: Sequence[int], nodes: Sequence[int] | None,
                  directions: Sequence[int], index_mode: str, read_mode: str) -> tuple[int, ...]:
     """BoardConfigError unless the client's settings make sense -> the node of each leg."""
-    if len(channels) != N_LEGS or len(directions) != N_LEGS or (nodes is not None and len(nodes) != N_LEGS):
-        raise BoardConfigError(f"board channel map needs 6 channels, 6 directions and 6 nodes (or none); got "
-                               f"channels={list(channels)}, directions={list(directions)}, nodes={nodes}")
+    n = len(channels)
+    if not N_LEGS <= n <= MAX_LEGS or len(directions) != n or (nodes is not None and len(nodes) != n):
+        raise BoardConfigError(f"board channel map needs 6 to 8 channels (one per string), as many directions and "
+                               f"nodes (or none); got channels={list(channels)}, directions={list(directions)}, "
+                               f"nodes={nodes}")  # fmt: skip
     if any(d not in (1, -1) for d in directions):
         raise BoardConfigError(f"board directions must be +1 or -1 per leg, got {list(directions)}")
     if any(not 1 <= c <= 15 for c in channels):
         raise BoardConfigError(f"board channels are 1-based encoder channels 1..15, got {list(channels)}")
-    legs_nodes = tuple(nodes) if nodes is not None else (node,) * N_LEGS
+    legs_nodes = tuple(nodes) if nodes is not None else (node,) * n
     if any(not 0 <= n <= 62 for n in legs_nodes):
         raise BoardConfigError(f"board nodes must be 0..62 (63 is broadcast), got {list(legs_nodes)}")
     pairs = list(zip(legs_nodes, channels, strict=True))
-    if len(set(pairs)) != N_LEGS:
+    if len(set(pairs)) != n:
         raise BoardConfigError(f"board channel map assigns two strings to one (node, channel): {pairs}")
     if timeout_ms <= 0 or not 0 <= retries <= 10:
         raise BoardConfigError(f"timeout_ms must be > 0 and retries 0..10, got {timeout_ms}, {retries}")

@@ -22,9 +22,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["N_LEGS", "BlockRead", "BoardConfigError", "BoardError", "BoardInfo", "LatchUnsupported", "ReadFailure"]
+__all__ = [
+    "MAX_LEGS",
+    "N_LEGS",
+    "BlockRead",
+    "BoardConfigError",
+    "BoardError",
+    "BoardInfo",
+    "LatchUnsupported",
+    "ReadFailure",
+]
 
-N_LEGS = 6
+N_LEGS = 6  # the strings of a Stewart platform (the default rig)
+MAX_LEGS = 8  # a DQLA's encoder channels: seven or eight strings on one board (docs/redundant-strings.md)
 
 
 class ReadFailure(enum.StrEnum):
