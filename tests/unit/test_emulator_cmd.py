@@ -202,6 +202,8 @@ def test_replay_missing_file(tmp_path):
         (("fault", "clear"), {"kind": "clear"}),
         (("fault", "clear", "delay"), {"kind": "clear", "what": "delay"}),
         (("fault", "clear", "detach", "--leg", "2"), {"kind": "clear", "what": "detach", "legs": [2]}),
+        (("fault", "drift", "--leg", "1", "--speed-mm-s", "-40"), {"kind": "drift", "legs": [1], "speed_mm_s": -40.0}),
+        (("fault", "clear", "drift", "--leg", "1"), {"kind": "clear", "what": "drift", "legs": [1]}),
     ],
 )
 def test_fault_payloads_are_what_the_emulator_takes(argv, payload, emu):
@@ -209,6 +211,23 @@ def test_fault_payloads_are_what_the_emulator_takes(argv, payload, emu):
     assert (verb, p) == ("fault", payload)
     r = emu.handle_command(verb, p)
     assert r["ok"], r
+
+
+def test_a_leg_the_rig_does_not_have_is_refused(emu):
+    r = emu.handle_command(*command("fault", "detach", "--leg", "6"))  # a six-string rig: legs 0..5
+    assert not r["ok"] and "0..5" in r["error"], r
+
+
+def test_drift_moves_one_string_on_its_own(emu):
+    t, _ts = emu._now()
+    before = emu.twin.lengths_now(t)
+    assert emu.handle_command(*command("fault", "drift", "--leg", "2", "--speed-mm-s", "100"))["ok"]
+    assert emu.faults_state()["drifting"] == [2]
+    start_s = emu.twin.strings._drift[2][0]  # the command's own time
+    later = emu.twin.strings.lengths_at(start_s + 0.1, before)
+    assert abs(later[2] - before[2] - 10.0) < 0.5 and later[:2] == before[:2] and later[3:] == before[3:]
+    emu.handle_command(*command("fault", "clear", "drift"))
+    assert emu.faults_state()["drifting"] == []
 
 
 def test_fault_injected_then_cleared(emu):
@@ -229,7 +248,8 @@ def test_fault_injected_then_cleared(emu):
         ("fault", "delay"),  # --delay-ms is required
         ("fault", "corrupt", "--mode", "melt"),
         ("fault", "detach"),  # which string?
-        ("fault", "detach", "--leg", "6"),
+        ("fault", "detach", "--leg", "8"),  # eight strings at most: legs 0..7
+        ("fault", "drift"),  # which string?
         ("fault", "glitch", "--persistent", "--probability", "0.1"),
         ("fault", "clear", "everything"),
         ("fault", "melt"),

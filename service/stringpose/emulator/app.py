@@ -50,7 +50,8 @@ COMMAND_HELP = {
     "fault": "{kind: drop {fraction?=1, notify?} | delay {delay_ms, jitter_ms?=0, fraction?=1} | corrupt {mode?="
              "header|truncate|payload, fraction?=1} | duplicate {fraction?=1} | silent | detach {leg|legs, "
              "speed_mm_s?=500} | glitch {leg?|legs?, jump_counts?=400, probability?=0.01 | persistent: true} | "
-             "clear {what?: one kind (all if absent), leg?|legs? (detach)}} -> {faults}",
+             "drift {leg|legs, speed_mm_s?=50 (the string moving on its own, either sign)} | "
+             "clear {what?: one kind (all if absent), leg?|legs? (detach, drift)}} -> {faults}",
     "robot_pose": "{} -> {pose_robot_frame, settled}",
     "state": "{} -> everything (truth, board, robot, faults, stats)",
     "power_cycle": "{down_ms?=0} -> board reset: counters restart at 0 at the current lengths",
@@ -67,6 +68,7 @@ FAULT_KEYS = {
     "silent": frozenset(),
     "detach": frozenset({"leg", "legs", "speed_mm_s"}),
     "glitch": frozenset({"leg", "legs", "jump_counts", "probability", "persistent"}),
+    "drift": frozenset({"leg", "legs", "speed_mm_s"}),
     "clear": frozenset({"what", "fault", "leg", "legs"}),
 }
 
@@ -175,7 +177,9 @@ def _num(payload: dict, key: str, default: float | None, lo: float, hi: float, w
     return v
 
 
-def _legs(payload: dict, what: str, default_all: bool = True) -> list[int]:
+def _legs(payload: dict, what: str, default_all: bool = True, n: int = 6) -> list[int]:
+    """The strings a command names (0-based, leg order) on a rig of ``n`` strings."""
+    top = n - 1
     if "leg" in payload and "legs" in payload:
         raise CommandError(f"{what}: give either leg or legs, not both")
     if "leg" in payload:
@@ -183,15 +187,15 @@ def _legs(payload: dict, what: str, default_all: bool = True) -> list[int]:
     elif "legs" in payload and payload["legs"] is not None:
         raw = payload["legs"]
         if not isinstance(raw, (list, tuple)):
-            raise CommandError(f"{what}: legs must be a list of leg indices 0..5, got {raw!r}")
+            raise CommandError(f"{what}: legs must be a list of leg indices 0..{top}, got {raw!r}")
     elif default_all:
-        return list(range(6))
+        return list(range(n))
     else:
-        raise CommandError(f"{what}: which string? give leg (0..5, leg order) or legs: [...]")
+        raise CommandError(f"{what}: which string? give leg (0..{top}, leg order) or legs: [...]")
     out = []
     for v in raw:
-        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 5:
-            raise CommandError(f"{what}: leg {v!r} is not a leg index 0..5 (leg order, 0-based)")
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= top:
+            raise CommandError(f"{what}: leg {v!r} is not a leg index 0..{top} (leg order, 0-based)")
         out.append(v)
     return sorted(set(out))
 
@@ -206,9 +210,10 @@ class Emulator:
         self.seed = cfg.seed if seed is None else seed
         self.clock_ns = clock_ns
         geometry = load_geometry(cfg.true_geometry)
-        if geometry.n_legs != 6:
-            raise ValueError(f"emulator.true_geometry {cfg.true_geometry} has {geometry.n_legs} strings; the emulated "
-                             "board models six (docs/redundant-strings.md)")
+        self.n = len(settings.board.channels)  # six strings, or seven or eight on the DQLA's spare channels
+        if geometry.n_legs != self.n:
+            raise ValueError(f"emulator.true_geometry {cfg.true_geometry} has {geometry.n_legs} strings; "
+                             f"board.channels maps {self.n}")  # fmt: skip
         enc = dataclasses.replace(settings.rig.encoder.to_spec(), index_halfwidth_counts=cfg.index_halfwidth_counts)
         # the profile's systematic sources; the robot noise is the configured one (the UR3 below draws its own)
         errors = error_profile(cfg.error_profile).replace(robot_noise_mm=cfg.robot_error_mm, robot_noise_deg=0.02)
@@ -381,14 +386,14 @@ class Emulator:
         speed = _num(p, "speed_mm_s", 30.0, 0.1, 1000.0, "gesture")
         hold = _num(p, "hold_s", 0.2, 0.0, 10.0, "gesture")
         margin = _num(p, "margin_mm", 3.0, 0.5, 10.0, "gesture")
-        legs = _legs(p, "gesture")
+        legs = _legs(p, "gesture", n=self.n)
         first = self.rig.encoder.first_index_mm
-        low = [max(self.twin.strings.min_len_mm + 0.5, first[i] - margin) for i in range(6)]
+        low = [max(self.twin.strings.min_len_mm + 0.5, first[i] - margin) for i in range(self.n)]
         current = self.twin.pose_raw_lengths(self.twin.pose_at(ts))
         duration = self.twin.strings.start_homing(ts, current, low, speed_mm_s=speed, hold_s=hold,
                                                   sequential=bool(p.get("sequential", False)), legs=legs)
         self.twin.invalidate()
-        return {"duration_s": duration, "low_mm": [low[i] for i in range(6)], "legs": legs}
+        return {"duration_s": duration, "low_mm": [low[i] for i in range(self.n)], "legs": legs}
 
     def cmd_fault(self, p: dict) -> dict:
         kind = p.get("kind")
@@ -400,14 +405,14 @@ class Emulator:
         if kind in REPLY_FAULTS:
             self.faults.set(kind, params)
         elif kind == "detach":
-            legs = _legs(params, "fault detach", default_all=False)
+            legs = _legs(params, "fault detach", default_all=False, n=self.n)
             speed = _num(params, "speed_mm_s", 500.0, 1.0, 5000.0, "fault detach")
             now_len = self.twin.lengths_now(t)
             for i in legs:
                 self.twin.strings.detach(ts, i, now_len[i], speed)
             self.twin.invalidate()
         elif kind == "glitch":
-            legs = _legs(params, "fault glitch")
+            legs = _legs(params, "fault glitch", n=self.n)
             jump = params.get("jump_counts", 400)
             if isinstance(jump, bool) or not isinstance(jump, int) or not 1 <= abs(jump) <= 1 << 22:
                 raise CommandError(f"fault glitch: jump_counts must be a nonzero integer count, got {jump!r}")
@@ -419,28 +424,44 @@ class Emulator:
                 self.board.spike_jump = abs(jump)
                 self.board.spike_legs = tuple(legs)
                 self.glitch = {"legs": legs, "jump_counts": abs(jump), "probability": prob}
+        elif kind == "drift":
+            self._fault_drift(params, ts)
         elif kind == "clear":
             what = params.get("what", params.get("fault"))
-            if what is not None and what not in (*REPLY_FAULTS, "detach", "glitch"):
-                raise CommandError(f"fault clear: what must be one of {[*REPLY_FAULTS, 'detach', 'glitch']} or "
-                                   f"absent (all), got {what!r}")
+            if what is not None and what not in (*REPLY_FAULTS, "detach", "glitch", "drift"):
+                raise CommandError(f"fault clear: what must be one of {[*REPLY_FAULTS, 'detach', 'glitch', 'drift']} "
+                                   f"or absent (all), got {what!r}")  # fmt: skip
             if what in (None, *REPLY_FAULTS):
                 self.faults.clear(what)
-            if what in (None, "detach"):
-                legs = _legs(params, "fault clear") if what == "detach" else list(range(6))
+            if what in (None, "detach", "drift"):
+                legs = _legs(params, "fault clear", n=self.n) if what is not None else list(range(self.n))
                 for i in legs:
-                    self.twin.strings.reattach(ts, i)
+                    if what in (None, "detach"):
+                        self.twin.strings.reattach(ts, i)
+                    if what in (None, "drift"):
+                        self.twin.strings.clear_drift(i)
                 self.twin.invalidate()
             if what in (None, "glitch"):
                 self.board.spike_probability = 0.0
                 self.glitch = {}
         else:
-            raise CommandError(f"fault: kind must be one of {[*REPLY_FAULTS, 'detach', 'glitch', 'clear']}, "
-                               f"got {kind!r}")
+            raise CommandError(f"fault: kind must be one of {[*REPLY_FAULTS, 'detach', 'glitch', 'drift', 'clear']}, "
+                               f"got {kind!r}")  # fmt: skip
         return {"faults": self.faults_state()}
 
+    def _fault_drift(self, params: dict, ts: float) -> None:
+        """A string moving on its own at speed_mm_s (either sign, up to 500 mm/s) from now, on top of the pose."""
+        legs = _legs(params, "fault drift", default_all=False, n=self.n)
+        speed = _num(params, "speed_mm_s", 50.0, -500.0, 500.0, "fault drift")
+        if not speed:
+            raise CommandError("fault drift: speed_mm_s must not be 0 (clear the fault to stop it)")
+        for i in legs:
+            self.twin.strings.drift(ts, i, speed)
+        self.twin.invalidate()
+
     def faults_state(self) -> dict:
-        return {**self.faults.describe(), "detached": self.twin.strings.detached(), "glitch": dict(self.glitch)}
+        return {**self.faults.describe(), "detached": self.twin.strings.detached(),
+                "drifting": self.twin.strings.drifting(), "glitch": dict(self.glitch)}  # fmt: skip
 
     def cmd_robot_pose(self, p: dict) -> dict:
         _, ts = self._now()
@@ -475,7 +496,7 @@ class Emulator:
             # absolute_count = leg count (board count x direction) + offset  (the homing contract), where the
             # absolute count is floor(length x counts_per_mm); a down-counting encoder's cells are one lower
             "true_homing_offsets_counts": [self.board.origin[i] if self.board.directions[i] > 0
-                                           else -self.board.origin[i] - 1 for i in range(6)],
+                                           else -self.board.origin[i] - 1 for i in range(self.n)],
             "commands": COMMAND_HELP,
         }
 

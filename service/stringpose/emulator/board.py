@@ -144,10 +144,11 @@ class DqlaBoard:
         seed: int = 0,
         clock_ns=time.monotonic_ns,
     ) -> None:
-        if len(channels) != N_LEGS or len(set(channels)) != N_LEGS or not all(1 <= c <= N_CHANNELS for c in channels):
-            raise ValueError(f"emulator channel map needs 6 distinct channels in 1..8, got {channels}")
-        if len(directions) != N_LEGS or any(d not in (1, -1) for d in directions):
-            raise ValueError(f"emulator directions must be six of +1/-1, got {directions}")
+        n = len(channels)  # six strings, or seven or eight on the DQLA's spare channels
+        if not N_LEGS <= n <= N_CHANNELS or len(set(channels)) != n or not all(1 <= c <= N_CHANNELS for c in channels):
+            raise ValueError(f"emulator channel map needs 6 to 8 distinct channels in 1..8, got {channels}")
+        if len(directions) != n or any(d not in (1, -1) for d in directions):
+            raise ValueError(f"emulator directions must be one +1/-1 per channel, got {directions}")
         if not 0 <= board_id <= 15:
             raise ValueError(f"board id {board_id} outside 0..15 (the rotary switch)")
         self.twin = twin

@@ -15,9 +15,8 @@ from ..rig.model import EncoderSpec
 from .twin import RigTwin
 
 N_CHANNELS = 8
-N_LEGS = 6
+N_LEGS = 6  # the default rig; seven or eight strings use the DQLA's spare channels
 _NOISE_ROWS = 4096
-_NOISE_LEN = _NOISE_ROWS * N_LEGS
 _HALF = R.ENC_MIDRANGE
 _MASK24 = R.ENC_COUNT_MASK
 _I_BIT = R.ENC_I_BIT
@@ -30,7 +29,7 @@ PER_STILL = R.PERIOD_OVERFLOW_BIT | R.PERIOD_TICKS_MASK  # PERIOD of a channel t
 
 
 class EncoderBank:
-    """The counters of channels 1..8, six of them wired to the strings (``channels``, ``directions``)."""
+    """The counters of channels 1..8, six to eight of them wired to the strings (``channels``, ``directions``)."""
 
     def __init__(self, twin: RigTwin, encoder: EncoderSpec, channels: tuple[int, ...], directions: tuple[int, ...],
                  *, noise_mm: float, index_halfwidth_counts: int | None, seed: int, stats: dict[str, int]) -> None:
@@ -42,7 +41,8 @@ class EncoderBank:
         self.leg_of_channel: list[int | None] = [None] * (N_CHANNELS + 1)
         for leg, ch in enumerate(channels):
             self.leg_of_channel[ch] = leg
-        self.index_abs = [list(map(int, row)) for row in encoder.index_counts_abs()]
+        self.n = len(channels)
+        self.index_abs = [list(map(int, row)) for row in encoder.index_counts_abs(self.n)]
         self.index_halfwidth = int(encoder.index_halfwidth_counts if index_halfwidth_counts is None
                                    else index_halfwidth_counts)
         sp = int(encoder.index_spacing_counts)
@@ -54,7 +54,8 @@ class EncoderBank:
         self._rng = random.Random(seed)
         sigma = noise_mm * self.cpm
         nrng = random.Random(seed + 1)
-        self._noise = [nrng.gauss(0.0, sigma) if sigma > 0 else 0.0 for _ in range(_NOISE_LEN)]
+        self._noise_len = _NOISE_ROWS * self.n
+        self._noise = [nrng.gauss(0.0, sigma) if sigma > 0 else 0.0 for _ in range(self._noise_len)]
         self._noise_i = 0
         self.spike_probability = 0.0
         self.spike_jump = 0
@@ -64,26 +65,26 @@ class EncoderBank:
         """Counters reset: every string's position reads 0 at its current length; latches and preloads cleared."""
         exact = self.exact_counts(t_ns)
         self.origin = [math.floor(e) for e in exact]
-        self.overflow = [False] * N_LEGS
-        self.latch_n = [0] * N_LEGS
-        self.latch_pos = [0] * N_LEGS
+        self.overflow = [False] * self.n
+        self.latch_n = [0] * self.n
+        self.latch_pos = [0] * self.n
         self._last_exact = exact
         self.enc_load = [R.ENC_MIDRANGE] * (N_CHANNELS + 1)
         self._enc_idle = [R.ENC_MIDRANGE] * N_CHANNELS  # channels without a string: their preload value
 
     def exact_counts(self, t_ns: int) -> list[float]:
-        """Noiseless absolute counts (float) of the six strings at ``t_ns``, in counting direction."""
+        """Noiseless absolute counts (float) of the strings at ``t_ns``, in counting direction."""
         L = self.twin.lengths_now(t_ns)
         c = self.cpm
         d = self.directions
-        return [L[i] * c * d[i] for i in range(N_LEGS)]
+        return [L[i] * c * d[i] for i in range(self.n)]
 
     def update_latches(self, t_ns: int, exact: list[float] | None = None) -> None:
         """Latch every index crossing of the noiseless positions since the previous update."""
         if exact is None:
             exact = self.exact_counts(t_ns)
         last = self._last_exact
-        for i in range(N_LEGS):
+        for i in range(self.n):
             a, b = last[i], exact[i]
             if a == b:
                 continue
@@ -111,7 +112,7 @@ class EncoderBank:
         reply's cost)."""
         L = self.twin.lengths_now(t_ns)
         j = self._noise_i
-        self._noise_i = (j + N_LEGS) % _NOISE_LEN
+        self._noise_i = (j + self.n) % self._noise_len
         nz = self._noise
         enc = self._enc_idle[:]
         origin = self.origin

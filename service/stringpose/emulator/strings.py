@@ -17,12 +17,15 @@ the level of each string's length:
   (Until 2026-12 the retraction was relative, ``pose_length(t) - r(t)``: with the walking motion the low point
   moved with the head by up to ~±10 mm, more than the 3 mm margin, and strings 4 and 5 missed their index in
   about one gesture in ten -- the compose test's homing time-outs.)
+* A string moving on its own (``drift``): its length moves at ``speed_mm_s`` from the moment it starts, on top of
+  what the pose gives (a string caught on something, a slipping spool); ``clear_drift`` ends it.
 * Detach (``detach``): the string comes off the helmet and its spring reels it in: the length falls at
   ``speed_mm_s`` (fast) to ``min_len_mm`` (the string stop, ~0) and stays there whatever the pose does.
   ``reattach`` lets it out again at a finite speed until it meets its attachment point, then it follows the
   pose.
 
-``lengths_at(t, pose_lengths)`` applies all of this to the six pose-driven lengths. Plain floats, no numpy.
+``lengths_at(t, pose_lengths)`` applies all of this to the n pose-driven lengths (six strings, or seven or eight).
+Plain floats, no numpy.
 """
 
 from __future__ import annotations
@@ -59,23 +62,28 @@ class _Ramp:
 class StringEvents:
     """Per-string overrides of the pose-driven lengths (see module docstring)."""
 
-    def __init__(self, min_len_mm: float = 0.5, max_len_mm: float = 200.0) -> None:
+    def __init__(self, min_len_mm: float = 0.5, max_len_mm: float = 200.0, n: int = N) -> None:
         self.min_len_mm = min_len_mm
         self.max_len_mm = max_len_mm
-        self._retract: list[_Ramp | None] = [None] * N
-        self._detached: list[_Ramp | None] = [None] * N  # absolute length while detached
-        self._reattach: list[_Ramp | None] = [None] * N  # absolute length cap while being let out again
+        self.n = n
+        self._retract: list[_Ramp | None] = [None] * n
+        self._detached: list[_Ramp | None] = [None] * n  # absolute length while detached
+        self._reattach: list[_Ramp | None] = [None] * n  # absolute length cap while being let out again
+        self._drift: list[tuple[float, float] | None] = [None] * n  # (start s, mm/s): the string moving on its own
         self.gesture_end_s = -1.0
         self.gestures = 0
         self._n_overrides = 0
 
     # ---------------------------------------------------------------- evaluation
     def lengths_at(self, t_s: float, pose_lengths: list[float]) -> list[float]:
-        """t (s), six pose-driven string lengths (mm) -> six actual string lengths (mm)."""
+        """t (s), the n pose-driven string lengths (mm) -> the n actual string lengths (mm)."""
         out = list(pose_lengths)
         lo, hi = self.min_len_mm, self.max_len_mm
-        for i in range(N):
+        for i in range(self.n):
             L = out[i]
+            dr = self._drift[i]
+            if dr is not None and t_s > dr[0]:
+                L += dr[1] * (t_s - dr[0])
             r = self._retract[i]
             if r is not None:
                 cap = r.at(t_s)
@@ -102,17 +110,21 @@ class StringEvents:
         return self._n_overrides > 0
 
     def _recount(self) -> None:
-        self._n_overrides = sum(x is not None for x in (*self._retract, *self._detached, *self._reattach))
+        self._n_overrides = sum(x is not None for x in (*self._retract, *self._detached, *self._reattach,
+                                                         *self._drift))  # fmt: skip
 
     def gesture_active(self, t_s: float) -> bool:
         return t_s < self.gesture_end_s
 
     def detached(self) -> list[int]:
-        return [i for i in range(N) if self._detached[i] is not None]
+        return [i for i in range(self.n) if self._detached[i] is not None]
+
+    def drifting(self) -> list[int]:
+        return [i for i in range(self.n) if self._drift[i] is not None]
 
     def prune(self, t_s: float) -> None:
         """Forget ramps that have ended and returned to 'follow the pose'."""
-        for i in range(N):
+        for i in range(self.n):
             r = self._retract[i]
             if r is not None and t_s >= r.end:  # the gesture's cap has risen to the end of travel
                 self._retract[i] = None
@@ -134,7 +146,7 @@ class StringEvents:
             raise ValueError(f"homing gesture: hold_s must be in [0, 10], got {hold_s}")
         if self.gesture_active(t_s):
             raise ValueError(f"homing gesture: one is already running (ends in {self.gesture_end_s - t_s:.2f} s)")
-        legs = list(range(N)) if legs is None else legs
+        legs = list(range(self.n)) if legs is None else legs
         busy = [i for i in legs if self._detached[i] is not None]
         if busy:
             raise ValueError(f"homing gesture: string(s) {busy} are detached; clear the detach fault first")
@@ -180,6 +192,17 @@ class StringEvents:
         self._reattach[leg] = _Ramp([(t_s, now), (t_s + rise_s, self.max_len_mm)])
         self._recount()
 
+    def drift(self, t_s: float, leg: int, speed_mm_s: float) -> None:
+        """String ``leg`` starts moving on its own at ``speed_mm_s`` (either sign) from now, on top of the pose."""
+        self._drift[leg] = (t_s, float(speed_mm_s))
+        self._recount()
+
+    def clear_drift(self, leg: int) -> None:
+        """The string stops moving on its own and follows the pose again (its length jumps back)."""
+        self._drift[leg] = None
+        self._recount()
+
     def clear_all(self, t_s: float) -> None:
-        for i in range(N):
+        for i in range(self.n):
             self.reattach(t_s, i)
+            self.clear_drift(i)

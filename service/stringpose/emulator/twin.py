@@ -60,15 +60,16 @@ class RigTwin:
             self._guide_r = float(errors.exit_guide_radius_mm)
             u0 = g.helmet_mm - g.base_mm
             self._u0 = [tuple(map(float, u / math.sqrt(float(u @ u)))) for u in u0]
-        self.strings = StringEvents(min_len_mm=0.5, max_len_mm=float(rig.encoder.range_mm))
+        self.n = g.n_legs  # six strings, or seven or eight
+        self.strings = StringEvents(min_len_mm=0.5, max_len_mm=float(rig.encoder.range_mm), n=self.n)
         self.motion: HoldMotion | WalkMotion | ReplayMotion = HoldMotion()
         self.motion_start_s = 0.0
         # knots: lengths at tA and the slope to tB
         self._tA = 0
-        self._LA = [0.0] * 6
-        self._slope = [0.0] * 6  # mm per ns
+        self._LA = [0.0] * self.n
+        self._slope = [0.0] * self.n  # mm per ns
         self._tB = -1
-        self._LB = [0.0] * 6
+        self._LB = [0.0] * self.n
         self._poseA = self._poseB = (0.0,) * 6
         self._valid = False
         self.knot_version = 0
@@ -189,6 +190,8 @@ class RigTwin:
         dt = t_mono_ns - self._tA
         s = self._slope
         a = self._LA
+        if self.n != 6:
+            return [a[i] + s[i] * dt for i in range(self.n)]
         return [a[0] + s[0] * dt, a[1] + s[1] * dt, a[2] + s[2] * dt, a[3] + s[3] * dt, a[4] + s[4] * dt,
                 a[5] + s[5] * dt]
 

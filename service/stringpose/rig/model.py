@@ -46,9 +46,16 @@ class EncoderSpec:
     first_index_mm: tuple[float, ...] = (12.0, 13.5, 11.25, 14.0, 12.75, 13.0)
     index_halfwidth_counts: int = 2
 
-    def index_counts_abs(self) -> np.ndarray:
-        """(6, n_index) absolute counts of every index pulse of every encoder."""
-        first = np.round(np.asarray(self.first_index_mm, dtype=float) * self.counts_per_mm).astype(np.int64)
+    def index_counts_abs(self, n_strings: int | None = None) -> np.ndarray:
+        """(n, n_index) absolute counts of every index pulse of the first ``n_strings`` encoders (default: every one
+        ``first_index_mm`` gives; it must give one per string)."""
+        first_mm = np.asarray(self.first_index_mm, dtype=float)
+        if n_strings is not None:
+            if first_mm.shape[0] < n_strings:
+                raise ValueError(f"first_index_mm gives {first_mm.shape[0]} encoders' first index; the rig has "
+                                 f"{n_strings} strings (rig.encoder.first_index_mm)")  # fmt: skip
+            first_mm = first_mm[:n_strings]
+        first = np.round(first_mm * self.counts_per_mm).astype(np.int64)
         return first[:, None] + self.index_spacing_counts * np.arange(self.n_index, dtype=np.int64)[None, :]
 
     def index_live_from_abs_counts(self, abs_counts: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@
     stringpose emulator move X_MM Y_MM Z_MM A_Z_DEG A_Y_DEG A_X_DEG [--rad] [--speed-mm-s V] [--speed-deg-s W]
     stringpose emulator motion hold|still | walk [--step-hz F --bob-mm A ...] | steps [--hold-s 6 --step-mm 4 ...]
     stringpose emulator replay FILE [--once] [--inline]
-    stringpose emulator fault drop|delay|corrupt|duplicate|silent|detach|glitch [...] | fault clear [WHAT]
+    stringpose emulator fault drop|delay|corrupt|duplicate|silent|detach|glitch|drift [...] | fault clear [WHAT]
     stringpose emulator state
 
 Each turns its arguments into one command payload (``emulator/app.py``: ``COMMAND_HELP``, the payloads; docs/
@@ -28,7 +28,7 @@ from .common import CliError, add_config_arg, add_zenoh_args, load_settings, rig
 
 VERBS = ("move", "motion", "replay", "fault", "state")
 REPLY_FAULT_KINDS = ("drop", "delay", "corrupt", "duplicate", "silent")
-FAULT_KINDS = (*REPLY_FAULT_KINDS, "detach", "glitch")
+FAULT_KINDS = (*REPLY_FAULT_KINDS, "detach", "glitch", "drift")
 EXIT_REFUSED, EXIT_BAD_ARGS, EXIT_NO_EMULATOR = 1, 2, 3
 
 
@@ -68,9 +68,9 @@ def _leg(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a leg index (0..5, leg order)") from None
-    if not 0 <= v <= 5:
-        raise argparse.ArgumentTypeError(f"leg {v} is not a leg index 0..5 (leg order, 0-based)")
+        raise argparse.ArgumentTypeError(f"{text!r} is not a leg index (0..7, leg order)") from None
+    if not 0 <= v <= 7:  # up to eight strings; the emulator refuses a leg its rig does not have
+        raise argparse.ArgumentTypeError(f"leg {v} is not a leg index 0..7 (leg order, 0-based)")
     return v
 
 
@@ -201,11 +201,15 @@ def configure_verbs(sub) -> None:
     _common(f)
     _common(kinds.add_parser("silent", help="the board stops answering"))
     f = kinds.add_parser("detach", help="a string comes off the helmet and reels in")
-    f.add_argument("--leg", type=_leg, action="append", required=True, help="leg index 0..5, repeatable")
+    f.add_argument("--leg", type=_leg, action="append", required=True, help="leg index 0..7, repeatable")
     f.add_argument("--speed-mm-s", type=_positive, help="reel-in speed (default 500 mm/s)")
     _common(f)
+    f = kinds.add_parser("drift", help="a string moves on its own (on top of the pose) until cleared")
+    f.add_argument("--leg", type=_leg, action="append", required=True, help="leg index 0..7, repeatable")
+    f.add_argument("--speed-mm-s", type=float, help="its speed, either sign (default 50 mm/s)")
+    _common(f)
     f = kinds.add_parser("glitch", help="counter jumps: random spikes, or one persistent slip")
-    f.add_argument("--leg", type=_leg, action="append", help="leg index 0..5, repeatable (default: all)")
+    f.add_argument("--leg", type=_leg, action="append", help="leg index 0..7, repeatable (default: all)")
     f.add_argument("--jump-counts", type=int, help="the jump (counts, default 400)")
     g = f.add_mutually_exclusive_group()
     g.add_argument("--probability", type=_fraction, help="spike probability per read (default 0.01)")
@@ -213,7 +217,7 @@ def configure_verbs(sub) -> None:
     _common(f)
     f = kinds.add_parser("clear", help="clear one kind of fault, or all")
     f.add_argument("what", nargs="?", choices=FAULT_KINDS, help="the kind to clear (default: all)")
-    f.add_argument("--leg", type=_leg, action="append", help="with detach: only these legs (default: all)")
+    f.add_argument("--leg", type=_leg, action="append", help="with detach or drift: only these legs (default: all)")
     _common(f)
 
     p = sub.add_parser(
@@ -289,6 +293,7 @@ def _fault_payload(args: argparse.Namespace) -> dict:
         "silent": (),
         "detach": ("speed_mm_s",),
         "glitch": ("jump_counts", "probability"),
+        "drift": ("speed_mm_s",),
         "clear": (),
     }[kind]
     for name in opt:
@@ -302,9 +307,9 @@ def _fault_payload(args: argparse.Namespace) -> dict:
             raise CliError(f"fault glitch: --jump-counts must be a nonzero count, got {args.jump_counts}", code=2)
         if args.persistent:
             payload["persistent"] = True
-    if kind in ("detach", "glitch", "clear") and getattr(args, "leg", None):
-        if kind == "clear" and args.what != "detach":
-            raise CliError("fault clear: --leg goes with 'detach' (reattach those strings only)", code=2)
+    if kind in ("detach", "glitch", "drift", "clear") and getattr(args, "leg", None):
+        if kind == "clear" and args.what not in ("detach", "drift"):
+            raise CliError("fault clear: --leg goes with 'detach' or 'drift' (those strings only)", code=2)
         payload["legs"] = sorted(set(args.leg))
     if kind == "clear" and args.what is not None:
         payload["what"] = args.what
