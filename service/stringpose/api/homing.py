@@ -39,16 +39,17 @@ from ..calibration.store import replace_file_atomic
 from ..config import EncoderConfig
 
 N_LEGS = 6
+MAX_LEGS = 8  # seven or eight strings on one DQLA
 IDENTITY_KEYS = ("hardware", "firmware", "board_id", "node", "n_channels", "has_index_latch")
 
 
 def first_index_abs_counts(encoder: EncoderConfig) -> np.ndarray:
-    """(6,) int64 absolute count of each encoder's first index pulse."""
+    """(n,) int64 absolute count of each encoder's first index pulse (one per string)."""
     return np.round(np.asarray(encoder.first_index_mm, dtype=float) * encoder.counts_per_mm).astype(np.int64)
 
 
 def offsets_from_latches(latched_counts: np.ndarray, encoder: EncoderConfig) -> np.ndarray:
-    """(6,) board counts latched at the first index pulses -> (6,) int64 homing offsets (counts)."""
+    """(n,) board counts latched at the first index pulses -> (n,) int64 homing offsets (counts)."""
     return first_index_abs_counts(encoder) - np.asarray(latched_counts, dtype=np.int64)
 
 
@@ -61,9 +62,11 @@ def board_identity(reply: dict[str, Any]) -> dict[str, Any]:
 
 
 def latches_of(reply: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
-    """(latch_counter (6,), latched_counts (6,)) from a counters reply, or None when it has no latch data."""
+    """(latch_counter (n,), latched_counts (n,)) from a counters reply, or None when it has no latch data."""
     lc, lv = reply.get("latch_counter"), reply.get("latched_counts")
-    if not isinstance(lc, list | tuple) or not isinstance(lv, list | tuple) or len(lc) != N_LEGS or len(lv) != N_LEGS:
+    if not isinstance(lc, list | tuple) or not isinstance(lv, list | tuple) or len(lc) != len(lv):
+        return None
+    if not N_LEGS <= len(lc) <= MAX_LEGS:
         return None
     if any(v is None for v in list(lc) + list(lv)):
         return None
@@ -96,8 +99,8 @@ class HomingState:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> HomingState:
         off = [int(v) for v in d["offsets_counts"]]
-        if len(off) != N_LEGS:
-            raise ValueError(f"saved homing has {len(off)} offsets, expected {N_LEGS}")
+        if not N_LEGS <= len(off) <= MAX_LEGS:
+            raise ValueError(f"saved homing has {len(off)} offsets, expected {N_LEGS} to {MAX_LEGS}")
         lc, lv = d.get("latch_counter"), d.get("latched_counts")
         return cls(
             offsets_counts=tuple(off),
@@ -129,7 +132,9 @@ def board_reset_reason(
     off = np.asarray(saved.offsets_counts, dtype=np.int64)
     index_abs = first_index_abs_counts(encoder)
     pulses = index_abs[:, None] + encoder.index_spacing_counts * np.arange(3)[None, :]
-    for i in range(N_LEGS):
+    if len(off) != len(index_abs) or len(lc_now) != len(off):
+        return f"the saved homing has {len(off)} strings; the rig now has {len(index_abs)}: re-home"
+    for i in range(len(off)):
         leg = i + 1
         if lc_then[i] != 0 and lc_now[i] == 0:
             return f"leg {leg}'s index-latch counter went back to 0 (it was {lc_then[i]}): the board was reset"

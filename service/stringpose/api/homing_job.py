@@ -49,6 +49,7 @@ class HomingJob:
     def __init__(self, svc: RigContext, job: Job, req: HomingRequest) -> None:
         self.svc, self.job, self.req = svc, job, req
         self.link, self.enc = svc.link, svc.settings.rig.encoder
+        self.n = len(self.enc.first_index_mm)  # the rig's strings: six, or seven or eight (one first index each)
         self.gesture_task: asyncio.Task | None = None
         self.gestures = 0  # emulated gestures started
         self.gesture = False  # the last gesture finished and reported it moved the strings
@@ -88,7 +89,11 @@ class HomingJob:
         if latches0 is None and not self.live:
             why = before.get("latches_error") or "the counters reply has no latch_counter/latched_counts"
             raise JobFailed(f"the core cannot read the index latches ({why}); homing needs them")
-        return _LiveIndexObserver() if self.live else _LatchObserver(latches0[0])
+        seen = len(latches0[0]) if latches0 is not None else len(before.get("counts") or [])
+        if seen not in (0, self.n):
+            raise JobFailed(f"the core reads {seen} strings; rig.encoder.first_index_mm gives {self.n}: the core "
+                            "and the API disagree about the rig")  # fmt: skip
+        return _LiveIndexObserver(self.n) if self.live else _LatchObserver(latches0[0])
 
     def _start_gesture(self) -> None:
         self.gesture_task = asyncio.ensure_future(self.svc.positioner.homing_gesture())
@@ -131,11 +136,12 @@ class HomingJob:
             if key != prev_key:
                 last_change, prev_key = time.monotonic(), key
             n_done = int(sum(done))
+            n = self.n
             self.job.progress(
-                n_done, 6, f"{n_done} of 6 strings passed their first index pulse; {hint}", strings=self.strings
+                n_done, n, f"{n_done} of {n} strings passed their first index pulse; {hint}", strings=self.strings
             )
             quiet = time.monotonic() - last_change >= QUIET_S
-            if all(done) and quiet and not any(reply.get("index_live") or [False] * 6) and not gesture_running:
+            if all(done) and quiet and not any(reply.get("index_live") or [False] * n) and not gesture_running:
                 return
             if quiet and not gesture_running and self._may_repeat_gesture():
                 self._repeat_gesture(done)
@@ -152,12 +158,12 @@ class HomingJob:
         # A stock board sees a pulse only if a reading falls inside it (5 counts, ~3 ms at 30 mm/s): a host that
         # stalls the core that long can miss it on both passes. Latches never miss one; here the emulated gesture
         # is simply repeated (the watch keeps what it has seen).
-        missing = [i + 1 for i in range(6) if not done[i]]
+        missing = [i + 1 for i in range(self.n) if not done[i]]
         log.warning("homing (live I bit): string(s) %s not seen after gesture %d; repeating it", missing, self.gestures)
         self._start_gesture()
 
     def _timed_out(self, done: list[bool], observe) -> JobFailed:
-        missing = [i + 1 for i in range(6) if not done[i]]
+        missing = [i + 1 for i in range(self.n) if not done[i]]
         coarse = observe.coarse_text() if self.live else ""
         if coarse:
             return JobFailed(coarse)
@@ -173,7 +179,7 @@ class HomingJob:
         )
 
     def _offsets(self, observe) -> tuple[np.ndarray, np.ndarray]:
-        index_counts = observe.index_counts(self.reply)  # (6,) int64 board (leg) counts at the first index pulses
+        index_counts = observe.index_counts(self.reply)  # (n,) int64 board (leg) counts at the first index pulses
         return offsets_from_latches(index_counts, self.enc), index_counts
 
     async def _send_offsets(self, epoch: int, offsets: np.ndarray, marker: Any) -> None:
@@ -195,10 +201,10 @@ class HomingJob:
             reset_sentinel=None if marker is None else int(marker),
         )
         self.svc.homing_file.save(state)
-        counts = after.get("counts") or [0] * 6
+        counts = after.get("counts") or [0] * self.n
         enc = self.enc
         readings = [(int(c) + int(o) + 0.5) / enc.counts_per_mm for c, o in zip(counts, offsets, strict=True)]
-        self.job.progress(6, 6, "homed", strings=self.strings)
+        self.job.progress(self.n, self.n, "homed", strings=self.strings)
         return {
             "offsets_counts": [int(v) for v in offsets],
             "latched_counts": [int(v) for v in index_counts],
@@ -286,7 +292,8 @@ class _LatchObserver:
         lc, lv = lat
         self.lv = lv
         latched = lc != self.lc0
-        live = reply.get("index_live") or [False] * 6
+        n = len(lc)
+        live = reply.get("index_live") or [False] * n
         strings = [
             {
                 "leg": i + 1,
@@ -295,7 +302,7 @@ class _LatchObserver:
                 "latched_count": int(lv[i]) if latched[i] else None,
                 "index_live": bool(live[i]),
             }
-            for i in range(6)
+            for i in range(n)
         ]
         return [bool(v) for v in latched], tuple(int(v) for v in lc), strings
 
@@ -313,14 +320,14 @@ class _LiveIndexObserver:
 
     max_uncertainty_counts = 2.0  # 1/30 mm: coarser means the string moved faster than a pulse width per read
 
-    def __init__(self) -> None:
-        self.legs: list[dict | None] = [None] * 6
+    def __init__(self, n: int = 6) -> None:
+        self.n = n
+        self.legs: list[dict | None] = [None] * n
 
-    @staticmethod
-    def _legs(reply: dict[str, Any]) -> list[dict | None] | None:
+    def _legs(self, reply: dict[str, Any]) -> list[dict | None] | None:
         w = reply.get("index_watch")
         legs = w.get("legs") if isinstance(w, dict) else None
-        if not isinstance(legs, list) or len(legs) != 6:
+        if not isinstance(legs, list) or len(legs) != self.n:
             return None
         return [e if isinstance(e, dict) else None for e in legs]
 
@@ -338,7 +345,7 @@ class _LiveIndexObserver:
             bool(e is not None and e.get("complete") and e["uncertainty_counts"] <= self.max_uncertainty_counts)
             for e in legs
         ]
-        live = reply.get("index_live") or [False] * 6
+        live = reply.get("index_live") or [False] * self.n
         strings = []
         for i, e in enumerate(legs):
             e = e or {}
