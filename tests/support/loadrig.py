@@ -33,7 +33,7 @@ from pathlib import Path
 import msgpack
 import yaml
 
-from stringpose.config import PUBLISHED_CALIBRATION_FILE
+from stringpose.config import PUBLISHED_CALIBRATION_FILE, load_geometry
 from stringpose_client.messages import Keys, Status, decode_status, encode_map
 from stringpose_client.subscriber import PoseSubscriber
 from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, inconsistent_validity
@@ -116,9 +116,11 @@ class Measurement:
 class LoadedRig:
     """Emulator + core as shipped (see the module docstring); ``core_rt``: "default", "refused" or "off"."""
 
-    def __init__(self, tmp: Path, core_rt: str = "default") -> None:
+    def __init__(self, tmp: Path, core_rt: str = "default", geometry: Path | None = None) -> None:
         self.tmp = Path(tmp)
         self.core_rt = core_rt
+        # the rig's (true and calibrated) geometry; six strings (Table 2) by default, or a 7- or 8-string file
+        self.geometry = Path(geometry or PUBLISHED_CALIBRATION_FILE)
         self.stack = contextlib.ExitStack()
         self.status: Status | None = None
 
@@ -148,15 +150,22 @@ class LoadedRig:
                 raise RuntimeError("this host cannot start a process without SCHED_FIFO permission; use core_rt='off'")
             prefix = p
         cfg = self.tmp / f"core-{self.core_rt}.yaml"
-        cfg.write_text(yaml.safe_dump({"rig": {"id": rig}, "board": {"port": udp}, "zenoh": {"listen": [ep]},
-                                       "core": core_cfg}))  # fmt: skip
-        core_cmd = stringpose_cmd("core", "--config", str(cfg), "--calibration", str(PUBLISHED_CALIBRATION_FILE),
-                                  "--calibration-id", "table2")  # fmt: skip
+        n = load_geometry(self.geometry).n_legs
+        first_index = (12.0, 13.5, 11.25, 14.0, 12.75, 13.0, 12.5, 13.25)[:n]
+        cfg.write_text(yaml.safe_dump({
+            "rig": {"id": rig, "designed_geometry": str(self.geometry),
+                    "encoder": {"first_index_mm": list(first_index)}},
+            "board": {"port": udp, "channels": list(range(1, n + 1)), "directions": [1] * n},
+            "emulator": {"true_geometry": str(self.geometry)}, "zenoh": {"listen": [ep]}, "core": core_cfg,
+        }))  # fmt: skip
+        core_cmd = stringpose_cmd("core", "--config", str(cfg), "--calibration", str(self.geometry),
+                                  "--calibration-id", "truth")  # fmt: skip
         if prefix and prefix[0] == "bash":
             core_cmd = [*prefix, *core_cmd]
         self.core = self.stack.enter_context(spawn(core_cmd, self.tmp, f"core-{self.core_rt}"))
         self.emulator = self.stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--port", str(udp), "--rig", rig, "--zenoh-connect", ep, "--motion", "walk", "--seed", "5",
+            "emulator", "--config", str(cfg), "--port", str(udp), "--rig", rig, "--zenoh-connect", ep,
+            "--motion", "walk", "--seed", "5",
             "--realtime-priority", "40"),
             self.tmp, f"emulator-{self.core_rt}"))  # fmt: skip
         self.samples = SampleRecorder()
