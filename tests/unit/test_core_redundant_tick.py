@@ -62,18 +62,19 @@ class Rig:
                 raw[self.leg] += 1.5
         return raw
 
+    def run_one(self, k: int):
+        """Reading k (1 ms apart) -> the decoded sample."""
+        t = k * PERIOD_NS
+        if self.gap[0] <= k < self.gap[1]:
+            block = Block(np.zeros(self.g.n_legs, np.int64), t + 100_000, False, "timeout", 0)
+        else:
+            counts = np.floor(self.raw(k) * CPM).astype(np.int64)
+            block = Block(counts, t + 100_000, True, None, round(t * 49.152e-3))
+            block.index_live = np.zeros(self.g.n_legs, bool)
+        return decode_pose(self.acq.sample_from_block(Tick(k, t, t, 0), block))
+
     def run(self, n_ticks: int):
-        out = []
-        for k in range(1, n_ticks + 1):
-            t = k * PERIOD_NS
-            if self.gap[0] <= k < self.gap[1]:
-                block = Block(np.zeros(self.g.n_legs, np.int64), t + 100_000, False, "timeout", 0)
-            else:
-                counts = np.floor(self.raw(k) * CPM).astype(np.int64)
-                block = Block(counts, t + 100_000, True, None, round(t * 49.152e-3))
-                block.index_live = np.zeros(self.g.n_legs, bool)
-            out.append((k, decode_pose(self.acq.sample_from_block(Tick(k, t, t, 0), block))))
-        return out
+        return [(k, self.run_one(k)) for k in range(1, n_ticks + 1)]
 
 
 def _worst_valid_error(samples) -> float:
