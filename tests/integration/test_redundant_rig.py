@@ -32,7 +32,15 @@ from tests.support.faultkit import (
     check_against_truth,
     inconsistent_validity,
 )
-from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import (
+    emulator_command,
+    free_tcp_port,
+    free_udp_port,
+    spawn,
+    stringpose_cmd,
+    tcp_open,
+    wait_until,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -110,22 +118,12 @@ def _rig(tmp: Path, n: int):
             )
         )
         core = stack.enter_context(spawn(stringpose_cmd("core", "--config", str(r.config)), tmp, "core"))
-        wait_until(lambda: _tcp_open(r.zport), 120, "core's Zenoh endpoint", core)
+        wait_until(lambda: tcp_open(r.zport), 120, "core's Zenoh endpoint", core)
         r.api = stack.enter_context(spawn(stringpose_cmd("api", "--config", str(r.config)), tmp, "api",
                                           env={"STRINGPOSE_API_TOKEN": TOKEN}))  # fmt: skip
         wait_until(lambda: http_ok(r.url + "/healthz"), 120, "API /healthz", r.api)
         r.procs = (emu, core, r.api)
         yield r
-
-
-def _tcp_open(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 @contextlib.contextmanager
