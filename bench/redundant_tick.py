@@ -5,7 +5,7 @@ detection latency, the pose error with one string excluded, and the tick's cost 
 
 The core's sample builder (``Acquisition``, so ``core/redundant_tick.py``) on quantised counts (60 counts/mm, uniform
 noise of +-0.005 mm) of a walking helmet on config/geometry-table2-plus-2.yaml; on every string in turn a detach
-(500 mm/s) and a slip (1.5 mm), at onset and with the onset inside 6 failed reads. Per run: readings from the first
+(500 mm/s) and a slip (1.5 mm), at onset and with the onset inside 7 failed reads. Per run: readings from the first
 that shows the fault to the first that excludes the string (0: that reading), whether the right string and only it
 was excluded, the worst VALID error against the truth, and the error of the VALID samples with the string excluded.
 The cost: median time of the compiled call per tick over a fault-free walk, eight strings against six (Table 2) in
