@@ -181,6 +181,7 @@ def _onset(samples: list[PoseSample], leg: int, n: int) -> int:
     raise AssertionError(f"the fault never showed: {_show(samples[::100])}")
 
 
+@pytest.mark.timeout(480)  # three processes, three homings, 2 s of walk and two faults: 1-3 minutes per N
 @pytest.mark.parametrize("n", [6, 7, 8])
 def test_n_strings_on_the_emulated_rig(tmp_path, n):
     with _rig(tmp_path, n) as r:
