@@ -11,7 +11,7 @@ from __future__ import annotations
 import struct
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from stringpose.fpga import block_kernel as bk
@@ -108,3 +108,84 @@ def test_compiled_unwrap_is_the_reference(start, directions, legs_first, events,
         assert fast.out.tolist() == ref.out, (kind, a, b)
         for leg in range(N):
             assert fast.unwrap_near(leg, shown[leg] + 7) == ref.unwrap_near(leg, shown[leg] + 7)
+
+
+# ---------------------------------------------------------------- the whole reply: apply_reply against its parts
+_MARKER = (1 << 21) + 12345
+
+
+def _reference_apply(data, enc, s_off, window, sentinel, check, t_mono_ns, ref, legs, seq, pos, live, over):
+    """The client's order in plain Python: decode_block, TimestampWindow.plausible, Sentinel.check, the unwrap."""
+    ts, status, got = decode_block(data, enc, s_off if sentinel.marker is not None else 0, pos, live, over)
+    if not window.plausible(ts, t_mono_ns, check):
+        return bk.A_BAD_TIMESTAMP, ts, status, 0, False
+    verdict = sentinel.check(got) if sentinel.marker is not None else 0
+    if verdict == bk.A_DISCARD:
+        return verdict, ts, status, 0, False
+    if verdict == bk.A_LOST:
+        ref.forget(legs)
+    n = ref.update(legs, pos, seq, at_power_up)
+    return verdict, ts, status, n, n > 0 and at_power_up(legs, pos)
+
+
+_reply = st.tuples(
+    st.lists(st.integers(-2500, 2500), min_size=N, max_size=N),  # steps (beyond max_step 2000: jumps)
+    st.sampled_from(["marker", "marker", "marker", "other", "zero"]),  # what the sentinel channel reads
+    st.one_of(st.just(None), st.integers(0, 2**32 - 1)),  # the timestamp: as the host clock says, or anything
+    st.integers(0, 400_000),  # round trip (ns)
+    st.booleans(),  # a reset: every counter back at power-up
+)
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(replies=st.lists(_reply, min_size=1, max_size=40), check=st.booleans(), armed=st.booleans(),
+       channels=st.permutations(range(1, 9)), start=st.lists(st.integers(-(1 << 22), 1 << 22), min_size=N,
+                                                             max_size=N))
+def test_apply_reply_is_the_python_order_of_its_parts(replies, check, armed, channels, start):
+    from stringpose.fpga.reset_detect import Sentinel, TimestampWindow
+
+    layout = reg.BlockLayout(*reg.motors_encoders_from_hardware(reg.HW_DQLA))
+    enc = [(leg, HEADER + 4 * layout.enc_data_index(channels[leg])) for leg in range(N)]
+    s_off = HEADER + 4 * layout.enc_data_index(channels[7])
+    legs = list(range(N))
+    legs_a = np.array(legs, np.int64)
+    offs = np.array([o for _, o in enc], np.int64)
+    w_ref, w_fast = TimestampWindow(), TimestampWindow()
+    s_ref, s_fast = Sentinel(), Sentinel()
+    for s in (s_ref, s_fast):
+        s.offset = s_off
+        s.arm(_MARKER if armed else None)
+    ref = ReferenceUnwrapper([1] * N, 2000)
+    fast = CountUnwrapper([1] * N, 2000, RESET_ZERO_TOL)
+    raw = list(start)
+    t = 1_000_000_000
+    for seq, (steps, sent, ts_given, rtt, reset) in enumerate(replies, 1):
+        raw = [0] * N if reset else [((r + s + (1 << 23)) & 0xFFFFFF) - (1 << 23) for r, s in zip(raw, steps,
+                                                                                                     strict=True)]
+        quadlets = [0] * 60
+        for leg, off in enc:
+            quadlets[(off - HEADER) // 4] = (raw[leg] + (1 << 23)) & 0xFFFFFF
+        sval = {"marker": _MARKER, "other": -_MARKER, "zero": 0}[sent]
+        quadlets[(s_off - HEADER) // 4] = (sval + (1 << 23)) & 0xFFFFFF
+        t_send = t
+        t_recv = t + rtt
+        quadlets[0] = ts_given if ts_given is not None else int(1e6 / (1e9 / reg.FPGA_CLOCK_HZ)) - 1
+        data = bytes(HEADER) + struct.pack(">60I", *quadlets) + bytes(12)
+        for w in (w_ref, w_fast):
+            w.sends += 1
+            w.last_send_ns = t_send
+        pos_r, live_r, over_r = [0] * N, np.zeros(N, bool), np.zeros(N, bool)
+        want = _reference_apply(data, enc, s_off, w_ref, s_ref, check, t_recv, ref, legs, seq, pos_r, live_r, over_r)
+        pos_f, live_f, over_f = np.zeros(N, np.int64), np.zeros(N, bool), np.zeros(N, bool)
+        got = bk.apply_reply(np.frombuffer(data, np.uint8), legs_a, offs, HEADER, w_fast.a, s_fast.a, check, t_recv,
+                             fast.state, seq, 2000, RESET_ZERO_TOL, pos_f, live_f, over_f)
+        verdict, ts, status, _sentinel_pos, n_big, was_reset = got
+        event(f"verdict {int(verdict)}{' reset' if was_reset else ''}")
+        assert (int(verdict), int(ts), int(status), int(n_big), bool(was_reset)) == want
+        assert pos_f.tolist() == pos_r and live_f.tolist() == live_r.tolist() and over_f.tolist() == over_r.tolist()
+        assert w_fast.a.tolist() == w_ref.a.tolist()
+        assert s_fast.a.tolist() == s_ref.a.tolist() and s_fast.marker == s_ref.marker
+        assert fast.state[bk.R_OUT].tolist() == ref.out
+        for leg in range(N):
+            assert fast.unwrap_near(leg, raw[leg] + 3) == ref.unwrap_near(leg, raw[leg] + 3)
+        t += 1_000_000

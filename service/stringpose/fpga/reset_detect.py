@@ -42,12 +42,16 @@ from __future__ import annotations
 import secrets
 from collections.abc import Awaitable, Callable, Sequence
 
+import numpy as np
+
 from . import registers as reg
 from .decode import position
 from .types import BoardError, BoardInfo
 
 __all__ = [
-    "RESET_ZERO_TOL", "SENTINEL_MIN_ABS", "SENTINEL_SPAN", "TS_RATE_TOL", "TS_SLACK_NS", "ZERO_JUMP_REASON",
+    "RESET_ZERO_TOL", "SENTINEL_MIN_ABS", "SENTINEL_SPAN", "S_ARMED", "S_MARKER", "S_OFFSET", "S_SIZE", "S_SUSPECT",
+    "TS_RATE_TOL", "TS_SLACK_NS", "W_LAST_SEND", "W_REF_INDEX", "W_REF_RECV", "W_REF_SEND", "W_SENDS", "W_SIZE",
+    "ZERO_JUMP_REASON",
     "ResetSentinels", "Sentinel", "Silence", "TimestampWindow", "at_power_up", "identity_changed", "new_marker",
 ]
 
@@ -61,6 +65,22 @@ SENTINEL_SPAN = 1 << 22
 TS_RATE_TOL = 1e-3
 TS_SLACK_NS = 50_000
 _NS_PER_TICK = 1e9 / reg.FPGA_CLOCK_HZ
+
+# the state arrays of TimestampWindow (W_*) and Sentinel (S_*), int64: the compiled read's (fpga/block_kernel.py)
+W_SENDS, W_LAST_SEND, W_REF_INDEX, W_REF_SEND, W_REF_RECV, W_SIZE = 0, 1, 2, 3, 4, 5
+S_OFFSET, S_ARMED, S_MARKER, S_SUSPECT, S_SIZE = 0, 1, 2, 3, 4
+
+
+def _row(i: int) -> property:
+    """A plain int field of a state array ``a`` (row ``i``)."""
+
+    def get(self) -> int:
+        return int(self.a[i])
+
+    def set_(self, value: int) -> None:
+        self.a[i] = value
+
+    return property(get, set_)
 
 
 def at_power_up(legs: Sequence[int], pos: Sequence[int]) -> bool:
@@ -102,18 +122,41 @@ class Silence:
 
 
 class Sentinel:
-    """One board's reset sentinel: its spare channel, where it sits in a block reply, the armed marker."""
+    """One board's reset sentinel: its spare channel, where it sits in a block reply, the armed marker.
 
-    __slots__ = ("channel", "offset", "marker", "suspect", "lost_reason")
+    The state the real-time read checks is the int64 array ``a`` (rows ``S_*``), which the compiled read
+    (``fpga.block_kernel.apply_reply``) checks and updates as ``check`` does."""
+
+    __slots__ = ("a", "channel", "lost_reason")
 
     OK, DISCARD, LOST, GLITCH = 0, 1, 2, 3  # verdicts of check()
 
     def __init__(self) -> None:
+        self.a = np.zeros(S_SIZE, np.int64)
         self.channel: int | None = None  # spare channel holding the marker
-        self.offset = 0  # byte offset of its ENC_DATA in a block reply
-        self.marker: int | None = None  # armed marker (signed position), None when not armed
-        self.suspect = False  # the previous reading's sentinel did not match (confirm or forget)
         self.lost_reason = ""
+
+    offset = _row(S_OFFSET)  # byte offset of its ENC_DATA in a block reply
+
+    @property
+    def marker(self) -> int | None:
+        """The armed marker (a signed position), None when not armed."""
+        return int(self.a[S_MARKER]) if self.a[S_ARMED] else None
+
+    @marker.setter
+    def marker(self, value: int | None) -> None:
+        self.a[S_ARMED] = value is not None
+        if value is not None:  # (disarmed, the last marker's value stays: ``lost`` says it)
+            self.a[S_MARKER] = value
+
+    @property
+    def suspect(self) -> bool:
+        """The previous reading's sentinel did not match (the next one confirms or forgets it)."""
+        return bool(self.a[S_SUSPECT])
+
+    @suspect.setter
+    def suspect(self, value: bool) -> None:
+        self.a[S_SUSPECT] = bool(value)
 
     def choose(self, spare: Sequence[int]) -> None:
         """Take the highest spare channel (none: no sentinel); an armed marker's channel is kept over a
@@ -135,8 +178,7 @@ class Sentinel:
             if not self.suspect:
                 self.suspect = True
                 return Sentinel.DISCARD
-            self.lost_reason = (f"its reset sentinel (channel {self.channel}) reads {got}, not the marker "
-                                f"{self.marker} written to it, twice: the board restarted")
+            self.lost(got)
             self.marker = None
             self.suspect = False
             return Sentinel.LOST
@@ -145,21 +187,31 @@ class Sentinel:
             return Sentinel.GLITCH
         return Sentinel.OK
 
+    def lost(self, got: int) -> None:
+        """Say why the sentinel is lost (``lost_reason``): its channel read ``got``, not the marker, twice (called as
+        it is disarmed: the marker's value is still in ``a``)."""
+        self.lost_reason = (f"its reset sentinel (channel {self.channel}) reads {got}, not the marker "
+                            f"{int(self.a[S_MARKER])} written to it, twice: the board restarted")
+
 
 class TimestampWindow:
     """The bounds the host's clock puts on one board's block timestamps (module docs).
 
     The client counts each block request sent (``sends``, ``last_send_ns``: host monotonic time); one request at a
-    time, so a reply being applied is always the latest one's."""
+    time, so a reply being applied is always the latest one's. The state is the int64 array ``a`` (rows ``W_*``),
+    which the compiled read (``fpga.block_kernel.apply_reply``) checks and updates as ``plausible`` does."""
 
-    __slots__ = ("sends", "last_send_ns", "ref_index", "ref_send_ns", "ref_recv_ns")
+    __slots__ = ("a",)
 
     def __init__(self) -> None:
-        self.sends = 0
-        self.last_send_ns = 0
-        self.ref_index = -1  # ``sends`` number of the latest request whose reply came back (-1: none yet)
-        self.ref_send_ns = 0  # host monotonic time it was sent
-        self.ref_recv_ns = 0  # host monotonic time its reply arrived
+        self.a = np.zeros(W_SIZE, np.int64)
+        self.a[W_REF_INDEX] = -1  # ``sends`` number of the latest request whose reply came back (-1: none yet)
+
+    sends = _row(W_SENDS)
+    last_send_ns = _row(W_LAST_SEND)
+    ref_index = _row(W_REF_INDEX)
+    ref_send_ns = _row(W_REF_SEND)  # host monotonic time it was sent
+    ref_recv_ns = _row(W_REF_RECV)  # host monotonic time its reply arrived
 
     def plausible(self, ts: int, t_mono_ns: int, check: bool) -> bool:
         """The reply to the latest request, arrived at ``t_mono_ns``, has timestamp quadlet ``ts``: False when the
