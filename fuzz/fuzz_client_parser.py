@@ -29,7 +29,8 @@ from stringpose.fpga import block_kernel  # noqa: E402, F401
 
 with atheris.instrument_imports(include=["stringpose"]):
     from stringpose.fpga import codec
-    from stringpose.fpga.client import BlockRead, BoardClient
+    from stringpose.fpga.client import BoardClient
+    from stringpose.fpga.types import BlockRead
 
 from tests.property.fuzz_support import ref_response  # noqa: E402
 

@@ -135,3 +135,65 @@ async def test_slack_is_time_to_the_next_due_tick():
     assert pacer.slack_ns() == 700_000
     pacer.stop()
     await asyncio.sleep(0)
+
+
+async def test_next_tick_now_polls_the_timer_itself_and_skips_overrun_ticks():
+    now = [0]
+    timer = FakeTimer(lambda: now[0])
+    pacer = Pacer(P, source=timer, clock_ns=lambda: now[0])
+    pacer.start(start_ns=0)
+    timer.fire()
+    t0 = pacer.next_tick_now()
+    assert (t0.index, t0.missed) == (0, 0)
+    now[0] = 5 * P + 7  # an overrun: ticks 1-4 are skipped, tick 5 comes once
+    timer.fire()
+    t5 = pacer.next_tick_now()
+    assert (t5.index, t5.missed, t5.lateness_ns) == (5, 4, 7)
+    now[0] = 6 * P
+    timer.fire()
+    assert pacer.next_tick_now().index == 6
+    # the two ways share one count: an expiry seen by the loop's reader is the next tick of either
+    now[0] = 7 * P
+    timer.fire()
+    t7 = await pacer.next_tick()
+    assert (t7.index, t7.missed) == (7, 0)
+    assert pacer.schedule.missed == 4 and pacer.schedule.ticks == 4
+    pacer.stop()
+
+
+async def test_next_tick_now_returns_none_when_a_watched_descriptor_is_readable_first():
+    now = [0]
+    timer = FakeTimer(lambda: now[0])
+    pacer = Pacer(P, source=timer, clock_ns=lambda: now[0])
+    pacer.start(start_ns=0)
+    timer.fire()
+    assert pacer.next_tick_now().index == 0
+    r, w = os.pipe()
+    try:
+        pacer.watch(r)
+        now[0] = P // 2
+        os.write(w, b"x")  # a datagram before the tick is due
+        assert pacer.next_tick_now() is None
+        os.read(r, 1)
+        now[0] = P
+        timer.fire()
+        os.write(w, b"x")  # readable together with the timer: the tick wins
+        assert pacer.next_tick_now().index == 1
+    finally:
+        pacer.stop()
+        os.close(r)
+        os.close(w)
+
+
+@pytest.mark.skipif(not timerfd_available(), reason="needs Linux timerfd")
+async def test_next_tick_now_on_the_real_timerfd_keeps_the_schedule():
+    pacer = Pacer(P)
+    pacer.start()
+    ticks = [pacer.next_tick_now() for _ in range(20)]
+    time.sleep(0.005)  # 5 ms without waiting: at least 4 deadlines pass unserved
+    t = pacer.next_tick_now()
+    pacer.stop()
+    indices = [k.index for k in ticks]
+    assert indices == sorted(indices) and len(set(indices)) == 20
+    assert all(k.woke_ns >= k.scheduled_ns for k in ticks)
+    assert t.missed >= 3 and pacer.schedule.missed == t.index + 1 - pacer.schedule.ticks

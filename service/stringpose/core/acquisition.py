@@ -542,7 +542,7 @@ class Acquisition:
 def warm_up() -> None:
     """Compile (or load from the cache) the tick kernel before the loop starts: run one failed and one homed tick."""
     from ..config import designed_geometry
-    from ..fpga.client import BlockRead
+    from ..fpga.types import BlockRead
 
     acq = Acquisition(ActiveCalibration.from_geometry("warm-up", designed_geometry()), Limits(), [2400] * 6)
     acq.board_identified = True

@@ -4,12 +4,13 @@
 homing_state.py uses the pure first-index algorithm of fpga/index_watch.py; sync_out.py the digital output's
 register encoding of fpga/registers.py.)
 
-The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close, identify, read_block,
-preload, read_latches, the reset sentinel, stats, has_index_latch, index_source, on_reset);
-``stringpose.fpga.client.BoardClient`` implements it over UDP, and a test may pass any object with those members.
-The core never touches bytes: it awaits ``read_block()`` once per tick and gets unwrapped counts in leg order, or
-``ok=False`` with the reason (a ``ReadFailure``). Calls that wait for the board pass their own timeout: the core
-never changes a board's settings around a call.
+The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close, identify, read_block_now,
+read_block, fileno, take_replies, preload, read_latches, the reset sentinel, stats, has_index_latch, index_source,
+on_reset); ``stringpose.fpga.client.BoardClient`` implements it over UDP, and a test may pass any object with those
+members. The core never touches bytes: its tick calls ``read_block_now()`` once (the reply waited for in the tick's
+thread) and gets unwrapped counts in leg order, or ``ok=False`` with the reason (a ``ReadFailure``). Calls that
+wait for the board pass their own timeout: the core never changes a board's settings around a call. What a read
+gives, ``BlockRead``, is imported from its one module, fpga/types.py.
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from ..fpga.board import Board
-from ..fpga.types import BlockRead, BoardError, ReadFailure
+from ..fpga.types import BoardError, ReadFailure
 
-__all__ = ["BlockRead", "Board", "BoardError", "ReadFailure", "board_info_dict"]
+__all__ = ["Board", "BoardError", "ReadFailure", "board_info_dict"]
 
 
 def board_info_dict(info: Any) -> dict[str, Any]:

@@ -22,8 +22,9 @@ import logging
 import time
 from typing import Any
 
+from ..fpga.types import BlockRead
 from .acquisition import Acquisition
-from .board import BlockRead, Board, ReadFailure, board_info_dict
+from .board import Board, ReadFailure, board_info_dict
 
 log = logging.getLogger("stringpose.core")
 
@@ -69,6 +70,11 @@ class BoardLink:
         self.acq.board_identified = False
         return BlockRead(error=ReadFailure.UNUSABLE, t_ns=time.time_ns(), t_mono_ns=time.monotonic_ns())
 
+    def read_ok(self, t_reply_mono_ns: int) -> None:
+        """A tick's read was answered (its reply arrived at ``t_reply_mono_ns``): the run of failures ends."""
+        self.fail_streak = 0
+        self.last_ok_mono_ns = t_reply_mono_ns
+
     def read_failed(self, block: BlockRead) -> None:
         """A tick's read failed: an outage long enough voids an unverified homing, a longer one the link."""
         self.fail_streak += 1
@@ -96,6 +102,10 @@ class BoardLink:
                 f"{self.opt.unverified_outage_unhome_ms:g}) and has no armed reset sentinel, so a power cycle "
                 "cannot be ruled out -- home the encoders again"
             )
+
+    def homing_restored(self) -> None:
+        """New homing offsets were applied: the reason the last ones were cleared no longer stands."""
+        self.homing_lost_reason = ""
 
     def homing_lost(self, reason: str) -> None:
         """Clear the homing offsets (samples are NOT_HOMED until homed again) and say why."""

@@ -26,8 +26,9 @@ from typing import Any
 
 from ..fpga.index_watch import FirstIndexWatch
 from ..fpga.timing import EXTRA_READ_GUARD_NS, EXTRA_READ_TIMEOUT_S, LATCH_TIMEOUT_S
+from ..fpga.types import BlockRead
 from .acquisition import Acquisition
-from .board import BlockRead, Board, BoardError
+from .board import Board, BoardError
 from .board_link import BoardLink
 from .commands import CommandError, HomingRequest, apply_homing
 from .pacer import Pacer
@@ -69,7 +70,7 @@ class Homing:
                 )
             r = apply_homing(acq, req, self.opt.range_mm)
             if req.action == "set_offsets":
-                link.homing_lost_reason = ""
+                link.homing_restored()
             return {**r, "reset_sentinel": board.reset_sentinel_marker}
         if link.state != "ok":
             raise CommandError(f"homing: the board link is {link.state}; the reset sentinel needs the board -- retry")
@@ -91,7 +92,7 @@ class Homing:
                     # the board reset while the command ran (a tick saw the sentinel change after it was checked)
                     acq.clear_offsets()
                     raise CommandError("homing: the board restarted while the offsets were applied; home again")
-                link.homing_lost_reason = ""
+                link.homing_restored()
             return {**r, "reset_sentinel": marker}
 
         return run

@@ -1,11 +1,18 @@
-"""Pacing the core's ticks: an absolute CLOCK_MONOTONIC schedule from a Linux timerfd, read by asyncio.
+"""Pacing the core's ticks: an absolute CLOCK_MONOTONIC schedule from a Linux timerfd, waited on directly or by asyncio.
 
 asyncio's own timers round to whole milliseconds, so the tick comes from a timerfd armed with an absolute
 start time and a period (``timerfd_settime(TFD_TIMER_ABSTIME)``); the kernel then expires it at
-``start + k * period`` for k = 0, 1, 2, ... whatever the process does. The fd is registered with the event
-loop (``loop.add_reader``); reading it returns the number of expirations since the last read, so an overrun
-does not burst: the tick that follows it is the *newest* scheduled tick, and the expirations in between are
-counted as missed (they leave a gap in the sample ``seq``, which is the tick index).
+``start + k * period`` for k = 0, 1, 2, ... whatever the process does. Reading it returns the number of
+expirations since the last read, so an overrun does not burst: the tick that follows it is the *newest* scheduled
+tick, and the expirations in between are counted as missed (they leave a gap in the sample ``seq``, which is the
+tick index).
+
+Two ways to wait for a tick, sharing one count of expirations:
+
+* ``next_tick_now()`` -- the core's usual way: ``poll`` on the timerfd and the descriptors given to ``watch`` (the
+  board's socket) in the calling thread, no event loop, no future (``Pacer.next_tick_now``);
+* ``await next_tick()`` -- while asyncio has work beside the ticks (a task waiting for the board): the fd is
+  registered with the event loop (``loop.add_reader``) and its reader callback wakes the waiting future.
 
 Python 3.11 has no ``os.timerfd_create`` (3.13 does); the syscalls are called through ctypes.
 
@@ -18,6 +25,7 @@ import asyncio
 import ctypes
 import ctypes.util
 import os
+import select
 import time
 from typing import NamedTuple, Protocol
 
@@ -167,11 +175,11 @@ class Timerfd:
 
 
 class Pacer:
-    """Awaitable ticks on an absolute schedule: ``tick = await pacer.next_tick()``.
+    """Ticks on an absolute schedule: ``tick = pacer.next_tick_now()`` or ``tick = await pacer.next_tick()``.
 
     The timer's fd is registered with the running loop; its reader callback reads the expiration count and
-    wakes the waiter. Between ``next_tick`` calls expirations accumulate, so a slow tick makes the next call
-    return at once with ``missed`` > 0 (never a burst of back-to-back ticks).
+    wakes the waiter. ``next_tick_now`` polls the fd itself. Between calls expirations accumulate, so a slow tick
+    makes the next call return at once with ``missed`` > 0 (never a burst of back-to-back ticks).
     """
 
     def __init__(
@@ -190,7 +198,8 @@ class Pacer:
         self._pending = 0
         self._waiter: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self.fired_ns = 0  # when the reader callback last ran (monotonic ns): wake-up vs resume diagnostics
+        self.fired_ns = 0  # when the timer's expiry was last seen (monotonic ns): wake-up vs resume diagnostics
+        self._poll: select.poll | None = None  # next_tick_now's: the timerfd and the watched descriptors
 
     def start(self, start_ns: int | None = None) -> TickSchedule:
         """Arm the timer (first tick at ``start_ns``, default now + 2 ms) and register it with the loop."""
@@ -199,7 +208,14 @@ class Pacer:
         self.schedule = TickSchedule(start, self.period_ns)
         self._source.arm(start, self.period_ns)
         self._loop.add_reader(self._source.fileno(), self._on_readable)
+        self._poll = select.poll()
+        self._poll.register(self._source.fileno(), select.POLLIN)
         return self.schedule
+
+    def watch(self, fd: int) -> None:
+        """``next_tick_now`` also returns (None) when ``fd`` is readable before the tick is due (after ``start``)."""
+        assert self._poll is not None, "Pacer.start() first"
+        self._poll.register(fd, select.POLLIN)
 
     def _on_readable(self) -> None:
         self.fired_ns = self._clock_ns()
@@ -228,6 +244,32 @@ class Pacer:
         self._pending = 0
         return self.schedule.advance(n, self._clock_ns())
 
+    def next_tick_now(self) -> Tick | None:
+        """The next tick without the event loop: ``poll`` in this thread until the timer expires -> the Tick; None
+        when a watched descriptor became readable first (the caller reads it and calls again). The poll's timeout
+        (whole ms, past the due time) only bounds the wait should the timer be lost: its expiry ends the wait."""
+        sched = self.schedule
+        assert sched is not None and self._poll is not None, "Pacer.start() first"
+        clock, source, tfd = self._clock_ns, self._source, self._source.fileno()
+        while True:
+            now = clock()
+            due = sched.next_due_ns()
+            if now >= due:
+                self._pending += source.read_expirations()
+            if self._pending:
+                n = self._pending
+                self._pending = 0
+                return sched.advance(n, clock())
+            other = False
+            for fd, _ in self._poll.poll((due - now) // 1_000_000 + 2):
+                if fd == tfd:
+                    self.fired_ns = clock()
+                    self._pending += source.read_expirations()
+                else:
+                    other = True
+            if other and not self._pending:
+                return None
+
     def slack_ns(self) -> int:
         """Time until the next scheduled tick (negative when it is already due)."""
         if self.schedule is None:
@@ -237,4 +279,5 @@ class Pacer:
     def stop(self) -> None:
         if self._loop is not None:
             self._loop.remove_reader(self._source.fileno())
+        self._poll = None
         self._source.close()

@@ -1,17 +1,26 @@
-"""The core process's event loop: pacing, the tick, and applying commands between two ticks.
+"""The core process's tick loop: pacing, the tick, and applying commands between two ticks.
 
-One asyncio loop thread owns everything that changes per tick. Per tick, in order:
+One thread owns everything that changes per tick: the thread of the asyncio loop, which runs ``Core.run``. The
+ticks do not go through the event loop: per tick, in order,
 
-1. ``tick = await pacer.next_tick()``     (timerfd, absolute schedule; overruns skip, counted as missed)
-2. ``block = board.read_block_now()``    (the board's socket waited on directly, for at most the read timeout:
-   no future and no loop iteration between the reply and the sample; a board without it -- a test's fake -- is
-   awaited with ``read_block()``. A late reply is discarded by the client's tl check and never attributed to a
-   later tick). While the board is not identified no read is made and the sample is flagged BOARD_TIMEOUT (or
-   BOARD_ERROR for an incompatible board).
+1. ``tick = pacer.next_tick_now()``       (``poll`` on the timerfd and the board's socket in this thread; absolute
+   schedule, overruns skip, counted as missed). A datagram on the board's socket before the tick is due is handed
+   to ``board.take_replies()`` (a late or foreign reply: counted, discarded) and the wait goes on.
+2. ``block = board.read_block_now()``     (the board's socket waited on directly, for at most the read timeout: no
+   future and no loop iteration between the reply and the sample. A late reply is discarded by the client's tl
+   check and never attributed to a later tick). While the board is not identified no read is made and the
+   sample is flagged BOARD_TIMEOUT (or BOARD_ERROR for an incompatible board).
 3. ``payload = acquisition.sample_from_block(tick, block)`` and ``publisher.put(payload)`` -- nothing else runs
    between the board's reply and the put.
 4. Slack work: raw counts on ``/counts`` (when enabled or in homing mode), commands waiting to be applied (so a
    command always takes effect between two ticks), status when due, garbage collection when there is room.
+
+The asyncio loop runs only when it has work: while any task is alive beside the ticks (identifying the board, a
+command that needs the board, a re-check of the board's identity) the tick is awaited instead (``await
+pacer.next_tick()``: the timerfd's reader wakes a future, and the loop serves the task's replies and timers
+between ticks), and otherwise one loop iteration every ``HOUSEKEEPING_NS`` between two ticks lets its signal
+handlers (SIGTERM) and any timer of whoever shares the loop run. In homing mode the extra block reads of a stock
+board are awaited in the tick's slack (core/homing_state.py).
 
 The rest of the core is in its own modules, each driven from here:
 
@@ -20,13 +29,13 @@ The rest of the core is in its own modules, each driven from here:
 * core/homing_state.py (``Core.homing``) -- the homing command's reset sentinel, the index latches, the homing-mode
   watch of the live I bit (with its extra reads in the tick's slack);
 * core/zenoh_side.py (``Core.zenoh``) -- the declarations, the queryables and the command worker, which hands
-  each command to the loop (``Core.on_loop``) to be applied between two ticks;
+  each command to the tick loop (``Core.on_loop``) to be applied between two ticks;
 * core/telemetry.py (``Core.telemetry``) -- histograms, the loop's counters, status and the run stats.
 
 Commands arrive on Zenoh threads; a worker thread decodes and validates them (including building the new
-calibration's FK), then hands a closure to the loop, which applies it between two ticks and replies. A closure may
-return a generator (stepped: one step per tick, in slack time) or a coroutine (it needs the board: a task beside
-the ticks).
+calibration's FK), then queues a closure for the tick loop, which applies it between two ticks and replies. A
+closure may return a generator (stepped: one step per tick, in slack time) or a coroutine (it needs the board: a
+task beside the ticks, during which asyncio runs as said above).
 """
 
 from __future__ import annotations
@@ -47,10 +56,11 @@ from typing import Any
 from stringpose_client.messages import Keys
 
 from ..fpga.timing import BoardTiming
+from ..fpga.types import BlockRead
 from ..kinematics.geometry import Geometry
 from ..realtime import RealtimeState, log_outcome, make_normal, make_realtime
 from .acquisition import Acquisition
-from .board import BlockRead, Board, ReadFailure
+from .board import Board, ReadFailure
 from .board_link import BoardLink
 from .commands import CommandError
 from .history import HistoryServer, PoseHistory
@@ -64,6 +74,10 @@ from .zenoh_side import ZenohSide
 log = logging.getLogger("stringpose.core")
 
 _STALE = ReadFailure.STALE
+_UNMEASURED = (-1, -1, -1, -1, -1)  # the ROW timings of a tick without an answered read
+# with nothing for asyncio to do, the tick loop still lets it run one iteration this often (signal handlers, the
+# timers of whoever shares the loop): 10 ms, about 2 us per tick on average
+HOUSEKEEPING_NS = 10_000_000
 
 
 @dataclass
@@ -118,14 +132,11 @@ class Core:
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.realtime: RealtimeState | None = None  # what the loop thread obtained (core/realtime: status)
-        self._jobs: deque = deque()
-        self._board_tasks: set[asyncio.Task] = set()
-        self._stepped: list = []
-        self._step_wait = 0
+        self.commands = _Commands()
         self._next_gc1_ns = 0
-        self._block = BlockRead()  # the ticks' (read_block fills it in place: no allocation per tick)
-        # the tick's read: the board's blocking real-time read when it has one (fpga.BoardClient.read_block_now)
-        self._read_now: Callable[[BlockRead], BlockRead] | None = getattr(board, "read_block_now", None)
+        self._next_housekeeping_ns = 0
+        self._block = BlockRead()  # the ticks' (read_block_now fills it in place: no allocation per tick)
+        self._read_now: Callable[[BlockRead], BlockRead] = _not_running  # board.read_block_now, bound in run()
         self._put: Callable[[bytes], Any] = _not_running  # the pose publisher's put, bound once in run()
         self._record: Callable[[int, bytes], None] | None = None  # history.record, bound once in run()
         keys = Keys(options.rig)
@@ -150,30 +161,18 @@ class Core:
         try:
             await self.board.open()
             # after the Zenoh threads and the command worker started: they stay at normal priority
-            self.realtime = self.telemetry.realtime = _tune_process(self.opt)
-            self.pacer = pacer = self._pacer_factory(self.period_ns)
-            self._put = zs.pose_pub.put  # bound once: every tick calls it
-            if self.sync_in is not None:
-                self.sync_in.put = zs.declare_sync_in()
-            if self.sync_out is not None:
-                self.sync_out.put = zs.declare_sync_out()
-            self._record = self.history.record if self.history is not None else None
+            self.realtime = _tune_process(self.opt)
+            self.telemetry.set_realtime(self.realtime)
+            self._bind(zs)
             gc.collect()
             gc.freeze()
             gc.disable()
-            pacer.start()
-            t_start = time.monotonic_ns()
-            self.telemetry.start(pacer, t_start)
-            self._next_gc1_ns = t_start + 1_000_000_000
+            t_start = self._start_pacer()
             end_ns = None if self.opt.duration_s is None else t_start + int(self.opt.duration_s * 1e9)
             log.info(
                 "core running: rig %s, %.0f Hz, calibration %s", self.opt.rig, self.opt.rate_hz, self.acq.calibration.id
             )
-            while not self._stop.is_set():
-                tick = await pacer.next_tick()
-                await self._tick(tick)
-                if end_ns is not None and tick.woke_ns >= end_ns:
-                    break
+            await self._ticks(end_ns)
         finally:
             gc.enable()
             if self.realtime is not None:
@@ -181,11 +180,10 @@ class Core:
             if self.pacer is not None:
                 self.pacer.stop()
             zs.stop_worker()
-            for t in list(self._board_tasks):
-                t.cancel()
+            self.commands.cancel()
             await self.link.close()
             self.telemetry.write_stats()
-            if self.sync_out is not None or self.sync_in is not None:  # issue 17: what the sync lines did
+            if self.sync_out is not None or self.sync_in is not None:  # what the sync lines did, for the log
                 log.info("sync: out %s, in %s", self.sync_out and self.sync_out.stats(),
                          self.sync_in and self.sync_in.stats())
             zs.undeclare()
@@ -193,72 +191,126 @@ class Core:
                 await self.board.close()
         return 0
 
+    def _bind(self, zs: ZenohSide) -> None:
+        """Bind once what every tick calls (the board's read, the publisher's put, the history's record)."""
+        self._read_now = self.board.read_block_now
+        self._put = zs.pose_pub.put
+        if self.sync_in is not None:
+            self.sync_in.put = zs.declare_sync_in()
+        if self.sync_out is not None:
+            self.sync_out.put = zs.declare_sync_out()
+        self._record = self.history.record if self.history is not None else None
+
+    def _start_pacer(self) -> int:
+        """Arm the tick timer (and watch the board's socket beside it) -> the start time (monotonic ns)."""
+        self.pacer = pacer = self._pacer_factory(self.period_ns)
+        pacer.start()
+        fd = self.board.fileno()
+        if fd >= 0:
+            pacer.watch(fd)
+        t_start = time.monotonic_ns()
+        self.telemetry.start(pacer, t_start)
+        self._next_gc1_ns = t_start + 1_000_000_000
+        self._next_housekeeping_ns = t_start + HOUSEKEEPING_NS
+        return t_start
+
+    async def _ticks(self, end_ns: int | None) -> None:
+        """Tick until stopped (or ``end_ns``): without the event loop while it has nothing to do (module docs)."""
+        pacer, loop, take_replies = self.pacer, self._loop, self.board.take_replies
+        assert pacer is not None and loop is not None
+        tasks = _TaskWatch(loop, asyncio.current_task())
+        alive = tasks.alive
+        try:
+            while not self._stop.is_set():
+                if alive:  # a task beside this one: asyncio runs between the ticks
+                    tick = await pacer.next_tick()
+                else:
+                    tick = pacer.next_tick_now()
+                    if tick is None:  # a datagram on the board's socket before the tick: nobody waits for it
+                        take_replies()
+                        continue
+                await self._tick(tick)
+                if end_ns is not None and tick.woke_ns >= end_ns:
+                    break
+                if tick.woke_ns >= self._next_housekeeping_ns:
+                    # one loop iteration: signal handlers, the timers of whoever shares the loop
+                    self._next_housekeeping_ns = tick.woke_ns + HOUSEKEEPING_NS
+                    await asyncio.sleep(0)
+        finally:
+            tasks.close()
+
     def stop(self) -> None:
         self._stop.set()
 
     async def _tick(self, tick: Tick) -> None:
-        acq, link, tel = self.acq, self.link, self.telemetry
-        if tel.ticks == 0:
-            tel.first_tick_index = tick.index
-        tel.ticks += 1
-        tel.last_tick_index = tick.index
+        """One tick: the read, the sample and its put, then the slack work. Awaits (the event loop runs) only for
+        what needs the board beside the read: a sync-out edge's write, the homing-mode extra reads."""
+        acq, tel = self.acq, self.telemetry
+        tel.tick_started(tick.index)
         scheduled, woke = tick.scheduled_ns, tick.woke_ns
         fired = self.pacer.fired_ns
-        wake = hop = rtt = resume = build = put = work = -1  # telemetry.ROW: -1 where not measured
+        wake = hop = -1  # telemetry.ROW: -1 where not measured
         if fired >= scheduled:
             wake, hop = fired - scheduled, woke - fired
         block = None
-        if link.state == "ok":
-            t_sent = time.monotonic_ns()
-            try:
-                read_now = self._read_now
-                if read_now is not None:
-                    block = read_now(self._block)
-                else:
-                    block = await self.board.read_block(self._block)
-            except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
-                block = link.read_raised(exc)
-            t_resume = time.monotonic_ns()
-            if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
-                # The reply was taken after the read's timeout had passed: the loop stalled (a loaded host) and
-                # handled it late, so its arrival time is not when the board sampled -- the sample's age is
-                # unknown by up to that stall. It is a timed-out read: BOARD_TIMEOUT, never a fresh pose.
-                tel.stale_replies += 1
-                payload = acq.sample_from_failure(tick, _STALE, block.t_ns, block.t_mono_ns, block.board_ticks)
-            else:
-                payload = acq.sample_from_block(tick, block)
-            t_built = time.monotonic_ns()
-            self._put(payload)
-            t_put = time.monotonic_ns()
-            # sync out (issue 17): the code's edge, if one is due, written now -- after the put, so nothing comes
-            # between the reply and the put
+        if self.link.state == "ok":
+            block, payload, t_sent, t_put, timings = self._read_and_put(tick)
+            # sync out: the code's edge, if one is due, written now -- after the put, so nothing comes between the
+            # reply and the put
             if self.sync_out is not None and (level := self.sync_out.due(block)) is not None:
                 await self.sync_out.write(block, level, acq.last.seq, t_sent)
-            if self.sync_in is not None:  # sync in (issue 17): an edge of the scanner's TTL in this block's DIGIN
-                self.sync_in.after_block(block, acq.last.seq)
-            if self._record is not None:
-                self._record(acq.last.seq, payload)
-            if block.ok:
-                t_reply = block.t_mono_ns
-                work, resume, build, put, rtt = (t_put - t_reply, t_resume - t_reply, t_built - t_resume,
-                                                 t_put - t_built, t_reply - t_sent)
-                link.fail_streak = 0
-                link.last_ok_mono_ns = t_reply
-            else:
-                link.read_failed(block)
+            self._after_read(block, payload)
         else:
             t_put = self._tick_without_read(tick)
+            timings = _UNMEASURED
         # ---- slack work
         if acq.homing_mode or self.homing.watching:
             await self.homing.watch_index(block, self.pacer)
         fk = acq.last.fk_ns or -1
         if self.opt.publish_counts or acq.homing_mode:
             self.zenoh.publish_counts()
-        while self._jobs:
-            await self._run_job(self._jobs.popleft())
+        if self.commands.queue:
+            self.commands.apply_queued(self._loop)
         self._tick_ends(t_put)
-        tel.rows.append((woke - scheduled, wake, hop, rtt, resume, build, put, work, fk,
-                         time.monotonic_ns() - woke))
+        tel.add_row((woke - scheduled, wake, hop, *timings, fk, time.monotonic_ns() - woke))
+
+    def _read_and_put(self, tick: Tick) -> tuple[BlockRead, bytes, int, int, tuple[int, ...]]:
+        """The tick's read, its sample and the put -> (block, payload, t_sent, t_put, the ROW timings rtt,
+        resume, build, put, work: -1 each for a failed read)."""
+        acq = self.acq
+        t_sent = time.monotonic_ns()
+        try:
+            block = self._read_now(self._block)
+        except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
+            block = self.link.read_raised(exc)
+        t_resume = time.monotonic_ns()
+        if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
+            # The reply was taken after the read's timeout had passed: the thread stalled (a loaded host) and
+            # handled it late, so its arrival time is not when the board sampled -- the sample's age is unknown by
+            # up to that stall. It is a timed-out read: BOARD_TIMEOUT, never a fresh pose.
+            self.telemetry.stale_reply()
+            payload = acq.sample_from_failure(tick, _STALE, block.t_ns, block.t_mono_ns, block.board_ticks)
+        else:
+            payload = acq.sample_from_block(tick, block)
+        t_built = time.monotonic_ns()
+        self._put(payload)
+        t_put = time.monotonic_ns()
+        if not block.ok:
+            return block, payload, t_sent, t_put, _UNMEASURED
+        t_reply = block.t_mono_ns
+        return block, payload, t_sent, t_put, (t_reply - t_sent, t_resume - t_reply, t_built - t_resume,
+                                               t_put - t_built, t_put - t_reply)
+
+    def _after_read(self, block: BlockRead, payload: bytes) -> None:
+        """After the put: the sync-in edge of the block's DIGIN, the history, the link's outage bookkeeping."""
+        if self.sync_in is not None:  # sync in: an edge of the scanner's TTL in this block's DIGIN
+            self.sync_in.after_block(block, self.acq.last.seq)
+        if self._record is not None:
+            self._record(self.acq.last.seq, payload)
+        if block.ok:
+            self.link.read_ok(block.t_mono_ns)
+        else:
+            self.link.read_failed(block)
 
     def _tick_without_read(self, tick: Tick) -> int:
         """A tick while the link is not ok: a flagged sample (NOT_CONNECTED or UNUSABLE), and identify when due."""
@@ -275,15 +327,11 @@ class Core:
     def _tick_ends(self, t_put: int) -> None:
         """The tick's last slack work: a step of a stepped command, status when due, garbage collection."""
         tel = self.telemetry
-        if self._stepped:
-            # a step when half a period is left, or anyway after 20 ticks without room (e.g. at 5 kHz)
-            self._step_wait += 1
-            if self._step_wait >= 20 or self.pacer.slack_ns() > self.period_ns // 2:
-                self._step_wait = 0
-                self._step_jobs()
-        if t_put >= tel.next_status_ns:
+        if self.commands.stepped:
+            self.commands.step(self.pacer, self.period_ns)
+        if tel.status_due(t_put):
             self.zenoh.publish_status(tel.status(t_put))  # (flushes the ticks' rows first)
-            tel.next_status_ns = t_put + int(1e9 / self.opt.status_rate_hz)
+            tel.status_sent(t_put)
         elif len(tel.rows) >= FLUSH_ROWS:
             tel.flush()
         self._collect_garbage()
@@ -304,57 +352,114 @@ class Core:
             return
         t0 = time.perf_counter_ns()
         gc.collect(gen)
-        tel = self.telemetry
-        tel.gc_time_ns += time.perf_counter_ns() - t0
-        tel.gc_collections += 1
+        self.telemetry.gc_ran(time.perf_counter_ns() - t0)
 
     # ------------------------------------------------------------------ commands, applied between two ticks
     def on_loop(self, fn: Callable[[], Any], timeout_s: float = 3.0, board: bool = False) -> Any:
-        """Run ``fn`` on the loop between two ticks; return its result (or raise what it raised). Any thread."""
+        """Run ``fn`` on the tick loop between two ticks; return its result (or raise what it raised). Any thread.
+
+        The job is queued for the ticks directly (a deque's append is atomic): the tick loop takes it at its next
+        tick whether or not the event loop runs."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
         loop = self._loop
         if loop is None or loop.is_closed():
             raise CommandError("the core is not running its loop (starting or stopping); retry in a second")
-        loop.call_soon_threadsafe(self._jobs.append, (fn, fut, board))
+        self.commands.queue.append((fn, fut, board))
         try:
             return fut.result(timeout_s)
         except concurrent.futures.TimeoutError:
             raise CommandError(f"the core's loop did not apply the command within {timeout_s} s; retry") from None
 
-    async def _run_job(self, job) -> None:
-        """Apply a command between two ticks; a part that needs the board runs as a task beside the ticks."""
+
+class _TaskWatch:
+    """The tasks alive on the loop beside the tick loop's own (``alive``: a set), kept as they are created -- the
+    loop's task factory, wrapped -- and as they end (their done callbacks): what ``asyncio.all_tasks`` would say,
+    without its cost per tick (~9 us on the 2-core VMs). ``close`` gives the loop its factory back."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, own: asyncio.Task | None) -> None:
+        self.loop = loop
+        self.alive: set[asyncio.Task] = set()
+        for t in asyncio.all_tasks(loop):
+            if t is not own:
+                self._add(t)
+        self._factory = loop.get_task_factory()
+        loop.set_task_factory(self._create)
+
+    def _add(self, task: asyncio.Task) -> None:
+        if not task.done():
+            self.alive.add(task)
+            task.add_done_callback(self.alive.discard)
+
+    def _create(self, loop: asyncio.AbstractEventLoop, coro: Any, **kwargs: Any) -> asyncio.Task:
+        factory = self._factory
+        task = factory(loop, coro, **kwargs) if factory is not None else asyncio.Task(coro, loop=loop, **kwargs)
+        self._add(task)
+        return task
+
+    def close(self) -> None:
+        if self.loop.get_task_factory() == self._create:
+            self.loop.set_task_factory(self._factory)
+
+
+class _Commands:
+    """The commands queued for the ticks and those under way (the tick loop's; ``queue`` is appended to from the
+    command worker's thread). Each is ``(fn, future, board)``: ``fn()`` applies it and gives the reply, or a
+    generator (stepped: one step per tick, in slack time), or a coroutine (it needs the board: a task beside the
+    ticks, during which the tick loop lets asyncio run)."""
+
+    def __init__(self) -> None:
+        self.queue: deque = deque()
+        self.stepped: list = []
+        self.board_tasks: set[asyncio.Task] = set()
+        self._step_wait = 0
+
+    def apply_queued(self, loop: asyncio.AbstractEventLoop) -> None:
+        while self.queue:
+            self._apply(self.queue.popleft(), loop)
+
+    def _apply(self, job, loop: asyncio.AbstractEventLoop) -> None:
         fn, fut, _board = job
         try:
             result = fn()
             if callable(result):
                 result = result()
-            if inspect.isgenerator(result):  # stepped: one step per tick, in slack time (see _step_jobs)
-                self._stepped.append((result, fut))
+            if inspect.isgenerator(result):  # stepped: one step per tick, in slack time (see step)
+                self.stepped.append((result, fut))
                 return
             if asyncio.iscoroutine(result):
-                task = asyncio.get_running_loop().create_task(result)
-                self._board_tasks.add(task)
+                task = loop.create_task(result)
+                self.board_tasks.add(task)
                 task.add_done_callback(lambda t: self._finish_board_job(t, fut))
                 return
             fut.set_result(result)
         except BaseException as exc:
             fut.set_exception(exc)
 
-    def _step_jobs(self) -> None:
-        """Advance each stepped command by one step (each step is well under 0.2 ms)."""
-        for item in list(self._stepped):
+    def step(self, pacer: Pacer, period_ns: int) -> None:
+        """A step of each stepped command when half a period is left, or anyway after 20 ticks without room (e.g.
+        at 5 kHz); each step is well under 0.2 ms."""
+        self._step_wait += 1
+        if self._step_wait < 20 and pacer.slack_ns() <= period_ns // 2:
+            return
+        self._step_wait = 0
+        for item in list(self.stepped):
             gen, fut = item
             try:
                 next(gen)
             except StopIteration as stop:
-                self._stepped.remove(item)
+                self.stepped.remove(item)
                 fut.set_result(stop.value)
             except BaseException as exc:
-                self._stepped.remove(item)
+                self.stepped.remove(item)
                 fut.set_exception(exc)
 
+    def cancel(self) -> None:
+        """The core stops: the commands' tasks end (their callers get an error)."""
+        for t in list(self.board_tasks):
+            t.cancel()
+
     def _finish_board_job(self, task: asyncio.Task, fut: concurrent.futures.Future) -> None:
-        self._board_tasks.discard(task)
+        self.board_tasks.discard(task)
         if task.cancelled():
             fut.set_exception(CommandError("the core stopped before the board answered"))
         elif task.exception() is not None:
@@ -363,8 +468,8 @@ class Core:
             fut.set_result(task.result())
 
 
-def _not_running(payload: bytes) -> None:
-    raise RuntimeError("Core: a tick outside run() (nothing is declared on Zenoh)")
+def _not_running(_arg: Any) -> Any:
+    raise RuntimeError("Core: a tick outside run() (nothing is declared on Zenoh, no board read is bound)")
 
 
 def _tune_process(opt: CoreOptions) -> RealtimeState:

@@ -14,8 +14,9 @@ The rest runs in slack time or at exit:
 * :meth:`Telemetry.run_stats` / :meth:`Telemetry.write_stats` -- whole-run histograms (``--stats-file``).
 
 Histograms (whole run): lateness (wake-up minus the scheduled time), FK, reply -> put returned, wake -> end of tick
-work, reply -> the tick resumes after its await, sample build, put, board RTT (read_block called -> reply arrived),
-timer wake (scheduled -> the timerfd's reader ran), timer -> tick (the event-loop hop).
+work, reply -> the tick's read returns, sample build, put, board RTT (read_block_now called -> reply arrived),
+timer wake (scheduled -> the timer's expiry seen), timer -> tick (from then to the tick: a poll's return without
+the event loop, the event-loop hop while asyncio runs beside the ticks).
 """
 
 from __future__ import annotations
@@ -62,12 +63,12 @@ class Telemetry:
         self.fk_hist = Histogram()
         self.work_hist = Histogram()  # board reply -> put returned
         self.tick_hist = Histogram()  # wake -> end of tick work
-        self.resume_hist = Histogram()  # board reply -> the tick resumes after its await
+        self.resume_hist = Histogram()  # board reply -> the tick's read returns
         self.build_hist = Histogram()  # sample_from_block
         self.put_hist = Histogram()  # publisher.put
-        self.rtt_hist = Histogram()  # read_block called -> reply arrived
-        self.wake_hist = Histogram()  # scheduled -> the timerfd's reader callback ran (OS wake-up)
-        self.hop_hist = Histogram()  # reader callback -> the tick resumed (event-loop hop)
+        self.rtt_hist = Histogram()  # read_block_now called -> reply arrived
+        self.wake_hist = Histogram()  # scheduled -> the timer's expiry seen (OS wake-up)
+        self.hop_hist = Histogram()  # expiry seen -> the tick runs (poll return, or the event-loop hop)
         self.rows: list[tuple[int, ...]] = []  # one per tick since the last flush, columns ROW
         # the histogram of each ROW column, in order
         self._row_hists = (self.lateness_hist, self.wake_hist, self.hop_hist, self.rtt_hist, self.resume_hist,
@@ -92,6 +93,38 @@ class Telemetry:
         self.pacer = pacer
         self.t_start_ns = self.next_status_ns = self._status_time_mark = now_ns
         self._cpu_start = (time.process_time_ns(), time.thread_time_ns())
+
+    def set_realtime(self, state: Any) -> None:
+        """What the loop thread obtained (stringpose.realtime.RealtimeState): the status's realtime fields."""
+        self.realtime = state
+
+    # ------------------------------------------------------------------ per tick (the loop's)
+    def tick_started(self, index: int) -> None:
+        """A tick with this index (its sample's seq) begins."""
+        if self.ticks == 0:
+            self.first_tick_index = index
+        self.ticks += 1
+        self.last_tick_index = index
+
+    def stale_reply(self) -> None:
+        """The tick's reply came after its read timeout: its sample is a timed-out read (``stale_replies``)."""
+        self.stale_replies += 1
+
+    def add_row(self, row: tuple[int, ...]) -> None:
+        """One tick's timings (columns ``ROW``), binned at the next flush."""
+        self.rows.append(row)
+
+    def status_due(self, now_ns: int) -> bool:
+        return now_ns >= self.next_status_ns
+
+    def status_sent(self, now_ns: int) -> None:
+        """A status went out at ``now_ns``: the next is due one status period later."""
+        self.next_status_ns = now_ns + int(1e9 / self.opt.status_rate_hz)
+
+    def gc_ran(self, duration_ns: int) -> None:
+        """A garbage collection in the tick's slack took ``duration_ns``."""
+        self.gc_time_ns += duration_ns
+        self.gc_collections += 1
 
     def flush(self) -> None:
         """Bin the ticks' rows into the histograms and the status windows (lateness, FK)."""

@@ -22,8 +22,12 @@ __all__ = ["Board"]
 class Board(Protocol):
     """Six string encoders on one DQLA or two QLA boards.
 
-    Lifecycle: ``await open()``, ``await identify()``, then ``await read_block()`` every tick; ``await close()``.
-    read_block never raises for transport trouble (BlockRead.ok / .error, a ReadFailure, counted in ``stats``).
+    Lifecycle: ``await open()``, ``await identify()``, then a real-time read every tick; ``await close()``. The
+    core's tick calls ``read_block_now()``, which waits for the reply in the caller's thread (no event loop); the
+    awaited ``read_block()`` is the same read for a caller beside other tasks (the homing-mode extra reads). Neither
+    raises for transport trouble (BlockRead.ok / .error, a ReadFailure, counted in ``stats``). Between its reads
+    the core waits on ``fileno()`` beside its timer, and hands what arrived there to ``take_replies()`` (replies
+    nobody waits for any more: late, duplicated, foreign), as the event loop's reader would.
     Every call that waits for the board takes its own ``timeout_s`` (per attempt) and ``retries`` when given, else
     the board's defaults: a caller never changes the board's settings around a call.
 
@@ -43,6 +47,13 @@ class Board(Protocol):
 
     async def read_block(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
                          retries: int | None = None) -> BlockRead: ...
+
+    def read_block_now(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
+                       retries: int | None = None) -> BlockRead: ...
+
+    def fileno(self) -> int: ...  # the descriptor its replies arrive on (-1 when closed)
+
+    def take_replies(self) -> None: ...  # handle every reply queued there (as the event loop's reader does)
 
     async def preload(self, leg_index: int, value_counts: int) -> None: ...
 

@@ -78,7 +78,7 @@ from .types import N_LEGS, BlockRead, BoardConfigError, BoardError, BoardInfo, L
 from .unwrap import CountUnwrapper
 
 __all__ = [
-    "BlockRead", "BoardClient", "BoardConfigError", "BoardError", "BoardInfo", "IndexEdge", "IndexEdgeDetector",
+    "BoardClient", "BoardConfigError", "BoardError", "BoardInfo", "IndexEdge", "IndexEdgeDetector",
     "IndexEdgeDetectors", "LatchUnsupported", "N_LEGS", "ReadFailure",
 ]
 
@@ -87,8 +87,9 @@ _BRESPONSE = codec.TCODE_BRESPONSE
 _HEADER = codec.BRESPONSE_HEADER
 _U8 = np.uint8
 _frombuffer = np.frombuffer
-_decode_into = block_kernel.decode_into
-_DISCARD, _LOST, _GLITCH = Sentinel.DISCARD, Sentinel.LOST, Sentinel.GLITCH
+_apply_reply = block_kernel.apply_reply
+_DISCARD, _LOST, _GLITCH = block_kernel.A_DISCARD, block_kernel.A_LOST, block_kernel.A_GLITCH
+_BAD_TIMESTAMP = block_kernel.A_BAD_TIMESTAMP
 
 StatsKeys = (
     "sent", "received", "block_reads", "quadlet_reads", "quadlet_writes", "ok_reads", "failed_reads",
@@ -261,15 +262,17 @@ class _BlockReader:
 
         False for a reply whose contents are implausible: a timestamp the host clock rules out (nothing changed),
         or a first reset-sentinel mismatch (its timestamp, plausible, still counts in ``board_ticks``; no counts
-        changed). The reply is the one to the latest block request sent to ``b``."""
+        changed). The reply is the one to the latest block request sent to ``b``. The decode, the timestamp
+        window, the sentinel's verdict and the unwrap are one compiled call (``block_kernel.apply_reply``, whose
+        specification is fpga.decode, fpga.reset_detect and fpga.unwrap's Python); a reply found implausible
+        changes no counts (the caller restores the reading's arrays)."""
         data, t_ns, t_mono_ns = reply
-        sentinel, pos = b.sentinel, self.pos
-        # decoded first: a reply found implausible below changes no counts (the reading's arrays are restored);
-        # compiled (block_kernel.decode_into: fpga.decode.decode_block's rules)
-        ts, status, got = _decode_into(_frombuffer(data, _U8), b.enc_legs, b.enc_offs,
-                                       sentinel.offset if sentinel.marker is not None else 0, _HEADER, pos,
-                                       res.index_live, res.enc_overflow)
-        if not b.window.plausible(ts, t_mono_ns, self.timestamp_check):
+        unwrap = self.unwrap
+        verdict, ts, status, got, n_big, reset = _apply_reply(
+            _frombuffer(data, _U8), b.enc_legs, b.enc_offs, _HEADER, b.window.a, b.sentinel.a, self.timestamp_check,
+            t_mono_ns, unwrap.state, seq, unwrap.max_step, unwrap.reset_zero_tol, self.pos, res.index_live,
+            res.enc_overflow)
+        if verdict == _BAD_TIMESTAMP:
             self.stats["bad_timestamps"] += 1
             return False
         res.t_ns = t_ns
@@ -280,19 +283,16 @@ class _BlockReader:
             res.board_ticks = self.board_ticks
             res.status = status
             res.digital_word = digital_word(data)  # the DIGIN quadlet (sync in: core/sync_in.py)
-        unwrap, legs = self.unwrap, b.legs
-        verdict = sentinel.check(got) if sentinel.marker is not None else 0
         if verdict == _DISCARD:  # maybe a corrupted reply: the next reading decides
             return False
-        if verdict == _LOST:
-            unwrap.forget(legs)  # restart the unwrapping at the board's values
+        sentinel = b.sentinel
+        if verdict == _LOST:  # (the kernel disarmed it and restarted the legs at the board's values)
+            sentinel.lost(got)
         elif verdict == _GLITCH:
             self.stats["sentinel_glitches"] += 1
-        n_big = unwrap.update(b.enc_legs, pos, seq)
-        reset = False
+        unwrap.reset = reset
         if n_big:  # rare: was it the board restarting? (the unwrap asked reset_detect.at_power_up's question)
             self.stats["jumps"] += n_big
-            reset = unwrap.reset
         silent = b.silence.reply(t_mono_ns * 1e-9)  # (the reply's arrival: the same clock as time.monotonic)
         if verdict == _LOST:
             res.sentinel_lost = True
@@ -302,6 +302,27 @@ class _BlockReader:
         elif silent:
             self.on_silence(b)
         return True
+
+    def start(self, out: BlockRead | None) -> BlockRead:
+        """A real-time read begins: the BlockRead to fill (``out``, or a new one with the last good values)."""
+        last = self.last
+        res = out if out is not None else BlockRead(counts=last.counts.copy(), index_live=last.index_live.copy(),
+                                                    enc_overflow=last.enc_overflow.copy())
+        res.reset = False
+        res.sentinel_lost = False
+        self.stats["block_reads"] += 1
+        return res
+
+    def apply_all(self, boards: list[_Board], replies: Sequence[tuple], res: BlockRead, seq: int) -> BlockRead:
+        """Every board's reply (in ``boards`` order) into ``res`` -> the finished reading, or MALFORMED when a
+        reply's contents were ruled out (``apply``)."""
+        if len(boards) == 1:
+            ok = self.apply(boards[0], replies[0], res, seq)
+        else:
+            ok = True
+            for b, reply in zip(boards, replies, strict=True):
+                ok = self.apply(b, reply, res, seq) and ok
+        return self.finish(res) if ok else self.fail(res, _MALFORMED)
 
     def fail(self, res: BlockRead, err: ReadFailure) -> BlockRead:
         """A read that failed with ``err``: flagged, with the last good reading's values."""
@@ -340,7 +361,125 @@ class _BlockReader:
         return res
 
 
-class BoardClient:
+class _ControlPath:
+    """The board client's control path beside the real-time reads: preloads, index latches, the reset sentinels,
+    quadlet reads and writes (each a transaction of its own on the client's transport). A part of
+    :class:`BoardClient`, which sets the attributes below."""
+
+    _transport: Transport
+    _reader: _BlockReader
+    _sentinels: ResetSentinels
+    _boards: list[_Board]
+    _board_by_node: dict[int, _Board]
+    _identified: bool
+    channels: tuple[int, ...]
+    leg_nodes: tuple[int, ...]
+    directions: np.ndarray
+    timeout_s: float
+    retries: int
+    noforward: bool
+    has_index_latch: bool
+
+    async def preload(self, leg_index: int, value_counts: int) -> None:
+        """Set leg ``leg_index``'s counter to ``value_counts`` (continuous leg counts, |value| < 2^23): a quadlet
+        write of (direction*value + 0x800000) to (channel << 4) | 4. The board does not answer writes; the next
+        block read whose request follows this write restarts that leg's unwrapping at the board's value."""
+        self._require_open()
+        if not 0 <= leg_index < N_LEGS:
+            raise BoardConfigError(f"leg index {leg_index} outside 0..5")
+        board_value = int(self.directions[leg_index]) * int(value_counts)
+        try:
+            payload = reg.preload_from_position(board_value)
+        except ValueError as exc:
+            raise BoardConfigError(f"preload of leg {leg_index}: {exc}") from None
+        node = self.leg_nodes[leg_index]
+        addr = reg.address(self.channels[leg_index], reg.OFF_ENC_LOAD)
+        self._reader.unwrap.preloaded(leg_index, self._transport.send_seq)
+        await self.write_quadlet(node, addr, payload)
+
+    async def read_latches(self, timeout_s: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Index latches of the six legs -> (latch_counter (6,) int64 edges seen mod 256, latched_counts (6,) int64).
+
+        ``timeout_s``: per quadlet read (default the client's); a control path beside 1 kHz block reads can wait
+        longer than a tick's read without touching the block reads' timeout.
+
+        latched_counts are continuous leg counts (sign per direction), unwrapped against the latest block read
+        (valid while the string stayed within 2^23 counts of the edge and no preload came between); where a
+        latch counter is 0 nothing was latched and the count is meaningless. None if a read failed (counted).
+        Raises LatchUnsupported on a board without the extension (use the live I bit: IndexEdgeDetectors)."""
+        self._require_open()
+        if not self._identified:
+            raise BoardConfigError("read_latches() before identify()")
+        if not self.has_index_latch:
+            raise LatchUnsupported("the board has no index-latch extension (LATCH_ID at 0x1E did not read "
+                                   f"0x{reg.LATCH_EXTENSION_ID:08X}); detect index pulses from the live I bit "
+                                   "with IndexEdgeDetectors, or set board.index_mode to 'live'")
+        results = await asyncio.gather(*(
+            self.read_quadlet(self.leg_nodes[i], reg.address(self.channels[i], reg.OFF_LATCH), timeout_s)
+            for i in range(N_LEGS)))
+        if any(v is None for v in results):
+            return None
+        return self._reader.latched(results)  # type: ignore[arg-type]
+
+    @property
+    def reset_sentinels(self) -> dict[int, dict[str, int | None]]:
+        """node -> {"channel": spare channel or None, "marker": armed marker or None} (after identify)."""
+        return self._sentinels.as_dict()
+
+    @property
+    def reset_sentinel_marker(self) -> int | None:
+        """The marker armed on every board, or None when some board has no armed sentinel."""
+        return self._sentinels.marker
+
+    @property
+    def reset_sentinel_capable(self) -> bool:
+        """Every board has a spare channel for a reset sentinel (after identify)."""
+        return self._identified and self._sentinels.have_channels
+
+    async def arm_reset_sentinel(self, attempts: int = 3) -> int | None:
+        """Write a fresh random marker to every board's sentinel channel, confirm it reads back, and check every
+        later block against it -> the marker; None when some board has no spare channel (nothing armed).
+
+        From then on a reading whose sentinel is not the marker is a board reset (``on_reset``). Raises
+        BoardError when the marker cannot be confirmed (the write is unacknowledged, so it is read back)."""
+        self._require_open()
+        if not self.reset_sentinel_capable:
+            return None
+        return await self._sentinels.arm(attempts, max(self.timeout_s, CONTROL_TIMEOUT_S))
+
+    async def verify_reset_sentinel(self, marker: int) -> str | None:
+        """Check that every board's sentinel channel still reads ``marker`` (written before, perhaps by an earlier
+        client) -> None, and arm it; else the reason the board must be taken as reset (nothing armed).
+        Raises BoardError when a board does not answer."""
+        self._require_open()
+        if not self.reset_sentinel_capable:
+            return "the board has no spare encoder channel for a reset sentinel"
+        return await self._sentinels.verify(marker, max(self.timeout_s, CONTROL_TIMEOUT_S))
+
+    async def read_quadlet(self, node: int, address: int, timeout_s: float | None = None,
+                           retries: int | None = None) -> int | None:
+        """Quadlet read with timeout (``timeout_s``, default the client's) and bounded retries (``retries``, default
+        the client's) -> value, or None (counted in stats)."""
+        self._require_open()
+        return await self._transport.read_quadlet(
+            node, address, self._addr_of(node), self.timeout_s if timeout_s is None else timeout_s,
+            self.retries if retries is None else retries, self.noforward)
+
+    async def write_quadlet(self, node: int, address: int, value: int) -> None:
+        """Quadlet write (no reply). Send errors are counted, not raised."""
+        self._require_open()
+        self._transport.write_quadlet(node, address, value, self._addr_of(node), self.noforward)
+
+    def _require_open(self) -> None:
+        if not self._transport.is_open:
+            raise BoardConfigError("BoardClient is not open: call `await client.open()` first")
+
+    def _addr_of(self, node: int) -> tuple[str, int]:
+        b = self._board_by_node.get(node)
+        return b.addr if b is not None else self._boards[0].addr
+
+
+class BoardClient(_ControlPath):
     """asyncio UDP client of one or two boards serving six string encoders.
 
     host, port:    board address (default 127.0.0.1:1394); a name is resolved once, at open()
@@ -493,28 +632,22 @@ class BoardClient:
 
         ``out``: a BlockRead to fill in place (no allocation); by default a new one is returned.
         ``timeout_s``/``retries``: per attempt and extra attempts of this read (default the client's)."""
-        rd, res = self._start_read("read_block", out)
+        self._check_readable("read_block")
+        rd = self._reader
+        res = rd.start(out)
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
         retries = self.retries if retries is None else retries
         boards = self._boards
         seq = self._transport.send_seq
-        if len(boards) == 1:
-            b = boards[0]
-            reply, err, attempts = await rd.attempts(b, timeout_s, retries)
-            res.attempts = attempts
+        if len(boards) == 1:  # the usual rig (one DQLA): no task per read
+            reply, err, res.attempts = await rd.attempts(boards[0], timeout_s, retries)
+            return rd.fail(res, err) if reply is None else rd.apply_all(boards, (reply,), res, seq)
+        results = await asyncio.gather(*(rd.attempts(b, timeout_s, retries) for b in boards))
+        res.attempts = sum(r[2] for r in results)
+        for reply, err, _ in results:
             if reply is None:
                 return rd.fail(res, err)
-            ok = rd.apply(b, reply, res, seq)
-        else:
-            results = await asyncio.gather(*(rd.attempts(b, timeout_s, retries) for b in boards))
-            res.attempts = sum(r[2] for r in results)
-            for _reply, err, _ in results:
-                if _reply is None:
-                    return rd.fail(res, err)
-            ok = True
-            for b, (reply, _, _) in zip(boards, results, strict=True):
-                ok = rd.apply(b, reply, res, seq) and ok
-        return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
+        return rd.apply_all(boards, [r[0] for r in results], res, seq)
 
     def read_block_now(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
                        retries: int | None = None) -> BlockRead:
@@ -527,137 +660,35 @@ class BoardClient:
         ``read_block``'s: transaction labels, sender, stale and late replies, the codec, timestamps, the reset
         sentinel, the unwrap. Never call it from a loop that must answer the request itself (a board served in
         the same event loop would never get to reply)."""
-        rd, res = self._start_read("read_block_now", out)
+        self._check_readable("read_block_now")
+        rd = self._reader
+        res = rd.start(out)
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
         retries = self.retries if retries is None else retries
-        boards = self._boards
         seq = self._transport.send_seq
-        replies, err, res.attempts = rd.attempts_now(boards, int(timeout_s * 1e9), retries)
+        replies, err, res.attempts = rd.attempts_now(self._boards, int(timeout_s * 1e9), retries)
         if replies is None:
             return rd.fail(res, err)
-        if len(boards) == 1:
-            ok = rd.apply(boards[0], replies[0], res, seq)
-        else:
-            ok = True
-            for b, reply in zip(boards, replies, strict=True):
-                ok = rd.apply(b, reply, res, seq) and ok
-        return rd.finish(res) if ok else rd.fail(res, _MALFORMED)
+        return rd.apply_all(self._boards, replies, res, seq)
 
-    def _start_read(self, what: str, out: BlockRead | None) -> tuple[_BlockReader, BlockRead]:
-        """A real-time read's start, for both ways of waiting: BoardConfigError before identify or when closed ->
-        (the reader, the BlockRead to fill: ``out``, or a new one with the last good values)."""
+    def fileno(self) -> int:
+        """The descriptor the boards' replies arrive on (-1 when closed): readable when one waits for
+        ``take_replies``."""
+        return self._transport.fileno()
+
+    def take_replies(self) -> None:
+        """Handle every datagram queued on the socket, as the event loop's reader does (a caller that runs without
+        the loop between its reads: the core's tick loop)."""
+        self._transport.drain()
+
+    def _check_readable(self, what: str) -> None:
+        """A real-time read needs an identified, open client: BoardConfigError otherwise."""
         if not self._identified:
             raise BoardConfigError(f"{what}() before identify(): call `await client.identify()` after open()")
         if not self._transport.is_open:
             raise BoardConfigError(f"{what}() on a closed BoardClient: call `await client.open()` first")
-        rd = self._reader
-        res = out if out is not None else BlockRead(counts=rd.last.counts.copy(), index_live=rd.last.index_live.copy(),
-                                                    enc_overflow=rd.last.enc_overflow.copy())
-        res.reset = False
-        res.sentinel_lost = False
-        self._stats["block_reads"] += 1
-        return rd, res
-
-    # ------------------------------------------------------------------ control path
-    async def preload(self, leg_index: int, value_counts: int) -> None:
-        """Set leg ``leg_index``'s counter to ``value_counts`` (continuous leg counts, |value| < 2^23): a quadlet
-        write of (direction*value + 0x800000) to (channel << 4) | 4. The board does not answer writes; the next
-        block read whose request follows this write restarts that leg's unwrapping at the board's value."""
-        self._require_open()
-        if not 0 <= leg_index < N_LEGS:
-            raise BoardConfigError(f"leg index {leg_index} outside 0..5")
-        board_value = int(self.directions[leg_index]) * int(value_counts)
-        try:
-            payload = reg.preload_from_position(board_value)
-        except ValueError as exc:
-            raise BoardConfigError(f"preload of leg {leg_index}: {exc}") from None
-        node = self.leg_nodes[leg_index]
-        addr = reg.address(self.channels[leg_index], reg.OFF_ENC_LOAD)
-        self._reader.unwrap.preloaded(leg_index, self._transport.send_seq)
-        await self.write_quadlet(node, addr, payload)
-
-    async def read_latches(self, timeout_s: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-        """Index latches of the six legs -> (latch_counter (6,) int64 edges seen mod 256, latched_counts (6,) int64).
-
-        ``timeout_s``: per quadlet read (default the client's); a control path beside 1 kHz block reads can wait
-        longer than a tick's read without touching the block reads' timeout.
-
-        latched_counts are continuous leg counts (sign per direction), unwrapped against the latest block read
-        (valid while the string stayed within 2^23 counts of the edge and no preload came between); where a
-        latch counter is 0 nothing was latched and the count is meaningless. None if a read failed (counted).
-        Raises LatchUnsupported on a board without the extension (use the live I bit: IndexEdgeDetectors)."""
-        self._require_open()
-        if not self._identified:
-            raise BoardConfigError("read_latches() before identify()")
-        if not self.has_index_latch:
-            raise LatchUnsupported("the board has no index-latch extension (LATCH_ID at 0x1E did not read "
-                                   f"0x{reg.LATCH_EXTENSION_ID:08X}); detect index pulses from the live I bit "
-                                   "with IndexEdgeDetectors, or set board.index_mode to 'live'")
-        results = await asyncio.gather(*(
-            self.read_quadlet(self.leg_nodes[i], reg.address(self.channels[i], reg.OFF_LATCH), timeout_s)
-            for i in range(N_LEGS)))
-        if any(v is None for v in results):
-            return None
-        return self._reader.latched(results)  # type: ignore[arg-type]
-
-    @property
-    def reset_sentinels(self) -> dict[int, dict[str, int | None]]:
-        """node -> {"channel": spare channel or None, "marker": armed marker or None} (after identify)."""
-        return self._sentinels.as_dict()
-
-    @property
-    def reset_sentinel_marker(self) -> int | None:
-        """The marker armed on every board, or None when some board has no armed sentinel."""
-        return self._sentinels.marker
-
-    @property
-    def reset_sentinel_capable(self) -> bool:
-        """Every board has a spare channel for a reset sentinel (after identify)."""
-        return self._identified and self._sentinels.have_channels
-
-    async def arm_reset_sentinel(self, attempts: int = 3) -> int | None:
-        """Write a fresh random marker to every board's sentinel channel, confirm it reads back, and check every
-        later block against it -> the marker; None when some board has no spare channel (nothing armed).
-
-        From then on a reading whose sentinel is not the marker is a board reset (``on_reset``). Raises
-        BoardError when the marker cannot be confirmed (the write is unacknowledged, so it is read back)."""
-        self._require_open()
-        if not self.reset_sentinel_capable:
-            return None
-        return await self._sentinels.arm(attempts, max(self.timeout_s, CONTROL_TIMEOUT_S))
-
-    async def verify_reset_sentinel(self, marker: int) -> str | None:
-        """Check that every board's sentinel channel still reads ``marker`` (written before, perhaps by an earlier
-        client) -> None, and arm it; else the reason the board must be taken as reset (nothing armed).
-        Raises BoardError when a board does not answer."""
-        self._require_open()
-        if not self.reset_sentinel_capable:
-            return "the board has no spare encoder channel for a reset sentinel"
-        return await self._sentinels.verify(marker, max(self.timeout_s, CONTROL_TIMEOUT_S))
-
-    async def read_quadlet(self, node: int, address: int, timeout_s: float | None = None,
-                           retries: int | None = None) -> int | None:
-        """Quadlet read with timeout (``timeout_s``, default the client's) and bounded retries (``retries``, default
-        the client's) -> value, or None (counted in stats)."""
-        self._require_open()
-        return await self._transport.read_quadlet(
-            node, address, self._addr_of(node), self.timeout_s if timeout_s is None else timeout_s,
-            self.retries if retries is None else retries, self.noforward)
-
-    async def write_quadlet(self, node: int, address: int, value: int) -> None:
-        """Quadlet write (no reply). Send errors are counted, not raised."""
-        self._require_open()
-        self._transport.write_quadlet(node, address, value, self._addr_of(node), self.noforward)
 
     # ------------------------------------------------------------------ internals
-    def _require_open(self) -> None:
-        if not self._transport.is_open:
-            raise BoardConfigError("BoardClient is not open: call `await client.open()` first")
-
-    def _addr_of(self, node: int) -> tuple[str, int]:
-        b = self._board_by_node.get(node)
-        return b.addr if b is not None else self._boards[0].addr
-
     def _mark_reset(self, b: _Board, reason: str, res: BlockRead | None) -> None:
         self._stats["resets"] += 1
         if res is not None:

@@ -23,7 +23,8 @@ Two ways to wait for a reply
     transaction (a quadlet read of a task beside the ticks) completes that transaction's future as it would have;
     the tl, sender, stale and late checks are the same code for both. The socket is the transport's own
     (non-blocking, registered with the loop by ``add_reader``), so the loop reads it whenever the caller is not
-    waiting on it.
+    waiting on it; the core's tick loop, which runs without the event loop between ticks, polls ``fileno()`` and
+    calls ``drain`` (the loop's reader) itself.
 
 Quadlet reads (with retries) and writes are whole transactions here; block reads are the client's (it dates
 each attempt for the timestamp check). Counters: the transport adds to the client's ``stats`` dict (sent, received,
@@ -100,6 +101,10 @@ class Transport:
     def is_open(self) -> bool:
         return self._sock is not None
 
+    def fileno(self) -> int:
+        """The endpoint's socket descriptor (-1 when closed): readable when a datagram is queued for ``drain``."""
+        return self._fd
+
     def get_extra_info(self, name: str, default: Any = None) -> Any:
         """``sockname`` of the endpoint (as an asyncio transport answers it); ``default`` for anything else."""
         if self._sock is None or name != "sockname":
@@ -116,7 +121,7 @@ class Transport:
         try:
             sock.setblocking(False)  # only ``wait``'s select ever waits
             sock.bind(("127.0.0.1", 0) if loopback else ("0.0.0.0", 0))
-            loop.add_reader(sock.fileno(), self._drain)
+            loop.add_reader(sock.fileno(), self.drain)
         except BaseException:
             sock.close()
             raise
@@ -140,24 +145,7 @@ class Transport:
 
     def alloc_tl(self) -> int:
         """The next free tl: never a pending one, and a timed-out one only after its quarantine."""
-        slots = self._slots
-        now = -1.0  # read only when a quarantined tl is met
-        tl = self._next_tl
-        for _ in range(64):
-            tl = (tl + 1) & 63
-            state = slots[tl].state
-            if state == _PENDING:
-                continue
-            if state == _EXPIRED:
-                if now < 0.0:
-                    now = time.monotonic()
-                if now - slots[tl].expired_at < TL_QUARANTINE_S:
-                    continue
-            break
-        else:  # everything pending or quarantined: take the oldest quarantined, never a pending one
-            cands = [i for i in range(64) if slots[i].state != _PENDING]
-            tl = min(cands, key=lambda i: slots[i].expired_at) if cands else (self._next_tl + 1) & 63
-        self._next_tl = tl
+        self._next_tl = tl = _next_free_tl(self._slots, self._next_tl)
         return tl
 
     async def read_quadlet(self, node: int, address: int, addr: tuple[str, int], timeout_s: float, retries: int,
@@ -283,8 +271,8 @@ class Transport:
         s.expired_at = time.monotonic()
         s.result = _TIMEOUT
 
-    def _drain(self) -> None:
-        """The loop's reader: every datagram queued on the socket, to ``on_datagram``."""
+    def drain(self) -> None:
+        """The loop's reader (and the core's tick loop between ticks): every datagram queued, to ``on_datagram``."""
         sock = self._sock
         if sock is None:
             return
@@ -381,6 +369,26 @@ class Transport:
             _complete(s, _MALFORMED)
             return
         _complete(s, (payload, t_ns, t_mono_ns))
+
+
+def _next_free_tl(slots: list[_Slot], last: int) -> int:
+    """The tl after ``last`` that is neither pending nor quarantined (``TL_QUARANTINE_S`` after it timed out);
+    when every one is, the oldest quarantined one, never a pending one."""
+    now = -1.0  # read only when a quarantined tl is met
+    tl = last
+    for _ in range(64):
+        tl = (tl + 1) & 63
+        state = slots[tl].state
+        if state == _PENDING:
+            continue
+        if state == _EXPIRED:
+            if now < 0.0:
+                now = time.monotonic()
+            if now - slots[tl].expired_at < TL_QUARANTINE_S:
+                continue
+        return tl
+    cands = [i for i in range(64) if slots[i].state != _PENDING]
+    return min(cands, key=lambda i: slots[i].expired_at) if cands else (last + 1) & 63
 
 
 def _any_pending(slots: tuple[_Slot, ...]) -> bool:
