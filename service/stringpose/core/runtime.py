@@ -136,7 +136,7 @@ class Core:
         self._next_gc1_ns = 0
         self._next_housekeeping_ns = 0
         self._block = BlockRead()  # the ticks' (read_block_now fills it in place: no allocation per tick)
-        self._read_now: Callable[[BlockRead], BlockRead] = _not_running  # board.read_block_now, bound in run()
+        self._read_now: Callable[[BlockRead], BlockRead] = board.read_block_now  # bound once: every tick calls it
         self._put: Callable[[bytes], Any] = _not_running  # the pose publisher's put, bound once in run()
         self._record: Callable[[int, bytes], None] | None = None  # history.record, bound once in run()
         keys = Keys(options.rig)
@@ -192,8 +192,7 @@ class Core:
         return 0
 
     def _bind(self, zs: ZenohSide) -> None:
-        """Bind once what every tick calls (the board's read, the publisher's put, the history's record)."""
-        self._read_now = self.board.read_block_now
+        """Bind once what every tick calls (the publisher's put, the history's record)."""
         self._put = zs.pose_pub.put
         if self.sync_in is not None:
             self.sync_in.put = zs.declare_sync_in()
@@ -285,13 +284,16 @@ class Core:
             block = self.link.read_raised(exc)
         t_resume = time.monotonic_ns()
         if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
-            # The reply was taken after the read's timeout had passed: the thread stalled (a loaded host) and
-            # handled it late, so its arrival time is not when the board sampled -- the sample's age is unknown by
-            # up to that stall. It is a timed-out read: BOARD_TIMEOUT, never a fresh pose.
+            # The reply arrived after the read's timeout (``t_mono_ns`` is its arrival: the kernel's receive stamp
+            # where there is one, else when it was read): the board answered late or the stamp could not be
+            # trusted, so when the board sampled is unknown by up to that delay. It is a timed-out read:
+            # BOARD_TIMEOUT, never a fresh pose.
             self.telemetry.stale_reply()
             payload = acq.sample_from_failure(tick, _STALE, block.t_ns, block.t_mono_ns, block.board_ticks)
         else:
-            payload = acq.sample_from_block(tick, block)
+            # arrived in time: judged by its arrival, dated by it (t_ns/t_mono_ns); read after the timeout (a
+            # stalled thread), so published late: LATE says so
+            payload = acq.sample_from_block(tick, block, t_resume - t_sent > self.stale_reply_ns)
         t_built = time.monotonic_ns()
         self._put(payload)
         t_put = time.monotonic_ns()
@@ -468,8 +470,8 @@ class _Commands:
             fut.set_result(task.result())
 
 
-def _not_running(_arg: Any) -> Any:
-    raise RuntimeError("Core: a tick outside run() (nothing is declared on Zenoh, no board read is bound)")
+def _not_running(payload: bytes) -> None:
+    raise RuntimeError("Core: a tick outside run() (nothing is declared on Zenoh)")
 
 
 def _tune_process(opt: CoreOptions) -> RealtimeState:
