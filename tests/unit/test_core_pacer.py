@@ -137,11 +137,17 @@ async def test_slack_is_time_to_the_next_due_tick():
     await asyncio.sleep(0)
 
 
-async def test_next_tick_now_polls_the_timer_itself_and_skips_overrun_ticks():
+def _started_fake_pacer() -> tuple[list[int], FakeTimer, Pacer]:
+    """A pacer on a fake clock (``now[0]``, ns) and a fake timer, started at 0 (call inside a running loop)."""
     now = [0]
     timer = FakeTimer(lambda: now[0])
     pacer = Pacer(P, source=timer, clock_ns=lambda: now[0])
     pacer.start(start_ns=0)
+    return now, timer, pacer
+
+
+async def test_next_tick_now_polls_the_timer_itself_and_skips_overrun_ticks():
+    now, timer, pacer = _started_fake_pacer()
     timer.fire()
     t0 = pacer.next_tick_now()
     assert (t0.index, t0.missed) == (0, 0)
@@ -162,10 +168,7 @@ async def test_next_tick_now_polls_the_timer_itself_and_skips_overrun_ticks():
 
 
 async def test_next_tick_now_returns_none_when_a_watched_descriptor_is_readable_first():
-    now = [0]
-    timer = FakeTimer(lambda: now[0])
-    pacer = Pacer(P, source=timer, clock_ns=lambda: now[0])
-    pacer.start(start_ns=0)
+    now, timer, pacer = _started_fake_pacer()
     timer.fire()
     assert pacer.next_tick_now().index == 0
     r, w = os.pipe()

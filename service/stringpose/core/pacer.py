@@ -252,10 +252,11 @@ class Pacer:
         assert sched is not None and self._poll is not None, "Pacer.start() first"
         clock, source, tfd = self._clock_ns, self._source, self._source.fileno()
         while True:
-            now = clock()
-            due = sched.next_due_ns()
-            if now >= due:
-                self._pending += source.read_expirations()
+            if not self._pending:  # (after the poll saw the timer expire, its count is read: no second read)
+                now = clock()
+                due = sched.next_due_ns()
+                if now >= due:
+                    self._pending += source.read_expirations()
             if self._pending:
                 n = self._pending
                 self._pending = 0

@@ -223,6 +223,7 @@ class Core:
             while not self._stop.is_set():
                 if alive:  # a task beside this one: asyncio runs between the ticks
                     tick = await pacer.next_tick()
+                    self.telemetry.ticks_awaited += 1
                 else:
                     tick = pacer.next_tick_now()
                     if tick is None:  # a datagram on the board's socket before the tick: nobody waits for it

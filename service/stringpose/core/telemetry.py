@@ -79,6 +79,7 @@ class Telemetry:
         self.commands_ok = 0
         self.commands_refused = 0
         self.stale_replies = 0
+        self.ticks_awaited = 0  # ticks waited for through the event loop (a task was alive beside the ticks)
         self.gc_collections = 0
         self.gc_time_ns = 0
         self.t_start_ns = 0
@@ -162,6 +163,7 @@ class Telemetry:
             "gc_collections": self.gc_collections,
             "gc_time_us": self.gc_time_ns // 1000,
             "stale_replies": self.stale_replies,
+            "ticks_awaited": self.ticks_awaited,
             **(self.history_server.counters() if self.history_server is not None else {}),
         }
 
