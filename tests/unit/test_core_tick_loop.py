@@ -63,14 +63,18 @@ class _CountingPacer(Pacer):
         super().__init__(period_ns)
         self.now_ticks = 0
         self.awaited_ticks = 0
+        self.ways = ""  # per tick: "n" (next_tick_now) or "a" (awaited)
 
     def next_tick_now(self):
         t = super().next_tick_now()
-        self.now_ticks += t is not None
+        if t is not None:
+            self.now_ticks += 1
+            self.ways += "n"
         return t
 
     async def next_tick(self):
         self.awaited_ticks += 1
+        self.ways += "a"
         return await super().next_tick()
 
 
@@ -106,7 +110,7 @@ def _core(port: int, duration_s: float | None) -> tuple[Core, _Session, list[_Co
 
 
 def test_the_ticks_do_not_go_through_the_event_loop_and_each_publishes_a_fresh_sample(fake_board):
-    core, session, pacers = _core(fake_board.port, duration_s=0.6)
+    core, session, pacers = _core(fake_board.port, duration_s=1.0)
     asyncio.run(core.run())
     pacer = pacers[0]
     samples = [decode_pose(p) for p in session.pubs[Keys("ticks").pose].payloads]
@@ -114,7 +118,8 @@ def test_the_ticks_do_not_go_through_the_event_loop_and_each_publishes_a_fresh_s
     assert len(samples) == ticks > 100
     assert pacer.now_ticks + pacer.awaited_ticks == ticks
     # the board's identification is a task beside the first ticks (awaited then); after it, no tick is awaited
-    assert pacer.awaited_ticks < 0.2 * ticks, (pacer.awaited_ticks, ticks)
+    after_identify = pacer.ways.lstrip("n").lstrip("a")
+    assert "a" not in after_identify and len(after_identify) >= 100, pacer.ways
     fresh = [s for s in samples[-50:] if not s.flags & Flags.BOARD_TIMEOUT]
     # the fast path's reads are answered (the fake board is a thread of this process: a loaded host starves it)
     assert len(fresh) >= 25, [s.flags for s in samples[-50:]]
@@ -154,16 +159,27 @@ def test_a_bare_timer_on_the_loop_still_fires(fake_board):
     """Nothing pending for asyncio: the tick loop still gives it an iteration every 10 ms (signals, timers)."""
     core, _session, pacers = _core(fake_board.port, duration_s=None)
     dog = _watchdog(core)
+    stopped_by: list[str] = []
 
-    async def main() -> float:
-        t0 = time.monotonic()
-        asyncio.get_running_loop().call_later(0.4, core.stop)
+    def by_timer() -> None:
+        stopped_by.append("timer")
+        core.stop()
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+
+        def arm() -> None:  # (another thread) once the ticks run without the event loop: a timer on the loop
+            deadline = time.monotonic() + 8.0
+            while time.monotonic() < deadline and (not pacers or pacers[0].now_ticks < 100):
+                time.sleep(0.01)
+            loop.call_soon_threadsafe(loop.call_later, 0.05, by_timer)
+
+        threading.Thread(target=arm, daemon=True).start()
         await core.run()
-        return time.monotonic() - t0
 
-    elapsed = asyncio.run(main())
+    asyncio.run(main())
     dog.cancel()
-    assert elapsed < 5.0 and pacers[0].now_ticks > 100
+    assert stopped_by == ["timer"] and pacers[0].now_ticks >= 100
 
 
 def test_a_task_beside_the_ticks_is_served_between_them(fake_board):
