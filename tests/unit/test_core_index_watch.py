@@ -35,6 +35,10 @@ class ScriptedBoard:
         b.index_live[:] = [abs(self.pos - 700) <= 2, False, False, False, False, False]
         return b
 
+    def read_block_now(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
+                       retries: int | None = None) -> BlockRead:  # the tick's read (not made by these tests)
+        return self.fill(out if out is not None else BlockRead())
+
     async def read_block(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
                          retries: int | None = None) -> BlockRead:
         self.reads += 1

@@ -606,7 +606,7 @@ def warm_up(geometry: Geometry | None = None) -> None:
     """Compile (or load from the cache) the tick kernel before the loop starts: run one failed and one homed tick
     (on ``geometry``'s strings when given: seven or eight compile the redundant tick)."""
     from ..config import designed_geometry
-    from ..fpga.client import BlockRead
+    from ..fpga.types import BlockRead
 
     g = geometry or designed_geometry()
     n = g.n_legs
