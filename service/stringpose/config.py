@@ -14,7 +14,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .kinematics.geometry import MAX_LEGS, MIN_LEGS, N_LEGS, Geometry
+from .kinematics.geometry import MAX_GUIDE_RADIUS_MM, MAX_LEGS, MIN_LEGS, N_LEGS, Geometry
 from .sync.code import SyncCode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -35,6 +35,10 @@ class LegFile(_Model):
     dL_mm: float = 0.0
     # the paper+scale model's k_i (geometric length = k_i * raw + dL_i); absent: exactly 1
     length_scale: float = Field(1.0, gt=0.8, lt=1.2)
+    # the exit guide's radius r_i (the guide models of calibration/guide_model.py); absent: 0, no guide
+    guide_radius_mm: float = Field(0.0, ge=0.0, le=MAX_GUIDE_RADIUS_MM)
+    # the guide's axis as fitted (unit vector, ring frame); absent: the string's nominal direction
+    guide_axis: tuple[float, float, float] | None = None
 
 
 class GeometryFile(_Model):
@@ -48,7 +52,18 @@ class GeometryFile(_Model):
     def to_geometry(self) -> Geometry:
         legs = self.legs
         return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name,
-                        length_scale=[leg.length_scale for leg in legs])
+                        length_scale=[leg.length_scale for leg in legs],
+                        guide_radius_mm=[leg.guide_radius_mm for leg in legs], guide_axis_unit=_guide_axes(legs))
+
+
+def _guide_axes(legs: list[LegFile]) -> list | None:
+    """Every leg's fitted guide axis, or None when no leg gives one (a leg without one among others: refused)."""
+    axes = [leg.guide_axis for leg in legs]
+    if all(a is None for a in axes):
+        return None
+    if any(a is None for a in axes):
+        raise ValueError("guide_axis is given for some legs and not others: give it for every leg or for none")
+    return [list(a) for a in axes]  # type: ignore[arg-type]
 
 
 def load_yaml(path: str | Path) -> dict:

@@ -61,7 +61,8 @@ def test_without_a_scale_everything_is_as_before():
     lengths = acq.wf[kernel.F_LENGTHS : kernel.F_LENGTHS + 6]
     assert (lengths == (counts + 0.5) * (1.0 / CPM) + TRUE.dl_mm).all()  # bit for bit
     pack = ActiveCalibration.from_geometry("c", g).pack
-    assert pack.shape == (kernel.CAL_SIZE,) and (pack[kernel.CAL_SCALE :] == 1.0).all()
+    assert pack.shape == (kernel.CAL_SIZE,) and (pack[kernel.CAL_SCALE : kernel.CAL_GUIDED] == 1.0).all()
+    assert pack[kernel.CAL_GUIDED] == 0.0  # no exit guide: the kernel reads B from CAL_B as before
 
 
 def test_scale_survives_the_dict_the_store_and_the_command_parser(tmp_path):

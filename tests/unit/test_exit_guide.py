@@ -1,7 +1,7 @@
 """The exit guide in the model (kinematics/geometry.py, kinematics/fk.py, calibration/guide_model.py): bit for bit
 the old FK and IK at radius 0 (a digest pinned from main, 92826fb), FK and its Jacobian (compiled and numpy) with a
-guide, the uniqueness search with one, the guide radius recovered by calibration, and the store refusing a
-geometry with a guide (the core does not apply one yet)."""
+guide, the uniqueness search with one, and the guide radius recovered by calibration (the core, the store and the
+activation with a guide: test_core_exit_guide.py)."""
 
 import hashlib
 
@@ -10,7 +10,6 @@ import pytest
 
 from stringpose.calibration.guide_model import fit_guide_model
 from stringpose.calibration.plans import calibration_plan, rotation_test_set, translation_test_set
-from stringpose.calibration.store import CalibrationStore
 from stringpose.config import designed_geometry, published_calibration
 from stringpose.kinematics.fk import jacobian_into, poses_from_lengths
 from stringpose.kinematics.ik import inverse_jacobian, lengths_from_pose
@@ -104,11 +103,3 @@ def test_calibration_recovers_the_guide_radius():
     np.testing.assert_allclose(both.params[:, 7], 1.0, atol=5 * both.std_errors[:, 7].max() + 1e-3)
     with pytest.raises(Exception, match="unknown guide model"):
         fit_guide_model("paper", L, Y, designed_geometry())
-
-
-def test_the_store_refuses_a_geometry_with_a_guide(tmp_path):
-    store = CalibrationStore.open(tmp_path, "rig1")
-    g = published_calibration().with_guide(np.full(6, 3.0)).with_name("guided")
-    with pytest.raises(ValueError, match="exit guide"):
-        store.add(g, {}, dataset_hash="0" * 64, source="test")
-    assert store.list()[0] == []

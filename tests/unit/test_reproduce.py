@@ -152,8 +152,11 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
     """Every model judged against the robot and against the truth, on the same measurements; the choice by eps per
     held-out shell for each judge; what the plan determines of the robot's errors."""
     m = budget["models"]
-    assert m["models"] == ["paper", "paper+scale", "paper+scale+k_r", "paper+guide", "paper+scale+guide"]
-    for key in ("calibrated", "calibrated_truth"):
+    assert m["models"] == [
+        "paper", "paper+scale", "paper+scale+k_r", "paper+guide", "paper+scale+guide", "paper+scale+guide+axis",
+        "paper+refs", "paper+scale+refs", "paper+guide+refs", "paper+scale+guide+refs",
+    ]  # fmt: skip
+    for key in ("calibrated", "calibrated_truth", "calibrated_robot_referenced"):
         for name in m["models"]:
             for kind in ("translation", "rotation"):
                 assert len(m[key][name][kind]["epsilon_mm"]) == 15
@@ -161,7 +164,7 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
     a = np.array(m["calibrated"]["paper"]["rotation"]["epsilon_mm"][:10])
     b = np.array(m["calibrated_truth"]["paper"]["rotation"]["epsilon_mm"][:10])
     assert np.all(b > a)
-    for judge in ("robot", "truth"):
+    for judge in ("robot", "truth", "robot+refs"):
         ss = m["shell_selection"][judge]
         assert ss["judge"] == judge and ss["baseline"] == "paper"
         assert ss["chosen"] in m["models"] and ss["chosen"] not in ss["rejected"]
@@ -179,3 +182,25 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
         assert max(m["epsilon_ratio_over_paper"]["robot"]["paper+scale+guide"][kind][:10]) < 0.5
     text = reproduce.format_report(budget)
     assert "Choice by eps per held-out shell" in text and "gauge freedoms" in text
+
+
+def test_with_the_labs_references_the_truth_targets_are_met(budget):
+    """The twin's reference procedures (pivot, seat, length and angle standards; calibration/twin_references.py)
+    fix the robot's registration, TCP offset and scales; the exit-guide model with a scale per leg fitted to the
+    corrected poses then halves the paper model's eps against the truth in every shell 1..10 of both tables, stays
+    below 0.5 mm, is chosen by the truth judge and by a rig that judges against the corrected robot."""
+    m = budget["models"]
+    refs = m["references"]
+    assert refs["not_determined"] == [] and refs["procedures"] == ["pivot", "seat", "length_standard", "angle_standard"]
+    for name, truth in refs["profile"].items():
+        assert abs(refs["values"][name] - truth) < 4 * refs["std_errors"][name] + 0.02, name
+    best = "paper+scale+guide+refs"
+    assert m["shell_selection"]["truth"]["chosen"] == best and m["chosen"] == best
+    assert m["shell_selection"]["robot+refs"]["chosen"] == best
+    for kind in ("translation", "rotation"):
+        assert max(m["epsilon_ratio_over_paper"]["truth"][best][kind][:10]) <= 0.5
+        assert max(m["calibrated_truth"][best][kind]["epsilon_mm"][:10]) < 0.5
+    # the axis of the guide as a parameter: determined by the plan to a fraction of a degree
+    g = m["guide"]["paper+scale+guide+axis"]
+    assert np.max(g["axis_tilt_std_errors_deg"]) < 0.5
+    assert "references" in reproduce.format_report(budget)

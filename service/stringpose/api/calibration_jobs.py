@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..calibration.solve import solve_calibration
-from ..calibration.store import DESIGNED_ID, dataset_sha256
+from ..calibration.store import DESIGNED_ID, dataset_sha256, finite
 from .context import RigContext
 from .errors import BadInput, Conflict, CoreRefused, CoreUnavailable, JobFailed, PositionerUnavailable
 from .jobs import Job
@@ -92,9 +92,19 @@ class CalibrationJobs:
 
     async def _dataset_job(self, job: Job, req: CalibrationRequest, initial_id: str) -> dict[str, Any]:
         L, X = req.dataset.arrays()
+        refs = None
+        if req.dataset.references is not None:
+            from ..calibration.references import corrected_poses, fit_robot_errors
+
+            job.progress(0, 1, "fitting the robot's errors to the references")
+            try:
+                refs = fit_robot_errors(req.dataset.references.measurements())
+            except ValueError as exc:
+                raise JobFailed(f"the references could not be solved: {exc}") from None
+            X = corrected_poses(X, refs)
         job.progress(0, 1, "solving")
         dataset = {**req.dataset.canonical(), "note": req.dataset.note}
-        return await self._solve_and_store(job, L, X, dataset, "dataset", initial_id, req)
+        return await self._solve_and_store(job, L, X, dataset, "dataset", initial_id, req, refs)
 
     async def _solve_and_store(
         self,
@@ -105,7 +115,9 @@ class CalibrationJobs:
         source: str,
         initial_id: str,
         req: CalibrationRequest,
+        refs: Any = None,
     ) -> dict[str, Any]:
+        """Solve (poses already corrected by ``refs``, a references.RobotErrorFit, when given) and store."""
         svc = self.svc
         initial = svc.geometry_of(initial_id)
         loop = asyncio.get_running_loop()
@@ -115,6 +127,9 @@ class CalibrationJobs:
             )
         except ValueError as exc:
             raise JobFailed(f"the calibration could not be solved: {exc}") from None
+        if refs is not None:
+            frame = "the ring's: the robot's errors fitted to the references taken out of its reports (references.py)"
+            report = {**report, "references": finite(refs.to_dict()), "poses_frame": frame}
         digest = dataset_sha256(dataset)
         rec = svc.store.add(geometry, report, dataset_hash=digest, source=source, note=req.note, dataset=dataset)
         result = {"calibration_id": rec.id, "dataset_sha256": digest, "n_poses": int(len(L)), **report}

@@ -54,18 +54,74 @@ CALIBRATION_MODEL_NAMES = (
     "offsets+tcp+scale",
     "offsets+registration+scale",
     "offsets+registration+tcp+scale",
+    "paper+guide",
+    "paper+scale+guide",
+    "paper+scale+guide+axis",
     "select",
 )
 CalibrationModelName = Literal[CALIBRATION_MODEL_NAMES]  # type: ignore[valid-type]
 
 
+MAX_REFERENCE_ROWS = 1000
+ReportPair = Annotated[list[Row6], Field(min_length=2, max_length=2)]
+
+
+class ReferenceMeasurementsSpec(_Strict):
+    """The robot's reports during a lab's reference procedures, with what each reference certifies
+    (calibration/references.py): they fix the robot's TCP offset (pivot), its registration (seat), its translation
+    and rotation scales (length and angle standards); the calibration is then fitted to the poses the robot's
+    reports stand for. Every procedure is optional; poses are rows [t_mm, euler_zyx_rad] as in ``poses``."""
+
+    robot_noise_mm: float = Field(gt=0.0, le=5.0, description="the robot's per-pose noise (RMS), weights the fit")
+    robot_noise_deg: float = Field(gt=0.0, le=2.0, description="the robot's per-pose rotation noise (RMS)")
+    pivot_reports: list[Row6] | None = Field(
+        None, max_length=MAX_REFERENCE_ROWS, description="the helmet's centre held in a fixed cup, turned"
+    )
+    pivot_tolerance_mm: float = Field(0.005, ge=0.0, le=1.0)
+    seat_reports: list[Row6] | None = Field(
+        None, max_length=MAX_REFERENCE_ROWS, description="the helmet seated in a mount on the ring, repeatedly"
+    )
+    seat_pose: Row6 | None = Field(None, description="the mount's certified pose in the ring frame")
+    seat_tolerance_mm: float = Field(0.01, ge=0.0, le=1.0)
+    seat_tolerance_deg: float = Field(0.005, ge=0.0, le=1.0)
+    length_reports: list[ReportPair] | None = Field(
+        None, max_length=MAX_REFERENCE_ROWS, description="the two ends of each move across a gauge block"
+    )
+    length_mm: list[float] | None = Field(None, max_length=MAX_REFERENCE_ROWS, description="certified lengths")
+    length_tolerance_mm: float = Field(0.001, ge=0.0, le=1.0)
+    angle_reports: list[ReportPair] | None = Field(
+        None, max_length=MAX_REFERENCE_ROWS, description="the two ends of each turn across an angle gauge"
+    )
+    angle_deg: list[float] | None = Field(None, max_length=MAX_REFERENCE_ROWS, description="certified angles")
+    angle_tolerance_deg: float = Field(0.002, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> ReferenceMeasurementsSpec:
+        m = self.measurements()  # ValueError (a 422) names what is wrong
+        if not m.procedures:
+            raise ValueError("references: give at least one procedure (pivot, seat, length or angle standard)")
+        return self
+
+    def measurements(self):
+        """-> calibration.references.ReferenceMeasurements (arrays)."""
+        from ..calibration.references import ReferenceMeasurements
+
+        return ReferenceMeasurements(**self.model_dump())
+
+
 class Dataset(_Strict):
-    """A calibration dataset: N poses, each with the six raw lengths read there and the robot's ground truth."""
+    """A calibration dataset: N poses, each with the six raw lengths read there and the robot's ground truth, and
+    optionally the robot's reports during a lab's reference procedures (``references``)."""
 
     raw_lengths_mm: list[Row6] = Field(description="(N, 6) raw encoder lengths after homing, mm")
     poses: list[Row6] = Field(description="(N, 6) ground-truth poses [t_mm, euler_zyx_rad], ring frame")
     rig_id: str | None = Field(None, description="rig the data was recorded on (must match this API's rig if given)")
     note: str = Field("", max_length=2000)
+    references: ReferenceMeasurementsSpec | None = Field(
+        None,
+        description="reference procedures that fix the robot's registration, TCP offset and scales (the "
+        "calibration's gauge freedoms); the model is then fitted to the poses with the robot's errors taken out",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Dataset:
@@ -98,7 +154,10 @@ class Dataset(_Strict):
         return np.asarray(self.raw_lengths_mm, dtype=float), np.asarray(self.poses, dtype=float)
 
     def canonical(self) -> dict[str, Any]:
-        return {"raw_lengths_mm": self.raw_lengths_mm, "poses": self.poses}
+        d: dict[str, Any] = {"raw_lengths_mm": self.raw_lengths_mm, "poses": self.poses}
+        if self.references is not None:  # absent: the dataset (and its digest) as before
+            d["references"] = self.references.model_dump(exclude_none=True)
+        return d
 
 
 def _check_workspace_rows(rows: list[list[float]], name: str) -> None:
@@ -169,8 +228,9 @@ class CalibrationRequest(_Strict):
         description="calibration model: 'paper' (7 parameters per leg), 'paper+scale' (+ a length scale per leg), "
         "'offsets[+registration][+tcp][+scale]' (the attachment points held at the initial calibration's; fits the "
         "robot's registration (6), its TCP offset (3), the offsets dL_i and the scales; needs an initial "
-        "calibration, not 'designed'), or 'select': fit every model that applies and keep the one the held-out "
-        "poses support",
+        "calibration, not 'designed'), 'paper+guide' / 'paper+scale+guide' (+ the radius of each string's exit "
+        "guide; '+axis': and the guide's axis), or 'select': fit every model that applies and keep the one the "
+        "held-out poses support",
     )
     activate: bool = Field(False, description="activate the result when the job succeeds")
     note: str = Field("", max_length=2000)

@@ -516,7 +516,11 @@ def validate(
         GaussNewtonOptions(min_poses=1, min_rotation_spread_deg=0.0, min_translation_spread_mm=0.0),
     )
     scaled = L * geometry.length_scale if geometry.has_length_scale else L
-    f, _ = leg_residuals_from_params(geometry.params, scaled, R, t)
+    f, P = leg_residuals_from_params(geometry.params, scaled, R, t)
+    if geometry.has_guide:  # the wrap round each exit guide, r_i phi_ij (kinematics/geometry.py)
+        assert geometry.guide_radius_mm is not None
+        cos_phi = np.einsum("ija,ia->ij", P, geometry.guide_axis) / np.linalg.norm(P, axis=-1)
+        f = f - geometry.guide_radius_mm[:, None] * np.arccos(np.clip(cos_phi, -1.0, 1.0))
     if geometry.redundant:  # 7 or 8 strings: least squares over all of them (kinematics/redundant.py)
         from ..kinematics.redundant import poses_from_lengths_n
 

@@ -28,6 +28,8 @@ JUDGES = ("robot", "truth")
 JUDGE_DESCRIPTIONS = {
     "robot": "against the robot's report (what a real rig can measure)",
     "truth": "against the true pose (only the twin knows it)",
+    # reproduce-paper's third judge (references.py): what a rig with a lab's references can measure
+    "robot+refs": "against the robot's report with the errors the lab's references fixed taken out",
 }
 
 

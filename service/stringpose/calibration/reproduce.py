@@ -255,20 +255,100 @@ SELECTION_SEED_OFFSET = 1000  # the held-out shells' directions: seed + this (th
 ROTATION_SCALE_MODEL = "paper+scale+k_r"  # paper+scale fitted with the robot's rotation scale error (robot_errors.py)
 
 
-def _judged_runs(rig: RigModel, tests, geometries: dict[str, Geometry]) -> tuple[dict, dict]:
+def _judged_runs(rig: RigModel, tests, geometries: dict[str, Geometry], robot_fit=None) -> tuple[dict, dict]:
     """Measure each test set once on the rig (lengths, the robot's reports, the truth) and solve it with every
-    geometry -> (runs[model][kind] = GeometryRun against the robot, references[kind] = {judge: poses})."""
+    geometry -> (runs[model][kind] = GeometryRun against the robot, references[kind] = {judge: poses}); with
+    ``robot_fit`` (references.RobotErrorFit) also the judge REFERENCED_JUDGE: the reports it corrects."""
+    from .references import corrected_poses
+
     nominal_raw = rig.measured_raw_lengths_mm(NOMINAL_POSE)
     runs: dict = {name: {} for name in geometries}
     refs: dict = {}
     for test in tests:
         raw = rig.measured_raw_lengths_mm(test.poses)
         refs[test.kind] = {"robot": rig.robot_measured_pose(test.poses), "truth": test.poses}
+        if robot_fit is not None:
+            refs[test.kind][REFERENCED_JUDGE] = corrected_poses(refs[test.kind]["robot"], robot_fit)
         for name, geometry in geometries.items():
             runs[name][test.kind] = evaluate_geometry(
                 geometry, raw, refs[test.kind]["robot"], test.displacement, nominal_raw, tare=False
             )
     return runs, refs
+
+
+REFERENCE_SEED_OFFSET = 2000  # the reference procedures' draws: seed + this (the calibration's draws unchanged)
+
+
+def _references(rig: RigModel, lengths, reported, nominal: Geometry, seed: int):
+    """The lab's reference procedures on the twin (twin_references.py), the robot's errors fitted from them
+    (references.py) and the models fitted to the corrected poses -> (geometries, report with the profile beside,
+    the fit)."""
+    from .references import fit_robot_errors, referenced_geometries
+    from .robot_errors import ROBOT_PARAMETERS
+    from .twin_references import LabPlan, measure_references
+
+    assert rig.errors is not None
+    plan = LabPlan()
+    fit = fit_robot_errors(measure_references(rig.errors, np.random.default_rng(seed + REFERENCE_SEED_OFFSET), plan))
+    e = rig.errors
+    profile = [*e.registration_error_mm, *e.registration_error_deg, *e.tcp_offset_mm,
+               e.robot_translation_scale_error, e.robot_rotation_scale_error]  # fmt: skip
+    report = {
+        **fit.to_dict(),
+        "profile": {n: float(v) for n, v in zip(ROBOT_PARAMETERS, profile, strict=True)},
+        "lab_plan": {k: (list(v) if isinstance(v, tuple) else v) for k, v in plan.__dict__.items()},
+    }
+    return referenced_geometries(lengths, reported, nominal, fit), report, fit
+
+
+def _guide_report(f) -> dict:
+    """A guide model's radii (and, with ``+axis``, the axes' tilts from the nominal directions) with their SEs."""
+    d = {
+        "guide_radius_mm": f.guide_radius_mm.tolist(),
+        "guide_radius_std_errors_mm": f.radius_std_errors_mm.tolist(),
+        "condition_number": f.condition_number.tolist(),
+        "residual_rms_mm": f.residual_rms_mm.tolist(),
+    }
+    if f.axis_start is not None:
+        names = list(f.to_dict()["parameter_names"])
+        iu, iw = names.index("u"), names.index("w")
+        d["axis_tilt_deg"] = np.degrees(f.params[:, [iu, iw]]).tolist()
+        d["axis_tilt_std_errors_deg"] = np.degrees(f.std_errors[:, [iu, iw]]).tolist()
+    return d
+
+
+REFERENCED_JUDGE = "robot+refs"  # the robot's report with the errors the lab's references fixed taken out
+
+
+def _shell_tables(runs: dict, refs: dict, tests, names, judges) -> dict:
+    """-> shells[judge][model][kind] = eps, dt, dtheta, excluded per shell."""
+    from .metrics import accuracy_table
+
+    shells: dict = {judge: {} for judge in judges}
+    for judge in judges:
+        for name in names:
+            shells[judge][name] = {}
+            for test in tests:
+                run = runs[name][test.kind]
+                table = accuracy_table(run.poses, refs[test.kind][judge], test.displacement, run.converged)
+                shells[judge][name][test.kind] = {
+                    "epsilon_mm": [r.epsilon_mm for r in table.rows],
+                    "dt_mm": [r.dt_mm for r in table.rows],
+                    "dtheta_deg": [r.dtheta_deg for r in table.rows],
+                    "n_excluded": [r.n_excluded for r in table.rows],
+                }
+    return shells
+
+
+def _ratios(shells: dict, names, judges) -> dict:
+    """-> ratio[judge][model][kind]: eps per shell over the paper model's (same judge, same poses)."""
+
+    def r(judge: str, name: str, kind: str) -> list[float]:
+        pairs = zip(shells[judge]["paper"][kind]["epsilon_mm"], shells[judge][name][kind]["epsilon_mm"], strict=True)
+        return [b / a if a > 0 else math.nan for a, b in pairs]
+
+    kinds = ("translation", "rotation")
+    return {j: {n: {k: r(j, n, k) for k in kinds} for n in names if n != "paper"} for j in judges}
 
 
 def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_geometry: Geometry, seed: int) -> dict:
@@ -280,7 +360,6 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     systematic errors (robot_errors.py). The paper's own columns above stay the paper model's."""
     from .guide_model import GUIDE_MODELS, fit_guide_model
     from .judges import JUDGE_DESCRIPTIONS, JUDGES, select_by_shells
-    from .metrics import accuracy_table
     from .models import fit_model, select_model
     from .plans import held_out_test_set
     from .robot_errors import fit_rotation_scale, identifiability
@@ -295,49 +374,25 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
         ROTATION_SCALE_MODEL: rot_fit.fit.geometry.with_name(f"calibration-{ROTATION_SCALE_MODEL}"),
         **{m: f.geometry for m, f in guide_fits.items()},
     }
+    referenced, references, robot_fit = _references(rig, lengths, reported, nominal, seed)
+    geometries.update(referenced)
+    judges = (*JUDGES, REFERENCED_JUDGE)
     tests = (translation_test_set(EDGE_SHELLS), rotation_test_set(EDGE_SHELLS))
-    runs, refs = _judged_runs(rig, tests, geometries)
-    shells: dict = {judge: {} for judge in JUDGES}
-    for judge in JUDGES:
-        for name in geometries:
-            shells[judge][name] = {}
-            for test in tests:
-                run = runs[name][test.kind]
-                table = accuracy_table(run.poses, refs[test.kind][judge], test.displacement, run.converged)
-                shells[judge][name][test.kind] = {
-                    "epsilon_mm": [r.epsilon_mm for r in table.rows],
-                    "dt_mm": [r.dt_mm for r in table.rows],
-                    "dtheta_deg": [r.dtheta_deg for r in table.rows],
-                    "n_excluded": [r.n_excluded for r in table.rows],
-                }
-    ratio = {
-        judge: {
-            name: {
-                kind: [
-                    b / a if a > 0 else math.nan
-                    for a, b in zip(
-                        shells[judge]["paper"][kind]["epsilon_mm"], shells[judge][name][kind]["epsilon_mm"], strict=True
-                    )
-                ]
-                for kind in ("translation", "rotation")
-            }
-            for name in geometries
-            if name != "paper"
-        }
-        for judge in JUDGES
-    }
+    runs, refs = _judged_runs(rig, tests, geometries, robot_fit)
+    shells = _shell_tables(runs, refs, tests, geometries, judges)
+    ratio = _ratios(shells, geometries, judges)
     held = (
         held_out_test_set("translation", seed + SELECTION_SEED_OFFSET),
         held_out_test_set("rotation", seed + SELECTION_SEED_OFFSET),
     )
-    held_runs, held_refs = _judged_runs(rig, held, geometries)
+    held_runs, held_refs = _judged_runs(rig, held, geometries, robot_fit)
     measured = {name: {k: (r.poses, r.converged) for k, r in per.items()} for name, per in held_runs.items()}
     disp = {t.kind: t.displacement for t in held}
     shell_selection = {
         judge: select_by_shells(
             measured, {k: v[judge] for k, v in held_refs.items()}, disp, baseline="paper", judge=judge, seed=seed
         ).to_dict()
-        for judge in JUDGES
+        for judge in judges
     }
     sel_d = sel.to_dict()
     return {
@@ -349,25 +404,20 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
         "shell_selection": shell_selection,
         "chosen": shell_selection["truth"]["chosen"],
         "chosen_by": "eps per held-out shell against the truth (the twin's); shell_selection.robot is what a rig, "
-        "which has only the robot's report, would choose",
+        "which has only the robot's report, would choose; shell_selection['robot+refs'] what a rig with the lab's "
+        "references would (the robot's report with the errors they fixed taken out)",
         "judges": dict(JUDGE_DESCRIPTIONS),
         "length_scale": scale_fit.length_scale.tolist(),
         "length_scale_std_errors": scale_fit.std_errors[:, 7].tolist(),
-        "guide": {
-            m: {
-                "guide_radius_mm": f.guide_radius_mm.tolist(),
-                "guide_radius_std_errors_mm": f.std_errors[:, -1].tolist(),
-                "condition_number": f.condition_number.tolist(),
-                "residual_rms_mm": f.residual_rms_mm.tolist(),
-            }
-            for m, f in guide_fits.items()
-        },
+        "guide": {m: _guide_report(f) for m, f in guide_fits.items()},
         "shells": list(EDGE_SHELLS),
         "models": list(geometries),
         "calibrated": shells["robot"],
         "calibrated_truth": shells["truth"],
+        "calibrated_robot_referenced": shells[REFERENCED_JUDGE],
         "epsilon_ratio_over_paper": ratio,
         "epsilon_ratio_extended_over_paper": ratio["robot"]["paper+scale"],
+        "references": references,
         "robot_errors": {
             "identifiability": {
                 "paper+scale": identifiability(lengths, reported, scale_fit.geometry, with_length_scale=True).to_dict(),
@@ -404,22 +454,28 @@ def _models_lines(m: dict | None) -> list[str]:
             f"  {gm}: guide radius r = {np.round(g['guide_radius_mm'], 3).tolist()} mm (SE "
             f"{np.round(g['guide_radius_std_errors_mm'], 3).tolist()})"
         )
+        if "axis_tilt_deg" in g:
+            L.append(
+                f"    axis tilt (u, w) = {np.round(g['axis_tilt_deg'], 2).tolist()} deg (SE "
+                f"{np.round(g['axis_tilt_std_errors_deg'], 2).tolist()})"
+            )
     paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
     names = m.get("models", ["paper", "paper+scale"])
     w = max(len(n) for n in names) + 6
     for kind, unit in (("translation", "mm"), ("rotation", "deg")):
-        L.append(f"  {kind + ' (' + unit + ')':<{w + 6}}" + " ".join(f"{r:>6g}" for r in m["shells"]))
-        for judge, key in (("robot", "calibrated"), ("truth", "calibrated_truth")):
+        L.append(f"  {kind + ' (' + unit + ')':<{w + 11}}" + " ".join(f"{r:>6g}" for r in m["shells"]))
+        for judge, key in (("robot", "calibrated"), ("truth", "calibrated_truth"),
+                           (REFERENCED_JUDGE, "calibrated_robot_referenced")):  # fmt: skip
             if key not in m:
                 continue
             for name in names:
                 v = m[key][name][kind]["epsilon_mm"]
-                L.append(f"  {judge:<5} {name:<{w}}" + " ".join(f"{x:6.3f}" for x in v))
+                L.append(f"  {judge:<10} {name:<{w}}" + " ".join(f"{x:6.3f}" for x in v))
             for name in names[1:]:
                 r = m["epsilon_ratio_over_paper"][judge][name][kind]
-                L.append(f"  {judge:<5} {'ratio ' + name:<{w}}" + " ".join(f"{x:6.2f}" for x in r))
-        L.append(f"  {'paper, printed':<{w + 6}}" + " ".join(f"{x:6.2f}" for x in paper[kind]))
-    for judge in ("truth", "robot"):
+                L.append(f"  {judge:<10} {'ratio ' + name:<{w}}" + " ".join(f"{x:6.2f}" for x in r))
+        L.append(f"  {'paper, printed':<{w + 11}}" + " ".join(f"{x:6.2f}" for x in paper[kind]))
+    for judge in ("truth", "robot", REFERENCED_JUDGE):
         ss = m.get("shell_selection", {}).get(judge)
         if ss:
             L += textwrap.wrap(
@@ -451,7 +507,28 @@ def _models_lines(m: dict | None) -> list[str]:
             initial_indent="  ",
             subsequent_indent="    ",
         )
-    return L
+    return L + _references_lines(m.get("references"))
+
+
+def _references_lines(refs: dict | None) -> list[str]:
+    """The robot's errors as the lab's references give them, beside the profile's (the twin's truth)."""
+    if not refs:
+        return []
+    vals, se, prof = refs["values"], refs["std_errors"], refs["profile"]
+    parts = [
+        f"{n} {vals[n]:+.4f}"
+        + (f" (SE {se[n]:.4f})" if se[n] is not None else " (not determined)")
+        + f" [{prof[n]:+.4f}]"
+        for n in refs["parameters"]
+    ]
+    return textwrap.wrap(
+        f"The robot's errors from the lab's references ({', '.join(refs['procedures'])}; calibration/references.py; "
+        f"[the profile's]): " + ", ".join(parts) + f"; chi^2/dof {refs['chi2_per_dof']:.2f}. The '+refs' models are "
+        "fitted to the robot's reports with these taken out.",
+        width=118,
+        initial_indent="  ",
+        subsequent_indent="    ",
+    )
 
 
 DIFFERENCE_TARGETS = {"dt_mm": 0.05, "dtheta_deg": 0.02}  # RMS over the 20 shells of |ours - paper|

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..kinematics.geometry import Geometry
 from .gauss_newton import CalibrationInputError, calibrate, validate
+from .guide_model import GUIDE_MODELS, PARAM_NAMES, fit_guide_model
 from .models import FREE_ATTACHMENT_MODELS, MODELS, PARAM_NAMES_BY_MODEL, is_fixed_attachment, select_model
 from .store import finite
 
@@ -27,12 +28,16 @@ def solve_calibration(
     """Fit on all but every ``holdout_every``-th pose, validate on those -> (report, geometry). Off the loop.
 
     model: ``paper`` (per-leg Gauss-Newton, the report as it always was), ``paper+scale``, a fixed-attachment
-    model ``offsets+...`` or ``select`` (every model that applies fitted on the same poses, the one the held-out
-    poses support is stored; calibration/models.py). initial_calibrated: the initial geometry is a calibration
-    (not the designed one): only then does ``select`` try the fixed-attachment models."""
+    model ``offsets+...``, an exit-guide model ``paper+guide`` / ``paper+scale+guide`` / ``paper+scale+guide+axis``
+    (guide_model.py) or ``select`` (every model that applies fitted on the same poses, the one the held-out poses
+    support is stored; calibration/models.py; the guide models are not among them). initial_calibrated: the
+    initial geometry is a calibration (not the designed one): only then does ``select`` try the fixed-attachment
+    models."""
     n = len(L)
     held = np.zeros(n, dtype=bool)
     held[holdout_every - 1 :: holdout_every] = True
+    if model in GUIDE_MODELS:
+        return _solve_guide(L, X, initial, held, holdout_every, model)
     if model != "paper":
         return _solve_extended(L, X, initial, held, holdout_every, model, initial_calibrated)
     try:
@@ -127,6 +132,57 @@ def _solve_extended(
     }
     if fixed:
         report["robot"] = _robot_terms(chosen)
+    return finite(report), geometry
+
+
+def _solve_guide(
+    L: np.ndarray, X: np.ndarray, initial: Geometry, held: np.ndarray, holdout_every: int, model: str
+) -> tuple[dict[str, Any], Geometry]:
+    """``paper+guide`` or ``paper+scale+guide``: an exit-guide radius per leg with the rest (guide_model.py),
+    fitted on the training poses, validated on the held-out ones (the guide applied there too)."""
+    try:
+        fit = fit_guide_model(model, L[~held], X[~held], initial)
+        geometry = fit.geometry
+        v_cal = validate(geometry, L[held], X[held])
+        v_init = validate(initial.with_name("initial"), L[held], X[held])
+    except CalibrationInputError as exc:
+        raise ValueError(str(exc)) from None
+    if not fit.converged:
+        raise ValueError(f"the bounded least squares of model {model} did not converge; check the dataset")
+    names = PARAM_NAMES[model]
+    rows = []
+    for i in range(geometry.n_legs):
+        se = fit.std_errors[i]
+        row: dict[str, Any] = {
+            "leg": i + 1,
+            "B_mm": geometry.base_mm[i].tolist(),
+            "H_mm": geometry.helmet_mm[i].tolist(),
+            "dL_mm": float(geometry.dl_mm[i]),
+            "guide_radius_mm": float(fit.guide_radius_mm[i]),
+            "std_errors": {"B_mm": se[0:3].tolist(), "H_mm": se[3:6].tolist(), "dL_mm": float(se[6]),
+                           "guide_radius_mm": float(se[names.index("r")])},
+        }  # fmt: skip
+        if "k" in names:
+            row["length_scale"] = float(fit.params[i, 7])
+            row["std_errors"]["length_scale"] = float(se[7])
+        if fit.guide_axis_unit is not None:
+            row["guide_axis"] = fit.guide_axis_unit[i].tolist()
+            row["std_errors"]["guide_axis_tilt_rad"] = [float(se[names.index("u")]), float(se[names.index("w")])]
+        rows.append(row)
+    report = {
+        "kind": "per-leg bounded least squares, model " + model,
+        "model": model,
+        "model_asked": model,
+        "initial": initial.name,
+        "n_fit": int((~held).sum()),
+        "n_holdout": int(held.sum()),
+        "holdout_every": holdout_every,
+        "parameters": rows,
+        "guide": fit.to_dict(),
+        "converged": fit.converged,
+        "elapsed_ms": fit.elapsed_ms,
+        "validation": {"calibrated": v_cal.to_dict(), "initial": v_init.to_dict()},
+    }
     return finite(report), geometry
 
 

@@ -174,9 +174,14 @@ def geometry_from_dict(d: dict[str, Any], name: str | None = None) -> Geometry:
         helmet = [[float(a) for a in leg["H_mm"]] for leg in legs]
         dl = [float(leg.get("dL_mm", 0.0)) for leg in legs]
         scale = [float(leg.get("length_scale", 1.0)) for leg in legs]  # the paper+scale model's k_i
+        guide = [float(leg.get("guide_radius_mm", 0.0)) for leg in legs]  # the guide models' r_i
+        axis = [[float(a) for a in leg["guide_axis"]] for leg in legs] if "guide_axis" in legs[0] else None
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"geometry legs need B_mm [3], H_mm [3], dL_mm: {exc!r}") from None
-    return Geometry(base, helmet, dl, name=name or str(d.get("name", "unnamed")), length_scale=scale)
+    return Geometry(
+        base, helmet, dl, name=name or str(d.get("name", "unnamed")), length_scale=scale, guide_radius_mm=guide,
+        guide_axis_unit=axis,
+    )  # fmt: skip
 
 
 # A record's JSON fields, in the order a record file gives them (``record_sha256``, the checksum of these, follows);
@@ -300,15 +305,8 @@ class CalibrationStore:
         created_ns: int | None = None,
         dataset: dict[str, Any] | None = None,
     ) -> CalibrationRecord:
-        """Store a new calibration (never replaces one). Returns the record written.
-
-        A geometry with an exit guide is refused (ValueError): the core does not apply one yet, and a stored
-        record keeps only what the core takes."""
-        if getattr(geometry, "has_guide", False):
-            raise ValueError(
-                f"geometry {geometry.name!r} has an exit guide (guide_radius_mm): the core does not apply one yet, "
-                "so it cannot be stored; use a model without a guide"
-            )
+        """Store a new calibration (never replaces one). Returns the record written. A geometry with an exit guide
+        keeps its radii in its legs (``guide_radius_mm``; the core applies them)."""
         with self._lock:
             created_ns = time.time_ns() if created_ns is None else created_ns
             if cal_id is None:

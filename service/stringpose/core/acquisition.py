@@ -179,15 +179,16 @@ class ActiveCalibration:
     fk: ForwardKinematics
     dl_mm: np.ndarray
     uncalibrated: bool
-    pack: np.ndarray  # (55,) the kernel's calibration pack (B, H, dL, FK options, length scale)
+    pack: np.ndarray  # (98,) the kernel's calibration pack (B, H, dL, FK options, length scale, exit guide)
     suffix: bytes  # the msgpack encoding of the id (the sample's last value)
 
     @classmethod
     def from_geometry(cls, cal_id: str, geometry: Geometry, uncalibrated: bool = False) -> ActiveCalibration:
         dl = np.ascontiguousarray(geometry.dl_mm, dtype=np.float64)
         fk = ForwardKinematics(geometry)
+        guided = geometry.fk_base if geometry.has_guide else None
         pack = kernel.calibration_pack(
-            geometry.base_mm, geometry.helmet_mm, dl, fk.options.as_array(), geometry.length_scale
+            geometry.base_mm, geometry.helmet_mm, dl, fk.options.as_array(), geometry.length_scale, guided
         )
         return cls(cal_id, geometry, fk, dl, uncalibrated, pack, kernel.calibration_suffix(cal_id))
 

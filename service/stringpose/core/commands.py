@@ -6,7 +6,8 @@ command changes nothing.
 
 Payloads and replies:
 
-``activate_calibration``  ``{id: str, geometry: {name, legs: [{B_mm: [3], H_mm: [3], dL_mm, length_scale?}] x 6}}``
+``activate_calibration``  ``{id: str, geometry: {name, legs: [{B_mm: [3], H_mm: [3], dL_mm, length_scale?,
+    guide_radius_mm?}] x 6}}``
     -> ``{ok, id, previous, uncalibrated}``. ``{id: "designed"}`` without a geometry goes back to the designed
     geometry (samples flagged UNCALIBRATED). The geometry is validated (shape, finite, plausible sizes, the
     nominal pose inside the encoders' window, a well-conditioned Jacobian, FK round trip at nominal) before it
@@ -43,7 +44,7 @@ from stringpose_client.messages import (
 )
 
 from ..config import GeometryFile
-from ..kinematics.fk import ForwardKinematics
+from ..kinematics.fk import FkOptions, ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.ik import inverse_jacobian, lengths_from_pose
 from ..kinematics.pose import NOMINAL_POSE
@@ -140,7 +141,11 @@ def check_geometry_steps(geometry: Geometry, min_length_mm: float, max_length_mm
         )
     yield
     probe = np.array([2.0, -1.5, 1.0, 0.02, -0.015, 0.01])
-    res = ForwardKinematics(geometry).solve(lengths_from_pose(probe, geometry), None)
+    # with an exit guide the length has a kink where a string lies along its guide's axis (at the nominal pose):
+    # Newton stops at the production tolerance (0.01 mm residual) up to ~0.01 mm short there, so the round trip is
+    # checked solved to 1e-6 mm (the geometry's FK well posed), not at the tolerance the tick uses
+    opts = FkOptions(tolerance_mm=1e-6) if geometry.has_guide else None
+    res = ForwardKinematics(geometry, opts).solve(lengths_from_pose(probe, geometry), None)
     if not res.converged or float(np.max(np.abs(res.pose - probe))) > 1e-3:
         raise CommandError(
             f"activate_calibration: FK does not recover a test pose near nominal with this geometry "

@@ -140,7 +140,11 @@ CAL_H = 18
 CAL_DL = 36
 CAL_OPTS = 42
 CAL_SCALE = 49  # (6,) length scale k_i per leg: length = k_i * reading + dL_i (1.0 exactly without one)
-CAL_SIZE = 55
+# 1.0 when an exit guide is applied, else 0.0: the kernel then takes B from CAL_FKB (FK's (6, 7) form,
+# kinematics/fk.py: [Bx, By, Bz, r_i, a_i]) instead of CAL_B (6, 3), and FK adds r_i phi_i to each length
+CAL_GUIDED = 55
+CAL_FKB = 56  # (6, 7) Geometry.fk_base with a guide; zeros without one (never read then)
+CAL_SIZE = CAL_FKB + 7 * N
 
 
 def calibration_pack(
@@ -149,14 +153,23 @@ def calibration_pack(
     dl_mm: np.ndarray,
     fk_opts: np.ndarray,
     length_scale: np.ndarray | None = None,
+    guided_base: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(6, 3), (6, 3), (6,), (7,), (6,) or None (all 1) -> the (55,) float64 pack the kernel reads."""
-    p = np.empty(CAL_SIZE)
+    """(6, 3), (6, 3), (6,), (7,), (6,) or None (all 1), (6, 7) or None (no exit guide) -> the (98,) float64 pack
+    the kernel reads. ``guided_base`` is ``Geometry.fk_base`` of a geometry with a guide (its first three columns
+    must be ``base_mm``)."""
+    p = np.zeros(CAL_SIZE)
     p[CAL_B:CAL_H] = np.asarray(base_mm, float).ravel()
     p[CAL_H:CAL_DL] = np.asarray(helmet_mm, float).ravel()
     p[CAL_DL:CAL_OPTS] = np.asarray(dl_mm, float)
     p[CAL_OPTS:CAL_SCALE] = np.asarray(fk_opts, float)
-    p[CAL_SCALE:CAL_SIZE] = 1.0 if length_scale is None else np.asarray(length_scale, float)
+    p[CAL_SCALE:CAL_GUIDED] = 1.0 if length_scale is None else np.asarray(length_scale, float)
+    if guided_base is not None:
+        g = np.asarray(guided_base, float)
+        if g.shape != (N, 7) or not np.array_equal(g[:, 0:3], p[CAL_B:CAL_H].reshape((N, 3))):
+            raise ValueError(f"guided_base must be ({N}, 7) rows [B_i, r_i, a_i] with B_i = base_mm, got {g.shape}")
+        p[CAL_GUIDED] = 1.0
+        p[CAL_FKB:CAL_SIZE] = g.ravel()
     return p
 
 
@@ -693,7 +706,7 @@ def tick_kernel(
             hi = wf[F_LIMITS + 2]
             lengths = wf[F_LENGTHS : F_LENGTHS + N]
             dl = cal[CAL_DL : CAL_DL + N]
-            k = cal[CAL_SCALE : CAL_SCALE + N]  # 1.0 without a length scale: r * 1.0 is r exactly
+            k = cal[CAL_SCALE:CAL_GUIDED]  # 1.0 without a length scale: r * 1.0 is r exactly
             out_of_range = False
             for i in range(N):
                 r = (counts[i] + wi[I_OFFSETS + i] + 0.5) * inv_cpm
@@ -705,7 +718,8 @@ def tick_kernel(
                 flags |= F_LENGTH_OUT_OF_RANGE
                 c[C_OUT_OF_RANGE] += 1
             if mode & M_HOMING_MODE == 0:
-                B = cal[CAL_B:CAL_H].reshape((N, 3))
+                # with exit guides FK, its Jacobian and the search take B as (6, 7) [B_i, r_i, a_i]
+                B = cal[CAL_FKB:CAL_SIZE].reshape((N, 7)) if cal[CAL_GUIDED] > 0.0 else cal[CAL_B:CAL_H].reshape((N, 3))
                 H = cal[CAL_H:CAL_DL].reshape((N, 3))
                 opts = cal[CAL_OPTS:CAL_SCALE]
                 st, iterations, residual, pflags = _pose(

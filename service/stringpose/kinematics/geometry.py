@@ -13,7 +13,8 @@ guide of radius r_i at its exit: the reading then covers ||P_i|| + r_i phi_i, ph
 P_i = R H_i + t - B_i and the guide's axis a_i, the string's direction at the nominal pose ((H_i - B_i) /
 ||H_i - B_i||, ``guide_axis``). FK takes it through ``fk_base`` (B_i packed with r_i and a_i, kinematics/fk.py);
 without one (None, or every r_i 0) ``fk_base`` is ``base_mm`` itself and FK runs exactly the old arithmetic. The
-core does not apply a guide yet: the store refuses a geometry with one.
+core's tick applies it too (core/kernel.py ``calibration_pack``), a stored calibration carries r_i per leg
+(``guide_radius_mm``, absent = 0).
 
 This module only holds and checks arrays; reading YAML files is done by ``stringpose.config``.
 """
@@ -30,6 +31,22 @@ MIN_LEGS = 6
 MAX_LEGS = 8  # a DQLA board's encoder channels
 MAX_LENGTH_SCALE_ERROR = 0.2  # |k_i - 1| accepted in a geometry
 MAX_GUIDE_RADIUS_MM = 20.0  # an exit guide's radius accepted in a geometry
+
+
+def _checked_guide_axis(axis: np.ndarray | None, radius_mm: np.ndarray) -> np.ndarray | None:
+    """The guides' fitted axes as a read-only (n, 3) array of unit vectors (None stays None); ValueError otherwise."""
+    if axis is None:
+        return None
+    n = radius_mm.shape[0]
+    ax = np.array(axis, dtype=float)
+    if ax.shape != (n, 3) or not np.all(np.isfinite(ax)) or not np.any(radius_mm > 0):
+        raise ValueError(f"geometry guide_axis_unit needs ({n}, 3) finite values and a guide, got {ax.shape}")
+    norms = np.linalg.norm(ax, axis=1)
+    if np.abs(norms - 1.0).max() > 1e-6:
+        raise ValueError(f"geometry guide_axis_unit must hold unit vectors, their norms are {norms.tolist()}")
+    ax = ax / norms[:, None]
+    ax.setflags(write=False)
+    return ax
 
 
 @dataclass(frozen=True)
@@ -50,6 +67,9 @@ class Geometry:
     length_scale: np.ndarray | None = None
     # (n,) r_i of the exit guides, mm, 0 <= r_i <= MAX_GUIDE_RADIUS_MM (None: no guide, all 0; module docstring)
     guide_radius_mm: np.ndarray | None = None
+    # (n, 3) the guides' axes a_i as fitted (calibration/guide_model.py ``+axis``; unit vectors); None: each
+    # string's nominal direction (H_i - B_i) / ||H_i - B_i||. Only with a guide.
+    guide_axis_unit: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = np.array(self.base_mm, dtype=float)
@@ -81,6 +101,7 @@ class Geometry:
             )
         if np.any(g > 0) and np.any(np.linalg.norm(h - b, axis=1) <= 0):
             raise ValueError("an exit guide needs each string's nominal direction: some H_i equals its B_i")
+        object.__setattr__(self, "guide_axis_unit", _checked_guide_axis(self.guide_axis_unit, g))
         for a in (b, h, d, k, g):
             a.setflags(write=False)
         object.__setattr__(self, "guide_radius_mm", g)
@@ -111,7 +132,12 @@ class Geometry:
         """The geometry of the strings ``legs`` (indices, in that order), e.g. the first six of an eight-string rig."""
         idx = np.asarray(list(legs), dtype=int)
         k = None if not self.has_length_scale else self.length_scale[idx]  # type: ignore[index]
-        return Geometry(self.base_mm[idx], self.helmet_mm[idx], self.dl_mm[idx], name=name or self.name, length_scale=k)
+        g = None if not self.has_guide else self.guide_radius_mm[idx]  # type: ignore[index]
+        ax = None if self.guide_axis_unit is None else self.guide_axis_unit[idx]
+        return Geometry(
+            self.base_mm[idx], self.helmet_mm[idx], self.dl_mm[idx], name=name or self.name, length_scale=k,
+            guide_radius_mm=g, guide_axis_unit=ax,
+        )  # fmt: skip
 
     @property
     def has_length_scale(self) -> bool:
@@ -139,7 +165,10 @@ class Geometry:
 
     @property
     def guide_axis(self) -> np.ndarray:
-        """(n, 3) a_i: each string's unit direction at the nominal pose, (H_i - B_i) / ||H_i - B_i||."""
+        """(n, 3) a_i: the fitted axes (``guide_axis_unit``) or else each string's unit direction at the nominal pose,
+        (H_i - B_i) / ||H_i - B_i||."""
+        if self.guide_axis_unit is not None:
+            return self.guide_axis_unit
         v = self.helmet_mm - self.base_mm
         return v / np.linalg.norm(v, axis=1, keepdims=True)
 
@@ -154,8 +183,8 @@ class Geometry:
             np.concatenate([self.base_mm, self.guide_radius_mm[:, None], self.guide_axis], axis=1)
         )
 
-    def with_guide(self, guide_radius_mm: np.ndarray | None) -> Geometry:
-        """The same geometry with these exit-guide radii (None: none)."""
+    def with_guide(self, guide_radius_mm: np.ndarray | None, guide_axis_unit: np.ndarray | None = None) -> Geometry:
+        """The same geometry with these exit-guide radii (None: none) and axes (None: the nominal directions)."""
         return Geometry(
             self.base_mm,
             self.helmet_mm,
@@ -163,6 +192,7 @@ class Geometry:
             name=self.name,
             length_scale=self.length_scale,
             guide_radius_mm=guide_radius_mm,
+            guide_axis_unit=guide_axis_unit,
         )
 
     def with_name(self, name: str) -> Geometry:
@@ -173,6 +203,7 @@ class Geometry:
             name=name,
             length_scale=self.length_scale,
             guide_radius_mm=self.guide_radius_mm,
+            guide_axis_unit=self.guide_axis_unit,
         )
 
     def to_dict(self) -> dict:
@@ -186,8 +217,10 @@ class Geometry:
                 legs[i]["length_scale"] = float(self.length_scale[i])
         if self.has_guide:
             assert self.guide_radius_mm is not None
-            for i in range(N_LEGS):
+            for i in range(self.n_legs):
                 legs[i]["guide_radius_mm"] = float(self.guide_radius_mm[i])
+                if self.guide_axis_unit is not None:
+                    legs[i]["guide_axis"] = self.guide_axis_unit[i].tolist()
         return {"name": self.name, "legs": legs}
 
     def digest(self) -> str:
@@ -200,4 +233,7 @@ class Geometry:
             assert self.guide_radius_mm is not None
             h.update(b"guide")
             h.update(np.ascontiguousarray(self.guide_radius_mm).tobytes())
+            if self.guide_axis_unit is not None:
+                h.update(b"axis")
+                h.update(np.ascontiguousarray(self.guide_axis_unit).tobytes())
         return h.hexdigest()[:16]
