@@ -301,6 +301,21 @@ def _references(rig: RigModel, lengths, reported, nominal: Geometry, seed: int):
     return referenced_geometries(lengths, reported, nominal, fit), report, fit
 
 
+def _guide_fits(lengths, reported, nominal: Geometry) -> tuple[dict, dict]:
+    """Every guide model fitted -> (fits, refused: model -> why): a model whose parameters these poses do not
+    determine (e.g. the guide's axis on a rig without a guide, its radius at 0) is left out and named."""
+    from .gauss_newton import CalibrationInputError
+    from .guide_model import GUIDE_MODELS, fit_guide_model
+
+    fits, refused = {}, {}
+    for m in GUIDE_MODELS:
+        try:
+            fits[m] = fit_guide_model(m, lengths, reported, nominal)
+        except CalibrationInputError as exc:
+            refused[m] = str(exc)
+    return fits, refused
+
+
 def _guide_report(f) -> dict:
     """A guide model's radii (and, with ``+axis``, the axes' tilts from the nominal directions) with their SEs."""
     d = {
@@ -358,7 +373,6 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     measurements (one draw of the rig's noise per test set); the choice by eps per shell on held-out shell poses
     (plans.held_out_test_set, other directions, measured apart); and what the plan determines of the robot's
     systematic errors (robot_errors.py). The paper's own columns above stay the paper model's."""
-    from .guide_model import GUIDE_MODELS, fit_guide_model
     from .judges import JUDGE_DESCRIPTIONS, JUDGES, select_by_shells
     from .models import fit_model, select_model
     from .plans import held_out_test_set
@@ -367,7 +381,7 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     sel = select_model(lengths, reported, nominal, seed=seed)
     scale_fit = fit_model("paper+scale", lengths, reported, nominal)
     rot_fit = fit_rotation_scale(lengths, reported, nominal, model="paper+scale")
-    guide_fits = {m: fit_guide_model(m, lengths, reported, nominal) for m in GUIDE_MODELS}
+    guide_fits, guide_refused = _guide_fits(lengths, reported, nominal)
     geometries = {
         "paper": paper_geometry,
         "paper+scale": scale_fit.geometry,
@@ -410,6 +424,7 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
         "length_scale": scale_fit.length_scale.tolist(),
         "length_scale_std_errors": scale_fit.std_errors[:, 7].tolist(),
         "guide": {m: _guide_report(f) for m, f in guide_fits.items()},
+        "guide_refused": guide_refused,
         "shells": list(EDGE_SHELLS),
         "models": list(geometries),
         "calibrated": shells["robot"],
@@ -459,6 +474,8 @@ def _models_lines(m: dict | None) -> list[str]:
                 f"    axis tilt (u, w) = {np.round(g['axis_tilt_deg'], 2).tolist()} deg (SE "
                 f"{np.round(g['axis_tilt_std_errors_deg'], 2).tolist()})"
             )
+    for gm, why in m.get("guide_refused", {}).items():
+        L += textwrap.wrap(f"{gm}: not fitted: {why}", width=118, initial_indent="  ", subsequent_indent="    ")
     paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
     names = m.get("models", ["paper", "paper+scale"])
     w = max(len(n) for n in names) + 6
