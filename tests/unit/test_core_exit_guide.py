@@ -12,16 +12,14 @@ import pytest
 from stringpose.calibration.store import CalibrationStore, geometry_from_dict
 from stringpose.config import GeometryFile, designed_geometry, published_calibration
 from stringpose.core import kernel
-from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
+from stringpose.core.acquisition import ActiveCalibration
 from stringpose.core.commands import CommandError, check_geometry, parse_activate_calibration
-from stringpose.core.pacer import Tick
 from stringpose.emulator.robot import EmulatedUR3
 from stringpose.emulator.twin import RigTwin
 from stringpose.kinematics.geometry import Geometry
 from stringpose.rig.errors import RigErrorModel
 from stringpose.rig.model import RigModel
-from stringpose_client.messages import decode_pose
-from tests.support.block import Block
+from tests.unit.test_core_length_scale import _sample as acquired_sample
 
 TRUE = published_calibration()
 R_GUIDE_MM = 3.369  # the paper-budget profile's radius
@@ -36,13 +34,8 @@ POSES = [
 
 
 def _sample(geometry: Geometry, counts: np.ndarray):
-    acq = Acquisition(ActiveCalibration.from_geometry("cal", geometry), Limits(), [0] * 6, period_ns=1_000_000)
-    acq.board_identified = True
-    out = None
-    for k in range(1, 4):
-        t = k * 1_000_000
-        out = decode_pose(acq.sample_from_block(Tick(k, t, t, 0), Block(counts, t + 100_000, True, None, 0)))
-    return out
+    """The core's third sample of these counts with this calibration (test_core_length_scale's acquisition)."""
+    return acquired_sample(geometry, counts)[1]
 
 
 def _twin_counts(pose: np.ndarray) -> np.ndarray:
