@@ -1,0 +1,107 @@
+"""The exit guide end to end: a `stringpose emulator` with the paper-budget error profile (its twin's strings wrap
+round a 3.369 mm guide, and its encoders have scale errors) moved off the nominal pose, where the strings turn from
+their guides' axes, and a `stringpose core` activated over Zenoh with Table 2 and the scales k_i = 1 / (1 + s_i):
+the poses are about a millimetre off the twin's true pose; activated with the guide's radius added to each leg
+they are back within quantization. Processes on free loopback ports, cleaned up."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from stringpose.config import PUBLISHED_CALIBRATION_FILE, published_calibration
+from stringpose.kinematics.geometry import Geometry
+from stringpose.rig.errors import PAPER_BUDGET
+from stringpose_client.messages import Keys, encode_map, flag_names
+from stringpose_client.subscriber import PoseSubscriber
+from tests.integration.test_length_scale_rig import _call
+from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+
+pytestmark = pytest.mark.integration
+RIG = "guidetest"
+KEYS = Keys(RIG)
+POSE = [5.0, -4.0, 3.0, math.radians(2.0), math.radians(-2.0), math.radians(3.0)]
+
+
+def _errors_mm(sub: PoseSubscriber, cal_id: str, truth_mm: np.ndarray, n: int = 150) -> tuple[np.ndarray, int]:
+    """Distances (mm) of the valid samples of calibration cal_id from the twin's true position, until n are valid or
+    3000 samples came (a loaded host's BOARD_TIMEOUT samples are invalid, not wrong), and how many were valid."""
+    got: list = []
+    sub.on_sample = lambda s: got.append(s) if s.calibration == cal_id else None
+    try:
+        wait_until(lambda: sum(s.valid for s in got) >= n or len(got) >= 3000, 30, f"samples of {cal_id}")
+    finally:
+        sub.on_sample = None
+    valid = [s for s in got if s.valid]
+    if not valid:  # say why, for the assertion's message
+        print(f"\n{cal_id}: no valid sample of {len(got)}; flags {Counter(tuple(flag_names(s.flags)) for s in got)}")
+    return np.array([np.linalg.norm(np.array(s.pos_mm) - truth_mm) for s in valid]), len(valid)
+
+
+def _activate(sub: PoseSubscriber, cal_id: str, geometry: Geometry) -> None:
+    r = _call(sub, KEYS.cmd_activate_calibration, {"id": cal_id, "geometry": geometry.to_dict()})
+    assert r["ok"], r
+
+
+def test_the_core_applies_the_exit_guide(tmp_path):
+    cfg = tmp_path / "emulator.yaml"
+    cfg.write_text("emulator:\n  error_profile: paper-budget\n  noise_mm: 0.0\n")
+    udp, ep = free_udp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
+    with contextlib.ExitStack() as stack:
+        core = stack.enter_context(
+            spawn(
+                stringpose_cmd(
+                    "core", "--rig", RIG, "--board-port", str(udp), "--zenoh-listen", ep,
+                    "--calibration", str(PUBLISHED_CALIBRATION_FILE), "--calibration-id", "table2",
+                ),
+                tmp_path,
+                "core",
+            )
+        )  # fmt: skip
+        emu = stack.enter_context(
+            spawn(
+                stringpose_cmd(
+                    "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-connect", ep,
+                    "--motion", "hold", "--seed", "3",
+                ),
+                tmp_path,
+                "emulator",
+            )
+        )  # fmt: skip
+        sub = PoseSubscriber(RIG, [ep], stale_after_ms=100, open_timeout_s=30)
+        stack.callback(sub.close)
+        wait_until(lambda: sub.latest() is not None, 60, "first pose sample", core)
+
+        def emulator_up() -> bool:
+            replies = list(sub.session.get(f"{KEYS.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
+            return any(r.ok is not None for r in replies)
+
+        wait_until(emulator_up, 30, "the emulator on Zenoh", emu)
+        offsets = _call(sub, f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
+        # refused while the core has no counts yet (a loaded host's first replies): asked again until it takes them
+        homing = {"action": "set_offsets", "offsets_counts": offsets}
+        wait_until(lambda: _call(sub, KEYS.cmd_homing, homing).get("homed", False), 20, "the homing offsets set", core)
+        moved = _call(sub, f"{KEYS.emulator_cmd}/move", {"pose": POSE, "speed_mm_s": 100.0, "speed_deg_s": 60.0})
+        time.sleep(float(moved["duration_s"]) + 0.5)
+        truth = np.array(_call(sub, f"{KEYS.emulator_cmd}/state")["truth"]["pose"])
+        assert np.linalg.norm(truth[:3] - POSE[:3]) < 0.5  # the UR3 got there (its per-target error aside)
+
+        t2 = published_calibration()
+        k = 1.0 / (1.0 + np.array(PAPER_BUDGET.encoder_scale_error))
+        scaled = Geometry(t2.base_mm, t2.helmet_mm, t2.dl_mm, name="table2-scaled", length_scale=k)
+        _activate(sub, "table2-scaled", scaled)
+        err_plain, n_plain = _errors_mm(sub, "table2-scaled", truth[:3])
+        _activate(sub, "table2-guided", scaled.with_guide(np.full(6, PAPER_BUDGET.exit_guide_radius_mm)))
+        err_guided, n_guided = _errors_mm(sub, "table2-guided", truth[:3])
+        assert n_guided >= 150, n_guided
+        # quantization (1/60 mm) and the FK's amplification of it are all that is left
+        assert np.median(err_guided) < 0.05 and err_guided.max() < 0.15, err_guided.max()
+        # without the guide the same counts are the wrap's r phi off (or not even a valid pose)
+        assert n_plain == 0 or np.median(err_plain) > 0.3, (n_plain, np.median(err_plain))
+        print(f"\nexit guide: median error {np.median(err_guided):.4f} mm with the guide, "
+              f"{np.median(err_plain) if n_plain else float('nan'):.3f} mm ({n_plain} valid) without")  # fmt: skip
