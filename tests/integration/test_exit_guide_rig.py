@@ -14,13 +14,13 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from stringpose.config import PUBLISHED_CALIBRATION_FILE, published_calibration
+from stringpose.config import published_calibration
 from stringpose.kinematics.geometry import Geometry
 from stringpose.rig.errors import PAPER_BUDGET
-from stringpose_client.messages import Keys, encode_map, flag_names
+from stringpose_client.messages import Keys, flag_names
 from stringpose_client.subscriber import PoseSubscriber
-from tests.integration.test_length_scale_rig import _call
-from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.integration.test_length_scale_rig import _call, started_rig
+from tests.support.processes import wait_until
 
 pytestmark = pytest.mark.integration
 RIG = "guidetest"
@@ -49,43 +49,8 @@ def _activate(sub: PoseSubscriber, cal_id: str, geometry: Geometry) -> None:
 
 
 def test_the_core_applies_the_exit_guide(tmp_path):
-    cfg = tmp_path / "emulator.yaml"
-    cfg.write_text("emulator:\n  error_profile: paper-budget\n  noise_mm: 0.0\n")
-    udp, ep = free_udp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
     with contextlib.ExitStack() as stack:
-        core = stack.enter_context(
-            spawn(
-                stringpose_cmd(
-                    "core", "--rig", RIG, "--board-port", str(udp), "--zenoh-listen", ep,
-                    "--calibration", str(PUBLISHED_CALIBRATION_FILE), "--calibration-id", "table2",
-                ),
-                tmp_path,
-                "core",
-            )
-        )  # fmt: skip
-        emu = stack.enter_context(
-            spawn(
-                stringpose_cmd(
-                    "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-connect", ep,
-                    "--motion", "hold", "--seed", "3",
-                ),
-                tmp_path,
-                "emulator",
-            )
-        )  # fmt: skip
-        sub = PoseSubscriber(RIG, [ep], stale_after_ms=100, open_timeout_s=30)
-        stack.callback(sub.close)
-        wait_until(lambda: sub.latest() is not None, 60, "first pose sample", core)
-
-        def emulator_up() -> bool:
-            replies = list(sub.session.get(f"{KEYS.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
-            return any(r.ok is not None for r in replies)
-
-        wait_until(emulator_up, 30, "the emulator on Zenoh", emu)
-        offsets = _call(sub, f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
-        # refused while the core has no counts yet (a loaded host's first replies): asked again until it takes them
-        homing = {"action": "set_offsets", "offsets_counts": offsets}
-        wait_until(lambda: _call(sub, KEYS.cmd_homing, homing).get("homed", False), 20, "the homing offsets set", core)
+        sub, _, _ = started_rig(stack, tmp_path, RIG)
         moved = _call(sub, f"{KEYS.emulator_cmd}/move", {"pose": POSE, "speed_mm_s": 100.0, "speed_deg_s": 60.0})
         time.sleep(float(moved["duration_s"]) + 0.5)
         truth = np.array(_call(sub, f"{KEYS.emulator_cmd}/state")["truth"]["pose"])

@@ -43,43 +43,52 @@ def _errors_mm(sub: PoseSubscriber, cal_id: str, n: int = 150) -> tuple[np.ndarr
     return np.array([np.linalg.norm(s.pos_mm) for s in valid]), len(valid)
 
 
-def test_the_core_applies_the_length_scale(tmp_path):
+def started_rig(stack: contextlib.ExitStack, tmp_path, rig: str):
+    """A core (Table 2, id ``table2``) and a paper-budget emulator (hold, no length noise) on free loopback ports,
+    homed with the emulator's true offsets -> (subscriber, core process, emulator process); ``stack`` cleans up."""
+    keys = Keys(rig)
     cfg = tmp_path / "emulator.yaml"
     cfg.write_text("emulator:\n  error_profile: paper-budget\n  noise_mm: 0.0\n")
     udp, ep = free_udp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
+    core = stack.enter_context(
+        spawn(
+            stringpose_cmd(
+                "core", "--rig", rig, "--board-port", str(udp), "--zenoh-listen", ep,
+                "--calibration", str(PUBLISHED_CALIBRATION_FILE), "--calibration-id", "table2",
+            ),
+            tmp_path,
+            "core",
+        )
+    )  # fmt: skip
+    emu = stack.enter_context(
+        spawn(
+            stringpose_cmd(
+                "emulator", "--config", str(cfg), "--port", str(udp), "--rig", rig, "--zenoh-connect", ep,
+                "--motion", "hold", "--seed", "3",
+            ),
+            tmp_path,
+            "emulator",
+        )
+    )  # fmt: skip
+    sub = PoseSubscriber(rig, [ep], stale_after_ms=100, open_timeout_s=30)
+    stack.callback(sub.close)
+    wait_until(lambda: sub.latest() is not None, 60, "first pose sample", core)
+
+    def emulator_up() -> bool:
+        replies = list(sub.session.get(f"{keys.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
+        return any(r.ok is not None for r in replies)
+
+    wait_until(emulator_up, 30, "the emulator on Zenoh", emu)
+    offsets = _call(sub, f"{keys.emulator_cmd}/state")["true_homing_offsets_counts"]
+    # refused while the board link is (re)connecting on a loaded host: asked again until the core takes them
+    homing = {"action": "set_offsets", "offsets_counts": offsets}
+    wait_until(lambda: _call(sub, keys.cmd_homing, homing).get("homed", False), 20, "the homing offsets set", core)
+    return sub, core, emu
+
+
+def test_the_core_applies_the_length_scale(tmp_path):
     with contextlib.ExitStack() as stack:
-        core = stack.enter_context(
-            spawn(
-                stringpose_cmd(
-                    "core", "--rig", RIG, "--board-port", str(udp), "--zenoh-listen", ep,
-                    "--calibration", str(PUBLISHED_CALIBRATION_FILE), "--calibration-id", "table2",
-                ),
-                tmp_path,
-                "core",
-            )
-        )  # fmt: skip
-        emu = stack.enter_context(
-            spawn(
-                stringpose_cmd(
-                    "emulator", "--config", str(cfg), "--port", str(udp), "--rig", RIG, "--zenoh-connect", ep,
-                    "--motion", "hold", "--seed", "3",
-                ),
-                tmp_path,
-                "emulator",
-            )
-        )  # fmt: skip
-        sub = PoseSubscriber(RIG, [ep], stale_after_ms=100, open_timeout_s=30)
-        stack.callback(sub.close)
-        wait_until(lambda: sub.latest() is not None, 60, "first pose sample", core)
-
-        def emulator_up() -> bool:
-            replies = list(sub.session.get(f"{KEYS.emulator_cmd}/state", payload=encode_map({}), timeout=1.0))
-            return any(r.ok is not None for r in replies)
-
-        wait_until(emulator_up, 30, "the emulator on Zenoh", emu)
-        offsets = _call(sub, f"{KEYS.emulator_cmd}/state")["true_homing_offsets_counts"]
-        assert _call(sub, KEYS.cmd_homing, {"action": "set_offsets", "offsets_counts": offsets})["homed"]
-
+        sub, _, _ = started_rig(stack, tmp_path, RIG)
         err_plain, n_plain = _errors_mm(sub, "table2")
         t2 = published_calibration()
         k = 1.0 / (1.0 + np.array(PAPER_BUDGET.encoder_scale_error))
