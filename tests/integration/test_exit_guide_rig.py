@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections import Counter
 
 import numpy as np
 import pytest
@@ -17,30 +16,14 @@ import pytest
 from stringpose.config import published_calibration
 from stringpose.kinematics.geometry import Geometry
 from stringpose.rig.errors import PAPER_BUDGET
-from stringpose_client.messages import Keys, flag_names
+from stringpose_client.messages import Keys
 from stringpose_client.subscriber import PoseSubscriber
-from tests.integration.test_length_scale_rig import _call, started_rig
-from tests.support.processes import wait_until
+from tests.integration.test_length_scale_rig import _call, _errors_mm, started_rig
 
 pytestmark = pytest.mark.integration
 RIG = "guidetest"
 KEYS = Keys(RIG)
 POSE = [5.0, -4.0, 3.0, math.radians(2.0), math.radians(-2.0), math.radians(3.0)]
-
-
-def _errors_mm(sub: PoseSubscriber, cal_id: str, truth_mm: np.ndarray, n: int = 150) -> tuple[np.ndarray, int]:
-    """Distances (mm) of the valid samples of calibration cal_id from the twin's true position, until n are valid or
-    3000 samples came (a loaded host's BOARD_TIMEOUT samples are invalid, not wrong), and how many were valid."""
-    got: list = []
-    sub.on_sample = lambda s: got.append(s) if s.calibration == cal_id else None
-    try:
-        wait_until(lambda: sum(s.valid for s in got) >= n or len(got) >= 3000, 30, f"samples of {cal_id}")
-    finally:
-        sub.on_sample = None
-    valid = [s for s in got if s.valid]
-    if not valid:  # say why, for the assertion's message
-        print(f"\n{cal_id}: no valid sample of {len(got)}; flags {Counter(tuple(flag_names(s.flags)) for s in got)}")
-    return np.array([np.linalg.norm(np.array(s.pos_mm) - truth_mm) for s in valid]), len(valid)
 
 
 def _activate(sub: PoseSubscriber, cal_id: str, geometry: Geometry) -> None:
@@ -60,9 +43,9 @@ def test_the_core_applies_the_exit_guide(tmp_path):
         k = 1.0 / (1.0 + np.array(PAPER_BUDGET.encoder_scale_error))
         scaled = Geometry(t2.base_mm, t2.helmet_mm, t2.dl_mm, name="table2-scaled", length_scale=k)
         _activate(sub, "table2-scaled", scaled)
-        err_plain, n_plain = _errors_mm(sub, "table2-scaled", truth[:3])
+        err_plain, n_plain = _errors_mm(sub, "table2-scaled", truth_mm=truth[:3])
         _activate(sub, "table2-guided", scaled.with_guide(np.full(6, PAPER_BUDGET.exit_guide_radius_mm)))
-        err_guided, n_guided = _errors_mm(sub, "table2-guided", truth[:3])
+        err_guided, n_guided = _errors_mm(sub, "table2-guided", truth_mm=truth[:3])
         assert n_guided >= 150, n_guided
         # quantization (1/60 mm) and the FK's amplification of it are all that is left
         assert np.median(err_guided) < 0.05 and err_guided.max() < 0.15, err_guided.max()

@@ -6,6 +6,7 @@ the nominal pose the profile's exit guide adds nothing, phi = 0). Processes on f
 from __future__ import annotations
 
 import contextlib
+from collections import Counter
 
 import msgpack
 import numpy as np
@@ -14,7 +15,7 @@ import pytest
 from stringpose.config import PUBLISHED_CALIBRATION_FILE, published_calibration
 from stringpose.kinematics.geometry import Geometry
 from stringpose.rig.errors import PAPER_BUDGET
-from stringpose_client.messages import Keys, encode_map
+from stringpose_client.messages import Keys, encode_map, flag_names
 from stringpose_client.subscriber import PoseSubscriber
 from tests.support.processes import free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
@@ -30,9 +31,10 @@ def _call(sub: PoseSubscriber, key: str, payload: dict | None = None) -> dict:
     return msgpack.unpackb(oks[0].payload.to_bytes())
 
 
-def _errors_mm(sub: PoseSubscriber, cal_id: str, n: int = 150) -> tuple[np.ndarray, int]:
-    """Translation errors (mm) of the valid samples of calibration cal_id (truth: the nominal pose) until n of them
-    are valid or 3000 samples came (a loaded host's BOARD_TIMEOUT samples are invalid, not wrong), and how many."""
+def _errors_mm(sub: PoseSubscriber, cal_id: str, n: int = 150, truth_mm=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, int]:
+    """Translation errors (mm) of the valid samples of calibration cal_id (truth: ``truth_mm``, the nominal pose by
+    default) until n of them are valid or 3000 samples came (a loaded host's BOARD_TIMEOUT samples are invalid, not
+    wrong), and how many; with none valid the flags seen are printed (for the assertion's message)."""
     got: list = []
     sub.on_sample = lambda s: got.append(s) if s.calibration == cal_id else None
     try:
@@ -40,7 +42,9 @@ def _errors_mm(sub: PoseSubscriber, cal_id: str, n: int = 150) -> tuple[np.ndarr
     finally:
         sub.on_sample = None
     valid = [s for s in got if s.valid]
-    return np.array([np.linalg.norm(s.pos_mm) for s in valid]), len(valid)
+    if not valid:
+        print(f"\n{cal_id}: no valid sample of {len(got)}; flags {Counter(tuple(flag_names(s.flags)) for s in got)}")
+    return np.array([np.linalg.norm(np.array(s.pos_mm) - truth_mm) for s in valid]), len(valid)
 
 
 def started_rig(stack: contextlib.ExitStack, tmp_path, rig: str):
@@ -82,7 +86,14 @@ def started_rig(stack: contextlib.ExitStack, tmp_path, rig: str):
     offsets = _call(sub, f"{keys.emulator_cmd}/state")["true_homing_offsets_counts"]
     # refused while the board link is (re)connecting on a loaded host: asked again until the core takes them
     homing = {"action": "set_offsets", "offsets_counts": offsets}
-    wait_until(lambda: _call(sub, keys.cmd_homing, homing).get("homed", False), 20, "the homing offsets set", core)
+
+    def homed() -> bool:
+        try:
+            return bool(_call(sub, keys.cmd_homing, homing).get("homed", False))
+        except AssertionError:  # no reply this time
+            return False
+
+    wait_until(homed, 20, "the homing offsets set", core)
     return sub, core, emu
 
 
