@@ -192,7 +192,7 @@ class ActiveCalibration:
     fk: ForwardKinematics | None
     dl_mm: np.ndarray
     uncalibrated: bool
-    pack: np.ndarray  # the kernel's calibration pack (B, H, dL, FK options, length scale)
+    pack: np.ndarray  # the kernel's calibration pack (B, H, dL, FK options, length scale; six strings: exit guide)
     suffix: bytes  # the msgpack encoding of the id (the sample's last value)
 
     @classmethod
@@ -204,8 +204,9 @@ class ActiveCalibration:
                                                      geometry.length_scale)  # fmt: skip
             return cls(cal_id, geometry, None, dl, uncalibrated, pack, kernel.calibration_suffix(cal_id))
         fk = ForwardKinematics(geometry)
+        guided = geometry.fk_base if geometry.has_guide else None
         pack = kernel.calibration_pack(
-            geometry.base_mm, geometry.helmet_mm, dl, fk.options.as_array(), geometry.length_scale
+            geometry.base_mm, geometry.helmet_mm, dl, fk.options.as_array(), geometry.length_scale, guided
         )
         return cls(cal_id, geometry, fk, dl, uncalibrated, pack, kernel.calibration_suffix(cal_id))
 
