@@ -17,7 +17,6 @@ ISSUE_NUMBER = re.compile(r"\bissues?\s*#?\d+", re.IGNORECASE)
 
 # module (from the repository root) -> (mentions when listed, the owner who rewords them). Shrink it; never grow it.
 TO_BE_REWORDED: dict[str, tuple[int, str]] = {
-    "service/stringpose/core/runtime.py": (3, "issue-29"),  # the sync lines' comments in the tick
     "service/stringpose/core/acquisition.py": (1, "issue-29"),  # the gap hold's docstring
 }
 

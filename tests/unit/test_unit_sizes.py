@@ -34,13 +34,9 @@ KERNEL_MODULES: dict[str, str] = {}
 # (module, qualified name) -> (lines when listed, the owner who splits it). Shrink this list; never grow it.
 TO_BE_SPLIT: dict[tuple[str, str], tuple[int, str]] = {
     # the core's tick and the board client's transport: the tick without the event loop (branch issue-29)
-    ("service/stringpose/core/runtime.py", "Core._tick"): (63, "issue-29"),
-    ("service/stringpose/fpga/client.py", "BoardClient"): (337, "issue-29"),
-    ("service/stringpose/fpga/transport.py", "Transport"): (303, "issue-29 (receive stamps: issue-25)"),
     # the emulated board's packet path (branch issue-29b)
     ("service/stringpose/emulator/board.py", "DqlaBoard"): (308, "issue-29b"),
     # calibration against the truth (branch issue-30; the evaluation for N strings: issue-27b)
-    ("service/stringpose/calibration/guide_model.py", "fit_guide_model"): (76, "issue-30"),
     ("service/stringpose/calibration/robot_errors.py", "identifiability"): (89, "issue-30"),
     ("service/stringpose/calibration/reproduce.py", "_models_section"): (109, "issue-30 / issue-27b"),
     ("service/stringpose/calibration/reproduce.py", "_models_lines"): (70, "issue-30 / issue-27b"),

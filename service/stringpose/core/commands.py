@@ -142,6 +142,12 @@ def check_geometry_steps(
             f"number {cond:.3g} > {MAX_JACOBIAN_CONDITION:.0g}); FK would be meaningless -- check the points"
         )
     yield
+    _check_fk_round_trip(geometry)
+
+
+def _check_fk_round_trip(geometry: Geometry) -> None:
+    """CommandError unless FK recovers a test pose near nominal from its own lengths (the tick's FK for this
+    geometry: least squares over every string for seven or eight, the six-string solve otherwise)."""
     probe = np.array([2.0, -1.5, 1.0, 0.02, -0.015, 0.01])
     if geometry.n_legs > 6:
         if geometry.has_guide:
