@@ -22,10 +22,12 @@ import time
 
 import numpy as np
 
+from stringpose.calibration.plans import calibration_plan
 from stringpose.config import REPO_ROOT, load_geometry
 from stringpose.kinematics import redundant_campaign as rc
 from stringpose.kinematics.fk import ForwardKinematics
 from stringpose.kinematics.ik import lengths_from_pose
+from stringpose.kinematics.redundant_bounds import length_error_bounds
 
 
 def six_string_baseline(geometry, seed: int, runs: int = 40) -> float:
@@ -56,14 +58,26 @@ def main() -> None:
     p.add_argument("--geometry", default=str(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml"))
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--noise-mm", type=float, default=0.02, help="the consistency test's calibration/noise bound")
+    p.add_argument("--noise-mm", type=float, default=None,
+                   help="one calibration/noise bound for every string (default: each string's, measured from the "
+                        "readings of a calibration plan: kinematics/redundant_bounds.py)")  # fmt: skip
     args = p.parse_args()
     g = load_geometry(args.geometry)
+    bounds = None
+    if args.noise_mm is None:
+        plan = calibration_plan(args.seed)
+        readings = rc.calibration_readings(g, plan.poses, np.random.default_rng(args.seed + 2000))
+        bounds = length_error_bounds(g, readings, seeds=plan.poses)
+        noise = bounds.c_mm
+        print(f"bound per string from {bounds.readings} calibration readings (k_sigma {bounds.k_sigma:g}, scale "
+              f"{bounds.scale:.2f}): c = {np.round(noise, 4).tolist()} mm")  # fmt: skip
+    else:
+        noise = args.noise_mm
     t0 = time.perf_counter()
-    runs = rc.campaign(g, seed=args.seed, gaps=(0, 1, 2, 5, 10, 20, 40), repeats=args.repeats, noise_mm=args.noise_mm)
+    runs = rc.campaign(g, seed=args.seed, gaps=(0, 1, 2, 5, 10, 20, 40), repeats=args.repeats, noise_mm=noise)
     t1 = time.perf_counter()
     rng = np.random.default_rng(args.seed + 1000)
-    clean = [rc.run_one(g, "none", 0, gap, rng, noise_mm=args.noise_mm) for gap in (0, 1, 2, 5, 10, 20, 40) * 8]
+    clean = [rc.run_one(g, "none", 0, gap, rng, noise_mm=noise) for gap in (0, 1, 2, 5, 10, 20, 40) * 8]
     base = six_string_baseline(g, args.seed)
     s = rc.summary(runs)
     print(f"{g.name}: {g.n_legs} strings, {len(runs)} runs in {t1 - t0:.0f} s (loaded host; numerics only)")
@@ -95,6 +109,8 @@ def main() -> None:
             "worst_valid_error_mm": max(r.worst_valid_error_mm for r in clean),
             "runs_with_an_exclusion": sum(r.named or r.wrong_string for r in clean),
         },  # fmt: skip
+        "bound_mm": np.broadcast_to(np.asarray(noise, dtype=float), (g.n_legs,)).tolist(),
+        "bound_derivation": None if bounds is None else bounds.to_dict(),
         "baseline_six_string_worst_error_mm": base,
         "worst_valid_error_ratio_to_baseline": s["all"]["worst_valid_error_mm"] / base if base > 0 else math.nan,
     }

@@ -103,12 +103,14 @@ rotation_zyx = njit(nogil=True, inline="always")(matrix_from_euler_zyx_scalar)
 def _residual(B, H, Lm, x, r):
     """Fill r = Lm - L_hat(x); return ||r||. Also usable as the IK of one pose.
 
-    B (6, 3), or (6, 7) with an exit guide per leg: [Bx, By, Bz, r_i, a_i] (Geometry.fk_base): where r_i > 0 the
-    length is ||P_i|| + r_i acos(P_i . a_i / ||P_i||); a (6, 3) B never enters that branch (the old arithmetic)."""
+    B (n, 3), or (n, 7) with an exit guide per leg: [Bx, By, Bz, r_i, a_i] (Geometry.fk_base): where r_i > 0 the
+    length is ||P_i|| + r_i acos(P_i . a_i / ||P_i||); a (n, 3) B never enters that branch (the old arithmetic).
+    Every string of B (six here; seven or eight for kinematics/redundant.py, which takes its own norm over the
+    strings it includes)."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
     guided = B.shape[1] > 3
     acc = 0.0
-    for i in range(6):
+    for i in range(B.shape[0]):
         hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
         px = r00 * hx + r01 * hy + r02 * hz + x[0] - B[i, 0]
         py = r10 * hx + r11 * hy + r12 * hz + x[1] - B[i, 1]
@@ -126,7 +128,7 @@ def _residual(B, H, Lm, x, r):
 
 @njit(cache=True, fastmath=False, nogil=True)
 def jacobian_into(B, H, x, J):
-    """Fill J (6, 6) with the inverse Jacobian dL/dx at x."""
+    """Fill J (n, 6) with the inverse Jacobian dL/dx at x, a row per string of B (n = 6; 7 or 8 in redundant.py)."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
     cz, sz = math.cos(x[3]), math.sin(x[3])
     cy, sy = math.cos(x[4]), math.sin(x[4])
@@ -135,7 +137,7 @@ def jacobian_into(B, H, x, J):
     e1x, e1y, e1z = -sz, cz, 0.0
     e2x, e2y, e2z = cz * cy, sz * cy, -sy
     guided = B.shape[1] > 3
-    for i in range(6):
+    for i in range(B.shape[0]):
         hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
         qx = r00 * hx + r01 * hy + r02 * hz
         qy = r10 * hx + r11 * hy + r12 * hz

@@ -13,20 +13,23 @@ does the numerics:
   minimum, where a redundant set's residual is not zero), with every string's residual ``L_m - L_hat(x)``
   (included or not) in ``r``.
 * :func:`consistency` -- are the included lengths one pose's lengths, given how wrong each may be? Every length
-  may be off by at most ``e_j = q / 2 + c`` (``q`` the quantisation step 1/counts_per_mm, ``c`` the calibration and
-  noise bound ``consistency_noise_mm``). To first order the residuals at the least-squares pose are
-  ``r = M e`` with ``M = I - J (J_u^T J_u)^-1 J_u^T`` (rows: every string; columns: the included ones), so
-  ``|r_i| <= tol_i = sum_j |M_ij| e_j`` (+ ``e_i`` for an excluded string). A string over its tolerance makes the
-  set inconsistent: a length error larger than the bounds allow is certain, never a false alarm while the bounds
-  hold. The same pass gives a lower bound on sigma_min of ``J_u`` (``1 / sqrt(trace((J_u^T J_u)^-1))``).
-* :func:`protection_level` -- a fault smaller than the tolerances passes the test; the largest position error such a
-  fault of one string can cause is the protection level (as in satellite navigation's integrity monitoring). A
-  consistent sample is only a pose to trust where it is at most ``alert_mm`` (ALERT_MM): elsewhere UNPROTECTED.
-  Gated only with every string included. Measured on the proposed 8-string geometry
-  (config/geometry-table2-plus-2.yaml) over 600 poses of the 15 mm / 15 deg workspace: protected on 83.7 % with the
-  default noise bound of 0.02 mm, 93.2 % with 0.01 mm, 97.9 % with 0.005 mm -- the calibration's quality is the
-  redundancy's availability. Found by the fault campaign: without the gate a string moving on its own at 50 mm/s
-  in a direction the other strings cannot see at that pose stayed consistent for 29 readings, the pose 0.85 mm off.
+  may be off by at most ``e_j = q / 2 + c_j`` (``q`` the quantisation step 1/counts_per_mm, ``c_j`` the string's
+  calibration and noise bound ``noise_mm``: one figure, or one per string as kinematics/redundant_bounds.py measures
+  it from a calibration's readings). To first order the residuals at the least-squares pose are ``r = M e`` with
+  ``M = I - J (J_u^T J_u)^-1 J_u^T`` (rows: every string; columns: the included ones), so
+  ``|r_i| <= tol_i = sum_j |M_ij| e_j`` (+ ``e_i`` for an excluded string); with eight strings in, the residuals
+  must moreover lie in the polygon the errors can produce in the two-dimensional parity space
+  (kinematics/redundant_parity.py: one more check per string). Failing any check means a length error larger than
+  the bounds allow: never a false alarm while the bounds hold. The same pass gives a lower bound on sigma_min of
+  ``J_u`` (``1 / sqrt(trace((J_u^T J_u)^-1))``).
+* :func:`protection_level` -- a fault smaller than the tolerances passes the test. Given the residuals observed,
+  the faults of each string that still pass form an interval, and the pose error is the errors' own (at most
+  ``||(|G| e)[:3]||``) plus that fault's; the worst over the strings is the protection level (the idea of a GNSS
+  receiver's integrity monitoring): a bound on how far a consistent pose may be off. It is a pose to trust where
+  that is at most ``alert_mm`` (ALERT_MM); elsewhere UNPROTECTED. Gated only with every string included. Found by
+  the fault campaign: without the gate a string moving on its own at 50 mm/s in a direction the other strings
+  cannot see at that pose stayed consistent for 29 readings, the pose 0.85 mm off; and the share of the workspace
+  it leaves UNPROTECTED is set by the bounds e -- the calibration's quality is the redundancy's availability.
 * :func:`solve_redundant` -- the per-sample step: solve over the included strings; consistent (and protected): done.
   Inconsistent, with at least seven strings included: leave each out in turn and name string k when (1) the set
   without it is consistent (solved from the caller's seed, then from the full set's solution), (2) string k is
@@ -57,18 +60,35 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .fk import BAD_INPUT, CONVERGED, DIVERGED, MAX_ITERATIONS, SINGULAR, STALLED, FkOptions, rotation_zyx, solve6
+from .fk import (
+    BAD_INPUT,
+    CONVERGED,
+    DIVERGED,
+    MAX_ITERATIONS,
+    SINGULAR,
+    STALLED,
+    BatchFkResult,
+    FkOptions,
+    FkResult,
+    _residual,
+    jacobian_into,
+    pose_from_lengths,
+    poses_from_lengths,
+    solve6,
+)
 from .geometry import Geometry
+from .ik import lengths_from_pose
 from .pose import NOMINAL_POSE
-from .uniqueness import SEEDS_UNIT, _add_unique, search_region
+from .redundant_parity import TINY, consistency, integrity, normal_equations, projector
+from .uniqueness import SEEDS_UNIT, keep_solution, search_region, search_seed_into
 from .uniqueness import inside_workspace as _inside
 
 MAX_STRINGS = 8
 
-# The protection level a valid pose needs: the largest position error a fault the consistency test cannot see
-# may cause (protection_level) must stay below this; with the noise's own error (a few hundredths of a mm) a
-# VALID pose is then within 0.5 mm of the truth under any single-string fault.
-ALERT_MM = 0.4
+# The protection level a valid pose needs: the bound on its position error -- the length errors' own and that of a
+# fault of one string too small for the consistency test, given the residuals seen (protection_level) -- must stay
+# below this: 0.5 mm (the accuracy a VALID pose promises) less 0.05 mm for what the first-order bound leaves out.
+ALERT_MM = 0.45
 
 # Gauss-Newton on a redundant set ends at the least-squares minimum, not at a zero residual: converged when a full
 # step is this small (far below a count, 1/60 mm, and 1e-8 rad x 100 mm = 1e-6 mm at the helmet's points).
@@ -94,67 +114,14 @@ OUTCOME_NAMES = {
 
 @njit(cache=True, fastmath=False, nogil=True)
 def residuals_into(B, H, Lm, use, x, r):
-    """r[i] = Lm[i] - L_hat_i(x) for every string; returns ||r|| over the included ones (use[i] != 0)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
+    """r[i] = Lm[i] - L_hat_i(x) for every string (``fk._residual``, the six-string FK's own arithmetic); returns
+    ||r|| over the included ones (use[i] != 0)."""
+    _residual(B, H, Lm, x, r)
     acc = 0.0
     for i in range(B.shape[0]):
-        hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
-        px = r00 * hx + r01 * hy + r02 * hz + x[0] - B[i, 0]
-        py = r10 * hx + r11 * hy + r12 * hz + x[1] - B[i, 1]
-        pz = r20 * hx + r21 * hy + r22 * hz + x[2] - B[i, 2]
-        d = Lm[i] - math.sqrt(px * px + py * py + pz * pz)
-        r[i] = d
         if use[i] != 0:
-            acc += d * d
+            acc += r[i] * r[i]
     return math.sqrt(acc)
-
-
-@njit(cache=True, fastmath=False, nogil=True)
-def jacobian_n_into(B, H, x, J):
-    """J (n, 6): the inverse Jacobian dL/dx of every string at x (rows as ``fk.jacobian_into``)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_zyx(x[3], x[4], x[5])
-    cz, sz = math.cos(x[3]), math.sin(x[3])
-    cy, sy = math.cos(x[4]), math.sin(x[4])
-    e1x, e1y = -sz, cz
-    e2x, e2y, e2z = cz * cy, sz * cy, -sy
-    for i in range(B.shape[0]):
-        hx, hy, hz = H[i, 0], H[i, 1], H[i, 2]
-        qx = r00 * hx + r01 * hy + r02 * hz
-        qy = r10 * hx + r11 * hy + r12 * hz
-        qz = r20 * hx + r21 * hy + r22 * hz
-        px = qx + x[0] - B[i, 0]
-        py = qy + x[1] - B[i, 1]
-        pz = qz + x[2] - B[i, 2]
-        n = math.sqrt(px * px + py * py + pz * pz)
-        ux, uy, uz = px / n, py / n, pz / n
-        wx = qy * uz - qz * uy
-        wy = qz * ux - qx * uz
-        wz = qx * uy - qy * ux
-        J[i, 0] = ux
-        J[i, 1] = uy
-        J[i, 2] = uz
-        J[i, 3] = wz
-        J[i, 4] = wx * e1x + wy * e1y
-        J[i, 5] = wx * e2x + wy * e2y + wz * e2z
-
-
-@njit(cache=True, fastmath=False, nogil=True)
-def _normal_equations(J, r, use, A, g):
-    """A = J_u^T J_u (6, 6), g = J_u^T r_u (6,)."""
-    for a in range(6):
-        g[a] = 0.0
-        for b in range(6):
-            A[a, b] = 0.0
-    for i in range(J.shape[0]):
-        if use[i] == 0:
-            continue
-        for a in range(6):
-            g[a] += J[i, a] * r[i]
-            for b in range(a, 6):
-                A[a, b] += J[i, a] * J[i, b]
-    for a in range(6):
-        for b in range(a):
-            A[a, b] = A[b, a]
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -199,8 +166,8 @@ def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r):
             return CONVERGED, it, res
         if it >= max_iter:
             return MAX_ITERATIONS, it, res
-        jacobian_n_into(B, H, x_out, J)
-        _normal_equations(J, r, use, A, g)
+        jacobian_into(B, H, x_out, J)
+        normal_equations(J, r, use, A, g)
         if not solve6(A, g, dx):
             return SINGULAR, it, res
         tn = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
@@ -241,117 +208,11 @@ def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def consistency(B, H, use, x, r, ebound, tol):
-    """The consistency test at the least-squares pose x of the included strings.
-
-    r (n,): every string's residual at x (from :func:`fk_solve_lsq`); ebound (n,): the bound on each length's error
-    (mm); tol (n,) receives each string's tolerance (see the module docstring). Returns (number of included strings
-    over their tolerance, lower bound of sigma_min of J_u; 0 when J_u is singular).
-    """
-    n = B.shape[0]
-    J = np.empty((n, 6))
-    A = np.empty((6, 6))
-    g = np.empty(6)
-    Ainv = np.empty((6, 6))
-    e = np.zeros(6)
-    col = np.empty(6)
-    jacobian_n_into(B, H, x, J)
-    _normal_equations(J, r, use, A, g)
-    tr = 0.0
-    for b in range(6):
-        for a in range(6):
-            e[a] = 0.0
-        e[b] = 1.0
-        if not solve6(A, e, col):
-            for i in range(n):
-                tol[i] = 0.0
-            return n, 0.0
-        for a in range(6):
-            Ainv[a, b] = col[a]
-        tr += col[b]
-    sigma_lb = 1.0 / math.sqrt(tr) if tr > 0.0 else 0.0
-    bad = 0
-    for i in range(n):
-        # G_i = J_i Ainv (6,)
-        for a in range(6):
-            s = 0.0
-            for b in range(6):
-                s += J[i, b] * Ainv[b, a]
-            col[a] = s
-        t = 0.0 if use[i] != 0 else ebound[i]
-        for j in range(n):
-            if use[j] == 0:
-                continue
-            mij = -(col[0] * J[j, 0] + col[1] * J[j, 1] + col[2] * J[j, 2] + col[3] * J[j, 3] + col[4] * J[j, 4]
-                    + col[5] * J[j, 5])  # fmt: skip
-            if j == i:
-                mij += 1.0
-            t += abs(mij) * ebound[j]
-        tol[i] = t
-        if use[i] != 0 and abs(r[i]) > t:
-            bad += 1
-    return bad, sigma_lb
-
-
-@njit(cache=True, fastmath=False, nogil=True)
-def protection_level(B, H, use, x, tol):
-    """The largest position error (mm) one included string's fault can cause at pose x and still pass the consistency
-    test: a fault f on string k moves the least-squares pose by ``f (J_u^T J_u)^-1 J_k^T`` and the residuals by
-    ``f M e_k``; it passes while ``|f M_ik| <= tol_i`` for every included i, so up to ``f_k = min_i tol_i / |M_ik|``.
-    Returns ``max_k f_k ||dx_k[:3]||`` (0 when no string is included twice over; inf when a string's fault leaves no
-    residual at all -- it is not redundant here). Same idea as a GNSS receiver's protection level."""
-    n = B.shape[0]
-    J = np.empty((n, 6))
-    A = np.empty((6, 6))
-    g = np.empty(6)
-    Ainv = np.empty((6, 6))
-    e = np.zeros(6)
-    col = np.empty(6)
-    r0 = np.zeros(n)
-    jacobian_n_into(B, H, x, J)
-    _normal_equations(J, r0, use, A, g)
-    for b in range(6):
-        for a in range(6):
-            e[a] = 0.0
-        e[b] = 1.0
-        if not solve6(A, e, col):
-            return math.inf
-        for a in range(6):
-            Ainv[a, b] = col[a]
-    worst = 0.0
-    for k in range(n):
-        if use[k] == 0:
-            continue
-        # dx_k = Ainv J_k^T
-        for a in range(6):
-            s = 0.0
-            for b in range(6):
-                s += Ainv[a, b] * J[k, b]
-            col[a] = s
-        fk = math.inf
-        for i in range(n):
-            if use[i] == 0:
-                continue
-            mik = -(J[i, 0] * col[0] + J[i, 1] * col[1] + J[i, 2] * col[2] + J[i, 3] * col[3] + J[i, 4] * col[4]
-                    + J[i, 5] * col[5])  # fmt: skip
-            if i == k:
-                mik += 1.0
-            if abs(mik) > 1e-12:
-                f = tol[i] / abs(mik)
-                if f < fk:
-                    fk = f
-        pl = fk * math.sqrt(col[0] * col[0] + col[1] * col[1] + col[2] * col[2])
-        if pl > worst:
-            worst = pl
-    return worst
-
-
-@njit(cache=True, fastmath=False, nogil=True)
 def _sigma_min(B, H, use, x):
     """sigma_min of J_u (the included rows of the inverse Jacobian) at x, by SVD."""
     n = B.shape[0]
     J = np.empty((n, 6))
-    jacobian_n_into(B, H, x, J)
+    jacobian_into(B, H, x, J)
     m = 0
     for i in range(n):
         if use[i] != 0:
@@ -369,10 +230,105 @@ def _sigma_min(B, H, use, x):
 
 @njit(cache=True, fastmath=False, nogil=True)
 def well_conditioned(B, H, use, x, sigma_lb, min_sigma):
-    """sigma_min of J_u >= min_sigma; the SVD only when the cheap lower bound cannot settle it."""
+    """sigma_min of J_u >= min_sigma: settled by the cheap lower bound where it can, else by whether
+    ``J_u^T J_u - min_sigma^2 I`` is positive definite (a 6 x 6 Cholesky factorisation: the same answer as the SVD
+    of :func:`_sigma_min` but at the gate itself, where it says no, and a fraction of its cost)."""
     if min_sigma <= 0.0 or sigma_lb >= min_sigma:
         return True
-    return _sigma_min(B, H, use, x) >= min_sigma
+    n = B.shape[0]
+    J = np.empty((n, 6))
+    A = np.empty((6, 6))
+    g = np.empty(6)
+    jacobian_into(B, H, x, J)
+    normal_equations(J, np.zeros(n), use, A, g)
+    for a in range(6):
+        A[a, a] -= min_sigma * min_sigma
+    for j in range(6):  # A = L L^T in place (lower triangle)
+        d = A[j, j]
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        if not d > 0.0:
+            return False
+        A[j, j] = math.sqrt(d)
+        for i in range(j + 1, 6):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / A[j, j]
+    return True
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _near(a, b):
+    """Two poses within 0.05 mm and 0.05 mrad on every coordinate: starts that close lie in one basin of the least
+    squares (its minima are millimetres apart), so both end at the same minimum."""
+    for i in range(6):  # noqa: SIM110 (compiled: no generators)
+        if abs(a[i] - b[i]) > (0.05 if i < 3 else 5e-5):
+            return False
+    return True
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _leave_one_out(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol, out_i):
+    """Each included string left out in turn, from the full set's inconsistent solution x_out (residuals r) ->
+    (the string named or -1, how many of the sets fit). A set fits when its least squares is consistent; string k
+    is a candidate when the set without it fits, k disagrees with that set's pose and the set is well conditioned.
+    The candidate's pose, residuals and tolerances are written into x_out, r, tol (only when it is the one set that
+    fits; a second fitting set ends the search: nothing can be named).
+
+    Each set is solved first from the caller's seed (the last pose, next to the truth), then -- if it does not fit
+    -- from the full set's solution, which a faulty string has pulled off, moved by the set's own first-order step
+    (the rank-one downdate of the normal equations: without string k the minimum moves by
+    ``-(J^T J)^-1 J_k^T r_k / M_kk``), which starts it next to that minimum: near a singular surface the least
+    squares has local minima a few mm apart. (Not the other way round: where M_kk is small that step is long and
+    can reach another consistent solution of the set, millimetres from the truth.)"""
+    n = B.shape[0]
+    J, Ainv, Mm = np.empty((n, 6)), np.empty((6, 6)), np.empty((n, n))
+    have_step = projector(B, H, use, x_out, J, Ainv, Mm)
+    sub = use.copy()
+    x0, xs, rs, ts = np.empty(6), np.empty(6), np.empty(n), np.empty(n)
+    xb, rb, tb = np.empty(6), np.empty(n), np.empty(n)
+    best = -1
+    n_fit = 0
+    for k in range(n):
+        if use[k] == 0:
+            continue
+        # the first-order minimum of the set without k
+        f = r[k] / Mm[k, k] if have_step and Mm[k, k] > TINY else 0.0
+        for a in range(6):
+            g = 0.0
+            for b in range(6):
+                g += Ainv[a, b] * J[k, b]
+            x0[a] = x_out[a] - g * f
+        sub[k] = 0
+        fits = False
+        named = False
+        for attempt in range(2):
+            st2, it2, _r2 = fk_solve_lsq(B, H, Lm, sub, seed if attempt == 0 else x0, opts, xs, rs)
+            out_i[3] += it2
+            if st2 == CONVERGED:
+                bad2, slb2 = consistency(B, H, sub, xs, rs, ebound, ts)
+                fits = bad2 == 0
+                if fits:
+                    named = abs(rs[k]) > ts[k] and well_conditioned(B, H, sub, xs, slb2, min_sigma)
+                    break
+                if attempt == 0 and _near(xs, x0):
+                    break  # the minimum the second start would reach: it does not fit either
+        sub[k] = 1
+        if fits:
+            n_fit += 1
+            if n_fit > 1:
+                return -1, n_fit
+        if named:
+            best = k
+            xb[:] = xs
+            rb[:] = rs
+            tb[:] = ts
+    if best >= 0 and n_fit == 1:
+        x_out[:] = xb
+        r[:] = rb
+        tol[:] = tb
+    return best, n_fit
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -393,75 +349,33 @@ def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, alert_mm, x_ou
     if st != CONVERGED:
         out_i[0] = R_NOT_CONVERGED
         return R_NOT_CONVERGED
-    bad, slb = consistency(B, H, use, x_out, r, ebound, tol)
+    m_used = 0
+    for i in range(n):
+        if use[i] != 0:
+            m_used += 1
+    # the protection level only with every string in: after an exclusion the single-fault model holds (module
+    # docstring)
+    gate = alert_mm > 0.0 and m_used == n
+    bad, slb, pl = integrity(B, H, use, x_out, r, ebound, tol, gate)
     if bad == 0:
         if not well_conditioned(B, H, use, x_out, slb, min_sigma):
             out_i[0] = R_ILL_CONDITIONED
             return R_ILL_CONDITIONED
-        m_used = 0
-        for i in range(n):
-            if use[i] != 0:
-                m_used += 1
-        # gated only with every string in: after an exclusion the single-fault model holds (module docstring)
-        if alert_mm > 0.0 and m_used == n and protection_level(B, H, use, x_out, tol) > alert_mm:
+        if gate and pl > alert_mm:
             out_i[0] = R_UNPROTECTED
             return R_UNPROTECTED
         out_i[0] = R_CONSISTENT
         return R_CONSISTENT
-    m = 0
-    for i in range(n):
-        if use[i] != 0:
-            m += 1
-    if m < 7:
+    if m_used < 7:
         out_i[0] = R_INCONSISTENT
         return R_INCONSISTENT
-    sub = use.copy()
-    xs = np.empty(6)
-    rs = np.empty(n)
-    ts = np.empty(n)
-    best = -1
-    n_fit = 0
-    xb = np.empty(6)
-    rb = np.empty(n)
-    tb = np.empty(n)
-    for k in range(n):
-        if use[k] == 0:
-            continue
-        sub[k] = 0
-        fits = False
-        named = False
-        # from the caller's seed (the last pose: next to the truth), then from the full set's solution, which a
-        # faulty string has pulled off -- near a singular surface the least squares has local minima a few mm apart
-        for attempt in range(2):
-            st2, it2, _r2 = fk_solve_lsq(B, H, Lm, sub, seed if attempt == 0 else x_out, opts, xs, rs)
-            out_i[3] += it2
-            if st2 == CONVERGED:
-                bad2, slb2 = consistency(B, H, sub, xs, rs, ebound, ts)
-                fits = bad2 == 0
-                if fits:
-                    named = abs(rs[k]) > ts[k] and well_conditioned(B, H, sub, xs, slb2, min_sigma)
-                    break
-        sub[k] = 1
-        if fits:
-            n_fit += 1
-        if named:
-            best = k
-            for i in range(6):
-                xb[i] = xs[i]
-            for i in range(n):
-                rb[i] = rs[i]
-                tb[i] = ts[i]
+    best, n_fit = _leave_one_out(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol, out_i)
     # string k is named only when the others agree without it, it disagrees with them, and every other set of the
     # same size (string k in it) disagrees: a fault that hides in some set's residual space cannot be pinned on one
     # string (and with seven strings every six fit exactly, so seven detect but never name)
     if best < 0 or n_fit != 1:
         out_i[0] = R_INCONSISTENT
         return R_INCONSISTENT
-    for i in range(6):
-        x_out[i] = xb[i]
-    for i in range(n):
-        r[i] = rb[i]
-        tol[i] = tb[i]
     out_i[1] = best
     out_i[0] = R_EXCLUDED
     return R_EXCLUDED
@@ -484,31 +398,32 @@ def search_solutions_n(B, H, Lm, use, seeds_unit, scale, extra, n_extra, opts, m
     r = np.empty(n_str)
     tol = np.empty(n_str)
     for k in range(n_extra + seeds_unit.shape[0]):
-        if k < n_extra:
-            for i in range(6):
-                seed[i] = extra[k, i]
-        else:
-            for i in range(6):
-                seed[i] = seeds_unit[k - n_extra, i] * scale[i]
+        search_seed_into(k, extra, n_extra, seeds_unit, scale, seed)
         st, it, rr = fk_solve_lsq(B, H, Lm, use, seed, opts, x, r)
         total += it
         if st != CONVERGED or not _inside(x, max_t2, max_rot):
             continue
         bad, _slb = consistency(B, H, use, x, r, ebound, tol)
-        if bad != 0:
-            continue
-        m = _add_unique(x, sols, n)
-        if m > n:
-            res[n] = rr
-            n = m
+        if bad == 0:
+            n = keep_solution(x, rr, sols, res, n)
     return n, total
 
 
 # ---------------------------------------------------------------- Python side
 def error_bounds_mm(n: int, counts_per_mm: float, noise_mm: float | np.ndarray) -> np.ndarray:
-    """(n,) the bound on each length's error: half a count (quantisation) plus the calibration and noise bound."""
+    """(n,) the bound on each length's error: half a count (quantisation) plus the calibration and noise bound, every
+    error at its worst at once (the tests add them up: ``redundant_parity.bound_along``)."""
     c = np.broadcast_to(np.asarray(noise_mm, dtype=float), (n,))
     return np.ascontiguousarray(0.5 / counts_per_mm + c, dtype=np.float64)
+
+
+def error_model_mm(n: int, counts_per_mm: float, noise_mm: float | np.ndarray) -> np.ndarray:
+    """(2n,) the error model the rule runs on: ``[q/2] * n`` (the quantisation, bounded: it adds up at its worst)
+    then each string's calibration and noise bound ``c_i`` (a k-sigma figure of errors independent from string to
+    string: they add up as a root sum of squares; kinematics/redundant_bounds.py measures them). Any kernel that
+    takes an (n,) ``ebound`` takes this too (``redundant_parity.bound_along``)."""
+    c = np.broadcast_to(np.asarray(noise_mm, dtype=float), (n,))
+    return np.ascontiguousarray(np.r_[np.full(n, 0.5 / counts_per_mm), c], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -544,10 +459,10 @@ class RedundantFk:
                  options: FkOptions | None = None) -> None:  # fmt: skip
         self.geometry = geometry
         self.n = geometry.n_legs
-        self._B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+        self._B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)  # with its exit guides, if any
         self._H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
         self._opts = (options or FkOptions()).as_array()
-        self.ebound = error_bounds_mm(self.n, counts_per_mm, noise_mm)
+        self.ebound = error_model_mm(self.n, counts_per_mm, noise_mm)
         self.min_sigma = float(min_sigma)
         self.alert_mm = float(alert_mm)
 
@@ -596,12 +511,27 @@ def all_solutions_n(geometry: Geometry, lengths_mm, max_translation_mm: float, m
     use = np.ones(n_str, dtype=np.int64)
     for j in excluded:
         use[int(j)] = 0
-    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)  # with its exit guides, if any
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     L = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(n_str)
-    eb = error_bounds_mm(n_str, counts_per_mm, noise_mm)
+    eb = error_model_mm(n_str, counts_per_mm, noise_mm)
     m, _it = search_solutions_n(B, H, L, use, SEEDS_UNIT, scale, ex, ex.shape[0], opts, box_t2, box_rot, eb, sols, res)
     return sols[:m].copy()
+
+
+def solution_counts_n(geometry: Geometry, poses, limits, noise_mm: float = 0.02) -> np.ndarray:
+    """(m, 6) poses -> (m,) int: the consistent solutions of each pose's own exact lengths inside the workspace
+    widened by the search margins (``limits``: a ``workspace.WorkspaceLimits``), searched from the core's seeds, the
+    pose itself and the nominal pose -- what ``workspace.classify`` counts for seven or eight strings."""
+    x = np.ascontiguousarray(np.asarray(poses, dtype=float).reshape(-1, 6))
+    out = np.zeros(len(x), dtype=np.int64)
+    for k, pose in enumerate(x):
+        sols = all_solutions_n(geometry, lengths_from_pose(pose, geometry), limits.max_translation_mm,
+                               limits.max_rotation_rad, limits.counts_per_mm, noise_mm,
+                               extra_seeds=np.vstack([pose, NOMINAL_POSE]), margin_mm=limits.search_margin_mm,
+                               margin_rad=limits.search_margin_rad)  # fmt: skip
+        out[k] = len(sols)
+    return out
 
 
 def poses_from_lengths_n(lengths_mm, geometry: Geometry, seed=None, chain: bool = True,
@@ -609,8 +539,6 @@ def poses_from_lengths_n(lengths_mm, geometry: Geometry, seed=None, chain: bool 
     """Batch least-squares FK over all strings of a 7- or 8-string geometry: (m, n) geometric lengths ->
     ``fk.BatchFkResult`` (residual_mm: the norm over the strings at the minimum). ``chain`` as
     ``fk.poses_from_lengths``: each sample seeded with its predecessor's converged pose, else all with ``seed``."""
-    from .fk import BatchFkResult
-
     n_str = geometry.n_legs
     lm = np.ascontiguousarray(lengths_mm, dtype=np.float64)
     if lm.ndim != 2 or lm.shape[1] != n_str:
@@ -622,7 +550,7 @@ def poses_from_lengths_n(lengths_mm, geometry: Geometry, seed=None, chain: bool 
     residuals = np.empty(m)
     status = np.empty(m, dtype=np.int64)
     opts = (options or FkOptions()).as_array()
-    B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
+    B = np.ascontiguousarray(geometry.fk_base, dtype=np.float64)  # with its exit guides, if any
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     use = np.ones(n_str, dtype=np.int64)
     cur = s0.copy()
@@ -636,6 +564,28 @@ def poses_from_lengths_n(lengths_mm, geometry: Geometry, seed=None, chain: bool 
         status[k] = st
         cur = x.copy() if (chain and st == CONVERGED) else s0.copy()
     return BatchFkResult(poses=poses, iterations=iterations, residual_mm=residuals, status=status)
+
+
+def pose_from_lengths_any(lengths_mm, geometry: Geometry, seed=None) -> FkResult:
+    """(n,) geometric lengths -> ``fk.FkResult``: six strings ``fk.pose_from_lengths`` (the square solve, bit for bit);
+    seven or eight the least squares over all of them (residual_mm: its norm at the minimum). What an accuracy
+    evaluation scores: the pose a consistent sample of that rig publishes."""
+    if not geometry.redundant:
+        return pose_from_lengths(lengths_mm, geometry, seed)
+    fk = RedundantFk(geometry)
+    lm = np.ascontiguousarray(lengths_mm, dtype=np.float64).reshape(fk.n)
+    s = NOMINAL_POSE if seed is None else np.ascontiguousarray(seed, dtype=np.float64).reshape(6)
+    x, r = np.empty(6), np.empty(fk.n)
+    st, it, res = fk_solve_lsq(fk._B, fk._H, lm, fk.mask(), s, fk._opts, x, r)
+    return FkResult(pose=x, iterations=int(it), residual_mm=float(res), status=int(st))
+
+
+def poses_from_lengths_any(lengths_mm, geometry: Geometry, seed=None, chain: bool = True) -> BatchFkResult:
+    """(m, n) geometric lengths -> ``fk.BatchFkResult``: ``fk.poses_from_lengths`` for six strings, the least
+    squares over all strings (:func:`poses_from_lengths_n`) for seven or eight."""
+    if not geometry.redundant:
+        return poses_from_lengths(lengths_mm, geometry, seed=seed, chain=chain)
+    return poses_from_lengths_n(lengths_mm, geometry, seed=seed, chain=chain)
 
 
 # sample outcomes of the tracker (what a core sample would say)
@@ -811,6 +761,7 @@ __all__ = [
     "RedundantResult",
     "consistency",
     "error_bounds_mm",
+    "error_model_mm",
     "fk_solve_lsq",
     "solve_redundant",
 ]

@@ -29,6 +29,22 @@ from .ik import lengths_from_pose
 from .redundant import RedundantTracker
 
 FAULTS = ("detach", "slip", "glitch", "drift")  # run_one also takes "none": the same run without a fault
+READING_NOISE_MM = 0.005  # each reading: quantised at the count's centre, plus uniform noise of +- this
+
+
+def measure(raw_mm: np.ndarray, rng: np.random.Generator, counts_per_mm: float = 60.0) -> np.ndarray:
+    """(..., n) true raw lengths -> what the encoders read in the campaign: the count's centre plus uniform noise."""
+    raw = np.asarray(raw_mm, dtype=float)
+    noise = rng.uniform(-READING_NOISE_MM, READING_NOISE_MM, raw.shape)
+    return (np.floor(raw * counts_per_mm) + 0.5) / counts_per_mm + noise
+
+
+def calibration_readings(geometry: Geometry, poses: np.ndarray, rng: np.random.Generator,
+                         counts_per_mm: float = 60.0) -> np.ndarray:  # fmt: skip
+    """(m, 6) poses (e.g. a calibration plan's) -> (m, n) geometric lengths read there the campaign's way: what the
+    consistency bound is measured from (redundant_bounds.length_error_bounds)."""
+    raw = lengths_from_pose(np.asarray(poses, dtype=float), geometry) - geometry.dl_mm
+    return measure(raw, rng, counts_per_mm) + geometry.dl_mm
 
 
 @dataclass
@@ -61,7 +77,6 @@ def run_one(geometry: Geometry, fault: str, string: int, gap: int, rng: np.rando
     """One run: ``readings`` readings, the fault's onset at reading ``onset``; with ``gap`` > 0 the readings
     ``onset - gap // 2 .. onset - gap // 2 + gap - 1`` are lost (the onset inside the gap)."""
     tr = RedundantTracker(geometry, counts_per_mm, noise_mm)
-    n = geometry.n_legs
     d = rng.normal(size=3)
     center = np.r_[d / np.linalg.norm(d) * rng.uniform(0, 10.0), np.radians(rng.uniform(-10.0, 10.0, 3))]
     phase = rng.uniform(0, 2 * math.pi, 6)
@@ -93,7 +108,7 @@ def run_one(geometry: Geometry, fault: str, string: int, gap: int, rng: np.rando
         if k in lost:
             skipped += 1
             continue
-        meas = (np.floor(raw * counts_per_mm) + 0.5) / counts_per_mm + rng.uniform(-0.005, 0.005, n)
+        meas = measure(raw, rng, counts_per_mm)
         s = tr.step(meas + geometry.dl_mm, gap_readings=skipped)
         skipped = 0
         n_seen += 1

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from . import redundant as rd
+from . import redundant_parity as rp
 from . import uniqueness as uq
 from .geometry import MAX_LEGS, Geometry
 from .ik import euler_rate_matrix, inverse_jacobian, leg_vectors_from_pose, lengths_from_pose
@@ -179,21 +180,19 @@ def helmet_depth_mm(b: np.ndarray, h: np.ndarray, poses: np.ndarray, radius_mm: 
 
 
 def protected_fraction(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> float:
-    """The fraction of the poses where every string included, the protection level (redundant.protection_level,
+    """The fraction of the poses where every string included, the protection level (redundant_parity.protection_level,
     with the design's noise bound) is at most redundant.ALERT_MM: where a VALID pose is guarded against any fault of
     one string the consistency test cannot see."""
     B = np.ascontiguousarray(geometry.base_mm, dtype=np.float64)
     H = np.ascontiguousarray(geometry.helmet_mm, dtype=np.float64)
     n = geometry.n_legs
     use = np.ones(n, dtype=np.int64)
-    eb = rd.error_bounds_mm(n, space.counts_per_mm, space.noise_mm)
-    r = np.zeros(n)
-    tol = np.empty(n)
+    eb = rd.error_model_mm(n, space.counts_per_mm, space.noise_mm)
+    r = np.zeros(n)  # before any reading: the fault the test cannot see on residuals of zero
     ok = 0
     for x in poses:
         x = np.ascontiguousarray(x, dtype=np.float64)
-        rd.consistency(B, H, use, x, r, eb, tol)
-        ok += rd.protection_level(B, H, use, x, tol) <= rd.ALERT_MM
+        ok += rp.protection_level(B, H, use, x, r, eb) <= rd.ALERT_MM
     return ok / max(1, len(poses))
 
 

@@ -166,6 +166,27 @@ def _add_unique(x, sols, n):
     return n + 1
 
 
+@njit(nogil=True, inline="always")
+def search_seed_into(k, extra, n_extra, seeds_unit, scale, seed):
+    """The search's k-th seed into seed (6,): the caller's seeds first (extra[:n_extra]), then the fixed ones
+    scaled to the search region. Shared with the redundant strings' search (redundant.search_solutions_n)."""
+    if k < n_extra:
+        for i in range(6):
+            seed[i] = extra[k, i]
+    else:
+        for i in range(6):
+            seed[i] = seeds_unit[k - n_extra, i] * scale[i]
+
+
+@njit(nogil=True, inline="always")
+def keep_solution(x, r, sols, res, n):
+    """A converged solution inside the workspace into sols[:n] (res its residual) unless a copy is there -> count."""
+    m = _add_unique(x, sols, n)
+    if m > n:
+        res[n] = r
+    return m
+
+
 @njit(cache=True, nogil=True)
 def search_solutions(B, H, L, seeds_unit, scale, extra, n_extra, opts, max_t2, max_rot, sols, res, x):
     """Every distinct solution of lengths L inside the workspace that the seeds reach.
@@ -178,20 +199,12 @@ def search_solutions(B, H, L, seeds_unit, scale, extra, n_extra, opts, max_t2, m
     total = 0
     seed = np.empty(6)
     for k in range(n_extra + seeds_unit.shape[0]):
-        if k < n_extra:
-            for i in range(6):
-                seed[i] = extra[k, i]
-        else:
-            for i in range(6):
-                seed[i] = seeds_unit[k - n_extra, i] * scale[i]
+        search_seed_into(k, extra, n_extra, seeds_unit, scale, seed)
         st, it, r = fk_solve_avoiding(B, H, L, seed, opts, x, sols, n, NEAR_KNOWN_MM, NEAR_KNOWN_RAD)
         total += it
         if st != CONVERGED or not inside_workspace(x, max_t2, max_rot):
             continue
-        m = _add_unique(x, sols, n)
-        if m > n:
-            res[n] = r
-            n = m
+        n = keep_solution(x, r, sols, res, n)
     return n, total
 
 

@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from . import redundant as rd
 from . import uniqueness as uq
 from .geometry import Geometry
 from .ik import euler_rate_matrix, inverse_jacobian, lengths_from_pose
@@ -195,8 +196,8 @@ def sample_workspace(limits: WorkspaceLimits, n: int, seed: int = 0) -> np.ndarr
 
 
 # ---------------------------------------------------------------------------------------------------- sensitivity
-def _box_corners(q_mm: float) -> np.ndarray:
-    return q_mm * np.array(list(itertools.product([-1.0, 1.0], repeat=6)))
+def _box_corners(q_mm: float, n: int = 6) -> np.ndarray:
+    return q_mm * np.array(list(itertools.product([-1.0, 1.0], repeat=n)))
 
 
 def sensitivity(geometry: Geometry, poses: np.ndarray, counts_per_mm: float) -> dict[str, np.ndarray]:
@@ -212,7 +213,7 @@ def sensitivity(geometry: Geometry, poses: np.ndarray, counts_per_mm: float) -> 
     out["sigma_min"] = np.zeros(n)
     if n == 0:
         return out
-    corners = _box_corners(0.5 / counts_per_mm).T  # (6, 64)
+    corners = _box_corners(0.5 / counts_per_mm, geometry.n_legs).T  # (n, 2^n): every string's half count
     for s in range(0, n, 4096):  # bounded memory: (chunk, 3, 64) per block
         xs = x[s : s + 4096]
         J = inverse_jacobian(xs, geometry)
@@ -220,7 +221,8 @@ def sensitivity(geometry: Geometry, poses: np.ndarray, counts_per_mm: float) -> 
         ok = out["sigma_min"][s : s + len(xs)] > 1e-12
         if not ok.any():
             continue
-        Ji = np.linalg.inv(J[ok])
+        # six strings: the inverse; seven or eight: the least squares' pseudo-inverse (6, n)
+        Ji = np.linalg.inv(J[ok]) if geometry.n_legs == 6 else np.linalg.pinv(J[ok])
         T = Ji[:, :3, :]
         W = euler_rate_matrix(xs[ok, 3:]) @ Ji[:, 3:, :]  # rotation vector per length error
         idx = np.flatnonzero(ok) + s
@@ -336,14 +338,10 @@ def classify(
     outside (the core flags OUT_OF_WORKSPACE); singular (sigma_min < min_jacobian_sigma: NEAR_SINGULAR, whatever
     the search would find); ambiguous (the search from the pose and the nominal pose finds another solution of the
     pose's exact lengths inside the widened workspace -- or, never seen, not even the pose: the core flags that
-    AMBIGUOUS too); valid otherwise.
+    AMBIGUOUS too); valid otherwise. With seven or eight strings the search is the redundant one (every
+    *consistent* least-squares solution, ``redundant.solution_counts_n``) and sigma_min that of all the strings.
     """
     x = np.asarray(poses, dtype=float).reshape(-1, 6)
-    if geometry.n_legs != 6:
-        raise ValueError(
-            f"the workspace analysis classifies six strings; geometry {geometry.name!r} has "
-            f"{geometry.n_legs} (kinematics/redundant_design.py classifies 7 or 8)"
-        )
     sens = sensitivity(geometry, x, limits.counts_per_mm)
     region = np.full(len(x), VALID, dtype=np.int64)
     ins = inside(x, limits)
@@ -352,7 +350,10 @@ def classify(
     region[sing] = SINGULAR
     todo = np.flatnonzero(region == VALID)
     n_sol = np.zeros(len(x), dtype=np.int64)
-    n_sol[todo] = solution_counts(geometry, x[todo], limits, seed_set, stop_at=2, workers=workers)
+    if geometry.redundant:  # 7 or 8 strings: the consistent solutions of the least squares (redundant.py)
+        n_sol[todo] = rd.solution_counts_n(geometry, x[todo], limits)
+    else:
+        n_sol[todo] = solution_counts(geometry, x[todo], limits, seed_set, stop_at=2, workers=workers)
     region[todo[n_sol[todo] != 1]] = AMBIGUOUS
     return Classified(region, n_sol, sens["sigma_min"], sens["translation_mm_per_count"],
                       sens["rotation_deg_per_count"], sens["eps_q_mm"])  # fmt: skip
