@@ -61,6 +61,9 @@ def main() -> None:
     p.add_argument("--noise-mm", type=float, default=None,
                    help="one calibration/noise bound for every string (default: each string's, measured from the "
                         "readings of a calibration plan: kinematics/redundant_bounds.py)")  # fmt: skip
+    p.add_argument(
+        "--alert-mm", type=float, default=None, help="the protection level's alert limit (redundant.ALERT_MM)"
+    )
     args = p.parse_args()
     g = load_geometry(args.geometry)
     bounds = None
@@ -74,10 +77,11 @@ def main() -> None:
     else:
         noise = args.noise_mm
     t0 = time.perf_counter()
-    runs = rc.campaign(g, seed=args.seed, gaps=(0, 1, 2, 5, 10, 20, 40), repeats=args.repeats, noise_mm=noise)
+    kw = {} if args.alert_mm is None else {"alert_mm": args.alert_mm}
+    runs = rc.campaign(g, seed=args.seed, gaps=(0, 1, 2, 5, 10, 20, 40), repeats=args.repeats, noise_mm=noise, **kw)
     t1 = time.perf_counter()
     rng = np.random.default_rng(args.seed + 1000)
-    clean = [rc.run_one(g, "none", 0, gap, rng, noise_mm=noise) for gap in (0, 1, 2, 5, 10, 20, 40) * 8]
+    clean = [rc.run_one(g, "none", 0, gap, rng, noise_mm=noise, **kw) for gap in (0, 1, 2, 5, 10, 20, 40) * 8]
     base = six_string_baseline(g, args.seed)
     s = rc.summary(runs)
     print(f"{g.name}: {g.n_legs} strings, {len(runs)} runs in {t1 - t0:.0f} s (loaded host; numerics only)")

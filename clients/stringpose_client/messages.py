@@ -57,7 +57,7 @@ class Flags(IntFlag):
     # with a length to spare. Clears when the string has agreed with the pose again for a few readings, or re-homing
     STRING_EXCLUDED = 32768
     # redundant strings, all in use and consistent, but at this pose a fault of one string too small for the
-    # consistency test could move the pose by more than the alert limit (0.4 mm): invalid
+    # consistency test could move the pose by more than the alert limit (0.5 mm): invalid
     UNPROTECTED = 65536
 
 

@@ -101,6 +101,27 @@ def test_string_states():
     assert {s["state"] for s in string_states(pose(Flags.LENGTH_JUMP), status(jump=True), WINDOW)} == {"jump_latched"}
 
 
+def test_string_states_of_eight_strings_show_the_excluded_one_and_the_residuals():
+    p = pose(Flags.STRING_EXCLUDED, valid=True)
+    p.n_strings = 8
+    p.string_lengths_mm = [100.0] * 6 + [60.0, 250.0]
+    p.string_residual_mm = [0.001] * 6 + [0.002, 1.5]
+    p.string_excluded = [False] * 7 + [True]
+    p.string_inconsistent = [False] * 7 + [True]
+    out = string_states(p, status(), WINDOW)
+    assert [s["leg"] for s in out] == list(range(1, 9))
+    assert [s["state"] for s in out] == ["in_range"] * 7 + ["excluded"]  # excluded: whatever its reading
+    assert out[7]["residual_mm"] == 1.5 and out[6]["length_mm"] == 60.0
+    p.string_excluded = [False] * 8
+    assert string_states(p, status(), WINDOW)[7]["state"] == "inconsistent"
+    frame = build_frame(snap(p, status()), WINDOW)
+    assert frame["banner"]["state"] == "valid" and frame["banner"]["level"] == "warn"
+    assert "left out" in frame["banner"]["text"]
+    assert len(frame["strings"]) == 8
+    # six strings: no residual column, as before
+    assert "residual_mm" not in string_states(pose(), status(), WINDOW)[0]
+
+
 # ---------------------------------------------------------------- HTTP
 @pytest.fixture
 def client(tmp_path):

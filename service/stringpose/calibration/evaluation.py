@@ -54,8 +54,9 @@ from typing import Any
 import numpy as np
 
 from ..kinematics import workspace as ws
-from ..kinematics.fk import STATUS_NAMES, BatchFkResult, FkResult, pose_from_lengths, poses_from_lengths
+from ..kinematics.fk import STATUS_NAMES, BatchFkResult, FkResult
 from ..kinematics.geometry import Geometry
+from ..kinematics.redundant import pose_from_lengths_any, poses_from_lengths_any
 from .metrics import AccuracyTable, accuracy_table, pose_errors, poses_relative_to
 
 KINDS = ("translation", "rotation")
@@ -133,7 +134,7 @@ class GeometryRun:
 def nominal_reading(geometry: Geometry, nominal_raw_mm: np.ndarray) -> FkResult:
     """FK with ``geometry`` at the nominal reading (the tracking state a system homed there starts from), or
     NominalNotConverged."""
-    nominal = pose_from_lengths(geometry.lengths_from_raw_mm(nominal_raw_mm), geometry)
+    nominal = pose_from_lengths_any(geometry.lengths_from_raw_mm(nominal_raw_mm), geometry)
     if not nominal.converged:
         raise NominalNotConverged(
             f"FK with geometry {geometry.name!r} does not converge at the nominal reading ({nominal.status_name}); "
@@ -155,7 +156,7 @@ def evaluate_geometry(
     FK is seeded, for every pose, with the geometry's reading at nominal (no chaining from pose to pose); tared,
     the poses are taken relative to that reading. Poses where FK does not converge are left out of the table."""
     nominal = nominal_reading(geometry, nominal_raw_mm)
-    fk = poses_from_lengths(geometry.lengths_from_raw_mm(raw_lengths_mm), geometry, seed=nominal.pose, chain=False)
+    fk = poses_from_lengths_any(geometry.lengths_from_raw_mm(raw_lengths_mm), geometry, seed=nominal.pose, chain=False)
     poses = poses_relative_to(fk.poses, nominal.pose) if tare else fk.poses
     table = accuracy_table(poses, truth, displacement, fk.converged)
     return GeometryRun(nominal=nominal, fk=fk, poses=poses, table=table)

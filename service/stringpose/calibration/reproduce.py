@@ -78,6 +78,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--robot-error-deg", type=float, default=None, help="robot rotation noise, deg RMS (the profile's)"
     )
     parser.add_argument(
+        "--geometry",
+        default=None,
+        help="a 7- or 8-string geometry file whose first six strings are Table 2 (e.g. "
+        "config/geometry-table2-plus-2.yaml): the experiment on that rig (redundant_rig)",
+    )
+    parser.add_argument(
         "--rotation-per",
         choices=("pass", "pose"),
         default="pass",
@@ -146,6 +152,33 @@ def _least_squares_residual_mm(lengths_mm: np.ndarray, geometry: Geometry, *star
     return best
 
 
+EXTRA_SEED_OFFSET = 3000  # the simulated truth of the extra strings: seed + this
+
+
+def redundant_rig(path: str, seed: int = 0) -> tuple[Geometry, Geometry]:
+    """The paper's rig with the extra strings of a 7- or 8-string geometry file -> (truth, nominal).
+
+    Strings 1-6 are the paper's (truth Table 2, nominal Table 1). The file's extra strings are their *design*
+    (the nominal, dL = 0); their truth is that design moved the way Table 2 differs from Table 1: every coordinate
+    by a seeded normal error of the RMS of the paper's own differences, dL uniform within the range of Table 2's.
+    A calibration that recovered them recovers something it did not start from."""
+    from ..config import load_geometry
+
+    design, t2, t1 = load_geometry(path), published_calibration(), designed_geometry()
+    if not design.redundant or design.subset(range(N_LEGS)).digest() != t2.digest():
+        raise ValueError(f"{path}: a 7- or 8-string geometry whose first six strings are Table 2 is needed")
+    extra = design.params[N_LEGS:].copy()
+    extra[:, 6] = 0.0
+    d = t2.params - t1.params
+    rng = np.random.default_rng(seed + EXTRA_SEED_OFFSET)
+    true_extra = extra.copy()
+    true_extra[:, :6] += rng.normal(0.0, float(np.sqrt(np.mean(d[:, :6] ** 2))), (len(extra), 6))
+    true_extra[:, 6] = rng.uniform(t2.dl_mm.min(), t2.dl_mm.max(), len(extra))
+    truth = Geometry.from_params(np.vstack([t2.params, true_extra]), name=f"{design.name} (simulated truth)")
+    nominal = Geometry.from_params(np.vstack([t1.params, extra]), name=f"designed + {len(extra)} (design)")
+    return truth, nominal
+
+
 def rig_errors(profile: str, robot_error_mm: float | None, robot_error_deg: float | None) -> RigErrorModel:
     """The named profile, with its robot noise replaced where given."""
     errors = error_profile(profile)
@@ -163,14 +196,18 @@ def run(
     robot_error_deg: float | None = None,
     rotation_per: str = "pass",
     profile: str = "paper-budget",
+    geometry: str | None = None,
 ) -> dict:
     """The whole experiment -> a dict (also what ``--json`` prints; the tables are formatted from it).
 
-    profile: the rig's error sources (rig/errors.py); robot_error_mm / _deg replace its robot noise."""
+    profile: the rig's error sources (rig/errors.py); robot_error_mm / _deg replace its robot noise. geometry: a 7-
+    or 8-string file (:func:`redundant_rig`); the comparison of calibration models is then not run (it is the
+    six-string rig's)."""
     t0 = time.perf_counter()
-    truth = published_calibration()
-    nominal = designed_geometry()
-    errors = rig_errors(profile, robot_error_mm, robot_error_deg)
+    truth, nominal = (
+        (published_calibration(), designed_geometry()) if geometry is None else redundant_rig(geometry, seed)
+    )
+    errors = rig_errors(profile, robot_error_mm, robot_error_deg).for_strings(truth.n_legs, seed)
     rig = RigModel(truth, noise_mm=noise_mm, errors=errors, seed=seed)
     plan = calibration_plan(seed, rotation_per=rotation_per)
     lengths = rig.measured_raw_lengths_mm(plan.poses)
@@ -184,7 +221,11 @@ def run(
     for label, geometry, tare in (("uncalibrated", nominal, True), ("calibrated", result.geometry, False)):
         out[label] = _accuracy_section(rig, geometry, tare)
     out["paper_differences"] = paper_differences(out)
-    out["models"] = _models_section(rig, lengths, reported, nominal, result.geometry, seed)
+    if truth.redundant:
+        out["simulation"]["truth"] = truth.name
+        out["simulation"]["nominal"] = nominal.name
+    else:
+        out["models"] = _models_section(rig, lengths, reported, nominal, result.geometry, seed)
     out["regions"] = _regions(truth)
     out["parameters"] = _parameters(result, truth)
     out["paper"] = {"table3": PAPER_TABLE3.tolist(), "table4": PAPER_TABLE4.tolist()}
@@ -522,7 +563,8 @@ def _regions(truth: Geometry) -> dict:
     from ..kinematics import workspace as ws
 
     lim = ws.WorkspaceLimits()
-    out: dict = {"geometry": "paper Table 2 (the simulated rig's truth)", "workspace": lim.to_dict()}
+    name = "paper Table 2" if not truth.redundant else truth.name
+    out: dict = {"geometry": f"{name} (the simulated rig's truth)", "workspace": lim.to_dict()}
     for test in (translation_test_set(), rotation_test_set()):
         c = ws.classify(truth, test.poses, lim, workers=1)
         out[test.kind] = {
@@ -730,7 +772,8 @@ def _parameter_lines(out: dict) -> list[str]:
     """Table 2: each leg's recovered parameters, standard errors and truth, and the fit's summary."""
     plan = out["plan"]
     L: list[str] = []
-    L.append("Table 2 - calibrated parameters (mm): recovered +- standard error, truth = paper Table 2")
+    truth = "paper Table 2" if len(out["parameters"]) == 6 else "the simulated rig's (paper Table 2 for strings 1-6)"
+    L.append(f"Table 2 - calibrated parameters (mm): recovered +- standard error, truth = {truth}")
     L.append(f"  {'Leg':<4}{'':<10}" + "".join(f"{n:>10}" for n in ("Bx", "By", "Bz", "Hx", "Hy", "Hz", "dL")))
     for p in out["parameters"]:
         rec = p["B_mm"] + p["H_mm"] + [p["dL_mm"]]
@@ -746,7 +789,8 @@ def _parameter_lines(out: dict) -> list[str]:
         )
     cal = out["calibration"]
     L.append(
-        f"  converged: {cal['converged']}; {cal['elapsed_ms']:.1f} ms for {plan['n_poses']} poses x 6 legs. "
+        f"  converged: {cal['converged']}; {cal['elapsed_ms']:.1f} ms for {plan['n_poses']} poses x "
+        f"{len(out['parameters'])} legs. "
         "The weakest direction of every leg is B_i and H_i moving together (see gauss_newton.py)."
     )
     return L
@@ -775,6 +819,7 @@ def main(args: argparse.Namespace) -> int:
         robot_error_deg=args.robot_error_deg,
         rotation_per=args.rotation_per,
         profile=args.profile,
+        geometry=args.geometry,
     )
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")

@@ -68,8 +68,8 @@ COUNTER_NAMES_N = ("inconsistent", "unprotected", "string_exclusions", "string_r
 LOO_RETRY_READINGS = 16
 
 # ---------------------------------------------------------------- float64 state (fn)
-RF_EBOUND = 0  # (8,) each length's error bound (mm): half a count plus the calibration and noise bound
-RF_R = RF_EBOUND + MAX_N  # (8,) each string's residual at the pose
+RF_EBOUND = 0  # (16,) the error model (mm, redundant.error_model_mm): n half counts, then n calibration/noise bounds
+RF_R = RF_EBOUND + 2 * MAX_N  # (8,) each string's residual at the pose
 RF_TOL = RF_R + MAX_N  # (8,) its tolerance
 RF_LENGTHS = RF_TOL + MAX_N  # (8,) geometric lengths
 RF_READINGS = RF_LENGTHS + MAX_N  # (8,) homed readings (mm, before dL)
@@ -228,7 +228,7 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
     max_rot = wf[k.F_LIMITS + 4]
     min_sigma = wf[k.F_LIMITS + 5]
     use, m = _use_mask(n, wn)
-    eb = fn[RF_EBOUND : RF_EBOUND + n]
+    eb = fn[RF_EBOUND : RF_EBOUND + 2 * n]
     r = fn[RF_R : RF_R + n]
     tol = fn[RF_TOL : RF_TOL + n]
     oi = wn[RI_OUT : RI_OUT + 4]
@@ -327,7 +327,7 @@ def _after_pose(B, H, L, n, named, valid_so_far, wn, fn, x):
     r = fn[RF_R : RF_R + n]
     tol = fn[RF_TOL : RF_TOL + n]
     rd.residuals_into(B, H, L, use, x, r)
-    rd.consistency(B, H, use, x, r, fn[RF_EBOUND : RF_EBOUND + n], tol)
+    rd.consistency(B, H, use, x, r, fn[RF_EBOUND : RF_EBOUND + 2 * n], tol)
     if not valid_so_far:
         return
     need = int(fn[RF_REINCLUDE])
@@ -507,7 +507,7 @@ class RedundantState:
         self.wn = np.zeros(RI_SIZE, dtype=np.int64)
         self.fn = np.zeros(RF_SIZE, dtype=np.float64)
         self.wn[RI_N] = n
-        self.fn[RF_EBOUND : RF_EBOUND + n] = rd.error_bounds_mm(n, counts_per_mm, noise_mm)
+        self.fn[RF_EBOUND : RF_EBOUND + 2 * n] = rd.error_model_mm(n, counts_per_mm, noise_mm)
         self.fn[RF_ALERT] = alert_mm
         self.fn[RF_REINCLUDE] = reinclude_readings
         opts = np.array(search_opts, dtype=np.float64)

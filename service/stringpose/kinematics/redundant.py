@@ -87,8 +87,10 @@ MAX_STRINGS = 8
 
 # The protection level a valid pose needs: the bound on its position error -- the length errors' own and that of a
 # fault of one string too small for the consistency test, given the residuals seen (protection_level) -- must stay
-# below this: 0.5 mm (the accuracy a VALID pose promises) less 0.05 mm for what the first-order bound leaves out.
-ALERT_MM = 0.45
+# below the 0.5 mm a VALID pose promises. The bound is first order, and conservative where it matters more than
+# that: the quantisation at its worst, the rest at 4 sigma, the test region the strings' own tests and its edges;
+# the fault campaign's worst VALID error is 0.09 mm (docs/redundant-strings.md).
+ALERT_MM = 0.5
 
 # Gauss-Newton on a redundant set ends at the least-squares minimum, not at a zero residual: converged when a full
 # step is this small (far below a count, 1/60 mm, and 1e-8 rad x 100 mm = 1e-6 mm at the helmet's points).

@@ -26,7 +26,7 @@ import numpy as np
 
 from .geometry import Geometry
 from .ik import lengths_from_pose
-from .redundant import RedundantTracker
+from .redundant import ALERT_MM, RedundantTracker
 
 FAULTS = ("detach", "slip", "glitch", "drift")  # run_one also takes "none": the same run without a fault
 READING_NOISE_MM = 0.005  # each reading: quantised at the count's centre, plus uniform noise of +- this
@@ -73,10 +73,10 @@ def _truth(center: np.ndarray, k: int, rng_phase: np.ndarray) -> np.ndarray:
 
 def run_one(geometry: Geometry, fault: str, string: int, gap: int, rng: np.random.Generator, *, counts_per_mm=60.0,
             noise_mm=0.02, readings=80, onset=30, reel_mm_s=500.0, drift_mm_s=50.0, slip_mm=None,
-            glitch_mm=None) -> FaultRun:  # fmt: skip
+            glitch_mm=None, alert_mm=ALERT_MM) -> FaultRun:  # fmt: skip
     """One run: ``readings`` readings, the fault's onset at reading ``onset``; with ``gap`` > 0 the readings
     ``onset - gap // 2 .. onset - gap // 2 + gap - 1`` are lost (the onset inside the gap)."""
-    tr = RedundantTracker(geometry, counts_per_mm, noise_mm)
+    tr = RedundantTracker(geometry, counts_per_mm, noise_mm, alert_mm=alert_mm)
     d = rng.normal(size=3)
     center = np.r_[d / np.linalg.norm(d) * rng.uniform(0, 10.0), np.radians(rng.uniform(-10.0, 10.0, 3))]
     phase = rng.uniform(0, 2 * math.pi, 6)

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from ..kinematics.geometry import N_LEGS, Geometry
+from ..kinematics.geometry import MAX_LEGS, MIN_LEGS, N_LEGS, Geometry
 
 
 def _zeros(n: int) -> tuple[float, ...]:
@@ -59,9 +59,10 @@ class RigErrorModel:
     registration_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        if len(self.encoder_scale_error) != N_LEGS:
+        if not MIN_LEGS <= len(self.encoder_scale_error) <= MAX_LEGS:
             raise ValueError(
-                f"encoder_scale_error needs {N_LEGS} values (one per encoder), got {len(self.encoder_scale_error)}"
+                f"encoder_scale_error needs {N_LEGS} values (one per encoder; {MIN_LEGS}..{MAX_LEGS} on a rig with "
+                f"redundant strings), got {len(self.encoder_scale_error)}"
             )
         for name in ("tcp_offset_mm", "registration_error_mm", "registration_error_deg"):
             if len(getattr(self, name)) != 3:
@@ -174,6 +175,17 @@ class RigErrorModel:
 
     def replace(self, **changes) -> RigErrorModel:
         return replace(self, **changes)
+
+    def for_strings(self, n: int, seed: int = 0) -> RigErrorModel:
+        """The same sources on a rig of ``n`` strings: the encoders given keep their scale errors; each further one
+        gets a seeded draw from a normal of their RMS (encoders of the same model, miscalibrated alike)."""
+        k = len(self.encoder_scale_error)
+        if n <= k:
+            return self if n == k else self.replace(encoder_scale_error=tuple(self.encoder_scale_error[:n]))
+        given = np.asarray(self.encoder_scale_error, dtype=float)
+        rms = float(np.sqrt(np.mean(given**2)))
+        more = np.random.default_rng(seed + 4000).normal(0.0, rms, n - k) if rms > 0 else np.zeros(n - k)
+        return self.replace(encoder_scale_error=tuple(given.tolist() + np.round(more, 5).tolist()))
 
 
 IDEAL = RigErrorModel()

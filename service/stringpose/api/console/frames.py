@@ -37,6 +37,9 @@ FLAG_WORDS = {
     "NEAR_SINGULAR": "next to a singular configuration",
     "AMBIGUOUS": "ambiguous: another solution of these lengths is possible",
     "AFTER_GAP": "held after a gap without readings (a string may have come off unseen)",
+    "INCONSISTENT": "the strings disagree and no single one could be named",
+    "STRING_EXCLUDED": "a string is left out (it disagreed with the others); the pose is theirs",
+    "UNPROTECTED": "consistent, but a fault too small to see could move this pose too far",
 }
 
 # the loop's figures of a Status (also GET /api/v1/status's "loop")
@@ -82,24 +85,38 @@ def _finite(v: float) -> float | None:
 
 
 def string_states(pose: PoseSample | None, status: Status | None, window: LengthWindow) -> list[dict[str, Any]]:
-    """Each string's state for the 3D view: ``not_homed``, ``jump_latched``, ``out_of_range`` or ``in_range``.
+    """Each string's state for the 3D view and the table: ``not_homed``, ``jump_latched``, ``excluded`` (left out of
+    the pose: it disagreed with the others), ``inconsistent`` (over its tolerance at this reading, nobody named),
+    ``out_of_range`` or ``in_range``; with its length and, on a rig of seven or eight, its residual (mm).
 
-    The core reports the length-jump latch for the rig, not per string, so a latch marks every string."""
+    Every string of the sample: six, or the sample's ``n_strings``. The core reports the length-jump latch for the
+    rig, not per string, so a latch marks every string."""
     flags = pose.flags if pose is not None else 0
     homed = (status.homed if status is not None else not flags & Flags.NOT_HOMED) and not flags & Flags.NOT_HOMED
     latched = bool(flags & Flags.LENGTH_JUMP) or bool(status is not None and status.length_jump_latched)
+    n = int(getattr(pose, "n_strings", 6)) if pose is not None else 6
+    lengths = [] if pose is None else (pose.lengths_mm if n <= 6 else pose.string_lengths_mm)
     out = []
-    for i in range(6):
-        length = None if pose is None else _finite(pose.lengths_mm[i])
+    for i in range(n):
+        length = None if pose is None else _finite(lengths[i])
+        excluded = n > 6 and bool(pose.string_excluded[i])  # type: ignore[union-attr]
+        inconsistent = n > 6 and bool(pose.string_inconsistent[i])  # type: ignore[union-attr]
         if pose is None or not homed:
             state = "not_homed"
         elif latched:
             state = "jump_latched"
+        elif excluded:
+            state = "excluded"
+        elif inconsistent:
+            state = "inconsistent"
         elif length is None or not window.min_length_mm <= length <= window.max_length_mm:
             state = "out_of_range"
         else:
             state = "in_range"
-        out.append({"leg": i + 1, "state": state, "length_mm": length})
+        row: dict[str, Any] = {"leg": i + 1, "state": state, "length_mm": length}
+        if n > 6:
+            row["residual_mm"] = _finite(pose.string_residual_mm[i])  # type: ignore[union-attr]
+        out.append(row)
     return out
 
 
@@ -155,7 +172,7 @@ def banner(snap: dict[str, Any], stale_after_s: float) -> dict[str, Any]:
     if not pose.valid:
         words = [FLAG_WORDS.get(n, n) for n in flag_names(pose.flags)]
         return {"level": "bad", "state": "invalid", "text": "INVALID: " + ("; ".join(words) or "flags set")}
-    extra = [FLAG_WORDS[n] for n in flag_names(pose.flags) if n in ("UNCALIBRATED", "TARED")]
+    extra = [FLAG_WORDS[n] for n in flag_names(pose.flags) if n in ("UNCALIBRATED", "TARED", "STRING_EXCLUDED")]
     return {
         "level": "warn" if extra else "ok",
         "state": "valid",

@@ -9,8 +9,10 @@ const METRICS = '../metrics';
 const TOKEN_KEY = 'stringpose-console-token';
 const WINDOW_S = 10;            // the plots show the last 10 s
 const STREAM_LOST_S = 1.0;      // no frame for this long: the stream is lost, nothing shown is current
-const STATE_COLOURS = { in_range: 0x2e7d32, out_of_range: 0xef6c00, jump_latched: 0xc62828, not_homed: 0x9e9e9e };
-const STATE_WORDS = { in_range: 'in range', out_of_range: 'out of range', jump_latched: 'jump latched', not_homed: 'not homed' };
+const STATE_COLOURS = { in_range: 0x2e7d32, out_of_range: 0xef6c00, jump_latched: 0xc62828, not_homed: 0x9e9e9e,
+  excluded: 0xd500f9, inconsistent: 0xc62828 };
+const STATE_WORDS = { in_range: 'in range', out_of_range: 'out of range', jump_latched: 'jump latched', not_homed: 'not homed',
+  excluded: 'excluded (disagrees with the others)', inconsistent: 'over its tolerance' };
 
 // what the page shows, readable by people debugging it (and by the browser tests)
 const state = window.consoleState = {
@@ -231,8 +233,9 @@ function updateView(frame, current) {
     view.helmet.updateMatrixWorld(true);
   }
   state.view3d.stringColours = [];
-  frame.strings.forEach((s, i) => {
-    const mesh = view.strings[i];
+  view.strings.forEach((mesh, i) => {
+    // a string of the geometry the frame does not report (another rig's sample): shown as unknown, grey
+    const s = frame.strings[i] || { state: 'not_homed' };
     const tip = view.H[i].clone().applyMatrix4(view.helmet.matrixWorld);
     const dir = tip.clone().sub(view.B[i]);
     mesh.position.copy(view.B[i]).addScaledVector(dir, 0.5);
@@ -319,11 +322,15 @@ function showNumbers(frame, current) {
   $('#p-cal').textContent = p ? p.calibration : '—';
   $('#p-flags').textContent = current && p ? (p.flag_words.length ? p.flag_words.join('; ') : 'none') : '—';
   // a stale frame's string states are as old as its pose: not shown as the strings' state now
+  // seven or eight strings: each string's residual too (measured minus fitted length at the pose)
+  const redundant = frame.strings.length > 6;
+  const res = (s) => (redundant ? `<td>${current ? fmt(s.residual_mm, 3) : '—'}</td>` : '');
   const rows = frame.strings.map((s) => current
-    ? `<tr data-leg="${s.leg}" data-state="${s.state}"><td>${s.leg}</td><td>${fmt(s.length_mm, 2)}</td>` +
+    ? `<tr data-leg="${s.leg}" data-state="${s.state}"><td>${s.leg}</td><td>${fmt(s.length_mm, 2)}</td>${res(s)}` +
       `<td><span class="dot ${s.state}"></span>${STATE_WORDS[s.state]}</td></tr>`
-    : `<tr data-leg="${s.leg}" data-state="unknown"><td>${s.leg}</td><td>—</td><td>unknown (no current sample)</td></tr>`);
-  $('#strings').innerHTML = '<tr><th>string</th><th>length (mm)</th><th>state</th></tr>' + rows.join('');
+    : `<tr data-leg="${s.leg}" data-state="unknown"><td>${s.leg}</td><td>—</td>${res(s)}<td>unknown (no current sample)</td></tr>`);
+  const head = `<tr><th>string</th><th>length (mm)</th>${redundant ? '<th>residual (mm)</th>' : ''}<th>state</th></tr>`;
+  $('#strings').innerHTML = head + rows.join('');
 }
 
 function onFrame(frame) {
