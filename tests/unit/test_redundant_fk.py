@@ -165,5 +165,6 @@ def test_files_and_the_store_take_eight_strings_and_the_six_string_core_and_emul
         geometry_from_dict({"legs": g.to_dict()["legs"] * 2})
     shipped = load_geometry(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml")
     assert shipped.n_legs == 8 and shipped.subset(range(6)).digest() == T2.digest()
-    with pytest.raises(CommandError, match="8 strings; this core reads six"):
-        check_geometry(shipped, 2.0, 198.0)
+    with pytest.raises(CommandError, match="8 strings; this rig has 6"):
+        check_geometry(shipped, 2.0, 198.0)  # a six-string rig refuses it by name
+    check_geometry(shipped, 2.0, 198.0, 8)  # an eight-string rig takes it
