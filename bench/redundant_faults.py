@@ -7,10 +7,16 @@ yet). Baseline, measured in the same run on the same readings: the six-string FK
 which takes every one of these faults for helmet motion -- its worst pose error is what a six-string rig without
 the length-jump check and the gap hold would publish.
 
+The consistency test's bound per string is measured first, the way a rig would measure it
+(kinematics/redundant_bounds.py): from one reading at each pose of the calibration plan, taken the campaign's way
+(quantised, with its noise); ``--noise-mm`` sets one figure for every string instead, ``--alert-mm`` the protection
+level's alert limit.
+
 Prints a table per fault, then one JSON object as the last line: counts, the worst VALID error and its ratio to
-the baseline's worst error, the median error with the faulty string excluded, the valid fraction.
+the baseline's worst error, the median error with the faulty string excluded, the valid fraction, the bound.
 
     .venv/bin/python bench/redundant_faults.py [--geometry config/geometry-table2-plus-2.yaml] [--repeats 2]
+        [--noise-mm 0.02] [--alert-mm 0.5]
 """
 
 from __future__ import annotations

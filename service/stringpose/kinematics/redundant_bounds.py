@@ -1,8 +1,9 @@
 """The consistency test's bound on each string's length error, measured from a calibration's own readings.
 
 The redundant rule (kinematics/redundant.py) trusts a set of lengths when every residual stays inside what the
-length errors may produce: each length off by at most ``e_i = q / 2 + c_i`` (q the quantisation step, c_i the
-string's calibration and noise bound). A bound too loose hides faults (the protection level grows with it, and
+length errors may produce: each length off by half a count at most (q / 2, q the quantisation step) plus the
+string's calibration and noise error, of scale c_i (redundant.error_model_mm). A bound too loose hides faults
+(the protection level grows with it, and
 with it the share of the workspace where a consistent pose is UNPROTECTED); a bound too tight raises false
 alarms. Neither the robot's ground truth nor a guess should set it: with more strings than six the lengths check
 each other, so the residuals of the redundant least squares at the calibration's own poses measure it directly.

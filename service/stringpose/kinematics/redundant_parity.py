@@ -1,8 +1,9 @@
 """The consistency test and the protection level of a redundant set of strings (compiled; used by redundant.py).
 
 At the least-squares pose of the included strings U (m of them, m > 6) the residuals are, to first order,
-``r = M (e + f u_k)``: ``M = I - J (J_u^T J_u)^-1 J_u^T`` the residual projector, e the length errors (each
-``|e_j| <= eb_j``, the bound ``q / 2 + c_j``), f a fault on one string k. The residuals live in the m - 6
+``r = M (e + f u_k)``: ``M = I - J (J_u^T J_u)^-1 J_u^T`` the residual projector, e the length errors (half a
+count of quantisation at most plus each string's calibration and noise error: the error model of
+:func:`bound_along`), f a fault on one string k. The residuals live in the m - 6
 dimensional *parity space* (the range of M, orthonormal basis Q); a string's error moves them along its row
 ``Q_j`` (``Q^T M u_j = Q_j``).
 
@@ -12,7 +13,8 @@ dimensional *parity space* (the range of M, orthonormal basis Q); a string's err
   (eight strings) Z is a polygon whose edges run along the ``Q_j``, so the exact test adds one check per string:
   ``|w_j . p| <= h_j``, ``w_j`` the unit normal of ``Q_j`` and ``h_j = sum_l eb_l |w_j . Q_l|``. Passing every check
   is exactly ``p in Z`` (no false alarm while the bounds hold); one parity dimension (seven strings) needs no more
-  than the strings' own tests.
+  than the strings' own tests. With the error model (quantisation bounded, the rest independent, :func:`bound_along`)
+  every check keeps its direction and takes that model's bound along it.
 * **Protection level** -- how far can the pose be off, given that the test passed with *these* residuals? With a
   fault on string k, ``r - f Q_k`` (in parity coordinates) must lie in Z, which bounds f to an interval
   ``[f_lo, f_hi]`` (every check above, shifted by the observed residual; an empty or unbounded interval means the
