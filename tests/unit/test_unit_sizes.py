@@ -38,8 +38,6 @@ TO_BE_SPLIT: dict[tuple[str, str], tuple[int, str]] = {
     ("service/stringpose/emulator/board.py", "DqlaBoard"): (308, "issue-29b"),
     # calibration against the truth (branch issue-30; the evaluation for N strings: issue-27b)
     ("service/stringpose/calibration/robot_errors.py", "identifiability"): (89, "issue-30"),
-    ("service/stringpose/calibration/reproduce.py", "_models_section"): (109, "issue-30 / issue-27b"),
-    ("service/stringpose/calibration/reproduce.py", "_models_lines"): (70, "issue-30 / issue-27b"),
 }
 
 

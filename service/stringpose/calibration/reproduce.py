@@ -414,10 +414,9 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     measurements (one draw of the rig's noise per test set); the choice by eps per shell on held-out shell poses
     (plans.held_out_test_set, other directions, measured apart); and what the plan determines of the robot's
     systematic errors (robot_errors.py). The paper's own columns above stay the paper model's."""
-    from .judges import JUDGE_DESCRIPTIONS, JUDGES, select_by_shells
+    from .judges import JUDGE_DESCRIPTIONS, JUDGES
     from .models import fit_model, select_model
-    from .plans import held_out_test_set
-    from .robot_errors import fit_rotation_scale, identifiability
+    from .robot_errors import fit_rotation_scale
 
     sel = select_model(lengths, reported, nominal, seed=seed)
     scale_fit = fit_model("paper+scale", lengths, reported, nominal)
@@ -436,19 +435,7 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
     runs, refs = _judged_runs(rig, tests, geometries, robot_fit)
     shells = _shell_tables(runs, refs, tests, geometries, judges)
     ratio = _ratios(shells, geometries, judges)
-    held = (
-        held_out_test_set("translation", seed + SELECTION_SEED_OFFSET),
-        held_out_test_set("rotation", seed + SELECTION_SEED_OFFSET),
-    )
-    held_runs, held_refs = _judged_runs(rig, held, geometries, robot_fit)
-    measured = {name: {k: (r.poses, r.converged) for k, r in per.items()} for name, per in held_runs.items()}
-    disp = {t.kind: t.displacement for t in held}
-    shell_selection = {
-        judge: select_by_shells(
-            measured, {k: v[judge] for k, v in held_refs.items()}, disp, baseline="paper", judge=judge, seed=seed
-        ).to_dict()
-        for judge in judges
-    }
+    shell_selection = _shell_selection(rig, geometries, robot_fit, judges, seed)
     sel_d = sel.to_dict()
     return {
         "selection": {
@@ -474,16 +461,45 @@ def _models_section(rig: RigModel, lengths, reported, nominal: Geometry, paper_g
         "epsilon_ratio_over_paper": ratio,
         "epsilon_ratio_extended_over_paper": ratio["robot"]["paper+scale"],
         "references": references,
-        "robot_errors": {
-            "identifiability": {
-                "paper+scale": identifiability(lengths, reported, scale_fit.geometry, with_length_scale=True).to_dict(),
-                "paper": identifiability(lengths, reported, paper_geometry, with_length_scale=False).to_dict(),
-            },
-            "rotation_scale_fit": rot_fit.to_dict(),
-            "profile": {
-                "k_t": rig.errors.robot_translation_scale_error if rig.errors else 0.0,
-                "k_r": rig.errors.robot_rotation_scale_error if rig.errors else 0.0,
-            },
+        "robot_errors": _robot_errors_report(rig, lengths, reported, scale_fit, paper_geometry, rot_fit),
+    }
+
+
+def _shell_selection(rig: RigModel, geometries: dict, robot_fit, judges, seed: int) -> dict:
+    """The choice by eps per shell on held-out shell poses (plans.held_out_test_set: other directions, measured
+    apart), one per judge."""
+    from .judges import select_by_shells
+    from .plans import held_out_test_set
+
+    held = (
+        held_out_test_set("translation", seed + SELECTION_SEED_OFFSET),
+        held_out_test_set("rotation", seed + SELECTION_SEED_OFFSET),
+    )
+    held_runs, held_refs = _judged_runs(rig, held, geometries, robot_fit)
+    measured = {name: {k: (r.poses, r.converged) for k, r in per.items()} for name, per in held_runs.items()}
+    disp = {t.kind: t.displacement for t in held}
+    shell_selection = {
+        judge: select_by_shells(
+            measured, {k: v[judge] for k, v in held_refs.items()}, disp, baseline="paper", judge=judge, seed=seed
+        ).to_dict()
+        for judge in judges
+    }
+    return shell_selection
+
+
+def _robot_errors_report(rig: RigModel, lengths, reported, scale_fit, paper_geometry: Geometry, rot_fit) -> dict:
+    """What the plan determines of the robot's systematic errors (robot_errors.py), beside the profile's own."""
+    from .robot_errors import identifiability
+
+    return {
+        "identifiability": {
+            "paper+scale": identifiability(lengths, reported, scale_fit.geometry, with_length_scale=True).to_dict(),
+            "paper": identifiability(lengths, reported, paper_geometry, with_length_scale=False).to_dict(),
+        },
+        "rotation_scale_fit": rot_fit.to_dict(),
+        "profile": {
+            "k_t": rig.errors.robot_translation_scale_error if rig.errors else 0.0,
+            "k_r": rig.errors.robot_rotation_scale_error if rig.errors else 0.0,
         },
     }
 
@@ -505,18 +521,7 @@ def _models_lines(m: dict | None) -> list[str]:
             subsequent_indent="    ",
         ),
     ]
-    for gm, g in m.get("guide", {}).items():
-        L.append(
-            f"  {gm}: guide radius r = {np.round(g['guide_radius_mm'], 3).tolist()} mm (SE "
-            f"{np.round(g['guide_radius_std_errors_mm'], 3).tolist()})"
-        )
-        if "axis_tilt_deg" in g:
-            L.append(
-                f"    axis tilt (u, w) = {np.round(g['axis_tilt_deg'], 2).tolist()} deg (SE "
-                f"{np.round(g['axis_tilt_std_errors_deg'], 2).tolist()})"
-            )
-    for gm, why in m.get("guide_refused", {}).items():
-        L += textwrap.wrap(f"{gm}: not fitted: {why}", width=118, initial_indent="  ", subsequent_indent="    ")
+    L += _guide_lines(m)
     paper = {"translation": PAPER_TABLE3[:10, 5], "rotation": PAPER_TABLE4[:10, 5]}
     names = m.get("models", ["paper", "paper+scale"])
     w = max(len(n) for n in names) + 6
@@ -542,7 +547,31 @@ def _models_lines(m: dict | None) -> list[str]:
                 initial_indent="  ",
                 subsequent_indent="    ",
             )
-    rob = m.get("robot_errors")
+    L += _robot_errors_lines(m.get("robot_errors"))
+    return L + _references_lines(m.get("references"))
+
+
+def _guide_lines(m: dict) -> list[str]:
+    """The fitted exit guides (radius and axis tilt per leg) and the guide models not fitted, with why."""
+    L: list[str] = []
+    for gm, g in m.get("guide", {}).items():
+        L.append(
+            f"  {gm}: guide radius r = {np.round(g['guide_radius_mm'], 3).tolist()} mm (SE "
+            f"{np.round(g['guide_radius_std_errors_mm'], 3).tolist()})"
+        )
+        if "axis_tilt_deg" in g:
+            L.append(
+                f"    axis tilt (u, w) = {np.round(g['axis_tilt_deg'], 2).tolist()} deg (SE "
+                f"{np.round(g['axis_tilt_std_errors_deg'], 2).tolist()})"
+            )
+    for gm, why in m.get("guide_refused", {}).items():
+        L += textwrap.wrap(f"{gm}: not fitted: {why}", width=118, initial_indent="  ", subsequent_indent="    ")
+    return L
+
+
+def _robot_errors_lines(rob: dict | None) -> list[str]:
+    """What the calibration data alone determine of the robot's systematic errors, and the gauge freedoms."""
+    L: list[str] = []
     if rob:
         ident = rob["identifiability"]
         parts = []
@@ -565,7 +594,7 @@ def _models_lines(m: dict | None) -> list[str]:
             initial_indent="  ",
             subsequent_indent="    ",
         )
-    return L + _references_lines(m.get("references"))
+    return L
 
 
 def _references_lines(refs: dict | None) -> list[str]:
