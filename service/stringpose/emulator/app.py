@@ -18,8 +18,6 @@ import asyncio
 import dataclasses
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +27,9 @@ import numpy as np
 from ..config import Settings, load_geometry
 from ..rig.errors import error_profile
 from ..rig.model import RigModel
-from .arrival import ArrivalStamps
+from . import board_reply
 from .board import DqlaBoard
+from .endpoint import BoardEndpoint, bind_udp
 from .faults import KINDS as REPLY_FAULTS
 from .faults import ReplyFaults
 from .motion import HoldMotion, ReplayMotion, StepsMotion, StepsParams, WalkMotion, WalkParams, replay_from_file
@@ -80,86 +79,6 @@ def _check_keys(what: str, params: dict, known: frozenset) -> None:
 
 class CommandError(ValueError):
     """A command with a bad payload; the message says what was wrong and what to do."""
-
-
-@dataclass
-class UdpStats:
-    datagrams: int = 0
-    replies: int = 0
-    sent: int = 0
-    internal_errors: int = 0
-    socket_errors: int = 0
-    down: int = 0
-    last_error: str = ""
-    extra: dict[str, int] = field(default_factory=dict)
-
-
-class BoardEndpoint(asyncio.DatagramProtocol):
-    """The board's UDP socket: one reply per read request, through the reply faults.
-
-    Each datagram is stamped on arrival with ``clock_ns``, by default the emulator's clock -- the one its twin,
-    board and tick run on. (It used to be ``time.monotonic_ns`` whatever the emulator's clock: a test's fake clock
-    starting at 1000 s then asked the twin for times before its start on a machine up for less than that.)"""
-
-    def __init__(self, emu: Emulator, clock_ns: Callable[[], int] | None = None) -> None:
-        self.emu = emu
-        self.clock_ns = emu.clock_ns if clock_ns is None else clock_ns
-        self.transport: asyncio.DatagramTransport | None = None
-        self.stats = UdpStats()
-        self.arrivals = ArrivalStamps(None)  # the kernel's receive stamps, once the socket is there
-
-    def connection_made(self, transport) -> None:  # type: ignore[override]
-        self.transport = transport
-        extra = getattr(transport, "get_extra_info", None)
-        self.arrivals = ArrivalStamps(_raw(extra("socket")) if extra is not None else None)
-
-    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
-        t = self.clock_ns()
-        st = self.stats
-        st.datagrams += 1
-        emu = self.emu
-        try:
-            faults = emu.faults
-            if faults.any and faults.silent:
-                faults.counts["silenced"] += 1
-                return
-            if t < emu.down_until_ns:
-                st.down += 1
-                return
-            # the board acts on a datagram as it arrives (an output write's edge: emulator/arrival.py)
-            reply = emu.board.respond(data, t, self.arrivals.arrival_ns(t))
-            if reply is None:
-                return
-            st.replies += 1
-            if not faults.any:
-                self.transport.sendto(reply, addr)  # type: ignore[union-attr]
-                st.sent += 1
-                return
-            loop = emu.loop
-            for delay, d in faults.apply(reply):
-                if delay > 0:
-                    loop.call_later(delay, self._send_late, d, addr)  # type: ignore[union-attr]
-                else:
-                    self.transport.sendto(d, addr)  # type: ignore[union-attr]
-                    st.sent += 1
-        except Exception as exc:  # nothing a datagram does may stop the board
-            st.internal_errors += 1
-            st.last_error = f"{type(exc).__name__}: {exc}"
-
-    def _send_late(self, data: bytes, addr) -> None:
-        if self.transport is not None and not self.transport.is_closing():
-            self.transport.sendto(data, addr)
-            self.stats.sent += 1
-
-    def error_received(self, exc: Exception) -> None:
-        # e.g. ICMP port unreachable after a client went away: count, carry on
-        self.stats.socket_errors += 1
-        self.stats.last_error = f"{type(exc).__name__}: {exc}"
-
-
-def _raw(sock):
-    """The socket object asyncio's transport exposes (a TransportSocket: its fileno), or None."""
-    return sock if sock is not None and hasattr(sock, "fileno") else None
 
 
 def _num(payload: dict, key: str, default: float | None, lo: float, hi: float, what: str) -> float | None:
@@ -247,19 +166,21 @@ class Emulator:
 
     # ---------------------------------------------------------------- lifecycle
     async def start(self, host: str, port: int, tick_hz: float = 1000.0) -> tuple[str, int]:
+        board_reply.warm_up()  # the compiled reply ready before the first datagram
         self.loop = asyncio.get_running_loop()
-        transport, proto = await self.loop.create_datagram_endpoint(lambda: BoardEndpoint(self), local_addr=(host,
-                                                                                                            port))
+        sock = bind_udp(host, port)
+        proto = BoardEndpoint(self)
+        proto.serve(sock, self.loop)  # the socket read by the loop's reader itself (emulator/endpoint.py)
         self.endpoint = proto
         self.ticker = PeriodicTicker(int(1e9 / tick_hz), self._on_tick, clock_ns=self.clock_ns)
         self.ticker.start()
-        return transport.get_extra_info("sockname")[:2]
+        return sock.getsockname()[:2]
 
     def stop(self) -> None:
         if self.ticker is not None:
             self.ticker.stop()
-        if self.endpoint is not None and self.endpoint.transport is not None:
-            self.endpoint.transport.close()
+        if self.endpoint is not None:
+            self.endpoint.close()
 
     # ---------------------------------------------------------------- the tick
     def _on_tick(self, t_mono_ns: int, expirations: int) -> None:

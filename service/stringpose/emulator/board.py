@@ -57,8 +57,10 @@ Faults that act on the counts live here (in the encoder channels): glitch spikes
 string) and slips (a persistent jump). Faults on the replies (drop, delay, ...) are applied by the server.
 
 Layout: this class is the register file (identify block, IP, the LATCH extension), the real-time block and the
-power state, and answers requests; it composes ``board_encoders.EncoderBank`` (the counters, index pulses and
-latches, glitches) and ``board_wire.BoardWire`` (request decoding, reply headers, the trailer).
+power state; it composes ``board_encoders.EncoderBank`` (the counters, index pulses and latches, glitches),
+``board_wire.BoardWire`` (request decoding, reply headers, the trailer) and ``board_reply.BoardReplies`` (the
+packet path: request -> reply, the real-time block's reply in one compiled call with the Python version as its
+specification).
 """
 
 from __future__ import annotations
@@ -67,11 +69,11 @@ import socket
 import struct
 import time
 
-from ..fpga import codec
 from ..fpga import registers as R
 from ..rig.model import EncoderSpec
 from .board_dio import DigitalIO
 from .board_encoders import N_CHANNELS, N_LEGS, PER_STILL, EncoderBank
+from .board_reply import MAX_READ_BYTES, BoardReplies
 from .board_wire import TICKS_PER_NS, BoardWire, wire_ticks
 from .twin import RigTwin
 
@@ -79,7 +81,6 @@ __all__ = ["BLOCK_QUADLETS", "MAX_READ_BYTES", "N_CHANNELS", "N_LEGS", "TEMP_VAL
            "wire_ticks"]
 
 BLOCK_QUADLETS = R.block_quadlets(R.FIRMWARE_CURRENT, N_CHANNELS, N_CHANNELS)  # 60
-MAX_READ_BYTES = 2024  # the host library's limit: 2048 - 24 (header and CRC)
 TEMP_VALUE = 0x00002C2C  # two QLA temperature bytes, constant
 _BLOCK = struct.Struct(f">{BLOCK_QUADLETS}I")
 _LAYOUT = R.BlockLayout(N_CHANNELS, N_CHANNELS)
@@ -88,8 +89,6 @@ _DIGIN_BYTE = 4 * _LAYOUT.DIGIN
 _PERIOD_OFFSETS = (_LAYOUT.period, _LAYOUT.qtr1, _LAYOUT.qtr5)  # PERIOD, QTR1, QTR5 carry the same words here
 _U32 = struct.Struct(">I")
 _Q8 = struct.Struct(">8I")
-_ZERO4 = bytes(4)
-_BLOCK_BYTES = 4 * BLOCK_QUADLETS
 
 
 class _Part:
@@ -161,12 +160,12 @@ class DqlaBoard:
         self.encoders = EncoderBank(twin, encoder, channels, directions, noise_mm=noise_mm,
                                     index_halfwidth_counts=index_halfwidth_counts, seed=seed, stats=self.stats)
         self._wire = BoardWire(self.node, clock_ns)
-        self._reply_bufs: dict[int, bytearray] = {}  # block reply size -> its buffer (see _block_reply)
         self.dio = DigitalIO()  # outputs (address 6), home inputs, the DIGIN word (board_dio.py)
         self.ip_default = struct.unpack(">I", socket.inet_aton(ip_address))[0]
         self.generation = 0
         self.power_cycles = -1
         self.power_on(clock_ns())
+        self.replies = BoardReplies(self)  # request -> reply (board_reply.py)
 
     # ---------------------------------------------------------------- power
     def power_on(self, t_ns: int) -> None:
@@ -244,21 +243,6 @@ class DqlaBoard:
         if nbytes <= 4 * BLOCK_QUADLETS:
             return bytes(buf[:nbytes])
         return bytes(buf) + bytes(nbytes - 4 * BLOCK_QUADLETS)
-
-    def _block_reply(self, tl: int, n: int, noforward: bool, nbytes_in: int, t_ns: int, t_arrival_ns: int) -> bytes:
-        """The whole reply to a real-time block read of ``n`` bytes (at most the 60-quadlet block): header (cached),
-        the block as ``block_bytes`` gives it, a zero data CRC and the trailer, written into one buffer per size --
-        the same bytes as ``b"".join((head, block_bytes(t_ns, n), zero CRC, trailer))``."""
-        buf = self._reply_bufs.get(n)
-        if buf is None:
-            buf = self._reply_bufs[n] = bytearray(codec.BRESPONSE_HEADER + n + 4 + codec.TRAILER_SIZE)
-        wire = self._wire
-        buf[: codec.BRESPONSE_HEADER] = wire.head(codec.TCODE_BRESPONSE, tl, n)
-        self._fill_block(t_ns)
-        buf[codec.BRESPONSE_HEADER : codec.BRESPONSE_HEADER + n] = memoryview(self._blk)[:n]
-        wire.trailer_into(buf, codec.BRESPONSE_HEADER + n + 4, noforward, nbytes_in, t_arrival_ns, self.generation,
-                          self.stats.get("malformed", 0))
-        return bytes(buf)
 
     def block_quadlets(self, t_ns: int) -> list[int]:
         """The full 60-quadlet real-time block now, as integers (latches the timestamp)."""
@@ -344,53 +328,11 @@ class DqlaBoard:
         """One request datagram -> its reply (None for writes, for other nodes, and for malformed input).
 
         The reply bytes are what ``codec.encode_block_response`` / ``encode_quadlet_response`` produce (headers
-        come from them, cached; a unit test checks byte equality). Never raises for any input: malformed
-        datagrams are counted in ``stats['malformed']``, a time before the power-up is answered as at the power-up
+        come from them, cached; a unit test checks byte equality); the real-time block in one compiled call
+        (``board_reply.py``). Never raises for any input: malformed datagrams are counted in
+        ``stats['malformed']``, a time before the power-up is answered as at the power-up
         (``stats['before_power_up']``, see the module docstring)."""
-        if t_ns < self.boot_ns:
-            self._count("before_power_up")
-            t_ns = self.boot_ns
-        wire = self._wire
-        try:
-            req = wire.decode(datagram)
-        except codec.CodecError:
-            self._count("malformed")
-            return None
-        if req.node != self.node and req.node != R.NODE_BROADCAST:
-            self._count("not_for_us")
-            return None
-        if not req.crc_ok:
-            self._count("crc_mismatch")  # the firmware does not check CRCs: answer anyway
-        tc = req.tcode
-        if tc == codec.TCODE_BREAD:
-            n = req.nbytes
-            if n > MAX_READ_BYTES:
-                self._count("oversize_reads")
-                return None
-            stats = self.stats
-            stats["block_reads"] = stats.get("block_reads", 0) + 1
-            a = req.address & 0xFFFF
-            if a == 0 and n <= _BLOCK_BYTES:  # the real-time block: the reply built in place
-                return self._block_reply(req.tl, n, req.noforward, len(datagram), t_ns, t_arrival_ns)
-            if a == 0:
-                data = self.block_bytes(t_ns, n)
-            else:
-                data = struct.pack(f">{n // 4}I", *(self.read_quadlet(a + k, t_ns) for k in range(n // 4)))
-            return b"".join((wire.head(codec.TCODE_BRESPONSE, req.tl, n), data, _ZERO4,
-                             wire.trailer(req.noforward, len(datagram), t_arrival_ns, self.generation,
-                                          self.stats.get("malformed", 0))))
-        if tc == codec.TCODE_QREAD:
-            self._count("quadlet_reads")
-            value = self.read_quadlet(req.address, t_ns)
-            return b"".join((wire.head(codec.TCODE_QRESPONSE, req.tl, 0), _U32.pack(value & 0xFFFFFFFF), _ZERO4,
-                             wire.trailer(req.noforward, len(datagram), t_arrival_ns, self.generation,
-                                          self.stats.get("malformed", 0))))
-        if tc == codec.TCODE_QWRITE:
-            self._count("quadlet_writes")
-            self.write_quadlet(req.address, req.value or 0, t_ns, t_arrival_ns)
-            return None
-        self._count("block_writes")  # accepted and ignored (real-time motor block etc.)
-        return None
+        return self.replies.respond(datagram, t_ns, t_arrival_ns)
 
     # ---------------------------------------------------------------- introspection
     def describe(self, t_ns: int) -> dict:
