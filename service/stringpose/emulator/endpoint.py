@@ -14,12 +14,9 @@ import asyncio
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
 from .arrival import ANCILLARY_SIZE, ArrivalStamps, enable_stamps
-
-if TYPE_CHECKING:
-    from .app import Emulator
 
 MAX_DATAGRAM = 4096  # larger than any request (a block write of 2024 bytes is 2054)
 BATCH = 16  # datagrams read per wake-up at most before the loop runs its other work (the tick, commands)
@@ -78,11 +75,12 @@ def bind_udp(host: str, port: int) -> socket.socket:
 class BoardEndpoint(asyncio.DatagramProtocol):
     """The board's UDP socket: one reply per read request, through the reply faults.
 
-    Each datagram is stamped on arrival with ``clock_ns``, by default the emulator's clock -- the one its twin,
-    board and tick run on. (It used to be ``time.monotonic_ns`` whatever the emulator's clock: a test's fake clock
-    starting at 1000 s then asked the twin for times before its start on a machine up for less than that.)"""
+    ``emu`` is the ``app.Emulator`` (its faults, board, loop, power state). Each datagram is stamped on arrival
+    with ``clock_ns``, by default the emulator's clock -- the one its twin, board and tick run on. (It used to be
+    ``time.monotonic_ns`` whatever the emulator's clock: a test's fake clock starting at 1000 s then asked the twin
+    for times before its start on a machine up for less than that.)"""
 
-    def __init__(self, emu: Emulator, clock_ns: Callable[[], int] | None = None) -> None:
+    def __init__(self, emu: Any, clock_ns: Callable[[], int] | None = None) -> None:
         self.emu = emu
         self.clock_ns = emu.clock_ns if clock_ns is None else clock_ns
         self.transport: asyncio.DatagramTransport | SocketTransport | None = None
