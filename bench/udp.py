@@ -27,7 +27,8 @@ Figures, each beside its baseline from the same run:
   differently, so unpinned ratios measure placement luck (seen: 1.3x to 4x for the same code). Pinned, both
   servers pay the same wake-up and the ratio is the emulator's own work.
 - phase 1 again with nothing pinned (unpinned_* figures): the scheduler's placement is part of what a reply costs.
-Targets (issue 15): emulator rtt p50 <= 1.5x echo, pinned and unpinned; >= 20,000 block reads/s.
+Targets (issues 15 and 29): emulator rtt p50 <= 1.5x echo, pinned and unpinned; >= 20,000 block reads/s (the
+three together in ``issue_figures`` of the JSON line).
 Usage: .venv/bin/python bench/udp.py [--n N] [--rounds R] [--window W] [--seconds S]
 """
 
@@ -257,8 +258,13 @@ def main() -> int:
         # phase 1: the emulator as it runs (1 kHz tick, truth on Zenoh)
         ep = f"tcp/127.0.0.1:{free_tcp_port()}"
         proc, port = emulator(["--rig", rig, "--zenoh-listen", ep])
-        banner = proc.stdout.readline().strip()
-        print(banner)
+        banner = ""
+        for _ in range(5):  # the real-time line, then the banner (it names the event loop)
+            line = proc.stdout.readline().strip()
+            print(line)
+            if "DQLA board" in line:
+                banner = line
+                break
         try:
             echo_a, emu_a = pair(echo_port, port, "emulator (1 kHz tick, truth on Zenoh)")
             cl, cl_now, cl_bare, cl_tx = asyncio.run(client_rtts(port, 2000))
@@ -352,6 +358,13 @@ def main() -> int:
         "rtt_client": "minimal codec-based blocking-socket client (fpga BoardClient figures: client_*)",
         "event_loop": "uvloop" if "uvloop" in banner else "asyncio",
         "cpu_pinned": pinned,
+        # the issue's emulator figures (issue 29 item 3), each against the echo server measured in the same run
+        "issue_figures": {
+            "emulator_rtt_ratio_vs_echo_pinned": round(ratio, 3),
+            "emulator_rtt_ratio_vs_echo_unpinned": round(un_ratio, 3) if un_ratio is not None else None,
+            "emulator_block_reads_per_s": round(thr_emu),
+            "emulator_throughput_ratio_vs_echo": round(thr_emu / thr_echo, 3),
+        },
         "targets_met": {
             "rtt_pinned": bool(ratio <= 1.5),
             "rtt_unpinned": bool(un_ratio is not None and un_ratio <= 1.5),
