@@ -27,7 +27,7 @@ Figures, each beside its baseline from the same run:
   differently, so unpinned ratios measure placement luck (seen: 1.3x to 4x for the same code). Pinned, both
   servers pay the same wake-up and the ratio is the emulator's own work.
 - phase 1 again with nothing pinned (unpinned_* figures): the scheduler's placement is part of what a reply costs.
-Targets (issues 15 and 29): emulator rtt p50 <= 1.5x echo, pinned and unpinned; >= 20,000 block reads/s (the
+Targets: emulator rtt p50 <= 1.5x echo, pinned and unpinned; >= 20,000 block reads/s (the
 three together in ``issue_figures`` of the JSON line).
 Usage: .venv/bin/python bench/udp.py [--n N] [--rounds R] [--window W] [--seconds S]
 """
@@ -73,6 +73,7 @@ run(main(int(sys.argv[1])))
 """
 
 NBYTES = 240
+RIG = "bench"
 
 
 def wait_udp(port: int, request: bytes, timeout_s: float = 30.0) -> None:
@@ -196,6 +197,163 @@ def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q) / 1000.0)
 
 
+class Servers:
+    """The bench's servers (echo, emulator, minimal responder) as child processes, and the interleaved rounds."""
+
+    def __init__(self, a: argparse.Namespace) -> None:
+        self.a = a
+        self.py = sys.executable
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.tick10 = Path(tempfile.mkdtemp()) / "tick10.yaml"
+        self.tick10.write_text("emulator:\n  tick_hz: 10\n")
+        self.probe = codec.encode_block_read(0, 0, 0, NBYTES)
+
+    def echo_server(self) -> tuple[subprocess.Popen, int]:
+        port = free_udp_port()
+        proc = subprocess.Popen([self.py, "-c", ECHO_SRC, str(port)], env=self.env, stdout=subprocess.DEVNULL)
+        wait_udp(port, self.probe)
+        return proc, port
+
+    def emulator(self, extra: list[str]) -> tuple[subprocess.Popen, int]:
+        port = free_udp_port()
+        proc = subprocess.Popen([self.py, "-m", "stringpose.cli", "emulator", "--port", str(port), "--motion", "walk",
+                                 *extra], env=self.env, cwd=REPO, stdout=subprocess.PIPE, text=True)
+        wait_udp(port, self.probe)
+        return proc, port
+
+    def responder(self) -> tuple[subprocess.Popen, int]:
+        proc = subprocess.Popen([self.py, str(REPO / "bench" / "responder.py"), "--port", "0", "--seconds", "600"],
+                                env=self.env, cwd=REPO, stdout=subprocess.PIPE, text=True)
+        port = int(json.loads(proc.stdout.readline())["port"])
+        wait_udp(port, self.probe)
+        return proc, port
+
+    @staticmethod
+    def stop(proc: subprocess.Popen) -> None:
+        stop_process(proc, 5, group=False)
+
+    def pair(self, echo_port: int, port: int, label: str) -> tuple[np.ndarray, np.ndarray]:
+        """Interleaved rounds: echo, emulator, echo, emulator, ... (only these two servers running)."""
+        rtt_samples(echo_port, 1000, check=False)
+        rtt_samples(port, 1000, check=True)
+        e, m = [], []
+        for _ in range(self.a.rounds):
+            e.append(rtt_samples(echo_port, self.a.n, check=False))
+            m.append(rtt_samples(port, self.a.n, check=False))
+        e_a, m_a = np.concatenate(e), np.concatenate(m)
+        print(f"{label}: p50 echo {pct(e_a, 50):.1f} us, emulator {pct(m_a, 50):.1f} us "
+              f"(x{pct(m_a, 50) / pct(e_a, 50):.2f}); p99 {pct(e_a, 99):.1f} / {pct(m_a, 99):.1f} us")
+        return e_a, m_a
+
+
+def phase_running(sv: Servers, echo_port: int) -> dict:
+    """Phase 1: the emulator as it runs (1 kHz tick, truth on Zenoh): round trips, the board client, throughput."""
+    a = sv.a
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc, port = sv.emulator(["--rig", RIG, "--zenoh-listen", ep])
+    banner = ""
+    for _ in range(5):  # the real-time line, then the banner (it names the event loop)
+        line = proc.stdout.readline().strip()
+        print(line)
+        if "DQLA board" in line:
+            banner = line
+            break
+    try:
+        echo_a, emu_a = sv.pair(echo_port, port, "emulator (1 kHz tick, truth on Zenoh)")
+        cl, cl_now, cl_bare, cl_tx = asyncio.run(client_rtts(port, 2000))
+        print(f"fpga BoardClient to the emulator: awaited p50 {pct(cl, 50):.1f} us, read_block_now "
+              f"{pct(cl_now, 50):.1f} us, bare blocking socket {pct(cl_bare, 50):.1f} us")
+        thr_echo = throughput(echo_port, a.window, a.seconds)
+        thr_emu = throughput(port, a.window, a.seconds)
+        print(f"sustained with {a.window} in flight: echo {thr_echo:,.0f}/s, emulator {thr_emu:,.0f} block reads/s")
+        st = state_over_zenoh(ep, RIG)
+    finally:
+        sv.stop(proc)
+    tick = st["tick"]
+    print(f"emulator tick: {tick['kind']}, {tick['ticks']} ticks, {tick['missed']} missed, cost mean "
+          f"{tick['cost_us_mean']:.1f} us, max {tick['cost_us_max']:.1f} us; board {st['board']['stats']}")
+    return {"echo": echo_a, "emu": emu_a, "cl": cl, "cl_now": cl_now, "cl_bare": cl_bare, "cl_tx": cl_tx,
+            "thr_echo": thr_echo, "thr_emu": thr_emu, "tick": tick, "banner": banner}
+
+
+def phase_responder(sv: Servers) -> dict:
+    """The minimal responder: the client's figures with no model behind the replies."""
+    proc, port = sv.responder()
+    try:
+        _, r_now, r_bare, r_tx = asyncio.run(client_rtts(port, 2000))
+        print(f"fpga BoardClient to the minimal responder: read_block_now p50 {pct(r_now, 50):.1f} us, bare "
+              f"{pct(r_bare, 50):.1f} us")
+    finally:
+        sv.stop(proc)
+    return {"r_now": r_now, "r_bare": r_bare, "r_tx": r_tx}
+
+
+def phase_variants(sv: Servers, echo_port: int) -> dict:
+    """Phase 2: no truth publishing; phase 3: a 10 Hz tick (diagnostics)."""
+    out = {}
+    for key, extra, label in (("nz", ["--no-zenoh"], "emulator without Zenoh"),
+                              ("t10", ["--no-zenoh", "--config", str(sv.tick10)], "emulator with a 10 Hz tick")):
+        proc, port = sv.emulator(extra)
+        try:
+            out[key] = sv.pair(echo_port, port, label)
+        finally:
+            sv.stop(proc)
+    return out
+
+
+def phase_unpinned(sv: Servers, all_cpus) -> tuple[np.ndarray, np.ndarray]:
+    """Phase 1 unpinned: new servers placed by the scheduler (the bench's own affinity restored first)."""
+    os.sched_setaffinity(0, all_cpus)
+    echo_proc, echo_port = sv.echo_server()
+    try:
+        proc, port = sv.emulator(["--rig", RIG, "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
+        try:
+            return sv.pair(echo_port, port, "unpinned: emulator (1 kHz tick, truth on Zenoh)")
+        finally:
+            sv.stop(proc)
+    finally:
+        sv.stop(echo_proc)
+
+
+def _p(x: np.ndarray, q: float = 50) -> float:
+    return round(pct(x, q), 2)
+
+
+def _r(x: np.ndarray, base: np.ndarray, q: float = 50) -> float:
+    return round(pct(x, q) / pct(base, q), 3)
+
+
+def rtt_figures(p1: dict, var: dict, unpinned) -> dict:
+    emu, echo = p1["emu"], p1["echo"]
+    (echo_nz, nz), (echo_t10, t10) = var["nz"], var["t10"]
+    un = {"unpinned_rtt_p50_us": None, "unpinned_echo_rtt_p50_us": None, "unpinned_rtt_ratio_vs_echo": None}
+    if unpinned is not None:
+        un = {"unpinned_rtt_p50_us": _p(unpinned[1]), "unpinned_echo_rtt_p50_us": _p(unpinned[0]),
+              "unpinned_rtt_ratio_vs_echo": _r(unpinned[1], unpinned[0])}
+    return {
+        "rtt_p50_us": _p(emu), "rtt_p99_us": _p(emu, 99), "echo_rtt_p50_us": _p(echo),
+        "echo_rtt_p99_us": _p(echo, 99), "rtt_ratio_vs_echo": _r(emu, echo), "rtt_p99_ratio_vs_echo": _r(emu, echo, 99),
+        **un,
+        "no_zenoh_rtt_p50_us": _p(nz), "no_zenoh_rtt_p99_us": _p(nz, 99), "no_zenoh_rtt_ratio_vs_echo": _r(nz, echo_nz),
+        "truth_publish_rtt_p50_ratio": round(_r(emu, echo) / _r(nz, echo_nz), 3),
+        "tick10_rtt_p50_us": _p(t10), "tick10_rtt_p99_us": _p(t10, 99), "tick10_rtt_ratio_vs_echo": _r(t10, echo_t10),
+    }
+
+
+def client_figures(p1: dict, rs: dict) -> dict:
+    cl, cl_now, cl_bare, cl_tx = p1["cl"], p1["cl_now"], p1["cl_bare"], p1["cl_tx"]
+    r_now, r_bare, r_tx = rs["r_now"], rs["r_bare"], rs["r_tx"]
+    return {
+        "client_rtt_p50_us": _p(cl), "client_rtt_p99_us": _p(cl, 99), "client_now_rtt_p50_us": _p(cl_now),
+        "client_now_rtt_p99_us": _p(cl_now, 99), "client_bare_rtt_p50_us": _p(cl_bare),
+        "client_ratio_vs_bare": _r(cl, cl_bare), "client_now_ratio_vs_bare": _r(cl_now, cl_bare),
+        "client_transaction_p50_us": _p(cl_tx), "client_transaction_ratio_vs_bare": _r(cl_tx, cl_bare),
+        "responder_transaction_p50_us": _p(r_tx), "responder_transaction_ratio_vs_bare": _r(r_tx, r_bare),
+        "responder_client_now_rtt_p50_us": _p(r_now), "responder_bare_rtt_p50_us": _p(r_bare),
+        "responder_client_now_ratio_vs_bare": _r(r_now, r_bare),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200, help="round trips per round per server")
@@ -209,168 +367,39 @@ def main() -> int:
     if not a.no_pin and all_cpus is not None:
         pinned = min(all_cpus)
         os.sched_setaffinity(0, {pinned})  # children inherit it
-
-    py = sys.executable
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    tick10 = Path(tempfile.mkdtemp()) / "tick10.yaml"
-    tick10.write_text("emulator:\n  tick_hz: 10\n")
-    rig = "bench"
-    probe = codec.encode_block_read(0, 0, 0, NBYTES)
-
-    def echo_server() -> tuple[subprocess.Popen, int]:
-        port = free_udp_port()
-        proc = subprocess.Popen([py, "-c", ECHO_SRC, str(port)], env=env, stdout=subprocess.DEVNULL)
-        wait_udp(port, probe)
-        return proc, port
-
-    def emulator(extra: list[str]) -> tuple[subprocess.Popen, int]:
-        port = free_udp_port()
-        proc = subprocess.Popen([py, "-m", "stringpose.cli", "emulator", "--port", str(port), "--motion", "walk",
-                                 *extra], env=env, cwd=REPO, stdout=subprocess.PIPE, text=True)
-        wait_udp(port, probe)
-        return proc, port
-
-    def responder() -> tuple[subprocess.Popen, int]:
-        proc = subprocess.Popen([py, str(REPO / "bench" / "responder.py"), "--port", "0", "--seconds", "600"],
-                                env=env, cwd=REPO, stdout=subprocess.PIPE, text=True)
-        port = int(json.loads(proc.stdout.readline())["port"])
-        wait_udp(port, probe)
-        return proc, port
-
-    def stop(proc: subprocess.Popen) -> None:
-        stop_process(proc, 5, group=False)
-
-    def pair(echo_port: int, port: int, label: str) -> tuple[np.ndarray, np.ndarray]:
-        """Interleaved rounds: echo, emulator, echo, emulator, ... (only these two servers running)."""
-        rtt_samples(echo_port, 1000, check=False)
-        rtt_samples(port, 1000, check=True)
-        e, m = [], []
-        for _ in range(a.rounds):
-            e.append(rtt_samples(echo_port, a.n, check=False))
-            m.append(rtt_samples(port, a.n, check=False))
-        e_a, m_a = np.concatenate(e), np.concatenate(m)
-        print(f"{label}: p50 echo {pct(e_a, 50):.1f} us, emulator {pct(m_a, 50):.1f} us "
-              f"(x{pct(m_a, 50) / pct(e_a, 50):.2f}); p99 {pct(e_a, 99):.1f} / {pct(m_a, 99):.1f} us")
-        return e_a, m_a
-
-    echo_proc, echo_port = echo_server()
+    sv = Servers(a)
+    echo_proc, echo_port = sv.echo_server()
     try:
-        # phase 1: the emulator as it runs (1 kHz tick, truth on Zenoh)
-        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-        proc, port = emulator(["--rig", rig, "--zenoh-listen", ep])
-        banner = ""
-        for _ in range(5):  # the real-time line, then the banner (it names the event loop)
-            line = proc.stdout.readline().strip()
-            print(line)
-            if "DQLA board" in line:
-                banner = line
-                break
-        try:
-            echo_a, emu_a = pair(echo_port, port, "emulator (1 kHz tick, truth on Zenoh)")
-            cl, cl_now, cl_bare, cl_tx = asyncio.run(client_rtts(port, 2000))
-            print(f"fpga BoardClient to the emulator: awaited p50 {pct(cl, 50):.1f} us, read_block_now "
-                  f"{pct(cl_now, 50):.1f} us, bare blocking socket {pct(cl_bare, 50):.1f} us")
-            thr_echo = throughput(echo_port, a.window, a.seconds)
-            thr_emu = throughput(port, a.window, a.seconds)
-            print(f"sustained with {a.window} in flight: echo {thr_echo:,.0f}/s, emulator {thr_emu:,.0f} block reads/s")
-            st = state_over_zenoh(ep, rig)
-        finally:
-            stop(proc)
-        tick = st["tick"]
-        print(f"emulator tick: {tick['kind']}, {tick['ticks']} ticks, {tick['missed']} missed, cost mean "
-              f"{tick['cost_us_mean']:.1f} us, max {tick['cost_us_max']:.1f} us; board {st['board']['stats']}")
-        # the minimal responder: the client's figures with no model behind the replies
-        proc, port = responder()
-        try:
-            _, r_now, r_bare, r_tx = asyncio.run(client_rtts(port, 2000))
-            print(f"fpga BoardClient to the minimal responder: read_block_now p50 {pct(r_now, 50):.1f} us, bare "
-                  f"{pct(r_bare, 50):.1f} us")
-        finally:
-            stop(proc)
-        # phase 2: no truth publishing; phase 3: 10 Hz tick (diagnostic)
-        proc, port = emulator(["--no-zenoh"])
-        try:
-            echo_nz, nz_a = pair(echo_port, port, "emulator without Zenoh")
-        finally:
-            stop(proc)
-        proc, port = emulator(["--no-zenoh", "--config", str(tick10)])
-        try:
-            echo_t10, t10_a = pair(echo_port, port, "emulator with a 10 Hz tick")
-        finally:
-            stop(proc)
+        p1 = phase_running(sv, echo_port)
+        rs = phase_responder(sv)
+        var = phase_variants(sv, echo_port)
     finally:
-        stop(echo_proc)
-    # phase 1 unpinned: new servers placed by the scheduler (the bench's own affinity restored first)
-    unpinned = None
-    if pinned is not None:
-        os.sched_setaffinity(0, all_cpus)
-        echo_proc, echo_port = echo_server()
-        try:
-            proc, port = emulator(["--rig", rig, "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
-            try:
-                unpinned = pair(echo_port, port, "unpinned: emulator (1 kHz tick, truth on Zenoh)")
-            finally:
-                stop(proc)
-        finally:
-            stop(echo_proc)
-
-    ratio = pct(emu_a, 50) / pct(echo_a, 50)
-    un_ratio = pct(unpinned[1], 50) / pct(unpinned[0], 50) if unpinned is not None else None
+        sv.stop(echo_proc)
+    unpinned = phase_unpinned(sv, all_cpus) if pinned is not None else None
+    rtt, cli = rtt_figures(p1, var, unpinned), client_figures(p1, rs)
+    thr_emu, thr_echo, tick = p1["thr_emu"], p1["thr_echo"], p1["tick"]
     res = {
-        "rtt_p50_us": round(pct(emu_a, 50), 2),
-        "rtt_p99_us": round(pct(emu_a, 99), 2),
-        "echo_rtt_p50_us": round(pct(echo_a, 50), 2),
-        "echo_rtt_p99_us": round(pct(echo_a, 99), 2),
-        "rtt_ratio_vs_echo": round(ratio, 3),
-        "rtt_p99_ratio_vs_echo": round(pct(emu_a, 99) / pct(echo_a, 99), 3),
-        "unpinned_rtt_p50_us": round(pct(unpinned[1], 50), 2) if unpinned is not None else None,
-        "unpinned_echo_rtt_p50_us": round(pct(unpinned[0], 50), 2) if unpinned is not None else None,
-        "unpinned_rtt_ratio_vs_echo": round(un_ratio, 3) if un_ratio is not None else None,
-        "no_zenoh_rtt_p50_us": round(pct(nz_a, 50), 2),
-        "no_zenoh_rtt_p99_us": round(pct(nz_a, 99), 2),
-        "no_zenoh_rtt_ratio_vs_echo": round(pct(nz_a, 50) / pct(echo_nz, 50), 3),
-        "truth_publish_rtt_p50_ratio": round(ratio / (pct(nz_a, 50) / pct(echo_nz, 50)), 3),
-        "tick10_rtt_p50_us": round(pct(t10_a, 50), 2),
-        "tick10_rtt_p99_us": round(pct(t10_a, 99), 2),
-        "tick10_rtt_ratio_vs_echo": round(pct(t10_a, 50) / pct(echo_t10, 50), 3),
-        "client_rtt_p50_us": round(pct(cl, 50), 2),
-        "client_rtt_p99_us": round(pct(cl, 99), 2),
-        "client_now_rtt_p50_us": round(pct(cl_now, 50), 2),
-        "client_now_rtt_p99_us": round(pct(cl_now, 99), 2),
-        "client_bare_rtt_p50_us": round(pct(cl_bare, 50), 2),
-        "client_ratio_vs_bare": round(pct(cl, 50) / pct(cl_bare, 50), 3),
-        "client_now_ratio_vs_bare": round(pct(cl_now, 50) / pct(cl_bare, 50), 3),
-        "client_transaction_p50_us": round(pct(cl_tx, 50), 2),
-        "client_transaction_ratio_vs_bare": round(pct(cl_tx, 50) / pct(cl_bare, 50), 3),
-        "responder_transaction_p50_us": round(pct(r_tx, 50), 2),
-        "responder_transaction_ratio_vs_bare": round(pct(r_tx, 50) / pct(r_bare, 50), 3),
-        "responder_client_now_rtt_p50_us": round(pct(r_now, 50), 2),
-        "responder_bare_rtt_p50_us": round(pct(r_bare, 50), 2),
-        "responder_client_now_ratio_vs_bare": round(pct(r_now, 50) / pct(r_bare, 50), 3),
-        "emulator_block_reads_per_s": round(thr_emu),
-        "echo_reads_per_s": round(thr_echo),
+        **rtt, **cli,
+        "emulator_block_reads_per_s": round(thr_emu), "echo_reads_per_s": round(thr_echo),
         "throughput_ratio_vs_echo": round(thr_emu / thr_echo, 3),
-        "tick_cost_us_mean": round(tick["cost_us_mean"], 2),
-        "tick_cost_us_max": round(tick["cost_us_max"], 2),
-        "ticks_missed": tick["missed"],
-        "block_bytes": NBYTES,
-        "samples_per_server": int(len(emu_a)),
+        "tick_cost_us_mean": round(tick["cost_us_mean"], 2), "tick_cost_us_max": round(tick["cost_us_max"], 2),
+        "ticks_missed": tick["missed"], "block_bytes": NBYTES, "samples_per_server": int(len(p1["emu"])),
         "rtt_client": "minimal codec-based blocking-socket client (fpga BoardClient figures: client_*)",
-        "event_loop": "uvloop" if "uvloop" in banner else "asyncio",
+        "event_loop": "uvloop" if "uvloop" in p1["banner"] else "asyncio",
         "cpu_pinned": pinned,
-        # the issue's emulator figures (issue 29 item 3), each against the echo server measured in the same run
+        # the emulator's three figures and their targets together, each against the echo server of the same run
         "issue_figures": {
-            "emulator_rtt_ratio_vs_echo_pinned": round(ratio, 3),
-            "emulator_rtt_ratio_vs_echo_unpinned": round(un_ratio, 3) if un_ratio is not None else None,
+            "emulator_rtt_ratio_vs_echo_pinned": rtt["rtt_ratio_vs_echo"],
+            "emulator_rtt_ratio_vs_echo_unpinned": rtt["unpinned_rtt_ratio_vs_echo"],
             "emulator_block_reads_per_s": round(thr_emu),
             "emulator_throughput_ratio_vs_echo": round(thr_emu / thr_echo, 3),
         },
         "targets_met": {
-            "rtt_pinned": bool(ratio <= 1.5),
-            "rtt_unpinned": bool(un_ratio is not None and un_ratio <= 1.5),
+            "rtt_pinned": bool(rtt["rtt_ratio_vs_echo"] <= 1.5),
+            "rtt_unpinned": bool(unpinned is not None and rtt["unpinned_rtt_ratio_vs_echo"] <= 1.5),
             "throughput": bool(thr_emu >= 20_000),
-            "transaction_emulator": bool(pct(cl_tx, 50) <= 1.3 * pct(cl_bare, 50)),
-            "transaction_responder": bool(pct(r_tx, 50) <= 1.3 * pct(r_bare, 50)),
+            "transaction_emulator": bool(cli["client_transaction_ratio_vs_bare"] <= 1.3),
+            "transaction_responder": bool(cli["responder_transaction_ratio_vs_bare"] <= 1.3),
         },
     }
     print(json.dumps(res))

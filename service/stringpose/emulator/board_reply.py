@@ -184,6 +184,8 @@ class BoardReplies:
         self._blk_np = np.zeros(0, np.uint8)
         self._blk_src: bytearray | None = None
         self._token: tuple | None = None
+        self._counters: tuple | None = None
+        self._noise_src: list | None = None
         self._n_legs = 0
         self.compiled = True  # False: every read answered by the specification (the tests' reference)
 
@@ -290,24 +292,12 @@ class BoardReplies:
         b = self.board
         enc = b.encoders
         tw = b.twin
-        # the twin's knots, the block template (a power cycle makes a new one), a glitch fault, then the counters
-        # (indices 4..6: lists, compared by value against the mirror's copies), then constants
-        return (
-            tw._valid,
-            tw.knot_version,
-            id(b._blk),
-            enc.spike_probability,
-            enc.origin,
-            enc.overflow,
-            enc._enc_idle,
-            enc.index_halfwidth,
-            enc.leg_consts,
-            enc._noise,
-            b._per_version,
-            b.boot_ns,
-            tw.epoch_ns,
-            tw.stale_ns,
-        )
+        # the twin's knots, a glitch fault, PERIOD's knot; then (from index 4) the counters: the block template (a
+        # power cycle makes a new one), origins, overflow bits and idle channels (lists, compared by value against
+        # the mirror's copies), the constants
+        return (tw._valid, tw.knot_version, enc.spike_probability, b._per_version, id(b._blk), enc.origin,
+                enc.overflow, enc._enc_idle, enc.index_halfwidth, enc.leg_consts, enc._noise, b.boot_ns, tw.epoch_ns,
+                tw.stale_ns)  # fmt: skip
 
     def _compiled_block(self, tpl: tuple[bytearray, np.ndarray], t_ns: int, t_arrival_ns: int) -> bytes | None:
         b = self.board
@@ -338,7 +328,8 @@ class BoardReplies:
         return bytes(tpl[0])
 
     def _sync(self) -> bool:
-        """Rebuild the mirror from the board's state; False where the compiled path must not answer now."""
+        """Bring the mirror up to the board's state (the knots always, the counters when they moved); False where
+        the compiled path must not answer now."""
         b = self.board
         enc = b.encoders
         tw = b.twin
@@ -347,32 +338,41 @@ class BoardReplies:
             return False
         if b._per_version != tw.knot_version:
             b._period_words()  # PERIOD follows the knots: the block template's PERIOD, QTR1 and QTR5 words
-        consts = enc.leg_consts
-        nl = len(consts)
+        nl = len(enc.leg_consts)
         if not 1 <= nl <= MAX_LEGS or len(tw._LA) != nl or len(enc._noise) < nl:
             return False
+        tok = self._state_token()
+        counters = tok[4:5] + (list(enc.origin), list(enc.overflow), list(enc._enc_idle)) + tok[8:]
+        if counters != self._counters:
+            self._sync_counters(nl)
+            self._counters = counters
         st = self._st
-        st[S_EPOCH], st[S_STALE], st[S_TA], st[S_TB] = tw.epoch_ns, tw.stale_ns, tw._tA, tw._tB
-        st[S_BOOT], st[S_NLEGS], st[S_HALFWIDTH] = b.boot_ns, nl, enc.index_halfwidth
+        st[S_TA], st[S_TB] = tw._tA, tw._tB
         fl = self._fl
-        if fl.shape[0] != F_NOISE + len(enc._noise):
-            fl = self._fl = np.zeros(F_NOISE + len(enc._noise), np.float64)
-        fl[F_NOISE:] = enc._noise
-        for i, (k_cpm, _, ch0, first, sgn, sp, n_idx) in enumerate(consts):
-            st[S_CH0 + i], st[S_FIRST + i], st[S_SGN + i], st[S_SPACING + i], st[S_NIDX + i] = (
-                ch0,
-                first,
-                sgn,
-                sp,
-                n_idx,
-            )
+        fl[F_LA : F_LA + nl] = tw._LA
+        fl[F_SLOPE : F_SLOPE + nl] = tw._slope
+        self._token = tok[:4] + counters
+        return True
+
+    def _sync_counters(self, nl: int) -> None:
+        b = self.board
+        enc = b.encoders
+        tw = b.twin
+        st = self._st
+        st[S_EPOCH], st[S_STALE], st[S_BOOT], st[S_NLEGS], st[S_HALFWIDTH] = (tw.epoch_ns, tw.stale_ns, b.boot_ns, nl,
+                                                                             enc.index_halfwidth)  # fmt: skip
+        if self._noise_src is not enc._noise:  # the noise table (fixed at construction): copied once
+            self._fl = np.zeros(F_NOISE + len(enc._noise), np.float64)
+            self._fl[F_NOISE:] = enc._noise
+            self._noise_src = enc._noise
+        fl = self._fl
+        for i, (k_cpm, _, ch0, first, sgn, sp, n_idx) in enumerate(enc.leg_consts):
+            st[S_CH0 + i], st[S_FIRST + i], st[S_SGN + i], st[S_SPACING + i], st[S_NIDX + i] = (ch0, first, sgn, sp,
+                                                                                                 n_idx)  # fmt: skip
             st[S_ORIGIN + i], st[S_OVF + i] = enc.origin[i], bool(enc.overflow[i])
-            fl[F_LA + i], fl[F_SLOPE + i], fl[F_KCPM + i] = tw._LA[i], tw._slope[i], k_cpm
+            fl[F_KCPM + i] = k_cpm
         st[S_IDLE : S_IDLE + N_CHANNELS] = enc._enc_idle
         if self._blk_src is not b._blk:
             self._blk_src = b._blk  # kept: its id stays unique while the mirror refers to it
             self._blk_np = np.frombuffer(b._blk, np.uint8)
         self._n_legs = nl
-        tok = self._state_token()
-        self._token = tok[:4] + (list(enc.origin), list(enc.overflow), list(enc._enc_idle)) + tok[7:]
-        return True
