@@ -187,3 +187,22 @@ async def test_the_endpoint_reads_its_socket_with_the_kernels_receive_stamps():
     finally:
         sock.close()
         e.stop()
+
+
+def test_a_reply_the_socket_refuses_is_counted_not_lost_silently():
+    from stringpose.emulator.app import BoardEndpoint
+
+    class Full:
+        def sendto(self, data, addr):
+            raise BlockingIOError(11, "Resource temporarily unavailable")
+
+        def is_closing(self):
+            return False
+
+    e = Emulator(Settings(), seed=1, clock_ns=FakeClock())
+    ep = BoardEndpoint(e)
+    ep.connection_made(Full())
+    ep.datagram_received(codec.encode_block_read(0, 1, 0, 240), ("127.0.0.1", 40000))
+    st = ep.stats
+    assert (st.datagrams, st.replies, st.sent, st.socket_errors, st.internal_errors) == (1, 1, 0, 1, 0)
+    assert "BlockingIOError" in st.last_error
