@@ -5,7 +5,7 @@ specification (``BoardReplies.compiled = False``), the other with the compiled p
 seeded sequence of requests, ticks and commands goes to both -- real-time block reads of several sizes and
 labels, quadlet reads, preloads (one to the top of the 24-bit range, so a counter overflows), reads between ticks
 and after the tick stalls (stale knots), homing gestures, detach, slips, count glitches, power cycles, motion
-changes, digital outputs -- and every reply, the board's counters and its state must be identical. A counting
+changes, a string moving on its own, digital outputs, on six strings and on eight -- and every reply, the board's counters and its state must be identical. A counting
 wrapper around the kernel shows the compiled path answered most block reads, so the comparison cannot pass by
 never running it.
 """
@@ -16,7 +16,7 @@ import random
 
 import pytest
 
-from stringpose.config import Settings
+from stringpose.config import REPO_ROOT, Settings
 from stringpose.emulator import board_reply
 from stringpose.emulator.app import Emulator
 from stringpose.fpga import codec
@@ -34,10 +34,24 @@ class FakeClock:
         return self.t
 
 
-def _pair(seed: int) -> tuple[Emulator, Emulator, FakeClock, FakeClock]:
+EIGHT_STRINGS = str(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml")
+
+
+def _settings(n_strings: int) -> Settings:
+    if n_strings == 6:
+        return Settings()
+    return Settings.model_validate({
+        "rig": {"designed_geometry": EIGHT_STRINGS,
+                "encoder": {"first_index_mm": [12.0, 13.5, 11.25, 14.0, 12.75, 13.0, 12.5, 13.25]}},
+        "board": {"channels": list(range(1, 9)), "directions": [1] * 8},
+        "emulator": {"true_geometry": EIGHT_STRINGS},
+    })  # fmt: skip
+
+
+def _pair(seed: int, n_strings: int = 6) -> tuple[Emulator, Emulator, FakeClock, FakeClock]:
     ca, cb = FakeClock(), FakeClock()
-    spec = Emulator(Settings(), seed=seed, clock_ns=ca)
-    fast = Emulator(Settings(), seed=seed, clock_ns=cb)
+    spec = Emulator(_settings(n_strings), seed=seed, clock_ns=ca)
+    fast = Emulator(_settings(n_strings), seed=seed, clock_ns=cb)
     spec.board.replies.compiled = False
     return spec, fast, ca, cb
 
@@ -49,6 +63,10 @@ COMMANDS = [
     ("fault", {"kind": "glitch", "legs": [1, 4], "jump_counts": 300, "persistent": True}),
     ("fault", {"kind": "glitch", "legs": [0], "jump_counts": 400, "probability": 0.3}),
     ("fault", {"kind": "clear", "what": "glitch"}),
+    ("fault", {"kind": "drift", "leg": 1, "speed_mm_s": 2.5}),
+    ("fault", {"kind": "drift", "leg": 7, "speed_mm_s": -4.0}),  # string 8: refused alike on a six-string rig
+    ("fault", {"kind": "detach", "leg": 6, "speed_mm_s": 300}),
+    ("fault", {"kind": "clear", "what": "drift"}),
     ("power_cycle", {}),
     ("motion", {"kind": "walk"}),
     ("motion", {"kind": "hold"}),
@@ -102,8 +120,8 @@ def _scenario(seed: int, steps: int) -> list[tuple]:
     return out
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3, 4])
-def test_compiled_replies_equal_the_specification(seed, monkeypatch):
+@pytest.mark.parametrize(("seed", "n_strings"), [(1, 6), (2, 6), (3, 6), (4, 6), (5, 8), (6, 8)])
+def test_compiled_replies_equal_the_specification(seed, n_strings, monkeypatch):
     calls = {"n": 0, "answered": 0}
     kernel = board_reply._fill_reply
 
@@ -114,7 +132,7 @@ def test_compiled_replies_equal_the_specification(seed, monkeypatch):
         return r
 
     monkeypatch.setattr(board_reply, "_fill_reply", counting)
-    spec, fast, ca, cb = _pair(seed)
+    spec, fast, ca, cb = _pair(seed, n_strings)
     block_reads = 0
     for dt, what, arg in _scenario(seed, 3000):
         ca.t += dt
