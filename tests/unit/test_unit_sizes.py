@@ -9,17 +9,13 @@ a whole (compiled some other way than by decorator) goes in :data:`KERNEL_MODULE
 Lines are counted from the ``def`` / ``class`` line (decorators excluded) to the last line of the body, docstring
 and comments included: what a reader has to hold at once.
 
-:data:`TO_BE_SPLIT` names the units that are over while another engineer owns their file, each with its size when it
-was listed and its owner. An entry fails here when its unit has come under the limit (remove the entry) or grew past
-its listed size (split it rather than grow it), so the list only ever shrinks.
+There is no list of exceptions: a unit over the limit is split, not listed.
 """
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
-
-import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 ROOTS = (REPO / "service" / "stringpose", REPO / "clients" / "stringpose_client")
@@ -30,15 +26,6 @@ KERNEL_DECORATORS = {"njit", "jit", "vectorize", "guvectorize", "cfunc"}
 # module (from the repository root) -> why it is a compiled kernel as a whole. Empty: every kernel of the tree is
 # a decorated function.
 KERNEL_MODULES: dict[str, str] = {}
-
-# (module, qualified name) -> (lines when listed, the owner who splits it). Shrink this list; never grow it.
-TO_BE_SPLIT: dict[tuple[str, str], tuple[int, str]] = {
-    # the core's tick and the board client's transport: the tick without the event loop (branch issue-29)
-    # the emulated board's packet path (branch issue-29b)
-    ("service/stringpose/emulator/board.py", "DqlaBoard"): (308, "issue-29b"),
-    # calibration against the truth (branch issue-30; the evaluation for N strings: issue-27b)
-    ("service/stringpose/calibration/robot_errors.py", "identifiability"): (89, "issue-30"),
-}
 
 
 def _is_kernel_decorator(node: ast.expr) -> bool:
@@ -85,20 +72,9 @@ def test_no_function_over_60_lines_and_no_class_over_300():
     over = [
         f"{module}:{line} {name} ({kind}, {n} lines > {_limit(kind)})"
         for (module, name), (kind, line, n) in sorted(_sizes().items())
-        if n > _limit(kind) and (module, name) not in TO_BE_SPLIT
+        if n > _limit(kind)
     ]
-    assert not over, "split these (or, in a file another engineer owns, list them in TO_BE_SPLIT):\n" + "\n".join(over)
-
-
-@pytest.mark.parametrize("key", sorted(TO_BE_SPLIT), ids=lambda k: f"{k[0].rsplit('/', 1)[1]}::{k[1]}")
-def test_a_unit_to_be_split_is_still_over_and_has_not_grown(key):
-    module, name = key
-    listed, owner = TO_BE_SPLIT[key]
-    found = _sizes().get(key)
-    assert found is not None, f"{module}::{name} is gone: remove its TO_BE_SPLIT entry"
-    kind, line, n = found
-    assert n > _limit(kind), f"{module}::{name} is {n} lines, within the limit now: remove its TO_BE_SPLIT entry"
-    assert n <= listed, f"{module}::{name} grew from {listed} to {n} lines: split it ({owner}) rather than grow it"
+    assert not over, "split these:\n" + "\n".join(over)
 
 
 def test_kernel_modules_exist_and_say_why():

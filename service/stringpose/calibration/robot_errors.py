@@ -112,6 +112,57 @@ class Identifiability:
         }
 
 
+def _joint_jacobian(rig: np.ndarray, robot: np.ndarray, L: np.ndarray, Y: np.ndarray, rig_cols: int):
+    """Central differences of the residuals over the rig's columns (at the poses the reports give with the robot's
+    errors at zero) and the robot's parameters -> (J, those poses)."""
+    cols = []
+    X0 = true_poses_from_reports(Y, robot)  # the rig's columns all see these poses
+    for i in range(N_LEGS):
+        for c in range(rig_cols):
+            h = 1e-6 if c == 7 else 1e-3
+            a, b = rig.copy(), rig.copy()
+            a[i, c] += h
+            b[i, c] -= h
+            cols.append((_rig_residuals(a, L, X0) - _rig_residuals(b, L, X0)) / (2 * h))
+    for c, h in enumerate(_ROBOT_STEPS):
+        a, b = robot.copy(), robot.copy()
+        a[c] += h
+        b[c] -= h
+        cols.append((_residuals(rig, a, L, Y) - _residuals(rig, b, L, Y)) / (2 * h))
+    return np.stack(cols, axis=1), X0
+
+
+def _with_common_scale(J, f, rig, rig_cols: int, scale, N):
+    """The null directions plus the common scale (B, H, dL, k all x sigma, 1 + k_t / sigma) -> (N, mismatch).
+
+    J v = f, the residual itself: not a null direction, but what it "determines" is only the size of the residuals
+    (a smaller rig fits with smaller residuals in mm), no information about k_t; treated as a gauge freedom."""
+    n_rig = N_LEGS * rig_cols
+    v = np.zeros(J.shape[1])
+    v[:n_rig] = rig[:, :rig_cols].ravel()
+    v[n_rig + ROBOT_PARAMETERS.index("k_t")] = -1.0
+    # J v = f exactly for this model at robot errors 0 (checked, relative to ||f||)
+    scale_mismatch = float(np.linalg.norm(J @ v - f) / max(np.linalg.norm(f), 1e-300))
+    v = v * scale
+    if N.size:
+        v = v - N.T @ (N @ v)
+    v = v / np.linalg.norm(v)
+    return (np.vstack([N, v]) if N.size else v[None, :]), scale_mismatch
+
+
+def _gauge_directions(N, n_rig: int, scale) -> list[dict[str, float]]:
+    """The gauge freedoms' robot part, in the parameters' own units: an orthonormal basis of the span."""
+    robot_part = N[:, n_rig:] / scale[n_rig:]
+    _, s, w = np.linalg.svd(robot_part, full_matrices=False)
+    directions = []
+    for row, sval in zip(w, s, strict=False):
+        if sval < 1e-9 * max(s[0], 1e-300):
+            continue
+        row = row / np.abs(row).max()
+        directions.append({n: round(float(x), 4) for n, x in zip(ROBOT_PARAMETERS, row, strict=True) if abs(x) > 1e-3})
+    return directions
+
+
 def identifiability(
     lengths_raw_mm: np.ndarray,
     reports: np.ndarray,
@@ -130,21 +181,7 @@ def identifiability(
     robot = np.zeros(len(ROBOT_PARAMETERS))
     rig_cols = 8 if with_length_scale else 7
     n_rig = N_LEGS * rig_cols
-    cols = []
-    X0 = true_poses_from_reports(Y, robot)  # the rig's columns all see these poses
-    for i in range(N_LEGS):
-        for c in range(rig_cols):
-            h = 1e-6 if c == 7 else 1e-3
-            a, b = rig.copy(), rig.copy()
-            a[i, c] += h
-            b[i, c] -= h
-            cols.append((_rig_residuals(a, L, X0) - _rig_residuals(b, L, X0)) / (2 * h))
-    for c, h in enumerate(_ROBOT_STEPS):
-        a, b = robot.copy(), robot.copy()
-        a[c] += h
-        b[c] -= h
-        cols.append((_residuals(rig, a, L, Y) - _residuals(rig, b, L, Y)) / (2 * h))
-    J = np.stack(cols, axis=1)
+    J, X0 = _joint_jacobian(rig, robot, L, Y, rig_cols)
     f = _rig_residuals(rig, L, X0)
     scale = np.linalg.norm(J, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
@@ -152,19 +189,7 @@ def identifiability(
     sv, vt = _singular(Js)
     N = vt[sv < rel_tol * sv[0]]  # (g, p) exact null directions, scaled coordinates
     if with_length_scale:
-        # the common scale (B, H, dL, k all x sigma, 1 + k_t / sigma): J v = f, the residual itself: not a null
-        # direction, but what it "determines" is only the size of the residuals (a smaller rig fits with
-        # smaller residuals in mm), no information about k_t; treated as a gauge freedom
-        v = np.zeros(J.shape[1])
-        v[:n_rig] = rig[:, :rig_cols].ravel()
-        v[n_rig + ROBOT_PARAMETERS.index("k_t")] = -1.0
-        # J v = f exactly for this model at robot errors 0 (checked, relative to ||f||)
-        scale_mismatch = float(np.linalg.norm(J @ v - f) / max(np.linalg.norm(f), 1e-300))
-        v = v * scale
-        if N.size:
-            v = v - N.T @ (N @ v)
-        v = v / np.linalg.norm(v)
-        N = np.vstack([N, v]) if N.size else v[None, :]
+        N, scale_mismatch = _with_common_scale(J, f, rig, rig_cols, scale, N)
     else:
         scale_mismatch = math.nan
     P = np.eye(J.shape[1]) - N.T @ N
@@ -180,15 +205,7 @@ def identifiability(
         frac = float(np.linalg.norm(N[:, j]))
         null_fraction[name] = min(frac, 1.0)
         std_errors[name] = float(math.sqrt(max(cov[j, j], 0.0))) if frac < 1e-6 else None
-    # the gauge freedoms' robot part, in the parameters' own units: an orthonormal basis of the span
-    robot_part = N[:, n_rig:] / scale[n_rig:]
-    _, s, w = np.linalg.svd(robot_part, full_matrices=False)
-    directions = []
-    for row, sval in zip(w, s, strict=False):
-        if sval < 1e-9 * max(s[0], 1e-300):
-            continue
-        row = row / np.abs(row).max()
-        directions.append({n: round(float(x), 4) for n, x in zip(ROBOT_PARAMETERS, row, strict=True) if abs(x) > 1e-3})
+    directions = _gauge_directions(N, n_rig, scale)
     return Identifiability(
         with_length_scale=with_length_scale,
         n_poses=int(L.shape[0]),

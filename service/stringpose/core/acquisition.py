@@ -62,17 +62,16 @@ One lost reply is no blind gap: across one, an onset at the emulated spring's 50
 a detach slower than ~320 mm/s is not caught by the jump check even without a gap (its velocity step stays within
 the allowance), so ``reel_speed_mm_s`` must be the rig's real spring speed and above that.
 
-The reel-in test carries across readings (issue 25: on a starved host the readings come 2-4 ms apart, every gap is
-blind, and a hold that restarted at each gap released almost nothing). A gap during a hold does not restart it: the
-hold goes on from its start, readings however far apart release it. A gap of at most ``hold_carry_ms`` after a
-reading that was not held starts the hold at that reading, so the reading after the gap is judged at once. A
-reading after a gap is released only if it also lies on the trajectory of the readings before the gap within
-``hold_release_accel_m_s2`` (the helmet's own acceleration, a sixth of the jump check's): a string that came off
-just before it has barely shortened yet, and only the kink in its trajectory shows it (measured, the starved-host
-sweep in tests/unit/test_core_gap_hold.py: without this test 19 of 200 cases gave a VALID sample up to 0.8 mm
-off; with it none). The decision is ``kernel._gap_hold`` alone: the tick kernel calls it for every reading and
-sets AFTER_GAP when it says so.
-"""
+The reel-in test carries across readings (on a starved host, without real-time priority, the readings come 2-4 ms
+apart, every gap is blind, and a hold that restarted at each gap released almost nothing). A gap during a hold does
+not restart it: the hold goes on from its start, readings however far apart release it. A gap of at most
+``hold_carry_ms`` after a reading that was not held starts the hold at that reading, so the reading after the gap is
+judged at once. A reading after a gap is released only if it also lies on the trajectory of the readings before the
+gap within ``hold_release_accel_m_s2`` (the helmet's own acceleration, a sixth of the jump check's): a string that
+came off just before it has barely shortened yet, and only the kink in its trajectory shows it (measured, the
+starved-host sweep in tests/unit/test_core_gap_hold.py: without this test 19 of 200 cases gave a VALID sample up to
+0.8 mm off; with it none). The decision is ``kernel._gap_hold`` alone: the tick kernel calls it for every reading
+and sets AFTER_GAP when it says so. """
 
 from __future__ import annotations
 

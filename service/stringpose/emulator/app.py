@@ -119,6 +119,14 @@ def _legs(payload: dict, what: str, default_all: bool = True, n: int = 6) -> lis
     return sorted(set(out))
 
 
+def _true_geometry(path, n_strings: int):
+    """The twin's geometry file -> Geometry; ValueError unless it has as many strings as board.channels maps."""
+    geometry = load_geometry(path)
+    if geometry.n_legs != n_strings:
+        raise ValueError(f"emulator.true_geometry {path} has {geometry.n_legs} strings; board.channels: {n_strings}")
+    return geometry
+
+
 class Emulator:
     """State and behaviour of one emulated rig (board + twin + robot + faults)."""
 
@@ -128,11 +136,8 @@ class Emulator:
         self.rig_id = settings.rig.id
         self.seed = cfg.seed if seed is None else seed
         self.clock_ns = clock_ns
-        geometry = load_geometry(cfg.true_geometry)
         self.n = len(settings.board.channels)  # six strings, or seven or eight on the DQLA's spare channels
-        if geometry.n_legs != self.n:
-            raise ValueError(f"emulator.true_geometry {cfg.true_geometry} has {geometry.n_legs} strings; "
-                             f"board.channels maps {self.n}")  # fmt: skip
+        geometry = _true_geometry(cfg.true_geometry, self.n)
         enc = dataclasses.replace(settings.rig.encoder.to_spec(), index_halfwidth_counts=cfg.index_halfwidth_counts)
         # the profile's systematic sources; the robot noise is the configured one (the UR3 below draws its own)
         errors = error_profile(cfg.error_profile).replace(robot_noise_mm=cfg.robot_error_mm, robot_noise_deg=0.02)
