@@ -207,8 +207,8 @@ class BoardConfig(_Model):
     def _one_per_string(self) -> BoardConfig:
         n = len(self.channels)
         if len(self.directions) != n or (self.nodes is not None and len(self.nodes) != n):
-            raise ValueError(f"board.directions (and board.nodes) need one entry per channel: {n} channels, "
-                             f"directions {list(self.directions)}, nodes {self.nodes}")  # fmt: skip
+            raise ValueError(f"board.channels maps {n} strings: board.directions (and board.nodes) need one entry "
+                             f"per channel; got directions {list(self.directions)}, nodes {self.nodes}")  # fmt: skip
         return self
 
     @field_validator("addresses")

@@ -27,7 +27,12 @@ POSE = [5.0, -4.0, 3.0, math.radians(2.0), math.radians(-2.0), math.radians(3.0)
 
 
 def _activate(sub: PoseSubscriber, cal_id: str, geometry: Geometry) -> None:
-    r = _call(sub, KEYS.cmd_activate_calibration, {"id": cal_id, "geometry": geometry.to_dict()})
+    """Activation, resent (at most twice) when the core says its loop did not apply it in time and to retry -- the
+    first guided FK in a fresh clone compiles its kernel; the API's CoreLink retries the same way."""
+    for _ in range(3):
+        r = _call(sub, KEYS.cmd_activate_calibration, {"id": cal_id, "geometry": geometry.to_dict()})
+        if r["ok"] or "retry" not in str(r.get("error", "")):
+            break
     assert r["ok"], r
 
 
