@@ -77,7 +77,12 @@ RF_X2 = RF_READINGS + MAX_N  # (6,) scratch pose
 RF_ALERT = RF_X2 + 6  # the protection level's alert limit (mm)
 RF_REINCLUDE = RF_ALERT + 1  # readings an excluded string must agree for to come back
 RF_SEARCH_OPTS = RF_REINCLUDE + 1  # (7,) the search's FK options (a few more iterations than six strings need)
-RF_SIZE = RF_SEARCH_OPTS + 7
+RF_HIST_L = RF_SEARCH_OPTS + 7  # (2, 8) the geometric lengths of the last two valid readings, older first
+RF_HIST_T = RF_HIST_L + 2 * MAX_N  # (2,) their times (host monotonic clock, ns); 0: no such reading
+RF_X3 = RF_HIST_T + 2  # (6,) scratch pose of the jump test's set
+RF_R3 = RF_X3 + 6  # (8,) its residuals
+RF_TOL3 = RF_R3 + MAX_N  # (8,) its tolerances
+RF_SIZE = RF_TOL3 + MAX_N
 
 # ---------------------------------------------------------------- calibration pack (float64)
 CALN_B = 0  # (n, 3) at most 8 rows
@@ -193,6 +198,80 @@ def _leave_one_out_search(B, H, L, use, seeds, scale, extra, n_extra, sopts, box
 
 
 @njit(cache=True, nogil=True)
+def jumped_string(L, use, th, wi, wf, fn, eb):
+    """The one string in use whose length left its own trajectory at this reading -> its index, -1 (none, or no
+    history to judge by) or -2 (more than one).
+
+    Each length is extrapolated on the straight line through its values at the last two valid readings (t0, t1);
+    a length whose second derivative is at most ``a`` (the six-string jump check's ``max_length_accel_m_s2``) is
+    then within ``a/2 (t - t1)(t - t0)`` of it, and each of the three readings is off by at most ``q/2 + c_i``
+    (the error model), which the extrapolation multiplies by ``2 + 2 (t - t1) / (t1 - t0)`` at most. A string
+    beyond that bound moved in a way no helmet motion explains: under the single-fault model, it is the faulty
+    one (a good string cannot)."""
+    n = L.shape[0]
+    t0 = fn[RF_HIST_T]
+    t1 = fn[RF_HIST_T + 1]
+    if wi[k.I_HAVE_TRUST] == 0 or t0 <= 0.0 or t1 != wf[k.F_TRUST_T] or not t1 > t0 or not th > t1:
+        return -1
+    dt = th - t1
+    tau = dt / (t1 - t0)
+    accel = wf[k.F_PARAMS + 6] * wf[k.F_LIMITS + 0]  # counts/ns^2 -> mm/ns^2
+    motion = 0.5 * accel * dt * (th - t0)
+    found = -1
+    for i in range(n):
+        if use[i] == 0:
+            continue
+        l0 = fn[RF_HIST_L + i]
+        l1 = fn[RF_HIST_L + MAX_N + i]
+        if abs(L[i] - (l1 + (l1 - l0) * tau)) > motion + (eb[i] + eb[n + i]) * (2.0 + 2.0 * tau):
+            if found >= 0:
+                return -2
+            found = i
+    return found
+
+
+@njit(cache=True, nogil=True)
+def _push_history(L, th, wi, wf, fn):
+    """A valid reading: its lengths become the newest of the two the jump test extrapolates from (the older one
+    is kept only when it is the previous trusted reading: after re-homing or a new calibration it is not)."""
+    n = L.shape[0]
+    chain = wi[k.I_HAVE_TRUST] != 0 and fn[RF_HIST_T + 1] == wf[k.F_TRUST_T] and fn[RF_HIST_T + 1] > 0.0
+    for i in range(n):
+        fn[RF_HIST_L + i] = fn[RF_HIST_L + MAX_N + i]
+        fn[RF_HIST_L + MAX_N + i] = L[i]
+    fn[RF_HIST_T] = fn[RF_HIST_T + 1] if chain else 0.0
+    fn[RF_HIST_T + 1] = th
+
+
+@njit(cache=True, nogil=True)
+def _name_by_jump(B, H, L, opts, th, use, trust, reach_t, reach_r, wi, wf, fn, x, r, tol, oi):
+    """The lengths disagree and leave-one-out could not name a string (two sets fit: the faults of two strings
+    look alike at this pose): the one string whose length jumped (:func:`jumped_string`) is named when the others
+    agree without it, it disagrees with their pose, and that pose is inside the workspace and within reach of the
+    last trusted one -> (named or -1, iterations)."""
+    n = L.shape[0]
+    eb = fn[RF_EBOUND : RF_EBOUND + 2 * n]
+    j = jumped_string(L, use, th, wi, wf, fn, eb)
+    if j < 0:
+        return -1, 0
+    x3 = fn[RF_X3 : RF_X3 + 6]
+    r3 = fn[RF_R3 : RF_R3 + n]
+    t3 = fn[RF_TOL3 : RF_TOL3 + n]
+    use[j] = 0
+    out = rd.solve_redundant(B, H, L, use, trust, opts, eb, wf[k.F_LIMITS + 5], fn[RF_ALERT], x3, r3, t3, oi)
+    use[j] = 1
+    if out != rd.R_CONSISTENT or not abs(r3[j]) > t3[j]:
+        return -1, oi[3]
+    if not (uq.inside_workspace(x3, wf[k.F_LIMITS + 3], wf[k.F_LIMITS + 4])
+            and uq.within_reach(x3, trust, reach_t, reach_r)):  # fmt: skip
+        return -1, oi[3]
+    x[:] = x3
+    r[:] = r3
+    tol[:] = t3
+    return j, oi[3]
+
+
+@njit(cache=True, nogil=True)
 def _unconfirmed_flags(out, x, max_t2, max_rot):
     """No consistent solution found by the search and no string named: the flags of the pose the solve from the last
     pose gives, as the six-string tick's production solve: converged outside the workspace -> none here
@@ -235,16 +314,30 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
     alert = fn[RF_ALERT]
     wi[k.I_SEARCH_N] = 0
     its = 0
-    if wi[k.I_RESEED] == 0 and have_trust:
+    if have_trust:
+        # tracked from the last trusted pose, also after failed reads or invalid samples: a consistent solution
+        # within reach of it is the pose (docs/redundant-strings.md, "Tracking after a gap"); the search below is
+        # the fallback where it is not
         out = rd.solve_redundant(B, H, L, use, trust, opts, eb, min_sigma, alert, x, r, tol, oi)
         its = oi[3]
+        if out == rd.R_EXCLUDED and m >= 8:
+            # leave-one-out named a string: the jump test must not point at another one
+            jj = jumped_string(L, use, th, wi, wf, fn, eb)
+            if jj >= 0 and jj != oi[1]:
+                out = rd.R_INCONSISTENT
         if (out == rd.R_CONSISTENT or out == rd.R_EXCLUDED) and uq.inside_workspace(x, max_t2, max_rot) \
                 and uq.within_reach(x, trust, reach_t, reach_r):  # fmt: skip
             return True, its, 0, oi[1]
-        if out == rd.R_INCONSISTENT:
-            return True, its, F_INCONSISTENT, -1  # x: the least squares of the strings in use, not a measurement
-        if out == rd.R_UNPROTECTED:
-            return True, its, F_UNPROTECTED, -1
+        if out == rd.R_INCONSISTENT and m >= 8:
+            named, it2 = _name_by_jump(B, H, L, opts, th, use, trust, reach_t, reach_r, wi, wf, fn, x, r, tol, oi)
+            its += it2
+            if named >= 0:
+                return True, its, 0, named
+        if wi[k.I_RESEED] == 0:
+            if out == rd.R_INCONSISTENT:
+                return True, its, F_INCONSISTENT, -1  # x: the least squares of the strings in use, not a measurement
+            if out == rd.R_UNPROTECTED:
+                return True, its, F_UNPROTECTED, -1
     # ---- the search
     extra = wf[k.F_EXTRA : k.F_EXTRA + 3 * 6].reshape((3, 6))
     n_extra = 0
@@ -480,6 +573,7 @@ def tick_kernel_n(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode
         c[k.C_VALID] += 1
     if valid and has_pose:
         wn[RI_LOO_WAIT] = 0
+        _push_history(lengths, float(t_mono_ns), wi, wf, fn)
         for i in range(6):
             wf[k.F_TRUST + i] = x[i]
         wf[k.F_TRUST_T] = float(t_mono_ns)
@@ -526,6 +620,7 @@ class RedundantState:
         self.wn[RI_EXCLUDED : RI_EXCLUDED + MAX_N] = 0
         self.wn[RI_RUN : RI_RUN + MAX_N] = 0
         self.wn[RI_LOO_WAIT] = 0
+        self.fn[RF_HIST_T : RF_HIST_T + 2] = 0.0
 
     @property
     def excluded(self) -> list[int]:
