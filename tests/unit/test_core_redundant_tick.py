@@ -41,25 +41,39 @@ def _truth(k: int) -> np.ndarray:
                             math.radians(1) * math.sin(w * 1.1 * t)])  # fmt: skip
 
 
+# the size of each fault: a detach reels in at 500 mm/s, a slip is a step that stays, a glitch one reading off, a
+# string moving on its own drifts at this rate (mm/s)
+FAULT_SIZE = {"detach": 500.0, "slip": 1.5, "glitch": 2.0, "drift": 50.0}
+
+
 class Rig:
-    """Counts of a walking helmet on ``geometry``, with one fault on string ``leg`` from reading ``onset``."""
+    """Counts of a walking helmet on ``geometry``, with one fault on string ``leg`` from reading ``onset`` (``size``:
+    FAULT_SIZE's unit for it). Readings in ``gap`` fail (board timeouts), or with ``stall`` are not taken at all (a
+    host stalled: no tick); a glitch is on the first reading taken at or after its onset."""
 
     def __init__(self, geometry: Geometry, fault: str | None = None, leg: int = 0, onset: int = 10**9,
-                 gap: tuple[int, int] = (0, 0)) -> None:  # fmt: skip
+                 gap: tuple[int, int] = (0, 0), size: float | None = None, stall: bool = False,
+                 seed: int = 7) -> None:  # fmt: skip
         self.g = geometry
-        self.fault, self.leg, self.onset, self.gap = fault, leg, onset, gap
+        self.fault, self.leg, self.onset, self.gap, self.stall = fault, leg, onset, gap, stall
+        self.size = FAULT_SIZE.get(fault or "", 0.0) if size is None else size
         self.acq = Acquisition(ActiveCalibration.from_geometry("cal", geometry), Limits(),
                                offsets_counts=[0] * geometry.n_legs, period_ns=PERIOD_NS)  # fmt: skip
         self.acq.board_identified = True
-        self.rng = np.random.default_rng(7)
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def first(self) -> int:
+        """The first reading that shows the fault."""
+        return self.gap[1] if self.gap[0] <= self.onset < self.gap[1] else self.onset
 
     def raw(self, k: int) -> np.ndarray:
         raw = raw_lengths_from_pose(_truth(k), self.g) + self.rng.uniform(-0.005, 0.005, self.g.n_legs)
         if k >= self.onset:
-            if self.fault == "detach":
-                raw[self.leg] -= 0.5 * (k - self.onset + 1)  # the spring reels it in at 500 mm/s
-            elif self.fault == "slip":
-                raw[self.leg] += 1.5
+            if self.fault in ("detach", "drift"):  # the spring reels it in; a string moving on its own
+                raw[self.leg] -= self.size * 1e-3 * (k - self.onset + 1)
+            elif self.fault == "slip" or (self.fault == "glitch" and k == self.first):
+                raw[self.leg] += self.size
         return raw
 
     def run_one(self, k: int):
@@ -74,7 +88,10 @@ class Rig:
         return decode_pose(self.acq.sample_from_block(Tick(k, t, t, 0), block))
 
     def run(self, n_ticks: int):
-        return [(k, self.run_one(k)) for k in range(1, n_ticks + 1)]
+        ks = range(1, n_ticks + 1)
+        if self.stall:
+            ks = [k for k in ks if not self.gap[0] <= k < self.gap[1]]
+        return [(k, self.run_one(k)) for k in ks]
 
 
 def _worst_valid_error(samples) -> float:

@@ -82,7 +82,9 @@ RF_HIST_T = RF_HIST_L + 2 * MAX_N  # (2,) their times (host monotonic clock, ns)
 RF_X3 = RF_HIST_T + 2  # (6,) scratch pose of the jump test's set
 RF_R3 = RF_X3 + 6  # (8,) its residuals
 RF_TOL3 = RF_R3 + MAX_N  # (8,) its tolerances
-RF_SIZE = RF_TOL3 + MAX_N
+RF_TRACK_AFTER_GAP = RF_TOL3 + MAX_N  # 1: tracked from the last trusted pose after failed reads (0: the search, as
+# before; bench/redundant_tick.py measures both)
+RF_SIZE = RF_TRACK_AFTER_GAP + 1
 
 # ---------------------------------------------------------------- calibration pack (float64)
 CALN_B = 0  # (n, 3) at most 8 rows
@@ -314,7 +316,7 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
     alert = fn[RF_ALERT]
     wi[k.I_SEARCH_N] = 0
     its = 0
-    if have_trust:
+    if have_trust and (wi[k.I_RESEED] == 0 or fn[RF_TRACK_AFTER_GAP] != 0.0):
         # tracked from the last trusted pose, also after failed reads or invalid samples: a consistent solution
         # within reach of it is the pose (docs/redundant-strings.md, "Tracking after a gap"); the search below is
         # the fallback where it is not
@@ -604,6 +606,7 @@ class RedundantState:
         self.fn[RF_EBOUND : RF_EBOUND + 2 * n] = rd.error_model_mm(n, counts_per_mm, noise_mm)
         self.fn[RF_ALERT] = alert_mm
         self.fn[RF_REINCLUDE] = reinclude_readings
+        self.fn[RF_TRACK_AFTER_GAP] = 1.0
         opts = np.array(search_opts, dtype=np.float64)
         opts[1] = max(opts[1], 25.0)  # the least squares takes a few more steps than the square solve
         self.fn[RF_SEARCH_OPTS : RF_SEARCH_OPTS + 7] = opts
