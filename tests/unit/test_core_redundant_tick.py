@@ -159,3 +159,69 @@ def test_calibration_of_another_string_count_refused():
     acq = Rig(EIGHT).acq
     with pytest.raises(ValueError, match="8"):
         acq.calibration = ActiveCalibration.from_geometry("seven", _seven())
+
+
+def test_two_alike_strings_named_by_the_jump_at_onset():
+    """At this walk's poses a slip of string 1 and one of string 6 leave the same residual pattern (two
+    leave-one-out sets fit): leave-one-out alone never named it; the length that left its own trajectory does."""
+    for leg in (0, 5):
+        rig = Rig(EIGHT, "slip", leg, 150)
+        samples = rig.run(170)
+        named = next((k for k, s in samples if k >= 150 and s.string_excluded[leg]), None)
+        assert named is not None and named - 150 <= 1, [(k, Flags(s.flags)) for k, s in samples[148:154]]
+        assert _worst_valid_error(samples) <= BOUND_MM
+        assert not any(s.string_excluded[j] for _k, s in samples for j in range(8) if j != leg)
+
+
+def test_tracked_after_failed_reads_no_search():
+    """After 7 failed reads a fault-free walk is tracked from the last trusted pose (no search, no SEED_RESET);
+    with tracking after a gap switched off (the rule before) the first reading after it searches."""
+    from stringpose.core import redundant_tick as rt
+
+    for track in (True, False):
+        rig = Rig(EIGHT, gap=(100, 107))
+        rig.acq._red.fn[rt.RF_TRACK_AFTER_GAP] = 1.0 if track else 0.0
+        samples = dict(rig.run(107))
+        s = samples[107]
+        assert s.valid and float(np.linalg.norm(np.array(s.pos_mm) - _truth(107)[:3])) <= 0.1
+        assert bool(s.flags & Flags.SEED_RESET) is not track
+        assert (rig.acq.search_solutions == 0) is track
+
+
+# The campaign through the compiled tick, a seeded sample of it (bench/redundant_tick.py runs all of it): every
+# single-string fault, at onset or inside failed reads or a host stall
+CAMPAIGN = [(f, s) for f in ("detach", "slip", "glitch") for s in (None,)] + [("drift", 200.0)]
+CAMPAIGN_GAPS = [(0, False), (2, False), (7, False), (20, False), (7, True)]
+
+
+def _campaign_cases(count: int, seed: int = 2027):
+    rng = np.random.default_rng(seed)
+    cases = []
+    for i in range(count):
+        fault, size = CAMPAIGN[i % len(CAMPAIGN)]
+        gap, stall = CAMPAIGN_GAPS[int(rng.integers(len(CAMPAIGN_GAPS)))] if i >= len(CAMPAIGN) else (0, False)
+        cases.append((fault, size, int(rng.integers(8)), gap, stall))
+    return cases
+
+
+@pytest.mark.parametrize(("fault", "size", "leg", "gap", "stall"), _campaign_cases(10))
+def test_campaign_in_the_compiled_tick(fault, size, leg, gap, stall):
+    onset = 150
+    g = (onset - gap // 2, onset - gap // 2 + gap) if gap else (0, 0)
+    rig = Rig(EIGHT, fault, leg, onset, g, size=size, stall=stall)
+    samples = rig.run(200)
+    first = rig.first
+    after = [(k, s) for k, s in samples if k >= first and not s.flags & Flags.BOARD_TIMEOUT]
+    # safety, on every run: no VALID sample off the truth, no good string ever excluded
+    assert _worst_valid_error(samples) <= BOUND_MM
+    assert not any(s.string_excluded[j] for _k, s in samples for j in range(8) if j != leg)
+    # caught within 2 readings of the first that shows it (a drift faster than two readings can show)
+    caught = next((k for k, s in after if s.string_excluded[leg] or not s.valid), None)
+    assert caught is not None and caught - first <= 1, [(k, Flags(s.flags)) for k, s in after[:3]]
+    named = next((k for k, s in after if s.string_excluded[leg]), None)
+    if gap == 0:  # at onset every such fault is named within 2 readings, on every string
+        assert named is not None and named - first <= 1, [(k, Flags(s.flags)) for k, s in after[:3]]
+    if fault != "glitch":
+        # until it is named, nothing after the fault is VALID (a glitch is one reading: the next ones are good)
+        unnamed = [s for k, s in after if k >= first + 2 and (named is None or k < named)]
+        assert not any(s.valid for s in unnamed)
