@@ -234,16 +234,12 @@ def _check_caught(samples: list[PoseSample], n: int) -> None:
         bad = [s for s in late if s.valid and not s.string_excluded[FAULT_LEG]]
         assert not bad, _show(bad[:6])
         assert not any(s.string_excluded[j] for s in late for j in range(n) if j != FAULT_LEG)
-        # naming: where the leave-one-out named the string, the pose stays VALID from the other seven (most
-        # readings: the rest are a loaded host's searches after failed reads, never a wrong pose -- judged against
-        # the truth above). Where it did not (a search after the fault that named nothing: every sample then
-        # INCONSISTENT or AMBIGUOUS, invalid), the fault is caught but not named -- a known gap of the rule
-        # (docs/redundant-strings.md, "Known limits"), reported here, not hidden
+        # named, on every run: the string excluded and the pose VALID from the other seven (most readings: the
+        # rest are a loaded host's searches after failed reads, never a wrong pose -- judged against the truth
+        # above)
         named = [s for s in late if s.string_excluded[FAULT_LEG]]
-        if named:
-            assert np.mean([s.valid for s in named]) >= 0.5, [Flags(s.flags) for s in named if not s.valid][:5]
-        else:
-            print(f"fault on string {FAULT_LEG + 1} caught but not named: {Counter(str(Flags(s.flags)) for s in late)}")
+        assert named, f"caught but not named: {Counter(str(Flags(s.flags)) for s in late)}"
+        assert np.mean([s.valid for s in named]) >= 0.5, [Flags(s.flags) for s in named if not s.valid][:5]
     else:
         caught = next(j for j, s in enumerate(after) if not s.valid)
         assert caught <= 1, [Flags(s.flags) for s in after[:4]]

@@ -204,7 +204,7 @@ def _campaign_cases(count: int, seed: int = 2027):
     return cases
 
 
-@pytest.mark.parametrize(("fault", "size", "leg", "gap", "stall"), _campaign_cases(10))
+@pytest.mark.parametrize(("fault", "size", "leg", "gap", "stall"), _campaign_cases(16))
 def test_campaign_in_the_compiled_tick(fault, size, leg, gap, stall):
     onset = 150
     g = (onset - gap // 2, onset - gap // 2 + gap) if gap else (0, 0)

@@ -8,9 +8,15 @@ float64: offsets, the exclusion state, each string's residual and tolerance, the
 
 The per-reading rule is ``kinematics/redundant.py``'s (``RedundantTracker`` is its reference in Python):
 
-* tracked from the last valid pose: ``solve_redundant`` over the strings in use, taken when it is consistent (or
-  names one string, left out) inside the workspace and within reach of that pose; INCONSISTENT (no string could be
-  named) or UNPROTECTED (a hidden fault could move it by more than the alert limit) are invalid samples;
+* tracked from the last valid pose, also after failed reads, a stall or invalid samples (with seven or more
+  strings a consistent solution is the only one: docs/redundant-strings.md, "Tracking after a gap"):
+  ``solve_redundant`` over the strings in use, taken when it is consistent (or names one string, left out)
+  inside the workspace and within reach of that pose; on the reading after a valid one, INCONSISTENT (no string
+  could be named) or UNPROTECTED (a hidden fault could move it by more than the alert limit) are invalid samples;
+* where the lengths disagree and leave-one-out named nobody (two strings whose faults look alike at the pose),
+  the one string whose length left its own trajectory (:func:`jumped_string`, the six-string jump check's
+  acceleration bound) is named when the others agree without it; a string leave-one-out names is refused when
+  the jump points at another;
 * otherwise the search (SEED_RESET): every consistent solution inside the workspace (``search_solutions_n``);
   one, or one picked by continuity (``uniqueness.choose``): the pose; several: AMBIGUOUS; none: each string in use
   left out in turn, and a string is named only when leaving it -- and only it -- out gives exactly one solution;
