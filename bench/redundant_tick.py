@@ -64,9 +64,14 @@ def _run(geometry, fault: str, size, leg: int, gap: int, stall: bool, ticks: int
     wrong = any(e for _k, s in samples for j, e in enumerate(s.string_excluded) if j != leg)
     valid = [_err(k, s) for k, s in samples if s.valid]
     excl = [_err(k, s) for k, s in samples if s.valid and s.string_excluded[leg]]
+    # a persistent fault caught but not yet named: no VALID sample may use the string (a glitch is one reading)
+    unnamed_valid = (
+        0 if fault == "glitch" else sum(s.valid for k, s in after if k >= first + 2 and (named is None or k < named))
+    )
     return {"fault": fault if size is None else f"{fault} {size:g} mm/s", "gap": f"{gap}{' stall' if stall else ''}",
             "leg": leg, "caught": None if caught is None else caught - first,
             "named": None if named is None else named - first, "wrong_excluded": wrong,
+            "valid_before_named": unnamed_valid,
             "worst_valid_mm": max(valid, default=0.0), "excluded_errs": excl,
             "valid": sum(s.valid for _k, s in samples) / len(samples),
             "first_flags": [str(Flags(s.flags)) for _k, s in after[:3]],
@@ -161,6 +166,7 @@ def main() -> int:
         "named_later": sum(v is not None and v > 1 for v in named),
         "never_named": sum(v is None for v in named),
         "wrong_string_excluded": sum(r["wrong_excluded"] for r in rows),
+        "valid_before_named": sum(r["valid_before_named"] for r in rows),
         "worst_valid_error_mm": max(r["worst_valid_mm"] for r in rows),
         "excluded_error_median_mm": float(np.median(excl)) if excl else None,
         "excluded_error_max_mm": float(np.max(excl)) if excl else None,
