@@ -472,7 +472,9 @@ class ActivateCalibrationCommand(_Command):
     """``cmd/activate_calibration``: run calibration ``id``; ``geometry`` ``{name, legs: [6 x {B_mm, H_mm, dL_mm}]}``
     is left out only for the designed geometry (id ``designed``). A leg may add ``length_scale`` (k_i, the
     paper+scale calibration model: length = k_i * reading + dL_i; absent = 1) and ``guide_radius_mm`` (r_i, the
-    exit-guide models: the string's wrap r_i phi_i round its guide; absent = 0, no guide)."""
+    exit-guide models: the string's wrap r_i phi_i round its guide; absent = 0, no guide) and, on a rig of seven or
+    eight strings, ``length_error_bound_mm`` (c_i, the string's length-error bound measured from its calibration's
+    readings, every leg or none, each in (0, 0.5] mm; absent = the core's one configured bound for every string)."""
 
     VERB = "activate_calibration"
     id: Any = None

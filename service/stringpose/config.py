@@ -39,6 +39,9 @@ class LegFile(_Model):
     guide_radius_mm: float = Field(0.0, ge=0.0, le=MAX_GUIDE_RADIUS_MM)
     # the guide's axis as fitted (unit vector, ring frame); absent: the string's nominal direction
     guide_axis: tuple[float, float, float] | None = None
+    # seven or eight strings: the string's length-error bound measured from its calibration's readings (mm,
+    # kinematics/redundant_bounds.py); absent: not measured (the core applies core.limits' string_noise_mm)
+    length_error_bound_mm: float | None = None
 
 
 class GeometryFile(_Model):
@@ -53,7 +56,19 @@ class GeometryFile(_Model):
         legs = self.legs
         return Geometry([leg.B_mm for leg in legs], [leg.H_mm for leg in legs], [leg.dL_mm for leg in legs], self.name,
                         length_scale=[leg.length_scale for leg in legs],
-                        guide_radius_mm=[leg.guide_radius_mm for leg in legs], guide_axis_unit=_guide_axes(legs))
+                        guide_radius_mm=[leg.guide_radius_mm for leg in legs], guide_axis_unit=_guide_axes(legs),
+                        length_error_bound_mm=_bounds(legs))  # fmt: skip
+
+
+def _bounds(legs: list[LegFile]) -> list[float] | None:
+    """Every leg's measured length-error bound, or None when no leg gives one (some legs only: refused; the range is
+    Geometry's to check)."""
+    c = [leg.length_error_bound_mm for leg in legs]
+    if all(v is None for v in c):
+        return None
+    if any(v is None for v in c):
+        raise ValueError("length_error_bound_mm is given for some legs and not others: give it for every leg or none")
+    return c  # type: ignore[return-value]
 
 
 def _guide_axes(legs: list[LegFile]) -> list | None:

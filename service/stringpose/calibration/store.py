@@ -176,11 +176,16 @@ def geometry_from_dict(d: dict[str, Any], name: str | None = None) -> Geometry:
         scale = [float(leg.get("length_scale", 1.0)) for leg in legs]  # the paper+scale model's k_i
         guide = [float(leg.get("guide_radius_mm", 0.0)) for leg in legs]  # the guide models' r_i
         axis = [[float(a) for a in leg["guide_axis"]] for leg in legs] if "guide_axis" in legs[0] else None
+        # seven or eight strings: each string's measured length-error bound (absent in older records: None)
+        has_c = ["length_error_bound_mm" in leg for leg in legs]
+        if any(has_c) and not all(has_c):
+            raise ValueError("length_error_bound_mm is given for some legs and not others")
+        bound = [float(leg["length_error_bound_mm"]) for leg in legs] if all(has_c) else None
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"geometry legs need B_mm [3], H_mm [3], dL_mm: {exc!r}") from None
     return Geometry(
         base, helmet, dl, name=name or str(d.get("name", "unnamed")), length_scale=scale, guide_radius_mm=guide,
-        guide_axis_unit=axis,
+        guide_axis_unit=axis, length_error_bound_mm=bound,
     )  # fmt: skip
 
 

@@ -144,7 +144,9 @@ class Limits:
     hold_release_accel_m_s2: a reading after a gap is released only on the trajectory of the readings before it
                            within this acceleration (the helmet's own relative to the ring; above it: held)
     string_noise_mm:       seven or eight strings: the calibration and noise bound of each length (on top of half a
-                           count) in the consistency test (kinematics/redundant.py; docs/redundant-strings.md)
+                           count) in the consistency test (kinematics/redundant.py; docs/redundant-strings.md),
+                           where the active calibration carries no measured per-string bounds
+                           (``Geometry.length_error_bound_mm``: those are applied instead)
     alert_mm:              seven or eight strings, all in use: the largest protection level a pose may have
     reinclude_readings:    an excluded string comes back after agreeing with the pose this many readings in a row
     """
@@ -199,8 +201,9 @@ class ActiveCalibration:
         dl = np.ascontiguousarray(geometry.dl_mm, dtype=np.float64)
         if geometry.n_legs > N_LEGS:
             opts = FkOptions().as_array()
+            guided_n = geometry.fk_base if geometry.has_guide else None
             pack = redundant_tick.calibration_pack_n(geometry.base_mm, geometry.helmet_mm, dl, opts,
-                                                     geometry.length_scale)  # fmt: skip
+                                                     geometry.length_scale, guided_n)  # fmt: skip
             return cls(cal_id, geometry, None, dl, uncalibrated, pack, kernel.calibration_suffix(cal_id))
         fk = ForwardKinematics(geometry)
         guided = geometry.fk_base if geometry.has_guide else None
@@ -525,6 +528,8 @@ class Acquisition:
         n = len(cal.suffix)
         self.buf[t : t + n] = np.frombuffer(cal.suffix, dtype=np.uint8)
         self._n = t + n
+        if self._red is not None:  # the calibration's measured per-string bounds, else Limits.string_noise_mm
+            self._red.set_string_bounds(cal.geometry.length_error_bound_mm)
         if self._cal_in_buf is not None:
             # another geometry: the trusted pose was solved with the old one; the next tick searches afresh
             self.wi[kernel.I_RESEED] = 1

@@ -7,7 +7,7 @@ command changes nothing.
 Payloads and replies:
 
 ``activate_calibration``  ``{id: str, geometry: {name, legs: [{B_mm: [3], H_mm: [3], dL_mm, length_scale?,
-    guide_radius_mm?}] x 6}}``
+    guide_radius_mm?, guide_axis?, length_error_bound_mm? (seven or eight strings)}] x n}}``
     -> ``{ok, id, previous, uncalibrated}``. ``{id: "designed"}`` without a geometry goes back to the designed
     geometry (samples flagged UNCALIBRATED). The geometry is validated (shape, finite, plausible sizes, the
     nominal pose inside the encoders' window, a well-conditioned Jacobian, FK round trip at nominal) before it
@@ -149,12 +149,7 @@ def _check_fk_round_trip(geometry: Geometry) -> None:
     """CommandError unless FK recovers a test pose near nominal from its own lengths (the tick's FK for this
     geometry: least squares over every string for seven or eight, the six-string solve otherwise)."""
     probe = np.array([2.0, -1.5, 1.0, 0.02, -0.015, 0.01])
-    if geometry.n_legs > 6:
-        if geometry.has_guide:
-            raise CommandError(
-                "activate_calibration: an exit guide on a rig of more than six strings is not applied by the "
-                "redundant tick (its least-squares FK has no guide term); calibrate without a guide model"
-            )
+    if geometry.n_legs > 6:  # the least squares ends at its minimum, guided or not (its exit guides applied)
         st, pose, _r = RedundantFk(geometry).lsq(lengths_from_pose(probe, geometry))
         converged, status_name = st == CONVERGED, STATUS_NAMES.get(st, str(st))
     else:

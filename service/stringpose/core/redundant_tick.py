@@ -85,11 +85,16 @@ CALN_H = CALN_B + 3 * MAX_N
 CALN_DL = CALN_H + 3 * MAX_N
 CALN_OPTS = CALN_DL + MAX_N
 CALN_SCALE = CALN_OPTS + 7
-CALN_SIZE = CALN_SCALE + MAX_N
+# 1.0 when an exit guide is applied: B is then read from CALN_FKB, FK's (n, 7) rows [B_i, r_i, a_i]
+# (Geometry.fk_base); 0.0 without one, and CALN_FKB is never read (the old arithmetic, bit for bit)
+CALN_GUIDED = CALN_SCALE + MAX_N
+CALN_FKB = CALN_GUIDED + 1
+CALN_SIZE = CALN_FKB + 7 * MAX_N
 
 
-def calibration_pack_n(base_mm, helmet_mm, dl_mm, fk_opts, length_scale=None) -> np.ndarray:
-    """(n, 3), (n, 3), (n,), (7,), (n,) or None -> the float64 pack this tick reads (n = 7 or 8)."""
+def calibration_pack_n(base_mm, helmet_mm, dl_mm, fk_opts, length_scale=None, guided_base=None) -> np.ndarray:
+    """(n, 3), (n, 3), (n,), (7,), (n,) or None, (n, 7) or None (no exit guide) -> the float64 pack this tick reads
+    (n = 7 or 8). ``guided_base`` is ``Geometry.fk_base`` of a geometry with a guide (first columns ``base_mm``)."""
     n = np.asarray(dl_mm).shape[0]
     p = np.zeros(CALN_SIZE)
     p[CALN_B : CALN_B + 3 * n] = np.asarray(base_mm, float).ravel()
@@ -97,6 +102,12 @@ def calibration_pack_n(base_mm, helmet_mm, dl_mm, fk_opts, length_scale=None) ->
     p[CALN_DL : CALN_DL + n] = np.asarray(dl_mm, float)
     p[CALN_OPTS:CALN_SCALE] = np.asarray(fk_opts, float)
     p[CALN_SCALE : CALN_SCALE + n] = 1.0 if length_scale is None else np.asarray(length_scale, float)
+    if guided_base is not None:
+        g = np.asarray(guided_base, float)
+        if g.shape != (n, 7) or not np.array_equal(g[:, :3], np.asarray(base_mm, float)):
+            raise ValueError(f"guided_base must be ({n}, 7) rows [B_i, r_i, a_i] with B_i = base_mm, got {g.shape}")
+        p[CALN_GUIDED] = 1.0
+        p[CALN_FKB : CALN_FKB + 7 * n] = g.ravel()
     return p
 
 
@@ -415,7 +426,11 @@ def tick_kernel_n(counts, seq, missed, t_ns, t_mono_ns, board_ticks, flags, mode
             readings[i] = rr
             lengths[i] = rr * ks[i] + dl[i]
         if mode & k.M_HOMING_MODE == 0:
-            B = cal[CALN_B : CALN_B + 3 * n].reshape((n, 3))
+            # with exit guides the least squares, its Jacobian and the search take B as (n, 7) [B_i, r_i, a_i]
+            if cal[CALN_GUIDED] != 0.0:
+                B = cal[CALN_FKB : CALN_FKB + 7 * n].reshape((n, 7))
+            else:
+                B = cal[CALN_B : CALN_B + 3 * n].reshape((n, 3))
             H = cal[CALN_H : CALN_H + 3 * n].reshape((n, 3))
             opts = cal[CALN_OPTS:CALN_SCALE]
             has_pose, iterations, pflags, named = _pose_n(B, H, lengths, opts, float(t_mono_ns), n, wi, wf, wn, fn,
@@ -507,7 +522,9 @@ class RedundantState:
         self.wn = np.zeros(RI_SIZE, dtype=np.int64)
         self.fn = np.zeros(RF_SIZE, dtype=np.float64)
         self.wn[RI_N] = n
-        self.fn[RF_EBOUND : RF_EBOUND + 2 * n] = rd.error_model_mm(n, counts_per_mm, noise_mm)
+        self._counts_per_mm = float(counts_per_mm)
+        self._default_noise_mm = float(noise_mm)
+        self.set_string_bounds(None)
         self.fn[RF_ALERT] = alert_mm
         self.fn[RF_REINCLUDE] = reinclude_readings
         opts = np.array(search_opts, dtype=np.float64)
@@ -516,6 +533,23 @@ class RedundantState:
         self.template, slots = build_template_n(n)
         self.wn[RI_SLOTS : RI_SLOTS + N_SLOTS_N] = slots
         self.zero_counts = np.zeros(n, dtype=np.int64)
+
+    def set_string_bounds(self, bounds_mm: np.ndarray | None) -> None:
+        """Each string's calibration and noise bound c_i (mm) in the consistency test: a calibration's measured
+        ones (``Geometry.length_error_bound_mm``, (n,)), or None for ``noise_mm`` on every string. Bad input
+        (wrong length, NaN, not positive) raises ValueError and changes nothing."""
+        if bounds_mm is None:
+            c = np.full(self.n, self._default_noise_mm)
+        else:
+            c = np.array(bounds_mm, dtype=np.float64)
+            if c.shape != (self.n,) or not np.all(np.isfinite(c)) or c.min() <= 0.0:
+                raise ValueError(f"string bounds need {self.n} finite values above 0 mm, got {c.tolist()}")
+        self.fn[RF_EBOUND : RF_EBOUND + 2 * self.n] = rd.error_model_mm(self.n, self._counts_per_mm, c)
+
+    @property
+    def string_bounds_mm(self) -> list[float]:
+        """The c_i (mm) the tick applies now, one per string."""
+        return self.fn[RF_EBOUND + self.n : RF_EBOUND + 2 * self.n].tolist()
 
     def set_offsets(self, offsets: np.ndarray) -> None:
         self.wn[RI_OFFSETS : RI_OFFSETS + self.n] = offsets

@@ -31,6 +31,9 @@ MIN_LEGS = 6
 MAX_LEGS = 8  # a DQLA board's encoder channels
 MAX_LENGTH_SCALE_ERROR = 0.2  # |k_i - 1| accepted in a geometry
 MAX_GUIDE_RADIUS_MM = 20.0  # an exit guide's radius accepted in a geometry
+# a string's measured length-error bound accepted in a geometry (kinematics/redundant_bounds.py): above the 0.5 mm a
+# VALID pose promises, the strings could no longer check each other to that accuracy
+MAX_LENGTH_ERROR_BOUND_MM = 0.5
 
 
 def _checked_guide_axis(axis: np.ndarray | None, radius_mm: np.ndarray) -> np.ndarray | None:
@@ -47,6 +50,25 @@ def _checked_guide_axis(axis: np.ndarray | None, radius_mm: np.ndarray) -> np.nd
     ax = ax / norms[:, None]
     ax.setflags(write=False)
     return ax
+
+
+def _checked_bounds(bounds: np.ndarray | None, n: int) -> np.ndarray | None:
+    """Each string's length-error bound as a read-only (n,) array (None stays None); ValueError otherwise."""
+    if bounds is None:
+        return None
+    c = np.array(bounds, dtype=float)
+    if n <= N_LEGS:
+        raise ValueError(
+            "geometry length_error_bound_mm is for a rig of more than six strings (the lengths check each other only "
+            f"then); this geometry has {n}"
+        )
+    if c.shape != (n,) or not np.all(np.isfinite(c)) or c.min() <= 0 or c.max() > MAX_LENGTH_ERROR_BOUND_MM:
+        raise ValueError(
+            f"geometry length_error_bound_mm needs {n} finite values in (0, {MAX_LENGTH_ERROR_BOUND_MM:g}] mm, got "
+            f"{c.tolist()}"
+        )
+    c.setflags(write=False)
+    return c
 
 
 @dataclass(frozen=True)
@@ -70,6 +92,10 @@ class Geometry:
     # (n, 3) the guides' axes a_i as fitted (calibration/guide_model.py ``+axis``; unit vectors); None: each
     # string's nominal direction (H_i - B_i) / ||H_i - B_i||. Only with a guide.
     guide_axis_unit: np.ndarray | None = None
+    # (n,) c_i, each string's calibration and noise bound (mm) measured from the calibration's own readings
+    # (kinematics/redundant_bounds.py), the consistency test's per-string bound in the core; seven or eight strings
+    # only, each in (0, MAX_LENGTH_ERROR_BOUND_MM]. None: not measured (the core applies Limits.string_noise_mm).
+    length_error_bound_mm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = np.array(self.base_mm, dtype=float)
@@ -102,6 +128,7 @@ class Geometry:
         if np.any(g > 0) and np.any(np.linalg.norm(h - b, axis=1) <= 0):
             raise ValueError("an exit guide needs each string's nominal direction: some H_i equals its B_i")
         object.__setattr__(self, "guide_axis_unit", _checked_guide_axis(self.guide_axis_unit, g))
+        object.__setattr__(self, "length_error_bound_mm", _checked_bounds(self.length_error_bound_mm, n_legs))
         for a in (b, h, d, k, g):
             a.setflags(write=False)
         object.__setattr__(self, "guide_radius_mm", g)
@@ -134,9 +161,12 @@ class Geometry:
         k = None if not self.has_length_scale else self.length_scale[idx]  # type: ignore[index]
         g = None if not self.has_guide else self.guide_radius_mm[idx]  # type: ignore[index]
         ax = None if self.guide_axis_unit is None else self.guide_axis_unit[idx]
+        # a bound measured on all the strings is that set's; a subset of six has none (nothing to check)
+        c = self.length_error_bound_mm
+        c = None if c is None or len(idx) <= N_LEGS else c[idx]
         return Geometry(
             self.base_mm[idx], self.helmet_mm[idx], self.dl_mm[idx], name=name or self.name, length_scale=k,
-            guide_radius_mm=g, guide_axis_unit=ax,
+            guide_radius_mm=g, guide_axis_unit=ax, length_error_bound_mm=c,
         )  # fmt: skip
 
     @property
@@ -193,7 +223,16 @@ class Geometry:
             length_scale=self.length_scale,
             guide_radius_mm=guide_radius_mm,
             guide_axis_unit=guide_axis_unit,
+            length_error_bound_mm=self.length_error_bound_mm,
         )
+
+    def with_length_error_bounds(self, bounds_mm: np.ndarray | None) -> Geometry:
+        """The same geometry with these per-string length-error bounds (mm; None: none measured)."""
+        return Geometry(
+            self.base_mm, self.helmet_mm, self.dl_mm, name=self.name, length_scale=self.length_scale,
+            guide_radius_mm=self.guide_radius_mm, guide_axis_unit=self.guide_axis_unit,
+            length_error_bound_mm=bounds_mm,
+        )  # fmt: skip
 
     def with_name(self, name: str) -> Geometry:
         return Geometry(
@@ -204,6 +243,7 @@ class Geometry:
             length_scale=self.length_scale,
             guide_radius_mm=self.guide_radius_mm,
             guide_axis_unit=self.guide_axis_unit,
+            length_error_bound_mm=self.length_error_bound_mm,
         )
 
     def to_dict(self) -> dict:
@@ -221,6 +261,9 @@ class Geometry:
                 legs[i]["guide_radius_mm"] = float(self.guide_radius_mm[i])
                 if self.guide_axis_unit is not None:
                     legs[i]["guide_axis"] = self.guide_axis_unit[i].tolist()
+        if self.length_error_bound_mm is not None:
+            for i in range(self.n_legs):
+                legs[i]["length_error_bound_mm"] = float(self.length_error_bound_mm[i])
         return {"name": self.name, "legs": legs}
 
     def digest(self) -> str:
@@ -236,4 +279,7 @@ class Geometry:
             if self.guide_axis_unit is not None:
                 h.update(b"axis")
                 h.update(np.ascontiguousarray(self.guide_axis_unit).tobytes())
+        if self.length_error_bound_mm is not None:  # it changes what the core accepts: part of the calibration
+            h.update(b"bound")
+            h.update(np.ascontiguousarray(self.length_error_bound_mm).tobytes())
         return h.hexdigest()[:16]
