@@ -53,6 +53,10 @@ class CalibrationJobs:
                 "no positioner is configured (api.positioner = 'none'); upload a recorded dataset instead"
             )
         poses = plan_poses(req.plan)
+        plan_check = None
+        geometry = initial.to_geometry()
+        if geometry.redundant:  # every string, the extra ones too, inside its window and exercised (plan_n.py)
+            poses, plan_check = checked_plan_poses(poses, geometry, svc.settings.rig.encoder)
         return svc.jobs.submit(
             "calibration",
             svc.rig_id,
@@ -63,6 +67,7 @@ class CalibrationJobs:
                 "initial": initial.id,
                 "plan": req.plan.model_dump(),
                 "estimated_duration_s": estimated_plan_duration_s(poses, req.plan, svc.settings),
+                **({"plan_check": plan_check} if plan_check is not None else {}),
             },
         )
 
@@ -121,9 +126,14 @@ class CalibrationJobs:
         svc = self.svc
         initial = svc.geometry_of(initial_id)
         loop = asyncio.get_running_loop()
+        # rows averaged over several readings understate a single reading's noise, which the core's test sees: the
+        # measured spread of one reading goes into the strings' bounds (seven or eight strings)
+        std = None
+        if int(dataset.get("samples_per_pose", 1)) > 1 and dataset.get("raw_std_mm"):
+            std = np.median(np.asarray(dataset["raw_std_mm"], dtype=float), axis=0)
         try:
             report, geometry = await loop.run_in_executor(
-                None, solve_calibration, L, X, initial, req.holdout_every, req.model, initial_id != DESIGNED_ID
+                None, solve_calibration, L, X, initial, req.holdout_every, req.model, initial_id != DESIGNED_ID, std
             )
         except ValueError as exc:
             raise JobFailed(f"the calibration could not be solved: {exc}") from None
@@ -191,6 +201,18 @@ def plan_poses(plan: PlanSpec) -> np.ndarray:
         rotation_per=plan.rotation_per,
     )
     return p.poses
+
+
+def checked_plan_poses(poses: np.ndarray, geometry, encoder) -> tuple[np.ndarray, dict[str, Any]]:
+    """A rig of seven or eight strings: the plan's poses that keep every string inside the encoder's window (and
+    the check's report), or BadInput naming the string that leaves it or that the plan does not exercise."""
+    from ..calibration.plan_n import PlanError, check_plan
+
+    try:
+        check = check_plan(poses, geometry, encoder.min_length_mm, encoder.max_length_mm)
+    except PlanError as exc:
+        raise BadInput(f"the calibration plan does not suit this rig's {geometry.n_legs} strings: {exc}") from None
+    return np.asarray(poses)[check.kept], check.to_dict()
 
 
 def dataset_model_from_arrays(L: np.ndarray, X: np.ndarray) -> Dataset:

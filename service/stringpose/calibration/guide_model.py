@@ -73,8 +73,8 @@ def leg_residuals(
 
 @dataclass(frozen=True)
 class GuideFit:
-    """One guide model fitted: params (6, p) in PARAM_NAMES[model] order, std_errors (6, p), condition (6,),
-    residual_rms_mm (6,), converged."""
+    """One guide model fitted: params (n, p) in PARAM_NAMES[model] order (n strings), std_errors (n, p), condition (n,),
+    residual_rms_mm (n,), converged."""
 
     model: str
     params: np.ndarray
@@ -160,6 +160,19 @@ def _fit_leg(model: str, x0: np.ndarray, L: np.ndarray, R: np.ndarray, t: np.nda
     return res.x, se, cond, float(np.sqrt(np.mean(f**2))), bool(res.success)
 
 
+def _start_params(names, L: np.ndarray, X: np.ndarray, initial: Geometry, opts) -> np.ndarray:
+    """(n, 7 or 8) the per-leg start [B, H, dL(, k)]: the paper (or paper+scale) model's solution on six strings;
+    on seven or eight (calibration/models.py fits six) the paper model's per-leg Gauss-Newton, k starting at 1."""
+    from .models import fit_model
+
+    if initial.n_legs == N_LEGS:
+        return fit_model("paper+scale" if "k" in names else "paper", L, X, initial, opts).params
+    from .gauss_newton import calibrate
+
+    paper = calibrate(L, X, initial, opts).geometry.params
+    return np.column_stack([paper, np.ones(len(paper))]) if "k" in names else paper
+
+
 def fit_guide_model(
     model: str,
     lengths_raw_mm: np.ndarray,
@@ -172,29 +185,29 @@ def fit_guide_model(
     Raises CalibrationInputError for bad input (as gauss_newton.calibrate) and when a leg's parameters are not
     determined by the poses (condition number above ``options.max_condition``; the weak direction named)."""
     from ..kinematics.rotations import matrix_from_euler_zyx
-    from .models import fit_model
 
     if model not in GUIDE_MODELS:
         raise CalibrationInputError(f"unknown guide model {model!r}; known: {', '.join(GUIDE_MODELS)}")
     opts = options or GaussNewtonOptions()
     t0 = time.perf_counter()
-    L, X = _checked_arrays(lengths_raw_mm, poses, opts)
+    L, X = _checked_arrays(lengths_raw_mm, poses, opts, initial.n_legs)
     _checked_spreads(X, opts)
     names = PARAM_NAMES[model]
-    start = fit_model("paper+scale" if "k" in names else "paper", L, X, initial, opts)
+    start_params = _start_params(names, L, X, initial, opts)
     R, t = matrix_from_euler_zyx(X[:, 3:6]), X[:, 0:3]
     p = len(names)
-    params, se = np.zeros((N_LEGS, p)), np.zeros((N_LEGS, p))
-    cond, rms = np.zeros(N_LEGS), np.zeros(N_LEGS)
+    n_legs = initial.n_legs
+    params, se = np.zeros((n_legs, p)), np.zeros((n_legs, p))
+    cond, rms = np.zeros(n_legs), np.zeros(n_legs)
     converged = True
     axis_start = None
     if "u" in names:
-        d = start.params[:, 3:6] - start.params[:, 0:3]
+        d = start_params[:, 3:6] - start_params[:, 0:3]
         axis_start = d / np.linalg.norm(d, axis=1, keepdims=True)
     n_start = 8 if "k" in names else 7
-    for i in range(N_LEGS):
+    for i in range(n_legs):
         x0 = np.zeros(p)
-        x0[:n_start] = start.params[i, :n_start]
+        x0[:n_start] = start_params[i, :n_start]
         x0[names.index("r")] = 1.0  # inside the bounds: the search starts off the r = 0 kink
         n0 = None if axis_start is None else axis_start[i]
         params[i], se[i], cond[i], rms[i], ok = _fit_leg(model, x0, L[:, i], R, t, n0, opts, i)

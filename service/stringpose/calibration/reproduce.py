@@ -210,6 +210,10 @@ def run(
     errors = rig_errors(profile, robot_error_mm, robot_error_deg).for_strings(truth.n_legs, seed)
     rig = RigModel(truth, noise_mm=noise_mm, errors=errors, seed=seed)
     plan = calibration_plan(seed, rotation_per=rotation_per)
+    if truth.redundant:  # every string, the extra ones too, inside its window along the plan and exercised
+        from .plan_n import calibration_plan_n
+
+        plan, _check = calibration_plan_n(nominal, seed, rotation_per=rotation_per)
     lengths = rig.measured_raw_lengths_mm(plan.poses)
     reported = rig.robot_measured_pose(plan.poses)
     result = calibrate(lengths, reported, nominal, name=f"reproduce-paper-seed{seed}")

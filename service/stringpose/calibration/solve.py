@@ -17,6 +17,39 @@ from .models import FREE_ATTACHMENT_MODELS, MODELS, PARAM_NAMES_BY_MODEL, is_fix
 from .store import finite
 
 
+def measure_string_bounds(
+    geometry: Geometry, L: np.ndarray, X: np.ndarray, counts_per_mm: float = 60.0, reading_std_mm=None
+) -> tuple[Geometry, dict[str, Any]]:
+    """Seven or eight strings: each string's length-error bound measured from the calibration's own readings with the
+    calibrated geometry (kinematics/redundant_bounds.py) -> (the geometry carrying them, the report's
+    ``string_bounds``). L (m, n) raw readings, X (m, 6) the poses they were taken at (seeds of the solve).
+
+    ``reading_std_mm`` (n,): where each row of L is an average of several readings, the spread of a single reading
+    per string; its k-sigma figure is added in quadrature (conservative: the core tests single readings, which an
+    average understates). A bound the readings refuse (a reading far outside the others' scatter) or one above
+    ``MAX_LENGTH_ERROR_BOUND_MM`` is not stored: the geometry then carries none (the core applies its one configured
+    bound) and the report says why."""
+    from ..kinematics.geometry import MAX_LENGTH_ERROR_BOUND_MM
+    from ..kinematics.redundant_bounds import length_error_bounds
+
+    try:
+        b = length_error_bounds(geometry, geometry.lengths_from_raw_mm(L), counts_per_mm, seeds=X)
+    except ValueError as exc:
+        return geometry, {"stored": False, "refused": str(exc)}
+    c = b.c_mm
+    if reading_std_mm is not None:
+        c = np.sqrt(c**2 + (b.k_sigma * np.asarray(reading_std_mm, dtype=float)) ** 2)
+    report = {**b.to_dict(), "c_mm": c.tolist(), "stored": False}
+    if not np.all(np.isfinite(c)) or c.max() > MAX_LENGTH_ERROR_BOUND_MM:
+        worst = int(np.argmax(np.nan_to_num(c, nan=np.inf)))
+        report["refused"] = (
+            f"string {worst + 1}'s bound is {c[worst]:.3g} mm, above {MAX_LENGTH_ERROR_BOUND_MM:g} mm: the strings "
+            "disagree by more than a VALID pose may be off (a calibration model that does not represent the rig)"
+        )
+        return geometry, report
+    return geometry.with_length_error_bounds(c), {**report, "stored": True}
+
+
 def solve_calibration(
     L: np.ndarray,
     X: np.ndarray,
@@ -24,8 +57,11 @@ def solve_calibration(
     holdout_every: int,
     model: str = "paper",
     initial_calibrated: bool = False,
+    reading_std_mm=None,
 ) -> tuple[dict[str, Any], Geometry]:
     """Fit on all but every ``holdout_every``-th pose, validate on those -> (report, geometry). Off the loop.
+    Seven or eight strings: the geometry carries each string's measured length-error bound
+    (:func:`measure_string_bounds`, from every pose; ``reading_std_mm`` as there), the report's ``string_bounds``.
 
     model: ``paper`` (per-leg Gauss-Newton, the report as it always was), ``paper+scale``, a fixed-attachment
     model ``offsets+...``, an exit-guide model ``paper+guide`` / ``paper+scale+guide`` / ``paper+scale+guide+axis``
@@ -33,6 +69,18 @@ def solve_calibration(
     support is stored; calibration/models.py; the guide models are not among them). initial_calibrated: the
     initial geometry is a calibration (not the designed one): only then does ``select`` try the fixed-attachment
     models."""
+    report, geometry = _solve_model(L, X, initial, holdout_every, model, initial_calibrated)
+    if not geometry.redundant:
+        return report, geometry
+    geometry, bounds = measure_string_bounds(geometry, np.asarray(L, float), np.asarray(X, float),
+                                             reading_std_mm=reading_std_mm)  # fmt: skip
+    return {**report, "string_bounds": finite(bounds)}, geometry
+
+
+def _solve_model(
+    L: np.ndarray, X: np.ndarray, initial: Geometry, holdout_every: int, model: str, initial_calibrated: bool
+) -> tuple[dict[str, Any], Geometry]:
+    """The model's fit and validation (:func:`solve_calibration` without the strings' bounds)."""
     n = len(L)
     held = np.zeros(n, dtype=bool)
     held[holdout_every - 1 :: holdout_every] = True
