@@ -225,3 +225,45 @@ def test_campaign_in_the_compiled_tick(fault, size, leg, gap, stall):
         # until it is named, nothing after the fault is VALID (a glitch is one reading: the next ones are good)
         unnamed = [s for k, s in after if k >= first + 2 and (named is None or k < named)]
         assert not any(s.valid for s in unnamed)
+
+
+ALLOC_SCRIPT = """
+import numpy as np
+from numba import njit
+from numba.core.runtime import rtsys
+from tests.unit.test_core_redundant_tick import EIGHT, Rig
+
+
+@njit
+def _boxing_only(a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10):
+    return a0.shape[0]
+
+
+rig = Rig(EIGHT)
+rig.run(50)
+arrays = [np.zeros(3) for _ in range(11)]  # the tick's array arguments: counts, wi, wf, cal, buf, scratch, seeds,
+_boxing_only(*arrays)  # sols, sres, wn, fn -- each costs one allocation to pass in, nothing else should
+s0 = rtsys.get_allocation_stats()
+_boxing_only(*arrays)
+s1 = rtsys.get_allocation_stats()
+for k in range(51, 151):
+    rig.run_one(k)
+s2 = rtsys.get_allocation_stats()
+print((s1.alloc - s0.alloc), (s2.alloc - s1.alloc) / 100, rig.acq.last.fk_ns > 0)
+"""
+
+
+def test_tracked_reading_allocates_nothing():
+    """A reading whose lengths agree allocates nothing inside the compiled tick: every allocation the runtime
+    counts is one per array argument passed in (measured against a function that only takes them)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, NUMBA_NRT_STATS="1")
+    out = subprocess.run([sys.executable, "-c", ALLOC_SCRIPT], cwd=root, env=env, capture_output=True, text=True,
+                         timeout=300, check=True).stdout.split()  # fmt: skip
+    boxing, per_tick = int(out[0]), float(out[1])
+    assert boxing == 11 and per_tick == boxing, out

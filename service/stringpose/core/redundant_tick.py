@@ -31,8 +31,9 @@ the consistency test, a fault that started in a gap is judged at the first readi
 A reading outside the encoder window invalidates the sample only on a string in use (an excluded, detached string
 reaches its stop without costing the others' pose).
 
-Unlike the six-string kernel, the compiled functions of ``kinematics/redundant.py`` still allocate their small
-scratch arrays per call.
+A reading whose lengths agree allocates nothing: the least squares, the consistency test, the protection level
+and the conditioning gate take their scratch from ``fn`` (``RF_WS``). Leave-one-out and the search (a fault, the
+fallback after a gap) still allocate their small arrays per call.
 """
 
 from __future__ import annotations
@@ -90,7 +91,8 @@ RF_R3 = RF_X3 + 6  # (8,) its residuals
 RF_TOL3 = RF_R3 + MAX_N  # (8,) its tolerances
 RF_TRACK_AFTER_GAP = RF_TOL3 + MAX_N  # 1: tracked from the last trusted pose after failed reads (0: the search, as
 # before; bench/redundant_tick.py measures both)
-RF_SIZE = RF_TRACK_AFTER_GAP + 1
+RF_WS = RF_TRACK_AFTER_GAP + 1  # the compiled solve's scratch (redundant.WS_SOLVE): a tracked reading allocates nothing
+RF_SIZE = RF_WS + rd.WS_SOLVE
 
 # ---------------------------------------------------------------- calibration pack (float64)
 CALN_B = 0  # (n, 3) at most 8 rows
@@ -277,7 +279,8 @@ def _name_by_jump(B, H, L, opts, th, use, trust, reach_t, reach_r, wi, wf, fn, x
     r3 = fn[RF_R3 : RF_R3 + n]
     t3 = fn[RF_TOL3 : RF_TOL3 + n]
     use[j] = 0
-    out = rd.solve_redundant(B, H, L, use, trust, opts, eb, wf[k.F_LIMITS + 5], fn[RF_ALERT], x3, r3, t3, oi)
+    out = rd.solve_redundant(B, H, L, use, trust, opts, eb, wf[k.F_LIMITS + 5], fn[RF_ALERT], x3, r3, t3, oi,
+                             fn[RF_WS:])  # fmt: skip
     use[j] = 1
     if out != rd.R_CONSISTENT or not abs(r3[j]) > t3[j]:
         return -1, oi[3]
@@ -337,7 +340,7 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
         # tracked from the last trusted pose, also after failed reads or invalid samples: a consistent solution
         # within reach of it is the pose (docs/redundant-strings.md, "Tracking after a gap"); the search below is
         # the fallback where it is not
-        out = rd.solve_redundant(B, H, L, use, trust, opts, eb, min_sigma, alert, x, r, tol, oi)
+        out = rd.solve_redundant(B, H, L, use, trust, opts, eb, min_sigma, alert, x, r, tol, oi, fn[RF_WS:])
         its = oi[3]
         if out == rd.R_EXCLUDED and m >= 8:
             # leave-one-out named a string: the jump test must not point at another one
@@ -407,7 +410,7 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
         if outcome == uq.AMBIGUOUS:
             return True, its, k.F_SEED_RESET | k.F_AMBIGUOUS, -1
     # polish from the found pose over the strings in use: residuals, tolerances, conditioning, protection
-    out = rd.solve_redundant(B, H, L, use, x2, opts, eb, min_sigma, alert, x, r, tol, oi)
+    out = rd.solve_redundant(B, H, L, use, x2, opts, eb, min_sigma, alert, x, r, tol, oi, fn[RF_WS:])
     its += oi[3]
     if named >= 0:
         use[named] = 1
@@ -439,7 +442,7 @@ def _after_pose(B, H, L, n, named, valid_so_far, wn, fn, x):
     r = fn[RF_R : RF_R + n]
     tol = fn[RF_TOL : RF_TOL + n]
     rd.residuals_into(B, H, L, use, x, r)
-    rd.consistency(B, H, use, x, r, fn[RF_EBOUND : RF_EBOUND + 2 * n], tol)
+    rd.consistency(B, H, use, x, r, fn[RF_EBOUND : RF_EBOUND + 2 * n], tol, fn[RF_WS:])
     if not valid_so_far:
         return
     need = int(fn[RF_REINCLUDE])

@@ -170,13 +170,20 @@ def jacobian_into(B, H, x, J):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def solve6(A, b, out):
-    """Solve A out = b (6 x 6) by Gaussian elimination with partial pivoting, in a copy.
+def solve6(A, b, out, ws=None):
+    """Solve A out = b (6 x 6) by Gaussian elimination with partial pivoting, in a copy (in ws (42,), when given:
+    then nothing is allocated).
 
     Returns False when a pivot is below 1e-10 of the largest entry (numerically singular).
     """
-    M = A.copy()
-    v = b.copy()
+    if ws is None:
+        M = A.copy()
+        v = b.copy()
+    else:
+        M = ws[0:36].reshape((6, 6))
+        v = ws[36:42]
+        M[:, :] = A
+        v[:] = b
     scale = 0.0
     for i in range(6):
         for j in range(6):

@@ -79,11 +79,14 @@ from .fk import (
 from .geometry import Geometry
 from .ik import lengths_from_pose
 from .pose import NOMINAL_POSE
-from .redundant_parity import TINY, consistency, integrity, normal_equations, projector
+from .redundant_parity import TINY, WS_INTEGRITY, consistency, integrity, normal_equations, projector
 from .uniqueness import SEEDS_UNIT, keep_solution, search_region, search_seed_into
 from .uniqueness import inside_workspace as _inside
 
 MAX_STRINGS = 8
+# the optional scratch of fk_solve_lsq and solve_redundant (float64, eight strings at most)
+WS_LSQ = 110 + 42
+WS_SOLVE = max(WS_LSQ, WS_INTEGRITY, 98)
 
 # The protection level a valid pose needs: the bound on its position error -- the length errors' own and that of a
 # fault of one string too small for the consistency test, given the residuals seen (protection_level) -- must stay
@@ -127,12 +130,13 @@ def residuals_into(B, H, Lm, use, x, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r):
+def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r, ws=None):
     """Damped, step-limited Gauss-Newton over the included strings -> (status, iterations, ||r_u|| mm).
 
     B, H (n, 3); Lm (n,) geometric lengths; use (n,) int64 mask (at least six set); seed (6,); opts:
     ``FkOptions.as_array()``; x_out (6,) receives the pose; r (n,) every string's residual at it. On any status but
-    CONVERGED x_out holds the last finite iterate (or the seed) and is not a measurement.
+    CONVERGED x_out holds the last finite iterate (or the seed) and is not a measurement. ws: optional float64
+    scratch of at least ``WS_LSQ`` (then nothing is allocated).
     """
     tol = opts[0]
     max_iter = int(opts[1])
@@ -155,12 +159,20 @@ def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r):
             return BAD_INPUT, 0, math.inf
     if m < 6:
         return BAD_INPUT, 0, math.inf
-    r_try = np.empty(n)
-    J = np.empty((n, 6))
-    A = np.empty((6, 6))
-    g = np.empty(6)
-    dx = np.empty(6)
-    x_try = np.empty(6)
+    if ws is None:
+        r_try = np.empty(n)
+        J = np.empty((n, 6))
+        A = np.empty((6, 6))
+        g = np.empty(6)
+        dx = np.empty(6)
+        x_try = np.empty(6)
+    else:  # r_try 8, J 48, A 36, g, dx, x_try 6 each: 110, then solve6's 42
+        r_try = ws[0:n]
+        J = ws[8 : 8 + 6 * n].reshape((n, 6))
+        A = ws[56:92].reshape((6, 6))
+        g = ws[92:98]
+        dx = ws[98:104]
+        x_try = ws[104:110]
     res = residuals_into(B, H, Lm, use, x_out, r)
     it = 0
     while True:
@@ -170,7 +182,7 @@ def fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r):
             return MAX_ITERATIONS, it, res
         jacobian_into(B, H, x_out, J)
         normal_equations(J, r, use, A, g)
-        if not solve6(A, g, dx):
+        if not (solve6(A, g, dx) if ws is None else solve6(A, g, dx, ws[110:])):
             return SINGULAR, it, res
         tn = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
         rn = math.sqrt(dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
@@ -231,18 +243,26 @@ def _sigma_min(B, H, use, x):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def well_conditioned(B, H, use, x, sigma_lb, min_sigma):
+def well_conditioned(B, H, use, x, sigma_lb, min_sigma, ws=None):
     """sigma_min of J_u >= min_sigma: settled by the cheap lower bound where it can, else by whether
     ``J_u^T J_u - min_sigma^2 I`` is positive definite (a 6 x 6 Cholesky factorisation: the same answer as the SVD
     of :func:`_sigma_min` but at the gate itself, where it says no, and a fraction of its cost)."""
     if min_sigma <= 0.0 or sigma_lb >= min_sigma:
         return True
     n = B.shape[0]
-    J = np.empty((n, 6))
-    A = np.empty((6, 6))
-    g = np.empty(6)
+    if ws is None:
+        J = np.empty((n, 6))
+        A = np.empty((6, 6))
+        g = np.empty(6)
+        z = np.zeros(n)
+    else:  # J 48, A 36, g 6, z 8
+        J = ws[0 : 6 * n].reshape((n, 6))
+        A = ws[48:84].reshape((6, 6))
+        g = ws[84:90]
+        z = ws[90 : 90 + n]
+        z[:] = 0.0
     jacobian_into(B, H, x, J)
-    normal_equations(J, np.zeros(n), use, A, g)
+    normal_equations(J, z, use, A, g)
     for a in range(6):
         A[a, a] -= min_sigma * min_sigma
     for j in range(6):  # A = L L^T in place (lower triangle)
@@ -334,18 +354,20 @@ def _leave_one_out(B, H, Lm, use, seed, opts, ebound, min_sigma, x_out, r, tol, 
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, alert_mm, x_out, r, tol, out_i):
+def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, alert_mm, x_out, r, tol, out_i, ws=None):
     """One sample over N strings: least squares, the consistency test, leave-one-out.
 
     use (n,) int64: the strings included now (an excluded string has 0); the rest as :func:`fk_solve_lsq` and
     :func:`consistency`. Outputs: x_out (6,) the pose; r (n,) every string's residual at it; tol (n,) the
     tolerances; out_i (4,) int64: [outcome (R_*), the named string (-1: none), FK status, iterations].
     Returns the outcome. For R_EXCLUDED the pose, residuals and tolerances are those of the set without the named
-    string (``use`` itself is not changed: the caller keeps the exclusion state).
+    string (``use`` itself is not changed: the caller keeps the exclusion state). ws: optional float64 scratch of
+    at least ``WS_SOLVE``: then a consistent reading allocates nothing (leave-one-out, after an inconsistent one,
+    still does).
     """
     n = B.shape[0]
     out_i[1] = -1
-    st, it, _res = fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r)
+    st, it, _res = fk_solve_lsq(B, H, Lm, use, seed, opts, x_out, r, ws)
     out_i[2] = st
     out_i[3] = it
     if st != CONVERGED:
@@ -358,9 +380,9 @@ def solve_redundant(B, H, Lm, use, seed, opts, ebound, min_sigma, alert_mm, x_ou
     # the protection level only with every string in: after an exclusion the single-fault model holds (module
     # docstring)
     gate = alert_mm > 0.0 and m_used == n
-    bad, slb, pl = integrity(B, H, use, x_out, r, ebound, tol, gate)
+    bad, slb, pl = integrity(B, H, use, x_out, r, ebound, tol, gate, ws)
     if bad == 0:
-        if not well_conditioned(B, H, use, x_out, slb, min_sigma):
+        if not well_conditioned(B, H, use, x_out, slb, min_sigma, ws):
             out_i[0] = R_ILL_CONDITIONED
             return R_ILL_CONDITIONED
         if gate and pl > alert_mm:

@@ -34,6 +34,12 @@ from numba import njit
 from .fk import jacobian_into
 
 TINY = 1e-12  # a coefficient below this carries no information (M's entries are at most 1)
+# Scratch: every compiled function here takes an optional float64 workspace ``ws`` (at least WS_INTEGRITY long
+# for eight strings) and then allocates nothing; without it, each allocates its small arrays (the Python callers)
+WS_INVERSE = 36
+WS_PROJECTOR = 48 + WS_INVERSE
+WS_PROTECTION = 14
+WS_INTEGRITY = 196 + max(WS_PROJECTOR, WS_PROTECTION, 8)
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -75,10 +81,31 @@ def normal_equations(J, r, use, A, g):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def inverse6(A, Ainv):
-    """Ainv = A^-1 (6 x 6) by Gauss-Jordan elimination with partial pivoting, in a copy; False when a pivot is below
-    1e-10 of the largest entry (numerically singular: the test of ``fk.solve6``)."""
-    M = A.copy()
+def _normal_equations_rows(J, use, A):
+    """A = J_u^T J_u (6, 6): :func:`normal_equations` without its right-hand side."""
+    for a in range(6):
+        for b in range(6):
+            A[a, b] = 0.0
+    for i in range(J.shape[0]):
+        if use[i] == 0:
+            continue
+        for a in range(6):
+            for b in range(a, 6):
+                A[a, b] += J[i, a] * J[i, b]
+    for a in range(6):
+        for b in range(a):
+            A[a, b] = A[b, a]
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def inverse6(A, Ainv, ws=None):
+    """Ainv = A^-1 (6 x 6) by Gauss-Jordan elimination with partial pivoting, in a copy (in ws, when given); False
+    when a pivot is below 1e-10 of the largest entry (numerically singular: the test of ``fk.solve6``)."""
+    if ws is None:
+        M = A.copy()
+    else:
+        M = ws[0:36].reshape((6, 6))
+        M[:, :] = A
     scale = 0.0
     for i in range(6):
         for j in range(6):
@@ -111,16 +138,19 @@ def inverse6(A, Ainv):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def projector(B, H, use, x, J, Ainv, Mm):
+def projector(B, H, use, x, J, Ainv, Mm, ws=None):
     """At pose x: J (n, 6) every string's row, Ainv = (J_u^T J_u)^-1 (6, 6) and Mm (n, n), ``M_ij = delta_ij -
     J_i Ainv J_j^T`` for included j (0 for an excluded j; rows of excluded strings too). False: J_u^T J_u singular."""
     n = B.shape[0]
-    A = np.empty((6, 6))
-    g = np.empty(6)
-    col = np.empty(6)
+    if ws is None:
+        A = np.empty((6, 6))
+        col = np.empty(6)
+    else:
+        A = ws[0:36].reshape((6, 6))
+        col = ws[42:48]
     jacobian_into(B, H, x, J)
-    normal_equations(J, np.zeros(n), use, A, g)
-    if not inverse6(A, Ainv):
+    _normal_equations_rows(J, use, A)
+    if not (inverse6(A, Ainv) if ws is None else inverse6(A, Ainv, ws[48:])):
         return False
     for i in range(n):
         for a in range(6):
@@ -157,11 +187,11 @@ def _rest_of_column(Mm, use, Q, d, j, v):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def parity_basis(Mm, use, Q):
+def parity_basis(Mm, use, Q, ws=None):
     """Q (n, 2): an orthonormal basis of the parity space (Gram-Schmidt on M's columns, the largest first; rows of
     excluded strings 0). Returns its dimension: m - 6 for m included strings, at most 2 (eight strings)."""
     n = Mm.shape[0]
-    v = np.empty(n)
+    v = np.empty(n) if ws is None else ws[0:n]
     for i in range(n):
         Q[i, 0] = 0.0
         Q[i, 1] = 0.0
@@ -230,11 +260,15 @@ def _fault_interval(Mm, Q, E, d, use, r, p0, p1, tol, k):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _protection(J, Ainv, Mm, Q, E, d, use, r, p0, p1, ebound, tol):
+def _protection(J, Ainv, Mm, Q, E, d, use, r, p0, p1, ebound, tol, ws=None):
     """The protection level (mm) from the quantities of :func:`integrity` (module docstring)."""
     n = J.shape[0]
-    gk = np.empty(6)
-    coef = np.empty(n)
+    if ws is None:
+        gk = np.empty(6)
+        coef = np.empty(n)
+    else:
+        gk = ws[0:6]
+        coef = ws[6 : 6 + n]
     nb = 0.0
     for a in range(3):
         for j in range(n):
@@ -262,7 +296,7 @@ def _protection(J, Ainv, Mm, Q, E, d, use, r, p0, p1, ebound, tol):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def integrity(B, H, use, x, r, ebound, tol, want_pl):
+def integrity(B, H, use, x, r, ebound, tol, want_pl, ws=None):
     """The consistency test (and, with ``want_pl``, the protection level) at the least-squares pose x of the
     included strings -> (checks failed, a lower bound of sigma_min of J_u, protection level mm or 0).
 
@@ -272,11 +306,23 @@ def integrity(B, H, use, x, r, ebound, tol, want_pl):
     included strings over their tolerance, plus one when the residuals leave the set the errors can produce in a
     direction no single string's test sees (eight strings): 0 is consistent. A singular J_u fails every check."""
     n = B.shape[0]
-    J = np.empty((n, 6))
-    Ainv = np.empty((6, 6))
-    Mm = np.empty((n, n))
-    Q = np.empty((n, 2))
-    if not projector(B, H, use, x, J, Ainv, Mm):
+    if ws is None:
+        J = np.empty((n, 6))
+        Ainv = np.empty((6, 6))
+        Mm = np.empty((n, n))
+        Q = np.empty((n, 2))
+        coef = np.empty(n)
+        E = np.empty((n, 3))
+        ok = projector(B, H, use, x, J, Ainv, Mm)
+    else:  # J 48, Ainv 36, Mm 64, Q 16, coef 8, E 24: 196, then the callees' scratch
+        J = ws[0 : 6 * n].reshape((n, 6))
+        Ainv = ws[48:84].reshape((6, 6))
+        Mm = ws[84 : 84 + n * n].reshape((n, n))
+        Q = ws[148 : 148 + 2 * n].reshape((n, 2))
+        coef = ws[164 : 164 + n]
+        E = ws[172 : 172 + 3 * n].reshape((n, 3))
+        ok = projector(B, H, use, x, J, Ainv, Mm, ws[196:])
+    if not ok:
         for i in range(n):
             tol[i] = 0.0
         return n, 0.0, math.inf
@@ -285,7 +331,6 @@ def integrity(B, H, use, x, r, ebound, tol, want_pl):
         tr += Ainv[a, a]
     sigma_lb = 1.0 / math.sqrt(tr) if tr > 0.0 else 0.0
     bad = 0
-    coef = np.empty(n)
     for i in range(n):
         for j in range(n):
             coef[j] = Mm[i, j]  # 0 for an excluded j
@@ -299,13 +344,14 @@ def integrity(B, H, use, x, r, ebound, tol, want_pl):
         m += use[i] != 0
     # the basis only where the polygon's edges add checks (two parity dimensions); with one, the strings' own
     # tests are the exact test and the protection level needs M alone
-    d = parity_basis(Mm, use, Q) if m - 6 >= 2 else max(0, m - 6)
+    d = max(0, m - 6)
+    if d >= 2:
+        d = parity_basis(Mm, use, Q) if ws is None else parity_basis(Mm, use, Q, ws[196:])
     p0, p1 = 0.0, 0.0
     for i in range(n):
         if use[i] != 0 and d == 2:
             p0 += Q[i, 0] * r[i]
             p1 += Q[i, 1] * r[i]
-    E = np.empty((n, 3))
     if d == 2:
         _edges(Q, use, ebound, E, coef)
         for j in range(n):
@@ -314,13 +360,15 @@ def integrity(B, H, use, x, r, ebound, tol, want_pl):
                 break
     if not want_pl:
         return bad, sigma_lb, 0.0
-    return bad, sigma_lb, _protection(J, Ainv, Mm, Q, E, d, use, r, p0, p1, ebound, tol)
+    if ws is None:
+        return bad, sigma_lb, _protection(J, Ainv, Mm, Q, E, d, use, r, p0, p1, ebound, tol)
+    return bad, sigma_lb, _protection(J, Ainv, Mm, Q, E, d, use, r, p0, p1, ebound, tol, ws[196:])
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def consistency(B, H, use, x, r, ebound, tol):
+def consistency(B, H, use, x, r, ebound, tol, ws=None):
     """:func:`integrity` without the protection level -> (checks failed, lower bound of sigma_min)."""
-    bad, slb, _pl = integrity(B, H, use, x, r, ebound, tol, False)
+    bad, slb, _pl = integrity(B, H, use, x, r, ebound, tol, False, ws)
     return bad, slb
 
 
