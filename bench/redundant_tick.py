@@ -28,10 +28,12 @@ import argparse
 import json
 import math
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -41,6 +43,7 @@ from tests.unit.test_core_redundant_tick import Rig, _truth  # noqa: E402
 from stringpose.config import CONFIG_DIR, load_geometry, published_calibration  # noqa: E402
 from stringpose.core import redundant_tick as rt  # noqa: E402
 from stringpose.kinematics import redundant as rd  # noqa: E402
+from stringpose.kinematics.ik import lengths_from_pose  # noqa: E402
 from stringpose.kinematics.redundant_parity import integrity, projector  # noqa: E402
 from stringpose_client.messages import Flags  # noqa: E402
 
@@ -128,6 +131,45 @@ def _after_gap_cost_ns(geometry, track: bool, gaps: int) -> tuple[float, float]:
     return float(np.median(cost)), valid / gaps
 
 
+@njit
+def _solves_with_workspace(B, H, L, use, seed, opts, eb, min_sigma, alert, x, r, tol, oi, ws, reps):
+    for _ in range(reps):
+        rd.solve_redundant(B, H, L, use, seed, opts, eb, min_sigma, alert, x, r, tol, oi, ws)
+    return oi[0]
+
+
+@njit
+def _solves_allocating(B, H, L, use, seed, opts, eb, min_sigma, alert, x, r, tol, oi, reps):
+    for _ in range(reps):
+        rd.solve_redundant(B, H, L, use, seed, opts, eb, min_sigma, alert, x, r, tol, oi)
+    return oi[0]
+
+
+def _scratch_cost_ns(geometry, blocks: int = 40, reps: int = 100) -> tuple[float, float]:
+    """One consistent reading's ``solve_redundant`` inside compiled code, as the tick calls it: with the tick's
+    workspace and without (each small array allocated per call, as before); medians of interleaved blocks of
+    ``reps`` calls -> (ns per call with, without)."""
+    B = np.ascontiguousarray(geometry.fk_base)
+    H = np.ascontiguousarray(geometry.helmet_mm)
+    n = geometry.n_legs
+    fk = rd.RedundantFk(geometry)
+    L = np.ascontiguousarray(lengths_from_pose(_truth(100), geometry), dtype=np.float64)
+    x, r, tol, oi = np.empty(6), np.empty(n), np.empty(n), np.zeros(4, np.int64)
+    args = (B, H, L, np.ones(n, np.int64), _truth(99), fk._opts, fk.ebound, fk.min_sigma, fk.alert_mm, x, r, tol, oi)
+    ws = np.zeros(rd.WS_SOLVE)
+    assert _solves_with_workspace(*args, ws, 1) == _solves_allocating(*args, 1) == rd.R_CONSISTENT
+    with_ws, without = [], []
+    for _ in range(blocks):
+        t0 = time.perf_counter_ns()
+        _solves_with_workspace(*args, ws, reps)
+        t1 = time.perf_counter_ns()
+        _solves_allocating(*args, reps)
+        t2 = time.perf_counter_ns()
+        with_ws.append((t1 - t0) / reps)
+        without.append((t2 - t1) / reps)
+    return float(np.median(with_ws)), float(np.median(without))
+
+
 def _table(rows: list[dict]) -> None:
     print("| fault | runs | caught within 2 | named within 2 | named later | never named | good string excluded "
           "| worst VALID mm | valid |")  # fmt: skip
@@ -186,6 +228,10 @@ def main() -> int:
     out["after_gap_tracked_over_six_tick"] = track_ns / six_ns if six_ns else math.nan
     out["after_gap_valid_search"] = search_valid
     out["after_gap_valid_tracked"] = track_valid
+    ws_ns, alloc_ns = _scratch_cost_ns(eight)
+    out["solve_ns_median_workspace"] = ws_ns
+    out["solve_ns_median_allocating"] = alloc_ns
+    out["solve_workspace_over_allocating"] = ws_ns / alloc_ns if alloc_ns else math.nan
     _table(rows)
     print(json.dumps(out))
     return 0

@@ -3,7 +3,7 @@ leave-one-out.
 
 Six lengths always have *a* solution, so a string that slips, comes off or moves on its own reads as helmet motion.
 With N > 6 strings the pose is over-determined and a wrong length shows as a residual. This module, compiled like
-``fk.py`` (numba; each call still allocates its small scratch arrays -- the core's tick would pass workspaces),
+``fk.py`` (numba; a call allocates its small scratch arrays unless given a workspace ``ws``, as the core's tick does),
 does the numerics:
 
 * :func:`fk_solve_lsq` -- damped Gauss-Newton on the included strings (``use`` mask): each step solves the 6 x 6

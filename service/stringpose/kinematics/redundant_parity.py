@@ -37,7 +37,7 @@ TINY = 1e-12  # a coefficient below this carries no information (M's entries are
 # Scratch: every compiled function here takes an optional float64 workspace ``ws`` (at least WS_INTEGRITY long
 # for eight strings) and then allocates nothing; without it, each allocates its small arrays (the Python callers)
 WS_INVERSE = 36
-WS_PROJECTOR = 48 + WS_INVERSE
+WS_PROJECTOR = 56 + WS_INVERSE
 WS_PROTECTION = 14
 WS_INTEGRITY = 196 + max(WS_PROJECTOR, WS_PROTECTION, 8)
 
@@ -73,23 +73,6 @@ def normal_equations(J, r, use, A, g):
             continue
         for a in range(6):
             g[a] += J[i, a] * r[i]
-            for b in range(a, 6):
-                A[a, b] += J[i, a] * J[i, b]
-    for a in range(6):
-        for b in range(a):
-            A[a, b] = A[b, a]
-
-
-@njit(cache=True, fastmath=False, nogil=True)
-def _normal_equations_rows(J, use, A):
-    """A = J_u^T J_u (6, 6): :func:`normal_equations` without its right-hand side."""
-    for a in range(6):
-        for b in range(6):
-            A[a, b] = 0.0
-    for i in range(J.shape[0]):
-        if use[i] == 0:
-            continue
-        for a in range(6):
             for b in range(a, 6):
                 A[a, b] += J[i, a] * J[i, b]
     for a in range(6):
@@ -144,13 +127,18 @@ def projector(B, H, use, x, J, Ainv, Mm, ws=None):
     n = B.shape[0]
     if ws is None:
         A = np.empty((6, 6))
+        g = np.empty(6)
         col = np.empty(6)
-    else:
+        z = np.zeros(n)
+    else:  # A 36, g 6, col 6, z 8, then inverse6's 36
         A = ws[0:36].reshape((6, 6))
+        g = ws[36:42]
         col = ws[42:48]
+        z = ws[48 : 48 + n]
+        z[:] = 0.0
     jacobian_into(B, H, x, J)
-    _normal_equations_rows(J, use, A)
-    if not (inverse6(A, Ainv) if ws is None else inverse6(A, Ainv, ws[48:])):
+    normal_equations(J, z, use, A, g)
+    if not (inverse6(A, Ainv) if ws is None else inverse6(A, Ainv, ws[56:])):
         return False
     for i in range(n):
         for a in range(6):
