@@ -13,6 +13,7 @@ cold start (``RedundantTracker``, one reading, no continuity) with those bounds 
 and how many are more than 0.5 mm off. Figures as ratios to the baseline model's, measured in the same run.
 
     .venv/bin/python bench/redundant_calibration.py [--poses 200] [--seed 0] [--max-rotation-deg 15]
+                                                    [--plan-rotation-deg D]
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 
 from stringpose.calibration.gauss_newton import calibrate
 from stringpose.calibration.guide_model import fit_guide_model
-from stringpose.calibration.plans import calibration_plan
+from stringpose.calibration.plan_n import calibration_plan_n
 from stringpose.calibration.references import corrected_poses, fit_robot_errors
 from stringpose.calibration.reproduce import REFERENCE_SEED_OFFSET, redundant_rig, rig_errors
 from stringpose.calibration.solve import measure_string_bounds
@@ -100,11 +101,19 @@ def main() -> None:
         default=15.0,
         help="the test poses' angles (the calibration plan's rotations are N(0, 3 deg))",
     )
+    p.add_argument(
+        "--plan-rotation-deg",
+        type=float,
+        default=None,
+        help="draw the plan's rotations per pose from N(0, this) instead of the paper's once per pass",
+    )
     args = p.parse_args()
     truth, nominal = redundant_rig(str(REPO_ROOT / "config" / "geometry-table2-plus-2.yaml"), args.seed)
     errors = rig_errors("paper-budget", None, None).for_strings(truth.n_legs, args.seed)
     rig = RigModel(truth, noise_mm=0.0, errors=errors, seed=args.seed)
-    plan = calibration_plan(args.seed)
+    opts = {} if args.plan_rotation_deg is None else {"rotation_sigma_deg": args.plan_rotation_deg,
+                                                        "rotation_per": "pose"}  # fmt: skip
+    plan, plan_check = calibration_plan_n(nominal, args.seed, **opts)
     L = rig.measured_raw_lengths_mm(plan.poses)
     X = rig.robot_measured_pose(plan.poses)
     rng = np.random.default_rng(args.seed + REFERENCE_SEED_OFFSET)
@@ -127,6 +136,12 @@ def main() -> None:
     summary = {
         "poses": args.poses,
         "max_rotation_deg": args.max_rotation_deg,
+        "plan": {
+            "rotation_sigma_deg": plan.rotation_sigma_deg,
+            "rotation_per": plan.rotation_per,
+            "poses": plan.n_poses,
+            "dropped": len(plan_check.dropped),
+        },  # fmt: skip
         "seed": args.seed,
         "models": results,
         "ratios_to_paper": {
