@@ -7,8 +7,6 @@ string (``RedundantState.set_string_bounds``), or the one configured ``Limits.st
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -22,21 +20,13 @@ from stringpose.kinematics.ik import raw_lengths_from_pose
 from stringpose.rig.errors import RigErrorModel
 from stringpose_client.messages import Flags, decode_pose
 from tests.support.block import Block
+from tests.unit.test_core_redundant_tick import _truth  # the walking helmet of the N-string tick's tests
 
 CPM = 60.0
 PERIOD_NS = 1_000_000
 EIGHT = load_geometry(CONFIG_DIR / "geometry-table2-plus-2.yaml")
 BOUNDS = np.array([0.02] * 7 + [0.15])
 R_GUIDE_MM = 3.369  # the paper-budget profile's exit guide
-POSE = np.array([1.0, -1.5, 0.8, math.radians(1.0), math.radians(-0.8), math.radians(0.6)])
-
-
-def _truth(k: int) -> np.ndarray:
-    t = k / 1000.0
-    w = 2 * math.pi
-    return POSE + np.array([3 * math.sin(w * 1.9 * t), 2 * math.cos(w * 1.3 * t), 1.5 * math.sin(w * 0.7 * t),
-                            math.radians(2) * math.sin(w * t), math.radians(1.5) * math.cos(w * 0.8 * t),
-                            math.radians(1) * math.sin(w * 1.1 * t)])  # fmt: skip
 
 
 def _acquisition(geometry) -> Acquisition:
