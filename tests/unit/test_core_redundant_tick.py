@@ -267,3 +267,45 @@ def test_tracked_reading_allocates_nothing():
                          timeout=300, check=True).stdout.split()  # fmt: skip
     boxing, per_tick = int(out[0]), float(out[1])
     assert boxing == 11 and per_tick == boxing, out
+
+
+def test_jumped_string_bound():
+    """The jump test on lengths extrapolated from the last two valid readings: a string beyond the bound (the
+    acceleration limit's term plus the readings' errors) is named, one inside it is not, two are -2, and without
+    two valid readings behind the trusted pose nothing is judged."""
+    from stringpose.core import kernel as kk
+    from stringpose.core import redundant_tick as rt
+
+    acq = Rig(EIGHT).acq
+    wi, wf, fn = acq.wi, acq.wf, acq._red.fn
+    eb = fn[rt.RF_EBOUND : rt.RF_EBOUND + 16]
+    use = np.ones(8, np.int64)
+    lengths = np.linspace(60.0, 90.0, 8)
+    slope = np.linspace(-0.01, 0.01, 8)  # mm per ms
+    fn[rt.RF_HIST_L : rt.RF_HIST_L + 8] = lengths
+    fn[rt.RF_HIST_L + 8 : rt.RF_HIST_L + 16] = lengths + slope
+    fn[rt.RF_HIST_T : rt.RF_HIST_T + 2] = [1e6, 2e6]
+    wf[kk.F_TRUST_T] = 2e6
+    wi[kk.I_HAVE_TRUST] = 1
+    accel = wf[kk.F_PARAMS + 6] * wf[kk.F_LIMITS + 0]
+    for gap in (0, 7):
+        th = 3e6 + gap * 1e6
+        dt = th - 2e6
+        bound = 0.5 * accel * dt * (th - 1e6) + (eb[:8] + eb[8:]) * (2 + 2 * dt / 1e6)
+        on_line = lengths + slope * (1 + dt / 1e6)
+        assert rt.jumped_string(on_line, use, th, wi, wf, fn, eb) == -1
+        for f, want in ((1.05, 3), (0.95, -1)):
+            L = on_line.copy()
+            L[3] += f * bound[3]
+            assert rt.jumped_string(L, use, th, wi, wf, fn, eb) == want, (gap, f)
+        L = on_line.copy()
+        L[[2, 5]] -= 1.05 * bound[[2, 5]]
+        assert rt.jumped_string(L, use, th, wi, wf, fn, eb) == -2
+        use[3] = 0  # a string out of use is not judged
+        L = on_line.copy()
+        L[3] += 2 * bound[3]
+        assert rt.jumped_string(L, use, th, wi, wf, fn, eb) == -1
+        use[3] = 1
+    fn[rt.RF_HIST_T] = 0.0  # one valid reading only (after re-homing, a new calibration)
+    L = lengths + 5.0
+    assert rt.jumped_string(L, use, 3e6, wi, wf, fn, eb) == -1
