@@ -552,15 +552,7 @@ class Acquisition:
     def _run(self, tick: Tick, counts, t_ns: int, t_mono_ns: int, board_ticks: int, mode: int, c, il,
              flags: int = 0) -> bytes:  # fmt: skip
         cal = self.calibration
-        if cal is not self._cal_in_buf:
-            self._load_calibration(cal)
-        if cal.uncalibrated:
-            flags |= F_UNCALIBRATED
-        if tick.missed or tick.woke_ns - tick.scheduled_ns > self._late_ns:
-            flags |= F_LATE
-        if not self.board_identified and mode & kernel.M_OK:
-            flags |= F_BOARD_ERROR
-            self.wi[kernel.I_COUNTERS + kernel.C_ERRORS] += 1
+        flags = self._flags_before(tick, mode, flags)
         t0 = time.perf_counter_ns()
         if self._red is not None:
             flags = redundant_tick.tick_kernel_n(
@@ -574,14 +566,33 @@ class Acquisition:
                 int(board_ticks), flags, mode, self.wi, self.wf, cal.pack, self.buf, self._scratch,
                 self.seeds, self.solutions, self._solution_residuals,
             )  # fmt: skip
-        t1 = time.perf_counter_ns()
+        return self._after_kernel(tick, flags, time.perf_counter_ns() - t0, counts is not None, c, il, t_ns,
+                                  t_mono_ns, board_ticks)  # fmt: skip
+
+    def _flags_before(self, tick: Tick, mode: int, flags: int) -> int:
+        """The flags a tick's sample has before the kernel runs (the calibration loaded into the buffer first)."""
+        cal = self.calibration
+        if cal is not self._cal_in_buf:
+            self._load_calibration(cal)
+        if cal.uncalibrated:
+            flags |= F_UNCALIBRATED
+        if tick.missed or tick.woke_ns - tick.scheduled_ns > self._late_ns:
+            flags |= F_LATE
+        if not self.board_identified and mode & kernel.M_OK:
+            flags |= F_BOARD_ERROR
+            self.wi[kernel.I_COUNTERS + kernel.C_ERRORS] += 1
+        return flags
+
+    def _after_kernel(self, tick: Tick, flags: int, kernel_ns: int, read: bool, c, il, t_ns: int, t_mono_ns: int,
+                      board_ticks: int) -> bytes:  # fmt: skip
+        """The kernel built this tick's sample (``flags``) -> its bytes; ``last`` updated."""
         payload = self.buf[: self._n].tobytes()
         last = self.last
         last.seq = tick.index
         last.payload = payload
         last.flags = flags
         last.valid = (flags & INVALIDATING) == 0
-        if counts is not None:  # the last good read's counts stay until the next good read
+        if read:  # the last good read's counts stay until the next good read
             last.counts = c
             last.index_live = il
             last.counts_seq = tick.index
@@ -589,8 +600,31 @@ class Acquisition:
         last.t_ns = t_ns
         last.t_mono_ns = t_mono_ns
         has_pose = self.wi[kernel.I_HAS_POSE]
-        last.fk_ns = t1 - t0 if has_pose else 0
+        last.fk_ns = kernel_ns if has_pose else 0
         return payload
+
+    # ------------------------------------------------------------------ the one call (core/reply_tick.py)
+    @property
+    def one_call(self) -> bool:
+        """A good read's sample can come from the one compiled call from the reply's bytes (six strings, a board
+        identified); else the reading and the sample are two calls."""
+        return self._red is None and self.board_identified
+
+    def one_call_before(self, tick: Tick, read_late: bool) -> tuple[int, int]:
+        """(flags, mode) of a good read's tick, for the one call (what ``sample_from_block`` passes the kernel)."""
+        mode = self._mode | kernel.M_OK
+        return self._flags_before(tick, mode, F_LATE if read_late else 0), mode
+
+    def one_call_args(self) -> tuple:
+        """The tick kernel's arguments that are this object's (after ``one_call_before``)."""
+        return (self.wi, self.wf, self.calibration.pack, self.buf, self._scratch, self.seeds, self.solutions,
+                self._solution_residuals)
+
+    def one_call_after(self, tick: Tick, flags: int, kernel_ns: int, block) -> bytes:
+        """The one call built the sample of ``block`` (a good read; ``flags``) -> its bytes, as ``sample_from_block``
+        returns them."""
+        return self._after_kernel(tick, flags, kernel_ns, True, block.counts, block.index_live, block.t_ns,
+                                  block.t_mono_ns, block.board_ticks)
 
     _zero_counts = np.zeros(N_LEGS, dtype=np.int64)
 

@@ -68,6 +68,7 @@ from .commands import CommandError
 from .history import HistoryServer, PoseHistory
 from .homing_state import Homing
 from .pacer import Pacer, Tick
+from .reply_tick import OneCall
 from .sync_in import SyncIn
 from .sync_out import SyncOut
 from .telemetry import FLUSH_ROWS, Telemetry
@@ -109,6 +110,7 @@ class CoreOptions:
     sync_out: Any = None  # config.SyncOutConfig when the sync code is driven on a digital output (core/sync_out.py)
     sync_out_node: int = 0  # the board whose output it is (the first board: its board_ticks date the edges)
     sync_in: Any = None  # config.SyncInConfig when a home input is watched for the scanner's TTL (core/sync_in.py)
+    one_call: bool = True  # a good reply to its sample in one compiled call (core/reply_tick.py); False: two calls
 
 
 class Core:
@@ -142,6 +144,9 @@ class Core:
         self._block = BlockRead(counts=np.zeros(n, np.int64), index_live=np.zeros(n, bool),
                                 enc_overflow=np.zeros(n, bool))  # fmt: skip
         self._read_now: Callable[[BlockRead], BlockRead] = board.read_block_now  # bound once: every tick calls it
+        # the reply to the sample in one compiled call where the board and the strings allow it (six, one board)
+        self._one_call = OneCall(board, acquisition) if options.one_call and OneCall.supported(board, acquisition) \
+            else None
         self._put: Callable[[bytes], Any] = _not_running  # the pose publisher's put, bound once in run()
         self._record: Callable[[int, bytes], None] | None = None  # history.record, bound once in run()
         keys = Keys(options.rig)
@@ -154,6 +159,7 @@ class Core:
         self.sync_in = None if options.sync_in is None else SyncIn(options.sync_in.line)
         self.homing = Homing(acquisition, board, self.link, options)
         self.telemetry = Telemetry(acquisition, board, self.link, options, history_server)
+        self.telemetry.one_call = self._one_call
         self.zenoh = ZenohSide(session, keys, options, acquisition, designed, self.link, self.homing,
                                self.telemetry, history_server, self.on_loop)
 
@@ -282,13 +288,33 @@ class Core:
     def _read_and_put(self, tick: Tick) -> tuple[BlockRead, bytes, int, int, tuple[int, ...]]:
         """The tick's read, its sample and the put -> (block, payload, t_sent, t_put, the ROW timings rtt,
         resume, build, put, work: -1 each for a failed read)."""
-        acq = self.acq
         t_sent = time.monotonic_ns()
+        payload = None
         try:
-            block = self._read_now(self._block)
+            if self._one_call is not None:  # the reply's bytes to the sample's in one compiled call (reply_tick.py)
+                block, payload, t_resume = self._one_call.read_and_build(tick, self._block, t_sent,
+                                                                         self.stale_reply_ns)
+            else:
+                block = self._read_now(self._block)
+                t_resume = time.monotonic_ns()
         except Exception as exc:  # only a misconfiguration raises here; keep ticking, flagged
             block = self.link.read_raised(exc)
-        t_resume = time.monotonic_ns()
+            t_resume = time.monotonic_ns()
+        if payload is None:  # (else an ordinary reply in time, its sample built by the one call)
+            payload = self._two_call_sample(tick, block, t_sent, t_resume)
+        t_built = time.monotonic_ns()
+        self._put(payload)
+        t_put = time.monotonic_ns()
+        if not block.ok:
+            return block, payload, t_sent, t_put, _UNMEASURED
+        t_reply = block.t_mono_ns
+        return block, payload, t_sent, t_put, (t_reply - t_sent, t_resume - t_reply, t_built - t_resume,
+                                               t_put - t_built, t_put - t_reply)
+
+    def _two_call_sample(self, tick: Tick, block: BlockRead, t_sent: int, t_resume: int) -> bytes:
+        """The sample of a read the board client finished (``read_block_now``'s reading, or the one call's reply
+        that was not ordinary): its failure, a reply after the timeout, or a reading."""
+        acq = self.acq
         if block.ok and block.t_mono_ns - t_sent > self.stale_reply_ns:
             # The reply arrived after the read's timeout (``t_mono_ns`` is its arrival: the kernel's receive stamp
             # where there is one, else when it was read): the board answered late or the stamp could not be
@@ -300,14 +326,7 @@ class Core:
             # arrived in time: judged by its arrival, dated by it (t_ns/t_mono_ns); read after the timeout (a
             # stalled thread), so published late: LATE says so
             payload = acq.sample_from_block(tick, block, t_resume - t_sent > self.stale_reply_ns)
-        t_built = time.monotonic_ns()
-        self._put(payload)
-        t_put = time.monotonic_ns()
-        if not block.ok:
-            return block, payload, t_sent, t_put, _UNMEASURED
-        t_reply = block.t_mono_ns
-        return block, payload, t_sent, t_put, (t_reply - t_sent, t_resume - t_reply, t_built - t_resume,
-                                               t_put - t_built, t_put - t_reply)
+        return payload
 
     def _after_read(self, block: BlockRead, payload: bytes) -> None:
         """After the put: the sync-in edge of the block's DIGIN, the history, the link's outage bookkeeping."""

@@ -80,6 +80,7 @@ class Telemetry:
         self.commands_refused = 0
         self.stale_replies = 0
         self.ticks_awaited = 0  # ticks waited for through the event loop (a task was alive beside the ticks)
+        self.one_call = None  # the core's reply_tick.OneCall when the ticks use it (its counts in loop_counters)
         self.gc_collections = 0
         self.gc_time_ns = 0
         self.t_start_ns = 0
@@ -164,6 +165,9 @@ class Telemetry:
             "gc_time_us": self.gc_time_ns // 1000,
             "stale_replies": self.stale_replies,
             "ticks_awaited": self.ticks_awaited,
+            # good replies whose sample the one compiled call built, and those the two-call path finished
+            "one_call_samples": self.one_call.calls if self.one_call is not None else 0,
+            "two_call_replies": self.one_call.two_calls if self.one_call is not None else 0,
             **(self.history_server.counters() if self.history_server is not None else {}),
         }
 

@@ -269,12 +269,27 @@ class _BlockReader:
         window, the sentinel's verdict and the unwrap are one compiled call (``block_kernel.apply_reply``, whose
         specification is fpga.decode, fpga.reset_detect and fpga.unwrap's Python); a reply found implausible
         changes no counts (the caller restores the reading's arrays)."""
+        unwrap = self.unwrap
+        found = _apply_reply(
+            _frombuffer(reply[0], _U8), b.enc_legs, b.enc_offs, _HEADER, b.window.a, b.sentinel.a,
+            self.timestamp_check, reply[2], unwrap.state, seq, unwrap.max_step, unwrap.reset_zero_tol, self.pos,
+            res.index_live, res.enc_overflow)
+        return self.applied(b, reply, res, *found)
+
+    def kernel_args(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> tuple:
+        """``apply_reply``'s arguments for ``reply`` of ``b`` into ``res`` (the caller makes the compiled call, or a
+        compiled call that makes it, then hands what it found to ``applied``)."""
+        unwrap = self.unwrap
+        return (_frombuffer(reply[0], _U8), b.enc_legs, b.enc_offs, _HEADER, b.window.a, b.sentinel.a,
+                self.timestamp_check, reply[2], unwrap.state, seq, unwrap.max_step, unwrap.reset_zero_tol, self.pos,
+                res.index_live, res.enc_overflow)
+
+    def applied(self, b: _Board, reply: tuple, res: BlockRead, verdict: int, ts: int, status: int, got: int,
+                n_big: int, reset: bool) -> bool:
+        """What ``apply_reply`` found in ``reply`` -> the reading's fields, the counters and the callbacks (a reset
+        to ``on_reset``, a reply after a long silence to ``on_silence``); False for a reply ruled out."""
         data, t_ns, t_mono_ns = reply
         unwrap = self.unwrap
-        verdict, ts, status, got, n_big, reset = _apply_reply(
-            _frombuffer(data, _U8), b.enc_legs, b.enc_offs, _HEADER, b.window.a, b.sentinel.a, self.timestamp_check,
-            t_mono_ns, unwrap.state, seq, unwrap.max_step, unwrap.reset_zero_tol, self.pos, res.index_live,
-            res.enc_overflow)
         if verdict == _BAD_TIMESTAMP:
             self.stats["bad_timestamps"] += 1
             return False
@@ -544,6 +559,7 @@ class BoardClient(_ControlPath):
         self._stats: dict[str, int] = dict.fromkeys(StatsKeys, 0)
         self._transport = Transport(self._stats)
         self._identified = False
+        self._reply_seq = 0  # the send sequence number before wait_reply_now's request(s)
         self._bg_tasks: set[asyncio.Task] = set()
         self._reader = _BlockReader(self._transport, directions, max_step_counts, self._boards[0],
                                     self.timestamp_check, self._mark_reset,
@@ -653,6 +669,55 @@ class BoardClient(_ControlPath):
             if reply is None:
                 return rd.fail(res, err)
         return rd.apply_all(boards, [r[0] for r in results], res, seq)
+
+    def wait_reply_now(self, out: BlockRead, timeout_s: float | None = None,
+                       retries: int | None = None) -> tuple | None:
+        """``read_block_now`` up to the reply, for a caller that makes the reply's compiled call itself (the core's
+        one call from the reply's bytes to the sample's, core/reply_tick.py): one board only (``single_board``).
+
+        -> the reply ``(data, t_ns, t_mono_ns)``, with ``out`` begun; None when the read failed (``out`` is then the
+        failed reading, as ``read_block_now`` returns it). Then ``reply_kernel_args(reply, out)`` gives the
+        arguments of ``block_kernel.apply_reply`` and ``finish_reply(reply, out, found)`` turns what it found
+        into the reading, with every counter and callback of ``read_block_now``; ``complete_reply(reply, out)``
+        does both (``read_block_now`` itself)."""
+        self._check_readable("wait_reply_now")
+        rd = self._reader
+        res = rd.start(out)
+        self._reply_seq = self._transport.send_seq
+        replies, err, res.attempts = rd.attempts_now(
+            self._boards, int((self.timeout_s if timeout_s is None else timeout_s) * 1e9),
+            self.retries if retries is None else retries)
+        if replies is None:
+            rd.fail(res, err)
+            return None
+        return replies[0]
+
+    @property
+    def board_ticks_now(self) -> int:
+        """The first board's clock (ticks) as of the latest reading: a reply adds its timestamp + 1."""
+        return self._reader.board_ticks
+
+    @property
+    def single_board(self) -> bool:
+        """Every string on one board (``wait_reply_now`` serves only that)."""
+        return len(self._boards) == 1
+
+    def reply_kernel_args(self, reply: tuple, out: BlockRead) -> tuple:
+        """``block_kernel.apply_reply``'s arguments for the reply ``wait_reply_now`` gave, into ``out``."""
+        return self._reader.kernel_args(self._boards[0], reply, out, self._reply_seq)
+
+    def finish_reply(self, reply: tuple, out: BlockRead, found: Sequence[int]) -> BlockRead:
+        """What ``apply_reply`` found in ``reply`` (its six results) -> the finished reading (or MALFORMED), as
+        ``read_block_now`` finishes it."""
+        rd = self._reader
+        verdict, ts, status, got, n_big, reset = found.tolist() if hasattr(found, "tolist") else found
+        ok = rd.applied(self._boards[0], reply, out, verdict, ts, status, got, n_big, bool(reset))
+        return rd.finish(out) if ok else rd.fail(out, _MALFORMED)
+
+    def complete_reply(self, reply: tuple, out: BlockRead) -> BlockRead:
+        """``apply_reply`` and ``finish_reply`` for the reply ``wait_reply_now`` gave: the reading ``read_block_now``
+        would have returned."""
+        return self._reader.apply_all(self._boards, (reply,), out, self._reply_seq)
 
     def read_block_now(self, out: BlockRead | None = None, *, timeout_s: float | None = None,
                        retries: int | None = None) -> BlockRead:
