@@ -11,6 +11,10 @@ Prints a few lines, then ONE JSON object as the last line of stdout. Each figure
    window, reset sentinel, unwrap) against the same work as two compiled calls with the window and the sentinel
    in Python between them (``decode_into``, ``TimestampWindow.plausible``, ``Sentinel.check``,
    ``CountUnwrapper.update``), on the same replies.
+3. A block reply -> the pose sample's bytes: the core's one compiled call (core/reply_tick.py ``OneCall``: the board
+   client's wait, ``reply_tick``, the client's bookkeeping, the sample's record) against the two calls (the board
+   client's ``read_block_now``, then ``Acquisition.sample_from_block``), the board's reads fed from memory (no
+   socket), a helmet at rest (FK tracking), interleaved in blocks of 200; the two must build the same bytes.
 
 On a loaded host the absolute figures swing; the ratios are what to compare.
 
@@ -156,6 +160,82 @@ def reply_costs(calls: int) -> dict:
     }
 
 
+def _sample_world(one_call: bool, enc_offs: list[int]):
+    """A board client (no socket: its reads are fed below), an Acquisition homed on the designed geometry, and
+    the core's way of turning one reply into the sample's bytes -> (feed(reply_bytes, k) -> payload, the core)."""
+    from stringpose.config import designed_geometry
+    from stringpose.core import reply_tick
+    from stringpose.core.acquisition import Acquisition, ActiveCalibration, Limits
+    from stringpose.core.pacer import Tick
+    from stringpose.fpga.client import BoardClient
+    from stringpose.fpga.types import BlockRead
+
+    c = BoardClient(timeout_ms=0.6, retries=0, reset_silence_ms=1e9)
+    c._identified, c._transport._sock = True, object()  # "open": its reads are fed below, nothing is sent
+    b = c._boards[0]
+    b.enc_legs, b.enc_offs = np.arange(6, dtype=np.int64), np.array(enc_offs, np.int64)
+    acq = Acquisition(ActiveCalibration.from_geometry("designed", designed_geometry()), Limits(), _OFFSETS)
+    acq.board_identified = True
+    block = BlockRead(counts=np.zeros(6, np.int64), index_live=np.zeros(6, bool), enc_overflow=np.zeros(6, bool))
+    oc = reply_tick.OneCall(c, acq)
+    reply = [None]
+    c._reader.attempts_now = lambda boards, timeout_ns, retries: ([reply[0]], None, 1)
+
+    def feed(data: bytes, k: int) -> bytes:
+        t = 1_000_000_000 + k * 1_000_000
+        b.window.sends += 1
+        b.window.last_send_ns = t
+        reply[0] = (data, t, t + 100_000)
+        tick = Tick(k, t, t, 0)
+        if one_call:
+            return oc.read_and_build(tick, block, time.monotonic_ns(), 10**9)[1]  # (read in time: not LATE)
+        return acq.sample_from_block(tick, c.read_block_now(block))
+
+    return feed, oc
+
+
+_OFFSETS = [-6000] * 6  # the homing offsets of the fed replies
+
+
+def sample_costs(calls: int) -> dict:
+    """CPU ns per reply -> sample's bytes: the one call (core/reply_tick.py) against the two calls (the board
+    client's read, then the Acquisition's sample), on the same replies of a helmet at rest (FK tracking), in
+    interleaved blocks of 200."""
+    from stringpose.config import designed_geometry
+    from stringpose.core import reply_tick
+    from stringpose.fpga import codec
+    from stringpose.fpga import registers as reg
+    from stringpose.kinematics.ik import lengths_from_pose
+
+    reply_tick.warm_up()
+    layout = reg.BlockLayout(*reg.motors_encoders_from_hardware(reg.HW_DQLA))
+    enc_offs = [codec.BRESPONSE_HEADER + 4 * layout.enc_data_index(leg + 1) for leg in range(6)]
+    g = designed_geometry()
+    counts = np.round((lengths_from_pose(np.zeros(6), g) - g.dl_mm) * 60.0 - 0.5).astype(np.int64) - _OFFSETS
+    q = [0] * 60
+    q[0] = 49_151  # 1 ms of the board's clock
+    for leg in range(6):
+        q[(enc_offs[leg] - codec.BRESPONSE_HEADER) // 4] = (int(counts[leg]) + (1 << 23)) & 0xFFFFFF
+    data = bytes(codec.BRESPONSE_HEADER) + struct.pack(">60I", *q) + bytes(12)
+    worlds = {"one": _sample_world(True, enc_offs), "two": _sample_world(False, enc_offs)}
+    cpu = {"one": 0, "two": 0}
+    payloads = {"one": b"", "two": b""}
+    for block in range(max(1, calls // 200)):
+        for name, (feed, _) in worlds.items():
+            t0 = time.thread_time_ns()
+            for k in range(block * 200, block * 200 + 200):
+                payloads[name] = feed(data, k)
+            cpu[name] += time.thread_time_ns() - t0
+    n = max(1, calls // 200) * 200
+    assert payloads["one"] == payloads["two"], "the one call and the two calls built different samples"
+    return {
+        "sample_one_call_cpu_us": round(cpu["one"] / n / 1e3, 2),
+        "sample_two_calls_cpu_us": round(cpu["two"] / n / 1e3, 2),
+        "sample_one_call_vs_two_calls": round(cpu["one"] / cpu["two"], 3),
+        "sample_one_call_share": round(worlds["one"][1].calls / n, 3),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=4.0)
@@ -164,9 +244,10 @@ def main() -> int:
     args = ap.parse_args()
     load = os.getloadavg()[0]
     print(f"bench/tick_path.py: {os.cpu_count()} CPUs, load {load:.2f}", flush=True)
-    res = {**wait_costs(args.rate_hz, args.seconds), **reply_costs(args.calls)}
+    res = {**wait_costs(args.rate_hz, args.seconds), **reply_costs(args.calls), **sample_costs(args.calls // 4)}
     print(f"wait for a tick: poll {res['wait_now_cpu_us']} us CPU, awaited {res['wait_awaited_cpu_us']} us; "
-          f"reply -> reading: one call {res['reply_one_call_cpu_us']} us, two calls {res['reply_two_calls_cpu_us']} us")
+          f"reply -> reading: one call {res['reply_one_call_cpu_us']} us, two {res['reply_two_calls_cpu_us']} us; "
+          f"reply -> sample: one call {res['sample_one_call_cpu_us']} us, two {res['sample_two_calls_cpu_us']} us")
     res.update(rate_hz=args.rate_hz, cpus=os.cpu_count(), loadavg_1min_start=round(load, 2),
                loadavg_1min_end=round(os.getloadavg()[0], 2))
     print(json.dumps(res))
