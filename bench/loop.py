@@ -380,7 +380,7 @@ def run_stack(procs: Procs, tag: str, rate_hz: float, duration_s: float, with_re
     if emu is not None:
         procs.stop(emu)
     core_stats = wait_file(stats_file, 10, f"core stats ({tag})\n{procs.log('core-' + tag)[-3000:]}")
-    sub_stats = wait_file(sub_out, 10, f"subscriber ({tag})\n{procs.log('sub-' + tag)[-3000:]}")
+    sub_stats = wait_file(sub_out, 30, f"subscriber ({tag})\n{procs.log('sub-' + tag)[-3000:]}")
     ref_stats = wait_file(ref_out, duration_s + 20, f"reference ({tag})") if ref is not None else None
     return {"core": core_stats, "sub": sub_stats, "ref": ref_stats, "bare": bare, "cpu_fraction": cpu_fraction}
 
@@ -515,6 +515,12 @@ def main() -> int:
         "responder_reply_to_put_p50_us": cr["reply_to_put"]["p50_us"],
         "responder_fk_p50_us": cr["fk"]["p50_us"],
         "responder_reply_to_put_vs_fk": round(cr["reply_to_put"]["p50_us"] / max(cr["fk"]["p50_us"], 1e-3), 3),
+        "reply_to_put_span": "the reply's arrival (its kernel receive stamp) -> the put returned: the tick thread's "
+                             "wake-up after the datagram, the transport's checks, the compiled call(s), the put",
+        "fk_span": "the tick's compiled call: with the one call (six strings, an ordinary reply) the reply's decode "
+                   "and unwrap (~2 us) as well as the tick kernel; else the tick kernel alone",
+        "responder_one_call_share": round(cr.get("loop", {}).get("one_call_samples", 0)
+                                          / max(cr["counters"]["samples"], 1), 4),
         "responder_valid_fraction": round(cr["counters"]["valid"] / max(cr["counters"]["samples"], 1), 5),
         "responder_lateness_p99_us": cr["lateness"]["p99_us"],
         "cpu_fraction_1khz_emulator": round(one["cpu_fraction"], 4),
