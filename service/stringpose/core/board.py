@@ -8,7 +8,10 @@ The Protocol is the FPGA package's (``stringpose.fpga.board.Board``: open, close
 read_block, fileno, take_replies, preload, read_latches, the reset sentinel, stats, has_index_latch, index_source,
 on_reset); ``stringpose.fpga.client.BoardClient`` implements it over UDP, and a test may pass any object with those
 members. The core never touches bytes: its tick calls ``read_block_now()`` once (the reply waited for in the tick's
-thread) and gets unwrapped counts in leg order, or ``ok=False`` with the reason (a ``ReadFailure``). Calls that
+thread) and gets unwrapped counts in leg order, or ``ok=False`` with the reason (a ``ReadFailure``). A board that
+also has ``wait_reply_now``, ``reply_kernel_args``, ``finish_reply``, ``complete_reply`` and ``single_board`` (the
+board client) serves the one compiled call instead (core/reply_tick.py); the reply's bytes then go from the client
+straight into that call, never through the core's Python. Calls that
 wait for the board pass their own timeout: the core never changes a board's settings around a call. What a read
 gives, ``BlockRead``, is imported from its one module, fpga/types.py.
 """

@@ -269,12 +269,7 @@ class _BlockReader:
         window, the sentinel's verdict and the unwrap are one compiled call (``block_kernel.apply_reply``, whose
         specification is fpga.decode, fpga.reset_detect and fpga.unwrap's Python); a reply found implausible
         changes no counts (the caller restores the reading's arrays)."""
-        unwrap = self.unwrap
-        found = _apply_reply(
-            _frombuffer(reply[0], _U8), b.enc_legs, b.enc_offs, _HEADER, b.window.a, b.sentinel.a,
-            self.timestamp_check, reply[2], unwrap.state, seq, unwrap.max_step, unwrap.reset_zero_tol, self.pos,
-            res.index_live, res.enc_overflow)
-        return self.applied(b, reply, res, *found)
+        return self.applied(b, reply, res, *_apply_reply(*self.kernel_args(b, reply, res, seq)))
 
     def kernel_args(self, b: _Board, reply: tuple, res: BlockRead, seq: int) -> tuple:
         """``apply_reply``'s arguments for ``reply`` of ``b`` into ``res`` (the caller makes the compiled call, or a
