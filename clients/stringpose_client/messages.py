@@ -407,7 +407,7 @@ class Status:
     tared: bool = False  # poses are displacements since a tare (flag TARED)
     length_jump_latched: bool = False  # a reading jumped and has not come back (samples flagged LENGTH_JUMP)
     homing_lost_reason: str = ""  # why homing offsets were cleared (board silent/power-cycled), "" if never
-    fk_p50_us: float = 0.0  # FK solve time over the status window
+    fk_p50_us: float = 0.0  # the tick's compiled call (FK; with the one call also the reply's decode) over the window
     fk_p99_us: float = 0.0
     last_flags: int = 0  # flags of the latest sample
     # the core's tick thread: SCHED_FIFO granted (docs/realtime.md); priority 0 when not; why not / how to grant it
