@@ -98,8 +98,8 @@ class NoPositioner:
 class Measurement:
     """One waypoint: mean raw lengths over the samples, their spread, the robot's reading and its ring pose."""
 
-    raw_lengths_mm: np.ndarray  # (6,)
-    raw_std_mm: np.ndarray  # (6,)
+    raw_lengths_mm: np.ndarray  # (n,) every string's (6; 7 or 8 on a rig with redundant strings)
+    raw_std_mm: np.ndarray  # (n,) their spread over the samples
     n_samples: int
     pose_robot: np.ndarray  # (6,)
     pose_ring: np.ndarray  # (6,)
@@ -180,7 +180,7 @@ async def measure_waypoint(
         else:
             hint = "is the rig homed and the board answering?"
         raise JobFailed(f"at {what}: {exc}; {hint}") from None
-    L = np.array([s.lengths_mm for s in got], dtype=float)
+    L = np.array([s.all_lengths_mm for s in got], dtype=float)  # every string: seven or eight on a redundant rig
     pose_robot = await guarded(link, epoch, positioner.robot_pose(), f"reading the robot at {what}")
     pose_true = None
     if with_truth and hasattr(positioner, "true_pose_ring_frame"):

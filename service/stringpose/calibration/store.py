@@ -447,14 +447,17 @@ class CalibrationStore:
         return False
 
 
-def seed_paper_calibrations(store: CalibrationStore) -> list[str]:
-    """Store the designed geometry (Table 1) and the published calibration (Table 2) if missing."""
+def seed_paper_calibrations(store: CalibrationStore, rig_designed_file: Path | None = None) -> list[str]:
+    """Store the designed geometry (Table 1) and the published calibration (Table 2) if missing. A rig of seven or
+    eight strings (``rig_designed_file``, ``rig.designed_geometry``, with more than six legs) has its own designed
+    geometry stored as ``designed`` instead: what the core runs for that id and what a calibration starts from."""
     from ..config import DESIGNED_GEOMETRY_FILE, PUBLISHED_CALIBRATION_FILE, load_geometry
 
     written = []
-    if store.seed_geometry(
-        DESIGNED_ID, load_geometry(DESIGNED_GEOMETRY_FILE), DESIGNED_GEOMETRY_FILE, "paper Table 1, designed, dL = 0"
-    ):
+    designed_file, note = DESIGNED_GEOMETRY_FILE, "paper Table 1, designed, dL = 0"
+    if rig_designed_file is not None and load_geometry(rig_designed_file).redundant:
+        designed_file, note = Path(rig_designed_file), f"the rig's designed geometry ({Path(rig_designed_file).name})"
+    if store.seed_geometry(DESIGNED_ID, load_geometry(designed_file), designed_file, note):
         written.append(DESIGNED_ID)
     if store.seed_geometry(
         PAPER_TABLE2_ID,
