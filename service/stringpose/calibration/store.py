@@ -447,17 +447,18 @@ class CalibrationStore:
         return False
 
 
-def seed_paper_calibrations(store: CalibrationStore, rig_designed_file: Path | None = None) -> list[str]:
-    """Store the designed geometry (Table 1) and the published calibration (Table 2) if missing. A rig of seven or
-    eight strings (``rig_designed_file``, ``rig.designed_geometry``, with more than six legs) has its own designed
-    geometry stored as ``designed`` instead: what the core runs for that id and what a calibration starts from."""
+def seed_paper_calibrations(store: CalibrationStore, designed_file: Path | None = None) -> list[str]:
+    """Store the designed geometry (``designed_file``, the rig's ``rig.designed_geometry``: by default Table 1) and
+    the published calibration (Table 2) if missing. The designed record is the geometry the core runs as
+    "designed": a rig of seven or eight strings has its own, and what reads the record (the console's 3D view, a
+    calibration started from it) needs that one, not the six strings of Table 1."""
     from ..config import DESIGNED_GEOMETRY_FILE, PUBLISHED_CALIBRATION_FILE, load_geometry
 
+    designed = Path(designed_file or DESIGNED_GEOMETRY_FILE)
+    table1 = designed.resolve() == DESIGNED_GEOMETRY_FILE.resolve()
+    note = "paper Table 1, designed, dL = 0" if table1 else f"designed ({designed.name})"
     written = []
-    designed_file, note = DESIGNED_GEOMETRY_FILE, "paper Table 1, designed, dL = 0"
-    if rig_designed_file is not None and load_geometry(rig_designed_file).redundant:
-        designed_file, note = Path(rig_designed_file), f"the rig's designed geometry ({Path(rig_designed_file).name})"
-    if store.seed_geometry(DESIGNED_ID, load_geometry(designed_file), designed_file, note):
+    if store.seed_geometry(DESIGNED_ID, load_geometry(designed), designed, note):
         written.append(DESIGNED_ID)
     if store.seed_geometry(
         PAPER_TABLE2_ID,
