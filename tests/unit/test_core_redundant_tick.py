@@ -309,3 +309,27 @@ def test_jumped_string_bound():
     fn[rt.RF_HIST_T] = 0.0  # one valid reading only (after re-homing, a new calibration)
     L = lengths + 5.0
     assert rt.jumped_string(L, use, 3e6, wi, wf, fn, eb) == -1
+
+
+def test_no_string_named_from_a_cold_start():
+    """A string already slipped at the first reading: no trusted pose yet, so the inconsistency may be the
+    calibration's own and no string is named -- the rig stays invalid until re-homed (no consistent solution of all
+    eight: unconfirmed, AMBIGUOUS, or INCONSISTENT where the least squares shows the disagreement)."""
+    samples = Rig(EIGHT, "slip", leg=2, onset=0).run(80)
+    assert not any(any(s.string_excluded) for _k, s in samples)
+    assert not any(s.valid for _k, s in samples)
+    assert all(s.flags & (Flags.INCONSISTENT | Flags.AMBIGUOUS) for _k, s in samples)
+
+
+def test_a_calibration_whose_strings_disagree_names_no_string():
+    """Every string's length offset 0.2 mm off the rig's (a calibration whose strings disagree): from a cold start
+    the search's leave-one-out must not name a good string and publish the other seven's pose as VALID."""
+    rng = np.random.default_rng(11)
+    wrong = Geometry(EIGHT.base_mm, EIGHT.helmet_mm, EIGHT.dl_mm + rng.choice([-0.2, 0.2], 8), name="wrong")
+    rig = Rig(EIGHT)
+    rig.acq = Acquisition(ActiveCalibration.from_geometry("wrong", wrong), Limits(), offsets_counts=[0] * 8,
+                          period_ns=PERIOD_NS)  # fmt: skip
+    rig.acq.board_identified = True
+    samples = rig.run(200)
+    assert not any(any(s.string_excluded) for _k, s in samples)
+    assert not any(s.valid for _k, s in samples)

@@ -76,3 +76,17 @@ def test_an_excluded_string_comes_back_after_three_consistent_readings_and_a_sli
     assert all(s.excluded == (7,) and s.valid for s in states[10:])
     tr.rehome()
     assert tr.excluded == set() and tr.trust is None
+
+
+
+def test_reference_rule_names_no_string_from_a_cold_start():
+    """The Python rule as the core's: a fault present at the first reading is flagged, never named (no trusted
+    pose yet: the inconsistency may be the calibration's own); once a trusted pose exists the same fault is named."""
+    from stringpose.kinematics.redundant import RedundantTracker
+
+    tr = RedundantTracker(GEOMETRY)
+    states = [tr.step(lm) for _x, lm in _readings(20, 0, 2, 1.5, once=False)]  # slipped before the first reading
+    assert not any(s.valid or s.excluded for s in states)
+    tr = RedundantTracker(GEOMETRY)
+    states = [tr.step(lm) for _x, lm in _readings(20, 10, 2, 1.5, once=False)]  # the same slip after a trusted pose
+    assert all(s.valid for s in states) and all(s.excluded == (2,) for s in states[10:])

@@ -386,7 +386,10 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
     x2 = fn[RF_X2 : RF_X2 + 6]
     if ns == 0:
         # leaving one of seven out leaves six, which always fit: only eight or more in use can name a string
-        if m >= 8 and wn[RI_LOO_WAIT] == 0:
+        # and only from a rig that has been consistent since its homing and calibration (a trusted pose): from a
+        # cold start an inconsistency may be the calibration's own, and leaving a string out is then a guess
+        # (docs/redundant-strings.md, "Naming needs a trusted pose")
+        if m >= 8 and have_trust and wn[RI_LOO_WAIT] == 0:
             named, it3 = _leave_one_out_search(B, H, L, use, seeds, scale, extra, n_extra, sopts, box_t2, box_rot,
                                                eb, sols, sres, x2)  # fmt: skip
             its += it3
@@ -424,6 +427,8 @@ def _pose_n(B, H, L, opts, th, n, wi, wf, wn, fn, seeds, sols, sres):
         return True, its, k.F_SEED_RESET | k.F_NEAR_SINGULAR, -1
     if out == rd.R_EXCLUDED:
         if named >= 0:  # a second string named with the first left out: no single fault explains it
+            return True, its, k.F_SEED_RESET | F_INCONSISTENT, -1
+        if not have_trust:  # the polish named a string from a cold start: see the leave-one-out search above
             return True, its, k.F_SEED_RESET | F_INCONSISTENT, -1
         named = oi[1]
     return True, its, k.F_SEED_RESET, named

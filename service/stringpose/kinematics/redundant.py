@@ -700,6 +700,8 @@ class RedundantTracker:
             return T_AMBIGUOUS, sols[0], -1
         if self.n - len(self.excluded) < 7:
             return T_FAILED, np.zeros(6), -1
+        if self.trust is None:  # a cold start: the inconsistency may be the calibration's own; naming would guess
+            return T_INCONSISTENT, np.zeros(6), -1
         found = []
         for k in range(self.n):
             if k in self.excluded:
@@ -744,7 +746,9 @@ class RedundantTracker:
                     outcome = T_FAILED
                 else:
                     pose = res.pose
-                    if res.outcome == R_EXCLUDED:  # the polish named a string the search did not: keep its state
+                    if res.outcome == R_EXCLUDED and self.trust is None:  # a cold start: as in _search
+                        outcome, named = T_INCONSISTENT, -1
+                    elif res.outcome == R_EXCLUDED:  # the polish named a string the search did not: keep its state
                         named = res.excluded
         if outcome == T_VALID:
             if named >= 0:
