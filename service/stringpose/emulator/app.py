@@ -179,11 +179,12 @@ class Emulator:
         board_reply.warm_up()  # the compiled reply ready before the first datagram
         self.loop = asyncio.get_running_loop()
         sock = bind_udp(host, port)
-        proto = BoardEndpoint(self)
-        proto.serve(sock, self.loop)  # the socket read by the loop's reader itself (emulator/endpoint.py)
-        self.endpoint = proto
         self.ticker = PeriodicTicker(int(1e9 / tick_hz), self._on_tick, clock_ns=self.clock_ns)
         self.ticker.start()
+        proto = BoardEndpoint(self)
+        # the socket read by the loop's reader itself (emulator/endpoint.py)
+        proto.serve(sock, self.loop, tick_fd=self.ticker.fileno())
+        self.endpoint = proto
         return sock.getsockname()[:2]
 
     def stop(self) -> None:

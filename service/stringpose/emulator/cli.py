@@ -51,6 +51,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime-priority", type=int, default=None,
                    help="SCHED_FIFO priority of the board loop when permitted (default: emulator.realtime_priority, "
                         "40: it stands in for hardware a loaded host does not starve; 0: never)")
+    p.add_argument("--socket-wait", choices=("auto", "on", "off"), default="auto",
+                   help="after a reply, wait for the next request on the socket itself (auto: while the board loop "
+                        "runs real-time; off: hand back to the event loop, as before; docs/performance.md)")
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
                    help="event loop (auto: uvloop when installed)")
 
@@ -109,9 +112,15 @@ async def _amain(args: argparse.Namespace) -> int:
     rt = make_realtime(cfg.realtime_priority)
     for level, line in outcome_lines("stringpose emulator: board loop", rt):
         print(line, file=sys.stderr if level >= logging.WARNING else sys.stdout, flush=True)
+    # real-time, nothing at normal priority (the client) runs until the loop sleeps: it waits for the next request
+    # on the socket itself rather than through another loop iteration (emulator/endpoint.py)
+    wait = getattr(args, "socket_wait", "auto")
+    emu.endpoint.wait_next = wait == "on" or (wait == "auto" and rt.granted)
     loop_name = type(asyncio.get_running_loop()).__module__.split(".")[0]
+    sw = "on" if emu.endpoint.wait_next else "off"
     print(f"stringpose emulator: DQLA board id {cfg.board_id} on udp {host}:{port} ({loop_name} loop, "
-          f"tick {emu.ticker.kind} {cfg.tick_hz:g} Hz, motion {emu.twin.motion.kind}); {zdesc}", flush=True)
+          f"tick {emu.ticker.kind} {cfg.tick_hz:g} Hz, socket wait {sw}, motion {emu.twin.motion.kind}); {zdesc}",
+          flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -6,11 +6,24 @@ costs no system call of its own; emulator/arrival.py), the reply sent with ``sen
 was asyncio's datagram protocol with an ioctl per datagram for the stamp -- that ioctl alone cost more than the
 whole compiled reply (docs/performance.md). ``datagram_received`` stays the entry of a datagram handed over by an
 asyncio transport (tests drive it with a transport of their own; the stamp then comes from the ioctl).
+
+**Waiting on the socket itself** (``wait_next``; ``stringpose emulator`` sets it while its board loop runs
+real-time): after a reply the reader does not hand back to the loop to learn, through the loop's next ``epoll_wait``
+and a callback, that the next request came; it waits for it in ``poll`` on the socket and the tick's timer (at
+most ``WAIT_NEXT_MS``), and returns to the loop as soon as the tick is due, a reply fault is set or ``BATCH``
+datagrams were answered. A request then costs ``poll``, ``recvmsg`` and ``sendto``, where it cost the loop's
+iteration, ``epoll_wait``, the callback, ``recvmsg``, ``sendto`` and a ``recvmsg`` that found the socket empty.
+With the board loop real-time (SCHED_FIFO) that difference is the whole of it: the client, at normal priority,
+cannot run until the loop sleeps, so everything the loop does after a reply is on the client's round trip
+(docs/performance.md, "The real-time board loop"). The price: a command or a timer that becomes due while the
+reader waits runs up to ``WAIT_NEXT_MS`` later. Off by default, and never where the emulator shares its loop with
+its clients (tests, in-process benches): there the next request cannot come while the reader waits.
 """
 
 from __future__ import annotations
 
 import asyncio
+import select
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,6 +33,7 @@ from .arrival import ANCILLARY_SIZE, ArrivalStamps, enable_stamps
 
 MAX_DATAGRAM = 4096  # larger than any request (a block write of 2024 bytes is 2054)
 BATCH = 16  # datagrams read per wake-up at most before the loop runs its other work (the tick, commands)
+WAIT_NEXT_MS = 1  # how long the reader waits for the next datagram itself after a reply (wait_next), at most
 
 
 @dataclass
@@ -87,6 +101,9 @@ class BoardEndpoint(asyncio.DatagramProtocol):
         self.stats = UdpStats()
         self.arrivals = ArrivalStamps(None)  # the kernel's receive stamps, once the socket is there
         self._sock: socket.socket | None = None
+        self._sock_fd = -1
+        self._poll: select.poll | None = None  # the socket and the tick's timer (serve)
+        self.wait_next = False  # after a reply, wait for the next datagram on the socket itself (module docstring)
         self._loop: asyncio.AbstractEventLoop | None = None
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
@@ -95,14 +112,21 @@ class BoardEndpoint(asyncio.DatagramProtocol):
         self.arrivals = ArrivalStamps(_raw(extra("socket")) if extra is not None else None)
 
     # ---------------------------------------------------------------- reading the socket itself
-    def serve(self, sock: socket.socket, loop: asyncio.AbstractEventLoop) -> None:
-        """Serve ``sock`` (non-blocking, bound) from ``loop``: a reader, ``recvmsg`` with the receive stamps."""
+    def serve(self, sock: socket.socket, loop: asyncio.AbstractEventLoop, *, tick_fd: int = -1) -> None:
+        """Serve ``sock`` (non-blocking, bound) from ``loop``: a reader, ``recvmsg`` with the receive stamps.
+        ``tick_fd``: the tick's timer (-1: none); it ends a wait for the next datagram (``wait_next``), so the tick
+        is never kept waiting (module docstring)."""
         stamped = enable_stamps(sock)
         self.connection_made(SocketTransport(sock))
         self._sock = sock
         self._loop = loop
         self._ancillary = ANCILLARY_SIZE if stamped else 0
-        loop.add_reader(sock.fileno(), self.on_readable)
+        self._sock_fd = sock.fileno()
+        self._poll = select.poll()
+        self._poll.register(self._sock_fd, select.POLLIN)
+        if tick_fd >= 0:
+            self._poll.register(tick_fd, select.POLLIN)
+        loop.add_reader(self._sock_fd, self.on_readable)
 
     def on_readable(self) -> None:
         """The socket has datagrams: each read with its stamp and answered, until it is empty (at most BATCH)."""
@@ -119,10 +143,26 @@ class BoardEndpoint(asyncio.DatagramProtocol):
                 return
             t = self.clock_ns()
             self._handle(data, addr, t, arrivals.from_ancillary(anc, t) if anc else t)
+            if not self._next_datagram():
+                return
+
+    def _next_datagram(self) -> bool:
+        """True when the next datagram is on the socket (waited for, at most ``WAIT_NEXT_MS``, with ``wait_next``);
+        False when the loop has other work first: the tick is due, a reply fault is set (its delayed replies are
+        the loop's timers), nothing came within the wait, or the socket was closed."""
+        poll = self._poll
+        if not self.wait_next or poll is None:
+            return True  # read until the socket is empty, as the loop's reader always did
+        try:
+            ready = poll.poll(0 if self.emu.faults.any else WAIT_NEXT_MS)
+        except (OSError, ValueError):
+            return False
+        return len(ready) == 1 and ready[0][0] == self._sock_fd
 
     def close(self) -> None:
         if self._sock is not None and self._loop is not None:
             self._loop.remove_reader(self._sock.fileno())
+        self._poll = None
         if self.transport is not None:
             self.transport.close()
 

@@ -80,6 +80,10 @@ class PeriodicTicker:
         self._next = self._loop.time() + self.period_ns * 1e-9
         self._handle = self._loop.call_at(self._next, self._on_timer)
 
+    def fileno(self) -> int:
+        """The timerfd (readable when a tick is due), or -1 when the tick is not a timerfd."""
+        return self._fd
+
     def _on_timerfd(self) -> None:
         try:
             n = int.from_bytes(os.read(self._fd, 8), "little")
