@@ -27,6 +27,11 @@ Figures, each beside its baseline from the same run:
   differently, so unpinned ratios measure placement luck (seen: 1.3x to 4x for the same code). Pinned, both
   servers pay the same wake-up and the ratio is the emulator's own work.
 - phase 1 again with nothing pinned (unpinned_* figures): the scheduler's placement is part of what a reply costs.
+- the board loop (``board_loop`` in the JSON line): the emulator as shipped (its board loop SCHED_FIFO where the
+  host permits, waiting for the next request on its socket) beside the same emulator with ``--realtime-priority 0``
+  and with ``--socket-wait off`` (real-time, the reply path before the wait), each with the three figures, pinned
+  and unpinned, and whether its loop ran real-time: on one CPU a real-time loop keeps the client off the CPU until
+  it sleeps, so all it does between a reply and its sleep is on the round trip (docs/performance.md).
 Targets: emulator rtt p50 <= 1.5x echo, pinned and unpinned; >= 20,000 block reads/s (the
 three together in ``issue_figures`` of the JSON line).
 Usage: .venv/bin/python bench/udp.py [--n N] [--rounds R] [--window W] [--seconds S]
@@ -74,6 +79,12 @@ run(main(int(sys.argv[1])))
 
 NBYTES = 240
 RIG = "bench"
+# the board loop's variants beside the emulator as shipped (real-time where permitted, waiting for the next
+# request on its socket): the loop at normal priority, and real-time without the wait (the reply path before it)
+BOARD_LOOP_VARIANTS = (
+    ("realtime_priority_0", ["--realtime-priority", "0"], "emulator, board loop at normal priority"),
+    ("realtime_without_socket_wait", ["--socket-wait", "off"], "emulator, real-time loop without the socket wait"),
+)
 
 
 def wait_udp(port: int, request: bytes, timeout_s: float = 30.0) -> None:
@@ -251,13 +262,7 @@ def phase_running(sv: Servers, echo_port: int) -> dict:
     a = sv.a
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     proc, port = sv.emulator(["--rig", RIG, "--zenoh-listen", ep])
-    banner = ""
-    for _ in range(5):  # the real-time line, then the banner (it names the event loop)
-        line = proc.stdout.readline().strip()
-        print(line)
-        if "DQLA board" in line:
-            banner = line
-            break
+    realtime, banner = startup_lines(proc)
     try:
         echo_a, emu_a = sv.pair(echo_port, port, "emulator (1 kHz tick, truth on Zenoh)")
         cl, cl_now, cl_bare, cl_tx = asyncio.run(client_rtts(port, 2000))
@@ -273,7 +278,39 @@ def phase_running(sv: Servers, echo_port: int) -> dict:
     print(f"emulator tick: {tick['kind']}, {tick['ticks']} ticks, {tick['missed']} missed, cost mean "
           f"{tick['cost_us_mean']:.1f} us, max {tick['cost_us_max']:.1f} us; board {st['board']['stats']}")
     return {"echo": echo_a, "emu": emu_a, "cl": cl, "cl_now": cl_now, "cl_bare": cl_bare, "cl_tx": cl_tx,
-            "thr_echo": thr_echo, "thr_emu": thr_emu, "tick": tick, "banner": banner}
+            "thr_echo": thr_echo, "thr_emu": thr_emu, "tick": tick, "banner": banner, "realtime": realtime}
+
+
+def startup_lines(proc: subprocess.Popen) -> tuple[bool, str]:
+    """Echo the emulator's first lines up to its banner -> (its board loop runs real-time, the banner)."""
+    realtime, banner = False, ""
+    for _ in range(5):  # the real-time line, then the banner (it names the event loop and the socket wait)
+        line = proc.stdout.readline().strip()
+        print(line)
+        realtime = realtime or "board loop: real-time SCHED_FIFO" in line
+        if "DQLA board" in line:
+            banner = line
+            break
+    return realtime, banner
+
+
+def phase_board_loop(sv: Servers, echo_port: int) -> dict:
+    """The board loop's variants beside the emulator as shipped, each alone beside the echo server as phase 1 ran:
+    round trips and throughput."""
+    out = {}
+    for key, extra, label in BOARD_LOOP_VARIANTS:
+        proc, port = sv.emulator(["--rig", RIG, "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}", *extra])
+        try:
+            realtime, banner = startup_lines(proc)
+            echo_a, emu_a = sv.pair(echo_port, port, label)
+            thr_echo = throughput(echo_port, sv.a.window, sv.a.seconds)
+            thr_emu = throughput(port, sv.a.window, sv.a.seconds)
+            print(f"{label}: sustained echo {thr_echo:,.0f}/s, emulator {thr_emu:,.0f} block reads/s")
+        finally:
+            sv.stop(proc)
+        out[key] = {"echo": echo_a, "emu": emu_a, "thr_echo": thr_echo, "thr_emu": thr_emu, "realtime": realtime,
+                    "banner": banner}
+    return out
 
 
 def phase_responder(sv: Servers) -> dict:
@@ -301,18 +338,22 @@ def phase_variants(sv: Servers, echo_port: int) -> dict:
     return out
 
 
-def phase_unpinned(sv: Servers, all_cpus) -> tuple[np.ndarray, np.ndarray]:
-    """Phase 1 unpinned: new servers placed by the scheduler (the bench's own affinity restored first)."""
+def phase_unpinned(sv: Servers, all_cpus) -> dict:
+    """Phase 1 unpinned, the emulator as shipped and each board-loop variant: new servers placed by the scheduler
+    (the bench's own affinity restored first) -> {variant: (echo, emulator) round trips}."""
     os.sched_setaffinity(0, all_cpus)
     echo_proc, echo_port = sv.echo_server()
+    out = {}
     try:
-        proc, port = sv.emulator(["--rig", RIG, "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
-        try:
-            return sv.pair(echo_port, port, "unpinned: emulator (1 kHz tick, truth on Zenoh)")
-        finally:
-            sv.stop(proc)
+        for key, extra, label in (("as_shipped", [], "emulator (1 kHz tick, truth on Zenoh)"), *BOARD_LOOP_VARIANTS):
+            proc, port = sv.emulator(["--rig", RIG, "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}", *extra])
+            try:
+                out[key] = sv.pair(echo_port, port, f"unpinned: {label}")
+            finally:
+                sv.stop(proc)
     finally:
         sv.stop(echo_proc)
+    return out
 
 
 def _p(x: np.ndarray, q: float = 50) -> float:
@@ -321,6 +362,24 @@ def _p(x: np.ndarray, q: float = 50) -> float:
 
 def _r(x: np.ndarray, base: np.ndarray, q: float = 50) -> float:
     return round(pct(x, q) / pct(base, q), 3)
+
+
+def board_loop_figures(p1: dict, loops: dict, unpinned_all: dict | None) -> dict:
+    """The emulator as shipped and its board-loop variants: the three figures each, against the echo server of the
+    same phase, and what the loop ran as."""
+    out = {}
+    for key, ph in (("as_shipped", p1), *loops.items()):
+        un = (unpinned_all or {}).get(key)
+        out[key] = {
+            "rtt_ratio_vs_echo_pinned": _r(ph["emu"], ph["echo"]), "rtt_p50_us_pinned": _p(ph["emu"]),
+            "echo_rtt_p50_us_pinned": _p(ph["echo"]),
+            "rtt_ratio_vs_echo_unpinned": None if un is None else _r(un[1], un[0]),
+            "rtt_p50_us_unpinned": None if un is None else _p(un[1]),
+            "block_reads_per_s": round(ph["thr_emu"]),
+            "throughput_ratio_vs_echo": round(ph["thr_emu"] / ph["thr_echo"], 3),
+            "board_loop_realtime": ph["realtime"], "socket_wait": "socket wait on" in ph["banner"],
+        }
+    return out
 
 
 def rtt_figures(p1: dict, var: dict, unpinned) -> dict:
@@ -371,12 +430,15 @@ def main() -> int:
     echo_proc, echo_port = sv.echo_server()
     try:
         p1 = phase_running(sv, echo_port)
+        loops = phase_board_loop(sv, echo_port)
         rs = phase_responder(sv)
         var = phase_variants(sv, echo_port)
     finally:
         sv.stop(echo_proc)
-    unpinned = phase_unpinned(sv, all_cpus) if pinned is not None else None
+    unpinned_all = phase_unpinned(sv, all_cpus) if pinned is not None else None
+    unpinned = unpinned_all["as_shipped"] if unpinned_all is not None else None
     rtt, cli = rtt_figures(p1, var, unpinned), client_figures(p1, rs)
+    loop_figs = board_loop_figures(p1, loops, unpinned_all)
     thr_emu, thr_echo, tick = p1["thr_emu"], p1["thr_echo"], p1["tick"]
     res = {
         **rtt, **cli,
@@ -393,7 +455,11 @@ def main() -> int:
             "emulator_rtt_ratio_vs_echo_unpinned": rtt["unpinned_rtt_ratio_vs_echo"],
             "emulator_block_reads_per_s": round(thr_emu),
             "emulator_throughput_ratio_vs_echo": round(thr_emu / thr_echo, 3),
+            "board_loop_realtime": p1["realtime"],
         },
+        # the same three figures for the board loop as shipped (real-time, waiting on its socket), at normal priority
+        # and real-time without the socket wait (the reply path before it): the cause and the fix, in one run
+        "board_loop": loop_figs,
         "targets_met": {
             "rtt_pinned": bool(rtt["rtt_ratio_vs_echo"] <= 1.5),
             "rtt_unpinned": bool(unpinned is not None and rtt["unpinned_rtt_ratio_vs_echo"] <= 1.5),
