@@ -436,9 +436,8 @@ def main() -> int:
     finally:
         sv.stop(echo_proc)
     unpinned_all = phase_unpinned(sv, all_cpus) if pinned is not None else None
-    unpinned = unpinned_all["as_shipped"] if unpinned_all is not None else None
-    rtt, cli = rtt_figures(p1, var, unpinned), client_figures(p1, rs)
-    loop_figs = board_loop_figures(p1, loops, unpinned_all)
+    rtt = rtt_figures(p1, var, unpinned_all["as_shipped"] if unpinned_all is not None else None)
+    cli, loop_figs = client_figures(p1, rs), board_loop_figures(p1, loops, unpinned_all)
     thr_emu, thr_echo, tick = p1["thr_emu"], p1["thr_echo"], p1["tick"]
     res = {
         **rtt, **cli,
@@ -462,7 +461,7 @@ def main() -> int:
         "board_loop": loop_figs,
         "targets_met": {
             "rtt_pinned": bool(rtt["rtt_ratio_vs_echo"] <= 1.5),
-            "rtt_unpinned": bool(unpinned is not None and rtt["unpinned_rtt_ratio_vs_echo"] <= 1.5),
+            "rtt_unpinned": bool(unpinned_all is not None and rtt["unpinned_rtt_ratio_vs_echo"] <= 1.5),
             "throughput": bool(thr_emu >= 20_000),
             "transaction_emulator": bool(cli["client_transaction_ratio_vs_bare"] <= 1.3),
             "transaction_responder": bool(cli["responder_transaction_ratio_vs_bare"] <= 1.3),
