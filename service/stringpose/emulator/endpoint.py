@@ -129,7 +129,8 @@ class BoardEndpoint(asyncio.DatagramProtocol):
         loop.add_reader(self._sock_fd, self.on_readable)
 
     def on_readable(self) -> None:
-        """The socket has datagrams: each read with its stamp and answered, until it is empty (at most BATCH)."""
+        """The socket has datagrams: each read with its stamp and answered, until it is empty -- with ``wait_next``,
+        until no next one came within the wait or the tick is due -- at most BATCH."""
         recvmsg = self._sock.recvmsg  # type: ignore[union-attr]
         anc_size = self._ancillary
         arrivals = self.arrivals
