@@ -18,6 +18,7 @@ import pytest
 from stringpose.config import Settings
 from stringpose.emulator import endpoint as ep_mod
 from stringpose.emulator.app import Emulator
+from stringpose.emulator.cli import socket_wait
 from stringpose.emulator.endpoint import BoardEndpoint, bind_udp
 from stringpose.fpga import codec
 
@@ -64,6 +65,12 @@ def served():
 def _wait_queued(ep: BoardEndpoint) -> None:
     """Until the kernel has queued the datagram just sent on the endpoint's socket (loopback: at once)."""
     assert ep._poll.real.poll(5000), "the datagram never reached the endpoint's socket"
+
+
+def test_the_wait_follows_the_board_loops_real_time_unless_forced():
+    assert socket_wait("auto", True) is True  # real-time: the default waits
+    assert socket_wait("auto", False) is False  # refused (no CAP_SYS_NICE) or configured off: the loop as before
+    assert socket_wait("on", False) is True and socket_wait("off", True) is False
 
 
 def test_wait_off_drains_the_socket_without_polling(served):

@@ -58,6 +58,14 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="event loop (auto: uvloop when installed)")
 
 
+def socket_wait(choice: str, realtime: bool) -> bool:
+    """``--socket-wait`` -> whether the reader waits for the next request on the socket itself. ``auto``: while the
+    board loop runs real-time -- then nothing at normal priority (the client) runs until the loop sleeps, so what
+    the loop does between a reply and its sleep is on every round trip (emulator/endpoint.py); refused or off, the
+    scheduler lets the client in earlier and the wait measured worse (docs/performance.md)."""
+    return choice == "on" or (choice == "auto" and realtime)
+
+
 def _settings(args: argparse.Namespace):
     from ..config import load_settings
 
@@ -112,10 +120,7 @@ async def _amain(args: argparse.Namespace) -> int:
     rt = make_realtime(cfg.realtime_priority)
     for level, line in outcome_lines("stringpose emulator: board loop", rt):
         print(line, file=sys.stderr if level >= logging.WARNING else sys.stdout, flush=True)
-    # real-time, nothing at normal priority (the client) runs until the loop sleeps: it waits for the next request
-    # on the socket itself rather than through another loop iteration (emulator/endpoint.py)
-    wait = getattr(args, "socket_wait", "auto")
-    emu.endpoint.wait_next = wait == "on" or (wait == "auto" and rt.granted)
+    emu.endpoint.wait_next = socket_wait(getattr(args, "socket_wait", "auto"), rt.granted)
     loop_name = type(asyncio.get_running_loop()).__module__.split(".")[0]
     sw = "on" if emu.endpoint.wait_next else "off"
     print(f"stringpose emulator: DQLA board id {cfg.board_id} on udp {host}:{port} ({loop_name} loop, "
