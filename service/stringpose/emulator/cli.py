@@ -3,6 +3,7 @@
     stringpose emulator [--config FILE] [--host 127.0.0.1] [--port 1394] [--rig rig1]
                         [--zenoh-connect EP ...] [--zenoh-listen EP ...] [--motion hold|walk|replay]
                         [--seed N] [--replay-file F] [--no-zenoh] [--loop auto|asyncio|uvloop] [--stock-board]
+                        [--realtime-priority N] [--socket-wait auto|on|off]
 
 Zenoh: with ``--zenoh-connect`` it connects to those endpoints; with only ``--zenoh-listen`` it listens
 there; with neither it connects where the config says the core listens (default tcp/127.0.0.1:7447), in
