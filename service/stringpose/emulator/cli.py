@@ -3,6 +3,7 @@
     stringpose emulator [--config FILE] [--host 127.0.0.1] [--port 1394] [--rig rig1]
                         [--zenoh-connect EP ...] [--zenoh-listen EP ...] [--motion hold|walk|replay]
                         [--seed N] [--replay-file F] [--no-zenoh] [--loop auto|asyncio|uvloop] [--stock-board]
+                        [--realtime-priority N] [--socket-wait auto|on|off]
 
 Zenoh: with ``--zenoh-connect`` it connects to those endpoints; with only ``--zenoh-listen`` it listens
 there; with neither it connects where the config says the core listens (default tcp/127.0.0.1:7447), in
@@ -51,8 +52,19 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime-priority", type=int, default=None,
                    help="SCHED_FIFO priority of the board loop when permitted (default: emulator.realtime_priority, "
                         "40: it stands in for hardware a loaded host does not starve; 0: never)")
+    p.add_argument("--socket-wait", choices=("auto", "on", "off"), default="auto",
+                   help="after a reply, wait for the next request on the socket itself (auto: while the board loop "
+                        "runs real-time; off: hand back to the event loop, as before; docs/performance.md)")
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto",
                    help="event loop (auto: uvloop when installed)")
+
+
+def socket_wait(choice: str, realtime: bool) -> bool:
+    """``--socket-wait`` -> whether the reader waits for the next request on the socket itself. ``auto``: while the
+    board loop runs real-time -- then nothing at normal priority (the client) runs until the loop sleeps, so what
+    the loop does between a reply and its sleep is on every round trip (emulator/endpoint.py); refused or off, the
+    scheduler lets the client in earlier and the wait measured worse (docs/performance.md)."""
+    return choice == "on" or (choice == "auto" and realtime)
 
 
 def _settings(args: argparse.Namespace):
@@ -109,9 +121,12 @@ async def _amain(args: argparse.Namespace) -> int:
     rt = make_realtime(cfg.realtime_priority)
     for level, line in outcome_lines("stringpose emulator: board loop", rt):
         print(line, file=sys.stderr if level >= logging.WARNING else sys.stdout, flush=True)
+    emu.endpoint.wait_next = socket_wait(getattr(args, "socket_wait", "auto"), rt.granted)
     loop_name = type(asyncio.get_running_loop()).__module__.split(".")[0]
+    sw = "on" if emu.endpoint.wait_next else "off"
     print(f"stringpose emulator: DQLA board id {cfg.board_id} on udp {host}:{port} ({loop_name} loop, "
-          f"tick {emu.ticker.kind} {cfg.tick_hz:g} Hz, motion {emu.twin.motion.kind}); {zdesc}", flush=True)
+          f"tick {emu.ticker.kind} {cfg.tick_hz:g} Hz, socket wait {sw}, motion {emu.twin.motion.kind}); {zdesc}",
+          flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
