@@ -1,16 +1,26 @@
-"""Eight strings on the emulated rig: valid fraction on a walk (quiet, and beside CPU hogs), the pose error with one
-string excluded, and how fast a failed string is caught -- each beside the six-string rig measured in the same run.
+"""Six and eight strings on the emulated rig, the core without real-time: the valid fraction quiet and beside CPU
+hogs, why the invalid samples are invalid, and how fast a detached string is caught -- both rigs in the same run.
 
     .venv/bin/python bench/redundant_rig.py [--seconds 10] [--hogs 2] [--fault-seconds 3]
 
 For six strings (Table 2) and eight (config/geometry-table2-plus-2.yaml) in turn: the emulated rig (emulator and core
 as separate processes on loopback, homed with the emulator's true offsets, the true geometry as the calibration, the
-subject walking; tests/support/loadrig.py) with the core *without* real-time priority (``core.realtime_priority: 0``),
-measured by an independent subscriber for ``--seconds`` quiet and ``--seconds`` beside ``--hogs`` CPU-bound
-processes at normal priority. Every VALID sample is judged against the emulator's truth (0.5 mm / 0.2 deg). Then, on
-the eight-string rig, string 3 is detached (the spring reels it in at 500 mm/s) for ``--fault-seconds``: the
-readings from the first one whose residual shows it to the first that excludes it (the detection latency), and the
-error against the truth of the VALID samples with it excluded (their median).
+subject walking; tests/support/loadrig.py). The core runs *without* real-time: ``core.realtime_priority: 0`` and,
+where this host can, started without the permission as well (CAP_SYS_NICE dropped with ``setpriv``, ``ulimit -r
+0``). The emulator runs as shipped (its board loop real-time: it stands in for hardware).
+
+What is judged is the core's own record, not what an observer happened to receive: each window's seqs are read back
+from the core's pose history once the hogs have ended (tests/support/core_record.py), so every tick of the window
+is counted -- published, skipped by the core, or missing (must be 0) -- and the valid fraction is of the window's
+ticks. This process only needs the emulator's truth on time to judge the samples: it runs SCHED_FIFO 30 (below the
+emulator's board loop; its children at normal priority) where the host permits, and reports its own CPU share and
+how much of the truth and of the live stream it received. Every VALID sample is judged against the truth
+(0.5 mm / 0.2 deg; tests/support/faultkit.py); the invalid ones are counted by their flags.
+
+Then, on each rig, string 3 is detached (the spring reels it in at 500 mm/s) for ``--fault-seconds``, quiet: the
+readings from the first one that may have been sampled after the fault began to the first that shows it caught
+(eight strings: the string excluded; six: the pose invalid), and the pose error against the truth of the VALID
+samples with it excluded (eight strings).
 
 Prints a table, then ONE JSON line: each figure, and the eight-string figures as ratios to the six-string ones of
 the same run (a shared host: compare runs of one session only; the load average of each phase is given).
@@ -31,55 +41,66 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.support.faultkit import check_against_truth  # noqa: E402
-from tests.support.loadrig import LoadedRig  # noqa: E402
+from tests.support.faultkit import READ_FAILED, check_against_truth, data_time_bounds_ns  # noqa: E402
+from tests.support.loadrig import LoadedRig, observer_realtime, refused_prefix  # noqa: E402
 
 from stringpose.config import CONFIG_DIR, PUBLISHED_CALIBRATION_FILE  # noqa: E402
-from stringpose_client.messages import Flags  # noqa: E402
 
 FAULT_LEG = 2
 
 
-def _fault(rig: LoadedRig, seconds: float) -> dict:
-    """Detach one string of the running eight-string rig -> detection latency (readings) and the pose error with
-    it excluded (median, worst; mm) against the truth."""
-    rig.samples.take()
-    rig.truth.take()
-    rig.samples.active = rig.truth.active = True
-    time.sleep(0.5)
-    r = rig.call(f"{rig.keys.emulator_cmd}/fault", {"kind": "detach", "leg": FAULT_LEG})
-    assert r.get("ok"), r
-    time.sleep(seconds)
-    rig.samples.active = rig.truth.active = False
-    rig.call(f"{rig.keys.emulator_cmd}/fault", {"kind": "clear"})
-    samples = sorted(rig.samples.take(), key=lambda s: s.seq)
-    truth = rig.truth.take()
-    ok = [s for s in samples if not s.flags & (Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR)]  # readings
-    shows = next((k for k, s in enumerate(ok) if abs(s.string_residual_mm[FAULT_LEG]) > 0.2 or not s.valid), None)
-    named = next((k for k, s in enumerate(ok) if s.string_excluded[FAULT_LEG]), None)
-    excluded = [s for s in samples if s.string_excluded[FAULT_LEG]]
-    chk = check_against_truth(excluded, truth)
-    err = np.asarray(chk.err_mm)
-    return {
-        "latency_readings": None if shows is None or named is None else named - shows,
-        "excluded_samples": len(excluded),
-        "excluded_valid": sum(s.valid for s in excluded),
-        "excluded_err_median_mm": float(np.median(err)) if err.size else None,
-        "excluded_err_max_mm": float(err.max()) if err.size else None,
-        "violations": len(chk.violations),
-    }
+def _caught(s, redundant: bool) -> bool:
+    return bool(s.string_excluded[FAULT_LEG]) if redundant else not s.valid
 
 
-def _measure(geometry: Path, seconds: float, hogs: int, fault_s: float) -> dict:
-    out: dict = {}
-    with tempfile.TemporaryDirectory() as tmp, LoadedRig(Path(tmp), "off", geometry) as rig:
-        for name, h in (("quiet", 0), ("loaded", hogs)):
-            m = rig.measure(seconds, hogs=h)
-            out[name] = {"valid": m.valid_fraction, "received": m.received_fraction, "violations": len(m.violations),
-                         "load_1min": m.load_1min, "realtime": m.realtime}  # fmt: skip
-        if "plus-2" in geometry.name:
-            out["fault"] = _fault(rig, fault_s)
+def _fault(rig: LoadedRig, seconds: float, redundant: bool) -> dict:
+    """Detach string 3 of the running rig -> detection latency (readings from the first that may show it to the
+    first that has it caught) and, with eight strings, the pose error with it excluded against the truth."""
+    sent: list[int] = []
+
+    def detach() -> None:
+        time.sleep(0.5)
+        sent.append(time.monotonic_ns())
+        r = rig.call(f"{rig.keys.emulator_cmd}/fault", {"kind": "detach", "leg": FAULT_LEG})
+        assert r.get("ok"), r
+        time.sleep(seconds)
+
+    try:
+        w = rig.record(seconds + 0.5, 0, during=detach)
+    finally:
+        rig.call(f"{rig.keys.emulator_cmd}/fault", {"kind": "clear"})
+    readings = [s for s in w.record.samples if not s.flags & READ_FAILED]
+    _, latest, _ = data_time_bounds_ns(readings)
+    after = next((k for k, t in enumerate(latest.tolist()) if t >= sent[0]), None)  # may have been sampled after it
+    caught = next((k for k, s in enumerate(readings) if k >= (after or 0) and _caught(s, redundant)), None)
+    out = {"readings_after_onset": None if after is None else len(readings) - after,
+           "latency_readings": None if after is None or caught is None else caught - after,
+           "violations": len(check_against_truth(w.record.samples, w.truth).violations),
+           "missing": len(w.record.missing)}  # fmt: skip
+    if redundant:
+        excluded = [s for s in w.record.samples if s.string_excluded[FAULT_LEG] and s.valid]
+        err = np.asarray(check_against_truth(excluded, w.truth).err_mm)
+        out |= {"excluded_valid": len(excluded), "excluded_err_median_mm": float(np.median(err)) if err.size else None,
+                "excluded_err_max_mm": float(err.max()) if err.size else None}  # fmt: skip
     return out
+
+
+def _measure(geometry: Path, seconds: float, hogs: int, fault_s: float, core_rt: str) -> dict:
+    redundant = "plus-2" in geometry.name
+    history = int((max(seconds, fault_s + 0.5) + 30.0) * 1000)  # the window and the time to read it back
+    with tempfile.TemporaryDirectory() as tmp, LoadedRig(Path(tmp), core_rt, geometry, history) as rig:
+        out = {name: rig.record(seconds, h).summary() for name, h in (("quiet", 0), ("loaded", hogs))}
+        out["fault"] = _fault(rig, fault_s, redundant)
+    return out
+
+
+def _row(n: int, d: dict) -> str:
+    q, lo, f = d["quiet"], d["loaded"], d["fault"]
+    return (f"| {n} | {q['valid']:.3f} | {lo['published']:.3f} / {lo['valid']:.3f} | "
+            f"{lo['valid'] / max(q['valid'], 1e-9):.3f} | {q['violations'] + lo['violations'] + f['violations']} | "
+            f"{', '.join(f'{k} {v}' for k, v in list(lo['reasons']['by_flag'].items())[:4]) or '-'} | "
+            f"{f['latency_readings']} | {lo['received_live']:.3f} | "
+            f"{q['load_1min']:.1f} / {lo['load_1min']:.1f} |")  # fmt: skip
 
 
 def main() -> int:
@@ -88,21 +109,24 @@ def main() -> int:
     ap.add_argument("--hogs", type=int, default=2, help="CPU-bound processes beside the rig (default 2)")
     ap.add_argument("--fault-seconds", type=float, default=3.0, help="the detached string's run (default 3)")
     args = ap.parse_args()
-    six = _measure(PUBLISHED_CALIBRATION_FILE, args.seconds, args.hogs, args.fault_seconds)
-    eight = _measure(CONFIG_DIR / "geometry-table2-plus-2.yaml", args.seconds, args.hogs, args.fault_seconds)
-    print("| strings | quiet valid | loaded valid | loaded/quiet | violations | load 1 min quiet/loaded |")
-    print("|---|---|---|---|---|---|")
+    observer = observer_realtime()  # before any Zenoh session: its threads inherit it
+    core_rt = "off+refused" if refused_prefix() else "off"
+    six = _measure(PUBLISHED_CALIBRATION_FILE, args.seconds, args.hogs, args.fault_seconds, core_rt)
+    eight = _measure(CONFIG_DIR / "geometry-table2-plus-2.yaml", args.seconds, args.hogs, args.fault_seconds, core_rt)
+    print(f"core: {core_rt}; this observer: {observer}")
+    print("| strings | quiet valid | loaded published / valid | loaded/quiet | violations | loaded invalid by flag | "
+          "detach caught after (readings) | loaded received live | load 1 min quiet/loaded |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for n, d in ((6, six), (8, eight)):
-        q, lo = d["quiet"], d["loaded"]
-        print(f"| {n} | {q['valid']:.3f} | {lo['valid']:.3f} | {lo['valid'] / max(q['valid'], 1e-9):.3f} | "
-              f"{q['violations'] + lo['violations']} | {q['load_1min']:.1f} / {lo['load_1min']:.1f} |")  # fmt: skip
-    print("fault on string 3 of eight:", json.dumps(eight.get("fault")))
+        print(_row(n, d))
+    print("detach on string 3 of eight:", json.dumps(eight["fault"]))
     ratios = {
         "quiet_valid_8_over_6": eight["quiet"]["valid"] / max(six["quiet"]["valid"], 1e-9),
         "loaded_valid_8_over_6": eight["loaded"]["valid"] / max(six["loaded"]["valid"], 1e-9),
     }
-    print(json.dumps({"bench": "redundant_rig", "seconds": args.seconds, "hogs": args.hogs, "cpus": os.cpu_count(),
-                      "six": six, "eight": eight, "ratios": ratios}))  # fmt: skip
+    out = {"bench": "redundant_rig", "seconds": args.seconds, "hogs": args.hogs, "cpus": os.cpu_count(),
+           "core": core_rt, "observer": observer, "six": six, "eight": eight, "ratios": ratios}  # fmt: skip
+    print(json.dumps(out))
     return 0
 
 

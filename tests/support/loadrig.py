@@ -27,6 +27,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,7 @@ import yaml
 from stringpose.config import PUBLISHED_CALIBRATION_FILE, load_geometry
 from stringpose_client.messages import Keys, Status, decode_status, encode_map
 from stringpose_client.subscriber import PoseSubscriber
+from tests.support.core_record import Window, fetch_history
 from tests.support.faultkit import SampleRecorder, TruthRecorder, check_against_truth, inconsistent_validity
 from tests.support.processes import PYTHON, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
 
@@ -73,6 +75,17 @@ def refused_prefix() -> list[str] | None:
         return None if _may_fifo() else []  # an unprivileged runner is refused anyway
     return ["bash", "-c", 'ulimit -r 0 && exec "$@"', "refused", setpriv, "--bounding-set", "-sys_nice",
             "--inh-caps", "-sys_nice", "--"]  # fmt: skip
+
+
+def observer_realtime(priority: int = 30) -> str:
+    """Make the calling thread (and every thread it starts from now on: call it before a Zenoh session opens)
+    SCHED_FIFO ``priority``, below the emulator's board loop, so an observer beside CPU hogs still receives what it
+    watches; children start at normal priority (SCHED_RESET_ON_FORK). Returns what was granted, or why not."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        return f"normal priority (SCHED_FIFO {priority} refused: {exc})"
+    return f"SCHED_FIFO {priority}"
 
 
 def _may_fifo() -> bool:
@@ -116,9 +129,11 @@ class Measurement:
 class LoadedRig:
     """Emulator + core as shipped (see the module docstring); ``core_rt``: "default", "refused" or "off"."""
 
-    def __init__(self, tmp: Path, core_rt: str = "default", geometry: Path | None = None) -> None:
+    def __init__(self, tmp: Path, core_rt: str = "default", geometry: Path | None = None,
+                 history_samples: int | None = None) -> None:  # fmt: skip
         self.tmp = Path(tmp)
-        self.core_rt = core_rt
+        self.core_rt = core_rt  # "off+refused": configured off and refused the permission as well
+        self.history_samples = history_samples  # the core's pose history (core.pose_history_samples) if given
         # the rig's (true and calibrated) geometry; six strings (Table 2) by default, or a 7- or 8-string file
         self.geometry = Path(geometry or PUBLISHED_CALIBRATION_FILE)
         self.stack = contextlib.ExitStack()
@@ -142,14 +157,18 @@ class LoadedRig:
         self.keys = keys = Keys(rig)
         core_cfg: dict = {}
         prefix: list[str] = []
-        if self.core_rt == "off":
+        modes = set(self.core_rt.split("+"))
+        if self.history_samples is not None:
+            core_cfg["pose_history_samples"] = int(self.history_samples)
+        if "off" in modes:
             core_cfg["realtime_priority"] = 0
-        elif self.core_rt == "refused":
+        if "refused" in modes:
             p = refused_prefix()
             if p is None:
                 raise RuntimeError("this host cannot start a process without SCHED_FIFO permission; use core_rt='off'")
             prefix = p
-        cfg = self.tmp / f"core-{self.core_rt}.yaml"
+        name = self.core_rt.replace("+", "-")
+        cfg = self.tmp / f"core-{name}.yaml"
         n = load_geometry(self.geometry).n_legs
         first_index = (12.0, 13.5, 11.25, 14.0, 12.75, 13.0, 12.5, 13.25)[:n]
         cfg.write_text(yaml.safe_dump({
@@ -162,11 +181,11 @@ class LoadedRig:
                                   "--calibration-id", "truth")  # fmt: skip
         if prefix and prefix[0] == "bash":
             core_cmd = [*prefix, *core_cmd]
-        self.core = self.stack.enter_context(spawn(core_cmd, self.tmp, f"core-{self.core_rt}"))
+        self.core = self.stack.enter_context(spawn(core_cmd, self.tmp, f"core-{name}"))
         self.emulator = self.stack.enter_context(spawn(stringpose_cmd(
             "emulator", "--config", str(cfg), "--port", str(udp), "--rig", rig, "--zenoh-connect", ep,
             "--motion", "walk", "--seed", "5"),
-            self.tmp, f"emulator-{self.core_rt}"))  # fmt: skip
+            self.tmp, f"emulator-{name}"))  # fmt: skip
         self.samples = SampleRecorder()
         self.sub = PoseSubscriber(rig, [ep], on_sample=self.samples, stale_after_ms=50, open_timeout_s=60)
         self.stack.callback(self.sub.close)
@@ -245,5 +264,28 @@ class LoadedRig:
                            violations=check.violations, inconsistent=inconsistent_validity(samples),
                            load_1min=load)  # fmt: skip
 
+    def record(self, seconds: float, hogs: int = 0, during: Callable[[], None] | None = None) -> Window:
+        """``seconds`` of ticks (beside ``hogs`` CPU hogs started 1 s before; ``during()`` runs the window instead
+        of a sleep when given) as the core recorded them: the window's seqs read back from its pose history once
+        the hogs have ended (tests/support/core_record.py; give the rig ``history_samples`` for the window), with
+        the emulator's truth this process received meanwhile."""
+        with CpuHogs(hogs, seconds + 10.0):
+            if hogs:
+                time.sleep(1.0)
+            self.samples.take()
+            self.truth.take()
+            first = self.sub.latest().seq + 1
+            self.samples.active = self.truth.active = True
+            cpu0 = sum(os.times()[:2])
+            during() if during is not None else time.sleep(seconds)
+            cpu = sum(os.times()[:2]) - cpu0
+            self.samples.active = self.truth.active = False
+            last = self.sub.latest().seq
+            load = os.getloadavg()[0]
+        live = {s.seq for s in self.samples.take() if first <= s.seq <= last}
+        rec = fetch_history(self.sub.session, self.keys.pose_history, first, last)
+        st = self.status
+        return Window(seconds, hogs, rec, self.truth.take(), len(live), load, cpu, None if st is None else st.realtime)
 
-__all__ = ["PYTHON", "CpuHogs", "LoadedRig", "Measurement", "refused_prefix"]
+
+__all__ = ["PYTHON", "CpuHogs", "LoadedRig", "Measurement", "observer_realtime", "refused_prefix"]
