@@ -200,3 +200,17 @@ def test_seed_paper_calibrations_is_idempotent(tmp_path):
     g = store.get(PAPER_TABLE2_ID).to_geometry()
     assert np.array_equal(g.params, published_calibration().params)
     assert store.get(PAPER_TABLE2_ID).source == "import"
+
+
+def test_the_designed_record_is_the_rigs_designed_geometry(tmp_path):
+    """An eight-string rig's "designed" is its own geometry (what the core runs as designed), Table 1 by default."""
+    from stringpose.config import CONFIG_DIR, load_geometry
+
+    eight = CONFIG_DIR / "geometry-table2-plus-2.yaml"
+    store = CalibrationStore.open(tmp_path / "eight", "rig1")
+    assert seed_paper_calibrations(store, eight) == [DESIGNED_ID, PAPER_TABLE2_ID]
+    g = store.get(DESIGNED_ID).to_geometry()
+    assert g.n_legs == 8 and np.array_equal(g.params, load_geometry(eight).params)
+    six = CalibrationStore.open(tmp_path / "six", "rig1")
+    seed_paper_calibrations(six)
+    assert np.array_equal(six.get(DESIGNED_ID).to_geometry().params, designed_geometry().params)

@@ -237,7 +237,7 @@ def _build_state(app: FastAPI, settings: Settings, link, positioner, store_root,
 
     root = Path(store_root or settings.core.calibration_store)
     store = CalibrationStore.open(root, settings.rig.id)
-    seeded = seed_paper_calibrations(store)
+    seeded = seed_paper_calibrations(store, settings.rig.designed_geometry)
     if seeded:
         log.info("seeded calibrations %s into %s", seeded, store.dir)
     the_link = link if link is not None else CoreLink(

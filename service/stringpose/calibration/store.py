@@ -442,14 +442,18 @@ class CalibrationStore:
         return False
 
 
-def seed_paper_calibrations(store: CalibrationStore) -> list[str]:
-    """Store the designed geometry (Table 1) and the published calibration (Table 2) if missing."""
+def seed_paper_calibrations(store: CalibrationStore, designed_file: Path | None = None) -> list[str]:
+    """Store the designed geometry (``designed_file``, the rig's ``rig.designed_geometry``: by default Table 1) and
+    the published calibration (Table 2) if missing. The designed record is the geometry the core runs as
+    "designed": a rig of seven or eight strings has its own, and what reads the record (the console's 3D view, a
+    calibration started from it) needs that one, not the six strings of Table 1."""
     from ..config import DESIGNED_GEOMETRY_FILE, PUBLISHED_CALIBRATION_FILE, load_geometry
 
+    designed = Path(designed_file or DESIGNED_GEOMETRY_FILE)
+    table1 = designed.resolve() == DESIGNED_GEOMETRY_FILE.resolve()
+    note = "paper Table 1, designed, dL = 0" if table1 else f"designed ({designed.name})"
     written = []
-    if store.seed_geometry(
-        DESIGNED_ID, load_geometry(DESIGNED_GEOMETRY_FILE), DESIGNED_GEOMETRY_FILE, "paper Table 1, designed, dL = 0"
-    ):
+    if store.seed_geometry(DESIGNED_ID, load_geometry(designed), designed, note):
         written.append(DESIGNED_ID)
     if store.seed_geometry(
         PAPER_TABLE2_ID,
