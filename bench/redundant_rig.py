@@ -1,7 +1,7 @@
 """Six and eight strings on the emulated rig, the core without real-time: the valid fraction quiet and beside CPU
 hogs, why the invalid samples are invalid, and how fast a detached string is caught -- both rigs in the same run.
 
-    .venv/bin/python bench/redundant_rig.py [--seconds 10] [--hogs 2] [--fault-seconds 3]
+    .venv/bin/python bench/redundant_rig.py [--seconds 10] [--hogs 2] [--fault-seconds 3] [--repeats 3]
 
 For six strings (Table 2) and eight (config/geometry-table2-plus-2.yaml) in turn: the emulated rig (emulator and core
 as separate processes on loopback, homed with the emulator's true offsets, the true geometry as the calibration, the
@@ -34,6 +34,7 @@ import os
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -94,13 +95,36 @@ def _measure(geometry: Path, seconds: float, hogs: int, fault_s: float, core_rt:
     return out
 
 
-def _row(n: int, d: dict) -> str:
-    q, lo, f = d["quiet"], d["loaded"], d["fault"]
-    return (f"| {n} | {q['valid']:.3f} | {lo['published']:.3f} / {lo['valid']:.3f} | "
-            f"{lo['valid'] / max(q['valid'], 1e-9):.3f} | {q['violations'] + lo['violations'] + f['violations']} | "
-            f"{', '.join(f'{k} {v}' for k, v in list(lo['reasons']['by_flag'].items())[:4]) or '-'} | "
-            f"{f['latency_readings']} | {lo['received_live']:.3f} | "
-            f"{q['load_1min']:.1f} / {lo['load_1min']:.1f} |")  # fmt: skip
+GEOMETRIES = {6: PUBLISHED_CALIBRATION_FILE, 8: CONFIG_DIR / "geometry-table2-plus-2.yaml"}
+
+
+def _combined(runs: list[dict]) -> dict:
+    """The runs of one rig -> medians of the fractions and costs, totals of what must be 0, every latency."""
+    med = lambda f: float(np.median([f(r) for r in runs]))  # noqa: E731
+    reasons: Counter = Counter()
+    for r in runs:
+        reasons.update(r["loaded"]["reasons"]["by_flag"])
+    return {
+        **{f"{ph}_{k}": med(lambda r, ph=ph, k=k: r[ph][k]) for ph in ("quiet", "loaded")
+           for k in ("published", "valid", "valid_of_published", "received_live", "core_cpu_us_per_sample",
+                     "load_1min")},
+        "violations": sum(r[ph]["violations"] for r in runs for ph in ("quiet", "loaded", "fault")),
+        "inconsistent": sum(r[ph]["inconsistent"] for r in runs for ph in ("quiet", "loaded")),
+        "missing": sum(r[ph]["missing"] for r in runs for ph in ("quiet", "loaded", "fault")),
+        "loaded_invalid_by_flag": dict(reasons.most_common()),
+        "detach_latency_readings": [r["fault"]["latency_readings"] for r in runs],
+        "excluded_err_median_mm": [r["fault"].get("excluded_err_median_mm") for r in runs],
+    }  # fmt: skip
+
+
+def _row(n: int, c: dict) -> str:
+    flags = ", ".join(f"{k} {v}" for k, v in list(c["loaded_invalid_by_flag"].items())[:3]) or "-"
+    return (f"| {n} | {c['quiet_published']:.3f} / {c['quiet_valid']:.3f} | {c['loaded_published']:.3f} / "
+            f"{c['loaded_valid']:.3f} | {c['loaded_valid_of_published']:.3f} | {c['violations']} | {flags} | "
+            f"{c['detach_latency_readings']} | "
+            f"{c['quiet_core_cpu_us_per_sample']:.0f} / {c['loaded_core_cpu_us_per_sample']:.0f} | "
+            f"{c['loaded_received_live']:.3f} | {c['quiet_load_1min']:.1f} / "
+            f"{c['loaded_load_1min']:.1f} |")  # fmt: skip
 
 
 def main() -> int:
@@ -108,24 +132,34 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="each quiet and each loaded phase (default 10)")
     ap.add_argument("--hogs", type=int, default=2, help="CPU-bound processes beside the rig (default 2)")
     ap.add_argument("--fault-seconds", type=float, default=3.0, help="the detached string's run (default 3)")
+    ap.add_argument("--repeats", type=int, default=3, help="rigs of each kind, six and eight in turn (default 3)")
     args = ap.parse_args()
     observer = observer_realtime()  # before any Zenoh session: its threads inherit it
     core_rt = "off+refused" if refused_prefix() else "off"
-    six = _measure(PUBLISHED_CALIBRATION_FILE, args.seconds, args.hogs, args.fault_seconds, core_rt)
-    eight = _measure(CONFIG_DIR / "geometry-table2-plus-2.yaml", args.seconds, args.hogs, args.fault_seconds, core_rt)
-    print(f"core: {core_rt}; this observer: {observer}")
-    print("| strings | quiet valid | loaded published / valid | loaded/quiet | violations | loaded invalid by flag | "
-          "detach caught after (readings) | loaded received live | load 1 min quiet/loaded |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
-    for n, d in ((6, six), (8, eight)):
-        print(_row(n, d))
-    print("detach on string 3 of eight:", json.dumps(eight["fault"]))
-    ratios = {
-        "quiet_valid_8_over_6": eight["quiet"]["valid"] / max(six["quiet"]["valid"], 1e-9),
-        "loaded_valid_8_over_6": eight["loaded"]["valid"] / max(six["loaded"]["valid"], 1e-9),
-    }
-    out = {"bench": "redundant_rig", "seconds": args.seconds, "hogs": args.hogs, "cpus": os.cpu_count(),
-           "core": core_rt, "observer": observer, "six": six, "eight": eight, "ratios": ratios}  # fmt: skip
+    runs: dict[int, list[dict]] = {6: [], 8: []}
+    for _ in range(args.repeats):  # in turn, so that the other work on a shared host falls on both alike
+        for n, geometry in GEOMETRIES.items():
+            runs[n].append(_measure(geometry, args.seconds, args.hogs, args.fault_seconds, core_rt))
+    six, eight = _combined(runs[6]), _combined(runs[8])
+    print(f"core: {core_rt}; this observer: {observer}; medians of {args.repeats} rigs each")
+    print(f"| strings | quiet published / valid | {args.hogs} hogs published / valid | valid of published (hogs) | "
+          "VALID off the truth | "
+          "invalid beside the hogs, by flag | detach caught after (readings) | core CPU us per sample quiet / "
+          "loaded | received live (loaded) | load 1 min quiet / loaded |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(_row(6, six))
+    print(_row(8, eight))
+    keys = (
+        "quiet_valid",
+        "loaded_valid",
+        "loaded_published",
+        "loaded_valid_of_published",
+        "loaded_core_cpu_us_per_sample",
+    )
+    ratios = {f"{k}_8_over_6": eight[k] / max(six[k], 1e-9) for k in keys}
+    out = {"bench": "redundant_rig", "seconds": args.seconds, "hogs": args.hogs, "repeats": args.repeats,
+           "cpus": os.cpu_count(), "core": core_rt, "observer": observer, "six": six, "eight": eight,
+           "ratios": ratios, "runs": runs}  # fmt: skip
     print(json.dumps(out))
     return 0
 

@@ -103,6 +103,7 @@ class Window:
     load_1min: float
     observer_cpu_s: float  # this process's CPU time in the window (its share of the host, taken from the others)
     realtime: bool | None  # the core's status
+    core_cpu_s: float = 0.0  # the core process's CPU time in the window
 
     def summary(self) -> dict:
         """Fractions of the window's ticks (published, valid, received live), the VALID samples off the truth
@@ -118,9 +119,12 @@ class Window:
             "seconds": self.seconds, "hogs": self.hogs, "ticks": rec.ticks, "published": len(rec.samples) / n,
             "skipped": len(rec.skipped) / n, "missing": len(rec.missing),
             "valid": sum(s.valid for s in rec.samples) / n, "received_live": self.live_received / n,
+            "valid_of_published": sum(s.valid for s in rec.samples) / max(len(rec.samples), 1),
             "violations": len(chk.violations), "violations_first": chk.violations[:5],
             "inconsistent": len(inconsistent_validity(rec.samples)), "reasons": InvalidReasons(rec.samples).as_dict(),
             "truth": chk.summary(), "truth_received": len(t) / truth_span if truth_span else 0.0,
             "load_1min": self.load_1min, "observer_cpu_share": self.observer_cpu_s / self.seconds,
+            "core_cpu_share": self.core_cpu_s / self.seconds,
+            "core_cpu_us_per_sample": 1e6 * self.core_cpu_s / max(len(rec.samples), 1),
             "core_realtime": self.realtime,
         }  # fmt: skip

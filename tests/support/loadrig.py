@@ -88,6 +88,15 @@ def observer_realtime(priority: int = 30) -> str:
     return f"SCHED_FIFO {priority}"
 
 
+def process_cpu_s(pid: int) -> float:
+    """CPU time (user + system, s) of process ``pid`` and its threads so far (/proc; 0.0 where unreadable)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _may_fifo() -> bool:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
@@ -276,16 +285,17 @@ class LoadedRig:
             self.truth.take()
             first = self.sub.latest().seq + 1
             self.samples.active = self.truth.active = True
-            cpu0 = sum(os.times()[:2])
+            cpu0, core0 = sum(os.times()[:2]), process_cpu_s(self.core.pid)
             during() if during is not None else time.sleep(seconds)
-            cpu = sum(os.times()[:2]) - cpu0
+            cpu, core_cpu = sum(os.times()[:2]) - cpu0, process_cpu_s(self.core.pid) - core0
             self.samples.active = self.truth.active = False
             last = self.sub.latest().seq
             load = os.getloadavg()[0]
         live = {s.seq for s in self.samples.take() if first <= s.seq <= last}
         rec = fetch_history(self.sub.session, self.keys.pose_history, first, last)
         st = self.status
-        return Window(seconds, hogs, rec, self.truth.take(), len(live), load, cpu, None if st is None else st.realtime)
+        return Window(seconds, hogs, rec, self.truth.take(), len(live), load, cpu, None if st is None else st.realtime,
+                      core_cpu)  # fmt: skip
 
 
 __all__ = ["PYTHON", "CpuHogs", "LoadedRig", "Measurement", "observer_realtime", "refused_prefix"]
