@@ -22,8 +22,10 @@ readings from the first one that may have been sampled after the fault began to 
 (eight strings: the string excluded; six: the pose invalid), and the pose error against the truth of the VALID
 samples with it excluded (eight strings).
 
-Prints a table, then ONE JSON line: each figure, and the eight-string figures as ratios to the six-string ones of
-the same run (a shared host: compare runs of one session only; the load average of each phase is given).
+``--repeats`` rigs of each kind, six and eight in turn (the other work on a shared host falls on both alike). Prints
+a table of medians, then ONE JSON line: the medians, every rig's figures, and the eight-string medians as ratios to
+the six-string ones of the same run (a shared host: compare runs of one session only; the load average of each
+phase is given).
 """
 
 from __future__ import annotations
