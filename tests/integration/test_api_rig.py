@@ -22,8 +22,9 @@ import pytest
 import yaml
 
 from stringpose.config import designed_geometry, published_calibration
-from tests.support.api_http import api_status, http_ok, wait_job
-from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.api_http import api_status, wait_job
+from tests.support.api_rig import start_api, start_core, start_emulator
+from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -83,9 +84,7 @@ class Rig:
         self.api = None
 
     def start_core(self, stack):
-        self.core = stack.enter_context(
-            spawn(stringpose_cmd("core", "--config", str(self.config)), self.tmp, f"core-{time.monotonic_ns()}")
-        )
+        self.core = start_core(stack, self.config, self.tmp, self.zport, name=f"core-{time.monotonic_ns()}")
         return self.core
 
     def client(self) -> httpx.Client:
@@ -102,49 +101,13 @@ def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("api-rig")
     r = Rig(tmp)
     with contextlib.ExitStack() as stack:
-        r.emulator = stack.enter_context(
-            spawn(
-                stringpose_cmd(
-                    "emulator",
-                    "--config",
-                    str(r.config),
-                    "--zenoh-connect",
-                    r.endpoint,
-                    "--zenoh-listen",
-                    r.emu_endpoint,
-                ),
-                tmp,
-                "emulator",
-            )
-        )
+        r.emulator = start_emulator(stack, r.config, tmp, r.endpoint, r.emu_endpoint)
         r.start_core(stack)
-        wait_until(lambda: _tcp_open(r.zport), 30, "core's Zenoh endpoint", r.core)
-        r.api = stack.enter_context(
-            spawn(
-                stringpose_cmd("api", "--config", str(r.config)),
-                tmp,
-                "api",
-                env={"STRINGPOSE_API_TOKEN": TOKEN},
-            )
-        )
-        wait_until(lambda: http_ok(r.url + "/healthz"), 30, "API /healthz", r.api)
+        r.api = start_api(stack, r.config, tmp, r.url, TOKEN)
         r.stack = stack
         with r.client() as c:
             wait_until(lambda: api_status(c).get("homed") is not None, 30, "core status through the API", r.api)
         yield r
-
-
-def _tcp_open(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
-
 
 
 def store_files(rig: Rig) -> dict[str, bytes]:

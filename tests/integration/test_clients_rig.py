@@ -12,7 +12,7 @@ import threading
 import msgpack
 import pytest
 
-from stringpose.loopback import true_homing_offsets
+from stringpose.loopback import emulated_rig
 from stringpose_client.messages import INVALIDATING_FLAGS, encode_map
 from stringpose_client.recorder import Recording
 from stringpose_client.subscriber import PoseSubscriber
@@ -20,11 +20,7 @@ from tests.support.processes import (
     PYTHON,
     REPO,
     default_sigint,
-    free_tcp_port,
-    free_udp_port,
-    spawn,
     stringpose_cmd,
-    tcp_open,
     wait_until,
 )
 
@@ -57,24 +53,11 @@ class Rig:
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("clients-rig")
-    r = Rig()
-    r.tmp = tmp
-    r.udp = free_udp_port()
-    r.emu_ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    r.zport = free_tcp_port()
-    r.ep = f"tcp/127.0.0.1:{r.zport}"
-    with contextlib.ExitStack() as stack:
-        r.emulator = stack.enter_context(spawn(stringpose_cmd(
-            "emulator", "--port", str(r.udp), "--rig", RIG, "--zenoh-listen", r.emu_ep, "--motion", "hold",
-            "--seed", "3"), tmp, "emulator"))  # fmt: skip
-        wait_until(lambda: tcp_open(int(r.emu_ep.rsplit(":", 1)[1])), 30, "emulator's Zenoh endpoint", r.emulator)
-        r.offsets = offsets = true_homing_offsets(RIG, r.emu_ep)
-        r.core_args = stringpose_cmd(
-            "core", "--board-port", str(r.udp), "--rig", RIG, "--zenoh-listen", r.ep, "--zenoh-connect", r.emu_ep,
-            "--calibration", str(CALIBRATION), "--homing-offsets", ",".join(map(str, offsets)),
-        )  # fmt: skip
-        r.core = stack.enter_context(spawn(r.core_args, tmp, "core"))
-        wait_until(lambda: tcp_open(r.zport), 60, "core's Zenoh endpoint", r.core)
+    with emulated_rig(tmp, RIG, calibration=CALIBRATION, emulator_args=("--motion", "hold", "--seed", "3"),
+                      cwd=REPO) as er:  # fmt: skip
+        r = Rig()
+        r.tmp, r.udp, r.ep, r.offsets = tmp, er.board_port, er.core_endpoint, list(er.homing_offsets_counts)
+        r.core, r.core_args = er.core, er.core.args
         r.ensure_valid(60)
         yield r
 

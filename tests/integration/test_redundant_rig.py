@@ -24,7 +24,8 @@ import yaml
 from stringpose.config import CONFIG_DIR, PUBLISHED_CALIBRATION_FILE
 from stringpose_client.messages import Flags, Keys, PoseSample
 from stringpose_client.subscriber import PoseSubscriber
-from tests.support.api_http import api_status, http_ok, wait_job
+from tests.support.api_http import api_status, wait_job
+from tests.support.api_rig import start_api, start_core, start_emulator
 from tests.support.faultkit import (
     BOUND_DEG,
     BOUND_MM,
@@ -33,15 +34,7 @@ from tests.support.faultkit import (
     check_against_truth,
     inconsistent_validity,
 )
-from tests.support.processes import (
-    emulator_command,
-    free_tcp_port,
-    free_udp_port,
-    spawn,
-    stringpose_cmd,
-    tcp_open,
-    wait_until,
-)
+from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -111,29 +104,10 @@ def _post_homing(c: httpx.Client, wait_s: float = 60.0) -> httpx.Response:
 def _rig(tmp: Path, n: int):
     r = Rig(tmp, n)
     with contextlib.ExitStack() as stack:
-        emu = stack.enter_context(
-            spawn(
-                stringpose_cmd(
-                    "emulator",
-                    "--config",
-                    str(r.config),
-                    "--zenoh-connect",
-                    r.endpoint,
-                    "--zenoh-listen",
-                    r.emu_endpoint,
-                    # real-time where permitted: it stands in for hardware a loaded host does not starve
-                    "--realtime-priority",
-                    "40",
-                ),
-                tmp,
-                "emulator",
-            )
-        )
-        core = stack.enter_context(spawn(stringpose_cmd("core", "--config", str(r.config)), tmp, "core"))
-        wait_until(lambda: tcp_open(r.zport), 120, "core's Zenoh endpoint", core)
-        r.api = stack.enter_context(spawn(stringpose_cmd("api", "--config", str(r.config)), tmp, "api",
-                                          env={"STRINGPOSE_API_TOKEN": TOKEN}))  # fmt: skip
-        wait_until(lambda: http_ok(r.url + "/healthz"), 120, "API /healthz", r.api)
+        # the emulator real-time where permitted: it stands in for hardware a loaded host does not starve
+        emu = start_emulator(stack, r.config, tmp, r.endpoint, r.emu_endpoint, "--realtime-priority", "40")
+        core = start_core(stack, r.config, tmp, r.zport)
+        r.api = start_api(stack, r.config, tmp, r.url, TOKEN)
         r.procs = (emu, core, r.api)
         yield r
 
