@@ -12,6 +12,11 @@ further than 0.5 mm / 0.2 deg from the truth.
 The emulator runs as shipped: its board loop SCHED_FIFO 40 where permitted (``emulator.realtime_priority``): it
 stands in for hardware, which a loaded host does not starve (issue 25's table measured the same way).
 
+``record(seconds)`` judges instead the core's own record of the window (its pose history read back once the hogs
+have ended: every tick counted, whatever this process received; tests/support/core_record.py), for
+bench/redundant_rig.py; ``observer_realtime()`` lets the observer itself run SCHED_FIFO below the emulator, so the
+truth reaches it on time; ``process_cpu_s(pid)`` a process's CPU time.
+
 ``CpuHogs(n, max_s)``: n processes spinning at normal priority, each ending by itself after ``max_s`` and killed
 (by its pid) when the block ends, however it ends. Used by tests/integration/test_loaded_host.py and
 bench/loaded_host.py.
