@@ -8,13 +8,17 @@ banner not VALID) . Screenshots go to ``test-artifacts/console/``. Without chrom
 chromedriver the test skips, except in CI (``CI`` set), where it fails.
 
 Every wait is on what the page shows (its table, banner and 3D view), never on time: a loaded host only makes the
-waits longer. The table is re-rendered at every frame, so what each rendering said of string 3 is kept by a
-MutationObserver in the page and a transient state cannot be missed between two polls.
+waits longer (a script the renderer is too busy to answer is asked again). The table is re-rendered at every
+frame, so what each rendering said of string 3 is kept by a MutationObserver in the page and a transient state
+cannot be missed between two polls.
 """
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
+from selenium.common.exceptions import TimeoutException
 
 from tests.integration.test_console_browser import Page
 from tests.integration.test_redundant_rig import FAULT_LEG, TOKEN, _rig
@@ -39,8 +43,32 @@ note();
 """
 
 
+class PatientPage(Page):
+    """A script the renderer does not answer within chromedriver's 10 s (a loaded host: SwiftShader draws the 3D
+    view on the CPU) is asked again, a few times; each wait's own deadline still bounds what the page must show."""
+
+    def js(self, script: str, *args, tries: int = 6):
+        for k in range(tries):
+            try:
+                return self.d.execute_script(script, *args)
+            except TimeoutException:
+                if k == tries - 1:
+                    raise
+        return None
+
+
+def _shot(page: Page, name: str) -> None:
+    """A screenshot for the artifacts; one the renderer is too busy to take is said, not failed on (it asserts
+    nothing)."""
+    try:
+        page.d.save_screenshot(str(SHOTS / f"{name}.png"))
+    except TimeoutException:
+        print(f"screenshot {name}: the renderer did not answer in time (a loaded host); not taken")
+
+
 def _login(page: Page, url: str) -> None:
-    page.d.get(url + "/console/")
+    with contextlib.suppress(TimeoutException):  # a slow renderer: the page goes on loading; the wait below judges
+        page.d.get(url + "/console/")
     page.wait("document.body.dataset.ready === 'yes'", 90, "the console to start")
     page.fill("#token", TOKEN)
     page.click("#login")
@@ -88,16 +116,16 @@ def test_the_console_shows_eight_strings_and_the_detached_one(tmp_path):
     with _rig(tmp_path, 8) as r:
         r.home()
         d = start_chromium()
-        page = Page(d, r)
+        page = PatientPage(d, r)
         try:
             _login(page, r.url)
             _eight_strings(page)
-            d.save_screenshot(str(SHOTS / "strings-8.png"))
+            _shot(page, "strings-8")
             page.js(WATCH_LEG, LEG)
             assert r.emulator_cmd("fault", {"kind": "detach", "leg": FAULT_LEG}).get("ok")
             seen = _detached_shown(page)
             print(f"string {LEG} as the table showed it after the detach: {page.js('return window.legStates')}")
-            d.save_screenshot(str(SHOTS / f"strings-8-{seen}.png"))
+            _shot(page, f"strings-8-{seen}")
         finally:
             d.quit()
             r.emulator_cmd("fault", {"kind": "clear"})
