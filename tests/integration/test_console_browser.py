@@ -13,30 +13,22 @@ Without chromium + chromedriver the test skips, except in CI (``CI`` set), where
 from __future__ import annotations
 
 import contextlib
-import socket
 import time
 
 import httpx
 import pytest
 import yaml
 
-from tests.support.api_http import api_status, http_ok
+from tests.support.api_http import api_status
+from tests.support.api_rig import start_api, start_core, start_emulator
 from tests.support.browser import ARTIFACTS, browser_paths, start_chromium
 from tests.support.prefix_proxy import PrefixProxy
-from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, spawn, stringpose_cmd, wait_until
+from tests.support.processes import emulator_command, free_tcp_port, free_udp_port, wait_until
 
 pytestmark = pytest.mark.integration
 
 TOKEN = "console-browser-token-0123456789"
 SHOTS = ARTIFACTS / "console"
-
-
-def _tcp_open(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 class Rig:
@@ -76,15 +68,10 @@ def rig(tmp_path_factory):
     browser_paths()  # skip (or, in CI, fail) before starting anything
     tmp = tmp_path_factory.mktemp("console-rig")
     r = Rig(tmp)
-    emu_args = ["--config", str(r.config), "--zenoh-connect", r.endpoint, "--zenoh-listen", r.emu_endpoint]
     with contextlib.ExitStack() as stack:
-        r.emulator = stack.enter_context(spawn(stringpose_cmd("emulator", *emu_args), tmp, "emulator"))
-        r.core = stack.enter_context(spawn(stringpose_cmd("core", "--config", str(r.config)), tmp, "core"))
-        wait_until(lambda: _tcp_open(r.zport), 90, "core's Zenoh endpoint", r.core)
-        r.api = stack.enter_context(
-            spawn(stringpose_cmd("api", "--config", str(r.config)), tmp, "api", env={"STRINGPOSE_API_TOKEN": TOKEN})
-        )
-        wait_until(lambda: http_ok(r.url + "/healthz"), 30, "API /healthz", r.api)
+        r.emulator = start_emulator(stack, r.config, tmp, r.endpoint, r.emu_endpoint)
+        r.core = start_core(stack, r.config, tmp, r.zport)
+        r.api = start_api(stack, r.config, tmp, r.url, TOKEN)
         with httpx.Client(base_url=r.url, timeout=30) as c:
             wait_until(lambda: api_status(c).get("homed") is not None, 30, "core status through the API", r.api)
         r.proxy = stack.enter_context(PrefixProxy("/lab/stringpose", r.http))
