@@ -76,6 +76,26 @@ def test_fk_with_a_guide_recovers_the_poses_and_its_jacobian_is_the_derivative()
         np.testing.assert_allclose(J, numeric, atol=1e-6)
 
 
+def test_guided_fk_near_nominal_ends_at_the_root_not_at_the_tolerance():
+    """From the nominal seed (every string along its guide's axis, where r phi has a kink) the first step follows a
+    Jacobian without the guide's term; at the production tolerance (0.01 mm) the solve stopped up to ~0.004 mm short
+    of the pose (0.0036 mm at the activation's probe). The extra Newton step for guided geometries ends at the root,
+    closer than the six-string FK without a guide gets on the same poses."""
+    plain_g = published_calibration()
+    g = plain_g.with_guide(np.full(6, 3.369))
+    rng = np.random.default_rng(30)
+    s = rng.uniform(0.0, 1.0, (200, 1))
+    X = np.concatenate([rng.normal(0.0, 3.0, (200, 3)) * s, np.radians(rng.normal(0.0, 1.5, (200, 3))) * s], axis=1)
+    X[0] = [2.0, -1.5, 1.0, 0.02, -0.015, 0.01]  # the activation's round-trip probe
+    err = {}
+    for geo in (plain_g, g):
+        fk = poses_from_lengths(lengths_from_pose(X, geo), geo, seed=np.zeros(6), chain=False)
+        assert fk.converged.all()
+        err[geo.has_guide] = np.abs(fk.poses[:, :3] - X[:, :3]).max(axis=1)
+    assert err[True][0] < 1e-5
+    assert err[True].max() < 1e-4 and err[True].max() <= err[False].max()
+
+
 def test_the_uniqueness_search_solves_with_the_guide():
     g = published_calibration().with_guide(np.full(6, 3.4))
     x = np.array([4.0, -3.0, 2.0, np.radians(3.0), np.radians(-2.0), np.radians(1.0)])

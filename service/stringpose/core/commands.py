@@ -44,7 +44,7 @@ from stringpose_client.messages import (
 )
 
 from ..config import GeometryFile
-from ..kinematics.fk import CONVERGED, STATUS_NAMES, FkOptions, ForwardKinematics
+from ..kinematics.fk import CONVERGED, STATUS_NAMES, ForwardKinematics
 from ..kinematics.geometry import N_LEGS, Geometry
 from ..kinematics.ik import inverse_jacobian, lengths_from_pose
 from ..kinematics.pose import NOMINAL_POSE
@@ -158,11 +158,9 @@ def _check_fk_round_trip(geometry: Geometry) -> None:
         st, pose, _r = RedundantFk(geometry).lsq(lengths_from_pose(probe, geometry))
         converged, status_name = st == CONVERGED, STATUS_NAMES.get(st, str(st))
     else:
-        # with an exit guide the length has a kink where a string lies along its guide's axis (at the nominal
-        # pose): Newton stops at the production tolerance (0.01 mm residual) up to ~0.01 mm short there, so the
-        # round trip is checked solved to 1e-6 mm (the geometry's FK well posed), not at the tolerance the tick uses
-        opts = FkOptions(tolerance_mm=1e-6) if geometry.has_guide else None
-        res = ForwardKinematics(geometry, opts).solve(lengths_from_pose(probe, geometry), None)
+        # the tick's own FK at its production tolerance (with an exit guide it takes one more Newton step once
+        # converged: kinematics/fk.py ``_polish``)
+        res = ForwardKinematics(geometry).solve(lengths_from_pose(probe, geometry), None)
         converged, pose, status_name = res.converged, res.pose, res.status_name
     if not converged or float(np.max(np.abs(pose - probe))) > 1e-3:
         raise CommandError(

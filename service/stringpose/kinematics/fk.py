@@ -220,6 +220,29 @@ def solve6(A, b, out):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _polish(B, H, Lm, x, r, J, dx, x_try, r_try, res):
+    """One more full Newton step from x (residuals r, norm res), kept only where it lowers the residual -> (the steps
+    taken, 0 or 1; the residual at x), x and r updated; J, dx, x_try, r_try are scratch.
+
+    For a geometry with an exit guide: its length r_i phi_i has a kink where a string lies along its guide's axis (at
+    the nominal pose, the usual seed), so the first step from there follows a Jacobian without the guide's term and
+    the iterate that first meets the tolerance can still be several micrometres from the root; Newton's next step,
+    inside the quadratic basin, ends far below it. A geometry without a guide never comes here."""
+    jacobian_into(B, H, x, J)
+    if not solve6(J, r, dx):
+        return 0, res
+    for i in range(6):
+        x_try[i] = x[i] + dx[i]
+    res_try = _residual(B, H, Lm, x_try, r_try)
+    if not res_try < res:
+        return 0, res
+    for i in range(6):
+        x[i] = x_try[i]
+        r[i] = r_try[i]
+    return 1, res_try
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near_rad):
     """:func:`fk_solve` that gives up on an iterate heading for a solution it was told of (the uniqueness search).
 
@@ -257,8 +280,12 @@ def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near
     x_try = np.empty(6)
     res = _residual(B, H, Lm, x_out, r)
     it = 0
+    guided = B.shape[1] > 3
     while True:
         if res < tol:
+            if guided and it > 0:
+                steps, res = _polish(B, H, Lm, x_out, r, J, dx, x_try, r_try, res)
+                it += steps
             return CONVERGED, it, res
         if it >= max_iter:
             return MAX_ITERATIONS, it, res
