@@ -50,10 +50,23 @@ def test_all_four_recover_the_profiles_robot_errors_within_their_standard_errors
     for name, truth in PROFILE.items():
         se = fit.std_errors[name]
         assert se is not None and se > 0
-        # the seat's inspection tolerance is a bias the SE (from the scatter) does not see: allowed beside 4 SE
-        slack = {"mm": 0.012, "deg": 0.006}.get(name.rsplit("_", 1)[-1], 0.0) if name.startswith("E") else 0.0
-        assert abs(fit.value(name) - truth) < 4 * se + slack, (name, fit.value(name), truth, se)
+        assert abs(fit.value(name) - truth) < 4 * se, (name, fit.value(name), truth, se)
     assert 0.3 < fit.chi2_per_dof < 3.0
+
+
+def test_the_seats_standard_errors_carry_the_mounts_inspection_tolerance():
+    """The mount's true pose is off its certificate by one error for all seatings: more seatings average the robot's
+    noise, not that. With a coarse inspection (0.05 mm, 0.02 deg) and 100 seatings the scatter alone would put E's
+    SE at about 0.004 mm / 0.003 deg against a true spread of 0.03 mm / 0.012 deg; over seeds the errors of E
+    in units of its SE have an RMS near 1 (seeded: 12 twins, 6 components each)."""
+    plan = LabPlan(procedures=("seat",), n_seatings=100, seat_tolerance_mm=0.05, seat_tolerance_deg=0.02)
+    z = []
+    for seed in range(12):
+        fit = fit_robot_errors(measure_references(E, np.random.default_rng(100 + seed), plan))
+        z += [(fit.value(n) - PROFILE[n]) / fit.std_errors[n] for n in GROUPS["seat"]]
+    se_mm = fit.std_errors["Ex_mm"]
+    assert 0.025 < se_mm < 0.04  # the inspection's 0.05 / sqrt(3) per axis, with the mean noise beside it
+    assert 0.6 < float(np.sqrt(np.mean(np.square(z)))) < 1.5
 
 
 @pytest.mark.parametrize("procedure", list(GROUPS))

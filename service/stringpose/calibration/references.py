@@ -119,6 +119,24 @@ def _rotvec_diff(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     return rotvec_from_matrix(np.einsum("...ba,...bc->...ac", Ra, Rb))
 
 
+def _with_shared_error(r: np.ndarray, spread: float, shared: float) -> np.ndarray:
+    """(n, k) raw residuals of n measurements against one reference whose own error (per component, ``shared``) is
+    common to all n, each with its own independent error ``spread`` -> the whitened residuals (n k + k values).
+
+    The reference's error does not average out over the n: with the covariance spread^2 I + shared^2 1 1^T per
+    component, r^T C^-1 r = sum_j (r_j - r_mean)^2 / spread^2 + r_mean^2 / (spread^2 / n + shared^2), so the scatter
+    about the mean tells the spread and the mean is weighted by what is left of its uncertainty, the reference's."""
+    mean = r.mean(axis=0)
+    return np.concatenate([((r - mean) / spread).ravel(), mean / math.sqrt(spread**2 / r.shape[0] + shared**2)])
+
+
+def _redundant(ref: ReferenceMeasurements) -> int:
+    """How many more values ``residuals`` returns than there are measured components: _with_shared_error's means
+    (3 + 3 for the seat, 1 for each gauge) beside the n scatters, whose sum is 0 per component."""
+    _, (_, n_s, n_l, n_a) = ref._stacked
+    return 6 * (n_s > 0) + (n_l > 0) + (n_a > 0)
+
+
 def residuals(u: np.ndarray, ref: ReferenceMeasurements) -> np.ndarray:
     """u: the 11 robot parameters then q (3, mm) -> every residual divided by its expected spread (dimensionless)."""
     reports, (n_p, n_s, n_l, n_a) = ref._stacked
@@ -130,20 +148,20 @@ def residuals(u: np.ndarray, ref: ReferenceMeasurements) -> np.ndarray:
     if n_p:
         out.append(((X[:, 0:3] - u[N_ROBOT:]) / math.hypot(s_t, ref.pivot_tolerance_mm)).ravel())
     X, X_all = X_all[:n_s], X_all[n_s:]
-    if n_s:
+    if n_s:  # the mount's pose off its certificate is one error for every seating (the tolerance: RMS magnitude)
         assert ref.seat_pose is not None
-        out.append(((X[:, 0:3] - ref.seat_pose[0:3]) / math.hypot(s_t, ref.seat_tolerance_mm)).ravel())
+        out.append(_with_shared_error(X[:, 0:3] - ref.seat_pose[0:3], s_t, ref.seat_tolerance_mm / math.sqrt(3.0)))
         Rs = matrix_from_euler_zyx(ref.seat_pose[3:6])
         dr = _rotvec_diff(np.broadcast_to(Rs, (n_s, 3, 3)), matrix_from_euler_zyx(X[:, 3:6]))
-        out.append((dr / math.hypot(s_r, math.radians(ref.seat_tolerance_deg))).ravel())
+        out.append(_with_shared_error(dr, s_r, math.radians(ref.seat_tolerance_deg) / math.sqrt(3.0)))
     X, X_all = X_all[:n_l].reshape(-1, 2, 6), X_all[n_l:]
-    if n_l:
+    if n_l:  # one gauge block for every move: its true length's error is shared (a single gauge, as on the twin)
         d = np.linalg.norm(X[:, 1, 0:3] - X[:, 0, 0:3], axis=1) - ref.length_mm
-        out.append(d / math.hypot(math.sqrt(2.0) * s_t, ref.length_tolerance_mm))
+        out.append(_with_shared_error(d[:, None], math.sqrt(2.0) * s_t, ref.length_tolerance_mm))
     if n_a:
         R = matrix_from_euler_zyx(X_all.reshape(-1, 2, 6)[..., 3:6])
         a = angle_from_matrix(np.einsum("jba,jbc->jac", R[:, 0], R[:, 1])) - np.radians(ref.angle_deg)
-        out.append(a / math.hypot(math.sqrt(2.0) * s_r, math.radians(ref.angle_tolerance_deg)))
+        out.append(_with_shared_error(a[:, None], math.sqrt(2.0) * s_r, math.radians(ref.angle_tolerance_deg)))
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -192,15 +210,16 @@ class RobotErrorFit:
 SE_LIMITS = (0.25, 0.25, 0.25, 0.1, 0.1, 0.1, 0.25, 0.25, 0.25, 0.01, 0.01)
 
 
-def _covariance(f: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def _covariance(f: np.ndarray, J: np.ndarray, redundant: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
     """Residuals and the Jacobian of the active unknowns -> (covariance, null fraction per unknown, chi^2 per
-    degree of freedom); the spreads the residuals were divided by are trusted unless the fit says they were
-    optimistic (chi^2 > 1). An unknown with a part in a direction nothing determines has no standard error (inf)."""
+    degree of freedom, ``redundant`` of the residuals not counted: _with_shared_error's); the spreads the residuals
+    were divided by are trusted unless the fit says they were optimistic (chi^2 > 1). An unknown with a part in a
+    direction nothing determines has no standard error (inf)."""
     scale = np.linalg.norm(J, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     _, sv, vt = np.linalg.svd(J / scale, full_matrices=False)
     keep = sv > REL_TOL * max(sv[0], 1e-300)
-    chi2 = float(f @ f) / max(f.size - int(keep.sum()), 1)
+    chi2 = float(f @ f) / max(f.size - redundant - int(keep.sum()), 1)
     cov = max(chi2, 1.0) * ((vt[keep].T / sv[keep] ** 2) @ vt[keep]) / np.outer(scale, scale)
     null = np.linalg.norm(vt[~keep], axis=0) if not keep.all() else np.zeros(J.shape[1])
     cov[null > 1e-6, null > 1e-6] = np.inf
@@ -250,11 +269,11 @@ def _weakest(active: np.ndarray, se: np.ndarray, null: np.ndarray) -> int | None
     return max(over, key=lambda k: se[k] / SE_LIMITS[k]) if over else None
 
 
-def _std_errors(J_all: np.ndarray, active: np.ndarray, f: np.ndarray | None):
+def _std_errors(J_all: np.ndarray, active: np.ndarray, f: np.ndarray | None, redundant: int = 0):
     """The Jacobian of all 14 unknowns -> (SE (14,), null fraction (14,), chi^2 per dof) of the active ones; f None:
     the spreads trusted (chi^2 taken as 1: what the references can determine, before any fit)."""
     J = J_all[:, active]
-    cov, null_active, chi2 = _covariance(np.zeros(J.shape[0]) if f is None else f, J)
+    cov, null_active, chi2 = _covariance(np.zeros(J.shape[0]) if f is None else f, J, redundant)
     se, null = np.full(N_ROBOT + 3, np.inf), np.zeros(N_ROBOT + 3)
     se[active] = np.sqrt(np.maximum(np.diag(cov), 0.0))
     null[active] = null_active
@@ -277,7 +296,8 @@ def fit_robot_errors(ref: ReferenceMeasurements) -> RobotErrorFit:
         active[k] = False
     u, it = _gauss_newton(ref, active, u0)
     f = residuals(u, ref)
-    se, _, chi2 = _std_errors(_jacobian(u, ref), active, f)
+    redundant = _redundant(ref)
+    se, _, chi2 = _std_errors(_jacobian(u, ref), active, f, redundant)
     return RobotErrorFit(
         robot=np.where(active[:N_ROBOT], u[:N_ROBOT], 0.0),
         std_errors={n: (float(se[k]) if active[k] else None) for k, n in enumerate(ROBOT_PARAMETERS)},
@@ -285,7 +305,7 @@ def fit_robot_errors(ref: ReferenceMeasurements) -> RobotErrorFit:
         pivot_point_mm=u[N_ROBOT:].copy() if ref.pivot_reports is not None else None,
         procedures=ref.procedures,
         chi2_per_dof=chi2,
-        n_residuals=int(f.size),
+        n_residuals=int(f.size) - redundant,
         iterations=it,
     )
 
