@@ -58,11 +58,27 @@ X_SCALE = np.array([1.0] * 6 + [1.0, 5.0, 5.0, 5.0, 1.0, 1.0, 5.0, 10.0])
 REGISTRATION_NAMES = ("reg_x_mm", "reg_y_mm", "reg_z_mm", "reg_az_cdeg", "reg_ay_cdeg", "reg_ax_cdeg")
 REGISTRATION_BOUND = np.array([3.0, 3.0, 3.0, 50.0, 50.0, 50.0])
 REGISTRATION_X_SCALE = np.array([0.5, 0.5, 0.5, 10.0, 10.0, 10.0])
+# --with-rotation-axes: the robot's rotation scale per ring axis about its mean k_r, a_x and a_y (%; a_z = -a_x - a_y)
+AXES_NAMES = ("robot_ax_pct", "robot_ay_pct")
+AXES_BOUND = np.array([5.0, 5.0])
+AXES_X_SCALE = np.array([1.0, 1.0])
+WITH_REGISTRATION = False  # set by main: where the vector's optional parts sit
+
+
+def _optional(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vector's registration (6) and rotation-axis (2) parts, zeros where not fitted."""
+    k = 14
+    reg = x[k : k + 6] if WITH_REGISTRATION else np.zeros(6)
+    k += 6 if WITH_REGISTRATION else 0
+    axes = x[k : k + 2] if x.size >= k + 2 else np.zeros(2)
+    return reg, axes
 
 
 def model_from_vector(x: np.ndarray) -> RigErrorModel:
-    reg = x[14:20] if x.size > 14 else np.zeros(6)
+    reg, axes = _optional(x)
+    ax, ay = float(axes[0]) / 100.0, float(axes[1]) / 100.0
     return RigErrorModel(
+        robot_rotation_axis_scale_error=(ax, ay, -(ax + ay)),
         registration_error_mm=(float(reg[0]), float(reg[1]), float(reg[2])),
         registration_error_deg=(float(reg[3]) / 100.0, float(reg[4]) / 100.0, float(reg[5]) / 100.0),
         encoder_scale_error=tuple(float(v) / 100.0 for v in x[0:6]),
@@ -75,14 +91,16 @@ def model_from_vector(x: np.ndarray) -> RigErrorModel:
     )
 
 
-def vector_from_model(m: RigErrorModel, with_registration: bool = False) -> np.ndarray:
+def vector_from_model(m: RigErrorModel, with_registration: bool = False, with_axes: bool = False) -> np.ndarray:
     reg = [*m.registration_error_mm, *(100.0 * v for v in m.registration_error_deg)] if with_registration else []
+    axes = [100.0 * v for v in m.robot_rotation_axis_scale_error[:2]] if with_axes else []
     return np.array(
         [100.0 * v for v in m.encoder_scale_error]
         + [m.exit_guide_radius_mm, *m.tcp_offset_mm]
         + [100.0 * m.robot_translation_scale_error, 100.0 * m.robot_rotation_scale_error]
         + [100.0 * m.robot_noise_mm, 1000.0 * m.robot_noise_deg]
         + reg
+        + axes
     )
 
 
@@ -128,20 +146,33 @@ def main() -> int:
         help="also fit a robot-to-ring registration error (6 values; a calibration absorbs it, so it acts on the "
         "uncalibrated columns only)",
     )
+    ap.add_argument(
+        "--with-rotation-axes",
+        action="store_true",
+        help="also fit the robot's rotation scale per ring axis about its mean (2 values; rig/errors.py "
+        "robot_rotation_axis_scale_error): the part of the rotation error a calibration cannot absorb",
+    )
     args = ap.parse_args()
-    global LOWER, UPPER, X_SCALE, NAMES
+    global LOWER, UPPER, X_SCALE, NAMES, WITH_REGISTRATION
+    WITH_REGISTRATION = args.with_registration
     if args.with_registration:
         LOWER = np.concatenate([LOWER, -REGISTRATION_BOUND])
         UPPER = np.concatenate([UPPER, REGISTRATION_BOUND])
         X_SCALE = np.concatenate([X_SCALE, REGISTRATION_X_SCALE])
         NAMES = NAMES + REGISTRATION_NAMES
+    if args.with_rotation_axes:
+        LOWER = np.concatenate([LOWER, -AXES_BOUND])
+        UPPER = np.concatenate([UPPER, AXES_BOUND])
+        X_SCALE = np.concatenate([X_SCALE, AXES_X_SCALE])
+        NAMES = NAMES + AXES_NAMES
     LOWER[10:12], UPPER[10:12] = -args.robot_scale_bound_pct, args.robot_scale_bound_pct
     LOWER[6], UPPER[6] = 0.0, args.max_exit_radius_mm
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 20.0] + [0.0] * (len(NAMES) - 14))]
     if args.from_shipped:
-        x0s.insert(0, np.clip(vector_from_model(PAPER_BUDGET, args.with_registration), LOWER, UPPER))
+        shipped = vector_from_model(PAPER_BUDGET, args.with_registration, args.with_rotation_axes)
+        x0s.insert(0, np.clip(shipped, LOWER, UPPER))
     if args.start:
         x0s.insert(0, np.clip(np.array(json.loads(args.start), dtype=float), LOWER, UPPER))
     for _ in range(args.starts):
@@ -153,7 +184,7 @@ def main() -> int:
                 rng.uniform(-1, 1, 2) * args.robot_scale_bound_pct,
                 rng.uniform(5, 15, 1),
                 rng.uniform(10, 40, 1),
-                rng.uniform(-0.5, 0.5, len(NAMES) - 14) * REGISTRATION_BOUND[: len(NAMES) - 14],
+                rng.uniform(-0.5, 0.5, len(NAMES) - 14) * UPPER[14:],
             ]
         )
         x0s.append(np.clip(x, LOWER + 1e-6, UPPER - 1e-6))

@@ -13,29 +13,17 @@ from stringpose.calibration.references import (
     fit_robot_errors,
     referenced_geometries,
 )
-from stringpose.calibration.robot_errors import ROBOT_PARAMETERS
+from stringpose.calibration.robot_errors import ROBOT_PARAMETERS, robot_parameters_of
 from stringpose.calibration.twin_references import LabPlan, measure_references
 from stringpose.rig.errors import PAPER_BUDGET
 
 E = PAPER_BUDGET
-PROFILE = dict(
-    zip(
-        ROBOT_PARAMETERS,
-        [
-            *E.registration_error_mm,
-            *E.registration_error_deg,
-            *E.tcp_offset_mm,
-            E.robot_translation_scale_error,
-            E.robot_rotation_scale_error,
-        ],  # fmt: skip
-        strict=True,
-    )
-)
+PROFILE = dict(zip(ROBOT_PARAMETERS, robot_parameters_of(E).tolist(), strict=True))
 GROUPS = {
     "pivot": ["dx_mm", "dy_mm", "dz_mm"],
     "seat": ["Ex_mm", "Ey_mm", "Ez_mm", "Eaz_deg", "Eay_deg", "Eax_deg"],
     "length_standard": ["k_t"],
-    "angle_standard": ["k_r"],
+    "angle_standard": ["k_r", "a_rx", "a_ry"],
 }
 
 

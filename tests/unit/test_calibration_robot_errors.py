@@ -1,6 +1,6 @@
 """What the calibration data determine of the robot's systematic errors (calibration/robot_errors.py): the inverse
 of the error model's report chain, the gauge freedoms (registration and TCP offset always, the translation scale
-with a length scale per leg) and the rotation scale determined."""
+with a length scale per leg) and the rotation scale (its mean and its deviations by axis) determined."""
 
 import numpy as np
 import pytest
@@ -11,6 +11,7 @@ from stringpose.calibration.robot_errors import (
     ROBOT_PARAMETERS,
     fit_rotation_scale,
     identifiability,
+    robot_parameters_of,
     true_poses_from_reports,
 )
 from stringpose.config import designed_geometry, published_calibration
@@ -29,21 +30,20 @@ ROBOT = RigErrorModel(
 
 
 def _params(e: RigErrorModel) -> np.ndarray:
-    return np.r_[
-        e.registration_error_mm,
-        e.registration_error_deg,
-        e.tcp_offset_mm,
-        e.robot_translation_scale_error,
-        e.robot_rotation_scale_error,
-    ]
+    return robot_parameters_of(e)
 
 
 def test_true_poses_invert_the_error_models_report():
     poses = calibration_plan(0).poses[::7]
-    reported = ROBOT.systematic_reported_poses(poses)
-    assert np.abs(reported - poses).max() > 0.1
-    back = true_poses_from_reports(reported, _params(ROBOT))
-    assert np.abs(back - poses).max() < 1e-9
+    for robot in (ROBOT, ROBOT.replace(robot_rotation_axis_scale_error=(0.02, -0.005, -0.015))):
+        reported = robot.systematic_reported_poses(poses)
+        assert np.abs(reported - poses).max() > 0.1
+        back = true_poses_from_reports(reported, _params(robot))
+        assert np.abs(back - poses).max() < 1e-9
+    # the rotation scale by axis is in the report: without it the inverse misses the rotations
+    axes = ROBOT.replace(robot_rotation_axis_scale_error=(0.02, -0.005, -0.015))
+    off = true_poses_from_reports(axes.systematic_reported_poses(poses), _params(ROBOT))
+    assert np.abs(off[:, 3:] - poses[:, 3:]).max() > 1e-5
     assert np.allclose(true_poses_from_reports(poses, np.zeros(len(ROBOT_PARAMETERS))), poses, atol=1e-12)
 
 
@@ -68,7 +68,9 @@ def test_gauge_freedoms_with_and_without_a_length_scale(data):
     assert without_k.gauge_parameters == reg_tcp and without_k.gauge_dimension == 9
     assert without_k.std_errors["k_t"] is not None and without_k.std_errors["k_t"] < 0.01
     d = with_k.to_dict()
-    assert d["determined"] == ["k_r"] and len(d["gauge_directions"]) == 10
+    # the rotation scale's deviations by axis are no gauge freedom either (no rig parameter follows them)
+    assert d["determined"] == ["k_r", "a_rx", "a_ry"] and len(d["gauge_directions"]) == 10
+    assert all(0 < with_k.std_errors[n] < 0.05 for n in ("a_rx", "a_ry"))
 
 
 def test_the_rotation_scale_is_recovered_where_nothing_else_biases_it(data):

@@ -172,14 +172,19 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
             assert why and f"{name} not chosen" in ss["reason"]
     assert m["chosen"] == m["shell_selection"]["truth"]["chosen"]
     ident = m["robot_errors"]["identifiability"]
-    assert ident["paper+scale"]["determined"] == ["k_r"]
-    assert ident["paper"]["determined"] == ["k_t", "k_r"]
-    # the exit guide (3.4 mm in the profile) is found by both guide models, and against the robot the one with a
-    # scale too halves the paper model's eps in every shell 1..10 of both tables
+    assert ident["paper+scale"]["determined"] == ["k_r", "a_rx", "a_ry"]
+    assert ident["paper"]["determined"] == ["k_t", "k_r", "a_rx", "a_ry"]
+    # the exit guide (3.5 mm in the profile) is found by both guide models, and against the robot the one with a
+    # scale too halves the paper model's eps in every translation shell 1..10; in rotation the robot's rotation
+    # scale by axis, which no rig parameter follows, leaves it an error growing with the angle, which the references
+    # take out (against the truth the referenced model's is flat)
     r = np.array(m["guide"]["paper+scale+guide"]["guide_radius_mm"])
     assert np.all((r > 2.5) & (r < 4.5))
-    for kind in ("translation", "rotation"):
-        assert max(m["epsilon_ratio_over_paper"]["robot"]["paper+scale+guide"][kind][:10]) < 0.5
+    assert max(m["epsilon_ratio_over_paper"]["robot"]["paper+scale+guide"]["translation"][:10]) < 0.5
+    rot = np.array(m["calibrated"]["paper+scale+guide"]["rotation"]["epsilon_mm"][:10])
+    assert rot[9] > 3.0 * rot[0]
+    ref = np.array(m["calibrated_truth"]["paper+scale+guide+refs"]["rotation"]["epsilon_mm"][:10])
+    assert ref[9] < 2.0 * ref[0]
     text = reproduce.format_report(budget)
     assert "Choice by eps per held-out shell" in text and "gauge freedoms" in text
 

@@ -87,6 +87,23 @@ def test_robot_scale_errors_scale_the_reported_displacement():
     np.testing.assert_allclose(rep[3:6], 0.99 * x[3:6], atol=1e-9)
 
 
+def test_the_rotation_scale_by_axis_scales_each_axis_about_the_mean():
+    e = _quiet(robot_rotation_scale_error=0.01, robot_rotation_axis_scale_error=(0.02, -0.005, -0.015))
+    rig = RigModel(G, errors=e)
+    for axis, k in zip(np.eye(3), (1.03, 1.005, 0.995), strict=True):
+        R = matrix_from_rotvec(math.radians(5.0) * axis)
+        T = np.eye(4)
+        T[:3, :3] = R
+        rep = transform_from_pose(rig.robot_measured_pose(pose_from_transform(T)))
+        np.testing.assert_allclose(rep[:3, :3], matrix_from_rotvec(k * math.radians(5.0) * axis), atol=1e-12)
+        np.testing.assert_allclose(rep[:3, 3], 0.0, atol=1e-12)
+    assert e.has_robot_errors and _quiet(robot_rotation_axis_scale_error=(0.01, 0.0, -0.01)).has_robot_errors
+    with pytest.raises(ValueError, match="sum to 0"):
+        _quiet(robot_rotation_axis_scale_error=(0.01, 0.0, 0.0))
+    with pytest.raises(ValueError, match="3 values"):
+        _quiet(robot_rotation_axis_scale_error=(0.01, -0.01))
+
+
 def test_registration_error_is_a_fixed_transform_on_the_left():
     rig = RigModel(G, errors=_quiet(registration_error_mm=(1.0, 2.0, -0.5), registration_error_deg=(0.5, 0, 0)))
     rep = rig.robot_measured_pose(np.zeros(6))

@@ -12,15 +12,17 @@ only what it can see:
 * **length standard**: the helmet's centre moved between the two faces of a gauge block (a certified length) along
   several axes, no rotation; ||t(X_b) - t(X_a)|| = the certified length. Fixes k_t.
 * **angle standard**: the helmet turned between the two stops of an angle gauge (a certified angle) about its
-  centre; angle(R_a^T R_b) = the certified angle. Fixes k_r (which the calibration data determine only weakly).
+  centre; angle(R_a^T R_b) = the certified angle. Fixes k_r (which the calibration data determine only weakly) and,
+  turned about each of the ring's axes, the rotation scale's deviations by axis (a_rx, a_ry).
 
-``fit_robot_errors`` solves all that are given at once for the 11 robot parameters of robot_errors.py (E: 3 mm +
-3 deg ZYX, d: 3 mm, k_t, k_r) and the pivot point q: Gauss-Newton on residuals divided by their expected spread
-(the robot's stated noise and each reference's tolerance), X_j = true_poses_from_reports(Y_j, p). A direction the
-given references do not determine (its standard error above ``SE_LIMITS``) is held at 0 and listed in
-``not_determined``: it stays a gauge freedom of the calibration, as without references. ``corrected_poses`` turns
-the calibration's robot reports into the poses they stand for, against which any calibration model is fitted:
-its geometry is then in the ring's frame about the helmet's centre, not in the robot's registered frame.
+``fit_robot_errors`` solves all that are given at once for the 13 robot parameters of robot_errors.py (E: 3 mm + 3 deg
+ZYX, d: 3 mm, k_t, k_r and the rotation scale's deviations by axis a_rx, a_ry) and the pivot point q: Gauss-Newton on
+residuals divided by their expected spread (the robot's stated noise and each reference's tolerance), X_j =
+true_poses_from_reports(Y_j, p). A direction the given references do not determine (its standard error above
+``SE_LIMITS``) is held at 0 and listed in ``not_determined``: it stays a gauge freedom of the calibration, as without
+references. ``corrected_poses`` turns the calibration's robot reports into the poses they stand for, against which any
+calibration model is fitted: its geometry is then in the ring's frame about the helmet's centre, not in the robot's
+registered frame.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from .robot_errors import ROBOT_PARAMETERS, true_poses_from_reports
 N_ROBOT = len(ROBOT_PARAMETERS)
 PROCEDURES = ("pivot", "seat", "length_standard", "angle_standard")
 # the finite-difference step of each unknown (robot parameters in their own units, then q in mm)
-_STEPS = (1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4)
+_STEPS = (1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4, 1e-7, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4)
 MAX_ITERATIONS = 30
 REL_TOL = 1e-12  # a singular value below this fraction of the largest: no information at all in that direction
 
@@ -138,7 +140,7 @@ def _redundant(ref: ReferenceMeasurements) -> int:
 
 
 def residuals(u: np.ndarray, ref: ReferenceMeasurements) -> np.ndarray:
-    """u: the 11 robot parameters then q (3, mm) -> every residual divided by its expected spread (dimensionless)."""
+    """u: the 13 robot parameters then q (3, mm) -> every residual divided by its expected spread (dimensionless)."""
     reports, (n_p, n_s, n_l, n_a) = ref._stacked
     X_all = true_poses_from_reports(reports, u[:N_ROBOT])
     s_t = ref.robot_noise_mm / math.sqrt(3.0)  # per axis
@@ -179,7 +181,7 @@ def _jacobian(u: np.ndarray, ref: ReferenceMeasurements) -> np.ndarray:
 class RobotErrorFit:
     """The robot's systematic errors as the references give them (module docstring)."""
 
-    robot: np.ndarray  # (11,) ROBOT_PARAMETERS' order and units; 0 where not determined
+    robot: np.ndarray  # (13,) ROBOT_PARAMETERS' order and units; 0 where not determined
     std_errors: dict[str, float | None]  # None where not determined
     not_determined: list[str]  # robot parameters the given references leave free (gauge freedoms still)
     pivot_point_mm: np.ndarray | None
@@ -207,7 +209,7 @@ class RobotErrorFit:
 
 # a parameter whose standard error from the given references exceeds this is taken as not determined by them (held
 # at 0, listed in not_determined): mm for E's and d's translations, deg for E's angles, a fraction for k_t and k_r
-SE_LIMITS = (0.25, 0.25, 0.25, 0.1, 0.1, 0.1, 0.25, 0.25, 0.25, 0.01, 0.01)
+SE_LIMITS = (0.25, 0.25, 0.25, 0.1, 0.1, 0.1, 0.25, 0.25, 0.25, 0.01, 0.01, 0.01, 0.01)
 
 
 def _covariance(f: np.ndarray, J: np.ndarray, redundant: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
@@ -227,7 +229,7 @@ def _covariance(f: np.ndarray, J: np.ndarray, redundant: int = 0) -> tuple[np.nd
 
 
 def _gauss_newton(ref: ReferenceMeasurements, active: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, int]:
-    """Gauss-Newton over the active unknowns from u0 (the others held at 0) -> (u (14,), iterations). Each step is
+    """Gauss-Newton over the active unknowns from u0 (the others held at 0) -> (u (16,), iterations). Each step is
     a truncated least squares (column-scaled, singular values below 1e-9 of the largest dropped: a direction the
     references do not see is not followed on the finite differences' noise), halved until it lowers the cost (a
     weakly seen direction is far from linear); it ends when no step lowers the cost by more than 1e-12."""
@@ -270,7 +272,7 @@ def _weakest(active: np.ndarray, se: np.ndarray, null: np.ndarray) -> int | None
 
 
 def _std_errors(J_all: np.ndarray, active: np.ndarray, f: np.ndarray | None, redundant: int = 0):
-    """The Jacobian of all 14 unknowns -> (SE (14,), null fraction (14,), chi^2 per dof) of the active ones; f None:
+    """The Jacobian of all 16 unknowns -> (SE (16,), null fraction (16,), chi^2 per dof) of the active ones; f None:
     the spreads trusted (chi^2 taken as 1: what the references can determine, before any fit)."""
     J = J_all[:, active]
     cov, null_active, chi2 = _covariance(np.zeros(J.shape[0]) if f is None else f, J, redundant)
@@ -281,7 +283,7 @@ def _std_errors(J_all: np.ndarray, active: np.ndarray, f: np.ndarray | None, red
 
 
 def fit_robot_errors(ref: ReferenceMeasurements) -> RobotErrorFit:
-    """The 11 robot parameters and the pivot point from the references (module docstring). First what they
+    """The 13 robot parameters and the pivot point from the references (module docstring). First what they
     determine, at the robot's errors 0: a parameter in a null direction, or whose standard error would exceed
     SE_LIMITS, is held at 0 (one at a time, the weakest first); then Gauss-Newton over the rest."""
     if not ref.procedures:

@@ -325,15 +325,13 @@ def _references(rig: RigModel, lengths, reported, nominal: Geometry, seed: int):
     (references.py) and the models fitted to the corrected poses -> (geometries, report with the profile beside,
     the fit)."""
     from .references import fit_robot_errors, referenced_geometries
-    from .robot_errors import ROBOT_PARAMETERS
+    from .robot_errors import ROBOT_PARAMETERS, robot_parameters_of
     from .twin_references import LabPlan, measure_references
 
     assert rig.errors is not None
     plan = LabPlan()
     fit = fit_robot_errors(measure_references(rig.errors, np.random.default_rng(seed + REFERENCE_SEED_OFFSET), plan))
-    e = rig.errors
-    profile = [*e.registration_error_mm, *e.registration_error_deg, *e.tcp_offset_mm,
-               e.robot_translation_scale_error, e.robot_rotation_scale_error]  # fmt: skip
+    profile = robot_parameters_of(rig.errors)
     report = {
         **fit.to_dict(),
         "profile": {n: float(v) for n, v in zip(ROBOT_PARAMETERS, profile, strict=True)},
@@ -879,7 +877,8 @@ def _setup_lines(out: dict) -> list[str]:
             f"{[round(100 * v, 2) for v in e['encoder_scale_error']]} %, exit guide radius "
             f"{e['exit_guide_radius_mm']:g} mm, TCP offset {e['tcp_offset_mm']} mm, robot scale errors "
             f"{100 * e['robot_translation_scale_error']:.2f} % (translation) / "
-            f"{100 * e['robot_rotation_scale_error']:.2f} % (rotation), registration error "
+            f"{100 * e['robot_rotation_scale_error']:.2f} % (rotation; by ring axis "
+            f"{[round(100 * v, 2) for v in e['robot_rotation_axis_scale_error']]} % about it), registration error "
             f"{e['registration_error_mm']} mm / {e['registration_error_deg']} deg."
         )
         L += textwrap.wrap(text, width=118)

@@ -3,12 +3,15 @@
 A calibration fits the rig (attachment points B_i, H_i, offsets dL_i, and with ``paper+scale`` a length scale
 k_i per leg) to the robot's reports Y_j. The robot's own systematic errors (rig/errors.py) sit between the true
 pose X_j and Y_j: Y = E S(C^-1 X C), E the registration error, C = Trans(d) the TCP offset, S the robot's scale
-errors (translation x (1 + k_t), rotation vector x (1 + k_r)); so X = C S^-1(E^-1 Y) C^-1 and the lengths are
+errors (translation x (1 + k_t), rotation vector's component about ring axis m x (1 + k_r + a_m), a_x = ``a_rx``,
+a_y = ``a_ry``, a_z = -(a_rx + a_ry): the scale's deviations by axis from its mean k_r); so X = C S^-1(E^-1 Y) C^-1
+and the lengths are
 
     k_i L_ij + dL_i = || R(X_j) H_i + t(X_j) - B_i ||.
 
 ``identifiability`` takes the Jacobian of these residuals over all parameters at once (6 x 8 rig parameters (or
-6 x 7 with k_i = 1, the ``paper`` model) and the 11 robot ones: E (3 mm, 3 deg ZYX), d (3 mm), k_t, k_r) at a
+6 x 7 with k_i = 1, the ``paper`` model) and the 13 robot ones: E (3 mm, 3 deg ZYX), d (3 mm), k_t, k_r, a_rx,
+a_ry) at a
 fitted calibration with the robot's errors at zero, and splits its column-scaled singular vectors into the
 determined ones and the null space (singular values below ``rel_tol`` of the largest). A null direction is a
 **gauge freedom**: a change of robot parameters that a change of rig parameters undoes exactly, whatever the
@@ -32,13 +35,40 @@ import numpy as np
 
 from ..kinematics.geometry import N_LEGS, Geometry
 
-ROBOT_PARAMETERS = ("Ex_mm", "Ey_mm", "Ez_mm", "Eaz_deg", "Eay_deg", "Eax_deg", "dx_mm", "dy_mm", "dz_mm", "k_t", "k_r")
+ROBOT_PARAMETERS = (
+    *("Ex_mm", "Ey_mm", "Ez_mm", "Eaz_deg", "Eay_deg", "Eax_deg", "dx_mm", "dy_mm", "dz_mm", "k_t", "k_r"),
+    *("a_rx", "a_ry"),
+)
 # the finite-difference step of each robot parameter in its own unit (deg for the angles)
-_ROBOT_STEPS = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6)
+_ROBOT_STEPS = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-6, 1e-6)
+
+
+def rotation_scales(robot: np.ndarray) -> np.ndarray:
+    """The robot parameters -> (3,) the rotation vector's scale about the ring's x, y, z: 1 + k_r + a_m."""
+    p = np.asarray(robot, dtype=float)
+    ax, ay = float(p[11]), float(p[12])
+    return 1.0 + float(p[10]) + np.array([ax, ay, -(ax + ay)])
+
+
+def robot_parameters_of(errors) -> np.ndarray:
+    """A rig/errors.py RigErrorModel -> its robot parameters (ROBOT_PARAMETERS' order and units)."""
+    e = errors
+    a = e.robot_rotation_axis_scale_error
+    return np.array(
+        [
+            *e.registration_error_mm,
+            *e.registration_error_deg,
+            *e.tcp_offset_mm,
+            e.robot_translation_scale_error,
+            e.robot_rotation_scale_error,
+            a[0],
+            a[1],
+        ]
+    )
 
 
 def true_poses_from_reports(reports: np.ndarray, robot: np.ndarray) -> np.ndarray:
-    """(n, 6) robot reports and the 11 robot parameters (ROBOT_PARAMETERS' order and units) -> (n, 6) the poses
+    """(n, 6) robot reports and the 13 robot parameters (ROBOT_PARAMETERS' order and units) -> (n, 6) the poses
     X = C S^-1(E^-1 Y) C^-1 they stand for (the inverse of rig/errors.py's chain, noise aside)."""
     from ..kinematics.pose import invert_transform, pose_from_transform, transform_from_pose
     from ..kinematics.rotations import matrix_from_euler_zyx, matrix_from_rotvec, rotvec_from_matrix
@@ -50,7 +80,7 @@ def true_poses_from_reports(reports: np.ndarray, robot: np.ndarray) -> np.ndarra
     E[:3, 3] = p[0:3]
     T = invert_transform(E) @ T
     T[..., :3, 3] /= 1.0 + p[9]
-    T[..., :3, :3] = matrix_from_rotvec(rotvec_from_matrix(T[..., :3, :3]) / (1.0 + p[10]))
+    T[..., :3, :3] = matrix_from_rotvec(rotvec_from_matrix(T[..., :3, :3]) / rotation_scales(p))
     C = np.eye(4)
     C[:3, 3] = p[6:9]
     Ci = np.eye(4)
@@ -69,7 +99,7 @@ def _rig_residuals(rig: np.ndarray, lengths: np.ndarray, X: np.ndarray) -> np.nd
 
 
 def _residuals(rig: np.ndarray, robot: np.ndarray, lengths: np.ndarray, reports: np.ndarray) -> np.ndarray:
-    """rig (6, 8), the 11 robot parameters -> (6 n,) residuals with the poses the reports stand for."""
+    """rig (6, 8), the 13 robot parameters -> (6 n,) residuals with the poses the reports stand for."""
     return _rig_residuals(rig, lengths, true_poses_from_reports(reports, robot))
 
 
@@ -271,5 +301,7 @@ __all__ = [
     "RotationScaleFit",
     "fit_rotation_scale",
     "identifiability",
+    "robot_parameters_of",
+    "rotation_scales",
     "true_poses_from_reports",
 ]

@@ -20,6 +20,12 @@ ground truth (what the robot reports, helmet in ring)
     ``robot_translation_scale_error`` k_t, ``robot_rotation_scale_error`` k_r (fractions): the robot's absolute
     (kinematic) error: its reported displacement from the nominal pose is (1 + k_t) times the true translation
     and (1 + k_r) times the true rotation vector.
+    ``robot_rotation_axis_scale_error`` a (3, fractions, summing to 0): the rotation scale differs by axis of the
+    ring frame, the rotation vector's component about axis m reported (1 + k_r + a_m) times the true one. Different
+    joints turn the tool about different axes (at the nominal configuration chiefly each wrist joint about one), and
+    their scale and compliance errors differ; k_r is their mean. Unlike k_r, which a calibration absorbs almost
+    wholly into the attachment points (a common scale of the lever arms), the part of a along each string's moment
+    arm no rig parameter follows: it stays in the calibrated rotations, growing with the angle.
     ``robot_noise_mm`` / ``robot_noise_deg``: the per-pose random error (RMS magnitudes; the paper's ~0.1 mm).
     ``registration_error_mm`` / ``registration_error_deg`` (3 each, ZYX Euler): the robot-to-ring registration
     taken as known but off by the fixed transform E: the report is E X.
@@ -53,6 +59,7 @@ class RigErrorModel:
     tcp_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     robot_translation_scale_error: float = 0.0
     robot_rotation_scale_error: float = 0.0
+    robot_rotation_axis_scale_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     robot_noise_mm: float = 0.1
     robot_noise_deg: float = 0.02
     registration_error_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -64,7 +71,12 @@ class RigErrorModel:
                 f"encoder_scale_error needs {N_LEGS} values (one per encoder; {MIN_LEGS}..{MAX_LEGS} on a rig with "
                 f"redundant strings), got {len(self.encoder_scale_error)}"
             )
-        for name in ("tcp_offset_mm", "registration_error_mm", "registration_error_deg"):
+        for name in (
+            "tcp_offset_mm",
+            "registration_error_mm",
+            "registration_error_deg",
+            "robot_rotation_axis_scale_error",
+        ):
             if len(getattr(self, name)) != 3:
                 raise ValueError(f"{name} needs 3 values, got {len(getattr(self, name))}")
         values = [
@@ -73,6 +85,7 @@ class RigErrorModel:
             *self.tcp_offset_mm,
             self.robot_translation_scale_error,
             self.robot_rotation_scale_error,
+            *self.robot_rotation_axis_scale_error,
             self.robot_noise_mm,
             self.robot_noise_deg,
             *self.registration_error_mm,
@@ -84,6 +97,11 @@ class RigErrorModel:
             raise ValueError("exit_guide_radius_mm, robot_noise_mm and robot_noise_deg must be >= 0")
         if max(abs(s) for s in self.encoder_scale_error) >= 0.5:
             raise ValueError("an encoder scale error of 50 % or more is not a plausible spool")
+        if abs(sum(self.robot_rotation_axis_scale_error)) > 1e-9:
+            raise ValueError(
+                "robot_rotation_axis_scale_error must sum to 0 (the deviations of each axis from the mean rotation "
+                f"scale, robot_rotation_scale_error); got a sum of {sum(self.robot_rotation_axis_scale_error):g}"
+            )
 
     # ---- lengths
     @property
@@ -114,6 +132,7 @@ class RigErrorModel:
             any(self.tcp_offset_mm)
             or self.robot_translation_scale_error
             or self.robot_rotation_scale_error
+            or any(self.robot_rotation_axis_scale_error)
             or any(self.registration_error_mm)
             or any(self.registration_error_deg)
         )
@@ -130,10 +149,11 @@ class RigErrorModel:
             Cinv = np.eye(4)
             Cinv[:3, 3] = -d
             T = Cinv @ T @ C
-        if self.robot_translation_scale_error or self.robot_rotation_scale_error:
+        axes = np.asarray(self.robot_rotation_axis_scale_error, dtype=float)
+        if self.robot_translation_scale_error or self.robot_rotation_scale_error or axes.any():
             T = T.copy()
             T[..., :3, 3] *= 1.0 + self.robot_translation_scale_error
-            rv = rotvec_from_matrix(T[..., :3, :3]) * (1.0 + self.robot_rotation_scale_error)
+            rv = rotvec_from_matrix(T[..., :3, :3]) * (1.0 + self.robot_rotation_scale_error + axes)
             T[..., :3, :3] = matrix_from_rotvec(rv)
         return T
 
@@ -190,21 +210,22 @@ class RigErrorModel:
 
 IDEAL = RigErrorModel()
 
-# Fitted by bench/fit_paper_budget.py --with-registration (docs/accuracy.md: the runs) to the paper's Tables 3 and 4
-# (docs/accuracy.md: the fit and residuals), rounded to 3-4 digits (the counts' quantization makes the fit's
-# residuals step functions of the values: coarser rounding moves them). A hypothesis, not a measurement: the
-# common part of the encoder scale errors (about +4 %) and the robot's translation scale error trade against each
-# other in the fit (docs/accuracy.md).
+# Fitted by bench/fit_paper_budget.py --with-registration --with-rotation-axes (docs/accuracy.md: the runs) to the
+# paper's Tables 3 and 4 (docs/accuracy.md: the fit and residuals), rounded to 3-4 digits (the counts' quantization
+# makes the fit's residuals step functions of the values: coarser rounding moves them). A hypothesis, not a
+# measurement: the common part of the encoder scale errors (about +3.5 %) and the robot's translation scale error
+# trade against each other in the fit (docs/accuracy.md).
 PAPER_BUDGET = RigErrorModel(
-    encoder_scale_error=(0.04429, 0.00097, 0.06377, 0.03445, 0.06117, 0.02973),
-    exit_guide_radius_mm=3.369,
-    tcp_offset_mm=(4.727, 3.557, 2.161),
-    robot_translation_scale_error=0.07526,
-    robot_rotation_scale_error=0.04009,
-    robot_noise_mm=0.0601,
-    robot_noise_deg=0.04617,
-    registration_error_mm=(-0.032, -0.296, 0.060),
-    registration_error_deg=(0.0411, -0.0508, 0.0108),
+    encoder_scale_error=(0.03555, 0.00126, 0.05298, 0.03731, 0.05672, 0.02852),
+    exit_guide_radius_mm=3.474,
+    tcp_offset_mm=(4.728, 3.964, 2.968),
+    robot_translation_scale_error=0.07001,
+    robot_rotation_scale_error=0.04369,
+    robot_rotation_axis_scale_error=(0.00107, 0.01037, -0.01144),
+    robot_noise_mm=0.02372,
+    robot_noise_deg=0.02297,
+    registration_error_mm=(-0.0429, -0.2992, 0.0198),
+    registration_error_deg=(0.0478, -0.0564, 0.0082),
 )
 
 PROFILES: dict[str, RigErrorModel] = {"ideal": IDEAL, "paper-budget": PAPER_BUDGET}
