@@ -11,6 +11,11 @@ seed on inconsistent lengths, so each step here is
 3. kept inside a sanity box (``max_excursion_mm`` / ``max_excursion_rad``, far outside the rig's
    clearance): leaving it ends the solve as DIVERGED.
 
+With an exit guide (B packed as (n, 7), kinematics/geometry.py ``fk_base``) a converged solve takes one more full
+Newton step (``_polish``): the guide's r phi has a kink at the nominal seed, and the iterate that first meets the
+tolerance there can be micrometres from the root. A geometry without a guide never takes it (bit for bit the old
+solve).
+
 A solve ends with a status code; only CONVERGED (residual below tolerance) is a pose. The kernels never
 raise and never return NaN: a non-finite input ends as BAD_INPUT with the seed returned.
 
