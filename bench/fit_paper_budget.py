@@ -116,7 +116,7 @@ def residual_vector(model: RigErrorModel, calibrated_weight: float) -> np.ndarra
     return np.concatenate(parts)
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--starts", type=int, default=3, help="random starts besides the zero start (3)")
     ap.add_argument("--max-evals", type=int, default=400, help="function evaluations per start (400)")
@@ -152,7 +152,11 @@ def main() -> int:
         help="also fit the robot's rotation scale per ring axis about its mean (2 values; rig/errors.py "
         "robot_rotation_axis_scale_error): the part of the rotation error a calibration cannot absorb",
     )
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def _configure(args: argparse.Namespace) -> None:
+    """The unknowns' names, bounds and scales for the options given (module globals)."""
     global LOWER, UPPER, X_SCALE, NAMES, WITH_REGISTRATION
     WITH_REGISTRATION = args.with_registration
     if args.with_registration:
@@ -167,7 +171,10 @@ def main() -> int:
         NAMES = NAMES + AXES_NAMES
     LOWER[10:12], UPPER[10:12] = -args.robot_scale_bound_pct, args.robot_scale_bound_pct
     LOWER[6], UPPER[6] = 0.0, args.max_exit_radius_mm
-    t0 = time.perf_counter()
+
+
+def _starts(args: argparse.Namespace) -> list[np.ndarray]:
+    """The start vectors: the given one, the shipped values, the zero start and the random ones."""
     rng = np.random.default_rng(args.seed)
     x0s = [np.array([0.0] * 6 + [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 20.0] + [0.0] * (len(NAMES) - 14))]
     if args.from_shipped:
@@ -188,6 +195,11 @@ def main() -> int:
             ]
         )
         x0s.append(np.clip(x, LOWER + 1e-6, UPPER - 1e-6))
+    return x0s
+
+
+def _best_fit(args: argparse.Namespace, x0s: list[np.ndarray]):
+    """least_squares from every start, the best polished with the coarser step -> the best result."""
     best = None
     for k, x0 in enumerate(x0s):
         fit = least_squares(
@@ -220,6 +232,11 @@ def main() -> int:
         print(f"refined: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
         if fit.cost < best.cost:
             best = fit
+    return best
+
+
+def _report(best, x0s: list[np.ndarray], t0: float) -> dict:
+    """Print the fitted values and residuals; the JSON summary of the fit against the ideal and shipped profiles."""
     model = model_from_vector(best.x)
     fitted = pb.rms_differences(pb.simulated_columns(model))
     ideal = pb.rms_differences(pb.simulated_columns(IDEAL))
@@ -251,7 +268,16 @@ def main() -> int:
         "starts": len(x0s),
         "elapsed_s": time.perf_counter() - t0,
     }
-    print(json.dumps(out))
+    return out
+
+
+def main() -> int:
+    args = _parse_args()
+    _configure(args)
+    t0 = time.perf_counter()
+    x0s = _starts(args)
+    best = _best_fit(args, x0s)
+    print(json.dumps(_report(best, x0s, t0)))
     return 0
 
 
