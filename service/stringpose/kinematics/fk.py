@@ -225,9 +225,10 @@ def solve6(A, b, out):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _polish(B, H, Lm, x, r, J, dx, x_try, r_try, res):
-    """One more full Newton step from x (residuals r, norm res), kept only where it lowers the residual -> (the steps
-    taken, 0 or 1; the residual at x), x and r updated; J, dx, x_try, r_try are scratch.
+def _polish(B, H, Lm, x, r, J, dx, x_try, r_try, res, max_step_mm, max_step_rad):
+    """One more full Newton step from x (residuals r, norm res), kept only where it lowers the residual and stays
+    within the solve's step limits -> (the steps taken, 0 or 1; the residual at x), x and r updated; J, dx, x_try,
+    r_try are scratch.
 
     For a geometry with an exit guide: its length r_i phi_i has a kink where a string lies along its guide's axis (at
     the nominal pose, the usual seed), so the first step from there follows a Jacobian without the guide's term and
@@ -235,6 +236,10 @@ def _polish(B, H, Lm, x, r, J, dx, x_try, r_try, res):
     inside the quadratic basin, ends far below it. A geometry without a guide never comes here."""
     jacobian_into(B, H, x, J)
     if not solve6(J, r, dx):
+        return 0, res
+    tn = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
+    rn = math.sqrt(dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
+    if not (tn <= max_step_mm and rn <= max_step_rad):  # also false for a non-finite step
         return 0, res
     for i in range(6):
         x_try[i] = x[i] + dx[i]
@@ -289,7 +294,7 @@ def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near
     while True:
         if res < tol:
             if guided and it > 0:
-                steps, res = _polish(B, H, Lm, x_out, r, J, dx, x_try, r_try, res)
+                steps, res = _polish(B, H, Lm, x_out, r, J, dx, x_try, r_try, res, max_step_mm, max_step_rad)
                 it += steps
             return CONVERGED, it, res
         if it >= max_iter:
