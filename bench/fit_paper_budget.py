@@ -3,19 +3,27 @@
 The unknowns are the sources' values: six encoder scale errors (%), the string exit guide radius (mm), the TCP
 offset (3, mm), the robot's translation and rotation scale errors (%), and the robot noise (mm, deg). For a
 candidate, the paper's experiment runs on the emulated rig (stringpose.calibration.paper_budget: the same plan,
-calibration and test poses as ``stringpose reproduce-paper``, seed 0) and the residual vector is ours - paper for
-the four columns dt and dtheta, uncalibrated and calibrated, of the 10 shells of both tables, each divided by the
-issue's target (0.05 mm, 0.02 deg). scipy's least_squares (trust region, finite differences) minimises it from a
+calibration and test poses as ``stringpose reproduce-paper``) once per seed of ``--seeds`` (default 0), and the
+residual vector is ours - paper for the four columns dt and dtheta, uncalibrated and calibrated, of the 10 shells
+of both tables, each divided by the issue's target (0.05 mm, 0.02 deg), "ours" the MEAN over the seeds of each
+shell's column. The mean, not the median: the fit stands for what the experiment gives in expectation, and the mean
+over seeds of a shell's squared residual is (mean - paper)^2 plus the seeds' spread, so fitting the mean fits the
+per-seed figures on average; the median of a few seeds jumps from one seed's draw to another's as the values move,
+a second step function on top of the counts' quantization. ``--max-wall-s`` caps the fit's wall time (the best
+evaluation so far is reported). scipy's least_squares (trust region, finite differences) minimises it from a
 few starts; the best is printed as a RigErrorModel literal to paste into rig/errors.py (PAPER_BUDGET).
 
 ``--calibrated-weight`` weighs the calibrated columns against the uncalibrated ones (1: equal). The uncalibrated
 columns are dominated by the fixed difference between Table 1 and Table 2, which no error source removes, so
 they are hard to match; see docs/accuracy.md.
 
-Figures: the RMS over shells of |ours - paper| per column, for the fitted profile and for the ideal twin fitted
-in the same run (the baseline); their ratio. (noise_10um: robot noise in units of 0.01 mm, noise_mdeg in
-0.001 deg, so that one step size suits every value.) Prints ONE JSON object as its last line.
-Usage: .venv/bin/python bench/fit_paper_budget.py [--starts 3] [--max-evals 400]
+Figures: the RMS over the 20 shells of |ours - paper| per column, per seed and over the seeds (mean, worst), the
+RMS of the mean column, and the largest spread of one shell across the seeds (standard deviation), for the fitted
+profile, the shipped one and the ideal twin evaluated in the same run (the baseline); the ratio fitted / ideal.
+(noise_10um: robot noise in units of 0.01 mm, noise_mdeg in 0.001 deg, so that one step size suits every value.)
+Prints ONE JSON object as its last line.
+Usage: .venv/bin/python bench/fit_paper_budget.py [--starts 3] [--max-evals 400] [--seeds 0,1,2,3,4]
+       [--max-wall-s 1200]
 """
 
 from __future__ import annotations
@@ -104,8 +112,51 @@ def vector_from_model(m: RigErrorModel, with_registration: bool = False, with_ax
     )
 
 
+SEEDS: tuple[int, ...] = (0,)  # set by main (--seeds): the experiment runs once per seed, its columns averaged
+
+
+def mean_columns(model: RigErrorModel, seeds: tuple[int, ...] | None = None) -> dict[str, dict]:
+    """The experiment's columns per shell averaged over ``seeds`` (the mean: see the module docstring). A shell
+    whose value is NaN on a seed (every pose's FK failed) is NaN in the mean, so the fit sees it as a miss."""
+    runs = [pb.simulated_columns(model, seed=s) for s in (SEEDS if seeds is None else seeds)]
+    out: dict[str, dict] = {}
+    for kind in runs[0]:
+        out[kind] = {}
+        for name in runs[0][kind]:
+            stacked = np.stack([np.asarray(r[kind][name], dtype=float) for r in runs])
+            out[kind][name] = stacked.mean(axis=0)
+    return out
+
+
+class WallTimeExceeded(Exception):
+    """Raised from the residual once the fit's wall-time cap has passed; the best evaluation so far is kept."""
+
+
+class _Tracker:
+    """The best (lowest cost) evaluation seen, and the wall-time cap every evaluation checks first."""
+
+    def __init__(self, deadline_s: float) -> None:
+        self.deadline = time.perf_counter() + deadline_s if deadline_s > 0 else float("inf")
+        self.best_x: np.ndarray | None = None
+        self.best_cost = float("inf")
+        self.evaluations = 0
+
+    def residual(self, x: np.ndarray, calibrated_weight: float) -> np.ndarray:
+        if time.perf_counter() > self.deadline:
+            raise WallTimeExceeded
+        r = residual_vector(model_from_vector(x), calibrated_weight)
+        self.evaluations += 1
+        cost = 0.5 * float(r @ r)
+        if cost < self.best_cost:
+            self.best_cost, self.best_x = cost, np.array(x, dtype=float)
+        return r
+
+
+TRACKER = _Tracker(0.0)
+
+
 def residual_vector(model: RigErrorModel, calibrated_weight: float) -> np.ndarray:
-    res = pb.residuals(pb.simulated_columns(model))
+    res = pb.residuals(mean_columns(model))
     parts = []
     for kind in ("translation", "rotation"):
         for name, _ in pb.COLUMNS:
@@ -140,6 +191,18 @@ def _parse_args() -> argparse.Namespace:
     ap.add_argument("--refine-diff-step", type=float, default=0.1, help="step of the final polish (0.1; 0: none)")
     ap.add_argument("--max-exit-radius-mm", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts (0)")
+    ap.add_argument(
+        "--seeds",
+        default="0",
+        help="the experiment's seeds, comma-separated (0): the residual is the mean over them of each shell's "
+        "column minus the paper's; each evaluation runs the experiment once per seed",
+    )
+    ap.add_argument(
+        "--max-wall-s",
+        type=float,
+        default=0.0,
+        help="wall-time cap of the fit in seconds (0: none); once passed, the best evaluation so far is reported",
+    )
     ap.add_argument(
         "--with-registration",
         action="store_true",
@@ -198,82 +261,124 @@ def _starts(args: argparse.Namespace) -> list[np.ndarray]:
     return x0s
 
 
-def _best_fit(args: argparse.Namespace, x0s: list[np.ndarray]):
-    """least_squares from every start, the best polished with the coarser step -> the best result."""
-    best = None
-    for k, x0 in enumerate(x0s):
+class _Fit:
+    """What a fit ends with: its values and cost (least_squares' result, or the best evaluation when the wall-time
+    cap stopped it)."""
+
+    def __init__(self, x: np.ndarray, cost: float, nfev: int, capped: bool = False) -> None:
+        self.x, self.cost, self.nfev, self.capped = x, cost, nfev, capped
+
+
+def _least_squares(args: argparse.Namespace, x0: np.ndarray, diff_step: float) -> _Fit:
+    """One least_squares run from ``x0``; stopped by the wall-time cap, the best evaluation seen so far."""
+    before = TRACKER.evaluations
+    try:
         fit = least_squares(
-            lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
+            lambda x: TRACKER.residual(x, args.calibrated_weight),
             x0,
             bounds=(LOWER, UPPER),
             x_scale=X_SCALE,
-            diff_step=args.diff_step,
+            diff_step=diff_step,
             max_nfev=args.max_evals,
             ftol=1e-12,
             xtol=1e-12,
             gtol=1e-12,
         )
-        print(f"start {k}: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
+    except WallTimeExceeded:
+        assert TRACKER.best_x is not None
+        return _Fit(TRACKER.best_x, TRACKER.best_cost, TRACKER.evaluations - before, capped=True)
+    return _Fit(fit.x, float(fit.cost), int(fit.nfev))
+
+
+def _best_fit(args: argparse.Namespace, x0s: list[np.ndarray]) -> _Fit:
+    """least_squares from every start, the best polished with the coarser step -> the best result. The wall-time
+    cap (--max-wall-s) ends the run early with the best evaluation so far."""
+    best: _Fit | None = None
+    for k, x0 in enumerate(x0s):
+        fit = _least_squares(args, x0, args.diff_step)
+        note = " (wall-time cap: the best evaluation so far)" if fit.capped else ""
+        print(f"start {k}: cost {fit.cost:.3f} after {fit.nfev} evaluations{note}", flush=True)
         if best is None or fit.cost < best.cost:
             best = fit
+        if fit.capped:
+            return best
     assert best is not None
     if args.refine_diff_step > 0:  # polish the best start with a coarser step (the quantization steps)
-        fit = least_squares(
-            lambda x: residual_vector(model_from_vector(x), args.calibrated_weight),
-            best.x,
-            bounds=(LOWER, UPPER),
-            x_scale=X_SCALE,
-            diff_step=args.refine_diff_step,
-            max_nfev=args.max_evals,
-            ftol=1e-12,
-            xtol=1e-12,
-            gtol=1e-12,
-        )
+        fit = _least_squares(args, best.x, args.refine_diff_step)
         print(f"refined: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
         if fit.cost < best.cost:
             best = fit
     return best
 
 
-def _report(best, x0s: list[np.ndarray], t0: float) -> dict:
-    """Print the fitted values and residuals; the JSON summary of the fit against the ideal and shipped profiles."""
+def seed_figures(model: RigErrorModel) -> dict:
+    """The four RMS figures over the 20 shells per seed of SEEDS, their mean and worst over the seeds, the RMS of
+    the mean column (what the fit minimises) and the spread of each shell across the seeds (standard deviation
+    per shell and column, its largest over the shells)."""
+    runs = {s: pb.simulated_columns(model, seed=s) for s in SEEDS}
+    per_seed = {s: pb.rms_differences(c)["both_tables"] for s, c in runs.items()}
+    names = [name for name, _ in pb.COLUMNS]
+    spread = {}
+    for name in names:
+        stacked = np.stack([np.concatenate([runs[s][k][name] for k in ("translation", "rotation")]) for s in SEEDS])
+        spread[name] = float(np.nanmax(stacked.std(axis=0, ddof=1))) if len(SEEDS) > 1 else 0.0
+    return {
+        "per_seed": {str(s): v for s, v in per_seed.items()},
+        "mean_over_seeds": {n: float(np.mean([per_seed[s][n] for s in SEEDS])) for n in names},
+        "worst_over_seeds": {n: float(np.max([per_seed[s][n] for s in SEEDS])) for n in names},
+        "rms_of_mean_column": pb.rms_differences(mean_columns(model))["both_tables"],
+        "largest_shell_spread_over_seeds": spread,
+    }
+
+
+def _print_figures(label: str, fig: dict) -> None:
+    for s, v in fig["per_seed"].items():
+        print(f"  {label:>8} seed {s}: " + " ".join(f"{k} {x:.4f}" for k, x in v.items()))
+    for key in ("mean_over_seeds", "worst_over_seeds", "rms_of_mean_column", "largest_shell_spread_over_seeds"):
+        print(f"  {label:>8} {key}: " + " ".join(f"{k} {x:.4f}" for k, x in fig[key].items()))
+
+
+def _report(best: _Fit, x0s: list[np.ndarray], t0: float) -> dict:
+    """Print the fitted values and residuals; the JSON summary of the fit against the ideal and shipped profiles,
+    per seed and over the seeds."""
     model = model_from_vector(best.x)
-    fitted = pb.rms_differences(pb.simulated_columns(model))
-    ideal = pb.rms_differences(pb.simulated_columns(IDEAL))
-    shipped = pb.rms_differences(pb.simulated_columns(PAPER_BUDGET))
-    res = pb.residuals(pb.simulated_columns(model))
+    figures = {"fitted": seed_figures(model), "shipped": seed_figures(PAPER_BUDGET), "ideal": seed_figures(IDEAL)}
+    res = pb.residuals(mean_columns(model))
     print("fitted values:")
     for n, v in zip(NAMES, best.x, strict=True):
         print(f"  {n:>14} {v:9.4f}")
     print("RigErrorModel literal:", repr(model))
-    print("per shell, ours - paper (fitted):")
+    print(f"per shell, ours (mean over seeds {list(SEEDS)}) - paper (fitted):")
     for kind in res:
         for name, v in res[kind].items():
             print(f"  {kind:>11} {name:>8} " + " ".join(f"{x:+6.3f}" for x in v))
-    print(
-        "RMS over the 20 shells |ours - paper|: fitted",
-        {k: round(v, 4) for k, v in fitted["both_tables"].items()},
-        "ideal",
-        {k: round(v, 4) for k, v in ideal["both_tables"].items()},
-    )
-    out = {
+    print("RMS over the 20 shells |ours - paper|:")
+    for label, fig in figures.items():
+        _print_figures(label, fig)
+    fitted, ideal = figures["fitted"]["mean_over_seeds"], figures["ideal"]["mean_over_seeds"]
+    return {
+        "seeds": list(SEEDS),
         "fitted_values": dict(zip(NAMES, best.x.tolist(), strict=True)),
-        "fitted_rms_over_shells": fitted,
-        "ideal_rms_over_shells": ideal,
-        "shipped_paper_budget_rms_over_shells": shipped,
-        "ratio_fitted_over_ideal": {
-            k: fitted["both_tables"][k] / ideal["both_tables"][k] for k in ideal["both_tables"]
-        },
-        "residuals_per_shell": {k: {n: v.tolist() for n, v in cols.items()} for k, cols in res.items()},
+        "cost": best.cost,
+        "stopped_by_wall_time_cap": best.capped,
+        "figures": figures,
+        "ratio_fitted_over_ideal_mean_over_seeds": {k: fitted[k] / ideal[k] for k in ideal},
+        "residuals_per_shell_of_mean": {k: {n: v.tolist() for n, v in cols.items()} for k, cols in res.items()},
+        "meets_target_on_mean_over_seeds": {k: v <= pb.TARGET_RMS[k.split("_")[0]] for k, v in fitted.items()},
         "starts": len(x0s),
+        "evaluations": TRACKER.evaluations,
         "elapsed_s": time.perf_counter() - t0,
     }
-    return out
 
 
 def main() -> int:
+    global SEEDS, TRACKER
     args = _parse_args()
     _configure(args)
+    SEEDS = tuple(int(v) for v in args.seeds.split(",") if v.strip())
+    if not SEEDS:
+        raise SystemExit("--seeds: give at least one seed, e.g. 0,1,2,3,4")
+    TRACKER = _Tracker(args.max_wall_s)
     t0 = time.perf_counter()
     x0s = _starts(args)
     best = _best_fit(args, x0s)
