@@ -22,7 +22,7 @@ from stringpose.rig.model import RigModel
 from tests.unit.test_core_length_scale import _sample as acquired_sample
 
 TRUE = published_calibration()
-R_GUIDE_MM = 3.369  # a guide of the size the paper-budget profile has (3.474 mm)
+R_GUIDE_MM = 3.369  # a guide of the size the paper-budget profile has (3.383 mm)
 GUIDED = TRUE.with_guide(np.full(6, R_GUIDE_MM))
 CPM = 60.0
 # poses of the rig's workspace: the guide's error r phi grows with the string's turn from its nominal direction

@@ -91,12 +91,13 @@ def test_differences_are_ours_minus_paper_per_shell(budget):
 
 
 def test_paper_budget_is_close_to_the_paper_and_far_closer_than_the_ideal_twin(budget, out):
-    """The fitted profile's shell-by-shell RMS differences (docs/accuracy.md quotes them: 0.052 / 0.023
-    uncalibrated, 0.064 / 0.028 calibrated) stay near the targets; the ideal twin misses by several times."""
+    """The profile fitted to the mean over seeds 0-4 gives on seed 0 the shell-by-shell RMS differences
+    docs/accuracy.md quotes (0.034 mm / 0.017 deg uncalibrated, 0.048 mm / 0.017 deg calibrated): within the
+    targets on this seed; the ideal twin misses by several times."""
     fit, ideal = budget["paper_differences"]["rms_20_shells"], out["paper_differences"]["rms_20_shells"]
     for label in ("uncalibrated", "calibrated"):
-        assert fit[label]["dt_mm"] < 0.07
-        assert fit[label]["dtheta_deg"] < 0.035
+        assert fit[label]["dt_mm"] < 0.055
+        assert fit[label]["dtheta_deg"] < 0.02
         assert ideal[label]["dt_mm"] > 2.0 * fit[label]["dt_mm"]
         assert ideal[label]["dtheta_deg"] > 2.0 * fit[label]["dtheta_deg"]
 

@@ -210,22 +210,24 @@ class RigErrorModel:
 
 IDEAL = RigErrorModel()
 
-# Fitted by bench/fit_paper_budget.py --with-registration --with-rotation-axes (docs/accuracy.md: the runs) to the
-# paper's Tables 3 and 4 (docs/accuracy.md: the fit and residuals), rounded to 3-4 digits (the counts' quantization
-# makes the fit's residuals step functions of the values: coarser rounding moves them). A hypothesis, not a
+# Fitted by bench/fit_paper_budget.py --with-registration --with-rotation-axes --seeds 0,1,2,3,4 (docs/accuracy.md:
+# the runs) to the paper's Tables 3 and 4, ours the mean over the experiment's seeds 0-4 of each shell's column (the
+# profile stands for the rig's error sources, so it is fitted to what the experiment gives in expectation, not to
+# one seed's draws; docs/accuracy.md: the fit over seeds and the seeds' spread), rounded to 3-4 digits (the counts'
+# quantization makes the fit's residuals step functions of the values: coarser rounding moves them). A hypothesis, not a
 # measurement: the common part of the encoder scale errors (about +3.5 %) and the robot's translation scale error
 # trade against each other in the fit (docs/accuracy.md).
 PAPER_BUDGET = RigErrorModel(
-    encoder_scale_error=(0.03555, 0.00126, 0.05298, 0.03731, 0.05672, 0.02852),
-    exit_guide_radius_mm=3.474,
-    tcp_offset_mm=(4.728, 3.964, 2.968),
-    robot_translation_scale_error=0.07001,
-    robot_rotation_scale_error=0.04369,
-    robot_rotation_axis_scale_error=(0.00107, 0.01037, -0.01144),
-    robot_noise_mm=0.02372,
-    robot_noise_deg=0.02297,
-    registration_error_mm=(-0.0429, -0.2992, 0.0198),
-    registration_error_deg=(0.0478, -0.0564, 0.0082),
+    encoder_scale_error=(0.03472, -0.00038, 0.05361, 0.03819, 0.05758, 0.02964),
+    exit_guide_radius_mm=3.383,
+    tcp_offset_mm=(4.912, 3.454, 2.984),
+    robot_translation_scale_error=0.07159,
+    robot_rotation_scale_error=0.04261,
+    robot_rotation_axis_scale_error=(-0.00058, 0.01054, -0.00996),
+    robot_noise_mm=0.02334,
+    robot_noise_deg=0.02292,
+    registration_error_mm=(0.0133, -0.2977, 0.0257),
+    registration_error_deg=(0.0395, -0.0513, -0.0025),
 )
 
 PROFILES: dict[str, RigErrorModel] = {"ideal": IDEAL, "paper-budget": PAPER_BUDGET}
