@@ -52,7 +52,7 @@ def test_a_guide_model_stores_its_radii(client):  # noqa: F811
     res = _upload(client, _dataset(), "paper+scale+guide")
     assert res["model"] == "paper+scale+guide"
     r = np.array([p["guide_radius_mm"] for p in res["parameters"]])
-    assert np.all((r > 2.5) & (r < 4.5)), r  # the profile's 3.474 mm
+    assert np.all((r > 2.5) & (r < 4.5)), r  # the profile's 3.383 mm
     rec = client.get(f"/api/v1/calibrations/{res['calibration_id']}").json()
     np.testing.assert_allclose([leg["guide_radius_mm"] for leg in rec["geometry"]["legs"]], r)
 

@@ -60,3 +60,33 @@ def test_the_wall_time_cap_stops_the_fit_with_the_best_evaluation(fit, monkeypat
     with pytest.raises(fit.WallTimeExceeded):
         tracker.residual(x, 1.0)
     assert len(calls) == 2 and tracker.evaluations == 2
+
+
+@pytest.fixture(scope="module")
+def five_seeds():
+    return [pb.simulated_columns(PAPER_BUDGET, seed=s) for s in range(5)]
+
+
+def _both_tables(runs, name):
+    """(seeds, 20): one column's value per seed and shell, Table 3's shells then Table 4's."""
+    return np.stack([np.concatenate([r[k][name] for k in ("translation", "rotation")]) for r in runs])
+
+
+def test_the_profile_fitted_over_seeds_meets_three_targets_on_the_mean(five_seeds):
+    """docs/accuracy.md, the fit over seeds: the mean over seeds 0-4 of each shell's column against the paper's
+    meets the uncalibrated targets and the calibrated dtheta one; the calibrated dt misses (0.060 mm)."""
+    paper = pb.paper_tables()
+    both = {name: np.concatenate([paper[k][:, idx] for k in ("translation", "rotation")]) for name, idx in pb.COLUMNS}
+    rms = {n: float(np.sqrt(np.mean((_both_tables(five_seeds, n).mean(axis=0) - both[n]) ** 2))) for n in both}
+    assert rms["dt_unc"] <= 0.05 and rms["dth_unc"] <= 0.02 and rms["dth_cal"] <= 0.02
+    assert 0.05 < rms["dt_cal"] < 0.065
+
+
+def test_the_calibrated_columns_spread_over_seeds_by_about_the_target(five_seeds):
+    """Why the calibrated targets are not a property one seed can show: the standard deviation over the seeds of one
+    shell's calibrated value, as an RMS over the 20 shells, is of the size of the target (dtheta: above it), while
+    the uncalibrated columns barely move from seed to seed."""
+    spread = {n: float(np.sqrt(np.mean(_both_tables(five_seeds, n).std(axis=0, ddof=1) ** 2))) for n, _ in pb.COLUMNS}
+    assert spread["dt_unc"] < 0.01 and spread["dth_unc"] < 0.005
+    assert 0.025 < spread["dt_cal"] < 0.05
+    assert spread["dth_cal"] > 0.02
