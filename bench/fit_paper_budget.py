@@ -265,8 +265,9 @@ class _Fit:
     """What a fit ends with: its values and cost (least_squares' result, or the best evaluation when the wall-time
     cap stopped it)."""
 
-    def __init__(self, x: np.ndarray, cost: float, nfev: int, capped: bool = False) -> None:
-        self.x, self.cost, self.nfev, self.capped = x, cost, nfev, capped
+    def __init__(self, x: np.ndarray, cost: float, nfev: int, evaluations: int, capped: bool = False) -> None:
+        # nfev: least_squares' own count (its steps, without the finite differences); evaluations: all of them
+        self.x, self.cost, self.nfev, self.evaluations, self.capped = x, cost, nfev, evaluations, capped
 
 
 def _least_squares(args: argparse.Namespace, x0: np.ndarray, diff_step: float) -> _Fit:
@@ -286,8 +287,8 @@ def _least_squares(args: argparse.Namespace, x0: np.ndarray, diff_step: float) -
         )
     except WallTimeExceeded:
         assert TRACKER.best_x is not None
-        return _Fit(TRACKER.best_x, TRACKER.best_cost, TRACKER.evaluations - before, capped=True)
-    return _Fit(fit.x, float(fit.cost), int(fit.nfev))
+        return _Fit(TRACKER.best_x, TRACKER.best_cost, 0, TRACKER.evaluations - before, capped=True)
+    return _Fit(fit.x, float(fit.cost), int(fit.nfev), TRACKER.evaluations - before)
 
 
 def _best_fit(args: argparse.Namespace, x0s: list[np.ndarray]) -> _Fit:
@@ -296,8 +297,8 @@ def _best_fit(args: argparse.Namespace, x0s: list[np.ndarray]) -> _Fit:
     best: _Fit | None = None
     for k, x0 in enumerate(x0s):
         fit = _least_squares(args, x0, args.diff_step)
-        note = " (wall-time cap: the best evaluation so far)" if fit.capped else ""
-        print(f"start {k}: cost {fit.cost:.3f} after {fit.nfev} evaluations{note}", flush=True)
+        steps = "the wall-time cap: the best evaluation so far" if fit.capped else f"{fit.nfev} steps"
+        print(f"start {k}: cost {fit.cost:.3f} after {fit.evaluations} evaluations ({steps})", flush=True)
         if best is None or fit.cost < best.cost:
             best = fit
         if fit.capped:
@@ -305,7 +306,7 @@ def _best_fit(args: argparse.Namespace, x0s: list[np.ndarray]) -> _Fit:
     assert best is not None
     if args.refine_diff_step > 0:  # polish the best start with a coarser step (the quantization steps)
         fit = _least_squares(args, best.x, args.refine_diff_step)
-        print(f"refined: cost {fit.cost:.3f} after {fit.nfev} evaluations", flush=True)
+        print(f"refined: cost {fit.cost:.3f} after {fit.evaluations} evaluations ({fit.nfev} steps)", flush=True)
         if fit.cost < best.cost:
             best = fit
     return best
