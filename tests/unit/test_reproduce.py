@@ -91,12 +91,13 @@ def test_differences_are_ours_minus_paper_per_shell(budget):
 
 
 def test_paper_budget_is_close_to_the_paper_and_far_closer_than_the_ideal_twin(budget, out):
-    """The fitted profile's shell-by-shell RMS differences (docs/accuracy.md quotes them: 0.052 / 0.023
-    uncalibrated, 0.064 / 0.028 calibrated) stay near the targets; the ideal twin misses by several times."""
+    """The profile fitted to the mean over seeds 0-4 gives on seed 0 the shell-by-shell RMS differences
+    docs/accuracy.md quotes (0.034 mm / 0.017 deg uncalibrated, 0.048 mm / 0.017 deg calibrated): within the
+    targets on this seed; the ideal twin misses by several times."""
     fit, ideal = budget["paper_differences"]["rms_20_shells"], out["paper_differences"]["rms_20_shells"]
     for label in ("uncalibrated", "calibrated"):
-        assert fit[label]["dt_mm"] < 0.07
-        assert fit[label]["dtheta_deg"] < 0.035
+        assert fit[label]["dt_mm"] < 0.055
+        assert fit[label]["dtheta_deg"] < 0.02
         assert ideal[label]["dt_mm"] > 2.0 * fit[label]["dt_mm"]
         assert ideal[label]["dtheta_deg"] > 2.0 * fit[label]["dtheta_deg"]
 
@@ -172,14 +173,19 @@ def test_models_section_has_both_judges_and_the_choice_by_shells(budget):
             assert why and f"{name} not chosen" in ss["reason"]
     assert m["chosen"] == m["shell_selection"]["truth"]["chosen"]
     ident = m["robot_errors"]["identifiability"]
-    assert ident["paper+scale"]["determined"] == ["k_r"]
-    assert ident["paper"]["determined"] == ["k_t", "k_r"]
-    # the exit guide (3.4 mm in the profile) is found by both guide models, and against the robot the one with a
-    # scale too halves the paper model's eps in every shell 1..10 of both tables
+    assert ident["paper+scale"]["determined"] == ["k_r", "a_rx", "a_ry"]
+    assert ident["paper"]["determined"] == ["k_t", "k_r", "a_rx", "a_ry"]
+    # the exit guide (3.5 mm in the profile) is found by both guide models, and against the robot the one with a
+    # scale too halves the paper model's eps in every translation shell 1..10; in rotation the robot's rotation
+    # scale by axis, which no rig parameter follows, leaves it an error growing with the angle, which the references
+    # take out (against the truth the referenced model's is flat)
     r = np.array(m["guide"]["paper+scale+guide"]["guide_radius_mm"])
     assert np.all((r > 2.5) & (r < 4.5))
-    for kind in ("translation", "rotation"):
-        assert max(m["epsilon_ratio_over_paper"]["robot"]["paper+scale+guide"][kind][:10]) < 0.5
+    assert max(m["epsilon_ratio_over_paper"]["robot"]["paper+scale+guide"]["translation"][:10]) < 0.5
+    rot = np.array(m["calibrated"]["paper+scale+guide"]["rotation"]["epsilon_mm"][:10])
+    assert rot[9] > 3.0 * rot[0]
+    ref = np.array(m["calibrated_truth"]["paper+scale+guide+refs"]["rotation"]["epsilon_mm"][:10])
+    assert ref[9] < 2.0 * ref[0]
     text = reproduce.format_report(budget)
     assert "Choice by eps per held-out shell" in text and "gauge freedoms" in text
 

@@ -11,6 +11,11 @@ seed on inconsistent lengths, so each step here is
 3. kept inside a sanity box (``max_excursion_mm`` / ``max_excursion_rad``, far outside the rig's
    clearance): leaving it ends the solve as DIVERGED.
 
+With an exit guide (B packed as (n, 7), kinematics/geometry.py ``fk_base``) a converged solve takes one more full
+Newton step (``_polish``): the guide's r phi has a kink at the nominal seed, and the iterate that first meets the
+tolerance there can be micrometres from the root. A geometry without a guide never takes it (bit for bit the old
+solve).
+
 A solve ends with a status code; only CONVERGED (residual below tolerance) is a pose. The kernels never
 raise and never return NaN: a non-finite input ends as BAD_INPUT with the seed returned.
 
@@ -227,6 +232,34 @@ def solve6(A, b, out, ws=None):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _polish(B, H, Lm, x, r, J, dx, x_try, r_try, res, max_step_mm, max_step_rad):
+    """One more full Newton step from x (residuals r, norm res), kept only where it lowers the residual and stays
+    within the solve's step limits -> (the steps taken, 0 or 1; the residual at x), x and r updated; J, dx, x_try,
+    r_try are scratch.
+
+    For a geometry with an exit guide: its length r_i phi_i has a kink where a string lies along its guide's axis (at
+    the nominal pose, the usual seed), so the first step from there follows a Jacobian without the guide's term and
+    the iterate that first meets the tolerance can still be several micrometres from the root; Newton's next step,
+    inside the quadratic basin, ends far below it. A geometry without a guide never comes here."""
+    jacobian_into(B, H, x, J)
+    if not solve6(J, r, dx):
+        return 0, res
+    tn = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
+    rn = math.sqrt(dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
+    if not (tn <= max_step_mm and rn <= max_step_rad):  # also false for a non-finite step
+        return 0, res
+    for i in range(6):
+        x_try[i] = x[i] + dx[i]
+    res_try = _residual(B, H, Lm, x_try, r_try)
+    if not res_try < res:
+        return 0, res
+    for i in range(6):
+        x[i] = x_try[i]
+        r[i] = r_try[i]
+    return 1, res_try
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near_rad):
     """:func:`fk_solve` that gives up on an iterate heading for a solution it was told of (the uniqueness search).
 
@@ -264,8 +297,12 @@ def fk_solve_avoiding(B, H, Lm, seed, opts, x_out, known, n_known, near_mm, near
     x_try = np.empty(6)
     res = _residual(B, H, Lm, x_out, r)
     it = 0
+    guided = B.shape[1] > 3
     while True:
         if res < tol:
+            if guided and it > 0:
+                steps, res = _polish(B, H, Lm, x_out, r, J, dx, x_try, r_try, res, max_step_mm, max_step_rad)
+                it += steps
             return CONVERGED, it, res
         if it >= max_iter:
             return MAX_ITERATIONS, it, res
