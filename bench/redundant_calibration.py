@@ -147,7 +147,7 @@ def main() -> None:
         "ratios_to_paper": {
             m: {
                 "worst_string_rms": max(r["string_residual_rms_mm"]) / max(base["string_residual_rms_mm"]),
-                "unique_fraction": r["unique_fraction"] / max(base["unique_fraction"], 1e-9),
+                "unique_fraction": r["unique_fraction"] / base["unique_fraction"] if base["unique_fraction"] else None,
             }
             for m, r in results.items()
         },
