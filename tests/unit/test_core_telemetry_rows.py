@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stringpose.core.stats import Histogram, Window
+from stringpose.core.stats import Histogram, HistogramSet, Window
 from stringpose.core.telemetry import ROW, Telemetry
 
 
@@ -20,6 +20,25 @@ def test_histogram_add_many_is_add_of_each_value():
     assert np.array_equal(one.counts, many.counts)
     assert one.n == many.n == len(values) and one.max_ns == many.max_ns == 10**12
     assert one.summary() == many.summary()
+
+
+def test_histogram_set_add_rows_is_add_many_of_each_columns_measured_values():
+    rng = np.random.default_rng(11)
+    one = [Histogram(cap_us=3000) for _ in range(4)]
+    many = HistogramSet(4, cap_us=3000)
+    for n in (0, 1, 57, 300):
+        a = rng.integers(-1, 5_000_000, (n, 4))  # -1: not measured; values past the cap land in the last bin
+        a[rng.random((n, 4)) < 0.3] = -1
+        if n == 57:
+            a[:, 2] = -1  # a column with nothing measured in this batch
+        for col, h in enumerate(one):
+            v = a[:, col]
+            h.add_many(v[v >= 0])
+        many.add_rows(a)
+    for h0, h1 in zip(one, many.hists, strict=True):
+        assert np.array_equal(h0.counts, h1.counts)
+        assert (h0.n, h0.max_ns, h0.summary()) == (h1.n, h1.max_ns, h1.summary())
+    assert sum(h.n for h in one) > 0 and int(many.counts.sum()) == sum(h.n for h in one)
 
 
 def test_window_add_many_keeps_the_last_values():
@@ -49,7 +68,7 @@ def test_flush_bins_every_row_into_its_histogram_and_skips_unmeasured():
     tel.rows.extend(rows)
     tel.flush()
     assert tel.rows == []
-    n = {name: h.n for name, h in zip(ROW, tel._row_hists, strict=True)}
+    n = {name: h.n for name, h in zip(ROW, tel._row_hists.hists, strict=True)}
     assert n == {"lateness": 11, "wake": 10, "hop": 10, "rtt": 10, "resume": 10, "build": 10, "put": 10,
                  "work": 10, "fk": 5, "tick": 11}
     assert tel.rtt_hist.max_ns == 40_009 and tel.lateness_hist.max_ns == 9000

@@ -57,8 +57,9 @@ class Window:
 class Histogram:
     """Counts of values in 1 us bins, [0, cap_us); larger values land in the last bin; the max is kept exactly."""
 
-    def __init__(self, cap_us: int = 100_000) -> None:
-        self.counts = np.zeros(cap_us, dtype=np.int64)
+    def __init__(self, cap_us: int = 100_000, counts: np.ndarray | None = None) -> None:
+        # ``counts``: this histogram's bins in a larger array (a row of ``HistogramSet.counts``); else its own
+        self.counts = np.zeros(cap_us, dtype=np.int64) if counts is None else counts
         self.cap = cap_us
         self.max_ns = 0
         self.n = 0
@@ -102,3 +103,31 @@ class Histogram:
             "p999_us": self.percentile_us(99.9),
             "max_us": self.max_ns / 1e3,
         }
+
+
+class HistogramSet:
+    """One :class:`Histogram` per column of a table of rows (``hists``), their bins the rows of one array, so that
+    ``add_rows`` bins a whole table in one ``np.add.at`` call: the same counts, ``n`` and ``max_ns`` as
+    ``hists[k].add_many`` of every column's values >= 0, in a few numpy calls in all instead of a few per column."""
+
+    def __init__(self, columns: int, cap_us: int = 100_000) -> None:
+        self.counts = np.zeros((columns, cap_us), dtype=np.int64)
+        self.cap = cap_us
+        self.hists = tuple(Histogram(cap_us, self.counts[k]) for k in range(columns))
+        self._cols = np.arange(columns, dtype=np.int64)
+
+    def add_rows(self, a: np.ndarray) -> None:
+        """Bin ``a`` (rows x columns, ns; a value < 0 is not measured and not counted)."""
+        if a.size == 0:
+            return
+        keep = a >= 0
+        v = a[keep]
+        cols = np.broadcast_to(self._cols, a.shape)[keep]  # the column of each kept value, in the same order
+        np.add.at(self.counts, (cols, np.minimum(v // 1000, self.cap - 1)), 1)
+        ns = keep.sum(axis=0).tolist()
+        maxes = np.where(keep, a, -1).max(axis=0).tolist()
+        for hist, n, m in zip(self.hists, ns, maxes, strict=True):
+            if n:
+                hist.n += n
+                if m > hist.max_ns:
+                    hist.max_ns = m

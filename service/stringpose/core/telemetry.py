@@ -2,9 +2,10 @@
 
 Per tick, the loop appends ONE tuple of its timings to ``rows`` (see ``ROW``; -1 where a figure does not apply) and
 bumps a few counters: no call through this module and no histogram work in the tick (fourteen ``Histogram.add``
-calls were 4.4-6.5 us of every tick, one tuple 0.1 us). ``flush`` bins the rows into the histograms and windows in
-one numpy pass per figure; it runs before every status (so the status's percentiles include the tick just before
-it), before the run stats, and in the tick's slack whenever ``rows`` reaches ``FLUSH_ROWS``.
+calls were 4.4-6.5 us of every tick, one tuple 0.1 us). ``flush`` bins the rows into the histograms with one
+``np.add.at`` for all the columns (``stats.HistogramSet``: per-column ``add_many`` calls were ~70 numpy calls, twice
+the CPU of a flush) and into the two windows; it runs before every status (so the status's percentiles include the
+tick just before it), before the run stats, and in the tick's slack whenever ``rows`` reaches ``FLUSH_ROWS``.
 The rest runs in slack time or at exit:
 
 * :meth:`Telemetry.status` -- ``stringpose/<rig>/status`` (messages.Status, ``status_rate_hz``): rates since the
@@ -36,7 +37,7 @@ from .board import Board
 from .board_link import BoardLink
 from .history import HistoryServer
 from .pacer import Pacer
-from .stats import Histogram, Window
+from .stats import HistogramSet, Window
 
 log = logging.getLogger("stringpose.core")
 
@@ -59,20 +60,20 @@ class Telemetry:
         self.pacer: Pacer | None = None
         self.lateness_win = Window()
         self.fk_win = Window()
-        self.lateness_hist = Histogram()
-        self.fk_hist = Histogram()
-        self.work_hist = Histogram()  # board reply -> put returned
-        self.tick_hist = Histogram()  # wake -> end of tick work
-        self.resume_hist = Histogram()  # board reply -> the tick's read returns
-        self.build_hist = Histogram()  # sample_from_block
-        self.put_hist = Histogram()  # publisher.put
-        self.rtt_hist = Histogram()  # read_block_now called -> reply arrived
-        self.wake_hist = Histogram()  # scheduled -> the timer's expiry seen (OS wake-up)
-        self.hop_hist = Histogram()  # expiry seen -> the tick runs (poll return, or the event-loop hop)
+        # the histogram of each ROW column, in order, binned together (stats.HistogramSet: one pass per flush)
+        self._row_hists = HistogramSet(len(ROW))
+        (self.lateness_hist,
+         self.wake_hist,  # scheduled -> the timer's expiry seen (OS wake-up)
+         self.hop_hist,  # expiry seen -> the tick runs (poll return, or the event-loop hop)
+         self.rtt_hist,  # read_block_now called -> reply arrived
+         self.resume_hist,  # board reply -> the tick's read returns
+         self.build_hist,  # sample_from_block
+         self.put_hist,  # publisher.put
+         self.work_hist,  # board reply -> put returned
+         self.fk_hist,
+         self.tick_hist,  # wake -> end of tick work
+         ) = self._row_hists.hists  # fmt: skip
         self.rows: list[tuple[int, ...]] = []  # one per tick since the last flush, columns ROW
-        # the histogram of each ROW column, in order
-        self._row_hists = (self.lateness_hist, self.wake_hist, self.hop_hist, self.rtt_hist, self.resume_hist,
-                           self.build_hist, self.put_hist, self.work_hist, self.fk_hist, self.tick_hist)
         self.ticks = 0
         self.first_tick_index = 0
         self.last_tick_index = -1
@@ -135,9 +136,7 @@ class Telemetry:
             return
         self.rows = []
         a = np.array(rows, dtype=np.int64)
-        for col, hist in enumerate(self._row_hists):
-            v = a[:, col]
-            hist.add_many(v[v >= 0])
+        self._row_hists.add_rows(a)  # each column's values >= 0 into its histogram
         self.lateness_win.add_many(a[:, 0])
         fk = a[:, 8]
         self.fk_win.add_many(fk[fk > 0])
