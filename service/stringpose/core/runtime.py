@@ -365,18 +365,17 @@ class Core:
 
     def _collect_garbage(self) -> None:
         """Young-generation collections in slack time only; a fuller one about once a second when there is room."""
-        pacer = self.pacer
-        slack = pacer.slack_ns()
-        if slack < self.opt.gc_slack_fraction * self.period_ns:
-            return
         now = time.monotonic_ns()
-        if now >= self._next_gc1_ns:
+        full = now >= self._next_gc1_ns
+        if not full and gc.get_count()[0] <= 500:  # nothing to collect (most ticks): no slack to work out
+            return
+        if self.pacer.slack_ns() < self.opt.gc_slack_fraction * self.period_ns:
+            return  # no room before the next tick
+        if full:
             gen = 1
             self._next_gc1_ns = now + 1_000_000_000
-        elif gc.get_count()[0] > 500:
-            gen = 0
         else:
-            return
+            gen = 0
         t0 = time.perf_counter_ns()
         gc.collect(gen)
         self.telemetry.gc_ran(time.perf_counter_ns() - t0)
