@@ -69,6 +69,7 @@ class DesignSpace:
     counts_per_mm: float = 60.0
     min_sigma: float = 0.15
     noise_mm: float = 0.02
+    separable_mm: float = 1.0  # every pair of strings told apart by one reading from this fault size on
     poses: int = 200
     seed: int = 0
 
@@ -194,6 +195,96 @@ def protected_fraction(geometry: Geometry, poses: np.ndarray, space: DesignSpace
         x = np.ascontiguousarray(x, dtype=np.float64)
         ok += rp.protection_level(B, H, use, x, r, eb) <= rd.ALERT_MM
     return ok / max(1, len(poses))
+
+
+def residual_projectors(geometry: Geometry, poses: np.ndarray) -> np.ndarray:
+    """(P, 6) poses -> (P, n, n) the residual projector ``M = I - J (J^T J)^-1 J^T`` of all strings at each pose: a
+    fault f on string k leaves the residuals ``f M e_k`` (its *fault line*; ``M e_j . M e_k = M_jk``)."""
+    J = inverse_jacobian(poses, geometry)
+    G = np.linalg.solve(np.einsum("pia,pib->pab", J, J), np.swapaxes(J, 1, 2))  # (P, 6, n)
+    return np.eye(geometry.n_legs)[None] - np.einsum("pia,paj->pij", J, G)
+
+
+@dataclass(frozen=True)
+class Separability:
+    """How well one reading tells the faults of two strings apart, over a sample of poses (strings 0-based).
+
+    ``sine`` (n, n): the worst over the poses of the sine of the angle between the fault lines of strings j and k
+    (0: parallel, one reading cannot tell them apart at any size; 1 on the diagonal). ``fault_mm`` (n, n): the worst
+    over the poses of the smallest fault on either string that one reading is sure to tell from any fault of the
+    other at the error bound (inf: never, as with seven strings, whose residual space is a line)."""
+
+    sine: np.ndarray
+    fault_mm: np.ndarray
+    worst_sine: float
+    worst_sine_pair: tuple[int, int]
+    worst_sine_pose: np.ndarray
+    worst_fault_mm: float
+    worst_fault_pair: tuple[int, int]
+    worst_fault_pose: np.ndarray
+    separable: float  # the fraction of the poses where every pair is told apart at or above separable_mm
+
+
+def _pair_sines(M: np.ndarray) -> np.ndarray:
+    """(P, n, n) projectors -> (P, n, n) sine of the angle between fault lines j and k (0 where one is 0)."""
+    d = np.sqrt(np.maximum(np.einsum("pii->pi", M), 0.0))
+    den = d[:, :, None] * d[:, None, :]
+    cos = np.divide(M, den, out=np.ones_like(M), where=den > 1e-9)
+    return np.sqrt(np.maximum(0.0, 1.0 - np.minimum(cos * cos, 1.0)))
+
+
+def _bound_along_rows(A: np.ndarray, ebound: np.ndarray) -> np.ndarray:
+    """``redundant_parity.bound_along`` of every row of A (..., n) at once (the compiled one takes one row)."""
+    n = A.shape[-1]
+    lin = np.abs(A) @ ebound[:n]
+    if ebound.shape[0] == n:
+        return lin
+    return lin + np.sqrt(np.sum((A * ebound[n:]) ** 2, axis=-1))
+
+
+def _pair_faults_mm(M: np.ndarray, ebound: np.ndarray) -> np.ndarray:
+    """(P, n, n) projectors -> (P, n, n) the smallest fault on j or k that one reading is sure to tell apart.
+
+    In parity coordinates (orthonormal basis of M's range, string j's row Q_j) a fault f on j gives ``f Q_j + e``;
+    a fault on k can explain it only if its component along the unit normal w_k of Q_k is within the errors'
+    extent h_k there (``redundant_parity.bound_along`` of ``w_k . Q_l``), so it is sure to be refused once
+    ``|f| |w_k . Q_j| > 2 h_k``. The pair's figure is the larger of the two directions; inf with one parity
+    dimension (seven strings: every fault line is the same line)."""
+    P, n, _ = M.shape
+    if n - 6 != 2:
+        return np.where(np.eye(n, dtype=bool)[None], 0.0, np.full((P, n, n), np.inf))
+    Q = np.linalg.eigh(M)[1][:, :, -2:]  # (P, n, 2): the eigenvectors of eigenvalue 1
+    nq = np.linalg.norm(Q, axis=2, keepdims=True)
+    W = np.stack([-Q[..., 1], Q[..., 0]], axis=-1) / np.maximum(nq, 1e-300)  # (P, n, 2) w_k
+    A = np.einsum("pkc,plc->pkl", W, Q)  # A[p, k, l] = w_k . Q_l
+    h = _bound_along_rows(A, ebound)  # (P, n) h_k
+    a = np.abs(A)
+    f = np.divide(2.0 * h[:, :, None], a, out=np.full_like(a, np.inf), where=a > 1e-12)  # f[p, k, j]: j told from k
+    f[nq[..., 0] < 1e-9] = np.inf
+    out = np.maximum(f, np.swapaxes(f, 1, 2))
+    np.einsum("pii->pi", out)[:] = 0.0
+    return out
+
+
+def separability(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> Separability:
+    """The pairwise separability of single-string faults over the poses (:class:`Separability`), with the error
+    model the rule runs on (quantisation at ``counts_per_mm``, ``noise_mm`` on every string)."""
+    M = residual_projectors(geometry, poses)
+    n = geometry.n_legs
+    sine = _pair_sines(M)
+    fault = _pair_faults_mm(M, rd.error_model_mm(n, space.counts_per_mm, space.noise_mm))
+    iu = np.triu_indices(n, 1)
+    s_pairs, f_pairs = sine[:, iu[0], iu[1]], fault[:, iu[0], iu[1]]  # (P, pairs)
+    ps, qs = np.unravel_index(np.argmin(s_pairs), s_pairs.shape)
+    pf, qf = np.unravel_index(np.argmax(f_pairs), f_pairs.shape)
+    return Separability(
+        sine=sine.min(axis=0), fault_mm=fault.max(axis=0),
+        worst_sine=float(s_pairs[ps, qs]), worst_sine_pair=(int(iu[0][qs]), int(iu[1][qs])),
+        worst_sine_pose=poses[ps].copy(),
+        worst_fault_mm=float(f_pairs[pf, qf]), worst_fault_pair=(int(iu[0][qf]), int(iu[1][qf])),
+        worst_fault_pose=poses[pf].copy(),
+        separable=float(np.mean(f_pairs.max(axis=1) <= space.separable_mm)),
+    )  # fmt: skip
 
 
 def _sigma_min(M: np.ndarray) -> np.ndarray:
