@@ -85,12 +85,13 @@ class Candidate:
     lengths_mm: tuple[float, float]
     clearance_mm: float
     protected: float = 0.0  # the fraction of the poses where the protection level is below the alert limit
+    separation: float = 0.0  # mean over the poses of min(1, separable_mm / the worst pair's fault_mm); 0 below 8
 
     @property
     def score(self) -> float:
-        """Conditioning (it decides the valid fraction) and protection (the fraction a hidden fault cannot spoil)
-        first, identifiability second."""
-        return self.conditioned + self.protected + 0.5 * self.identifiability
+        """Conditioning (it decides the valid fraction), protection (the fraction a hidden fault cannot spoil) and
+        separation (the faults one reading names) first, identifiability second."""
+        return self.conditioned + self.protected + self.separation + 0.5 * self.identifiability
 
 
 @dataclass
@@ -195,6 +196,17 @@ def protected_fraction(geometry: Geometry, poses: np.ndarray, space: DesignSpace
         x = np.ascontiguousarray(x, dtype=np.float64)
         ok += rp.protection_level(B, H, use, x, r, eb) <= rd.ALERT_MM
     return ok / max(1, len(poses))
+
+
+def separation_score(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> float:
+    """The design's separation term: the mean over the poses of ``min(1, separable_mm / f)``, f the fault size
+    from which one reading tells every pair of strings apart there (:func:`separability`); 0 below eight strings."""
+    if geometry.n_legs - 6 != 2:
+        return 0.0
+    M = residual_projectors(geometry, poses)
+    f = _pair_faults_mm(M, rd.error_model_mm(geometry.n_legs, space.counts_per_mm, space.noise_mm))
+    worst = f.reshape(len(poses), -1).max(axis=1)
+    return float(np.mean(np.minimum(1.0, space.separable_mm / np.maximum(worst, 1e-12))))
 
 
 def residual_projectors(geometry: Geometry, poses: np.ndarray) -> np.ndarray:
@@ -333,9 +345,11 @@ def best_candidates(geometry: Geometry, space: DesignSpace, poses: np.ndarray, k
         full = _sigma_min(np.concatenate([J_cur, J_new[:, None, :]], axis=1))
         ident = float(np.mean(np.minimum(sig / space.min_sigma, 1.0)))
         conditioned = float(np.mean(full >= space.min_sigma))
-        protected = protected_fraction(add_string(geometry, Candidate(b, h, 0, 0, 0, 0, (0, 0), 0)), poses, space)
+        gc = add_string(geometry, Candidate(b, h, 0, 0, 0, 0, (0, 0), 0))
+        protected = protected_fraction(gc, poses, space)
         out.append(Candidate(b, h, ident, float(sig.min()), conditioned, float(full.min()),
-                             (float(lengths.min()), float(lengths.max())), clear, protected))  # fmt: skip
+                             (float(lengths.min()), float(lengths.max())), clear, protected,
+                             separation_score(gc, poses, space)))  # fmt: skip
     out.sort(key=lambda c: -c.score)
     return out[:keep]
 
