@@ -2,10 +2,11 @@
 fault campaign through the compiled tick -- detection and naming latency, the pose error with one string excluded
 -- and the tick's cost beside the six-string tick.
 
-    .venv/bin/python bench/redundant_tick.py [--ticks 260] [--quick]
+    .venv/bin/python bench/redundant_tick.py [--ticks 260] [--quick] [--geometry F.yaml]
 
 The core's sample builder (``Acquisition``, so ``core/redundant_tick.py``) on quantised counts (60 counts/mm, uniform
-noise of +-0.005 mm) of a walking helmet on config/geometry-table2-plus-2.yaml; on every string in turn a detach
+noise of +-0.005 mm) of a walking helmet on config/geometry-table2-plus-2.yaml (or ``--geometry``: then the
+shipped one's campaign runs too, in the same run, for its counts beside); on every string in turn a detach
 (500 mm/s), a slip (1.5 mm), a glitch (one reading 2 mm off) and a string moving on its own (a drift, at 50 mm/s --
 below what two readings can show -- and at 200 mm/s, above it), at onset, with the onset inside 1, 2, 5, 10, 20 or
 40 failed reads, and inside a host stall of 7 ms (no tick at all). Per run: readings from the first that shows
@@ -49,6 +50,7 @@ from stringpose_client.messages import Flags  # noqa: E402
 
 ONSET = 150
 FAULTS = (("detach", None), ("slip", None), ("glitch", None), ("drift", 50.0), ("drift", 200.0))
+SHIPPED = CONFIG_DIR / "geometry-table2-plus-2.yaml"
 GAPS = ((0, False), (1, False), (2, False), (5, False), (10, False), (20, False), (40, False), (7, True))
 
 
@@ -188,20 +190,13 @@ def _table(rows: list[dict]) -> None:
                   f"named {r['named']}; first {r['first_flags']}; then {r['later_flags']}")  # fmt: skip
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--ticks", type=int, default=260, help="readings per run (default 260)")
-    ap.add_argument("--quick", action="store_true", help="gaps of 0 and 7 only, strings 1, 6, 8")
-    args = ap.parse_args()
-    eight = load_geometry(CONFIG_DIR / "geometry-table2-plus-2.yaml")
-    gaps = ((0, False), (7, False)) if args.quick else GAPS
-    legs = (0, 5, 7) if args.quick else range(8)
-    rows = [_run(eight, f, size, leg, gap, stall, args.ticks) for f, size in FAULTS for gap, stall in gaps
+def _campaign(geometry, gaps, legs, ticks: int) -> tuple[dict, list[dict]]:
+    """Every fault on every string of ``legs`` in every gap -> (the counts, the rows)."""
+    rows = [_run(geometry, f, size, leg, gap, stall, ticks) for f, size in FAULTS for gap, stall in gaps
             for leg in legs]  # fmt: skip
     excl = [e for r in rows for e in r["excluded_errs"]]
     named = [r["named"] for r in rows]
-    out = {
-        "bench": "redundant_tick",
+    return {
         "runs": len(rows),
         "caught_within_2_readings": sum(r["caught"] is not None and r["caught"] <= 1 for r in rows),
         "named_within_2_readings": sum(v is not None and v <= 1 for v in named),
@@ -213,8 +208,27 @@ def main() -> int:
         "excluded_error_median_mm": float(np.median(excl)) if excl else None,
         "excluded_error_max_mm": float(np.max(excl)) if excl else None,
         "valid_fraction_mean": float(np.mean([r["valid"] for r in rows])),
-        "drift_detectable_in_2_readings_mm_s": detectable_drift_mm_s(eight, 0.02),
-    }
+    }, rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ticks", type=int, default=260, help="readings per run (default 260)")
+    ap.add_argument("--quick", action="store_true", help="gaps of 0 and 7 only, strings 1, 6, 8")
+    ap.add_argument("--geometry", type=Path, default=SHIPPED,
+                    help="an 8-string geometry file (default: the shipped proposal; another also runs the shipped "
+                    "one's campaign in the same run, its counts under 'shipped')")  # fmt: skip
+    args = ap.parse_args()
+    eight = load_geometry(args.geometry)
+    if eight.n_legs != 8:
+        ap.error(f"--geometry needs 8 strings, {args.geometry} has {eight.n_legs}")
+    gaps = ((0, False), (7, False)) if args.quick else GAPS
+    legs = (0, 5, 7) if args.quick else range(8)
+    counts, rows = _campaign(eight, gaps, legs, args.ticks)
+    out = {"bench": "redundant_tick", "geometry": eight.name, **counts,
+           "drift_detectable_in_2_readings_mm_s": detectable_drift_mm_s(eight, 0.02)}  # fmt: skip
+    if args.geometry.resolve() != SHIPPED.resolve():
+        out["shipped"] = _campaign(load_geometry(SHIPPED), gaps, legs, args.ticks)[0]
     six_ns = _tick_cost_ns(published_calibration(), 2000)
     eight_ns = _tick_cost_ns(eight, 2000)
     out["tick_ns_median_six"] = six_ns

@@ -13,6 +13,10 @@ What a redundant string has to give (kinematics/redundant.py):
 * **conditioning** -- the worst-case pose error of a one-count error on every length (the count box
   ``[-q, q]^n``, q = 1/counts_per_mm): ``max_i sum_j |J^+_ij| q`` in translation (mm) and rotation (deg), over the
   sample.
+* **separability** -- whether one reading tells a fault on string j from one on string k: the angle between their
+  fault lines ``M e_j`` and ``M e_k`` and the smallest fault it is sure to tell apart at the error bound
+  (:func:`separability`). Zero exactly where the six strings without j and k are singular, so it is not
+  identifiability's conditioning but shares its zeros; with seven strings every pair is inseparable.
 * **uniqueness** -- the fraction of the workspace where the quantised lengths have exactly one consistent solution
   (``redundant.all_solutions_n``): valid without continuity.
 
@@ -25,9 +29,9 @@ cylinder of its attachment band, in the helmet frame) than the given strings do,
 The search is greedy: the best seventh string given the six, then the best eighth given the seven, over a grid of
 candidates (angle of the base point, angle of the helmet point relative to it, heights on the ring and on the
 helmet), scored by conditioning (the fraction of the sample where all strings together clear the NEAR_SINGULAR
-gate) plus half the identifiability (the mean over the sample of the subsets' worst sigma_min relative to the gate,
-capped at 1); the best few are then ranked by the measured valid (unique, well-conditioned) fraction. Pure
-computation, no files.
+gate), protection and, for an eighth string, separation (:func:`separation_score`), plus half the identifiability
+(the mean over the sample of the subsets' worst sigma_min relative to the gate, capped at 1); the best few are
+then ranked by the measured valid (unique, well-conditioned) fraction. Pure computation, no files.
 """
 
 from __future__ import annotations
