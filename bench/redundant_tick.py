@@ -2,7 +2,7 @@
 fault campaign through the compiled tick -- detection and naming latency, the pose error with one string excluded
 -- and the tick's cost beside the six-string tick.
 
-    .venv/bin/python bench/redundant_tick.py [--ticks 260] [--quick] [--geometry F.yaml]
+    .venv/bin/python bench/redundant_tick.py [--ticks 260] [--quick] [--geometry F.yaml] [--strings 1,5,6]
 
 The core's sample builder (``Acquisition``, so ``core/redundant_tick.py``) on quantised counts (60 counts/mm, uniform
 noise of +-0.005 mm) of a walking helmet on config/geometry-table2-plus-2.yaml (or ``--geometry``: then the
@@ -218,12 +218,18 @@ def main() -> int:
     ap.add_argument("--geometry", type=Path, default=SHIPPED,
                     help="an 8-string geometry file (default: the shipped proposal; another also runs the shipped "
                     "one's campaign in the same run, its counts under 'shipped')")  # fmt: skip
+    ap.add_argument("--strings", type=str, default=None, metavar="1,5,6",
+                    help="the strings to fault (1-based; default: all, with --quick 1, 6, 8)")  # fmt: skip
     args = ap.parse_args()
     eight = load_geometry(args.geometry)
     if eight.n_legs != 8:
         ap.error(f"--geometry needs 8 strings, {args.geometry} has {eight.n_legs}")
     gaps = ((0, False), (7, False)) if args.quick else GAPS
     legs = (0, 5, 7) if args.quick else range(8)
+    if args.strings:
+        legs = tuple(int(v) - 1 for v in args.strings.split(","))
+        if not all(0 <= v < 8 for v in legs):
+            ap.error(f"--strings takes 1 .. 8, got {args.strings}")
     counts, rows = _campaign(eight, gaps, legs, args.ticks)
     out = {"bench": "redundant_tick", "geometry": eight.name, **counts,
            "drift_detectable_in_2_readings_mm_s": detectable_drift_mm_s(eight, 0.02)}  # fmt: skip
