@@ -104,3 +104,15 @@ def test_the_shipped_geometry_shows_strings_1_and_6_on_the_walk():
     np.fill_diagonal(f, 0.0)
     assert s.worst_fault_pair == (0, 5) and f[0, 5] > 1.5  # a 1.5 mm slip on string 1 is not told from string 6
     assert np.sort(f[np.triu_indices(8, 1)])[-2] < f[0, 5] / 2  # and no other pair comes close
+
+
+def test_an_eighth_strings_candidates_score_their_separation():
+    coarse = rdd.DesignSpace(angle_step_deg=90.0, offsets_deg=(0.0, 45.0), heights=(-1.0, 0.0, 1.0), poses=8)
+    poses = rdd.sample_poses(coarse, coarse.poses, 0)
+    seven = SHIPPED.subset(range(7))
+    best = rdd.best_candidates(seven, coarse, poses, keep=50)
+    assert best and [c.score for c in best] == sorted((c.score for c in best), reverse=True)
+    for c in best:
+        assert 0.0 < c.separation <= 1.0
+        assert c.separation == rdd.separation_score(rdd.add_string(seven, c), poses, coarse)
+    assert all(c.separation == 0.0 for c in rdd.best_candidates(SHIPPED.subset(range(6)), coarse, poses, keep=3))
