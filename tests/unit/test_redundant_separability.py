@@ -116,3 +116,16 @@ def test_an_eighth_strings_candidates_score_their_separation():
         assert 0.0 < c.separation <= 1.0
         assert c.separation == rdd.separation_score(rdd.add_string(seven, c), poses, coarse)
     assert all(c.separation == 0.0 for c in rdd.best_candidates(SHIPPED.subset(range(6)), coarse, poses, keep=3))
+
+
+def test_the_table_reports_separability_for_seven_and_eight_strings():
+    space = rdd.DesignSpace(poses=6, seed=2)
+    poses = rdd.sample_poses(space, space.poses, space.seed)
+    table = {n: rdd.classify(SHIPPED.subset(range(n)), poses, space) for n in (6, 7, 8)}
+    assert table[6]["separability"] is None
+    assert table[7]["separability"]["pair_fault_mm_median"] is None and table[7]["separability"]["worst_pair"] is None
+    eight = table[8]["separability"]
+    assert 0.0 < eight["pair_fault_mm_median"] < np.inf and len(eight["worst_pair"]) == 2
+    report = rdd.design_report(rdd.DesignResult(SHIPPED, [], table, 0.0), SHIPPED.subset(range(6)), space)
+    text = rdd.summary_text(report)
+    assert "never (one fault line)" in text and "separable" in text

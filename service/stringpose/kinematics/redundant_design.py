@@ -213,6 +213,23 @@ def separation_score(geometry: Geometry, poses: np.ndarray, space: DesignSpace) 
     return float(np.mean(np.minimum(1.0, space.separable_mm / np.maximum(worst, 1e-12))))
 
 
+def separability_summary(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> dict[str, Any]:
+    """:func:`separability` as JSON-able figures: the fraction of the poses where one reading tells every pair apart
+    from ``separable_mm`` on, the median over the poses of the worst pair's fault size (None: never, seven strings),
+    the worst pair (1-based; None with seven strings, where every pair is alike) and its sine."""
+    s = separability(geometry, poses, space)
+    M = residual_projectors(geometry, poses)
+    f = _pair_faults_mm(M, rd.error_model_mm(geometry.n_legs, space.counts_per_mm, space.noise_mm))
+    med = float(np.median(f.reshape(len(poses), -1).max(axis=1)))
+    return {
+        "separable": s.separable,
+        "separable_mm": space.separable_mm,
+        "pair_fault_mm_median": med if math.isfinite(med) else None,
+        "worst_pair": [s.worst_sine_pair[0] + 1, s.worst_sine_pair[1] + 1] if geometry.n_legs > 7 else None,
+        "worst_sine": s.worst_sine,
+    }
+
+
 def residual_projectors(geometry: Geometry, poses: np.ndarray) -> np.ndarray:
     """(P, 6) poses -> (P, n, n) the residual projector ``M = I - J (J^T J)^-1 J^T`` of all strings at each pose: a
     fault f on string k leaves the residuals ``f M e_k`` (its *fault line*; ``M e_j . M e_k = M_jk``)."""
@@ -405,6 +422,7 @@ def classify(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> dict[
     return {
         "valid": float(np.sum(~sing & ~amb & ~none) / n),
         "protected": protected_fraction(geometry, x_in, space) if n_str > 6 else None,
+        "separability": separability_summary(geometry, x_in, space) if n_str > 6 else None,
         "ambiguous": float(np.sum(amb) / n),
         "singular": float(np.sum(sing) / n),
         "no_solution": float(np.sum(none) / n),
@@ -496,18 +514,29 @@ def summary_text(report: dict[str, Any]) -> str:
             f"{a['length_range_mm'][0]}-{a['length_range_mm'][1]} mm; >= {a['clearance_mm']} mm from the "
             f"others; conditioned {100 * a['conditioned']:.0f} % of the sample"
         )
-    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses  protected")
+    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses  protected"
+                 "  separable  pair fault mm (median)")  # fmt: skip
     for n, v in sorted(report["table"].items(), key=lambda kv: int(kv[0])):
         lines.append(
             f"  {int(n):7d}  {100 * v['valid']:5.1f} %  {100 * v['ambiguous']:6.1f} %  "
             f"{100 * v['singular']:6.1f} %  {v['worst_mm_per_count']:14.3f}  {v['worst_deg_per_count']:15.3f}"
-            f"  {v['poses']:5d}  " + ("-" if v.get("protected") is None else f"{100 * v['protected']:.1f} %")
+            f"  {v['poses']:5d}  "
+            + ("-" if v.get("protected") is None else f"{100 * v['protected']:.1f} %")
+            + _separability_cells(v.get("separability"))
         )
     lines.append(
         f"  ({report['seconds']} s; valid: one consistent solution inside the workspace, not near singular; "
-        f"protected: a hidden single-string fault moves the pose by at most {rd.ALERT_MM} mm)"
+        f"protected: a hidden single-string fault moves the pose by at most {rd.ALERT_MM} mm; separable: one "
+        f"reading tells every pair of strings' faults apart from {report['space']['separable_mm']:g} mm on)"
     )
     return "\n".join(lines)
+
+
+def _separability_cells(sep: dict[str, Any] | None) -> str:
+    if sep is None:
+        return "  -  -"
+    med = sep["pair_fault_mm_median"]
+    return f"  {100 * sep['separable']:.1f} %  " + ("never (one fault line)" if med is None else f"{med:.1f}")
 
 
 def geometry_yaml(report: dict[str, Any], base: Geometry, name: str) -> str:

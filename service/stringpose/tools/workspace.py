@@ -16,9 +16,10 @@ as the core starts); the workspace and the gate are the config's core settings u
 
 ``--design`` proposes attachment points for strings 7 (and 8) on top of the geometry (kinematics/redundant_design.py:
 on the ring's inner surface and the helmet, lengths inside the encoder window, no two strings within 5 mm; chosen
-by conditioning, fault identifiability and the measured unique fraction), prints the table of valid / ambiguous /
-singular fractions for 6, 7 and 8 strings, and with ``--plot`` writes its figure, with ``--write-geometry`` the
-proposed geometry file. A geometry of 7 or 8 strings (``--geometry``) gets that table without a design.
+by conditioning, fault identifiability, separability and the measured unique fraction), prints the table of valid /
+ambiguous / singular fractions for 6, 7 and 8 strings (with the protected and separable fractions), and with
+``--plot`` writes its figure, with ``--write-geometry`` the proposed geometry file. A geometry of 7 or 8 strings
+(``--geometry``) gets that table without a design.
 """
 
 from __future__ import annotations
