@@ -218,9 +218,7 @@ def separability_summary(geometry: Geometry, poses: np.ndarray, space: DesignSpa
     from ``separable_mm`` on, the median over the poses of the worst pair's fault size (None: never, seven strings),
     the worst pair (1-based; None with seven strings, where every pair is alike) and its sine."""
     s = separability(geometry, poses, space)
-    M = residual_projectors(geometry, poses)
-    f = _pair_faults_mm(M, rd.error_model_mm(geometry.n_legs, space.counts_per_mm, space.noise_mm))
-    med = float(np.median(f.reshape(len(poses), -1).max(axis=1)))
+    med = s.median_fault_mm
     return {
         "separable": s.separable,
         "separable_mm": space.separable_mm,
@@ -256,6 +254,7 @@ class Separability:
     worst_fault_pair: tuple[int, int]
     worst_fault_pose: np.ndarray
     separable: float  # the fraction of the poses where every pair is told apart at or above separable_mm
+    median_fault_mm: float  # the median over the poses of the worst pair's fault_mm there
 
 
 def _pair_sines(M: np.ndarray) -> np.ndarray:
@@ -317,6 +316,7 @@ def separability(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> S
         worst_fault_mm=float(f_pairs[pf, qf]), worst_fault_pair=(int(iu[0][qf]), int(iu[1][qf])),
         worst_fault_pose=poses[pf].copy(),
         separable=float(np.mean(f_pairs.max(axis=1) <= space.separable_mm)),
+        median_fault_mm=float(np.median(f_pairs.max(axis=1))),
     )  # fmt: skip
 
 
