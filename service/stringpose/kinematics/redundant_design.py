@@ -13,6 +13,10 @@ What a redundant string has to give (kinematics/redundant.py):
 * **conditioning** -- the worst-case pose error of a one-count error on every length (the count box
   ``[-q, q]^n``, q = 1/counts_per_mm): ``max_i sum_j |J^+_ij| q`` in translation (mm) and rotation (deg), over the
   sample.
+* **separability** -- whether one reading tells a fault on string j from one on string k: the angle between their
+  fault lines ``M e_j`` and ``M e_k`` and the smallest fault it is sure to tell apart at the error bound
+  (:func:`separability`). Zero exactly where the six strings without j and k are singular, so it is not
+  identifiability's conditioning but shares its zeros; with seven strings every pair is inseparable.
 * **uniqueness** -- the fraction of the workspace where the quantised lengths have exactly one consistent solution
   (``redundant.all_solutions_n``): valid without continuity.
 
@@ -25,9 +29,9 @@ cylinder of its attachment band, in the helmet frame) than the given strings do,
 The search is greedy: the best seventh string given the six, then the best eighth given the seven, over a grid of
 candidates (angle of the base point, angle of the helmet point relative to it, heights on the ring and on the
 helmet), scored by conditioning (the fraction of the sample where all strings together clear the NEAR_SINGULAR
-gate) plus half the identifiability (the mean over the sample of the subsets' worst sigma_min relative to the gate,
-capped at 1); the best few are then ranked by the measured valid (unique, well-conditioned) fraction. Pure
-computation, no files.
+gate), protection and, for an eighth string, separation (:func:`separation_score`), plus half the identifiability
+(the mean over the sample of the subsets' worst sigma_min relative to the gate, capped at 1); the best few are
+then ranked by the measured valid (unique, well-conditioned) fraction. Pure computation, no files.
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ class DesignSpace:
     counts_per_mm: float = 60.0
     min_sigma: float = 0.15
     noise_mm: float = 0.02
+    separable_mm: float = 1.0  # every pair of strings told apart by one reading from this fault size on
     poses: int = 200
     seed: int = 0
 
@@ -84,12 +89,13 @@ class Candidate:
     lengths_mm: tuple[float, float]
     clearance_mm: float
     protected: float = 0.0  # the fraction of the poses where the protection level is below the alert limit
+    separation: float = 0.0  # mean over the poses of min(1, separable_mm / the worst pair's fault_mm); 0 below 8
 
     @property
     def score(self) -> float:
-        """Conditioning (it decides the valid fraction) and protection (the fraction a hidden fault cannot spoil)
-        first, identifiability second."""
-        return self.conditioned + self.protected + 0.5 * self.identifiability
+        """Conditioning (it decides the valid fraction), protection (the fraction a hidden fault cannot spoil) and
+        separation (the faults one reading names) first, identifiability second."""
+        return self.conditioned + self.protected + self.separation + 0.5 * self.identifiability
 
 
 @dataclass
@@ -196,6 +202,124 @@ def protected_fraction(geometry: Geometry, poses: np.ndarray, space: DesignSpace
     return ok / max(1, len(poses))
 
 
+def separation_score(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> float:
+    """The design's separation term: the mean over the poses of ``min(1, separable_mm / f)``, f the fault size
+    from which one reading tells every pair of strings apart there (:func:`separability`); 0 below eight strings."""
+    if geometry.n_legs - 6 != 2:
+        return 0.0
+    M = residual_projectors(geometry, poses)
+    f = _pair_faults_mm(M, rd.error_model_mm(geometry.n_legs, space.counts_per_mm, space.noise_mm))
+    worst = f.reshape(len(poses), -1).max(axis=1)
+    return float(np.mean(np.minimum(1.0, space.separable_mm / np.maximum(worst, 1e-12))))
+
+
+def separability_summary(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> dict[str, Any]:
+    """:func:`separability` as JSON-able figures: the fraction of the poses where one reading tells every pair apart
+    from ``separable_mm`` on, the median over the poses of the worst pair's fault size (None: never, seven strings),
+    the worst pair (1-based; None with seven strings, where every pair is alike) and its sine."""
+    s = separability(geometry, poses, space)
+    med = s.median_fault_mm
+    return {
+        "separable": s.separable,
+        "separable_mm": space.separable_mm,
+        "pair_fault_mm_median": med if math.isfinite(med) else None,
+        "worst_pair": [s.worst_sine_pair[0] + 1, s.worst_sine_pair[1] + 1] if geometry.n_legs > 7 else None,
+        "worst_sine": s.worst_sine,
+    }
+
+
+def residual_projectors(geometry: Geometry, poses: np.ndarray) -> np.ndarray:
+    """(P, 6) poses -> (P, n, n) the residual projector ``M = I - J (J^T J)^-1 J^T`` of all strings at each pose: a
+    fault f on string k leaves the residuals ``f M e_k`` (its *fault line*; ``M e_j . M e_k = M_jk``)."""
+    J = inverse_jacobian(poses, geometry)
+    G = np.linalg.solve(np.einsum("pia,pib->pab", J, J), np.swapaxes(J, 1, 2))  # (P, 6, n)
+    return np.eye(geometry.n_legs)[None] - np.einsum("pia,paj->pij", J, G)
+
+
+@dataclass(frozen=True)
+class Separability:
+    """How well one reading tells the faults of two strings apart, over a sample of poses (strings 0-based).
+
+    ``sine`` (n, n): the worst over the poses of the sine of the angle between the fault lines of strings j and k
+    (0: parallel, one reading cannot tell them apart at any size; 1 on the diagonal). ``fault_mm`` (n, n): the worst
+    over the poses of the smallest fault on either string that one reading is sure to tell from any fault of the
+    other at the error bound (inf: never, as with seven strings, whose residual space is a line)."""
+
+    sine: np.ndarray
+    fault_mm: np.ndarray
+    worst_sine: float
+    worst_sine_pair: tuple[int, int]
+    worst_sine_pose: np.ndarray
+    worst_fault_mm: float
+    worst_fault_pair: tuple[int, int]
+    worst_fault_pose: np.ndarray
+    separable: float  # the fraction of the poses where every pair is told apart at or above separable_mm
+    median_fault_mm: float  # the median over the poses of the worst pair's fault_mm there
+
+
+def _pair_sines(M: np.ndarray) -> np.ndarray:
+    """(P, n, n) projectors -> (P, n, n) sine of the angle between fault lines j and k (0 where one is 0)."""
+    d = np.sqrt(np.maximum(np.einsum("pii->pi", M), 0.0))
+    den = d[:, :, None] * d[:, None, :]
+    cos = np.divide(M, den, out=np.ones_like(M), where=den > 1e-9)
+    return np.sqrt(np.maximum(0.0, 1.0 - np.minimum(cos * cos, 1.0)))
+
+
+def _bound_along_rows(A: np.ndarray, ebound: np.ndarray) -> np.ndarray:
+    """``redundant_parity.bound_along`` of every row of A (..., n) at once (the compiled one takes one row)."""
+    n = A.shape[-1]
+    lin = np.abs(A) @ ebound[:n]
+    if ebound.shape[0] == n:
+        return lin
+    return lin + np.sqrt(np.sum((A * ebound[n:]) ** 2, axis=-1))
+
+
+def _pair_faults_mm(M: np.ndarray, ebound: np.ndarray) -> np.ndarray:
+    """(P, n, n) projectors -> (P, n, n) the smallest fault on j or k that one reading is sure to tell apart.
+
+    In parity coordinates (orthonormal basis of M's range, string j's row Q_j) a fault f on j gives ``f Q_j + e``;
+    a fault on k can explain it only if its component along the unit normal w_k of Q_k is within the errors'
+    extent h_k there (``redundant_parity.bound_along`` of ``w_k . Q_l``), so it is sure to be refused once
+    ``|f| |w_k . Q_j| > 2 h_k``. The pair's figure is the larger of the two directions; inf with one parity
+    dimension (seven strings: every fault line is the same line)."""
+    P, n, _ = M.shape
+    if n - 6 != 2:
+        return np.where(np.eye(n, dtype=bool)[None], 0.0, np.full((P, n, n), np.inf))
+    Q = np.linalg.eigh(M)[1][:, :, -2:]  # (P, n, 2): the eigenvectors of eigenvalue 1
+    nq = np.linalg.norm(Q, axis=2, keepdims=True)
+    W = np.stack([-Q[..., 1], Q[..., 0]], axis=-1) / np.maximum(nq, 1e-300)  # (P, n, 2) w_k
+    A = np.einsum("pkc,plc->pkl", W, Q)  # A[p, k, l] = w_k . Q_l
+    h = _bound_along_rows(A, ebound)  # (P, n) h_k
+    a = np.abs(A)
+    f = np.divide(2.0 * h[:, :, None], a, out=np.full_like(a, np.inf), where=a > 1e-12)  # f[p, k, j]: j told from k
+    f[nq[..., 0] < 1e-9] = np.inf
+    out = np.maximum(f, np.swapaxes(f, 1, 2))
+    np.einsum("pii->pi", out)[:] = 0.0
+    return out
+
+
+def separability(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> Separability:
+    """The pairwise separability of single-string faults over the poses (:class:`Separability`), with the error
+    model the rule runs on (quantisation at ``counts_per_mm``, ``noise_mm`` on every string)."""
+    M = residual_projectors(geometry, poses)
+    n = geometry.n_legs
+    sine = _pair_sines(M)
+    fault = _pair_faults_mm(M, rd.error_model_mm(n, space.counts_per_mm, space.noise_mm))
+    iu = np.triu_indices(n, 1)
+    s_pairs, f_pairs = sine[:, iu[0], iu[1]], fault[:, iu[0], iu[1]]  # (P, pairs)
+    ps, qs = np.unravel_index(np.argmin(s_pairs), s_pairs.shape)
+    pf, qf = np.unravel_index(np.argmax(f_pairs), f_pairs.shape)
+    return Separability(
+        sine=sine.min(axis=0), fault_mm=fault.max(axis=0),
+        worst_sine=float(s_pairs[ps, qs]), worst_sine_pair=(int(iu[0][qs]), int(iu[1][qs])),
+        worst_sine_pose=poses[ps].copy(),
+        worst_fault_mm=float(f_pairs[pf, qf]), worst_fault_pair=(int(iu[0][qf]), int(iu[1][qf])),
+        worst_fault_pose=poses[pf].copy(),
+        separable=float(np.mean(f_pairs.max(axis=1) <= space.separable_mm)),
+        median_fault_mm=float(np.median(f_pairs.max(axis=1))),
+    )  # fmt: skip
+
+
 def _sigma_min(M: np.ndarray) -> np.ndarray:
     """(..., k, 6) -> (...,) sigma_min, from the eigenvalues of M^T M."""
     w = np.linalg.eigvalsh(np.einsum("...ka,...kb->...ab", M, M))
@@ -242,9 +366,11 @@ def best_candidates(geometry: Geometry, space: DesignSpace, poses: np.ndarray, k
         full = _sigma_min(np.concatenate([J_cur, J_new[:, None, :]], axis=1))
         ident = float(np.mean(np.minimum(sig / space.min_sigma, 1.0)))
         conditioned = float(np.mean(full >= space.min_sigma))
-        protected = protected_fraction(add_string(geometry, Candidate(b, h, 0, 0, 0, 0, (0, 0), 0)), poses, space)
+        gc = add_string(geometry, Candidate(b, h, 0, 0, 0, 0, (0, 0), 0))
+        protected = protected_fraction(gc, poses, space)
         out.append(Candidate(b, h, ident, float(sig.min()), conditioned, float(full.min()),
-                             (float(lengths.min()), float(lengths.max())), clear, protected))  # fmt: skip
+                             (float(lengths.min()), float(lengths.max())), clear, protected,
+                             separation_score(gc, poses, space)))  # fmt: skip
     out.sort(key=lambda c: -c.score)
     return out[:keep]
 
@@ -296,6 +422,7 @@ def classify(geometry: Geometry, poses: np.ndarray, space: DesignSpace) -> dict[
     return {
         "valid": float(np.sum(~sing & ~amb & ~none) / n),
         "protected": protected_fraction(geometry, x_in, space) if n_str > 6 else None,
+        "separability": separability_summary(geometry, x_in, space) if n_str > 6 else None,
         "ambiguous": float(np.sum(amb) / n),
         "singular": float(np.sum(sing) / n),
         "no_solution": float(np.sum(none) / n),
@@ -387,18 +514,29 @@ def summary_text(report: dict[str, Any]) -> str:
             f"{a['length_range_mm'][0]}-{a['length_range_mm'][1]} mm; >= {a['clearance_mm']} mm from the "
             f"others; conditioned {100 * a['conditioned']:.0f} % of the sample"
         )
-    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses  protected")
+    lines.append("  strings   valid  ambiguous  singular  worst mm/count  worst deg/count  poses  protected"
+                 "  separable  pair fault mm (median)")  # fmt: skip
     for n, v in sorted(report["table"].items(), key=lambda kv: int(kv[0])):
         lines.append(
             f"  {int(n):7d}  {100 * v['valid']:5.1f} %  {100 * v['ambiguous']:6.1f} %  "
             f"{100 * v['singular']:6.1f} %  {v['worst_mm_per_count']:14.3f}  {v['worst_deg_per_count']:15.3f}"
-            f"  {v['poses']:5d}  " + ("-" if v.get("protected") is None else f"{100 * v['protected']:.1f} %")
+            f"  {v['poses']:5d}  "
+            + ("-" if v.get("protected") is None else f"{100 * v['protected']:.1f} %")
+            + _separability_cells(v.get("separability"))
         )
     lines.append(
         f"  ({report['seconds']} s; valid: one consistent solution inside the workspace, not near singular; "
-        f"protected: a hidden single-string fault moves the pose by at most {rd.ALERT_MM} mm)"
+        f"protected: a hidden single-string fault moves the pose by at most {rd.ALERT_MM} mm; separable: one "
+        f"reading tells every pair of strings' faults apart from {report['space']['separable_mm']:g} mm on)"
     )
     return "\n".join(lines)
+
+
+def _separability_cells(sep: dict[str, Any] | None) -> str:
+    if sep is None:
+        return "  -  -"
+    med = sep["pair_fault_mm_median"]
+    return f"  {100 * sep['separable']:.1f} %  " + ("never (one fault line)" if med is None else f"{med:.1f}")
 
 
 def geometry_yaml(report: dict[str, Any], base: Geometry, name: str) -> str:
