@@ -241,7 +241,6 @@ def build(settings, args: argparse.Namespace):
     from ..fpga.timing import BoardTiming
     from ..kinematics.ik import lengths_from_pose
     from ..kinematics.pose import NOMINAL_POSE
-    from . import reply_tick
     from .acquisition import Acquisition, warm_up
 
     core = settings.core
@@ -257,8 +256,7 @@ def build(settings, args: argparse.Namespace):
         cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
     warm_up(cal.geometry if n_strings > 6 else None)
     block_kernel.warm_up()  # the board client's compiled decode and unwrap, too
-    if n_strings == 6:
-        reply_tick.warm_up()  # and the one call from a reply's bytes to the sample's (six strings)
+    # the one call from a reply's bytes to the sample's (six strings) is warmed up by Core.run, before its ticks
     offsets = _int_list(args.homing_offsets, n_strings, "--homing-offsets") if args.homing_offsets else None
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.

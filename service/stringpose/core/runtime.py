@@ -69,6 +69,7 @@ from .history import HistoryServer, PoseHistory
 from .homing_state import Homing
 from .pacer import Pacer, Tick
 from .reply_tick import OneCall
+from .reply_tick import warm_up as reply_tick_warm_up
 from .sync_in import SyncIn
 from .sync_out import SyncOut
 from .telemetry import FLUSH_ROWS, Telemetry
@@ -171,6 +172,8 @@ class Core:
         zs.start_worker()
         try:
             await self.board.open()
+            if self._one_call is not None:  # compiled (or loaded from numba's cache) before real time and the ticks
+                reply_tick_warm_up()
             # after the Zenoh threads and the command worker started: they stay at normal priority
             self.realtime = _tune_process(self.opt)
             self.telemetry.set_realtime(self.realtime)
