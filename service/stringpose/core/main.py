@@ -241,6 +241,7 @@ def build(settings, args: argparse.Namespace):
     from ..fpga.timing import BoardTiming
     from ..kinematics.ik import lengths_from_pose
     from ..kinematics.pose import NOMINAL_POSE
+    from . import reply_tick
     from .acquisition import Acquisition, warm_up
 
     core = settings.core
@@ -256,7 +257,10 @@ def build(settings, args: argparse.Namespace):
         cal.fk.solve(lengths_from_pose(NOMINAL_POSE, cal.geometry))  # load the compiled FK before the loop starts
     warm_up(cal.geometry if n_strings > 6 else None)
     block_kernel.warm_up()  # the board client's compiled decode and unwrap, too
-    # the one call from a reply's bytes to the sample's (six strings) is warmed up by Core.run, before its ticks
+    if n_strings == 6:
+        # the one call from a reply's bytes to the sample's (six strings), here too so that an image's build step
+        # (tools/compile_kernels.py) fills numba's cache with it; Core.run then only loads it
+        reply_tick.warm_up()
     offsets = _int_list(args.homing_offsets, n_strings, "--homing-offsets") if args.homing_offsets else None
     acq = Acquisition(cal, limits, offsets_counts=offsets, period_ns=period_ns)
     # The hot path gets one attempt per tick with a timeout inside the tick; identify uses the configured ones.
