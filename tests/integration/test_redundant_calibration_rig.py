@@ -36,9 +36,16 @@ PLAN = {
 }
 
 
+# Eight strings leave the DQLA no spare channel for the reset sentinel, so a read outage over
+# core.unverified_outage_unhome_ms (20 ms) voids the homing (docs/redundant-strings.md): on a loaded host one stall in
+# the plan's minutes fails this job on NOT_HOMED (seen on a freshly booted host). That rule has tests of its own
+# (tests/integration/test_reset_sentinel.py); this emulator is never power-cycled, so here the outage may last a second.
+OUTAGE = {"unverified_outage_unhome_ms": 1000.0}
+
+
 @pytest.mark.timeout(600)
 def test_an_eight_string_calibration_stores_and_applies_each_strings_bound(tmp_path):
-    with _rig(tmp_path, 8) as r:
+    with _rig(tmp_path, 8, OUTAGE) as r:
         assert r.emulator_cmd("motion", {"kind": "hold"}).get("motion") is not None
         r.home()
         with httpx.Client(base_url=r.url, timeout=30.0) as c:

@@ -48,7 +48,7 @@ STREAM_S = 2.0
 
 
 class Rig:
-    def __init__(self, tmp: Path, n: int) -> None:
+    def __init__(self, tmp: Path, n: int, core: dict | None = None) -> None:
         self.n, self.tmp = n, tmp
         self.rig_id = f"red{n}"
         udp = free_udp_port()
@@ -65,7 +65,7 @@ class Rig:
             "board": {"host": "127.0.0.1", "port": udp, "channels": list(range(1, n + 1)), "directions": [1] * n},
             "emulator": {"host": "127.0.0.1", "port": udp, "true_geometry": geometry, "motion": "walk", "seed": 3},
             "zenoh": {"listen": [self.endpoint]},
-            "core": {"calibration_store": str(tmp / "store"), "outage_unhome_ms": 5000.0},
+            "core": {"calibration_store": str(tmp / "store"), "outage_unhome_ms": 5000.0, **(core or {})},
             "api": {"host": "127.0.0.1", "port": self.http, "state_dir": str(tmp / "state")},
         }))  # fmt: skip
         self.api = None
@@ -101,8 +101,8 @@ def _post_homing(c: httpx.Client, wait_s: float = 60.0) -> httpx.Response:
 
 
 @contextlib.contextmanager
-def _rig(tmp: Path, n: int):
-    r = Rig(tmp, n)
+def _rig(tmp: Path, n: int, core: dict | None = None):
+    r = Rig(tmp, n, core)
     with contextlib.ExitStack() as stack:
         # the emulator real-time where permitted: it stands in for hardware a loaded host does not starve
         emu = start_emulator(stack, r.config, tmp, r.endpoint, r.emu_endpoint, "--realtime-priority", "40")

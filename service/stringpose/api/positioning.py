@@ -143,6 +143,56 @@ async def move_and_settle(positioner, pose_ring: np.ndarray, speed_mm_s: float |
     await positioner.move_to_ring(pose_ring, speed_mm_s)
 
 
+# A waypoint's samples are taken with the helmet still: over them every string stays within this spread (about 6
+# counts at 60 counts/mm; a still string reads within a count or two). Wider, the helmet was moving while they were
+# taken (or they were taken before the robot settled and reached the control plane late, on a busy host), and their
+# average is no single pose's lengths: with strings ~40 mm long, averaging over 1 mm of travel puts the lengths
+# ~0.01 mm off each other, the size of the redundant strings' error bounds. Below it the effect is under 0.001 mm.
+STILL_SPREAD_MM = 0.1
+STILL_TRIES = 3
+
+
+async def _still_samples(link: CoreLink, samples: int, settle_s: float, timeout_s: float, epoch: int, what: str):
+    """``samples`` samples with trustworthy lengths taken with the helmet still (every string's spread at most
+    STILL_SPREAD_MM), waiting ``settle_s`` before each try -> (the samples, their lengths (k, n) mm); JobFailed after
+    STILL_TRIES tries or when the core does not deliver them."""
+    spread = np.zeros(0)
+    for _try in range(STILL_TRIES):
+        if settle_s > 0:
+            await asyncio.sleep(settle_s)
+        got = await _sample(link, samples, timeout_s, epoch, what)
+        L = np.array([s.all_lengths_mm for s in got], dtype=float)  # every string: seven or eight on a redundant rig
+        spread = L.max(axis=0) - L.min(axis=0)
+        if spread.max() <= STILL_SPREAD_MM:
+            return got, L
+    k = int(np.argmax(spread))
+    raise JobFailed(
+        f"at {what}: the strings moved while measured in {STILL_TRIES} tries (string {k + 1} spread "
+        f"{spread[k]:.3f} mm over {samples} samples, more than {STILL_SPREAD_MM:g} mm): is the helmet held still "
+        "by the robot, and the robot settled when it says so?"
+    )
+
+
+async def _sample(link: CoreLink, samples: int, timeout_s: float, epoch: int, what: str):
+    try:
+        got = await guarded(link, epoch, link.collect(samples, timeout_s, LENGTH_REJECT_FLAGS), f"sampling at {what}")
+    except TimeoutError as exc:
+        last = link.pose.flags if link.pose is not None else 0
+        if last & Flags.LENGTH_JUMP:
+            hint = (
+                "the core latched a length jump (a string slipped, detached or glitched) and trusts no reading "
+                "until the encoders are homed again: check the strings, run POST /api/v1/homing, then this job again"
+            )
+        elif last & Flags.NOT_HOMED:
+            hint = "the rig is not homed (or in homing mode): run POST /api/v1/homing"
+        elif last & (Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR):
+            hint = "the board is not answering: check its link (GET /api/v1/status)"
+        else:
+            hint = "is the rig homed and the board answering?"
+        raise JobFailed(f"at {what}: {exc}; {hint}") from None
+    return got
+
+
 async def measure_waypoint(
     link: CoreLink,
     positioner: JobPositioner,
@@ -160,27 +210,7 @@ async def measure_waypoint(
     """Visit a waypoint, wait, average ``samples`` valid fresh samples' raw lengths, read the robot; with_truth: also
     the true pose where the positioner has one (``true_pose_ring_frame``: the emulator's twin)."""
     await guarded(link, epoch, move_and_settle(positioner, pose_ring, speed_mm_s), f"the move to {what}")
-    if settle_s > 0:
-        await asyncio.sleep(settle_s)
-    try:
-        got = await guarded(
-            link, epoch, link.collect(samples, sample_timeout_s, LENGTH_REJECT_FLAGS), f"sampling at {what}"
-        )
-    except TimeoutError as exc:
-        last = link.pose.flags if link.pose is not None else 0
-        if last & Flags.LENGTH_JUMP:
-            hint = (
-                "the core latched a length jump (a string slipped, detached or glitched) and trusts no reading "
-                "until the encoders are homed again: check the strings, run POST /api/v1/homing, then this job again"
-            )
-        elif last & Flags.NOT_HOMED:
-            hint = "the rig is not homed (or in homing mode): run POST /api/v1/homing"
-        elif last & (Flags.BOARD_TIMEOUT | Flags.BOARD_ERROR):
-            hint = "the board is not answering: check its link (GET /api/v1/status)"
-        else:
-            hint = "is the rig homed and the board answering?"
-        raise JobFailed(f"at {what}: {exc}; {hint}") from None
-    L = np.array([s.all_lengths_mm for s in got], dtype=float)  # every string: seven or eight on a redundant rig
+    got, L = await _still_samples(link, samples, settle_s, sample_timeout_s, epoch, what)
     pose_robot = await guarded(link, epoch, positioner.robot_pose(), f"reading the robot at {what}")
     pose_true = None
     if with_truth and hasattr(positioner, "true_pose_ring_frame"):
