@@ -184,6 +184,7 @@ async def test_the_endpoint_reads_its_socket_with_the_kernels_receive_stamps():
     """The started emulator reads its socket itself, each datagram with its receive stamp as ancillary data: a
     request left waiting 5 ms while the loop was busy is known to have arrived 5 ms before it was handled."""
     import asyncio
+    import select
     import socket
     import time
 
@@ -195,13 +196,22 @@ async def test_the_endpoint_reads_its_socket_with_the_kernels_receive_stamps():
     sock.setblocking(False)
     try:
         assert e.endpoint.arrivals.max_delay_ns == 0
+        # one exchange first: the kernel switches datagram stamping on a moment after the first socket asks for it
+        # (deferred work); a datagram received before that is stamped when it is read, not when it arrived
+        sock.sendto(codec.encode_block_read(0, 2, 0, 240), (host, port))
+        codec.check_block_response(await asyncio.wait_for(loop.sock_recv(sock, 2048), 5.0), tl=2, node=0, nbytes=240)
+        await asyncio.sleep(0.05)
+        assert e.endpoint.arrivals.late == 0
         sock.sendto(codec.encode_block_read(0, 3, 0, 240), (host, port))
-        time.sleep(0.005)  # the loop is busy: the datagram waits in the socket
+        # the loop is busy: first until the datagram is in the emulator's socket (on a loaded host loopback delivery
+        # itself can lag the send by milliseconds, and the stamp is taken on delivery), then 5 ms more
+        assert select.select([e.endpoint._sock], [], [], 5.0)[0], "the datagram never reached the emulator's socket"
+        time.sleep(0.005)
         reply = await asyncio.wait_for(loop.sock_recv(sock, 2048), 5.0)
         codec.check_block_response(reply, tl=3, node=0, nbytes=240)
         assert e.endpoint.arrivals.max_delay_ns >= 5_000_000 and e.endpoint.arrivals.late == 1
         st = e.endpoint.stats
-        assert (st.datagrams, st.replies, st.sent, st.internal_errors) == (1, 1, 1, 0), st.last_error
+        assert (st.datagrams, st.replies, st.sent, st.internal_errors) == (2, 2, 2, 0), st.last_error
     finally:
         sock.close()
         e.stop()
