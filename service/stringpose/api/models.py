@@ -15,9 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 from stringpose_client.messages import Status
 
 from ..calibration.store import RECORD_FIELDS, CalibrationRecord
+from ..kinematics.geometry import MAX_LEGS, MIN_LEGS
 from .console.frames import LOOP_FIELDS
 
-N_LEGS = 6
 MIN_DATASET_POSES = 20  # 7 unknowns per leg; the paper used 732 poses
 MAX_DATASET_POSES = 100_000
 MAX_PLAN_WAYPOINTS = 5_000
@@ -41,7 +41,22 @@ def _finite_rows(rows: list[list[float]], name: str, width: int) -> np.ndarray:
     return a
 
 
+def _length_rows(rows: list[list[float]], name: str) -> np.ndarray:
+    """(N, n) lengths, one per string: every row as long as the first (n = 6..8, the rows' own validation), else
+    ValueError naming the first row that differs."""
+    n = len(rows[0]) if rows else MIN_LEGS
+    for i, row in enumerate(rows):
+        if len(row) != n:
+            raise ValueError(
+                f"{name} row {i} has {len(row)} lengths but row 0 has {n}; every row has one length per string "
+                f"of the rig ({MIN_LEGS} to {MAX_LEGS}), the same in every row"
+            )
+    return _finite_rows(rows, name, n)
+
+
 Row6 = Annotated[list[float], Field(min_length=6, max_length=6)]
+# one raw length per string: six, or seven or eight on a rig with redundant strings
+LengthRow = Annotated[list[float], Field(min_length=MIN_LEGS, max_length=MAX_LEGS)]
 # calibration/models.py: the free-attachment models, the fixed-attachment family, and 'select'
 CALIBRATION_MODEL_NAMES = (
     "paper",
@@ -110,10 +125,13 @@ class ReferenceMeasurementsSpec(_Strict):
 
 
 class Dataset(_Strict):
-    """A calibration dataset: N poses, each with the six raw lengths read there and the robot's ground truth, and
+    """A calibration dataset: N poses, each with the raw lengths of the rig's strings read there (six, or seven or
+    eight on a rig with redundant strings: as many as the initial geometry has) and the robot's ground truth, and
     optionally the robot's reports during a lab's reference procedures (``references``)."""
 
-    raw_lengths_mm: list[Row6] = Field(description="(N, 6) raw encoder lengths after homing, mm")
+    raw_lengths_mm: list[LengthRow] = Field(
+        description="(N, n) raw encoder lengths after homing, mm; n = the rig's strings, 6-8 (the same in every row)"
+    )
     poses: list[Row6] = Field(description="(N, 6) ground-truth poses [t_mm, euler_zyx_rad], ring frame")
     rig_id: str | None = Field(None, description="rig the data was recorded on (must match this API's rig if given)")
     note: str = Field("", max_length=2000)
@@ -125,7 +143,7 @@ class Dataset(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> Dataset:
-        L = _finite_rows(self.raw_lengths_mm, "raw_lengths_mm", N_LEGS)
+        L = _length_rows(self.raw_lengths_mm, "raw_lengths_mm")
         X = _finite_rows(self.poses, "poses", 6)
         if L.shape[0] != X.shape[0]:
             raise ValueError(
@@ -149,6 +167,11 @@ class Dataset(_Strict):
             i = int(np.argwhere(np.abs(X[:, 3:6]) > math.pi / 2)[0][0])
             raise ValueError(f"poses row {i} angles {X[i, 3:6].tolist()} exceed pi/2 rad; angles must be in radians")
         return self
+
+    @property
+    def n_strings(self) -> int:
+        """The strings the dataset has a length of (its rows' width: 6, 7 or 8)."""
+        return len(self.raw_lengths_mm[0]) if self.raw_lengths_mm else MIN_LEGS
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(self.raw_lengths_mm, dtype=float), np.asarray(self.poses, dtype=float)
