@@ -28,15 +28,13 @@ class CalibrationJobs:
 
     def start(self, req: CalibrationRequest) -> Job:
         """A dataset is solved even when the core is down (not while homing); a plan needs a homed, idle rig and a
-        positioner. Bad input (unknown initial geometry, another rig's dataset) fails before a job exists."""
+        positioner. Bad input (unknown initial geometry, another rig's dataset, a dataset of another number of strings
+        than the initial geometry's) fails before a job exists."""
         svc = self.svc
         initial = svc.store.get(req.initial)  # 404 for an unknown initial geometry, before a job exists
         check_model_initial(req.model, initial.id)
         if req.dataset is not None:
-            if req.dataset.rig_id is not None and req.dataset.rig_id != svc.rig_id:
-                raise BadInput(
-                    f"the dataset was recorded on rig {req.dataset.rig_id!r}, this API serves rig {svc.rig_id!r}"
-                )
+            check_dataset_fits(req.dataset, svc.rig_id, initial.id, initial.to_geometry().n_legs)
             busy = svc.jobs.running(svc.rig_id)
             if busy is not None and busy.kind == "homing":
                 raise Conflict(f"homing job {busy.id} is running; no calibration while homing")
@@ -152,6 +150,19 @@ class CalibrationJobs:
         return result
 
 
+def check_dataset_fits(dataset: Dataset, rig_id: str, initial_id: str, n_strings: int) -> None:
+    """An uploaded dataset must come from this rig and have a length column per string of the initial geometry
+    (``n_strings``: the designed geometry's, or the ``initial`` calibration's): BadInput naming both otherwise."""
+    if dataset.rig_id is not None and dataset.rig_id != rig_id:
+        raise BadInput(f"the dataset was recorded on rig {dataset.rig_id!r}, this API serves rig {rig_id!r}")
+    if dataset.n_strings != n_strings:
+        raise BadInput(
+            f"the dataset has {dataset.n_strings} lengths per row (strings) but the initial geometry "
+            f"{initial_id!r} has {n_strings} strings; a dataset has one length column per string of the rig "
+            "it was recorded on, and is solved from a geometry of as many strings"
+        )
+
+
 def check_model_initial(model: str, initial_id: str) -> None:
     """A fixed-attachment model holds B_i and H_i at the initial geometry's: they must come from a calibration,
     not the drawings (a 422 naming ``initial`` before a job exists). Every model needs the same dataset columns,
@@ -216,4 +227,5 @@ def checked_plan_poses(poses: np.ndarray, geometry, encoder) -> tuple[np.ndarray
 
 
 def dataset_model_from_arrays(L: np.ndarray, X: np.ndarray) -> Dataset:
+    """A validated Dataset of (N, n) raw lengths (n = 6..8 strings, the array's columns) and (N, 6) poses."""
     return Dataset(raw_lengths_mm=np.asarray(L).tolist(), poses=np.asarray(X).tolist())
