@@ -31,7 +31,7 @@ def _eight_string_dataset(n_poses: int = 30) -> dict:
 
 
 def _six_column_dataset() -> dict:
-    """A fixed six-string dataset (exact binary fractions): its digest is pinned below."""
+    """A fixed six-string dataset, the same numbers on every machine: its digest is pinned below."""
     return {
         "raw_lengths_mm": [[400.0 + 0.25 * i + 10.0 * j for j in range(6)] for i in range(24)],
         "poses": [[0.5 * (i % 5), -0.25 * (i % 3), i / 32, 0.001 * i, -0.002 * (i % 4), 0.0005 * i] for i in range(24)],
