@@ -327,7 +327,7 @@ class ApiClient:
 
     def calibrate_dataset(self, dataset: Mapping[str, Any], *, holdout_every: int = 5, activate: bool = False,
                           initial: str = "designed", note: str = "", model: str = "paper") -> Job:
-        """Solve offline from ``{"raw_lengths_mm": [[6]...], "poses": [[6]...]}``."""
+        """Solve offline from ``{"raw_lengths_mm": [[n]...], "poses": [[6]...]}`` (n: the rig's strings, 6-8)."""
         body = {"dataset": dict(dataset), "holdout_every": holdout_every, "activate": activate,
                 "initial": initial, "note": note, "model": model}
         return self._job_ref(self._json("POST", "/api/v1/calibrations", json=body, auth=True))

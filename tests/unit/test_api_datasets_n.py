@@ -152,6 +152,22 @@ def test_the_initial_calibration_names_the_strings_and_its_stored_dataset_downlo
         np.testing.assert_array_equal(back.arrays()[0], np.asarray(ds["raw_lengths_mm"]))
 
 
+def test_a_six_string_model_on_an_eight_string_initial_is_a_422_and_no_job(tmp_path):
+    """On seven or eight strings only ``paper`` and the guide models fit every string: another model is refused
+    before a job exists (it failed inside the job before), and ``paper`` on the same request is taken."""
+    ds = _eight_string_dataset()
+    with make_client(tmp_path) as c:
+        rec = c.app.state.store.add(EIGHT, {}, dataset_hash=dataset_sha256(ds), source="plan", dataset=ds)
+        jobs = c.get("/api/v1/jobs").json()["jobs"]
+        for model in ("paper+scale", "select", "offsets"):
+            r = c.post("/api/v1/calibrations", json={"dataset": ds, "initial": rec.id, "model": model}, headers=AUTH)
+            assert r.status_code == 422, (model, r.text)
+            assert f"model {model!r} fits six strings only" in r.json()["error"] and "has 8" in r.json()["error"]
+        assert c.get("/api/v1/jobs").json()["jobs"] == jobs
+        r = c.post("/api/v1/calibrations", json={"dataset": ds, "initial": rec.id, "model": "paper"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+
+
 # ---------------------------------------------------------------- end to end: an uploaded eight-column dataset solved
 def test_an_uploaded_eight_column_dataset_calibrates_every_string():
     from stringpose.calibration.reproduce import redundant_rig

@@ -32,9 +32,11 @@ class CalibrationJobs:
         than the initial geometry's) fails before a job exists."""
         svc = self.svc
         initial = svc.store.get(req.initial)  # 404 for an unknown initial geometry, before a job exists
+        n_strings = initial.to_geometry().n_legs
         check_model_initial(req.model, initial.id)
+        check_model_strings(req.model, initial.id, n_strings)
         if req.dataset is not None:
-            check_dataset_fits(req.dataset, svc.rig_id, initial.id, initial.to_geometry().n_legs)
+            check_dataset_fits(req.dataset, svc.rig_id, initial.id, n_strings)
             busy = svc.jobs.running(svc.rig_id)
             if busy is not None and busy.kind == "homing":
                 raise Conflict(f"homing job {busy.id} is running; no calibration while homing")
@@ -160,6 +162,19 @@ def check_dataset_fits(dataset: Dataset, rig_id: str, initial_id: str, n_strings
             f"the dataset has {dataset.n_strings} lengths per row (strings) but the initial geometry "
             f"{initial_id!r} has {n_strings} strings; a dataset has one length column per string of the rig "
             "it was recorded on, and is solved from a geometry of as many strings"
+        )
+
+
+def check_model_strings(model: str, initial_id: str, n_strings: int) -> None:
+    """Seven or eight strings: only the models that fit every string (``paper`` and the exit-guide models) apply;
+    another is a 422 naming them, before a job exists (it would fail inside the job, after the plan's minutes)."""
+    from ..calibration.guide_model import GUIDE_MODELS
+
+    fits_n = ("paper", *GUIDE_MODELS)
+    if n_strings > 6 and model not in fits_n:
+        raise BadInput(
+            f"model {model!r} fits six strings only; the initial geometry {initial_id!r} has {n_strings}: use one of "
+            f"{list(fits_n)}"
         )
 
 

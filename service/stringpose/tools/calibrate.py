@@ -75,8 +75,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     pl.add_argument("--optimal-rotation-deg", type=float, default=10.0, help="rotation of its candidates (10)")
     job_opts(pl)
     up = common(sub.add_parser("upload", help="solve a dataset file offline (JSON or CSV)",
-                               description="JSON {raw_lengths_mm: [[6]...], poses: [[6]...]} or CSV with columns "
-                               "L1_mm..L6_mm, x_mm, y_mm, z_mm, az_rad, ay_rad, ax_rad (or *_deg)."))
+                               description="JSON {raw_lengths_mm: [[n]...], poses: [[6]...]} or CSV with columns "
+                               "L1_mm..Ln_mm, x_mm, y_mm, z_mm, az_rad, ay_rad, ax_rad (or *_deg); n: the "
+                               "rig's strings, 6-8."))
     up.add_argument("file", type=Path)
     job_opts(up)
 
