@@ -6,6 +6,7 @@ count is not the initial geometry's is a 422 before a job exists."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -189,3 +190,9 @@ def test_an_uploaded_eight_column_dataset_calibrates_every_string():
     assert max(held["calibrated"]["residual_rms_mm"]) < 0.1 < 1.0 < min(held["initial"]["residual_rms_mm"])
     off = np.abs(raw_lengths_from_pose(poses, g) - raw_lengths_from_pose(poses, truth)).max(axis=0)
     assert off.shape == (8,) and off.max() < 0.15
+    # a model that fits six strings only is refused by the solve itself, naming the ones that fit every string
+    for model in ("paper+scale", "select", "offsets"):
+        with pytest.raises(
+            ValueError, match=rf"model '{re.escape(model)}' fits six strings only; use one of \['paper', 'paper\+guide'"
+        ):
+            solve_calibration(L, X, nominal, holdout_every=5, model=model)

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..calibration.solve import solve_calibration
+from ..calibration.solve import model_strings_error, solve_calibration
 from ..calibration.store import DESIGNED_ID, dataset_sha256, finite
 from .context import RigContext
 from .errors import BadInput, Conflict, CoreRefused, CoreUnavailable, JobFailed, PositionerUnavailable
@@ -166,16 +166,12 @@ def check_dataset_fits(dataset: Dataset, rig_id: str, initial_id: str, n_strings
 
 
 def check_model_strings(model: str, initial_id: str, n_strings: int) -> None:
-    """Seven or eight strings: only the models that fit every string (``paper`` and the exit-guide models) apply;
-    another is a 422 naming them, before a job exists (it would fail inside the job, after the plan's minutes)."""
-    from ..calibration.guide_model import GUIDE_MODELS
-
-    fits_n = ("paper", *GUIDE_MODELS)
-    if n_strings > 6 and model not in fits_n:
-        raise BadInput(
-            f"model {model!r} fits six strings only; the initial geometry {initial_id!r} has {n_strings}: use one of "
-            f"{list(fits_n)}"
-        )
+    """Seven or eight strings: only the models that fit every string (calibration/solve.py
+    ``MODELS_FOR_ANY_STRINGS``) apply; another is a 422 naming them, before a job exists (the solve refuses it
+    too, but only after the plan's minutes)."""
+    why = model_strings_error(model, n_strings)
+    if why is not None:
+        raise BadInput(f"{why} (the initial geometry {initial_id!r} has {n_strings})")
 
 
 def check_model_initial(model: str, initial_id: str) -> None:

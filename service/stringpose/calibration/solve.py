@@ -16,6 +16,16 @@ from .guide_model import GUIDE_MODELS, PARAM_NAMES, fit_guide_model
 from .models import FREE_ATTACHMENT_MODELS, MODELS, PARAM_NAMES_BY_MODEL, is_fixed_attachment, select_model
 from .store import finite
 
+# the models whose fit takes every string of a rig of seven or eight; the others (calibration/models.py) fit six
+MODELS_FOR_ANY_STRINGS = ("paper", *GUIDE_MODELS)
+
+
+def model_strings_error(model: str, n_strings: int) -> str | None:
+    """Why ``model`` cannot calibrate a geometry of ``n_strings`` strings, or None when it can."""
+    if n_strings > 6 and model not in MODELS_FOR_ANY_STRINGS:
+        return f"model {model!r} fits six strings only; use one of {list(MODELS_FOR_ANY_STRINGS)}"
+    return None
+
 
 def measure_string_bounds(
     geometry: Geometry, L: np.ndarray, X: np.ndarray, counts_per_mm: float = 60.0, reading_std_mm=None
@@ -81,6 +91,9 @@ def _solve_model(
     L: np.ndarray, X: np.ndarray, initial: Geometry, holdout_every: int, model: str, initial_calibrated: bool
 ) -> tuple[dict[str, Any], Geometry]:
     """The model's fit and validation (:func:`solve_calibration` without the strings' bounds)."""
+    why = model_strings_error(model, initial.n_legs)
+    if why is not None:
+        raise ValueError(f"{why} (the initial geometry has {initial.n_legs} strings)")
     n = len(L)
     held = np.zeros(n, dtype=bool)
     held[holdout_every - 1 :: holdout_every] = True
